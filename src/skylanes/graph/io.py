@@ -1,0 +1,169 @@
+"""Saving and loading built unit graphs (``.npz``) and exporting them as GeoJSON."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from skylanes.errors import GraphFileError, MapFormatError
+from skylanes.graph.unit import UnitGraph
+
+__all__ = ["FORMAT_VERSION", "load_graph", "save_graph", "unit_graph_geojson", "write_geojson"]
+
+FORMAT_VERSION = 1
+"""Version of the ``.npz`` layout; files of another version are refused."""
+
+_ARRAYS = (
+    "xyz",
+    "vertex_spatial",
+    "vertex_osmid",
+    "edge_src",
+    "edge_dst",
+    "edge_length",
+    "edge_spatial",
+    "edge_osmid",
+    "out_ptr",
+    "out_edge",
+    "conflict_ptr",
+    "conflict_idx",
+)
+
+
+def save_graph(unit: UnitGraph, path: str | Path) -> Path:
+    """Write a unit graph with its conflict sets to ``path`` (``.npz``, uncompressed).
+
+    Returns the path written (``.npz`` is appended when missing, as numpy does).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> from skylanes.graph import build_unit_graph, load_map
+    >>> unit = build_unit_graph(load_map("grid:2x2:20"), d=10)
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     p = save_graph(unit, pathlib.Path(tmp) / "g.npz")
+    ...     load_graph(p).n_edges == unit.n_edges
+    True
+    """
+    path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_name(path.name + ".npz")
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "d": unit.d,
+        "eps": unit.eps,
+        "crs": unit.crs,
+        "source": unit.source,
+        "spatial_vertices": unit.spatial_vertices,
+        "spatial_edges": unit.spatial_edges,
+        "total_length_m": unit.total_length_m,
+        "build_seconds": unit.build_seconds,
+    }
+    arrays: dict[str, Any] = {name: getattr(unit, name) for name in _ARRAYS}
+    arrays["meta"] = np.array(json.dumps(meta))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **arrays)
+    return path
+
+
+def load_graph(path: str | Path) -> UnitGraph:
+    """Read a unit graph written by :func:`save_graph`.
+
+    Raises
+    ------
+    GraphFileError
+        The file is missing, not a skylanes graph, or of another format version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        msg = f"graph file {path} not found"
+        raise GraphFileError(msg)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            arrays = {name: data[name] for name in _ARRAYS}
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        msg = f"{path} is not a skylanes graph file: {exc}"
+        raise GraphFileError(msg) from exc
+    if meta.get("format_version") != FORMAT_VERSION:
+        msg = (
+            f"{path} has graph format version {meta.get('format_version')!r}, "
+            f"this skylanes reads version {FORMAT_VERSION}; rebuild it"
+        )
+        raise GraphFileError(msg)
+    return UnitGraph(
+        d=float(meta["d"]),
+        eps=float(meta["eps"]),
+        crs=meta["crs"],
+        source=str(meta["source"]),
+        spatial_vertices=int(meta["spatial_vertices"]),
+        spatial_edges=int(meta["spatial_edges"]),
+        total_length_m=float(meta["total_length_m"]),
+        build_seconds=float(meta["build_seconds"]),
+        **arrays,
+    )
+
+
+def unit_graph_geojson(unit: UnitGraph) -> dict[str, Any]:
+    """The unit graph as a WGS84 GeoJSON FeatureCollection, one LineString per piece.
+
+    Each feature carries the ids of its two directed unit edges (``edge`` for ``u -> v``
+    and ``reverse_edge``), its endpoints, chord length, spatial segment and OSM way id.
+
+    Raises
+    ------
+    MapFormatError
+        The graph has no geographic reference (synthetic grids).
+    """
+    if unit.crs is None:
+        msg = f"{unit.source} has no geographic reference (CRS); cannot export to WGS84"
+        raise MapFormatError(msg)
+    from pyproj import Transformer
+
+    tr = Transformer.from_crs(unit.crs, "EPSG:4326", always_xy=True)
+    lon, lat = tr.transform(unit.xyz[:, 0], unit.xyz[:, 1])
+    lon = np.round(np.asarray(lon), 8)
+    lat = np.round(np.asarray(lat), 8)
+    features = []
+    for p in range(unit.n_edges // 2):
+        e = 2 * p
+        a, b = int(unit.edge_src[e]), int(unit.edge_dst[e])
+        features.append(
+            {
+                "type": "Feature",
+                "geometry": {
+                    "type": "LineString",
+                    "coordinates": [
+                        [float(lon[a]), float(lat[a]), float(unit.xyz[a, 2])],
+                        [float(lon[b]), float(lat[b]), float(unit.xyz[b, 2])],
+                    ],
+                },
+                "properties": {
+                    "edge": e,
+                    "reverse_edge": e + 1,
+                    "u": a,
+                    "v": b,
+                    "length_m": round(float(unit.edge_length[e]), 6),
+                    "spatial_edge": int(unit.edge_spatial[e]),
+                    "osm_way": int(unit.edge_osmid[e]),
+                },
+            }
+        )
+    return {
+        "type": "FeatureCollection",
+        "name": f"skylanes unit graph of {unit.source} (d = {unit.d:g} m)",
+        "features": features,
+    }
+
+
+def write_geojson(unit: UnitGraph, path: str | Path) -> Path:
+    """Write :func:`unit_graph_geojson` to ``path``; returns the path."""
+    path = Path(path)
+    doc = unit_graph_geojson(unit)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", encoding="utf-8") as fh:
+        json.dump(doc, fh, separators=(",", ":"))
+    return path
