@@ -33,8 +33,7 @@ def grid_graph(spec: str) -> SpatialGraph:
     m = GRID_RE.match(spec.strip())
     if m is None:
         msg = (
-            f"malformed grid spec {spec!r}: expected grid:ROWSxCOLS:SPACING_M, "
-            "e.g. grid:20x20:100"
+            f"malformed grid spec {spec!r}: expected grid:ROWSxCOLS:SPACING_M, e.g. grid:20x20:100"
         )
         raise MapFormatError(msg)
     rows, cols, spacing = int(m.group(1)), int(m.group(2)), float(m.group(3))

@@ -24,6 +24,8 @@ from skylanes.errors import MapFormatError, MapNotFoundError, NoDrivableRoadsErr
 from skylanes.graph.spatial import SpatialGraph
 
 if TYPE_CHECKING:
+    from collections.abc import Iterable
+
     import networkx as nx
 
 logger = logging.getLogger(__name__)
@@ -111,7 +113,7 @@ def pbf_bounds(path: Path) -> BBox:
     return (b.left * 1e-9, b.bottom * 1e-9, b.right * 1e-9, b.top * 1e-9)
 
 
-def check_bbox(bbox: Any) -> BBox:
+def check_bbox(bbox: Iterable[float]) -> BBox:
     """Validate a ``(west, south, east, north)`` bbox in degrees."""
     try:
         west, south, east, north = (float(x) for x in bbox)
@@ -128,7 +130,7 @@ def check_bbox(bbox: Any) -> BBox:
 
 
 # ----------------------------------------------------------------------------- readers
-def read_xml(path: Path) -> nx.MultiDiGraph:
+def read_xml(path: Path) -> nx.MultiDiGraph[int]:
     """Raw (unsimplified, all ways) osmnx graph of an OSM XML file."""
     import osmnx as ox
 
@@ -139,7 +141,7 @@ def read_xml(path: Path) -> nx.MultiDiGraph:
         raise MapFormatError(msg) from exc
 
 
-def read_pbf(path: Path) -> nx.MultiDiGraph:
+def read_pbf(path: Path) -> nx.MultiDiGraph[int]:
     """Raw osmnx-compatible graph of a PBF file, one edge per pair of consecutive nodes."""
     import networkx as nx
     import pyrosm
@@ -150,7 +152,7 @@ def read_pbf(path: Path) -> nx.MultiDiGraph:
     except Exception as exc:
         msg = f"{path} is not a readable OSM PBF file: {exc}"
         raise MapFormatError(msg) from exc
-    graph = nx.MultiDiGraph(crs="epsg:4326")
+    graph: nx.MultiDiGraph[int] = nx.MultiDiGraph(crs="epsg:4326")
     if got is None or got[1] is None or len(got[1]) == 0:
         return graph
     nodes, edges = got
@@ -168,7 +170,7 @@ def read_pbf(path: Path) -> nx.MultiDiGraph:
     return graph
 
 
-def read_graphml(path: Path) -> nx.MultiDiGraph:
+def read_graphml(path: Path) -> nx.MultiDiGraph[int]:
     """An osmnx GraphML file, in WGS84."""
     import osmnx as ox
     import pyproj
@@ -185,7 +187,7 @@ def read_graphml(path: Path) -> nx.MultiDiGraph:
 
 
 # ----------------------------------------------------------------------------- pipeline
-def _is_drivable(highway: Any) -> bool:
+def _is_drivable(highway: object) -> bool:
     if isinstance(highway, str):
         return highway in DRIVABLE
     if isinstance(highway, list | tuple | set):
@@ -193,16 +195,15 @@ def _is_drivable(highway: Any) -> bool:
     return False
 
 
-def spatial_from_osmnx(graph: nx.MultiDiGraph, *, bbox: BBox | None, source: str) -> SpatialGraph:
+def spatial_from_osmnx(
+    graph: nx.MultiDiGraph[int], *, bbox: BBox | None, source: str
+) -> SpatialGraph:
     """Run the shared pipeline on a WGS84 osmnx graph and convert it to arrays."""
     import osmnx as ox
 
     graph = graph.copy()
-    drop = [
-        (u, v, k)
-        for u, v, k, hw in graph.edges(keys=True, data="highway")
-        if not _is_drivable(hw)
-    ]
+    edge_highway: Iterable[tuple[Any, Any, Any, object]] = graph.edges(keys=True, data="highway")
+    drop = [(u, v, k) for u, v, k, hw in edge_highway if not _is_drivable(hw)]
     graph.remove_edges_from(drop)
     graph.remove_nodes_from([n for n, deg in graph.degree() if deg == 0])
     if graph.number_of_edges() == 0:
@@ -225,7 +226,7 @@ def spatial_from_osmnx(graph: nx.MultiDiGraph, *, bbox: BBox | None, source: str
     return _to_arrays(undirected, crs=_crs_string(graph.graph["crs"]), source=source)
 
 
-def _crs_string(crs: Any) -> str:
+def _crs_string(crs: object) -> str:
     import pyproj
 
     c = pyproj.CRS(crs)
@@ -233,7 +234,7 @@ def _crs_string(crs: Any) -> str:
     return f"EPSG:{epsg}" if epsg is not None else c.to_string()
 
 
-def _to_arrays(graph: nx.MultiGraph, *, crs: str, source: str) -> SpatialGraph:
+def _to_arrays(graph: nx.MultiGraph[int], *, crs: str, source: str) -> SpatialGraph:
     """Convert a projected undirected osmnx graph to a :class:`SpatialGraph`.
 
     Vertices are ordered by OSM id; each segment is oriented from its smaller to its

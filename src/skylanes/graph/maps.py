@@ -5,11 +5,13 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from skylanes.errors import MapFormatError, MapNotFoundError
 from skylanes.graph import _grid, _osm
-from skylanes.graph.spatial import SpatialGraph
+
+if TYPE_CHECKING:
+    from skylanes.graph.spatial import SpatialGraph
 
 __all__ = ["DEFAULT_MAP", "EMBEDDED_MAPS", "load_map"]
 
@@ -91,9 +93,7 @@ def load_map(
     return graph
 
 
-def _load_osm(
-    source: str | Path, bbox: _osm.BBox | None, *, crop_to_bounds: bool
-) -> SpatialGraph:
+def _load_osm(source: str | Path, bbox: _osm.BBox | None, *, crop_to_bounds: bool) -> SpatialGraph:
     text = str(source)
     if isinstance(source, str) and text.lower() in EMBEDDED_MAPS:
         path = _osm.embedded_pbf(EMBEDDED_MAPS[text.lower()])

@@ -8,13 +8,16 @@ A :class:`SpatialGraph` is the input of the unit-graph construction. It is undir
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from skylanes.errors import ParameterError
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
 
 __all__ = ["SpatialGraph", "spatial_graph_from_segments"]
 
@@ -23,7 +26,7 @@ IntArray = npt.NDArray[np.int64]
 
 
 def _frozen(a: npt.ArrayLike, dtype: type) -> npt.NDArray[np.generic]:
-    arr = np.ascontiguousarray(a, dtype=dtype)
+    arr: npt.NDArray[np.generic] = np.ascontiguousarray(a, dtype=dtype)
     arr.flags.writeable = False
     return arr
 

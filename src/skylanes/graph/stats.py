@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from skylanes.graph.unit import UnitGraph
+if TYPE_CHECKING:
+    from skylanes.graph.unit import UnitGraph
 
 __all__ = ["GraphStats", "graph_stats"]
 

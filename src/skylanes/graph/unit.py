@@ -17,13 +17,16 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from skylanes.errors import ParameterError
 from skylanes.graph import _kernels
-from skylanes.graph.spatial import SpatialGraph
+
+if TYPE_CHECKING:
+    from skylanes.graph.spatial import SpatialGraph
 
 __all__ = ["EPS", "UnitGraph", "build_unit_graph", "compute_conflicts"]
 
