@@ -97,7 +97,7 @@ def test_reverse_edge_does_not_conflict():
 def test_two_pieces_between_the_same_vertices_follow_the_reverse_rule():
     # two distinct (duplicated) street segments between the same vertices
     unit = unit_of([(0, 0), (10, 0)], [(0, 1), (0, 1)])
-    e_fwd = [e for e in unit.out_edges(0)]
+    e_fwd = list(unit.out_edges(0))
     assert len(e_fwd) == 2
     assert conflict(unit, int(e_fwd[0]), int(e_fwd[1]))  # same direction: one resource
     back = [int(e) for e in unit.out_edges(1)]
@@ -108,7 +108,7 @@ def test_hover_point_beside_an_edge_conflicts():
     unit = unit_of([(0, 0), (10, 0), (5, 5), (5, 30)], [(0, 1), (2, 3)])
     e = edge(unit, 0, 1)
     assert conflict(unit, e, unit.hover_resource(2))  # 5 m from the edge
-    far = [v for v in range(unit.n_vertices) if np.allclose(unit.xyz[v], (5, 15, 0))][0]
+    far = next(v for v in range(unit.n_vertices) if np.allclose(unit.xyz[v], (5, 15, 0)))
     assert not conflict(unit, e, unit.hover_resource(far))  # 15 m away
     assert conflict(unit, e, unit.hover_resource(0))  # hovering on its own endpoint
     assert conflict(unit, e, unit.hover_resource(1))

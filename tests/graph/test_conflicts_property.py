@@ -77,7 +77,10 @@ def test_segment_distance_known_values():
     assert _kernels.segment_distance(z, x10, np.array([5.0, 5, 0]), np.array([5.0, 9, 0])) == 5.0
     # skew lines in 3D: closest points in both interiors
     d = _kernels.segment_distance(
-        np.array([-1.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0, -1.0, 3]), np.array([0, 1.0, 3])
+        np.array([-1.0, 0, 0]),
+        np.array([1.0, 0, 0]),
+        np.array([0, -1.0, 3]),
+        np.array([0, 1.0, 3]),
     )
     assert abs(d - 3.0) < 1e-12
     # collinear, disjoint

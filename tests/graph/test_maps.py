@@ -49,7 +49,9 @@ def test_small_osm_xml(small_osm):
     # the 12 streets of ~100 m (one slightly bent) survive whole; footway and building don't
     assert 1190 < g.edge_lengths().sum() < 1230
     assert not {2000, 3000, 3001, 4000} & set(g.node_osmid.tolist())
-    assert max(g.geometry(i).shape[0] for i in range(g.n_edges)) == 4  # around a corner, via the shape node
+    assert (
+        max(g.geometry(i).shape[0] for i in range(g.n_edges)) == 4
+    )  # around a corner, via the shape node
     assert set(g.edge_osmid.tolist()) <= set(range(100, 106))
     # the one-way tertiary street is flyable both ways
     unit = build_unit_graph(g, 10)

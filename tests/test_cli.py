@@ -1,0 +1,152 @@
+"""The ``skylanes`` command line: outputs and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from skylanes.cli import main
+
+STATS_KEYS = {
+    "spatial_vertices",
+    "spatial_edges",
+    "unit_vertices",
+    "unit_edges",
+    "max_out_degree",
+    "mean_out_degree",
+    "total_length_m",
+    "mean_conflicts",
+    "max_conflicts",
+    "bbox_m",
+    "build_seconds",
+}
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_graph_stats_json(capsys):
+    code, out, err = run(capsys, "graph-stats", "grid:3x3:25", "--json")
+    assert code == 0, err
+    lines = out.strip().splitlines()
+    assert len(lines) == 1
+    stats = json.loads(lines[0])
+    assert set(stats) == STATS_KEYS
+    assert stats["unit_vertices"] == 33
+    assert stats["unit_edges"] == 72
+    assert stats["spatial_edges"] == 12
+    assert stats["bbox_m"] == [50.0, 50.0]
+    assert stats["max_out_degree"] == 4
+
+
+def test_graph_stats_table_and_d(capsys):
+    code, out, _ = run(capsys, "graph-stats", "grid:2x2:30", "--d", "15")
+    assert code == 0
+    assert "d = 15 m" in out
+    assert "unit_edges" in out
+
+
+def test_graph_stats_crop(capsys, small_osm):
+    code, out, _ = run(capsys, "graph-stats", str(small_osm), "--crop", "--json")
+    assert code == 0
+    assert json.loads(out)["spatial_edges"] == 3
+
+
+def test_build_then_stats_from_npz(capsys, tmp_path):
+    target = tmp_path / "grid.npz"
+    code, out, _ = run(capsys, "graph-build", "grid:4x4:20", "-o", str(target))
+    assert code == 0 and target.is_file() and str(target) in out
+    code, out, _ = run(capsys, "graph-stats", str(target), "--json")
+    assert code == 0
+    assert json.loads(out)["unit_edges"] == 2 * 24 * 2
+    code, _, err = run(capsys, "graph-stats", str(target), "--d", "5")
+    assert code == 2 and "built with d = 10" in err
+
+
+def test_graph_export(capsys, tmp_path, small_osm):
+    target = tmp_path / "out" / "unit.geojson"
+    code, out, _ = run(capsys, "graph-export", str(small_osm), "--geojson", str(target))
+    assert code == 0
+    doc = json.loads(target.read_text())
+    assert doc["features"]
+    assert "wrote" in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["graph-stats", "/nonexistent/map.osm"], "not found"),
+        (["graph-stats", "grid:2x2"], "malformed grid spec"),
+        (["graph-stats", "grid:2x2:10", "--d", "0"], "d must be"),
+        (["graph-stats", "grid:2x2:10", "--d", "-3"], "d must be"),
+        (["graph-stats", "grid:2x2:10", "--d", "ten"], "invalid float value"),
+        (["graph-stats", "grid:2x2:10", "--crop"], "cannot be cropped"),
+        (["graph-export", "grid:2x2:10", "--geojson", "x.geojson"], "no geographic reference"),
+        (["graph-export", "grid:2x2:10"], "required"),
+        (["no-such-command"], "invalid choice"),
+        ([], "required"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(capsys, argv, needle):
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse's own errors exit from inside main
+        code = exc.code
+    _, err = capsys.readouterr()
+    assert code == 2
+    assert needle in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err
+
+
+def test_unknown_format_and_no_roads(capsys, tmp_path):
+    other = tmp_path / "map.txt"
+    other.write_text("hello")
+    code, _, err = run(capsys, "graph-stats", str(other))
+    assert code == 2 and "unknown map format" in err
+    roads = tmp_path / "foot.osm"
+    roads.write_text(
+        '<?xml version="1.0"?><osm version="0.6">'
+        '<node id="1" lat="60.0" lon="25.0"/><node id="2" lat="60.001" lon="25.0"/>'
+        '<way id="9"><nd ref="1"/><nd ref="2"/><tag k="highway" v="path"/></way></osm>'
+    )
+    code, _, err = run(capsys, "graph-stats", str(roads))
+    assert code == 2 and "no drivable roads" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_demo_prints_default_map_stats(capsys):
+    code, out, _ = run(capsys, "demo")
+    assert code == 0
+    assert "helsinki" in out
+    assert "unit_edges" in out
+
+
+def test_console_script_runs(tmp_path):
+    exe = Path(sys.executable).with_name("skylanes")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "skylanes.cli"]
+    proc = subprocess.run(
+        [*cmd, "graph-stats", "grid:2x3:40", "--json"],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["spatial_edges"] == 7
+    proc = subprocess.run(
+        [*cmd, "graph-stats", str(tmp_path / "missing.osm.pbf")],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "not found" in proc.stderr
