@@ -150,3 +150,60 @@ def test_console_script_runs(tmp_path):
     )
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "not found" in proc.stderr
+
+
+def _write_schedule(tmp_path, trajectories, suffix=".parquet"):
+    from skylanes.graph import build_unit_graph, load_map
+    from skylanes.schedule import schedule_table, write_schedule
+
+    unit = build_unit_graph(load_map("grid:3x3:20"), 10)
+    return write_schedule(
+        schedule_table(unit, trajectories), tmp_path / f"s{suffix}", crs=None, d=10.0
+    )
+
+
+def test_verify_clean_schedule(capsys, tmp_path):
+    from skylanes.trajectory import Trajectory
+
+    # grid:3x3:20 has vertices 0..8 then the cut points; (0)->cut->(1)
+    path = _write_schedule(tmp_path, {"a": Trajectory(0, [0, 9, 1]), "b": Trajectory(0, [8, 8])})
+    code, out, err = run(capsys, "verify", str(path), "--map", "grid:3x3:20", "--json")
+    assert code == 0, err
+    report = json.loads(out)
+    for key in (
+        "operations",
+        "violations",
+        "violations_with_hover",
+        "min_separation_m",
+        "max_step_m",
+    ):
+        assert key in report
+    assert report["operations"] == 2
+    assert report["violations"] == 0
+    assert report["max_step_m"] == 10.0
+    assert report["kinematics_ok"] is True
+
+
+def test_verify_finds_violation_and_off_graph_step(capsys, tmp_path):
+    from skylanes.trajectory import Trajectory
+
+    # a hovers at vertex 9 (10 m from 0) while b flies 0 -> 9: closer than d
+    path = _write_schedule(
+        tmp_path, {"a": Trajectory(0, [9, 9]), "b": Trajectory(0, [0, 9])}, suffix=".csv"
+    )
+    code, out, _ = run(capsys, "verify", str(path), "--json")
+    assert code == 1
+    report = json.loads(out)
+    assert report["violations"] == 1
+    assert report["violations_with_hover"] == 1
+    bad = _write_schedule(tmp_path, {"a": Trajectory(0, [0, 4])})  # diagonal, not an edge
+    code, out, _ = run(capsys, "verify", str(bad), "--map", "grid:3x3:20")
+    assert code == 1
+    assert "not a unit edge" in out
+
+
+def test_verify_bad_input(capsys, tmp_path):
+    code, _, err = run(capsys, "verify", str(tmp_path / "none.parquet"))
+    assert code == 2
+    assert "not found" in err
+    assert len(err.strip().splitlines()) == 1

@@ -75,6 +75,23 @@ def _parser() -> _Parser:
     _add_map_args(p)
     p.add_argument("-o", "--out", required=True, metavar="FILE", help="output .npz file")
 
+    p = sub.add_parser(
+        "verify",
+        help="check separation and kinematics of a schedule table, from positions alone",
+        description="Exit code 0: no violation; 1: violations or illegal steps found; "
+        "2: bad input.",
+    )
+    p.add_argument("schedule", metavar="SCHEDULE", help="schedule table (.parquet or .csv)")
+    p.add_argument("--map", default=None, help="also check every step against this map")
+    p.add_argument(
+        "--d",
+        type=float,
+        default=None,
+        metavar="METRES",
+        help="safety distance (default: the schedule's recorded d, else 10)",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
     p = sub.add_parser("demo", help="the main job, on the embedded default map")
     p.add_argument("--map", default=None, help="map to use instead of the default (helsinki)")
     p.add_argument("--d", type=float, default=10.0, metavar="METRES", help="safety distance")
@@ -153,6 +170,50 @@ def _cmd_graph_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from skylanes.graph import UnitGraph
+    from skylanes.schedule import read_schedule
+    from skylanes.verify import check_kinematics, check_separation
+
+    table, meta = read_schedule(args.schedule)
+    d = args.d if args.d is not None else float(meta.get("d") or 10.0)
+    unit = None
+    if args.map is not None:
+        loaded, _ = _load_unit(args.map, d)
+        assert isinstance(loaded, UnitGraph)
+        unit = loaded
+    sep = check_separation(table, d=d)
+    kin = check_kinematics(table, d=d, unit=unit)
+    report = sep.to_dict()
+    report.update(
+        d=d,
+        too_long_steps=kin.too_long,
+        ground_moves=kin.ground_moves,
+        off_graph_steps=kin.off_graph if unit is not None else None,
+        wrong_positions=kin.wrong_position if unit is not None else None,
+        kinematics_ok=kin.ok,
+    )
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(
+            f"{args.schedule}: {sep.operations:,} operations, "
+            f"{sep.airborne_steps:,} airborne steps"
+        )
+        print(
+            f"  separation violations  {sep.violations} ({sep.violations_with_hover} with hover)"
+        )
+        shown = "n/a" if sep.min_separation_m is None else f"{sep.min_separation_m:.3f} m"
+        print(f"  min separation         {shown} (d = {d:g} m)")
+        print(f"  longest step           {kin.max_step_m:.3f} m")
+        print(f"  kinematics             {'ok' if kin.ok else 'FAILED'}")
+        for ex in sep.examples:
+            print(f"  violation: {ex}")
+        for text in kin.examples:
+            print(f"  illegal step: {text}")
+    return 0 if sep.violations == 0 and kin.ok else 1
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from skylanes.graph import DEFAULT_MAP, UnitGraph, graph_stats
 
@@ -169,6 +230,7 @@ _COMMANDS = {
     "graph-stats": _cmd_graph_stats,
     "graph-export": _cmd_graph_export,
     "graph-build": _cmd_graph_build,
+    "verify": _cmd_verify,
     "demo": _cmd_demo,
 }
 

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 __all__ = [
     "GraphFileError",
+    "InvalidRequestError",
     "MapError",
     "MapFormatError",
     "MapNotFoundError",
     "NoDrivableRoadsError",
     "ParameterError",
+    "ScheduleError",
     "SkylanesError",
 ]
 
@@ -44,3 +46,15 @@ class NoDrivableRoadsError(MapError, ValueError):
 
 class GraphFileError(SkylanesError, ValueError):
     """A saved graph file is missing, corrupt, or of an incompatible version."""
+
+
+class InvalidRequestError(SkylanesError, ValueError):
+    """A request or trajectory is malformed.
+
+    For example an unknown vertex, an empty group, an illegal step, non-consecutive times,
+    or a departure in the past of the airspace.
+    """
+
+
+class ScheduleError(SkylanesError, ValueError):
+    """A schedule table is unreadable or inconsistent (missing columns, gaps in time)."""

@@ -1,0 +1,153 @@
+"""The schedule table: every approved trajectory, one row per operation per step.
+
+Columns (MODEL.md section 4): ``operation_id, t, vertex, x, y, z, airborne``; ``x, y, z``
+in metres in the graph's projected CRS, ``airborne`` true when the drone is in the air
+during ``[t, t + 1)``. The landing row and ground stops have ``airborne = false``.
+Parquet files carry the CRS and ``d`` in their schema metadata; every file also gets a
+``<file>.json`` sidecar with the same metadata, so CSV files keep it too.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pandas as pd
+
+from skylanes.errors import ScheduleError
+
+if TYPE_CHECKING:
+    from collections.abc import Mapping
+
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.trajectory import Trajectory
+
+__all__ = ["COLUMNS", "read_schedule", "schedule_table", "write_schedule"]
+
+COLUMNS = ("operation_id", "t", "vertex", "x", "y", "z", "airborne")
+_META_KEY = b"skylanes"
+
+
+def schedule_table(unit: UnitGraph, trajectories: Mapping[Any, Trajectory]) -> pd.DataFrame:
+    """The schedule table of ``trajectories`` (keyed by operation id) on ``unit``.
+
+    Examples
+    --------
+    >>> from skylanes.graph import build_unit_graph, load_map
+    >>> from skylanes.trajectory import Trajectory
+    >>> unit = build_unit_graph(load_map("grid:1x2:20"), d=10)
+    >>> schedule_table(unit, {"op1": Trajectory(4, [0, 2, 1])})[["t", "vertex", "airborne"]]
+       t  vertex  airborne
+    0  4       0      True
+    1  5       2      True
+    2  6       1     False
+    """
+    frames = []
+    for op, tr in trajectories.items():
+        verts = tr.vertices
+        if verts.size and (verts.min() < 0 or verts.max() >= unit.n_vertices):
+            msg = f"operation {op!r} uses a vertex outside the unit graph"
+            raise ScheduleError(msg)
+        n = verts.shape[0]
+        airborne = np.zeros(n, dtype=bool)
+        airborne[:-1] = tr.airborne()
+        frames.append(
+            pd.DataFrame(
+                {
+                    "operation_id": [op] * n,
+                    "t": np.arange(tr.t0, tr.t0 + n, dtype=np.int64),
+                    "vertex": verts,
+                    "x": unit.xyz[verts, 0],
+                    "y": unit.xyz[verts, 1],
+                    "z": unit.xyz[verts, 2],
+                    "airborne": airborne,
+                }
+            )
+        )
+    if not frames:
+        return pd.DataFrame({c: pd.Series(dtype=_dtype(c)) for c in COLUMNS})
+    return pd.concat(frames, ignore_index=True)
+
+
+def _dtype(column: str) -> str:
+    return {"operation_id": "object", "t": "int64", "vertex": "int64", "airborne": "bool"}.get(
+        column, "float64"
+    )
+
+
+def write_schedule(
+    table: pd.DataFrame, path: str | Path, *, crs: str | None, d: float | None = None
+) -> Path:
+    """Write a schedule table as Parquet (``.parquet``) or CSV (``.csv``).
+
+    The CRS (and ``d``) go into the Parquet schema metadata and a ``<file>.json`` sidecar.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    missing = [c for c in COLUMNS if c not in table.columns]
+    if missing:
+        msg = f"schedule table lacks columns {missing}"
+        raise ScheduleError(msg)
+    meta = {"crs": crs, "d": d, "columns": list(COLUMNS)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".parquet":
+        arrow = pa.Table.from_pandas(table[list(COLUMNS)], preserve_index=False)
+        arrow = arrow.replace_schema_metadata(
+            {**(arrow.schema.metadata or {}), _META_KEY: json.dumps(meta).encode()}
+        )
+        pq.write_table(arrow, path)
+    elif path.suffix == ".csv":
+        table[list(COLUMNS)].to_csv(path, index=False)
+    else:
+        msg = f"schedule file must end in .parquet or .csv, got {path.name!r}"
+        raise ScheduleError(msg)
+    path.with_name(path.name + ".json").write_text(json.dumps(meta), encoding="utf-8")
+    return path
+
+
+def read_schedule(path: str | Path) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Read a schedule table (Parquet or CSV) and its metadata (``crs``, ``d``, if known).
+
+    Raises
+    ------
+    ScheduleError
+        Missing file, unknown format, unreadable content or missing columns.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    if not path.is_file():
+        msg = f"schedule file {path} not found"
+        raise ScheduleError(msg)
+    meta: dict[str, Any] = {}
+    try:
+        if path.suffix == ".parquet":
+            arrow = pq.read_table(path)
+            raw = (arrow.schema.metadata or {}).get(_META_KEY)
+            if raw:
+                meta = json.loads(raw)
+            table = arrow.to_pandas()
+        elif path.suffix == ".csv":
+            table = pd.read_csv(path)
+        else:
+            msg = f"schedule file must end in .parquet or .csv, got {path.name!r}"
+            raise ScheduleError(msg)
+    except (OSError, ValueError, pa.ArrowException, pd.errors.ParserError) as exc:
+        msg = f"cannot read schedule {path}: {exc}"
+        raise ScheduleError(msg) from exc
+    sidecar = path.with_name(path.name + ".json")
+    if not meta and sidecar.is_file():
+        try:
+            meta = json.loads(sidecar.read_text(encoding="utf-8"))
+        except ValueError:
+            meta = {}
+    missing = [c for c in COLUMNS if c not in table.columns]
+    if missing:
+        msg = f"schedule {path} lacks columns {missing} (needs {', '.join(COLUMNS)})"
+        raise ScheduleError(msg)
+    return table, meta

@@ -1,0 +1,288 @@
+"""Independent checks of a schedule: separation and kinematics (MODEL.md section 6).
+
+Nothing here uses conflict sets or the airspace: the checks read positions from the
+schedule table alone and interpolate linearly within each step, so they can prove (or
+refute) what the planners claim.
+
+* **Separation.** For two operations airborne during the same step ``[t, t + 1)``, the
+  minimum distance between their linearly interpolated positions over the step is at least
+  ``d - eps``, except for two drones that swap ends of one segment (opposite directions of
+  one unit segment, PRUNE-RULE exception 3). A violation that involves a hovering drone
+  (airborne, not moving) is also counted in ``violations_with_hover``.
+* **Kinematics.** No step is longer than ``d + eps``; with a unit graph, every airborne
+  step follows a unit edge or hovers, positions are those of the named vertices, and ground
+  steps do not move.
+
+Examples
+--------
+>>> import pandas as pd
+>>> rows = [("a", 0, 0, 0.0, 0.0, True), ("a", 1, 1, 10.0, 0.0, False),
+...         ("b", 0, 2, 5.0, 5.0, True), ("b", 1, 2, 5.0, 5.0, False)]
+>>> df = pd.DataFrame(rows, columns=["operation_id", "t", "vertex", "x", "y", "airborne"])
+>>> df["z"] = 0.0
+>>> r = check_separation(df, d=10.0)
+>>> r.violations, r.violations_with_hover, round(r.min_separation_m, 3)
+(1, 1, 5.0)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from skylanes.errors import ParameterError, ScheduleError
+from skylanes.schedule import COLUMNS
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from skylanes.graph.unit import UnitGraph
+
+__all__ = ["Motions", "SeparationReport", "check_kinematics", "check_separation", "motions"]
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class Motions:
+    """Every airborne step of a schedule: operation code, step, start and end positions."""
+
+    op: IntArray
+    t: IntArray
+    v0: IntArray
+    v1: IntArray
+    p0: FloatArray
+    p1: FloatArray
+    op_names: list[Any]
+    ground_moves: int
+    operations: int
+
+
+def motions(table: pd.DataFrame) -> Motions:
+    """Extract the airborne steps of a schedule table.
+
+    Raises
+    ------
+    ScheduleError
+        Missing columns, duplicated ``(operation_id, t)`` rows, gaps in an operation's
+        times, or an operation airborne at its last row (no landing row).
+    """
+    import pandas as pd
+
+    missing = [c for c in COLUMNS if c not in table.columns]
+    if missing:
+        msg = f"schedule lacks columns {missing}"
+        raise ScheduleError(msg)
+    df = table.sort_values(["operation_id", "t"], kind="stable").reset_index(drop=True)
+    codes, names = pd.factorize(df["operation_id"], sort=True)
+    op = np.asarray(codes, dtype=np.int64)
+    t = df["t"].to_numpy(dtype=np.int64)
+    same_op = op[1:] == op[:-1]
+    dt = np.diff(t)
+    if (same_op & (dt == 0)).any():
+        i = int(np.flatnonzero(same_op & (dt == 0))[0])
+        msg = f"operation {names[op[i]]!r} has two rows for step {t[i]}"
+        raise ScheduleError(msg)
+    if (same_op & (dt != 1)).any():
+        i = int(np.flatnonzero(same_op & (dt != 1))[0])
+        msg = f"operation {names[op[i]]!r} jumps from step {t[i]} to {t[i + 1]}"
+        raise ScheduleError(msg)
+    air = df["airborne"].to_numpy(dtype=bool)
+    last = np.ones(len(df), dtype=bool)
+    last[:-1] = ~same_op
+    if (air & last).any():
+        i = int(np.flatnonzero(air & last)[0])
+        msg = f"operation {names[op[i]]!r} is airborne at its last row (step {t[i]})"
+        raise ScheduleError(msg)
+    xyz = df[["x", "y", "z"]].to_numpy(dtype=np.float64)
+    vert = df["vertex"].to_numpy(dtype=np.int64)
+    rows = np.flatnonzero(air)
+    ground = np.flatnonzero(~air & ~last)
+    ground_moves = int((np.linalg.norm(xyz[ground + 1] - xyz[ground], axis=1) > 1e-6).sum())
+    return Motions(
+        op=op[rows],
+        t=t[rows],
+        v0=vert[rows],
+        v1=vert[rows + 1],
+        p0=xyz[rows],
+        p1=xyz[rows + 1],
+        op_names=list(names),
+        ground_moves=ground_moves,
+        operations=len(names),
+    )
+
+
+@dataclass(frozen=True)
+class SeparationReport:
+    """Result of :func:`check_separation` (and of :func:`check_kinematics`, merged in).
+
+    ``min_separation_m`` is the smallest distance between two airborne drones during one
+    step, among pairs that come within twice ``d`` of each other (``None`` if none do).
+    ``examples`` lists up to ``max_examples`` violations as dicts.
+    """
+
+    operations: int
+    airborne_steps: int
+    violations: int
+    violations_with_hover: int
+    min_separation_m: float | None
+    max_step_m: float
+    examples: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return asdict(self)
+
+
+def _min_distance(d0: FloatArray, d1: FloatArray) -> FloatArray:
+    """Minimum over ``tau`` in [0, 1] of ``|d0 + tau (d1 - d0)|``, row-wise."""
+    v = d1 - d0
+    vv = np.einsum("ij,ij->i", v, v)
+    tau = np.where(vv > 0, -np.einsum("ij,ij->i", d0, v) / np.where(vv > 0, vv, 1.0), 0.0)
+    tau = np.clip(tau, 0.0, 1.0)
+    closest = d0 + tau[:, None] * v
+    return np.asarray(np.linalg.norm(closest, axis=1), dtype=np.float64)
+
+
+def check_separation(
+    table: pd.DataFrame, *, d: float = 10.0, eps: float = 1e-6, max_examples: int = 10
+) -> SeparationReport:
+    """Check the separation invariant over a schedule table, from positions alone.
+
+    Parameters
+    ----------
+    table
+        A schedule table (columns of :data:`skylanes.schedule.COLUMNS`).
+    d
+        Safety distance in metres.
+    eps
+        Tolerance in metres.
+    max_examples
+        How many violations to describe in ``examples``.
+
+    Returns
+    -------
+    SeparationReport
+    """
+    from scipy.spatial import cKDTree
+
+    if not (math.isfinite(d) and d > 0):
+        msg = f"d must be a positive number of metres, got {d!r}"
+        raise ParameterError(msg)
+    m = motions(table)
+    n = m.t.shape[0]
+    step_len = np.linalg.norm(m.p1 - m.p0, axis=1)
+    max_step = float(step_len.max()) if n else 0.0
+    if n < 2:
+        return SeparationReport(m.operations, n, 0, 0, None, max_step)
+    radius = 2.0 * d
+    mid = 0.5 * (m.p0 + m.p1)
+    # two drones within `radius` during a step have midpoints within radius + max_step
+    r = radius + max_step
+    key = np.column_stack([mid, m.t.astype(np.float64) * (4.0 * r)])
+    pairs = cKDTree(key).query_pairs(r=r, output_type="ndarray")
+    if pairs.size == 0:
+        return SeparationReport(m.operations, n, 0, 0, None, max_step)
+    a, b = pairs[:, 0], pairs[:, 1]
+    same_t = m.t[a] == m.t[b]
+    a, b = a[same_t], b[same_t]
+    dist = _min_distance(m.p0[a] - m.p0[b], m.p1[a] - m.p1[b])
+    moving_a, moving_b = step_len[a] > eps, step_len[b] > eps
+    swap = (
+        moving_a
+        & moving_b
+        & (np.linalg.norm(m.p0[a] - m.p1[b], axis=1) <= eps)
+        & (np.linalg.norm(m.p1[a] - m.p0[b], axis=1) <= eps)
+    )
+    bad = (dist < d - eps) & ~swap
+    hover = bad & (~moving_a | ~moving_b)
+    close = dist[~swap & (dist < radius)]
+    examples = []
+    for k in np.flatnonzero(bad)[:max_examples]:
+        ia, ib = int(a[k]), int(b[k])
+        examples.append(
+            {
+                "operation_a": m.op_names[m.op[ia]],
+                "operation_b": m.op_names[m.op[ib]],
+                "t": int(m.t[ia]),
+                "distance_m": round(float(dist[k]), 6),
+                "hover": bool(hover[k]),
+            }
+        )
+    return SeparationReport(
+        operations=m.operations,
+        airborne_steps=n,
+        violations=int(bad.sum()),
+        violations_with_hover=int(hover.sum()),
+        min_separation_m=float(close.min()) if close.size else None,
+        max_step_m=max_step,
+        examples=examples,
+    )
+
+
+@dataclass(frozen=True)
+class KinematicsReport:
+    """Result of :func:`check_kinematics`."""
+
+    max_step_m: float
+    too_long: int
+    ground_moves: int
+    off_graph: int
+    wrong_position: int
+    examples: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """Whether every step is legal."""
+        return not (self.too_long or self.ground_moves or self.off_graph or self.wrong_position)
+
+
+def check_kinematics(
+    table: pd.DataFrame, *, d: float = 10.0, eps: float = 1e-6, unit: UnitGraph | None = None
+) -> KinematicsReport:
+    """Check that every step moves along one unit edge, hovers, or stays on the ground.
+
+    Without ``unit``, only lengths are checked (no step longer than ``d + eps``, no
+    movement on the ground). With ``unit``, every airborne step must follow a unit edge of
+    it or hover, and every position must be its vertex's.
+    """
+    m = motions(table)
+    step_len = np.linalg.norm(m.p1 - m.p0, axis=1)
+    too_long = step_len > d + eps
+    examples = [
+        f"operation {m.op_names[m.op[i]]!r} moves {step_len[i]:.3f} m during step {m.t[i]}"
+        for i in np.flatnonzero(too_long)[:5]
+    ]
+    off_graph = wrong_pos = 0
+    if unit is not None:
+        verts = table["vertex"].to_numpy(dtype=np.int64)
+        inside = (verts >= 0) & (verts < unit.n_vertices)
+        off_graph += int((~inside).sum())
+        ok_v = np.clip(verts, 0, max(unit.n_vertices - 1, 0))
+        pos = table[["x", "y", "z"]].to_numpy(dtype=np.float64)
+        wrong = inside & (np.linalg.norm(unit.xyz[ok_v] - pos, axis=1) > 1e-3)
+        wrong_pos = int(wrong.sum())
+        for k in range(m.t.shape[0]):
+            u, v = int(m.v0[k]), int(m.v1[k])
+            if u == v or not (0 <= u < unit.n_vertices and 0 <= v < unit.n_vertices):
+                continue
+            if unit.find_edge(u, v) < 0:
+                off_graph += 1
+                if len(examples) < 10:
+                    examples.append(
+                        f"operation {m.op_names[m.op[k]]!r} flies {u} -> {v} at step "
+                        f"{m.t[k]}, which is not a unit edge"
+                    )
+    return KinematicsReport(
+        max_step_m=float(step_len.max()) if step_len.size else 0.0,
+        too_long=int(too_long.sum()),
+        ground_moves=m.ground_moves,
+        off_graph=off_graph,
+        wrong_position=wrong_pos,
+        examples=examples,
+    )
