@@ -159,7 +159,8 @@ def test_min_separation_matches_sampling(a0, a1, b0, b1):
     df = table(("a", 0, [a0, a1], None), ("b", 0, [b0, b1], None))
     r = check_separation(df, d=D)
     brute = _brute_min_distance(*(np.array([*p, 0.0]) for p in (a0, a1, b0, b1)))
-    if a0 == b1 and a1 == b0 and a0 != a1:  # a swap on one segment: exempt (exception 3)
+    moving = float(np.hypot(a1[0] - a0[0], a1[1] - a0[1])) > 1e-6
+    if a0 == b1 and a1 == b0 and moving:  # a swap on one segment: exempt (exception 3)
         assert r.violations == 0
         return
     assert r.violations == int(brute < D - 1e-6) or abs(brute - D) < 1e-3
