@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -160,7 +162,8 @@ def test_min_separation_matches_sampling(a0, a1, b0, b1):
     r = check_separation(df, d=D)
     brute = _brute_min_distance(*(np.array([*p, 0.0]) for p in (a0, a1, b0, b1)))
     moving = float(np.hypot(a1[0] - a0[0], a1[1] - a0[1])) > 1e-6
-    if a0 == b1 and a1 == b0 and moving:  # a swap on one segment: exempt (exception 3)
+    swapped = math.dist(a0, b1) <= 1e-6 and math.dist(a1, b0) <= 1e-6
+    if swapped and moving:  # a swap on one segment (within eps): exempt (exception 3)
         assert r.violations == 0
         return
     assert r.violations == int(brute < D - 1e-6) or abs(brute - D) < 1e-3
