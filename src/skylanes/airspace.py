@@ -1,0 +1,258 @@
+"""The space-time airspace: which resources are in use at every step, and by whom.
+
+Resources are those of the unit graph (directed unit edges ``0 .. E-1``, hover points
+``E + v``). Allocating a trajectory marks its resources in use at their steps and, through
+the static conflict sets, *blocks* every resource that conflicts with them (the paper's
+PRUNE-GRAPH). A resource is available at ``t`` when nothing in use at ``t`` conflicts
+with it, i.e. when its block count is zero. Counts, not bits, so releasing one operation
+never frees what another still blocks.
+
+Hover policy (MODEL.md section 3): ``"reserved"`` (default) makes a hovering drone use
+``h(v)`` like any other resource; ``"free"`` is the paper's model, where hover points are
+neither checked nor allocated.
+
+The airspace holds a rolling horizon: :meth:`Airspace.advance` drops the steps before
+``now``, so memory stays proportional to the traffic still in flight. This is the plain
+reference store (dicts of the steps in use); compiled planners keep their own arrays.
+
+Examples
+--------
+>>> from skylanes.graph import build_unit_graph, load_map
+>>> from skylanes.trajectory import Trajectory
+>>> unit = build_unit_graph(load_map("grid:1x2:20"), d=10)
+>>> air = Airspace(unit)
+>>> air.allocate("op1", Trajectory(0, [0, 2, 1]))
+>>> air.available(unit.find_edge(0, 2), 0), air.available(unit.find_edge(0, 2), 1)
+(False, True)
+>>> air.release("op1")
+>>> air.available(unit.find_edge(0, 2), 0)
+True
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import TYPE_CHECKING, Literal
+
+from skylanes.errors import InvalidRequestError, SkylanesError
+from skylanes.plans import Conflict
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.trajectory import Trajectory
+
+__all__ = ["Airspace", "AllocationError", "HoverPolicy", "UnknownOperationError"]
+
+HoverPolicy = Literal["free", "reserved"]
+
+
+class AllocationError(SkylanesError):
+    """A trajectory could not be allocated because a resource is not available."""
+
+    def __init__(self, conflict: Conflict) -> None:
+        super().__init__(conflict.describe())
+        self.conflict = conflict
+
+
+class UnknownOperationError(SkylanesError, KeyError):
+    """No operation with this id holds resources in the airspace."""
+
+
+class Airspace:
+    """Resources in use per step, with owners, over one unit graph.
+
+    Parameters
+    ----------
+    unit
+        The unit graph with its conflict sets.
+    hover
+        ``"reserved"`` (hovering uses ``h(v)``) or ``"free"`` (the paper's model).
+    now
+        The first step kept; departures before it are refused.
+    """
+
+    def __init__(self, unit: UnitGraph, *, hover: HoverPolicy = "reserved", now: int = 0) -> None:
+        if hover not in ("free", "reserved"):
+            msg = f"hover policy must be 'free' or 'reserved', got {hover!r}"
+            raise InvalidRequestError(msg)
+        self.unit = unit
+        self.hover: HoverPolicy = hover
+        self._now = int(now)
+        self._use: dict[int, dict[int, str]] = {}  # t -> {resource in use: operation}
+        self._block: dict[int, defaultdict[int, int]] = {}  # t -> {resource: block count}
+        self._ops: dict[str, list[tuple[int, int]]] = {}  # operation -> [(t, resource)]
+
+    # -- queries -------------------------------------------------------------------------
+    @property
+    def now(self) -> int:
+        """The first step the airspace keeps."""
+        return self._now
+
+    @property
+    def operations(self) -> list[str]:
+        """Ids of the operations that hold resources, in allocation order."""
+        return list(self._ops)
+
+    def holdings(self, operation_id: str) -> list[tuple[int, int]]:
+        """The ``(step, resource)`` pairs that ``operation_id`` holds (from ``now`` on)."""
+        if operation_id not in self._ops:
+            msg = f"no operation {operation_id!r} in the airspace"
+            raise UnknownOperationError(msg)
+        return list(self._ops[operation_id])
+
+    def in_use(self, t: int) -> dict[int, str]:
+        """Resources in use at step ``t`` and the operation holding each."""
+        return dict(self._use.get(t, {}))
+
+    def block_count(self, resource: int, t: int) -> int:
+        """How many resources in use at ``t`` conflict with ``resource``."""
+        blocks = self._block.get(t)
+        return 0 if blocks is None else blocks.get(resource, 0)
+
+    def available(self, resource: int, t: int) -> bool:
+        """Whether ``resource`` can be used during step ``t``.
+
+        Hover points are always available under the ``free`` policy. Steps before ``now``
+        are never available.
+        """
+        if t < self._now:
+            return False
+        if self.hover == "free" and resource >= self.unit.n_edges:
+            return True
+        return self.block_count(resource, t) == 0
+
+    def resources(self, trajectory: Trajectory) -> Iterator[tuple[int, int]]:
+        """The ``(step, resource)`` pairs a trajectory uses under this hover policy.
+
+        Raises
+        ------
+        InvalidRequestError
+            A vertex is not in the unit graph, or a step is neither a unit edge nor a
+            stay at one vertex.
+        """
+        unit = self.unit
+        verts = trajectory.vertices
+        if verts.min() < 0 or verts.max() >= unit.n_vertices:
+            bad = int(verts[(verts < 0) | (verts >= unit.n_vertices)][0])
+            msg = f"unknown unit vertex {bad} (the graph has {unit.n_vertices})"
+            raise InvalidRequestError(msg)
+        ground = trajectory.ground_flags
+        for i in range(trajectory.n_steps):
+            t = trajectory.t0 + i
+            u, v = int(verts[i]), int(verts[i + 1])
+            if ground[i]:
+                continue
+            if u == v:
+                if self.hover == "reserved":
+                    yield t, unit.n_edges + u
+                continue
+            e = unit.find_edge(u, v)
+            if e < 0:
+                msg = f"step {t}: {u} -> {v} is not a unit edge (nor a hover)"
+                raise InvalidRequestError(msg)
+            yield t, e
+
+    def first_conflict(self, trajectory: Trajectory) -> Conflict | None:
+        """The first step at which ``trajectory`` uses a resource that is not available.
+
+        Returns ``None`` when every resource is available. Raises
+        :class:`~skylanes.errors.InvalidRequestError` for illegal steps and for a take-off
+        before ``now``.
+        """
+        self._check_departure(trajectory)
+        for t, r in self.resources(trajectory):
+            if self.block_count(r, t):
+                blocker, holder = self._blocker(r, t)
+                return Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
+        return None
+
+    # -- changes -------------------------------------------------------------------------
+    def allocate(self, operation_id: str, trajectory: Trajectory) -> None:
+        """Mark the trajectory's resources in use, atomically.
+
+        Raises
+        ------
+        AllocationError
+            A resource is not available (nothing is changed).
+        InvalidRequestError
+            Illegal steps, a take-off before ``now``, or an id already in use.
+        """
+        if operation_id in self._ops:
+            msg = f"operation {operation_id!r} already holds resources; release it first"
+            raise InvalidRequestError(msg)
+        conflict = self.first_conflict(trajectory)
+        if conflict is not None:
+            raise AllocationError(conflict)
+        held = list(self.resources(trajectory))
+        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        for t, r in held:
+            self._use.setdefault(t, {})[r] = operation_id
+            blocks = self._block.setdefault(t, defaultdict(int))
+            for c in conf_idx[conf_ptr[r] : conf_ptr[r + 1]].tolist():
+                blocks[c] += 1
+        self._ops[operation_id] = held
+
+    def release(self, operation_id: str) -> None:
+        """Free exactly what ``operation_id`` holds (its steps from ``now`` on).
+
+        Raises
+        ------
+        UnknownOperationError
+            The operation holds nothing here (never allocated, released, or landed before
+            ``now``).
+        """
+        if operation_id not in self._ops:
+            msg = f"no operation {operation_id!r} in the airspace"
+            raise UnknownOperationError(msg)
+        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        for t, r in self._ops.pop(operation_id):
+            if t < self._now:
+                continue
+            use = self._use[t]
+            del use[r]
+            blocks = self._block[t]
+            for c in conf_idx[conf_ptr[r] : conf_ptr[r + 1]].tolist():
+                left = blocks[c] - 1
+                if left:
+                    blocks[c] = left
+                else:
+                    del blocks[c]
+            if not use:
+                del self._use[t]
+                del self._block[t]
+
+    def advance(self, now: int) -> None:
+        """Drop every step before ``now``; operations that have landed are forgotten."""
+        if now < self._now:
+            msg = f"the airspace cannot go back in time (now = {self._now}, asked {now})"
+            raise InvalidRequestError(msg)
+        for t in [t for t in self._use if t < now]:
+            del self._use[t]
+            del self._block[t]
+        for op in list(self._ops):
+            kept = [(t, r) for t, r in self._ops[op] if t >= now]
+            if kept:
+                self._ops[op] = kept
+            else:
+                del self._ops[op]
+        self._now = now
+
+    # -- helpers -------------------------------------------------------------------------
+    def _check_departure(self, trajectory: Trajectory) -> None:
+        if trajectory.t0 < self._now:
+            msg = (
+                f"take-off at step {trajectory.t0} is in the past of the airspace "
+                f"(now = {self._now})"
+            )
+            raise InvalidRequestError(msg)
+
+    def _blocker(self, resource: int, t: int) -> tuple[int, str]:
+        use = self._use[t]
+        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        for c in conf_idx[conf_ptr[resource] : conf_ptr[resource + 1]].tolist():
+            if c in use:
+                return c, use[c]
+        msg = "block count without a blocking resource"  # pragma: no cover - invariant
+        raise AssertionError(msg)  # pragma: no cover

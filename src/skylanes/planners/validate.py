@@ -1,0 +1,73 @@
+"""VALIDATE_PATH (paper Algorithm 1): approve and allocate an operator's trajectory.
+
+The paper checks that every edge of the path is in the space-time graph at its step.
+Here a proposed trajectory is approved when every step is legal (a unit edge, a hover or a
+ground stop) and every resource it uses is available at its step; approval and allocation
+are one atomic act. A rejection names the first conflicting step, the resource, and the
+operation holding the resource that blocks it.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from skylanes.plans import Plan, Rejection, RejectionReason
+
+if TYPE_CHECKING:
+    from skylanes.airspace import Airspace
+    from skylanes.trajectory import Trajectory
+
+__all__ = ["validate_path"]
+
+
+def validate_path(
+    airspace: Airspace, operation_id: str, trajectory: Trajectory
+) -> Plan | Rejection:
+    """Validate ``trajectory`` against ``airspace`` and allocate it when it is free.
+
+    Parameters
+    ----------
+    airspace
+        The airspace; changed only on approval.
+    operation_id
+        Id under which the trajectory is allocated.
+    trajectory
+        The proposed trajectory.
+
+    Returns
+    -------
+    Plan or Rejection
+        A :class:`Rejection` with reason ``conflict`` names the first conflict.
+
+    Raises
+    ------
+    InvalidRequestError
+        Illegal steps, unknown vertices, a take-off before the airspace's ``now``, or an
+        operation id already in use.
+
+    Examples
+    --------
+    >>> from skylanes.airspace import Airspace
+    >>> from skylanes.graph import build_unit_graph, load_map
+    >>> from skylanes.trajectory import Trajectory
+    >>> unit = build_unit_graph(load_map("grid:1x2:20"), d=10)
+    >>> air = Airspace(unit)
+    >>> validate_path(air, "a", Trajectory(0, [0, 2, 1])).approved
+    True
+    >>> validate_path(air, "b", Trajectory(1, [0, 2, 1])).approved  # d behind a: allowed
+    True
+    >>> # c flies 1 -> 2 at step 1: a is on the reverse lane (allowed), b comes head-on
+    >>> r = validate_path(air, "c", Trajectory(1, [1, 2, 0]))
+    >>> r.reason.value, r.conflict.step, r.conflict.holder
+    ('conflict', 1, 'b')
+    """
+    conflict = airspace.first_conflict(trajectory)
+    if conflict is not None:
+        return Rejection(
+            operation_id=operation_id,
+            reason=RejectionReason.CONFLICT,
+            message=f"rejected: {conflict.describe()}",
+            conflict=conflict,
+        )
+    airspace.allocate(operation_id, trajectory)
+    return Plan(operation_id=operation_id, trajectory=trajectory)

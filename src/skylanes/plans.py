@@ -1,0 +1,76 @@
+"""What planners answer: an approved :class:`Plan` or a :class:`Rejection` with a reason."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from skylanes.trajectory import Trajectory
+
+__all__ = ["Conflict", "Plan", "Rejection", "RejectionReason"]
+
+
+class RejectionReason(StrEnum):
+    """Machine-readable reason of a rejection."""
+
+    CONFLICT = "conflict"
+    """A resource of the proposed trajectory is not available (VALIDATE_PATH)."""
+    NO_PATH = "no_path"
+    """No trajectory reaches the groups within the search limits."""
+    CONSTRAINT = "constraint"
+    """Paths exist, but none meets the time constraints."""
+    HORIZON = "horizon"
+    """The request reaches beyond the airspace's planning horizon."""
+    INVALID = "invalid"
+    """The request is malformed."""
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """The first conflict of a trajectory: at ``step`` its ``resource`` is blocked.
+
+    ``blocking_resource`` is the resource in use that conflicts with it and ``holder``
+    the operation that holds that resource.
+    """
+
+    step: int
+    resource: int
+    blocking_resource: int
+    holder: str
+
+    def describe(self) -> str:
+        """A human sentence."""
+        return (
+            f"resource {self.resource} at step {self.step} conflicts with resource "
+            f"{self.blocking_resource} held by operation {self.holder!r}"
+        )
+
+
+@dataclass(frozen=True)
+class Plan:
+    """An approved, allocated trajectory."""
+
+    operation_id: str
+    trajectory: Trajectory
+
+    @property
+    def approved(self) -> bool:
+        """Always true (a :class:`Rejection` is false)."""
+        return True
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A rejected request, with a machine-readable reason and a human message."""
+
+    operation_id: str
+    reason: RejectionReason
+    message: str
+    conflict: Conflict | None = None
+
+    @property
+    def approved(self) -> bool:
+        """Always false."""
+        return False
