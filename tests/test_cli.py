@@ -207,3 +207,29 @@ def test_verify_bad_input(capsys, tmp_path):
     assert code == 2
     assert "not found" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_unwritable_outputs_are_one_line_exit_2(capsys, tmp_path):
+    (tmp_path / "adir").mkdir()
+    code, _, err = run(capsys, "graph-export", "finland-test", "--geojson", str(tmp_path / "adir"))
+    assert code == 2 and "cannot write" in err and len(err.strip().splitlines()) == 1
+    (tmp_path / "afile").write_text("x")
+    code, _, err = run(
+        capsys, "graph-build", "grid:2x2:10", "-o", str(tmp_path / "afile" / "g.npz")
+    )
+    assert code == 2 and "cannot write" in err
+
+
+def test_inconsistent_npz_is_refused(capsys, tmp_path):
+    import numpy as np
+
+    target = tmp_path / "g.npz"
+    assert run(capsys, "graph-build", "grid:2x2:10", "-o", str(target))[0] == 0
+    with np.load(target) as data:
+        arrays = dict(data)
+    arrays["edge_src"] = arrays["edge_src"][:-1]
+    np.savez(target, **arrays)
+    code, _, err = run(capsys, "graph-stats", str(target))
+    assert code == 2 and "not a consistent" in err
+    code, _, err = run(capsys, "graph-stats", str(target), "--d", "nan")
+    assert code == 2

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from typing import TYPE_CHECKING, NoReturn
@@ -108,7 +109,7 @@ def _load_unit(source: str, d: float | None, *, crop: bool = False) -> tuple[obj
             msg = "--crop does not apply to a built graph (.npz); crop when building it"
             raise ParameterError(msg)
         unit = load_graph(source)
-        if d is not None and abs(d - unit.d) > 1e-12:
+        if d is not None and not (math.isfinite(d) and abs(d - unit.d) <= 1e-12):
             msg = f"{source} was built with d = {unit.d:g}; rebuild it for d = {d:g}"
             raise ParameterError(msg)
     else:

@@ -14,6 +14,7 @@ __all__ = [
     "MapFormatError",
     "MapNotFoundError",
     "NoDrivableRoadsError",
+    "OutputError",
     "ParameterError",
     "ScheduleError",
     "SkylanesError",
@@ -58,3 +59,7 @@ class InvalidRequestError(SkylanesError, ValueError):
 
 class ScheduleError(SkylanesError, ValueError):
     """A schedule table is unreadable or inconsistent (missing columns, gaps in time)."""
+
+
+class OutputError(SkylanesError, OSError):
+    """An output file cannot be written (missing directory, a directory in the way, ...)."""

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from skylanes.errors import ScheduleError
+from skylanes.errors import OutputError, ScheduleError
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
@@ -93,19 +93,23 @@ def write_schedule(
         msg = f"schedule table lacks columns {missing}"
         raise ScheduleError(msg)
     meta = {"crs": crs, "d": d, "columns": list(COLUMNS)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".parquet":
-        arrow = pa.Table.from_pandas(table[list(COLUMNS)], preserve_index=False)
-        arrow = arrow.replace_schema_metadata(
-            {**(arrow.schema.metadata or {}), _META_KEY: json.dumps(meta).encode()}
-        )
-        pq.write_table(arrow, path)
-    elif path.suffix == ".csv":
-        table[list(COLUMNS)].to_csv(path, index=False)
-    else:
+    if path.suffix not in (".parquet", ".csv"):
         msg = f"schedule file must end in .parquet or .csv, got {path.name!r}"
         raise ScheduleError(msg)
-    path.with_name(path.name + ".json").write_text(json.dumps(meta), encoding="utf-8")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.suffix == ".parquet":
+            arrow = pa.Table.from_pandas(table[list(COLUMNS)], preserve_index=False)
+            arrow = arrow.replace_schema_metadata(
+                {**(arrow.schema.metadata or {}), _META_KEY: json.dumps(meta).encode()}
+            )
+            pq.write_table(arrow, path)
+        else:
+            table[list(COLUMNS)].to_csv(path, index=False)
+        path.with_name(path.name + ".json").write_text(json.dumps(meta), encoding="utf-8")
+    except OSError as exc:
+        msg = f"cannot write schedule {path}: {exc.strerror or exc}"
+        raise OutputError(msg) from exc
     return path
 
 

@@ -173,3 +173,25 @@ def test_miami_cropped_sizes():
     assert s.max_out_degree == 5
     w, h = s.bbox_m
     assert 2900 < w < 3100 and 2600 < h < 2700  # about 3.0 x 2.7 km
+
+
+def test_2d_geometry_between_3d_nodes_gets_interpolated_altitude():
+    import networkx as nx
+    from shapely.geometry import LineString
+
+    from skylanes.graph._osm import _to_arrays
+
+    g = nx.MultiGraph()
+    g.add_node(1, x=0.0, y=0.0, z=50.0)
+    g.add_node(2, x=100.0, y=0.0, z=70.0)
+    g.add_edge(1, 2, geometry=LineString([(0, 0), (50, 0), (100, 0)]))
+    line = _to_arrays(g, crs="EPSG:32617", source="test").geometry(0)
+    assert np.allclose(line[:, 2], [50.0, 60.0, 70.0])
+
+
+def test_malformed_bounds(tmp_path, small_osm):
+    text = small_osm.read_text().replace('minlat="', 'minlat="6.0.', 1)
+    bad = tmp_path / "badbounds.osm"
+    bad.write_text(text)
+    with pytest.raises(MapFormatError, match="bounds"):
+        load_map(bad, crop_to_bounds=True)

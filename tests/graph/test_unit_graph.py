@@ -140,3 +140,30 @@ def _point_seg(p, a, b) -> float:
     denom = float(np.dot(ab, ab))
     t = 0.0 if denom == 0 else float(np.clip(np.dot(p - a, ab) / denom, 0, 1))
     return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def _connected(unit) -> bool:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    used = np.unique(np.concatenate([unit.edge_src, unit.edge_dst]))
+    m = coo_matrix((np.ones(unit.n_edges), (unit.edge_src, unit.edge_dst)), (unit.n_vertices,) * 2)
+    _, labels = connected_components(m, directed=False)
+    return np.unique(labels[used]).size == 1
+
+
+def test_polyline_back_through_its_start_stays_connected():
+    g = spatial_graph_from_segments(
+        [(0, 0), (0, 20)], [(0, 1)], geometries=[[(0, 0), (5, 0), (0, 0), (0, 20)]]
+    )
+    unit = build_unit_graph(g, 10)
+    assert unit.out_edges(0).size > 0
+    assert _connected(unit)
+    assert (unit.edge_length > 1e-6).all()
+
+
+def test_zero_length_segment_between_duplicate_nodes_is_merged():
+    g = spatial_graph_from_segments([(0, 0), (0, 0), (30, 0)], [(0, 1), (1, 2)])
+    unit = build_unit_graph(g, 10)
+    assert unit.out_edges(0).size > 0
+    assert _connected(unit)

@@ -81,10 +81,10 @@ def xml_bounds(path: Path) -> BBox:
     if m is None:
         msg = f"{path} has no <bounds> element to crop to"
         raise MapFormatError(msg)
-    attrs = {k: float(v) for k, v in _ATTR_RE.findall(m.group(0))}
     try:
+        attrs = {k: float(v) for k, v in _ATTR_RE.findall(m.group(0))}
         return (attrs["minlon"], attrs["minlat"], attrs["maxlon"], attrs["maxlat"])
-    except KeyError as exc:
+    except (KeyError, ValueError) as exc:
         msg = f"{path}: malformed <bounds> element {m.group(0)!r}"
         raise MapFormatError(msg) from exc
 
@@ -258,13 +258,18 @@ def _to_arrays(graph: nx.MultiGraph[int], *, crs: str, source: str) -> SpatialGr
             line = np.stack([node_xyz[iu], node_xyz[iv]])
         else:
             coords = np.asarray(geom.coords, dtype=np.float64)
-            if coords.shape[1] == 2:
-                coords = np.column_stack([coords, np.zeros(coords.shape[0])])
             # orient the polyline from u to v
             if np.linalg.norm(coords[0, :2] - node_xyz[iu, :2]) > np.linalg.norm(
                 coords[0, :2] - node_xyz[iv, :2]
             ):
                 coords = coords[::-1]
+            if coords.shape[1] == 2:  # 2D geometry: altitude varies linearly along the arc
+                arc = np.concatenate(
+                    ([0.0], np.cumsum(np.linalg.norm(np.diff(coords, axis=0), axis=1)))
+                )
+                frac = arc / arc[-1] if arc[-1] > 0 else np.zeros_like(arc)
+                z = node_xyz[iu, 2] + frac * (node_xyz[iv, 2] - node_xyz[iu, 2])
+                coords = np.column_stack([coords, z])
             coords = coords.copy()
             coords[0], coords[-1] = node_xyz[iu], node_xyz[iv]
             line = coords

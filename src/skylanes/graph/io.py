@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from skylanes.errors import GraphFileError, MapFormatError
+from skylanes.errors import GraphFileError, MapFormatError, OutputError
 from skylanes.graph.unit import UnitGraph
 
 __all__ = ["FORMAT_VERSION", "load_graph", "save_graph", "unit_graph_geojson", "write_geojson"]
@@ -64,8 +64,12 @@ def save_graph(unit: UnitGraph, path: str | Path) -> Path:
     }
     arrays: dict[str, Any] = {name: getattr(unit, name) for name in _ARRAYS}
     arrays["meta"] = np.array(json.dumps(meta))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, **arrays)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **arrays)
+    except OSError as exc:
+        msg = f"cannot write graph file {path}: {exc.strerror or exc}"
+        raise OutputError(msg) from exc
     return path
 
 
@@ -94,17 +98,54 @@ def load_graph(path: str | Path) -> UnitGraph:
             f"this skylanes reads version {FORMAT_VERSION}; rebuild it"
         )
         raise GraphFileError(msg)
-    return UnitGraph(
-        d=float(meta["d"]),
-        eps=float(meta["eps"]),
-        crs=meta["crs"],
-        source=str(meta["source"]),
-        spatial_vertices=int(meta["spatial_vertices"]),
-        spatial_edges=int(meta["spatial_edges"]),
-        total_length_m=float(meta["total_length_m"]),
-        build_seconds=float(meta["build_seconds"]),
-        **arrays,
-    )
+    try:
+        _check_shapes(arrays)
+        return UnitGraph(
+            d=float(meta["d"]),
+            eps=float(meta["eps"]),
+            crs=meta["crs"],
+            source=str(meta["source"]),
+            spatial_vertices=int(meta["spatial_vertices"]),
+            spatial_edges=int(meta["spatial_edges"]),
+            total_length_m=float(meta["total_length_m"]),
+            build_seconds=float(meta.get("build_seconds", 0.0)),
+            **arrays,
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        msg = f"{path} is not a consistent skylanes graph file: {exc}"
+        raise GraphFileError(msg) from exc
+
+
+_KINDS = {"xyz": "f", "edge_length": "f"}
+
+
+def _check_shapes(arrays: dict[str, Any]) -> None:
+    """Refuse arrays of the wrong kind or inconsistent lengths."""
+    for name, arr in arrays.items():
+        kind = _KINDS.get(name, "i")
+        if arr.dtype.kind != kind:
+            msg = f"array {name} has dtype {arr.dtype}, expected kind {kind!r}"
+            raise ValueError(msg)
+    n_v, n_e = arrays["xyz"].shape[0], arrays["edge_src"].shape[0]
+    expected = {
+        "xyz": (n_v, 3),
+        "vertex_spatial": (n_v,),
+        "vertex_osmid": (n_v,),
+        "edge_dst": (n_e,),
+        "edge_length": (n_e,),
+        "edge_spatial": (n_e,),
+        "edge_osmid": (n_e,),
+        "out_ptr": (n_v + 1,),
+        "out_edge": (n_e,),
+        "conflict_ptr": (n_e + n_v + 1,),
+    }
+    for name, shape in expected.items():
+        if arrays[name].shape != shape:
+            msg = f"array {name} has shape {arrays[name].shape}, expected {shape}"
+            raise ValueError(msg)
+    if arrays["conflict_idx"].shape != (int(arrays["conflict_ptr"][-1]),):
+        msg = "conflict_idx does not match conflict_ptr"
+        raise ValueError(msg)
 
 
 def unit_graph_geojson(unit: UnitGraph) -> dict[str, Any]:
@@ -163,7 +204,11 @@ def write_geojson(unit: UnitGraph, path: str | Path) -> Path:
     """Write :func:`unit_graph_geojson` to ``path``; returns the path."""
     path = Path(path)
     doc = unit_graph_geojson(unit)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", encoding="utf-8") as fh:
-        json.dump(doc, fh, separators=(",", ":"))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("w", encoding="utf-8") as fh:
+            json.dump(doc, fh, separators=(",", ":"))
+    except OSError as exc:
+        msg = f"cannot write GeoJSON file {path}: {exc.strerror or exc}"
+        raise OutputError(msg) from exc
     return path

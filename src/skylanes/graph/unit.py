@@ -234,12 +234,32 @@ def _split_segments(
     piece_b = seq[np.flatnonzero(piece_mask) + 1]
     piece_edge = np.repeat(np.arange(n_seg, dtype=np.int64), n_pieces)
 
+    # Zero-length segments and pieces (duplicate nodes, polylines that come back to a cut
+    # point) join two vertex ids at one place: merge them rather than drop the link.
     chord = np.linalg.norm(xyz[piece_b] - xyz[piece_a], axis=1)
-    good = chord > eps
-    if not good.all():
-        logger.debug("dropping %d degenerate pieces (closed loops)", int((~good).sum()))
-        piece_a, piece_b, piece_edge = piece_a[good], piece_b[good], piece_edge[good]
+    degenerate = chord <= eps
+    drop_seg = ~keep & (spatial.edge_u != spatial.edge_v)
+    merge_a = np.concatenate([piece_a[degenerate], spatial.edge_u[drop_seg]])
+    merge_b = np.concatenate([piece_b[degenerate], spatial.edge_v[drop_seg]])
+    if merge_a.size:
+        rep = _merge_vertices(xyz.shape[0], merge_a, merge_b)
+        logger.debug("merging %d zero-length links between vertices", int(merge_a.size))
+        piece_a, piece_b = rep[piece_a], rep[piece_b]
+    good = ~degenerate & (piece_a != piece_b)
+    piece_a, piece_b, piece_edge = piece_a[good], piece_b[good], piece_edge[good]
     return xyz, vertex_spatial, piece_a, piece_b, piece_edge
+
+
+def _merge_vertices(n: int, a: IntArray, b: IntArray) -> IntArray:
+    """Representative (smallest id) of every vertex after merging the pairs ``(a, b)``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    links = coo_matrix((np.ones(a.shape[0]), (a, b)), shape=(n, n))
+    n_comp, labels = connected_components(links, directed=False)
+    smallest = np.full(n_comp, n, dtype=np.int64)
+    np.minimum.at(smallest, labels, np.arange(n, dtype=np.int64))
+    return np.asarray(smallest[labels], dtype=np.int64)
 
 
 def compute_conflicts(
