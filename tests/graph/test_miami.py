@@ -35,3 +35,27 @@ def test_miami_invariants():
     assert np.array_equal(np.sort(fwd), np.sort(bwd))
     # most consecutive straight pieces are exempt: an edge conflicts with few others
     assert np.diff(unit.conflict_ptr[: unit.n_edges + 1]).mean() < 15
+
+
+def test_random_traffic_on_a_miami_patch_keeps_separation():
+    from skylanes.airspace import Airspace
+    from skylanes.planners import validate_path
+    from skylanes.schedule import schedule_table
+    from skylanes.verify import check_separation
+    from tests.test_airspace import random_walk
+
+    unit = build_unit_graph(load_map(MIAMI_BZ2, bbox=(-80.1960, 25.7720, -80.1935, 25.7742)), 10)
+    rng = np.random.default_rng(7)
+    for hover in ("reserved", "free"):
+        air = Airspace(unit, hover=hover)
+        approved = {}
+        for k in range(400):
+            tr = random_walk(unit, rng, int(rng.integers(0, 20)), int(rng.integers(3, 30)))
+            if validate_path(air, f"op{k}", tr).approved:
+                approved[f"op{k}"] = tr
+        assert len(approved) > 50
+        report = check_separation(schedule_table(unit, approved), d=10)
+        if hover == "reserved":
+            assert report.violations == 0, report.examples
+        else:
+            assert report.violations == report.violations_with_hover
