@@ -83,6 +83,7 @@ class Airspace:
         self._use: dict[int, dict[int, str]] = {}  # t -> {resource in use: operation}
         self._block: dict[int, defaultdict[int, int]] = {}  # t -> {resource: block count}
         self._ops: dict[str, list[tuple[int, int]]] = {}  # operation -> [(t, resource)]
+        self._trajectories: dict[str, Trajectory] = {}
 
     # -- queries -------------------------------------------------------------------------
     @property
@@ -94,6 +95,22 @@ class Airspace:
     def operations(self) -> list[str]:
         """Ids of the operations that hold resources, in allocation order."""
         return list(self._ops)
+
+    def trajectories(self) -> dict[str, Trajectory]:
+        """The trajectories of the operations still in the airspace, by operation id.
+
+        ``skylanes.schedule.schedule_table(unit, airspace.trajectories())`` exports them.
+        """
+        return dict(self._trajectories)
+
+    def copy(self) -> Airspace:
+        """An independent copy (the unit graph is shared: it is immutable)."""
+        other = Airspace(self.unit, hover=self.hover, now=self._now)
+        other._use = {t: dict(use) for t, use in self._use.items()}
+        other._block = {t: defaultdict(int, b) for t, b in self._block.items()}
+        other._ops = {op: list(h) for op, h in self._ops.items()}
+        other._trajectories = dict(self._trajectories)
+        return other
 
     def holdings(self, operation_id: str) -> list[tuple[int, int]]:
         """The ``(step, resource)`` pairs that ``operation_id`` holds (from ``now`` on)."""
@@ -193,6 +210,7 @@ class Airspace:
             for c in conf_idx[conf_ptr[r] : conf_ptr[r + 1]].tolist():
                 blocks[c] += 1
         self._ops[operation_id] = held
+        self._trajectories[operation_id] = trajectory
 
     def release(self, operation_id: str) -> None:
         """Free exactly what ``operation_id`` holds (its steps from ``now`` on).
@@ -207,6 +225,7 @@ class Airspace:
             msg = f"no operation {operation_id!r} in the airspace"
             raise UnknownOperationError(msg)
         conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        self._trajectories.pop(operation_id, None)
         for t, r in self._ops.pop(operation_id):
             if t < self._now:
                 continue
@@ -233,10 +252,11 @@ class Airspace:
             del self._block[t]
         for op in list(self._ops):
             kept = [(t, r) for t, r in self._ops[op] if t >= now]
-            if kept:
+            if kept or self._trajectories[op].t_end > now:
                 self._ops[op] = kept
             else:
                 del self._ops[op]
+                del self._trajectories[op]
         self._now = now
 
     # -- helpers -------------------------------------------------------------------------

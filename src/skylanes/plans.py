@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from skylanes.trajectory import Trajectory
 
-__all__ = ["Conflict", "Plan", "Rejection", "RejectionReason"]
+__all__ = ["Conflict", "Plan", "Rejection", "RejectionReason", "Visit"]
 
 
 class RejectionReason(StrEnum):
@@ -49,11 +49,30 @@ class Conflict:
 
 
 @dataclass(frozen=True)
+class Visit:
+    """Where and when a plan visits one waypoint group.
+
+    ``departure`` is ``arrival`` plus any dwell at the vertex.
+    """
+
+    group: int
+    vertex: int
+    arrival: int
+    departure: int
+
+
+@dataclass(frozen=True)
 class Plan:
-    """An approved, allocated trajectory."""
+    """An approved, allocated trajectory (and, for group requests, its group visits)."""
 
     operation_id: str
     trajectory: Trajectory
+    visits: tuple[Visit, ...] = ()
+
+    @property
+    def arrival(self) -> int:
+        """Landing step (arrival at the last group)."""
+        return self.trajectory.t_end
 
     @property
     def approved(self) -> bool:

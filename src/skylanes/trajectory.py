@@ -25,7 +25,7 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, init=False)
 class Trajectory:
     """A drone trajectory on the unit graph.
 
@@ -49,9 +49,17 @@ class Trajectory:
 
     t0: int
     vertices: IntArray
-    ground: BoolArray | None = None
+    ground: BoolArray | None
 
-    def __post_init__(self) -> None:
+    def __init__(
+        self, t0: int, vertices: npt.ArrayLike, ground: npt.ArrayLike | None = None
+    ) -> None:
+        object.__setattr__(self, "t0", t0)
+        object.__setattr__(self, "vertices", vertices)
+        object.__setattr__(self, "ground", ground)
+        self._normalize()
+
+    def _normalize(self) -> None:
         try:
             verts = np.array(self.vertices, dtype=np.int64).reshape(-1)
         except (TypeError, ValueError) as exc:
