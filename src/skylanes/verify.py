@@ -41,8 +41,18 @@ if TYPE_CHECKING:
     import pandas as pd
 
     from skylanes.graph.unit import UnitGraph
+    from skylanes.plans import Plan
+    from skylanes.requests import GroupRequest, Semantics
 
-__all__ = ["Motions", "SeparationReport", "check_kinematics", "check_separation", "motions"]
+__all__ = [
+    "KinematicsReport",
+    "Motions",
+    "SeparationReport",
+    "check_kinematics",
+    "check_plan",
+    "check_separation",
+    "motions",
+]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -286,3 +296,53 @@ def check_kinematics(
         wrong_position=wrong_pos,
         examples=examples,
     )
+
+
+def check_plan(request: GroupRequest, plan: Plan, *, semantics: Semantics = "paper") -> list[str]:
+    """Check a plan against its group request (MODEL.md section 6, "Requests").
+
+    Groups are visited in order, each at a vertex of its group where the trajectory is at
+    that time (and stays for its dwell), every constraint holds, nothing departs before
+    ``t_s`` (under paper semantics: the take-off is ``t_s``), and the trajectory ends at the
+    last visit. Returns the problems found (empty when the plan is right).
+    """
+    problems: list[str] = []
+    tr = plan.trajectory
+    visits = plan.visits
+    if len(visits) != request.n_groups:
+        return [f"plan has {len(visits)} visits for {request.n_groups} groups"]
+    if tr.t0 < request.earliest_departure:
+        problems.append(f"takes off at {tr.t0}, before t_s = {request.earliest_departure}")
+    if semantics == "paper" and tr.t0 != request.earliest_departure:
+        problems.append(f"takes off at {tr.t0}, not at t_s = {request.earliest_departure}")
+    previous = tr.t0
+    for g, visit in enumerate(visits):
+        if visit.group != g:
+            problems.append(f"visit {g} is for group {visit.group}")
+        if visit.vertex not in request.groups[g]:
+            problems.append(f"group {g} visited at vertex {visit.vertex}, not in the group")
+        if visit.arrival < previous:
+            problems.append(f"group {g} visited at {visit.arrival}, before group {g - 1}")
+        previous = visit.departure
+        for t in range(visit.arrival, visit.departure + 1):
+            i = t - tr.t0
+            if not 0 <= i <= tr.n_steps or int(tr.vertices[i]) != visit.vertex:
+                problems.append(f"the trajectory is not at vertex {visit.vertex} at step {t}")
+                break
+        steps, _ = request.dwell(g)
+        if g < request.n_groups - 1 and visit.departure - visit.arrival != steps:
+            problems.append(f"group {g}: dwell of {visit.departure - visit.arrival}, not {steps}")
+    if visits[-1].arrival != tr.t_end:
+        problems.append(f"lands at {tr.t_end}, not at the last visit {visits[-1].arrival}")
+    for c in request.max_flights():
+        start = visits[c.start].departure if semantics == "skylanes" else visits[c.start].arrival
+        if visits[c.end].arrival - start > c.steps:
+            problems.append(f"{c} violated: {visits[c.end].arrival - start} steps")
+    problems.extend(
+        f"{d} violated: arrival {visits[d.group].arrival}"
+        for d in request.deadlines()
+        if visits[d.group].arrival > d.step
+    )
+    if request.horizon is not None and tr.t_end > request.earliest_departure + request.horizon:
+        problems.append(f"lands at {tr.t_end}, beyond the horizon")
+    return problems

@@ -1,0 +1,185 @@
+"""The brute-force oracle: an exhaustive search over ``(vertex, time)`` states.
+
+No cleverness: a state is ``(t, group, vertex, group times, dwell left, on the ground)``
+and every state reachable by ``t`` is kept, step after step, so the search finds the
+earliest feasible arrival at the last group with every constraint checked exactly, under
+either semantics and either hover policy. Small graphs and short horizons only: the tests
+use it as the oracle of every planner.
+
+From a state at step ``t`` the drone may move along an available unit edge, hover (when
+the hover point is available; always under ``free``), or *claim* the next group when it
+stands on one of its vertices (then it dwells there as the request says). Under
+``skylanes`` semantics it may also stay on the ground at its start before take-off (the
+trajectory then starts at the take-off).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from skylanes.plans import Visit
+from skylanes.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from skylanes.airspace import Airspace
+    from skylanes.requests import GroupRequest, Semantics
+
+__all__ = ["BruteForceResult", "brute_force_plan"]
+
+Times = tuple[tuple[int, int], ...]  # (arrival, departure) at every claimed group
+State = tuple[int, int, int, Times, int, bool]  # t, group, vertex, times, dwell left, ground
+
+
+@dataclass(frozen=True)
+class BruteForceResult:
+    """Earliest arrival at the last group (``None`` if infeasible) and a witness plan."""
+
+    arrival: int | None
+    trajectory: Trajectory | None
+    visits: tuple[Visit, ...] = ()
+
+
+def brute_force_plan(
+    airspace: Airspace,
+    request: GroupRequest,
+    *,
+    semantics: Semantics = "paper",
+    max_steps: int = 60,
+) -> BruteForceResult:
+    """Exhaustively find the earliest feasible arrival for ``request``.
+
+    Parameters
+    ----------
+    airspace
+        The airspace; it is not changed.
+    request
+        The group request.
+    semantics
+        ``"paper"`` or ``"skylanes"`` (see :mod:`skylanes.requests`).
+    max_steps
+        Search horizon from ``t_s`` when the request's own bounds are longer.
+    """
+    unit = airspace.unit
+    request.check_vertices(unit)
+    k = request.n_groups
+    groups = [set(g) for g in request.groups]
+    t_s = request.earliest_departure
+    t_end = t_s + max_steps
+    if request.horizon is not None:
+        t_end = min(t_end, t_s + request.horizon)
+    n_e = unit.n_edges
+
+    def hover_ok(v: int, t: int) -> bool:
+        return airspace.available(n_e + v, t)
+
+    def ref_time(times: Times, g: int) -> int:
+        return times[g][1] if semantics == "skylanes" else times[g][0]
+
+    def claim_ok(times: Times, g: int, t: int) -> bool:
+        for c in request.max_flights():
+            if c.end == g and t - ref_time(times, c.start) > c.steps:
+                return False
+        return all(not (d.group == g and t > d.step) for d in request.deadlines())
+
+    def alive(times: Times, t: int) -> bool:
+        """No constraint towards a later group is already missed at ``t``."""
+        g = len(times) - 1
+        for c in request.max_flights():
+            if c.start <= g < c.end and t - ref_time(times, c.start) > c.steps:
+                return False
+        return all(not (d.group > g and t > d.step) for d in request.deadlines())
+
+    parent: dict[State, tuple[State, bool] | None] = {}  # state -> (previous, on ground)
+
+    def seed(t0: int, s: int) -> State:
+        steps, ground = request.dwell(0)
+        return (t0, 0, s, ((t0, t0 + steps),), steps, ground)
+
+    pending: dict[int, list[State]] = {}
+    starts = [t_s] if semantics == "paper" else list(range(t_s, t_end + 1))
+    for t0 in starts:
+        for s in dict.fromkeys(request.groups[0]):
+            st = seed(t0, s)
+            parent[st] = None
+            pending.setdefault(t0, []).append(st)
+
+    goal: State | None = None
+    for t in range(t_s, t_end + 1):
+        frontier = pending.pop(t, [])
+        i = 0
+        while i < len(frontier) and goal is None:  # claims happen within the step
+            st = frontier[i]
+            i += 1
+            _, g, v, times, left, _ = st
+            if left == 0 and g + 1 < k and v in groups[g + 1] and claim_ok(times, g + 1, t):
+                steps, ground = request.dwell(g + 1) if g + 1 < k - 1 else (0, True)
+                new: State = (t, g + 1, v, (*times, (t, t + steps)), steps, ground)
+                if new not in parent:
+                    parent[new] = (st, False)
+                    if g + 1 == k - 1:
+                        goal = new
+                    else:
+                        frontier.append(new)
+        if goal is not None or t == t_end:
+            break
+        nxt = pending.setdefault(t + 1, [])
+        for st in frontier:
+            _, g, v, times, left, ground = st
+            if g == k - 1:
+                continue
+            if left > 0:  # dwelling: stay, on the ground or hovering
+                if ground or hover_ok(v, t):
+                    _push(parent, nxt, (t + 1, g, v, times, left - 1, ground), st, ground=ground)
+                continue
+            if not alive(times, t + 1):
+                continue
+            if hover_ok(v, t):
+                _push(parent, nxt, (t + 1, g, v, times, 0, False), st, ground=False)
+            for e in unit.out_edges(v).tolist():
+                if airspace.available(e, t):
+                    u = int(unit.edge_dst[e])
+                    _push(parent, nxt, (t + 1, g, u, times, 0, False), st, ground=False)
+    if goal is None:
+        return BruteForceResult(None, None)
+    return _witness(parent, goal)
+
+
+def _push(
+    parent: dict[State, tuple[State, bool] | None],
+    nxt: list[State],
+    new: State,
+    prev: State,
+    *,
+    ground: bool,
+) -> None:
+    if new not in parent:
+        parent[new] = (prev, ground)
+        nxt.append(new)
+
+
+def _witness(parent: dict[State, tuple[State, bool] | None], goal: State) -> BruteForceResult:
+    chain: list[tuple[State, tuple[State, bool] | None]] = []
+    st: State | None = goal
+    while st is not None:
+        link = parent[st]
+        chain.append((st, link))
+        st = None if link is None else link[0]
+    chain.reverse()
+    t0 = chain[0][0][0]
+    verts: dict[int, int] = {}
+    ground: dict[int, bool] = {}
+    for state, link in chain:
+        t = state[0]
+        verts[t] = state[2]  # a claim keeps the step and the vertex
+        if link is not None and link[0][0] == t - 1:
+            ground[t - 1] = link[1]
+    n = goal[0] - t0
+    trajectory = Trajectory(
+        t0, [verts[t0 + i] for i in range(n + 1)], ground=[ground[t0 + i] for i in range(n)]
+    )
+    visits = tuple(
+        Visit(group=g, vertex=verts[a], arrival=a, departure=dep)
+        for g, (a, dep) in enumerate(goal[3])
+    )
+    return BruteForceResult(goal[0], trajectory, visits)
