@@ -173,3 +173,28 @@ def test_min_separation_matches_sampling(a0, a1, b0, b1):
         assert r.min_separation_m <= brute + 1e-9
         rel_speed = float(np.linalg.norm(np.subtract(a1, a0) - np.subtract(b1, b0)))
         assert r.min_separation_m >= brute - rel_speed / 20000 - 1e-9  # sampling resolution
+
+
+def test_export_airspace_then_verify_cli(tmp_path):
+    from skylanes.airspace import Airspace
+    from skylanes.cli import main
+    from skylanes.planners import utm_compute_path
+    from skylanes.requests import GroupRequest
+    from skylanes.schedule import export_airspace
+
+    unit = build_unit_graph(load_map("grid:3x3:20"), D)
+    air = Airspace(unit, hover="reserved")
+    rng = np.random.default_rng(0)
+    for k in range(40):
+        groups = tuple(
+            tuple(rng.choice(unit.n_vertices, 2, replace=False).tolist()) for _ in range(2)
+        )
+        utm_compute_path(air, GroupRequest(groups, int(rng.integers(0, 10)), operation_id=f"o{k}"))
+    assert len(air.operations) > 5
+    for suffix in (".parquet", ".csv"):
+        path = export_airspace(air, tmp_path / f"s{suffix}")
+        back, meta = read_schedule(path)
+        assert meta["d"] == D
+        assert set(back["operation_id"]) == set(air.operations)
+        assert check_separation(back, d=D).violations == 0
+        assert main(["verify", str(path), "--map", "grid:3x3:20"]) == 0

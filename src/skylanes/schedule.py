@@ -21,10 +21,11 @@ from skylanes.errors import OutputError, ScheduleError
 if TYPE_CHECKING:
     from collections.abc import Mapping
 
+    from skylanes.airspace import Airspace
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
 
-__all__ = ["COLUMNS", "read_schedule", "schedule_table", "write_schedule"]
+__all__ = ["COLUMNS", "export_airspace", "read_schedule", "schedule_table", "write_schedule"]
 
 COLUMNS = ("operation_id", "t", "vertex", "x", "y", "z", "airborne")
 _META_KEY = b"skylanes"
@@ -69,6 +70,13 @@ def schedule_table(unit: UnitGraph, trajectories: Mapping[Any, Trajectory]) -> p
     if not frames:
         return pd.DataFrame({c: pd.Series(dtype=_dtype(c)) for c in COLUMNS})
     return pd.concat(frames, ignore_index=True)
+
+
+def export_airspace(airspace: Airspace, path: str | Path) -> Path:
+    """Write the trajectories held by ``airspace`` as a schedule table (Parquet or CSV)."""
+    unit = airspace.unit
+    table = schedule_table(unit, airspace.trajectories())
+    return write_schedule(table, path, crs=unit.crs, d=unit.d)
 
 
 def _dtype(column: str) -> str:
