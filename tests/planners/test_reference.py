@@ -211,3 +211,34 @@ def test_reference_against_brute_force(case):
     if brute.trajectory is not None:
         assert before.first_conflict(brute.trajectory) is None
         assert check_plan(request, Plan("x", brute.trajectory, brute.visits)) == []
+
+
+def test_path_request_through_validate_path():
+    from skylanes.requests import PathRequest
+
+    air = Airspace(corridor())
+    assert validate_path(air, PathRequest("p", Trajectory(0, [0, 1]))).approved
+    assert air.operations == ["p"]
+    with pytest.raises(InvalidRequestError, match="not both"):
+        validate_path(air, PathRequest("q", Trajectory(0, [0, 1])), Trajectory(0, [0, 1]))
+
+
+@pytest.mark.parametrize("hover", ["reserved", "free"])
+def test_planned_traffic_and_the_separation_check(hover):
+    from skylanes.schedule import schedule_table
+    from skylanes.verify import check_separation
+
+    unit = build_unit_graph(load_map("grid:4x4:15"), D)
+    air = Airspace(unit, hover=hover)
+    rng = np.random.default_rng(11)
+    admitted = 0
+    for k in range(150):
+        groups = [rng.choice(unit.n_vertices, 2, replace=False).tolist() for _ in range(3)]
+        r = utm_compute_path(air, req(groups, int(rng.integers(0, 30)), op=f"o{k}"))
+        admitted += r.approved
+    assert admitted > 20
+    report = check_separation(schedule_table(unit, air.trajectories()), d=D)
+    if hover == "reserved":
+        assert report.violations == 0, report.examples
+    else:  # the paper's model: only hovering drones can come too close
+        assert report.violations == report.violations_with_hover

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from skylanes.errors import InvalidRequestError
 from skylanes.plans import Plan, Rejection, RejectionReason
+from skylanes.requests import PathRequest
 
 if TYPE_CHECKING:
     from skylanes.airspace import Airspace
@@ -21,7 +23,9 @@ __all__ = ["validate_path"]
 
 
 def validate_path(
-    airspace: Airspace, operation_id: str, trajectory: Trajectory
+    airspace: Airspace,
+    operation_id: str | PathRequest,
+    trajectory: Trajectory | None = None,
 ) -> Plan | Rejection:
     """Validate ``trajectory`` against ``airspace`` and allocate it when it is free.
 
@@ -30,7 +34,8 @@ def validate_path(
     airspace
         The airspace; changed only on approval.
     operation_id
-        Id under which the trajectory is allocated.
+        Id under which the trajectory is allocated, or a whole
+        :class:`~skylanes.requests.PathRequest` (then leave ``trajectory`` out).
     trajectory
         The proposed trajectory.
 
@@ -61,6 +66,15 @@ def validate_path(
     >>> r.reason.value, r.conflict.step, r.conflict.holder
     ('conflict', 1, 'b')
     """
+    if isinstance(operation_id, PathRequest):
+        if trajectory is not None:
+            msg = "give a PathRequest or an operation id and a trajectory, not both"
+            raise InvalidRequestError(msg)
+        request = operation_id
+        operation_id, trajectory = request.operation_id, request.trajectory
+    if trajectory is None:
+        msg = "validate_path needs a trajectory"
+        raise InvalidRequestError(msg)
     conflict = airspace.first_conflict(trajectory)
     if conflict is not None:
         return Rejection(
