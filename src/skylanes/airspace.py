@@ -34,6 +34,9 @@ from __future__ import annotations
 from collections import defaultdict
 from typing import TYPE_CHECKING, Literal
 
+import numpy as np
+
+from skylanes._blockstore import BlockStore, first_blocked, step_resources
 from skylanes.errors import InvalidRequestError, SkylanesError
 from skylanes.plans import Conflict
 
@@ -43,7 +46,13 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
 
-__all__ = ["Airspace", "AllocationError", "HoverPolicy", "UnknownOperationError"]
+__all__ = [
+    "Airspace",
+    "AllocationError",
+    "CompiledAirspace",
+    "HoverPolicy",
+    "UnknownOperationError",
+]
 
 HoverPolicy = Literal["free", "reserved"]
 
@@ -105,11 +114,11 @@ class Airspace:
 
     def copy(self) -> Airspace:
         """An independent copy (the unit graph is shared: it is immutable)."""
-        other = Airspace(self.unit, hover=self.hover, now=self._now)
+        other = self.__class__(self.unit, hover=self.hover, now=self._now)
         other._use = {t: dict(use) for t, use in self._use.items()}
-        other._block = {t: defaultdict(int, b) for t, b in self._block.items()}
         other._ops = {op: list(h) for op, h in self._ops.items()}
         other._trajectories = dict(self._trajectories)
+        self._copy_blocks_to(other)
         return other
 
     def holdings(self, operation_id: str) -> list[tuple[int, int]]:
@@ -203,12 +212,9 @@ class Airspace:
         if conflict is not None:
             raise AllocationError(conflict)
         held = list(self.resources(trajectory))
-        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
         for t, r in held:
             self._use.setdefault(t, {})[r] = operation_id
-            blocks = self._block.setdefault(t, defaultdict(int))
-            for c in conf_idx[conf_ptr[r] : conf_ptr[r + 1]].tolist():
-                blocks[c] += 1
+        self._add_blocks(held, +1)
         self._ops[operation_id] = held
         self._trajectories[operation_id] = trajectory
 
@@ -224,23 +230,14 @@ class Airspace:
         if operation_id not in self._ops:
             msg = f"no operation {operation_id!r} in the airspace"
             raise UnknownOperationError(msg)
-        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
         self._trajectories.pop(operation_id, None)
-        for t, r in self._ops.pop(operation_id):
-            if t < self._now:
-                continue
+        held = [(t, r) for t, r in self._ops.pop(operation_id) if t >= self._now]
+        for t, r in held:
             use = self._use[t]
             del use[r]
-            blocks = self._block[t]
-            for c in conf_idx[conf_ptr[r] : conf_ptr[r + 1]].tolist():
-                left = blocks[c] - 1
-                if left:
-                    blocks[c] = left
-                else:
-                    del blocks[c]
             if not use:
                 del self._use[t]
-                del self._block[t]
+        self._add_blocks(held, -1)
 
     def advance(self, now: int) -> None:
         """Drop every step before ``now``; operations that have landed are forgotten."""
@@ -249,7 +246,7 @@ class Airspace:
             raise InvalidRequestError(msg)
         for t in [t for t in self._use if t < now]:
             del self._use[t]
-            del self._block[t]
+        self._drop_blocks_before(now)
         for op in list(self._ops):
             kept = [(t, r) for t, r in self._ops[op] if t >= now]
             if kept or self._trajectories[op].t_end > now:
@@ -258,6 +255,27 @@ class Airspace:
                 del self._ops[op]
                 del self._trajectories[op]
         self._now = now
+
+    # -- block-count storage (the plain reference: a dict per step) ----------------------
+    def _add_blocks(self, held: list[tuple[int, int]], delta: int) -> None:
+        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        for t, r in held:
+            blocks = self._block.setdefault(t, defaultdict(int))
+            for c in conf_idx[conf_ptr[r] : conf_ptr[r + 1]].tolist():
+                left = blocks[c] + delta
+                if left:
+                    blocks[c] = left
+                else:
+                    del blocks[c]
+            if not blocks:
+                del self._block[t]
+
+    def _drop_blocks_before(self, now: int) -> None:
+        for t in [t for t in self._block if t < now]:
+            del self._block[t]
+
+    def _copy_blocks_to(self, other: Airspace) -> None:
+        other._block = {t: defaultdict(int, b) for t, b in self._block.items()}
 
     # -- helpers -------------------------------------------------------------------------
     def _check_departure(self, trajectory: Trajectory) -> None:
@@ -276,3 +294,98 @@ class Airspace:
                 return c, use[c]
         msg = "block count without a blocking resource"  # pragma: no cover - invariant
         raise AssertionError(msg)  # pragma: no cover
+
+
+class CompiledAirspace(Airspace):
+    """The airspace with its block counts in compiled arrays (:mod:`skylanes._blockstore`).
+
+    Same behaviour as :class:`Airspace` (the tests check they agree); allocation, release
+    and availability run in numba kernels, and the fast planner reads the arrays directly.
+    Owners (which operation uses which resource at which step) stay in Python dicts.
+    """
+
+    def __init__(self, unit: UnitGraph, *, hover: HoverPolicy = "reserved", now: int = 0) -> None:
+        super().__init__(unit, hover=hover, now=now)
+        self.store = BlockStore(unit.n_resources)
+        self.store.now = self._now
+
+    def block_count(self, resource: int, t: int) -> int:
+        """How many resources in use at ``t`` conflict with ``resource``."""
+        if not 0 <= resource < self.unit.n_resources:
+            return 0
+        return self.store.count(resource, t)
+
+    def step_resources(self, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+        """``(times, resources)`` arrays of a trajectory under this hover policy.
+
+        Raises
+        ------
+        InvalidRequestError
+            Unknown vertices or steps that are not unit edges.
+        """
+        unit = self.unit
+        verts = trajectory.vertices
+        if verts.min() < 0 or verts.max() >= unit.n_vertices:
+            bad = int(verts[(verts < 0) | (verts >= unit.n_vertices)][0])
+            msg = f"unknown unit vertex {bad} (the graph has {unit.n_vertices})"
+            raise InvalidRequestError(msg)
+        times, res = step_resources(
+            unit.out_ptr,
+            unit.out_edge,
+            unit.edge_dst,
+            unit.n_edges,
+            trajectory.t0,
+            verts,
+            trajectory.ground_flags,
+            self.hover == "reserved",
+        )
+        if (res < 0).any():
+            k = int(np.flatnonzero(res < 0)[0])
+            t = int(times[k])
+            i = t - trajectory.t0
+            u, v = int(verts[i]), int(verts[i + 1])
+            msg = f"step {t}: {u} -> {v} is not a unit edge (nor a hover)"
+            raise InvalidRequestError(msg)
+        return times, res
+
+    def first_conflict(self, trajectory: Trajectory) -> Conflict | None:
+        """As :meth:`Airspace.first_conflict`, with the scan compiled."""
+        self._check_departure(trajectory)
+        times, res = self.step_resources(trajectory)
+        st = self.store
+        k = int(first_blocked(st.head, st.size, st.pool_t, st.pool_c, times, res))
+        if k < 0:
+            return None
+        t, r = int(times[k]), int(res[k])
+        blocker, holder = self._blocker(r, t)
+        return Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
+
+    def allocate(self, operation_id: str, trajectory: Trajectory) -> None:
+        """As :meth:`Airspace.allocate`, with the checks and block counts compiled."""
+        if operation_id in self._ops:
+            msg = f"operation {operation_id!r} already holds resources; release it first"
+            raise InvalidRequestError(msg)
+        conflict = self.first_conflict(trajectory)
+        if conflict is not None:
+            raise AllocationError(conflict)
+        times, res = self.step_resources(trajectory)
+        held = list(zip(times.tolist(), res.tolist(), strict=True))
+        for t, r in held:
+            self._use.setdefault(t, {})[r] = operation_id
+        self.store.add(self.unit.conflict_ptr, self.unit.conflict_idx, times, res, +1)
+        self._ops[operation_id] = held
+        self._trajectories[operation_id] = trajectory
+
+    def _add_blocks(self, held: list[tuple[int, int]], delta: int) -> None:
+        if not held:
+            return
+        times = np.array([t for t, _ in held], dtype=np.int64)
+        res = np.array([r for _, r in held], dtype=np.int64)
+        self.store.add(self.unit.conflict_ptr, self.unit.conflict_idx, times, res, delta)
+
+    def _drop_blocks_before(self, now: int) -> None:
+        self.store.advance(now)
+
+    def _copy_blocks_to(self, other: Airspace) -> None:
+        assert isinstance(other, CompiledAirspace)
+        other.store = self.store.copy()

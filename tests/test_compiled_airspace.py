@@ -1,0 +1,87 @@
+"""The compiled airspace agrees with the plain reference airspace."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from skylanes.airspace import Airspace, CompiledAirspace
+from skylanes.errors import InvalidRequestError
+from skylanes.graph import build_unit_graph, load_map
+from skylanes.planners import validate_path
+from tests.test_airspace import random_walk
+
+UNIT = build_unit_graph(load_map("grid:3x4:15"), 10.0)
+
+
+def same_state(ref: Airspace, fast: CompiledAirspace, horizon: int) -> None:
+    for t in range(ref.now, horizon):
+        for r in range(UNIT.n_resources):
+            assert ref.block_count(r, t) == fast.block_count(r, t), (r, t)
+    assert ref.operations == fast.operations
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["free", "reserved"]))
+def test_random_allocate_release_advance(seed, hover):
+    rng = np.random.default_rng(seed)
+    ref, fast = Airspace(UNIT, hover=hover), CompiledAirspace(UNIT, hover=hover)
+    now = 0
+    for k in range(80):
+        action = rng.random()
+        if action < 0.65:
+            tr = random_walk(UNIT, rng, now + int(rng.integers(0, 6)), int(rng.integers(1, 10)))
+            a, b = validate_path(ref, f"o{k}", tr), validate_path(fast, f"o{k}", tr)
+            assert a.approved == b.approved
+            if not a.approved:
+                assert (a.conflict.step, a.conflict.resource) == (
+                    b.conflict.step,
+                    b.conflict.resource,
+                )
+        elif action < 0.85 and ref.operations:
+            op = ref.operations[int(rng.integers(len(ref.operations)))]
+            ref.release(op)
+            fast.release(op)
+        else:
+            now += int(rng.integers(1, 4))
+            ref.advance(now)
+            fast.advance(now)
+    same_state(ref, fast, now + 20)
+    copy = fast.copy()
+    if fast.operations:
+        fast.release(fast.operations[0])
+        assert copy.operations != fast.operations
+
+
+def test_pool_growth_and_compaction_keep_counts():
+    fast = CompiledAirspace(UNIT, hover="reserved")
+    ref = Airspace(UNIT, hover="reserved")
+    rng = np.random.default_rng(5)
+    fast.store.pool_t = fast.store.pool_t[:64].copy()  # force growth early
+    fast.store.pool_c = fast.store.pool_c[:64].copy()
+    now = 0
+    for k in range(400):
+        tr = random_walk(UNIT, rng, now + int(rng.integers(0, 5)), int(rng.integers(1, 12)))
+        assert (
+            validate_path(ref, f"o{k}", tr).approved == validate_path(fast, f"o{k}", tr).approved
+        )
+        if k % 20 == 19:
+            now += 5
+            ref.advance(now)
+            fast.advance(now)
+    same_state(ref, fast, now + 20)
+    fast.store._compact(0)  # drops the steps before now
+    assert fast.store.entries() == sum(len(blocks) for blocks in ref._block.values())
+    same_state(ref, fast, now + 20)
+
+
+def test_compiled_errors():
+    fast = CompiledAirspace(UNIT)
+    from skylanes.trajectory import Trajectory
+
+    with pytest.raises(InvalidRequestError, match="not a unit edge"):
+        fast.allocate("x", Trajectory(0, [0, 5]))
+    with pytest.raises(InvalidRequestError, match="unknown unit vertex"):
+        fast.allocate("x", Trajectory(0, [0, 10_000]))
