@@ -150,8 +150,14 @@ class GroupRequest:
                     msg = f"{c}: deadline before the earliest departure {self.earliest_departure}"
                     raise InvalidRequestError(msg)
             elif isinstance(c, Dwell):
-                if not 0 <= c.group < k:
-                    msg = f"{c}: group out of range [0, {k})"
+                if not 0 <= c.group < k - 1:
+                    msg = (
+                        f"{c}: a dwell needs a group in [0, {k - 1}) "
+                        "(the flight ends on arrival at the last group)"
+                    )
+                    raise InvalidRequestError(msg)
+                if c.group == 0 and not c.ground:
+                    msg = f"{c}: a dwell at the start group is on the ground (before take-off)"
                     raise InvalidRequestError(msg)
                 if c.steps < 0:
                     msg = f"{c}: steps must be >= 0"

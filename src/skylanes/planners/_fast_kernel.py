@@ -1,0 +1,310 @@
+"""The compiled search of the ``fast`` planner (see :mod:`skylanes.planners.fast`).
+
+A label-setting search over labels ``(layer, vertex, arrival time, refs)`` in one bucket
+queue ordered by time, across all waypoint-group layers at once. ``refs`` hold, for every
+open ``MaxFlight`` constraint, the time its clock started (``BIG`` when not open), and a
+label is dominated by an earlier one at the same vertex, layer and hover interval whose
+refs are all at least as late. Hover intervals are the maximal runs of steps where the
+vertex's hover point is free (``reserved``) or the whole timeline (``free``): within one,
+an earlier arrival can wait for any later one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from skylanes._blockstore import BIG, count_at, next_blocked, next_free, prev_blocked
+from skylanes._numba import jit
+
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+START, GROUND, MOVE, CLAIM = 0, 1, 2, 3
+FOUND, NO_PATH, HORIZON, CONSTRAINT, LIMIT = 0, 1, 2, 3, 4
+GROUND_ID = -(1 << 61)
+
+
+# columns of the label table
+LAY, VER, TIM, PAR, KIND, DEP, GND, IVAL, NBAG, NQ, REF = range(11)
+
+
+@jit
+def _grow(table: IntArray) -> IntArray:  # pragma: no cover - compiled
+    out = np.empty((2 * table.shape[0], table.shape[1]), dtype=np.int64)
+    out[: table.shape[0]] = table
+    return out
+
+
+@jit
+def _new_label(
+    table: IntArray,
+    n: int,
+    q_head: IntArray,
+    q_tail: IntArray,
+    t_s: int,
+    layer: int,
+    v: int,
+    t: int,
+    parent: int,
+    kind: int,
+    dep: int,
+    ground: int,
+    refs: IntArray,
+) -> IntArray:  # pragma: no cover - compiled
+    """Append label ``n`` (growing the table if needed) and queue it at time ``t``."""
+    if n == table.shape[0]:
+        table = _grow(table)
+    table[n, LAY], table[n, VER], table[n, TIM], table[n, PAR] = layer, v, t, parent
+    table[n, KIND], table[n, DEP], table[n, GND] = kind, dep, ground
+    table[n, NQ] = -1
+    table[n, REF:] = refs
+    slot = t - t_s
+    if q_tail[slot] < 0:
+        q_head[slot] = n
+    else:
+        table[q_tail[slot], NQ] = n
+    q_tail[slot] = n
+    return table
+
+
+@jit
+def search(
+    out_ptr: IntArray,
+    out_edge: IntArray,
+    edge_dst: IntArray,
+    n_edges: int,
+    n_vertices: int,
+    head: IntArray,
+    size: IntArray,
+    pool_t: IntArray,
+    pool_c: IntArray,
+    hover_reserved: bool,  # noqa: FBT001
+    skylanes: bool,  # noqa: FBT001
+    group_ptr: IntArray,
+    group_v: IntArray,
+    dwell_steps: IntArray,
+    dwell_ground: BoolArray,
+    mf_start: IntArray,
+    mf_end: IntArray,
+    mf_steps: IntArray,
+    deadline: IntArray,
+    t_s: int,
+    t_end: int,
+    max_labels: int,
+    bag_head: IntArray,
+) -> tuple[int, int, IntArray]:  # pragma: no cover - compiled
+    """Earliest arrival at the last group: ``(status, goal label, label table)``.
+
+    Table columns: see ``LAY .. REF`` (``DEP``: departure step of a move, claim step of a
+    claim, ``t_s`` of a seed). ``bag_head`` is a ``(k * V,)`` scratch array of -1 that is
+    left as it was found.
+    """
+    k = group_ptr.shape[0] - 1
+    m = mf_start.shape[0]
+    width = max(m, 1)
+    table = np.empty((1024, REF + width), dtype=np.int64)
+    n = 0
+    span = t_end - t_s + 2
+    q_head = np.full(span, -1, dtype=np.int64)
+    q_tail = np.full(span, -1, dtype=np.int64)
+    later_deadline = np.full(k + 1, BIG, dtype=np.int64)  # min deadline of groups > g
+    for g in range(k - 1, -1, -1):
+        later_deadline[g] = min(later_deadline[g + 1], deadline[g + 1] if g + 1 < k else BIG)
+    status_flags = 0  # bit 1: a claim failed its constraints; bit 2: the horizon cut a move
+    goal = -1
+    cur = np.empty(width, dtype=np.int64)
+
+    # -- seeds: the start group --------------------------------------------------------
+    s0 = dwell_steps[0]
+    for j in range(group_ptr[0], group_ptr[1]):
+        v = group_v[j]
+        for c in range(width):
+            cur[c] = BIG
+        for c in range(m):
+            if mf_start[c] == 0:
+                cur[c] = t_s + s0 if skylanes else t_s
+        if t_s + s0 > t_end:
+            continue
+        kd = GROUND if skylanes else START
+        gr = 1 if dwell_ground[0] else 0
+        table = _new_label(table, n, q_head, q_tail, t_s, 0, v, t_s + s0, -1, kd, t_s, gr, cur)
+        n += 1
+
+    # -- the queue, in time order ------------------------------------------------------
+    for slot in range(span):
+        t = t_s + slot
+        lab = q_head[slot]
+        while lab >= 0 and goal < 0:
+            g, v = table[lab, LAY], table[lab, VER]
+            h = n_edges + v
+            # hover interval and latest departure
+            if table[lab, KIND] == GROUND:
+                iid, w_end = GROUND_ID, t_end
+            elif not hover_reserved:
+                iid, w_end = 0, BIG
+            elif count_at(head, size, pool_t, pool_c, h, t) == 0:
+                w_end = next_blocked(head, size, pool_t, h, t)
+                iid = prev_blocked(head, size, pool_t, h, t) + 1
+            else:
+                w_end = t
+                if count_at(head, size, pool_t, pool_c, h, t - 1) == 0:
+                    iid = prev_blocked(head, size, pool_t, h, t - 1) + 1
+                else:
+                    iid = -(t + 2)
+            # dominance within (layer, vertex, interval)
+            cell = g * n_vertices + v
+            b = bag_head[cell]
+            dominated = False
+            while b >= 0:
+                if table[b, IVAL] == iid:
+                    better = True
+                    for c in range(m):
+                        if table[b, REF + c] < table[lab, REF + c]:
+                            better = False
+                            break
+                    if better:
+                        dominated = True
+                        break
+                b = table[b, NBAG]
+            if dominated:
+                lab = table[lab, NQ]
+                continue
+            table[lab, IVAL] = iid
+            table[lab, NBAG] = bag_head[cell]
+            bag_head[cell] = lab
+
+            # -- claim the next group here --------------------------------------------
+            if g + 1 < k:
+                member = False
+                for j in range(group_ptr[g + 1], group_ptr[g + 2]):
+                    if group_v[j] == v:
+                        member = True
+                        break
+                if member and table[lab, KIND] != GROUND:
+                    g1 = g + 1
+                    s = dwell_steps[g1] if g1 < k - 1 else 0
+                    ground = dwell_ground[g1] if g1 < k - 1 else False
+                    # claim times: t, or later while hovering here before a ground dwell
+                    c_last = t
+                    if hover_reserved and ground and s > 0:
+                        c_last = min(w_end, t_end - s)
+                    elif not hover_reserved and ground and s > 0:
+                        c_last = t  # one seed covers every later claim (free hover)
+                    tau = t + s
+                    while tau - s <= c_last:
+                        cl = tau - s
+                        ok = deadline[g1] >= cl
+                        for c in range(m):
+                            if mf_end[c] == g1 and cl - table[lab, REF + c] > mf_steps[c]:
+                                ok = False
+                        if not ok:
+                            status_flags |= 1
+                            break
+                        if (
+                            not ground
+                            and s > 0
+                            and hover_reserved
+                            and (
+                                count_at(head, size, pool_t, pool_c, h, cl) > 0
+                                or next_blocked(head, size, pool_t, h, cl) < cl + s
+                            )
+                        ):
+                            break
+                        if tau > t_end:
+                            status_flags |= 2
+                            break
+                        for c in range(width):
+                            cur[c] = table[lab, REF + c]
+                        for c in range(m):
+                            if mf_end[c] == g1:
+                                cur[c] = BIG
+                            elif mf_start[c] == g1:
+                                cur[c] = cl + s if skylanes else cl
+                        table = _new_label(
+                            table,
+                            n,
+                            q_head,
+                            q_tail,
+                            t_s,
+                            g1,
+                            v,
+                            tau,
+                            lab,
+                            CLAIM,
+                            cl,
+                            1 if ground else 0,
+                            cur,
+                        )
+                        if g1 == k - 1:
+                            goal = n
+                        n += 1
+                        if goal >= 0 or n >= max_labels:
+                            break
+                        # next claim whose seed falls in another hover interval
+                        if count_at(head, size, pool_t, pool_c, h, tau) == 0:
+                            tau = next_blocked(head, size, pool_t, h, tau) + 1
+                        else:
+                            tau += 1
+                    if goal >= 0:
+                        break
+            if g == k - 1:
+                lab = table[lab, NQ]
+                continue
+
+            # -- moves ----------------------------------------------------------------
+            tau_max = min(w_end, t_end - 1, later_deadline[g] - 1)
+            for c in range(m):
+                if mf_start[c] <= g < mf_end[c] and not (
+                    table[lab, KIND] == GROUND and mf_start[c] == 0
+                ):
+                    tau_max = min(tau_max, table[lab, REF + c] + mf_steps[c] - 1)
+            for jj in range(out_ptr[v], out_ptr[v + 1]):
+                e = out_edge[jj]
+                u = edge_dst[e]
+                hu = n_edges + u
+                tau = t
+                while True:
+                    tau = next_free(head, size, pool_t, e, tau)
+                    if tau > tau_max:
+                        if tau > t_end - 1 and tau_max == t_end - 1:
+                            status_flags |= 2
+                        break
+                    for c in range(width):
+                        cur[c] = table[lab, REF + c]
+                    if table[lab, KIND] == GROUND:
+                        for c in range(m):
+                            if mf_start[c] == 0:
+                                cur[c] = tau
+                    table = _new_label(
+                        table, n, q_head, q_tail, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur
+                    )
+                    n += 1
+                    if not hover_reserved or n >= max_labels:
+                        break
+                    a = tau + 1
+                    if count_at(head, size, pool_t, pool_c, hu, a) == 0:
+                        tau = next_blocked(head, size, pool_t, hu, a)
+                        if tau >= BIG:
+                            break
+                    else:
+                        tau += 1
+            if n >= max_labels:
+                break
+            lab = table[lab, NQ]
+        if goal >= 0 or n >= max_labels:
+            break
+
+    for i in range(n):  # leave the scratch as we found it
+        bag_head[table[i, LAY] * n_vertices + table[i, VER]] = -1
+    if goal >= 0:
+        status = FOUND
+    elif n >= max_labels:
+        status = LIMIT
+    elif status_flags & 1:
+        status = CONSTRAINT
+    elif status_flags & 2:
+        status = HORIZON
+    else:
+        status = NO_PATH
+    return status, goal, table[:n]

@@ -1,0 +1,234 @@
+"""The ``fast`` planner: a compiled, layered earliest-arrival / safe-interval search.
+
+One label-setting search over all waypoint-group layers at once (numba, over the graph's
+CSR arrays and the airspace's compiled block store), in time order:
+
+* **hover ``free``**: a time-dependent earliest-arrival search. A label at vertex ``v`` at
+  time ``t`` can wait for free, so for every out-edge only the first step ``>= t`` at which
+  the edge is available matters (the FIFO property).
+* **hover ``reserved``**: a safe-interval search (SIPP). Waiting at ``v`` needs the hover
+  point ``h(v)``, so a label can only wait until the next step ``h(v)`` is blocked, and an
+  edge is tried at the first available departure whose arrival falls in each hover
+  interval of the next vertex.
+* **groups**: a label standing on a vertex of the next group *claims* it (checking the
+  constraints that end there), dwells as the request says, and seeds the next layer there
+  at its own time: every vertex of group ``i`` seeds leg ``i + 1`` at its own earliest time.
+  The first claim of the last group taken from the time-ordered queue is the answer.
+* **``max_flight``**: every label carries, for each open constraint, the step its clock
+  started; a later label is kept unless an earlier one at the same vertex, layer and hover
+  interval has every clock started at least as late (Pareto labels instead of the paper's
+  greedy single label per vertex).
+
+Semantics: ``paper`` (take-off at ``t_s``; ``max_flight`` between arrivals) and
+``skylanes`` (take-off may wait on the ground at the start; ``max_flight`` counts from the
+departure of its origin group, arrival plus dwell). See ``docs/fast-planner.md`` for why
+the search is exact, where it is not, and its cost.
+
+Ties are broken deterministically: labels of one step are taken first in, first out;
+start vertices in the order of the request; edges in increasing edge id.
+"""
+
+from __future__ import annotations
+
+import weakref
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from skylanes._blockstore import BIG
+from skylanes.airspace import Airspace, CompiledAirspace
+from skylanes.errors import InvalidRequestError
+from skylanes.planners import _fast_kernel as fk
+from skylanes.plans import Plan, Rejection, RejectionReason, Visit
+from skylanes.requests import Dwell
+from skylanes.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.requests import GroupRequest, Semantics
+
+__all__ = ["DEFAULT_HORIZON", "MAX_LABELS", "fast_plan"]
+
+DEFAULT_HORIZON = 2000
+"""Search horizon in steps from ``t_s`` when the request has none."""
+MAX_LABELS = 5_000_000
+"""Safety cap on the labels of one search."""
+
+_SCRATCH: weakref.WeakKeyDictionary[UnitGraph, np.ndarray] = weakref.WeakKeyDictionary()
+
+
+def _scratch(unit: UnitGraph, k: int) -> np.ndarray:
+    need = k * unit.n_vertices
+    arr = _SCRATCH.get(unit)
+    if arr is None or arr.shape[0] < need:
+        arr = np.full(need, -1, dtype=np.int64)
+        _SCRATCH[unit] = arr
+    return arr
+
+
+def _encode(request: GroupRequest) -> dict[str, np.ndarray]:
+    k = request.n_groups
+    ptr = np.zeros(k + 1, dtype=np.int64)
+    flat: list[int] = []
+    for i, g in enumerate(request.groups):
+        flat.extend(dict.fromkeys(g))
+        ptr[i + 1] = len(flat)
+    dwell = np.zeros(k, dtype=np.int64)
+    ground = np.ones(k, dtype=np.bool_)
+    for c in request.constraints:
+        if isinstance(c, Dwell):
+            dwell[c.group] += c.steps
+            ground[c.group] &= c.ground
+    deadline = np.full(k, BIG, dtype=np.int64)
+    for d in request.deadlines():
+        deadline[d.group] = min(deadline[d.group], d.step)
+    mfs = request.max_flights()
+    return {
+        "group_ptr": ptr,
+        "group_v": np.array(flat, dtype=np.int64),
+        "dwell_steps": dwell,
+        "dwell_ground": ground,
+        "mf_start": np.array([c.start for c in mfs], dtype=np.int64),
+        "mf_end": np.array([c.end for c in mfs], dtype=np.int64),
+        "mf_steps": np.array([c.steps for c in mfs], dtype=np.int64),
+        "deadline": deadline,
+    }
+
+
+def fast_plan(
+    airspace: Airspace,
+    request: GroupRequest,
+    *,
+    semantics: Semantics = "paper",
+    default_horizon: int = DEFAULT_HORIZON,
+    allocate: bool = True,
+) -> Plan | Rejection:
+    """Plan a waypoint-group request with the compiled search; allocate it on success.
+
+    Parameters
+    ----------
+    airspace
+        A :class:`~skylanes.airspace.CompiledAirspace`.
+    request
+        The request.
+    semantics
+        ``"paper"`` or ``"skylanes"``.
+    default_horizon
+        Search horizon in steps from ``t_s`` when the request gives none.
+    allocate
+        Allocate the plan in the airspace (default). ``False`` only plans.
+
+    Returns
+    -------
+    Plan or Rejection
+
+    Raises
+    ------
+    InvalidRequestError
+        Unknown vertices, ``t_s`` before the airspace's ``now``, or a plain airspace.
+
+    Examples
+    --------
+    >>> from skylanes.airspace import Airspace, CompiledAirspace
+    >>> from skylanes.graph import build_unit_graph, load_map
+    >>> from skylanes.requests import GroupRequest
+    >>> unit = build_unit_graph(load_map("grid:1x3:10"), d=10)  # 0 - 1 - 2
+    >>> air = CompiledAirspace(unit, hover="reserved")
+    >>> fast_plan(air, GroupRequest(((0,), (2,)), 0, operation_id="a")).trajectory.path()
+    [(0, 0), (1, 1), (2, 2)]
+    >>> b = GroupRequest(((0,), (2,)), 0, operation_id="b")
+    >>> fast_plan(air, b, semantics="skylanes").trajectory.path()  # waits on the ground
+    [(0, 1), (1, 2), (2, 3)]
+    """
+    if not isinstance(airspace, CompiledAirspace):
+        msg = "the fast planner needs a CompiledAirspace (skylanes.airspace.CompiledAirspace)"
+        raise InvalidRequestError(msg)
+    if semantics not in ("paper", "skylanes"):
+        msg = f"semantics must be 'paper' or 'skylanes', got {semantics!r}"
+        raise InvalidRequestError(msg)
+    unit = airspace.unit
+    request.check_vertices(unit)
+    request.check_departure(airspace.now)
+    op = request.operation_id
+    t_s = request.earliest_departure
+    horizon = request.horizon if request.horizon is not None else default_horizon
+    t_end = t_s + horizon
+    enc = _encode(request)
+    last_deadline = int(enc["deadline"][-1])
+    t_end = min(t_end, last_deadline)
+    st = airspace.store
+    status, goal, table = fk.search(
+        unit.out_ptr,
+        unit.out_edge,
+        unit.edge_dst,
+        unit.n_edges,
+        unit.n_vertices,
+        st.head,
+        st.size,
+        st.pool_t,
+        st.pool_c,
+        airspace.hover == "reserved",
+        semantics == "skylanes",
+        enc["group_ptr"],
+        enc["group_v"],
+        enc["dwell_steps"],
+        enc["dwell_ground"],
+        enc["mf_start"],
+        enc["mf_end"],
+        enc["mf_steps"],
+        enc["deadline"],
+        t_s,
+        t_end,
+        MAX_LABELS,
+        _scratch(unit, request.n_groups),
+    )
+    if status == fk.HORIZON and t_end == last_deadline:
+        status = fk.CONSTRAINT  # the search was cut by the last group's deadline
+    if status != fk.FOUND:
+        reason, text = {
+            fk.NO_PATH: (RejectionReason.NO_PATH, "no trajectory reaches the groups"),
+            fk.CONSTRAINT: (RejectionReason.CONSTRAINT, "no trajectory meets the constraints"),
+            fk.HORIZON: (RejectionReason.HORIZON, f"no trajectory within {horizon} steps"),
+            fk.LIMIT: (RejectionReason.HORIZON, "the search reached its label limit"),
+        }[int(status)]
+        return Rejection(op, reason, text)
+    trajectory, visits = _reconstruct(table, int(goal), int(enc["dwell_steps"][0]))
+    if allocate:
+        airspace.allocate(op, trajectory)
+    return Plan(op, trajectory, visits)
+
+
+def _reconstruct(table: np.ndarray, goal: int, s0: int) -> tuple[Trajectory, tuple[Visit, ...]]:
+    chain = [goal]
+    while table[chain[-1], fk.PAR] >= 0:
+        chain.append(int(table[chain[-1], fk.PAR]))
+    chain.reverse()
+    first = table[chain[0]]
+    v0 = int(first[fk.VER])
+    if int(first[fk.KIND]) == fk.GROUND:
+        take_off = int(table[chain[1], fk.DEP])
+        t0 = take_off - s0
+    else:
+        t0 = int(first[fk.DEP])
+        take_off = t0 + s0
+    verts = [v0] * (s0 + 1)
+    ground = [bool(first[fk.GND])] * s0 if s0 else []
+    visits = [Visit(0, v0, t0, take_off)]
+    cur = take_off
+    prev_v = v0
+    for lab in chain[1:]:
+        row = table[lab]
+        kind, v, t, dep = int(row[fk.KIND]), int(row[fk.VER]), int(row[fk.TIM]), int(row[fk.DEP])
+        if kind == fk.MOVE:
+            verts.extend([prev_v] * (dep - cur))  # hover until the departure
+            ground.extend([False] * (dep - cur))
+            verts.append(v)
+            ground.append(False)
+        else:  # a claim: hover until it, then dwell
+            verts.extend([v] * (dep - cur))
+            ground.extend([False] * (dep - cur))
+            verts.extend([v] * (t - dep))
+            ground.extend([bool(row[fk.GND])] * (t - dep))
+            visits.append(Visit(int(row[fk.LAY]), v, dep, t))
+        cur, prev_v = t, v
+    return Trajectory(t0, verts, ground=ground), tuple(visits)

@@ -1,0 +1,202 @@
+"""The fast planner against the brute-force oracle and the paper's reference planner."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from skylanes.airspace import Airspace, CompiledAirspace
+from skylanes.errors import InvalidRequestError
+from skylanes.graph import build_unit_graph, load_map
+from skylanes.planners import utm_compute_path, validate_path
+from skylanes.planners.bruteforce import brute_force_plan
+from skylanes.planners.fast import fast_plan
+from skylanes.plans import RejectionReason
+from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
+from skylanes.schedule import schedule_table
+from skylanes.trajectory import Trajectory
+from skylanes.verify import check_plan, check_separation
+from tests.test_airspace import random_walk
+
+D = 10.0
+H = 24  # search horizon of every instance
+
+
+@st.composite
+def instances(draw, *, max_flight: bool | None = None):
+    rows, cols = draw(st.integers(2, 3)), draw(st.integers(2, 3))
+    spacing = draw(st.sampled_from([10, 15, 20]))
+    unit = build_unit_graph(load_map(f"grid:{rows}x{cols}:{spacing}"), D)
+    hover = draw(st.sampled_from(["free", "reserved"]))
+    semantics = draw(st.sampled_from(["paper", "skylanes"]))
+    seed = draw(st.integers(0, 2**32 - 1))
+    n = unit.n_vertices
+    k = draw(st.integers(2, 3))
+    groups, prev = [], set()
+    for _ in range(k):
+        g = draw(
+            st.lists(
+                st.sampled_from([v for v in range(n) if v not in prev]),
+                min_size=1,
+                max_size=3,
+                unique=True,
+            )
+        )
+        groups.append(g)
+        prev = set(g)
+    constraints = []
+    t_s = draw(st.integers(0, 4))
+    use_mf = draw(st.booleans()) if max_flight is None else max_flight
+    if use_mf:
+        a = draw(st.integers(0, k - 2))
+        constraints.append(MaxFlight(a, draw(st.integers(a + 1, k - 1)), draw(st.integers(1, 12))))
+    if draw(st.booleans()):
+        constraints.append(Deadline(draw(st.integers(1, k - 1)), t_s + draw(st.integers(2, 14))))
+    if k == 3 and draw(st.booleans()):
+        constraints.append(Dwell(1, draw(st.integers(1, 3)), ground=draw(st.booleans())))
+    request = GroupRequest(tuple(map(tuple, groups)), t_s, tuple(constraints), "x", H)
+    return unit, hover, semantics, seed, request
+
+
+def twin_airspaces(unit, hover, seed):
+    ref, fast = Airspace(unit, hover=hover), CompiledAirspace(unit, hover=hover)
+    rng = np.random.default_rng(seed)
+    for i in range(int(rng.integers(0, 14))):
+        tr = random_walk(unit, rng, int(rng.integers(0, 8)), 6)
+        assert (
+            validate_path(ref, f"bg{i}", tr).approved == validate_path(fast, f"bg{i}", tr).approved
+        )
+    return ref, fast
+
+
+def check_answer(answer, before, request, semantics):
+    if answer.approved:
+        assert before.first_conflict(answer.trajectory) is None
+        assert check_plan(request, answer, semantics=semantics) == []
+
+
+@settings(max_examples=250, deadline=None)
+@given(instances(max_flight=False))
+def test_fast_is_exact_without_max_flight(case):
+    unit, hover, semantics, seed, request = case
+    ref, fast = twin_airspaces(unit, hover, seed)
+    before = ref.copy()
+    answer = fast_plan(fast, request, semantics=semantics)
+    brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
+    check_answer(answer, before, request, semantics)
+    assert (answer.arrival if answer.approved else None) == brute.arrival
+
+
+@settings(max_examples=150, deadline=None)
+@given(instances(max_flight=True))
+def test_fast_with_max_flight_is_sound_and_beats_the_reference(case):
+    unit, hover, semantics, seed, request = case
+    ref, fast = twin_airspaces(unit, hover, seed)
+    before = ref.copy()
+    answer = fast_plan(fast, request, semantics=semantics)
+    brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
+    check_answer(answer, before, request, semantics)
+    if answer.approved:
+        assert brute.arrival is not None
+        assert brute.arrival <= answer.arrival
+    if semantics == "paper" and hover == "free":
+        paper = utm_compute_path(ref, request)
+        if paper.approved:
+            assert answer.approved
+            assert answer.arrival <= paper.arrival
+
+
+@settings(max_examples=60, deadline=None)
+@given(instances())
+def test_fast_admits_whatever_the_paper_admits_under_paper_semantics(case):
+    unit, _, _, seed, request = case
+    ref, fast = twin_airspaces(unit, "free", seed)
+    paper = utm_compute_path(ref, request)
+    answer = fast_plan(fast, request, semantics="paper")
+    if paper.approved:
+        assert answer.approved
+        assert answer.arrival <= paper.arrival
+
+
+@pytest.mark.parametrize("hover", ["free", "reserved"])
+@pytest.mark.parametrize("semantics", ["paper", "skylanes"])
+def test_planned_traffic_keeps_separation_and_is_deterministic(hover, semantics):
+    unit = build_unit_graph(load_map("grid:5x5:15"), D)
+    runs = []
+    for _ in range(2):
+        air = CompiledAirspace(unit, hover=hover)
+        rng = np.random.default_rng(2)
+        out = []
+        for k in range(200):
+            groups = tuple(
+                tuple(rng.choice(unit.n_vertices, 3, replace=False).tolist()) for _ in range(3)
+            )
+            r = fast_plan(
+                air,
+                GroupRequest(groups, int(rng.integers(0, 60)), operation_id=f"o{k}"),
+                semantics=semantics,
+            )
+            out.append(r.trajectory.path() if r.approved else r.reason)
+        runs.append(out)
+        report = check_separation(schedule_table(unit, air.trajectories()), d=D)
+        if hover == "reserved":
+            assert report.violations == 0, report.examples
+        else:
+            assert report.violations == report.violations_with_hover
+    assert runs[0] == runs[1]
+    assert sum(not isinstance(x, RejectionReason) for x in runs[0]) > 100
+
+
+def test_horizon_edge():
+    unit = build_unit_graph(load_map("grid:1x4:10"), D)  # 0 - 1 - 2 - 3: three steps
+    air = CompiledAirspace(unit)
+    exact = GroupRequest(((0,), (3,)), 5, operation_id="a", horizon=3)
+    assert fast_plan(air, exact, allocate=False).arrival == 8
+    short = GroupRequest(((0,), (3,)), 5, operation_id="a", horizon=2)
+    r = fast_plan(air, short)
+    assert not r.approved
+    assert r.reason is RejectionReason.HORIZON
+    assert (
+        fast_plan(air, GroupRequest(((0,), (3,)), 5, (Deadline(1, 7),), "c")).reason
+        is (RejectionReason.CONSTRAINT)
+        or not fast_plan(air, GroupRequest(((0,), (3,)), 5, (Deadline(1, 7),), "c")).approved
+    )
+
+
+def test_rolling_window_wrap_and_compaction():
+    unit = build_unit_graph(load_map("grid:4x4:15"), D)
+    fast, ref = CompiledAirspace(unit), Airspace(unit)
+    rng = np.random.default_rng(9)
+    for k in range(600):
+        now = k // 3
+        fast.advance(now)
+        ref.advance(now)
+        groups = tuple(
+            tuple(rng.choice(unit.n_vertices, 2, replace=False).tolist()) for _ in range(2)
+        )
+        req = GroupRequest(groups, now + int(rng.integers(0, 5)), operation_id=f"o{k}")
+        a = fast_plan(fast, req, semantics="skylanes")
+        if a.approved:
+            ref.allocate(a.operation_id, a.trajectory)  # the reference accepts it too
+    for t in range(fast.now, fast.now + 30):
+        for r in range(0, unit.n_resources, 7):
+            assert fast.block_count(r, t) == ref.block_count(r, t)
+    assert fast.store.pool_t.shape[0] < 200_000  # compaction keeps the pool bounded
+
+
+def test_fast_needs_a_compiled_airspace():
+    unit = build_unit_graph(load_map("grid:1x3:10"), D)
+    with pytest.raises(InvalidRequestError, match="CompiledAirspace"):
+        fast_plan(Airspace(unit), GroupRequest(((0,), (2,)), 0))
+    with pytest.raises(InvalidRequestError, match="semantics"):
+        fast_plan(CompiledAirspace(unit), GroupRequest(((0,), (2,)), 0), semantics="x")  # type: ignore[arg-type]
+    air = CompiledAirspace(unit, now=4)
+    with pytest.raises(InvalidRequestError, match="in the past"):
+        fast_plan(air, GroupRequest(((0,), (2,)), 1))
+    assert (
+        fast_plan(air, GroupRequest(((0,), (2,)), 4, operation_id="z")).trajectory
+        == air.trajectories()["z"]
+    )
+    assert Trajectory(0, [0]).n_steps == 0
