@@ -51,21 +51,84 @@ def _new_label(
     dep: int,
     ground: int,
     refs: IntArray,
+    f: int,
 ) -> IntArray:  # pragma: no cover - compiled
-    """Append label ``n`` (growing the table if needed) and queue it at time ``t``."""
+    """Append label ``n`` (growing the table if needed) and queue it at priority ``f``."""
     if n == table.shape[0]:
         table = _grow(table)
     table[n, LAY], table[n, VER], table[n, TIM], table[n, PAR] = layer, v, t, parent
     table[n, KIND], table[n, DEP], table[n, GND] = kind, dep, ground
     table[n, NQ] = -1
     table[n, REF:] = refs
-    slot = t - t_s
+    slot = f - t_s
     if q_tail[slot] < 0:
         q_head[slot] = n
     else:
         table[q_tail[slot], NQ] = n
     q_tail[slot] = n
     return table
+
+
+@jit
+def lower_bounds(
+    out_ptr: IntArray,
+    out_edge: IntArray,
+    edge_dst: IntArray,
+    group_ptr: IntArray,
+    group_v: IntArray,
+    dwell_steps: IntArray,
+    limit: int,
+) -> IntArray:  # pragma: no cover - compiled
+    """``h[g, v]``: idle-graph steps from ``v`` in layer ``g`` to the last group, at least.
+
+    Multi-source breadth-first search backwards from each group (the unit graph holds every
+    edge in both directions), the sources starting at their own bound; ``BIG`` where the
+    last group is out of reach or beyond ``limit``.
+    """
+    k = group_ptr.shape[0] - 1
+    n = out_ptr.shape[0] - 1
+    h = np.full((k, n), BIG, dtype=np.int64)
+    for j in range(group_ptr[k - 1], group_ptr[k]):
+        h[k - 1, group_v[j]] = 0
+    queue = np.empty(n, dtype=np.int64)
+    for g in range(k - 2, -1, -1):
+        # sources: the vertices of group g + 1, at dwell + their own bound, sorted
+        ns = group_ptr[g + 2] - group_ptr[g + 1]
+        src = np.empty(ns, dtype=np.int64)
+        off = np.empty(ns, dtype=np.int64)
+        for i in range(ns):
+            u = group_v[group_ptr[g + 1] + i]
+            src[i] = u
+            off[i] = h[g + 1, u] + (dwell_steps[g + 1] if g + 1 < k - 1 else 0)
+        order = np.argsort(off, kind="mergesort")
+        dist = h[g]
+        head, tail, nxt = 0, 0, 0
+        while True:
+            take_src = nxt < ns and (head == tail or off[order[nxt]] <= dist[queue[head]])
+            if take_src:
+                u = src[order[nxt]]
+                du = off[order[nxt]]
+                nxt += 1
+                if du >= limit or du >= dist[u]:
+                    continue
+                dist[u] = du
+                queue[tail % n] = u
+                tail += 1
+                continue
+            if head == tail:
+                break
+            v = queue[head % n]
+            head += 1
+            dv = dist[v]
+            if dv + 1 > limit:
+                continue
+            for jj in range(out_ptr[v], out_ptr[v + 1]):
+                u = edge_dst[out_edge[jj]]
+                if dist[u] > dv + 1:
+                    dist[u] = dv + 1
+                    queue[tail % n] = u
+                    tail += 1
+    return h
 
 
 @jit
@@ -93,12 +156,16 @@ def search(
     t_end: int,
     max_labels: int,
     bag_head: IntArray,
+    pareto: bool,  # noqa: FBT001
+    hlb: IntArray,
 ) -> tuple[int, int, IntArray]:  # pragma: no cover - compiled
     """Earliest arrival at the last group: ``(status, goal label, label table)``.
 
     Table columns: see ``LAY .. REF`` (``DEP``: departure step of a move, claim step of a
     claim, ``t_s`` of a seed). ``bag_head`` is a ``(k * V,)`` scratch array of -1 that is
-    left as it was found.
+    left as it was found. ``hlb`` (from :func:`lower_bounds`) orders the queue by
+    ``t + hlb[layer, vertex]`` (A*): a consistent bound, so labels of one vertex and layer
+    still come out in time order and the first claim of the last group is the earliest.
     """
     k = group_ptr.shape[0] - 1
     m = mf_start.shape[0]
@@ -124,19 +191,22 @@ def search(
         for c in range(m):
             if mf_start[c] == 0:
                 cur[c] = t_s + s0 if skylanes else t_s
-        if t_s + s0 > t_end:
+        if hlb[0, v] >= BIG:
+            continue
+        f = t_s + s0 + hlb[0, v]
+        if f > t_end:
+            status_flags |= 2
             continue
         kd = GROUND if skylanes else START
         gr = 1 if dwell_ground[0] else 0
-        table = _new_label(table, n, q_head, q_tail, t_s, 0, v, t_s + s0, -1, kd, t_s, gr, cur)
+        table = _new_label(table, n, q_head, q_tail, t_s, 0, v, t_s + s0, -1, kd, t_s, gr, cur, f)
         n += 1
 
     # -- the queue, in time order ------------------------------------------------------
     for slot in range(span):
-        t = t_s + slot
         lab = q_head[slot]
         while lab >= 0 and goal < 0:
-            g, v = table[lab, LAY], table[lab, VER]
+            g, v, t = table[lab, LAY], table[lab, VER], table[lab, TIM]
             h = n_edges + v
             # hover interval and latest departure
             if table[lab, KIND] == GROUND:
@@ -159,6 +229,9 @@ def search(
             while b >= 0:
                 if table[b, IVAL] == iid:
                     better = True
+                    if not pareto and table[b, TIM] < t:
+                        dominated = True
+                        break
                     for c in range(m):
                         if table[b, REF + c] < table[lab, REF + c]:
                             better = False
@@ -214,6 +287,10 @@ def search(
                         if tau > t_end:
                             status_flags |= 2
                             break
+                        f = tau + hlb[g1, v]
+                        if f > t_end:
+                            status_flags |= 2
+                            break
                         for c in range(width):
                             cur[c] = table[lab, REF + c]
                         for c in range(m):
@@ -235,6 +312,7 @@ def search(
                             cl,
                             1 if ground else 0,
                             cur,
+                            f,
                         )
                         if g1 == k - 1:
                             goal = n
@@ -263,6 +341,8 @@ def search(
                 e = out_edge[jj]
                 u = edge_dst[e]
                 hu = n_edges + u
+                if hlb[g, u] >= BIG:
+                    continue
                 tau = t
                 while True:
                     tau = next_free(head, size, pool_t, e, tau)
@@ -276,8 +356,12 @@ def search(
                         for c in range(m):
                             if mf_start[c] == 0:
                                 cur[c] = tau
+                    f = tau + 1 + hlb[g, u]
+                    if f > t_end:
+                        status_flags |= 2
+                        break
                     table = _new_label(
-                        table, n, q_head, q_tail, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur
+                        table, n, q_head, q_tail, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur, f
                     )
                     n += 1
                     if not hover_reserved or n >= max_labels:

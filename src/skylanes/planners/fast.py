@@ -102,6 +102,7 @@ def fast_plan(
     semantics: Semantics = "paper",
     default_horizon: int = DEFAULT_HORIZON,
     allocate: bool = True,
+    pareto: bool = False,
 ) -> Plan | Rejection:
     """Plan a waypoint-group request with the compiled search; allocate it on success.
 
@@ -117,6 +118,11 @@ def fast_plan(
         Search horizon in steps from ``t_s`` when the request gives none.
     allocate
         Allocate the plan in the airspace (default). ``False`` only plans.
+    pareto
+        Keep Pareto labels over the ``max_flight`` clocks (slower, more complete; see the
+        module docstring). By default a later label at a vertex is dropped whatever its
+        clocks, as in the paper, but labels of the same step are kept when their clocks
+        differ.
 
     Returns
     -------
@@ -157,6 +163,15 @@ def fast_plan(
     last_deadline = int(enc["deadline"][-1])
     t_end = min(t_end, last_deadline)
     st = airspace.store
+    hlb = fk.lower_bounds(
+        unit.out_ptr,
+        unit.out_edge,
+        unit.edge_dst,
+        enc["group_ptr"],
+        enc["group_v"],
+        enc["dwell_steps"],
+        t_end - t_s + 1,
+    )
     status, goal, table = fk.search(
         unit.out_ptr,
         unit.out_edge,
@@ -181,7 +196,21 @@ def fast_plan(
         t_end,
         MAX_LABELS,
         _scratch(unit, request.n_groups),
+        pareto,
+        hlb,
     )
+    if status == fk.NO_PATH and (hlb[0, enc["group_v"][: enc["group_ptr"][1]]] >= BIG).all():
+        unlimited = fk.lower_bounds(
+            unit.out_ptr,
+            unit.out_edge,
+            unit.edge_dst,
+            enc["group_ptr"],
+            enc["group_v"],
+            enc["dwell_steps"],
+            BIG,
+        )
+        if (unlimited[0, enc["group_v"][: enc["group_ptr"][1]]] < BIG).any():
+            status = fk.HORIZON  # reachable in the idle graph, but not within the horizon
     if status == fk.HORIZON and t_end == last_deadline:
         status = fk.CONSTRAINT  # the search was cut by the last group's deadline
     if status != fk.FOUND:

@@ -1,0 +1,22 @@
+"""Simulation: workloads of the paper's Section V and the runner that plans them."""
+
+from __future__ import annotations
+
+from skylanes.sim.runner import SimulationResult, simulate
+from skylanes.sim.workload import (
+    StreamRequest,
+    WorkloadConfig,
+    generate_requests,
+    read_requests,
+    write_requests,
+)
+
+__all__ = [
+    "SimulationResult",
+    "StreamRequest",
+    "WorkloadConfig",
+    "generate_requests",
+    "read_requests",
+    "simulate",
+    "write_requests",
+]

@@ -1,0 +1,176 @@
+"""The simulation runner: feed a request stream to a planner on one airspace.
+
+Requests are planned in arrival order. Before each, the airspace drops the steps that have
+passed (``advance`` to the request's arrival step), so it only holds traffic in flight. The
+planning time of each request is measured with a monotonic clock around the planner call
+alone (no I/O).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from skylanes.airspace import Airspace, CompiledAirspace, HoverPolicy
+from skylanes.errors import ParameterError
+from skylanes.planners.fast import fast_plan
+from skylanes.planners.reference import utm_compute_path
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterable, Sequence
+
+    import pandas as pd
+
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.plans import Plan, Rejection
+    from skylanes.requests import GroupRequest, Semantics
+    from skylanes.sim.workload import StreamRequest
+    from skylanes.trajectory import Trajectory
+
+__all__ = ["PLANNERS", "SimulationResult", "make_planner", "simulate"]
+
+logger = logging.getLogger(__name__)
+
+PLANNERS: tuple[str, ...] = ("fast", "paper")
+
+
+def make_planner(
+    name: str, unit: UnitGraph, *, hover: HoverPolicy, semantics: Semantics
+) -> tuple[Airspace, Callable[[Airspace, GroupRequest], Plan | Rejection]]:
+    """A fresh airspace and the planning function for planner ``name``."""
+    if name == "fast":
+        air: Airspace = CompiledAirspace(unit, hover=hover)
+
+        def plan_fast(a: Airspace, r: GroupRequest) -> Plan | Rejection:
+            return fast_plan(a, r, semantics=semantics)
+
+        return air, plan_fast
+    if name == "paper":
+        if semantics != "paper":
+            msg = "the paper's reference planner implements the paper's semantics only"
+            raise ParameterError(msg)
+        return Airspace(unit, hover=hover), utm_compute_path
+    msg = f"unknown planner {name!r}: choose one of {', '.join(PLANNERS)}"
+    raise ParameterError(msg)
+
+
+@dataclass
+class SimulationResult:
+    """Per-request records, every approved trajectory, and the summary figures."""
+
+    records: pd.DataFrame
+    trajectories: dict[str, Trajectory]
+    wall_seconds: float
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """The figures of the run (without the separation check)."""
+        rec = self.records
+        n = len(rec)
+        admitted = rec[rec["admitted"]]
+        plan_ms = rec["plan_ms"].to_numpy(dtype=float)
+        reasons = rec.loc[~rec["admitted"], "reason"].value_counts().to_dict()
+        return {
+            **self.settings,
+            "requests": n,
+            "admitted": len(admitted),
+            "admission_ratio": round(len(admitted) / n, 6) if n else 0.0,
+            "mean_tour_delay_s": round(float(admitted["tour_delay_s"].mean()), 4)
+            if len(admitted)
+            else None,
+            "plan_seconds_total": round(float(plan_ms.sum()) / 1000, 4),
+            "plan_ms_median": round(float(np.median(plan_ms)), 4) if n else None,
+            "plan_ms_p99": round(float(np.percentile(plan_ms, 99)), 4) if n else None,
+            "wall_seconds": round(self.wall_seconds, 3),
+            "peak_in_flight": peak_in_flight(self.trajectories.values()),
+            "rejections": {str(k): int(v) for k, v in reasons.items()},
+        }
+
+
+def peak_in_flight(trajectories: Iterable[Trajectory]) -> int:
+    """Largest number of operations between take-off and landing at one step."""
+    events: list[tuple[int, int]] = []
+    for tr in trajectories:
+        events.append((tr.t0, 1))
+        events.append((tr.t_end, -1))
+    events.sort()
+    cur = best = 0
+    for _, delta in events:
+        cur += delta
+        best = max(best, cur)
+    return best
+
+
+def simulate(
+    unit: UnitGraph,
+    requests: Sequence[StreamRequest],
+    *,
+    planner: str = "fast",
+    hover: HoverPolicy = "reserved",
+    semantics: Semantics = "paper",
+    progress: Callable[[int, int], None] | None = None,
+) -> SimulationResult:
+    """Plan ``requests`` in arrival order on one fresh airspace.
+
+    Parameters
+    ----------
+    unit
+        The flight graph.
+    requests
+        The stream (sorted by arrival here).
+    planner
+        ``"fast"`` or ``"paper"``.
+    hover, semantics
+        Hover policy of the airspace and semantics of the requests.
+    progress
+        Called as ``progress(done, total)`` after each request.
+    """
+    import pandas as pd
+
+    air, plan = make_planner(planner, unit, hover=hover, semantics=semantics)
+    ordered = sorted(requests, key=lambda r: (r.arrival_s, r.request_id))
+    rows = []
+    trajectories: dict[str, Trajectory] = {}
+    wall0 = time.perf_counter()
+    for i, item in enumerate(ordered):
+        now = math.floor(item.arrival_s)
+        if now > air.now:
+            air.advance(now)
+        req = item.request
+        t0 = time.perf_counter()
+        answer = plan(air, req)
+        plan_ms = (time.perf_counter() - t0) * 1000.0
+        row: dict[str, Any] = {
+            "request_id": item.request_id,
+            "operation_id": req.operation_id,
+            "arrival_s": item.arrival_s,
+            "groups": req.n_groups,
+            "group_size": max(len(g) for g in req.groups),
+            "admitted": answer.approved,
+            "reason": None,
+            "take_off": None,
+            "landing": None,
+            "tour_delay_s": None,
+            "plan_ms": plan_ms,
+        }
+        if answer.approved:
+            tr = answer.trajectory  # type: ignore[union-attr]
+            trajectories[req.operation_id] = tr
+            row.update(take_off=tr.t0, landing=tr.t_end, tour_delay_s=tr.t_end - item.arrival_s)
+        else:
+            row["reason"] = answer.reason.value  # type: ignore[union-attr]
+        rows.append(row)
+        if progress is not None:
+            progress(i + 1, len(ordered))
+    wall = time.perf_counter() - wall0
+    records = pd.DataFrame(rows)
+    if len(records):
+        records = records.astype({"take_off": "Int64", "landing": "Int64"})
+        records["tour_delay_s"] = records["tour_delay_s"].astype(float)
+    settings = {"planner": planner, "hover": hover, "semantics": semantics}
+    return SimulationResult(records, trajectories, wall, settings)

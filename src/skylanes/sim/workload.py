@@ -1,0 +1,257 @@
+"""Request streams of the paper's Section V (MODEL.md section 8), seeded and replayable.
+
+Requests arrive as a Poisson process of rate ``lambda`` during the simulated time. Each
+has ``k`` groups of ``p`` random unit vertices, drawn so that a feasible path exists in the
+idle graph within the route limit: one *anchor* chain ``v_0, ..., v_{k-1}`` is drawn with
+every ``v_{i+1}`` at most ``leg_limit`` steps (unit edges) from ``v_i`` (breadth-first
+search on the unit graph), and the other ``p - 1`` vertices of each group are uniform over
+the graph. The request carries the paper's constraints: ``MaxFlight(i, i+1, leg_limit)``
+for every leg and ``MaxFlight(0, k-1, leg_limit * (k-1))`` for the route.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from skylanes._numba import jit
+from skylanes.errors import ParameterError, SkylanesError
+from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlight
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from skylanes.graph.unit import UnitGraph
+
+__all__ = [
+    "StreamRequest",
+    "WorkloadConfig",
+    "generate_requests",
+    "hop_ball",
+    "read_requests",
+    "write_requests",
+]
+
+IntArray = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class WorkloadConfig:
+    """Parameters of a group-request workload (paper Tables 4-5).
+
+    ``rate`` in requests per second, ``duration`` in seconds of simulated time, ``groups``
+    (``k``) and ``group_size`` (``p``), ``leg_limit`` in steps (200 in Table 4).
+    """
+
+    rate: float = 1.0
+    duration: float = 600.0
+    groups: int = 3
+    group_size: int = 2
+    leg_limit: int = 200
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate) and self.rate > 0):
+            msg = f"rate must be a positive number of requests per second, got {self.rate}"
+            raise ParameterError(msg)
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            msg = f"duration must be a positive number of seconds, got {self.duration}"
+            raise ParameterError(msg)
+        if self.groups < 2:
+            msg = f"a request needs at least 2 groups, got {self.groups}"
+            raise ParameterError(msg)
+        if self.group_size < 1:
+            msg = f"group size must be at least 1, got {self.group_size}"
+            raise ParameterError(msg)
+        if self.leg_limit < 1:
+            msg = f"leg limit must be at least 1 step, got {self.leg_limit}"
+            raise ParameterError(msg)
+
+
+@dataclass(frozen=True)
+class StreamRequest:
+    """A request of a stream: when it arrives (seconds) and what it asks for."""
+
+    request_id: int
+    arrival_s: float
+    request: GroupRequest
+
+
+@jit
+def hop_ball(
+    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray, source: int, limit: int
+) -> IntArray:  # pragma: no cover - compiled
+    """Vertices within ``1 .. limit`` unit edges of ``source`` (breadth-first)."""
+    n = out_ptr.shape[0] - 1
+    dist = np.full(n, -1, dtype=np.int64)
+    queue = np.empty(n, dtype=np.int64)
+    dist[source] = 0
+    queue[0] = source
+    head, tail = 0, 1
+    while head < tail:
+        v = queue[head]
+        head += 1
+        if dist[v] == limit:
+            continue
+        for j in range(out_ptr[v], out_ptr[v + 1]):
+            u = edge_dst[out_edge[j]]
+            if dist[u] < 0:
+                dist[u] = dist[v] + 1
+                queue[tail] = u
+                tail += 1
+    return queue[1:tail].copy()
+
+
+def paper_constraints(k: int, leg_limit: int) -> tuple[Constraint, ...]:
+    """``MaxFlight`` per leg and for the whole route (Table 4)."""
+    legs: list[Constraint] = [MaxFlight(i, i + 1, leg_limit) for i in range(k - 1)]
+    if k > 2:
+        legs.append(MaxFlight(0, k - 1, leg_limit * (k - 1)))
+    return tuple(legs)
+
+
+def generate_requests(unit: UnitGraph, config: WorkloadConfig) -> list[StreamRequest]:
+    """A seeded Poisson stream of group requests on ``unit``.
+
+    Examples
+    --------
+    >>> from skylanes.graph import build_unit_graph, load_map
+    >>> unit = build_unit_graph(load_map("grid:5x5:30"), d=10)
+    >>> reqs = generate_requests(unit, WorkloadConfig(rate=0.5, duration=60, seed=1))
+    >>> reqs == generate_requests(unit, WorkloadConfig(rate=0.5, duration=60, seed=1))
+    True
+    """
+    if unit.n_vertices < 2:
+        msg = "the unit graph needs at least two vertices for a workload"
+        raise ParameterError(msg)
+    rng = np.random.default_rng(config.seed)
+    out: list[StreamRequest] = []
+    t = 0.0
+    k, p = config.groups, config.group_size
+    constraints = paper_constraints(k, config.leg_limit)
+    while True:
+        t += float(rng.exponential(1.0 / config.rate))
+        if t >= config.duration:
+            break
+        anchor = [int(rng.integers(unit.n_vertices))]
+        for _ in range(k - 1):
+            ball = hop_ball(
+                unit.out_ptr, unit.out_edge, unit.edge_dst, anchor[-1], config.leg_limit
+            )
+            anchor.append(int(ball[rng.integers(ball.shape[0])]) if ball.size else anchor[-1])
+        groups = []
+        for i in range(k):
+            others = rng.choice(
+                unit.n_vertices, size=min(p - 1, unit.n_vertices - 1), replace=False
+            )
+            g = [anchor[i], *[int(v) for v in others if v != anchor[i]][: p - 1]]
+            groups.append(tuple(g))
+        rid = len(out)
+        req = GroupRequest(tuple(groups), math.ceil(t), constraints, f"r{rid}")
+        out.append(StreamRequest(rid, t, req))
+    return out
+
+
+# -- saving and replaying ----------------------------------------------------------------
+def _constraint_to_json(c: Constraint) -> dict[str, Any]:
+    if isinstance(c, MaxFlight):
+        return {"type": "max_flight", "start": c.start, "end": c.end, "steps": c.steps}
+    if isinstance(c, Deadline):
+        return {"type": "deadline", "group": c.group, "step": c.step}
+    return {"type": "dwell", "group": c.group, "steps": c.steps, "ground": c.ground}
+
+
+def _constraint_from_json(d: dict[str, Any]) -> Constraint:
+    kind = d.get("type")
+    if kind == "max_flight":
+        return MaxFlight(int(d["start"]), int(d["end"]), int(d["steps"]))
+    if kind == "deadline":
+        return Deadline(int(d["group"]), int(d["step"]))
+    if kind == "dwell":
+        return Dwell(int(d["group"]), int(d["steps"]), bool(d.get("ground", True)))
+    msg = f"unknown constraint type {kind!r}"
+    raise SkylanesError(msg)
+
+
+def _row(r: StreamRequest) -> dict[str, Any]:
+    q = r.request
+    return {
+        "request_id": r.request_id,
+        "arrival_s": r.arrival_s,
+        "earliest_departure": q.earliest_departure,
+        "operation_id": q.operation_id,
+        "groups": json.dumps([list(g) for g in q.groups]),
+        "constraints": json.dumps([_constraint_to_json(c) for c in q.constraints]),
+        "horizon": -1 if q.horizon is None else q.horizon,
+    }
+
+
+def write_requests(requests: Sequence[StreamRequest], path: str | Path) -> Path:
+    """Save a stream as Parquet (``.parquet``) or JSON lines (``.jsonl``)."""
+    import pandas as pd
+
+    path = Path(path)
+    rows = [_row(r) for r in requests]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".parquet":
+        pd.DataFrame(rows, columns=list(_row_columns())).to_parquet(path, index=False)
+    elif path.suffix == ".jsonl":
+        with path.open("w", encoding="utf-8") as fh:
+            for row in rows:
+                fh.write(json.dumps(row) + "\n")
+    else:
+        msg = f"request stream file must end in .parquet or .jsonl, got {path.name!r}"
+        raise SkylanesError(msg)
+    return path
+
+
+def _row_columns() -> tuple[str, ...]:
+    return (
+        "request_id",
+        "arrival_s",
+        "earliest_departure",
+        "operation_id",
+        "groups",
+        "constraints",
+        "horizon",
+    )
+
+
+def read_requests(path: str | Path) -> list[StreamRequest]:
+    """Read a stream written by :func:`write_requests`."""
+    import pandas as pd
+
+    path = Path(path)
+    if not path.is_file():
+        msg = f"request stream {path} not found"
+        raise SkylanesError(msg)
+    try:
+        if path.suffix == ".parquet":
+            rows = pd.read_parquet(path).to_dict("records")
+        elif path.suffix == ".jsonl":
+            with path.open(encoding="utf-8") as fh:
+                rows = [json.loads(line) for line in fh if line.strip()]
+        else:
+            msg = f"request stream file must end in .parquet or .jsonl, got {path.name!r}"
+            raise SkylanesError(msg)
+        out = []
+        for row in rows:
+            horizon = int(row["horizon"])
+            req = GroupRequest(
+                tuple(tuple(int(v) for v in g) for g in json.loads(row["groups"])),
+                int(row["earliest_departure"]),
+                tuple(_constraint_from_json(c) for c in json.loads(row["constraints"])),
+                str(row["operation_id"]),
+                None if horizon < 0 else horizon,
+            )
+            out.append(StreamRequest(int(row["request_id"]), float(row["arrival_s"]), req))
+    except (KeyError, ValueError, TypeError, OSError) as exc:
+        msg = f"{path} is not a skylanes request stream: {exc}"
+        raise SkylanesError(msg) from exc
+    return sorted(out, key=lambda r: (r.arrival_s, r.request_id))
