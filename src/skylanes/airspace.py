@@ -31,8 +31,9 @@ True
 
 from __future__ import annotations
 
+import heapq
 from collections import defaultdict
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -55,6 +56,13 @@ __all__ = [
 ]
 
 HoverPolicy = Literal["free", "reserved"]
+
+
+def _past_keys(table: dict[int, Any], old: int, new: int) -> list[int]:
+    """The keys of ``table`` in ``[old, new)``, by whichever is shorter to scan."""
+    if new - old < len(table):
+        return [t for t in range(old, new) if t in table]
+    return [t for t in table if t < new]
 
 
 class AllocationError(SkylanesError):
@@ -93,6 +101,7 @@ class Airspace:
         self._block: dict[int, defaultdict[int, int]] = {}  # t -> {resource: block count}
         self._ops: dict[str, list[tuple[int, int]]] = {}  # operation -> [(t, resource)]
         self._trajectories: dict[str, Trajectory] = {}
+        self._landings: list[tuple[int, str]] = []  # heap of (landing step, operation)
 
     # -- queries -------------------------------------------------------------------------
     @property
@@ -118,6 +127,7 @@ class Airspace:
         other._use = {t: dict(use) for t, use in self._use.items()}
         other._ops = {op: list(h) for op, h in self._ops.items()}
         other._trajectories = dict(self._trajectories)
+        other._landings = list(self._landings)
         self._copy_blocks_to(other)
         return other
 
@@ -126,7 +136,7 @@ class Airspace:
         if operation_id not in self._ops:
             msg = f"no operation {operation_id!r} in the airspace"
             raise UnknownOperationError(msg)
-        return list(self._ops[operation_id])
+        return [(t, r) for t, r in self._ops[operation_id] if t >= self._now]
 
     def in_use(self, t: int) -> dict[int, str]:
         """Resources in use at step ``t`` and the operation holding each."""
@@ -217,6 +227,7 @@ class Airspace:
         self._add_blocks(held, +1)
         self._ops[operation_id] = held
         self._trajectories[operation_id] = trajectory
+        heapq.heappush(self._landings, (trajectory.t_end, operation_id))
 
     def release(self, operation_id: str) -> None:
         """Free exactly what ``operation_id`` holds (its steps from ``now`` on).
@@ -244,14 +255,13 @@ class Airspace:
         if now < self._now:
             msg = f"the airspace cannot go back in time (now = {self._now}, asked {now})"
             raise InvalidRequestError(msg)
-        for t in [t for t in self._use if t < now]:
+        for t in _past_keys(self._use, self._now, now):
             del self._use[t]
         self._drop_blocks_before(now)
-        for op in list(self._ops):
-            kept = [(t, r) for t, r in self._ops[op] if t >= now]
-            if kept or self._trajectories[op].t_end > now:
-                self._ops[op] = kept
-            else:
+        while self._landings and self._landings[0][0] <= now:
+            _, op = heapq.heappop(self._landings)
+            tr = self._trajectories.get(op)
+            if tr is not None and tr.t_end <= now:  # (not re-allocated under the same id)
                 del self._ops[op]
                 del self._trajectories[op]
         self._now = now
@@ -271,7 +281,7 @@ class Airspace:
                 del self._block[t]
 
     def _drop_blocks_before(self, now: int) -> None:
-        for t in [t for t in self._block if t < now]:
+        for t in _past_keys(self._block, self._now, now):
             del self._block[t]
 
     def _copy_blocks_to(self, other: Airspace) -> None:
@@ -375,6 +385,7 @@ class CompiledAirspace(Airspace):
         self.store.add(self.unit.conflict_ptr, self.unit.conflict_idx, times, res, +1)
         self._ops[operation_id] = held
         self._trajectories[operation_id] = trajectory
+        heapq.heappush(self._landings, (trajectory.t_end, operation_id))
 
     def _add_blocks(self, held: list[tuple[int, int]], delta: int) -> None:
         if not held:
