@@ -12,6 +12,7 @@ import logging
 import math
 import sys
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
 from skylanes import __version__
@@ -93,10 +94,74 @@ def _parser() -> _Parser:
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
-    p = sub.add_parser("demo", help="the main job, on the embedded default map")
+    p = sub.add_parser(
+        "simulate",
+        help="simulate a request stream on a map and verify the schedule",
+        description="Exit code 0: done; 1: a run with hover 'reserved' produced a "
+        "separation violation; 2: bad input.",
+    )
+    _add_map_args(p)
+    _add_workload_args(p)
+    p.add_argument("--planner", choices=["fast", "paper"], default="fast")
+    p.add_argument("--requests", default=None, metavar="FILE", help="replay this stream")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+    p = sub.add_parser(
+        "bench", help="plan one stream with the paper's planner and with fast, side by side"
+    )
+    _add_map_args(p)
+    _add_workload_args(p, duration=120.0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("demo", help="the main job: simulate traffic on the embedded map")
     p.add_argument("--map", default=None, help="map to use instead of the default (helsinki)")
     p.add_argument("--d", type=float, default=10.0, metavar="METRES", help="safety distance")
+    p.add_argument("--out", default="skylanes-demo", metavar="DIR", help="output directory")
+    p.add_argument("--duration", type=float, default=300.0, help="simulated seconds")
+    p.add_argument("--rate", type=float, default=1.0, help="requests per second")
+    p.add_argument("--seed", type=int, default=0)
     return parser
+
+
+def _add_workload_args(p: argparse.ArgumentParser, *, duration: float = 600.0) -> None:
+    p.add_argument("--rate", type=float, default=1.0, help="requests per second (lambda)")
+    p.add_argument("--duration", type=float, default=duration, help="simulated seconds")
+    p.add_argument("--groups", type=int, default=3, help="waypoint groups per request (k)")
+    p.add_argument("--group-size", type=int, default=2, help="vertices per group (p)")
+    p.add_argument("--leg-limit", type=int, default=200, help="max flight steps per leg")
+    p.add_argument("--hover", choices=["free", "reserved"], default="reserved")
+    p.add_argument("--semantics", choices=["paper", "skylanes"], default="paper")
+    p.add_argument("--seed", type=int, default=0)
+
+
+class _Progress:
+    """A one-line progress bar on stderr, only when stderr is a terminal."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.enabled = sys.stderr.isatty()
+        self.t0 = time.monotonic()
+        self.last = 0.0
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if now - self.last < 0.2 and done < total:
+            return
+        self.last = now
+        elapsed = now - self.t0
+        eta = elapsed / done * (total - done) if done else 0.0
+        width = 30
+        fill = int(width * done / max(total, 1))
+        sys.stderr.write(
+            f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {done}/{total} "
+            f"{elapsed:5.1f}s elapsed, ~{eta:4.0f}s left "
+        )
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
 
 
 def _load_unit(source: str, d: float | None, *, crop: bool = False) -> tuple[object, float]:
@@ -215,16 +280,178 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return 0 if sep.violations == 0 and kin.ok else 1
 
 
+def _workload(args: argparse.Namespace, unit: object) -> list[object]:
+    from skylanes.graph import UnitGraph
+    from skylanes.sim import WorkloadConfig, generate_requests, read_requests
+
+    assert isinstance(unit, UnitGraph)
+    if getattr(args, "requests", None):
+        stream = read_requests(args.requests)
+        bad = [r for r in stream for g in r.request.groups for v in g if v >= unit.n_vertices]
+        if bad:
+            msg = f"{args.requests} names vertices that {unit.source} does not have"
+            raise ParameterError(msg)
+        return list(stream)
+    config = WorkloadConfig(
+        rate=args.rate,
+        duration=args.duration,
+        groups=args.groups,
+        group_size=args.group_size,
+        leg_limit=args.leg_limit,
+        seed=args.seed,
+    )
+    return list(generate_requests(unit, config))
+
+
+def _summary_table(summary: dict[str, object]) -> str:
+    keys = [
+        "requests",
+        "admitted",
+        "admission_ratio",
+        "mean_tour_delay_s",
+        "plan_ms_median",
+        "plan_ms_p99",
+        "plan_seconds_total",
+        "wall_seconds",
+        "peak_in_flight",
+        "violations",
+        "violations_with_hover",
+        "min_separation_m",
+        "max_step_m",
+    ]
+    return _stats_table({k: summary[k] for k in keys if k in summary and summary[k] is not None})
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from skylanes.graph import UnitGraph
+    from skylanes.sim import simulate
+    from skylanes.sim.outputs import write_run
+
+    unit, _ = _load_unit(args.map, args.d, crop=args.crop)
+    assert isinstance(unit, UnitGraph)
+    stream = _workload(args, unit)
+    result = simulate(
+        unit,
+        stream,  # type: ignore[arg-type]
+        planner=args.planner,
+        hover=args.hover,
+        semantics=args.semantics,
+        progress=_Progress("simulate"),
+    )
+    extra = {"map": unit.source, "d": unit.d, "seed": args.seed}
+    summary, paths = write_run(unit, stream, result, args.out, extra=extra)  # type: ignore[arg-type]
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"simulated {summary['requests']} requests on {unit.source} ({args.planner})")
+        print(_summary_table(summary))
+        print(f"files in {Path(args.out).resolve()}: " + ", ".join(p.name for p in paths.values()))
+    if args.hover == "reserved" and summary["violations"]:
+        ex = summary["violation_examples"][0]
+        print(
+            f"skylanes simulate: separation violated: operations {ex['operation_a']!r} and "
+            f"{ex['operation_b']!r} at step {ex['t']} ({ex['distance_m']} m)",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from skylanes.graph import UnitGraph
+    from skylanes.sim import simulate
+
+    unit, _ = _load_unit(args.map, args.d, crop=args.crop)
+    assert isinstance(unit, UnitGraph)
+    stream = _workload(args, unit)
+    out: dict[str, object] = {"map": unit.source, "requests": len(stream)}
+    planners: dict[str, dict[str, object]] = {}
+    for name in ("paper", "fast"):
+        result = simulate(
+            unit,
+            stream,  # type: ignore[arg-type]
+            planner=name,
+            hover=args.hover,
+            semantics="paper",
+            progress=_Progress(f"bench {name}"),
+        )
+        s = result.summary()
+        legs = result.records["groups"].to_numpy() - 1
+        per_leg = result.records["plan_ms"].to_numpy() / np.maximum(legs, 1)
+        s["plan_ms_per_leg_median"] = round(float(np.median(per_leg)), 4) if len(per_leg) else None
+        planners[name] = s
+    out["planners"] = planners
+    paper_ms = planners["paper"]["plan_ms_median"]
+    fast_ms = planners["fast"]["plan_ms_median"]
+    speedup = (
+        round(float(paper_ms) / float(fast_ms), 1)  # type: ignore[arg-type]
+        if paper_ms is not None and fast_ms
+        else None
+    )
+    out["speedup_median"] = speedup
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{len(stream)} requests on {unit.source}, hover {args.hover}, paper semantics")
+        for name, s in planners.items():
+            print(
+                f"  {name:>5}: admitted {s['admitted']}/{s['requests']}, "
+                f"plan ms median {s['plan_ms_median']}, p99 {s['plan_ms_p99']}, "
+                f"per leg {s['plan_ms_per_leg_median']}"
+            )
+        print(f"  speedup (median paper / median fast): {speedup}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from skylanes.graph import DEFAULT_MAP, UnitGraph, graph_stats
+    from skylanes.sim import WorkloadConfig, generate_requests, simulate
+    from skylanes.sim.outputs import write_run
+    from skylanes.viz import plot_routes
 
     source = args.map or DEFAULT_MAP
-    print(f"skylanes demo: building the flight graph of {source!r} (d = {args.d:g} m)")
+    print(f"skylanes demo: the flight graph of {source!r} (d = {args.d:g} m)")
     unit, seconds = _load_unit(source, args.d)
     assert isinstance(unit, UnitGraph)
     print(_stats_table(graph_stats(unit, build_seconds=seconds).to_dict()))
+    config = WorkloadConfig(
+        rate=args.rate, duration=args.duration, groups=3, group_size=2, seed=args.seed
+    )
+    stream = generate_requests(unit, config)
+    print(
+        f"\nsimulating {len(stream)} requests ({config.rate:g}/s for {config.duration:g} s, "
+        f"{config.groups} groups of {config.group_size}, hover reserved, skylanes semantics, "
+        "fast planner)"
+    )
+    result = simulate(
+        unit,
+        stream,
+        planner="fast",
+        hover="reserved",
+        semantics="skylanes",
+        progress=_Progress("demo"),
+    )
+    summary, paths = write_run(unit, stream, result, args.out, extra={"map": unit.source})
+    png = plot_routes(
+        unit,
+        result.trajectories,
+        Path(args.out) / "routes.png",
+        visits=result.visits,
+        seed=args.seed,
+        title=f"{unit.source}: approved routes (sample)",
+    )
+    print(_summary_table(summary))
+    verdict = "PASSED" if summary["violations"] == 0 and summary["kinematics_ok"] else "FAILED"
+    print(
+        f"\nindependent separation check: {verdict} ({summary['violations']} violations; "
+        f"closest approach {summary['min_separation_m']} m, d = {unit.d:g} m)"
+    )
+    where = Path(args.out).resolve()
+    print(f"files in {where}: {png.name}, " + ", ".join(p.name for p in paths.values()))
     print("Map data (c) OpenStreetMap contributors, ODbL.")
-    return 0
+    return 0 if verdict == "PASSED" else 1
 
 
 _COMMANDS = {
@@ -232,6 +459,8 @@ _COMMANDS = {
     "graph-export": _cmd_graph_export,
     "graph-build": _cmd_graph_build,
     "verify": _cmd_verify,
+    "simulate": _cmd_simulate,
+    "bench": _cmd_bench,
     "demo": _cmd_demo,
 }
 

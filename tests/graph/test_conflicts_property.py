@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from skylanes.graph import _kernels, _reference, build_unit_graph, spatial_graph_from_segments
@@ -85,3 +85,23 @@ def test_segment_distance_known_values():
     assert abs(d - 3.0) < 1e-12
     # collinear, disjoint
     assert _kernels.segment_distance(z, x10, np.array([13.0, 0, 0]), np.array([20.0, 0, 0])) == 3.0
+
+
+tiny = st.floats(min_value=-2e-6, max_value=2e-6, allow_nan=False)
+
+
+@settings(max_examples=400, deadline=None)
+@given(tiny, tiny, tiny, tiny, st.floats(min_value=-1e-3, max_value=1e-3, allow_nan=False))
+@example(-0.999e-6, 0.999e-6, 0.0, 0.0, 8e-4)  # fine at mid-step, too close early in it
+def test_straight_exemption_never_lets_drones_closer_than_d(dl1, dl2, dx, dy, bend):
+    # two pieces a -> b -> c of length ~d, nearly straight: exempt only when two drones on
+    # them during one step never come closer than d - eps (dense sampling as the judge)
+    d, eps = 10.0, 1e-6
+    xyz = np.array([[0.0, 0.0, 0.0], [d + dl1, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    ang = bend
+    xyz[2] = xyz[1] + (d + dl2) * np.array([np.cos(ang), np.sin(ang), 0.0]) + [dx, dy, 0.0]
+    if _kernels.follows_straight(xyz, 0, 1, 1, 2, d, eps):
+        tau = np.linspace(0.0, 1.0, 100001)[:, None]
+        a = xyz[1] + tau * (xyz[2] - xyz[1])
+        b = xyz[0] + tau * (xyz[1] - xyz[0])
+        assert np.linalg.norm(a - b, axis=1).min() >= d - eps - 1e-9

@@ -69,8 +69,7 @@ def follows_straight(
 
     This is PRUNE-RULE exceptions 1-2: both pieces have length ``d`` (within ``eps``) and
     the two drones, one on each piece during the same step, stay at least ``d - eps``
-    apart (their distance is smallest at mid-step, where it equals half the length of the
-    sum of the two displacement vectors).
+    apart all through the step (the exact minimum of their linear relative motion).
     """
     if b != u:
         return False
@@ -80,8 +79,15 @@ def follows_straight(
     l2 = math.sqrt(w2x * w2x + w2y * w2y + w2z * w2z)
     if abs(l1 - d) > eps or abs(l2 - d) > eps:
         return False
-    sx, sy, sz = w1x + w2x, w1y + w2y, w1z + w2z
-    return 0.5 * math.sqrt(sx * sx + sy * sy + sz * sz) >= d - eps
+    # the drones are w1 + tau (w2 - w1) apart at time tau of the step: its minimum over
+    # [0, 1] must stay at least d - eps (the separation check's own tolerance)
+    vx, vy, vz = w2x - w1x, w2y - w1y, w2z - w1z
+    vv = vx * vx + vy * vy + vz * vz
+    tau = 0.0
+    if vv > 0.0:
+        tau = min(max(-(w1x * vx + w1y * vy + w1z * vz) / vv, 0.0), 1.0)
+    px, py, pz = w1x + tau * vx, w1y + tau * vy, w1z + tau * vz
+    return math.sqrt(px * px + py * py + pz * pz) >= d - eps
 
 
 @jit

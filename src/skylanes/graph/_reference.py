@@ -76,8 +76,13 @@ def _straight_follow(
     w2 = xyz[v] - xyz[u]
     if abs(float(np.linalg.norm(w1)) - d) > eps or abs(float(np.linalg.norm(w2)) - d) > eps:
         return False
-    # drones on both pieces during one step are closest at mid-step, |w1 + w2| / 2 apart
-    return float(np.linalg.norm(w1 + w2)) / 2 >= d - eps
+    # drones on both pieces during one step are w1 + tau (w2 - w1) apart: the minimum of
+    # that distance is at an end of the step or at the vertex of the quadratic
+    v = w2 - w1
+    taus = [0.0, 1.0]
+    if float(v @ v) > 0:
+        taus.append(min(1.0, max(0.0, -float(w1 @ v) / float(v @ v))))
+    return min(float(np.linalg.norm(w1 + t * v)) for t in taus) >= d - eps
 
 
 def brute_force_conflicts(unit: UnitGraph) -> set[tuple[int, int]]:

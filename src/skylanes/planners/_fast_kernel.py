@@ -331,12 +331,13 @@ def search(
                 continue
 
             # -- moves ----------------------------------------------------------------
-            tau_max = min(w_end, t_end - 1, later_deadline[g] - 1)
+            tau_c = later_deadline[g] - 1  # the constraints' bound on departures
             for c in range(m):
                 if mf_start[c] <= g < mf_end[c] and not (
                     table[lab, KIND] == GROUND and mf_start[c] == 0
                 ):
-                    tau_max = min(tau_max, table[lab, REF + c] + mf_steps[c] - 1)
+                    tau_c = min(tau_c, table[lab, REF + c] + mf_steps[c] - 1)
+            tau_max = min(w_end, t_end - 1, tau_c)
             for jj in range(out_ptr[v], out_ptr[v + 1]):
                 e = out_edge[jj]
                 u = edge_dst[e]
@@ -347,7 +348,9 @@ def search(
                 while True:
                     tau = next_free(head, size, pool_t, e, tau)
                     if tau > tau_max:
-                        if tau > t_end - 1 and tau_max == t_end - 1:
+                        if tau > tau_c:
+                            status_flags |= 1
+                        elif tau > t_end - 1:
                             status_flags |= 2
                         break
                     for c in range(width):

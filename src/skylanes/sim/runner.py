@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     import pandas as pd
 
     from skylanes.graph.unit import UnitGraph
-    from skylanes.plans import Plan, Rejection
+    from skylanes.plans import Plan, Rejection, Visit
     from skylanes.requests import GroupRequest, Semantics
     from skylanes.sim.workload import StreamRequest
     from skylanes.trajectory import Trajectory
@@ -67,6 +67,7 @@ class SimulationResult:
     trajectories: dict[str, Trajectory]
     wall_seconds: float
     settings: dict[str, Any] = field(default_factory=dict)
+    visits: dict[str, tuple[Visit, ...]] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         """The figures of the run (without the separation check)."""
@@ -136,6 +137,7 @@ def simulate(
     ordered = sorted(requests, key=lambda r: (r.arrival_s, r.request_id))
     rows = []
     trajectories: dict[str, Trajectory] = {}
+    visits: dict[str, tuple[Visit, ...]] = {}
     wall0 = time.perf_counter()
     for i, item in enumerate(ordered):
         now = math.floor(item.arrival_s)
@@ -161,6 +163,7 @@ def simulate(
         if answer.approved:
             tr = answer.trajectory  # type: ignore[union-attr]
             trajectories[req.operation_id] = tr
+            visits[req.operation_id] = answer.visits  # type: ignore[union-attr]
             row.update(take_off=tr.t0, landing=tr.t_end, tour_delay_s=tr.t_end - item.arrival_s)
         else:
             row["reason"] = answer.reason.value  # type: ignore[union-attr]
@@ -173,4 +176,4 @@ def simulate(
         records = records.astype({"take_off": "Int64", "landing": "Int64"})
         records["tour_delay_s"] = records["tour_delay_s"].astype(float)
     settings = {"planner": planner, "hover": hover, "semantics": semantics}
-    return SimulationResult(records, trajectories, wall, settings)
+    return SimulationResult(records, trajectories, wall, settings, visits)

@@ -147,11 +147,10 @@ def generate_requests(unit: UnitGraph, config: WorkloadConfig) -> list[StreamReq
             anchor.append(int(ball[rng.integers(ball.shape[0])]) if ball.size else anchor[-1])
         groups = []
         for i in range(k):
-            others = rng.choice(
-                unit.n_vertices, size=min(p - 1, unit.n_vertices - 1), replace=False
-            )
-            g = [anchor[i], *[int(v) for v in others if v != anchor[i]][: p - 1]]
-            groups.append(tuple(g))
+            size = min(p - 1, unit.n_vertices - 1)
+            others = rng.choice(unit.n_vertices - 1, size=size, replace=False)
+            others[others >= anchor[i]] += 1  # any vertex but the anchor
+            groups.append((anchor[i], *(int(v) for v in others)))
         rid = len(out)
         req = GroupRequest(tuple(groups), math.ceil(t), constraints, f"r{rid}")
         out.append(StreamRequest(rid, t, req))

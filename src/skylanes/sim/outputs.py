@@ -1,0 +1,78 @@
+"""Writing a simulation's files and verifying its schedule (every run checks itself)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from skylanes.errors import OutputError
+from skylanes.schedule import schedule_table, write_schedule
+from skylanes.sim.workload import write_requests
+from skylanes.verify import check_kinematics, check_separation
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.sim.runner import SimulationResult
+    from skylanes.sim.workload import StreamRequest
+
+__all__ = ["verify_result", "write_run"]
+
+
+def verify_result(unit: UnitGraph, result: SimulationResult) -> dict[str, Any]:
+    """The independent separation and kinematics check of a run's schedule."""
+    table = schedule_table(unit, result.trajectories)
+    sep = check_separation(table, d=unit.d)
+    kin = check_kinematics(table, d=unit.d, unit=unit)
+    return {
+        "violations": sep.violations,
+        "violations_with_hover": sep.violations_with_hover,
+        "min_separation_m": None
+        if sep.min_separation_m is None
+        else round(sep.min_separation_m, 6),
+        "max_step_m": round(kin.max_step_m, 6),
+        "kinematics_ok": kin.ok,
+        "violation_examples": sep.examples,
+    }
+
+
+def write_run(
+    unit: UnitGraph,
+    requests: Sequence[StreamRequest],
+    result: SimulationResult,
+    out: str | Path,
+    *,
+    extra: dict[str, Any] | None = None,
+) -> tuple[dict[str, Any], dict[str, Path]]:
+    """Write a run's files into ``out``; return the summary (verified) and the paths.
+
+    Files: ``requests.parquet`` (the stream, replayable), ``records.parquet`` (one row per
+    request), ``schedule.parquet`` (MODEL.md section 4, CRS recorded) and ``summary.json``.
+    """
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        msg = f"cannot create output directory {out}: {exc.strerror or exc}"
+        raise OutputError(msg) from exc
+    summary = {**result.summary(), **(extra or {}), **verify_result(unit, result)}
+    paths = {
+        "requests": write_requests(requests, out / "requests.parquet"),
+        "schedule": write_schedule(
+            schedule_table(unit, result.trajectories),
+            out / "schedule.parquet",
+            crs=unit.crs,
+            d=unit.d,
+        ),
+        "records": out / "records.parquet",
+        "summary": out / "summary.json",
+    }
+    try:
+        result.records.to_parquet(paths["records"], index=False)
+        paths["summary"].write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    except OSError as exc:
+        msg = f"cannot write into {out}: {exc.strerror or exc}"
+        raise OutputError(msg) from exc
+    return summary, paths

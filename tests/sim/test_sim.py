@@ -1,0 +1,226 @@
+"""Workload generator, simulation runner, and the simulate / bench / demo commands."""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from skylanes.cli import main
+from skylanes.errors import ParameterError, SkylanesError
+from skylanes.graph import build_unit_graph, load_map
+from skylanes.requests import GroupRequest, MaxFlight
+from skylanes.sim import (
+    StreamRequest,
+    WorkloadConfig,
+    generate_requests,
+    read_requests,
+    simulate,
+    write_requests,
+)
+from skylanes.sim.workload import hop_ball
+
+UNIT = build_unit_graph(load_map("grid:6x6:30"), 10.0)
+
+
+def test_generator_is_reproducible_and_poisson():
+    cfg = WorkloadConfig(rate=2.0, duration=300, groups=4, group_size=3, leg_limit=20, seed=7)
+    a, b = generate_requests(UNIT, cfg), generate_requests(UNIT, cfg)
+    assert [r.request for r in a] == [r.request for r in b]
+    other = generate_requests(UNIT, WorkloadConfig(**{**cfg.__dict__, "seed": 8}))
+    assert [r.request for r in a] != [r.request for r in other]
+    assert 500 < len(a) < 700  # 600 expected
+    arrivals = np.array([r.arrival_s for r in a])
+    assert (np.diff(arrivals) > 0).all()
+    assert abs(np.diff(arrivals).mean() - 0.5) < 0.08
+    for r in a:
+        assert r.request.n_groups == 4
+        assert all(len(g) == 3 and len(set(g)) == 3 for g in r.request.groups)
+        assert r.request.earliest_departure >= r.arrival_s
+        assert MaxFlight(0, 1, 20) in r.request.constraints
+        assert MaxFlight(0, 3, 60) in r.request.constraints
+
+
+def test_generated_requests_are_feasible_in_the_idle_graph():
+    cfg = WorkloadConfig(rate=1.0, duration=100, groups=3, group_size=2, leg_limit=15, seed=1)
+    for r in generate_requests(UNIT, cfg):
+        # the anchor chain: first vertex of every group, each within the leg limit of the last
+        chain = [g[0] for g in r.request.groups]
+        for u, v in itertools.pairwise(chain):
+            assert v in set(hop_ball(UNIT.out_ptr, UNIT.out_edge, UNIT.edge_dst, u, 15).tolist())
+
+
+def test_every_generated_request_is_admitted_alone():
+    cfg = WorkloadConfig(rate=0.5, duration=80, groups=3, group_size=2, leg_limit=15, seed=3)
+    for r in generate_requests(UNIT, cfg):
+        res = simulate(UNIT, [r], planner="fast", hover="reserved")
+        assert bool(res.records["admitted"].iloc[0]), r.request
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".jsonl"])
+def test_stream_save_and_replay(tmp_path, suffix):
+    stream = generate_requests(UNIT, WorkloadConfig(rate=1, duration=30, seed=2))
+    path = write_requests(stream, tmp_path / f"s{suffix}")
+    back = read_requests(path)
+    assert [(r.request_id, r.arrival_s, r.request) for r in back] == [
+        (r.request_id, r.arrival_s, r.request) for r in stream
+    ]
+    with pytest.raises(SkylanesError, match="not found"):
+        read_requests(tmp_path / "none.jsonl")
+    (tmp_path / "bad.jsonl").write_text('{"a": 1}\n')
+    with pytest.raises(SkylanesError, match="not a skylanes request stream"):
+        read_requests(tmp_path / "bad.jsonl")
+
+
+def test_runner_bookkeeping_on_a_hand_checked_stream():
+    unit = build_unit_graph(load_map("grid:1x4:10"), 10.0)  # 0 - 1 - 2 - 3
+    stream = [
+        StreamRequest(0, 0.5, GroupRequest(((0,), (3,)), 1, operation_id="a")),
+        StreamRequest(1, 0.7, GroupRequest(((0,), (3,)), 1, operation_id="b")),
+        StreamRequest(2, 0.9, GroupRequest(((0,), (3,)), 1, (MaxFlight(0, 1, 3),), "c")),
+    ]
+    res = simulate(unit, stream, planner="fast", hover="free", semantics="paper")
+    rec = res.records.set_index("operation_id")
+    # a flies 1..4; b must hover one step (lands at 5); c would too but may not (3 steps)
+    assert rec.loc["a", "landing"] == 4 and rec.loc["a", "take_off"] == 1
+    assert rec.loc["b", "landing"] == 5
+    assert not rec.loc["c", "admitted"] and rec.loc["c", "reason"] == "constraint"
+    s = res.summary()
+    assert s["requests"] == 3 and s["admitted"] == 2
+    assert s["admission_ratio"] == pytest.approx(2 / 3, abs=1e-6)
+    assert s["mean_tour_delay_s"] == pytest.approx(((4 - 0.5) + (5 - 0.7)) / 2)
+    assert s["peak_in_flight"] == 2
+    paper = simulate(unit, stream, planner="paper", hover="free", semantics="paper")
+    assert paper.records["admitted"].tolist() == res.records["admitted"].tolist()
+    with pytest.raises(ParameterError, match="paper's semantics"):
+        simulate(unit, stream, planner="paper", semantics="skylanes")
+    with pytest.raises(ParameterError, match="unknown planner"):
+        simulate(unit, stream, planner="magic")
+
+
+def test_simulate_cli_end_to_end(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(
+        [
+            "simulate",
+            "grid:6x6:30",
+            "--rate",
+            "1",
+            "--duration",
+            "120",
+            "--groups",
+            "3",
+            "--group-size",
+            "2",
+            "--leg-limit",
+            "30",
+            "--seed",
+            "4",
+            "--out",
+            str(out),
+            "--json",
+        ]
+    )
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    summary = json.loads(captured.out)
+    for key in (
+        "requests",
+        "admitted",
+        "admission_ratio",
+        "mean_tour_delay_s",
+        "plan_seconds_total",
+        "plan_ms_median",
+        "plan_ms_p99",
+        "wall_seconds",
+        "peak_in_flight",
+        "violations",
+        "violations_with_hover",
+        "min_separation_m",
+    ):
+        assert key in summary
+    assert summary["violations"] == 0
+    assert json.loads((out / "summary.json").read_text())["requests"] == summary["requests"]
+    assert len(pd.read_parquet(out / "requests.parquet")) == summary["requests"]
+    assert main(["verify", str(out / "schedule.parquet"), "--map", "grid:6x6:30"]) == 0
+    capsys.readouterr()
+    # replaying the saved stream with the paper's planner gives the same requests
+    code = main(
+        [
+            "simulate",
+            "grid:6x6:30",
+            "--planner",
+            "paper",
+            "--requests",
+            str(out / "requests.parquet"),
+            "--out",
+            str(tmp_path / "replay"),
+            "--json",
+        ]
+    )
+    replay = json.loads(capsys.readouterr().out)
+    assert code == 0 and replay["requests"] == summary["requests"]
+    assert replay["violations"] == 0
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["simulate", "grid:3x3:20", "--rate", "0", "--out", "x"], "rate must be"),
+        (["simulate", "grid:3x3:20", "--groups", "1", "--out", "x"], "at least 2 groups"),
+        (["simulate", "grid:3x3:20", "--duration", "-5", "--out", "x"], "duration must be"),
+        (["simulate", "grid:3x3:20", "--planner", "magic", "--out", "x"], "invalid choice"),
+        (["simulate", "grid:3x3:20"], "required"),
+        (
+            [
+                "simulate",
+                "grid:3x3:20",
+                "--planner",
+                "paper",
+                "--semantics",
+                "skylanes",
+                "--out",
+                "x",
+            ],
+            "paper's semantics",
+        ),
+        (["simulate", "grid:3x3:20", "--requests", "/none.jsonl", "--out", "x"], "not found"),
+    ],
+)
+def test_simulate_bad_arguments(capsys, tmp_path, monkeypatch, argv, needle):
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        code = exc.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert needle in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_bench_cli(capsys):
+    code = main(
+        ["bench", "grid:5x5:30", "--rate", "1", "--duration", "30", "--leg-limit", "30", "--json"]
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert set(out["planners"]) == {"paper", "fast"}
+    for s in out["planners"].values():
+        for key in ("requests", "admitted", "plan_ms_median", "plan_ms_p99"):
+            assert key in s
+    assert out["planners"]["fast"]["admitted"] >= out["planners"]["paper"]["admitted"]
+    assert out["speedup_median"] > 1
+
+
+def test_demo_writes_its_files(tmp_path, capsys):
+    code = main(["demo", "--out", str(tmp_path / "demo"), "--duration", "60"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "PASSED" in out
+    for name in ("routes.png", "schedule.parquet", "summary.json", "requests.parquet"):
+        assert (tmp_path / "demo" / name).is_file()
+    assert (tmp_path / "demo" / "routes.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
