@@ -170,10 +170,7 @@ class Airspace:
         """
         unit = self.unit
         verts = trajectory.vertices
-        if verts.min() < 0 or verts.max() >= unit.n_vertices:
-            bad = int(verts[(verts < 0) | (verts >= unit.n_vertices)][0])
-            msg = f"unknown unit vertex {bad} (the graph has {unit.n_vertices})"
-            raise InvalidRequestError(msg)
+        self._check_vertices(trajectory)
         ground = trajectory.ground_flags
         for i in range(trajectory.n_steps):
             t = trajectory.t0 + i
@@ -221,7 +218,7 @@ class Airspace:
         conflict = self.first_conflict(trajectory)
         if conflict is not None:
             raise AllocationError(conflict)
-        held = list(self.resources(trajectory))
+        held = self._held(trajectory)
         for t, r in held:
             self._use.setdefault(t, {})[r] = operation_id
         self._add_blocks(held, +1)
@@ -288,6 +285,17 @@ class Airspace:
         other._block = {t: defaultdict(int, b) for t, b in self._block.items()}
 
     # -- helpers -------------------------------------------------------------------------
+    def _check_vertices(self, trajectory: Trajectory) -> None:
+        verts, n = trajectory.vertices, self.unit.n_vertices
+        if verts.min() < 0 or verts.max() >= n:
+            bad = int(verts[(verts < 0) | (verts >= n)][0])
+            msg = f"unknown unit vertex {bad} (the graph has {n})"
+            raise InvalidRequestError(msg)
+
+    def _held(self, trajectory: Trajectory) -> list[tuple[int, int]]:
+        """The ``(step, resource)`` pairs to allocate for ``trajectory``."""
+        return list(self.resources(trajectory))
+
     def _check_departure(self, trajectory: Trajectory) -> None:
         if trajectory.t0 < self._now:
             msg = (
@@ -335,10 +343,7 @@ class CompiledAirspace(Airspace):
         """
         unit = self.unit
         verts = trajectory.vertices
-        if verts.min() < 0 or verts.max() >= unit.n_vertices:
-            bad = int(verts[(verts < 0) | (verts >= unit.n_vertices)][0])
-            msg = f"unknown unit vertex {bad} (the graph has {unit.n_vertices})"
-            raise InvalidRequestError(msg)
+        self._check_vertices(trajectory)
         times, res = step_resources(
             unit.out_ptr,
             unit.out_edge,
@@ -370,22 +375,9 @@ class CompiledAirspace(Airspace):
         blocker, holder = self._blocker(r, t)
         return Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
 
-    def allocate(self, operation_id: str, trajectory: Trajectory) -> None:
-        """As :meth:`Airspace.allocate`, with the checks and block counts compiled."""
-        if operation_id in self._ops:
-            msg = f"operation {operation_id!r} already holds resources; release it first"
-            raise InvalidRequestError(msg)
-        conflict = self.first_conflict(trajectory)
-        if conflict is not None:
-            raise AllocationError(conflict)
+    def _held(self, trajectory: Trajectory) -> list[tuple[int, int]]:
         times, res = self.step_resources(trajectory)
-        held = list(zip(times.tolist(), res.tolist(), strict=True))
-        for t, r in held:
-            self._use.setdefault(t, {})[r] = operation_id
-        self.store.add(self.unit.conflict_ptr, self.unit.conflict_idx, times, res, +1)
-        self._ops[operation_id] = held
-        self._trajectories[operation_id] = trajectory
-        heapq.heappush(self._landings, (trajectory.t_end, operation_id))
+        return list(zip(times.tolist(), res.tolist(), strict=True))
 
     def _add_blocks(self, held: list[tuple[int, int]], delta: int) -> None:
         if not held:

@@ -163,15 +163,7 @@ def fast_plan(
     last_deadline = int(enc["deadline"][-1])
     t_end = min(t_end, last_deadline)
     st = airspace.store
-    hlb = fk.lower_bounds(
-        unit.out_ptr,
-        unit.out_edge,
-        unit.edge_dst,
-        enc["group_ptr"],
-        enc["group_v"],
-        enc["dwell_steps"],
-        t_end - t_s + 1,
-    )
+    hlb = _bounds(unit, enc, t_end - t_s + 1)
     status, goal, table = fk.search(
         unit.out_ptr,
         unit.out_edge,
@@ -200,15 +192,7 @@ def fast_plan(
         hlb,
     )
     if status == fk.NO_PATH and (hlb[0, enc["group_v"][: enc["group_ptr"][1]]] >= BIG).all():
-        unlimited = fk.lower_bounds(
-            unit.out_ptr,
-            unit.out_edge,
-            unit.edge_dst,
-            enc["group_ptr"],
-            enc["group_v"],
-            enc["dwell_steps"],
-            BIG,
-        )
+        unlimited = _bounds(unit, enc, BIG)
         if (unlimited[0, enc["group_v"][: enc["group_ptr"][1]]] < BIG).any():
             status = fk.HORIZON  # reachable in the idle graph, but not within the horizon
     if status == fk.HORIZON and t_end == last_deadline:
@@ -225,6 +209,18 @@ def fast_plan(
     if allocate:
         airspace.allocate(op, trajectory)
     return Plan(op, trajectory, visits)
+
+
+def _bounds(unit: UnitGraph, enc: dict[str, np.ndarray], limit: int) -> np.ndarray:
+    return fk.lower_bounds(
+        unit.out_ptr,
+        unit.out_edge,
+        unit.edge_dst,
+        enc["group_ptr"],
+        enc["group_v"],
+        enc["dwell_steps"],
+        limit,
+    )
 
 
 def _reconstruct(table: np.ndarray, goal: int, s0: int) -> tuple[Trajectory, tuple[Visit, ...]]:
