@@ -70,6 +70,36 @@ def _new_label(
 
 
 @jit
+def _hopeless(
+    g: int,
+    v: int,
+    t: int,
+    refs: IntArray,
+    k: int,
+    mf_start: IntArray,
+    mf_end: IntArray,
+    mf_steps: IntArray,
+    deadline: IntArray,
+    hlb: IntArray,
+    hnext: IntArray,
+) -> bool:  # pragma: no cover - compiled
+    """Whether a layer-``g`` label at ``v`` at ``t`` must miss a constraint, idle speed."""
+    if g + 1 < k and t + hnext[g, v] > deadline[g + 1]:
+        return True
+    for c in range(mf_start.shape[0]):
+        if mf_start[c] <= g < mf_end[c]:
+            if mf_end[c] == g + 1:
+                need = t + hnext[g, v]
+            elif mf_end[c] == k - 1:
+                need = t + hlb[g, v]
+            else:
+                continue
+            if need - refs[c] > mf_steps[c]:
+                return True
+    return False
+
+
+@jit
 def lower_bounds(
     out_ptr: IntArray,
     out_edge: IntArray,
@@ -78,8 +108,11 @@ def lower_bounds(
     group_v: IntArray,
     dwell_steps: IntArray,
     limit: int,
+    chain: bool,  # noqa: FBT001
 ) -> IntArray:  # pragma: no cover - compiled
     """``h[g, v]``: idle-graph steps from ``v`` in layer ``g`` to the last group, at least.
+
+    With ``chain=False``: to the next group only (``h[g, v]`` to group ``g + 1``).
 
     Multi-source breadth-first search backwards from each group (the unit graph holds every
     edge in both directions), the sources starting at their own bound; ``BIG`` where the
@@ -99,7 +132,7 @@ def lower_bounds(
         for i in range(ns):
             u = group_v[group_ptr[g + 1] + i]
             src[i] = u
-            off[i] = h[g + 1, u] + (dwell_steps[g + 1] if g + 1 < k - 1 else 0)
+            off[i] = (h[g + 1, u] + (dwell_steps[g + 1] if g + 1 < k - 1 else 0)) if chain else 0
         order = np.argsort(off, kind="mergesort")
         dist = h[g]
         head, tail, nxt = 0, 0, 0
@@ -158,6 +191,7 @@ def search(
     bag_head: IntArray,
     pareto: bool,  # noqa: FBT001
     hlb: IntArray,
+    hnext: IntArray,
 ) -> tuple[int, int, IntArray]:  # pragma: no cover - compiled
     """Earliest arrival at the last group: ``(status, goal label, label table)``.
 
@@ -166,6 +200,8 @@ def search(
     left as it was found. ``hlb`` (from :func:`lower_bounds`) orders the queue by
     ``t + hlb[layer, vertex]`` (A*): a consistent bound, so labels of one vertex and layer
     still come out in time order and the first claim of the last group is the earliest.
+    ``hnext`` (steps to the next group) prunes labels that cannot meet a ``MaxFlight``
+    ending at the next or the last group, or the next group's deadline, even at idle speed.
     """
     k = group_ptr.shape[0] - 1
     m = mf_start.shape[0]
@@ -298,6 +334,11 @@ def search(
                                 cur[c] = BIG
                             elif mf_start[c] == g1:
                                 cur[c] = cl + s if skylanes else cl
+                        if g1 < k - 1 and _hopeless(
+                            g1, v, tau, cur, k, mf_start, mf_end, mf_steps, deadline, hlb, hnext
+                        ):
+                            status_flags |= 1
+                            break
                         table = _new_label(
                             table,
                             n,
@@ -362,6 +403,11 @@ def search(
                     f = tau + 1 + hlb[g, u]
                     if f > t_end:
                         status_flags |= 2
+                        break
+                    if (m > 0 or deadline[g + 1] < BIG) and _hopeless(
+                        g, u, tau + 1, cur, k, mf_start, mf_end, mf_steps, deadline, hlb, hnext
+                    ):
+                        status_flags |= 1
                         break
                     table = _new_label(
                         table, n, q_head, q_tail, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur, f

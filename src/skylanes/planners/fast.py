@@ -164,6 +164,7 @@ def fast_plan(
     t_end = min(t_end, last_deadline)
     st = airspace.store
     hlb = _bounds(unit, enc, t_end - t_s + 1)
+    hnext = _bounds(unit, enc, t_end - t_s + 1, chain=False)
     status, goal, table = fk.search(
         unit.out_ptr,
         unit.out_edge,
@@ -190,6 +191,7 @@ def fast_plan(
         _scratch(unit, request.n_groups),
         pareto,
         hlb,
+        hnext,
     )
     if status == fk.NO_PATH and (hlb[0, enc["group_v"][: enc["group_ptr"][1]]] >= BIG).all():
         unlimited = _bounds(unit, enc, BIG)
@@ -211,7 +213,9 @@ def fast_plan(
     return Plan(op, trajectory, visits)
 
 
-def _bounds(unit: UnitGraph, enc: dict[str, np.ndarray], limit: int) -> np.ndarray:
+def _bounds(
+    unit: UnitGraph, enc: dict[str, np.ndarray], limit: int, *, chain: bool = True
+) -> np.ndarray:
     return fk.lower_bounds(
         unit.out_ptr,
         unit.out_edge,
@@ -220,6 +224,7 @@ def _bounds(unit: UnitGraph, enc: dict[str, np.ndarray], limit: int) -> np.ndarr
         enc["group_v"],
         enc["dwell_steps"],
         limit,
+        chain,
     )
 
 
