@@ -82,13 +82,13 @@ def synthetic(flights: int = 10_000, measure: int = 200) -> dict[str, float]:
         t0 = time.perf_counter()
         fast_plan(air, item.request, semantics="skylanes")
         ms = (time.perf_counter() - t0) * 1000
-        if len(air.trajectories()) >= flights:
+        if len(air.operations) >= flights:
             times.append(ms)
             if len(times) >= measure:
                 break
     return {
         "unit_edges": unit.n_edges,
-        "flights_held": len(air.trajectories()),
+        "flights_held": len(air.operations),
         "requests_planned": planned,
         "plan_ms_median": float(np.median(times)) if times else float("nan"),
         "plan_ms_p99": float(np.percentile(times, 99)) if times else float("nan"),

@@ -84,8 +84,8 @@ def _hopeless(
     hnext: IntArray,
 ) -> bool:  # pragma: no cover - compiled
     """Whether a layer-``g`` label at ``v`` at ``t`` must miss a constraint, idle speed."""
-    if g + 1 < k and t + hnext[g, v] > deadline[g + 1]:
-        return True
+    if g + 1 < k and hnext[g, v] < BIG and t + hnext[g, v] > deadline[g + 1]:
+        return True  # (BIG only means "farther than every leg budget": no verdict here)
     for c in range(mf_start.shape[0]):
         if mf_start[c] <= g < mf_end[c]:
             if mf_end[c] == g + 1:

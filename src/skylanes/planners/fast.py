@@ -163,8 +163,11 @@ def fast_plan(
     last_deadline = int(enc["deadline"][-1])
     t_end = min(t_end, last_deadline)
     st = airspace.store
-    hlb = _bounds(unit, enc, t_end - t_s + 1)
-    hnext = _bounds(unit, enc, t_end - t_s + 1, chain=False)
+    span = t_end - t_s + 1
+    hlb = _bounds(unit, enc, span)
+    # a next group farther than every leg's budget is out of reach: stop the search there
+    legs = [c.steps for c in request.max_flights() if c.end == c.start + 1]
+    hnext = _bounds(unit, enc, min(span, max(legs) + 1) if legs else span, chain=False)
     status, goal, table = fk.search(
         unit.out_ptr,
         unit.out_edge,
