@@ -34,6 +34,7 @@ __all__ = [
     "WorkloadConfig",
     "generate_requests",
     "hop_ball",
+    "hop_distances",
     "read_requests",
     "write_requests",
 ]
@@ -81,6 +82,31 @@ class StreamRequest:
     request_id: int
     arrival_s: float
     request: GroupRequest
+
+
+@jit
+def hop_distances(
+    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray, source: int, limit: int
+) -> IntArray:  # pragma: no cover - compiled
+    """Unit-edge hops from ``source`` to every vertex (-1 beyond ``limit`` or unreachable)."""
+    n = out_ptr.shape[0] - 1
+    dist = np.full(n, -1, dtype=np.int64)
+    queue = np.empty(n, dtype=np.int64)
+    dist[source] = 0
+    queue[0] = source
+    head, tail = 0, 1
+    while head < tail:
+        v = queue[head]
+        head += 1
+        if dist[v] == limit:
+            continue
+        for j in range(out_ptr[v], out_ptr[v + 1]):
+            u = edge_dst[out_edge[j]]
+            if dist[u] < 0:
+                dist[u] = dist[v] + 1
+                queue[tail] = u
+                tail += 1
+    return dist
 
 
 @jit
