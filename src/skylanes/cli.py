@@ -102,7 +102,7 @@ def _parser() -> _Parser:
     )
     _add_map_args(p)
     _add_workload_args(p)
-    p.add_argument("--planner", choices=["fast", "paper"], default="fast")
+    p.add_argument("--planner", choices=["fast", "paper", "baseline"], default="fast")
     p.add_argument("--requests", default=None, metavar="FILE", help="replay this stream")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")

@@ -18,6 +18,7 @@ import numpy as np
 
 from skylanes.airspace import Airspace, CompiledAirspace, HoverPolicy
 from skylanes.errors import ParameterError
+from skylanes.planners.baseline import baseline_plan
 from skylanes.planners.fast import fast_plan
 from skylanes.planners.reference import utm_compute_path
 
@@ -36,7 +37,7 @@ __all__ = ["PLANNERS", "SimulationResult", "make_planner", "simulate"]
 
 logger = logging.getLogger(__name__)
 
-PLANNERS: tuple[str, ...] = ("fast", "paper")
+PLANNERS: tuple[str, ...] = ("fast", "paper", "baseline")
 
 
 def make_planner(
@@ -50,6 +51,12 @@ def make_planner(
             return fast_plan(a, r, semantics=semantics)
 
         return air, plan_fast
+    if name == "baseline":
+
+        def plan_baseline(a: Airspace, r: GroupRequest) -> Plan | Rejection:
+            return baseline_plan(a, r, semantics=semantics)
+
+        return Airspace(unit, hover=hover), plan_baseline
     if name == "paper":
         if semantics != "paper":
             msg = "the paper's reference planner implements the paper's semantics only"

@@ -1,0 +1,142 @@
+"""The baseline of the paper's comparison ("d", its reference [6]).
+
+Each leg is a shortest path in the idle unit graph (fewest unit edges, multi-source from
+the leg's possible starts to the nearest vertex of the next group), chosen ignoring
+traffic; then the path is scheduled in time by hovering in place whenever the next edge is
+not available, within the same deadlines, battery (``max_flight``) and dwells. No detours:
+where the space-time planners go around, the baseline waits.
+
+Semantics: ``paper`` (take-off at ``t_s``, every wait hovers) or ``skylanes`` (the first
+wait at the start is on the ground). Waiting in the air needs the hover point under the
+``reserved`` policy; where it is taken the baseline fails (reason ``conflict``).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from skylanes.plans import Plan, Rejection, RejectionReason, Visit
+from skylanes.sim.workload import hop_distances
+from skylanes.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from skylanes.airspace import Airspace
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.requests import GroupRequest, Semantics
+
+__all__ = ["baseline_plan"]
+
+MAX_WAIT = 2000
+"""Longest a drone waits for one edge before the baseline gives up, in steps."""
+
+
+def _shortest_leg(unit: UnitGraph, sources: list[int], targets: set[int]) -> list[int] | None:
+    """Fewest-edge path from any of ``sources`` to the nearest of ``targets`` (idle graph)."""
+    best: tuple[int, int, int] | None = None  # (hops, source, target)
+    for s in sources:
+        dist = hop_distances(unit.out_ptr, unit.out_edge, unit.edge_dst, s, unit.n_vertices)
+        for t in sorted(targets):
+            if dist[t] >= 0 and (best is None or dist[t] < best[0]):
+                best = (int(dist[t]), s, t)
+    if best is None:
+        return None
+    _, s, t = best
+    dist = hop_distances(unit.out_ptr, unit.out_edge, unit.edge_dst, s, unit.n_vertices)
+    path = [t]
+    while path[-1] != s:  # walk back along decreasing distance, smallest vertex id first
+        v = path[-1]
+        prev = [int(u) for u in unit.neighbors(v).tolist() if dist[u] == dist[v] - 1]
+        path.append(min(prev))
+    path.reverse()
+    return path
+
+
+def baseline_plan(  # noqa: PLR0911 - one exit per reason a schedule fails
+    airspace: Airspace, request: GroupRequest, *, semantics: Semantics = "paper"
+) -> Plan | Rejection:
+    """Plan ``request`` the baseline way and allocate it on success."""
+    unit = airspace.unit
+    request.check_vertices(unit)
+    request.check_departure(airspace.now)
+    op, k = request.operation_id, request.n_groups
+    t_s = request.earliest_departure
+    horizon = t_s + (request.horizon if request.horizon is not None else 10 * MAX_WAIT)
+    hover_res = unit.n_edges
+    verts: list[int] = []
+    ground: list[bool] = []
+    visits: list[Visit] = []
+    cur_sources = list(dict.fromkeys(request.groups[0]))
+    t = t_s
+    for g in range(k - 1):
+        leg = _shortest_leg(unit, cur_sources, set(request.groups[g + 1]))
+        if leg is None:
+            return Rejection(op, RejectionReason.NO_PATH, f"group {g + 1} is out of reach")
+        if g == 0:
+            s0, _ = request.dwell(0)
+            t0 = t_s
+            if semantics == "skylanes" and len(leg) > 1:  # wait on the ground, then go
+                e = unit.find_edge(leg[0], leg[1])
+                take_off = t_s + s0
+                while not airspace.available(e, take_off) and take_off < horizon:
+                    take_off += 1
+                t0 = take_off - s0
+            verts = [leg[0]] * (s0 + 1)
+            ground = [True] * s0
+            visits = [Visit(0, leg[0], t0, t0 + s0)]
+            t = t0 + s0
+        for v_next in leg[1:]:
+            v = verts[-1]
+            e = unit.find_edge(v, v_next)
+            waited = 0
+            while not airspace.available(e, t):
+                if waited > MAX_WAIT or t >= horizon:
+                    return Rejection(op, RejectionReason.HORIZON, "waited too long for an edge")
+                if not airspace.available(hover_res + v, t):
+                    return Rejection(
+                        op, RejectionReason.CONFLICT, f"cannot hover at {v} during step {t}"
+                    )
+                verts.append(v)
+                ground.append(False)
+                t += 1
+                waited += 1
+            verts.append(v_next)
+            ground.append(False)
+            t += 1
+        arrival = t
+        steps, gr = request.dwell(g + 1) if g + 1 < k - 1 else (0, True)
+        visits.append(Visit(g + 1, leg[-1], arrival, arrival + steps))
+        problem = _check(request, visits, semantics)
+        if problem:
+            return Rejection(op, RejectionReason.CONSTRAINT, problem)
+        for _ in range(steps):
+            if not gr and not airspace.available(hover_res + leg[-1], t):
+                return Rejection(op, RejectionReason.CONFLICT, f"cannot hover at {leg[-1]}")
+            verts.append(leg[-1])
+            ground.append(gr)
+            t += 1
+        cur_sources = [leg[-1]]
+    t0 = visits[0].arrival
+    trajectory = Trajectory(t0, np.array(verts, dtype=np.int64), ground=ground)
+    conflict = airspace.first_conflict(trajectory)
+    if conflict is not None:  # pragma: no cover - each step was checked as it was taken
+        return Rejection(op, RejectionReason.CONFLICT, conflict.describe(), conflict)
+    airspace.allocate(op, trajectory)
+    return Plan(op, trajectory, tuple(visits))
+
+
+def _check(request: GroupRequest, visits: list[Visit], semantics: Semantics) -> str | None:
+    b = len(visits) - 1
+    arrival = visits[b].arrival
+    for c in request.max_flights():
+        if c.end == b:
+            start = (
+                visits[c.start].departure if semantics == "skylanes" else visits[c.start].arrival
+            )
+            if arrival - start > c.steps:
+                return f"{c} missed: {arrival - start} steps"
+    for d in request.deadlines():
+        if d.group == b and arrival > d.step:
+            return f"{d} missed: arrival {arrival}"
+    return None
