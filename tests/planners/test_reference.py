@@ -206,7 +206,10 @@ def test_reference_against_brute_force(case):
         assert air.trajectories()["x"] is answer.trajectory
         assert brute.arrival is not None
         assert brute.arrival <= answer.arrival
-    if hover == "free" and not request.max_flights():
+    dwells = any(isinstance(c, Dwell) for c in request.constraints)
+    if hover == "free" and not request.max_flights() and not dwells:
+        # exact in the paper's own setting; a dwell makes a source vertex depart late and,
+        # coloured gray from the start (lines 14, 22), opaque to earlier paths (reading 11)
         assert brute.arrival == (answer.arrival if answer.approved else None)
     if brute.trajectory is not None:
         assert before.first_conflict(brute.trajectory) is None

@@ -43,6 +43,10 @@ the text around it:
     discovers it (line 22). For an intermediate group, lines 40-44 then assign it an empty
     leg at its own departure time; for the last group, line 27 never fires for it, so it
     is never the end of the trajectory. (The workloads draw consecutive groups apart.)
+11. **Dwell** (not in the paper): a group vertex seeds the next leg at its arrival plus the
+    dwell. As every seed is coloured gray from the start (line 14), a path from another
+    seed cannot pass through it earlier (line 22): with dwells the planner is no longer
+    exact even with hover ``free`` (the brute-force oracle finds such cases).
 
 Rejections: ``no_path`` when a leg's search reaches no vertex of the next group before its
 queue empties, ``constraint`` when the vertices it reaches all fail the constraints (or the
