@@ -156,6 +156,7 @@ def fast_plan(
     request.check_vertices(unit)
     request.check_departure(airspace.now)
     op = request.operation_id
+    k = request.n_groups
     t_s = request.earliest_departure
     horizon = request.horizon if request.horizon is not None else default_horizon
     t_end = t_s + horizon
@@ -164,7 +165,9 @@ def fast_plan(
     t_end = min(t_end, last_deadline)
     st = airspace.store
     span = t_end - t_s + 1
-    hlb = _bounds(unit, enc, span)
+    # no remaining route is longer than a max_flight over the whole route: search no farther
+    routes = [c.steps for c in request.max_flights() if c.start == 0 and c.end == k - 1]
+    hlb = _bounds(unit, enc, min(span, min(routes) + 1) if routes else span)
     # a next group farther than every leg's budget is out of reach: stop the search there
     legs = [c.steps for c in request.max_flights() if c.end == c.start + 1]
     hnext = _bounds(unit, enc, min(span, max(legs) + 1) if legs else span, chain=False)
