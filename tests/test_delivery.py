@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import pytest
 
@@ -138,3 +139,62 @@ def test_chargers_and_warehouses():
         place_chargers(unit, -1)
     with pytest.raises(ParameterError):
         sample_warehouses(unit, 0)
+
+
+def test_delivery_simulation_cli_and_replay(tmp_path, capsys):
+    from skylanes.cli import main
+
+    common = [
+        "--workload",
+        "delivery",
+        "--warehouses",
+        "2",
+        "--chargers",
+        "3",
+        "--battery",
+        "40",
+        "--client-deadline",
+        "60",
+        "--return-deadline",
+        "200",
+        "--charge-time",
+        "3",
+        "--rate",
+        "0.5",
+        "--duration",
+        "200",
+        "--seed",
+        "2",
+        "--semantics",
+        "skylanes",
+    ]
+    summaries = {}
+    for algorithm in ("groups", "baseline"):
+        out = tmp_path / algorithm
+        code = main(
+            [
+                "simulate",
+                "grid:8x8:30",
+                *common,
+                "--algorithm",
+                algorithm,
+                "--out",
+                str(out),
+                "--json",
+            ]
+        )
+        summaries[algorithm] = json.loads(capsys.readouterr().out)
+        assert code == 0
+    for s in summaries.values():
+        assert s["requests"] > 50
+        assert s["violations"] == 0
+        assert "mean_delay_to_client_s" in s
+        assert sum(s["cases"].values()) == s["admitted"]
+    assert summaries["groups"]["admitted"] >= summaries["baseline"]["admitted"]
+    assert set(summaries["groups"]["cases"]) >= {"case_1"}
+    # the saved delivery stream replays to the same requests
+    from skylanes.sim import read_requests
+
+    stream = read_requests(tmp_path / "groups" / "requests.parquet")
+    assert len(stream) == summaries["groups"]["requests"]
+    assert isinstance(stream[0].request, DeliveryRequest)

@@ -103,6 +103,21 @@ def _parser() -> _Parser:
     _add_map_args(p)
     _add_workload_args(p)
     p.add_argument("--planner", choices=["fast", "paper", "baseline"], default="fast")
+    p.add_argument(
+        "--workload", choices=["groups", "delivery"], default="groups", help="request kind"
+    )
+    p.add_argument(
+        "--algorithm",
+        choices=["groups", "baseline"],
+        default=None,
+        help="delivery planner: the group planner (--planner) or the paper's baseline",
+    )
+    p.add_argument("--warehouses", type=int, default=1, help="delivery: warehouses (Nw)")
+    p.add_argument("--chargers", type=int, default=0, help="delivery: chargers (Nch)")
+    p.add_argument("--battery", type=int, default=250, help="delivery: battery H in steps")
+    p.add_argument("--client-deadline", type=int, default=250, help="delivery: steps to client")
+    p.add_argument("--return-deadline", type=int, default=1000, help="delivery: steps to return")
+    p.add_argument("--charge-time", type=int, default=10, help="delivery: charging steps")
     p.add_argument("--requests", default=None, metavar="FILE", help="replay this stream")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -287,11 +302,28 @@ def _workload(args: argparse.Namespace, unit: object) -> list[object]:
     assert isinstance(unit, UnitGraph)
     if getattr(args, "requests", None):
         stream = read_requests(args.requests)
-        bad = [r for r in stream for g in r.request.groups for v in g if v >= unit.n_vertices]
-        if bad:
-            msg = f"{args.requests} names vertices that {unit.source} does not have"
-            raise ParameterError(msg)
+        for r in stream:
+            r.request.check_vertices(unit)
         return list(stream)
+    if getattr(args, "workload", "groups") == "delivery":
+        from skylanes.delivery import DeliveryWorkload, generate_deliveries
+
+        return list(
+            generate_deliveries(
+                unit,
+                DeliveryWorkload(
+                    rate=args.rate,
+                    duration=args.duration,
+                    warehouses=args.warehouses,
+                    chargers=args.chargers,
+                    battery=args.battery,
+                    client_deadline=args.client_deadline,
+                    return_deadline=args.return_deadline,
+                    charge_time=args.charge_time,
+                    seed=args.seed,
+                ),
+            )
+        )
     config = WorkloadConfig(
         rate=args.rate,
         duration=args.duration,
@@ -330,10 +362,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     unit, _ = _load_unit(args.map, args.d, crop=args.crop)
     assert isinstance(unit, UnitGraph)
     stream = _workload(args, unit)
+    planner = "baseline" if args.algorithm == "baseline" else args.planner
     result = simulate(
         unit,
         stream,  # type: ignore[arg-type]
-        planner=args.planner,
+        planner=planner,
         hover=args.hover,
         semantics=args.semantics,
         progress=_Progress("simulate"),

@@ -12,6 +12,7 @@ import pytest
 from skylanes.cli import main
 from skylanes.errors import ParameterError, SkylanesError
 from skylanes.graph import build_unit_graph, load_map
+from skylanes.graph.hops import hop_ball
 from skylanes.requests import GroupRequest, MaxFlight
 from skylanes.sim import (
     StreamRequest,
@@ -21,7 +22,6 @@ from skylanes.sim import (
     simulate,
     write_requests,
 )
-from skylanes.sim.workload import hop_ball
 
 UNIT = build_unit_graph(load_map("grid:6x6:30"), 10.0)
 

@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from skylanes.graph.hops import hop_distances
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
-from skylanes.sim.workload import hop_distances
 from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:

@@ -17,10 +17,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from skylanes.airspace import Airspace, CompiledAirspace, HoverPolicy
+from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import ParameterError
 from skylanes.planners.baseline import baseline_plan
 from skylanes.planners.fast import fast_plan
 from skylanes.planners.reference import utm_compute_path
+from skylanes.plans import Plan
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable, Sequence
@@ -28,7 +30,7 @@ if TYPE_CHECKING:
     import pandas as pd
 
     from skylanes.graph.unit import UnitGraph
-    from skylanes.plans import Plan, Rejection, Visit
+    from skylanes.plans import Rejection, Visit
     from skylanes.requests import GroupRequest, Semantics
     from skylanes.sim.workload import StreamRequest
     from skylanes.trajectory import Trajectory
@@ -97,6 +99,22 @@ class SimulationResult:
             "wall_seconds": round(self.wall_seconds, 3),
             "peak_in_flight": peak_in_flight(self.trajectories.values()),
             "rejections": {str(k): int(v) for k, v in reasons.items()},
+            **self._delivery_summary(),
+        }
+
+    def _delivery_summary(self) -> dict[str, Any]:
+        rec = self.records
+        if "case" not in rec or (
+            rec["case"].isna().all() and rec["delay_to_client_s"].isna().all()
+        ):
+            return {}
+        admitted = rec[rec["admitted"]]
+        cases = admitted["case"].dropna().astype(int).value_counts().sort_index()
+        return {
+            "mean_delay_to_client_s": round(float(admitted["delay_to_client_s"].mean()), 4)
+            if len(admitted)
+            else None,
+            "cases": {f"case_{k}": int(v) for k, v in cases.items()},
         }
 
 
@@ -151,20 +169,30 @@ def simulate(
         if now > air.now:
             air.advance(now)
         req = item.request
+        case = None
         t0 = time.perf_counter()
-        answer = plan(air, req)
+        if isinstance(req, DeliveryRequest):
+            result = plan_delivery(air, req, plan)
+            answer, case = result.answer, result.case
+            visits_of = answer.visits if isinstance(answer, Plan) else ()
+            groups, size = len(visits_of), len(req.start_warehouses)
+        else:
+            answer = plan(air, req)
+            groups, size = req.n_groups, max(len(g) for g in req.groups)
         plan_ms = (time.perf_counter() - t0) * 1000.0
         row: dict[str, Any] = {
             "request_id": item.request_id,
             "operation_id": req.operation_id,
             "arrival_s": item.arrival_s,
-            "groups": req.n_groups,
-            "group_size": max(len(g) for g in req.groups),
+            "groups": groups,
+            "group_size": size,
             "admitted": answer.approved,
             "reason": None,
             "take_off": None,
             "landing": None,
             "tour_delay_s": None,
+            "case": case,
+            "delay_to_client_s": None,
             "plan_ms": plan_ms,
         }
         if answer.approved:
@@ -172,6 +200,9 @@ def simulate(
             trajectories[req.operation_id] = tr
             visits[req.operation_id] = answer.visits  # type: ignore[union-attr]
             row.update(take_off=tr.t0, landing=tr.t_end, tour_delay_s=tr.t_end - item.arrival_s)
+            if isinstance(req, DeliveryRequest):
+                at_client = next(v.arrival for v in answer.visits if v.vertex == req.client)  # type: ignore[union-attr]
+                row["delay_to_client_s"] = at_client - item.arrival_s
         else:
             row["reason"] = answer.reason.value  # type: ignore[union-attr]
         rows.append(row)
@@ -182,5 +213,7 @@ def simulate(
     if len(records):
         records = records.astype({"take_off": "Int64", "landing": "Int64"})
         records["tour_delay_s"] = records["tour_delay_s"].astype(float)
+        records["delay_to_client_s"] = records["delay_to_client_s"].astype(float)
+        records["case"] = records["case"].astype("Int64")
     settings = {"planner": planner, "hover": hover, "semantics": semantics}
     return SimulationResult(records, trajectories, wall, settings, visits)

@@ -20,21 +20,20 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from skylanes._numba import jit
 from skylanes.errors import ParameterError, SkylanesError
+from skylanes.graph.hops import hop_ball
 from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlight
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
+    from skylanes.delivery import DeliveryRequest
     from skylanes.graph.unit import UnitGraph
 
 __all__ = [
     "StreamRequest",
     "WorkloadConfig",
     "generate_requests",
-    "hop_ball",
-    "hop_distances",
     "read_requests",
     "write_requests",
 ]
@@ -81,57 +80,7 @@ class StreamRequest:
 
     request_id: int
     arrival_s: float
-    request: GroupRequest
-
-
-@jit
-def hop_distances(
-    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray, source: int, limit: int
-) -> IntArray:  # pragma: no cover - compiled
-    """Unit-edge hops from ``source`` to every vertex (-1 beyond ``limit`` or unreachable)."""
-    n = out_ptr.shape[0] - 1
-    dist = np.full(n, -1, dtype=np.int64)
-    queue = np.empty(n, dtype=np.int64)
-    dist[source] = 0
-    queue[0] = source
-    head, tail = 0, 1
-    while head < tail:
-        v = queue[head]
-        head += 1
-        if dist[v] == limit:
-            continue
-        for j in range(out_ptr[v], out_ptr[v + 1]):
-            u = edge_dst[out_edge[j]]
-            if dist[u] < 0:
-                dist[u] = dist[v] + 1
-                queue[tail] = u
-                tail += 1
-    return dist
-
-
-@jit
-def hop_ball(
-    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray, source: int, limit: int
-) -> IntArray:  # pragma: no cover - compiled
-    """Vertices within ``1 .. limit`` unit edges of ``source`` (breadth-first)."""
-    n = out_ptr.shape[0] - 1
-    dist = np.full(n, -1, dtype=np.int64)
-    queue = np.empty(n, dtype=np.int64)
-    dist[source] = 0
-    queue[0] = source
-    head, tail = 0, 1
-    while head < tail:
-        v = queue[head]
-        head += 1
-        if dist[v] == limit:
-            continue
-        for j in range(out_ptr[v], out_ptr[v + 1]):
-            u = edge_dst[out_edge[j]]
-            if dist[u] < 0:
-                dist[u] = dist[v] + 1
-                queue[tail] = u
-                tail += 1
-    return queue[1:tail].copy()
+    request: GroupRequest | DeliveryRequest
 
 
 def paper_constraints(k: int, leg_limit: int) -> tuple[Constraint, ...]:
@@ -206,6 +155,28 @@ def _constraint_from_json(d: dict[str, Any]) -> Constraint:
 
 def _row(r: StreamRequest) -> dict[str, Any]:
     q = r.request
+    if not isinstance(q, GroupRequest):
+        return {
+            "request_id": r.request_id,
+            "arrival_s": r.arrival_s,
+            "earliest_departure": q.earliest_departure,
+            "operation_id": q.operation_id,
+            "groups": json.dumps(
+                {
+                    "kind": "delivery",
+                    "client": q.client,
+                    "start_warehouses": list(q.start_warehouses),
+                    "final_warehouses": list(q.final_warehouses),
+                    "chargers": list(q.chargers),
+                    "max_time_client": q.max_time_client,
+                    "max_time_wf": q.max_time_wf,
+                    "battery": q.battery,
+                    "charge_time": q.charge_time,
+                }
+            ),
+            "constraints": "[]",
+            "horizon": -1,
+        }
     return {
         "request_id": r.request_id,
         "arrival_s": r.arrival_s,
@@ -265,9 +236,29 @@ def read_requests(path: str | Path) -> list[StreamRequest]:
         else:
             msg = f"request stream file must end in .parquet or .jsonl, got {path.name!r}"
             raise SkylanesError(msg)
-        out = []
+        out: list[StreamRequest] = []
         for row in rows:
             horizon = int(row["horizon"])
+            spec = json.loads(row["groups"])
+            if isinstance(spec, dict):  # a delivery
+                from skylanes.delivery import DeliveryRequest as Delivery
+
+                delivery = Delivery(
+                    int(spec["client"]),
+                    tuple(spec["start_warehouses"]),
+                    tuple(spec["final_warehouses"]),
+                    tuple(spec["chargers"]),
+                    int(row["earliest_departure"]),
+                    int(spec["max_time_client"]),
+                    int(spec["max_time_wf"]),
+                    int(spec["battery"]),
+                    int(spec["charge_time"]),
+                    str(row["operation_id"]),
+                )
+                out.append(
+                    StreamRequest(int(row["request_id"]), float(row["arrival_s"]), delivery)
+                )
+                continue
             req = GroupRequest(
                 tuple(tuple(int(v) for v in g) for g in json.loads(row["groups"])),
                 int(row["earliest_departure"]),
