@@ -37,26 +37,9 @@ def hop_distances(
     return dist
 
 
-@jit
 def hop_ball(
     out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray, source: int, limit: int
-) -> IntArray:  # pragma: no cover - compiled
-    """Vertices within ``1 .. limit`` unit edges of ``source`` (breadth-first)."""
-    n = out_ptr.shape[0] - 1
-    dist = np.full(n, -1, dtype=np.int64)
-    queue = np.empty(n, dtype=np.int64)
-    dist[source] = 0
-    queue[0] = source
-    head, tail = 0, 1
-    while head < tail:
-        v = queue[head]
-        head += 1
-        if dist[v] == limit:
-            continue
-        for j in range(out_ptr[v], out_ptr[v + 1]):
-            u = edge_dst[out_edge[j]]
-            if dist[u] < 0:
-                dist[u] = dist[v] + 1
-                queue[tail] = u
-                tail += 1
-    return queue[1:tail].copy()
+) -> IntArray:
+    """Vertices within ``1 .. limit`` unit edges of ``source``, in increasing id."""
+    dist = hop_distances(out_ptr, out_edge, edge_dst, source, limit)
+    return np.flatnonzero(dist > 0).astype(np.int64)
