@@ -198,3 +198,24 @@ def test_delivery_simulation_cli_and_replay(tmp_path, capsys):
     stream = read_requests(tmp_path / "groups" / "requests.parquet")
     assert len(stream) == summaries["groups"]["requests"]
     assert isinstance(stream[0].request, DeliveryRequest)
+
+
+def test_delay_to_client_uses_the_client_visit_even_when_the_client_is_a_charger(tmp_path):
+    from skylanes.sim import StreamRequest, read_requests, simulate, write_requests
+
+    unit = line(28)
+    # the client's vertex (14) is also a charger: the delay to the client must be measured
+    # at the client's own visit, not at the first visit of that vertex
+    req = DeliveryRequest(14, (0,), (0, 28), (7, 14, 21), 0, 200, 400, H, CHARGE, "d")
+    res = simulate(unit, [StreamRequest(0, 0.0, req)], planner="fast", semantics="skylanes")
+    row = res.records.iloc[0]
+    assert row["admitted"]
+    visits = res.visits["d"]
+    client_visit = visits[1 if row["case"] in (1, 2) else 2]
+    assert client_visit.vertex == 14
+    assert row["delay_to_client_s"] == client_visit.arrival - 0.0
+    # replay keeps require_subset
+    loose = DeliveryRequest(5, (0, 1), (0,), (), 0, 50, 100, H, 0, "x", require_subset=False)
+    for suffix in (".jsonl", ".parquet"):
+        path = write_requests([StreamRequest(0, 0.0, loose)], tmp_path / f"s{suffix}")
+        assert read_requests(path)[0].request == loose

@@ -79,3 +79,15 @@ def test_baseline_traffic_keeps_separation_and_delivers():
     )
     assert r.approved
     assert np.isin(r.answer.trajectory.vertices, [12]).any()
+
+
+def test_baseline_respects_the_horizon():
+    unit = build_unit_graph(load_map("grid:3x3:20"), D)
+    req = GroupRequest(((0,), (8,)), 0, (), "b", 3)  # 8 steps needed
+    r = baseline_plan(Airspace(unit), req)
+    assert not r.approved
+    assert r.reason is RejectionReason.HORIZON
+    ok = GroupRequest(((0,), (8,)), 0, (), "c", 8)
+    plan = baseline_plan(Airspace(unit), ok)
+    assert plan.approved
+    assert check_plan(ok, plan) == []

@@ -81,6 +81,8 @@ def baseline_plan(  # noqa: PLR0911 - one exit per reason a schedule fails
                 take_off = t_s + s0
                 while not airspace.available(e, take_off) and take_off < horizon:
                     take_off += 1
+                if take_off >= horizon:
+                    return Rejection(op, RejectionReason.HORIZON, "no take-off within the horizon")
                 t0 = take_off - s0
             verts = [leg[0]] * (s0 + 1)
             ground = [True] * s0
@@ -91,7 +93,7 @@ def baseline_plan(  # noqa: PLR0911 - one exit per reason a schedule fails
             e = unit.find_edge(v, v_next)
             waited = 0
             while not airspace.available(e, t):
-                if waited > MAX_WAIT or t >= horizon:
+                if waited >= MAX_WAIT or t >= horizon:
                     return Rejection(op, RejectionReason.HORIZON, "waited too long for an edge")
                 if not airspace.available(hover_res + v, t):
                     return Rejection(
@@ -107,6 +109,8 @@ def baseline_plan(  # noqa: PLR0911 - one exit per reason a schedule fails
         arrival = t
         steps, gr = request.dwell(g + 1) if g + 1 < k - 1 else (0, True)
         visits.append(Visit(g + 1, leg[-1], arrival, arrival + steps))
+        if request.horizon is not None and arrival > t_s + request.horizon:
+            return Rejection(op, RejectionReason.HORIZON, f"group {g + 1} beyond the horizon")
         problem = _check(request, visits, semantics)
         if problem:
             return Rejection(op, RejectionReason.CONSTRAINT, problem)

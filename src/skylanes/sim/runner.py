@@ -201,7 +201,8 @@ def simulate(
             visits[req.operation_id] = answer.visits  # type: ignore[union-attr]
             row.update(take_off=tr.t0, landing=tr.t_end, tour_delay_s=tr.t_end - item.arrival_s)
             if isinstance(req, DeliveryRequest):
-                at_client = next(v.arrival for v in answer.visits if v.vertex == req.client)  # type: ignore[union-attr]
+                client_group = 1 if case in (1, 2) else 2  # the client's place in its case
+                at_client = answer.visits[client_group].arrival  # type: ignore[union-attr]
                 row["delay_to_client_s"] = at_client - item.arrival_s
         else:
             row["reason"] = answer.reason.value  # type: ignore[union-attr]

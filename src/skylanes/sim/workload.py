@@ -172,6 +172,7 @@ def _row(r: StreamRequest) -> dict[str, Any]:
                     "max_time_wf": q.max_time_wf,
                     "battery": q.battery,
                     "charge_time": q.charge_time,
+                    "require_subset": q.require_subset,
                 }
             ),
             "constraints": "[]",
@@ -254,6 +255,7 @@ def read_requests(path: str | Path) -> list[StreamRequest]:
                     int(spec["battery"]),
                     int(spec["charge_time"]),
                     str(row["operation_id"]),
+                    bool(spec.get("require_subset", True)),
                 )
                 out.append(
                     StreamRequest(int(row["request_id"]), float(row["arrival_s"]), delivery)
