@@ -200,3 +200,17 @@ def test_fast_needs_a_compiled_airspace():
         == air.trajectories()["z"]
     )
     assert Trajectory(0, [0]).n_steps == 0
+
+
+def test_a_grounded_start_claims_a_next_group_at_the_same_vertex():
+    unit = build_unit_graph(load_map("grid:3x3:20"), D)
+    air = CompiledAirspace(unit)
+    same = GroupRequest(((1,), (1,), (1,)), 0, (MaxFlight(0, 2, 12),), "a")
+    plan = fast_plan(air, same, semantics="skylanes", allocate=False)
+    brute = brute_force_plan(Airspace(unit), same, semantics="skylanes", max_steps=H)
+    assert plan.arrival == brute.arrival == 0
+    tight = GroupRequest(((1,), (1,), (4,)), 0, (MaxFlight(0, 1, 1),), "b")
+    plan = fast_plan(air, tight, semantics="skylanes", allocate=False)
+    brute = brute_force_plan(Airspace(unit), tight, semantics="skylanes", max_steps=H)
+    assert plan.approved and plan.arrival == brute.arrival
+    assert check_plan(tight, plan, semantics="skylanes") == []

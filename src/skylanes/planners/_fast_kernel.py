@@ -290,7 +290,8 @@ def search(
                     if group_v[j] == v:
                         member = True
                         break
-                if member and table[lab, KIND] != GROUND:
+                if member:
+                    grounded = table[lab, KIND] == GROUND  # still on the ground at the start
                     g1 = g + 1
                     s = dwell_steps[g1] if g1 < k - 1 else 0
                     ground = dwell_ground[g1] if g1 < k - 1 else False
@@ -305,7 +306,8 @@ def search(
                         cl = tau - s
                         ok = deadline[g1] >= cl
                         for c in range(m):
-                            if mf_end[c] == g1 and cl - table[lab, REF + c] > mf_steps[c]:
+                            ref = cl if grounded and mf_start[c] == 0 else table[lab, REF + c]
+                            if mf_end[c] == g1 and cl - ref > mf_steps[c]:
                                 ok = False
                         if not ok:
                             status_flags |= 1
@@ -330,6 +332,8 @@ def search(
                         for c in range(width):
                             cur[c] = table[lab, REF + c]
                         for c in range(m):
+                            if grounded and mf_start[c] == 0:
+                                cur[c] = cl  # it leaves the start group by claiming here
                             if mf_end[c] == g1:
                                 cur[c] = BIG
                             elif mf_start[c] == g1:
