@@ -109,24 +109,15 @@ def compile_times() -> dict[str, float]:
     )
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
-        cold = float(
-            subprocess.run(
-                [sys.executable, "-c", code],
-                capture_output=True,
-                text=True,
-                check=True,
-                env=env,
-            ).stdout
-        )
-        warm = float(
-            subprocess.run(
-                [sys.executable, "-c", code],
-                capture_output=True,
-                text=True,
-                check=True,
-                env=env,
-            ).stdout
-        )
+
+        def timed() -> float:
+            out = subprocess.run(
+                [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+            )
+            return float(out.stdout)
+
+        cold = timed()  # compiles into the empty cache
+        warm = timed()  # loads from it
     return {"first_run_s": cold, "cached_run_s": warm}
 
 
