@@ -19,7 +19,7 @@ from skylanes import __version__
 from skylanes.errors import ParameterError, SkylanesError
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Callable, Sequence
 
 logger = logging.getLogger(__name__)
 
@@ -136,6 +136,9 @@ def _parser() -> _Parser:
     p.add_argument("--duration", type=float, default=300.0, help="simulated seconds")
     p.add_argument("--rate", type=float, default=1.0, help="requests per second")
     p.add_argument("--seed", type=int, default=0)
+    from skylanes.service._cli import add_parsers as add_service_parsers
+
+    add_service_parsers(sub)
     return parser
 
 
@@ -181,20 +184,10 @@ class _Progress:
 
 def _load_unit(source: str, d: float | None, *, crop: bool = False) -> tuple[object, float]:
     """Load or build the unit graph of ``source``; returns it and the seconds it took."""
-    from skylanes.graph import build_unit_graph, load_graph, load_map
+    from skylanes.graph import open_flight_graph
 
     t0 = time.perf_counter()
-    if source.lower().endswith(".npz"):
-        if crop:
-            msg = "--crop does not apply to a built graph (.npz); crop when building it"
-            raise ParameterError(msg)
-        unit = load_graph(source)
-        if d is not None and not (math.isfinite(d) and abs(d - unit.d) <= 1e-12):
-            msg = f"{source} was built with d = {unit.d:g}; rebuild it for d = {d:g}"
-            raise ParameterError(msg)
-    else:
-        spatial = load_map(source, crop_to_bounds=crop)
-        unit = build_unit_graph(spatial, d=10.0 if d is None else d)
+    unit = open_flight_graph(source, d=d, crop=crop)
     return unit, time.perf_counter() - t0
 
 
@@ -498,6 +491,12 @@ _COMMANDS = {
 }
 
 
+def _command(name: str) -> Callable[[argparse.Namespace], int]:
+    from skylanes.service._cli import COMMANDS as SERVICE_COMMANDS
+
+    return {**_COMMANDS, **SERVICE_COMMANDS}[name]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``skylanes`` command line; returns the exit code."""
     parser = _parser()
@@ -508,7 +507,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
     )
     try:
-        return _COMMANDS[args.command](args)
+        return _command(args.command)(args)
     except SkylanesError as exc:
         print(f"skylanes {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -10,7 +10,13 @@ Examples
 
 from __future__ import annotations
 
-from skylanes.graph.io import load_graph, save_graph, unit_graph_geojson, write_geojson
+from skylanes.graph.io import (
+    load_graph,
+    open_flight_graph,
+    save_graph,
+    unit_graph_geojson,
+    write_geojson,
+)
 from skylanes.graph.maps import DEFAULT_MAP, EMBEDDED_MAPS, load_map
 from skylanes.graph.spatial import SpatialGraph, spatial_graph_from_segments
 from skylanes.graph.stats import GraphStats, graph_stats
@@ -28,6 +34,7 @@ __all__ = [
     "graph_stats",
     "load_graph",
     "load_map",
+    "open_flight_graph",
     "save_graph",
     "spatial_graph_from_segments",
     "unit_graph_geojson",

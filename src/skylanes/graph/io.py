@@ -3,16 +3,24 @@
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from skylanes.errors import GraphFileError, MapFormatError, OutputError
+from skylanes.errors import GraphFileError, MapFormatError, OutputError, ParameterError
 from skylanes.graph.unit import UnitGraph
 
-__all__ = ["FORMAT_VERSION", "load_graph", "save_graph", "unit_graph_geojson", "write_geojson"]
+__all__ = [
+    "FORMAT_VERSION",
+    "load_graph",
+    "open_flight_graph",
+    "save_graph",
+    "unit_graph_geojson",
+    "write_geojson",
+]
 
 FORMAT_VERSION = 1
 """Version of the ``.npz`` layout; files of another version are refused."""
@@ -71,6 +79,44 @@ def save_graph(unit: UnitGraph, path: str | Path) -> Path:
         msg = f"cannot write graph file {path}: {exc.strerror or exc}"
         raise OutputError(msg) from exc
     return path
+
+
+def open_flight_graph(source: str, *, d: float | None = None, crop: bool = False) -> UnitGraph:
+    """The unit graph of ``source``: a built graph (``.npz``) or a map to build it from.
+
+    Parameters
+    ----------
+    source
+        A ``.npz`` file written by :func:`save_graph`, or anything
+        :func:`~skylanes.graph.load_map` reads.
+    d
+        Safety distance; ``None`` means 10 m for maps and the file's own for ``.npz``.
+    crop
+        Crop a map to its recorded bounds (not for ``.npz``).
+
+    Raises
+    ------
+    ParameterError
+        ``crop`` or a different ``d`` with a built graph.
+
+    Examples
+    --------
+    >>> open_flight_graph("grid:1x2:20").n_vertices
+    3
+    """
+    from skylanes.graph.maps import load_map
+    from skylanes.graph.unit import build_unit_graph
+
+    if source.lower().endswith(".npz"):
+        if crop:
+            msg = "--crop does not apply to a built graph (.npz); crop when building it"
+            raise ParameterError(msg)
+        unit = load_graph(source)
+        if d is not None and not (math.isfinite(d) and abs(d - unit.d) <= 1e-12):
+            msg = f"{source} was built with d = {unit.d:g}; rebuild it for d = {d:g}"
+            raise ParameterError(msg)
+        return unit
+    return build_unit_graph(load_map(source, crop_to_bounds=crop), d=10.0 if d is None else d)
 
 
 def load_graph(path: str | Path) -> UnitGraph:

@@ -1,0 +1,99 @@
+"""The service's commands: ``skylanes serve`` and ``skylanes operators``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from skylanes.errors import ParameterError
+from skylanes.service.settings import DEFAULT_DB_URL
+
+__all__ = ["COMMANDS", "add_parsers"]
+
+
+def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
+    """Add ``serve`` and ``operators`` to the ``skylanes`` parser."""
+    p = sub.add_parser("serve", help="run the USS: the HTTP API for operators")
+    p.add_argument("map", metavar="MAP", help="map or built graph (as for graph-stats)")
+    p.add_argument("--d", type=float, default=10.0, metavar="METRES", help="safety distance")
+    p.add_argument("--crop", action="store_true", help="crop to the bounds in the file")
+    p.add_argument("--db", default=DEFAULT_DB_URL, metavar="URL", help="SQLAlchemy URL")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--hover", choices=["free", "reserved"], default="reserved")
+    p.add_argument("--semantics", choices=["paper", "skylanes"], default="skylanes")
+    p.add_argument("--step-seconds", type=float, default=1.0, help="length of a time step")
+    p.add_argument("--log-level", default="warning", help="uvicorn's log level")
+
+    p = sub.add_parser("operators", help="manage the USS's operators and their API keys")
+    osub = p.add_subparsers(dest="operators_command", metavar="ACTION", parser_class=type(p))
+    osub.required = True
+    q = osub.add_parser("add", help="add an operator; prints its API key once")
+    q.add_argument("name")
+    q.add_argument("--admin", action="store_true", help="give it the admin role")
+    q.add_argument("--db", default=DEFAULT_DB_URL, metavar="URL")
+    q.add_argument("--json", action="store_true", help="print {name, role, api_key} as JSON")
+    q = osub.add_parser("list", help="list operators")
+    q.add_argument("--db", default=DEFAULT_DB_URL, metavar="URL")
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from skylanes.service import ServiceSettings, create_app
+
+    if not 0 < args.port < 65536:
+        msg = f"--port must be in 1..65535, got {args.port}"
+        raise ParameterError(msg)
+    try:
+        settings = ServiceSettings(
+            map=args.map,
+            d=args.d,
+            crop=args.crop,
+            db_url=args.db,
+            hover=args.hover,
+            semantics=args.semantics,
+            step_seconds=args.step_seconds,
+        )
+    except ValueError as exc:  # pydantic's ValidationError
+        first = str(exc).splitlines()
+        msg = " ".join(first[1:3]) if len(first) > 2 else str(exc)
+        raise ParameterError(msg) from exc
+    app = create_app(settings)
+    print(
+        f"skylanes USS on http://{args.host}:{args.port} (docs at /docs), "
+        f"database {args.db}",
+        file=sys.stderr,
+        flush=True,
+    )
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
+    return 0
+
+
+def _cmd_operators(args: argparse.Namespace) -> int:
+    from skylanes.service import crud
+    from skylanes.service.db import make_engine, make_sessionmaker
+
+    engine = make_engine(args.db)
+    try:
+        with make_sessionmaker(engine)() as s:
+            if args.operators_command == "add":
+                role = "admin" if args.admin else "operator"
+                row, key = crud.create_operator(s, name=args.name, role=role)
+                if args.json:
+                    print(json.dumps({"id": row.id, "name": row.name, "role": role, "api_key": key}))
+                else:
+                    print(f"operator {row.name!r} (id {row.id}, {role}); its API key, shown once:")
+                    print(key)
+            else:
+                for r in crud.list_operators(s):
+                    state = "disabled" if r.disabled else "active"
+                    print(f"{r.id:>5}  {r.name:<24} {r.role:<9} {state}")
+    finally:
+        engine.dispose()
+    return 0
+
+
+COMMANDS = {"serve": _cmd_serve, "operators": _cmd_operators}

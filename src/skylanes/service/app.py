@@ -1,0 +1,178 @@
+"""The FastAPI application of the USS.
+
+Examples
+--------
+>>> from fastapi.testclient import TestClient
+>>> from skylanes.service import ServiceSettings, create_app
+>>> app = create_app(ServiceSettings(map="grid:2x2:20", db_url="sqlite://"))
+>>> with TestClient(app) as client:
+...     client.get("/healthz").json()["status"]
+'ok'
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import json
+import logging
+from typing import TYPE_CHECKING, Any
+
+from fastapi import FastAPI, Request, status
+from fastapi.responses import JSONResponse
+
+from skylanes import __version__
+from skylanes.errors import SkylanesError
+from skylanes.graph import open_flight_graph
+from skylanes.service.core import TransitionError, Uss
+from skylanes.service.db import make_engine, make_sessionmaker
+from skylanes.service.routers import airspace, deliveries, graph, health, operations, operators
+from skylanes.service.settings import ServiceSettings
+
+if TYPE_CHECKING:
+    from collections.abc import AsyncIterator, Callable
+
+    from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+    from skylanes.graph import UnitGraph
+
+__all__ = ["create_app"]
+
+logger = logging.getLogger(__name__)
+
+DESCRIPTION = """
+Pre-flight conflict detection and resolution for drone operators (the paper's Figure 1).
+
+Send `Request(path)` or `Request(WG)` to `POST /v1/operations` (or a delivery to
+`POST /v1/deliveries`); the USS answers `201 Approved(path)` or `409 Rejected`, with the
+reason and the first conflict. Every call but `/healthz`, `/metrics` and `/v1/graph` needs
+`Authorization: Bearer KEY` (create keys with `skylanes operators add NAME`).
+"""
+
+
+class _Guard:
+    """Pure ASGI middleware: refuses bodies over the limit (413) and counts requests."""
+
+    def __init__(self, app: ASGIApp, *, max_body: int, uss: Callable[[], Uss]) -> None:
+        self.app = app
+        self.max_body = max_body
+        self.uss = uss
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        status_code = [500]
+
+        async def send_counted(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                status_code[0] = message["status"]
+            await send(message)
+
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        too_big = False
+        if declared is not None:
+            try:
+                too_big = int(declared) > self.max_body
+            except ValueError:
+                too_big = False
+        received = 0
+
+        async def receive_limited() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_body:
+                    raise _TooLargeError
+            return message
+
+        try:
+            if too_big:
+                raise _TooLargeError
+            await self.app(scope, receive_limited, send_counted)
+        except _TooLargeError:
+            response = JSONResponse(
+                {"detail": f"request body over {self.max_body} bytes"},
+                status_code=status.HTTP_413_CONTENT_TOO_LARGE,
+            )
+            await response(scope, receive, send_counted)
+        route = scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        self.uss().metrics.requests.labels(scope["method"], path, str(status_code[0])).inc()
+
+
+class _TooLargeError(Exception):
+    pass
+
+
+def create_app(
+    settings: ServiceSettings | None = None,
+    *,
+    unit: UnitGraph | None = None,
+    clock: Callable[[], dt.datetime] | None = None,
+) -> FastAPI:
+    """The USS app for ``settings``: loads the map, opens storage, rebuilds the airspace.
+
+    Parameters
+    ----------
+    settings
+        Defaults to the environment (``SKYLANES_*``).
+    unit
+        A unit graph already built (else built from ``settings.map``).
+    clock
+        The present time (aware UTC); tests pass a fake one.
+
+    Raises
+    ------
+    SkylanesError
+        A bad map, a database that cannot be opened, or one created with other settings.
+    """
+    settings = settings or ServiceSettings()
+    if unit is None:
+        unit = open_flight_graph(settings.map, d=settings.d, crop=settings.crop)
+    engine = make_engine(settings.db_url)
+    uss = Uss(settings, unit, engine, make_sessionmaker(engine), clock=clock)
+    @contextlib.asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        yield
+        engine.dispose()
+
+    app = FastAPI(
+        lifespan=lifespan,
+        title="skylanes USS",
+        version=__version__,
+        description=DESCRIPTION,
+        openapi_url="/openapi.json",
+        docs_url="/docs",
+        redoc_url=None,
+    )
+    app.state.uss = uss
+    for r in (operations, deliveries, airspace, graph, operators, health):
+        app.include_router(r.router)
+    app.add_middleware(_Guard, max_body=settings.max_body_bytes, uss=lambda: app.state.uss)
+
+    @app.exception_handler(TransitionError)
+    async def _transition(_request: Request, exc: TransitionError) -> JSONResponse:
+        return JSONResponse(
+            {"detail": str(exc), "reason": "invalid_transition"},
+            status_code=status.HTTP_409_CONFLICT,
+        )
+
+    @app.exception_handler(SkylanesError)
+    async def _bad_request(_request: Request, exc: SkylanesError) -> JSONResponse:
+        return JSONResponse(
+            {"detail": str(exc), "reason": "invalid"},
+            status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+        )
+
+    @app.exception_handler(json.JSONDecodeError)
+    async def _bad_json(_request: Request, exc: json.JSONDecodeError) -> JSONResponse:
+        return JSONResponse(
+            {"detail": f"malformed JSON: {exc}"}, status_code=status.HTTP_400_BAD_REQUEST
+        )
+
+    logger.info("USS ready: %s, %s", unit.source, settings.db_url)
+    return app
+
+

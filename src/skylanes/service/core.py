@@ -1,0 +1,400 @@
+"""The USS core: one airspace, one lock, durable storage; no HTTP here.
+
+Every change of the airspace happens under one lock, in this order: plan (the planner
+allocates what it approves), commit the operation to storage, answer. If the commit fails,
+the allocation is released, so the airspace never holds what storage does not. Two
+requests can therefore never both win the same space-time resource, and an operation is
+durable before anyone is told it was approved.
+
+On start-up the airspace is rebuilt from storage: every accepted or activated operation
+that has not landed is allocated again, in approval order, then the airspace advances to
+the present step.
+
+Time: step ``t`` covers ``[epoch + t * step_seconds, epoch + (t + 1) * step_seconds)``.
+The epoch is fixed when the database is created.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import math
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from skylanes.airspace import CompiledAirspace, UnknownOperationError
+from skylanes.delivery import DeliveryRequest, plan_delivery
+from skylanes.errors import InvalidRequestError, SkylanesError
+from skylanes.planners.fast import fast_plan
+from skylanes.planners.validate import validate_path
+from skylanes.service import crud
+from skylanes.service.metrics import ServiceMetrics
+from skylanes.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from sqlalchemy.engine import Engine
+    from sqlalchemy.orm import Session, sessionmaker
+
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.plans import Plan, Rejection
+    from skylanes.requests import GroupRequest
+    from skylanes.service.db import OperationRow, OperatorRow
+    from skylanes.service.settings import ServiceSettings
+
+__all__ = ["Actor", "ServiceStateError", "TransitionError", "Uss", "UssRejection"]
+
+logger = logging.getLogger(__name__)
+
+
+TRANSITIONS: dict[str, tuple[str, ...]] = {
+    "accepted": ("activated", "ended"),
+    "activated": ("ended",),
+    "ended": (),
+}
+
+
+class ServiceStateError(SkylanesError):
+    """Storage and settings disagree (another map, hover policy or step), or are corrupt."""
+
+
+class TransitionError(SkylanesError):
+    """A state change the operation's life cycle does not allow."""
+
+
+@dataclass(frozen=True)
+class Actor:
+    """Who is calling: the authenticated operator."""
+
+    id: int
+    name: str
+    role: str
+
+    @property
+    def is_admin(self) -> bool:
+        """Whether the operator manages operators."""
+        return self.role == "admin"
+
+
+@dataclass(frozen=True)
+class UssRejection:
+    """A rejected request, ready to be told to its operator."""
+
+    kind: str
+    reason: str
+    message: str
+    conflict: dict[str, Any] | None = None
+
+
+def _utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+def _iso(t: dt.datetime) -> str:
+    return t.astimezone(dt.UTC).isoformat().replace("+00:00", "Z")
+
+
+class Uss:
+    """The airspace of one USS over one flight graph, kept in step with storage.
+
+    Parameters
+    ----------
+    settings
+        The service settings.
+    unit
+        The flight graph.
+    engine, sessions
+        Storage (see :func:`skylanes.service.db.make_engine`).
+    clock
+        Returns the current time (aware, UTC); tests pass a fake one.
+    """
+
+    def __init__(
+        self,
+        settings: ServiceSettings,
+        unit: UnitGraph,
+        engine: Engine,
+        sessions: sessionmaker[Any],
+        *,
+        clock: Callable[[], dt.datetime] | None = None,
+    ) -> None:
+        self.settings = settings
+        self.unit = unit
+        self.engine = engine
+        self.sessions = sessions
+        self.clock = clock or _utcnow
+        self.metrics = ServiceMetrics()
+        self.lock = threading.Lock()
+        self.epoch = self._check_meta()
+        self.airspace = self._rebuild()
+
+    # -- time ------------------------------------------------------------------------------
+    def now_step(self) -> int:
+        """The step the present instant falls in."""
+        seconds = (self.clock() - self.epoch).total_seconds()
+        return math.floor(seconds / self.settings.step_seconds)
+
+    def step_time(self, step: int) -> str:
+        """ISO 8601 UTC start of ``step``."""
+        return _iso(self.epoch + dt.timedelta(seconds=step * self.settings.step_seconds))
+
+    def to_step(self, value: int | dt.datetime, *, round_up: bool) -> int:
+        """A step from a step number or an instant (up for departures, down for deadlines)."""
+        if isinstance(value, int):
+            return value
+        when = value if value.tzinfo is not None else value.replace(tzinfo=dt.UTC)
+        steps = (when - self.epoch).total_seconds() / self.settings.step_seconds
+        return math.ceil(steps - 1e-9) if round_up else math.floor(steps + 1e-9)
+
+    def stamp(self, step: int) -> dict[str, Any]:
+        """``{"step": ..., "time": ...}`` for responses."""
+        return {"step": step, "time": self.step_time(step)}
+
+    # -- start-up --------------------------------------------------------------------------
+    def _fingerprint(self) -> dict[str, str]:
+        u = self.unit
+        return {
+            "graph": f"{u.n_vertices} vertices, {u.n_edges} unit edges, d = {u.d:g} m",
+            "hover": self.settings.hover,
+            "step_seconds": f"{self.settings.step_seconds:g}",
+        }
+
+    def _check_meta(self) -> dt.datetime:
+        with self.sessions() as s:
+            epoch_text = crud.get_meta(s, key="epoch")
+            wanted = self._fingerprint()
+            if epoch_text is None:
+                now = self.clock().astimezone(dt.UTC).replace(second=0, microsecond=0)
+                crud.set_meta(s, key="epoch", value=now.isoformat())
+                for k, v in wanted.items():
+                    crud.set_meta(s, key=k, value=v)
+                s.commit()
+                logger.info("new USS database, epoch %s", now.isoformat())
+                return now
+            for k, v in wanted.items():
+                stored = crud.get_meta(s, key=k)
+                if stored is not None and stored != v:
+                    msg = (
+                        f"this database was created with {k} = {stored!r}, "
+                        f"not {v!r}; serve it with the same map and options or use another --db"
+                    )
+                    raise ServiceStateError(msg)
+            return dt.datetime.fromisoformat(epoch_text)
+
+    def _rebuild(self) -> CompiledAirspace:
+        now = self.now_step()
+        with self.sessions() as s:
+            rows = crud.live_operations(s, now=now)
+        start = min([now, *(r.t0 for r in rows)])
+        air = CompiledAirspace(self.unit, hover=self.settings.hover, now=start)
+        for r in rows:
+            try:
+                air.allocate(r.id, Trajectory(r.t0, r.vertices, r.ground))
+            except SkylanesError as exc:
+                msg = f"stored operation {r.id} cannot be allocated again: {exc}"
+                raise ServiceStateError(msg) from exc
+        air.advance(max(now, start))
+        self.metrics.in_airspace.set(len(air.operations))
+        logger.info("airspace rebuilt from storage: %d operations in flight", len(rows))
+        return air
+
+    def _advance(self) -> int:
+        """Drop the past (under the lock); returns the present step."""
+        now = max(self.now_step(), self.airspace.now)
+        if now > self.airspace.now:
+            self.airspace.advance(now)
+        return now
+
+    def _check_lead(self, step: int, now: int, what: str) -> None:
+        if step < now:
+            msg = f"{what} (step {step}) is in the past (now is step {now})"
+            raise InvalidRequestError(msg)
+        if step > now + self.settings.max_lead_steps:
+            msg = (
+                f"{what} (step {step}) is more than {self.settings.max_lead_steps} steps "
+                f"ahead (now is step {now})"
+            )
+            raise InvalidRequestError(msg)
+
+    # -- planning --------------------------------------------------------------------------
+    def submit_path(
+        self, actor: Actor, *, departure: int, vertices: list[int], ground: list[bool] | None,
+        request: dict[str, Any],
+    ) -> OperationRow | UssRejection:
+        """VALIDATE_PATH: approve and store an operator's trajectory, or reject it."""
+        trajectory = Trajectory(departure, vertices, ground)
+        op = str(uuid.uuid4())
+
+        def run() -> Plan | Rejection:
+            return validate_path(self.airspace, op, trajectory)
+
+        return self._submit(actor, "path", op, run, request, departure=departure)
+
+    def submit_groups(
+        self, actor: Actor, *, build: Callable[[str, int], GroupRequest], request: dict[str, Any]
+    ) -> OperationRow | UssRejection:
+        """UTM_COMPUTE_PATH with the fast planner; ``build(op_id, now)`` makes the request."""
+        op = str(uuid.uuid4())
+        semantics = self.settings.semantics
+        horizon = self.settings.default_horizon_steps
+
+        def run() -> Plan | Rejection:
+            group_request = build(op, self.airspace.now)
+            self._check_lead(group_request.earliest_departure, self.airspace.now, "earliest departure")
+            return fast_plan(self.airspace, group_request, semantics=semantics, default_horizon=horizon)
+
+        return self._submit(actor, "groups", op, run, request)
+
+    def submit_delivery(
+        self, actor: Actor, *, build: Callable[[str, int], DeliveryRequest], request: dict[str, Any]
+    ) -> OperationRow | UssRejection:
+        """The UAS-ECDS delivery: the paper's four cases in order, planned with ``fast``."""
+        op = str(uuid.uuid4())
+        semantics = self.settings.semantics
+        horizon = self.settings.default_horizon_steps
+        case: list[int | None] = [None]
+
+        def planner(a: Any, r: GroupRequest) -> Plan | Rejection:  # noqa: ANN401
+            return fast_plan(a, r, semantics=semantics, default_horizon=horizon)
+
+        def run() -> Plan | Rejection:
+            delivery = build(op, self.airspace.now)
+            self._check_lead(delivery.earliest_departure, self.airspace.now, "earliest departure")
+            result = plan_delivery(self.airspace, delivery, planner)
+            case[0] = result.case
+            return result.answer
+
+        return self._submit(actor, "delivery", op, run, request, case=case)
+
+    def _submit(
+        self,
+        actor: Actor,
+        kind: str,
+        op: str,
+        run: Callable[[], Plan | Rejection],
+        request: dict[str, Any],
+        *,
+        departure: int | None = None,
+        case: list[int | None] | None = None,
+    ) -> OperationRow | UssRejection:
+        with self.lock:
+            now = self._advance()
+            if departure is not None:
+                self._check_lead(departure, now, "departure")
+            t0 = time.perf_counter()
+            answer = run()
+            self.metrics.planning.labels(kind).observe(time.perf_counter() - t0)
+            if not answer.approved:
+                rejection = self._rejection(actor, kind, answer)  # type: ignore[arg-type]
+                self.metrics.rejections.labels(kind, rejection.reason).inc()
+                return rejection
+            plan: Plan = answer  # type: ignore[assignment]
+            tr = plan.trajectory
+            visits = [
+                {"group": v.group, "vertex": v.vertex, "arrival": v.arrival, "departure": v.departure}
+                for v in plan.visits
+            ]
+            try:
+                with self.sessions() as s:
+                    row = crud.insert_operation(
+                        s,
+                        operation_id=op,
+                        operator_id=actor.id,
+                        kind=kind,
+                        t0=tr.t0,
+                        vertices=tr.vertices.tolist(),
+                        ground=tr.ground_flags.astype(int).tolist(),
+                        visits=visits,
+                        request=request,
+                        delivery_case=None if case is None else case[0],
+                    )
+            except BaseException:
+                self.airspace.release(op)
+                raise
+            self.metrics.approvals.labels(kind).inc()
+            self.metrics.in_airspace.set(len(self.airspace.operations))
+            return row
+
+    def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection:
+        conflict = None
+        if answer.conflict is not None:
+            c = answer.conflict
+            with self.sessions() as s:
+                holder = crud.get_operation(s, operation_id=c.holder)
+            own = holder is not None and holder.operator_id == actor.id
+            conflict = {
+                **self.stamp(c.step),
+                "resource": c.resource,
+                "blocking_resource": c.blocking_resource,
+                "held_by_same_operator": own,
+                "holder_operation": c.holder if own else None,
+            }
+        return UssRejection(kind, str(answer.reason.value), answer.message, conflict)
+
+    # -- life cycle ------------------------------------------------------------------------
+    def get(self, actor: Actor, operation_id: str) -> OperationRow | None:
+        """The operation if ``actor`` may see it (its own; an admin sees all)."""
+        with self.sessions() as s:
+            row = crud.get_operation(s, operation_id=operation_id)
+        if row is None or (row.operator_id != actor.id and not actor.is_admin):
+            return None
+        return row
+
+    def transition(
+        self, actor: Actor, operation_id: str, state: str, *, reason: str | None = None
+    ) -> OperationRow | None:
+        """Move an own operation to ``state``; ending it releases what it still holds.
+
+        Returns ``None`` when the operation is not the actor's (or does not exist).
+
+        Raises
+        ------
+        TransitionError
+            The life cycle does not allow the change.
+        """
+        with self.lock, self.sessions() as s:
+            row = crud.get_operation(s, operation_id=operation_id)
+            if row is None or row.operator_id != actor.id:
+                return None
+            if state not in TRANSITIONS[row.state]:
+                msg = f"operation {operation_id} is {row.state}; it cannot become {state}"
+                raise TransitionError(msg)
+            self._advance()
+            row = crud.update_operation_state(
+                s, row=row, state=state, end_reason=reason if state == "ended" else None
+            )
+            if state == "ended":
+                try:
+                    self.airspace.release(operation_id)
+                except UnknownOperationError:
+                    pass  # landed already: nothing left to free
+                self.metrics.in_airspace.set(len(self.airspace.operations))
+            return row
+
+    def list(self, actor: Actor, **filters: Any) -> list[OperationRow]:  # noqa: ANN401
+        """The actor's operations (filters as :func:`crud.list_operations`)."""
+        with self.sessions() as s:
+            return list(crud.list_operations(s, operator_id=actor.id, **filters))
+
+    # -- situational awareness -------------------------------------------------------------
+    def occupancy(self, start: int, stop: int) -> tuple[int, list[tuple[int, list[int]]]]:
+        """Resources in use at each step of ``[start, stop]`` (clipped to the present)."""
+        with self.lock:
+            now = self._advance()
+            first = max(start, now)
+            steps = [(t, sorted(self.airspace.in_use(t))) for t in range(first, stop + 1)]
+        return now, steps
+
+    # -- auth ------------------------------------------------------------------------------
+    def operator_for_key(self, key_id: str) -> OperatorRow | None:
+        """The operator with key id ``key_id``, if any."""
+        with self.sessions() as s:
+            return crud.get_operator_by_key_id(s, key_id=key_id)
+
+    def session(self) -> Session:
+        """A new storage session."""
+        return self.sessions()  # type: ignore[no-any-return]

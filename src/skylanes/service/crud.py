@@ -1,0 +1,187 @@
+"""Persistence functions (keyword-only), one transaction each unless a session is passed.
+
+These know nothing of HTTP or of the airspace: they read and write rows.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+
+from skylanes.errors import ParameterError
+from skylanes.service.db import Meta, OperationRow, OperatorRow
+from skylanes.service.security import new_key
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from sqlalchemy.orm import Session
+
+__all__ = [
+    "ACTIVE_STATES",
+    "create_operator",
+    "get_meta",
+    "get_operation",
+    "get_operator_by_key_id",
+    "insert_operation",
+    "list_operations",
+    "list_operators",
+    "live_operations",
+    "set_meta",
+    "set_operator_disabled",
+    "update_operation_state",
+]
+
+ACTIVE_STATES = ("accepted", "activated")
+ROLES = ("operator", "admin")
+
+
+def get_meta(session: Session, *, key: str) -> str | None:
+    """The metadata value of ``key``, if set."""
+    row = session.get(Meta, key)
+    return None if row is None else row.value
+
+
+def set_meta(session: Session, *, key: str, value: str) -> None:
+    """Set a metadata value (committed by the caller)."""
+    row = session.get(Meta, key)
+    if row is None:
+        session.add(Meta(key=key, value=value))
+    else:
+        row.value = value
+
+
+def create_operator(session: Session, *, name: str, role: str = "operator") -> tuple[OperatorRow, str]:
+    """Create an operator; returns the row and its API key (shown once, never stored).
+
+    Raises
+    ------
+    ParameterError
+        A bad name or role, or the name is taken.
+    """
+    name = name.strip()
+    if not name or len(name) > 128:
+        msg = "an operator name must have 1 to 128 characters"
+        raise ParameterError(msg)
+    if role not in ROLES:
+        msg = f"role must be one of {', '.join(ROLES)}, got {role!r}"
+        raise ParameterError(msg)
+    key, key_id, digest = new_key()
+    row = OperatorRow(name=name, role=role, key_id=key_id, key_hash=digest, disabled=False)
+    session.add(row)
+    try:
+        session.commit()
+    except IntegrityError as exc:
+        session.rollback()
+        msg = f"an operator named {name!r} already exists"
+        raise ParameterError(msg) from exc
+    return row, key
+
+
+def get_operator_by_key_id(session: Session, *, key_id: str) -> OperatorRow | None:
+    """The operator owning key id ``key_id``."""
+    return session.scalars(select(OperatorRow).where(OperatorRow.key_id == key_id)).first()
+
+
+def list_operators(session: Session) -> Sequence[OperatorRow]:
+    """Every operator, by id."""
+    return session.scalars(select(OperatorRow).order_by(OperatorRow.id)).all()
+
+
+def set_operator_disabled(session: Session, *, operator_id: int, disabled: bool) -> OperatorRow | None:
+    """Disable or enable an operator; ``None`` if there is no such operator."""
+    row = session.get(OperatorRow, operator_id)
+    if row is None:
+        return None
+    row.disabled = disabled
+    session.commit()
+    return row
+
+
+def insert_operation(
+    session: Session,
+    *,
+    operation_id: str,
+    operator_id: int,
+    kind: str,
+    t0: int,
+    vertices: list[int],
+    ground: list[int],
+    visits: list[dict[str, int]],
+    request: dict[str, Any],
+    delivery_case: int | None = None,
+) -> OperationRow:
+    """Insert an accepted operation and commit it (durable when this returns)."""
+    now = dt.datetime.now(dt.UTC)
+    row = OperationRow(
+        id=operation_id,
+        operator_id=operator_id,
+        kind=kind,
+        state="accepted",
+        t0=t0,
+        t_end=t0 + len(vertices) - 1,
+        vertices=vertices,
+        ground=ground,
+        visits=visits,
+        request=request,
+        delivery_case=delivery_case,
+        created_at=now,
+        updated_at=now,
+    )
+    session.add(row)
+    session.commit()
+    return row
+
+
+def get_operation(session: Session, *, operation_id: str) -> OperationRow | None:
+    """The operation ``operation_id``, whoever owns it."""
+    return session.scalars(select(OperationRow).where(OperationRow.id == operation_id)).first()
+
+
+def list_operations(
+    session: Session,
+    *,
+    operator_id: int | None,
+    state: str | None = None,
+    from_step: int | None = None,
+    to_step: int | None = None,
+    limit: int = 100,
+    offset: int = 0,
+) -> Sequence[OperationRow]:
+    """Operations of ``operator_id`` (all when ``None``) overlapping ``[from, to]``."""
+    q = select(OperationRow)
+    if operator_id is not None:
+        q = q.where(OperationRow.operator_id == operator_id)
+    if state is not None:
+        q = q.where(OperationRow.state == state)
+    if from_step is not None:
+        q = q.where(OperationRow.t_end >= from_step)
+    if to_step is not None:
+        q = q.where(OperationRow.t0 <= to_step)
+    q = q.order_by(OperationRow.seq).limit(limit).offset(offset)
+    return session.scalars(q).all()
+
+
+def update_operation_state(
+    session: Session, *, row: OperationRow, state: str, end_reason: str | None = None
+) -> OperationRow:
+    """Change the state of ``row`` and commit."""
+    row.state = state
+    row.end_reason = end_reason
+    row.updated_at = dt.datetime.now(dt.UTC)
+    session.add(row)
+    session.commit()
+    return row
+
+
+def live_operations(session: Session, *, now: int) -> Sequence[OperationRow]:
+    """Accepted or activated operations still flying at or after ``now``, by approval order."""
+    q = (
+        select(OperationRow)
+        .where(OperationRow.state.in_(ACTIVE_STATES), OperationRow.t_end > now)
+        .order_by(OperationRow.seq)
+    )
+    return session.scalars(q).all()

@@ -1,0 +1,149 @@
+"""Durable storage: operators, operations and the service's metadata (SQLAlchemy 2).
+
+SQLite is the embedded default; any SQLAlchemy URL works (PostgreSQL is tested). SQLite
+runs in WAL mode with ``synchronous=FULL``, so a committed operation survives a crash of
+the process and of the machine.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    create_engine,
+    event,
+)
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
+
+from skylanes.errors import ParameterError
+
+__all__ = [
+    "Base",
+    "Meta",
+    "OperationRow",
+    "OperatorRow",
+    "make_engine",
+    "make_sessionmaker",
+]
+
+
+def _utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+class Base(DeclarativeBase):
+    """Declarative base of the service's tables."""
+
+
+class Meta(Base):
+    """Key-value facts fixed when the database is created (epoch, map, hover, step)."""
+
+    __tablename__ = "skylanes_meta"
+
+    key: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[str] = mapped_column(String(1024))
+
+
+class OperatorRow(Base):
+    """An operator (or an admin) and the hash of its API key."""
+
+    __tablename__ = "operators"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(128), unique=True)
+    role: Mapped[str] = mapped_column(String(16), default="operator")
+    key_id: Mapped[str] = mapped_column(String(32), unique=True)
+    key_hash: Mapped[str] = mapped_column(String(64))
+    disabled: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
+
+
+class OperationRow(Base):
+    """An approved operation and its trajectory. ``seq`` is the order of approval."""
+
+    __tablename__ = "operations"
+
+    seq: Mapped[int] = mapped_column(
+        BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True
+    )
+    id: Mapped[str] = mapped_column(String(36), unique=True)
+    operator_id: Mapped[int] = mapped_column(ForeignKey("operators.id"))
+    kind: Mapped[str] = mapped_column(String(16))
+    state: Mapped[str] = mapped_column(String(16))
+    end_reason: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    t0: Mapped[int] = mapped_column(BigInteger)
+    t_end: Mapped[int] = mapped_column(BigInteger)
+    vertices: Mapped[list[int]] = mapped_column(JSON)
+    ground: Mapped[list[int]] = mapped_column(JSON)
+    visits: Mapped[list[dict[str, int]]] = mapped_column(JSON, default=list)
+    delivery_case: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    request: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
+
+    __table_args__ = (
+        Index("ix_operations_operator_state", "operator_id", "state"),
+        Index("ix_operations_t_end", "t_end"),
+    )
+
+
+def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:  # noqa: ANN401
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA journal_mode=WAL")
+    cursor.execute("PRAGMA synchronous=FULL")
+    cursor.execute("PRAGMA foreign_keys=ON")
+    cursor.execute("PRAGMA busy_timeout=10000")
+    cursor.close()
+
+
+def make_engine(url: str) -> Engine:
+    """An engine for ``url`` with the service's tables created.
+
+    Raises
+    ------
+    ParameterError
+        The URL is malformed, names an unknown driver, or the database cannot be reached.
+    """
+    try:
+        parsed = make_url(url)
+    except ArgumentError as exc:
+        msg = f"bad database URL {url!r}: {exc}"
+        raise ParameterError(msg) from exc
+    if parsed.get_backend_name() == "postgresql" and parsed.drivername == "postgresql":
+        parsed = parsed.set(drivername="postgresql+psycopg")
+    kwargs: dict[str, Any] = {}
+    if parsed.get_backend_name() == "sqlite":
+        kwargs["connect_args"] = {"check_same_thread": False}
+    else:
+        kwargs.update(pool_size=8, max_overflow=8, pool_pre_ping=True)
+    try:
+        engine = create_engine(parsed, **kwargs)
+    except (ArgumentError, NoSuchModuleError, ImportError) as exc:
+        msg = f"cannot use database URL {url!r}: {exc}"
+        raise ParameterError(msg) from exc
+    if parsed.get_backend_name() == "sqlite":
+        event.listen(engine, "connect", _sqlite_pragmas)
+    try:
+        Base.metadata.create_all(engine)
+    except SQLAlchemyError as exc:
+        engine.dispose()
+        first = str(exc).splitlines()[0]
+        msg = f"cannot open database {parsed.render_as_string(hide_password=True)}: {first}"
+        raise ParameterError(msg) from exc
+    return engine
+
+
+def make_sessionmaker(engine: Engine) -> sessionmaker[Any]:
+    """Sessions that keep loaded rows usable after commit."""
+    return sessionmaker(engine, expire_on_commit=False)

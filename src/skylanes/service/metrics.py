@@ -1,0 +1,45 @@
+"""Prometheus metrics of one service instance (its own registry, so apps do not share)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+__all__ = ["ServiceMetrics"]
+
+
+class ServiceMetrics:
+    """Requests, approvals, rejections by reason, planning latency, operations held."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.requests = Counter(
+            "skylanes_http_requests",
+            "HTTP requests answered",
+            ["method", "route", "status"],
+            registry=self.registry,
+        )
+        self.approvals = Counter(
+            "skylanes_approvals", "approved operations", ["kind"], registry=self.registry
+        )
+        self.rejections = Counter(
+            "skylanes_rejections",
+            "rejected operation requests",
+            ["kind", "reason"],
+            registry=self.registry,
+        )
+        self.planning = Histogram(
+            "skylanes_planning_seconds",
+            "time to plan or validate one request (without storage)",
+            ["kind"],
+            buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 5.0),
+            registry=self.registry,
+        )
+        self.in_airspace = Gauge(
+            "skylanes_operations_in_airspace",
+            "operations holding resources now",
+            registry=self.registry,
+        )
+
+    def render(self) -> bytes:
+        """The Prometheus text exposition."""
+        return generate_latest(self.registry)

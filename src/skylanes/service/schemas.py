@@ -1,0 +1,256 @@
+"""Request and response bodies, one model per direction (``...In`` / ``...Public``).
+
+Limits here are part of the API contract: they bound the work one request can ask for.
+Times are integer steps or ISO 8601 instants (UTC when no offset is given); responses
+give both, as ``{"step": 120, "time": "2026-12-13T21:02:00Z"}``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [
+    "MAX_CONSTRAINTS",
+    "MAX_GROUPS",
+    "MAX_GROUP_SIZE",
+    "MAX_PATH_VERTICES",
+    "ConflictPublic",
+    "DeliveryIn",
+    "GroupOperationIn",
+    "HealthPublic",
+    "OccupancyPublic",
+    "OperationList",
+    "OperationPublic",
+    "OperatorCreated",
+    "OperatorIn",
+    "OperatorPublic",
+    "OperatorUpdate",
+    "PathOperationIn",
+    "RejectionPublic",
+    "StateIn",
+]
+
+MAX_GROUPS = 32
+MAX_GROUP_SIZE = 256
+MAX_CONSTRAINTS = 64
+MAX_PATH_VERTICES = 20_001
+MAX_STEP = 2**40
+
+Step = Annotated[int, Field(ge=0, le=MAX_STEP, description="a time step")]
+Steps = Annotated[int, Field(ge=0, le=MAX_STEP, description="a number of steps")]
+Vertex = Annotated[int, Field(ge=0, le=2**31 - 1, description="a unit-graph vertex id")]
+When = Annotated[
+    Step | dt.datetime,
+    Field(description="an integer step or an ISO 8601 instant (UTC unless an offset is given)"),
+]
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class PathIn(_In):
+    """A proposed trajectory: a vertex per step from ``departure`` on."""
+
+    departure: When
+    vertices: list[Vertex] = Field(min_length=1, max_length=MAX_PATH_VERTICES)
+    ground: list[bool] | None = Field(
+        None,
+        max_length=MAX_PATH_VERTICES - 1,
+        description="per step: stands on the ground (only where it does not move)",
+    )
+
+
+class PathOperationIn(_In):
+    """``Request(path)``: validated as VALIDATE_PATH."""
+
+    path: PathIn
+
+
+class MaxFlightIn(_In):
+    """At most ``steps`` of flight from group ``start`` to group ``end``."""
+
+    type: Literal["max_flight"]
+    start: Annotated[int, Field(ge=0, lt=MAX_GROUPS)]
+    end: Annotated[int, Field(ge=0, lt=MAX_GROUPS)]
+    steps: Steps
+
+
+class DeadlineIn(_In):
+    """Reach group ``group`` no later than ``at``."""
+
+    type: Literal["deadline"]
+    group: Annotated[int, Field(ge=0, lt=MAX_GROUPS)]
+    at: When
+
+
+class DwellIn(_In):
+    """Stay ``steps`` at the vertex of group ``group`` (on the ground, or hovering)."""
+
+    type: Literal["dwell"]
+    group: Annotated[int, Field(ge=0, lt=MAX_GROUPS)]
+    steps: Annotated[int, Field(ge=0, le=86_400)]
+    ground: bool = True
+
+
+ConstraintIn = Annotated[MaxFlightIn | DeadlineIn | DwellIn, Field(discriminator="type")]
+
+
+class GroupOperationIn(_In):
+    """``Request(WG)``: one vertex of each group, in order, under the constraints."""
+
+    waypoint_groups: list[
+        Annotated[list[Vertex], Field(min_length=1, max_length=MAX_GROUP_SIZE)]
+    ] = Field(min_length=2, max_length=MAX_GROUPS)
+    earliest_departure: When | None = Field(None, description="default: the next step")
+    constraints: list[ConstraintIn] = Field(default_factory=list, max_length=MAX_CONSTRAINTS)
+    horizon_steps: Annotated[int, Field(ge=1, le=86_400)] | None = Field(
+        None, description="cap on the whole flight, in steps from the earliest departure"
+    )
+
+
+class DeliveryIn(_In):
+    """The UAS-ECDS delivery request (paper Section IV): warehouses, client, chargers."""
+
+    client: Vertex
+    start_warehouses: list[Vertex] = Field(min_length=1, max_length=MAX_GROUP_SIZE)
+    final_warehouses: list[Vertex] = Field(min_length=1, max_length=MAX_GROUP_SIZE)
+    chargers: list[Vertex] = Field(default_factory=list, max_length=MAX_GROUP_SIZE)
+    earliest_departure: When | None = Field(None, description="default: the next step")
+    max_time_client: Annotated[int, Field(ge=1, le=86_400)]
+    max_time_wf: Annotated[int, Field(ge=1, le=86_400)]
+    battery: Annotated[int, Field(ge=1, le=86_400)]
+    charge_time: Annotated[int, Field(ge=0, le=86_400)] = 0
+
+
+class TimeStamp(BaseModel):
+    """A step and the instant it starts."""
+
+    step: int
+    time: str
+
+
+class VisitPublic(BaseModel):
+    """Where and when the flight visits one waypoint group."""
+
+    group: int
+    vertex: int
+    arrival: TimeStamp
+    departure: TimeStamp
+
+
+class TrajectoryPublic(BaseModel):
+    """The approved trajectory: the unit vertex at each step from the departure."""
+
+    departure: TimeStamp
+    arrival: TimeStamp
+    vertices: list[int]
+    ground: list[bool]
+
+
+class OperationPublic(BaseModel):
+    """An operation as its operator sees it."""
+
+    id: str
+    operator: str
+    kind: Literal["path", "groups", "delivery"]
+    state: Literal["accepted", "activated", "ended"]
+    end_reason: str | None = None
+    trajectory: TrajectoryPublic
+    visits: list[VisitPublic]
+    delivery_case: int | None = None
+    created_at: dt.datetime
+
+
+class OperationList(BaseModel):
+    """A page of operations."""
+
+    operations: list[OperationPublic]
+    count: int
+
+
+class ConflictPublic(BaseModel):
+    """The first conflict: at ``step`` the ``resource`` is blocked by ``blocking_resource``."""
+
+    step: int
+    time: str
+    resource: int
+    blocking_resource: int
+    held_by_same_operator: bool
+    holder_operation: str | None = Field(
+        None, description="the blocking operation's id, given only when it is the caller's"
+    )
+
+
+class RejectionPublic(BaseModel):
+    """Why a request was rejected (HTTP 409)."""
+
+    detail: str
+    reason: str
+    kind: str
+    conflict: ConflictPublic | None = None
+
+
+class StateIn(_In):
+    """A state change (ASTM F3548 naming): ``accepted -> activated -> ended``."""
+
+    state: Literal["activated", "ended"]
+
+
+class OperatorIn(_In):
+    """A new operator."""
+
+    name: str = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.@-]+$")
+    role: Literal["operator", "admin"] = "operator"
+
+
+class OperatorUpdate(_In):
+    """Enable or disable an operator."""
+
+    disabled: bool
+
+
+class OperatorPublic(BaseModel):
+    """An operator (never its key)."""
+
+    id: int
+    name: str
+    role: str
+    disabled: bool
+    created_at: dt.datetime
+
+
+class OperatorCreated(OperatorPublic):
+    """A new operator with its API key, shown this once."""
+
+    api_key: str
+
+
+class OccupancyStep(BaseModel):
+    """Resources in use during one step."""
+
+    step: int
+    time: str
+    resources: list[int]
+
+
+class OccupancyPublic(BaseModel):
+    """Resources in use per step (edge ids ``0 .. E-1``, hover points ``E + v``)."""
+
+    now: TimeStamp
+    n_edges: int
+    steps: list[OccupancyStep]
+
+
+class HealthPublic(BaseModel):
+    """Liveness and a few facts."""
+
+    status: Literal["ok"]
+    now: TimeStamp
+    operations_in_airspace: int
+    hover: str
+    semantics: str
+    step_seconds: float

@@ -1,0 +1,42 @@
+"""Service settings: read from ``SKYLANES_*`` environment variables or given explicitly.
+
+Only the CLI and the service read the environment; everything below the service takes the
+frozen values it is handed.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["DEFAULT_DB_URL", "ServiceSettings"]
+
+DEFAULT_DB_URL = "sqlite:///skylanes.db"
+
+
+class ServiceSettings(BaseSettings):
+    """What the USS serves and how.
+
+    Every field can be set by the environment variable ``SKYLANES_<FIELD>`` (for example
+    ``SKYLANES_DB_URL``); ``skylanes serve`` sets them from its options.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="SKYLANES_", frozen=True, extra="ignore")
+
+    map: str = Field("helsinki", description="map source (as for `skylanes graph-stats`)")
+    d: float = Field(10.0, gt=0, description="safety distance and unit-edge length, metres")
+    crop: bool = Field(default=False, description="crop the map to its recorded bounds")
+    db_url: str = Field(DEFAULT_DB_URL, description="SQLAlchemy database URL")
+    hover: Literal["free", "reserved"] = "reserved"
+    semantics: Literal["paper", "skylanes"] = Field(
+        "skylanes", description="paper: take off at t_s; skylanes: may wait on the ground"
+    )
+    step_seconds: float = Field(1.0, gt=0, le=3600, description="length of a time step")
+    default_horizon_steps: int = Field(3600, ge=1, description="search horizon by default")
+    max_horizon_steps: int = Field(86_400, ge=1)
+    max_lead_steps: int = Field(7 * 86_400, ge=1, description="how far ahead one may plan")
+    max_body_bytes: int = Field(1 << 20, ge=1024)
+    max_occupancy_steps: int = Field(3600, ge=1)
+    max_page: int = Field(1000, ge=1)

@@ -1,0 +1,151 @@
+"""The operations API: approve, reject with the first conflict, plan groups, life cycle."""
+
+from __future__ import annotations
+
+from skylanes.service.db import make_engine, make_sessionmaker
+from skylanes.service.security import parse_key
+
+from .conftest import EPOCH, Harness
+from .helpers import separation_violations, trajectories_of, unit_path
+
+
+def _path_body(departure: int | str, vertices: list[int]) -> dict:
+    return {"path": {"departure": departure, "vertices": vertices}}
+
+
+def test_path_is_approved_then_a_crossing_path_is_rejected_with_its_conflict(uss: Harness):
+    route = unit_path(uss.unit, 0, 3)
+    r = uss.post("alice", "/v1/operations", _path_body(20, route))
+    assert r.status_code == 201, r.text
+    op = r.json()
+    assert op["state"] == "accepted"
+    assert op["kind"] == "path"
+    assert op["operator"] == "alice"
+    assert op["trajectory"]["departure"] == {"step": 20, "time": "2026-12-01T12:00:20Z"}
+    assert op["trajectory"]["arrival"]["step"] == 20 + len(route) - 1
+    assert op["trajectory"]["vertices"] == route
+
+    # bob flies the same street head-on: rejected, the conflict names step and resource
+    back = route[::-1]
+    r = uss.post("bob", "/v1/operations", _path_body(20, back))
+    assert r.status_code == 409, r.text
+    rej = r.json()
+    assert rej["reason"] == "conflict"
+    c = rej["conflict"]
+    assert 20 <= c["step"] <= op["trajectory"]["arrival"]["step"]
+    assert c["held_by_same_operator"] is False
+    assert c["holder_operation"] is None  # another operator's id is not disclosed
+    assert 0 <= c["resource"] < uss.unit.n_edges + uss.unit.n_vertices
+
+    # alice herself conflicting with her own flight learns which one
+    r = uss.post("alice", "/v1/operations", _path_body(20, back))
+    assert r.status_code == 409
+    assert r.json()["conflict"]["held_by_same_operator"] is True
+    assert r.json()["conflict"]["holder_operation"] == op["id"]
+
+
+def test_iso_times_round_departures_up(uss: Harness):
+    route = unit_path(uss.unit, 0, 1)
+    r = uss.post("alice", "/v1/operations", _path_body("2026-12-01T12:00:30.2Z", route))
+    assert r.status_code == 201, r.text
+    assert r.json()["trajectory"]["departure"]["step"] == 31
+
+
+def test_waypoint_groups_are_planned_in_order_and_avoid_traffic(uss: Harness):
+    # background traffic on the bottom street
+    for t in range(11, 30, 2):
+        uss.post("bob", "/v1/operations", _path_body(t, unit_path(uss.unit, 3, 0)))
+    body = {
+        "waypoint_groups": [[0, 4], [5, 6], [15]],
+        "earliest_departure": 12,
+        "constraints": [{"type": "max_flight", "start": 0, "end": 2, "steps": 200}],
+    }
+    r = uss.post("alice", "/v1/operations", body)
+    assert r.status_code == 201, r.text
+    op = r.json()
+    assert op["kind"] == "groups"
+    visits = op["visits"]
+    assert [v["group"] for v in visits] == [0, 1, 2]
+    assert visits[0]["vertex"] in (0, 4)
+    assert visits[1]["vertex"] in (5, 6)
+    assert visits[2]["vertex"] == 15
+    assert op["trajectory"]["departure"]["step"] >= 12
+    verts = op["trajectory"]["vertices"]
+    t0 = op["trajectory"]["departure"]["step"]
+    for v in visits:
+        assert verts[v["arrival"]["step"] - t0] == v["vertex"]
+    everyone = uss.get("bob", "/v1/operations").json()["operations"] + [op]
+    assert separation_violations(uss.unit, trajectories_of(everyone)) == 0
+
+
+def test_unreachable_groups_are_rejected_with_a_reason(uss: Harness):
+    body = {
+        "waypoint_groups": [[0], [15]],
+        "earliest_departure": 12,
+        "constraints": [{"type": "max_flight", "start": 0, "end": 1, "steps": 3}],
+    }
+    r = uss.post("alice", "/v1/operations", body)
+    assert r.status_code == 409
+    assert r.json()["reason"] in ("constraint", "no_path", "horizon")
+    assert r.json()["conflict"] is None
+
+
+def test_life_cycle_and_cancel_releases_resources(uss: Harness):
+    route = unit_path(uss.unit, 0, 3)
+    op = uss.post("alice", "/v1/operations", _path_body(20, route)).json()
+    oid = op["id"]
+    h = uss.as_("alice")
+    r = uss.client.patch(f"/v1/operations/{oid}", json={"state": "activated"}, headers=h)
+    assert r.status_code == 200
+    assert r.json()["state"] == "activated"
+    # the reverse is not a life-cycle step
+    r = uss.client.patch(f"/v1/operations/{oid}", json={"state": "accepted"}, headers=h)
+    assert r.status_code == 422
+    assert uss.post("bob", "/v1/operations", _path_body(20, route[::-1])).status_code == 409
+    r = uss.client.delete(f"/v1/operations/{oid}", headers=h)
+    assert r.status_code == 200
+    assert (r.json()["state"], r.json()["end_reason"]) == ("ended", "cancelled")
+    # now the space is free, and an ended operation cannot be cancelled again
+    assert uss.post("bob", "/v1/operations", _path_body(20, route[::-1])).status_code == 201
+    r = uss.client.delete(f"/v1/operations/{oid}", headers=h)
+    assert r.status_code == 409
+    assert r.json()["reason"] == "invalid_transition"
+
+
+def test_listing_filters_by_state_and_time(uss: Harness):
+    a = uss.post("alice", "/v1/operations", _path_body(20, unit_path(uss.unit, 0, 1))).json()
+    b = uss.post("alice", "/v1/operations", _path_body(200, unit_path(uss.unit, 0, 1))).json()
+    uss.post("bob", "/v1/operations", _path_body(20, unit_path(uss.unit, 12, 13)))
+    uss.client.delete(f"/v1/operations/{a['id']}", headers=uss.as_("alice"))
+    ids = lambda r: [o["id"] for o in r.json()["operations"]]  # noqa: E731
+    assert ids(uss.get("alice", "/v1/operations")) == [a["id"], b["id"]]
+    assert ids(uss.get("alice", "/v1/operations", state="ended")) == [a["id"]]
+    assert ids(uss.get("alice", "/v1/operations", **{"from": 100})) == [b["id"]]
+    assert ids(uss.get("alice", "/v1/operations", to="2026-12-01T12:01:00Z")) == [a["id"]]
+    assert ids(uss.get("alice", "/v1/operations", limit=1, offset=1)) == [b["id"]]
+
+
+def test_past_steps_are_refused_and_the_clock_moves(uss: Harness):
+    route = unit_path(uss.unit, 0, 1)
+    r = uss.post("alice", "/v1/operations", _path_body(5, route))
+    assert r.status_code == 422
+    assert "past" in r.json()["detail"]
+    uss.clock.step = 100
+    r = uss.post("alice", "/v1/operations", {"waypoint_groups": [[0], [1]]})
+    assert r.status_code == 201, r.text
+    assert r.json()["trajectory"]["departure"]["step"] >= 101  # default: the next step
+
+
+def test_only_the_hash_of_a_key_is_stored(uss: Harness):
+    engine = make_engine(uss.db_url)
+    try:
+        with make_sessionmaker(engine)() as s:
+            from skylanes.service.db import OperatorRow
+
+            rows = s.query(OperatorRow).all()
+    finally:
+        engine.dispose()
+    secrets = {parse_key(k)[1] for k in uss.keys.values()}  # type: ignore[index]
+    stored = {getattr(r, c.name) for r in rows for c in OperatorRow.__table__.columns}
+    assert not secrets & {str(v) for v in stored}
+    assert EPOCH.year == 2026
