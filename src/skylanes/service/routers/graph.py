@@ -6,7 +6,9 @@ import json
 from functools import cache
 from typing import TYPE_CHECKING
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, HTTPException, Response, status
+
+from skylanes.errors import SkylanesError
 
 from skylanes.graph import unit_graph_geojson
 from skylanes.service.deps import UssDep
@@ -27,9 +29,16 @@ def _geojson(unit: UnitGraph) -> bytes:
 @router.get(
     "/graph",
     response_class=Response,
-    responses={200: {"content": {"application/geo+json": {}}, "description": "GeoJSON"}},
+    responses={
+        200: {"content": {"application/geo+json": {}}, "description": "GeoJSON"},
+        409: {"description": "the map has no geographic reference (a synthetic grid)"},
+    },
     summary="The unit graph: vertices and directed unit edges with their ids",
 )
 def graph(uss: UssDep) -> Response:
     """The flight graph (no key needed: it is public)."""
-    return Response(_geojson(uss.unit), media_type="application/geo+json")
+    try:
+        body = _geojson(uss.unit)
+    except SkylanesError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    return Response(body, media_type="application/geo+json")

@@ -1,0 +1,124 @@
+"""Deliveries, occupancy, graph, health, metrics, and the limits on bad input."""
+
+from __future__ import annotations
+
+import json
+
+from skylanes.graph import build_unit_graph, load_map
+
+from .conftest import Harness
+from .helpers import unit_path
+
+
+def test_delivery_reports_the_case_used(uss: Harness):
+    body = {
+        "client": 15,
+        "start_warehouses": [0],
+        "final_warehouses": [0, 3],
+        "earliest_departure": 12,
+        "max_time_client": 300,
+        "max_time_wf": 600,
+        "battery": 1000,
+    }
+    r = uss.post("alice", "/v1/deliveries", body)
+    assert r.status_code == 201, r.text
+    op = r.json()
+    assert op["kind"] == "delivery"
+    assert op["delivery_case"] == 1  # the battery allows the direct round trip
+    assert [v["vertex"] for v in op["visits"]][1] == 15
+    # a battery too small and no chargers: rejected with a reason
+    r = uss.post("alice", "/v1/deliveries", {**body, "battery": 5})
+    assert r.status_code == 409
+    assert r.json()["kind"] == "delivery"
+    # start warehouses must be final warehouses too
+    r = uss.post("alice", "/v1/deliveries", {**body, "final_warehouses": [3]})
+    assert r.status_code == 422
+
+
+def test_occupancy_shows_what_an_operation_holds(uss: Harness):
+    route = unit_path(uss.unit, 0, 1)
+    uss.post("alice", "/v1/operations", {"path": {"departure": 20, "vertices": route}})
+    r = uss.get("bob", "/v1/airspace/occupancy", **{"from": 19, "to": 25})
+    assert r.status_code == 200
+    occ = r.json()
+    assert occ["now"]["step"] == 10
+    steps = {s["step"]: s["resources"] for s in occ["steps"]}
+    assert steps[19] == []
+    for i in range(len(route) - 1):
+        assert steps[20 + i] == [uss.unit.find_edge(route[i], route[i + 1])]
+    assert uss.get("bob", "/v1/airspace/occupancy", **{"from": 0, "to": 10**6}).status_code == 422
+    assert uss.get("bob", "/v1/airspace/occupancy", **{"from": 30, "to": 20}).status_code == 422
+
+
+def test_graph_is_geojson_in_wgs84(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from skylanes.service import ServiceSettings, create_app
+    from tests.conftest import small_osm_xml
+
+    osm = tmp_path / "small.osm"
+    osm.write_text(small_osm_xml())
+    settings = ServiceSettings(map=str(osm), db_url=f"sqlite:///{tmp_path / 'g.db'}")
+    with TestClient(create_app(settings)) as client:
+        g = client.get("/v1/graph")
+    assert g.status_code == 200
+    assert g.headers["content-type"].startswith("application/geo+json")
+    features = json.loads(g.content)["features"]
+    assert len(features) > 0
+    lon, lat = features[0]["geometry"]["coordinates"][0][:2]
+    assert 24.9 < lon < 25.0
+    assert 60.1 < lat < 60.2
+
+
+def test_graph_health_and_metrics(uss: Harness):
+    g = uss.client.get("/v1/graph")
+    assert g.status_code == 409  # a synthetic grid has no CRS
+    assert "CRS" in g.json()["detail"]
+    h = uss.client.get("/healthz").json()
+    assert (h["status"], h["now"]["step"], h["hover"]) == ("ok", 10, "reserved")
+    route = unit_path(uss.unit, 0, 1)
+    uss.post("alice", "/v1/operations", {"path": {"departure": 20, "vertices": route}})
+    uss.post("bob", "/v1/operations", {"path": {"departure": 20, "vertices": route[::-1]}})
+    text = uss.client.get("/metrics").text
+    assert 'skylanes_approvals_total{kind="path"} 1.0' in text
+    assert 'skylanes_rejections_total{kind="path",reason="conflict"} 1.0' in text
+    assert 'skylanes_planning_seconds_count{kind="path"} 2.0' in text
+    assert 'route="/v1/operations",status="201"' in text
+
+
+def test_bad_input_gets_4xx_with_a_reason(uss: Harness):
+    post = lambda body: uss.post("alice", "/v1/operations", body)  # noqa: E731
+    assert post({"waypoint_groups": [[0]] * 40}).status_code == 422  # too many groups
+    assert post({"waypoint_groups": [[0]]}).status_code == 422  # one group
+    assert post({"waypoint_groups": [[0], []]}).status_code == 422  # an empty group
+    assert post({"waypoint_groups": [[0], [10**6]]}).status_code == 422  # unknown vertex
+    assert post({"path": {"departure": 20, "vertices": [0, 15]}}).status_code == 422  # no edge
+    assert post({"path": {"departure": 10**9, "vertices": [0]}}).status_code == 422  # too far
+    assert post({"path": {"departure": 20}, "waypoint_groups": [[0], [1]]}).status_code == 422
+    r = post({"waypoint_groups": [[0], [1]], "constraints": [{"type": "warp"}]})
+    assert r.status_code == 422
+    r = uss.client.post(
+        "/v1/operations",
+        content=b"{not json",
+        headers={**uss.as_("alice"), "content-type": "application/json"},
+    )
+    assert r.status_code == 422
+    big = {"path": {"departure": 20, "vertices": [0] * 600_000}}
+    r = uss.post("alice", "/v1/operations", big)
+    assert r.status_code == 413
+    assert "bytes" in r.json()["detail"]
+
+
+def test_a_database_made_for_other_settings_is_refused(uss: Harness):
+    import pytest
+
+    from skylanes.service import ServiceSettings, create_app
+    from skylanes.service.core import ServiceStateError
+
+    other = build_unit_graph(load_map("grid:2x2:40"), d=10.0)
+    with pytest.raises(ServiceStateError, match="graph"):
+        create_app(ServiceSettings(db_url=uss.db_url), unit=other, clock=uss.clock)
+    with pytest.raises(ServiceStateError, match="hover"):
+        create_app(
+            ServiceSettings(db_url=uss.db_url, hover="free"), unit=uss.unit, clock=uss.clock
+        )
