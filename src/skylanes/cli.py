@@ -9,14 +9,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
 from skylanes import __version__
-from skylanes.errors import ParameterError, SkylanesError
+from skylanes.errors import SkylanesError
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence

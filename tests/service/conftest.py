@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
-import glob
 import os
 import pwd
 import shutil
@@ -27,8 +26,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from skylanes.graph import build_unit_graph, load_map
-from skylanes.service import ServiceSettings, create_app
-from skylanes.service import crud
+from skylanes.service import ServiceSettings, create_app, crud
 from skylanes.service.db import make_engine, make_sessionmaker
 
 if TYPE_CHECKING:
@@ -58,8 +56,8 @@ def _pg_bin(name: str) -> str | None:
     found = shutil.which(name)
     if found:
         return found
-    for cand in sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"), reverse=True):
-        return cand
+    for cand in sorted(Path("/usr/lib/postgresql").glob(f"*/bin/{name}"), reverse=True):
+        return str(cand)
     return None
 
 
@@ -113,7 +111,9 @@ def postgres_url() -> Iterator[str]:
         deadline = time.monotonic() + 30
         while True:
             try:
-                psycopg.connect(f"host=127.0.0.1 port={port} user=postgres dbname=postgres").close()
+                psycopg.connect(
+                    f"host=127.0.0.1 port={port} user=postgres dbname=postgres"
+                ).close()
                 break
             except psycopg.OperationalError:
                 if time.monotonic() > deadline or server.poll() is not None:

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from collections import deque
-from typing import Any
-
-import pandas as pd
+from typing import TYPE_CHECKING, Any
 
 from skylanes.schedule import schedule_table
 from skylanes.trajectory import Trajectory
 from skylanes.verify import check_separation
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def unit_path(unit: Any, a: int, b: int) -> list[int]:

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import pytest
 
-from .conftest import Harness
 from .helpers import unit_path
+
+if TYPE_CHECKING:
+    from .conftest import Harness
 
 
 @pytest.mark.parametrize(
@@ -69,4 +73,7 @@ def test_only_admins_manage_operators(uss: Harness):
     uss.client.patch(f"/v1/operators/{carol['id']}", json={"disabled": False}, headers=h)
     me = uss.client.get("/v1/operators/me", headers={"Authorization": f"Bearer {key}"})
     assert me.status_code == 200
-    assert uss.client.patch("/v1/operators/999", json={"disabled": True}, headers=h).status_code == 404
+    assert (
+        uss.client.patch("/v1/operators/999", json={"disabled": True}, headers=h).status_code
+        == 404
+    )

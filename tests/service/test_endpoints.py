@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+from typing import TYPE_CHECKING
 
 from skylanes.graph import build_unit_graph, load_map
 
-from .conftest import Harness
 from .helpers import unit_path
+
+if TYPE_CHECKING:
+    from .conftest import Harness
 
 
 def test_delivery_reports_the_case_used(uss: Harness):

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from skylanes.errors import ParameterError
 from skylanes.service.settings import DEFAULT_DB_URL
+
+if TYPE_CHECKING:
+    import argparse
 
 __all__ = ["COMMANDS", "add_parsers"]
 
@@ -63,8 +65,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         raise ParameterError(msg) from exc
     app = create_app(settings)
     print(
-        f"skylanes USS on http://{args.host}:{args.port} (docs at /docs), "
-        f"database {args.db}",
+        f"skylanes USS on http://{args.host}:{args.port} (docs at /docs), database {args.db}",
         file=sys.stderr,
         flush=True,
     )
@@ -83,7 +84,9 @@ def _cmd_operators(args: argparse.Namespace) -> int:
                 role = "admin" if args.admin else "operator"
                 row, key = crud.create_operator(s, name=args.name, role=role)
                 if args.json:
-                    print(json.dumps({"id": row.id, "name": row.name, "role": role, "api_key": key}))
+                    print(
+                        json.dumps({"id": row.id, "name": row.name, "role": role, "api_key": key})
+                    )
                 else:
                     print(f"operator {row.name!r} (id {row.id}, {role}); its API key, shown once:")
                     print(key)

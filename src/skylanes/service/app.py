@@ -13,10 +13,9 @@ Examples
 from __future__ import annotations
 
 import contextlib
-import datetime as dt
 import json
 import logging
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from fastapi import FastAPI, Request, status
 from fastapi.responses import JSONResponse
@@ -30,6 +29,7 @@ from skylanes.service.routers import airspace, deliveries, graph, health, operat
 from skylanes.service.settings import ServiceSettings
 
 if TYPE_CHECKING:
+    import datetime as dt
     from collections.abc import AsyncIterator, Callable
 
     from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -88,10 +88,11 @@ class _Guard:
             return message
 
         try:
-            if too_big:
-                raise _TooLargeError
-            await self.app(scope, receive_limited, send_counted)
+            if not too_big:
+                await self.app(scope, receive_limited, send_counted)
         except _TooLargeError:
+            too_big = True
+        if too_big:
             response = JSONResponse(
                 {"detail": f"request body over {self.max_body} bytes"},
                 status_code=status.HTTP_413_CONTENT_TOO_LARGE,
@@ -133,6 +134,7 @@ def create_app(
         unit = open_flight_graph(settings.map, d=settings.d, crop=settings.crop)
     engine = make_engine(settings.db_url)
     uss = Uss(settings, unit, engine, make_sessionmaker(engine), clock=clock)
+
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         yield
@@ -174,5 +176,3 @@ def create_app(
 
     logger.info("USS ready: %s, %s", unit.source, settings.db_url)
     return app
-
-

@@ -16,6 +16,7 @@ The epoch is fixed when the database is created.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import logging
 import math
@@ -222,7 +223,12 @@ class Uss:
 
     # -- planning --------------------------------------------------------------------------
     def submit_path(
-        self, actor: Actor, *, departure: int, vertices: list[int], ground: list[bool] | None,
+        self,
+        actor: Actor,
+        *,
+        departure: int,
+        vertices: list[int],
+        ground: list[bool] | None,
         request: dict[str, Any],
     ) -> OperationRow | UssRejection:
         """VALIDATE_PATH: approve and store an operator's trajectory, or reject it."""
@@ -244,13 +250,21 @@ class Uss:
 
         def run() -> Plan | Rejection:
             group_request = build(op, self.airspace.now)
-            self._check_lead(group_request.earliest_departure, self.airspace.now, "earliest departure")
-            return fast_plan(self.airspace, group_request, semantics=semantics, default_horizon=horizon)
+            self._check_lead(
+                group_request.earliest_departure, self.airspace.now, "earliest departure"
+            )
+            return fast_plan(
+                self.airspace, group_request, semantics=semantics, default_horizon=horizon
+            )
 
         return self._submit(actor, "groups", op, run, request)
 
     def submit_delivery(
-        self, actor: Actor, *, build: Callable[[str, int], DeliveryRequest], request: dict[str, Any]
+        self,
+        actor: Actor,
+        *,
+        build: Callable[[str, int], DeliveryRequest],
+        request: dict[str, Any],
     ) -> OperationRow | UssRejection:
         """The UAS-ECDS delivery: the paper's four cases in order, planned with ``fast``."""
         op = str(uuid.uuid4())
@@ -295,7 +309,12 @@ class Uss:
             plan: Plan = answer  # type: ignore[assignment]
             tr = plan.trajectory
             visits = [
-                {"group": v.group, "vertex": v.vertex, "arrival": v.arrival, "departure": v.departure}
+                {
+                    "group": v.group,
+                    "vertex": v.vertex,
+                    "arrival": v.arrival,
+                    "departure": v.departure,
+                }
                 for v in plan.visits
             ]
             try:
@@ -368,14 +387,12 @@ class Uss:
                 s, row=row, state=state, end_reason=reason if state == "ended" else None
             )
             if state == "ended":
-                try:
+                with contextlib.suppress(UnknownOperationError):  # landed: nothing to free
                     self.airspace.release(operation_id)
-                except UnknownOperationError:
-                    pass  # landed already: nothing left to free
                 self.metrics.in_airspace.set(len(self.airspace.operations))
             return row
 
-    def list(self, actor: Actor, **filters: Any) -> list[OperationRow]:  # noqa: ANN401
+    def list_operations(self, actor: Actor, **filters: Any) -> list[OperationRow]:  # noqa: ANN401
         """The actor's operations (filters as :func:`crud.list_operations`)."""
         with self.sessions() as s:
             return list(crud.list_operations(s, operator_id=actor.id, **filters))

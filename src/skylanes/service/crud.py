@@ -54,7 +54,9 @@ def set_meta(session: Session, *, key: str, value: str) -> None:
         row.value = value
 
 
-def create_operator(session: Session, *, name: str, role: str = "operator") -> tuple[OperatorRow, str]:
+def create_operator(
+    session: Session, *, name: str, role: str = "operator"
+) -> tuple[OperatorRow, str]:
     """Create an operator; returns the row and its API key (shown once, never stored).
 
     Raises
@@ -91,7 +93,9 @@ def list_operators(session: Session) -> Sequence[OperatorRow]:
     return session.scalars(select(OperatorRow).order_by(OperatorRow.id)).all()
 
 
-def set_operator_disabled(session: Session, *, operator_id: int, disabled: bool) -> OperatorRow | None:
+def set_operator_disabled(
+    session: Session, *, operator_id: int, disabled: bool
+) -> OperatorRow | None:
     """Disable or enable an operator; ``None`` if there is no such operator."""
     row = session.get(OperatorRow, operator_id)
     if row is None:

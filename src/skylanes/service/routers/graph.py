@@ -9,7 +9,6 @@ from typing import TYPE_CHECKING
 from fastapi import APIRouter, HTTPException, Response, status
 
 from skylanes.errors import SkylanesError
-
 from skylanes.graph import unit_graph_geojson
 from skylanes.service.deps import UssDep
 

@@ -28,10 +28,12 @@ __all__ = ["rejection_response", "router"]
 
 router = APIRouter(prefix="/v1/operations", tags=["operations"])
 
-REJECTED = {
+REJECTED: dict[int | str, dict[str, Any]] = {
     status.HTTP_409_CONFLICT: {"model": RejectionPublic, "description": "rejected: no plan"}
 }
-NOT_FOUND = {status.HTTP_404_NOT_FOUND: {"description": "no such operation of yours"}}
+NOT_FOUND: dict[int | str, dict[str, Any]] = {
+    status.HTTP_404_NOT_FOUND: {"description": "no such operation of yours"}
+}
 
 
 def rejection_response(rejection: UssRejection) -> JSONResponse:
@@ -40,7 +42,7 @@ def rejection_response(rejection: UssRejection) -> JSONResponse:
         detail=rejection.message,
         reason=rejection.reason,
         kind=rejection.kind,
-        conflict=rejection.conflict,  # type: ignore[arg-type]
+        conflict=rejection.conflict,
     )
     return JSONResponse(status_code=status.HTTP_409_CONFLICT, content=body.model_dump())
 
@@ -121,7 +123,7 @@ def list_operations(
     offset: Annotated[int, Query(ge=0, le=MAX_STEP)] = 0,
 ) -> Any:  # noqa: ANN401
     """Your operations in approval order, filtered by state and by the time they fly."""
-    rows = uss.list(
+    rows = uss.list_operations(
         actor,
         state=state,
         from_step=None if from_ is None else uss.to_step(from_, round_up=False),
@@ -162,9 +164,7 @@ def _change(uss: Uss, actor: Actor, operation_id: str, state: str, reason: str |
     responses={**NOT_FOUND, status.HTTP_409_CONFLICT: {"description": "not allowed now"}},
     summary="Change state: accepted -> activated -> ended",
 )
-def change_state(
-    operation_id: str, body: StateIn, uss: UssDep, actor: CallerDep
-) -> Any:  # noqa: ANN401
+def change_state(operation_id: str, body: StateIn, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
     """Activate (take-off) or end an operation of yours; ending frees what it still holds."""
     reason = "completed" if body.state == "ended" else None
     return _change(uss, actor, operation_id, body.state, reason)

@@ -1,0 +1,64 @@
+"""A real ``skylanes serve`` process for the tests that need one (crash, concurrency)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+
+from .conftest import _free_port
+
+
+@dataclass
+class Server:
+    """A server process on a local port."""
+
+    proc: subprocess.Popen[bytes]
+    url: str
+
+    def kill(self) -> None:
+        """SIGKILL: no shutdown code runs."""
+        os.kill(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(10)
+        if self.proc.poll() is None:
+            self.kill()
+
+
+def start_server(db_url: str, *, map_: str = "grid:4x4:40", **options: Any) -> Server:
+    """Start ``skylanes serve`` and wait until ``/healthz`` answers."""
+    port = _free_port()
+    args = [sys.executable, "-m", "skylanes.cli", "serve", map_, "--db", db_url]
+    args += ["--port", str(port)]
+    for k, v in options.items():
+        args += [f"--{k.replace('_', '-')}", str(v)]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        if proc.poll() is not None:
+            err = proc.stderr.read().decode() if proc.stderr else ""
+            msg = f"server exited with {proc.returncode}: {err}"
+            raise RuntimeError(msg)
+        try:
+            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                return Server(proc, url)
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            proc.kill()
+            msg = "server did not start within 60 s"
+            raise RuntimeError(msg)
+        time.sleep(0.1)
