@@ -100,6 +100,8 @@ def postgres_url() -> Iterator[str]:
             "listen_addresses=127.0.0.1",
             "-c",
             "max_connections=200",
+            "-c",
+            "fsync=off",  # a throwaway server: the skylanes process is what the tests kill
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -121,6 +123,13 @@ def postgres_url() -> Iterator[str]:
                 time.sleep(0.1)
         yield url
     finally:
+        pg_ctl = _pg_bin("pg_ctl")
+        if pg_ctl is not None:  # the data is thrown away: no shutdown checkpoint
+            subprocess.run(
+                [*run_as, pg_ctl, "stop", "-m", "immediate", "-D", str(data / "db")],
+                capture_output=True,
+                check=False,
+            )
         server.terminate()
         with contextlib.suppress(subprocess.TimeoutExpired):
             server.wait(10)

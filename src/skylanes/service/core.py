@@ -1,10 +1,12 @@
 """The USS core: one airspace, one lock, durable storage; no HTTP here.
 
-Every change of the airspace happens under one lock, in this order: plan (the planner
-allocates what it approves), commit the operation to storage, answer. If the commit fails,
-the allocation is released, so the airspace never holds what storage does not. Two
-requests can therefore never both win the same space-time resource, and an operation is
-durable before anyone is told it was approved.
+Every change of the airspace happens under one lock: planning (the planner allocates what
+it approves) is serialized, so two requests can never both win the same space-time
+resource. The approved operation is then committed to storage (outside the lock, so the
+next request plans while this one is written) and only then answered: an operation is
+durable before anyone is told it was approved. If the commit fails, the allocation is
+released and the request fails with a 5xx; until then, other requests see its resources
+as taken (a rejection in that window is against an allocation that did not last).
 
 On start-up the airspace is rebuilt from storage: every accepted or activated operation
 that has not landed is allocated again, in approval order, then the airspace advances to
@@ -44,10 +46,17 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.plans import Plan, Rejection
     from skylanes.requests import GroupRequest
-    from skylanes.service.db import OperationRow, OperatorRow
+    from skylanes.service.db import OperationRow
     from skylanes.service.settings import ServiceSettings
 
-__all__ = ["Actor", "ServiceStateError", "TransitionError", "Uss", "UssRejection"]
+__all__ = [
+    "Actor",
+    "KeyRecord",
+    "ServiceStateError",
+    "TransitionError",
+    "Uss",
+    "UssRejection",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -79,6 +88,20 @@ class Actor:
     def is_admin(self) -> bool:
         """Whether the operator manages operators."""
         return self.role == "admin"
+
+
+@dataclass(frozen=True)
+class KeyRecord:
+    """What authentication needs of an operator."""
+
+    id: int
+    name: str
+    role: str
+    key_hash: str
+    disabled: bool
+
+
+KEY_CACHE_SECONDS = 5.0
 
 
 @dataclass(frozen=True)
@@ -130,6 +153,7 @@ class Uss:
         self.clock = clock or _utcnow
         self.metrics = ServiceMetrics()
         self.lock = threading.Lock()
+        self._keys: dict[str, tuple[float, KeyRecord]] = {}
         self.epoch = self._check_meta()
         self.airspace = self._rebuild()
 
@@ -295,48 +319,46 @@ class Uss:
         departure: int | None = None,
         case: list[int | None] | None = None,
     ) -> OperationRow | UssRejection:
-        with self.lock:
+        with self.lock:  # plan and allocate: one request at a time
             now = self._advance()
             if departure is not None:
                 self._check_lead(departure, now, "departure")
             t0 = time.perf_counter()
             answer = run()
             self.metrics.planning.labels(kind).observe(time.perf_counter() - t0)
-            if not answer.approved:
-                rejection = self._rejection(actor, kind, answer)  # type: ignore[arg-type]
-                self.metrics.rejections.labels(kind, rejection.reason).inc()
-                return rejection
-            plan: Plan = answer  # type: ignore[assignment]
-            tr = plan.trajectory
-            visits = [
-                {
-                    "group": v.group,
-                    "vertex": v.vertex,
-                    "arrival": v.arrival,
-                    "departure": v.departure,
-                }
-                for v in plan.visits
-            ]
-            try:
-                with self.sessions() as s:
-                    row = crud.insert_operation(
-                        s,
-                        operation_id=op,
-                        operator_id=actor.id,
-                        kind=kind,
-                        t0=tr.t0,
-                        vertices=tr.vertices.tolist(),
-                        ground=tr.ground_flags.astype(int).tolist(),
-                        visits=visits,
-                        request=request,
-                        delivery_case=None if case is None else case[0],
-                    )
-            except BaseException:
+        if not answer.approved:
+            rejection = self._rejection(actor, kind, answer)  # type: ignore[arg-type]
+            self.metrics.rejections.labels(kind, rejection.reason).inc()
+            return rejection
+        plan: Plan = answer  # type: ignore[assignment]
+        tr = plan.trajectory
+        visits = [
+            {"group": v.group, "vertex": v.vertex, "arrival": v.arrival, "departure": v.departure}
+            for v in plan.visits
+        ]
+        # The commit runs outside the lock, so the next request plans while this one is
+        # written; nobody hears of the approval before the commit returns.
+        try:
+            with self.sessions() as s:
+                row = crud.insert_operation(
+                    s,
+                    operation_id=op,
+                    operator_id=actor.id,
+                    kind=kind,
+                    t0=tr.t0,
+                    vertices=tr.vertices.tolist(),
+                    ground=tr.ground_flags.astype(int).tolist(),
+                    visits=visits,
+                    request=request,
+                    delivery_case=None if case is None else case[0],
+                )
+        except BaseException:
+            with self.lock, contextlib.suppress(UnknownOperationError):
                 self.airspace.release(op)
-                raise
-            self.metrics.approvals.labels(kind).inc()
-            self.metrics.in_airspace.set(len(self.airspace.operations))
-            return row
+            raise
+        self.metrics.approvals.labels(kind).inc()
+        self.metrics.in_airspace.set(len(self.airspace.operations))
+        return row
 
     def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection:
         conflict = None
@@ -407,10 +429,28 @@ class Uss:
         return now, steps
 
     # -- auth ------------------------------------------------------------------------------
-    def operator_for_key(self, key_id: str) -> OperatorRow | None:
-        """The operator with key id ``key_id``, if any."""
+    def operator_for_key(self, key_id: str) -> KeyRecord | None:
+        """The operator with key id ``key_id``, if any.
+
+        Found keys are cached for :data:`KEY_CACHE_SECONDS`; changes made through the API
+        drop the cache at once, changes made by another process count within that time.
+        """
+        hit = self._keys.get(key_id)
+        if hit is not None and time.monotonic() - hit[0] < KEY_CACHE_SECONDS:
+            return hit[1]
         with self.sessions() as s:
-            return crud.get_operator_by_key_id(s, key_id=key_id)
+            row = crud.get_operator_by_key_id(s, key_id=key_id)
+        if row is None:
+            return None
+        record = KeyRecord(row.id, row.name, row.role, row.key_hash, row.disabled)
+        if len(self._keys) > 10_000:
+            self._keys.clear()
+        self._keys[key_id] = (time.monotonic(), record)
+        return record
+
+    def forget_keys(self) -> None:
+        """Drop the key cache (after a change of operators)."""
+        self._keys.clear()
 
     def session(self) -> Session:
         """A new storage session."""

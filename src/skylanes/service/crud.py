@@ -8,7 +8,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import select
+from sqlalchemy import insert, select
 from sqlalchemy.exc import IntegrityError
 
 from skylanes.errors import ParameterError
@@ -118,26 +118,31 @@ def insert_operation(
     request: dict[str, Any],
     delivery_case: int | None = None,
 ) -> OperationRow:
-    """Insert an accepted operation and commit it (durable when this returns)."""
+    """Insert an accepted operation and commit it (durable when this returns).
+
+    Returns a detached row holding the inserted values.
+    """
     now = dt.datetime.now(dt.UTC)
-    row = OperationRow(
-        id=operation_id,
-        operator_id=operator_id,
-        kind=kind,
-        state="accepted",
-        t0=t0,
-        t_end=t0 + len(vertices) - 1,
-        vertices=vertices,
-        ground=ground,
-        visits=visits,
-        request=request,
-        delivery_case=delivery_case,
-        created_at=now,
-        updated_at=now,
-    )
-    session.add(row)
+    values: dict[str, Any] = {
+        "id": operation_id,
+        "operator_id": operator_id,
+        "kind": kind,
+        "state": "accepted",
+        "end_reason": None,
+        "t0": t0,
+        "t_end": t0 + len(vertices) - 1,
+        "vertices": vertices,
+        "ground": ground,
+        "visits": visits,
+        "request": request,
+        "delivery_case": delivery_case,
+        "created_at": now,
+        "updated_at": now,
+    }
+    # a Core insert: the ORM's unit of work costs more than the write itself here
+    session.execute(insert(OperationRow), [values])
     session.commit()
-    return row
+    return OperationRow(**values)
 
 
 def get_operation(session: Session, *, operation_id: str) -> OperationRow | None:

@@ -40,3 +40,6 @@ class ServiceSettings(BaseSettings):
     max_body_bytes: int = Field(1 << 20, ge=1024)
     max_occupancy_steps: int = Field(3600, ge=1)
     max_page: int = Field(1000, ge=1)
+    worker_threads: int = Field(
+        8, ge=1, le=256, description="threads serving requests (planning is serialized)"
+    )

@@ -70,6 +70,7 @@ def update(operator_id: int, body: OperatorUpdate, uss: UssDep, admin: AdminDep)
         raise HTTPException(status.HTTP_409_CONFLICT, "an admin cannot disable itself")
     with uss.session() as s:
         row = crud.set_operator_disabled(s, operator_id=operator_id, disabled=body.disabled)
+    uss.forget_keys()
     if row is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no operator {operator_id}")
     return _public(row)

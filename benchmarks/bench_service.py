@@ -1,0 +1,184 @@
+"""Load benchmark of the USS service: planned operations per second and latency.
+
+Starts ``skylanes serve`` on the Miami map (cropped, d = 10, hover reserved, SQLite with
+``synchronous=FULL``) in its own process, then plays a seeded stream of waypoint-group
+requests against it from this process:
+
+* **open loop** at ``--rate`` requests per second for ``--duration`` seconds: each request
+  is sent at its scheduled time whatever the server's pace (latency includes queueing);
+* **closed loop** with ``--clients`` connections, each sending its next request as soon
+  as the previous one is answered: the sustained maximum.
+
+Requests are those of the simulator's workload (``--groups`` groups of 4, 200-step legs),
+with departures spread over the next hour, as operators plan ahead. Every answer must be
+201 or 409. Prints one JSON object.
+
+Run: ``.venv/bin/python benchmarks/bench_service.py [--rate 200] [--duration 20]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.service.server import start_server
+
+from skylanes.graph import build_unit_graph, load_map, save_graph
+from skylanes.service import crud
+from skylanes.service.db import make_engine, make_sessionmaker
+from skylanes.sim.workload import WorkloadConfig, generate_requests
+
+MIAMI = Path(__file__).resolve().parents[2] / "shared" / "maps" / "miami-downtown.osm.bz2"
+
+
+def _bodies(unit: Any, n: int, groups: int, seed: int, now: int) -> list[dict[str, Any]]:
+    cfg = WorkloadConfig(
+        rate=10.0, duration=n / 10.0 * 1.5, groups=groups, group_size=4, seed=seed
+    )
+    stream = generate_requests(unit, cfg)[:n]
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in stream:
+        r = s.request
+        cons = [
+            {"type": "max_flight", "start": c.start, "end": c.end, "steps": c.steps}
+            for c in r.constraints
+        ]
+        dep = now + 5 + int(rng.integers(0, 3600))
+        out.append(
+            {
+                "waypoint_groups": [list(g) for g in r.groups],
+                "earliest_departure": dep,
+                "constraints": cons,
+            }
+        )
+    return out
+
+
+def _summary(lat: list[float], codes: list[int], wall: float) -> dict[str, Any]:
+    lat_ms = sorted(x * 1000 for x in lat)
+    return {
+        "requests": len(codes),
+        "approved": codes.count(201),
+        "rejected": codes.count(409),
+        "other": len(codes) - codes.count(201) - codes.count(409),
+        "wall_s": round(wall, 2),
+        "throughput_per_s": round(len(codes) / wall, 1),
+        "p50_ms": round(statistics.median(lat_ms), 2),
+        "p99_ms": round(lat_ms[int(0.99 * (len(lat_ms) - 1))], 2),
+    }
+
+
+async def _open_loop(
+    url: str, key: str, bodies: list[dict[str, Any]], rate: float
+) -> dict[str, Any]:
+    lat: list[float] = []
+    codes: list[int] = []
+    limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
+    async with httpx.AsyncClient(
+        base_url=url, headers={"Authorization": f"Bearer {key}"}, timeout=60, limits=limits
+    ) as client:
+        t0 = time.perf_counter()
+
+        async def one(i: int, body: dict[str, Any]) -> None:
+            await asyncio.sleep(max(0.0, t0 + i / rate - time.perf_counter()))
+            start = time.perf_counter()
+            r = await client.post("/v1/operations", json=body)
+            lat.append(time.perf_counter() - start)
+            codes.append(r.status_code)
+            if r.status_code not in (201, 409):
+                print(f"unexpected {r.status_code}: {r.text[:200]}", file=sys.stderr)
+
+        await asyncio.gather(*(one(i, b) for i, b in enumerate(bodies)))
+        wall = time.perf_counter() - t0
+    return _summary(lat, codes, wall)
+
+
+async def _closed_loop(
+    url: str, key: str, bodies: list[dict[str, Any]], clients: int
+) -> dict[str, Any]:
+    lat: list[float] = []
+    codes: list[int] = []
+    queue = list(reversed(bodies))
+    async with httpx.AsyncClient(
+        base_url=url, headers={"Authorization": f"Bearer {key}"}, timeout=60
+    ) as client:
+        t0 = time.perf_counter()
+
+        async def worker() -> None:
+            while queue:
+                body = queue.pop()
+                start = time.perf_counter()
+                r = await client.post("/v1/operations", json=body)
+                lat.append(time.perf_counter() - start)
+                codes.append(r.status_code)
+                if r.status_code not in (201, 409):
+                    print(f"unexpected {r.status_code}: {r.text[:200]}", file=sys.stderr)
+
+        await asyncio.gather(*(worker() for _ in range(clients)))
+        wall = time.perf_counter() - t0
+    return _summary(lat, codes, wall)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rate", type=float, default=200.0)
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--groups", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    if not MIAMI.is_file():
+        sys.exit(f"bench_service: {MIAMI} not found (../shared is absent)")
+    tmp = Path(tempfile.mkdtemp(prefix="skylanes-bench-"))
+    unit = build_unit_graph(load_map(str(MIAMI), crop_to_bounds=True), d=10.0)
+    graph = save_graph(unit, tmp / "miami.npz")
+    results: dict[str, Any] = {
+        "map": f"Miami cropped: {unit.n_vertices} vertices, {unit.n_edges} unit edges",
+        "groups": args.groups,
+        "group_size": 4,
+    }
+    n = int(args.rate * args.duration)
+    for mode in ("open_loop", "closed_loop"):
+        db = f"sqlite:///{tmp / f'{mode}.db'}"
+        engine = make_engine(db)
+        with make_sessionmaker(engine)() as s:
+            _, key = crud.create_operator(s, name="bench")
+        engine.dispose()
+        server = start_server(db, map_=str(graph))
+        try:
+            now = httpx.get(f"{server.url}/healthz").json()["now"]["step"]
+            bodies = _bodies(unit, n, args.groups, args.seed, now)
+            if mode == "open_loop":
+                res = asyncio.run(_open_loop(server.url, key, bodies, args.rate))
+                res["offered_per_s"] = args.rate
+            else:
+                res = asyncio.run(_closed_loop(server.url, key, bodies, args.clients))
+                res["clients"] = args.clients
+            metrics = httpx.get(f"{server.url}/metrics").text
+            res["planning_seconds_sum"] = next(
+                float(line.split()[-1])
+                for line in metrics.splitlines()
+                if line.startswith('skylanes_planning_seconds_sum{kind="groups"}')
+            )
+        finally:
+            server.stop()
+        results[mode] = res
+        print(f"{mode}: {res}", file=sys.stderr)
+    print(json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()
