@@ -35,6 +35,7 @@ def test_path_is_approved_then_a_crossing_path_is_rejected_with_its_conflict(uss
     assert 20 <= c["step"] <= op["trajectory"]["arrival"]["step"]
     assert c["held_by_same_operator"] is False
     assert c["holder_operation"] is None  # another operator's id is not disclosed
+    assert op["id"] not in r.text
     assert 0 <= c["resource"] < uss.unit.n_edges + uss.unit.n_vertices
 
     # alice herself conflicting with her own flight learns which one

@@ -374,6 +374,12 @@ class Uss:
                 "held_by_same_operator": own,
                 "holder_operation": c.holder if own else None,
             }
+            owner = "one of yours" if own else "another operator's"
+            message = (
+                f"rejected: resource {c.resource} at step {c.step} conflicts with resource "
+                f"{c.blocking_resource}, held by an operation of {owner}"
+            )
+            return UssRejection(kind, str(answer.reason.value), message, conflict)
         return UssRejection(kind, str(answer.reason.value), answer.message, conflict)
 
     # -- life cycle ------------------------------------------------------------------------
