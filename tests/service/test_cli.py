@@ -1,0 +1,50 @@
+"""``skylanes serve`` and ``skylanes operators``: one-line errors, keys printed once."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from skylanes.cli import main
+
+
+def test_operators_add_and_list(tmp_path, capsys: pytest.CaptureFixture[str]):
+    db = f"sqlite:///{tmp_path / 'o.db'}"
+    assert main(["operators", "add", "acme", "--db", db, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (out["name"], out["role"]) == ("acme", "operator")
+    assert out["api_key"].startswith("sky.")
+    assert main(["operators", "add", "boss", "--admin", "--db", db]) == 0
+    text = capsys.readouterr().out
+    assert "admin" in text
+    assert text.strip().splitlines()[-1].startswith("sky.")
+    assert main(["operators", "list", "--db", db]) == 0
+    listing = capsys.readouterr().out
+    assert "acme" in listing
+    assert "boss" in listing
+    assert "sky." not in listing  # keys are never shown again
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["operators", "add", "acme", "--db", "nonsense://x"], "database URL"),
+        (["operators", "add", " ", "--db", "sqlite://"], "1 to 128 characters"),
+        (["serve", "grid:2x2:20", "--db", "sqlite://", "--port", "0"], "--port"),
+        (["serve", "grid:2x2:20", "--db", "sqlite://", "--step-seconds", "-1"], "step_seconds"),
+        (["serve", "no-such-map.osm", "--db", "sqlite://"], "no-such-map.osm"),
+    ],
+)
+def test_bad_arguments_give_one_line_errors(argv, needle, capsys: pytest.CaptureFixture[str]):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert needle in err
+
+
+def test_a_taken_name_is_a_one_line_error(tmp_path, capsys: pytest.CaptureFixture[str]):
+    db = f"sqlite:///{tmp_path / 'o.db'}"
+    assert main(["operators", "add", "acme", "--db", db]) == 0
+    assert main(["operators", "add", "acme", "--db", db]) == 2
+    assert "already exists" in capsys.readouterr().err
