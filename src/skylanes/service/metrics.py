@@ -11,7 +11,7 @@ from prometheus_client import (
     generate_latest,
 )
 
-disable_created_metrics()  # the _created series only add noise to a USS's metrics
+disable_created_metrics()  # type: ignore[no-untyped-call]  # _created series are noise here
 
 __all__ = ["ServiceMetrics"]
 
