@@ -51,6 +51,11 @@ def test_occupancy_shows_what_an_operation_holds(uss: Harness):
         assert steps[20 + i] == [uss.unit.find_edge(route[i], route[i + 1])]
     assert uss.get("bob", "/v1/airspace/occupancy", **{"from": 0, "to": 10**6}).status_code == 422
     assert uss.get("bob", "/v1/airspace/occupancy", **{"from": 30, "to": 20}).status_code == 422
+    # far beyond the planning window there is nothing (found by schemathesis: was a 500)
+    far = uss.get("bob", "/v1/airspace/occupancy", **{"from": 2**39, "to": 2**39 + 5})
+    assert far.status_code == 200
+    assert far.json()["steps"] == []
+    assert uss.get("bob", "/v1/operations", **{"from": 2**62}).status_code == 422
 
 
 def test_graph_is_geojson_in_wgs84(tmp_path):

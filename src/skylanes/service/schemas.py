@@ -31,6 +31,7 @@ __all__ = [
     "PathOperationIn",
     "RejectionPublic",
     "StateIn",
+    "Step",
 ]
 
 MAX_GROUPS = 32
@@ -38,8 +39,9 @@ MAX_GROUP_SIZE = 256
 MAX_CONSTRAINTS = 64
 MAX_PATH_VERTICES = 20_001
 MAX_STEP = 2**40
+"""Bound of step numbers in the API (far beyond any planning window; fits in int64)."""
 
-Step = Annotated[int, Field(ge=0, le=MAX_STEP, description="a time step")]
+Step = Annotated[int, Field(ge=-MAX_STEP, le=MAX_STEP, description="a time step")]
 Steps = Annotated[int, Field(ge=0, le=MAX_STEP, description="a number of steps")]
 Vertex = Annotated[int, Field(ge=0, le=2**31 - 1, description="a unit-graph vertex id")]
 When = Annotated[

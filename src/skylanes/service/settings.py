@@ -33,7 +33,7 @@ class ServiceSettings(BaseSettings):
     semantics: Literal["paper", "skylanes"] = Field(
         "skylanes", description="paper: take off at t_s; skylanes: may wait on the ground"
     )
-    step_seconds: float = Field(1.0, gt=0, le=3600, description="length of a time step")
+    step_seconds: float = Field(1.0, ge=0.01, le=3600, description="length of a time step")
     default_horizon_steps: int = Field(3600, ge=1, description="search horizon by default")
     max_horizon_steps: int = Field(86_400, ge=1)
     max_lead_steps: int = Field(7 * 86_400, ge=1, description="how far ahead one may plan")

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, HTTPException, Query, status
 
 from skylanes.service.deps import CallerDep, UssDep
-from skylanes.service.schemas import OccupancyPublic
+from skylanes.service.schemas import OccupancyPublic, Step
 
 __all__ = ["router"]
 
@@ -20,10 +20,10 @@ def occupancy(
     uss: UssDep,
     _actor: CallerDep,
     from_: Annotated[
-        int | dt.datetime | None, Query(alias="from", description="default: now")
+        Step | dt.datetime | None, Query(alias="from", description="default: now")
     ] = None,
     to: Annotated[
-        int | dt.datetime | None, Query(description="default: 60 steps after 'from'")
+        Step | dt.datetime | None, Query(description="default: 60 steps after 'from'")
     ] = None,
 ) -> Any:  # noqa: ANN401
     """Every resource in use at each step of ``[from, to]`` (the past is not kept).
@@ -33,9 +33,11 @@ def occupancy(
     now = uss.now_step()
     start = now if from_ is None else uss.to_step(from_, round_up=False)
     stop = start + 60 if to is None else uss.to_step(to, round_up=False)
-    limit = uss.settings.max_occupancy_steps
     if stop < start:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "'to' is before 'from'")
+    # the past is not kept and nothing is planned beyond the planning window
+    start, stop = max(start, now), min(stop, now + uss.settings.max_lead_steps)
+    limit = uss.settings.max_occupancy_steps
     if stop - start + 1 > limit:
         msg = f"at most {limit} steps per query ({stop - start + 1} asked)"
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, msg)

@@ -22,6 +22,7 @@ from skylanes.service.schemas import (
     PathOperationIn,
     RejectionPublic,
     StateIn,
+    Step,
 )
 
 __all__ = ["rejection_response", "router"]
@@ -113,11 +114,11 @@ def list_operations(
     actor: CallerDep,
     state: Literal["accepted", "activated", "ended"] | None = None,
     from_: Annotated[
-        int | dt.datetime | None,
+        Step | dt.datetime | None,
         Query(alias="from", description="flying at or after this step or instant"),
     ] = None,
     to: Annotated[
-        int | dt.datetime | None, Query(description="flying at or before this step or instant")
+        Step | dt.datetime | None, Query(description="flying at or before this step or instant")
     ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=MAX_STEP)] = 0,
