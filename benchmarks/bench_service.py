@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -65,6 +66,12 @@ def _bodies(unit: Any, n: int, groups: int, seed: int, now: int) -> list[dict[st
             }
         )
     return out
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _summary(lat: list[float], codes: list[int], wall: float) -> dict[str, Any]:
@@ -139,6 +146,7 @@ def main() -> None:
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--groups", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--mode", choices=["both", "open_loop", "closed_loop"], default="both")
     args = ap.parse_args()
     if not MIAMI.is_file():
         sys.exit(f"bench_service: {MIAMI} not found (../shared is absent)")
@@ -151,7 +159,8 @@ def main() -> None:
         "group_size": 4,
     }
     n = int(args.rate * args.duration)
-    for mode in ("open_loop", "closed_loop"):
+    modes = ("closed_loop", "open_loop") if args.mode == "both" else (args.mode,)
+    for mode in modes:
         db = f"sqlite:///{tmp / f'{mode}.db'}"
         engine = make_engine(db)
         with make_sessionmaker(engine)() as s:
@@ -161,18 +170,22 @@ def main() -> None:
         try:
             now = httpx.get(f"{server.url}/healthz").json()["now"]["step"]
             bodies = _bodies(unit, n, args.groups, args.seed, now)
+            cpu0 = _cpu_seconds(server.proc.pid)
             if mode == "open_loop":
                 res = asyncio.run(_open_loop(server.url, key, bodies, args.rate))
                 res["offered_per_s"] = args.rate
             else:
                 res = asyncio.run(_closed_loop(server.url, key, bodies, args.clients))
                 res["clients"] = args.clients
+            cpu = _cpu_seconds(server.proc.pid) - cpu0
+            res["server_cpu_ms_per_request"] = round(1000 * cpu / res["requests"], 2)
             metrics = httpx.get(f"{server.url}/metrics").text
-            res["planning_seconds_sum"] = next(
+            planning = next(
                 float(line.split()[-1])
                 for line in metrics.splitlines()
                 if line.startswith('skylanes_planning_seconds_sum{kind="groups"}')
             )
+            res["planning_ms_mean"] = round(1000 * planning / res["requests"], 2)
         finally:
             server.stop()
         results[mode] = res

@@ -139,8 +139,9 @@ def insert_operation(
         "created_at": now,
         "updated_at": now,
     }
-    # a Core insert: the ORM's unit of work costs more than the write itself here
-    session.execute(insert(OperationRow), [values])
+    # a plain Core insert on the session's connection: the ORM's bulk-insert machinery
+    # costs more than the write itself here
+    session.connection().execute(insert(OperationRow.__table__), [values])
     session.commit()
     return OperationRow(**values)
 
