@@ -8,7 +8,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import insert, select
+from sqlalchemy import Table, insert, select
 from sqlalchemy.exc import IntegrityError
 
 from skylanes.errors import ParameterError
@@ -36,6 +36,7 @@ __all__ = [
 ]
 
 ACTIVE_STATES = ("accepted", "activated")
+_OPERATIONS: Table = OperationRow.__table__  # type: ignore[assignment]
 ROLES = ("operator", "admin")
 
 
@@ -141,7 +142,7 @@ def insert_operation(
     }
     # a plain Core insert on the session's connection: the ORM's bulk-insert machinery
     # costs more than the write itself here
-    session.connection().execute(insert(OperationRow.__table__), [values])
+    session.connection().execute(insert(_OPERATIONS), [values])
     session.commit()
     return OperationRow(**values)
 
