@@ -84,7 +84,9 @@ def _summary(lat: list[float], codes: list[int], wall: float) -> dict[str, Any]:
         "wall_s": round(wall, 2),
         "throughput_per_s": round(len(codes) / wall, 1),
         "p50_ms": round(statistics.median(lat_ms), 2),
+        "p90_ms": round(lat_ms[int(0.90 * (len(lat_ms) - 1))], 2),
         "p99_ms": round(lat_ms[int(0.99 * (len(lat_ms) - 1))], 2),
+        "max_ms": round(lat_ms[-1], 2),
     }
 
 

@@ -13,6 +13,7 @@ Examples
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 from typing import TYPE_CHECKING
@@ -140,6 +141,11 @@ def create_app(
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         # few threads: planning is serialized anyway, and fewer threads contend less
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.worker_threads
+        # what exists now (the graph, the modules, the rebuilt airspace) lives as long as
+        # the server: keep it out of the collector's full passes, which otherwise stall
+        # requests for tens of milliseconds
+        gc.collect()
+        gc.freeze()
         yield
         engine.dispose()
 
