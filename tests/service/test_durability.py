@@ -123,7 +123,7 @@ def test_sigkill_mid_stream_keeps_every_acknowledged_operation(db_url: str):
     key = keys["op0"]
     try:
         now = httpx.get(f"{server.url}/healthz").json()["now"]["step"]
-        window = (now, now + 60)
+        window = (now + 2, now + 62)  # steps of 60 s: safe from a tick of the clock
         assert _occupancy(server.url, key, *window) == _expected_occupancy(rows, *window)
         # a quiet crash: the airspace after restart equals the one before, step by step
         more: list[dict[str, Any]] = []
