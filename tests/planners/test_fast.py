@@ -214,3 +214,70 @@ def test_a_grounded_start_claims_a_next_group_at_the_same_vertex():
     brute = brute_force_plan(Airspace(unit), tight, semantics="skylanes", max_steps=H)
     assert plan.approved and plan.arrival == brute.arrival
     assert check_plan(tight, plan, semantics="skylanes") == []
+
+
+@st.composite
+def bound_cases(draw):
+    rows, cols = draw(st.integers(1, 4)), draw(st.integers(2, 4))
+    spec = f"grid:{rows}x{cols}:{draw(st.sampled_from([10, 20, 30]))}"
+    unit = build_unit_graph(load_map(spec), D)
+    n = unit.n_vertices
+    k = draw(st.integers(2, 4))
+    groups = [draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=3, unique=True))]
+    groups += [
+        draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=3, unique=True))
+        for _ in range(k - 1)
+    ]
+    ptr = np.cumsum([0, *map(len, groups)]).astype(np.int64)
+    flat = np.array([v for g in groups for v in g], dtype=np.int64)
+    dwell = np.array([draw(st.integers(0, 3)) for _ in range(k)], dtype=np.int64)
+    return unit, ptr, flat, dwell, draw(st.integers(0, 40)), draw(st.booleans())
+
+
+@settings(max_examples=200, deadline=None)
+@given(bound_cases())
+def test_lower_bounds_from_the_hop_table_equal_the_search(case):
+    from skylanes.graph.hops import hop_table
+    from skylanes.planners import _fast_kernel as fk
+
+    unit, ptr, flat, dwell, limit, chain = case
+    searched = fk.lower_bounds(
+        unit.out_ptr, unit.out_edge, unit.edge_dst, ptr, flat, dwell, limit, chain
+    )
+    hops = hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst)
+    tabled = fk.lower_bounds_from_table(hops, ptr, flat, dwell, limit, chain)
+    np.testing.assert_array_equal(tabled, searched)
+
+
+def test_hop_table_matches_breadth_first_search():
+    from skylanes.graph.hops import HOP_UNREACHABLE, hop_distances, hop_table
+
+    unit = build_unit_graph(load_map("grid:3x4:20"), D)
+    table = hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst)
+    for s in range(unit.n_vertices):
+        d = hop_distances(unit.out_ptr, unit.out_edge, unit.edge_dst, s, 10**6)
+        expect = np.where(d < 0, HOP_UNREACHABLE, d)
+        np.testing.assert_array_equal(table[s], expect)
+
+
+@settings(max_examples=40, deadline=None)
+@given(instances())
+def test_fast_gives_the_same_plan_without_the_hop_table(case):
+    from skylanes.planners import fast as fast_module
+
+    unit, hover, semantics, seed, request = case
+    answers = []
+    saved = fast_module.HOP_TABLE_MAX_VERTICES
+    try:
+        for limit in (saved, 0):  # 0: every graph is "big", the bounds come from searches
+            fast_module.HOP_TABLE_MAX_VERTICES = limit
+            _, air = twin_airspaces(unit, hover, seed)
+            answers.append(fast_plan(air, request, semantics=semantics))
+    finally:
+        fast_module.HOP_TABLE_MAX_VERTICES = saved
+    with_table, without = answers
+    assert with_table.approved == without.approved
+    if with_table.approved:
+        assert with_table.trajectory.path() == without.trajectory.path()
+    else:
+        assert with_table.reason == without.reason

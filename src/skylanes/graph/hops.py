@@ -7,9 +7,13 @@ import numpy.typing as npt
 
 from skylanes._numba import jit
 
-__all__ = ["hop_ball", "hop_distances"]
+__all__ = ["HOP_UNREACHABLE", "hop_ball", "hop_distances", "hop_table"]
 
 IntArray = npt.NDArray[np.int64]
+HopTable = npt.NDArray[np.uint16]
+
+HOP_UNREACHABLE = 65535
+"""Entry of :func:`hop_table` for a vertex out of reach (or 65,535 hops or more away)."""
 
 
 @jit
@@ -43,3 +47,40 @@ def hop_ball(
     """Vertices within ``1 .. limit`` unit edges of ``source``, in increasing id."""
     dist = hop_distances(out_ptr, out_edge, edge_dst, source, limit)
     return np.flatnonzero(dist > 0).astype(np.int64)
+
+
+@jit
+def hop_table(
+    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray
+) -> HopTable:  # pragma: no cover - compiled
+    """All-pairs hop counts: ``table[s, v]`` unit edges from ``s`` to ``v``.
+
+    ``uint16``, :data:`HOP_UNREACHABLE` where ``v`` is out of reach; ``n * n * 2`` bytes
+    (148 MB for the cropped Miami graph), so it is meant for city-district graphs.
+    """
+    n = out_ptr.shape[0] - 1
+    table = np.full((n, n), HOP_UNREACHABLE, dtype=np.uint16)
+    queue = np.empty(n, dtype=np.int64)
+    dist = np.empty(n, dtype=np.int64)
+    for s in range(n):
+        dist[:] = -1
+        dist[s] = 0
+        queue[0] = s
+        head, tail = 0, 1
+        while head < tail:
+            v = queue[head]
+            head += 1
+            dv = dist[v]
+            if dv + 1 >= HOP_UNREACHABLE:
+                continue
+            for j in range(out_ptr[v], out_ptr[v + 1]):
+                u = edge_dst[out_edge[j]]
+                if dist[u] < 0:
+                    dist[u] = dv + 1
+                    queue[tail] = u
+                    tail += 1
+        row = table[s]
+        for i in range(tail):
+            v = queue[i]
+            row[v] = dist[v]
+    return table

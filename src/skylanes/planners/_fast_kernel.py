@@ -16,6 +16,7 @@ import numpy.typing as npt
 
 from skylanes._blockstore import BIG, count_at, next_blocked, next_free, prev_blocked
 from skylanes._numba import jit
+from skylanes.graph.hops import HOP_UNREACHABLE
 
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
@@ -23,6 +24,7 @@ BoolArray = npt.NDArray[np.bool_]
 START, GROUND, MOVE, CLAIM = 0, 1, 2, 3
 FOUND, NO_PATH, HORIZON, CONSTRAINT, LIMIT = 0, 1, 2, 3, 4
 GROUND_ID = -(1 << 61)
+UNREACHABLE = HOP_UNREACHABLE
 
 
 # columns of the label table
@@ -161,6 +163,44 @@ def lower_bounds(
                     dist[u] = dv + 1
                     queue[tail % n] = u
                     tail += 1
+    return h
+
+
+@jit
+def lower_bounds_from_table(
+    hops: npt.NDArray[np.uint16],
+    group_ptr: IntArray,
+    group_v: IntArray,
+    dwell_steps: IntArray,
+    limit: int,
+    chain: bool,  # noqa: FBT001
+) -> IntArray:  # pragma: no cover - compiled
+    """:func:`lower_bounds` from an all-pairs hop table (:func:`skylanes.graph.hops.hop_table`).
+
+    The same values: ``h[g, v]`` is the least ``offset(u) + hops[u, v]`` over the vertices
+    ``u`` of group ``g + 1`` (offset as in :func:`lower_bounds`), where that is at most
+    ``limit``; ``BIG`` elsewhere. A pass over a few table rows instead of a search.
+    """
+    k = group_ptr.shape[0] - 1
+    n = hops.shape[0]
+    h = np.full((k, n), BIG, dtype=np.int64)
+    for j in range(group_ptr[k - 1], group_ptr[k]):
+        h[k - 1, group_v[j]] = 0
+    for g in range(k - 2, -1, -1):
+        row = h[g]
+        for i in range(group_ptr[g + 1], group_ptr[g + 2]):
+            u = group_v[i]
+            off = (h[g + 1, u] + (dwell_steps[g + 1] if g + 1 < k - 1 else 0)) if chain else 0
+            if off >= limit:
+                continue
+            src = hops[u]
+            for v in range(n):
+                d = np.int64(src[v])
+                if d == UNREACHABLE:
+                    continue
+                val = off + d
+                if val <= limit and val < row[v]:
+                    row[v] = val
     return h
 
 

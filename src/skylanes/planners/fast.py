@@ -38,6 +38,7 @@ import numpy as np
 from skylanes._blockstore import BIG
 from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.errors import InvalidRequestError
+from skylanes.graph.hops import hop_table
 from skylanes.planners import _fast_kernel as fk
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
 from skylanes.requests import Dwell
@@ -55,6 +56,29 @@ MAX_LABELS = 5_000_000
 """Safety cap on the labels of one search."""
 
 _SCRATCH: weakref.WeakKeyDictionary[UnitGraph, np.ndarray] = weakref.WeakKeyDictionary()
+
+
+HOP_TABLE_MAX_VERTICES = 12_000
+"""Graphs up to this many unit vertices get an all-pairs hop table (at most 288 MB)."""
+
+_HOPS: weakref.WeakKeyDictionary[UnitGraph, np.ndarray] = weakref.WeakKeyDictionary()
+
+
+def hop_table_of(unit: UnitGraph) -> np.ndarray | None:
+    """The all-pairs hop table of ``unit``, built on first use; ``None`` for big graphs.
+
+    With it the per-request lower bounds are a few table rows instead of breadth-first
+    searches (the same values; the tests check both against each other). Building it
+    takes about a second for a city district (8,600 vertices), so a service calls this at
+    start-up.
+    """
+    if unit.n_vertices > HOP_TABLE_MAX_VERTICES:
+        return None
+    table = _HOPS.get(unit)
+    if table is None:
+        table = hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst)
+        _HOPS[unit] = table
+    return table
 
 
 def _scratch(unit: UnitGraph, k: int) -> np.ndarray:
@@ -222,6 +246,11 @@ def fast_plan(
 def _bounds(
     unit: UnitGraph, enc: dict[str, np.ndarray], limit: int, *, chain: bool = True
 ) -> np.ndarray:
+    hops = hop_table_of(unit)
+    if hops is not None:
+        return fk.lower_bounds_from_table(
+            hops, enc["group_ptr"], enc["group_v"], enc["dwell_steps"], limit, chain
+        )
     return fk.lower_bounds(
         unit.out_ptr,
         unit.out_edge,

@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 from skylanes.airspace import CompiledAirspace, UnknownOperationError
 from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import InvalidRequestError, SkylanesError
-from skylanes.planners.fast import fast_plan
+from skylanes.planners.fast import fast_plan, hop_table_of
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
 from skylanes.service.metrics import ServiceMetrics
@@ -155,6 +155,7 @@ class Uss:
         self.lock = threading.Lock()
         self._keys: dict[str, tuple[float, KeyRecord]] = {}
         self.epoch = self._check_meta()
+        hop_table_of(unit)  # the planner's lower bounds, built once before the first request
         self.airspace = self._rebuild()
 
     # -- time ------------------------------------------------------------------------------
