@@ -1,7 +1,7 @@
 # skylanes: two commands do all the set-up on a fresh clone (Python >= 3.11 and make).
 #   make demo   - create .venv/ if missing, install skylanes, run the main job
-#   make test   - same set-up plus test extras (and PostgreSQL for the service tests, via
-#                 scripts/ensure-postgres), then lint, type check and pytest
+#   make test   - same set-up plus test extras (and PostgreSQL and Chromium for the service
+#                 tests, via scripts/ensure-test-deps), then lint, type check and pytest
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -32,10 +32,11 @@ typecheck: $(VENV)/.installed-test
 	$(BIN)/mypy
 
 # The service tests run against SQLite and a real PostgreSQL server that they start
-# themselves; scripts/ensure-postgres installs PostgreSQL first if it is missing.
+# themselves, and render /docs in headless Chromium; scripts/ensure-test-deps installs
+# PostgreSQL and Chromium first if they are missing.
 pytest: $(VENV)/.installed-test
-	scripts/ensure-postgres
-	SKYLANES_REQUIRE_POSTGRES=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
+	scripts/ensure-test-deps
+	SKYLANES_REQUIRE_POSTGRES=1 SKYLANES_REQUIRE_BROWSER=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
 
 test: lint typecheck pytest
 

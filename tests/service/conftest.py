@@ -72,7 +72,7 @@ def postgres_url() -> Iterator[str]:
     if initdb is None or postgres is None:
         reason = "PostgreSQL binaries (initdb, postgres) not found"
         if os.environ.get("SKYLANES_REQUIRE_POSTGRES") == "1":
-            pytest.fail(reason + "; `make test` installs them (scripts/ensure-postgres)")
+            pytest.fail(reason + "; `make test` installs them (scripts/ensure-test-deps)")
         pytest.skip(reason)
     data = Path(tempfile.mkdtemp(prefix="skylanes-pg-", dir="/tmp"))
     run_as: list[str] = []

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import anyio.to_thread
 from fastapi import FastAPI, Request, status
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 
 from skylanes import __version__
 from skylanes.errors import SkylanesError
@@ -149,7 +150,9 @@ def create_app(
         yield
         engine.dispose()
 
-    app = FastAPI(
+    # Swagger UI at /docs from files shipped with fastapi-offline: it works without
+    # access to a CDN, as a USS on a closed network needs
+    app = FastAPIOffline(
         lifespan=lifespan,
         title="skylanes USS",
         version=__version__,
