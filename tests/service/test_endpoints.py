@@ -130,3 +130,19 @@ def test_a_database_made_for_other_settings_is_refused(uss: Harness):
         create_app(
             ServiceSettings(db_url=uss.db_url, hover="free"), unit=uss.unit, clock=uss.clock
         )
+
+
+def test_a_second_server_on_the_same_database_is_refused(uss: Harness):
+    import pytest
+    from fastapi.testclient import TestClient
+
+    from skylanes.service import ServiceSettings, create_app
+    from skylanes.service._writer import DatabaseInUseError
+
+    settings = ServiceSettings(map="grid:4x4:40", db_url=uss.db_url)
+    with pytest.raises(DatabaseInUseError, match="another skylanes server"):
+        create_app(settings, unit=uss.unit, clock=uss.clock)
+    # once the first one stops, the database is free again
+    uss.client.__exit__(None, None, None)
+    with TestClient(create_app(settings, unit=uss.unit, clock=uss.clock)) as client:
+        assert client.get("/healthz").status_code == 200

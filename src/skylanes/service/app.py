@@ -148,6 +148,7 @@ def create_app(
         gc.collect()
         gc.freeze()
         yield
+        uss.writer.release()
         engine.dispose()
 
     # Swagger UI at /docs from files shipped with fastapi-offline: it works without

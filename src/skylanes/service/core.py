@@ -34,6 +34,7 @@ from skylanes.errors import InvalidRequestError, SkylanesError
 from skylanes.planners.fast import fast_plan, hop_table_of
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
+from skylanes.service._writer import WriterLock
 from skylanes.service.metrics import ServiceMetrics
 from skylanes.trajectory import Trajectory
 
@@ -155,6 +156,7 @@ class Uss:
         self.lock = threading.Lock()
         self._keys: dict[str, tuple[float, KeyRecord]] = {}
         self.epoch = self._check_meta()
+        self.writer = WriterLock(engine)  # one server per database
         hop_table_of(unit)  # the planner's lower bounds, built once before the first request
         self.airspace = self._rebuild()
 

@@ -1,0 +1,85 @@
+"""One USS per database: an exclusive lock held for the life of the server.
+
+Each server keeps its airspace in memory, so two servers on one database would each
+approve flights the other cannot see. The lock makes the second one refuse to start:
+``flock`` on ``<database file>.lock`` for SQLite, a session-level advisory lock for
+PostgreSQL. Both are released by the operating system or the database when the process
+dies, even by SIGKILL.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+from sqlalchemy import text
+
+from skylanes.errors import SkylanesError
+
+if TYPE_CHECKING:
+    from sqlalchemy.engine import Engine
+
+__all__ = ["DatabaseInUseError", "WriterLock"]
+
+logger = logging.getLogger(__name__)
+
+_PG_KEY = 0x5C_71_A9_E5  # pg advisory lock key of skylanes
+
+
+class DatabaseInUseError(SkylanesError):
+    """Another ``skylanes serve`` holds this database."""
+
+
+class WriterLock:
+    """Take the database's writer lock, or raise :class:`DatabaseInUseError`."""
+
+    def __init__(self, engine: Engine) -> None:
+        self._file: IO[str] | None = None
+        self._conn: Any = None
+        url = engine.url
+        where = url.render_as_string(hide_password=True)
+        backend = url.get_backend_name()
+        if backend == "sqlite":
+            if url.database in (None, "", ":memory:"):
+                return  # private to this process
+            self._lock_file(Path(url.database).with_name(Path(url.database).name + ".lock"), where)
+        elif backend == "postgresql":
+            conn = engine.connect()
+            got = conn.execute(text("SELECT pg_try_advisory_lock(:k)"), {"k": _PG_KEY}).scalar()
+            conn.commit()
+            if not got:
+                conn.close()
+                msg = f"another skylanes server is using {where}"
+                raise DatabaseInUseError(msg)
+            self._conn = conn
+        else:
+            logger.warning("no writer lock for %s: serve it from one process only", backend)
+
+    def _lock_file(self, path: Path, where: str) -> None:
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX
+            logger.warning("no writer lock on this platform: serve %s from one process", where)
+            return
+        handle = path.open("a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as exc:
+            handle.close()
+            msg = f"another skylanes server is using {where} (lock {path})"
+            raise DatabaseInUseError(msg) from exc
+        self._file = handle
+
+    def release(self) -> None:
+        """Let another server take the database."""
+        if self._file is not None:
+            self._file.close()  # closing drops the flock
+            self._file = None
+        if self._conn is not None:
+            with contextlib.suppress(Exception):
+                self._conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": _PG_KEY})
+                self._conn.commit()
+            self._conn.close()
+            self._conn = None
