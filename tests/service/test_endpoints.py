@@ -146,3 +146,17 @@ def test_a_second_server_on_the_same_database_is_refused(uss: Harness):
     uss.client.__exit__(None, None, None)
     with TestClient(create_app(settings, unit=uss.unit, clock=uss.clock)) as client:
         assert client.get("/healthz").status_code == 200
+
+
+def test_the_uss_caps_the_horizon(db_url: str, grid_unit):
+    from .conftest import FakeClock, add_operators, start_uss
+
+    keys = add_operators(db_url, {"alice": "operator"})
+    with start_uss(db_url, grid_unit, FakeClock(), max_horizon_steps=100) as client:
+        h = {"Authorization": f"Bearer {keys['alice']}"}
+        body = {"waypoint_groups": [[0], [15]], "horizon_steps": 101}
+        r = client.post("/v1/operations", json=body, headers=h)
+        assert r.status_code == 422
+        assert "limit of 100" in r.json()["detail"]
+        body["horizon_steps"] = 100
+        assert client.post("/v1/operations", json=body, headers=h).status_code == 201

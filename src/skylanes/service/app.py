@@ -147,6 +147,8 @@ def create_app(
         # requests for tens of milliseconds
         gc.collect()
         gc.freeze()
+        young, middle, _ = gc.get_threshold()
+        gc.set_threshold(young, middle, 1000)  # full passes rarely: they scan the airspace
         yield
         uss.writer.release()
         engine.dispose()

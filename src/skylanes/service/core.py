@@ -235,6 +235,7 @@ class Uss:
         now = max(self.now_step(), self.airspace.now)
         if now > self.airspace.now:
             self.airspace.advance(now)
+            self.metrics.in_airspace.set(len(self.airspace.operations))
         return now
 
     def _check_lead(self, step: int, now: int, what: str) -> None:
@@ -280,6 +281,10 @@ class Uss:
             self._check_lead(
                 group_request.earliest_departure, self.airspace.now, "earliest departure"
             )
+            cap = self.settings.max_horizon_steps
+            if group_request.horizon is not None and group_request.horizon > cap:
+                msg = f"horizon_steps {group_request.horizon} is over this USS's limit of {cap}"
+                raise InvalidRequestError(msg)
             return fast_plan(
                 self.airspace, group_request, semantics=semantics, default_horizon=horizon
             )

@@ -35,11 +35,12 @@ class ServiceSettings(BaseSettings):
     )
     step_seconds: float = Field(1.0, ge=0.01, le=3600, description="length of a time step")
     default_horizon_steps: int = Field(3600, ge=1, description="search horizon by default")
-    max_horizon_steps: int = Field(86_400, ge=1)
+    max_horizon_steps: int = Field(
+        86_400, ge=1, description="longest horizon a request may ask for (horizon_steps)"
+    )
     max_lead_steps: int = Field(7 * 86_400, ge=1, description="how far ahead one may plan")
     max_body_bytes: int = Field(1 << 20, ge=1024)
     max_occupancy_steps: int = Field(3600, ge=1)
-    max_page: int = Field(1000, ge=1)
     worker_threads: int = Field(
         8, ge=1, le=256, description="threads serving requests (planning is serialized)"
     )
