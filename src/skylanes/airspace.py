@@ -226,8 +226,11 @@ class Airspace:
         self._trajectories[operation_id] = trajectory
         heapq.heappush(self._landings, (trajectory.t_end, operation_id))
 
-    def release(self, operation_id: str) -> None:
+    def release(self, operation_id: str, *, since: int | None = None) -> None:
         """Free exactly what ``operation_id`` holds (its steps from ``now`` on).
+
+        With ``since``, steps before it stay in use until they pass (a drone in the air
+        still occupies the step it is flying); the operation is forgotten all the same.
 
         Raises
         ------
@@ -239,7 +242,8 @@ class Airspace:
             msg = f"no operation {operation_id!r} in the airspace"
             raise UnknownOperationError(msg)
         self._trajectories.pop(operation_id, None)
-        held = [(t, r) for t, r in self._ops.pop(operation_id) if t >= self._now]
+        cut = self._now if since is None else max(self._now, since)
+        held = [(t, r) for t, r in self._ops.pop(operation_id) if t >= cut]
         for t, r in held:
             use = self._use[t]
             del use[r]

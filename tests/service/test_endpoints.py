@@ -56,6 +56,11 @@ def test_occupancy_shows_what_an_operation_holds(uss: Harness):
     assert far.status_code == 200
     assert far.json()["steps"] == []
     assert uss.get("bob", "/v1/operations", **{"from": 2**62}).status_code == 422
+    # flights may run past the planning window by a path's length: still shown
+    lead = uss.settings.max_lead_steps
+    assert uss.get("bob", "/v1/airspace/occupancy", **{"from": lead, "to": lead + 5}).json()[
+        "steps"
+    ]
 
 
 def test_graph_is_geojson_in_wgs84(tmp_path):
@@ -115,6 +120,35 @@ def test_bad_input_gets_4xx_with_a_reason(uss: Harness):
     r = uss.post("alice", "/v1/operations", big)
     assert r.status_code == 413
     assert "bytes" in r.json()["detail"]
+    # the same without a Content-Length: a chunked body is cut off at the limit
+    chunk = b"[" + b"0," * 100_000
+
+    def chunks():
+        yield b'{"path": {"departure": 20, "vertices": '
+        for _ in range(10):
+            yield chunk
+
+    r = uss.client.post(
+        "/v1/operations",
+        content=chunks(),
+        headers={**uss.as_("alice"), "content-type": "application/json"},
+    )
+    assert r.status_code == 413
+    # numbers are steps, never Unix timestamps, and a path must fly
+    assert post({"path": {"departure": 1.5, "vertices": [0, 16]}}).status_code == 422
+    assert post({"path": {"departure": 20, "vertices": [0]}}).status_code == 422
+    r = post({"path": {"departure": 20, "vertices": [0, 0], "ground": [True]}})
+    assert r.status_code == 422
+    assert "holds no airspace" in r.json()["detail"]
+    assert uss.get("alice", "/v1/operations", **{"from": 2**41}).status_code == 422
+    assert uss.get("alice", "/v1/operations/not-a-uuid").status_code == 422
+    h = uss.as_("admin")
+    assert (
+        uss.client.patch(
+            "/v1/operators/99999999999999999999", json={"disabled": True}, headers=h
+        ).status_code
+        == 422
+    )
 
 
 def test_a_database_made_for_other_settings_is_refused(uss: Harness):
@@ -123,6 +157,7 @@ def test_a_database_made_for_other_settings_is_refused(uss: Harness):
     from skylanes.service import ServiceSettings, create_app
     from skylanes.service.core import ServiceStateError
 
+    uss.client.__exit__(None, None, None)  # one server per database: stop this one first
     other = build_unit_graph(load_map("grid:2x2:40"), d=10.0)
     with pytest.raises(ServiceStateError, match="graph"):
         create_app(ServiceSettings(db_url=uss.db_url), unit=other, clock=uss.clock)

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from skylanes.service.db import make_engine, make_sessionmaker
 from skylanes.service.security import parse_key
 
-from .conftest import EPOCH, Harness
 from .helpers import separation_violations, trajectories_of, unit_path
+
+if TYPE_CHECKING:
+    from .conftest import Harness
 
 
 def _path_body(departure: int | str, vertices: list[int]) -> dict:
@@ -101,7 +105,10 @@ def test_life_cycle_and_cancel_releases_resources(uss: Harness):
     assert r.json()["state"] == "activated"
     # the reverse is not a life-cycle step
     r = uss.client.patch(f"/v1/operations/{oid}", json={"state": "accepted"}, headers=h)
-    assert r.status_code == 422
+    assert r.status_code == 422  # not a state one can ask for
+    r = uss.client.patch(f"/v1/operations/{oid}", json={"state": "activated"}, headers=h)
+    assert r.status_code == 409  # activated already
+    assert r.json()["reason"] == "invalid_transition"
     assert uss.post("bob", "/v1/operations", _path_body(20, route[::-1])).status_code == 409
     r = uss.client.delete(f"/v1/operations/{oid}", headers=h)
     assert r.status_code == 200
@@ -130,7 +137,10 @@ def test_past_steps_are_refused_and_the_clock_moves(uss: Harness):
     route = unit_path(uss.unit, 0, 1)
     r = uss.post("alice", "/v1/operations", _path_body(5, route))
     assert r.status_code == 422
-    assert "past" in r.json()["detail"]
+    assert "not in the future" in r.json()["detail"]
+    # the present step (10) has begun: it is not free to plan any more
+    assert uss.post("alice", "/v1/operations", _path_body(10, route)).status_code == 422
+    assert uss.post("alice", "/v1/operations", _path_body(11, route)).status_code == 201
     uss.clock.step = 100
     r = uss.post("alice", "/v1/operations", {"waypoint_groups": [[0], [1]]})
     assert r.status_code == 201, r.text
@@ -149,4 +159,37 @@ def test_only_the_hash_of_a_key_is_stored(uss: Harness):
     secrets = {parse_key(k)[1] for k in uss.keys.values()}  # type: ignore[index]
     stored = {getattr(r, c.name) for r in rows for c in OperatorRow.__table__.columns}
     assert not secrets & {str(v) for v in stored}
-    assert EPOCH.year == 2026
+    assert all(len(r.key_hash) == 64 for r in rows)
+
+
+def test_ending_a_flight_in_the_air_keeps_the_present_step(uss: Harness):
+    route = unit_path(uss.unit, 0, 3)  # 12 steps from step 20
+    op = uss.post("alice", "/v1/operations", _path_body(20, route)).json()
+    h = uss.as_("alice")
+    uss.client.patch(f"/v1/operations/{op['id']}", json={"state": "activated"}, headers=h)
+    uss.clock.step = 25  # airborne, flying step 25
+    r = uss.client.patch(f"/v1/operations/{op['id']}", json={"state": "ended"}, headers=h)
+    assert (r.status_code, r.json()["end_reason"]) == (200, "completed")
+    occ = uss.get("bob", "/v1/airspace/occupancy", **{"from": 25, "to": 27}).json()
+    steps = {s["step"]: s["resources"] for s in occ["steps"]}
+    assert steps[25] == [uss.unit.find_edge(route[5], route[6])]  # still flying it
+    assert steps[26] == []
+    assert steps[27] == []
+
+
+def test_a_landed_operation_cannot_be_activated(uss: Harness):
+    op = uss.post("alice", "/v1/operations", _path_body(20, unit_path(uss.unit, 0, 1))).json()
+    uss.clock.step = 100
+    h = uss.as_("alice")
+    r = uss.client.patch(f"/v1/operations/{op['id']}", json={"state": "activated"}, headers=h)
+    assert r.status_code == 409
+    assert "landed" in r.json()["detail"]
+    r = uss.client.patch(f"/v1/operations/{op['id']}", json={"state": "ended"}, headers=h)
+    assert r.status_code == 200
+
+
+def test_created_at_is_utc_on_every_read(uss: Harness):
+    op = uss.post("alice", "/v1/operations", _path_body(20, unit_path(uss.unit, 0, 1))).json()
+    again = uss.get("alice", f"/v1/operations/{op['id']}").json()
+    for stamp in (op["created_at"], again["created_at"]):
+        assert stamp.endswith(("Z", "+00:00")), stamp

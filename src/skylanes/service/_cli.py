@@ -6,27 +6,38 @@ import json
 import sys
 from typing import TYPE_CHECKING, Any
 
+from sqlalchemy.engine import make_url
+
 from skylanes.errors import ParameterError
 from skylanes.service.settings import DEFAULT_DB_URL
 
 if TYPE_CHECKING:
     import argparse
 
+    from skylanes.service.settings import ServiceSettings
+
 __all__ = ["COMMANDS", "add_parsers"]
 
 
 def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
     """Add ``serve`` and ``operators`` to the ``skylanes`` parser."""
-    p = sub.add_parser("serve", help="run the USS: the HTTP API for operators")
+    p = sub.add_parser(
+        "serve",
+        help="run the USS: the HTTP API for operators",
+        description="Options left out come from SKYLANES_* environment variables "
+        "(SKYLANES_DB_URL, SKYLANES_HOVER, ...), else from the defaults shown.",
+    )
     p.add_argument("map", metavar="MAP", help="map or built graph (as for graph-stats)")
-    p.add_argument("--d", type=float, default=10.0, metavar="METRES", help="safety distance")
-    p.add_argument("--crop", action="store_true", help="crop to the bounds in the file")
-    p.add_argument("--db", default=DEFAULT_DB_URL, metavar="URL", help="SQLAlchemy URL")
+    p.add_argument("--d", type=float, default=None, metavar="METRES", help="safety distance (10)")
+    p.add_argument(
+        "--crop", action="store_true", default=None, help="crop to the bounds in the file"
+    )
+    p.add_argument("--db", default=None, metavar="URL", help=f"SQLAlchemy URL ({DEFAULT_DB_URL})")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--hover", choices=["free", "reserved"], default="reserved")
-    p.add_argument("--semantics", choices=["paper", "skylanes"], default="skylanes")
-    p.add_argument("--step-seconds", type=float, default=1.0, help="length of a time step")
+    p.add_argument("--hover", choices=["free", "reserved"], default=None, help="(reserved)")
+    p.add_argument("--semantics", choices=["paper", "skylanes"], default=None, help="(skylanes)")
+    p.add_argument("--step-seconds", type=float, default=None, help="length of a time step (1)")
     p.add_argument("--log-level", default="warning", help="uvicorn's log level")
 
     p = sub.add_parser("operators", help="manage the USS's operators and their API keys")
@@ -35,37 +46,34 @@ def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
     q = osub.add_parser("add", help="add an operator; prints its API key once")
     q.add_argument("name")
     q.add_argument("--admin", action="store_true", help="give it the admin role")
-    q.add_argument("--db", default=DEFAULT_DB_URL, metavar="URL")
+    q.add_argument("--db", default=None, metavar="URL", help="(SKYLANES_DB_URL, else the default)")
     q.add_argument("--json", action="store_true", help="print {name, role, api_key} as JSON")
     q = osub.add_parser("list", help="list operators")
-    q.add_argument("--db", default=DEFAULT_DB_URL, metavar="URL")
+    q.add_argument("--db", default=None, metavar="URL", help="(SKYLANES_DB_URL, else the default)")
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from skylanes.service import ServiceSettings, create_app
+    from skylanes.service import create_app
 
     if not 0 < args.port < 65536:
         msg = f"--port must be in 1..65535, got {args.port}"
         raise ParameterError(msg)
-    try:
-        settings = ServiceSettings(
-            map=args.map,
-            d=args.d,
-            crop=args.crop,
-            db_url=args.db,
-            hover=args.hover,
-            semantics=args.semantics,
-            step_seconds=args.step_seconds,
-        )
-    except ValueError as exc:  # pydantic's ValidationError
-        first = str(exc).splitlines()
-        msg = " ".join(first[1:3]) if len(first) > 2 else str(exc)
-        raise ParameterError(msg) from exc
+    given = {
+        "map": args.map,
+        "d": args.d,
+        "crop": args.crop,
+        "db_url": args.db,
+        "hover": args.hover,
+        "semantics": args.semantics,
+        "step_seconds": args.step_seconds,
+    }
+    settings = _settings({k: v for k, v in given.items() if v is not None})
     app = create_app(settings)
+    shown = make_url(settings.db_url).render_as_string(hide_password=True)
     print(
-        f"skylanes USS on http://{args.host}:{args.port} (docs at /docs), database {args.db}",
+        f"skylanes USS on http://{args.host}:{args.port} (docs at /docs), database {shown}",
         file=sys.stderr,
         flush=True,
     )
@@ -73,11 +81,23 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _settings(given: dict[str, Any]) -> ServiceSettings:
+    """Settings from the options given, the environment and the defaults, in that order."""
+    from skylanes.service import ServiceSettings
+
+    try:
+        return ServiceSettings(**given)
+    except ValueError as exc:  # pydantic's ValidationError
+        first = str(exc).splitlines()
+        msg = " ".join(first[1:3]) if len(first) > 2 else str(exc)
+        raise ParameterError(msg) from exc
+
+
 def _cmd_operators(args: argparse.Namespace) -> int:
     from skylanes.service import crud
     from skylanes.service.db import make_engine, make_sessionmaker
 
-    engine = make_engine(args.db)
+    engine = make_engine(args.db or _settings({}).db_url)
     try:
         with make_sessionmaker(engine)() as s:
             if args.operators_command == "add":

@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import json
 import logging
 from typing import TYPE_CHECKING
 
 import anyio.to_thread
-from fastapi import FastAPI, Request, status
+from fastapi import FastAPI, HTTPException, Request, status
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 
@@ -72,6 +71,7 @@ class _Guard:
                 status_code[0] = message["status"]
             await send(message)
 
+        too_large = f"request body over {self.max_body} bytes"
         declared = dict(scope.get("headers") or []).get(b"content-length")
         too_big = False
         if declared is not None:
@@ -86,28 +86,24 @@ class _Guard:
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
-                if received > self.max_body:
-                    raise _TooLargeError
+                if received > self.max_body:  # a chunked body: no length was declared
+                    raise HTTPException(status.HTTP_413_CONTENT_TOO_LARGE, too_large)
             return message
 
-        try:
-            if not too_big:
-                await self.app(scope, receive_limited, send_counted)
-        except _TooLargeError:
-            too_big = True
         if too_big:
             response = JSONResponse(
-                {"detail": f"request body over {self.max_body} bytes"},
-                status_code=status.HTTP_413_CONTENT_TOO_LARGE,
+                {"detail": too_large}, status_code=status.HTTP_413_CONTENT_TOO_LARGE
             )
             await response(scope, receive, send_counted)
+        else:
+            await self.app(scope, receive_limited, send_counted)
         route = scope.get("route")
         path = getattr(route, "path", "unmatched")
-        self.uss().metrics.requests.labels(scope["method"], path, str(status_code[0])).inc()
+        method = scope["method"] if scope["method"] in _METHODS else "other"
+        self.uss().metrics.requests.labels(method, path, str(status_code[0])).inc()
 
 
-class _TooLargeError(Exception):
-    pass
+_METHODS = frozenset({"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"})
 
 
 def create_app(
@@ -136,7 +132,11 @@ def create_app(
     if unit is None:
         unit = open_flight_graph(settings.map, d=settings.d, crop=settings.crop)
     engine = make_engine(settings.db_url)
-    uss = Uss(settings, unit, engine, make_sessionmaker(engine), clock=clock)
+    try:
+        uss = Uss(settings, unit, engine, make_sessionmaker(engine), clock=clock)
+    except BaseException:
+        engine.dispose()
+        raise
 
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -183,11 +183,5 @@ def create_app(
             status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
         )
 
-    @app.exception_handler(json.JSONDecodeError)
-    async def _bad_json(_request: Request, exc: json.JSONDecodeError) -> JSONResponse:
-        return JSONResponse(
-            {"detail": f"malformed JSON: {exc}"}, status_code=status.HTTP_400_BAD_REQUEST
-        )
-
-    logger.info("USS ready: %s, %s", unit.source, settings.db_url)
+    logger.info("USS ready: %s, %s", unit.source, engine.url.render_as_string(hide_password=True))
     return app

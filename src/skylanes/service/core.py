@@ -20,13 +20,15 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import hashlib
 import logging
-import math
 import threading
 import time
 import uuid
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from skylanes.airspace import CompiledAirspace, UnknownOperationError
 from skylanes.delivery import DeliveryRequest, plan_delivery
@@ -155,28 +157,38 @@ class Uss:
         self.metrics = ServiceMetrics()
         self.lock = threading.Lock()
         self._keys: dict[str, tuple[float, KeyRecord]] = {}
-        self.epoch = self._check_meta()
-        self.writer = WriterLock(engine)  # one server per database
-        hop_table_of(unit)  # the planner's lower bounds, built once before the first request
-        self.airspace = self._rebuild()
+        self._key_generation = 0
+        self._pending: dict[str, int] = {}  # approved, not yet committed: operation -> operator
+        self._step_us = round(settings.step_seconds * 1_000_000)
+        self.writer = WriterLock(engine)  # one server per database, taken before anything
+        try:
+            self.epoch = self._check_meta()
+            hop_table_of(unit)  # the planner's lower bounds, built before the first request
+            self.airspace = self._rebuild()
+        except BaseException:
+            self.writer.release()
+            raise
 
     # -- time ------------------------------------------------------------------------------
+    def _micros(self, when: dt.datetime) -> int:
+        """Microseconds from the epoch to ``when`` (exact integer arithmetic)."""
+        when = when if when.tzinfo is not None else when.replace(tzinfo=dt.UTC)
+        return (when - self.epoch) // dt.timedelta(microseconds=1)
+
     def now_step(self) -> int:
         """The step the present instant falls in."""
-        seconds = (self.clock() - self.epoch).total_seconds()
-        return math.floor(seconds / self.settings.step_seconds)
+        return self._micros(self.clock()) // self._step_us
 
     def step_time(self, step: int) -> str:
         """ISO 8601 UTC start of ``step``."""
-        return _iso(self.epoch + dt.timedelta(seconds=step * self.settings.step_seconds))
+        return _iso(self.epoch + dt.timedelta(microseconds=step * self._step_us))
 
     def to_step(self, value: int | dt.datetime, *, round_up: bool) -> int:
         """A step from a step number or an instant (up for departures, down for deadlines)."""
         if isinstance(value, int):
             return value
-        when = value if value.tzinfo is not None else value.replace(tzinfo=dt.UTC)
-        steps = (when - self.epoch).total_seconds() / self.settings.step_seconds
-        return math.ceil(steps - 1e-9) if round_up else math.floor(steps + 1e-9)
+        us = self._micros(value)
+        return -(-us // self._step_us) if round_up else us // self._step_us
 
     def stamp(self, step: int) -> dict[str, Any]:
         """``{"step": ..., "time": ...}`` for responses."""
@@ -185,10 +197,16 @@ class Uss:
     # -- start-up --------------------------------------------------------------------------
     def _fingerprint(self) -> dict[str, str]:
         u = self.unit
+        digest = hashlib.sha256()
+        for arr in (u.xyz, u.edge_src, u.edge_dst, np.array([u.d])):
+            digest.update(np.ascontiguousarray(arr).tobytes())
         return {
-            "graph": f"{u.n_vertices} vertices, {u.n_edges} unit edges, d = {u.d:g} m",
+            "graph": (
+                f"{u.n_vertices} vertices, {u.n_edges} unit edges, d = {u.d:g} m, "
+                f"sha256 {digest.hexdigest()[:16]}"
+            ),
             "hover": self.settings.hover,
-            "step_seconds": f"{self.settings.step_seconds:g}",
+            "step_seconds": repr(self.settings.step_seconds),
         }
 
     def _check_meta(self) -> dt.datetime:
@@ -239,8 +257,8 @@ class Uss:
         return now
 
     def _check_lead(self, step: int, now: int, what: str) -> None:
-        if step < now:
-            msg = f"{what} (step {step}) is in the past (now is step {now})"
+        if step <= now:  # the present step has begun: it is not free to plan any more
+            msg = f"{what} (step {step}) is not in the future (now is step {now})"
             raise InvalidRequestError(msg)
         if step > now + self.settings.max_lead_steps:
             msg = (
@@ -261,6 +279,9 @@ class Uss:
     ) -> OperationRow | UssRejection:
         """VALIDATE_PATH: approve and store an operator's trajectory, or reject it."""
         trajectory = Trajectory(departure, vertices, ground)
+        if trajectory.ground_flags.all():  # (a single vertex has no step at all)
+            msg = "a path must fly at least one step: this one holds no airspace"
+            raise InvalidRequestError(msg)
         op = str(uuid.uuid4())
 
         def run() -> Plan | Rejection:
@@ -334,6 +355,8 @@ class Uss:
             t0 = time.perf_counter()
             answer = run()
             self.metrics.planning.labels(kind).observe(time.perf_counter() - t0)
+            if answer.approved:
+                self._pending[op] = actor.id
         if not answer.approved:
             rejection = self._rejection(actor, kind, answer)  # type: ignore[arg-type]
             self.metrics.rejections.labels(kind, rejection.reason).inc()
@@ -361,20 +384,47 @@ class Uss:
                     delivery_case=None if case is None else case[0],
                 )
         except BaseException:
-            with self.lock, contextlib.suppress(UnknownOperationError):
-                self.airspace.release(op)
-            raise
+            # a commit can succeed and still raise (a connection lost during COMMIT): only
+            # an operation that is really not stored gives its resources back
+            if self._stored(op):
+                logger.warning("operation %s was stored although its commit raised", op)
+                row = self._row(op)
+            else:
+                with self.lock, contextlib.suppress(UnknownOperationError):
+                    self.airspace.release(op)
+                self._pending.pop(op, None)
+                raise
+        finally:
+            self._pending.pop(op, None)
         self.metrics.approvals.labels(kind).inc()
         self.metrics.in_airspace.set(len(self.airspace.operations))
+        return row
+
+    def _stored(self, op: str) -> bool:
+        try:
+            return self._row(op) is not None
+        except Exception:
+            logger.exception("cannot tell whether operation %s was stored", op)
+            return False
+
+    def _row(self, op: str) -> OperationRow:
+        with self.sessions() as s:
+            row = crud.get_operation(s, operation_id=op)
+        if row is None:
+            msg = f"operation {op} is not stored"
+            raise ServiceStateError(msg)
         return row
 
     def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection:
         conflict = None
         if answer.conflict is not None:
             c = answer.conflict
-            with self.sessions() as s:
-                holder = crud.get_operation(s, operation_id=c.holder)
-            own = holder is not None and holder.operator_id == actor.id
+            owner = self._pending.get(c.holder)
+            if owner is None:
+                with self.sessions() as s:
+                    holder = crud.get_operation(s, operation_id=c.holder)
+                owner = None if holder is None else holder.operator_id
+            own = owner == actor.id
             conflict = {
                 **self.stamp(c.step),
                 "resource": c.resource,
@@ -382,10 +432,10 @@ class Uss:
                 "held_by_same_operator": own,
                 "holder_operation": c.holder if own else None,
             }
-            owner = "one of yours" if own else "another operator's"
+            whose = "one of yours" if own else "another operator's"
             message = (
                 f"rejected: resource {c.resource} at step {c.step} conflicts with resource "
-                f"{c.blocking_resource}, held by an operation of {owner}"
+                f"{c.blocking_resource}, held by an operation of {whose}"
             )
             return UssRejection(kind, str(answer.reason.value), message, conflict)
         return UssRejection(kind, str(answer.reason.value), answer.message, conflict)
@@ -418,13 +468,17 @@ class Uss:
             if state not in TRANSITIONS[row.state]:
                 msg = f"operation {operation_id} is {row.state}; it cannot become {state}"
                 raise TransitionError(msg)
-            self._advance()
+            now = self._advance()
+            if state == "activated" and row.t_end <= now:
+                msg = f"operation {operation_id} landed at step {row.t_end} (now is step {now})"
+                raise TransitionError(msg)
             row = crud.update_operation_state(
                 s, row=row, state=state, end_reason=reason if state == "ended" else None
             )
             if state == "ended":
+                # the present step has begun and the drone may be flying it: keep it
                 with contextlib.suppress(UnknownOperationError):  # landed: nothing to free
-                    self.airspace.release(operation_id)
+                    self.airspace.release(operation_id, since=now + 1)
                 self.metrics.in_airspace.set(len(self.airspace.operations))
             return row
 
@@ -452,6 +506,7 @@ class Uss:
         hit = self._keys.get(key_id)
         if hit is not None and time.monotonic() - hit[0] < KEY_CACHE_SECONDS:
             return hit[1]
+        generation = self._key_generation
         with self.sessions() as s:
             row = crud.get_operator_by_key_id(s, key_id=key_id)
         if row is None:
@@ -459,11 +514,13 @@ class Uss:
         record = KeyRecord(row.id, row.name, row.role, row.key_hash, row.disabled)
         if len(self._keys) > 10_000:
             self._keys.clear()
-        self._keys[key_id] = (time.monotonic(), record)
+        if generation == self._key_generation:  # no change of operators since the read
+            self._keys[key_id] = (time.monotonic(), record)
         return record
 
     def forget_keys(self) -> None:
         """Drop the key cache (after a change of operators)."""
+        self._key_generation += 1
         self._keys.clear()
 
     def session(self) -> Session:

@@ -118,7 +118,7 @@ def make_engine(url: str) -> Engine:
     try:
         parsed = make_url(url)
     except ArgumentError as exc:
-        msg = f"bad database URL {url!r}: {exc}"
+        msg = f"bad database URL: {exc}"
         raise ParameterError(msg) from exc
     if parsed.get_backend_name() == "postgresql" and parsed.drivername == "postgresql":
         parsed = parsed.set(drivername="postgresql+psycopg")
@@ -130,7 +130,8 @@ def make_engine(url: str) -> Engine:
     try:
         engine = create_engine(parsed, **kwargs)
     except (ArgumentError, NoSuchModuleError, ImportError) as exc:
-        msg = f"cannot use database URL {url!r}: {exc}"
+        shown = parsed.render_as_string(hide_password=True)
+        msg = f"cannot use database URL {shown!r}: {exc}"
         raise ParameterError(msg) from exc
     if parsed.get_backend_name() == "sqlite":
         event.listen(engine, "connect", _sqlite_pragmas)

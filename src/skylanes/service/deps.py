@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, status
@@ -10,7 +11,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from skylanes.service.core import Actor, Uss
 from skylanes.service.security import parse_key, verify_secret
 
-__all__ = ["AdminDep", "CallerDep", "UssDep", "get_uss", "public_operation"]
+__all__ = ["AdminDep", "CallerDep", "UssDep", "get_uss", "public_operation", "utc"]
 
 _bearer = HTTPBearer(auto_error=False, description="an operator's API key")
 
@@ -65,6 +66,11 @@ def admin(actor: CallerDep) -> Actor:
 AdminDep = Annotated[Actor, Depends(admin)]
 
 
+def utc(when: dt.datetime) -> dt.datetime:
+    """``when`` as an aware UTC instant (SQLite hands stored instants back naive)."""
+    return when.replace(tzinfo=dt.UTC) if when.tzinfo is None else when.astimezone(dt.UTC)
+
+
 def public_operation(uss: Uss, row: Any, operator: str) -> dict[str, Any]:  # noqa: ANN401
     """The ``OperationPublic`` form of an operation row."""
     return {
@@ -89,5 +95,5 @@ def public_operation(uss: Uss, row: Any, operator: str) -> dict[str, Any]:  # no
             for v in row.visits
         ],
         "delivery_case": row.delivery_case,
-        "created_at": row.created_at,
+        "created_at": utc(row.created_at),
     }

@@ -8,9 +8,10 @@ give both, as ``{"step": 120, "time": "2026-12-13T21:02:00Z"}``.
 from __future__ import annotations
 
 import datetime as dt
+import re
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 __all__ = [
     "MAX_CONSTRAINTS",
@@ -21,6 +22,7 @@ __all__ = [
     "DeliveryIn",
     "GroupOperationIn",
     "HealthPublic",
+    "Instant",
     "OccupancyPublic",
     "OperationList",
     "OperationPublic",
@@ -42,10 +44,22 @@ MAX_STEP = 2**40
 """Bound of step numbers in the API (far beyond any planning window; fits in int64)."""
 
 Step = Annotated[int, Field(ge=-MAX_STEP, le=MAX_STEP, description="a time step")]
+
+
+def _no_numbers(value: object) -> object:
+    """Instants are ISO 8601 text: a number is a step, never Unix seconds."""
+    if isinstance(value, int | float) or (isinstance(value, str) and _NUMERIC.match(value)):
+        msg = "an instant must be an ISO 8601 date-time (numbers are steps)"
+        raise ValueError(msg)
+    return value
+
+
+_NUMERIC = re.compile(r"^\s*[-+]?[0-9.eE+-]+\s*$")
+Instant = Annotated[dt.datetime, BeforeValidator(_no_numbers)]
 Steps = Annotated[int, Field(ge=0, le=MAX_STEP, description="a number of steps")]
 Vertex = Annotated[int, Field(ge=0, le=2**31 - 1, description="a unit-graph vertex id")]
 When = Annotated[
-    Step | dt.datetime,
+    Step | Instant,
     Field(description="an integer step or an ISO 8601 instant (UTC unless an offset is given)"),
 ]
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import datetime as dt
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, status
 
 from skylanes.service.deps import CallerDep, UssDep
-from skylanes.service.schemas import OccupancyPublic, Step
+from skylanes.service.schemas import MAX_PATH_VERTICES, Instant, OccupancyPublic, Step
 
 __all__ = ["router"]
 
@@ -20,10 +19,10 @@ def occupancy(
     uss: UssDep,
     _actor: CallerDep,
     from_: Annotated[
-        Step | dt.datetime | None, Query(alias="from", description="default: now")
+        Step | Instant | None, Query(alias="from", description="default: now")
     ] = None,
     to: Annotated[
-        Step | dt.datetime | None, Query(description="default: 60 steps after 'from'")
+        Step | Instant | None, Query(description="default: 60 steps after 'from'")
     ] = None,
 ) -> Any:  # noqa: ANN401
     """Every resource in use at each step of ``[from, to]`` (the past is not kept).
@@ -35,8 +34,12 @@ def occupancy(
     stop = start + 60 if to is None else uss.to_step(to, round_up=False)
     if stop < start:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "'to' is before 'from'")
-    # the past is not kept and nothing is planned beyond the planning window
-    start, stop = max(start, now), min(stop, now + uss.settings.max_lead_steps)
+    # the past is not kept, and no flight departs beyond the planning window nor lasts
+    # longer than the longest path or horizon
+    last = (
+        now + uss.settings.max_lead_steps + max(MAX_PATH_VERTICES, uss.settings.max_horizon_steps)
+    )
+    start, stop = max(start, now), min(stop, last)
     limit = uss.settings.max_occupancy_steps
     if stop - start + 1 > limit:
         msg = f"at most {limit} steps per query ({stop - start + 1} asked)"

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import datetime as dt
+import uuid
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, status
@@ -16,6 +16,7 @@ from skylanes.service.schemas import (
     DeadlineIn,
     DwellIn,
     GroupOperationIn,
+    Instant,
     MaxFlightIn,
     OperationList,
     OperationPublic,
@@ -114,11 +115,11 @@ def list_operations(
     actor: CallerDep,
     state: Literal["accepted", "activated", "ended"] | None = None,
     from_: Annotated[
-        Step | dt.datetime | None,
+        Step | Instant | None,
         Query(alias="from", description="flying at or after this step or instant"),
     ] = None,
     to: Annotated[
-        Step | dt.datetime | None, Query(description="flying at or before this step or instant")
+        Step | Instant | None, Query(description="flying at or before this step or instant")
     ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=MAX_STEP)] = 0,
@@ -128,7 +129,7 @@ def list_operations(
         actor,
         state=state,
         from_step=None if from_ is None else uss.to_step(from_, round_up=False),
-        to_step=None if to is None else uss.to_step(to, round_up=True),
+        to_step=None if to is None else uss.to_step(to, round_up=False),
         limit=limit,
         offset=offset,
     )
@@ -146,9 +147,9 @@ def _own_or_404(uss: Uss, actor: Actor, operation_id: str) -> Any:  # noqa: ANN4
 @router.get(
     "/{operation_id}", response_model=OperationPublic, responses=NOT_FOUND, summary="One operation"
 )
-def get_operation(operation_id: str, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
+def get_operation(operation_id: uuid.UUID, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
     """An operation of yours (an admin may read any)."""
-    row = _own_or_404(uss, actor, operation_id)
+    row = _own_or_404(uss, actor, str(operation_id))
     return public_operation(uss, row, _name(uss, actor, row.operator_id))
 
 
@@ -165,10 +166,10 @@ def _change(uss: Uss, actor: Actor, operation_id: str, state: str, reason: str |
     responses={**NOT_FOUND, status.HTTP_409_CONFLICT: {"description": "not allowed now"}},
     summary="Change state: accepted -> activated -> ended",
 )
-def change_state(operation_id: str, body: StateIn, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
+def change_state(operation_id: uuid.UUID, body: StateIn, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
     """Activate (take-off) or end an operation of yours; ending frees what it still holds."""
     reason = "completed" if body.state == "ended" else None
-    return _change(uss, actor, operation_id, body.state, reason)
+    return _change(uss, actor, str(operation_id), body.state, reason)
 
 
 @router.delete(
@@ -177,6 +178,6 @@ def change_state(operation_id: str, body: StateIn, uss: UssDep, actor: CallerDep
     responses={**NOT_FOUND, status.HTTP_409_CONFLICT: {"description": "already ended"}},
     summary="Cancel: end the operation and release its resources",
 )
-def cancel_operation(operation_id: str, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
+def cancel_operation(operation_id: uuid.UUID, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
     """Cancel an operation of yours that has not ended."""
-    return _change(uss, actor, operation_id, "ended", "cancelled")
+    return _change(uss, actor, str(operation_id), "ended", "cancelled")

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, HTTPException, Path, status
 
 from skylanes.errors import ParameterError
 from skylanes.service import crud
 from skylanes.service.db import OperatorRow
-from skylanes.service.deps import AdminDep, CallerDep, UssDep
+from skylanes.service.deps import AdminDep, CallerDep, UssDep, utc
 from skylanes.service.schemas import OperatorCreated, OperatorIn, OperatorPublic, OperatorUpdate
 
 __all__ = ["router"]
@@ -23,7 +23,7 @@ def _public(row: Any) -> dict[str, Any]:  # noqa: ANN401
         "name": row.name,
         "role": row.role,
         "disabled": row.disabled,
-        "created_at": row.created_at,
+        "created_at": utc(row.created_at),
     }
 
 
@@ -64,7 +64,12 @@ def list_all(uss: UssDep, _admin: AdminDep) -> Any:  # noqa: ANN401
     responses={404: {"description": "no such operator"}},
     summary="Disable or enable an operator (admin)",
 )
-def update(operator_id: int, body: OperatorUpdate, uss: UssDep, admin: AdminDep) -> Any:  # noqa: ANN401
+def update(
+    operator_id: Annotated[int, Path(ge=1, le=2**31 - 1)],
+    body: OperatorUpdate,
+    uss: UssDep,
+    admin: AdminDep,
+) -> Any:  # noqa: ANN401
     """A disabled operator's key is refused (401); its operations stay."""
     if operator_id == admin.id and body.disabled:
         raise HTTPException(status.HTTP_409_CONFLICT, "an admin cannot disable itself")
