@@ -48,3 +48,14 @@ def test_a_taken_name_is_a_one_line_error(tmp_path, capsys: pytest.CaptureFixtur
     assert main(["operators", "add", "acme", "--db", db]) == 0
     assert main(["operators", "add", "acme", "--db", db]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_serve_takes_options_then_environment_then_defaults(monkeypatch: pytest.MonkeyPatch):
+    from skylanes.service._cli import _settings
+
+    monkeypatch.setenv("SKYLANES_HOVER", "free")
+    monkeypatch.setenv("SKYLANES_DB_URL", "sqlite:///from-env.db")
+    assert _settings({}).hover == "free"
+    assert _settings({}).db_url == "sqlite:///from-env.db"
+    assert _settings({"hover": "reserved"}).hover == "reserved"
+    assert _settings({}).step_seconds == 1.0
