@@ -129,6 +129,35 @@ def _parser() -> _Parser:
     _add_workload_args(p, duration=120.0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
+    p = sub.add_parser(
+        "experiment",
+        help="run a sweep of the paper's Section V (fig4 ... fig9) on Dask",
+        description="Every (point, iteration) is one Dask task; finished runs are kept in "
+        "DIR/runs/, so a rerun resumes. Exit code 0: done; 2: bad input.",
+    )
+    p.add_argument("name", metavar="NAME", help="fig4 ... fig9, or a definition file (.toml)")
+    p.add_argument("--quick", action="store_true", help="the short variant ([quick] table)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS", help="join a cluster")
+    where.add_argument("--slurm", action="store_true", help="start workers as SLURM jobs")
+    p.add_argument("--slurm-cores", type=int, default=1, help="SLURM: workers per job")
+    p.add_argument("--slurm-memory", default="4GB", help="SLURM: memory per job")
+    p.add_argument("--slurm-walltime", default="02:00:00", help="SLURM: walltime per job")
+    p.add_argument("--slurm-queue", default=None, help="SLURM: partition")
+    p.add_argument("--slurm-account", default=None, help="SLURM: account")
+    p.add_argument("--map", default=None, help="map to use instead of the definition's")
+    p.add_argument("--hover", choices=["free", "reserved"], default=None, help="fix the hover")
+    p.add_argument("--semantics", choices=["paper", "skylanes"], default=None)
+    p.add_argument("--iterations", type=int, default=None, help="override the iterations")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("plot", help="draw an experiment's figure from its results table")
+    p.add_argument("name", metavar="NAME", help="fig4 ... fig9, or a definition file (.toml)")
+    p.add_argument("--results", required=True, metavar="DIR", help="the experiment's --out")
+    p.add_argument("--out", default=None, metavar="DIR", help="where to write (default DIR)")
+
     p = sub.add_parser("demo", help="the main job: simulate traffic on the embedded map")
     p.add_argument("--map", default=None, help="map to use instead of the default (helsinki)")
     p.add_argument("--d", type=float, default=10.0, metavar="METRES", help="safety distance")
@@ -487,6 +516,76 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0 if verdict == "PASSED" else 1
 
 
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from skylanes.experiments import load_config
+    from skylanes.experiments.sweep import SlurmOptions, open_client, run_sweep
+
+    config = load_config(args.name, quick=args.quick).with_overrides(
+        map_source=args.map,
+        hover=args.hover,
+        semantics=args.semantics,
+        iterations=args.iterations,
+    )
+    slurm = (
+        SlurmOptions(
+            cores=args.slurm_cores,
+            memory=args.slurm_memory,
+            walltime=args.slurm_walltime,
+            queue=args.slurm_queue,
+            account=args.slurm_account,
+        )
+        if args.slurm
+        else None
+    )
+    import distributed  # noqa: F401 (its import sets its loggers to INFO; quiet them after)
+
+    if not args.verbose:
+        logging.getLogger("distributed").setLevel(logging.ERROR)
+    with open_client(workers=args.workers, scheduler=args.scheduler, slurm=slurm) as client:
+        report = run_sweep(
+            config, args.out, client, progress=_Progress(f"experiment {config.name}")
+        )
+    out = {
+        "experiment": config.name,
+        "variant": config.variant,
+        "runs": report.total,
+        "skipped": report.skipped,
+        "executed": report.executed,
+        "seconds": round(report.seconds, 3),
+        "results": str(report.results),
+        "csv": str(report.csv),
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(
+            f"{config.name} ({config.variant}): {report.total} runs, {report.skipped} already "
+            f"done, {report.executed} run in {report.seconds:.1f} s"
+        )
+        print(f"results: {report.results} and {report.csv.name}")
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from skylanes.experiments import load_config
+    from skylanes.experiments.plots import plot_results
+    from skylanes.experiments.sweep import read_results
+
+    config = load_config(args.name)
+    results = read_results(args.results)
+    if "config" in results and not (results["config"] == config.name).all():
+        found = ", ".join(sorted(set(results["config"].astype(str))))
+        msg = f"{args.results} holds results of {found}, not {config.name}"
+        raise ParameterError(msg)
+    variants = sorted(set(results["variant"].astype(str))) if "variant" in results else []
+    stem = Path(args.out or args.results) / (
+        config.name + ("-quick" if variants == ["quick"] else "")
+    )
+    paths = plot_results(results, config.x, stem, title=f"{config.title}, {len(results)} runs")
+    print("wrote " + " and ".join(str(p) for p in paths))
+    return 0
+
+
 _COMMANDS = {
     "graph-stats": _cmd_graph_stats,
     "graph-export": _cmd_graph_export,
@@ -494,6 +593,8 @@ _COMMANDS = {
     "verify": _cmd_verify,
     "simulate": _cmd_simulate,
     "bench": _cmd_bench,
+    "experiment": _cmd_experiment,
+    "plot": _cmd_plot,
     "demo": _cmd_demo,
 }
 

@@ -252,8 +252,11 @@ class ExperimentConfig:
         return out
 
     def run_seed(self, point: Mapping[str, Value], iteration: int) -> int:
-        """The stream seed of ``point`` at ``iteration``: a SeedSequence of the base seed,
-        the iteration and a digest of the stream-determining parameters (SEED_KEYS)."""
+        """The stream seed of ``point`` at ``iteration``.
+
+        A SeedSequence of the base seed, the iteration and a digest of the
+        stream-determining parameters (``SEED_KEYS``).
+        """
         key = json.dumps({k: point[k] for k in sorted(point) if k in SEED_KEYS})
         words = np.frombuffer(hashlib.sha256(key.encode()).digest()[:8], dtype=np.uint32)
         ss = np.random.SeedSequence([self.seed, iteration, *(int(w) for w in words)])
@@ -321,7 +324,13 @@ def _table(where: str, raw: Mapping[str, Any], key: str) -> dict[str, Any]:
     return value
 
 
-def _typed(where: str, raw: Mapping[str, Any], key: str, kind: type, default: Any = None) -> Any:
+def _typed(
+    where: str,
+    raw: Mapping[str, Any],
+    key: str,
+    kind: type,
+    default: object = None,
+) -> Any:  # noqa: ANN401 (the caller knows the kind it asked for)
     if key not in raw:
         if default is None:
             msg = f"{where}: missing required key {key!r}"
@@ -351,7 +360,8 @@ def parse_config(
     where = source
     unknown = sorted(set(raw) - _TOP_KEYS)
     if unknown:
-        msg = f"{where}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(_TOP_KEYS))}"
+        allowed_keys = ", ".join(sorted(_TOP_KEYS))
+        msg = f"{where}: unknown key(s) {', '.join(unknown)}; allowed: {allowed_keys}"
         raise ParameterError(msg)
     version = _typed(where, raw, "version", int)
     if version < 1:
@@ -419,7 +429,7 @@ def parse_config(
         version=version,
         title=_typed(where, raw, "title", str, name),
         figure=_typed(where, raw, "figure", int, 0),
-        workload=workload,  # type: ignore[arg-type]
+        workload=workload,
         x=x,
         map=_typed(where, raw, "map", str),
         crop=_typed(where, raw, "crop", bool, False),  # noqa: FBT003
@@ -455,7 +465,9 @@ def load_config(name: str, *, quick: bool = False) -> ExperimentConfig:
         return parse_config(raw, quick=quick, source=f"{name}.toml")
     path = Path(name)
     if path.suffix != ".toml":
-        msg = f"unknown experiment {name!r}: choose one of {', '.join(CONFIG_NAMES)} or a .toml file"
+        msg = (
+            f"unknown experiment {name!r}: choose one of {', '.join(CONFIG_NAMES)} or a .toml file"
+        )
         raise ParameterError(msg)
     try:
         text = path.read_text(encoding="utf-8")

@@ -32,8 +32,10 @@ if TYPE_CHECKING:
     import pandas as pd
     from distributed import Client
 
+    from skylanes.airspace import HoverPolicy
     from skylanes.experiments.config import ExperimentConfig, RunSpec
     from skylanes.graph.unit import UnitGraph
+    from skylanes.requests import Semantics
     from skylanes.sim.workload import StreamRequest
 
 __all__ = [
@@ -82,7 +84,28 @@ def _load_graph_cached(path: str, mtime_ns: int) -> UnitGraph:  # noqa: ARG001 (
     from skylanes.graph import load_graph
 
     logger.info("worker %d loads the flight graph %s", os.getpid(), path)
-    return load_graph(path)
+    unit = load_graph(path)
+    _warm_up(unit)
+    return unit
+
+
+def _warm_up(unit: UnitGraph) -> None:
+    """Plan a few requests with each planner once per process.
+
+    Loading the compiled kernels (numba's cache) is then paid here and not inside the first
+    run's planning times.
+    """
+    from skylanes.sim import WorkloadConfig, generate_requests, simulate
+
+    stream = generate_requests(
+        unit, WorkloadConfig(rate=1.0, duration=3.0, groups=2, group_size=2, leg_limit=20)
+    )
+    semantics: tuple[Semantics, ...] = ("paper", "skylanes")
+    hovers: tuple[HoverPolicy, ...] = ("free", "reserved")
+    for planner in ("fast", "baseline"):
+        for sem in semantics:
+            for hover in hovers:
+                simulate(unit, stream, planner=planner, hover=hover, semantics=sem)
 
 
 def worker_graph(path: str) -> UnitGraph:
@@ -296,8 +319,10 @@ def _consolidate(out: Path, runs: list[RunSpec]) -> pd.DataFrame:
 
 @dataclass(frozen=True)
 class SlurmOptions:
-    """Resources of each SLURM job that dask-jobqueue submits (one job runs ``cores``
-    single-threaded worker processes)."""
+    """Resources of each SLURM job that dask-jobqueue submits.
+
+    One job runs ``cores`` single-threaded worker processes.
+    """
 
     cores: int = 1
     memory: str = "4GB"
@@ -314,7 +339,7 @@ class SlurmOptions:
 def make_slurm_cluster(options: SlurmOptions) -> Any:  # noqa: ANN401 (dask_jobqueue is untyped)
     """A ``dask_jobqueue.SLURMCluster`` for ``options``; no job is submitted until it scales."""
     try:
-        from dask_jobqueue import SLURMCluster
+        from dask_jobqueue.slurm import SLURMCluster
     except ImportError as exc:  # pragma: no cover - a declared dependency
         msg = "--slurm needs dask-jobqueue (pip install dask-jobqueue)"
         raise ParameterError(msg) from exc
@@ -326,7 +351,6 @@ def make_slurm_cluster(options: SlurmOptions) -> Any:  # noqa: ANN401 (dask_jobq
         queue=options.queue,
         account=options.account,
         job_name="skylanes",
-        worker_extra_args=["--nthreads", "1"],
     )
 
 
@@ -337,8 +361,11 @@ def open_client(
     scheduler: str | None = None,
     slurm: SlurmOptions | None = None,
 ) -> Iterator[Client]:
-    """A Dask client: a LocalCluster of ``workers`` processes, an existing ``scheduler``,
-    or a SLURM cluster scaled to ``workers`` worker processes."""
+    """A Dask client on a cluster, closed (with the cluster it started) on exit.
+
+    A LocalCluster of ``workers`` single-threaded processes by default, an existing
+    ``scheduler`` by address, or a SLURM cluster scaled to ``workers`` worker processes.
+    """
     from distributed import Client, LocalCluster
 
     if workers < 1:
