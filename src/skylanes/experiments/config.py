@@ -160,7 +160,7 @@ class RunSpec:
     """One simulation of a sweep: a point of the grid and an iteration.
 
     ``run_id`` is a stable digest of everything that determines the run (definition name
-    and version, map, ``d``, crop, base seed, parameters, iteration), so a rerun of the
+    and version, variant, map, ``d``, crop, base seed, parameters, iteration), so a rerun of the
     same definition finds the runs it already did. ``seed`` drives the request stream.
     """
 
@@ -240,6 +240,7 @@ class ExperimentConfig:
                 ident = {
                     "config": self.name,
                     "version": self.version,
+                    "variant": self.variant,
                     "map": self.map,
                     "crop": self.crop,
                     "d": self.d,
