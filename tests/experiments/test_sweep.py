@@ -205,3 +205,23 @@ def test_slurm_job_script_from_options():
     assert "--nworkers 4" in script and "--nthreads 1" in script
     with pytest.raises(ParameterError, match="cores per job"):
         SlurmOptions(cores=0)
+
+
+def test_interrupted_sweep_resumes_with_the_missing_runs(client, tiny, tmp_path):
+    cfg = load_config(str(tiny))
+    out = tmp_path / "out"
+
+    def stop_after_three(done: int, total: int) -> None:
+        if done == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(cfg, out, client, progress=stop_after_three)
+    kept = {p.stem for p in (out / "runs").glob("*.parquet")}
+    assert len(kept) == 3
+    assert not (out / "results.parquet").exists()
+    resumed = run_sweep(cfg, out, client)
+    assert (resumed.skipped, resumed.executed) == (3, 5)
+    df = read_results(out)
+    assert len(df) == 8 and kept <= set(df["run_id"])
+    assert set(df["run_id"]) == {r.run_id for r in cfg.runs()}

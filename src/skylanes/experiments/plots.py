@@ -2,7 +2,7 @@
 
 Three panels as in the paper's Figures 4-9: admission ratio, tour delay (group workload)
 or delay to client (delivery), and planning runtime (the sum of the planning times of all
-requests of a run, the paper's "runtime"). Each line is one combination of the swept
+requests of a run, the paper's "runtime", on a log scale). Each line is one combination of the swept
 parameters other than the x axis; markers are the means over iterations and error bars
 one standard deviation (no bar with a single iteration).
 """
@@ -146,7 +146,7 @@ def plot_results(
         xs = results[x].to_numpy(dtype=float)
         if x == "rate" and xs.min() > 0 and xs.max() / xs.min() >= 20:
             ax.set_xscale("log")
-    axes[2].set_yscale("symlog", linthresh=0.01)
+    axes[2].set_yscale("log")
     axes[0].set_ylim(-2, 102)
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(
