@@ -225,3 +225,17 @@ def test_interrupted_sweep_resumes_with_the_missing_runs(client, tiny, tmp_path)
     df = read_results(out)
     assert len(df) == 8 and kept <= set(df["run_id"])
     assert set(df["run_id"]) == {r.run_id for r in cfg.runs()}
+
+
+def test_joining_an_existing_scheduler(client, tiny, tmp_path):
+    address = client.scheduler.address
+    with open_client(scheduler=address) as joined:
+        assert joined.scheduler.address == address
+        report = run_sweep(load_config(str(tiny), quick=True), tmp_path / "j", joined)
+    assert report.executed == 2
+    assert len(read_results(tmp_path / "j")) == 2
+    with (
+        pytest.raises(ParameterError, match="cannot reach the Dask scheduler"),
+        open_client(scheduler="tcp://127.0.0.1:9"),
+    ):
+        pass

@@ -2,9 +2,9 @@
 
 Three panels as in the paper's Figures 4-9: admission ratio, tour delay (group workload)
 or delay to client (delivery), and planning runtime (the sum of the planning times of all
-requests of a run, the paper's "runtime", on a log scale). Each line is one combination of the swept
-parameters other than the x axis; markers are the means over iterations and error bars
-one standard deviation (no bar with a single iteration).
+requests of a run, the paper's "runtime", on a log scale). Each line is one combination of
+the swept parameters other than the x axis; markers are the means over iterations and
+error bars one standard deviation (no bar with a single iteration).
 """
 
 from __future__ import annotations

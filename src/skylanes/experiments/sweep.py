@@ -360,11 +360,13 @@ def open_client(
     workers: int = 2,
     scheduler: str | None = None,
     slurm: SlurmOptions | None = None,
+    connect_timeout: float = 20.0,
 ) -> Iterator[Client]:
     """A Dask client on a cluster, closed (with the cluster it started) on exit.
 
     A LocalCluster of ``workers`` single-threaded processes by default, an existing
-    ``scheduler`` by address, or a SLURM cluster scaled to ``workers`` worker processes.
+    ``scheduler`` by address (given up after ``connect_timeout`` seconds), or a SLURM
+    cluster scaled to ``workers`` worker processes.
     """
     from distributed import Client, LocalCluster
 
@@ -376,7 +378,7 @@ def open_client(
         raise ParameterError(msg)
     if scheduler is not None:
         try:
-            client = Client(scheduler, timeout="20s")
+            client = Client(scheduler, timeout=f"{connect_timeout}s")
         except (OSError, TimeoutError) as exc:
             msg = f"cannot reach the Dask scheduler at {scheduler}: {exc}"
             raise ParameterError(msg) from exc
