@@ -70,7 +70,10 @@ def main(root: str) -> None:
         df = pd.concat(frames, ignore_index=True)
         print(f"## {name}: {len(df)} runs")
         for d in sorted(base.glob(f"{name}-*.json")):
-            info = json.loads(d.read_text())
+            text = d.read_text().strip()
+            if not text:
+                continue  # still running
+            info = json.loads(text)
             print(f"- {d.stem}: {info['executed']} runs in {info['seconds']:.0f} s")
         print()
         print(table(df))

@@ -581,7 +581,11 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     stem = Path(args.out or args.results) / (
         config.name + ("-quick" if variants == ["quick"] else "")
     )
-    paths = plot_results(results, config.x, stem, title=f"{config.title}, {len(results)} runs")
+    title = f"{config.title}: {len(results)} runs"
+    for col in ("hover", "semantics"):
+        if col in results and results[col].nunique() == 1:
+            title += f", {col} {results[col].iloc[0]}"
+    paths = plot_results(results, config.x, stem, title=title)
     print("wrote " + " and ".join(str(p) for p in paths))
     return 0
 
