@@ -46,6 +46,8 @@ def table(df: pd.DataFrame) -> str:
 
 def markdown(df: pd.DataFrame) -> str:
     def cell(v: object) -> str:
+        if isinstance(v, int) and not isinstance(v, bool):
+            return f"{v:,}"
         if isinstance(v, float):
             return "" if v != v else f"{v:,.1f}"
         return str(v)
@@ -54,6 +56,27 @@ def markdown(df: pd.DataFrame) -> str:
     lines.append("|" + "|".join("---:" for _ in df.columns) + "|")
     lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
     return "\n".join(lines)
+
+
+def violations(base: Path) -> str:
+    rows = []
+    for d in sorted(base.glob("fig*-*")):
+        if not (d / "results.parquet").is_file():
+            continue
+        df = pd.read_parquet(d / "results.parquet")
+        rows.append(
+            {
+                "sweep": d.name,
+                "runs": len(df),
+                "runs with violations": int((df["violations"] > 0).sum()),
+                "violations (pair-steps)": int(df["violations"].sum()),
+                "of them with a hovering drone": int(df["violations_with_hover"].sum()),
+                "min separation m": float(df["min_separation_m"].min()),
+                "admitted": int(df["admitted"].sum()),
+                "kinematics ok": bool(df["kinematics_ok"].all()),
+            }
+        )
+    return markdown(pd.DataFrame(rows))
 
 
 def main(root: str) -> None:
@@ -78,6 +101,10 @@ def main(root: str) -> None:
         print()
         print(table(df))
         print()
+
+    print("## separation")
+    print()
+    print(violations(base))
 
 
 if __name__ == "__main__":

@@ -121,17 +121,14 @@ def plot_results(
     # one colour per combination of the series columns other than the algorithm, so that
     # "w" (solid) and "d" (dashed) of the same scenario share it
     colour_cols = [c for c in cols if c != "algorithm"]
-    colours = (
-        {k: i for i, k in enumerate(results.groupby(colour_cols, sort=True).groups)}
-        if colour_cols
-        else {}
-    )
+    combos = sorted(set(zip(*(results[c] for c in colour_cols), strict=True)))
+    colours = {k: i for i, k in enumerate(combos)} if colour_cols else {}
     cmap = plt.get_cmap("tab20" if len(colours) > 10 else "tab10")
     for key, sub in groups:
         values = key if isinstance(key, tuple) else (key,)
         dashed = "algorithm" in cols and values[cols.index("algorithm")] == "baseline"
         ckey = tuple(v for c, v in zip(cols, values, strict=True) if c != "algorithm")
-        n = colours.get(ckey[0] if len(ckey) == 1 else ckey, 0)
+        n = colours.get(ckey, 0)
         stats = sub.groupby(x, sort=True)
         for ax, (col, _, scale) in zip(axes, panels, strict=True):
             data = stats[col].agg(["mean", "std", "count"])
