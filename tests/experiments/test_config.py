@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import tomllib
 from importlib import resources
+from pathlib import Path
 
 import pytest
 
 from skylanes.errors import ParameterError
 from skylanes.experiments import CONFIG_NAMES, load_config, parse_config
 from skylanes.experiments.config import SEED_KEYS
+from tests.conftest import MIAMI_PBF, needs_shared
 
 TABLE5_RATES_EXP1 = [
     0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0,
@@ -170,3 +172,13 @@ def test_load_config_errors(tmp_path):
     bad.write_text("name = [", encoding="utf-8")
     with pytest.raises(ParameterError, match="not valid TOML"):
         load_config(str(bad))
+
+
+@needs_shared
+@pytest.mark.parametrize("name", CONFIG_NAMES)
+def test_definitions_name_the_shared_miami_map(name):
+    repo = Path(__file__).resolve().parents[2]
+    cfg = load_config(name)
+    assert (repo / cfg.map).resolve() == MIAMI_PBF.resolve()
+    assert cfg.crop
+    assert cfg.d == 10.0
