@@ -236,6 +236,6 @@ def test_joining_an_existing_scheduler(client, tiny, tmp_path):
     assert len(read_results(tmp_path / "j")) == 2
     with (
         pytest.raises(ParameterError, match="cannot reach the Dask scheduler"),
-        open_client(scheduler="tcp://127.0.0.1:9"),
+        open_client(scheduler="tcp://127.0.0.1:9", connect_timeout=1.0),
     ):
         pass

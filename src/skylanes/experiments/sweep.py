@@ -20,6 +20,7 @@ import json
 import logging
 import os
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -470,8 +471,11 @@ def run_sweep(
             "d": config.d,
             "base_seed": config.seed,
         }
+        # keys unique per sweep: a rerun on the same scheduler must not meet the keys of
+        # an interrupted one that the scheduler may still be forgetting
+        token = uuid.uuid4().hex[:8]
         futures = [
-            client.submit(execute_run, s, graph, identity, key=f"run-{s.run_id}", pure=False)
+            client.submit(execute_run, s, graph, identity, key=f"run-{s.run_id}-{token}")
             for s in todo
         ]
         try:
