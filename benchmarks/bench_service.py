@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import statistics
@@ -44,7 +45,9 @@ from skylanes.sim.workload import WorkloadConfig, generate_requests
 MIAMI = Path(__file__).resolve().parents[2] / "shared" / "maps" / "miami-downtown.osm.bz2"
 
 
-def _bodies(unit: Any, n: int, groups: int, seed: int, now: int) -> list[dict[str, Any]]:
+def _bodies(
+    unit: Any, n: int, groups: int, seed: int, now: int, lead: int = 60
+) -> list[dict[str, Any]]:
     cfg = WorkloadConfig(
         rate=10.0, duration=n / 10.0 * 1.5, groups=groups, group_size=4, seed=seed
     )
@@ -57,7 +60,7 @@ def _bodies(unit: Any, n: int, groups: int, seed: int, now: int) -> list[dict[st
             {"type": "max_flight", "start": c.start, "end": c.end, "steps": c.steps}
             for c in r.constraints
         ]
-        dep = now + 5 + int(rng.integers(0, 3600))
+        dep = now + lead + int(rng.integers(0, 3600))
         out.append(
             {
                 "waypoint_groups": [list(g) for g in r.groups],
@@ -161,6 +164,10 @@ def main() -> None:
         "group_size": 4,
     }
     n = int(args.rate * args.duration)
+    # the load generator must not stall on its own garbage (the map's build leaves plenty):
+    # freeze what exists, so its collections stay small while it sends
+    gc.collect()
+    gc.freeze()
     modes = ("closed_loop", "open_loop") if args.mode == "both" else (args.mode,)
     for mode in modes:
         db = f"sqlite:///{tmp / f'{mode}.db'}"
@@ -171,8 +178,9 @@ def main() -> None:
         server = start_server(db, map_=str(graph))
         try:
             now = httpx.get(f"{server.url}/healthz").json()["now"]["step"]
-            bodies = _bodies(unit, n, args.groups, args.seed, now)
+            bodies = _bodies(unit, n, args.groups, args.seed, now, lead=int(args.duration) + 30)
             cpu0 = _cpu_seconds(server.proc.pid)
+            client0 = time.process_time()
             if mode == "open_loop":
                 res = asyncio.run(_open_loop(server.url, key, bodies, args.rate))
                 res["offered_per_s"] = args.rate
@@ -181,6 +189,8 @@ def main() -> None:
                 res["clients"] = args.clients
             cpu = _cpu_seconds(server.proc.pid) - cpu0
             res["server_cpu_ms_per_request"] = round(1000 * cpu / res["requests"], 2)
+            client = time.process_time() - client0
+            res["client_cpu_ms_per_request"] = round(1000 * client / res["requests"], 2)
             metrics = httpx.get(f"{server.url}/metrics").text
             planning = next(
                 float(line.split()[-1])
