@@ -193,3 +193,36 @@ def test_created_at_is_utc_on_every_read(uss: Harness):
     again = uss.get("alice", f"/v1/operations/{op['id']}").json()
     for stamp in (op["created_at"], again["created_at"]):
         assert stamp.endswith(("Z", "+00:00")), stamp
+
+
+def test_a_commit_that_raises_is_looked_up_before_anything_is_released(uss: Harness, monkeypatch):
+    from fastapi.testclient import TestClient
+
+    from skylanes.service import crud
+
+    real_insert = crud.insert_operation
+    client = TestClient(uss.client.app, raise_server_exceptions=False)
+    route = unit_path(uss.unit, 0, 3)
+
+    def stored_then_lost(*args, **kwargs):  # the COMMIT went through, its answer did not
+        real_insert(*args, **kwargs)
+        msg = "connection lost during COMMIT"
+        raise ConnectionError(msg)
+
+    monkeypatch.setattr(crud, "insert_operation", stored_then_lost)
+    r = client.post("/v1/operations", json=_path_body(20, route), headers=uss.as_("alice"))
+    assert r.status_code == 201  # stored: kept and answered
+    kept = r.json()["id"]
+    assert uss.get("alice", f"/v1/operations/{kept}").status_code == 200
+
+    def not_stored(*_args, **_kwargs):
+        msg = "disk full"
+        raise OSError(msg)
+
+    monkeypatch.setattr(crud, "insert_operation", not_stored)
+    r = client.post("/v1/operations", json=_path_body(40, route), headers=uss.as_("alice"))
+    assert r.status_code == 500  # nothing acknowledged ...
+    monkeypatch.setattr(crud, "insert_operation", real_insert)
+    # ... and nothing held: the same space-time is free again, the first one still taken
+    assert uss.post("bob", "/v1/operations", _path_body(40, route[::-1])).status_code == 201
+    assert uss.post("bob", "/v1/operations", _path_body(20, route[::-1])).status_code == 409
