@@ -93,6 +93,18 @@ def _summary(lat: list[float], codes: list[int], wall: float) -> dict[str, Any]:
     }
 
 
+async def _post(
+    client: httpx.AsyncClient, body: dict[str, Any], lat: list[float], codes: list[int]
+) -> None:
+    """Send one plan request; record its latency and status."""
+    start = time.perf_counter()
+    r = await client.post("/v1/operations", json=body)
+    lat.append(time.perf_counter() - start)
+    codes.append(r.status_code)
+    if r.status_code not in (201, 409):
+        print(f"unexpected {r.status_code}: {r.text[:200]}", file=sys.stderr)
+
+
 async def _open_loop(
     url: str, key: str, bodies: list[dict[str, Any]], rate: float
 ) -> dict[str, Any]:
@@ -106,12 +118,7 @@ async def _open_loop(
 
         async def one(i: int, body: dict[str, Any]) -> None:
             await asyncio.sleep(max(0.0, t0 + i / rate - time.perf_counter()))
-            start = time.perf_counter()
-            r = await client.post("/v1/operations", json=body)
-            lat.append(time.perf_counter() - start)
-            codes.append(r.status_code)
-            if r.status_code not in (201, 409):
-                print(f"unexpected {r.status_code}: {r.text[:200]}", file=sys.stderr)
+            await _post(client, body, lat, codes)
 
         await asyncio.gather(*(one(i, b) for i, b in enumerate(bodies)))
         wall = time.perf_counter() - t0
@@ -131,13 +138,7 @@ async def _closed_loop(
 
         async def worker() -> None:
             while queue:
-                body = queue.pop()
-                start = time.perf_counter()
-                r = await client.post("/v1/operations", json=body)
-                lat.append(time.perf_counter() - start)
-                codes.append(r.status_code)
-                if r.status_code not in (201, 409):
-                    print(f"unexpected {r.status_code}: {r.text[:200]}", file=sys.stderr)
+                await _post(client, queue.pop(), lat, codes)
 
         await asyncio.gather(*(worker() for _ in range(clients)))
         wall = time.perf_counter() - t0
