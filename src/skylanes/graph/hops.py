@@ -60,27 +60,10 @@ def hop_table(
     """
     n = out_ptr.shape[0] - 1
     table = np.full((n, n), HOP_UNREACHABLE, dtype=np.uint16)
-    queue = np.empty(n, dtype=np.int64)
-    dist = np.empty(n, dtype=np.int64)
     for s in range(n):
-        dist[:] = -1
-        dist[s] = 0
-        queue[0] = s
-        head, tail = 0, 1
-        while head < tail:
-            v = queue[head]
-            head += 1
-            dv = dist[v]
-            if dv + 1 >= HOP_UNREACHABLE:
-                continue
-            for j in range(out_ptr[v], out_ptr[v + 1]):
-                u = edge_dst[out_edge[j]]
-                if dist[u] < 0:
-                    dist[u] = dv + 1
-                    queue[tail] = u
-                    tail += 1
+        dist = hop_distances(out_ptr, out_edge, edge_dst, s, HOP_UNREACHABLE - 1)
         row = table[s]
-        for i in range(tail):
-            v = queue[i]
-            row[v] = dist[v]
+        for v in range(n):
+            if dist[v] >= 0:
+                row[v] = dist[v]
     return table

@@ -37,6 +37,7 @@ if TYPE_CHECKING:
     from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
     from skylanes.graph import UnitGraph
+    from skylanes.service.metrics import ServiceMetrics
 
 __all__ = ["create_app"]
 
@@ -55,10 +56,10 @@ reason and the first conflict. Every call but `/healthz`, `/metrics` and `/v1/gr
 class _Guard:
     """Pure ASGI middleware: refuses bodies over the limit (413) and counts requests."""
 
-    def __init__(self, app: ASGIApp, *, max_body: int, uss: Callable[[], Uss]) -> None:
+    def __init__(self, app: ASGIApp, *, max_body: int, metrics: ServiceMetrics) -> None:
         self.app = app
         self.max_body = max_body
-        self.uss = uss
+        self.metrics = metrics
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -100,7 +101,7 @@ class _Guard:
         route = scope.get("route")
         path = getattr(route, "path", "unmatched")
         method = scope["method"] if scope["method"] in _METHODS else "other"
-        self.uss().metrics.requests.labels(method, path, str(status_code[0])).inc()
+        self.metrics.requests.labels(method, path, str(status_code[0])).inc()
 
 
 _METHODS = frozenset({"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"})
@@ -167,7 +168,7 @@ def create_app(
     app.state.uss = uss
     for r in (operations, deliveries, airspace, graph, operators, health):
         app.include_router(r.router)
-    app.add_middleware(_Guard, max_body=settings.max_body_bytes, uss=lambda: app.state.uss)
+    app.add_middleware(_Guard, max_body=settings.max_body_bytes, metrics=uss.metrics)
 
     @app.exception_handler(TransitionError)
     async def _transition(_request: Request, exc: TransitionError) -> JSONResponse:

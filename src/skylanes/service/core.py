@@ -386,9 +386,10 @@ class Uss:
         except BaseException:
             # a commit can succeed and still raise (a connection lost during COMMIT): only
             # an operation that is really not stored gives its resources back
-            if self._stored(op):
+            stored = self._lookup(op)
+            if stored is not None:
                 logger.warning("operation %s was stored although its commit raised", op)
-                row = self._row(op)
+                row = stored
             else:
                 with self.lock, contextlib.suppress(UnknownOperationError):
                     self.airspace.release(op)
@@ -400,20 +401,14 @@ class Uss:
         self.metrics.in_airspace.set(len(self.airspace.operations))
         return row
 
-    def _stored(self, op: str) -> bool:
+    def _lookup(self, op: str) -> OperationRow | None:
+        """The stored row of ``op``; ``None`` if absent or if storage cannot tell."""
         try:
-            return self._row(op) is not None
+            with self.sessions() as s:
+                return crud.get_operation(s, operation_id=op)
         except Exception:
             logger.exception("cannot tell whether operation %s was stored", op)
-            return False
-
-    def _row(self, op: str) -> OperationRow:
-        with self.sessions() as s:
-            row = crud.get_operation(s, operation_id=op)
-        if row is None:
-            msg = f"operation {op} is not stored"
-            raise ServiceStateError(msg)
-        return row
+            return None
 
     def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection:
         conflict = None

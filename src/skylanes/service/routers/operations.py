@@ -10,6 +10,7 @@ from fastapi.responses import JSONResponse
 
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.service.core import Actor, Uss, UssRejection
+from skylanes.service.db import OperatorRow
 from skylanes.service.deps import CallerDep, UssDep, public_operation
 from skylanes.service.schemas import (
     MAX_STEP,
@@ -65,8 +66,6 @@ def _name(uss: Uss, actor: Actor, operator_id: int) -> str:
     if operator_id == actor.id:
         return actor.name
     with uss.session() as s:
-        from skylanes.service.db import OperatorRow
-
         row = s.get(OperatorRow, operator_id)
         return "?" if row is None else row.name
 
