@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from skylanes._blockstore import BlockStore
 from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.errors import InvalidRequestError
 from skylanes.graph import build_unit_graph, load_map
@@ -55,12 +58,11 @@ def test_random_allocate_release_advance(seed, hover):
         assert copy.operations != fast.operations
 
 
-def test_pool_growth_and_compaction_keep_counts():
+def test_pool_growth_and_shrink_keep_counts():
     fast = CompiledAirspace(UNIT, hover="reserved")
+    fast.store = BlockStore(UNIT.n_resources, reserve=64)  # force copies into larger pools
     ref = Airspace(UNIT, hover="reserved")
     rng = np.random.default_rng(5)
-    fast.store.pool_t = fast.store.pool_t[:64].copy()  # force growth early
-    fast.store.pool_c = fast.store.pool_c[:64].copy()
     now = 0
     for k in range(400):
         tr = random_walk(UNIT, rng, now + int(rng.integers(0, 5)), int(rng.integers(1, 12)))
@@ -71,10 +73,36 @@ def test_pool_growth_and_compaction_keep_counts():
             now += 5
             ref.advance(now)
             fast.advance(now)
+    assert fast.store.grown >= 2
     same_state(ref, fast, now + 20)
-    fast.store._compact(0)  # drops the steps before now
+    assert fast.store.entries() == sum(
+        len(blocks) for t, blocks in ref._block.items() if t >= now
+    )
+    fast.store.shrink()  # drops the steps before now and the free blocks
     assert fast.store.entries() == sum(len(blocks) for blocks in ref._block.values())
     same_state(ref, fast, now + 20)
+    clone = pickle.loads(pickle.dumps(fast.store))
+    assert clone.pool_t.shape == fast.store.pool_t.shape
+    for r in range(UNIT.n_resources):
+        assert [clone.count(r, t) for t in range(now, now + 20)] == [
+            fast.store.count(r, t) for t in range(now, now + 20)
+        ]
+
+
+def test_pool_reuses_blocks_under_steady_traffic():
+    """Stationary traffic: the pool stops growing (free lists and dropped past steps)."""
+    fast = CompiledAirspace(UNIT, hover="reserved")
+    rng = np.random.default_rng(11)
+    now, used = 0, []
+    for k in range(3000):
+        tr = random_walk(UNIT, rng, now + int(rng.integers(0, 4)), int(rng.integers(2, 12)))
+        validate_path(fast, f"o{k}", tr)
+        if k % 10 == 9:
+            now += 2
+            fast.advance(now)
+        if k % 1000 == 999:
+            used.append(fast.store.pool_used())
+    assert used[2] <= 1.25 * used[0], used
 
 
 def test_compiled_errors():

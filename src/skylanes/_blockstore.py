@@ -2,15 +2,28 @@
 
 Every resource ``r`` owns a sorted list of ``(t, count)`` entries, the steps at which
 ``count > 0`` resources in use conflict with it. The lists live in one pool of arrays
-(``pool_t``, ``pool_c``) at ``head[r]``, with ``size[r]`` entries and room for ``cap[r]``.
-A list that outgrows its room moves to the end of the pool with twice the room; the pool
-is compacted (dropping steps before ``now``) or grown from Python, between kernel calls,
-so memory stays proportional to the traffic in flight.
+(``pool_t``, ``pool_c``) at ``head[r]``, with ``size[r]`` entries in a block of
+``cap[r]`` slots. Blocks come in power-of-two size classes (4, 8, 16, ...). A list that
+outgrows its block first drops its entries before ``now``; if it is still full, it moves
+to a block of the next class and its old block goes on that class's free list (an
+intrusive stack threaded through ``pool_t``), to be reused by the next list that grows
+into it. Nothing is ever compacted behind the caller's back, so no allocation pays for
+the whole pool: the pool's footprint follows the peak traffic held, not the history.
+
+The pool is a large *reservation* of virtual memory (``MAP_NORESERVE`` on Linux): pages
+are committed by the kernel only when first written, so growth costs a page fault now
+and then instead of a copy of everything. Where that is not available, or a reservation
+runs out, the pool is copied into one four times larger (rare: growth is geometric).
 
 The plain reference is :class:`skylanes.airspace.Airspace`; the tests check the two agree.
 """
 
 from __future__ import annotations
+
+import logging
+import mmap
+import sys
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -20,8 +33,33 @@ from skylanes._numba import jit
 IntArray = npt.NDArray[np.int64]
 Int32Array = npt.NDArray[np.int32]
 
+logger = logging.getLogger(__name__)
+
 BIG = 1 << 60
 """'Never' as a step."""
+
+N_CLASSES = 56
+"""Size classes of pool blocks: class ``k`` holds ``4 << k`` entries."""
+
+_MAP_NORESERVE = 0x4000  # Linux value; Python's mmap module does not export it before 3.13
+_RESERVE_PER_RESOURCE = 4096
+_RESERVE_MIN = 1 << 16
+_RESERVE_MAX = 1 << 34
+
+
+def _reserve(n: int) -> IntArray:
+    """A zeroed int64 array of ``n`` entries whose memory is committed only when used."""
+    if sys.platform.startswith("linux"):
+        flags = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | _MAP_NORESERVE
+        try:
+            buf = mmap.mmap(-1, n * 8, flags=flags)
+        except OSError:  # pragma: no cover - strict overcommit or no address space
+            logger.debug("no lazy reservation of %d entries; allocating it", n)
+        else:
+            if hasattr(mmap, "MADV_HUGEPAGE"):
+                buf.madvise(mmap.MADV_HUGEPAGE)
+            return np.frombuffer(buf, dtype=np.int64)
+    return np.zeros(n, dtype=np.int64)  # pragma: no cover - other platforms
 
 
 @jit
@@ -94,7 +132,7 @@ def demand(
     conf_idx: Int32Array,
     resources: IntArray,
 ) -> int:  # pragma: no cover - compiled
-    """Upper bound of the pool room that adding ``resources`` may take."""
+    """Upper bound of the fresh pool room that adding ``resources`` may take."""
     total = 0
     for k in range(resources.shape[0]):
         r = resources[k]
@@ -105,6 +143,15 @@ def demand(
 
 
 @jit
+def size_class(cap: int) -> int:  # pragma: no cover - compiled
+    """The class ``k`` of a block of ``cap = 4 << k`` entries."""
+    k = 0
+    while (4 << k) < cap:
+        k += 1
+    return k
+
+
+@jit
 def apply(
     head: IntArray,
     size: IntArray,
@@ -112,16 +159,18 @@ def apply(
     pool_t: IntArray,
     pool_c: IntArray,
     top: IntArray,
+    free_head: IntArray,
     conf_ptr: IntArray,
     conf_idx: Int32Array,
     times: IntArray,
     resources: IntArray,
     delta: int,
+    now: int,
 ) -> None:  # pragma: no cover - compiled
     """Add ``delta`` (+1 allocate, -1 release) to the block counts of a trajectory.
 
     Using ``resources[k]`` at ``times[k]`` blocks every resource conflicting with it at that
-    step. The caller guarantees room in the pool (see :func:`demand`).
+    step. The caller guarantees room at the top of the pool (see :func:`demand`).
     """
     for k in range(resources.shape[0]):
         r = resources[k]
@@ -140,23 +189,54 @@ def apply(
                 continue
             if delta < 0:  # pragma: no cover - releasing what is not held
                 continue
-            if size[c] == cap[c]:  # move the list to the end of the pool, twice the room
-                new_cap = 2 * cap[c] + 4
-                start = top[0]
+            if size[c] == cap[c] and size[c] > 0:  # full: drop the steps before now
+                h = head[c]
+                stale = lower_bound(head, size, pool_t, c, now) - h
+                if stale > 0:
+                    for m in range(h, end - stale):
+                        pool_t[m] = pool_t[m + stale]
+                        pool_c[m] = pool_c[m + stale]
+                    size[c] -= stale
+                    i -= stale
+                    end -= stale
+            if size[c] == cap[c]:  # still full: move to a block of the next class
+                new_cap = 4 if cap[c] == 0 else 2 * cap[c]
+                cls = size_class(new_cap)
+                start = free_head[cls]
+                if start >= 0:
+                    free_head[cls] = pool_t[start]
+                else:
+                    start = top[0]
+                    top[0] = start + new_cap
+                old = head[c]
                 for m in range(size[c]):
-                    pool_t[start + m] = pool_t[head[c] + m]
-                    pool_c[start + m] = pool_c[head[c] + m]
-                i = start + (i - head[c])
+                    pool_t[start + m] = pool_t[old + m]
+                    pool_c[start + m] = pool_c[old + m]
+                if cap[c] > 0:  # the old block goes on its class's free list
+                    old_cls = size_class(cap[c])
+                    pool_t[old] = free_head[old_cls]
+                    free_head[old_cls] = old
+                i = start + (i - old)
                 head[c] = start
                 cap[c] = new_cap
-                top[0] = start + new_cap
-                end = head[c] + size[c]
+                end = start + size[c]
             for m in range(end, i, -1):
                 pool_t[m] = pool_t[m - 1]
                 pool_c[m] = pool_c[m - 1]
             pool_t[i] = t
             pool_c[i] = delta
             size[c] += 1
+
+
+@jit
+def live_entries(
+    head: IntArray, size: IntArray, pool_t: IntArray, now: int
+) -> int:  # pragma: no cover - compiled
+    """Number of entries at steps ``>= now``."""
+    total = 0
+    for r in range(head.shape[0]):
+        total += head[r] + size[r] - lower_bound(head, size, pool_t, r, now)
+    return total
 
 
 @jit
@@ -167,33 +247,27 @@ def compact(
     pool_t: IntArray,
     pool_c: IntArray,
     now: int,
-    room: int,
-) -> tuple[IntArray, IntArray, int]:  # pragma: no cover - compiled
-    """Rebuild the pool without steps before ``now``; ``room`` extra entries at the end.
+    new_t: IntArray,
+    new_c: IntArray,
+) -> int:  # pragma: no cover - compiled
+    """Copy the entries at steps ``>= now`` into ``new_t``/``new_c``, each list in the
+    smallest block that holds it; returns the new top.
 
-    Updates ``head``, ``size`` and ``cap`` in place; returns the new pool arrays and top.
+    ``new_t`` must have room for ``live_entries`` rounded up per list (at most twice).
+    Updates ``head``, ``size`` and ``cap`` in place.
     """
-    n = head.shape[0]
-    live = 0
-    for r in range(n):
+    pos = 0
+    for r in range(head.shape[0]):
         i = lower_bound(head, size, pool_t, r, now)
         keep = head[r] + size[r] - i
-        live += 2 * keep + 2
-    new_t = np.zeros(live + room, dtype=np.int64)
-    new_c = np.zeros(live + room, dtype=np.int64)
-    pos = 0
-    for r in range(n):
-        i = lower_bound(head, size, pool_t, r, now)
-        end = head[r] + size[r]
-        keep = end - i
         for m in range(keep):
             new_t[pos + m] = pool_t[i + m]
             new_c[pos + m] = pool_c[i + m]
         head[r] = pos
         size[r] = keep
-        cap[r] = 2 * keep + 2
+        cap[r] = 0 if keep == 0 else 4 << size_class(keep)
         pos += cap[r]
-    return new_t, new_c, pos
+    return pos
 
 
 class BlockStore:
@@ -203,45 +277,98 @@ class BlockStore:
     ----------
     n_resources
         Number of resources of the unit graph.
+    reserve
+        Entries reserved for the pool at first (virtual memory, committed as used); by
+        default 4,096 per resource, between 65,536 and 2**34.
     """
 
-    def __init__(self, n_resources: int) -> None:
+    def __init__(self, n_resources: int, *, reserve: int | None = None) -> None:
         self.n = n_resources
+        if reserve is None:
+            reserve = _RESERVE_PER_RESOURCE * n_resources
+            reserve = min(max(reserve, _RESERVE_MIN), _RESERVE_MAX)
         self.head = np.zeros(n_resources, dtype=np.int64)
         self.size = np.zeros(n_resources, dtype=np.int64)
         self.cap = np.zeros(n_resources, dtype=np.int64)
-        self.pool_t = np.zeros(max(1024, 4 * n_resources), dtype=np.int64)
-        self.pool_c = np.zeros_like(self.pool_t)
+        self.free_head = np.full(N_CLASSES, -1, dtype=np.int64)
+        self.pool_t = _reserve(reserve)
+        self.pool_c = _reserve(reserve)
         self.top = np.zeros(1, dtype=np.int64)
         self.now = 0
+        self.grown = 0
+        """How many times the pool was copied into a larger reservation."""
+
+    def _clone_pool(self, length: int) -> tuple[IntArray, IntArray]:
+        top = int(self.top[0])
+        new_t, new_c = _reserve(length), _reserve(length)
+        new_t[:top] = self.pool_t[:top]
+        new_c[:top] = self.pool_c[:top]
+        return new_t, new_c
 
     def copy(self) -> BlockStore:
         """An independent copy."""
         other = BlockStore.__new__(BlockStore)
-        other.n = self.n
-        for name in ("head", "size", "cap", "pool_t", "pool_c", "top"):
-            setattr(other, name, getattr(self, name).copy())
-        other.now = self.now
+        other.__setstate__(self.__getstate__())
         return other
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle only the used part of the pool."""
+        top = int(self.top[0])
+        state = dict(self.__dict__)
+        state["pool_t"] = self.pool_t[:top].copy()
+        state["pool_c"] = self.pool_c[:top].copy()
+        state["length"] = int(self.pool_t.shape[0])
+        for name in ("head", "size", "cap", "free_head", "top"):
+            state[name] = state[name].copy()
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore into a fresh reservation of the same length."""
+        state = dict(state)
+        length = state.pop("length")
+        used_t, used_c = state.pop("pool_t"), state.pop("pool_c")
+        self.__dict__.update(state)
+        self.pool_t, self.pool_c = _reserve(length), _reserve(length)
+        self.pool_t[: used_t.shape[0]] = used_t
+        self.pool_c[: used_c.shape[0]] = used_c
+
     def entries(self) -> int:
-        """Number of live ``(resource, step)`` entries."""
-        return int(self.size.sum())
+        """Number of ``(resource, step)`` entries at steps from ``now`` on."""
+        return int(live_entries(self.head, self.size, self.pool_t, self.now))
+
+    def pool_used(self) -> int:
+        """Pool slots handed out so far (blocks in use and on free lists)."""
+        return int(self.top[0])
 
     def count(self, r: int, t: int) -> int:
-        """Block count of ``r`` at ``t``."""
+        """Block count of ``r`` at ``t`` (0 before ``now``)."""
+        if t < self.now:
+            return 0
         return int(count_at(self.head, self.size, self.pool_t, self.pool_c, r, t))
 
-    def _compact(self, room: int) -> None:
-        self.pool_t, self.pool_c, top = compact(
-            self.head, self.size, self.cap, self.pool_t, self.pool_c, self.now, room
-        )
-        self.top[0] = top
+    def shrink(self) -> None:
+        """Rebuild the pool without the steps before ``now`` and without free blocks.
 
-    def _reserve(self, needed: int) -> None:
-        if int(self.top[0]) + needed <= self.pool_t.shape[0]:
+        Never needed for correctness, and never called implicitly: it copies every live
+        entry, so a caller decides when a pause is acceptable (after a traffic peak).
+        """
+        length = self.pool_t.shape[0]
+        new_t, new_c = _reserve(length), _reserve(length)
+        top = compact(
+            self.head, self.size, self.cap, self.pool_t, self.pool_c, self.now, new_t, new_c
+        )
+        self.pool_t, self.pool_c = new_t, new_c
+        self.top[0] = top
+        self.free_head[:] = -1
+
+    def _ensure_room(self, needed: int) -> None:
+        length = self.pool_t.shape[0]
+        if int(self.top[0]) + needed <= length:
             return
-        self._compact(max(needed, 2 * self.entries() + 2 * self.n))
+        new_length = max(4 * length, int(self.top[0]) + 2 * needed)
+        logger.info("block pool full (%d entries): copying it into %d", length, new_length)
+        self.pool_t, self.pool_c = self._clone_pool(new_length)
+        self.grown += 1
 
     def add(
         self,
@@ -253,7 +380,7 @@ class BlockStore:
     ) -> None:
         """Apply ``delta`` for a trajectory's ``(times, resources)``."""
         if delta > 0:
-            self._reserve(int(demand(self.cap, conf_ptr, conf_idx, resources)))
+            self._ensure_room(int(demand(self.cap, conf_ptr, conf_idx, resources)))
         apply(
             self.head,
             self.size,
@@ -261,20 +388,18 @@ class BlockStore:
             self.pool_t,
             self.pool_c,
             self.top,
+            self.free_head,
             conf_ptr,
             conf_idx,
             times,
             resources,
             delta,
+            self.now,
         )
 
     def advance(self, now: int) -> None:
-        """Steps before ``now`` no longer matter; compact when the pool is 3/4 used."""
+        """Steps before ``now`` no longer matter; lists drop them when they next grow."""
         self.now = now
-        length = self.pool_t.shape[0]
-        if int(self.top[0]) > 3 * length // 4:
-            live = 2 * self.entries() + 2 * self.n
-            self._compact(max(length // 4, live))
 
 
 @jit

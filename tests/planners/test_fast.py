@@ -165,7 +165,7 @@ def test_horizon_edge():
     )
 
 
-def test_rolling_window_wrap_and_compaction():
+def test_rolling_window_wrap_and_bounded_pool():
     unit = build_unit_graph(load_map("grid:4x4:15"), D)
     fast, ref = CompiledAirspace(unit), Airspace(unit)
     rng = np.random.default_rng(9)
@@ -183,7 +183,10 @@ def test_rolling_window_wrap_and_compaction():
     for t in range(fast.now, fast.now + 30):
         for r in range(0, unit.n_resources, 7):
             assert fast.block_count(r, t) == ref.block_count(r, t)
-    assert fast.store.pool_t.shape[0] < 200_000  # compaction keeps the pool bounded
+    # past steps are dropped as lists grow and freed blocks are reused: the pool holds
+    # a few times the live entries, not the 600 requests' history
+    assert fast.store.pool_used() < 8 * fast.store.entries() + 4 * unit.n_resources
+    assert fast.store.grown == 0
 
 
 def test_fast_needs_a_compiled_airspace():
