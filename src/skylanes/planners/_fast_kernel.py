@@ -298,23 +298,25 @@ def search(
                     iid = prev_blocked(head, size, pool_t, h, t - 1) + 1
                 else:
                     iid = -(t + 2)
-            # dominance within (layer, vertex, interval)
+            # dominance within (layer, vertex, interval). The labels of one cell come out
+            # in time order (the A* key is t plus a bound of the cell), so the bag, newest
+            # first, holds each interval's labels in one run: scan only the current run.
+            # (The seed on the ground, the oldest label of its cell, has its own id.)
             cell = g * n_vertices + v
             b = bag_head[cell]
             dominated = False
-            while b >= 0:
-                if table[b, IVAL] == iid:
-                    better = True
-                    if not pareto and table[b, TIM] < t:
-                        dominated = True
+            while b >= 0 and table[b, IVAL] == iid:
+                better = True
+                if not pareto and table[b, TIM] < t:
+                    dominated = True
+                    break
+                for c in range(m):
+                    if table[b, REF + c] < table[lab, REF + c]:
+                        better = False
                         break
-                    for c in range(m):
-                        if table[b, REF + c] < table[lab, REF + c]:
-                            better = False
-                            break
-                    if better:
-                        dominated = True
-                        break
+                if better:
+                    dominated = True
+                    break
                 b = table[b, NBAG]
             if dominated:
                 lab = table[lab, NQ]
