@@ -39,20 +39,23 @@ def test_random_allocate_release_advance(seed, hover):
             a, b = validate_path(ref, f"o{k}", tr), validate_path(fast, f"o{k}", tr)
             assert a.approved == b.approved
             if not a.approved:
-                assert (a.conflict.step, a.conflict.resource) == (
-                    b.conflict.step,
-                    b.conflict.resource,
-                )
+                assert a.conflict == b.conflict  # the same step, resources and holder
         elif action < 0.85 and ref.operations:
             op = ref.operations[int(rng.integers(len(ref.operations)))]
-            ref.release(op)
-            fast.release(op)
+            assert ref.holdings(op) == fast.holdings(op)
+            since = now + int(rng.integers(0, 4)) if rng.random() < 0.5 else None
+            ref.release(op, since=since)  # with since: the steps before it stay in use
+            fast.release(op, since=since)
         else:
             now += int(rng.integers(1, 4))
             ref.advance(now)
             fast.advance(now)
     same_state(ref, fast, now + 20)
+    assert ref.in_use_between(now - 3, now + 20) == fast.in_use_between(now - 3, now + 20)
+    for t in range(now, now + 20):
+        assert ref.in_use(t) == fast.in_use(t)
     copy = fast.copy()
+    assert copy.in_use_between(now, now + 20) == fast.in_use_between(now, now + 20)
     if fast.operations:
         fast.release(fast.operations[0])
         assert copy.operations != fast.operations
@@ -75,9 +78,7 @@ def test_pool_growth_and_shrink_keep_counts():
             fast.advance(now)
     assert fast.store.grown >= 2
     same_state(ref, fast, now + 20)
-    assert fast.store.entries() == sum(
-        len(blocks) for t, blocks in ref._block.items() if t >= now
-    )
+    assert fast.store.entries() == sum(len(blocks) for t, blocks in ref._block.items() if t >= now)
     fast.store.shrink()  # drops the steps before now and the free blocks
     assert fast.store.entries() == sum(len(blocks) for blocks in ref._block.values())
     same_state(ref, fast, now + 20)

@@ -250,10 +250,10 @@ def compact(
     new_t: IntArray,
     new_c: IntArray,
 ) -> int:  # pragma: no cover - compiled
-    """Copy the entries at steps ``>= now`` into ``new_t``/``new_c``, each list in the
-    smallest block that holds it; returns the new top.
+    """Copy the entries at steps ``>= now`` into ``new_t``/``new_c``; return the new top.
 
-    ``new_t`` must have room for ``live_entries`` rounded up per list (at most twice).
+    Each list goes into the smallest block that holds it. ``new_t`` must have room for
+    ``live_entries`` rounded up per list (at most twice).
     Updates ``head``, ``size`` and ``cap`` in place.
     """
     pos = 0

@@ -36,6 +36,7 @@ from collections import defaultdict
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+import numpy.typing as npt
 
 from skylanes._blockstore import BlockStore, first_blocked, step_resources
 from skylanes.errors import InvalidRequestError, SkylanesError
@@ -56,6 +57,14 @@ __all__ = [
 ]
 
 HoverPolicy = Literal["free", "reserved"]
+
+IntArray = npt.NDArray[np.int64]
+Held = tuple[IntArray, IntArray]
+"""``(times, resources)``: the steps and resources an operation holds, by step."""
+
+
+def _no_holdings() -> Held:
+    return np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
 
 
 def _past_keys(table: dict[int, Any], old: int, new: int) -> list[int]:
@@ -99,7 +108,7 @@ class Airspace:
         self._now = int(now)
         self._use: dict[int, dict[int, str]] = {}  # t -> {resource in use: operation}
         self._block: dict[int, defaultdict[int, int]] = {}  # t -> {resource: block count}
-        self._ops: dict[str, list[tuple[int, int]]] = {}  # operation -> [(t, resource)]
+        self._ops: dict[str, Held] = {}  # operation -> (steps, resources) it holds
         self._trajectories: dict[str, Trajectory] = {}
         self._landings: list[tuple[int, str]] = []  # heap of (landing step, operation)
 
@@ -125,7 +134,7 @@ class Airspace:
         """An independent copy (the unit graph is shared: it is immutable)."""
         other = self.__class__(self.unit, hover=self.hover, now=self._now)
         other._use = {t: dict(use) for t, use in self._use.items()}
-        other._ops = {op: list(h) for op, h in self._ops.items()}
+        other._ops = dict(self._ops)  # (the arrays are never changed in place)
         other._trajectories = dict(self._trajectories)
         other._landings = list(self._landings)
         self._copy_blocks_to(other)
@@ -136,11 +145,22 @@ class Airspace:
         if operation_id not in self._ops:
             msg = f"no operation {operation_id!r} in the airspace"
             raise UnknownOperationError(msg)
-        return [(t, r) for t, r in self._ops[operation_id] if t >= self._now]
+        times, res = self._ops[operation_id]
+        keep = times >= self._now
+        return list(zip(times[keep].tolist(), res[keep].tolist(), strict=True))
 
     def in_use(self, t: int) -> dict[int, str]:
         """Resources in use at step ``t`` and the operation holding each."""
         return dict(self._use.get(t, {}))
+
+    def in_use_between(self, first: int, last: int) -> dict[int, dict[int, str]]:
+        """:meth:`in_use` for the steps of ``[first, last]`` where something is in use."""
+        first = max(first, self._now)
+        if last - first < len(self._use):
+            steps = [t for t in range(first, last + 1) if t in self._use]
+        else:
+            steps = sorted(t for t in self._use if first <= t <= last)
+        return {t: dict(self._use[t]) for t in steps}
 
     def block_count(self, resource: int, t: int) -> int:
         """How many resources in use at ``t`` conflict with ``resource``."""
@@ -194,12 +214,20 @@ class Airspace:
         :class:`~skylanes.errors.InvalidRequestError` for illegal steps and for a take-off
         before ``now``.
         """
+        return self._scan(trajectory)[0]
+
+    def _scan(self, trajectory: Trajectory) -> tuple[Conflict | None, Held]:
+        """The first conflict of ``trajectory`` (or ``None``) and what it would hold."""
         self._check_departure(trajectory)
-        for t, r in self.resources(trajectory):
+        pairs = list(self.resources(trajectory))
+        for t, r in pairs:
             if self.block_count(r, t):
                 blocker, holder = self._blocker(r, t)
-                return Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
-        return None
+                conflict = Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
+                return conflict, _no_holdings()
+        times = np.array([t for t, _ in pairs], dtype=np.int64)
+        res = np.array([r for _, r in pairs], dtype=np.int64)
+        return None, (times, res)
 
     # -- changes -------------------------------------------------------------------------
     def allocate(self, operation_id: str, trajectory: Trajectory) -> None:
@@ -215,14 +243,14 @@ class Airspace:
         if operation_id in self._ops:
             msg = f"operation {operation_id!r} already holds resources; release it first"
             raise InvalidRequestError(msg)
-        conflict = self.first_conflict(trajectory)
+        conflict, (times, res) = self._scan(trajectory)
         if conflict is not None:
             raise AllocationError(conflict)
-        held = self._held(trajectory)
-        for t, r in held:
-            self._use.setdefault(t, {})[r] = operation_id
-        self._add_blocks(held, +1)
-        self._ops[operation_id] = held
+        times.flags.writeable = False
+        res.flags.writeable = False
+        self._record_use(operation_id, times, res)
+        self._add_blocks(times, res, +1)
+        self._ops[operation_id] = (times, res)
         self._trajectories[operation_id] = trajectory
         heapq.heappush(self._landings, (trajectory.t_end, operation_id))
 
@@ -243,21 +271,17 @@ class Airspace:
             raise UnknownOperationError(msg)
         self._trajectories.pop(operation_id, None)
         cut = self._now if since is None else max(self._now, since)
-        held = [(t, r) for t, r in self._ops.pop(operation_id) if t >= cut]
-        for t, r in held:
-            use = self._use[t]
-            del use[r]
-            if not use:
-                del self._use[t]
-        self._add_blocks(held, -1)
+        times, res = self._ops.pop(operation_id)
+        keep = times >= cut
+        self._forget_use(operation_id, times, res, cut)
+        self._add_blocks(times[keep], res[keep], -1)
 
     def advance(self, now: int) -> None:
         """Drop every step before ``now``; operations that have landed are forgotten."""
         if now < self._now:
             msg = f"the airspace cannot go back in time (now = {self._now}, asked {now})"
             raise InvalidRequestError(msg)
-        for t in _past_keys(self._use, self._now, now):
-            del self._use[t]
+        self._drop_use_before(now)
         self._drop_blocks_before(now)
         while self._landings and self._landings[0][0] <= now:
             _, op = heapq.heappop(self._landings)
@@ -267,10 +291,29 @@ class Airspace:
                 del self._trajectories[op]
         self._now = now
 
+    # -- owners (the plain reference: a dict per step) ----------------------------------
+    def _record_use(self, operation_id: str, times: IntArray, res: IntArray) -> None:
+        for t, r in zip(times.tolist(), res.tolist(), strict=True):
+            self._use.setdefault(t, {})[r] = operation_id
+
+    def _forget_use(self, operation_id: str, times: IntArray, res: IntArray, cut: int) -> None:
+        """``operation_id`` stops using its steps from ``cut`` on (the rest stay until passed)."""
+        del operation_id
+        keep = times >= cut
+        for t, r in zip(times[keep].tolist(), res[keep].tolist(), strict=True):
+            use = self._use[t]
+            del use[r]
+            if not use:
+                del self._use[t]
+
+    def _drop_use_before(self, now: int) -> None:
+        for t in _past_keys(self._use, self._now, now):
+            del self._use[t]
+
     # -- block-count storage (the plain reference: a dict per step) ----------------------
-    def _add_blocks(self, held: list[tuple[int, int]], delta: int) -> None:
+    def _add_blocks(self, times: IntArray, res: IntArray, delta: int) -> None:
         conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
-        for t, r in held:
+        for t, r in zip(times.tolist(), res.tolist(), strict=True):
             blocks = self._block.setdefault(t, defaultdict(int))
             for c in conf_idx[conf_ptr[r] : conf_ptr[r + 1]].tolist():
                 left = blocks[c] + delta
@@ -295,10 +338,6 @@ class Airspace:
             bad = int(verts[(verts < 0) | (verts >= n)][0])
             msg = f"unknown unit vertex {bad} (the graph has {n})"
             raise InvalidRequestError(msg)
-
-    def _held(self, trajectory: Trajectory) -> list[tuple[int, int]]:
-        """The ``(step, resource)`` pairs to allocate for ``trajectory``."""
-        return list(self.resources(trajectory))
 
     def _check_departure(self, trajectory: Trajectory) -> None:
         if trajectory.t0 < self._now:
@@ -330,6 +369,7 @@ class CompiledAirspace(Airspace):
         super().__init__(unit, hover=hover, now=now)
         self.store = BlockStore(unit.n_resources)
         self.store.now = self._now
+        self._residual: dict[str, Held] = {}  # released in flight: steps still in use
 
     def block_count(self, resource: int, t: int) -> int:
         """How many resources in use at ``t`` conflict with ``resource``."""
@@ -367,27 +407,73 @@ class CompiledAirspace(Airspace):
             raise InvalidRequestError(msg)
         return times, res
 
-    def first_conflict(self, trajectory: Trajectory) -> Conflict | None:
-        """As :meth:`Airspace.first_conflict`, with the scan compiled."""
+    def _scan(self, trajectory: Trajectory) -> tuple[Conflict | None, Held]:
         self._check_departure(trajectory)
         times, res = self.step_resources(trajectory)
         st = self.store
         k = int(first_blocked(st.head, st.size, st.pool_t, st.pool_c, times, res))
         if k < 0:
-            return None
+            return None, (times, res)
         t, r = int(times[k]), int(res[k])
         blocker, holder = self._blocker(r, t)
-        return Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
+        conflict = Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
+        return conflict, _no_holdings()
 
-    def _held(self, trajectory: Trajectory) -> list[tuple[int, int]]:
-        times, res = self.step_resources(trajectory)
-        return list(zip(times.tolist(), res.tolist(), strict=True))
+    # -- owners: found from the operations' arrays when asked (no dict per step) ---------
+    def _record_use(self, operation_id: str, times: IntArray, res: IntArray) -> None:
+        pass  # the arrays in self._ops say it all
 
-    def _add_blocks(self, held: list[tuple[int, int]], delta: int) -> None:
-        if not held:
+    def _forget_use(self, operation_id: str, times: IntArray, res: IntArray, cut: int) -> None:
+        past = (times >= self._now) & (times < cut)
+        if past.any():  # steps being flown stay in use until they pass
+            self._residual[operation_id] = (times[past], res[past])
+
+    def _drop_use_before(self, now: int) -> None:
+        for op in [op for op, (times, _) in self._residual.items() if times[-1] < now]:
+            del self._residual[op]
+
+    def _holders(self) -> Iterator[tuple[str, Held]]:
+        yield from self._ops.items()
+        yield from self._residual.items()
+
+    def in_use(self, t: int) -> dict[int, str]:
+        """Resources in use at step ``t`` and the operation holding each."""
+        return self.in_use_between(t, t).get(t, {})
+
+    def in_use_between(self, first: int, last: int) -> dict[int, dict[int, str]]:
+        """:meth:`Airspace.in_use` for every step of ``[first, last]`` at once."""
+        out: dict[int, dict[int, str]] = {}
+        first = max(first, self._now)
+        for op, (times, res) in self._holders():
+            if not times.size or times[-1] < first or times[0] > last:
+                continue
+            lo, hi = np.searchsorted(times, [first, last + 1])
+            for t, r in zip(times[lo:hi].tolist(), res[lo:hi].tolist(), strict=True):
+                out.setdefault(t, {})[r] = op
+        return dict(sorted(out.items()))
+
+    def _blocker(self, resource: int, t: int) -> tuple[int, str]:
+        conf = self.unit.conflict_idx[
+            self.unit.conflict_ptr[resource] : self.unit.conflict_ptr[resource + 1]
+        ]
+        best: tuple[int, str] | None = None
+        for op, (times, res) in self._holders():
+            if not times.size or times[0] > t or times[-1] < t:
+                continue
+            i = int(np.searchsorted(times, t))
+            if i < times.shape[0] and times[i] == t:
+                r = int(res[i])
+                j = int(np.searchsorted(conf, r))
+                if j < conf.shape[0] and conf[j] == r and (best is None or r < best[0]):
+                    best = (r, op)
+        if best is None:  # pragma: no cover - invariant
+            msg = "block count without a blocking resource"
+            raise AssertionError(msg)
+        return best
+
+    def _add_blocks(self, times: IntArray, res: IntArray, delta: int) -> None:
+        if not times.size:
             return
-        times = np.array([t for t, _ in held], dtype=np.int64)
-        res = np.array([r for _, r in held], dtype=np.int64)
         self.store.add(self.unit.conflict_ptr, self.unit.conflict_idx, times, res, delta)
 
     def _drop_blocks_before(self, now: int) -> None:
@@ -396,3 +482,4 @@ class CompiledAirspace(Airspace):
     def _copy_blocks_to(self, other: Airspace) -> None:
         assert isinstance(other, CompiledAirspace)
         other.store = self.store.copy()
+        other._residual = dict(self._residual)

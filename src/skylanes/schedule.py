@@ -45,31 +45,40 @@ def schedule_table(unit: UnitGraph, trajectories: Mapping[Any, Trajectory]) -> p
     1  5       2      True
     2  6       1     False
     """
-    frames = []
-    for op, tr in trajectories.items():
-        verts = tr.vertices
-        if verts.size and (verts.min() < 0 or verts.max() >= unit.n_vertices):
-            msg = f"operation {op!r} uses a vertex outside the unit graph"
-            raise ScheduleError(msg)
-        n = verts.shape[0]
-        airborne = np.zeros(n, dtype=bool)
-        airborne[:-1] = tr.airborne()
-        frames.append(
-            pd.DataFrame(
-                {
-                    "operation_id": [op] * n,
-                    "t": np.arange(tr.t0, tr.t0 + n, dtype=np.int64),
-                    "vertex": verts,
-                    "x": unit.xyz[verts, 0],
-                    "y": unit.xyz[verts, 1],
-                    "z": unit.xyz[verts, 2],
-                    "airborne": airborne,
-                }
-            )
-        )
-    if not frames:
+    ops = list(trajectories)
+    if not ops:
         return pd.DataFrame({c: pd.Series(dtype=_dtype(c)) for c in COLUMNS})
-    return pd.concat(frames, ignore_index=True)
+    parts = [trajectories[op].vertices for op in ops]
+    lengths = np.fromiter((p.shape[0] for p in parts), dtype=np.int64, count=len(parts))
+    verts = np.concatenate(parts).astype(np.int64, copy=False)
+    if verts.size and (verts.min() < 0 or verts.max() >= unit.n_vertices):
+        bad = (verts < 0) | (verts >= unit.n_vertices)
+        first = int(np.searchsorted(np.cumsum(lengths), int(np.flatnonzero(bad)[0]), "right"))
+        msg = f"operation {ops[first]!r} uses a vertex outside the unit graph"
+        raise ScheduleError(msg)
+    starts = np.cumsum(lengths) - lengths  # first row of each operation
+    t0 = np.fromiter((trajectories[op].t0 for op in ops), dtype=np.int64, count=len(ops))
+    t = np.arange(verts.shape[0], dtype=np.int64) - np.repeat(starts - t0, lengths)
+    airborne = np.zeros(verts.shape[0], dtype=bool)
+    flags = [trajectories[op].airborne() for op in ops]
+    inner = np.ones(verts.shape[0], dtype=bool)
+    inner[starts + lengths - 1] = False  # the landing rows stay on the ground
+    if flags:
+        airborne[inner] = np.concatenate(flags)
+    names = np.empty(len(ops), dtype=object)
+    names[:] = ops
+    xyz = unit.xyz[verts]
+    return pd.DataFrame(
+        {
+            "operation_id": np.repeat(names, lengths),
+            "t": t,
+            "vertex": verts,
+            "x": xyz[:, 0],
+            "y": xyz[:, 1],
+            "z": xyz[:, 2],
+            "airborne": airborne,
+        }
+    )
 
 
 def export_airspace(airspace: Airspace, path: str | Path) -> Path:

@@ -277,17 +277,19 @@ def check_kinematics(
         pos = table[["x", "y", "z"]].to_numpy(dtype=np.float64)
         wrong = inside & (np.linalg.norm(unit.xyz[ok_v] - pos, axis=1) > 1e-3)
         wrong_pos = int(wrong.sum())
-        for k in range(m.t.shape[0]):
-            u, v = int(m.v0[k]), int(m.v1[k])
-            if u == v or not (0 <= u < unit.n_vertices and 0 <= v < unit.n_vertices):
-                continue
-            if unit.find_edge(u, v) < 0:
-                off_graph += 1
-                if len(examples) < 10:
-                    examples.append(
-                        f"operation {m.op_names[m.op[k]]!r} flies {u} -> {v} at step "
-                        f"{m.t[k]}, which is not a unit edge"
-                    )
+        n = unit.n_vertices
+        moving = (m.v0 != m.v1) & (m.v0 >= 0) & (m.v0 < n) & (m.v1 >= 0) & (m.v1 < n)
+        keys = np.unique(unit.edge_src.astype(np.int64) * n + unit.edge_dst)
+        wanted = m.v0[moving] * n + m.v1[moving]
+        at = np.minimum(np.searchsorted(keys, wanted), max(keys.shape[0] - 1, 0))
+        found = keys[at] == wanted if keys.size else np.zeros(wanted.shape[0], dtype=bool)
+        missing = np.flatnonzero(moving)[~found]
+        off_graph += int(missing.shape[0])
+        examples.extend(
+            f"operation {m.op_names[m.op[k]]!r} flies {m.v0[k]} -> {m.v1[k]} at step "
+            f"{m.t[k]}, which is not a unit edge"
+            for k in missing[: max(0, 10 - len(examples))]
+        )
     return KinematicsReport(
         max_step_m=float(step_len.max()) if step_len.size else 0.0,
         too_long=int(too_long.sum()),

@@ -284,3 +284,36 @@ def test_fast_gives_the_same_plan_without_the_hop_table(case):
         assert with_table.trajectory.path() == without.trajectory.path()
     else:
         assert with_table.reason == without.reason
+
+
+@settings(max_examples=80, deadline=None)
+@given(instances())
+def test_compiled_reconstruction_matches_the_reference(case):
+    """The compiled trajectory rebuild gives what the plain Python one gives."""
+    from skylanes.planners import _fast_kernel as fk
+    from skylanes.planners import fast as fast_module
+
+    unit, hover, semantics, seed, request = case
+    _, air = twin_airspaces(unit, hover, seed)
+    seen = []
+    search = fk.search
+
+    def spy(*args):
+        out = search(*args)
+        seen.append(out)
+        return out
+
+    fast_module.fk.search = spy
+    try:
+        answer = fast_plan(air, request, semantics=semantics, allocate=False)
+    finally:
+        fast_module.fk.search = search
+    if not answer.approved:
+        return
+    _, goal, table = seen[-1]
+    s0 = request.dwell(0)[0]
+    trajectory, visits = fast_module._reconstruct_reference(table, int(goal), s0)
+    assert answer.trajectory.t0 == trajectory.t0
+    assert answer.trajectory.vertices.tolist() == trajectory.vertices.tolist()
+    assert answer.trajectory.ground_flags.tolist() == trajectory.ground_flags.tolist()
+    assert answer.visits == visits

@@ -487,3 +487,71 @@ def search(
     else:
         status = NO_PATH
     return status, goal, table[:n]
+
+
+@jit
+def reconstruct(
+    table: IntArray, goal: int, s0: int
+) -> tuple[int, IntArray, BoolArray, IntArray]:  # pragma: no cover - compiled
+    """The trajectory of label ``goal``: ``(t0, vertices, ground flags, visits)``.
+
+    ``visits`` rows are ``(group, vertex, arrival, departure)``. The plain reference is
+    ``skylanes.planners.fast._reconstruct_reference``; the tests check they agree.
+    """
+    length = 0
+    x = goal
+    while x >= 0:
+        length += 1
+        x = table[x, PAR]
+    chain = np.empty(length, dtype=np.int64)
+    x = goal
+    for i in range(length - 1, -1, -1):
+        chain[i] = x
+        x = table[x, PAR]
+    first = chain[0]
+    v0 = table[first, VER]
+    if table[first, KIND] == GROUND:
+        take_off = table[chain[1], DEP]
+        t0 = take_off - s0
+    else:
+        t0 = table[first, DEP]
+        take_off = t0 + s0
+    n = table[goal, TIM] - t0 + 1
+    verts = np.empty(n, dtype=np.int64)
+    ground = np.zeros(max(n - 1, 0), dtype=np.bool_)
+    claims = 1
+    for i in range(1, length):
+        if table[chain[i], KIND] == CLAIM:
+            claims += 1
+    visits = np.empty((claims, 4), dtype=np.int64)
+    visits[0, 0], visits[0, 1], visits[0, 2], visits[0, 3] = 0, v0, t0, take_off
+    for i in range(s0 + 1):
+        verts[i] = v0
+    for i in range(s0):
+        ground[i] = table[first, GND] != 0
+    pos = s0 + 1  # vertices written; the step into verts[pos] is ground[pos - 1]
+    cur = take_off
+    prev_v = v0
+    nv = 1
+    for i in range(1, length):
+        lab = chain[i]
+        kind, v, t, dep = table[lab, KIND], table[lab, VER], table[lab, TIM], table[lab, DEP]
+        if kind == MOVE:
+            for _ in range(dep - cur):  # hover until the departure
+                verts[pos] = prev_v
+                pos += 1
+            verts[pos] = v
+            pos += 1
+        else:  # a claim: hover until it, then dwell
+            for _ in range(dep - cur):
+                verts[pos] = v
+                pos += 1
+            on_ground = table[lab, GND] != 0
+            for _ in range(t - dep):
+                verts[pos] = v
+                ground[pos - 1] = on_ground
+                pos += 1
+            visits[nv, 0], visits[nv, 1], visits[nv, 2], visits[nv, 3] = table[lab, LAY], v, dep, t
+            nv += 1
+        cur, prev_v = t, v
+    return t0, verts[:pos], ground[: max(pos - 1, 0)], visits

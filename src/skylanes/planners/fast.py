@@ -237,7 +237,9 @@ def fast_plan(
             fk.LIMIT: (RejectionReason.HORIZON, "the search reached its label limit"),
         }[int(status)]
         return Rejection(op, reason, text)
-    trajectory, visits = _reconstruct(table, int(goal), int(enc["dwell_steps"][0]))
+    t0, verts, ground, rows = fk.reconstruct(table, int(goal), int(enc["dwell_steps"][0]))
+    trajectory = Trajectory(int(t0), verts, ground=ground)
+    visits = tuple(Visit(*row) for row in rows.tolist())
     if allocate:
         airspace.allocate(op, trajectory)
     return Plan(op, trajectory, visits)
@@ -263,7 +265,10 @@ def _bounds(
     )
 
 
-def _reconstruct(table: np.ndarray, goal: int, s0: int) -> tuple[Trajectory, tuple[Visit, ...]]:
+def _reconstruct_reference(
+    table: np.ndarray, goal: int, s0: int
+) -> tuple[Trajectory, tuple[Visit, ...]]:
+    """Plain Python twin of :func:`_fast_kernel.reconstruct` (the tests compare them)."""
     chain = [goal]
     while table[chain[-1], fk.PAR] >= 0:
         chain.append(int(table[chain[-1], fk.PAR]))

@@ -488,7 +488,8 @@ class Uss:
         with self.lock:
             now = self._advance()
             first = max(start, now)
-            steps = [(t, sorted(self.airspace.in_use(t))) for t in range(first, stop + 1)]
+            uses = self.airspace.in_use_between(first, stop)
+            steps = [(t, sorted(uses.get(t, {}))) for t in range(first, stop + 1)]
         return now, steps
 
     # -- auth ------------------------------------------------------------------------------

@@ -14,6 +14,8 @@ from skylanes.verify import check_kinematics, check_separation
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
+    import pandas as pd
+
     from skylanes.graph.unit import UnitGraph
     from skylanes.sim.runner import SimulationResult
     from skylanes.sim.workload import StreamRequest
@@ -21,9 +23,15 @@ if TYPE_CHECKING:
 __all__ = ["verify_result", "write_run"]
 
 
-def verify_result(unit: UnitGraph, result: SimulationResult) -> dict[str, Any]:
-    """The independent separation and kinematics check of a run's schedule."""
-    table = schedule_table(unit, result.trajectories)
+def verify_result(
+    unit: UnitGraph, result: SimulationResult, *, table: pd.DataFrame | None = None
+) -> dict[str, Any]:
+    """The independent separation and kinematics check of a run's schedule.
+
+    ``table`` is the run's schedule table when the caller has it already.
+    """
+    if table is None:
+        table = schedule_table(unit, result.trajectories)
     sep = check_separation(table, d=unit.d)
     kin = check_kinematics(table, d=unit.d, unit=unit)
     return {
@@ -57,11 +65,12 @@ def write_run(
     except OSError as exc:
         msg = f"cannot create output directory {out}: {exc.strerror or exc}"
         raise OutputError(msg) from exc
-    summary = {**result.summary(), **(extra or {}), **verify_result(unit, result)}
+    table = schedule_table(unit, result.trajectories)
+    summary = {**result.summary(), **(extra or {}), **verify_result(unit, result, table=table)}
     paths = {
         "requests": write_requests(requests, out / "requests.parquet"),
         "schedule": write_schedule(
-            schedule_table(unit, result.trajectories),
+            table,
             out / "schedule.parquet",
             crs=unit.crs,
             d=unit.d,
