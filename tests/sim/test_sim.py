@@ -53,6 +53,16 @@ def test_generated_requests_are_feasible_in_the_idle_graph():
             assert v in set(hop_ball(UNIT.out_ptr, UNIT.out_edge, UNIT.edge_dst, u, 15).tolist())
 
 
+def test_generator_gives_the_same_stream_with_and_without_the_hop_table(monkeypatch):
+    from skylanes.planners import fast as fast_module
+
+    cfg = WorkloadConfig(rate=1.0, duration=120, groups=4, group_size=2, leg_limit=12, seed=5)
+    with_table = generate_requests(UNIT, cfg)
+    monkeypatch.setattr(fast_module, "HOP_TABLE_MAX_VERTICES", 0)  # breadth-first balls
+    assert fast_module.hop_table_of(UNIT) is None
+    assert [r.request for r in generate_requests(UNIT, cfg)] == [r.request for r in with_table]
+
+
 def test_every_generated_request_is_admitted_alone():
     cfg = WorkloadConfig(rate=0.5, duration=80, groups=3, group_size=2, leg_limit=15, seed=3)
     for r in generate_requests(UNIT, cfg):

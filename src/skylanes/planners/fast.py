@@ -30,6 +30,7 @@ start vertices in the order of the request; edges in increasing edge id.
 
 from __future__ import annotations
 
+import threading
 import weakref
 from typing import TYPE_CHECKING
 
@@ -55,13 +56,14 @@ DEFAULT_HORIZON = 2000
 MAX_LABELS = 5_000_000
 """Safety cap on the labels of one search."""
 
-_SCRATCH: weakref.WeakKeyDictionary[UnitGraph, np.ndarray] = weakref.WeakKeyDictionary()
+_LOCAL = threading.local()
 
 
 HOP_TABLE_MAX_VERTICES = 12_000
 """Graphs up to this many unit vertices get an all-pairs hop table (at most 288 MB)."""
 
 _HOPS: weakref.WeakKeyDictionary[UnitGraph, np.ndarray] = weakref.WeakKeyDictionary()
+_HOPS_LOCK = threading.Lock()
 
 
 def hop_table_of(unit: UnitGraph) -> np.ndarray | None:
@@ -76,17 +78,24 @@ def hop_table_of(unit: UnitGraph) -> np.ndarray | None:
         return None
     table = _HOPS.get(unit)
     if table is None:
-        table = hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst)
-        _HOPS[unit] = table
+        with _HOPS_LOCK:  # one build even when threads plan at once
+            table = _HOPS.get(unit)
+            if table is None:
+                table = hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst)
+                _HOPS[unit] = table
     return table
 
 
 def _scratch(unit: UnitGraph, k: int) -> np.ndarray:
+    """The search's ``(k * V,)`` scratch of -1, one per thread (searches may run at once)."""
     need = k * unit.n_vertices
-    arr = _SCRATCH.get(unit)
+    cache = getattr(_LOCAL, "scratch", None)
+    if cache is None:
+        cache = _LOCAL.scratch = weakref.WeakKeyDictionary()
+    arr = cache.get(unit)
     if arr is None or arr.shape[0] < need:
         arr = np.full(need, -1, dtype=np.int64)
-        _SCRATCH[unit] = arr
+        cache[unit] = arr
     return arr
 
 

@@ -105,6 +105,9 @@ def generate_requests(unit: UnitGraph, config: WorkloadConfig) -> list[StreamReq
     if unit.n_vertices < 2:
         msg = "the unit graph needs at least two vertices for a workload"
         raise ParameterError(msg)
+    from skylanes.planners.fast import hop_table_of
+
+    hops = hop_table_of(unit)
     rng = np.random.default_rng(config.seed)
     out: list[StreamRequest] = []
     t = 0.0
@@ -116,9 +119,7 @@ def generate_requests(unit: UnitGraph, config: WorkloadConfig) -> list[StreamReq
             break
         anchor = [int(rng.integers(unit.n_vertices))]
         for _ in range(k - 1):
-            ball = hop_ball(
-                unit.out_ptr, unit.out_edge, unit.edge_dst, anchor[-1], config.leg_limit
-            )
+            ball = _ball(unit, hops, anchor[-1], config.leg_limit)
             anchor.append(int(ball[rng.integers(ball.shape[0])]) if ball.size else anchor[-1])
         groups = []
         for i in range(k):
@@ -130,6 +131,14 @@ def generate_requests(unit: UnitGraph, config: WorkloadConfig) -> list[StreamReq
         req = GroupRequest(tuple(groups), math.ceil(t), constraints, f"r{rid}")
         out.append(StreamRequest(rid, t, req))
     return out
+
+
+def _ball(unit: UnitGraph, hops: npt.NDArray[np.uint16] | None, v: int, limit: int) -> IntArray:
+    """Vertices within ``1 .. limit`` unit edges of ``v``, in increasing id."""
+    if hops is None:
+        return hop_ball(unit.out_ptr, unit.out_edge, unit.edge_dst, v, limit)
+    row = hops[v]
+    return np.flatnonzero((row > 0) & (row <= limit)).astype(np.int64)
 
 
 # -- saving and replaying ----------------------------------------------------------------
