@@ -118,6 +118,12 @@ def _parser() -> _Parser:
     p.add_argument("--return-deadline", type=int, default=1000, help="delivery: steps to return")
     p.add_argument("--charge-time", type=int, default=10, help="delivery: charging steps")
     p.add_argument("--requests", default=None, metavar="FILE", help="replay this stream")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="threads planning at once (fast planner, group requests; default 1)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
@@ -391,8 +397,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         hover=args.hover,
         semantics=args.semantics,
         progress=_Progress("simulate"),
+        workers=args.workers,
     )
-    extra = {"map": unit.source, "d": unit.d, "seed": args.seed}
+    extra = {"map": unit.source, "d": unit.d, "seed": args.seed, "workers": args.workers}
     summary, paths = write_run(unit, stream, result, args.out, extra=extra)  # type: ignore[arg-type]
     if args.json:
         print(json.dumps(summary))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 
 import numpy as np
 import pandas as pd
@@ -14,6 +15,7 @@ from skylanes.errors import ParameterError, SkylanesError
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.graph.hops import hop_ball
 from skylanes.requests import GroupRequest, MaxFlight
+from skylanes.schedule import schedule_table
 from skylanes.sim import (
     StreamRequest,
     WorkloadConfig,
@@ -234,3 +236,74 @@ def test_demo_writes_its_files(tmp_path, capsys):
     for name in ("routes.png", "schedule.parquet", "summary.json", "requests.parquet"):
         assert (tmp_path / "demo" / name).is_file()
     assert (tmp_path / "demo" / "routes.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(("hover", "semantics"), [("reserved", "paper"), ("free", "skylanes")])
+def test_parallel_rounds_answer_every_request_on_what_came_before(hover, semantics, monkeypatch):
+    """workers=2: each answer is the sequential planner's on the traffic committed before.
+
+    Replaying the commits in order on a fresh airspace, the planner asked on that state
+    gives the same verdict and (no max_flight here: the search is exact) the same
+    arrival; the schedule keeps separation; two runs are identical.
+    """
+    from skylanes.airspace import CompiledAirspace
+    from skylanes.planners.fast import fast_plan
+    from skylanes.verify import check_separation
+
+    unit = build_unit_graph(load_map("grid:4x4:20"), 10.0)
+    rng = np.random.default_rng(4)
+    stream = [
+        StreamRequest(
+            i,
+            i * 0.3,
+            GroupRequest(
+                tuple(
+                    tuple(rng.choice(unit.n_vertices, 2, replace=False).tolist()) for _ in "ab_"
+                ),
+                math.ceil(i * 0.3) + int(rng.integers(0, 3)),
+                operation_id=f"o{i}",
+                horizon=40,
+            ),
+        )
+        for i in range(160)
+    ]
+    from skylanes.sim import runner
+
+    attempts = []
+
+    def counted(*args, **kwargs):
+        attempts.append(1)
+        return fast_plan(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "fast_plan", counted)
+    runs = [
+        simulate(unit, stream, planner="fast", hover=hover, semantics=semantics, workers=2)
+        for _ in range(2)
+    ]
+    assert len(attempts) > 2 * 160  # some plans met one committed before them: planned again
+    a, b = (r.records.drop(columns="plan_ms") for r in runs)
+    pd.testing.assert_frame_equal(a, b)
+    assert {op: tr.path() for op, tr in runs[0].trajectories.items()} == {
+        op: tr.path() for op, tr in runs[1].trajectories.items()
+    }
+    res = runs[0]
+    assert res.records["request_id"].tolist() == list(range(160))  # answered in order
+    assert int(res.records["admitted"].sum()) > 40
+    air = CompiledAirspace(unit, hover=hover)
+    for item, row in zip(stream, res.records.itertuples(), strict=True):
+        now = math.floor(item.arrival_s)
+        if now > air.now:
+            air.advance(now)
+        alone = fast_plan(air, item.request, semantics=semantics, allocate=False)
+        assert alone.approved == row.admitted, item
+        if row.admitted:
+            tr = res.trajectories[item.request.operation_id]
+            assert alone.trajectory.t_end == tr.t_end  # the same earliest arrival
+            air.allocate(item.request.operation_id, tr)  # and it fits what came before
+    report = check_separation(schedule_table(unit, res.trajectories), d=10.0)
+    if hover == "reserved":
+        assert report.violations == 0
+    with pytest.raises(ParameterError, match="fast planner"):
+        simulate(unit, stream[:3], planner="paper", workers=2)
+    with pytest.raises(ParameterError, match="positive integer"):
+        simulate(unit, stream[:3], workers=0)

@@ -18,11 +18,12 @@ import numpy as np
 
 from skylanes.airspace import Airspace, CompiledAirspace, HoverPolicy
 from skylanes.delivery import DeliveryRequest, plan_delivery
-from skylanes.errors import ParameterError
+from skylanes.errors import ParameterError, SkylanesError
 from skylanes.planners.baseline import baseline_plan
 from skylanes.planners.fast import fast_plan
 from skylanes.planners.reference import utm_compute_path
 from skylanes.plans import Plan
+from skylanes.requests import GroupRequest
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable, Sequence
@@ -31,7 +32,7 @@ if TYPE_CHECKING:
 
     from skylanes.graph.unit import UnitGraph
     from skylanes.plans import Rejection, Visit
-    from skylanes.requests import GroupRequest, Semantics
+    from skylanes.requests import Semantics
     from skylanes.sim.workload import StreamRequest
     from skylanes.trajectory import Trajectory
 
@@ -140,6 +141,7 @@ def simulate(
     hover: HoverPolicy = "reserved",
     semantics: Semantics = "paper",
     progress: Callable[[int, int], None] | None = None,
+    workers: int = 1,
 ) -> SimulationResult:
     """Plan ``requests`` in arrival order on one fresh airspace.
 
@@ -150,36 +152,43 @@ def simulate(
     requests
         The stream (sorted by arrival here).
     planner
-        ``"fast"`` or ``"paper"``.
+        ``"fast"``, ``"paper"`` or ``"baseline"``.
     hover, semantics
         Hover policy of the airspace and semantics of the requests.
     progress
         Called as ``progress(done, total)`` after each request.
+    workers
+        Threads that plan at once (``fast`` planner and group requests only). With more
+        than one, rounds of requests are planned side by side on the same airspace and
+        then committed in arrival order; a plan that meets one committed before it in its
+        round is planned again (see :func:`_speculative_rounds`). Every request is still
+        answered on everything admitted before it, first come, first served.
     """
     import pandas as pd
 
+    if not isinstance(workers, int) or workers < 1:
+        msg = f"workers must be a positive integer, got {workers!r}"
+        raise ParameterError(msg)
     air, plan = make_planner(planner, unit, hover=hover, semantics=semantics)
     ordered = sorted(requests, key=lambda r: (r.arrival_s, r.request_id))
     rows = []
     trajectories: dict[str, Trajectory] = {}
     visits: dict[str, tuple[Visit, ...]] = {}
     wall0 = time.perf_counter()
-    for i, item in enumerate(ordered):
-        now = math.floor(item.arrival_s)
-        if now > air.now:
-            air.advance(now)
+    if workers > 1:
+        if planner != "fast" or any(isinstance(r.request, DeliveryRequest) for r in ordered):
+            msg = "more than one worker needs the fast planner and group requests"
+            raise ParameterError(msg)
+        answers = _speculative_rounds(air, ordered, workers, progress, semantics=semantics)
+    else:
+        answers = _sequential(air, plan, ordered, progress)
+    for item, answer, plan_ms, case in answers:
         req = item.request
-        case = None
-        t0 = time.perf_counter()
         if isinstance(req, DeliveryRequest):
-            result = plan_delivery(air, req, plan)
-            answer, case = result.answer, result.case
             visits_of = answer.visits if isinstance(answer, Plan) else ()
             groups, size = len(visits_of), len(req.start_warehouses)
         else:
-            answer = plan(air, req)
             groups, size = req.n_groups, max(len(g) for g in req.groups)
-        plan_ms = (time.perf_counter() - t0) * 1000.0
         row: dict[str, Any] = {
             "request_id": item.request_id,
             "operation_id": req.operation_id,
@@ -207,8 +216,6 @@ def simulate(
         else:
             row["reason"] = answer.reason.value  # type: ignore[union-attr]
         rows.append(row)
-        if progress is not None:
-            progress(i + 1, len(ordered))
     wall = time.perf_counter() - wall0
     records = pd.DataFrame(rows)
     if len(records):
@@ -218,3 +225,94 @@ def simulate(
         records["case"] = records["case"].astype("Int64")
     settings = {"planner": planner, "hover": hover, "semantics": semantics}
     return SimulationResult(records, trajectories, wall, settings, visits)
+
+
+Answer = tuple["StreamRequest", "Plan | Rejection", float, "int | None"]
+"""``(request, answer, planning milliseconds, delivery case)``."""
+
+
+def _sequential(
+    air: Airspace,
+    plan: Callable[[Airspace, GroupRequest], Plan | Rejection],
+    ordered: Sequence[StreamRequest],
+    progress: Callable[[int, int], None] | None,
+) -> list[Answer]:
+    out: list[Answer] = []
+    for i, item in enumerate(ordered):
+        now = math.floor(item.arrival_s)
+        if now > air.now:
+            air.advance(now)
+        req = item.request
+        case = None
+        t0 = time.perf_counter()
+        if isinstance(req, DeliveryRequest):
+            result = plan_delivery(air, req, plan)
+            answer, case = result.answer, result.case
+        else:
+            answer = plan(air, req)
+        out.append((item, answer, (time.perf_counter() - t0) * 1000.0, case))
+        if progress is not None:
+            progress(i + 1, len(ordered))
+    return out
+
+
+ROUND_PER_WORKER = 4
+"""Requests per worker in one round of :func:`_speculative_rounds`."""
+
+
+def _speculative_rounds(
+    air: Airspace,
+    ordered: Sequence[StreamRequest],
+    workers: int,
+    progress: Callable[[int, int], None] | None,
+    *,
+    semantics: Semantics,
+) -> list[Answer]:
+    """Plan rounds of requests in parallel threads, commit them in arrival order.
+
+    A round is the next ``ROUND_PER_WORKER * workers`` requests not yet answered. The
+    airspace advances to the first one's arrival; every request of the round is planned
+    (without allocating) on that same state by the threads (the numba search releases the
+    GIL). Then, in order: a rejection stands (on more traffic there is no more room); a
+    plan that is still conflict-free after the commits before it is allocated (it is as
+    good as a plan made on them: the same search would find no earlier arrival); at the
+    first plan that is not, the round stops, and that request and the rest are planned
+    again in the next round, on the committed state. So every request is answered on
+    everything admitted before it, in arrival order, as in the sequential run; the
+    trajectories may differ from it where equally early ones tie. Planning time counts
+    every attempt of a request. Deterministic: it depends on the stream only.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    def attempt(req: GroupRequest | DeliveryRequest) -> tuple[Plan | Rejection, float]:
+        assert isinstance(req, GroupRequest)
+        t0 = time.perf_counter()
+        answer = fast_plan(air, req, semantics=semantics, allocate=False)
+        return answer, (time.perf_counter() - t0) * 1000.0
+
+    out: list[Answer] = []
+    spent: dict[int, float] = {}  # planning time of earlier attempts, by request index
+    size = ROUND_PER_WORKER * workers
+    i = 0
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="skylanes-plan") as pool:
+        while i < len(ordered):
+            now = math.floor(ordered[i].arrival_s)
+            if now > air.now:
+                air.advance(now)
+            batch = ordered[i : i + size]
+            results = list(pool.map(attempt, [item.request for item in batch]))
+            for item, (answer, ms) in zip(batch, results, strict=True):
+                total = spent.pop(i, 0.0) + ms
+                if isinstance(answer, Plan):
+                    if air.first_conflict(answer.trajectory) is not None:
+                        if item is batch[0]:  # pragma: no cover - planned on this state
+                            msg = f"the planner returned a conflicting plan for {item}"
+                            raise SkylanesError(msg)
+                        spent[i] = total  # met a plan committed in this round: again
+                        break
+                    air.allocate(answer.operation_id, answer.trajectory)
+                out.append((item, answer, total, None))
+                i += 1
+                if progress is not None:
+                    progress(i, len(ordered))
+    return out
