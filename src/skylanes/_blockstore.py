@@ -126,6 +126,27 @@ def prev_blocked(
 
 
 @jit
+def interval_at(
+    head: IntArray, size: IntArray, pool_t: IntArray, r: int, t: int
+) -> tuple[int, int]:  # pragma: no cover - compiled
+    """``(w_end, iid)`` of ``r`` at ``t``, from one binary search.
+
+    Free at ``t``: ``w_end = next_blocked(r, t)`` and ``iid = prev_blocked(r, t) + 1``,
+    the start of the free run. Blocked at ``t``: ``w_end = t``, and ``iid`` is the start
+    of the run that ends at ``t - 1``, or ``-(t + 2)`` when ``t - 1`` is blocked too.
+    """
+    i = lower_bound(head, size, pool_t, r, t)
+    first = head[r]
+    end = first + size[r]
+    before = pool_t[i - 1] + 1 if i > first else -BIG + 1
+    if i < end and pool_t[i] == t:
+        if i > first and pool_t[i - 1] == t - 1:
+            return t, -(t + 2)
+        return t, before
+    return (pool_t[i] if i < end else BIG), before
+
+
+@jit
 def demand(
     cap: IntArray,
     conf_ptr: IntArray,

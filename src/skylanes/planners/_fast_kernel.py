@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from skylanes._blockstore import BIG, count_at, next_blocked, next_free, prev_blocked
+from skylanes._blockstore import BIG, count_at, interval_at, next_blocked, next_free
 from skylanes._numba import jit
 from skylanes.graph.hops import HOP_UNREACHABLE
 
@@ -28,7 +28,9 @@ UNREACHABLE = HOP_UNREACHABLE
 
 
 # columns of the label table
-LAY, VER, TIM, PAR, KIND, DEP, GND, IVAL, NBAG, NQ, REF = range(11)
+LAY, VER, TIM, PAR, KIND, DEP, GND, IVAL, NBAG, NQ, WEND, REF = range(12)
+UNSET = -(1 << 62)
+"""``WEND`` of a label whose hover interval is found when it comes out of the queue."""
 
 
 @jit
@@ -61,6 +63,7 @@ def _new_label(
     table[n, LAY], table[n, VER], table[n, TIM], table[n, PAR] = layer, v, t, parent
     table[n, KIND], table[n, DEP], table[n, GND] = kind, dep, ground
     table[n, NQ] = -1
+    table[n, WEND] = UNSET
     table[n, REF:] = refs
     slot = f - t_s
     if q_tail[slot] < 0:
@@ -287,17 +290,12 @@ def search(
             # hover interval and latest departure
             if table[lab, KIND] == GROUND:
                 iid, w_end = GROUND_ID, t_end
+            elif table[lab, WEND] != UNSET:  # found when the label was made
+                iid, w_end = table[lab, IVAL], table[lab, WEND]
             elif not hover_reserved:
                 iid, w_end = 0, BIG
-            elif count_at(head, size, pool_t, pool_c, h, t) == 0:
-                w_end = next_blocked(head, size, pool_t, h, t)
-                iid = prev_blocked(head, size, pool_t, h, t) + 1
             else:
-                w_end = t
-                if count_at(head, size, pool_t, pool_c, h, t - 1) == 0:
-                    iid = prev_blocked(head, size, pool_t, h, t - 1) + 1
-                else:
-                    iid = -(t + 2)
+                w_end, iid = interval_at(head, size, pool_t, h, t)
             # dominance within (layer, vertex, interval). The labels of one cell come out
             # in time order (the A* key is t plus a bound of the cell), so the bag, newest
             # first, holds each interval's labels in one run: scan only the current run.
@@ -455,15 +453,43 @@ def search(
                     ):
                         status_flags |= 1
                         break
-                    table = _new_label(
-                        table, n, q_head, q_tail, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur, f
-                    )
-                    n += 1
-                    if not hover_reserved or n >= max_labels:
+                    if not hover_reserved:
+                        table = _new_label(
+                            table, n, q_head, q_tail, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur, f
+                        )
+                        n += 1
                         break
+                    # the hover interval at the arrival (as when it comes out of the queue)
                     a = tau + 1
-                    if count_at(head, size, pool_t, pool_c, hu, a) == 0:
-                        tau = next_blocked(head, size, pool_t, hu, a)
+                    a_end, a_iid = interval_at(head, size, pool_t, hu, a)
+                    free_a = a_end > a
+                    # dominated already by a label settled there (see the bag scan above)?
+                    dominated = False
+                    b = bag_head[g * n_vertices + u]
+                    while b >= 0 and table[b, IVAL] == a_iid:
+                        if not pareto and table[b, TIM] < a:
+                            dominated = True
+                            break
+                        better = True
+                        for c in range(m):
+                            if table[b, REF + c] < cur[c]:
+                                better = False
+                                break
+                        if better:
+                            dominated = True
+                            break
+                        b = table[b, NBAG]
+                    if not dominated:
+                        table = _new_label(
+                            table, n, q_head, q_tail, t_s, g, u, a, lab, MOVE, tau, 0, cur, f
+                        )
+                        table[n, WEND] = a_end
+                        table[n, IVAL] = a_iid
+                        n += 1
+                        if n >= max_labels:
+                            break
+                    if free_a:
+                        tau = a_end
                         if tau >= BIG:
                             break
                     else:

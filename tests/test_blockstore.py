@@ -1,0 +1,35 @@
+"""Kernels of the compiled block store against plain compositions of its simplest ones."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from skylanes import _blockstore as bs
+
+N = 3  # resources; each conflicts only with itself, so the entries are what we add
+CONF_PTR = np.arange(N + 1, dtype=np.int64)
+CONF_IDX = np.arange(N, dtype=np.int32)
+
+
+def interval_reference(store: bs.BlockStore, r: int, t: int) -> tuple[int, int]:
+    args = (store.head, store.size, store.pool_t)
+    if store.count(r, t) == 0:
+        return bs.next_blocked(*args, r, t), bs.prev_blocked(*args, r, t) + 1
+    if store.count(r, t - 1) == 0:
+        return t, bs.prev_blocked(*args, r, t - 1) + 1
+    return t, -(t + 2)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, N - 1), st.integers(0, 60)), max_size=80))
+def test_interval_at_is_one_search_for_three(entries):
+    store = bs.BlockStore(N, reserve=64)
+    for r, t in entries:  # adding the same step twice counts twice
+        store.add(CONF_PTR, CONF_IDX, np.array([t]), np.array([r]), +1)
+    for r in range(N):
+        for t in range(1, 64):
+            assert bs.interval_at(store.head, store.size, store.pool_t, r, t) == (
+                interval_reference(store, r, t)
+            ), (r, t)
