@@ -256,7 +256,7 @@ def _sequential(
     return out
 
 
-ROUND_PER_WORKER = 4
+ROUND_PER_WORKER = 2
 """Requests per worker in one round of :func:`_speculative_rounds`."""
 
 
@@ -277,7 +277,8 @@ def _speculative_rounds(
     plan that is still conflict-free after the commits before it is allocated (it is as
     good as a plan made on them: the same search would find no earlier arrival); at the
     first plan that is not, the round stops, and that request and the rest are planned
-    again in the next round, on the committed state. So every request is answered on
+    again in the next round, on the committed state (keeping older plans longer does not
+    pay: they meet more commits and are planned again more often). So every request is answered on
     everything admitted before it, in arrival order, as in the sequential run; the
     trajectories may differ from it where equally early ones tie. Planning time counts
     every attempt of a request. Deterministic: it depends on the stream only.
@@ -301,14 +302,17 @@ def _speculative_rounds(
                 air.advance(now)
             batch = ordered[i : i + size]
             results = list(pool.map(attempt, [item.request for item in batch]))
-            for item, (answer, ms) in zip(batch, results, strict=True):
+            first = i
+            for k, (item, (answer, ms)) in enumerate(zip(batch, results, strict=True)):
                 total = spent.pop(i, 0.0) + ms
                 if isinstance(answer, Plan):
                     if air.first_conflict(answer.trajectory) is not None:
-                        if item is batch[0]:  # pragma: no cover - planned on this state
+                        if k == 0:  # pragma: no cover - planned on this very state
                             msg = f"the planner returned a conflicting plan for {item}"
                             raise SkylanesError(msg)
                         spent[i] = total  # met a plan committed in this round: again
+                        for j in range(k + 1, len(batch)):  # and the rest of the round
+                            spent[first + j] = spent.get(first + j, 0.0) + results[j][1]
                         break
                     air.allocate(answer.operation_id, answer.trajectory)
                 out.append((item, answer, total, None))
