@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -198,3 +199,38 @@ def test_export_airspace_then_verify_cli(tmp_path):
         assert set(back["operation_id"]) == set(air.operations)
         assert check_separation(back, d=D).violations == 0
         assert main(["verify", str(path), "--map", "grid:3x3:20"]) == 0
+
+
+def _exact_min_distance(p0a, p1a, p0b, p1b) -> float:
+    """Closest approach of two linear motions over one step, by calculus."""
+    w0 = np.subtract(p0a, p0b)
+    dv = np.subtract(p1a, p0a) - np.subtract(p1b, p0b)
+    vv = float(dv @ dv)
+    tau = 0.0 if vv == 0 else min(1.0, max(0.0, -float(w0 @ dv) / vv))
+    return float(np.linalg.norm(w0 + tau * dv))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(2, 7))
+def test_many_drones_match_all_pairs_at_every_step(seed, drones):
+    """Violations counted over every pair of airborne drones at every step, by hand."""
+    rng = np.random.default_rng(seed)
+    ops = []
+    for k in range(drones):
+        t0, n = int(rng.integers(0, 4)), int(rng.integers(2, 7))
+        steps = rng.uniform(-7, 7, (n - 1, 2))  # at most ~9.9 m per step
+        pos = np.vstack([rng.uniform(0, 40, (1, 2)), steps]).cumsum(axis=0)
+        ops.append((f"o{k}", t0, [tuple(p) for p in pos.tolist()], None))
+    df = table(*ops)
+    expected, near = 0, False
+    for (_, ta, pa, _), (_, tb, pb, _) in itertools.combinations(ops, 2):
+        for t in range(max(ta, tb), min(ta + len(pa), tb + len(pb)) - 1):
+            a0, a1 = (np.array(pa[t - ta + i]) for i in (0, 1))
+            b0, b1 = (np.array(pb[t - tb + i]) for i in (0, 1))
+            dist = _exact_min_distance(a0, a1, b0, b1)
+            near |= abs(dist - D) < 1e-4
+            swap = np.linalg.norm(a0 - b1) <= 1e-6 and np.linalg.norm(a1 - b0) <= 1e-6
+            expected += int(dist < D and not swap)
+    if near:
+        return  # too close to d to call either way
+    assert check_separation(df, d=D).violations == expected

@@ -192,15 +192,22 @@ def check_separation(
         return SeparationReport(m.operations, n, 0, 0, None, max_step)
     radius = 2.0 * d
     mid = 0.5 * (m.p0 + m.p1)
-    # two drones within `radius` during a step have midpoints within radius + max_step
+    # two drones within `radius` during a step have midpoints within radius + max_step;
+    # one k-d tree per step (cheaper than one over all steps with time as a coordinate)
     r = radius + max_step
-    key = np.column_stack([mid, m.t.astype(np.float64) * (4.0 * r)])
-    pairs = cKDTree(key).query_pairs(r=r, output_type="ndarray")
-    if pairs.size == 0:
+    order = np.argsort(m.t, kind="stable")
+    cuts = np.flatnonzero(np.diff(m.t[order])) + 1
+    found = []
+    for lo, hi in zip([0, *cuts.tolist()], [*cuts.tolist(), n], strict=True):
+        if hi - lo > 1:
+            rows = order[lo:hi]
+            pairs = cKDTree(mid[rows]).query_pairs(r=r, output_type="ndarray")
+            if pairs.size:
+                found.append(rows[pairs])
+    if not found:
         return SeparationReport(m.operations, n, 0, 0, None, max_step)
-    a, b = pairs[:, 0], pairs[:, 1]
-    same_t = m.t[a] == m.t[b]
-    a, b = a[same_t], b[same_t]
+    both = np.concatenate(found)
+    a, b = both[:, 0], both[:, 1]
     dist = _min_distance(m.p0[a] - m.p0[b], m.p1[a] - m.p1[b])
     moving_a, moving_b = step_len[a] > eps, step_len[b] > eps
     swap = (
