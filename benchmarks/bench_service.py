@@ -5,7 +5,8 @@ Starts ``skylanes serve`` on the Miami map (cropped, d = 10, hover reserved, SQL
 requests against it from this process:
 
 * **open loop** at ``--rate`` requests per second for ``--duration`` seconds: each request
-  is sent at its scheduled time whatever the server's pace (latency includes queueing);
+  is sent at its scheduled time whatever the server's pace, over 64 connections, and its
+  latency counts from that time (so queueing, in the server or for a connection, counts);
 * **closed loop** with ``--clients`` connections, each sending its next request as soon
   as the previous one is answered: the sustained maximum.
 
@@ -106,21 +107,36 @@ async def _post(
 
 
 async def _open_loop(
-    url: str, key: str, bodies: list[dict[str, Any]], rate: float
+    url: str, key: str, bodies: list[dict[str, Any]], rate: float, connections: int = 64
 ) -> dict[str, Any]:
+    """Send request ``i`` at ``t0 + i / rate``, whatever the server's pace.
+
+    ``connections`` workers each take the next request of the schedule, wait for its
+    time and send it; a request's latency runs from its *scheduled* time, so time spent
+    waiting for a free connection (when the server falls behind) counts too. No request
+    ever waits inside the HTTP client's pool, which keeps the generator's own CPU cost
+    flat when the server lags.
+    """
     lat: list[float] = []
     codes: list[int] = []
-    limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
+    limits = httpx.Limits(max_connections=connections, max_keepalive_connections=connections)
     async with httpx.AsyncClient(
-        base_url=url, headers={"Authorization": f"Bearer {key}"}, timeout=60, limits=limits
+        base_url=url, headers={"Authorization": f"Bearer {key}"}, timeout=120, limits=limits
     ) as client:
         t0 = time.perf_counter()
+        schedule = iter(enumerate(bodies))
 
-        async def one(i: int, body: dict[str, Any]) -> None:
-            await asyncio.sleep(max(0.0, t0 + i / rate - time.perf_counter()))
-            await _post(client, body, lat, codes)
+        async def worker() -> None:
+            for i, body in schedule:
+                due = t0 + i / rate
+                await asyncio.sleep(max(0.0, due - time.perf_counter()))
+                r = await client.post("/v1/operations", json=body)
+                lat.append(time.perf_counter() - due)
+                codes.append(r.status_code)
+                if r.status_code not in (201, 409):
+                    print(f"unexpected {r.status_code}: {r.text[:200]}", file=sys.stderr)
 
-        await asyncio.gather(*(one(i, b) for i, b in enumerate(bodies)))
+        await asyncio.gather(*(worker() for _ in range(connections)))
         wall = time.perf_counter() - t0
     return _summary(lat, codes, wall)
 

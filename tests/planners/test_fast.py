@@ -250,6 +250,14 @@ def test_lower_bounds_from_the_hop_table_equal_the_search(case):
     hops = hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst)
     tabled = fk.lower_bounds_from_table(hops, ptr, flat, dwell, limit, chain)
     np.testing.assert_array_equal(tabled, searched)
+    other = limit // 2 + 3
+    both = fk.lower_bounds_pair_from_table(hops, ptr, flat, dwell, limit, other)
+    np.testing.assert_array_equal(
+        both[0], fk.lower_bounds_from_table(hops, ptr, flat, dwell, limit, True)
+    )
+    np.testing.assert_array_equal(
+        both[1], fk.lower_bounds_from_table(hops, ptr, flat, dwell, other, False)
+    )
 
 
 def test_hop_table_matches_breadth_first_search():

@@ -208,6 +208,50 @@ def lower_bounds_from_table(
 
 
 @jit
+def lower_bounds_pair_from_table(
+    hops: npt.NDArray[np.uint16],
+    group_ptr: IntArray,
+    group_v: IntArray,
+    dwell_steps: IntArray,
+    limit_chain: int,
+    limit_next: int,
+) -> tuple[IntArray, IntArray]:  # pragma: no cover - compiled
+    """Both bounds of a request in one pass over the table rows.
+
+    The same as ``lower_bounds_from_table(..., limit_chain, True)`` and
+    ``lower_bounds_from_table(..., limit_next, False)`` (the tests check it).
+    """
+    k = group_ptr.shape[0] - 1
+    n = hops.shape[0]
+    h = np.full((k, n), BIG, dtype=np.int64)
+    nxt = np.full((k, n), BIG, dtype=np.int64)
+    for j in range(group_ptr[k - 1], group_ptr[k]):
+        h[k - 1, group_v[j]] = 0
+        nxt[k - 1, group_v[j]] = 0
+    for g in range(k - 2, -1, -1):
+        row, row_n = h[g], nxt[g]
+        for i in range(group_ptr[g + 1], group_ptr[g + 2]):
+            u = group_v[i]
+            off = h[g + 1, u] + (dwell_steps[g + 1] if g + 1 < k - 1 else 0)
+            chain_ok = off < limit_chain
+            next_ok = limit_next > 0
+            if not chain_ok and not next_ok:
+                continue
+            src = hops[u]
+            for v in range(n):
+                d = np.int64(src[v])
+                if d == UNREACHABLE:
+                    continue
+                if chain_ok:
+                    val = off + d
+                    if val <= limit_chain and val < row[v]:
+                        row[v] = val
+                if next_ok and d <= limit_next and d < row_n[v]:
+                    row_n[v] = d
+    return h, nxt
+
+
+@jit
 def search(
     out_ptr: IntArray,
     out_edge: IntArray,

@@ -200,10 +200,10 @@ def fast_plan(
     span = t_end - t_s + 1
     # no remaining route is longer than a max_flight over the whole route: search no farther
     routes = [c.steps for c in request.max_flights() if c.start == 0 and c.end == k - 1]
-    hlb = _bounds(unit, enc, min(span, min(routes) + 1) if routes else span)
+    limit = min(span, min(routes) + 1) if routes else span
     # a next group farther than every leg's budget is out of reach: stop the search there
     legs = [c.steps for c in request.max_flights() if c.end == c.start + 1]
-    hnext = _bounds(unit, enc, min(span, max(legs) + 1) if legs else span, chain=False)
+    hlb, hnext = _bounds_pair(unit, enc, limit, min(span, max(legs) + 1) if legs else span)
     status, goal, table = fk.search(
         unit.out_ptr,
         unit.out_edge,
@@ -252,6 +252,19 @@ def fast_plan(
     if allocate:
         airspace.allocate(op, trajectory)
     return Plan(op, trajectory, visits)
+
+
+def _bounds_pair(
+    unit: UnitGraph, enc: dict[str, np.ndarray], limit_chain: int, limit_next: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(hlb, hnext)``: the bounds to the last group and to the next one."""
+    hops = hop_table_of(unit)
+    if hops is not None:
+        pair: tuple[np.ndarray, np.ndarray] = fk.lower_bounds_pair_from_table(
+            hops, enc["group_ptr"], enc["group_v"], enc["dwell_steps"], limit_chain, limit_next
+        )
+        return pair
+    return _bounds(unit, enc, limit_chain), _bounds(unit, enc, limit_next, chain=False)
 
 
 def _bounds(
