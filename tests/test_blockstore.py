@@ -33,3 +33,21 @@ def test_interval_at_is_one_search_for_three(entries):
             assert bs.interval_at(store.head, store.size, store.pool_t, r, t) == (
                 interval_reference(store, r, t)
             ), (r, t)
+
+
+def test_pool_without_lazy_reservations_starts_small_and_grows(monkeypatch):
+    """Where memory cannot be reserved lazily, the pool is real: small first, then copies."""
+    monkeypatch.setattr(bs.sys, "platform", "elsewhere")
+    store = bs.BlockStore(N, reserve=1 << 40)
+    assert store.pool_t.shape[0] == bs._EAGER_MAX  # not a terabyte
+    small = bs.BlockStore(N, reserve=8)
+    rng = np.random.default_rng(3)
+    added: dict[tuple[int, int], int] = {}
+    for _ in range(300):
+        r, t = int(rng.integers(N)), int(rng.integers(0, 400))
+        small.add(CONF_PTR, CONF_IDX, np.array([t]), np.array([r]), +1)
+        added[r, t] = added.get((r, t), 0) + 1
+    assert small.grown >= 2
+    for (r, t), count in added.items():
+        assert small.count(r, t) == count
+    assert small.copy().count(*next(iter(added))) == next(iter(added.values()))

@@ -45,21 +45,27 @@ _MAP_NORESERVE = 0x4000  # Linux value; Python's mmap module does not export it 
 _RESERVE_PER_RESOURCE = 4096
 _RESERVE_MIN = 1 << 16
 _RESERVE_MAX = 1 << 34
+_EAGER_MAX = 1 << 22
 
 
-def _reserve(n: int) -> IntArray:
-    """A zeroed int64 array of ``n`` entries whose memory is committed only when used."""
+def _reserve(n: int, at_least: int = 0) -> IntArray:
+    """A zeroed int64 pool of ``n`` entries whose memory is committed only when used.
+
+    Without lazy reservations (other platforms, strict overcommit) the pool is allocated
+    for real, so it starts at no more than ``_EAGER_MAX`` entries (but ``at_least``) and
+    grows by copies.
+    """
     if sys.platform.startswith("linux"):
         flags = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | _MAP_NORESERVE
         try:
             buf = mmap.mmap(-1, n * 8, flags=flags)
         except OSError:  # pragma: no cover - strict overcommit or no address space
-            logger.debug("no lazy reservation of %d entries; allocating it", n)
+            logger.debug("no lazy reservation of %d entries; allocating the pool", n)
         else:
             if hasattr(mmap, "MADV_HUGEPAGE"):
                 buf.madvise(mmap.MADV_HUGEPAGE)
             return np.frombuffer(buf, dtype=np.int64)
-    return np.zeros(n, dtype=np.int64)  # pragma: no cover - other platforms
+    return np.zeros(max(at_least, min(n, _EAGER_MAX)), dtype=np.int64)
 
 
 @jit
@@ -319,9 +325,9 @@ class BlockStore:
         self.grown = 0
         """How many times the pool was copied into a larger reservation."""
 
-    def _clone_pool(self, length: int) -> tuple[IntArray, IntArray]:
+    def _clone_pool(self, length: int, at_least: int) -> tuple[IntArray, IntArray]:
         top = int(self.top[0])
-        new_t, new_c = _reserve(length), _reserve(length)
+        new_t, new_c = _reserve(length, at_least), _reserve(length, at_least)
         new_t[:top] = self.pool_t[:top]
         new_c[:top] = self.pool_c[:top]
         return new_t, new_c
@@ -349,9 +355,10 @@ class BlockStore:
         length = state.pop("length")
         used_t, used_c = state.pop("pool_t"), state.pop("pool_c")
         self.__dict__.update(state)
-        self.pool_t, self.pool_c = _reserve(length), _reserve(length)
-        self.pool_t[: used_t.shape[0]] = used_t
-        self.pool_c[: used_c.shape[0]] = used_c
+        used = used_t.shape[0]
+        self.pool_t, self.pool_c = _reserve(length, used), _reserve(length, used)
+        self.pool_t[:used] = used_t
+        self.pool_c[:used] = used_c
 
     def entries(self) -> int:
         """Number of ``(resource, step)`` entries at steps from ``now`` on."""
@@ -373,8 +380,8 @@ class BlockStore:
         Never needed for correctness, and never called implicitly: it copies every live
         entry, so a caller decides when a pause is acceptable (after a traffic peak).
         """
-        length = self.pool_t.shape[0]
-        new_t, new_c = _reserve(length), _reserve(length)
+        length, used = self.pool_t.shape[0], int(self.top[0])
+        new_t, new_c = _reserve(length, used), _reserve(length, used)
         top = compact(
             self.head, self.size, self.cap, self.pool_t, self.pool_c, self.now, new_t, new_c
         )
@@ -388,7 +395,7 @@ class BlockStore:
             return
         new_length = max(4 * length, int(self.top[0]) + 2 * needed)
         logger.info("block pool full (%d entries): copying it into %d", length, new_length)
-        self.pool_t, self.pool_c = self._clone_pool(new_length)
+        self.pool_t, self.pool_c = self._clone_pool(new_length, int(self.top[0]) + needed)
         self.grown += 1
 
     def add(
