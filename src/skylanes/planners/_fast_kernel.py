@@ -182,29 +182,12 @@ def lower_bounds_from_table(
 
     The same values: ``h[g, v]`` is the least ``offset(u) + hops[u, v]`` over the vertices
     ``u`` of group ``g + 1`` (offset as in :func:`lower_bounds`), where that is at most
-    ``limit``; ``BIG`` elsewhere. A pass over a few table rows instead of a search.
+    ``limit``; ``BIG`` elsewhere. A pass over a few table rows instead of a search (one
+    half of :func:`lower_bounds_pair_from_table`).
     """
-    k = group_ptr.shape[0] - 1
-    n = hops.shape[0]
-    h = np.full((k, n), BIG, dtype=np.int64)
-    for j in range(group_ptr[k - 1], group_ptr[k]):
-        h[k - 1, group_v[j]] = 0
-    for g in range(k - 2, -1, -1):
-        row = h[g]
-        for i in range(group_ptr[g + 1], group_ptr[g + 2]):
-            u = group_v[i]
-            off = (h[g + 1, u] + (dwell_steps[g + 1] if g + 1 < k - 1 else 0)) if chain else 0
-            if off >= limit:
-                continue
-            src = hops[u]
-            for v in range(n):
-                d = np.int64(src[v])
-                if d == UNREACHABLE:
-                    continue
-                val = off + d
-                if val <= limit and val < row[v]:
-                    row[v] = val
-    return h
+    if chain:
+        return lower_bounds_pair_from_table(hops, group_ptr, group_v, dwell_steps, limit, 0)[0]
+    return lower_bounds_pair_from_table(hops, group_ptr, group_v, dwell_steps, 0, limit)[1]
 
 
 @jit
@@ -218,8 +201,9 @@ def lower_bounds_pair_from_table(
 ) -> tuple[IntArray, IntArray]:  # pragma: no cover - compiled
     """Both bounds of a request in one pass over the table rows.
 
-    The same as ``lower_bounds_from_table(..., limit_chain, True)`` and
-    ``lower_bounds_from_table(..., limit_next, False)`` (the tests check it).
+    ``h[g, v]`` as :func:`lower_bounds` with ``chain=True`` up to ``limit_chain``, and
+    ``nxt[g, v]`` with ``chain=False`` up to ``limit_next`` (a limit of 0 leaves that
+    bound at ``BIG`` beyond the last group; the tests check both against the searches).
     """
     k = group_ptr.shape[0] - 1
     n = hops.shape[0]
