@@ -1,7 +1,7 @@
 """The compiled search of the ``fast`` planner (see :mod:`skylanes.planners.fast`).
 
 A label-setting search over labels ``(layer, vertex, arrival time, refs)`` in one bucket
-queue ordered by time, across all waypoint-group layers at once. ``refs`` hold, for every
+queue ordered by time (last in, first out within a key), across all waypoint-group layers at once. ``refs`` hold, for every
 open ``MaxFlight`` constraint, the time its clock started (``BIG`` when not open), and a
 label is dominated by an earlier one at the same vertex, layer and hover interval whose
 refs are all at least as late. Hover intervals are the maximal runs of steps where the
@@ -45,7 +45,6 @@ def _new_label(
     table: IntArray,
     n: int,
     q_head: IntArray,
-    q_tail: IntArray,
     t_s: int,
     layer: int,
     v: int,
@@ -57,7 +56,10 @@ def _new_label(
     refs: IntArray,
     f: int,
 ) -> IntArray:  # pragma: no cover - compiled
-    """Append label ``n`` (growing the table if needed) and queue it at priority ``f``."""
+    """Append label ``n`` (growing the table if needed) and push it on the stack of key ``f``.
+
+    Each key's labels form a stack (last in, first out) linked through ``NQ``.
+    """
     if n == table.shape[0]:
         table = _grow(table)
     table[n, LAY], table[n, VER], table[n, TIM], table[n, PAR] = layer, v, t, parent
@@ -66,11 +68,8 @@ def _new_label(
     table[n, WEND] = UNSET
     table[n, REF:] = refs
     slot = f - t_s
-    if q_tail[slot] < 0:
-        q_head[slot] = n
-    else:
-        table[q_tail[slot], NQ] = n
-    q_tail[slot] = n
+    table[n, NQ] = q_head[slot]
+    q_head[slot] = n
     return table
 
 
@@ -281,7 +280,6 @@ def search(
     n = 0
     span = t_end - t_s + 2
     q_head = np.full(span, -1, dtype=np.int64)
-    q_tail = np.full(span, -1, dtype=np.int64)
     later_deadline = np.full(k + 1, BIG, dtype=np.int64)  # min deadline of groups > g
     for g in range(k - 1, -1, -1):
         later_deadline[g] = min(later_deadline[g + 1], deadline[g + 1] if g + 1 < k else BIG)
@@ -306,13 +304,14 @@ def search(
             continue
         kd = GROUND if skylanes else START
         gr = 1 if dwell_ground[0] else 0
-        table = _new_label(table, n, q_head, q_tail, t_s, 0, v, t_s + s0, -1, kd, t_s, gr, cur, f)
+        table = _new_label(table, n, q_head, t_s, 0, v, t_s + s0, -1, kd, t_s, gr, cur, f)
         n += 1
 
     # -- the queue, in time order ------------------------------------------------------
     for slot in range(span):
-        lab = q_head[slot]
-        while lab >= 0 and goal < 0:
+        while q_head[slot] >= 0 and goal < 0:
+            lab = q_head[slot]
+            q_head[slot] = table[lab, NQ]
             g, v, t = table[lab, LAY], table[lab, VER], table[lab, TIM]
             h = n_edges + v
             # hover interval and latest departure
@@ -345,7 +344,6 @@ def search(
                     break
                 b = table[b, NBAG]
             if dominated:
-                lab = table[lab, NQ]
                 continue
             table[lab, IVAL] = iid
             table[lab, NBAG] = bag_head[cell]
@@ -415,7 +413,6 @@ def search(
                             table,
                             n,
                             q_head,
-                            q_tail,
                             t_s,
                             g1,
                             v,
@@ -440,7 +437,6 @@ def search(
                     if goal >= 0:
                         break
             if g == k - 1:
-                lab = table[lab, NQ]
                 continue
 
             # -- moves ----------------------------------------------------------------
@@ -483,7 +479,7 @@ def search(
                         break
                     if not hover_reserved:
                         table = _new_label(
-                            table, n, q_head, q_tail, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur, f
+                            table, n, q_head, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur, f
                         )
                         n += 1
                         break
@@ -509,7 +505,7 @@ def search(
                         b = table[b, NBAG]
                     if not dominated:
                         table = _new_label(
-                            table, n, q_head, q_tail, t_s, g, u, a, lab, MOVE, tau, 0, cur, f
+                            table, n, q_head, t_s, g, u, a, lab, MOVE, tau, 0, cur, f
                         )
                         table[n, WEND] = a_end
                         table[n, IVAL] = a_iid
@@ -524,7 +520,6 @@ def search(
                         tau += 1
             if n >= max_labels:
                 break
-            lab = table[lab, NQ]
         if goal >= 0 or n >= max_labels:
             break
 

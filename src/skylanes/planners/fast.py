@@ -24,8 +24,10 @@ Semantics: ``paper`` (take-off at ``t_s``; ``max_flight`` between arrivals) and
 departure of its origin group, arrival plus dwell). See ``docs/fast-planner.md`` for why
 the search is exact, where it is not, and its cost.
 
-Ties are broken deterministically: labels of one step are taken first in, first out;
-start vertices in the order of the request; edges in increasing edge id.
+Ties are broken deterministically: labels of one queue key (arrival plus bound) are taken
+last in, first out, so a label made on the key of the one just taken is taken next (a
+depth-first tie-break, toward the goal); labels are made from the start vertices in the
+order of the request and along edges in increasing edge id.
 """
 
 from __future__ import annotations
