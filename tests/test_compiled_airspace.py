@@ -36,6 +36,12 @@ def test_random_allocate_release_advance(seed, hover):
         action = rng.random()
         if action < 0.65:
             tr = random_walk(UNIT, rng, now + int(rng.integers(0, 6)), int(rng.integers(1, 10)))
+            if rng.random() < 0.3:  # try_allocate: the same verdict as a full conflict scan
+                fits = ref.first_conflict(tr) is None
+                assert ref.try_allocate(f"o{k}", tr) is fits
+                assert fast.try_allocate(f"o{k}", tr) is fits
+                assert (f"o{k}" in ref.operations) is fits  # nothing held when it does not
+                continue
             a, b = validate_path(ref, f"o{k}", tr), validate_path(fast, f"o{k}", tr)
             assert a.approved == b.approved
             if not a.approved:

@@ -216,18 +216,27 @@ class Airspace:
         """
         return self._scan(trajectory)[0]
 
-    def _scan(self, trajectory: Trajectory) -> tuple[Conflict | None, Held]:
-        """The first conflict of ``trajectory`` (or ``None``) and what it would hold."""
+    def _first_blocked(self, trajectory: Trajectory) -> tuple[int, IntArray, IntArray]:
+        """``(k, times, res)``: the trajectory's steps and the index of the first one whose
+        resource is not available (``-1`` when all are)."""
         self._check_departure(trajectory)
         pairs = list(self.resources(trajectory))
-        for t, r in pairs:
-            if self.block_count(r, t):
-                blocker, holder = self._blocker(r, t)
-                conflict = Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
-                return conflict, _no_holdings()
         times = np.array([t for t, _ in pairs], dtype=np.int64)
         res = np.array([r for _, r in pairs], dtype=np.int64)
-        return None, (times, res)
+        for k, (t, r) in enumerate(pairs):
+            if self.block_count(r, t):
+                return k, times, res
+        return -1, times, res
+
+    def _scan(self, trajectory: Trajectory) -> tuple[Conflict | None, Held]:
+        """The first conflict of ``trajectory`` (or ``None``) and what it would hold."""
+        k, times, res = self._first_blocked(trajectory)
+        if k < 0:
+            return None, (times, res)
+        t, r = int(times[k]), int(res[k])
+        blocker, holder = self._blocker(r, t)
+        conflict = Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
+        return conflict, _no_holdings()
 
     # -- changes -------------------------------------------------------------------------
     def allocate(self, operation_id: str, trajectory: Trajectory) -> None:
@@ -240,12 +249,39 @@ class Airspace:
         InvalidRequestError
             Illegal steps, a take-off before ``now``, or an id already in use.
         """
-        if operation_id in self._ops:
-            msg = f"operation {operation_id!r} already holds resources; release it first"
-            raise InvalidRequestError(msg)
+        self._check_new(operation_id)
         conflict, (times, res) = self._scan(trajectory)
         if conflict is not None:
             raise AllocationError(conflict)
+        self._commit(operation_id, trajectory, times, res)
+
+    def try_allocate(self, operation_id: str, trajectory: Trajectory) -> bool:
+        """:meth:`allocate` if every resource is available; ``False`` (nothing changed) if not.
+
+        Cheaper than :meth:`first_conflict` then :meth:`allocate` when the caller only needs
+        to know whether the trajectory fits: the steps are scanned once and the holder of a
+        blocking resource is not looked up.
+
+        Raises
+        ------
+        InvalidRequestError
+            Illegal steps, a take-off before ``now``, or an id already in use.
+        """
+        self._check_new(operation_id)
+        k, times, res = self._first_blocked(trajectory)
+        if k >= 0:
+            return False
+        self._commit(operation_id, trajectory, times, res)
+        return True
+
+    def _check_new(self, operation_id: str) -> None:
+        if operation_id in self._ops:
+            msg = f"operation {operation_id!r} already holds resources; release it first"
+            raise InvalidRequestError(msg)
+
+    def _commit(
+        self, operation_id: str, trajectory: Trajectory, times: IntArray, res: IntArray
+    ) -> None:
         times.flags.writeable = False
         res.flags.writeable = False
         self._record_use(operation_id, times, res)
@@ -407,17 +443,12 @@ class CompiledAirspace(Airspace):
             raise InvalidRequestError(msg)
         return times, res
 
-    def _scan(self, trajectory: Trajectory) -> tuple[Conflict | None, Held]:
+    def _first_blocked(self, trajectory: Trajectory) -> tuple[int, IntArray, IntArray]:
         self._check_departure(trajectory)
         times, res = self.step_resources(trajectory)
         st = self.store
         k = int(first_blocked(st.head, st.size, st.pool_t, st.pool_c, times, res))
-        if k < 0:
-            return None, (times, res)
-        t, r = int(times[k]), int(res[k])
-        blocker, holder = self._blocker(r, t)
-        conflict = Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
-        return conflict, _no_holdings()
+        return k, times, res
 
     # -- owners: found from the operations' arrays when asked (no dict per step) ---------
     def _record_use(self, operation_id: str, times: IntArray, res: IntArray) -> None:

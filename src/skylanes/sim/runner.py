@@ -306,7 +306,7 @@ def _speculative_rounds(
             for k, (item, (answer, ms)) in enumerate(zip(batch, results, strict=True)):
                 total = spent.pop(i, 0.0) + ms
                 if isinstance(answer, Plan):
-                    if air.first_conflict(answer.trajectory) is not None:
+                    if not air.try_allocate(answer.operation_id, answer.trajectory):
                         if k == 0:  # pragma: no cover - planned on this very state
                             msg = f"the planner returned a conflicting plan for {item}"
                             raise SkylanesError(msg)
@@ -314,7 +314,6 @@ def _speculative_rounds(
                         for j in range(k + 1, len(batch)):  # and the rest of the round
                             spent[first + j] = spent.get(first + j, 0.0) + results[j][1]
                         break
-                    air.allocate(answer.operation_id, answer.trajectory)
                 out.append((item, answer, total, None))
                 i += 1
                 if progress is not None:
