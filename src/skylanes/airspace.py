@@ -217,8 +217,10 @@ class Airspace:
         return self._scan(trajectory)[0]
 
     def _first_blocked(self, trajectory: Trajectory) -> tuple[int, IntArray, IntArray]:
-        """``(k, times, res)``: the trajectory's steps and the index of the first one whose
-        resource is not available (``-1`` when all are)."""
+        """The steps of ``trajectory`` and the first one that is not available.
+
+        ``(k, times, res)``, ``k`` the index of that step or ``-1`` when all are.
+        """
         self._check_departure(trajectory)
         pairs = list(self.resources(trajectory))
         times = np.array([t for t, _ in pairs], dtype=np.int64)

@@ -1,12 +1,12 @@
 """The compiled search of the ``fast`` planner (see :mod:`skylanes.planners.fast`).
 
 A label-setting search over labels ``(layer, vertex, arrival time, refs)`` in one bucket
-queue ordered by time (last in, first out within a key), across all waypoint-group layers at once. ``refs`` hold, for every
-open ``MaxFlight`` constraint, the time its clock started (``BIG`` when not open), and a
-label is dominated by an earlier one at the same vertex, layer and hover interval whose
-refs are all at least as late. Hover intervals are the maximal runs of steps where the
-vertex's hover point is free (``reserved``) or the whole timeline (``free``): within one,
-an earlier arrival can wait for any later one.
+queue ordered by time (last in, first out within a key), across all waypoint-group layers
+at once. ``refs`` hold, for every open ``MaxFlight`` constraint, the time its clock
+started (``BIG`` when not open), and a label is dominated by an earlier one at the same
+vertex, layer and hover interval whose refs are all at least as late. Hover intervals are
+the maximal runs of steps where the vertex's hover point is free (``reserved``) or the
+whole timeline (``free``): within one, an earlier arrival can wait for any later one.
 """
 
 from __future__ import annotations

@@ -6,8 +6,6 @@ import json
 import sys
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy.engine import make_url
-
 from skylanes.errors import ParameterError
 from skylanes.service.settings import DEFAULT_DB_URL
 
@@ -71,6 +69,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     }
     settings = _settings({k: v for k, v in given.items() if v is not None})
     app = create_app(settings)
+    from sqlalchemy.engine import make_url
+
     shown = make_url(settings.db_url).render_as_string(hide_password=True)
     print(
         f"skylanes USS on http://{args.host}:{args.port} (docs at /docs), database {shown}",

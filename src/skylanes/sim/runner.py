@@ -305,15 +305,16 @@ def _speculative_rounds(
             first = i
             for k, (item, (answer, ms)) in enumerate(zip(batch, results, strict=True)):
                 total = spent.pop(i, 0.0) + ms
-                if isinstance(answer, Plan):
-                    if not air.try_allocate(answer.operation_id, answer.trajectory):
-                        if k == 0:  # pragma: no cover - planned on this very state
-                            msg = f"the planner returned a conflicting plan for {item}"
-                            raise SkylanesError(msg)
-                        spent[i] = total  # met a plan committed in this round: again
-                        for j in range(k + 1, len(batch)):  # and the rest of the round
-                            spent[first + j] = spent.get(first + j, 0.0) + results[j][1]
-                        break
+                if isinstance(answer, Plan) and not air.try_allocate(
+                    answer.operation_id, answer.trajectory
+                ):
+                    if k == 0:  # pragma: no cover - planned on this very state
+                        msg = f"the planner returned a conflicting plan for {item}"
+                        raise SkylanesError(msg)
+                    spent[i] = total  # met a plan committed in this round: again
+                    for j in range(k + 1, len(batch)):  # and the rest of the round
+                        spent[first + j] = spent.get(first + j, 0.0) + results[j][1]
+                    break
                 out.append((item, answer, total, None))
                 i += 1
                 if progress is not None:
