@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from skylanes import verify as verify_module
 from skylanes.errors import ScheduleError
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.schedule import read_schedule, schedule_table, write_schedule
@@ -231,6 +232,14 @@ def test_many_drones_match_all_pairs_at_every_step(seed, drones):
             near |= abs(dist - D) < 1e-4
             swap = np.linalg.norm(a0 - b1) <= 1e-6 and np.linalg.norm(a1 - b0) <= 1e-6
             expected += int(dist < D and not swap)
+    report = check_separation(df, d=D)
+    # the steps' k-d trees shared among two threads: the very same report
+    threshold = verify_module._THREADED_STEPS
+    verify_module._THREADED_STEPS = 1
+    try:
+        assert check_separation(df, d=D) == report
+    finally:
+        verify_module._THREADED_STEPS = threshold
     if near:
         return  # too close to d to call either way
-    assert check_separation(df, d=D).violations == expected
+    assert report.violations == expected

@@ -159,8 +159,17 @@ def _min_distance(d0: FloatArray, d1: FloatArray) -> FloatArray:
     return np.asarray(np.linalg.norm(closest, axis=1), dtype=np.float64)
 
 
+_THREADED_STEPS = 512
+"""Schedules over at least this many time steps share the k-d trees among two threads."""
+
+
 def check_separation(
-    table: pd.DataFrame, *, d: float = 10.0, eps: float = 1e-6, max_examples: int = 10
+    table: pd.DataFrame,
+    *,
+    d: float = 10.0,
+    eps: float = 1e-6,
+    max_examples: int = 10,
+    steps: Motions | None = None,
 ) -> SeparationReport:
     """Check the separation invariant over a schedule table, from positions alone.
 
@@ -174,6 +183,8 @@ def check_separation(
         Tolerance in metres.
     max_examples
         How many violations to describe in ``examples``.
+    steps
+        ``motions(table)``, when the caller has it already.
 
     Returns
     -------
@@ -184,7 +195,7 @@ def check_separation(
     if not (math.isfinite(d) and d > 0):
         msg = f"d must be a positive number of metres, got {d!r}"
         raise ParameterError(msg)
-    m = motions(table)
+    m = motions(table) if steps is None else steps
     n = m.t.shape[0]
     step_len = np.linalg.norm(m.p1 - m.p0, axis=1)
     max_step = float(step_len.max()) if n else 0.0
@@ -197,13 +208,32 @@ def check_separation(
     r = radius + max_step
     order = np.argsort(m.t, kind="stable")
     cuts = np.flatnonzero(np.diff(m.t[order])) + 1
-    found = []
-    for lo, hi in zip([0, *cuts.tolist()], [*cuts.tolist(), n], strict=True):
-        if hi - lo > 1:
-            rows = order[lo:hi]
-            pairs = cKDTree(mid[rows]).query_pairs(r=r, output_type="ndarray")
-            if pairs.size:
-                found.append(rows[pairs])
+    spans = list(zip([0, *cuts.tolist()], [*cuts.tolist(), n], strict=True))
+
+    def close_pairs(part: list[tuple[int, int]]) -> list[npt.NDArray[np.int64]]:
+        out = []
+        for lo, hi in part:
+            if hi - lo > 1:
+                rows = order[lo:hi]
+                pairs = cKDTree(mid[rows]).query_pairs(r=r, output_type="ndarray")
+                if pairs.size:
+                    out.append(rows[pairs])
+        return out
+
+    # the trees of different steps are independent: two threads share them (SciPy
+    # releases the GIL while it builds and queries); the pairs come back in step order
+    parts = 2 if len(spans) >= _THREADED_STEPS else 1
+    chunk = -(-len(spans) // parts)
+    if parts > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=parts) as pool:
+            chunks = list(
+                pool.map(close_pairs, [spans[i : i + chunk] for i in range(0, len(spans), chunk)])
+            )
+    else:
+        chunks = [close_pairs(spans)]
+    found = [p for c in chunks for p in c]
     if not found:
         return SeparationReport(m.operations, n, 0, 0, None, max_step)
     both = np.concatenate(found)
@@ -260,15 +290,21 @@ class KinematicsReport:
 
 
 def check_kinematics(
-    table: pd.DataFrame, *, d: float = 10.0, eps: float = 1e-6, unit: UnitGraph | None = None
+    table: pd.DataFrame,
+    *,
+    d: float = 10.0,
+    eps: float = 1e-6,
+    unit: UnitGraph | None = None,
+    steps: Motions | None = None,
 ) -> KinematicsReport:
     """Check that every step moves along one unit edge, hovers, or stays on the ground.
 
     Without ``unit``, only lengths are checked (no step longer than ``d + eps``, no
     movement on the ground). With ``unit``, every airborne step must follow a unit edge of
-    it or hover, and every position must be its vertex's.
+    it or hover, and every position must be its vertex's. ``steps`` is ``motions(table)``
+    when the caller has it already.
     """
-    m = motions(table)
+    m = motions(table) if steps is None else steps
     step_len = np.linalg.norm(m.p1 - m.p0, axis=1)
     too_long = step_len > d + eps
     examples = [

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 from skylanes.errors import OutputError
 from skylanes.schedule import schedule_table, write_schedule
 from skylanes.sim.workload import write_requests
-from skylanes.verify import check_kinematics, check_separation
+from skylanes.verify import check_kinematics, check_separation, motions
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -32,8 +32,9 @@ def verify_result(
     """
     if table is None:
         table = schedule_table(unit, result.trajectories)
-    sep = check_separation(table, d=unit.d)
-    kin = check_kinematics(table, d=unit.d, unit=unit)
+    steps = motions(table)  # once for both checks
+    sep = check_separation(table, d=unit.d, steps=steps)
+    kin = check_kinematics(table, d=unit.d, unit=unit, steps=steps)
     return {
         "violations": sep.violations,
         "violations_with_hover": sep.violations_with_hover,
