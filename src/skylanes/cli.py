@@ -386,9 +386,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from skylanes.sim import simulate
     from skylanes.sim.outputs import write_run
 
-    unit, _ = _load_unit(args.map, args.d, crop=args.crop)
+    unit, seconds = _load_unit(args.map, args.d, crop=args.crop)
     assert isinstance(unit, UnitGraph)
+    logger.info("flight graph of %s in %.1f s", unit.source, seconds)
+    t0 = time.perf_counter()
     stream = _workload(args, unit)
+    logger.info("stream of %d requests in %.1f s", len(stream), time.perf_counter() - t0)
     planner = "baseline" if args.algorithm == "baseline" else args.planner
     result = simulate(
         unit,
@@ -399,8 +402,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         progress=_Progress("simulate"),
         workers=args.workers,
     )
+    logger.info("simulated in %.1f s", result.wall_seconds)
     extra = {"map": unit.source, "d": unit.d, "seed": args.seed, "workers": args.workers}
+    t0 = time.perf_counter()
     summary, paths = write_run(unit, stream, result, args.out, extra=extra)  # type: ignore[arg-type]
+    logger.info("verified and wrote the files in %.1f s", time.perf_counter() - t0)
     if args.json:
         print(json.dumps(summary))
     else:

@@ -263,12 +263,14 @@ def test_lower_bounds_from_the_hop_table_equal_the_search(case):
 def test_hop_table_matches_breadth_first_search():
     from skylanes.graph.hops import HOP_UNREACHABLE, hop_distances, hop_table
 
-    unit = build_unit_graph(load_map("grid:3x4:20"), D)
-    table = hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst)
-    for s in range(unit.n_vertices):
-        d = hop_distances(unit.out_ptr, unit.out_edge, unit.edge_dst, s, 10**6)
-        expect = np.where(d < 0, HOP_UNREACHABLE, d)
-        np.testing.assert_array_equal(table[s], expect)
+    for spec, workers in (("grid:3x4:20", 2), ("grid:12x12:30", 2)):  # the second in threads
+        unit = build_unit_graph(load_map(spec), D)
+        assert (unit.n_vertices >= 256 * workers) is (spec == "grid:12x12:30")
+        table = hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst, workers=workers)
+        for s in range(unit.n_vertices):
+            d = hop_distances(unit.out_ptr, unit.out_edge, unit.edge_dst, s, 10**6)
+            expect = np.where(d < 0, HOP_UNREACHABLE, d)
+            np.testing.assert_array_equal(table[s], expect)
 
 
 @settings(max_examples=40, deadline=None)

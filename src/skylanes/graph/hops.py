@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import numpy.typing as npt
 
@@ -50,20 +52,50 @@ def hop_ball(
 
 
 @jit
-def hop_table(
-    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray
-) -> HopTable:  # pragma: no cover - compiled
-    """All-pairs hop counts: ``table[s, v]`` unit edges from ``s`` to ``v``.
-
-    ``uint16``, :data:`HOP_UNREACHABLE` where ``v`` is out of reach; ``n * n * 2`` bytes
-    (148 MB for the cropped Miami graph), so it is meant for city-district graphs.
-    """
+def _hop_rows(
+    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray, table: HopTable, lo: int, hi: int
+) -> None:  # pragma: no cover - compiled
+    """Fill rows ``lo .. hi - 1`` of :func:`hop_table`'s table."""
     n = out_ptr.shape[0] - 1
-    table = np.full((n, n), HOP_UNREACHABLE, dtype=np.uint16)
-    for s in range(n):
+    for s in range(lo, hi):
         dist = hop_distances(out_ptr, out_edge, edge_dst, s, HOP_UNREACHABLE - 1)
         row = table[s]
         for v in range(n):
             if dist[v] >= 0:
                 row[v] = dist[v]
+
+
+def hop_table(
+    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray, *, workers: int = 2
+) -> HopTable:
+    """All-pairs hop counts: ``table[s, v]`` unit edges from ``s`` to ``v``.
+
+    ``uint16``, :data:`HOP_UNREACHABLE` where ``v`` is out of reach; ``n * n * 2`` bytes
+    (148 MB for the cropped Miami graph), so it is meant for city-district graphs. The
+    rows are independent breadth-first searches, shared among ``workers`` threads (the
+    compiled kernel releases the GIL); the table does not depend on ``workers``.
+
+    Examples
+    --------
+    >>> from skylanes.graph import build_unit_graph, load_map
+    >>> unit = build_unit_graph(load_map("grid:1x3:10"), d=10)  # 0 - 1 - 2
+    >>> hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst).tolist()
+    [[0, 1, 2], [1, 0, 1], [2, 1, 0]]
+    """
+    n = out_ptr.shape[0] - 1
+    table = np.full((n, n), HOP_UNREACHABLE, dtype=np.uint16)
+    parts = max(1, min(workers, n // 256))
+    if parts == 1:
+        _hop_rows(out_ptr, out_edge, edge_dst, table, 0, n)
+        return table
+    from concurrent.futures import ThreadPoolExecutor
+
+    cuts = np.linspace(0, n, parts + 1).astype(np.int64).tolist()
+    with ThreadPoolExecutor(max_workers=parts, thread_name_prefix="skylanes-hops") as pool:
+        done = [
+            pool.submit(_hop_rows, out_ptr, out_edge, edge_dst, table, lo, hi)
+            for lo, hi in itertools.pairwise(cuts)
+        ]
+        for f in done:
+            f.result()
     return table

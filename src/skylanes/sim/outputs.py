@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import logging
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,6 +23,8 @@ if TYPE_CHECKING:
     from skylanes.sim.workload import StreamRequest
 
 __all__ = ["verify_result", "write_run"]
+
+logger = logging.getLogger(__name__)
 
 
 def verify_result(
@@ -66,8 +70,15 @@ def write_run(
     except OSError as exc:
         msg = f"cannot create output directory {out}: {exc.strerror or exc}"
         raise OutputError(msg) from exc
+    t0 = time.perf_counter()
     table = schedule_table(unit, result.trajectories)
-    summary = {**result.summary(), **(extra or {}), **verify_result(unit, result, table=table)}
+    t1 = time.perf_counter()
+    checks = verify_result(unit, result, table=table)
+    t2 = time.perf_counter()
+    logger.info(
+        "schedule table (%d rows) in %.1f s, checks in %.1f s", len(table), t1 - t0, t2 - t1
+    )
+    summary = {**result.summary(), **(extra or {}), **checks}
     paths = {
         "requests": write_requests(requests, out / "requests.parquet"),
         "schedule": write_schedule(
