@@ -226,3 +226,37 @@ def test_a_commit_that_raises_is_looked_up_before_anything_is_released(uss: Harn
     # ... and nothing held: the same space-time is free again, the first one still taken
     assert uss.post("bob", "/v1/operations", _path_body(40, route[::-1])).status_code == 201
     assert uss.post("bob", "/v1/operations", _path_body(20, route[::-1])).status_code == 409
+
+
+def test_a_draft_that_meets_an_allocation_made_meanwhile_is_planned_again(
+    uss: Harness, monkeypatch
+):
+    from skylanes.service import core
+
+    real_plan = core.fast_plan
+    state = uss.client.app.state.uss
+    stolen = {}
+
+    def draft_then_someone_else_commits(airspace, request, **kwargs):
+        answer = real_plan(airspace, request, **kwargs)
+        if not kwargs.get("allocate", True) and not stolen:
+            # another request wins exactly this trajectory between the draft and its commit
+            airspace.allocate("intruder", answer.trajectory)
+            stolen["trajectory"] = answer.trajectory
+        return answer
+
+    monkeypatch.setattr(core, "fast_plan", draft_then_someone_else_commits)
+    body = {"waypoint_groups": [[0], [15]], "earliest_departure": 12}
+    r = uss.post("alice", "/v1/operations", body)
+    assert r.status_code == 201, r.text
+    op = r.json()
+    assert stolen, "the draft ran"
+    assert state.metrics.replans._value.get() == 1
+    # planned again around the intruder: a different trajectory, and the two fit together
+    mine = op["trajectory"]["vertices"]
+    assert (op["trajectory"]["departure"]["step"], mine) != (
+        stolen["trajectory"].t0,
+        stolen["trajectory"].vertices.tolist(),
+    )
+    assert set(state.airspace.operations) == {"intruder", op["id"]}
+    assert "skylanes_replans_total 1.0" in uss.client.get("/metrics").text

@@ -1,12 +1,19 @@
 """The USS core: one airspace, one lock, durable storage; no HTTP here.
 
-Every change of the airspace happens under one lock: planning (the planner allocates what
-it approves) is serialized, so two requests can never both win the same space-time
-resource. The approved operation is then committed to storage (outside the lock, so the
-next request plans while this one is written) and only then answered: an operation is
-durable before anyone is told it was approved. If the commit fails, the allocation is
-released and the request fails with a 5xx; until then, other requests see its resources
-as taken (a rejection in that window is against an allocation that did not last).
+Every change of the airspace happens under one lock, taken alone: allocation is
+serialized, so two requests can never both win the same space-time resource.
+Waypoint-group requests are first planned beside each other (``planning_threads`` at
+once, holding the lock shared: the planner only reads), then allocated alone. A plan
+that meets an allocation made meanwhile is planned again, alone, on the airspace as it
+is. A plan that still fits is as early as one made now, since the airspace only gained
+traffic meanwhile (or, after a cancellation, the request is served as if it came
+first). Paths and deliveries are planned and allocated alone.
+
+The approved operation is then committed to storage (outside the lock, so the next
+request plans while this one is written) and only then answered: an operation is durable
+before anyone is told it was approved. If the commit fails, the allocation is released
+and the request fails with a 5xx; until then, other requests see its resources as taken
+(a rejection in that window is against an allocation that did not last).
 
 On start-up the airspace is rebuilt from storage: every accepted or activated operation
 that has not landed is allocated again, in approval order, then the airspace advances to
@@ -36,6 +43,7 @@ from skylanes.errors import InvalidRequestError, SkylanesError
 from skylanes.planners.fast import fast_plan, hop_table_of
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
+from skylanes.service._locks import SharedLock
 from skylanes.service._writer import WriterLock
 from skylanes.service.metrics import ServiceMetrics
 from skylanes.trajectory import Trajectory
@@ -155,7 +163,8 @@ class Uss:
         self.sessions = sessions
         self.clock = clock or _utcnow
         self.metrics = ServiceMetrics()
-        self.lock = threading.Lock()
+        self.lock = SharedLock()
+        self._planners = threading.BoundedSemaphore(settings.planning_threads)
         self._keys: dict[str, tuple[float, KeyRecord]] = {}
         self._key_generation = 0
         self._pending: dict[str, int] = {}  # approved, not yet committed: operation -> operator
@@ -297,7 +306,7 @@ class Uss:
         semantics = self.settings.semantics
         horizon = self.settings.default_horizon_steps
 
-        def run() -> Plan | Rejection:
+        def plan(*, allocate: bool) -> Plan | Rejection:
             group_request = build(op, self.airspace.now)
             self._check_lead(
                 group_request.earliest_departure, self.airspace.now, "earliest departure"
@@ -307,10 +316,21 @@ class Uss:
                 msg = f"horizon_steps {group_request.horizon} is over this USS's limit of {cap}"
                 raise InvalidRequestError(msg)
             return fast_plan(
-                self.airspace, group_request, semantics=semantics, default_horizon=horizon
+                self.airspace,
+                group_request,
+                semantics=semantics,
+                default_horizon=horizon,
+                allocate=allocate,
             )
 
-        return self._submit(actor, "groups", op, run, request)
+        return self._submit(
+            actor,
+            "groups",
+            op,
+            lambda: plan(allocate=True),
+            request,
+            draft=lambda: plan(allocate=False),
+        )
 
     def submit_delivery(
         self,
@@ -347,14 +367,37 @@ class Uss:
         *,
         departure: int | None = None,
         case: list[int | None] | None = None,
+        draft: Callable[[], Plan | Rejection] | None = None,
     ) -> OperationRow | UssRejection:
-        with self.lock:  # plan and allocate: one request at a time
+        """Answer a request: ``run()`` plans and allocates, alone.
+
+        With ``draft`` (plans without allocating), the request is first planned beside
+        others, holding the lock shared; then, alone, the plan is allocated if it still
+        fits, or made again with ``run()`` if it does not. A rejection made on the shared
+        airspace stands.
+        """
+        answer: Plan | Rejection | None = None
+        spent = 0.0
+        if draft is not None:
+            if self.now_step() > self.airspace.now:
+                with self.lock:  # drop the past first: readers cannot
+                    self._advance()
+            with self._planners, self.lock.shared():
+                t0 = time.perf_counter()
+                answer = draft()
+                spent = time.perf_counter() - t0
+        with self.lock:  # allocate (and plan, without a draft): one request at a time
             now = self._advance()
             if departure is not None:
                 self._check_lead(departure, now, "departure")
             t0 = time.perf_counter()
-            answer = run()
-            self.metrics.planning.labels(kind).observe(time.perf_counter() - t0)
+            if answer is not None and answer.approved and not self._fits(op, answer):
+                self.metrics.replans.inc()
+                answer = None  # it met an allocation made meanwhile: plan again, here
+            if answer is None:
+                answer = run()
+            spent += time.perf_counter() - t0
+            self.metrics.planning.labels(kind).observe(spent)
             if answer.approved:
                 self._pending[op] = actor.id
         if not answer.approved:
@@ -400,6 +443,13 @@ class Uss:
         self.metrics.approvals.labels(kind).inc()
         self.metrics.in_airspace.set(len(self.airspace.operations))
         return row
+
+    def _fits(self, op: str, plan: Plan | Rejection) -> bool:
+        """Allocate a drafted plan if it still fits the airspace (under the lock)."""
+        try:
+            return self.airspace.try_allocate(op, plan.trajectory)  # type: ignore[union-attr]
+        except InvalidRequestError:  # it takes off before the present step now
+            return False
 
     def _lookup(self, op: str) -> OperationRow | None:
         """The stored row of ``op``; ``None`` if absent or if storage cannot tell."""

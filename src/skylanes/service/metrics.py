@@ -43,6 +43,11 @@ class ServiceMetrics:
             buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 5.0),
             registry=self.registry,
         )
+        self.replans = Counter(
+            "skylanes_replans",
+            "plans made beside others that met an allocation made meanwhile, made again alone",
+            registry=self.registry,
+        )
         self.in_airspace = Gauge(
             "skylanes_operations_in_airspace",
             "operations holding resources now",
