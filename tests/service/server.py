@@ -7,8 +7,10 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -44,12 +46,17 @@ def start_server(db_url: str, *, map_: str = "grid:4x4:40", **options: Any) -> S
     args += ["--port", str(port)]
     for k, v in options.items():
         args += [f"--{k.replace('_', '-')}", str(v)]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    # stderr goes to a file, not a pipe nobody reads while it runs (a full pipe would block
+    # the server); SKYLANES_TEST_SERVER_LOG names it, else a temporary file
+    log_path = os.environ.get("SKYLANES_TEST_SERVER_LOG")
+    log = Path(log_path).open("ab") if log_path else tempfile.TemporaryFile()  # noqa: SIM115
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=log)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while True:
         if proc.poll() is not None:
-            err = proc.stderr.read().decode() if proc.stderr else ""
+            log.seek(0)
+            err = log.read().decode(errors="replace")[-4000:]
             msg = f"server exited with {proc.returncode}: {err}"
             raise RuntimeError(msg)
         try:
