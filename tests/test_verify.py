@@ -40,6 +40,29 @@ def test_follow_at_exactly_d_is_separated():
     assert r.min_separation_m == pytest.approx(10.0)
 
 
+@pytest.mark.parametrize("offset", [0, 5_000_000_000])
+def test_row_order_and_step_range_do_not_change_the_report(offset):
+    ops = [
+        ("b", 3, [(0, -5), (0, 5), (0, 15)], None),  # crosses a at step 3
+        ("a", 2, [(-15, 0), (-5, 0), (5, 0)], None),
+        ("c", 0, [(50, 0), (50, 10), (60, 10), (60, 20)], None),
+    ]
+    df = table(*ops)
+    base = check_separation(df, d=D)
+    assert base.violations == 1
+    # c flies `offset` steps later (the steps then span more than 2**31), rows shuffled
+    moved = df.assign(t=df["t"] + offset * (df["operation_id"] == "c"))
+    moved = moved.sample(frac=1.0, random_state=1)
+    r = check_separation(moved, d=D)
+    assert (r.violations, r.min_separation_m, r.airborne_steps) == (
+        base.violations,
+        base.min_separation_m,
+        base.airborne_steps,
+    )
+    assert r.examples == base.examples
+    assert {r.examples[0]["operation_a"], r.examples[0]["operation_b"]} == {"a", "b"}
+
+
 def test_crossing_is_a_violation_and_reported():
     df = table(("a", 0, [(-5, 0), (5, 0)], None), ("b", 0, [(0, -5), (0, 5)], None))
     r = check_separation(df, d=D)

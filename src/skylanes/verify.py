@@ -88,10 +88,17 @@ def motions(table: pd.DataFrame) -> Motions:
     if missing:
         msg = f"schedule lacks columns {missing}"
         raise ScheduleError(msg)
-    df = table.sort_values(["operation_id", "t"], kind="stable").reset_index(drop=True)
-    codes, names = pd.factorize(df["operation_id"], sort=True)
-    op = np.asarray(codes, dtype=np.int64)
-    t = df["t"].to_numpy(dtype=np.int64)
+    # rows in (operation, t) order: factorize the names once, then sort integer keys
+    codes, names = pd.factorize(table["operation_id"], sort=True)
+    t_raw = table["t"].to_numpy(dtype=np.int64)
+    span = int(t_raw.max() - t_raw.min()) if t_raw.size else 0
+    if span < 1 << 31:  # one integer key sorts faster than two
+        key = np.asarray(codes, dtype=np.int64) << 31 | (t_raw - (t_raw.min() if span else 0))
+        order = np.argsort(key, kind="stable")
+    else:
+        order = np.lexsort((t_raw, codes))
+    op = np.asarray(codes, dtype=np.int64)[order]
+    t = t_raw[order]
     same_op = op[1:] == op[:-1]
     dt = np.diff(t)
     if (same_op & (dt == 0)).any():
@@ -102,15 +109,15 @@ def motions(table: pd.DataFrame) -> Motions:
         i = int(np.flatnonzero(same_op & (dt != 1))[0])
         msg = f"operation {names[op[i]]!r} jumps from step {t[i]} to {t[i + 1]}"
         raise ScheduleError(msg)
-    air = df["airborne"].to_numpy(dtype=bool)
-    last = np.ones(len(df), dtype=bool)
+    air = table["airborne"].to_numpy(dtype=bool)[order]
+    last = np.ones(len(t), dtype=bool)
     last[:-1] = ~same_op
     if (air & last).any():
         i = int(np.flatnonzero(air & last)[0])
         msg = f"operation {names[op[i]]!r} is airborne at its last row (step {t[i]})"
         raise ScheduleError(msg)
-    xyz = df[["x", "y", "z"]].to_numpy(dtype=np.float64)
-    vert = df["vertex"].to_numpy(dtype=np.int64)
+    xyz = table[["x", "y", "z"]].to_numpy(dtype=np.float64)[order]
+    vert = table["vertex"].to_numpy(dtype=np.int64)[order]
     rows = np.flatnonzero(air)
     ground = np.flatnonzero(~air & ~last)
     ground_moves = int((np.linalg.norm(xyz[ground + 1] - xyz[ground], axis=1) > 1e-6).sum())
