@@ -108,6 +108,45 @@ def test_fast_with_max_flight_is_sound_and_beats_the_reference(case):
             assert answer.arrival <= paper.arrival
 
 
+@settings(max_examples=250, deadline=None)
+@given(instances(max_flight=True))
+def test_fast_with_pareto_labels_is_exact_with_max_flight(case):
+    """Pareto labels, every later claim and take-off where a clock starts: the oracle's answer."""
+    unit, hover, semantics, seed, request = case
+    ref, fast = twin_airspaces(unit, hover, seed)
+    before = ref.copy()
+    answer = fast_plan(fast, request, semantics=semantics, pareto=True)
+    brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
+    check_answer(answer, before, request, semantics)
+    assert (answer.arrival if answer.approved else None) == brute.arrival
+
+
+def test_a_later_claim_starts_the_clock_later():
+    """Claiming group 1 on the first pass misses the leg's budget; claiming later meets it.
+
+    Corridor 0 - 1 - 2 - 3, hover ``reserved``, paper semantics (take-off at ``t_s = 0``).
+    Groups: 0, then 1, then 3 within 2 steps of the claim at 1. Another drone hovers at 3
+    during steps 0-3, so 3 can be reached at step 5 at the earliest: the claim at 1 must
+    be at step 3 or later, after hovering there, not at step 1 when the drone first gets
+    there.
+    """
+    unit = build_unit_graph(load_map("grid:1x4:10"), D)
+    fast, ref = CompiledAirspace(unit), Airspace(unit)
+    for air in (fast, ref):
+        air.allocate("hoverer", Trajectory(0, [3, 3, 3, 3, 3]))
+    request = GroupRequest(((0,), (1,), (3,)), 0, (MaxFlight(1, 2, 2),), "x", H)
+    brute = brute_force_plan(ref, request, semantics="paper", max_steps=H)
+    assert brute.arrival == 5
+    exact = fast_plan(fast, request, semantics="paper", pareto=True, allocate=False)
+    assert exact.approved and exact.arrival == 5
+    claim = exact.visits[1]
+    assert claim.vertex == 1 and claim.arrival >= 3  # claimed after hovering there
+    assert ref.first_conflict(exact.trajectory) is None
+    assert check_plan(request, exact, semantics="paper") == []
+    greedy = fast_plan(fast, request, semantics="paper", allocate=False)
+    assert not greedy.approved  # the first claim is too early and the later ones dominated
+
+
 @settings(max_examples=60, deadline=None)
 @given(instances())
 def test_fast_admits_whatever_the_paper_admits_under_paper_semantics(case):

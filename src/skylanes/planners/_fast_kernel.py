@@ -280,6 +280,9 @@ def search(
     n = 0
     span = t_end - t_s + 2
     q_head = np.full(span, -1, dtype=np.int64)
+    starts = np.zeros(k, dtype=np.bool_)  # a MaxFlight clock starts at the group
+    for c in range(m):
+        starts[mf_start[c]] = True
     later_deadline = np.full(k + 1, BIG, dtype=np.int64)  # min deadline of groups > g
     for g in range(k - 1, -1, -1):
         later_deadline[g] = min(later_deadline[g + 1], deadline[g + 1] if g + 1 < k else BIG)
@@ -367,6 +370,16 @@ def search(
                         c_last = min(w_end, t_end - s)
                     elif not hover_reserved and ground and s > 0:
                         c_last = t  # one seed covers every later claim (free hover)
+                    # with Pareto labels, a clock that starts here makes every later claim
+                    # worth a label of its own (a later start, a later arrival)
+                    every = pareto and starts[g1]
+                    if every:
+                        if not hover_reserved:
+                            c_last = t_end - s
+                        elif ground or s == 0:
+                            c_last = min(w_end, t_end - s)
+                        else:  # hovering through the dwell too
+                            c_last = min(w_end - s, t_end - s)
                     tau = t + s
                     while tau - s <= c_last:
                         cl = tau - s
@@ -387,7 +400,7 @@ def search(
                                 or next_blocked(head, size, pool_t, h, cl) < cl + s
                             )
                         ):
-                            break
+                            break  # (with ``every``, c_last keeps the dwell in the interval)
                         if tau > t_end:
                             status_flags |= 2
                             break
@@ -430,7 +443,9 @@ def search(
                         if goal >= 0 or n >= max_labels:
                             break
                         # next claim whose seed falls in another hover interval
-                        if count_at(head, size, pool_t, pool_c, h, tau) == 0:
+                        if every:
+                            tau += 1
+                        elif count_at(head, size, pool_t, pool_c, h, tau) == 0:
                             tau = next_blocked(head, size, pool_t, h, tau) + 1
                         else:
                             tau += 1
@@ -447,6 +462,9 @@ def search(
                 ):
                     tau_c = min(tau_c, table[lab, REF + c] + mf_steps[c] - 1)
             tau_max = min(w_end, t_end - 1, tau_c)
+            # a take-off starts the start group's clock: with Pareto labels, every later
+            # take-off is worth a label of its own
+            each_departure = pareto and table[lab, KIND] == GROUND and starts[0]
             for jj in range(out_ptr[v], out_ptr[v + 1]):
                 e = out_edge[jj]
                 u = edge_dst[e]
@@ -482,6 +500,9 @@ def search(
                             table, n, q_head, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur, f
                         )
                         n += 1
+                        if each_departure and n < max_labels:
+                            tau += 1
+                            continue
                         break
                     # the hover interval at the arrival (as when it comes out of the queue)
                     a = tau + 1
@@ -512,7 +533,9 @@ def search(
                         n += 1
                         if n >= max_labels:
                             break
-                    if free_a:
+                    if each_departure:
+                        tau += 1
+                    elif free_a:
                         tau = a_end
                         if tau >= BIG:
                             break
