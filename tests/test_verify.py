@@ -246,15 +246,17 @@ def test_many_drones_match_all_pairs_at_every_step(seed, drones):
         pos = np.vstack([rng.uniform(0, 40, (1, 2)), steps]).cumsum(axis=0)
         ops.append((f"o{k}", t0, [tuple(p) for p in pos.tolist()], None))
     df = table(*ops)
-    expected, near = 0, False
+    expected, near, closest = 0, False, math.inf
     for (_, ta, pa, _), (_, tb, pb, _) in itertools.combinations(ops, 2):
         for t in range(max(ta, tb), min(ta + len(pa), tb + len(pb)) - 1):
             a0, a1 = (np.array(pa[t - ta + i]) for i in (0, 1))
             b0, b1 = (np.array(pb[t - tb + i]) for i in (0, 1))
             dist = _exact_min_distance(a0, a1, b0, b1)
-            near |= abs(dist - D) < 1e-4
+            near |= abs(dist - D) < 1e-4 or abs(dist - 2 * D) < 1e-4
             swap = np.linalg.norm(a0 - b1) <= 1e-6 and np.linalg.norm(a1 - b0) <= 1e-6
             expected += int(dist < D and not swap)
+            if not swap and dist < 2 * D:
+                closest = min(closest, dist)
     report = check_separation(df, d=D)
     # the steps' k-d trees shared among two threads: the very same report
     threshold = verify_module._THREADED_STEPS
@@ -264,5 +266,9 @@ def test_many_drones_match_all_pairs_at_every_step(seed, drones):
     finally:
         verify_module._THREADED_STEPS = threshold
     if near:
-        return  # too close to d to call either way
+        return  # too close to d (or 2d) to call either way
     assert report.violations == expected
+    if closest == math.inf:  # the closest approach among the pairs that come within 2d
+        assert report.min_separation_m is None
+    else:
+        assert report.min_separation_m == pytest.approx(closest, abs=1e-6)

@@ -210,52 +210,69 @@ def check_separation(
         return SeparationReport(m.operations, n, 0, 0, None, max_step)
     radius = 2.0 * d
     mid = 0.5 * (m.p0 + m.p1)
-    # two drones within `radius` during a step have midpoints within radius + max_step;
-    # one k-d tree per step (cheaper than one over all steps with time as a coordinate)
-    r = radius + max_step
     order = np.argsort(m.t, kind="stable")
     cuts = np.flatnonzero(np.diff(m.t[order])) + 1
     spans = list(zip([0, *cuts.tolist()], [*cuts.tolist(), n], strict=True))
 
-    def close_pairs(part: list[tuple[int, int]]) -> list[npt.NDArray[np.int64]]:
-        out = []
-        for lo, hi in part:
-            if hi - lo > 1:
-                rows = order[lo:hi]
-                pairs = cKDTree(mid[rows]).query_pairs(r=r, output_type="ndarray")
-                if pairs.size:
-                    out.append(rows[pairs])
-        return out
+    def pairs_within(r: float) -> npt.NDArray[np.int64] | None:
+        """Airborne steps of two drones at one step whose midpoints are within ``r``."""
 
-    # the trees of different steps are independent: two threads share them (SciPy
-    # releases the GIL while it builds and queries); the pairs come back in step order
-    parts = 2 if len(spans) >= _THREADED_STEPS else 1
-    chunk = -(-len(spans) // parts)
-    if parts > 1:
-        from concurrent.futures import ThreadPoolExecutor
+        def close_pairs(part: list[tuple[int, int]]) -> list[npt.NDArray[np.int64]]:
+            out = []
+            for lo, hi in part:
+                if hi - lo > 1:
+                    rows = order[lo:hi]
+                    pairs = cKDTree(mid[rows]).query_pairs(r=r, output_type="ndarray")
+                    if pairs.size:
+                        out.append(rows[pairs])
+            return out
 
-        with ThreadPoolExecutor(max_workers=parts) as pool:
-            chunks = list(
-                pool.map(close_pairs, [spans[i : i + chunk] for i in range(0, len(spans), chunk)])
-            )
-    else:
-        chunks = [close_pairs(spans)]
-    found = [p for c in chunks for p in c]
-    if not found:
-        return SeparationReport(m.operations, n, 0, 0, None, max_step)
-    both = np.concatenate(found)
+        # the trees of different steps are independent: two threads share them (SciPy
+        # releases the GIL while it builds and queries); the pairs come back in step order
+        parts = 2 if len(spans) >= _THREADED_STEPS else 1
+        chunk = -(-len(spans) // parts)
+        if parts > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(max_workers=parts) as pool:
+                split = [spans[i : i + chunk] for i in range(0, len(spans), chunk)]
+                chunks = list(pool.map(close_pairs, split))
+        else:
+            chunks = [close_pairs(spans)]
+        found = [p for c in chunks for p in c]
+        return np.concatenate(found) if found else None
+
+    def distances(
+        both: npt.NDArray[np.int64],
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+        a, b = both[:, 0], both[:, 1]
+        dist = _min_distance(m.p0[a] - m.p0[b], m.p1[a] - m.p1[b])
+        swap = (
+            (step_len[a] > eps)
+            & (step_len[b] > eps)
+            & (np.linalg.norm(m.p0[a] - m.p1[b], axis=1) <= eps)
+            & (np.linalg.norm(m.p1[a] - m.p0[b], axis=1) <= eps)
+        )
+        return dist, swap
+
+    # Two drones closer than `r` during a step have midpoints within r + max_step. Every
+    # violation is closer than d, so midpoints within d + max_step find them all; the
+    # closest pair among those within 2d is among them too when it is d or closer (any
+    # pair not found stays farther than d). Only otherwise is the wider search needed.
+    both = pairs_within(d + max_step)
+    if both is None:
+        both = np.empty((0, 2), dtype=np.int64)
+    dist, swap = distances(both)
+    close = dist[~swap & (dist < radius)]
+    if not (close.size and close.min() <= d):
+        wide = pairs_within(radius + max_step)
+        if wide is not None:
+            wide_dist, wide_swap = distances(wide)
+            close = wide_dist[~wide_swap & (wide_dist < radius)]
     a, b = both[:, 0], both[:, 1]
-    dist = _min_distance(m.p0[a] - m.p0[b], m.p1[a] - m.p1[b])
     moving_a, moving_b = step_len[a] > eps, step_len[b] > eps
-    swap = (
-        moving_a
-        & moving_b
-        & (np.linalg.norm(m.p0[a] - m.p1[b], axis=1) <= eps)
-        & (np.linalg.norm(m.p1[a] - m.p0[b], axis=1) <= eps)
-    )
     bad = (dist < d - eps) & ~swap
     hover = bad & (~moving_a | ~moving_b)
-    close = dist[~swap & (dist < radius)]
     examples = []
     for k in np.flatnonzero(bad)[:max_examples]:
         ia, ib = int(a[k]), int(b[k])
