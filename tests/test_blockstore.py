@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -51,3 +52,17 @@ def test_pool_without_lazy_reservations_starts_small_and_grows(monkeypatch):
     for (r, t), count in added.items():
         assert small.count(r, t) == count
     assert small.copy().count(*next(iter(added))) == next(iter(added.values()))
+
+
+def test_a_pool_that_cannot_grow_any_more_says_so(monkeypatch):
+    monkeypatch.setattr(bs.sys, "platform", "elsewhere")
+    monkeypatch.setattr(bs, "_RESERVE_MAX", 64)  # stands for 2**31 - 1
+    store = bs.BlockStore(N, reserve=8)
+    def fill() -> None:
+        for t in range(1000):
+            store.add(CONF_PTR, CONF_IDX, np.array([t]), np.array([t % N]), +1)
+
+    with pytest.raises(bs.AirspaceFullError, match="block pool is full"):
+        fill()
+    assert store.pool_t.shape[0] <= 64
+    assert store.pool_t.dtype == np.int32

@@ -120,3 +120,13 @@ def test_compiled_errors():
         fast.allocate("x", Trajectory(0, [0, 5]))
     with pytest.raises(InvalidRequestError, match="unknown unit vertex"):
         fast.allocate("x", Trajectory(0, [0, 10_000]))
+    # the pool keeps int32 steps: a step beyond them is refused, and nothing is held
+    from skylanes._blockstore import STEP_LIMIT
+
+    u, v = int(UNIT.edge_src[0]), int(UNIT.edge_dst[0])
+    with pytest.raises(InvalidRequestError, match="steps must lie within"):
+        fast.allocate("far", Trajectory(STEP_LIMIT, [u, v]))
+    assert fast.operations == []
+    fast.allocate("near", Trajectory(STEP_LIMIT - 1, [u, v]))  # its one step is inside
+    assert fast.block_count(0, STEP_LIMIT - 1) == 1
+    assert fast.block_count(0, STEP_LIMIT - 2) == 0

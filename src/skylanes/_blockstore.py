@@ -29,9 +29,12 @@ import numpy as np
 import numpy.typing as npt
 
 from skylanes._numba import jit
+from skylanes.errors import InvalidRequestError, SkylanesError
 
 IntArray = npt.NDArray[np.int64]
 Int32Array = npt.NDArray[np.int32]
+Pool = npt.NDArray[np.int32]
+"""The pool arrays: ``int32`` steps and counts (half the memory traffic of ``int64``)."""
 
 logger = logging.getLogger(__name__)
 
@@ -44,12 +47,14 @@ N_CLASSES = 56
 _MAP_NORESERVE = 0x4000  # Linux value; Python's mmap module does not export it before 3.13
 _RESERVE_PER_RESOURCE = 4096
 _RESERVE_MIN = 1 << 16
-_RESERVE_MAX = 1 << 34
+_RESERVE_MAX = (1 << 31) - 1  # pool indices (the free lists) are int32 too
+STEP_LIMIT = (1 << 31) - 1
+"""Steps the pool can hold: ``-STEP_LIMIT < t < STEP_LIMIT`` (68 years of 1 s steps)."""
 _EAGER_MAX = 1 << 22
 
 
-def _reserve(n: int, at_least: int = 0) -> IntArray:
-    """A zeroed int64 pool of ``n`` entries whose memory is committed only when used.
+def _reserve(n: int, at_least: int = 0) -> Pool:
+    """A zeroed int32 pool of ``n`` entries whose memory is committed only when used.
 
     Without lazy reservations (other platforms, strict overcommit) the pool is allocated
     for real, so it starts at no more than ``_EAGER_MAX`` entries (but ``at_least``) and
@@ -58,19 +63,19 @@ def _reserve(n: int, at_least: int = 0) -> IntArray:
     if sys.platform.startswith("linux"):
         flags = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | _MAP_NORESERVE
         try:
-            buf = mmap.mmap(-1, n * 8, flags=flags)
+            buf = mmap.mmap(-1, n * 4, flags=flags)
         except OSError:  # pragma: no cover - strict overcommit or no address space
             logger.debug("no lazy reservation of %d entries; allocating the pool", n)
         else:
             if hasattr(mmap, "MADV_HUGEPAGE"):
                 buf.madvise(mmap.MADV_HUGEPAGE)
-            return np.frombuffer(buf, dtype=np.int64)
-    return np.zeros(max(at_least, min(n, _EAGER_MAX)), dtype=np.int64)
+            return np.frombuffer(buf, dtype=np.int32)
+    return np.zeros(max(at_least, min(n, _EAGER_MAX)), dtype=np.int32)
 
 
 @jit
 def lower_bound(
-    head: IntArray, size: IntArray, pool_t: IntArray, r: int, t: int
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
     """Index (into the pool) of the first entry of ``r`` with step ``>= t``."""
     lo = head[r]
@@ -86,7 +91,7 @@ def lower_bound(
 
 @jit
 def count_at(
-    head: IntArray, size: IntArray, pool_t: IntArray, pool_c: IntArray, r: int, t: int
+    head: IntArray, size: IntArray, pool_t: Pool, pool_c: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
     """Block count of resource ``r`` at step ``t``."""
     i = lower_bound(head, size, pool_t, r, t)
@@ -97,7 +102,7 @@ def count_at(
 
 @jit
 def next_blocked(
-    head: IntArray, size: IntArray, pool_t: IntArray, r: int, t: int
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
     """First step ``>= t`` at which ``r`` is blocked (``BIG`` if none)."""
     i = lower_bound(head, size, pool_t, r, t)
@@ -108,7 +113,7 @@ def next_blocked(
 
 @jit
 def next_free(
-    head: IntArray, size: IntArray, pool_t: IntArray, r: int, t: int
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
     """First step ``>= t`` at which ``r`` is available."""
     i = lower_bound(head, size, pool_t, r, t)
@@ -122,7 +127,7 @@ def next_free(
 
 @jit
 def prev_blocked(
-    head: IntArray, size: IntArray, pool_t: IntArray, r: int, t: int
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
     """Last step ``< t`` at which ``r`` is blocked (``-BIG`` if none)."""
     i = lower_bound(head, size, pool_t, r, t)
@@ -133,7 +138,7 @@ def prev_blocked(
 
 @jit
 def interval_at(
-    head: IntArray, size: IntArray, pool_t: IntArray, r: int, t: int
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> tuple[int, int]:  # pragma: no cover - compiled
     """``(w_end, iid)`` of ``r`` at ``t``, from one binary search.
 
@@ -183,8 +188,8 @@ def apply(
     head: IntArray,
     size: IntArray,
     cap: IntArray,
-    pool_t: IntArray,
-    pool_c: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
     top: IntArray,
     free_head: IntArray,
     conf_ptr: IntArray,
@@ -257,7 +262,7 @@ def apply(
 
 @jit
 def live_entries(
-    head: IntArray, size: IntArray, pool_t: IntArray, now: int
+    head: IntArray, size: IntArray, pool_t: Pool, now: int
 ) -> int:  # pragma: no cover - compiled
     """Number of entries at steps ``>= now``."""
     total = 0
@@ -271,11 +276,11 @@ def compact(
     head: IntArray,
     size: IntArray,
     cap: IntArray,
-    pool_t: IntArray,
-    pool_c: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
     now: int,
-    new_t: IntArray,
-    new_c: IntArray,
+    new_t: Pool,
+    new_c: Pool,
 ) -> int:  # pragma: no cover - compiled
     """Copy the entries at steps ``>= now`` into ``new_t``/``new_c``; return the new top.
 
@@ -295,6 +300,10 @@ def compact(
         cap[r] = 0 if keep == 0 else 4 << size_class(keep)
         pos += cap[r]
     return pos
+
+
+class AirspaceFullError(SkylanesError):
+    """The block pool cannot grow any more (over 2**31 entries)."""
 
 
 class BlockStore:
@@ -325,7 +334,7 @@ class BlockStore:
         self.grown = 0
         """How many times the pool was copied into a larger reservation."""
 
-    def _clone_pool(self, length: int, at_least: int) -> tuple[IntArray, IntArray]:
+    def _clone_pool(self, length: int, at_least: int) -> tuple[Pool, Pool]:
         top = int(self.top[0])
         new_t, new_c = _reserve(length, at_least), _reserve(length, at_least)
         new_t[:top] = self.pool_t[:top]
@@ -393,7 +402,11 @@ class BlockStore:
         length = self.pool_t.shape[0]
         if int(self.top[0]) + needed <= length:
             return
-        new_length = max(4 * length, int(self.top[0]) + 2 * needed)
+        top = int(self.top[0])
+        new_length = min(max(4 * length, top + 2 * needed), _RESERVE_MAX)
+        if top + needed > new_length:
+            msg = f"the airspace's block pool is full ({top:,} entries in use)"
+            raise AirspaceFullError(msg)
         logger.info("block pool full (%d entries): copying it into %d", length, new_length)
         self.pool_t, self.pool_c = self._clone_pool(new_length, int(self.top[0]) + needed)
         self.grown += 1
@@ -406,7 +419,16 @@ class BlockStore:
         resources: IntArray,
         delta: int,
     ) -> None:
-        """Apply ``delta`` for a trajectory's ``(times, resources)``."""
+        """Apply ``delta`` for a trajectory's ``(times, resources)``.
+
+        Raises
+        ------
+        InvalidRequestError
+            A step outside ``(-STEP_LIMIT, STEP_LIMIT)`` (nothing is changed).
+        """
+        if times.size and not (int(times.min()) > -STEP_LIMIT and int(times.max()) < STEP_LIMIT):
+            msg = f"steps must lie within +-{STEP_LIMIT - 1:,} here (68 years of 1 s steps)"
+            raise InvalidRequestError(msg)
         if delta > 0:
             self._ensure_room(int(demand(self.cap, conf_ptr, conf_idx, resources)))
         apply(
@@ -434,8 +456,8 @@ class BlockStore:
 def first_blocked(
     head: IntArray,
     size: IntArray,
-    pool_t: IntArray,
-    pool_c: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
     times: IntArray,
     resources: IntArray,
 ) -> int:  # pragma: no cover - compiled

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from skylanes._blockstore import BIG, count_at, interval_at, next_blocked, next_free
+from skylanes._blockstore import BIG, Pool, count_at, interval_at, next_blocked, next_free
 from skylanes._numba import jit
 from skylanes.graph.hops import HOP_UNREACHABLE
 
@@ -243,8 +243,8 @@ def search(
     n_vertices: int,
     head: IntArray,
     size: IntArray,
-    pool_t: IntArray,
-    pool_c: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
     hover_reserved: bool,  # noqa: FBT001
     skylanes: bool,  # noqa: FBT001
     group_ptr: IntArray,
