@@ -58,6 +58,7 @@ def test_a_pool_that_cannot_grow_any_more_says_so(monkeypatch):
     monkeypatch.setattr(bs.sys, "platform", "elsewhere")
     monkeypatch.setattr(bs, "_RESERVE_MAX", 64)  # stands for 2**31 - 1
     store = bs.BlockStore(N, reserve=8)
+
     def fill() -> None:
         for t in range(1000):
             store.add(CONF_PTR, CONF_IDX, np.array([t]), np.array([t % N]), +1)

@@ -9,6 +9,8 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from skylanes.cli import main
 from skylanes.errors import ParameterError, SkylanesError
@@ -307,3 +309,21 @@ def test_parallel_rounds_answer_every_request_on_what_came_before(hover, semanti
         simulate(unit, stream[:3], planner="paper", workers=2)
     with pytest.raises(ParameterError, match="positive integer"):
         simulate(unit, stream[:3], workers=0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.integers(0, 70), min_size=1, max_size=60),
+    st.integers(1, 70),
+    st.integers(0, 2**32 - 1),
+)
+def test_compiled_ball_draw_is_the_plain_one(row, limit, seed):
+    """Size and j-th vertex of a hop-table row's ball: the same as the array _ball makes."""
+    from skylanes.sim.workload import _ball_at, _ball_size
+
+    hops = np.array([row], dtype=np.uint16)
+    ball = np.flatnonzero((hops[0] > 0) & (hops[0] <= limit))
+    assert _ball_size(hops[0], limit) == ball.shape[0]
+    if ball.size:
+        j = int(np.random.default_rng(seed).integers(ball.shape[0]))
+        assert _ball_at(hops[0], limit, j) == ball[j]

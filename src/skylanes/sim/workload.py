@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from skylanes._numba import jit
 from skylanes.errors import ParameterError, SkylanesError
 from skylanes.graph.hops import hop_ball
 from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlight
@@ -113,14 +114,26 @@ def generate_requests(unit: UnitGraph, config: WorkloadConfig) -> list[StreamReq
     t = 0.0
     k, p = config.groups, config.group_size
     constraints = paper_constraints(k, config.leg_limit)
+    ball_sizes: dict[int, int] = {}
     while True:
         t += float(rng.exponential(1.0 / config.rate))
         if t >= config.duration:
             break
         anchor = [int(rng.integers(unit.n_vertices))]
         for _ in range(k - 1):
-            ball = _ball(unit, hops, anchor[-1], config.leg_limit)
-            anchor.append(int(ball[rng.integers(ball.shape[0])]) if ball.size else anchor[-1])
+            v = anchor[-1]
+            if hops is None:
+                ball = _ball(unit, hops, v, config.leg_limit)
+                anchor.append(int(ball[rng.integers(ball.shape[0])]) if ball.size else v)
+                continue
+            # the same draw as from _ball's array, without making it: its size (kept per
+            # vertex), then its j-th vertex
+            size = ball_sizes.get(v)
+            if size is None:
+                size = ball_sizes[v] = int(_ball_size(hops[v], config.leg_limit))
+            anchor.append(
+                int(_ball_at(hops[v], config.leg_limit, rng.integers(size))) if size else v
+            )
         groups = []
         for i in range(k):
             size = min(p - 1, unit.n_vertices - 1)
@@ -131,6 +144,27 @@ def generate_requests(unit: UnitGraph, config: WorkloadConfig) -> list[StreamReq
         req = GroupRequest(tuple(groups), math.ceil(t), constraints, f"r{rid}")
         out.append(StreamRequest(rid, t, req))
     return out
+
+
+@jit
+def _ball_size(row: npt.NDArray[np.uint16], limit: int) -> int:  # pragma: no cover - compiled
+    """How many vertices are within ``1 .. limit`` hops (one row of the hop table)."""
+    count = 0
+    for v in range(row.shape[0]):
+        if 0 < row[v] <= limit:
+            count += 1
+    return count
+
+
+@jit
+def _ball_at(row: npt.NDArray[np.uint16], limit: int, j: int) -> int:  # pragma: no cover
+    """The ``j``-th vertex (in increasing id) within ``1 .. limit`` hops: ``_ball(...)[j]``."""
+    for v in range(row.shape[0]):
+        if 0 < row[v] <= limit:
+            if j == 0:
+                return v
+            j -= 1
+    return -1
 
 
 def _ball(unit: UnitGraph, hops: npt.NDArray[np.uint16] | None, v: int, limit: int) -> IntArray:
