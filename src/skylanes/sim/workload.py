@@ -131,9 +131,8 @@ def generate_requests(unit: UnitGraph, config: WorkloadConfig) -> list[StreamReq
             size = ball_sizes.get(v)
             if size is None:
                 size = ball_sizes[v] = int(_ball_size(hops[v], config.leg_limit))
-            anchor.append(
-                int(_ball_at(hops[v], config.leg_limit, rng.integers(size))) if size else v
-            )
+            j = int(rng.integers(size)) if size else 0
+            anchor.append(int(_ball_at(hops[v], config.leg_limit, j)) if size else v)
         groups = []
         for i in range(k):
             size = min(p - 1, unit.n_vertices - 1)
