@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -73,20 +74,29 @@ def write_run(
     t0 = time.perf_counter()
     table = schedule_table(unit, result.trajectories)
     t1 = time.perf_counter()
-    checks = verify_result(unit, result, table=table)
-    t2 = time.perf_counter()
+    # the stream and the schedule are written while the checks run (both mostly in
+    # numpy, SciPy and Arrow, which let the GIL go)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="skylanes-write") as pool:
+        written = pool.submit(
+            lambda: (
+                write_requests(requests, out / "requests.parquet"),
+                write_schedule(table, out / "schedule.parquet", crs=unit.crs, d=unit.d),
+            )
+        )
+        checks = verify_result(unit, result, table=table)
+        t2 = time.perf_counter()
+        requests_path, schedule_path = written.result()
     logger.info(
-        "schedule table (%d rows) in %.1f s, checks in %.1f s", len(table), t1 - t0, t2 - t1
+        "schedule table (%d rows) in %.1f s, checks in %.1f s, files %.1f s later",
+        len(table),
+        t1 - t0,
+        t2 - t1,
+        time.perf_counter() - t2,
     )
     summary = {**result.summary(), **(extra or {}), **checks}
     paths = {
-        "requests": write_requests(requests, out / "requests.parquet"),
-        "schedule": write_schedule(
-            table,
-            out / "schedule.parquet",
-            crs=unit.crs,
-            d=unit.d,
-        ),
+        "requests": requests_path,
+        "schedule": schedule_path,
         "records": out / "records.parquet",
         "summary": out / "summary.json",
     }
