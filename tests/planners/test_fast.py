@@ -349,7 +349,7 @@ def test_compiled_reconstruction_matches_the_reference(case):
 
     def spy(*args):
         out = search(*args)
-        seen.append(out)
+        seen.append((out[0], out[1], out[2].copy()))  # (the table is reused by the next)
         return out
 
     fast_module.fk.search = spy

@@ -262,8 +262,13 @@ def search(
     pareto: bool,  # noqa: FBT001
     hlb: IntArray,
     hnext: IntArray,
-) -> tuple[int, int, IntArray]:  # pragma: no cover - compiled
-    """Earliest arrival at the last group: ``(status, goal label, label table)``.
+    table: IntArray,
+) -> tuple[int, int, IntArray, IntArray]:  # pragma: no cover - compiled
+    """Earliest arrival at the last group: ``(status, goal label, labels, label table)``.
+
+    ``table`` is where the labels go, ``(rows, REF + max(m, 1))``: a scratch the caller
+    keeps between searches; it is grown (copied into one twice as long) when full, and
+    returned as the fourth item. The third, ``labels``, is its first ``n`` rows.
 
     Table columns: see ``LAY .. REF`` (``DEP``: departure step of a move, claim step of a
     claim, ``t_s`` of a seed). ``bag_head`` is a ``(k * V,)`` scratch array of -1 that is
@@ -276,7 +281,8 @@ def search(
     k = group_ptr.shape[0] - 1
     m = mf_start.shape[0]
     width = max(m, 1)
-    table = np.empty((1024, REF + width), dtype=np.int64)
+    if table.shape[0] == 0:
+        table = np.empty((1024, REF + width), dtype=np.int64)
     n = 0
     span = t_end - t_s + 2
     q_head = np.full(span, -1, dtype=np.int64)
@@ -558,7 +564,7 @@ def search(
         status = HORIZON
     else:
         status = NO_PATH
-    return status, goal, table[:n]
+    return status, goal, table[:n], table
 
 
 @jit

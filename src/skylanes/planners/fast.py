@@ -101,6 +101,21 @@ def _scratch(unit: UnitGraph, k: int) -> np.ndarray:
     return arr
 
 
+LABELS_START = 16_384
+"""Rows of a thread's label table at first (it doubles when full, and is kept)."""
+
+
+def _labels(width: int) -> np.ndarray:
+    """The label table of ``width`` columns of this thread (searches reuse it)."""
+    cache = getattr(_LOCAL, "labels", None)
+    if cache is None:
+        cache = _LOCAL.labels = {}
+    table = cache.get(width)
+    if table is None:
+        table = cache[width] = np.empty((LABELS_START, width), dtype=np.int64)
+    return table
+
+
 def _encode(request: GroupRequest) -> dict[str, np.ndarray]:
     k = request.n_groups
     ptr = np.zeros(k + 1, dtype=np.int64)
@@ -206,7 +221,8 @@ def fast_plan(
     # a next group farther than every leg's budget is out of reach: stop the search there
     legs = [c.steps for c in request.max_flights() if c.end == c.start + 1]
     hlb, hnext = _bounds_pair(unit, enc, limit, min(span, max(legs) + 1) if legs else span)
-    status, goal, table = fk.search(
+    width = fk.REF + max(len(enc["mf_start"]), 1)
+    status, goal, table, buffer = fk.search(
         unit.out_ptr,
         unit.out_edge,
         unit.edge_dst,
@@ -233,7 +249,9 @@ def fast_plan(
         pareto,
         hlb,
         hnext,
+        _labels(width),
     )
+    _LOCAL.labels[width] = buffer  # (grown, maybe) kept for this thread's next search
     if status == fk.NO_PATH and (hlb[0, enc["group_v"][: enc["group_ptr"][1]]] >= BIG).all():
         unlimited = _bounds(unit, enc, BIG)
         if (unlimited[0, enc["group_v"][: enc["group_ptr"][1]]] < BIG).any():
