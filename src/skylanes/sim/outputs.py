@@ -37,9 +37,11 @@ def verify_result(
     """
     if table is None:
         table = schedule_table(unit, result.trajectories)
-    steps = motions(table)  # once for both checks
-    sep = check_separation(table, d=unit.d, steps=steps)
-    kin = check_kinematics(table, d=unit.d, unit=unit, steps=steps)
+    steps = motions(table)  # once for both checks, which run side by side
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="skylanes-check") as pool:
+        kinematics = pool.submit(check_kinematics, table, d=unit.d, unit=unit, steps=steps)
+        sep = check_separation(table, d=unit.d, steps=steps)
+        kin = kinematics.result()
     return {
         "violations": sep.violations,
         "violations_with_hover": sep.violations_with_hover,
