@@ -45,7 +45,10 @@ def schedule_table(unit: UnitGraph, trajectories: Mapping[Any, Trajectory]) -> p
     1  5       2      True
     2  6       1     False
     """
-    ops = list(trajectories)
+    try:  # rows by operation id, then step (the order the checks read them in)
+        ops = sorted(trajectories)
+    except TypeError:  # ids that do not compare: as given
+        ops = list(trajectories)
     if not ops:
         return pd.DataFrame({c: pd.Series(dtype=_dtype(c)) for c in COLUMNS})
     parts = [trajectories[op].vertices for op in ops]

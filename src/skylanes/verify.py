@@ -92,9 +92,11 @@ def motions(table: pd.DataFrame) -> Motions:
     codes, names = pd.factorize(table["operation_id"], sort=True)
     t_raw = table["t"].to_numpy(dtype=np.int64)
     span = int(t_raw.max() - t_raw.min()) if t_raw.size else 0
+    order: npt.NDArray[np.int64] | slice
     if span < 1 << 31:  # one integer key sorts faster than two
         key = np.asarray(codes, dtype=np.int64) << 31 | (t_raw - (t_raw.min() if span else 0))
-        order = np.argsort(key, kind="stable")
+        # a table already in that order (as schedule_table makes it) needs no sort
+        order = slice(None) if (key[1:] >= key[:-1]).all() else np.argsort(key, kind="stable")
     else:
         order = np.lexsort((t_raw, codes))
     op = np.asarray(codes, dtype=np.int64)[order]
