@@ -327,3 +327,29 @@ def test_compiled_ball_draw_is_the_plain_one(row, limit, seed):
     if ball.size:
         j = int(np.random.default_rng(seed).integers(ball.shape[0]))
         assert _ball_at(hops[0], limit, j) == ball[j]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_compacting_the_pool_now_and_then_changes_no_answer(monkeypatch, workers):
+    from skylanes.sim import runner
+
+    stream = generate_requests(UNIT, WorkloadConfig(rate=2.0, duration=60, groups=3, seed=4))
+    kept = {"hover": "reserved", "semantics": "paper", "workers": workers}
+    monkeypatch.setattr(runner, "SHRINK_EVERY", 10**9)
+    plain = simulate(UNIT, stream, **kept)
+    shrinks = []
+    real = runner._Tidy.__call__
+
+    def counted(self, arrival_s):
+        before = self.next
+        real(self, arrival_s)
+        shrinks.extend([arrival_s] if self.next != before else [])
+
+    monkeypatch.setattr(runner, "SHRINK_EVERY", 3)
+    monkeypatch.setattr(runner._Tidy, "__call__", counted)
+    tidied = simulate(UNIT, stream, **kept)
+    assert len(shrinks) >= 10
+    cols = ["request_id", "admitted", "reason", "take_off", "landing"]
+    pd.testing.assert_frame_equal(plain.records[cols], tidied.records[cols])
+    for op, tr in plain.trajectories.items():
+        assert tidied.trajectories[op].path() == tr.path()
