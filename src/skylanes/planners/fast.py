@@ -15,9 +15,10 @@ CSR arrays and the airspace's compiled block store), in time order:
   at its own time: every vertex of group ``i`` seeds leg ``i + 1`` at its own earliest time.
   The first claim of the last group taken from the time-ordered queue is the answer.
 * **``max_flight``**: every label carries, for each open constraint, the step its clock
-  started; a later label is kept unless an earlier one at the same vertex, layer and hover
-  interval has every clock started at least as late (Pareto labels instead of the paper's
-  greedy single label per vertex).
+  started. By default a later label at a vertex, layer and hover interval is dropped (as
+  the paper does, ties kept); with ``pareto=True`` it is kept unless an earlier one has
+  every clock started at least as late, and every later claim or take-off that starts a
+  clock gets a label, which makes the search exact with these constraints too.
 
 Semantics: ``paper`` (take-off at ``t_s``; ``max_flight`` between arrivals) and
 ``skylanes`` (take-off may wait on the ground at the start; ``max_flight`` counts from the
@@ -169,10 +170,12 @@ def fast_plan(
     allocate
         Allocate the plan in the airspace (default). ``False`` only plans.
     pareto
-        Keep Pareto labels over the ``max_flight`` clocks (slower, more complete; see the
-        module docstring). By default a later label at a vertex is dropped whatever its
-        clocks, as in the paper, but labels of the same step are kept when their clocks
-        differ.
+        Exact with ``max_flight`` constraints: keep Pareto labels over their clocks, and
+        give every later claim (and, under ``skylanes`` semantics, every later take-off)
+        that starts a clock a label of its own (about 1.8x slower under the paper load;
+        see ``docs/fast-planner.md``). By default a later label at a vertex is dropped
+        whatever its clocks, as in the paper, but labels of the same step are kept when
+        their clocks differ.
 
     Returns
     -------
