@@ -124,6 +124,11 @@ def _parser() -> _Parser:
         default=1,
         help="threads planning at once (fast planner, group requests; default 1)",
     )
+    p.add_argument(
+        "--exact",
+        action="store_true",
+        help="fast planner: exact with max_flight constraints too (Pareto labels; slower)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
@@ -401,6 +406,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         semantics=args.semantics,
         progress=_Progress("simulate"),
         workers=args.workers,
+        exact=args.exact,
     )
     logger.info("simulated in %.1f s", result.wall_seconds)
     extra = {"map": unit.source, "d": unit.d, "seed": args.seed, "workers": args.workers}

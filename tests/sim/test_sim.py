@@ -202,6 +202,10 @@ def test_simulate_cli_end_to_end(tmp_path, capsys):
             "paper's semantics",
         ),
         (["simulate", "grid:3x3:20", "--requests", "/none.jsonl", "--out", "x"], "not found"),
+        (
+            ["simulate", "grid:3x3:20", "--planner", "paper", "--exact", "--out", "x"],
+            "only the fast planner",
+        ),
     ],
 )
 def test_simulate_bad_arguments(capsys, tmp_path, monkeypatch, argv, needle):
@@ -353,3 +357,24 @@ def test_compacting_the_pool_now_and_then_changes_no_answer(monkeypatch, workers
     pd.testing.assert_frame_equal(plain.records[cols], tidied.records[cols])
     for op, tr in plain.trajectories.items():
         assert tidied.trajectories[op].path() == tr.path()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_the_exact_mode_plans_with_pareto_labels(monkeypatch, workers):
+    """exact=True: every plan of the run is made in the planner's exact mode."""
+    from skylanes.sim import runner
+    from skylanes.sim.outputs import verify_result
+
+    modes = []
+    real = runner.fast_plan
+
+    def spy(*args, **kwargs):
+        modes.append(kwargs.get("pareto"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "fast_plan", spy)
+    stream = generate_requests(UNIT, WorkloadConfig(rate=1.0, duration=40, groups=3, seed=2))
+    result = simulate(UNIT, stream, hover="reserved", workers=workers, exact=True)
+    assert modes and all(m is True for m in modes)
+    assert result.settings["exact"] is True
+    assert verify_result(UNIT, result)["violations"] == 0

@@ -44,14 +44,26 @@ PLANNERS: tuple[str, ...] = ("fast", "paper", "baseline")
 
 
 def make_planner(
-    name: str, unit: UnitGraph, *, hover: HoverPolicy, semantics: Semantics
+    name: str,
+    unit: UnitGraph,
+    *,
+    hover: HoverPolicy,
+    semantics: Semantics,
+    exact: bool = False,
 ) -> tuple[Airspace, Callable[[Airspace, GroupRequest], Plan | Rejection]]:
-    """A fresh airspace and the planning function for planner ``name``."""
+    """A fresh airspace and the planning function for planner ``name``.
+
+    ``exact``: the fast planner's exact mode with ``max_flight`` constraints
+    (``fast_plan(..., pareto=True)``).
+    """
+    if exact and name != "fast":
+        msg = "only the fast planner has an exact max_flight mode"
+        raise ParameterError(msg)
     if name == "fast":
         air: Airspace = CompiledAirspace(unit, hover=hover)
 
         def plan_fast(a: Airspace, r: GroupRequest) -> Plan | Rejection:
-            return fast_plan(a, r, semantics=semantics)
+            return fast_plan(a, r, semantics=semantics, pareto=exact)
 
         return air, plan_fast
     if name == "baseline":
@@ -142,6 +154,7 @@ def simulate(
     semantics: Semantics = "paper",
     progress: Callable[[int, int], None] | None = None,
     workers: int = 1,
+    exact: bool = False,
 ) -> SimulationResult:
     """Plan ``requests`` in arrival order on one fresh airspace.
 
@@ -163,13 +176,15 @@ def simulate(
         then committed in arrival order; a plan that meets one committed before it in its
         round is planned again (see :func:`_speculative_rounds`). Every request is still
         answered on everything admitted before it, first come, first served.
+    exact
+        The fast planner's exact mode with ``max_flight`` constraints (slower).
     """
     import pandas as pd
 
     if not isinstance(workers, int) or workers < 1:
         msg = f"workers must be a positive integer, got {workers!r}"
         raise ParameterError(msg)
-    air, plan = make_planner(planner, unit, hover=hover, semantics=semantics)
+    air, plan = make_planner(planner, unit, hover=hover, semantics=semantics, exact=exact)
     ordered = sorted(requests, key=lambda r: (r.arrival_s, r.request_id))
     rows = []
     trajectories: dict[str, Trajectory] = {}
@@ -179,7 +194,9 @@ def simulate(
         if planner != "fast" or any(isinstance(r.request, DeliveryRequest) for r in ordered):
             msg = "more than one worker needs the fast planner and group requests"
             raise ParameterError(msg)
-        answers = _speculative_rounds(air, ordered, workers, progress, semantics=semantics)
+        answers = _speculative_rounds(
+            air, ordered, workers, progress, semantics=semantics, exact=exact
+        )
     else:
         answers = _sequential(air, plan, ordered, progress)
     for item, answer, plan_ms, case in answers:
@@ -223,7 +240,9 @@ def simulate(
         records["tour_delay_s"] = records["tour_delay_s"].astype(float)
         records["delay_to_client_s"] = records["delay_to_client_s"].astype(float)
         records["case"] = records["case"].astype("Int64")
-    settings = {"planner": planner, "hover": hover, "semantics": semantics}
+    settings: dict[str, Any] = {"planner": planner, "hover": hover, "semantics": semantics}
+    if exact:
+        settings["exact"] = True
     return SimulationResult(records, trajectories, wall, settings, visits)
 
 
@@ -292,6 +311,7 @@ def _speculative_rounds(
     progress: Callable[[int, int], None] | None,
     *,
     semantics: Semantics,
+    exact: bool = False,
 ) -> list[Answer]:
     """Plan rounds of requests in parallel threads, commit them in arrival order.
 
@@ -313,7 +333,7 @@ def _speculative_rounds(
     def attempt(req: GroupRequest | DeliveryRequest) -> tuple[Plan | Rejection, float]:
         assert isinstance(req, GroupRequest)
         t0 = time.perf_counter()
-        answer = fast_plan(air, req, semantics=semantics, allocate=False)
+        answer = fast_plan(air, req, semantics=semantics, allocate=False, pareto=exact)
         return answer, (time.perf_counter() - t0) * 1000.0
 
     out: list[Answer] = []
