@@ -74,6 +74,36 @@ def _new_label(
 
 
 @jit
+def _dominated(
+    table: IntArray,
+    b: int,
+    iid: int,
+    t: int,
+    refs: IntArray,
+    m: int,
+    pareto: bool,  # noqa: FBT001
+) -> bool:  # pragma: no cover - compiled
+    """Whether a settled label of the same cell and hover interval dominates ``(t, refs)``.
+
+    ``b`` is the cell's newest settled label: the bag, newest first, holds each interval's
+    labels in one run, so only the current run is scanned. A label dominates if it is
+    earlier (unless ``pareto``) or has every clock started at least as late.
+    """
+    while b >= 0 and table[b, IVAL] == iid:
+        if not pareto and table[b, TIM] < t:
+            return True
+        better = True
+        for c in range(m):
+            if table[b, REF + c] < refs[c]:
+                better = False
+                break
+        if better:
+            return True
+        b = table[b, NBAG]
+    return False
+
+
+@jit
 def _hopeless(
     g: int,
     v: int,
@@ -337,22 +367,7 @@ def search(
             # first, holds each interval's labels in one run: scan only the current run.
             # (The seed on the ground, the oldest label of its cell, has its own id.)
             cell = g * n_vertices + v
-            b = bag_head[cell]
-            dominated = False
-            while b >= 0 and table[b, IVAL] == iid:
-                better = True
-                if not pareto and table[b, TIM] < t:
-                    dominated = True
-                    break
-                for c in range(m):
-                    if table[b, REF + c] < table[lab, REF + c]:
-                        better = False
-                        break
-                if better:
-                    dominated = True
-                    break
-                b = table[b, NBAG]
-            if dominated:
+            if _dominated(table, bag_head[cell], iid, t, table[lab, REF:], m, pareto):
                 continue
             table[lab, IVAL] = iid
             table[lab, NBAG] = bag_head[cell]
@@ -515,22 +530,8 @@ def search(
                     a_end, a_iid = interval_at(head, size, pool_t, hu, a)
                     free_a = a_end > a
                     # dominated already by a label settled there (see the bag scan above)?
-                    dominated = False
-                    b = bag_head[g * n_vertices + u]
-                    while b >= 0 and table[b, IVAL] == a_iid:
-                        if not pareto and table[b, TIM] < a:
-                            dominated = True
-                            break
-                        better = True
-                        for c in range(m):
-                            if table[b, REF + c] < cur[c]:
-                                better = False
-                                break
-                        if better:
-                            dominated = True
-                            break
-                        b = table[b, NBAG]
-                    if not dominated:
+                    cell_u = bag_head[g * n_vertices + u]
+                    if not _dominated(table, cell_u, a_iid, a, cur, m, pareto):
                         table = _new_label(
                             table, n, q_head, t_s, g, u, a, lab, MOVE, tau, 0, cur, f
                         )
