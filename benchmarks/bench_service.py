@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import gc
 import json
 import os
@@ -30,6 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
@@ -94,71 +96,107 @@ def _summary(lat: list[float], codes: list[int], wall: float) -> dict[str, Any]:
     }
 
 
-async def _post(
-    client: httpx.AsyncClient, body: dict[str, Any], lat: list[float], codes: list[int]
-) -> None:
-    """Send one plan request; record its latency and status."""
-    start = time.perf_counter()
-    r = await client.post("/v1/operations", json=body)
-    lat.append(time.perf_counter() - start)
-    codes.append(r.status_code)
-    if r.status_code not in (201, 409):
-        print(f"unexpected {r.status_code}: {r.text[:200]}", file=sys.stderr)
+class _Connection:
+    """One keep-alive HTTP/1.1 connection that POSTs JSON bodies, written for the load.
+
+    ``httpx`` spends about 3 ms of CPU per request, and the load generator shares the
+    server's two cores; this client writes pre-encoded requests and reads the status line,
+    the headers and a ``Content-Length`` body: a few tens of microseconds per request.
+    """
+
+    def __init__(self, url: str, key: str, path: str) -> None:
+        parts = urlsplit(url)
+        self.host, self.port = parts.hostname or "127.0.0.1", parts.port or 80
+        self.head = (
+            f"POST {path} HTTP/1.1\r\nHost: {parts.netloc}\r\n"
+            f"Authorization: Bearer {key}\r\nContent-Type: application/json\r\n"
+            "Content-Length: "
+        ).encode()
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def post(self, body: bytes) -> tuple[int, bytes]:
+        """Send one request; return its status and body."""
+        if self.reader is None or self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        self.writer.write(self.head + str(len(body)).encode() + b"\r\n\r\n" + body)
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        status = int(head[9:12])
+        length = None
+        for line in head.split(b"\r\n")[1:]:
+            name, _, value = line.partition(b":")
+            if name.strip().lower() == b"content-length":
+                length = int(value)
+        if length is None:
+            msg = f"answer {status} without Content-Length"
+            raise RuntimeError(msg)
+        return status, await self.reader.readexactly(length)
+
+    async def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            with contextlib.suppress(OSError):
+                await self.writer.wait_closed()
+
+
+def _check(status: int, data: bytes) -> None:
+    if status not in (201, 409):
+        print(f"unexpected {status}: {data[:200]!r}", file=sys.stderr)
 
 
 async def _open_loop(
-    url: str, key: str, bodies: list[dict[str, Any]], rate: float, connections: int = 64
+    url: str, key: str, bodies: list[bytes], rate: float, connections: int = 64
 ) -> dict[str, Any]:
     """Send request ``i`` at ``t0 + i / rate``, whatever the server's pace.
 
-    ``connections`` workers each take the next request of the schedule, wait for its
-    time and send it; a request's latency runs from its *scheduled* time, so time spent
-    waiting for a free connection (when the server falls behind) counts too. No request
-    ever waits inside the HTTP client's pool, which keeps the generator's own CPU cost
-    flat when the server lags.
+    ``connections`` workers, each with its own connection, take the next request of the
+    schedule, wait for its time and send it; a request's latency runs from its
+    *scheduled* time, so time spent waiting for a free connection (when the server falls
+    behind) counts too.
     """
     lat: list[float] = []
     codes: list[int] = []
-    limits = httpx.Limits(max_connections=connections, max_keepalive_connections=connections)
-    async with httpx.AsyncClient(
-        base_url=url, headers={"Authorization": f"Bearer {key}"}, timeout=120, limits=limits
-    ) as client:
-        t0 = time.perf_counter()
-        schedule = iter(enumerate(bodies))
+    t0 = time.perf_counter()
+    schedule = iter(enumerate(bodies))
 
-        async def worker() -> None:
+    async def worker() -> None:
+        conn = _Connection(url, key, "/v1/operations")
+        try:
             for i, body in schedule:
                 due = t0 + i / rate
                 await asyncio.sleep(max(0.0, due - time.perf_counter()))
-                r = await client.post("/v1/operations", json=body)
+                status, data = await conn.post(body)
                 lat.append(time.perf_counter() - due)
-                codes.append(r.status_code)
-                if r.status_code not in (201, 409):
-                    print(f"unexpected {r.status_code}: {r.text[:200]}", file=sys.stderr)
+                codes.append(status)
+                _check(status, data)
+        finally:
+            await conn.close()
 
-        await asyncio.gather(*(worker() for _ in range(connections)))
-        wall = time.perf_counter() - t0
-    return _summary(lat, codes, wall)
+    await asyncio.gather(*(worker() for _ in range(connections)))
+    return _summary(lat, codes, time.perf_counter() - t0)
 
 
-async def _closed_loop(
-    url: str, key: str, bodies: list[dict[str, Any]], clients: int
-) -> dict[str, Any]:
+async def _closed_loop(url: str, key: str, bodies: list[bytes], clients: int) -> dict[str, Any]:
     lat: list[float] = []
     codes: list[int] = []
     queue = list(reversed(bodies))
-    async with httpx.AsyncClient(
-        base_url=url, headers={"Authorization": f"Bearer {key}"}, timeout=60
-    ) as client:
-        t0 = time.perf_counter()
+    t0 = time.perf_counter()
 
-        async def worker() -> None:
+    async def worker() -> None:
+        conn = _Connection(url, key, "/v1/operations")
+        try:
             while queue:
-                await _post(client, queue.pop(), lat, codes)
+                body = queue.pop()
+                start = time.perf_counter()
+                status, data = await conn.post(body)
+                lat.append(time.perf_counter() - start)
+                codes.append(status)
+                _check(status, data)
+        finally:
+            await conn.close()
 
-        await asyncio.gather(*(worker() for _ in range(clients)))
-        wall = time.perf_counter() - t0
-    return _summary(lat, codes, wall)
+    await asyncio.gather(*(worker() for _ in range(clients)))
+    return _summary(lat, codes, time.perf_counter() - t0)
 
 
 def main() -> None:
@@ -195,7 +233,10 @@ def main() -> None:
         server = start_server(db, map_=str(graph))
         try:
             now = httpx.get(f"{server.url}/healthz").json()["now"]["step"]
-            bodies = _bodies(unit, n, args.groups, args.seed, now, lead=int(args.duration) + 30)
+            lead = int(args.duration) + 30
+            bodies = [
+                json.dumps(b).encode() for b in _bodies(unit, n, args.groups, args.seed, now, lead)
+            ]
             cpu0 = _cpu_seconds(server.proc.pid)
             client0 = time.process_time()
             if mode == "open_loop":
