@@ -154,7 +154,7 @@ async def _open_loop(
     *scheduled* time, so time spent waiting for a free connection (when the server falls
     behind) counts too.
     """
-    lat: list[float] = []
+    lat = [0.0] * len(bodies)
     codes: list[int] = []
     t0 = time.perf_counter()
     schedule = iter(enumerate(bodies))
@@ -166,14 +166,21 @@ async def _open_loop(
                 due = t0 + i / rate
                 await asyncio.sleep(max(0.0, due - time.perf_counter()))
                 status, data = await conn.post(body)
-                lat.append(time.perf_counter() - due)
+                lat[i] = time.perf_counter() - due
                 codes.append(status)
                 _check(status, data)
         finally:
             await conn.close()
 
     await asyncio.gather(*(worker() for _ in range(connections)))
-    return _summary(lat, codes, time.perf_counter() - t0)
+    res = _summary(lat, codes, time.perf_counter() - t0)
+    # the airspace fills as the run goes on: latency per tenth of the schedule
+    tenth = max(1, len(lat) // 10)
+    res["p99_ms_by_tenth"] = [
+        round(1000 * float(np.percentile(lat[i : i + tenth], 99)), 1)
+        for i in range(0, len(lat) - tenth + 1, tenth)
+    ]
+    return res
 
 
 async def _closed_loop(url: str, key: str, bodies: list[bytes], clients: int) -> dict[str, Any]:

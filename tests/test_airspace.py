@@ -123,8 +123,10 @@ def test_allocate_is_atomic_and_ids_are_unique(corridor):
     with pytest.raises(InvalidRequestError, match="already holds"):
         air.allocate("a", Trajectory(5, [0, 1]))
     # try_allocate: the same verdict, without raising, and nothing held when it fails
+    assert not air.fits(Trajectory(0, [3, 2, 1, 0]))
     assert not air.try_allocate("b", Trajectory(0, [3, 2, 1, 0]))
     assert air.operations == ["a"] and air.in_use(0) == {}
+    assert air.fits(Trajectory(5, [3, 2, 1, 0]))
     assert air.try_allocate("b", Trajectory(5, [3, 2, 1, 0]))
     assert air.operations == ["a", "b"] and air.in_use(5) == {corridor.find_edge(3, 2): "b"}
     with pytest.raises(InvalidRequestError, match="already holds"):

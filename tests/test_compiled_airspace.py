@@ -38,6 +38,8 @@ def test_random_allocate_release_advance(seed, hover):
             tr = random_walk(UNIT, rng, now + int(rng.integers(0, 6)), int(rng.integers(1, 10)))
             if rng.random() < 0.3:  # try_allocate: the same verdict as a full conflict scan
                 fits = ref.first_conflict(tr) is None
+                assert ref.fits(tr) is fits
+                assert fast.fits(tr) is fits  # (and nothing changes)
                 assert ref.try_allocate(f"o{k}", tr) is fits
                 assert fast.try_allocate(f"o{k}", tr) is fits
                 assert (f"o{k}" in ref.operations) is fits  # nothing held when it does not

@@ -216,6 +216,15 @@ class Airspace:
         """
         return self._scan(trajectory)[0]
 
+    def fits(self, trajectory: Trajectory) -> bool:
+        """Whether every resource of ``trajectory`` is available (nothing is changed).
+
+        Cheaper than :meth:`first_conflict`: the holder of a blocking resource is not
+        looked up. Raises :class:`~skylanes.errors.InvalidRequestError` as
+        :meth:`first_conflict` does.
+        """
+        return self._first_blocked(trajectory)[0] < 0
+
     def _first_blocked(self, trajectory: Trajectory) -> tuple[int, IntArray, IntArray]:
         """The steps of ``trajectory`` and the first one that is not available.
 

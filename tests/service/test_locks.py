@@ -95,3 +95,71 @@ def test_writers_exclude_each_other():
     for t in threads:
         t.join(WAIT)
     assert max(peak) == 1
+
+
+def test_exclusive_if_free_never_waits_and_excludes_while_held():
+    lock = SharedLock()
+    reading = threading.Event()
+    release = threading.Event()
+
+    def reader():
+        with lock.shared():
+            reading.set()
+            release.wait(WAIT)
+
+    r = threading.Thread(target=reader)
+    r.start()
+    reading.wait(WAIT)
+    start = time.monotonic()
+    with lock.exclusive_if_free() as got:
+        assert not got  # a reader holds it: no wait, no lock
+    assert time.monotonic() - start < 1.0
+    w = threading.Thread(target=lambda: lock.__enter__() and lock.__exit__(None, None, None))
+    w.start()
+    time.sleep(0.05)
+    release.set()  # the reader leaves, the waiting writer gets in and out
+    r.join(WAIT)
+    w.join(WAIT)
+    entered = threading.Event()
+
+    def late_reader():
+        with lock.shared():
+            entered.set()
+
+    with lock.exclusive_if_free() as got:
+        assert got
+        t = threading.Thread(target=late_reader)
+        t.start()
+        time.sleep(0.05)
+        assert not entered.is_set()  # held alone: a reader waits
+    t.join(WAIT)
+    assert entered.is_set()
+
+
+def test_exclusive_if_free_gives_way_to_a_waiting_writer():
+    lock = SharedLock()
+    reading = threading.Event()
+    release = threading.Event()
+    wrote = threading.Event()
+
+    def reader():
+        with lock.shared():
+            reading.set()
+            release.wait(WAIT)
+
+    def writer():
+        with lock:
+            wrote.set()
+
+    r = threading.Thread(target=reader)
+    r.start()
+    reading.wait(WAIT)
+    w = threading.Thread(target=writer)
+    w.start()
+    time.sleep(0.05)  # the writer waits for the reader
+    with lock.exclusive_if_free() as got:
+        assert not got
+    release.set()
+    r.join(WAIT)
+    w.join(WAIT)
+    assert wrote.is_set()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from skylanes.service.db import make_engine, make_sessionmaker
 from skylanes.service.security import parse_key
@@ -260,3 +260,46 @@ def test_a_draft_that_meets_an_allocation_made_meanwhile_is_planned_again(
     )
     assert set(state.airspace.operations) == {"intruder", op["id"]}
     assert "skylanes_replans_total 1.0" in uss.client.get("/metrics").text
+
+
+def test_an_approval_does_not_wait_for_a_search_in_progress(uss: Harness):
+    """Decided under a long search: kept in the overlay, applied when the search ends."""
+    import threading
+
+    from skylanes.airspace import CompiledAirspace
+
+    state = uss.client.app.state.uss
+    body = {"waypoint_groups": [[0], [15]], "earliest_departure": 12}
+    answers: list[Any] = []
+    with state.lock.shared():  # a search in progress: nobody may change the airspace
+        first = uss.post("alice", "/v1/operations", body)
+        assert first.status_code == 201, first.text  # decided without waiting for it
+        a = first.json()["id"]
+        assert state._overlay.operations == [a]
+        assert a not in state.airspace.operations
+        assert uss.client.get("/healthz").json()["operations_in_airspace"] == 1
+        # the same request drafts the same trajectory on the airspace, which does not show
+        # the first one yet; deciding finds the overlay's, so it must be planned again,
+        # alone, and that waits for the search
+        second = threading.Thread(
+            target=lambda: answers.append(uss.post("bob", "/v1/operations", body))
+        )
+        second.start()
+        second.join(0.3)
+        assert second.is_alive()
+    second.join(10)
+    assert answers, "the second request was answered"
+    r = answers[0]
+    assert r.status_code == 201, r.text
+    b = r.json()["id"]
+    assert state.metrics.replans._value.get() == 1
+    assert state._overlay.operations == []
+    assert set(state.airspace.operations) == {a, b}
+    trajectories = state.airspace.trajectories()
+    fresh = CompiledAirspace(uss.unit, hover=uss.settings.hover)
+    for op in (a, b):
+        fresh.allocate(op, trajectories[op])  # raises if the two shared a resource
+    assert (trajectories[a].t0, trajectories[a].vertices.tolist()) != (
+        trajectories[b].t0,
+        trajectories[b].vertices.tolist(),
+    )

@@ -59,6 +59,33 @@ class SharedLock:
                 if not self._readers:
                     self._cond.notify_all()
 
+    @contextlib.contextmanager
+    def exclusive_if_free(self) -> Iterator[bool]:
+        """Hold the lock alone if nobody holds or awaits it now; yields whether it did.
+
+        Never waits: a caller with work that can be put off (such as applying allocations
+        that are already decided) does it now if the lock is free, or leaves it for later.
+
+        >>> lock = SharedLock()
+        >>> with lock.shared(), lock.exclusive_if_free() as got:
+        ...     got
+        False
+        >>> with lock.exclusive_if_free() as got:
+        ...     got, lock.readers
+        (True, 0)
+        """
+        with self._cond:
+            got = not (self._writer or self._readers or self._writers_waiting)
+            if got:
+                self._writer = True
+        try:
+            yield got
+        finally:
+            if got:
+                with self._cond:
+                    self._writer = False
+                    self._cond.notify_all()
+
     def __enter__(self) -> SharedLock:
         with self._cond:
             self._writers_waiting += 1

@@ -1,13 +1,17 @@
 """The USS core: one airspace, one lock, durable storage; no HTTP here.
 
-Every change of the airspace happens under one lock, taken alone: allocation is
-serialized, so two requests can never both win the same space-time resource.
-Waypoint-group requests are first planned beside each other (``planning_threads`` at
-once, holding the lock shared: the planner only reads), then allocated alone. A plan
-that meets an allocation made meanwhile is planned again, alone, on the airspace as it
-is. A plan that still fits is as early as one made now, since the airspace only gained
-traffic meanwhile (or, after a cancellation, the request is served as if it came
-first). Paths and deliveries are planned and allocated alone.
+Allocation is serialized, so two requests can never both win the same space-time
+resource. Waypoint-group requests are planned beside each other (``planning_threads`` at
+once, holding the airspace's lock shared: the planner only reads). Each plan is then
+*decided* alone, under a commit lock: it wins if it fits both the airspace and the
+allocations decided but not yet applied to it, which are kept in a small second airspace
+(the *overlay*) and go into the airspace as soon as nobody is reading it. So deciding
+never waits for a long search to end, and a search never sees the arrays change under it.
+A plan that meets an allocation made meanwhile is planned again, alone, on the airspace
+with everything applied. A plan that still fits is as early as one made now, since the
+airspace only gained traffic meanwhile (or, after a cancellation, the request is served
+as if it came first). Paths, deliveries, cancellations and state changes take the lock
+alone, with everything applied first.
 
 The approved operation is then committed to storage (outside the lock, so the next
 request plans while this one is written) and only then answered: an operation is durable
@@ -49,7 +53,7 @@ from skylanes.service.metrics import ServiceMetrics
 from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Iterator
 
     from sqlalchemy.engine import Engine
     from sqlalchemy.orm import Session, sessionmaker
@@ -113,6 +117,8 @@ class KeyRecord:
 
 
 KEY_CACHE_SECONDS = 5.0
+MAX_UNAPPLIED = 256
+"""Decided allocations past which a request waits to apply them (see ``Uss._apply_if_free``)."""
 
 
 @dataclass(frozen=True)
@@ -164,6 +170,7 @@ class Uss:
         self.clock = clock or _utcnow
         self.metrics = ServiceMetrics()
         self.lock = SharedLock()
+        self._decide = threading.Lock()  # decides allocations of drafts, one at a time
         self._planners = threading.BoundedSemaphore(settings.planning_threads)
         self._keys: dict[str, tuple[float, KeyRecord]] = {}
         self._key_generation = 0
@@ -174,6 +181,7 @@ class Uss:
             self.epoch = self._check_meta()
             hop_table_of(unit)  # the planner's lower bounds, built before the first request
             self.airspace = self._rebuild()
+            self._overlay = self._new_overlay()
         except BaseException:
             self.writer.release()
             raise
@@ -257,13 +265,51 @@ class Uss:
         logger.info("airspace rebuilt from storage: %d operations in flight", len(rows))
         return air
 
+    def _new_overlay(self) -> CompiledAirspace:
+        return CompiledAirspace(self.unit, hover=self.settings.hover, now=self.airspace.now)
+
+    @property
+    def operations_in_airspace(self) -> int:
+        """Operations holding resources, decided ones not yet applied included."""
+        return len(self.airspace.operations) + len(self._overlay.operations)
+
     def _advance(self) -> int:
-        """Drop the past (under the lock); returns the present step."""
+        """Apply the decided allocations, drop the past (under the lock alone); the present."""
+        decided = self._overlay.trajectories()
+        if decided:
+            self._overlay = self._new_overlay()
+            for op, trajectory in decided.items():
+                # checked against the airspace and the overlay when it was decided, and
+                # the airspace has changed since only by applying the overlay
+                self.airspace.allocate(op, trajectory)
         now = max(self.now_step(), self.airspace.now)
         if now > self.airspace.now:
             self.airspace.advance(now)
-            self.metrics.in_airspace.set(len(self.airspace.operations))
+            self._overlay.advance(now)
+        self.metrics.in_airspace.set(self.operations_in_airspace)
         return now
+
+    @contextlib.contextmanager
+    def _alone(self) -> Iterator[int]:
+        """Hold the airspace alone, with everything decided applied; yields the present."""
+        with self.lock:
+            yield self._advance()
+
+    def _apply_if_free(self) -> None:
+        """Apply what is decided now if nobody reads the airspace; else leave it for later.
+
+        Whoever leaves the airspace last applies it. Past :data:`MAX_UNAPPLIED` decided
+        allocations, the lock is awaited instead (a long search then holds it up).
+        """
+        if not self._overlay.operations and self.now_step() <= self.airspace.now:
+            return
+        with self.lock.exclusive_if_free() as got:
+            if got:
+                self._advance()
+                return
+        if len(self._overlay.operations) >= MAX_UNAPPLIED:
+            with self._alone():
+                pass
 
     def _check_lead(self, step: int, now: int, what: str) -> None:
         if step <= now:  # the present step has begun: it is not free to plan any more
@@ -307,10 +353,9 @@ class Uss:
         horizon = self.settings.default_horizon_steps
 
         def plan(*, allocate: bool) -> Plan | Rejection:
-            group_request = build(op, self.airspace.now)
-            self._check_lead(
-                group_request.earliest_departure, self.airspace.now, "earliest departure"
-            )
+            now = max(self.now_step(), self.airspace.now)  # (the airspace may lag a little)
+            group_request = build(op, now)
+            self._check_lead(group_request.earliest_departure, now, "earliest departure")
             cap = self.settings.max_horizon_steps
             if group_request.horizon is not None and group_request.horizon > cap:
                 msg = f"horizon_steps {group_request.horizon} is over this USS's limit of {cap}"
@@ -379,27 +424,26 @@ class Uss:
         answer: Plan | Rejection | None = None
         spent = 0.0
         if draft is not None:
-            if self.now_step() > self.airspace.now:
-                with self.lock:  # drop the past first: readers cannot
-                    self._advance()
             with self._planners, self.lock.shared():
                 t0 = time.perf_counter()
                 answer = draft()
+                if answer.approved and not self._decide_draft(op, answer):
+                    self.metrics.replans.inc()
+                    answer = None  # it met an allocation made meanwhile: plan again, alone
+                elif answer.approved:
+                    self._pending[op] = actor.id
                 spent = time.perf_counter() - t0
-        with self.lock:  # allocate (and plan, without a draft): one request at a time
-            now = self._advance()
-            if departure is not None:
-                self._check_lead(departure, now, "departure")
-            t0 = time.perf_counter()
-            if answer is not None and answer.approved and not self._fits(op, answer):
-                self.metrics.replans.inc()
-                answer = None  # it met an allocation made meanwhile: plan again, here
-            if answer is None:
+            self._apply_if_free()
+        if answer is None:
+            with self._alone() as now:  # plan and allocate alone, everything applied
+                if departure is not None:
+                    self._check_lead(departure, now, "departure")
+                t0 = time.perf_counter()
                 answer = run()
-            spent += time.perf_counter() - t0
-            self.metrics.planning.labels(kind).observe(spent)
-            if answer.approved:
-                self._pending[op] = actor.id
+                spent += time.perf_counter() - t0
+                if answer.approved:
+                    self._pending[op] = actor.id
+        self.metrics.planning.labels(kind).observe(spent)
         if not answer.approved:
             rejection = self._rejection(actor, kind, answer)  # type: ignore[arg-type]
             self.metrics.rejections.labels(kind, rejection.reason).inc()
@@ -434,22 +478,30 @@ class Uss:
                 logger.warning("operation %s was stored although its commit raised", op)
                 row = stored
             else:
-                with self.lock, contextlib.suppress(UnknownOperationError):
+                with self._alone(), contextlib.suppress(UnknownOperationError):
                     self.airspace.release(op)
                 self._pending.pop(op, None)
                 raise
         finally:
             self._pending.pop(op, None)
         self.metrics.approvals.labels(kind).inc()
-        self.metrics.in_airspace.set(len(self.airspace.operations))
+        self.metrics.in_airspace.set(self.operations_in_airspace)
         return row
 
-    def _fits(self, op: str, plan: Plan | Rejection) -> bool:
-        """Allocate a drafted plan if it still fits the airspace (under the lock)."""
-        try:
-            return self.airspace.try_allocate(op, plan.trajectory)  # type: ignore[union-attr]
-        except InvalidRequestError:  # it takes off before the present step now
-            return False
+    def _decide_draft(self, op: str, plan: Plan | Rejection) -> bool:
+        """Allocate a drafted plan in the overlay if it still fits (lock held shared).
+
+        It fits if every resource is available in the airspace (which nobody changes while
+        the lock is held shared) and in the overlay (which only this lock changes).
+        """
+        trajectory = plan.trajectory  # type: ignore[union-attr]
+        with self._decide:
+            try:
+                return self.airspace.fits(trajectory) and self._overlay.try_allocate(
+                    op, trajectory
+                )
+            except InvalidRequestError:  # it takes off before the present step now
+                return False
 
     def _lookup(self, op: str) -> OperationRow | None:
         """The stored row of ``op``; ``None`` if absent or if storage cannot tell."""
@@ -506,14 +558,13 @@ class Uss:
         TransitionError
             The life cycle does not allow the change.
         """
-        with self.lock, self.sessions() as s:
+        with self._alone() as now, self.sessions() as s:
             row = crud.get_operation(s, operation_id=operation_id)
             if row is None or row.operator_id != actor.id:
                 return None
             if state not in TRANSITIONS[row.state]:
                 msg = f"operation {operation_id} is {row.state}; it cannot become {state}"
                 raise TransitionError(msg)
-            now = self._advance()
             if state == "activated" and row.t_end <= now:
                 msg = f"operation {operation_id} landed at step {row.t_end} (now is step {now})"
                 raise TransitionError(msg)
@@ -524,7 +575,7 @@ class Uss:
                 # the present step has begun and the drone may be flying it: keep it
                 with contextlib.suppress(UnknownOperationError):  # landed: nothing to free
                     self.airspace.release(operation_id, since=now + 1)
-                self.metrics.in_airspace.set(len(self.airspace.operations))
+                self.metrics.in_airspace.set(self.operations_in_airspace)
             return row
 
     def list_operations(self, actor: Actor, **filters: Any) -> list[OperationRow]:  # noqa: ANN401
@@ -535,8 +586,7 @@ class Uss:
     # -- situational awareness -------------------------------------------------------------
     def occupancy(self, start: int, stop: int) -> tuple[int, list[tuple[int, list[int]]]]:
         """Resources in use at each step of ``[start, stop]`` (clipped to the present)."""
-        with self.lock:
-            now = self._advance()
+        with self._alone() as now:
             first = max(start, now)
             uses = self.airspace.in_use_between(first, stop)
             steps = [(t, sorted(uses.get(t, {}))) for t in range(first, stop + 1)]

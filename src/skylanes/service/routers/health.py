@@ -21,7 +21,7 @@ def healthz(uss: UssDep) -> Any:  # noqa: ANN401
     return {
         "status": "ok",
         "now": uss.stamp(uss.now_step()),
-        "operations_in_airspace": len(uss.airspace.operations),
+        "operations_in_airspace": uss.operations_in_airspace,
         "hover": uss.settings.hover,
         "semantics": uss.settings.semantics,
         "step_seconds": uss.settings.step_seconds,
