@@ -123,6 +123,11 @@ class Airspace:
         """Ids of the operations that hold resources, in allocation order."""
         return list(self._ops)
 
+    @property
+    def n_operations(self) -> int:
+        """How many operations hold resources (``len(operations)``, without the list)."""
+        return len(self._ops)
+
     def trajectories(self) -> dict[str, Trajectory]:
         """The trajectories of the operations still in the airspace, by operation id.
 

@@ -261,7 +261,7 @@ class Uss:
                 msg = f"stored operation {r.id} cannot be allocated again: {exc}"
                 raise ServiceStateError(msg) from exc
         air.advance(max(now, start))
-        self.metrics.in_airspace.set(len(air.operations))
+        self.metrics.in_airspace.set(air.n_operations)
         logger.info("airspace rebuilt from storage: %d operations in flight", len(rows))
         return air
 
@@ -271,7 +271,7 @@ class Uss:
     @property
     def operations_in_airspace(self) -> int:
         """Operations holding resources, decided ones not yet applied included."""
-        return len(self.airspace.operations) + len(self._overlay.operations)
+        return self.airspace.n_operations + self._overlay.n_operations
 
     def _advance(self) -> int:
         """Apply the decided allocations, drop the past (under the lock alone); the present."""
@@ -301,13 +301,13 @@ class Uss:
         Whoever leaves the airspace last applies it. Past :data:`MAX_UNAPPLIED` decided
         allocations, the lock is awaited instead (a long search then holds it up).
         """
-        if not self._overlay.operations and self.now_step() <= self.airspace.now:
+        if not self._overlay.n_operations and self.now_step() <= self.airspace.now:
             return
         with self.lock.exclusive_if_free() as got:
             if got:
                 self._advance()
                 return
-        if len(self._overlay.operations) >= MAX_UNAPPLIED:
+        if self._overlay.n_operations >= MAX_UNAPPLIED:
             with self._alone():
                 pass
 
