@@ -89,13 +89,27 @@ def test_fast_is_exact_without_max_flight(case):
     assert (answer.arrival if answer.approved else None) == brute.arrival
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=250, deadline=None)
 @given(instances(max_flight=True))
-def test_fast_with_max_flight_is_sound_and_beats_the_reference(case):
+def test_fast_is_exact_with_max_flight_by_default(case):
+    """The greedy search, searched again with Pareto labels when a clock cut too early."""
     unit, hover, semantics, seed, request = case
     ref, fast = twin_airspaces(unit, hover, seed)
     before = ref.copy()
     answer = fast_plan(fast, request, semantics=semantics)
+    brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
+    check_answer(answer, before, request, semantics)
+    assert (answer.arrival if answer.approved else None) == brute.arrival
+
+
+@settings(max_examples=150, deadline=None)
+@given(instances(max_flight=True))
+def test_greedy_clocks_are_sound_and_beat_the_reference(case):
+    """``exact=False``: the greedy search alone, never worse than the paper's planner."""
+    unit, hover, semantics, seed, request = case
+    ref, fast = twin_airspaces(unit, hover, seed)
+    before = ref.copy()
+    answer = fast_plan(fast, request, semantics=semantics, exact=False)
     brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
     check_answer(answer, before, request, semantics)
     if answer.approved:
@@ -143,8 +157,12 @@ def test_a_later_claim_starts_the_clock_later():
     assert claim.vertex == 1 and claim.arrival >= 3  # claimed after hovering there
     assert ref.first_conflict(exact.trajectory) is None
     assert check_plan(request, exact, semantics="paper") == []
-    greedy = fast_plan(fast, request, semantics="paper", allocate=False)
+    greedy = fast_plan(fast, request, semantics="paper", allocate=False, exact=False)
     assert not greedy.approved  # the first claim is too early and the later ones dominated
+    # by default the greedy search sees that a clock cut a label below any answer, and
+    # searches again with Pareto labels
+    default = fast_plan(fast, request, semantics="paper", allocate=False)
+    assert default.approved and default.arrival == 5
 
 
 @settings(max_examples=60, deadline=None)

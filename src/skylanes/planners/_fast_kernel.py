@@ -293,12 +293,15 @@ def search(
     hlb: IntArray,
     hnext: IntArray,
     table: IntArray,
-) -> tuple[int, int, IntArray, IntArray]:  # pragma: no cover - compiled
-    """Earliest arrival at the last group: ``(status, goal label, labels, label table)``.
+) -> tuple[int, int, IntArray, IntArray, int]:  # pragma: no cover - compiled
+    """Earliest arrival at the last group: ``(status, goal, labels, label table, min_cut)``.
 
     ``table`` is where the labels go, ``(rows, REF + max(m, 1))``: a scratch the caller
     keeps between searches; it is grown (copied into one twice as long) when full, and
     returned as the fourth item. The third, ``labels``, is its first ``n`` rows.
+    ``min_cut`` is the least key (``t + hlb``) of a label that a constraint cut (``BIG``
+    if none): a greedy search whose answer arrives no later than it is exact (see
+    :func:`skylanes.planners.fast.fast_plan`).
 
     Table columns: see ``LAY .. REF`` (``DEP``: departure step of a move, claim step of a
     claim, ``t_s`` of a seed). ``bag_head`` is a ``(k * V,)`` scratch array of -1 that is
@@ -323,6 +326,7 @@ def search(
     for g in range(k - 1, -1, -1):
         later_deadline[g] = min(later_deadline[g + 1], deadline[g + 1] if g + 1 < k else BIG)
     status_flags = 0  # bit 1: a claim failed its constraints; bit 2: the horizon cut a move
+    min_cut = BIG  # the least key of a label the constraints cut (see fast_plan's exact)
     goal = -1
     cur = np.empty(width, dtype=np.int64)
 
@@ -411,6 +415,7 @@ def search(
                                 ok = False
                         if not ok:
                             status_flags |= 1
+                            min_cut = min(min_cut, tau + hlb[g1, v])
                             break
                         if (
                             not ground
@@ -442,6 +447,7 @@ def search(
                             g1, v, tau, cur, k, mf_start, mf_end, mf_steps, deadline, hlb, hnext
                         ):
                             status_flags |= 1
+                            min_cut = min(min_cut, tau + hlb[g1, v])
                             break
                         table = _new_label(
                             table,
@@ -498,6 +504,7 @@ def search(
                     if tau > tau_max:
                         if tau > tau_c:
                             status_flags |= 1
+                            min_cut = min(min_cut, tau + 1 + hlb[g, u])
                         elif tau > t_end - 1:
                             status_flags |= 2
                         break
@@ -515,6 +522,7 @@ def search(
                         g, u, tau + 1, cur, k, mf_start, mf_end, mf_steps, deadline, hlb, hnext
                     ):
                         status_flags |= 1
+                        min_cut = min(min_cut, f)
                         break
                     if not hover_reserved:
                         table = _new_label(
@@ -565,7 +573,7 @@ def search(
         status = HORIZON
     else:
         status = NO_PATH
-    return status, goal, table[:n], table
+    return status, goal, table[:n], table, min_cut
 
 
 @jit

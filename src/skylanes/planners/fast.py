@@ -154,6 +154,7 @@ def fast_plan(
     default_horizon: int = DEFAULT_HORIZON,
     allocate: bool = True,
     pareto: bool = False,
+    exact: bool = True,
 ) -> Plan | Rejection:
     """Plan a waypoint-group request with the compiled search; allocate it on success.
 
@@ -170,12 +171,18 @@ def fast_plan(
     allocate
         Allocate the plan in the airspace (default). ``False`` only plans.
     pareto
-        Exact with ``max_flight`` constraints: keep Pareto labels over their clocks, and
+        Search with Pareto labels over the ``max_flight`` clocks from the start: keep a
+        later label unless an earlier one has every clock started at least as late, and
         give every later claim (and, under ``skylanes`` semantics, every later take-off)
-        that starts a clock a label of its own (about 1.8x slower under the paper load;
-        see ``docs/fast-planner.md``). By default a later label at a vertex is dropped
-        whatever its clocks, as in the paper, but labels of the same step are kept when
-        their clocks differ.
+        that starts a clock a label of its own. Exact, about 1.8x slower than the greedy
+        search under the paper load (see ``docs/fast-planner.md``).
+    exact
+        With ``pareto=False``: search greedily first (a later label at a vertex is
+        dropped whatever its clocks, as in the paper, but labels of the same step are
+        kept when their clocks differ), and search again with Pareto labels only if a
+        constraint cut a label whose key is below the answer's arrival (or cut anything,
+        when there is no answer): otherwise the greedy answer is provably the exact one.
+        ``exact=False`` keeps the greedy answer (faster; not exact with ``max_flight``).
 
     Returns
     -------
@@ -216,7 +223,6 @@ def fast_plan(
     enc = _encode(request)
     last_deadline = int(enc["deadline"][-1])
     t_end = min(t_end, last_deadline)
-    st = airspace.store
     span = t_end - t_s + 1
     # no remaining route is longer than a max_flight over the whole route: search no farther
     routes = [c.steps for c in request.max_flights() if c.start == 0 and c.end == k - 1]
@@ -225,7 +231,58 @@ def fast_plan(
     legs = [c.steps for c in request.max_flights() if c.end == c.start + 1]
     hlb, hnext = _bounds_pair(unit, enc, limit, min(span, max(legs) + 1) if legs else span)
     width = fk.REF + max(len(enc["mf_start"]), 1)
-    status, goal, table, buffer = fk.search(
+    status, goal, table, cuts = _search(
+        airspace, enc, semantics, t_s, t_end, hlb, hnext, width, pareto=pareto
+    )
+    if (
+        exact
+        and not pareto
+        and len(enc["mf_start"])
+        and status != fk.LIMIT
+        and cuts < (int(table[goal, fk.TIM]) if status == fk.FOUND else BIG)
+    ):
+        # a clock cut a label that might have led to an earlier arrival: be exact
+        status, goal, table, cuts = _search(
+            airspace, enc, semantics, t_s, t_end, hlb, hnext, width, pareto=True
+        )
+    if status == fk.NO_PATH and (hlb[0, enc["group_v"][: enc["group_ptr"][1]]] >= BIG).all():
+        unlimited = _bounds(unit, enc, BIG)
+        if (unlimited[0, enc["group_v"][: enc["group_ptr"][1]]] < BIG).any():
+            status = fk.HORIZON  # reachable in the idle graph, but not within the horizon
+    if status == fk.HORIZON and t_end == last_deadline:
+        status = fk.CONSTRAINT  # the search was cut by the last group's deadline
+    if status != fk.FOUND:
+        reason, text = {
+            fk.NO_PATH: (RejectionReason.NO_PATH, "no trajectory reaches the groups"),
+            fk.CONSTRAINT: (RejectionReason.CONSTRAINT, "no trajectory meets the constraints"),
+            fk.HORIZON: (RejectionReason.HORIZON, f"no trajectory within {horizon} steps"),
+            fk.LIMIT: (RejectionReason.HORIZON, "the search reached its label limit"),
+        }[int(status)]
+        return Rejection(op, reason, text)
+    t0, verts, ground, rows = fk.reconstruct(table, int(goal), int(enc["dwell_steps"][0]))
+    trajectory = Trajectory(int(t0), verts, ground=ground)
+    visits = tuple(Visit(*row) for row in rows.tolist())
+    if allocate:
+        airspace.allocate(op, trajectory)
+    return Plan(op, trajectory, visits)
+
+
+def _search(
+    airspace: CompiledAirspace,
+    enc: dict[str, np.ndarray],
+    semantics: Semantics,
+    t_s: int,
+    t_end: int,
+    hlb: np.ndarray,
+    hnext: np.ndarray,
+    width: int,
+    *,
+    pareto: bool,
+) -> tuple[int, int, np.ndarray, int]:
+    """One compiled search: ``(status, goal label, label table, least cut key)``."""
+    unit = airspace.unit
+    st = airspace.store
+    status, goal, table, buffer, cuts = fk.search(
         unit.out_ptr,
         unit.out_edge,
         unit.edge_dst,
@@ -248,33 +305,14 @@ def fast_plan(
         t_s,
         t_end,
         MAX_LABELS,
-        _scratch(unit, request.n_groups),
+        _scratch(unit, len(enc["group_ptr"]) - 1),
         pareto,
         hlb,
         hnext,
         _labels(width),
     )
     _LOCAL.labels[width] = buffer  # (grown, maybe) kept for this thread's next search
-    if status == fk.NO_PATH and (hlb[0, enc["group_v"][: enc["group_ptr"][1]]] >= BIG).all():
-        unlimited = _bounds(unit, enc, BIG)
-        if (unlimited[0, enc["group_v"][: enc["group_ptr"][1]]] < BIG).any():
-            status = fk.HORIZON  # reachable in the idle graph, but not within the horizon
-    if status == fk.HORIZON and t_end == last_deadline:
-        status = fk.CONSTRAINT  # the search was cut by the last group's deadline
-    if status != fk.FOUND:
-        reason, text = {
-            fk.NO_PATH: (RejectionReason.NO_PATH, "no trajectory reaches the groups"),
-            fk.CONSTRAINT: (RejectionReason.CONSTRAINT, "no trajectory meets the constraints"),
-            fk.HORIZON: (RejectionReason.HORIZON, f"no trajectory within {horizon} steps"),
-            fk.LIMIT: (RejectionReason.HORIZON, "the search reached its label limit"),
-        }[int(status)]
-        return Rejection(op, reason, text)
-    t0, verts, ground, rows = fk.reconstruct(table, int(goal), int(enc["dwell_steps"][0]))
-    trajectory = Trajectory(int(t0), verts, ground=ground)
-    visits = tuple(Visit(*row) for row in rows.tolist())
-    if allocate:
-        airspace.allocate(op, trajectory)
-    return Plan(op, trajectory, visits)
+    return int(status), int(goal), table, int(cuts)
 
 
 def _bounds_pair(

@@ -36,6 +36,12 @@ def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
     p.add_argument("--hover", choices=["free", "reserved"], default=None, help="(reserved)")
     p.add_argument("--semantics", choices=["paper", "skylanes"], default=None, help="(skylanes)")
     p.add_argument("--step-seconds", type=float, default=None, help="length of a time step (1)")
+    p.add_argument(
+        "--exact",
+        action="store_true",
+        default=None,
+        help="plan exactly with max_flight constraints too (slower; greedy clocks by default)",
+    )
     p.add_argument("--log-level", default="warning", help="uvicorn's log level")
 
     p = sub.add_parser("operators", help="manage the USS's operators and their API keys")
@@ -66,6 +72,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         "hover": args.hover,
         "semantics": args.semantics,
         "step_seconds": args.step_seconds,
+        "exact": args.exact,
     }
     settings = _settings({k: v for k, v in given.items() if v is not None})
     app = create_app(settings)

@@ -366,6 +366,7 @@ class Uss:
                 semantics=semantics,
                 default_horizon=horizon,
                 allocate=allocate,
+                exact=self.settings.exact,
             )
 
         return self._submit(
@@ -391,7 +392,9 @@ class Uss:
         case: list[int | None] = [None]
 
         def planner(a: Any, r: GroupRequest) -> Plan | Rejection:  # noqa: ANN401
-            return fast_plan(a, r, semantics=semantics, default_horizon=horizon)
+            return fast_plan(
+                a, r, semantics=semantics, default_horizon=horizon, exact=self.settings.exact
+            )
 
         def run() -> Plan | Rejection:
             delivery = build(op, self.airspace.now)

@@ -35,6 +35,13 @@ class ServiceSettings(BaseSettings):
     )
     step_seconds: float = Field(1.0, ge=0.01, le=3600, description="length of a time step")
     default_horizon_steps: int = Field(3600, ge=1, description="search horizon by default")
+    exact: bool = Field(
+        default=False,
+        description=(
+            "plan exactly with max_flight constraints too (slower: searches again with "
+            "Pareto labels when a clock cut a label early); by default the clocks are greedy"
+        ),
+    )
     max_horizon_steps: int = Field(
         86_400, ge=1, description="longest horizon a request may ask for (horizon_steps)"
     )

@@ -53,8 +53,10 @@ def make_planner(
 ) -> tuple[Airspace, Callable[[Airspace, GroupRequest], Plan | Rejection]]:
     """A fresh airspace and the planning function for planner ``name``.
 
-    ``exact``: the fast planner's exact mode with ``max_flight`` constraints
-    (``fast_plan(..., pareto=True)``).
+    ``exact``: the fast planner's exact mode with ``max_flight`` constraints, Pareto labels
+    from the start (``fast_plan(..., pareto=True)``, the quicker of its two exact modes
+    under the paper load); without it, its greedy clocks (``exact=False``), as the paper's
+    planner has them.
     """
     if exact and name != "fast":
         msg = "only the fast planner has an exact max_flight mode"
@@ -63,7 +65,7 @@ def make_planner(
         air: Airspace = CompiledAirspace(unit, hover=hover)
 
         def plan_fast(a: Airspace, r: GroupRequest) -> Plan | Rejection:
-            return fast_plan(a, r, semantics=semantics, pareto=exact)
+            return fast_plan(a, r, semantics=semantics, pareto=exact, exact=exact)
 
         return air, plan_fast
     if name == "baseline":
@@ -333,7 +335,9 @@ def _speculative_rounds(
     def attempt(req: GroupRequest | DeliveryRequest) -> tuple[Plan | Rejection, float]:
         assert isinstance(req, GroupRequest)
         t0 = time.perf_counter()
-        answer = fast_plan(air, req, semantics=semantics, allocate=False, pareto=exact)
+        answer = fast_plan(
+            air, req, semantics=semantics, allocate=False, pareto=exact, exact=exact
+        )
         return answer, (time.perf_counter() - t0) * 1000.0
 
     out: list[Answer] = []
