@@ -138,6 +138,11 @@ def _parser() -> _Parser:
     _add_map_args(p)
     _add_workload_args(p, duration=120.0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--exact",
+        action="store_true",
+        help="fast: exact with max_flight constraints too (Pareto labels; slower)",
+    )
 
     p = sub.add_parser(
         "experiment",
@@ -439,7 +444,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     unit, _ = _load_unit(args.map, args.d, crop=args.crop)
     assert isinstance(unit, UnitGraph)
     stream = _workload(args, unit)
-    out: dict[str, object] = {"map": unit.source, "requests": len(stream)}
+    out: dict[str, object] = {"map": unit.source, "requests": len(stream), "exact": args.exact}
     planners: dict[str, dict[str, object]] = {}
     for name in ("paper", "fast"):
         result = simulate(
@@ -449,6 +454,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             hover=args.hover,
             semantics="paper",
             progress=_Progress(f"bench {name}"),
+            exact=args.exact and name == "fast",
         )
         s = result.summary()
         legs = result.records["groups"].to_numpy() - 1

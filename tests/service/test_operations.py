@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+import pytest
+
 from skylanes.service.db import make_engine, make_sessionmaker
 from skylanes.service.security import parse_key
 
@@ -303,3 +305,31 @@ def test_an_approval_does_not_wait_for_a_search_in_progress(uss: Harness):
         trajectories[b].t0,
         trajectories[b].vertices.tolist(),
     )
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_the_exact_setting_reaches_the_planner(db_url: str, grid_unit: Any, monkeypatch, exact):
+    from skylanes.service import core
+
+    from .conftest import FakeClock, add_operators, start_uss
+
+    real_plan = core.fast_plan
+    seen = []
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("exact"))
+        return real_plan(*args, **kwargs)
+
+    monkeypatch.setattr(core, "fast_plan", spy)
+    keys = add_operators(db_url, {"alice": "operator"})
+    with start_uss(db_url, grid_unit, FakeClock(), exact=exact) as client:
+        body = {
+            "waypoint_groups": [[0], [15]],
+            "earliest_departure": 12,
+            "constraints": [{"type": "max_flight", "start": 0, "end": 1, "steps": 40}],
+        }
+        r = client.post(
+            "/v1/operations", json=body, headers={"Authorization": f"Bearer {keys['alice']}"}
+        )
+    assert r.status_code == 201, r.text
+    assert seen and all(e is exact for e in seen)

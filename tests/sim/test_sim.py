@@ -232,6 +232,27 @@ def test_bench_cli(capsys):
             assert key in s
     assert out["planners"]["fast"]["admitted"] >= out["planners"]["paper"]["admitted"]
     assert out["speedup_median"] > 1
+    assert out["exact"] is False
+
+
+def test_bench_cli_exact_plans_the_fast_side_with_pareto_labels(capsys, monkeypatch):
+    from skylanes.sim import runner
+
+    real = runner.fast_plan
+    modes = []
+
+    def spy(*args, **kwargs):
+        modes.append(kwargs.get("pareto"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "fast_plan", spy)
+    argv = ["bench", "grid:5x5:30", "--rate", "1", "--duration", "20", "--leg-limit", "30"]
+    code = main([*argv, "--exact", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert out["exact"] is True
+    assert modes and all(modes)  # every fast plan of the run was exact
+    assert out["planners"]["fast"]["admitted"] >= out["planners"]["paper"]["admitted"]
 
 
 def test_demo_writes_its_files(tmp_path, capsys):
