@@ -281,14 +281,19 @@ def test_an_approval_does_not_wait_for_a_search_in_progress(uss: Harness):
         assert a not in state.airspace.operations
         assert uss.client.get("/healthz").json()["operations_in_airspace"] == 1
         # the same request drafts the same trajectory on the airspace, which does not show
-        # the first one yet; deciding finds the overlay's, so it must be planned again,
-        # alone, and that waits for the search
+        # the first one yet; deciding finds the overlay's, so it must be drafted again once
+        # the overlay is applied, and that waits for the search
         second = threading.Thread(
             target=lambda: answers.append(uss.post("bob", "/v1/operations", body))
         )
         second.start()
         second.join(0.3)
         assert second.is_alive()
+        # it waits for the first to be applied, not for the lock alone, so new searches
+        # can still start meanwhile
+        assert state.lock._writers_waiting == 0
+        with state.lock.shared():
+            pass
     second.join(10)
     assert answers, "the second request was answered"
     r = answers[0]

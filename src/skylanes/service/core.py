@@ -7,11 +7,12 @@ once, holding the airspace's lock shared: the planner only reads). Each plan is 
 allocations decided but not yet applied to it, which are kept in a small second airspace
 (the *overlay*) and go into the airspace as soon as nobody is reading it. So deciding
 never waits for a long search to end, and a search never sees the arrays change under it.
-A plan that meets an allocation made meanwhile is planned again, alone, on the airspace
-with everything applied. A plan that still fits is as early as one made now, since the
-airspace only gained traffic meanwhile (or, after a cancellation, the request is served
-as if it came first). Paths, deliveries, cancellations and state changes take the lock
-alone, with everything applied first.
+A plan that meets an allocation decided meanwhile is drafted again once that allocation is
+in the airspace (waiting for it does not hold up new searches), and after two such tries
+planned alone, with everything applied. A plan that still fits is as early as one made
+now, since the airspace only gained traffic meanwhile (or, after a cancellation, the
+request is served as if it came first). Paths, deliveries, cancellations and state
+changes take the lock alone, with everything applied first.
 
 The approved operation is then committed to storage (outside the lock, so the next
 request plans while this one is written) and only then answered: an operation is durable
@@ -119,6 +120,9 @@ class KeyRecord:
 KEY_CACHE_SECONDS = 5.0
 MAX_UNAPPLIED = 256
 """Decided allocations past which a request waits to apply them (see ``Uss._apply_if_free``)."""
+REDRAFTS = 2
+"""Drafts made again, each once the allocations it met are applied, before planning alone."""
+FITS, MEETS_OVERLAY, MEETS_AIRSPACE = 0, 1, 2
 
 
 @dataclass(frozen=True)
@@ -171,6 +175,15 @@ class Uss:
         self.metrics = ServiceMetrics()
         self.lock = SharedLock()
         self._decide = threading.Lock()  # decides allocations of drafts, one at a time
+        self._applied = 0  # how many times the overlay went into the airspace
+        self._applied_cond = threading.Condition()
+        # SQLite takes one writer at a time, and a writer that finds it taken sleeps (1, 2,
+        # 5, 10 ms, ...) before it tries again: the commits queue here instead
+        self._writes: contextlib.AbstractContextManager[Any] = (
+            threading.Lock()
+            if engine.url.get_backend_name() == "sqlite"
+            else contextlib.nullcontext()
+        )
         self._planners = threading.BoundedSemaphore(settings.planning_threads)
         self._keys: dict[str, tuple[float, KeyRecord]] = {}
         self._key_generation = 0
@@ -282,6 +295,9 @@ class Uss:
                 # checked against the airspace and the overlay when it was decided, and
                 # the airspace has changed since only by applying the overlay
                 self.airspace.allocate(op, trajectory)
+            with self._applied_cond:
+                self._applied += 1
+                self._applied_cond.notify_all()
         now = max(self.now_step(), self.airspace.now)
         if now > self.airspace.now:
             self.airspace.advance(now)
@@ -426,17 +442,24 @@ class Uss:
         """
         answer: Plan | Rejection | None = None
         spent = 0.0
-        if draft is not None:
+        for _ in range(REDRAFTS + 1 if draft is not None else 0):
+            applied = self._applied
             with self._planners, self.lock.shared():
                 t0 = time.perf_counter()
-                answer = draft()
-                if answer.approved and not self._decide_draft(op, answer):
-                    self.metrics.replans.inc()
-                    answer = None  # it met an allocation made meanwhile: plan again, alone
-                elif answer.approved:
+                answer = draft()  # type: ignore[misc]
+                verdict = self._decide_draft(op, answer) if answer.approved else FITS
+                if verdict == FITS and answer.approved:
                     self._pending[op] = actor.id
-                spent = time.perf_counter() - t0
+                spent += time.perf_counter() - t0
             self._apply_if_free()
+            if verdict == FITS:
+                break
+            self.metrics.replans.inc()
+            answer = None  # it met an allocation made meanwhile: plan again
+            # one decided but not applied yet: draft again once it is applied (without
+            # holding up the searches in progress, as waiting for the lock alone would)
+            if verdict != MEETS_OVERLAY or not self._await_applied(applied):
+                break
         if answer is None:
             with self._alone() as now:  # plan and allocate alone, everything applied
                 if departure is not None:
@@ -460,7 +483,7 @@ class Uss:
         # The commit runs outside the lock, so the next request plans while this one is
         # written; nobody hears of the approval before the commit returns.
         try:
-            with self.sessions() as s:
+            with self._writes, self.sessions() as s:
                 row = crud.insert_operation(
                     s,
                     operation_id=op,
@@ -491,20 +514,35 @@ class Uss:
         self.metrics.in_airspace.set(self.operations_in_airspace)
         return row
 
-    def _decide_draft(self, op: str, plan: Plan | Rejection) -> bool:
+    def _decide_draft(self, op: str, plan: Plan | Rejection) -> int:
         """Allocate a drafted plan in the overlay if it still fits (lock held shared).
 
         It fits if every resource is available in the airspace (which nobody changes while
         the lock is held shared) and in the overlay (which only this lock changes).
+        Returns :data:`FITS`, :data:`MEETS_OVERLAY` or :data:`MEETS_AIRSPACE`.
         """
         trajectory = plan.trajectory  # type: ignore[union-attr]
         with self._decide:
             try:
-                return self.airspace.fits(trajectory) and self._overlay.try_allocate(
-                    op, trajectory
-                )
+                if not self.airspace.fits(trajectory):
+                    return MEETS_AIRSPACE
+                return FITS if self._overlay.try_allocate(op, trajectory) else MEETS_OVERLAY
             except InvalidRequestError:  # it takes off before the present step now
+                return MEETS_AIRSPACE
+
+    def _await_applied(self, applied: int, timeout: float = 1.0) -> bool:
+        """Wait until the overlay of count ``applied`` is in the airspace; ``False`` on timeout.
+
+        Applies it itself when nobody reads the airspace.
+        """
+        deadline = time.monotonic() + timeout
+        while self._applied == applied:
+            if time.monotonic() > deadline:
                 return False
+            self._apply_if_free()
+            with self._applied_cond:
+                self._applied_cond.wait_for(lambda: self._applied != applied, timeout=0.005)
+        return True
 
     def _lookup(self, op: str) -> OperationRow | None:
         """The stored row of ``op``; ``None`` if absent or if storage cannot tell."""
@@ -561,7 +599,7 @@ class Uss:
         TransitionError
             The life cycle does not allow the change.
         """
-        with self._alone() as now, self.sessions() as s:
+        with self._alone() as now, self._writes, self.sessions() as s:
             row = crud.get_operation(s, operation_id=operation_id)
             if row is None or row.operator_id != actor.id:
                 return None
