@@ -202,7 +202,7 @@ def test_a_commit_that_raises_is_looked_up_before_anything_is_released(uss: Harn
 
     from skylanes.service import crud
 
-    real_insert = crud.insert_operation
+    real_insert = crud.insert_operations
     client = TestClient(uss.client.app, raise_server_exceptions=False)
     route = unit_path(uss.unit, 0, 3)
 
@@ -211,7 +211,7 @@ def test_a_commit_that_raises_is_looked_up_before_anything_is_released(uss: Harn
         msg = "connection lost during COMMIT"
         raise ConnectionError(msg)
 
-    monkeypatch.setattr(crud, "insert_operation", stored_then_lost)
+    monkeypatch.setattr(crud, "insert_operations", stored_then_lost)
     r = client.post("/v1/operations", json=_path_body(20, route), headers=uss.as_("alice"))
     assert r.status_code == 201  # stored: kept and answered
     kept = r.json()["id"]
@@ -221,10 +221,10 @@ def test_a_commit_that_raises_is_looked_up_before_anything_is_released(uss: Harn
         msg = "disk full"
         raise OSError(msg)
 
-    monkeypatch.setattr(crud, "insert_operation", not_stored)
+    monkeypatch.setattr(crud, "insert_operations", not_stored)
     r = client.post("/v1/operations", json=_path_body(40, route), headers=uss.as_("alice"))
     assert r.status_code == 500  # nothing acknowledged ...
-    monkeypatch.setattr(crud, "insert_operation", real_insert)
+    monkeypatch.setattr(crud, "insert_operations", real_insert)
     # ... and nothing held: the same space-time is free again, the first one still taken
     assert uss.post("bob", "/v1/operations", _path_body(40, route[::-1])).status_code == 201
     assert uss.post("bob", "/v1/operations", _path_body(20, route[::-1])).status_code == 409
@@ -338,3 +338,67 @@ def test_the_exact_setting_reaches_the_planner(db_url: str, grid_unit: Any, monk
         )
     assert r.status_code == 201, r.text
     assert seen and all(e is exact for e in seen)
+
+
+def test_rows_that_wait_for_a_commit_are_committed_together(uss: Harness, monkeypatch):
+    """Group commit: one transaction for the rows queued behind a slow one; a failed
+    batch fails every request in it, and nothing of it is stored."""
+    import threading
+    import time
+
+    from skylanes.service import core, crud
+
+    state = uss.client.app.state.uss
+    with state.session() as s:
+        alice = crud.get_operator_by_key_id(s, key_id=parse_key(uss.keys["alice"])[0]).id  # type: ignore[index, union-attr]
+    real = crud.insert_operations
+    batches: list[int] = []
+    fail = {"on": False}
+
+    def slow(session, *, rows):
+        batches.append(len(rows))
+        time.sleep(0.2)  # the others queue meanwhile
+        if fail["on"]:
+            msg = "disk full"
+            raise OSError(msg)
+        return real(session, rows=rows)
+
+    monkeypatch.setattr(crud, "insert_operations", slow)
+
+    def values(i: int) -> dict[str, Any]:
+        return crud.operation_values(
+            operation_id=f"op-{i}", operator_id=alice, kind="path", t0=50 + i,
+            vertices=[0, 1], ground=[0], visits=[], request={},
+        )  # fmt: skip
+
+    def store_all(first: int) -> list[Any]:
+        out: list[Any] = [None] * 5
+
+        def one(k: int) -> None:
+            try:
+                out[k] = state._store(values(first + k))
+            except Exception as exc:  # noqa: BLE001 - recorded for the asserts
+                out[k] = exc
+
+        threads = [threading.Thread(target=one, args=(k,)) for k in range(5)]
+        threads[0].start()
+        time.sleep(0.05)  # the first one commits alone, slowly ...
+        for t in threads[1:]:
+            t.start()  # ... and the four others queue behind it
+        for t in threads:
+            t.join(10)
+        return out
+
+    rows = store_all(0)
+    assert [r.id for r in rows] == [f"op-{i}" for i in range(5)]
+    assert batches == [1, 4]
+    with state.session() as s:
+        assert all(crud.get_operation(s, operation_id=f"op-{i}") for i in range(5))
+    batches.clear()
+    fail["on"] = True
+    errors = store_all(10)
+    assert batches == [1, 4]
+    assert all(isinstance(e, OSError | core.StorageError) for e in errors)
+    assert sum(isinstance(e, OSError) for e in errors) == 2  # the two committers' own
+    with state.session() as s:
+        assert not any(crud.get_operation(s, operation_id=f"op-{i}") for i in range(10, 15))

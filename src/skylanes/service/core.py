@@ -77,6 +77,20 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 
+class StorageError(RuntimeError):
+    """The commit of a batch of new operations failed (an error of the server: 5xx)."""
+
+
+@dataclass(eq=False)
+class _Queued:
+    """A row waiting for the group commit."""
+
+    values: dict[str, Any]
+    done: bool = False
+    row: OperationRow | None = None
+    error: BaseException | None = None
+
+
 TRANSITIONS: dict[str, tuple[str, ...]] = {
     "accepted": ("activated", "ended"),
     "activated": ("ended",),
@@ -177,13 +191,12 @@ class Uss:
         self._decide = threading.Lock()  # decides allocations of drafts, one at a time
         self._applied = 0  # how many times the overlay went into the airspace
         self._applied_cond = threading.Condition()
-        # SQLite takes one writer at a time, and a writer that finds it taken sleeps (1, 2,
-        # 5, 10 ms, ...) before it tries again: the commits queue here instead
-        self._writes: contextlib.AbstractContextManager[Any] = (
-            threading.Lock()
-            if engine.url.get_backend_name() == "sqlite"
-            else contextlib.nullcontext()
-        )
+        # one writer at a time: SQLite takes one anyway, and a writer that finds it taken
+        # sleeps (1, 2, 5, 10 ms, ...) before trying again. New operations wait in a queue
+        # and whoever holds this lock commits all of them in one transaction
+        self._writes = threading.Lock()
+        self._queue: list[_Queued] = []
+        self._queue_lock = threading.Lock()
         self._planners = threading.BoundedSemaphore(settings.planning_threads)
         self._keys: dict[str, tuple[float, KeyRecord]] = {}
         self._key_generation = 0
@@ -482,20 +495,19 @@ class Uss:
         ]
         # The commit runs outside the lock, so the next request plans while this one is
         # written; nobody hears of the approval before the commit returns.
+        values = crud.operation_values(
+            operation_id=op,
+            operator_id=actor.id,
+            kind=kind,
+            t0=tr.t0,
+            vertices=tr.vertices.tolist(),
+            ground=tr.ground_flags.astype(int).tolist(),
+            visits=visits,
+            request=request,
+            delivery_case=None if case is None else case[0],
+        )
         try:
-            with self._writes, self.sessions() as s:
-                row = crud.insert_operation(
-                    s,
-                    operation_id=op,
-                    operator_id=actor.id,
-                    kind=kind,
-                    t0=tr.t0,
-                    vertices=tr.vertices.tolist(),
-                    ground=tr.ground_flags.astype(int).tolist(),
-                    visits=visits,
-                    request=request,
-                    delivery_case=None if case is None else case[0],
-                )
+            row = self._store(values)
         except BaseException:
             # a commit can succeed and still raise (a connection lost during COMMIT): only
             # an operation that is really not stored gives its resources back
@@ -513,6 +525,35 @@ class Uss:
         self.metrics.approvals.labels(kind).inc()
         self.metrics.in_airspace.set(self.operations_in_airspace)
         return row
+
+    def _store(self, values: dict[str, Any]) -> OperationRow:
+        """Commit a new operation's row (group commit); durable when this returns.
+
+        The row joins a queue; whoever then holds the write lock commits every queued row
+        in one transaction, so under load one commit (one ``fsync`` with SQLite) serves
+        several requests. A failed commit fails every request of its batch.
+        """
+        queued = _Queued(values)
+        with self._queue_lock:
+            self._queue.append(queued)
+        with self._writes:
+            if not queued.done:  # nobody took it yet: commit the whole queue
+                with self._queue_lock:
+                    batch, self._queue = self._queue, []
+                try:
+                    with self.sessions() as s:
+                        rows = crud.insert_operations(s, rows=[q.values for q in batch])
+                except BaseException as exc:
+                    for q in batch:
+                        q.error, q.done = exc, True
+                    raise  # (this request's own row was in the batch)
+                for q, row in zip(batch, rows, strict=True):
+                    q.row, q.done = row, True
+        if queued.error is not None:  # committed, and failed, by another request
+            msg = f"storing operation {values['id']} failed: {queued.error}"
+            raise StorageError(msg) from queued.error
+        assert queued.row is not None
+        return queued.row
 
     def _decide_draft(self, op: str, plan: Plan | Rejection) -> int:
         """Allocate a drafted plan in the overlay if it still fits (lock held shared).

@@ -27,9 +27,11 @@ __all__ = [
     "get_operation",
     "get_operator_by_key_id",
     "insert_operation",
+    "insert_operations",
     "list_operations",
     "list_operators",
     "live_operations",
+    "operation_values",
     "set_meta",
     "set_operator_disabled",
     "update_operation_state",
@@ -106,8 +108,7 @@ def set_operator_disabled(
     return row
 
 
-def insert_operation(
-    session: Session,
+def operation_values(
     *,
     operation_id: str,
     operator_id: int,
@@ -118,11 +119,8 @@ def insert_operation(
     visits: list[dict[str, int]],
     request: dict[str, Any],
     delivery_case: int | None = None,
-) -> OperationRow:
-    """Insert an accepted operation and commit it (durable when this returns).
-
-    Returns a detached row holding the inserted values.
-    """
+) -> dict[str, Any]:
+    """The row of a newly accepted operation, for :func:`insert_operations`."""
     now = dt.datetime.now(dt.UTC)
     values: dict[str, Any] = {
         "id": operation_id,
@@ -140,11 +138,24 @@ def insert_operation(
         "created_at": now,
         "updated_at": now,
     }
+    return values
+
+
+def insert_operations(session: Session, *, rows: list[dict[str, Any]]) -> list[OperationRow]:
+    """Insert accepted operations and commit them in one transaction (durable on return).
+
+    ``rows`` come from :func:`operation_values`. Returns detached rows holding them.
+    """
     # a plain Core insert on the session's connection: the ORM's bulk-insert machinery
     # costs more than the write itself here
-    session.connection().execute(insert(_OPERATIONS), [values])
+    session.connection().execute(insert(_OPERATIONS), rows)
     session.commit()
-    return OperationRow(**values)
+    return [OperationRow(**values) for values in rows]
+
+
+def insert_operation(session: Session, **fields: Any) -> OperationRow:  # noqa: ANN401
+    """Insert one accepted operation (the fields of :func:`operation_values`) and commit it."""
+    return insert_operations(session, rows=[operation_values(**fields)])[0]
 
 
 def get_operation(session: Session, *, operation_id: str) -> OperationRow | None:
