@@ -67,3 +67,42 @@ def test_a_pool_that_cannot_grow_any_more_says_so(monkeypatch):
         fill()
     assert store.pool_t.shape[0] <= 64
     assert store.pool_t.dtype == np.int32
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_merged_allocation_equals_shifted(seed):
+    """One merge per list and one shift per step give the same lists, long ones included
+    (many steps into one list at once, several doublings, stale steps dropped)."""
+    rng = np.random.default_rng(seed)
+    n = 6
+    conf = [sorted({r, (r + 1) % n, int(rng.integers(n))}) for r in range(n)]
+    ptr = np.array([0, *np.cumsum([len(c) for c in conf])], dtype=np.int64)
+    idx = np.array([c for cs in conf for c in cs], dtype=np.int32)
+    stores = [bs.BlockStore(n), bs.BlockStore(n)]
+    stores[0].merge, stores[1].merge = False, True
+    now = 0
+    for _ in range(40):
+        t0 = now + int(rng.integers(0, 50))
+        length = int(rng.integers(1, 120))
+        times = np.arange(t0, t0 + length, dtype=np.int64)
+        res = rng.integers(0, n, length).astype(np.int64)
+        if rng.random() < 0.3:
+            res[:] = res[0]  # a long hover: many steps into the same lists at once
+        elif rng.random() < 0.4:  # resources used at the same step (one list gets a step twice)
+            times = np.sort(rng.integers(t0, t0 + length, length)).astype(np.int64)
+        for s in stores:
+            s.add(ptr, idx, times, res, +1)
+        if rng.random() < 0.2:
+            now += int(rng.integers(1, 40))
+            for s in stores:
+                s.advance(now)
+        for r in range(n):
+            for s in stores:
+                assert (np.diff(s.pool_t[s.head[r] : s.head[r] + s.size[r]]) > 0).all()
+            a, b = (s.pool_t[s.head[r] : s.head[r] + s.size[r]] for s in stores)
+            ca, cb = (s.pool_c[s.head[r] : s.head[r] + s.size[r]] for s in stores)
+            keep_a, keep_b = a >= now, b >= now  # (stale steps may be dropped at other times)
+            assert (a[keep_a] == b[keep_b]).all() and (ca[keep_a] == cb[keep_b]).all()
+            for t in range(now, now + 200, 7):
+                assert stores[0].count(r, t) == stores[1].count(r, t)

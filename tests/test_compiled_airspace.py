@@ -26,11 +26,17 @@ def same_state(ref: Airspace, fast: CompiledAirspace, horizon: int) -> None:
     assert ref.operations == fast.operations
 
 
-@settings(max_examples=30, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.sampled_from(["free", "reserved"]))
-def test_random_allocate_release_advance(seed, hover):
+@settings(max_examples=90, deadline=None)
+@given(
+    st.integers(0, 2**32 - 1),
+    st.sampled_from(["free", "reserved"]),
+    st.sampled_from([None, True, False]),
+)
+def test_random_allocate_release_advance(seed, hover, merge):
+    """Against the plain airspace; allocations by merge, by shift, or chosen by length."""
     rng = np.random.default_rng(seed)
     ref, fast = Airspace(UNIT, hover=hover), CompiledAirspace(UNIT, hover=hover)
+    fast.store.merge = merge
     now = 0
     for k in range(80):
         action = rng.random()

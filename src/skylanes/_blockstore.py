@@ -51,6 +51,8 @@ _RESERVE_MAX = (1 << 31) - 1  # pool indices (the free lists) are int32 too
 STEP_LIMIT = (1 << 31) - 1
 """Steps the pool can hold: ``-STEP_LIMIT < t < STEP_LIMIT`` (68 years of 1 s steps)."""
 _EAGER_MAX = 1 << 22
+MERGE_FROM = 128.0
+"""Mean length of the lists an allocation touches from which it merges instead of shifts."""
 
 
 def _reserve(n: int, at_least: int = 0) -> Pool:
@@ -261,6 +263,169 @@ def apply(
 
 
 @jit
+def touched_size(
+    size: IntArray, conf_ptr: IntArray, conf_idx: Int32Array, resources: IntArray
+) -> float:  # pragma: no cover - compiled
+    """Mean length of the lists that blocking ``resources`` changes (every 8th step)."""
+    total = 0
+    n = 0
+    for k in range(0, resources.shape[0], 8):
+        r = resources[k]
+        for j in range(conf_ptr[r], conf_ptr[r + 1]):
+            total += size[conf_idx[j]]
+            n += 1
+    return total / n if n else 0.0
+
+
+@jit
+def _grow_to(
+    c: int,
+    need: int,
+    head: IntArray,
+    size: IntArray,
+    cap: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    top: IntArray,
+    free_head: IntArray,
+    now: int,
+) -> None:  # pragma: no cover - compiled
+    """Make room for ``need`` entries in list ``c``: drop its stale steps, else move it."""
+    if need <= cap[c]:
+        return
+    h = head[c]
+    end = h + size[c]
+    stale = lower_bound(head, size, pool_t, c, now) - h
+    if stale > 0:  # drop the steps before now
+        for m in range(h, end - stale):
+            pool_t[m] = pool_t[m + stale]
+            pool_c[m] = pool_c[m + stale]
+        size[c] -= stale
+        need -= stale
+    if need <= cap[c]:
+        return
+    new_cap = 4 if cap[c] == 0 else 2 * cap[c]
+    while new_cap < need:
+        new_cap *= 2
+    cls = size_class(new_cap)
+    start = free_head[cls]
+    if start >= 0:
+        free_head[cls] = pool_t[start]
+    else:
+        start = top[0]
+        top[0] = start + new_cap
+    old = head[c]
+    for m in range(size[c]):
+        pool_t[start + m] = pool_t[old + m]
+        pool_c[start + m] = pool_c[old + m]
+    if cap[c] > 0:  # the old block goes on its class's free list
+        old_cls = size_class(cap[c])
+        pool_t[old] = free_head[old_cls]
+        free_head[old_cls] = old
+    head[c] = start
+    cap[c] = new_cap
+
+
+@jit
+def allocate_merged(
+    head: IntArray,
+    size: IntArray,
+    cap: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    top: IntArray,
+    free_head: IntArray,
+    conf_ptr: IntArray,
+    conf_idx: Int32Array,
+    times: IntArray,
+    resources: IntArray,
+    now: int,
+) -> None:  # pragma: no cover - compiled
+    """:func:`apply` with ``delta = +1``, one merge per list instead of one shift per step.
+
+    The ``(list, step)`` pairs are sorted, then each list takes all of its new steps in
+    one pass over its tail from the back: ``O(tail + steps)`` per list instead of
+    ``O(tail)`` per step. It pays off when the lists are long (an airspace planned an
+    hour ahead); for short ones the sort costs more than the shifts it saves.
+    """
+    n_pairs = 0
+    for k in range(resources.shape[0]):
+        r = resources[k]
+        n_pairs += conf_ptr[r + 1] - conf_ptr[r]
+    if n_pairs == 0:
+        return
+    base = times.min()
+    keys = np.empty(n_pairs, dtype=np.int64)
+    p = 0
+    for k in range(resources.shape[0]):
+        r = resources[k]
+        dt = times[k] - base
+        for j in range(conf_ptr[r], conf_ptr[r + 1]):
+            keys[p] = (np.int64(conf_idx[j]) << 32) | dt
+            p += 1
+    keys.sort()
+    mask = np.int64(0xFFFFFFFF)
+    p = 0
+    while p < n_pairs:
+        c = keys[p] >> 32
+        q = p
+        distinct = 0
+        while q < n_pairs and (keys[q] >> 32) == c:
+            if q == p or keys[q] != keys[q - 1]:
+                distinct += 1
+            q += 1
+        first = (keys[p] & mask) + base
+        last = (keys[q - 1] & mask) + base
+        i0 = lower_bound(head, size, pool_t, c, first)
+        end = head[c] + size[c]
+        present = 0  # new steps already in the list (their counts just go up)
+        i = i0
+        a = p
+        while i < end and a < q and pool_t[i] <= last:
+            u = (keys[a] & mask) + base
+            if pool_t[i] < u:
+                i += 1
+            elif pool_t[i] > u:
+                a += 1
+            else:
+                present += 1
+                i += 1
+                a += 1
+                while a < q and keys[a] == keys[a - 1]:
+                    a += 1
+        added = distinct - present
+        if added > 0:
+            _grow_to(c, size[c] + added, head, size, cap, pool_t, pool_c, top, free_head, now)
+            i0 = lower_bound(head, size, pool_t, c, first)
+            end = head[c] + size[c]
+        # merge from the back: w writes, i reads the old tail, a reads the new steps
+        w = end + added - 1
+        i = end - 1
+        a = q - 1
+        while a >= p:
+            u = (keys[a] & mask) + base
+            mult = 1
+            while a - mult >= p and keys[a - mult] == keys[a]:
+                mult += 1
+            while i >= i0 and pool_t[i] > u:
+                pool_t[w] = pool_t[i]
+                pool_c[w] = pool_c[i]
+                w -= 1
+                i -= 1
+            if i >= i0 and pool_t[i] == u:
+                pool_t[w] = u
+                pool_c[w] = pool_c[i] + mult
+                i -= 1
+            else:
+                pool_t[w] = u
+                pool_c[w] = mult
+            w -= 1
+            a -= mult
+        size[c] += added
+        p = q
+
+
+@jit
 def live_entries(
     head: IntArray, size: IntArray, pool_t: Pool, now: int
 ) -> int:  # pragma: no cover - compiled
@@ -333,6 +498,9 @@ class BlockStore:
         self.now = 0
         self.grown = 0
         """How many times the pool was copied into a larger reservation."""
+        self.merge: bool | None = None
+        """How :meth:`add` allocates: one merge per list (``True``), one shift per step
+        (``False``), or by the mean length of the lists it touches (``None``)."""
 
     def _clone_pool(self, length: int, at_least: int) -> tuple[Pool, Pool]:
         top = int(self.top[0])
@@ -431,6 +599,25 @@ class BlockStore:
             raise InvalidRequestError(msg)
         if delta > 0:
             self._ensure_room(int(demand(self.cap, conf_ptr, conf_idx, resources)))
+            merge = getattr(self, "merge", None)
+            if merge is None:
+                merge = touched_size(self.size, conf_ptr, conf_idx, resources) >= MERGE_FROM
+            if merge:
+                allocate_merged(
+                    self.head,
+                    self.size,
+                    self.cap,
+                    self.pool_t,
+                    self.pool_c,
+                    self.top,
+                    self.free_head,
+                    conf_ptr,
+                    conf_idx,
+                    times,
+                    resources,
+                    self.now,
+                )
+                return
         apply(
             self.head,
             self.size,
