@@ -10,6 +10,11 @@ intrusive stack threaded through ``pool_t``), to be reused by the next list that
 into it. Nothing is ever compacted behind the caller's back, so no allocation pays for
 the whole pool: the pool's footprint follows the peak traffic held, not the history.
 
+An allocation changes each list it touches once per step, shifting the list's tail. When
+the lists are long (an airspace planned an hour ahead), it sorts its ``(list, step)``
+pairs instead and merges each list once (:func:`allocate_merged`): :meth:`BlockStore.add`
+picks by the mean length of the lists it touches (:data:`MERGE_FROM`).
+
 The pool is a large *reservation* of virtual memory (``MAP_NORESERVE`` on Linux): pages
 are committed by the kernel only when first written, so growth costs a page fault now
 and then instead of a copy of everything. Where that is not available, or a reservation
