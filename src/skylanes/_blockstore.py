@@ -191,98 +191,6 @@ def size_class(cap: int) -> int:  # pragma: no cover - compiled
 
 
 @jit
-def apply(
-    head: IntArray,
-    size: IntArray,
-    cap: IntArray,
-    pool_t: Pool,
-    pool_c: Pool,
-    top: IntArray,
-    free_head: IntArray,
-    conf_ptr: IntArray,
-    conf_idx: Int32Array,
-    times: IntArray,
-    resources: IntArray,
-    delta: int,
-    now: int,
-) -> None:  # pragma: no cover - compiled
-    """Add ``delta`` (+1 allocate, -1 release) to the block counts of a trajectory.
-
-    Using ``resources[k]`` at ``times[k]`` blocks every resource conflicting with it at that
-    step. The caller guarantees room at the top of the pool (see :func:`demand`).
-    """
-    for k in range(resources.shape[0]):
-        r = resources[k]
-        t = times[k]
-        for j in range(conf_ptr[r], conf_ptr[r + 1]):
-            c = conf_idx[j]
-            i = lower_bound(head, size, pool_t, c, t)
-            end = head[c] + size[c]
-            if i < end and pool_t[i] == t:
-                pool_c[i] += delta
-                if pool_c[i] == 0:  # remove the entry
-                    for m in range(i, end - 1):
-                        pool_t[m] = pool_t[m + 1]
-                        pool_c[m] = pool_c[m + 1]
-                    size[c] -= 1
-                continue
-            if delta < 0:  # pragma: no cover - releasing what is not held
-                continue
-            if size[c] == cap[c] and size[c] > 0:  # full: drop the steps before now
-                h = head[c]
-                stale = lower_bound(head, size, pool_t, c, now) - h
-                if stale > 0:
-                    for m in range(h, end - stale):
-                        pool_t[m] = pool_t[m + stale]
-                        pool_c[m] = pool_c[m + stale]
-                    size[c] -= stale
-                    i -= stale
-                    end -= stale
-            if size[c] == cap[c]:  # still full: move to a block of the next class
-                new_cap = 4 if cap[c] == 0 else 2 * cap[c]
-                cls = size_class(new_cap)
-                start = free_head[cls]
-                if start >= 0:
-                    free_head[cls] = pool_t[start]
-                else:
-                    start = top[0]
-                    top[0] = start + new_cap
-                old = head[c]
-                for m in range(size[c]):
-                    pool_t[start + m] = pool_t[old + m]
-                    pool_c[start + m] = pool_c[old + m]
-                if cap[c] > 0:  # the old block goes on its class's free list
-                    old_cls = size_class(cap[c])
-                    pool_t[old] = free_head[old_cls]
-                    free_head[old_cls] = old
-                i = start + (i - old)
-                head[c] = start
-                cap[c] = new_cap
-                end = start + size[c]
-            for m in range(end, i, -1):
-                pool_t[m] = pool_t[m - 1]
-                pool_c[m] = pool_c[m - 1]
-            pool_t[i] = t
-            pool_c[i] = delta
-            size[c] += 1
-
-
-@jit
-def touched_size(
-    size: IntArray, conf_ptr: IntArray, conf_idx: Int32Array, resources: IntArray
-) -> float:  # pragma: no cover - compiled
-    """Mean length of the lists that blocking ``resources`` changes (every 8th step)."""
-    total = 0
-    n = 0
-    for k in range(0, resources.shape[0], 8):
-        r = resources[k]
-        for j in range(conf_ptr[r], conf_ptr[r + 1]):
-            total += size[conf_idx[j]]
-            n += 1
-    return total / n if n else 0.0
-
-
-@jit
 def _grow_to(
     c: int,
     need: int,
@@ -329,6 +237,71 @@ def _grow_to(
         free_head[old_cls] = old
     head[c] = start
     cap[c] = new_cap
+
+
+@jit
+def apply(
+    head: IntArray,
+    size: IntArray,
+    cap: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    top: IntArray,
+    free_head: IntArray,
+    conf_ptr: IntArray,
+    conf_idx: Int32Array,
+    times: IntArray,
+    resources: IntArray,
+    delta: int,
+    now: int,
+) -> None:  # pragma: no cover - compiled
+    """Add ``delta`` (+1 allocate, -1 release) to the block counts of a trajectory.
+
+    Using ``resources[k]`` at ``times[k]`` blocks every resource conflicting with it at that
+    step. The caller guarantees room at the top of the pool (see :func:`demand`).
+    """
+    for k in range(resources.shape[0]):
+        r = resources[k]
+        t = times[k]
+        for j in range(conf_ptr[r], conf_ptr[r + 1]):
+            c = conf_idx[j]
+            i = lower_bound(head, size, pool_t, c, t)
+            end = head[c] + size[c]
+            if i < end and pool_t[i] == t:
+                pool_c[i] += delta
+                if pool_c[i] == 0:  # remove the entry
+                    for m in range(i, end - 1):
+                        pool_t[m] = pool_t[m + 1]
+                        pool_c[m] = pool_c[m + 1]
+                    size[c] -= 1
+                continue
+            if delta < 0:  # pragma: no cover - releasing what is not held
+                continue
+            if size[c] == cap[c]:  # full: drop the steps before now, else move the list
+                _grow_to(c, size[c] + 1, head, size, cap, pool_t, pool_c, top, free_head, now)
+                i = lower_bound(head, size, pool_t, c, t)
+                end = head[c] + size[c]
+            for m in range(end, i, -1):
+                pool_t[m] = pool_t[m - 1]
+                pool_c[m] = pool_c[m - 1]
+            pool_t[i] = t
+            pool_c[i] = delta
+            size[c] += 1
+
+
+@jit
+def touched_size(
+    size: IntArray, conf_ptr: IntArray, conf_idx: Int32Array, resources: IntArray
+) -> float:  # pragma: no cover - compiled
+    """Mean length of the lists that blocking ``resources`` changes (every 8th step)."""
+    total = 0
+    n = 0
+    for k in range(0, resources.shape[0], 8):
+        r = resources[k]
+        for j in range(conf_ptr[r], conf_ptr[r + 1]):
+            total += size[conf_idx[j]]
+            n += 1
+    return total / n if n else 0.0
 
 
 @jit
