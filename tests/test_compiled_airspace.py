@@ -60,10 +60,15 @@ def test_random_allocate_release_advance(seed, hover, merge):
             since = now + int(rng.integers(0, 4)) if rng.random() < 0.5 else None
             ref.release(op, since=since)  # with since: the steps before it stay in use
             fast.release(op, since=since)
-        else:
+        elif action < 0.98:
             now += int(rng.integers(1, 4))
             ref.advance(now)
             fast.advance(now)
+        else:  # empty both (the fast one keeps its pool and reuses it)
+            ref.clear()
+            fast.clear()
+            assert not fast.operations
+            assert fast.store.entries() == 0
     same_state(ref, fast, now + 20)
     assert ref.in_use_between(now - 3, now + 20) == fast.in_use_between(now - 3, now + 20)
     for t in range(now, now + 20):

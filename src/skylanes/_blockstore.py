@@ -612,6 +612,14 @@ class BlockStore:
             self.now,
         )
 
+    def clear(self) -> None:
+        """Empty every list; the pool is kept (its pages stay committed) and reused."""
+        self.head[:] = 0
+        self.size[:] = 0
+        self.cap[:] = 0
+        self.free_head[:] = -1
+        self.top[0] = 0
+
     def advance(self, now: int) -> None:
         """Steps before ``now`` no longer matter; lists drop them when they next grow."""
         self.now = now

@@ -145,6 +145,29 @@ class Airspace:
         self._copy_blocks_to(other)
         return other
 
+    def clear(self) -> None:
+        """Forget every operation and free every step at once; ``now`` stays.
+
+        Steps kept in use by a release with ``since`` are freed too. An airspace used as
+        a scratch (the service's overlay of decided allocations) is emptied and used again
+        instead of being made anew.
+
+        Examples
+        --------
+        >>> from skylanes.graph import build_unit_graph, load_map
+        >>> from skylanes.trajectory import Trajectory
+        >>> air = Airspace(build_unit_graph(load_map("grid:1x3:10"), d=10))
+        >>> air.allocate("a", Trajectory(0, [0, 1, 2]))
+        >>> air.clear()
+        >>> air.n_operations, air.available(0, 0)
+        (0, True)
+        """
+        self._use.clear()
+        self._block.clear()
+        self._ops.clear()
+        self._trajectories.clear()
+        self._landings.clear()
+
     def holdings(self, operation_id: str) -> list[tuple[int, int]]:
         """The ``(step, resource)`` pairs that ``operation_id`` holds (from ``now`` on)."""
         if operation_id not in self._ops:
@@ -422,6 +445,16 @@ class CompiledAirspace(Airspace):
         self.store = BlockStore(unit.n_resources)
         self.store.now = self._now
         self._residual: dict[str, Held] = {}  # released in flight: steps still in use
+
+    def clear(self) -> None:
+        """Release every operation at once (see :meth:`Airspace.clear`).
+
+        The block store is emptied in place: its pool keeps the memory it has touched, so
+        the next allocations cost no page faults.
+        """
+        super().clear()
+        self._residual.clear()
+        self.store.clear()
 
     def block_count(self, resource: int, t: int) -> int:
         """How many resources in use at ``t`` conflict with ``resource``."""

@@ -303,7 +303,9 @@ class Uss:
         """Apply the decided allocations, drop the past (under the lock alone); the present."""
         decided = self._overlay.trajectories()
         if decided:
-            self._overlay = self._new_overlay()
+            # emptied in place, not made anew: a fresh store's first allocation pays for
+            # its pages (about 1.6 ms on the Miami map, against 0.06 ms reused)
+            self._overlay.clear()
             for op, trajectory in decided.items():
                 # checked against the airspace and the overlay when it was decided, and
                 # the airspace has changed since only by applying the overlay
