@@ -106,3 +106,30 @@ def test_merged_allocation_equals_shifted(seed):
             assert (a[keep_a] == b[keep_b]).all() and (ca[keep_a] == cb[keep_b]).all()
             for t in range(now, now + 200, 7):
                 assert stores[0].count(r, t) == stores[1].count(r, t)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    st.lists(st.tuples(st.integers(0, N - 1), st.integers(0, 60)), max_size=120),
+    st.lists(st.integers(0, 70), min_size=1, max_size=12),
+)
+def test_lookups_from_a_hint_equal_the_full_searches(entries, steps):
+    """Queries at later and later steps, each searched on from where the last one ended."""
+    store = bs.BlockStore(N, reserve=64)
+    for r, t in entries:
+        store.add(CONF_PTR, CONF_IDX, np.array([t]), np.array([r]), +1)
+    args = (store.head, store.size, store.pool_t)
+    for r in range(N):
+        i = int(store.head[r])  # the list's start is a valid hint for any step
+        j = k = i
+        free = -1
+        for t in sorted(steps):
+            i = bs.lower_bound_from(*args, r, t, i)
+            assert i == bs.lower_bound(*args, r, t)
+            # (next_free's hint holds for steps from the free one on, as the planner asks)
+            free, j = bs.next_free_from(*args, r, max(t, free), j)
+            assert free == bs.next_free(*args, r, t)
+            assert j == bs.lower_bound(*args, r, free)  # a valid hint for what follows
+            w_end, iid, k = bs.interval_at_from(*args, r, t, k)
+            assert (w_end, iid) == bs.interval_at(*args, r, t)
+            assert k == bs.lower_bound(*args, r, t)

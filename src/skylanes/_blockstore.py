@@ -97,6 +97,73 @@ def lower_bound(
 
 
 @jit
+def lower_bound_from(
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int, i: int
+) -> int:  # pragma: no cover - compiled
+    """:func:`lower_bound` of ``r`` at ``t``, searched forward from pool index ``i``.
+
+    ``i`` must lie in ``[head[r], lower_bound(r, t)]`` (every entry of ``r`` before it is
+    earlier than ``t``), such as the answer of an earlier query at a step ``<= t``. The
+    search gallops from ``i`` (1, 2, 4, ... entries) and ends in a binary search: a few
+    probes near ``i`` when ``t`` moves on a little, as it does along a search's loop of
+    later departures, instead of a binary search over the whole list.
+    """
+    end = head[r] + size[r]
+    if i >= end or pool_t[i] >= t:
+        return i
+    lo = i  # pool_t[lo] < t
+    step = 1
+    hi = lo + 1
+    while hi < end and pool_t[hi] < t:
+        lo = hi
+        step *= 2
+        hi = lo + step
+    hi = min(hi, end)
+    lo += 1
+    while lo < hi:  # the answer lies in [lo, hi]
+        mid = (lo + hi) >> 1
+        if pool_t[mid] < t:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@jit
+def next_free_from(
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int, i: int
+) -> tuple[int, int]:  # pragma: no cover - compiled
+    """:func:`next_free` searched from hint ``i`` (as :func:`lower_bound_from`).
+
+    Returns ``(step, hint)``: the first step ``>= t`` at which ``r`` is available, and
+    a hint for a later query (the index of the first entry at or after that step).
+    """
+    i = lower_bound_from(head, size, pool_t, r, t, i)
+    end = head[r] + size[r]
+    cur = t
+    while i < end and pool_t[i] == cur:
+        cur += 1
+        i += 1
+    return cur, i
+
+
+@jit
+def interval_at_from(
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int, i: int
+) -> tuple[int, int, int]:  # pragma: no cover - compiled
+    """:func:`interval_at` searched from hint ``i``: ``(w_end, iid, hint)``."""
+    i = lower_bound_from(head, size, pool_t, r, t, i)
+    first = head[r]
+    end = first + size[r]
+    before = pool_t[i - 1] + 1 if i > first else -BIG + 1
+    if i < end and pool_t[i] == t:
+        if i > first and pool_t[i - 1] == t - 1:
+            return t, -(t + 2), i
+        return t, before, i
+    return (pool_t[i] if i < end else BIG), before, i
+
+
+@jit
 def count_at(
     head: IntArray, size: IntArray, pool_t: Pool, pool_c: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled

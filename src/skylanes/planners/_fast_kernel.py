@@ -14,7 +14,16 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from skylanes._blockstore import BIG, Pool, count_at, interval_at, next_blocked, next_free
+from skylanes._blockstore import (
+    BIG,
+    Pool,
+    count_at,
+    interval_at,
+    interval_at_from,
+    lower_bound,
+    next_blocked,
+    next_free_from,
+)
 from skylanes._numba import jit
 from skylanes.graph.hops import HOP_UNREACHABLE
 
@@ -499,8 +508,12 @@ def search(
                 if hlb[g, u] >= BIG:
                     continue
                 tau = t
+                # the departures tried along this edge only get later: each lookup
+                # searches on from where the previous one ended (ie, iu)
+                ie = lower_bound(head, size, pool_t, e, t)
+                iu = -1
                 while True:
-                    tau = next_free(head, size, pool_t, e, tau)
+                    tau, ie = next_free_from(head, size, pool_t, e, tau, ie)
                     if tau > tau_max:
                         if tau > tau_c:
                             status_flags |= 1
@@ -535,7 +548,9 @@ def search(
                         break
                     # the hover interval at the arrival (as when it comes out of the queue)
                     a = tau + 1
-                    a_end, a_iid = interval_at(head, size, pool_t, hu, a)
+                    if iu < 0:
+                        iu = lower_bound(head, size, pool_t, hu, a)
+                    a_end, a_iid, iu = interval_at_from(head, size, pool_t, hu, a, iu)
                     free_a = a_end > a
                     # dominated already by a label settled there (see the bag scan above)?
                     cell_u = bag_head[g * n_vertices + u]
