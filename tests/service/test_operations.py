@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import TYPE_CHECKING, Any
 
 import pytest
@@ -310,6 +311,55 @@ def test_an_approval_does_not_wait_for_a_search_in_progress(uss: Harness):
         trajectories[b].t0,
         trajectories[b].vertices.tolist(),
     )
+
+
+def test_a_request_plans_while_another_is_decided(db_url: str, grid_unit: Any, monkeypatch):
+    """Deciding needs no planner slot: with one slot, a second draft runs meanwhile."""
+    import threading
+
+    from skylanes.service import core
+
+    from .conftest import FakeClock, add_operators, start_uss
+
+    real_plan = core.fast_plan
+    drafts = []
+
+    def spy(*args, **kwargs):
+        answer = real_plan(*args, **kwargs)
+        drafts.append(answer.operation_id)
+        return answer
+
+    monkeypatch.setattr(core, "fast_plan", spy)
+    keys = add_operators(db_url, {"alice": "operator", "bob": "operator"})
+    with start_uss(db_url, grid_unit, FakeClock(), planning_threads=1) as client:
+        state = client.app.state.uss
+        answers: dict[str, Any] = {}
+
+        def post(who: str, route: list[list[int]]) -> None:
+            body = {"waypoint_groups": route, "earliest_departure": 12}
+            auth = {"Authorization": f"Bearer {keys[who]}"}
+            answers[who] = client.post("/v1/operations", json=body, headers=auth)
+
+        threads = [
+            threading.Thread(target=post, args=("alice", [[0], [15]])),
+            threading.Thread(target=post, args=("bob", [[3], [12]])),
+        ]
+        with state._decide:  # every decision waits here
+            threads[0].start()
+            deadline = time.monotonic() + 5
+            while len(drafts) < 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            threads[1].start()
+            while len(drafts) < 2 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            planned_meanwhile = len(drafts) == 2
+            decided_meanwhile = bool(answers)
+        for t in threads:
+            t.join(10)
+    assert planned_meanwhile, "the second request could not plan while the first waited"
+    assert not decided_meanwhile
+    assert answers["alice"].status_code == 201, answers["alice"].text
+    assert answers["bob"].status_code == 201, answers["bob"].text
 
 
 @pytest.mark.parametrize("exact", [False, True])

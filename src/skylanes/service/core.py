@@ -459,9 +459,12 @@ class Uss:
         spent = 0.0
         for _ in range(REDRAFTS + 1 if draft is not None else 0):
             applied = self._applied
-            with self._planners, self.lock.shared():
+            with self._planner_slot() as free_slot, self.lock.shared():
                 t0 = time.perf_counter()
-                answer = draft()  # type: ignore[misc]
+                try:
+                    answer = draft()  # type: ignore[misc]
+                finally:  # planned: the next request may plan while this one is decided
+                    free_slot()
                 verdict = self._decide_draft(op, answer) if answer.approved else FITS
                 if verdict == FITS and answer.approved:
                     self._pending[op] = actor.id
@@ -557,21 +560,40 @@ class Uss:
         assert queued.row is not None
         return queued.row
 
+    @contextlib.contextmanager
+    def _planner_slot(self) -> Iterator[Callable[[], None]]:
+        """Hold one of the ``planning_threads`` slots; the yielded ``free()`` ends it early."""
+        self._planners.acquire()
+        held = [True]
+
+        def free() -> None:
+            if held[0]:
+                held[0] = False
+                self._planners.release()
+
+        try:
+            yield free
+        finally:
+            free()
+
     def _decide_draft(self, op: str, plan: Plan | Rejection) -> int:
         """Allocate a drafted plan in the overlay if it still fits (lock held shared).
 
         It fits if every resource is available in the airspace (which nobody changes while
-        the lock is held shared) and in the overlay (which only this lock changes).
+        the lock is held shared, so this is checked beside other requests) and in the
+        overlay (which only the commit lock changes, so this is checked under it).
         Returns :data:`FITS`, :data:`MEETS_OVERLAY` or :data:`MEETS_AIRSPACE`.
         """
         trajectory = plan.trajectory  # type: ignore[union-attr]
-        with self._decide:
-            try:
-                if not self.airspace.fits(trajectory):
-                    return MEETS_AIRSPACE
-                return FITS if self._overlay.try_allocate(op, trajectory) else MEETS_OVERLAY
-            except InvalidRequestError:  # it takes off before the present step now
+        try:
+            # (planned on this airspace under the same hold of the lock, the plan fits it
+            # by construction: checked all the same, independently of the planner)
+            if not self.airspace.fits(trajectory):
                 return MEETS_AIRSPACE
+            with self._decide:
+                return FITS if self._overlay.try_allocate(op, trajectory) else MEETS_OVERLAY
+        except InvalidRequestError:  # it takes off before the present step now
+            return MEETS_AIRSPACE
 
     def _await_applied(self, applied: int, timeout: float = 1.0) -> bool:
         """Wait until the overlay of count ``applied`` is in the airspace; ``False`` on timeout.
