@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from skylanes._numba import jit
+from skylanes._numba import jit, jit_inline
 from skylanes.errors import InvalidRequestError, SkylanesError
 
 IntArray = npt.NDArray[np.int64]
@@ -80,7 +80,7 @@ def _reserve(n: int, at_least: int = 0) -> Pool:
     return np.zeros(max(at_least, min(n, _EAGER_MAX)), dtype=np.int32)
 
 
-@jit
+@jit_inline
 def lower_bound(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
@@ -96,7 +96,7 @@ def lower_bound(
     return int(lo)
 
 
-@jit
+@jit_inline
 def lower_bound_from(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int, i: int
 ) -> int:  # pragma: no cover - compiled
@@ -129,7 +129,7 @@ def lower_bound_from(
     return lo
 
 
-@jit
+@jit_inline
 def next_free_from(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int, i: int
 ) -> tuple[int, int]:  # pragma: no cover - compiled
@@ -147,7 +147,7 @@ def next_free_from(
     return cur, i
 
 
-@jit
+@jit_inline
 def interval_at_from(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int, i: int
 ) -> tuple[int, int, int]:  # pragma: no cover - compiled
@@ -163,7 +163,7 @@ def interval_at_from(
     return (pool_t[i] if i < end else BIG), before, i
 
 
-@jit
+@jit_inline
 def count_at(
     head: IntArray, size: IntArray, pool_t: Pool, pool_c: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
@@ -174,7 +174,7 @@ def count_at(
     return 0
 
 
-@jit
+@jit_inline
 def next_blocked(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
@@ -185,7 +185,7 @@ def next_blocked(
     return BIG
 
 
-@jit
+@jit_inline
 def next_free(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
@@ -199,7 +199,7 @@ def next_free(
     return cur
 
 
-@jit
+@jit_inline
 def prev_blocked(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
@@ -210,7 +210,7 @@ def prev_blocked(
     return -BIG
 
 
-@jit
+@jit_inline
 def interval_at(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> tuple[int, int]:  # pragma: no cover - compiled
@@ -248,7 +248,7 @@ def demand(
     return total
 
 
-@jit
+@jit_inline
 def size_class(cap: int) -> int:  # pragma: no cover - compiled
     """The class ``k`` of a block of ``cap = 4 << k`` entries."""
     k = 0

@@ -24,7 +24,7 @@ from skylanes._blockstore import (
     next_blocked,
     next_free_from,
 )
-from skylanes._numba import jit
+from skylanes._numba import borrowed, jit, jit_inline
 from skylanes.graph.hops import HOP_UNREACHABLE
 
 IntArray = npt.NDArray[np.int64]
@@ -42,14 +42,14 @@ UNSET = -(1 << 62)
 """``WEND`` of a label whose hover interval is found when it comes out of the queue."""
 
 
-@jit
+@jit_inline
 def _grow(table: IntArray) -> IntArray:  # pragma: no cover - compiled
     out = np.empty((2 * table.shape[0], table.shape[1]), dtype=np.int64)
     out[: table.shape[0]] = table
     return out
 
 
-@jit
+@jit_inline
 def _new_label(
     table: IntArray,
     n: int,
@@ -64,25 +64,23 @@ def _new_label(
     ground: int,
     refs: IntArray,
     f: int,
-) -> IntArray:  # pragma: no cover - compiled
-    """Append label ``n`` (growing the table if needed) and push it on the stack of key ``f``.
+) -> None:  # pragma: no cover - compiled
+    """Write label ``n`` and push it on the stack of key ``f``.
 
-    Each key's labels form a stack (last in, first out) linked through ``NQ``.
+    The caller makes room first (:func:`_room`). Each key's labels form a stack (last in,
+    first out) linked through ``NQ``.
     """
-    if n == table.shape[0]:
-        table = _grow(table)
     table[n, LAY], table[n, VER], table[n, TIM], table[n, PAR] = layer, v, t, parent
     table[n, KIND], table[n, DEP], table[n, GND] = kind, dep, ground
-    table[n, NQ] = -1
     table[n, WEND] = UNSET
-    table[n, REF:] = refs
+    for c in range(refs.shape[0]):
+        table[n, REF + c] = refs[c]
     slot = f - t_s
     table[n, NQ] = q_head[slot]
     q_head[slot] = n
-    return table
 
 
-@jit
+@jit_inline
 def _dominated(
     table: IntArray,
     b: int,
@@ -112,7 +110,7 @@ def _dominated(
     return False
 
 
-@jit
+@jit_inline
 def _hopeless(
     g: int,
     v: int,
@@ -323,11 +321,23 @@ def search(
     k = group_ptr.shape[0] - 1
     m = mf_start.shape[0]
     width = max(m, 1)
-    if table.shape[0] == 0:
-        table = np.empty((1024, REF + width), dtype=np.int64)
+    # The loops below work on views that hold no reference (skylanes._numba.borrowed):
+    # the helpers inlined there bind their arrays at every call, and each binding of a
+    # counted array costs two atomic instructions. The arguments live until this returns;
+    # the arrays made here are owned by the *_own names, used again at the end.
+    out_ptr, out_edge, edge_dst = borrowed(out_ptr), borrowed(out_edge), borrowed(edge_dst)
+    head, size, pool_t, pool_c = borrowed(head), borrowed(size), borrowed(pool_t), borrowed(pool_c)
+    group_ptr, group_v = borrowed(group_ptr), borrowed(group_v)
+    dwell_steps, dwell_ground = borrowed(dwell_steps), borrowed(dwell_ground)
+    mf_start, mf_end, mf_steps = borrowed(mf_start), borrowed(mf_end), borrowed(mf_steps)
+    deadline, bag_head = borrowed(deadline), borrowed(bag_head)
+    hlb, hnext = borrowed(hlb), borrowed(hnext)
+    table_own = table if table.shape[0] else np.empty((1024, REF + width), dtype=np.int64)
+    table = borrowed(table_own)
     n = 0
     span = t_end - t_s + 2
-    q_head = np.full(span, -1, dtype=np.int64)
+    q_own = np.full(span, -1, dtype=np.int64)
+    q_head = borrowed(q_own)
     starts = np.zeros(k, dtype=np.bool_)  # a MaxFlight clock starts at the group
     for c in range(m):
         starts[mf_start[c]] = True
@@ -337,7 +347,9 @@ def search(
     status_flags = 0  # bit 1: a claim failed its constraints; bit 2: the horizon cut a move
     min_cut = BIG  # the least key of a label the constraints cut (see fast_plan's exact)
     goal = -1
-    cur = np.empty(width, dtype=np.int64)
+    refs_own = np.empty((2, width), dtype=np.int64)
+    cur = borrowed(refs_own[0])  # the refs of a label being made
+    mine = borrowed(refs_own[1])  # the refs of the label taken from the queue
 
     # -- seeds: the start group --------------------------------------------------------
     s0 = dwell_steps[0]
@@ -356,7 +368,10 @@ def search(
             continue
         kd = GROUND if skylanes else START
         gr = 1 if dwell_ground[0] else 0
-        table = _new_label(table, n, q_head, t_s, 0, v, t_s + s0, -1, kd, t_s, gr, cur, f)
+        if n == table.shape[0]:
+            table_own = _grow(table)
+            table = borrowed(table_own)
+        _new_label(table, n, q_head, t_s, 0, v, t_s + s0, -1, kd, t_s, gr, cur, f)
         n += 1
 
     # -- the queue, in time order ------------------------------------------------------
@@ -380,7 +395,9 @@ def search(
             # first, holds each interval's labels in one run: scan only the current run.
             # (The seed on the ground, the oldest label of its cell, has its own id.)
             cell = g * n_vertices + v
-            if _dominated(table, bag_head[cell], iid, t, table[lab, REF:], m, pareto):
+            for c in range(width):
+                mine[c] = table[lab, REF + c]
+            if _dominated(table, bag_head[cell], iid, t, mine, m, pareto):
                 continue
             table[lab, IVAL] = iid
             table[lab, NBAG] = bag_head[cell]
@@ -458,7 +475,10 @@ def search(
                             status_flags |= 1
                             min_cut = min(min_cut, tau + hlb[g1, v])
                             break
-                        table = _new_label(
+                        if n == table.shape[0]:
+                            table_own = _grow(table)
+                            table = borrowed(table_own)
+                        _new_label(
                             table,
                             n,
                             q_head,
@@ -538,9 +558,10 @@ def search(
                         min_cut = min(min_cut, f)
                         break
                     if not hover_reserved:
-                        table = _new_label(
-                            table, n, q_head, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur, f
-                        )
+                        if n == table.shape[0]:
+                            table_own = _grow(table)
+                            table = borrowed(table_own)
+                        _new_label(table, n, q_head, t_s, g, u, tau + 1, lab, MOVE, tau, 0, cur, f)
                         n += 1
                         if each_departure and n < max_labels:
                             tau += 1
@@ -555,9 +576,10 @@ def search(
                     # dominated already by a label settled there (see the bag scan above)?
                     cell_u = bag_head[g * n_vertices + u]
                     if not _dominated(table, cell_u, a_iid, a, cur, m, pareto):
-                        table = _new_label(
-                            table, n, q_head, t_s, g, u, a, lab, MOVE, tau, 0, cur, f
-                        )
+                        if n == table.shape[0]:
+                            table_own = _grow(table)
+                            table = borrowed(table_own)
+                        _new_label(table, n, q_head, t_s, g, u, a, lab, MOVE, tau, 0, cur, f)
                         table[n, WEND] = a_end
                         table[n, IVAL] = a_iid
                         n += 1
@@ -588,7 +610,10 @@ def search(
         status = HORIZON
     else:
         status = NO_PATH
-    return status, goal, table[:n], table, min_cut
+    # the owners of the views made here are used last here, so they live until now
+    q_own[0] = -1
+    refs_own[0, 0] = BIG
+    return status, goal, table_own[:n], table_own, min_cut
 
 
 @jit
