@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from skylanes._numba import jit, jit_inline
+from skylanes._numba import borrowed, jit, jit_inline
 from skylanes.errors import InvalidRequestError, SkylanesError
 
 IntArray = npt.NDArray[np.int64]
@@ -327,6 +327,11 @@ def apply(
     Using ``resources[k]`` at ``times[k]`` blocks every resource conflicting with it at that
     step. The caller guarantees room at the top of the pool (see :func:`demand`).
     """
+    # (views without reference counts: see skylanes._numba.borrowed)
+    head, size, cap, top = borrowed(head), borrowed(size), borrowed(cap), borrowed(top)
+    pool_t, pool_c, free_head = borrowed(pool_t), borrowed(pool_c), borrowed(free_head)
+    conf_ptr, conf_idx = borrowed(conf_ptr), borrowed(conf_idx)
+    times, resources = borrowed(times), borrowed(resources)
     for k in range(resources.shape[0]):
         r = resources[k]
         t = times[k]
@@ -393,6 +398,11 @@ def allocate_merged(
     ``O(tail)`` per step. It pays off when the lists are long (an airspace planned an
     hour ahead); for short ones the sort costs more than the shifts it saves.
     """
+    # (views without reference counts: see skylanes._numba.borrowed)
+    head, size, cap, top = borrowed(head), borrowed(size), borrowed(cap), borrowed(top)
+    pool_t, pool_c, free_head = borrowed(pool_t), borrowed(pool_c), borrowed(free_head)
+    conf_ptr, conf_idx = borrowed(conf_ptr), borrowed(conf_idx)
+    times, resources = borrowed(times), borrowed(resources)
     n_pairs = 0
     for k in range(resources.shape[0]):
         r = resources[k]
@@ -475,6 +485,8 @@ def live_entries(
     head: IntArray, size: IntArray, pool_t: Pool, now: int
 ) -> int:  # pragma: no cover - compiled
     """Number of entries at steps ``>= now``."""
+    # (views without reference counts: see skylanes._numba.borrowed)
+    head, size, pool_t = borrowed(head), borrowed(size), borrowed(pool_t)
     total = 0
     for r in range(head.shape[0]):
         total += head[r] + size[r] - lower_bound(head, size, pool_t, r, now)
@@ -702,6 +714,9 @@ def first_blocked(
     resources: IntArray,
 ) -> int:  # pragma: no cover - compiled
     """Index of the first ``(times[k], resources[k])`` that is blocked, or -1."""
+    # (views without reference counts: see skylanes._numba.borrowed)
+    head, size, pool_t, pool_c = borrowed(head), borrowed(size), borrowed(pool_t), borrowed(pool_c)
+    times, resources = borrowed(times), borrowed(resources)
     for k in range(resources.shape[0]):
         if count_at(head, size, pool_t, pool_c, resources[k], times[k]) > 0:
             return k
