@@ -47,6 +47,8 @@ from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import InvalidRequestError, SkylanesError
 from skylanes.planners.fast import fast_plan, hop_table_of
 from skylanes.planners.validate import validate_path
+from skylanes.plans import Plan
+from skylanes.requests import GroupRequest, MaxFlight
 from skylanes.service import crud
 from skylanes.service._locks import SharedLock
 from skylanes.service._writer import WriterLock
@@ -60,8 +62,7 @@ if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
 
     from skylanes.graph.unit import UnitGraph
-    from skylanes.plans import Plan, Rejection
-    from skylanes.requests import GroupRequest
+    from skylanes.plans import Rejection
     from skylanes.service.db import OperationRow
     from skylanes.service.settings import ServiceSettings
 
@@ -206,6 +207,7 @@ class Uss:
         try:
             self.epoch = self._check_meta()
             hop_table_of(unit)  # the planner's lower bounds, built before the first request
+            self._warm_up()
             self.airspace = self._rebuild()
             self._overlay = self._new_overlay()
         except BaseException:
@@ -290,6 +292,29 @@ class Uss:
         self.metrics.in_airspace.set(air.n_operations)
         logger.info("airspace rebuilt from storage: %d operations in flight", len(rows))
         return air
+
+    def _warm_up(self) -> None:
+        """Plan, allocate and release one flight on a scratch airspace, before serving.
+
+        The first call of each compiled kernel loads it from numba's cache (tens of
+        milliseconds each); made here, it does not fall on the first requests. Nothing of
+        it reaches the airspace or storage.
+        """
+        u = self.unit
+        if u.n_edges == 0:
+            return
+        a, b = int(u.edge_src[0]), int(u.edge_dst[0])
+        request = GroupRequest(((a,), (b,)), 1, (MaxFlight(0, 1, 8),), operation_id="warm-up")
+        for merge in (False, True):  # both ways of allocating (see BlockStore.merge)
+            scratch = CompiledAirspace(u, hover=self.settings.hover)
+            scratch.store.merge = merge
+            plan = fast_plan(
+                scratch, request, semantics=self.settings.semantics, exact=self.settings.exact
+            )
+            if isinstance(plan, Plan):
+                scratch.fits(plan.trajectory)
+                scratch.release(request.operation_id)
+        logger.debug("compiled kernels loaded")
 
     def _new_overlay(self) -> CompiledAirspace:
         return CompiledAirspace(self.unit, hover=self.settings.hover, now=self.airspace.now)
