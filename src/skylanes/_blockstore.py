@@ -257,10 +257,43 @@ def size_class(cap: int) -> int:  # pragma: no cover - compiled
     return k
 
 
+@jit_inline
+def _side(
+    c: int,
+    added: int,
+    before: int,
+    after: int,
+    base: IntArray,
+    head: IntArray,
+    size: IntArray,
+    cap: IntArray,
+) -> int:  # pragma: no cover - compiled
+    """Which entries of list ``c`` to shift by ``added`` to open a gap in it.
+
+    ``before`` entries lie before the gap and ``after`` after it. Returns -1 to shift
+    those before toward the block's start, +1 to shift those after toward its end (the
+    fewer, where the block has room on that side), 0 if neither side has room.
+    """
+    front = head[c] - base[c]
+    back = base[c] + cap[c] - head[c] - size[c]
+    if before <= after:
+        if front >= added:
+            return -1
+        if back >= added:
+            return 1
+    else:
+        if back >= added:
+            return 1
+        if front >= added:
+            return -1
+    return 0
+
+
 @jit
 def _grow_to(
     c: int,
-    need: int,
+    added: int,
+    base: IntArray,
     head: IntArray,
     size: IntArray,
     cap: IntArray,
@@ -270,19 +303,26 @@ def _grow_to(
     free_head: IntArray,
     now: int,
 ) -> None:  # pragma: no cover - compiled
-    """Make room for ``need`` entries in list ``c``: drop its stale steps, else move it."""
-    if need <= cap[c]:
-        return
-    h = head[c]
-    end = h + size[c]
-    stale = lower_bound(head, size, pool_t, c, now) - h
-    if stale > 0:  # drop the steps before now
-        for m in range(h, end - stale):
-            pool_t[m] = pool_t[m + stale]
-            pool_c[m] = pool_c[m + stale]
+    """Make room for ``added`` more entries on one side of list ``c``.
+
+    First its steps before ``now`` are dropped (the list's start moves on: nothing is
+    copied). If its block then holds them all but neither side has the room, the list is
+    packed to the block's start; if not, it moves into a block twice as large (or more),
+    placed with half the room before it and at least ``added`` after it, and the old
+    block goes on its class's free list.
+    """
+    stale = lower_bound(head, size, pool_t, c, now) - head[c]
+    if stale > 0:
+        head[c] += stale
         size[c] -= stale
-        need -= stale
+    need = size[c] + added
     if need <= cap[c]:
+        if head[c] - base[c] < added and base[c] + cap[c] - head[c] - size[c] < added:
+            h, b = head[c], base[c]
+            for m in range(size[c]):
+                pool_t[b + m] = pool_t[h + m]
+                pool_c[b + m] = pool_c[h + m]
+            head[c] = b
         return
     new_cap = 4 if cap[c] == 0 else 2 * cap[c]
     while new_cap < need:
@@ -294,20 +334,23 @@ def _grow_to(
     else:
         start = top[0]
         top[0] = start + new_cap
+    front = min((new_cap - size[c]) // 2, new_cap - need)
     old = head[c]
     for m in range(size[c]):
-        pool_t[start + m] = pool_t[old + m]
-        pool_c[start + m] = pool_c[old + m]
+        pool_t[start + front + m] = pool_t[old + m]
+        pool_c[start + front + m] = pool_c[old + m]
     if cap[c] > 0:  # the old block goes on its class's free list
         old_cls = size_class(cap[c])
-        pool_t[old] = free_head[old_cls]
-        free_head[old_cls] = old
-    head[c] = start
+        pool_t[base[c]] = free_head[old_cls]
+        free_head[old_cls] = base[c]
+    base[c] = start
+    head[c] = start + front
     cap[c] = new_cap
 
 
 @jit
 def apply(
+    base: IntArray,
     head: IntArray,
     size: IntArray,
     cap: IntArray,
@@ -325,11 +368,14 @@ def apply(
     """Add ``delta`` (+1 allocate, -1 release) to the block counts of a trajectory.
 
     Using ``resources[k]`` at ``times[k]`` blocks every resource conflicting with it at that
-    step. The caller guarantees room at the top of the pool (see :func:`demand`).
+    step. A new entry opens a gap by shifting the entries on its shorter side (where its
+    block has room), a removed one closes its gap the same way. The caller guarantees room
+    at the top of the pool (see :func:`demand`).
     """
     # (views without reference counts: see skylanes._numba.borrowed)
-    head, size, cap, top = borrowed(head), borrowed(size), borrowed(cap), borrowed(top)
-    pool_t, pool_c, free_head = borrowed(pool_t), borrowed(pool_c), borrowed(free_head)
+    base, head, size, cap = borrowed(base), borrowed(head), borrowed(size), borrowed(cap)
+    pool_t, pool_c = borrowed(pool_t), borrowed(pool_c)
+    top, free_head = borrowed(top), borrowed(free_head)
     conf_ptr, conf_idx = borrowed(conf_ptr), borrowed(conf_idx)
     times, resources = borrowed(times), borrowed(resources)
     for k in range(resources.shape[0]):
@@ -338,24 +384,41 @@ def apply(
         for j in range(conf_ptr[r], conf_ptr[r + 1]):
             c = conf_idx[j]
             i = lower_bound(head, size, pool_t, c, t)
-            end = head[c] + size[c]
+            h = head[c]
+            end = h + size[c]
             if i < end and pool_t[i] == t:
                 pool_c[i] += delta
-                if pool_c[i] == 0:  # remove the entry
-                    for m in range(i, end - 1):
-                        pool_t[m] = pool_t[m + 1]
-                        pool_c[m] = pool_c[m + 1]
+                if pool_c[i] == 0:  # remove the entry, shifting the shorter side over it
+                    if i - h < end - 1 - i:
+                        for m in range(i, h, -1):
+                            pool_t[m] = pool_t[m - 1]
+                            pool_c[m] = pool_c[m - 1]
+                        head[c] = h + 1
+                    else:
+                        for m in range(i, end - 1):
+                            pool_t[m] = pool_t[m + 1]
+                            pool_c[m] = pool_c[m + 1]
                     size[c] -= 1
                 continue
             if delta < 0:  # pragma: no cover - releasing what is not held
                 continue
-            if size[c] == cap[c]:  # full: drop the steps before now, else move the list
-                _grow_to(c, size[c] + 1, head, size, cap, pool_t, pool_c, top, free_head, now)
+            side = _side(c, 1, i - h, end - i, base, head, size, cap)
+            if side == 0:  # no room: drop the steps before now, else move the list
+                _grow_to(c, 1, base, head, size, cap, pool_t, pool_c, top, free_head, now)
                 i = lower_bound(head, size, pool_t, c, t)
-                end = head[c] + size[c]
-            for m in range(end, i, -1):
-                pool_t[m] = pool_t[m - 1]
-                pool_c[m] = pool_c[m - 1]
+                h = head[c]
+                end = h + size[c]
+                side = _side(c, 1, i - h, end - i, base, head, size, cap)
+            if side < 0:
+                for m in range(h - 1, i - 1):
+                    pool_t[m] = pool_t[m + 1]
+                    pool_c[m] = pool_c[m + 1]
+                head[c] = h - 1
+                i -= 1
+            else:
+                for m in range(end, i, -1):
+                    pool_t[m] = pool_t[m - 1]
+                    pool_c[m] = pool_c[m - 1]
             pool_t[i] = t
             pool_c[i] = delta
             size[c] += 1
@@ -378,6 +441,7 @@ def touched_size(
 
 @jit
 def allocate_merged(
+    base: IntArray,
     head: IntArray,
     size: IntArray,
     cap: IntArray,
@@ -393,14 +457,17 @@ def allocate_merged(
 ) -> None:  # pragma: no cover - compiled
     """:func:`apply` with ``delta = +1``, one merge per list instead of one shift per step.
 
-    The ``(list, step)`` pairs are sorted, then each list takes all of its new steps in
-    one pass over its tail from the back: ``O(tail + steps)`` per list instead of
-    ``O(tail)`` per step. It pays off when the lists are long (an airspace planned an
-    hour ahead); for short ones the sort costs more than the shifts it saves.
+    The ``(list, step)`` pairs are sorted, then each list takes all of its new steps at
+    once: the entries before the first new step or those after the last (the fewer, where
+    the block has room) shift once by the number of new steps, and the new steps are
+    merged into the window between. ``O(side + steps)`` per list instead of ``O(tail)``
+    per step. It pays off when the lists are long (an airspace planned an hour ahead);
+    for short ones the sort costs more than the shifts it saves.
     """
     # (views without reference counts: see skylanes._numba.borrowed)
-    head, size, cap, top = borrowed(head), borrowed(size), borrowed(cap), borrowed(top)
-    pool_t, pool_c, free_head = borrowed(pool_t), borrowed(pool_c), borrowed(free_head)
+    base, head, size, cap = borrowed(base), borrowed(head), borrowed(size), borrowed(cap)
+    pool_t, pool_c = borrowed(pool_t), borrowed(pool_c)
+    top, free_head = borrowed(top), borrowed(free_head)
     conf_ptr, conf_idx = borrowed(conf_ptr), borrowed(conf_idx)
     times, resources = borrowed(times), borrowed(resources)
     n_pairs = 0
@@ -409,12 +476,12 @@ def allocate_merged(
         n_pairs += conf_ptr[r + 1] - conf_ptr[r]
     if n_pairs == 0:
         return
-    base = times.min()
+    t_min = times.min()
     keys = np.empty(n_pairs, dtype=np.int64)
     p = 0
     for k in range(resources.shape[0]):
         r = resources[k]
-        dt = times[k] - base
+        dt = times[k] - t_min
         for j in range(conf_ptr[r], conf_ptr[r + 1]):
             keys[p] = (np.int64(conf_idx[j]) << 32) | dt
             p += 1
@@ -429,15 +496,16 @@ def allocate_merged(
             if q == p or keys[q] != keys[q - 1]:
                 distinct += 1
             q += 1
-        first = (keys[p] & mask) + base
-        last = (keys[q - 1] & mask) + base
+        first = (keys[p] & mask) + t_min
+        last = (keys[q - 1] & mask) + t_min
+        # the window [i0, i1) of old entries among the new steps
         i0 = lower_bound(head, size, pool_t, c, first)
-        end = head[c] + size[c]
+        i1 = lower_bound_from(head, size, pool_t, c, last + 1, i0)
         present = 0  # new steps already in the list (their counts just go up)
         i = i0
         a = p
-        while i < end and a < q and pool_t[i] <= last:
-            u = (keys[a] & mask) + base
+        while i < i1 and a < q:
+            u = (keys[a] & mask) + t_min
             if pool_t[i] < u:
                 i += 1
             elif pool_t[i] > u:
@@ -449,33 +517,74 @@ def allocate_merged(
                 while a < q and keys[a] == keys[a - 1]:
                     a += 1
         added = distinct - present
+        h = head[c]
+        end = h + size[c]
+        side = 1
         if added > 0:
-            _grow_to(c, size[c] + added, head, size, cap, pool_t, pool_c, top, free_head, now)
-            i0 = lower_bound(head, size, pool_t, c, first)
-            end = head[c] + size[c]
-        # merge from the back: w writes, i reads the old tail, a reads the new steps
-        w = end + added - 1
-        i = end - 1
-        a = q - 1
-        while a >= p:
-            u = (keys[a] & mask) + base
-            mult = 1
-            while a - mult >= p and keys[a - mult] == keys[a]:
-                mult += 1
-            while i >= i0 and pool_t[i] > u:
-                pool_t[w] = pool_t[i]
-                pool_c[w] = pool_c[i]
+            side = _side(c, added, i0 - h, end - i1, base, head, size, cap)
+            if side == 0:
+                _grow_to(c, added, base, head, size, cap, pool_t, pool_c, top, free_head, now)
+                i0 = lower_bound(head, size, pool_t, c, first)
+                i1 = lower_bound_from(head, size, pool_t, c, last + 1, i0)
+                h = head[c]
+                end = h + size[c]
+                side = _side(c, added, i0 - h, end - i1, base, head, size, cap)
+        if side > 0:
+            # the entries after the window move up; merge from the back into the gap
+            if added > 0:
+                for m in range(end - 1, i1 - 1, -1):
+                    pool_t[m + added] = pool_t[m]
+                    pool_c[m + added] = pool_c[m]
+            w = i1 + added - 1
+            i = i1 - 1
+            a = q - 1
+            while a >= p:
+                u = (keys[a] & mask) + t_min
+                mult = 1
+                while a - mult >= p and keys[a - mult] == keys[a]:
+                    mult += 1
+                while i >= i0 and pool_t[i] > u:
+                    pool_t[w] = pool_t[i]
+                    pool_c[w] = pool_c[i]
+                    w -= 1
+                    i -= 1
+                if i >= i0 and pool_t[i] == u:
+                    pool_t[w] = u
+                    pool_c[w] = pool_c[i] + mult
+                    i -= 1
+                else:
+                    pool_t[w] = u
+                    pool_c[w] = mult
                 w -= 1
-                i -= 1
-            if i >= i0 and pool_t[i] == u:
-                pool_t[w] = u
-                pool_c[w] = pool_c[i] + mult
-                i -= 1
-            else:
-                pool_t[w] = u
-                pool_c[w] = mult
-            w -= 1
-            a -= mult
+                a -= mult
+        else:
+            # the entries before the window move down; merge from the front into the gap
+            for m in range(h, i0):
+                pool_t[m - added] = pool_t[m]
+                pool_c[m - added] = pool_c[m]
+            head[c] = h - added
+            w = i0 - added
+            i = i0
+            a = p
+            while a < q:
+                u = (keys[a] & mask) + t_min
+                mult = 1
+                while a + mult < q and keys[a + mult] == keys[a]:
+                    mult += 1
+                while i < i1 and pool_t[i] < u:
+                    pool_t[w] = pool_t[i]
+                    pool_c[w] = pool_c[i]
+                    w += 1
+                    i += 1
+                if i < i1 and pool_t[i] == u:
+                    pool_t[w] = u
+                    pool_c[w] = pool_c[i] + mult
+                    i += 1
+                else:
+                    pool_t[w] = u
+                    pool_c[w] = mult
+                w += 1
+                a += mult
         size[c] += added
         p = q
 
@@ -495,6 +604,7 @@ def live_entries(
 
 @jit
 def compact(
+    base: IntArray,
     head: IntArray,
     size: IntArray,
     cap: IntArray,
@@ -508,7 +618,7 @@ def compact(
 
     Each list goes into the smallest block that holds it. ``new_t`` must have room for
     ``live_entries`` rounded up per list (at most twice).
-    Updates ``head``, ``size`` and ``cap`` in place.
+    Updates ``base``, ``head``, ``size`` and ``cap`` in place.
     """
     pos = 0
     for r in range(head.shape[0]):
@@ -517,6 +627,7 @@ def compact(
         for m in range(keep):
             new_t[pos + m] = pool_t[i + m]
             new_c[pos + m] = pool_c[i + m]
+        base[r] = pos
         head[r] = pos
         size[r] = keep
         cap[r] = 0 if keep == 0 else 4 << size_class(keep)
@@ -545,6 +656,8 @@ class BlockStore:
         if reserve is None:
             reserve = _RESERVE_PER_RESOURCE * n_resources
             reserve = min(max(reserve, _RESERVE_MIN), _RESERVE_MAX)
+        self.base = np.zeros(n_resources, dtype=np.int64)
+        """Where each list's block starts (its entries start at ``head``, at or after it)."""
         self.head = np.zeros(n_resources, dtype=np.int64)
         self.size = np.zeros(n_resources, dtype=np.int64)
         self.cap = np.zeros(n_resources, dtype=np.int64)
@@ -579,7 +692,7 @@ class BlockStore:
         state["pool_t"] = self.pool_t[:top].copy()
         state["pool_c"] = self.pool_c[:top].copy()
         state["length"] = int(self.pool_t.shape[0])
-        for name in ("head", "size", "cap", "free_head", "top"):
+        for name in ("base", "head", "size", "cap", "free_head", "top"):
             state[name] = state[name].copy()
         return state
 
@@ -588,6 +701,8 @@ class BlockStore:
         state = dict(state)
         length = state.pop("length")
         used_t, used_c = state.pop("pool_t"), state.pop("pool_c")
+        if "base" not in state:  # pickled before blocks had room at both ends
+            state["base"] = state["head"].copy()
         self.__dict__.update(state)
         used = used_t.shape[0]
         self.pool_t, self.pool_c = _reserve(length, used), _reserve(length, used)
@@ -617,7 +732,15 @@ class BlockStore:
         length, used = self.pool_t.shape[0], int(self.top[0])
         new_t, new_c = _reserve(length, used), _reserve(length, used)
         top = compact(
-            self.head, self.size, self.cap, self.pool_t, self.pool_c, self.now, new_t, new_c
+            self.base,
+            self.head,
+            self.size,
+            self.cap,
+            self.pool_t,
+            self.pool_c,
+            self.now,
+            new_t,
+            new_c,
         )
         self.pool_t, self.pool_c = new_t, new_c
         self.top[0] = top
@@ -661,6 +784,7 @@ class BlockStore:
                 merge = touched_size(self.size, conf_ptr, conf_idx, resources) >= MERGE_FROM
             if merge:
                 allocate_merged(
+                    self.base,
                     self.head,
                     self.size,
                     self.cap,
@@ -676,6 +800,7 @@ class BlockStore:
                 )
                 return
         apply(
+            self.base,
             self.head,
             self.size,
             self.cap,
@@ -693,6 +818,7 @@ class BlockStore:
 
     def clear(self) -> None:
         """Empty every list; the pool is kept (its pages stay committed) and reused."""
+        self.base[:] = 0
         self.head[:] = 0
         self.size[:] = 0
         self.cap[:] = 0
