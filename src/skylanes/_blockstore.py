@@ -2,18 +2,22 @@
 
 Every resource ``r`` owns a sorted list of ``(t, count)`` entries, the steps at which
 ``count > 0`` resources in use conflict with it. The lists live in one pool of arrays
-(``pool_t``, ``pool_c``) at ``head[r]``, with ``size[r]`` entries in a block of
-``cap[r]`` slots. Blocks come in power-of-two size classes (4, 8, 16, ...). A list that
-outgrows its block first drops its entries before ``now``; if it is still full, it moves
-to a block of the next class and its old block goes on that class's free list (an
-intrusive stack threaded through ``pool_t``), to be reused by the next list that grows
-into it. Nothing is ever compacted behind the caller's back, so no allocation pays for
-the whole pool: the pool's footprint follows the peak traffic held, not the history.
+(``pool_t``, ``pool_c``): ``size[r]`` entries from ``head[r]``, inside a block of
+``cap[r]`` slots from ``base[r]``, with room on either side. Blocks come in power-of-two
+size classes (4, 8, 16, ...). A list that has no room on the side it needs first drops its
+entries before ``now`` (its start moves on; nothing is copied), then packs to its block's
+start if that makes the room; if not, it moves to a block of the next class, placed with
+room on both sides, and its old block goes on that class's free list (an intrusive stack
+threaded through ``pool_t``), to be reused by the next list that grows into it. Nothing
+is ever compacted behind the caller's back, so no allocation pays for the whole pool: the
+pool's footprint follows the peak traffic held, not the history.
 
-An allocation changes each list it touches once per step, shifting the list's tail. When
-the lists are long (an airspace planned an hour ahead), it sorts its ``(list, step)``
-pairs instead and merges each list once (:func:`allocate_merged`): :meth:`BlockStore.add`
-picks by the mean length of the lists it touches (:data:`MERGE_FROM`).
+An allocation changes each list it touches once per step, shifting the entries on the
+shorter side of the new one (a release does the same to close the gap). When the lists
+are long (an airspace planned an hour ahead), it sorts its ``(list, step)`` pairs instead
+and gives each list all of its new steps at once (:func:`allocate_merged`):
+:meth:`BlockStore.add` picks by the mean length of the lists it touches
+(:data:`MERGE_FROM`). Readers only use ``head`` and ``size``.
 
 The pool is a large *reservation* of virtual memory (``MAP_NORESERVE`` on Linux): pages
 are committed by the kernel only when first written, so growth costs a page fault now
