@@ -2,6 +2,10 @@
 
 Kernels are compiled with ``cache=True`` so that a second process does not pay the
 compilation again; the cache lives in ``__pycache__`` beside the kernel's module.
+
+Numba checks a cached kernel against its own source file only: a kernel that calls (or
+inlines) a helper from another module keeps the old helper after that module is edited.
+After changing a kernel that others call, drop the caches (``make clean-cache``).
 """
 
 from __future__ import annotations
@@ -29,11 +33,10 @@ def jit(func: F) -> F:
 def jit_inline(func: F) -> F:
     """:func:`jit` for a small helper of other kernels, inlined into each caller.
 
-    A call between compiled functions passes every array with a reference count taken
-    and given back by atomic instructions; for a lookup of a few probes called millions of
-    times by two planners at once (on the same arrays, so on the same cache line) those
-    cost more than the lookup. Inlined into its caller, the helper's arrays are the
-    caller's, and the counts go. The function stays callable from Python as well.
+    For lookups of a few probes called millions of times per search: no call, and the
+    caller's optimizer sees the helper's code. An inlined helper still binds the arrays
+    it is given, with a reference count taken and given back by atomic instructions,
+    unless they are :func:`borrowed` views. The function stays callable from Python.
     """
     return cast("F", numba.njit(cache=True, nogil=True, inline="always")(func))
 
