@@ -194,13 +194,7 @@ def next_free(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
     """First step ``>= t`` at which ``r`` is available."""
-    i = lower_bound(head, size, pool_t, r, t)
-    end = head[r] + size[r]
-    cur = t
-    while i < end and pool_t[i] == cur:
-        cur += 1
-        i += 1
-    return cur
+    return next_free_from(head, size, pool_t, r, t, lower_bound(head, size, pool_t, r, t))[0]
 
 
 @jit_inline
@@ -225,14 +219,8 @@ def interval_at(
     of the run that ends at ``t - 1``, or ``-(t + 2)`` when ``t - 1`` is blocked too.
     """
     i = lower_bound(head, size, pool_t, r, t)
-    first = head[r]
-    end = first + size[r]
-    before = pool_t[i - 1] + 1 if i > first else -BIG + 1
-    if i < end and pool_t[i] == t:
-        if i > first and pool_t[i - 1] == t - 1:
-            return t, -(t + 2)
-        return t, before
-    return (pool_t[i] if i < end else BIG), before
+    w_end, iid, _ = interval_at_from(head, size, pool_t, r, t, i)
+    return w_end, iid
 
 
 @jit
@@ -787,23 +775,15 @@ class BlockStore:
             if merge is None:
                 merge = touched_size(self.size, conf_ptr, conf_idx, resources) >= MERGE_FROM
             if merge:
-                allocate_merged(
-                    self.base,
-                    self.head,
-                    self.size,
-                    self.cap,
-                    self.pool_t,
-                    self.pool_c,
-                    self.top,
-                    self.free_head,
-                    conf_ptr,
-                    conf_idx,
-                    times,
-                    resources,
-                    self.now,
-                )
+                allocate_merged(*self._lists(), conf_ptr, conf_idx, times, resources, self.now)
                 return
-        apply(
+        apply(*self._lists(), conf_ptr, conf_idx, times, resources, delta, self.now)
+
+    def _lists(
+        self,
+    ) -> tuple[IntArray, IntArray, IntArray, IntArray, Pool, Pool, IntArray, IntArray]:
+        """The arrays the write kernels take first (the pool arrays may be replaced)."""
+        return (
             self.base,
             self.head,
             self.size,
@@ -812,12 +792,6 @@ class BlockStore:
             self.pool_c,
             self.top,
             self.free_head,
-            conf_ptr,
-            conf_idx,
-            times,
-            resources,
-            delta,
-            self.now,
         )
 
     def clear(self) -> None:

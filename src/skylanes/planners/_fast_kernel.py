@@ -67,8 +67,9 @@ def _new_label(
 ) -> None:  # pragma: no cover - compiled
     """Write label ``n`` and push it on the stack of key ``f``.
 
-    The caller makes room first (:func:`_room`). Each key's labels form a stack (last in,
-    first out) linked through ``NQ``.
+    The caller makes room first (a full table is copied into one twice as long by
+    :func:`_grow`). Each key's labels form a stack (last in, first out) linked through
+    ``NQ``.
     """
     table[n, LAY], table[n, VER], table[n, TIM], table[n, PAR] = layer, v, t, parent
     table[n, KIND], table[n, DEP], table[n, GND] = kind, dep, ground
