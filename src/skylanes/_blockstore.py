@@ -807,6 +807,13 @@ class BlockStore:
         """Steps before ``now`` no longer matter; lists drop them when they next grow."""
         self.now = now
 
+    def last_step(self) -> int:
+        """The last step at which some resource is blocked (``now - 1`` if none is)."""
+        used = self.size > 0
+        if not used.any():
+            return self.now - 1
+        return max(int(self.pool_t[(self.head + self.size - 1)[used]].max()), self.now - 1)
+
 
 @jit
 def first_blocked(

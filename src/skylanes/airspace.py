@@ -32,12 +32,14 @@ True
 from __future__ import annotations
 
 import heapq
+import threading
 from collections import defaultdict
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from skylanes._bitmap import Bitmap
 from skylanes._blockstore import BlockStore, first_blocked, step_resources
 from skylanes.errors import InvalidRequestError, SkylanesError
 from skylanes.plans import Conflict
@@ -436,8 +438,12 @@ class CompiledAirspace(Airspace):
     """The airspace with its block counts in compiled arrays (:mod:`skylanes._blockstore`).
 
     Same behaviour as :class:`Airspace` (the tests check they agree); allocation, release
-    and availability run in numba kernels, and the fast planner reads the arrays directly.
-    Owners (which operation uses which resource at which step) stay in Python dicts.
+    and availability run in numba kernels, and the fast planner reads the arrays directly:
+    the block lists, through an occupancy bitmap made from them when a planner first asks
+    (:meth:`bitmap`) and kept up to date from then on. Owners (which operation uses which
+    resource at which step) stay in Python dicts.
+
+    Planners may read one airspace from several threads at once while nobody changes it.
     """
 
     def __init__(self, unit: UnitGraph, *, hover: HoverPolicy = "reserved", now: int = 0) -> None:
@@ -445,6 +451,35 @@ class CompiledAirspace(Airspace):
         self.store = BlockStore(unit.n_resources)
         self.store.now = self._now
         self._residual: dict[str, Held] = {}  # released in flight: steps still in use
+        self._bitmap: Bitmap | None = None
+        self._bitmap_lock = threading.Lock()
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle without the bitmap (made again from the lists when asked)."""
+        state = dict(self.__dict__)
+        state["_bitmap"] = None
+        del state["_bitmap_lock"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.__dict__.setdefault("_bitmap", None)
+        self._bitmap_lock = threading.Lock()
+
+    def bitmap(self) -> Bitmap:
+        """The occupancy bitmap the fast planner reads (:mod:`skylanes._bitmap`).
+
+        Made from the block lists on the first call (once, if threads ask together) and
+        kept in step with every change after; an airspace nobody plans on (the service's
+        overlay) never pays for it.
+        """
+        bitmap = self._bitmap
+        if bitmap is None:
+            with self._bitmap_lock:
+                bitmap = self._bitmap
+                if bitmap is None:
+                    bitmap = self._bitmap = Bitmap.build(self.store)
+        return bitmap
 
     def clear(self) -> None:
         """Release every operation at once (see :meth:`Airspace.clear`).
@@ -455,6 +490,7 @@ class CompiledAirspace(Airspace):
         super().clear()
         self._residual.clear()
         self.store.clear()
+        self._bitmap = None  # (made again if a planner asks)
 
     def block_count(self, resource: int, t: int) -> int:
         """How many resources in use at ``t`` conflict with ``resource``."""
@@ -554,10 +590,15 @@ class CompiledAirspace(Airspace):
     def _add_blocks(self, times: IntArray, res: IntArray, delta: int) -> None:
         if not times.size:
             return
-        self.store.add(self.unit.conflict_ptr, self.unit.conflict_idx, times, res, delta)
+        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        self.store.add(conf_ptr, conf_idx, times, res, delta)
+        if self._bitmap is not None:
+            self._bitmap = self._bitmap.add(self.store, conf_ptr, conf_idx, times, res, delta)
 
     def _drop_blocks_before(self, now: int) -> None:
         self.store.advance(now)
+        if self._bitmap is not None:
+            self._bitmap.advance(self.store, now)
 
     def _copy_blocks_to(self, other: Airspace) -> None:
         assert isinstance(other, CompiledAirspace)

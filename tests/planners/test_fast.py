@@ -384,3 +384,44 @@ def test_compiled_reconstruction_matches_the_reference(case):
     assert answer.trajectory.vertices.tolist() == trajectory.vertices.tolist()
     assert answer.trajectory.ground_flags.tolist() == trajectory.ground_flags.tolist()
     assert answer.visits == visits
+
+
+@settings(max_examples=120, deadline=None)
+@given(instances(), st.sampled_from([40, 60, 200]))
+def test_plans_do_not_depend_on_the_bitmap_window(case, offset):
+    """A 64-step bitmap (the lists answer past it) gives the plans of one covering all.
+
+    The instance is moved ``offset`` steps later, so its steps straddle the window's end
+    (40, 60) or lie past it (200).
+    """
+    from skylanes import _bitmap
+
+    unit, hover, semantics, seed, request = case
+    rng = np.random.default_rng(seed)
+    walks = [
+        random_walk(unit, rng, offset + int(rng.integers(0, 8)), 6)
+        for _ in range(int(rng.integers(0, 14)))
+    ]
+    moved = GroupRequest(
+        request.groups,
+        request.earliest_departure + offset,
+        tuple(
+            Deadline(c.group, c.step + offset) if isinstance(c, Deadline) else c
+            for c in request.constraints
+        ),
+        "x",
+        H,
+    )
+    plans = []
+    for steps in (_bitmap.MIN_STEPS, 64):  # the default, then one word that never grows
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(_bitmap, "MIN_STEPS", steps)
+            if steps == 64:
+                mp.setattr(_bitmap, "MAX_STEPS", 64)
+            air = CompiledAirspace(unit, hover=hover)
+            for i, tr in enumerate(walks):
+                air.try_allocate(f"bg{i}", tr)
+            assert air.bitmap().end == steps
+            answer = fast_plan(air, moved, semantics=semantics, allocate=False)
+            plans.append(answer.trajectory.path() if answer.approved else answer.reason)
+    assert plans[0] == plans[1]

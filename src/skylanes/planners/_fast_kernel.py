@@ -14,16 +14,8 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from skylanes._blockstore import (
-    BIG,
-    Pool,
-    count_at,
-    interval_at,
-    interval_at_from,
-    lower_bound,
-    next_blocked,
-    next_free_from,
-)
+from skylanes._bitmap import Bits, q_blocked, q_interval_at, q_next_blocked, q_next_free
+from skylanes._blockstore import BIG, Pool
 from skylanes._numba import borrowed, jit, jit_inline
 from skylanes.graph.hops import HOP_UNREACHABLE
 
@@ -283,6 +275,8 @@ def search(
     size: IntArray,
     pool_t: Pool,
     pool_c: Pool,
+    bits: Bits,
+    meta: IntArray,
     hover_reserved: bool,  # noqa: FBT001
     skylanes: bool,  # noqa: FBT001
     group_ptr: IntArray,
@@ -328,6 +322,7 @@ def search(
     # the arrays made here are owned by the *_own names, used again at the end.
     out_ptr, out_edge, edge_dst = borrowed(out_ptr), borrowed(out_edge), borrowed(edge_dst)
     head, size, pool_t, pool_c = borrowed(head), borrowed(size), borrowed(pool_t), borrowed(pool_c)
+    bits, meta = borrowed(bits), borrowed(meta)
     group_ptr, group_v = borrowed(group_ptr), borrowed(group_v)
     dwell_steps, dwell_ground = borrowed(dwell_steps), borrowed(dwell_ground)
     mf_start, mf_end, mf_steps = borrowed(mf_start), borrowed(mf_end), borrowed(mf_steps)
@@ -390,7 +385,7 @@ def search(
             elif not hover_reserved:
                 iid, w_end = 0, BIG
             else:
-                w_end, iid = interval_at(head, size, pool_t, h, t)
+                w_end, iid = q_interval_at(bits, meta, head, size, pool_t, pool_c, h, t)
             # dominance within (layer, vertex, interval). The labels of one cell come out
             # in time order (the A* key is t plus a bound of the cell), so the bag, newest
             # first, holds each interval's labels in one run: scan only the current run.
@@ -449,8 +444,8 @@ def search(
                             and s > 0
                             and hover_reserved
                             and (
-                                count_at(head, size, pool_t, pool_c, h, cl) > 0
-                                or next_blocked(head, size, pool_t, h, cl) < cl + s
+                                q_blocked(bits, meta, head, size, pool_t, pool_c, h, cl)
+                                or q_next_blocked(bits, meta, head, size, pool_t, h, cl) < cl + s
                             )
                         ):
                             break  # (with ``every``, c_last keeps the dwell in the interval)
@@ -502,8 +497,8 @@ def search(
                         # next claim whose seed falls in another hover interval
                         if every:
                             tau += 1
-                        elif count_at(head, size, pool_t, pool_c, h, tau) == 0:
-                            tau = next_blocked(head, size, pool_t, h, tau) + 1
+                        elif not q_blocked(bits, meta, head, size, pool_t, pool_c, h, tau):
+                            tau = q_next_blocked(bits, meta, head, size, pool_t, h, tau) + 1
                         else:
                             tau += 1
                     if goal >= 0:
@@ -529,12 +524,8 @@ def search(
                 if hlb[g, u] >= BIG:
                     continue
                 tau = t
-                # the departures tried along this edge only get later: each lookup
-                # searches on from where the previous one ended (ie, iu)
-                ie = lower_bound(head, size, pool_t, e, t)
-                iu = -1
                 while True:
-                    tau, ie = next_free_from(head, size, pool_t, e, tau, ie)
+                    tau = q_next_free(bits, meta, head, size, pool_t, e, tau)
                     if tau > tau_max:
                         if tau > tau_c:
                             status_flags |= 1
@@ -570,9 +561,7 @@ def search(
                         break
                     # the hover interval at the arrival (as when it comes out of the queue)
                     a = tau + 1
-                    if iu < 0:
-                        iu = lower_bound(head, size, pool_t, hu, a)
-                    a_end, a_iid, iu = interval_at_from(head, size, pool_t, hu, a, iu)
+                    a_end, a_iid = q_interval_at(bits, meta, head, size, pool_t, pool_c, hu, a)
                     free_a = a_end > a
                     # dominated already by a label settled there (see the bag scan above)?
                     cell_u = bag_head[g * n_vertices + u]

@@ -282,6 +282,7 @@ def _search(
     """One compiled search: ``(status, goal label, label table, least cut key)``."""
     unit = airspace.unit
     st = airspace.store
+    bitmap = airspace.bitmap()
     status, goal, table, buffer, cuts = fk.search(
         unit.out_ptr,
         unit.out_edge,
@@ -292,6 +293,8 @@ def _search(
         st.size,
         st.pool_t,
         st.pool_c,
+        bitmap.bits,
+        bitmap.meta,
         airspace.hover == "reserved",
         semantics == "skylanes",
         enc["group_ptr"],

@@ -1,0 +1,342 @@
+"""An occupancy bitmap beside the block lists: one bit per resource and step of a window.
+
+The fast planner asks four things of a resource, millions of times per search: is it
+blocked at ``t``, the next blocked step, the next free step, and the free run around
+``t`` (its hover interval). The block lists (:mod:`skylanes._blockstore`) answer each
+with a binary search over up to a few thousand entries spread over a large pool. The
+bitmap answers them from one or two 64-bit words: bit ``p`` of resource ``r``'s row says
+whether ``r`` is blocked at step ``b0 + p``, over a window ``[b0, end)`` of whole words.
+
+The lists stay the truth: the bitmap is rebuilt from them (:meth:`Bitmap.build`), and the
+lookups (``q_*``) fall back to them outside ``[lo, end)``, where ``lo`` is the airspace's
+``now`` (the bits before it are not kept up to date), so every lookup answers exactly as
+the lists do, for any step (the tests check it). An allocation reaching beyond the window
+grows it (up to :data:`MAX_BYTES`); as ``now`` moves on, the rows are shifted by whole
+words (:meth:`Bitmap.advance`). For the cropped Miami map (26,207 resources) the default
+window of 8,192 steps is 27 MB, against the lists' 120 MB of entries at 12,000 flights.
+
+``meta`` holds ``(b0, words per row, lo, end)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from numba.cpython.unsafe.numbers import leading_zeros, trailing_zeros
+
+from skylanes._blockstore import (
+    BIG,
+    BlockStore,
+    Pool,
+    count_at,
+    lower_bound,
+    next_blocked,
+    next_free,
+    prev_blocked,
+)
+from skylanes._numba import borrowed, jit, jit_inline
+
+IntArray = npt.NDArray[np.int64]
+Int32Array = npt.NDArray[np.int32]
+Bits = npt.NDArray[np.uint64]
+
+MIN_STEPS = 8192
+"""Steps a bitmap covers at least (rounded up to whole words)."""
+MAX_BYTES = 1 << 28
+"""Size past which a bitmap does not grow (steps beyond its window use the lists)."""
+MAX_STEPS = 1 << 20
+"""Steps past which a bitmap does not grow, however few its resources."""
+
+B0, NW, LO, END = range(4)
+_ONE = np.uint64(1)
+_ALL = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
+
+
+@jit_inline
+def _low_bit(x: np.uint64) -> int:  # pragma: no cover - compiled
+    """Index of the lowest set bit of ``x`` (not 0)."""
+    return int(trailing_zeros(x))  # type: ignore[call-arg]
+
+
+@jit_inline
+def _leading(x: np.uint64) -> int:  # pragma: no cover - compiled
+    """Zero bits above the highest set bit of ``x`` (not 0)."""
+    return int(leading_zeros(x))  # type: ignore[call-arg]
+
+
+@jit_inline
+def q_blocked(
+    bits: Bits,
+    meta: IntArray,
+    head: IntArray,
+    size: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    r: int,
+    t: int,
+) -> bool:  # pragma: no cover - compiled
+    """Whether ``r`` is blocked at ``t`` (``count_at > 0``)."""
+    if meta[LO] <= t < meta[END]:
+        p = t - meta[B0]
+        return bool((bits[r * meta[NW] + (p >> 6)] >> np.uint64(p & 63)) & _ONE != 0)
+    return count_at(head, size, pool_t, pool_c, r, t) > 0
+
+
+@jit_inline
+def q_next_blocked(
+    bits: Bits, meta: IntArray, head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
+) -> int:  # pragma: no cover - compiled
+    """First step ``>= t`` at which ``r`` is blocked (``BIG`` if none), as ``next_blocked``."""
+    if t < meta[LO] or t >= meta[END]:
+        return next_blocked(head, size, pool_t, r, t)
+    nw = meta[NW]
+    p = t - meta[B0]
+    w = p >> 6
+    row = r * nw
+    x = bits[row + w] & (_ALL << np.uint64(p & 63))
+    while x == 0:
+        w += 1
+        if w >= nw:
+            return next_blocked(head, size, pool_t, r, meta[END])
+        x = bits[row + w]
+    return int(meta[B0] + (w << 6)) + _low_bit(x)
+
+
+@jit_inline
+def q_next_free(
+    bits: Bits, meta: IntArray, head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
+) -> int:  # pragma: no cover - compiled
+    """First step ``>= t`` at which ``r`` is available, as ``next_free``."""
+    if t < meta[LO] or t >= meta[END]:
+        return next_free(head, size, pool_t, r, t)
+    nw = meta[NW]
+    p = t - meta[B0]
+    w = p >> 6
+    row = r * nw
+    x = ~bits[row + w] & (_ALL << np.uint64(p & 63))
+    while x == 0:
+        w += 1
+        if w >= nw:
+            return next_free(head, size, pool_t, r, meta[END])
+        x = ~bits[row + w]
+    return int(meta[B0] + (w << 6)) + _low_bit(x)
+
+
+@jit_inline
+def q_prev_blocked(
+    bits: Bits, meta: IntArray, head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
+) -> int:  # pragma: no cover - compiled
+    """Last step ``< t`` at which ``r`` is blocked (``-BIG`` if none), as ``prev_blocked``."""
+    lo = meta[LO]
+    if t - 1 < lo or t - 1 >= meta[END]:
+        return prev_blocked(head, size, pool_t, r, t)
+    b0 = meta[B0]
+    p = t - 1 - b0
+    w = p >> 6
+    w_lo = (lo - b0) >> 6
+    row = r * meta[NW]
+    x = bits[row + w] & (_ALL >> np.uint64(63 - (p & 63)))
+    while True:
+        if w == w_lo:  # the bits before lo are not kept: mask them off
+            x &= _ALL << np.uint64((lo - b0) & 63)
+            if x == 0:
+                return prev_blocked(head, size, pool_t, r, lo)
+            break
+        if x != 0:
+            break
+        w -= 1
+        x = bits[row + w]
+    return int(b0 + (w << 6)) + 63 - _leading(x)
+
+
+@jit_inline
+def q_interval_at(
+    bits: Bits,
+    meta: IntArray,
+    head: IntArray,
+    size: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    r: int,
+    t: int,
+) -> tuple[int, int]:  # pragma: no cover - compiled
+    """``(w_end, iid)`` of ``r`` at ``t``, as :func:`skylanes._blockstore.interval_at`."""
+    before = q_prev_blocked(bits, meta, head, size, pool_t, r, t)
+    if q_blocked(bits, meta, head, size, pool_t, pool_c, r, t):
+        if before == t - 1:
+            return t, -(t + 2)
+        return t, before + 1
+    return q_next_blocked(bits, meta, head, size, pool_t, r, t), before + 1
+
+
+@jit
+def fill(
+    bits: Bits,
+    meta: IntArray,
+    head: IntArray,
+    size: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    first: int,
+    stop: int,
+) -> None:  # pragma: no cover - compiled
+    """Set the bits of every blocked step of ``[first, stop)`` (inside the window)."""
+    bits, meta = borrowed(bits), borrowed(meta)
+    head, size, pool_t, pool_c = borrowed(head), borrowed(size), borrowed(pool_t), borrowed(pool_c)
+    nw, b0 = meta[NW], meta[B0]
+    for r in range(head.shape[0]):
+        i = lower_bound(head, size, pool_t, r, first)
+        end = head[r] + size[r]
+        row = r * nw
+        while i < end and pool_t[i] < stop:
+            if pool_c[i] > 0:
+                p = pool_t[i] - b0
+                bits[row + (p >> 6)] |= _ONE << np.uint64(p & 63)
+            i += 1
+
+
+@jit
+def update(
+    bits: Bits,
+    meta: IntArray,
+    head: IntArray,
+    size: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    conf_ptr: IntArray,
+    conf_idx: Int32Array,
+    times: IntArray,
+    resources: IntArray,
+    delta: int,
+) -> None:  # pragma: no cover - compiled
+    """Bring the bits of an allocation's (``delta > 0``) or release's steps up to date.
+
+    Called after the lists changed: an allocation sets the bit of every resource that
+    conflicts with one it uses; a release clears those whose count fell to zero.
+    """
+    bits, meta = borrowed(bits), borrowed(meta)
+    head, size, pool_t, pool_c = borrowed(head), borrowed(size), borrowed(pool_t), borrowed(pool_c)
+    conf_ptr, conf_idx = borrowed(conf_ptr), borrowed(conf_idx)
+    times, resources = borrowed(times), borrowed(resources)
+    nw, b0, lo, end = meta[NW], meta[B0], meta[LO], meta[END]
+    for k in range(times.shape[0]):
+        t = times[k]
+        if t < lo or t >= end:
+            continue
+        p = t - b0
+        word, bit = p >> 6, _ONE << np.uint64(p & 63)
+        s = resources[k]
+        for j in range(conf_ptr[s], conf_ptr[s + 1]):
+            c = conf_idx[j]
+            if delta > 0:
+                bits[c * nw + word] |= bit
+            elif count_at(head, size, pool_t, pool_c, c, t) == 0:
+                bits[c * nw + word] &= ~bit
+
+
+class Bitmap:
+    """The bits of one block store over a window of steps (see the module's docstring).
+
+    Parameters
+    ----------
+    n_resources
+        Rows.
+    lo
+        The airspace's ``now``: the first step whose bits are kept.
+    steps
+        Steps the window covers at least; at most what :data:`MAX_BYTES` allows.
+    """
+
+    def __init__(self, n_resources: int, lo: int, steps: int) -> None:
+        self.n = n_resources
+        max_words = max(1, min(MAX_BYTES // (8 * max(n_resources, 1)), MAX_STEPS // 64))
+        words = min(max(1, -(-steps // 64)), max_words)
+        b0 = lo - lo % 64
+        self.max_words = max_words
+        self.bits: Bits = np.zeros(n_resources * words, dtype=np.uint64)
+        self.meta = np.array([b0, words, lo, b0 + 64 * words], dtype=np.int64)
+
+    @classmethod
+    def build(cls, store: BlockStore, *, min_steps: int | None = None) -> Bitmap:
+        """A bitmap of ``store`` from ``store.now``, ``min_steps`` long at least.
+
+        ``min_steps`` is :data:`MIN_STEPS` by default.
+
+        The window is doubled while the last blocked step lies past it but within twice
+        its length (as :meth:`add` grows it).
+        """
+        lo = store.now
+        last = store.last_step()
+        steps = max(1, MIN_STEPS if min_steps is None else min_steps)
+        b0 = lo - lo % 64
+        while b0 + steps <= last < b0 + 2 * steps and steps < MAX_STEPS:
+            steps *= 2
+        bitmap = cls(store.n, lo, steps)
+        bitmap._fill(store, lo, bitmap.end)
+        return bitmap
+
+    @property
+    def end(self) -> int:
+        """The first step after the window."""
+        return int(self.meta[END])
+
+    def _fill(self, store: BlockStore, first: int, stop: int) -> None:
+        fill(self.bits, self.meta, store.head, store.size, store.pool_t, store.pool_c, first, stop)
+
+    def add(
+        self,
+        store: BlockStore,
+        conf_ptr: IntArray,
+        conf_idx: Int32Array,
+        times: IntArray,
+        resources: IntArray,
+        delta: int,
+    ) -> Bitmap:
+        """Follow a change the lists have just made; returns the bitmap to use from now.
+
+        An allocation that ends past the window, but within twice its length, gives a
+        bitmap twice as long (built from the lists), while that stays within
+        :data:`MAX_BYTES` and :data:`MAX_STEPS`. Steps farther ahead are left to the lists.
+        """
+        last = int(times.max()) if delta > 0 and times.size else -BIG
+        if last >= self.end:
+            words = int(self.meta[NW])
+            b0 = int(self.meta[B0])
+            if words < self.max_words and last < b0 + 2 * 64 * words:
+                lo = int(self.meta[LO])
+                bigger = Bitmap(self.n, lo, 2 * 64 * words + b0 - (lo - lo % 64))
+                bigger._fill(store, lo, bigger.end)
+                return bigger
+        update(
+            self.bits,
+            self.meta,
+            store.head,
+            store.size,
+            store.pool_t,
+            store.pool_c,
+            conf_ptr,
+            conf_idx,
+            times,
+            resources,
+            delta,
+        )
+        return self
+
+    def advance(self, store: BlockStore, now: int) -> None:
+        """``now`` moved on: drop the bits before it, shifting rows once a quarter is past."""
+        meta = self.meta
+        meta[LO] = max(int(meta[LO]), now)
+        words = int(meta[NW])
+        gone = (int(meta[LO]) - int(meta[B0])) >> 6  # whole words before lo
+        if gone < max(1, words // 4):
+            return
+        rows = self.bits.reshape(self.n, words)
+        if gone < words:
+            rows[:, : words - gone] = rows[:, gone:].copy()
+            rows[:, words - gone :] = 0
+        else:
+            rows[:] = 0
+        old_end = int(meta[END])
+        meta[B0] += 64 * gone
+        meta[END] = meta[B0] + 64 * words
+        self._fill(store, max(old_end, int(meta[LO])), int(meta[END]))
