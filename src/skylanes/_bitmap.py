@@ -28,6 +28,7 @@ from skylanes._blockstore import (
     BIG,
     BlockStore,
     Pool,
+    _reserve,
     count_at,
     lower_bound,
     next_blocked,
@@ -234,6 +235,29 @@ def update(
                 bits[c * nw + word] &= ~bit
 
 
+@jit
+def shift(bits: Bits, words: int, gone: int) -> None:  # pragma: no cover - compiled
+    """Move every row ``gone`` words to the left, in place, zeroing the words freed."""
+    bits = borrowed(bits)
+    for row in range(0, bits.shape[0], words):
+        for w in range(words - gone):
+            bits[row + w] = bits[row + w + gone]
+        for w in range(words - gone, words):
+            bits[row + w] = 0
+
+
+def _zeroed_words(n: int) -> Bits:
+    """``n`` zeroed words, on huge pages where the system gives them, committed now.
+
+    A first write to a fresh page costs a page fault, about 20 us in a VM: a bitmap left
+    to fault lazily made the first allocations on the Miami map pay 60 ms (one page per
+    row they touch). With huge pages that is a dozen faults, paid here.
+    """
+    words = _reserve(2 * n, 2 * n).view(np.uint64)[:n]
+    words[:] = 0  # (touches every page)
+    return words
+
+
 class Bitmap:
     """The bits of one block store over a window of steps (see the module's docstring).
 
@@ -253,7 +277,7 @@ class Bitmap:
         words = min(max(1, -(-steps // 64)), max_words)
         b0 = lo - lo % 64
         self.max_words = max_words
-        self.bits: Bits = np.zeros(n_resources * words, dtype=np.uint64)
+        self.bits = _zeroed_words(n_resources * words)
         self.meta = np.array([b0, words, lo, b0 + 64 * words], dtype=np.int64)
 
     @classmethod
@@ -330,12 +354,7 @@ class Bitmap:
         gone = (int(meta[LO]) - int(meta[B0])) >> 6  # whole words before lo
         if gone < max(1, words // 4):
             return
-        rows = self.bits.reshape(self.n, words)
-        if gone < words:
-            rows[:, : words - gone] = rows[:, gone:].copy()
-            rows[:, words - gone :] = 0
-        else:
-            rows[:] = 0
+        shift(self.bits, words, min(gone, words))
         old_end = int(meta[END])
         meta[B0] += 64 * gone
         meta[END] = meta[B0] + 64 * words

@@ -289,6 +289,9 @@ class Uss:
                 msg = f"stored operation {r.id} cannot be allocated again: {exc}"
                 raise ServiceStateError(msg) from exc
         air.advance(max(now, start))
+        # the planners' bitmap, made now: its pages are written before the first request
+        # (fresh pages cost about 3 ms per MB on a VM; the Miami map's bitmap is 27 MB)
+        air.bitmap()
         self.metrics.in_airspace.set(air.n_operations)
         logger.info("airspace rebuilt from storage: %d operations in flight", len(rows))
         return air
