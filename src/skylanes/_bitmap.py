@@ -15,7 +15,10 @@ grows it (up to :data:`MAX_BYTES`); as ``now`` moves on, the rows are shifted by
 words (:meth:`Bitmap.advance`). For the cropped Miami map (26,207 resources) the default
 window of 8,192 steps is 27 MB, against the lists' 120 MB of entries at 12,000 flights.
 
-``meta`` holds ``(b0, words per row, lo, end)``.
+A scan for the next (or last) blocked step that finds its word empty jumps to the next
+(last) word with a bit set through a summary of each row: one bit per word. ``bits``
+holds the rows, then the summaries; ``meta`` holds ``(b0, words per row, lo, end, words
+per summary, where the summaries start)``.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ MAX_BYTES = 1 << 28
 MAX_STEPS = 1 << 20
 """Steps past which a bitmap does not grow, however few its resources."""
 
-B0, NW, LO, END = range(4)
+B0, NW, LO, END, SW, SUM = range(6)
 _ONE = np.uint64(1)
 _ALL = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
 
@@ -84,20 +87,53 @@ def q_blocked(
 
 
 @jit_inline
+def _next_word(bits: Bits, meta: IntArray, r: int, w: int) -> int:  # pragma: no cover
+    """First word ``>= w`` of row ``r`` with a bit set (-1 if none), from the summary."""
+    if w >= meta[NW]:
+        return -1
+    sw = meta[SW]
+    srow = meta[SUM] + r * sw
+    s = w >> 6
+    y = bits[srow + s] & (_ALL << np.uint64(w & 63))
+    while y == 0:
+        s += 1
+        if s >= sw:
+            return -1
+        y = bits[srow + s]
+    return int(s << 6) + _low_bit(y)
+
+
+@jit_inline
+def _prev_word(bits: Bits, meta: IntArray, r: int, w: int, w_lo: int) -> int:  # pragma: no cover
+    """Last word of ``[w_lo, w]`` of row ``r`` with a bit set (-1 if none), from the summary."""
+    if w < w_lo:
+        return -1
+    srow = meta[SUM] + r * meta[SW]
+    s = w >> 6
+    y = bits[srow + s] & (_ALL >> np.uint64(63 - (w & 63)))
+    while y == 0:
+        s -= 1
+        if s < (w_lo >> 6):
+            return -1
+        y = bits[srow + s]
+    found = int(s << 6) + 63 - _leading(y)
+    return found if found >= w_lo else -1
+
+
+@jit_inline
 def q_next_blocked(
     bits: Bits, meta: IntArray, head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
     """First step ``>= t`` at which ``r`` is blocked (``BIG`` if none), as ``next_blocked``."""
     if t < meta[LO] or t >= meta[END]:
         return next_blocked(head, size, pool_t, r, t)
-    nw = meta[NW]
     p = t - meta[B0]
     w = p >> 6
-    row = r * nw
+    row = r * meta[NW]
     x = bits[row + w] & (_ALL << np.uint64(p & 63))
-    while x == 0:
-        w += 1
-        if w >= nw:
+    if x == 0:  # the next word with a bit set, if any, from the summary
+        w = _next_word(bits, meta, r, w + 1)
+        if w < 0:
             return next_blocked(head, size, pool_t, r, meta[END])
         x = bits[row + w]
     return int(meta[B0] + (w << 6)) + _low_bit(x)
@@ -115,7 +151,7 @@ def q_next_free(
     w = p >> 6
     row = r * nw
     x = ~bits[row + w] & (_ALL << np.uint64(p & 63))
-    while x == 0:
+    while x == 0:  # (runs of 64 blocked steps and more are rare: word by word)
         w += 1
         if w >= nw:
             return next_free(head, size, pool_t, r, meta[END])
@@ -135,18 +171,20 @@ def q_prev_blocked(
     p = t - 1 - b0
     w = p >> 6
     w_lo = (lo - b0) >> 6
+    keep_lo = _ALL << np.uint64((lo - b0) & 63)  # the bits before lo are not kept
     row = r * meta[NW]
     x = bits[row + w] & (_ALL >> np.uint64(63 - (p & 63)))
-    while True:
-        if w == w_lo:  # the bits before lo are not kept: mask them off
-            x &= _ALL << np.uint64((lo - b0) & 63)
-            if x == 0:
-                return prev_blocked(head, size, pool_t, r, lo)
-            break
-        if x != 0:
-            break
-        w -= 1
+    if w == w_lo:
+        x &= keep_lo
+    elif x == 0:  # the last word before with a bit set, from the summary
+        w = _prev_word(bits, meta, r, w - 1, w_lo)
+        if w < 0:
+            return prev_blocked(head, size, pool_t, r, lo)
         x = bits[row + w]
+        if w == w_lo:
+            x &= keep_lo
+    if x == 0:
+        return prev_blocked(head, size, pool_t, r, lo)
     return int(b0 + (w << 6)) + 63 - _leading(x)
 
 
@@ -184,7 +222,7 @@ def fill(
     """Set the bits of every blocked step of ``[first, stop)`` (inside the window)."""
     bits, meta = borrowed(bits), borrowed(meta)
     head, size, pool_t, pool_c = borrowed(head), borrowed(size), borrowed(pool_t), borrowed(pool_c)
-    nw, b0 = meta[NW], meta[B0]
+    nw, b0, sw, summary = meta[NW], meta[B0], meta[SW], meta[SUM]
     for r in range(head.shape[0]):
         i = lower_bound(head, size, pool_t, r, first)
         end = head[r] + size[r]
@@ -192,7 +230,9 @@ def fill(
         while i < end and pool_t[i] < stop:
             if pool_c[i] > 0:
                 p = pool_t[i] - b0
-                bits[row + (p >> 6)] |= _ONE << np.uint64(p & 63)
+                w = p >> 6
+                bits[row + w] |= _ONE << np.uint64(p & 63)
+                bits[summary + r * sw + (w >> 6)] |= _ONE << np.uint64(w & 63)
             i += 1
 
 
@@ -213,37 +253,53 @@ def update(
     """Bring the bits of an allocation's (``delta > 0``) or release's steps up to date.
 
     Called after the lists changed: an allocation sets the bit of every resource that
-    conflicts with one it uses; a release clears those whose count fell to zero.
+    conflicts with one it uses; a release clears those whose count fell to zero. The
+    summary follows (a word's bit is set while the word is not zero).
     """
     bits, meta = borrowed(bits), borrowed(meta)
     head, size, pool_t, pool_c = borrowed(head), borrowed(size), borrowed(pool_t), borrowed(pool_c)
     conf_ptr, conf_idx = borrowed(conf_ptr), borrowed(conf_idx)
     times, resources = borrowed(times), borrowed(resources)
     nw, b0, lo, end = meta[NW], meta[B0], meta[LO], meta[END]
+    sw, summary = meta[SW], meta[SUM]
     for k in range(times.shape[0]):
         t = times[k]
         if t < lo or t >= end:
             continue
         p = t - b0
         word, bit = p >> 6, _ONE << np.uint64(p & 63)
+        sbit = _ONE << np.uint64(word & 63)
         s = resources[k]
         for j in range(conf_ptr[s], conf_ptr[s + 1]):
             c = conf_idx[j]
             if delta > 0:
                 bits[c * nw + word] |= bit
+                bits[summary + c * sw + (word >> 6)] |= sbit
             elif count_at(head, size, pool_t, pool_c, c, t) == 0:
                 bits[c * nw + word] &= ~bit
+                if bits[c * nw + word] == 0:
+                    bits[summary + c * sw + (word >> 6)] &= ~sbit
 
 
 @jit
-def shift(bits: Bits, words: int, gone: int) -> None:  # pragma: no cover - compiled
-    """Move every row ``gone`` words to the left, in place, zeroing the words freed."""
-    bits = borrowed(bits)
-    for row in range(0, bits.shape[0], words):
+def shift(bits: Bits, meta: IntArray, gone: int) -> None:  # pragma: no cover - compiled
+    """Move every row ``gone`` words to the left, in place, zeroing the words freed.
+
+    The summary is made again from the words.
+    """
+    bits, meta = borrowed(bits), borrowed(meta)
+    words, sw, summary = meta[NW], meta[SW], meta[SUM]
+    for r in range(summary // words):
+        row = r * words
         for w in range(words - gone):
             bits[row + w] = bits[row + w + gone]
         for w in range(words - gone, words):
             bits[row + w] = 0
+        for s in range(sw):
+            bits[summary + r * sw + s] = 0
+        for w in range(words - gone):
+            if bits[row + w] != 0:
+                bits[summary + r * sw + (w >> 6)] |= _ONE << np.uint64(w & 63)
 
 
 def _zeroed_words(n: int) -> Bits:
@@ -277,8 +333,13 @@ class Bitmap:
         words = min(max(1, -(-steps // 64)), max_words)
         b0 = lo - lo % 64
         self.max_words = max_words
-        self.bits = _zeroed_words(n_resources * words)
-        self.meta = np.array([b0, words, lo, b0 + 64 * words], dtype=np.int64)
+        summary_words = -(-words // 64)
+        # the rows, then their summaries: bit w of a row's summary says whether word w of
+        # the row has a bit set (the scans for the next or last blocked step jump by it)
+        self.bits = _zeroed_words(n_resources * (words + summary_words))
+        self.meta = np.array(
+            [b0, words, lo, b0 + 64 * words, summary_words, n_resources * words], dtype=np.int64
+        )
 
     @classmethod
     def build(cls, store: BlockStore, *, min_steps: int | None = None) -> Bitmap:
@@ -354,7 +415,7 @@ class Bitmap:
         gone = (int(meta[LO]) - int(meta[B0])) >> 6  # whole words before lo
         if gone < max(1, words // 4):
             return
-        shift(self.bits, words, min(gone, words))
+        shift(self.bits, self.meta, min(gone, words))
         old_end = int(meta[END])
         meta[B0] += 64 * gone
         meta[END] = meta[B0] + 64 * words
