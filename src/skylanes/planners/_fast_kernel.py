@@ -7,6 +7,10 @@ started (``BIG`` when not open), and a label is dominated by an earlier one at t
 vertex, layer and hover interval whose refs are all at least as late. Hover intervals are
 the maximal runs of steps where the vertex's hover point is free (``reserved``) or the
 whole timeline (``free``): within one, an earlier arrival can wait for any later one.
+
+The airspace is read through its occupancy bitmap (:mod:`skylanes._bitmap`), which falls
+back to the block lists outside its window: the same answers as the lists, from a word
+or two instead of a binary search.
 """
 
 from __future__ import annotations
@@ -305,8 +309,10 @@ def search(
     if none): a greedy search whose answer arrives no later than it is exact (see
     :func:`skylanes.planners.fast.fast_plan`).
 
-    Table columns: see ``LAY .. REF`` (``DEP``: departure step of a move, claim step of a
-    claim, ``t_s`` of a seed). ``bag_head`` is a ``(k * V,)`` scratch array of -1 that is
+    ``head .. pool_c`` are the airspace's block lists and ``bits, meta`` its bitmap
+    (:class:`skylanes._bitmap.Bitmap`), made from them. Table columns: see ``LAY .. REF``
+    (``DEP``: departure step of a move, claim step of a claim, ``t_s`` of a seed).
+    ``bag_head`` is a ``(k * V,)`` scratch array of -1 that is
     left as it was found. ``hlb`` (from :func:`lower_bounds`) orders the queue by
     ``t + hlb[layer, vertex]`` (A*): a consistent bound, so labels of one vertex and layer
     still come out in time order and the first claim of the last group is the earliest.
