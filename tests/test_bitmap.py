@@ -50,12 +50,15 @@ def test_lookups_match_the_lists_through_allocations_releases_and_advances(seed,
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(bm, "MIN_STEPS", min_steps)
         mp.setattr(bm, "MAX_STEPS", max_steps)
-        air = CompiledAirspace(UNIT, hover=hover)
+        now = int(rng.integers(-150, 150))  # (steps may be negative)
+        air = CompiledAirspace(UNIT, hover=hover, now=now)
         made_at = int(rng.integers(0, 40))  # the bitmap is made from the lists then
-        now = 0
         for k in range(70):
-            if k == made_at:
+            if k >= made_at and air._bitmap is None:  # (again after a clear)
                 air.bitmap()
+            if k > made_at and rng.random() < 0.1:  # the bitmap kept so far, around now
+                first = now + int(rng.integers(-3, 40))
+                lists_and_bits_agree(air, first, first + 30)
             action = rng.random()
             if action < 0.6:
                 # mostly soon, now and then far ahead (past twice the window: lists only)
@@ -68,9 +71,11 @@ def test_lookups_match_the_lists_through_allocations_releases_and_advances(seed,
                 op = air.operations[int(rng.integers(len(air.operations)))]
                 since = now + int(rng.integers(0, 4)) if rng.random() < 0.5 else None
                 air.release(op, since=since)
-            elif action < 0.98:
+            elif action < 0.97:
                 now += int(rng.integers(1, 30))
                 air.advance(now)
+            elif action < 0.985:
+                air.store.shrink()  # (the simulator compacts the pool now and then)
             else:
                 air.clear()
         lists_and_bits_agree(air, now - 3, now + 300)
@@ -105,6 +110,44 @@ def test_advancing_shifts_the_rows_by_whole_words(monkeypatch):
     air.advance(10_000)  # past the whole window
     assert int(bitmap.meta[bm.B0]) == 10_000 - 10_000 % 64
     lists_and_bits_agree(air, 9_990, 10_100)
+
+
+def test_lookups_cross_the_summary_words_of_a_long_window():
+    """With 8,192 steps a row has 128 words and two summary words: jumps cross from one
+    summary word to the next (a block 5,000 steps ahead) and back (5,000 steps after one)."""
+    air = CompiledAirspace(UNIT, hover="reserved")
+    rng = np.random.default_rng(4)
+    air.advance(37)  # (not a multiple of 64)
+    bitmap = air.bitmap()
+    assert int(bitmap.meta[bm.SW]) == 2
+    for k, t0 in enumerate((40, 41, 5_000, 5_070, 8_100)):
+        air.try_allocate(f"o{k}", random_walk(UNIT, rng, t0, 8))
+    assert air.bitmap() is bitmap  # (all within the window)
+    lists_and_bits_agree(air, 37, 60)
+    lists_and_bits_agree(air, 4_090, 4_110)  # next blocked: 5,000 away, prev: near 40
+    lists_and_bits_agree(air, 4_990, 5_090)
+    lists_and_bits_agree(air, 8_090, 8_240)  # across the window's end
+    air.advance(2_100)  # a quarter past: the rows shift and the summaries are made again
+    assert int(bitmap.meta[bm.B0]) == 2_048
+    lists_and_bits_agree(air, 2_095, 2_110)
+    lists_and_bits_agree(air, 4_990, 5_090)
+    lists_and_bits_agree(air, 8_090, 8_240)
+
+
+def test_a_bitmap_that_cannot_grow_is_dropped_not_left_stale(monkeypatch):
+    monkeypatch.setattr(bm, "MIN_STEPS", 64)
+    air = CompiledAirspace(UNIT, hover="reserved")
+    air.bitmap()
+
+    def no_memory(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(bm, "_zeroed_words", no_memory)
+    rng = np.random.default_rng(6)
+    air.allocate("near", random_walk(UNIT, rng, 100, 10))  # would grow the window
+    assert air._bitmap is None and "near" in air.operations
+    monkeypatch.undo()
+    lists_and_bits_agree(air, 95, 115)
 
 
 def test_a_pickled_airspace_plans_as_the_original():

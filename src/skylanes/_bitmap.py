@@ -59,13 +59,13 @@ _ALL = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
 @jit_inline
 def _low_bit(x: np.uint64) -> int:  # pragma: no cover - compiled
     """Index of the lowest set bit of ``x`` (not 0)."""
-    return int(trailing_zeros(x))  # type: ignore[call-arg]
+    return int(np.int64(trailing_zeros(x)))  # type: ignore[call-arg]
 
 
 @jit_inline
 def _leading(x: np.uint64) -> int:  # pragma: no cover - compiled
     """Zero bits above the highest set bit of ``x`` (not 0)."""
-    return int(leading_zeros(x))  # type: ignore[call-arg]
+    return int(np.int64(leading_zeros(x)))  # type: ignore[call-arg]
 
 
 @jit_inline

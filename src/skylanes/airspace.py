@@ -471,7 +471,8 @@ class CompiledAirspace(Airspace):
 
         Made from the block lists on the first call (once, if threads ask together) and
         kept in step with every change after; an airspace nobody plans on (the service's
-        overlay) never pays for it.
+        overlay) never pays for it. (Whoever replaces ``store`` must drop it: set
+        ``_bitmap`` to ``None``.)
         """
         bitmap = self._bitmap
         if bitmap is None:
@@ -593,7 +594,13 @@ class CompiledAirspace(Airspace):
         conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
         self.store.add(conf_ptr, conf_idx, times, res, delta)
         if self._bitmap is not None:
-            self._bitmap = self._bitmap.add(self.store, conf_ptr, conf_idx, times, res, delta)
+            try:
+                self._bitmap = self._bitmap.add(self.store, conf_ptr, conf_idx, times, res, delta)
+            except MemoryError:  # no room for a larger one: the lists hold the change anyway
+                self._bitmap = None  # (made again when a planner asks)
+            except BaseException:
+                self._bitmap = None
+                raise
 
     def _drop_blocks_before(self, now: int) -> None:
         self.store.advance(now)

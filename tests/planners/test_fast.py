@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from skylanes._blockstore import BIG
 from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.errors import InvalidRequestError
 from skylanes.graph import build_unit_graph, load_map
@@ -389,10 +390,12 @@ def test_compiled_reconstruction_matches_the_reference(case):
 @settings(max_examples=120, deadline=None)
 @given(instances(), st.sampled_from([40, 60, 200]))
 def test_plans_do_not_depend_on_the_bitmap_window(case, offset):
-    """A 64-step bitmap (the lists answer past it) gives the plans of one covering all.
+    """A 64-step bitmap (growing to 256; the lists answer past it) gives the plans of one
+    covering all.
 
-    The instance is moved ``offset`` steps later, so its steps straddle the window's end
-    (40, 60) or lie past it (200).
+    The instance is moved ``offset`` steps later, so its steps straddle the small window's
+    end (40, 60) or lie past it (200). Both bitmaps are made first and kept through the
+    allocations, a few releases and an advance to a step that is not a multiple of 64.
     """
     from skylanes import _bitmap
 
@@ -413,15 +416,18 @@ def test_plans_do_not_depend_on_the_bitmap_window(case, offset):
         H,
     )
     plans = []
-    for steps in (_bitmap.MIN_STEPS, 64):  # the default, then one word that never grows
+    for steps, cap in ((_bitmap.MIN_STEPS, _bitmap.MAX_STEPS), (64, 256)):
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(_bitmap, "MIN_STEPS", steps)
-            if steps == 64:
-                mp.setattr(_bitmap, "MAX_STEPS", 64)
+            mp.setattr(_bitmap, "MAX_STEPS", cap)
             air = CompiledAirspace(unit, hover=hover)
+            air.bitmap()
             for i, tr in enumerate(walks):
                 air.try_allocate(f"bg{i}", tr)
-            assert air.bitmap().end == steps
+            for op in air.operations[::3]:
+                air.release(op)
+            air.advance(offset - 5)
+            assert air.bitmap().end <= (offset + 256 if steps == 64 else BIG)
             answer = fast_plan(air, moved, semantics=semantics, allocate=False)
             plans.append(answer.trajectory.path() if answer.approved else answer.reason)
     assert plans[0] == plans[1]
