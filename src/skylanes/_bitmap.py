@@ -68,6 +68,36 @@ def _leading(x: np.uint64) -> int:  # pragma: no cover - compiled
     return int(np.int64(leading_zeros(x)))  # type: ignore[call-arg]
 
 
+# The lists' lookups, for steps outside the window: compiled apart and called (not
+# inlined at every lookup of the search, which would add half again to its compile time)
+@jit
+def _far_blocked(
+    head: IntArray, size: IntArray, pool_t: Pool, pool_c: Pool, r: int, t: int
+) -> bool:  # pragma: no cover - compiled
+    return count_at(head, size, pool_t, pool_c, r, t) > 0
+
+
+@jit
+def _far_next_blocked(
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
+) -> int:  # pragma: no cover - compiled
+    return next_blocked(head, size, pool_t, r, t)
+
+
+@jit
+def _far_next_free(
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
+) -> int:  # pragma: no cover - compiled
+    return next_free(head, size, pool_t, r, t)
+
+
+@jit
+def _far_prev_blocked(
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
+) -> int:  # pragma: no cover - compiled
+    return prev_blocked(head, size, pool_t, r, t)
+
+
 @jit_inline
 def q_blocked(
     bits: Bits,
@@ -83,7 +113,7 @@ def q_blocked(
     if meta[LO] <= t < meta[END]:
         p = t - meta[B0]
         return bool((bits[r * meta[NW] + (p >> 6)] >> np.uint64(p & 63)) & _ONE != 0)
-    return count_at(head, size, pool_t, pool_c, r, t) > 0
+    return _far_blocked(head, size, pool_t, pool_c, r, t)
 
 
 @jit_inline
@@ -126,7 +156,7 @@ def q_next_blocked(
 ) -> int:  # pragma: no cover - compiled
     """First step ``>= t`` at which ``r`` is blocked (``BIG`` if none), as ``next_blocked``."""
     if t < meta[LO] or t >= meta[END]:
-        return next_blocked(head, size, pool_t, r, t)
+        return _far_next_blocked(head, size, pool_t, r, t)
     p = t - meta[B0]
     w = p >> 6
     row = r * meta[NW]
@@ -134,7 +164,7 @@ def q_next_blocked(
     if x == 0:  # the next word with a bit set, if any, from the summary
         w = _next_word(bits, meta, r, w + 1)
         if w < 0:
-            return next_blocked(head, size, pool_t, r, meta[END])
+            return _far_next_blocked(head, size, pool_t, r, meta[END])
         x = bits[row + w]
     return int(meta[B0] + (w << 6)) + _low_bit(x)
 
@@ -145,7 +175,7 @@ def q_next_free(
 ) -> int:  # pragma: no cover - compiled
     """First step ``>= t`` at which ``r`` is available, as ``next_free``."""
     if t < meta[LO] or t >= meta[END]:
-        return next_free(head, size, pool_t, r, t)
+        return _far_next_free(head, size, pool_t, r, t)
     nw = meta[NW]
     p = t - meta[B0]
     w = p >> 6
@@ -154,7 +184,7 @@ def q_next_free(
     while x == 0:  # (runs of 64 blocked steps and more are rare: word by word)
         w += 1
         if w >= nw:
-            return next_free(head, size, pool_t, r, meta[END])
+            return _far_next_free(head, size, pool_t, r, meta[END])
         x = ~bits[row + w]
     return int(meta[B0] + (w << 6)) + _low_bit(x)
 
@@ -166,7 +196,7 @@ def q_prev_blocked(
     """Last step ``< t`` at which ``r`` is blocked (``-BIG`` if none), as ``prev_blocked``."""
     lo = meta[LO]
     if t - 1 < lo or t - 1 >= meta[END]:
-        return prev_blocked(head, size, pool_t, r, t)
+        return _far_prev_blocked(head, size, pool_t, r, t)
     b0 = meta[B0]
     p = t - 1 - b0
     w = p >> 6
@@ -179,12 +209,12 @@ def q_prev_blocked(
     elif x == 0:  # the last word before with a bit set, from the summary
         w = _prev_word(bits, meta, r, w - 1, w_lo)
         if w < 0:
-            return prev_blocked(head, size, pool_t, r, lo)
+            return _far_prev_blocked(head, size, pool_t, r, lo)
         x = bits[row + w]
         if w == w_lo:
             x &= keep_lo
     if x == 0:
-        return prev_blocked(head, size, pool_t, r, lo)
+        return _far_prev_blocked(head, size, pool_t, r, lo)
     return int(b0 + (w << 6)) + 63 - _leading(x)
 
 
