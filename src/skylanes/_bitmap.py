@@ -335,9 +335,10 @@ def shift(bits: Bits, meta: IntArray, gone: int) -> None:  # pragma: no cover - 
 def _zeroed_words(n: int) -> Bits:
     """``n`` zeroed words, on huge pages where the system gives them, committed now.
 
-    A first write to a fresh page costs a page fault, about 20 us in a VM: a bitmap left
-    to fault lazily made the first allocations on the Miami map pay 60 ms (one page per
-    row they touch). With huge pages that is a dozen faults, paid here.
+    Fresh pages are dear on a VM: about 3 ms per MB on the 2-core test machine once the
+    process holds the hop table (huge pages or not). A bitmap left to fault lazily made
+    the first allocations on the Miami map pay 60-90 ms, a page for each row they touch;
+    the pages are written here instead, once.
     """
     words = _reserve(2 * n, 2 * n).view(np.uint64)[:n]
     words[:] = 0  # (touches every page)
