@@ -100,6 +100,8 @@ def main() -> None:
     ap.add_argument("--uss", type=int, default=12_000, help="USS-load requests")
     ap.add_argument("--paper-duration", type=float, default=600.0, help="paper-load seconds")
     args = ap.parse_args()
+    if args.uss < 1 or args.paper_duration <= 0:
+        sys.exit("bench_exactness: --uss must be at least 1 and --paper-duration positive")
     if not MIAMI.is_file():
         sys.exit(f"bench_exactness: {MIAMI} not found (../shared is absent)")
     unit = build_unit_graph(load_map(str(MIAMI), crop_to_bounds=True), d=10.0)
