@@ -343,7 +343,7 @@ def _workload(args: argparse.Namespace, unit: object) -> list[object]:
             r.request.check_vertices(unit)
         return list(stream)
     if getattr(args, "workload", "groups") == "delivery":
-        from skylanes.delivery import DeliveryWorkload, generate_deliveries
+        from skylanes.sim import DeliveryWorkload, generate_deliveries
 
         return list(
             generate_deliveries(
@@ -637,9 +637,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return _command(args.command)(args)
-    except SkylanesError as exc:
+    except SkylanesError as exc:  # the exit code follows from its branch in skylanes.errors
         print(f"skylanes {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return exc.exit_code
     except KeyboardInterrupt:
         print("skylanes: interrupted", file=sys.stderr)
         return 130

@@ -16,6 +16,8 @@ ground :class:`~skylanes.requests.Dwell` of ``charge_time`` steps at the charger
 
 Chargers are the unit vertices nearest to the k-means centres of all unit vertex
 positions (:func:`place_chargers`); warehouses are sampled uniformly (:func:`sample_warehouses`).
+Streams of deliveries for the simulator (paper Table 6) are drawn by
+:func:`skylanes.sim.generate_deliveries`.
 """
 
 from __future__ import annotations
@@ -35,14 +37,11 @@ if TYPE_CHECKING:
     from skylanes.airspace import Airspace
     from skylanes.graph.unit import UnitGraph
     from skylanes.plans import Plan, Rejection
-    from skylanes.sim.workload import StreamRequest as StreamItem
 
 __all__ = [
     "DeliveryRequest",
     "DeliveryResult",
-    "DeliveryWorkload",
     "delivery_cases",
-    "generate_deliveries",
     "place_chargers",
     "plan_delivery",
     "sample_warehouses",
@@ -235,69 +234,3 @@ def sample_warehouses(unit: UnitGraph, n: int, *, seed: int = 0) -> tuple[int, .
         raise ParameterError(msg)
     rng = np.random.default_rng(seed)
     return tuple(int(v) for v in rng.choice(unit.n_vertices, n, replace=False))
-
-
-@dataclass(frozen=True)
-class DeliveryWorkload:
-    """A delivery workload (paper Table 6): Poisson requests to random clients.
-
-    ``warehouses`` start/final warehouses shared by every request (``W_s = W_f``), ``chargers``
-    placed by k-means; deadlines and battery in steps.
-    """
-
-    rate: float = 1.0
-    duration: float = 600.0
-    warehouses: int = 1
-    chargers: int = 0
-    battery: int = 250
-    client_deadline: int = 250
-    return_deadline: int = 1000
-    charge_time: int = 10
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if not (np.isfinite(self.rate) and self.rate > 0):
-            msg = f"rate must be a positive number of requests per second, got {self.rate}"
-            raise ParameterError(msg)
-        if not (np.isfinite(self.duration) and self.duration > 0):
-            msg = f"duration must be a positive number of seconds, got {self.duration}"
-            raise ParameterError(msg)
-        if self.battery <= 0 or self.client_deadline <= 0 or self.return_deadline <= 0:
-            msg = "battery and deadlines must be positive numbers of steps"
-            raise ParameterError(msg)
-        if self.charge_time < 0:
-            msg = f"charge time must be >= 0, got {self.charge_time}"
-            raise ParameterError(msg)
-
-
-def generate_deliveries(unit: UnitGraph, config: DeliveryWorkload) -> list[StreamItem]:
-    """A seeded stream of deliveries; warehouses and chargers are drawn once for the run."""
-    import math
-
-    from skylanes.sim.workload import StreamRequest
-
-    houses = sample_warehouses(unit, config.warehouses, seed=config.seed)
-    chargers = place_chargers(unit, config.chargers, seed=config.seed)
-    rng = np.random.default_rng(config.seed + 1)
-    out: list[StreamItem] = []
-    t = 0.0
-    while True:
-        t += float(rng.exponential(1.0 / config.rate))
-        if t >= config.duration:
-            break
-        client = int(rng.integers(unit.n_vertices))
-        rid = len(out)
-        req = DeliveryRequest(
-            client,
-            houses,
-            houses,
-            chargers,
-            math.ceil(t),
-            config.client_deadline,
-            config.return_deadline,
-            config.battery,
-            config.charge_time,
-            f"r{rid}",
-        )
-        out.append(StreamRequest(rid, t, req))
-    return out

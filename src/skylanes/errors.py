@@ -1,35 +1,89 @@
-"""Typed exceptions raised by skylanes.
+"""Every exception skylanes raises, in one tree whose branches say what went wrong.
 
-Every error that bad input can cause is a subclass of :class:`SkylanesError`, so callers
-(and the CLI, which turns them into one-line messages with exit code 2) can catch them all
-at once while still telling them apart.
+- :class:`InputError`: the caller's input is wrong (a bad parameter, map, graph file,
+  request, schedule or output path). The command line answers with one line and exit
+  code 2; the HTTP service with 422.
+- :class:`NotFoundError`: the input names something that does not exist (an operation
+  that holds nothing). Exit code 2; HTTP 404.
+- :class:`RefusalError`: the input is well formed but the rules refuse it: the airspace
+  (a resource is not available) or an operation's life cycle (an operation that has ended
+  cannot be activated). Exit code 1; HTTP 409.
+- :class:`ServiceError`: the system's own trouble, not the caller's: storage that failed,
+  a database in use by another server, storage that disagrees with the settings, an
+  airspace out of room. Exit code 1; HTTP 503.
+
+The command line and the service read :attr:`SkylanesError.exit_code` and
+:attr:`SkylanesError.http_status` from the class, so a new error gets the right answer
+everywhere by choosing its branch.
+
+Examples
+--------
+>>> from skylanes.errors import AllocationError, InputError, ParameterError
+>>> issubclass(ParameterError, InputError), ParameterError.http_status
+(True, 422)
+>>> AllocationError.http_status, AllocationError.exit_code
+(409, 1)
 """
 
 from __future__ import annotations
 
+from typing import ClassVar, Protocol
+
+
+class _Described(Protocol):
+    def describe(self) -> str: ...
+
 __all__ = [
+    "AirspaceFullError",
+    "AllocationError",
+    "DatabaseInUseError",
     "GraphFileError",
+    "InputError",
     "InvalidRequestError",
     "MapError",
     "MapFormatError",
     "MapNotFoundError",
+    "NameTakenError",
     "NoDrivableRoadsError",
+    "NotFoundError",
     "OutputError",
     "ParameterError",
+    "RefusalError",
     "ScheduleError",
+    "ServiceError",
+    "ServiceStateError",
     "SkylanesError",
+    "StorageError",
+    "TransitionError",
+    "UnknownOperationError",
 ]
 
 
 class SkylanesError(Exception):
-    """Base class of every error skylanes raises on bad input."""
+    """Base class of every error skylanes raises."""
+
+    exit_code: ClassVar[int] = 1
+    """The command line's exit code for this error."""
+    http_status: ClassVar[int] = 500
+    """The HTTP status the service answers this error with."""
+    reason: ClassVar[str] = "error"
+    """A short machine-readable word for the HTTP body's ``reason``."""
 
 
-class ParameterError(SkylanesError, ValueError):
+# -- bad input -------------------------------------------------------------------------
+class InputError(SkylanesError, ValueError):
+    """The caller's input is wrong: exit code 2, HTTP 422."""
+
+    exit_code = 2
+    http_status = 422
+    reason = "invalid"
+
+
+class ParameterError(InputError):
     """A numeric or structural parameter is out of its domain (e.g. ``d <= 0``)."""
 
 
-class MapError(SkylanesError):
+class MapError(InputError):
     """A map source could not be turned into a flight graph."""
 
 
@@ -37,19 +91,19 @@ class MapNotFoundError(MapError, FileNotFoundError):
     """A map file does not exist or cannot be read."""
 
 
-class MapFormatError(MapError, ValueError):
+class MapFormatError(MapError):
     """A map source has an unknown format or malformed content (e.g. a bad grid spec)."""
 
 
-class NoDrivableRoadsError(MapError, ValueError):
+class NoDrivableRoadsError(MapError):
     """A map holds no drivable road of the kept highway classes (after any crop)."""
 
 
-class GraphFileError(SkylanesError, ValueError):
+class GraphFileError(InputError):
     """A saved graph file is missing, corrupt, or of an incompatible version."""
 
 
-class InvalidRequestError(SkylanesError, ValueError):
+class InvalidRequestError(InputError):
     """A request or trajectory is malformed.
 
     For example an unknown vertex, an empty group, an illegal step, non-consecutive times,
@@ -57,9 +111,84 @@ class InvalidRequestError(SkylanesError, ValueError):
     """
 
 
-class ScheduleError(SkylanesError, ValueError):
+class ScheduleError(InputError):
     """A schedule table is unreadable or inconsistent (missing columns, gaps in time)."""
 
 
-class OutputError(SkylanesError, OSError):
+class OutputError(InputError, OSError):
     """An output file cannot be written (missing directory, a directory in the way, ...)."""
+
+
+# -- names that do not exist -----------------------------------------------------------
+class NotFoundError(SkylanesError, LookupError):
+    """The input names something that does not exist: exit code 2, HTTP 404."""
+
+    exit_code = 2
+    http_status = 404
+    reason = "not_found"
+
+
+class UnknownOperationError(NotFoundError, KeyError):
+    """No operation with this id holds resources in the airspace."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""  # (KeyError would quote it)
+
+
+# -- refusals by the rules -------------------------------------------------------------
+class RefusalError(SkylanesError):
+    """Well-formed input that the airspace or the life cycle refuses: exit 1, HTTP 409."""
+
+    exit_code = 1
+    http_status = 409
+    reason = "refused"
+
+
+class AllocationError(RefusalError):
+    """A trajectory could not be allocated because a resource is not available.
+
+    ``conflict`` is the :class:`skylanes.plans.Conflict` that says where and with whom.
+    """
+
+    reason = "conflict"
+
+    def __init__(self, conflict: _Described) -> None:
+        super().__init__(conflict.describe())
+        self.conflict = conflict
+
+
+class NameTakenError(RefusalError):
+    """A name that must be unique (an operator's) is taken."""
+
+    reason = "name_taken"
+
+
+class TransitionError(RefusalError):
+    """A state change the operation's life cycle does not allow."""
+
+    reason = "invalid_transition"
+
+
+# -- the system's own trouble ----------------------------------------------------------
+class ServiceError(SkylanesError):
+    """Trouble of the system itself, not of the caller's input: exit 1, HTTP 503."""
+
+    exit_code = 1
+    http_status = 503
+    reason = "unavailable"
+
+
+class StorageError(ServiceError):
+    """Storage failed (the commit of a batch of new operations, for example)."""
+
+
+class DatabaseInUseError(ServiceError):
+    """Another ``skylanes serve`` holds this database."""
+
+
+class ServiceStateError(ServiceError):
+    """Storage and settings disagree (another map, hover policy or step), or are corrupt."""
+
+
+class AirspaceFullError(ServiceError):
+    """The airspace's storage cannot grow any more (the block pool is full)."""

@@ -42,7 +42,7 @@ def test_random_traffic_on_a_miami_patch_keeps_separation():
     from skylanes.planners import validate_path
     from skylanes.schedule import schedule_table
     from skylanes.verify import check_separation
-    from tests.test_airspace import random_walk
+    from tests.airspace.test_airspace import random_walk
 
     unit = build_unit_graph(load_map(MIAMI_BZ2, bbox=(-80.1960, 25.7720, -80.1935, 25.7742)), 10)
     rng = np.random.default_rng(7)

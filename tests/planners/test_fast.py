@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from skylanes._blockstore import BIG
 from skylanes.airspace import Airspace, CompiledAirspace
+from skylanes.airspace._blockstore import BIG
 from skylanes.errors import InvalidRequestError
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners import utm_compute_path, validate_path
@@ -19,7 +19,7 @@ from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.schedule import schedule_table
 from skylanes.trajectory import Trajectory
 from skylanes.verify import check_plan, check_separation
-from tests.test_airspace import random_walk
+from tests.airspace.test_airspace import random_walk
 
 D = 10.0
 H = 24  # search horizon of every instance
@@ -397,7 +397,7 @@ def test_plans_do_not_depend_on_the_bitmap_window(case, offset):
     end (40, 60) or lie past it (200). Both bitmaps are made first and kept through the
     allocations, a few releases and an advance to a step that is not a multiple of 64.
     """
-    from skylanes import _bitmap
+    from skylanes.airspace import _bitmap
 
     unit, hover, semantics, seed, request = case
     rng = np.random.default_rng(seed)

@@ -16,7 +16,7 @@ from skylanes.plans import Plan, RejectionReason
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.trajectory import Trajectory
 from skylanes.verify import check_plan
-from tests.test_airspace import random_walk
+from tests.airspace.test_airspace import random_walk
 
 D = 10.0
 

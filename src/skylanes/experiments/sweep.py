@@ -164,7 +164,7 @@ def prepare_graph(config: ExperimentConfig, out: Path) -> Path:
 def _stream(unit: UnitGraph, workload: str, spec: RunSpec) -> list[StreamRequest]:
     p = dict(spec.params)
     if workload == "delivery":
-        from skylanes.delivery import DeliveryWorkload, generate_deliveries
+        from skylanes.sim import DeliveryWorkload, generate_deliveries
 
         return generate_deliveries(
             unit,

@@ -8,7 +8,7 @@ vertex, layer and hover interval whose refs are all at least as late. Hover inte
 the maximal runs of steps where the vertex's hover point is free (``reserved``) or the
 whole timeline (``free``): within one, an earlier arrival can wait for any later one.
 
-The airspace is read through its occupancy bitmap (:mod:`skylanes._bitmap`), which falls
+The airspace is read through its occupancy bitmap (:mod:`skylanes.airspace._bitmap`), which falls
 back to the block lists outside its window: the same answers as the lists, from a word
 or two instead of a binary search.
 """
@@ -18,9 +18,9 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from skylanes._bitmap import Bits, q_blocked, q_interval_at, q_next_blocked, q_next_free
-from skylanes._blockstore import BIG, Pool
 from skylanes._numba import borrowed, jit, jit_inline
+from skylanes.airspace._bitmap import Bits, q_blocked, q_interval_at, q_next_blocked, q_next_free
+from skylanes.airspace._blockstore import BIG, Pool
 from skylanes.graph.hops import HOP_UNREACHABLE
 
 IntArray = npt.NDArray[np.int64]
@@ -310,7 +310,7 @@ def search(
     :func:`skylanes.planners.fast.fast_plan`).
 
     ``head .. pool_c`` are the airspace's block lists and ``bits, meta`` its bitmap
-    (:class:`skylanes._bitmap.Bitmap`), made from them. Table columns: see ``LAY .. REF``
+    (:class:`skylanes.airspace._bitmap.Bitmap`), made from them. Table columns: see ``LAY .. REF``
     (``DEP``: departure step of a move, claim step of a claim, ``t_s`` of a seed).
     ``bag_head`` is a ``(k * V,)`` scratch array of -1 that is
     left as it was found. ``hlb`` (from :func:`lower_bounds`) orders the queue by

@@ -39,8 +39,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from skylanes._blockstore import BIG
 from skylanes.airspace import Airspace, CompiledAirspace
+from skylanes.airspace._blockstore import BIG
 from skylanes.errors import InvalidRequestError
 from skylanes.graph.hops import hop_table
 from skylanes.planners import _fast_kernel as fk
@@ -281,7 +281,7 @@ def _search(
 ) -> tuple[int, int, np.ndarray, int]:
     """One compiled search: ``(status, goal label, label table, least cut key)``."""
     unit = airspace.unit
-    st = airspace.store
+    head, size, pool_t, pool_c = airspace.block_lists()
     bitmap = airspace.bitmap()
     status, goal, table, buffer, cuts = fk.search(
         unit.out_ptr,
@@ -289,10 +289,10 @@ def _search(
         unit.edge_dst,
         unit.n_edges,
         unit.n_vertices,
-        st.head,
-        st.size,
-        st.pool_t,
-        st.pool_c,
+        head,
+        size,
+        pool_t,
+        pool_c,
         bitmap.bits,
         bitmap.meta,
         airspace.hover == "reserved",

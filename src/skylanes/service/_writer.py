@@ -16,7 +16,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 from sqlalchemy import text
 
-from skylanes.errors import SkylanesError
+from skylanes.errors import DatabaseInUseError
 
 if TYPE_CHECKING:
     from sqlalchemy.engine import Engine
@@ -26,10 +26,6 @@ __all__ = ["DatabaseInUseError", "WriterLock"]
 logger = logging.getLogger(__name__)
 
 _PG_KEY = 0x5C_71_A9_E5  # pg advisory lock key of skylanes
-
-
-class DatabaseInUseError(SkylanesError):
-    """Another ``skylanes serve`` holds this database."""
 
 
 class WriterLock:

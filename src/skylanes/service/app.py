@@ -25,7 +25,7 @@ from fastapi_offline import FastAPIOffline
 from skylanes import __version__
 from skylanes.errors import SkylanesError
 from skylanes.graph import open_flight_graph
-from skylanes.service.core import TransitionError, Uss
+from skylanes.service.core import Uss
 from skylanes.service.db import make_engine, make_sessionmaker
 from skylanes.service.routers import airspace, deliveries, graph, health, operations, operators
 from skylanes.service.settings import ServiceSettings
@@ -170,18 +170,13 @@ def create_app(
         app.include_router(r.router)
     app.add_middleware(_Guard, max_body=settings.max_body_bytes, metrics=uss.metrics)
 
-    @app.exception_handler(TransitionError)
-    async def _transition(_request: Request, exc: TransitionError) -> JSONResponse:
-        return JSONResponse(
-            {"detail": str(exc), "reason": "invalid_transition"},
-            status_code=status.HTTP_409_CONFLICT,
-        )
-
     @app.exception_handler(SkylanesError)
-    async def _bad_request(_request: Request, exc: SkylanesError) -> JSONResponse:
+    async def _skylanes_error(_request: Request, exc: SkylanesError) -> JSONResponse:
+        # the status follows from the error's branch in skylanes.errors
+        if exc.http_status >= 500:
+            logger.error("%s: %s", type(exc).__name__, exc)
         return JSONResponse(
-            {"detail": str(exc), "reason": "invalid"},
-            status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+            {"detail": str(exc), "reason": exc.reason}, status_code=exc.http_status
         )
 
     logger.info("USS ready: %s, %s", unit.source, engine.url.render_as_string(hide_password=True))

@@ -42,9 +42,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from skylanes.airspace import CompiledAirspace, UnknownOperationError
+from skylanes.airspace import CompiledAirspace
 from skylanes.delivery import DeliveryRequest, plan_delivery
-from skylanes.errors import InvalidRequestError, SkylanesError
+from skylanes.errors import (
+    InvalidRequestError,
+    ServiceStateError,
+    SkylanesError,
+    StorageError,
+    TransitionError,
+    UnknownOperationError,
+)
 from skylanes.planners.fast import fast_plan, hop_table_of
 from skylanes.planners.validate import validate_path
 from skylanes.plans import Plan
@@ -78,10 +85,6 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 
-class StorageError(RuntimeError):
-    """The commit of a batch of new operations failed (an error of the server: 5xx)."""
-
-
 @dataclass(eq=False)
 class _Queued:
     """A row waiting for the group commit."""
@@ -97,14 +100,6 @@ TRANSITIONS: dict[str, tuple[str, ...]] = {
     "activated": ("ended",),
     "ended": (),
 }
-
-
-class ServiceStateError(SkylanesError):
-    """Storage and settings disagree (another map, hover policy or step), or are corrupt."""
-
-
-class TransitionError(SkylanesError):
-    """A state change the operation's life cycle does not allow."""
 
 
 @dataclass(frozen=True)
@@ -309,8 +304,7 @@ class Uss:
         a, b = int(u.edge_src[0]), int(u.edge_dst[0])
         request = GroupRequest(((a,), (b,)), 1, (MaxFlight(0, 1, 8),), operation_id="warm-up")
         for merge in (False, True):  # both ways of allocating (see BlockStore.merge)
-            scratch = CompiledAirspace(u, hover=self.settings.hover)
-            scratch.store.merge = merge
+            scratch = CompiledAirspace(u, hover=self.settings.hover, merge=merge)
             plan = fast_plan(
                 scratch, request, semantics=self.settings.semantics, exact=self.settings.exact
             )

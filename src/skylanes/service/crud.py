@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 from sqlalchemy import Table, insert, select
 from sqlalchemy.exc import IntegrityError
 
-from skylanes.errors import ParameterError
+from skylanes.errors import NameTakenError, ParameterError
 from skylanes.service.db import Meta, OperationRow, OperatorRow
 from skylanes.service.security import new_key
 
@@ -65,7 +65,9 @@ def create_operator(
     Raises
     ------
     ParameterError
-        A bad name or role, or the name is taken.
+        A bad name or role.
+    NameTakenError
+        The name is taken.
     """
     name = name.strip()
     if not name or len(name) > 128:
@@ -82,7 +84,7 @@ def create_operator(
     except IntegrityError as exc:
         session.rollback()
         msg = f"an operator named {name!r} already exists"
-        raise ParameterError(msg) from exc
+        raise NameTakenError(msg) from exc
     return row, key
 
 

@@ -26,7 +26,7 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
 
-from skylanes.errors import ParameterError
+from skylanes.errors import ParameterError, StorageError
 
 __all__ = [
     "Base",
@@ -113,7 +113,9 @@ def make_engine(url: str) -> Engine:
     Raises
     ------
     ParameterError
-        The URL is malformed, names an unknown driver, or the database cannot be reached.
+        The URL is malformed or names an unknown driver.
+    StorageError
+        The database cannot be reached or its tables cannot be made.
     """
     try:
         parsed = make_url(url)
@@ -141,7 +143,7 @@ def make_engine(url: str) -> Engine:
         engine.dispose()
         first = str(exc).splitlines()[0]
         msg = f"cannot open database {parsed.render_as_string(hide_password=True)}: {first}"
-        raise ParameterError(msg) from exc
+        raise StorageError(msg) from exc
     return engine
 
 

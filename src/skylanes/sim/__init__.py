@@ -4,17 +4,21 @@ from __future__ import annotations
 
 from skylanes.sim.runner import SimulationResult, simulate
 from skylanes.sim.workload import (
+    DeliveryWorkload,
     StreamRequest,
     WorkloadConfig,
+    generate_deliveries,
     generate_requests,
     read_requests,
     write_requests,
 )
 
 __all__ = [
+    "DeliveryWorkload",
     "SimulationResult",
     "StreamRequest",
     "WorkloadConfig",
+    "generate_deliveries",
     "generate_requests",
     "read_requests",
     "simulate",

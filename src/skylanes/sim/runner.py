@@ -255,19 +255,17 @@ SHRINK_EVERY = 100
 class _Tidy:
     """Compact the block pool of a compiled airspace now and then (by simulated time).
 
-    The pool's lists move to larger blocks as traffic grows and keep their past steps
-    until they are full again, so they spread over the pool; packing them again (a copy
-    of the live entries, about 10 ms at a thousand drones in the air) makes the next
-    searches faster (5% here). The counts do not change, so neither do the plans.
+    See :meth:`~skylanes.airspace.CompiledAirspace.compact`: the counts do not change, so
+    neither do the plans; the next searches read less memory.
     """
 
     def __init__(self, air: Airspace) -> None:
-        self.store = air.store if isinstance(air, CompiledAirspace) else None
+        self.air = air if isinstance(air, CompiledAirspace) else None
         self.next: float = SHRINK_EVERY
 
     def __call__(self, arrival_s: float) -> None:
-        if self.store is not None and arrival_s >= self.next:
-            self.store.shrink()
+        if self.air is not None and arrival_s >= self.next:
+            self.air.compact()
             self.next = arrival_s + SHRINK_EVERY
 
 

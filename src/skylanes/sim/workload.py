@@ -21,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from skylanes._numba import jit
+from skylanes.delivery import DeliveryRequest, place_chargers, sample_warehouses
 from skylanes.errors import ParameterError, SkylanesError
 from skylanes.graph.hops import hop_ball
 from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlight
@@ -28,18 +29,29 @@ from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlig
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from skylanes.delivery import DeliveryRequest
     from skylanes.graph.unit import UnitGraph
 
 __all__ = [
+    "DeliveryWorkload",
     "StreamRequest",
     "WorkloadConfig",
+    "generate_deliveries",
     "generate_requests",
     "read_requests",
     "write_requests",
 ]
 
 IntArray = npt.NDArray[np.int64]
+
+
+def _check_stream(rate: float, duration: float) -> None:
+    """A Poisson stream needs a positive finite rate and duration."""
+    if not (math.isfinite(rate) and rate > 0):
+        msg = f"rate must be a positive number of requests per second, got {rate}"
+        raise ParameterError(msg)
+    if not (math.isfinite(duration) and duration > 0):
+        msg = f"duration must be a positive number of seconds, got {duration}"
+        raise ParameterError(msg)
 
 
 @dataclass(frozen=True)
@@ -58,12 +70,7 @@ class WorkloadConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.rate) and self.rate > 0):
-            msg = f"rate must be a positive number of requests per second, got {self.rate}"
-            raise ParameterError(msg)
-        if not (math.isfinite(self.duration) and self.duration > 0):
-            msg = f"duration must be a positive number of seconds, got {self.duration}"
-            raise ParameterError(msg)
+        _check_stream(self.rate, self.duration)
         if self.groups < 2:
             msg = f"a request needs at least 2 groups, got {self.groups}"
             raise ParameterError(msg)
@@ -284,9 +291,7 @@ def read_requests(path: str | Path) -> list[StreamRequest]:
             horizon = int(row["horizon"])
             spec = json.loads(row["groups"])
             if isinstance(spec, dict):  # a delivery
-                from skylanes.delivery import DeliveryRequest as Delivery
-
-                delivery = Delivery(
+                delivery = DeliveryRequest(
                     int(spec["client"]),
                     tuple(spec["start_warehouses"]),
                     tuple(spec["final_warehouses"]),
@@ -315,3 +320,60 @@ def read_requests(path: str | Path) -> list[StreamRequest]:
         msg = f"{path} is not a skylanes request stream: {exc}"
         raise SkylanesError(msg) from exc
     return sorted(out, key=lambda r: (r.arrival_s, r.request_id))
+
+
+@dataclass(frozen=True)
+class DeliveryWorkload:
+    """A delivery workload (paper Table 6): Poisson requests to random clients.
+
+    ``warehouses`` start/final warehouses shared by every request (``W_s = W_f``), ``chargers``
+    placed by k-means; deadlines and battery in steps.
+    """
+
+    rate: float = 1.0
+    duration: float = 600.0
+    warehouses: int = 1
+    chargers: int = 0
+    battery: int = 250
+    client_deadline: int = 250
+    return_deadline: int = 1000
+    charge_time: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check_stream(self.rate, self.duration)
+        if self.battery <= 0 or self.client_deadline <= 0 or self.return_deadline <= 0:
+            msg = "battery and deadlines must be positive numbers of steps"
+            raise ParameterError(msg)
+        if self.charge_time < 0:
+            msg = f"charge time must be >= 0, got {self.charge_time}"
+            raise ParameterError(msg)
+
+
+def generate_deliveries(unit: UnitGraph, config: DeliveryWorkload) -> list[StreamRequest]:
+    """A seeded stream of deliveries; warehouses and chargers are drawn once for the run."""
+    houses = sample_warehouses(unit, config.warehouses, seed=config.seed)
+    chargers = place_chargers(unit, config.chargers, seed=config.seed)
+    rng = np.random.default_rng(config.seed + 1)
+    out: list[StreamRequest] = []
+    t = 0.0
+    while True:
+        t += float(rng.exponential(1.0 / config.rate))
+        if t >= config.duration:
+            break
+        client = int(rng.integers(unit.n_vertices))
+        rid = len(out)
+        req = DeliveryRequest(
+            client,
+            houses,
+            houses,
+            chargers,
+            math.ceil(t),
+            config.client_deadline,
+            config.return_deadline,
+            config.battery,
+            config.charge_time,
+            f"r{rid}",
+        )
+        out.append(StreamRequest(rid, t, req))
+    return out

@@ -6,7 +6,6 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Path, status
 
-from skylanes.errors import ParameterError
 from skylanes.service import crud
 from skylanes.service.db import OperatorRow
 from skylanes.service.deps import AdminDep, CallerDep, UssDep, utc
@@ -44,10 +43,7 @@ def me(uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
 def add_operator(body: OperatorIn, uss: UssDep, _admin: AdminDep) -> Any:  # noqa: ANN401
     """Create an operator and return its API key (only its hash is stored)."""
     with uss.session() as s:
-        try:
-            row, key = crud.create_operator(s, name=body.name, role=body.role)
-        except ParameterError as exc:
-            raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+        row, key = crud.create_operator(s, name=body.name, role=body.role)
         return {**_public(row), "api_key": key}
 
 

@@ -9,13 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from skylanes import _bitmap as bm
-from skylanes import _blockstore as bs
 from skylanes.airspace import CompiledAirspace
+from skylanes.airspace import _bitmap as bm
+from skylanes.airspace import _blockstore as bs
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners.fast import fast_plan
 from skylanes.requests import GroupRequest
-from tests.test_airspace import random_walk
+from tests.airspace.test_airspace import random_walk
 
 UNIT = build_unit_graph(load_map("grid:3x4:15"), 10.0)
 

@@ -2,7 +2,7 @@
 
 The fast planner asks four things of a resource, millions of times per search: is it
 blocked at ``t``, the next blocked step, the next free step, and the free run around
-``t`` (its hover interval). The block lists (:mod:`skylanes._blockstore`) answer each
+``t`` (its hover interval). The block lists (:mod:`skylanes.airspace._blockstore`) answer each
 with a binary search over up to a few thousand entries spread over a large pool. The
 bitmap answers them from one or two 64-bit words: bit ``p`` of resource ``r``'s row says
 whether ``r`` is blocked at step ``b0 + p``, over a window ``[b0, end)`` of whole words.
@@ -27,7 +27,8 @@ import numpy as np
 import numpy.typing as npt
 from numba.cpython.unsafe.numbers import leading_zeros, trailing_zeros
 
-from skylanes._blockstore import (
+from skylanes._numba import borrowed, jit, jit_inline
+from skylanes.airspace._blockstore import (
     BIG,
     BlockStore,
     Pool,
@@ -38,7 +39,6 @@ from skylanes._blockstore import (
     next_free,
     prev_blocked,
 )
-from skylanes._numba import borrowed, jit, jit_inline
 
 IntArray = npt.NDArray[np.int64]
 Int32Array = npt.NDArray[np.int32]
@@ -229,7 +229,7 @@ def q_interval_at(
     r: int,
     t: int,
 ) -> tuple[int, int]:  # pragma: no cover - compiled
-    """``(w_end, iid)`` of ``r`` at ``t``, as :func:`skylanes._blockstore.interval_at`."""
+    """``(w_end, iid)`` of ``r`` at ``t``, as :func:`skylanes.airspace._blockstore.interval_at`."""
     before = q_prev_blocked(bits, meta, head, size, pool_t, r, t)
     if q_blocked(bits, meta, head, size, pool_t, pool_c, r, t):
         if before == t - 1:

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from skylanes import _blockstore as bs
+from skylanes.airspace import _blockstore as bs
 
 N = 3  # resources; each conflicts only with itself, so the entries are what we add
 CONF_PTR = np.arange(N + 1, dtype=np.int64)

@@ -9,12 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from skylanes._blockstore import BlockStore
 from skylanes.airspace import Airspace, CompiledAirspace
+from skylanes.airspace._blockstore import BlockStore
 from skylanes.errors import InvalidRequestError
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners import validate_path
-from tests.test_airspace import random_walk
+from tests.airspace.test_airspace import random_walk
 
 UNIT = build_unit_graph(load_map("grid:3x4:15"), 10.0)
 
@@ -134,7 +134,7 @@ def test_compiled_errors():
     with pytest.raises(InvalidRequestError, match="unknown unit vertex"):
         fast.allocate("x", Trajectory(0, [0, 10_000]))
     # the pool keeps int32 steps: a step beyond them is refused, and nothing is held
-    from skylanes._blockstore import STEP_LIMIT
+    from skylanes.airspace._blockstore import STEP_LIMIT
 
     u, v = int(UNIT.edge_src[0]), int(UNIT.edge_dst[0])
     with pytest.raises(InvalidRequestError, match="steps must lie within"):

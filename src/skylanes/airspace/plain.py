@@ -1,19 +1,9 @@
-"""The space-time airspace: which resources are in use at every step, and by whom.
+"""The plain airspace: the reference twin, block counts and owners in dicts per step.
 
-Resources are those of the unit graph (directed unit edges ``0 .. E-1``, hover points
-``E + v``). Allocating a trajectory marks its resources in use at their steps and, through
-the static conflict sets, *blocks* every resource that conflicts with them (the paper's
-PRUNE-GRAPH). A resource is available at ``t`` when nothing in use at ``t`` conflicts
-with it, i.e. when its block count is zero. Counts, not bits, so releasing one operation
-never frees what another still blocks.
-
-Hover policy (MODEL.md section 3): ``"reserved"`` (default) makes a hovering drone use
-``h(v)`` like any other resource; ``"free"`` is the paper's model, where hover points are
-neither checked nor allocated.
-
-The airspace holds a rolling horizon: :meth:`Airspace.advance` drops the steps before
-``now``, so memory stays proportional to the traffic still in flight. This is the plain
-reference store (dicts of the steps in use); compiled planners keep their own arrays.
+:class:`Airspace` is the model of :mod:`skylanes.airspace` written as plainly as it can
+be: every step in use is a key of a dict. :class:`~skylanes.airspace.CompiledAirspace`
+overrides its storage hooks (:data:`STORAGE_HOOKS`) with compiled arrays and must agree
+with it on every answer.
 
 Examples
 --------
@@ -32,16 +22,13 @@ True
 from __future__ import annotations
 
 import heapq
-import threading
 from collections import defaultdict
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
-from skylanes._bitmap import Bitmap
-from skylanes._blockstore import BlockStore, first_blocked, step_resources
-from skylanes.errors import InvalidRequestError, SkylanesError
+from skylanes.errors import AllocationError, InvalidRequestError, UnknownOperationError
 from skylanes.plans import Conflict
 
 if TYPE_CHECKING:
@@ -50,13 +37,7 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
 
-__all__ = [
-    "Airspace",
-    "AllocationError",
-    "CompiledAirspace",
-    "HoverPolicy",
-    "UnknownOperationError",
-]
+__all__ = ["STORAGE_HOOKS", "Airspace", "Held", "HoverPolicy", "IntArray"]
 
 HoverPolicy = Literal["free", "reserved"]
 
@@ -76,16 +57,27 @@ def _past_keys(table: dict[int, Any], old: int, new: int) -> list[int]:
     return [t for t in table if t < new]
 
 
-class AllocationError(SkylanesError):
-    """A trajectory could not be allocated because a resource is not available."""
+STORAGE_HOOKS = (
+    "block_count",
+    "_first_blocked",
+    "_record_use",
+    "_forget_use",
+    "_drop_use_before",
+    "_blocker",
+    "_add_blocks",
+    "_drop_blocks_before",
+    "_copy_blocks_to",
+)
+"""The seam between the two twins: the storage hooks :class:`Airspace` implements with
+dicts and :class:`~skylanes.airspace.CompiledAirspace` overrides with compiled arrays.
 
-    def __init__(self, conflict: Conflict) -> None:
-        super().__init__(conflict.describe())
-        self.conflict = conflict
-
-
-class UnknownOperationError(SkylanesError, KeyError):
-    """No operation with this id holds resources in the airspace."""
+Everything else (checks, owners' trajectories, landings, the order of a change) is shared
+code on :class:`Airspace` that calls only these. Block counts: ``block_count`` (read),
+``_first_blocked`` (the first step of a trajectory that is not available), ``_add_blocks``
+(``+1`` / ``-1`` over conflict sets), ``_drop_blocks_before`` (the rolling horizon),
+``_copy_blocks_to``. Owners: ``_record_use``, ``_forget_use`` (a release, keeping the
+steps being flown), ``_drop_use_before`` and ``_blocker`` (who holds what blocks a step).
+"""
 
 
 class Airspace:
@@ -432,182 +424,3 @@ class Airspace:
                 return c, use[c]
         msg = "block count without a blocking resource"  # pragma: no cover - invariant
         raise AssertionError(msg)  # pragma: no cover
-
-
-class CompiledAirspace(Airspace):
-    """The airspace with its block counts in compiled arrays (:mod:`skylanes._blockstore`).
-
-    Same behaviour as :class:`Airspace` (the tests check they agree); allocation, release
-    and availability run in numba kernels, and the fast planner reads the arrays directly:
-    the block lists, through an occupancy bitmap made from them when a planner first asks
-    (:meth:`bitmap`) and kept up to date from then on. Owners (which operation uses which
-    resource at which step) stay in Python dicts.
-
-    Planners may read one airspace from several threads at once while nobody changes it.
-    """
-
-    def __init__(self, unit: UnitGraph, *, hover: HoverPolicy = "reserved", now: int = 0) -> None:
-        super().__init__(unit, hover=hover, now=now)
-        self.store = BlockStore(unit.n_resources)
-        self.store.now = self._now
-        self._residual: dict[str, Held] = {}  # released in flight: steps still in use
-        self._bitmap: Bitmap | None = None
-        self._bitmap_lock = threading.Lock()
-
-    def __getstate__(self) -> dict[str, Any]:
-        """Pickle without the bitmap (made again from the lists when asked)."""
-        state = dict(self.__dict__)
-        state["_bitmap"] = None
-        del state["_bitmap_lock"]
-        return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self.__dict__.setdefault("_bitmap", None)
-        self._bitmap_lock = threading.Lock()
-
-    def bitmap(self) -> Bitmap:
-        """The occupancy bitmap the fast planner reads (:mod:`skylanes._bitmap`).
-
-        Made from the block lists on the first call (once, if threads ask together) and
-        kept in step with every change after; an airspace nobody plans on (the service's
-        overlay) never pays for it. (Whoever replaces ``store`` must drop it: set
-        ``_bitmap`` to ``None``.)
-        """
-        bitmap = self._bitmap
-        if bitmap is None:
-            with self._bitmap_lock:
-                bitmap = self._bitmap
-                if bitmap is None:
-                    bitmap = self._bitmap = Bitmap.build(self.store)
-        return bitmap
-
-    def clear(self) -> None:
-        """Release every operation at once (see :meth:`Airspace.clear`).
-
-        The block store is emptied in place: its pool keeps the memory it has touched, so
-        the next allocations cost no page faults.
-        """
-        super().clear()
-        self._residual.clear()
-        self.store.clear()
-        self._bitmap = None  # (made again if a planner asks)
-
-    def block_count(self, resource: int, t: int) -> int:
-        """How many resources in use at ``t`` conflict with ``resource``."""
-        if not 0 <= resource < self.unit.n_resources:
-            return 0
-        return self.store.count(resource, t)
-
-    def step_resources(self, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
-        """``(times, resources)`` arrays of a trajectory under this hover policy.
-
-        Raises
-        ------
-        InvalidRequestError
-            Unknown vertices or steps that are not unit edges.
-        """
-        unit = self.unit
-        verts = trajectory.vertices
-        self._check_vertices(trajectory)
-        times, res = step_resources(
-            unit.out_ptr,
-            unit.out_edge,
-            unit.edge_dst,
-            unit.n_edges,
-            trajectory.t0,
-            verts,
-            trajectory.ground_flags,
-            self.hover == "reserved",
-        )
-        if (res < 0).any():
-            k = int(np.flatnonzero(res < 0)[0])
-            t = int(times[k])
-            i = t - trajectory.t0
-            u, v = int(verts[i]), int(verts[i + 1])
-            msg = f"step {t}: {u} -> {v} is not a unit edge (nor a hover)"
-            raise InvalidRequestError(msg)
-        return times, res
-
-    def _first_blocked(self, trajectory: Trajectory) -> tuple[int, IntArray, IntArray]:
-        self._check_departure(trajectory)
-        times, res = self.step_resources(trajectory)
-        st = self.store
-        k = int(first_blocked(st.head, st.size, st.pool_t, st.pool_c, times, res))
-        return k, times, res
-
-    # -- owners: found from the operations' arrays when asked (no dict per step) ---------
-    def _record_use(self, operation_id: str, times: IntArray, res: IntArray) -> None:
-        pass  # the arrays in self._ops say it all
-
-    def _forget_use(self, operation_id: str, times: IntArray, res: IntArray, cut: int) -> None:
-        past = (times >= self._now) & (times < cut)
-        if past.any():  # steps being flown stay in use until they pass
-            self._residual[operation_id] = (times[past], res[past])
-
-    def _drop_use_before(self, now: int) -> None:
-        for op in [op for op, (times, _) in self._residual.items() if times[-1] < now]:
-            del self._residual[op]
-
-    def _holders(self) -> Iterator[tuple[str, Held]]:
-        yield from self._ops.items()
-        yield from self._residual.items()
-
-    def in_use(self, t: int) -> dict[int, str]:
-        """Resources in use at step ``t`` and the operation holding each."""
-        return self.in_use_between(t, t).get(t, {})
-
-    def in_use_between(self, first: int, last: int) -> dict[int, dict[int, str]]:
-        """:meth:`Airspace.in_use` for every step of ``[first, last]`` at once."""
-        out: dict[int, dict[int, str]] = {}
-        first = max(first, self._now)
-        for op, (times, res) in self._holders():
-            if not times.size or times[-1] < first or times[0] > last:
-                continue
-            lo, hi = np.searchsorted(times, [first, last + 1])
-            for t, r in zip(times[lo:hi].tolist(), res[lo:hi].tolist(), strict=True):
-                out.setdefault(t, {})[r] = op
-        return dict(sorted(out.items()))
-
-    def _blocker(self, resource: int, t: int) -> tuple[int, str]:
-        conf = self.unit.conflict_idx[
-            self.unit.conflict_ptr[resource] : self.unit.conflict_ptr[resource + 1]
-        ]
-        best: tuple[int, str] | None = None
-        for op, (times, res) in self._holders():
-            if not times.size or times[0] > t or times[-1] < t:
-                continue
-            i = int(np.searchsorted(times, t))
-            if i < times.shape[0] and times[i] == t:
-                r = int(res[i])
-                j = int(np.searchsorted(conf, r))
-                if j < conf.shape[0] and conf[j] == r and (best is None or r < best[0]):
-                    best = (r, op)
-        if best is None:  # pragma: no cover - invariant
-            msg = "block count without a blocking resource"
-            raise AssertionError(msg)
-        return best
-
-    def _add_blocks(self, times: IntArray, res: IntArray, delta: int) -> None:
-        if not times.size:
-            return
-        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
-        self.store.add(conf_ptr, conf_idx, times, res, delta)
-        if self._bitmap is not None:
-            try:
-                self._bitmap = self._bitmap.add(self.store, conf_ptr, conf_idx, times, res, delta)
-            except MemoryError:  # no room for a larger one: the lists hold the change anyway
-                self._bitmap = None  # (made again when a planner asks)
-            except BaseException:
-                self._bitmap = None
-                raise
-
-    def _drop_blocks_before(self, now: int) -> None:
-        self.store.advance(now)
-        if self._bitmap is not None:
-            self._bitmap.advance(self.store, now)
-
-    def _copy_blocks_to(self, other: Airspace) -> None:
-        assert isinstance(other, CompiledAirspace)
-        other.store = self.store.copy()
-        other._residual = dict(self._residual)

@@ -38,7 +38,7 @@ import numpy as np
 import numpy.typing as npt
 
 from skylanes._numba import borrowed, jit, jit_inline
-from skylanes.errors import InvalidRequestError, SkylanesError
+from skylanes.errors import AirspaceFullError, InvalidRequestError
 
 IntArray = npt.NDArray[np.int64]
 Int32Array = npt.NDArray[np.int32]
@@ -625,10 +625,6 @@ def compact(
         cap[r] = 0 if keep == 0 else 4 << size_class(keep)
         pos += cap[r]
     return pos
-
-
-class AirspaceFullError(SkylanesError):
-    """The block pool cannot grow any more (over 2**31 entries)."""
 
 
 class BlockStore:

@@ -1,0 +1,246 @@
+"""The compiled airspace: the block counts in numba arrays, read by the fast planner.
+
+:class:`CompiledAirspace` keeps the same model as :class:`~skylanes.airspace.Airspace`
+(the tests check that they agree) and overrides only its storage hooks
+(:data:`~skylanes.airspace.plain.STORAGE_HOOKS`): block counts live in the block lists
+of :mod:`skylanes.airspace._blockstore`, read by the search through the occupancy bitmap
+of :mod:`skylanes.airspace._bitmap`.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from skylanes.airspace._bitmap import Bitmap
+from skylanes.airspace._blockstore import BlockStore, Pool, first_blocked, step_resources
+from skylanes.airspace.plain import Airspace, Held, HoverPolicy, IntArray
+from skylanes.errors import InvalidRequestError
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.trajectory import Trajectory
+
+__all__ = ["CompiledAirspace"]
+
+
+class CompiledAirspace(Airspace):
+    """The airspace with its block counts in compiled arrays (the block store).
+
+    Same behaviour as :class:`Airspace` (the tests check they agree); allocation, release
+    and availability run in numba kernels, and the fast planner reads the arrays directly:
+    the block lists, through an occupancy bitmap made from them when a planner first asks
+    (:meth:`bitmap`) and kept up to date from then on. Owners (which operation uses which
+    resource at which step) stay in Python dicts.
+
+    Planners may read one airspace from several threads at once while nobody changes it.
+
+    Parameters
+    ----------
+    unit, hover, now
+        As for :class:`Airspace`.
+    merge
+        How an allocation writes its steps into the block lists: one merge per list
+        (``True``), one shift per step (``False``), or chosen by the mean length of the
+        lists it touches (``None``, the default). The counts are the same either way.
+    """
+
+    def __init__(
+        self,
+        unit: UnitGraph,
+        *,
+        hover: HoverPolicy = "reserved",
+        now: int = 0,
+        merge: bool | None = None,
+    ) -> None:
+        super().__init__(unit, hover=hover, now=now)
+        self.store = BlockStore(unit.n_resources)
+        self.store.now = self._now
+        self.store.merge = merge
+        self._residual: dict[str, Held] = {}  # released in flight: steps still in use
+        self._bitmap: Bitmap | None = None
+        self._bitmap_lock = threading.Lock()
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle without the bitmap (made again from the lists when asked)."""
+        state = dict(self.__dict__)
+        state["_bitmap"] = None
+        del state["_bitmap_lock"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.__dict__.setdefault("_bitmap", None)
+        self._bitmap_lock = threading.Lock()
+
+    def bitmap(self) -> Bitmap:
+        """The occupancy bitmap the fast planner reads (:mod:`skylanes.airspace._bitmap`).
+
+        Made from the block lists on the first call (once, if threads ask together) and
+        kept in step with every change after; an airspace nobody plans on (the service's
+        overlay) never pays for it. (Whoever replaces ``store`` must drop it: set
+        ``_bitmap`` to ``None``.)
+        """
+        bitmap = self._bitmap
+        if bitmap is None:
+            with self._bitmap_lock:
+                bitmap = self._bitmap
+                if bitmap is None:
+                    bitmap = self._bitmap = Bitmap.build(self.store)
+        return bitmap
+
+    def clear(self) -> None:
+        """Release every operation at once (see :meth:`Airspace.clear`).
+
+        The block store is emptied in place: its pool keeps the memory it has touched, so
+        the next allocations cost no page faults.
+        """
+        super().clear()
+        self._residual.clear()
+        self.store.clear()
+        self._bitmap = None  # (made again if a planner asks)
+
+    def compact(self) -> None:
+        """Pack the block lists again, without the steps before ``now`` and free blocks.
+
+        Lists move to larger blocks as traffic grows and keep their past steps until
+        they fill again, so they spread over the pool; packing them makes the next
+        searches read less memory. The counts do not change, so neither do the plans.
+        It copies every live entry: the caller chooses when (the simulator does it every
+        few minutes of simulated time).
+        """
+        self.store.shrink()
+
+    def block_lists(self) -> tuple[IntArray, IntArray, Pool, Pool]:
+        """``(head, size, pool_t, pool_c)``: the block lists, for compiled readers.
+
+        Each resource ``r`` has ``size[r]`` entries from ``head[r]`` in the pools: the
+        steps ``pool_t`` at which it is blocked, sorted, with their counts ``pool_c``
+        (:mod:`skylanes.airspace._blockstore`). Read-only for the caller, and valid until
+        the next change of the airspace.
+        """
+        st = self.store
+        return st.head, st.size, st.pool_t, st.pool_c
+
+    def block_count(self, resource: int, t: int) -> int:
+        """How many resources in use at ``t`` conflict with ``resource``."""
+        if not 0 <= resource < self.unit.n_resources:
+            return 0
+        return self.store.count(resource, t)
+
+    def step_resources(self, trajectory: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+        """``(times, resources)`` arrays of a trajectory under this hover policy.
+
+        Raises
+        ------
+        InvalidRequestError
+            Unknown vertices or steps that are not unit edges.
+        """
+        unit = self.unit
+        verts = trajectory.vertices
+        self._check_vertices(trajectory)
+        times, res = step_resources(
+            unit.out_ptr,
+            unit.out_edge,
+            unit.edge_dst,
+            unit.n_edges,
+            trajectory.t0,
+            verts,
+            trajectory.ground_flags,
+            self.hover == "reserved",
+        )
+        if (res < 0).any():
+            k = int(np.flatnonzero(res < 0)[0])
+            t = int(times[k])
+            i = t - trajectory.t0
+            u, v = int(verts[i]), int(verts[i + 1])
+            msg = f"step {t}: {u} -> {v} is not a unit edge (nor a hover)"
+            raise InvalidRequestError(msg)
+        return times, res
+
+    def _first_blocked(self, trajectory: Trajectory) -> tuple[int, IntArray, IntArray]:
+        self._check_departure(trajectory)
+        times, res = self.step_resources(trajectory)
+        st = self.store
+        k = int(first_blocked(st.head, st.size, st.pool_t, st.pool_c, times, res))
+        return k, times, res
+
+    # -- owners: found from the operations' arrays when asked (no dict per step) ---------
+    def _record_use(self, operation_id: str, times: IntArray, res: IntArray) -> None:
+        pass  # the arrays in self._ops say it all
+
+    def _forget_use(self, operation_id: str, times: IntArray, res: IntArray, cut: int) -> None:
+        past = (times >= self._now) & (times < cut)
+        if past.any():  # steps being flown stay in use until they pass
+            self._residual[operation_id] = (times[past], res[past])
+
+    def _drop_use_before(self, now: int) -> None:
+        for op in [op for op, (times, _) in self._residual.items() if times[-1] < now]:
+            del self._residual[op]
+
+    def _holders(self) -> Iterator[tuple[str, Held]]:
+        yield from self._ops.items()
+        yield from self._residual.items()
+
+    def in_use(self, t: int) -> dict[int, str]:
+        """Resources in use at step ``t`` and the operation holding each."""
+        return self.in_use_between(t, t).get(t, {})
+
+    def in_use_between(self, first: int, last: int) -> dict[int, dict[int, str]]:
+        """:meth:`Airspace.in_use` for every step of ``[first, last]`` at once."""
+        out: dict[int, dict[int, str]] = {}
+        first = max(first, self._now)
+        for op, (times, res) in self._holders():
+            if not times.size or times[-1] < first or times[0] > last:
+                continue
+            lo, hi = np.searchsorted(times, [first, last + 1])
+            for t, r in zip(times[lo:hi].tolist(), res[lo:hi].tolist(), strict=True):
+                out.setdefault(t, {})[r] = op
+        return dict(sorted(out.items()))
+
+    def _blocker(self, resource: int, t: int) -> tuple[int, str]:
+        conf = self.unit.conflict_idx[
+            self.unit.conflict_ptr[resource] : self.unit.conflict_ptr[resource + 1]
+        ]
+        best: tuple[int, str] | None = None
+        for op, (times, res) in self._holders():
+            if not times.size or times[0] > t or times[-1] < t:
+                continue
+            i = int(np.searchsorted(times, t))
+            if i < times.shape[0] and times[i] == t:
+                r = int(res[i])
+                j = int(np.searchsorted(conf, r))
+                if j < conf.shape[0] and conf[j] == r and (best is None or r < best[0]):
+                    best = (r, op)
+        if best is None:  # pragma: no cover - invariant
+            msg = "block count without a blocking resource"
+            raise AssertionError(msg)
+        return best
+
+    def _add_blocks(self, times: IntArray, res: IntArray, delta: int) -> None:
+        if not times.size:
+            return
+        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        self.store.add(conf_ptr, conf_idx, times, res, delta)
+        if self._bitmap is not None:
+            try:
+                self._bitmap = self._bitmap.add(self.store, conf_ptr, conf_idx, times, res, delta)
+            except MemoryError:  # no room for a larger one: the lists hold the change anyway
+                self._bitmap = None  # (made again when a planner asks)
+            except BaseException:
+                self._bitmap = None
+                raise
+
+    def _drop_blocks_before(self, now: int) -> None:
+        self.store.advance(now)
+        if self._bitmap is not None:
+            self._bitmap.advance(self.store, now)
+
+    def _copy_blocks_to(self, other: Airspace) -> None:
+        assert isinstance(other, CompiledAirspace)
+        other.store = self.store.copy()
+        other._residual = dict(self._residual)
