@@ -78,6 +78,16 @@ def test_every_exception_class_lives_in_errors():
     assert stray == []
 
 
+def test_nothing_raises_the_root_of_the_tree():
+    # the root says nothing of what went wrong: raise a class of a branch
+    bare = [
+        str(p.relative_to(SRC))
+        for p in SRC.rglob("*.py")
+        if "raise SkylanesError(" in p.read_text(encoding="utf-8")
+    ]
+    assert bare == []
+
+
 def test_every_error_has_its_branch_and_answers():
     branches = (errors.InputError, errors.NotFoundError, errors.RefusalError, errors.ServiceError)
     for name in errors.__all__:

@@ -18,7 +18,7 @@ import numpy as np
 
 from skylanes.airspace import Airspace, CompiledAirspace, HoverPolicy
 from skylanes.delivery import DeliveryRequest, plan_delivery
-from skylanes.errors import ParameterError, SkylanesError
+from skylanes.errors import ParameterError
 from skylanes.planners.baseline import baseline_plan
 from skylanes.planners.fast import fast_plan
 from skylanes.planners.reference import utm_compute_path
@@ -359,7 +359,7 @@ def _speculative_rounds(
                 ):
                     if k == 0:  # pragma: no cover - planned on this very state
                         msg = f"the planner returned a conflicting plan for {item}"
-                        raise SkylanesError(msg)
+                        raise AssertionError(msg)
                     spent[i] = total  # met a plan committed in this round: again
                     for j in range(k + 1, len(batch)):  # and the rest of the round
                         spent[first + j] = spent.get(first + j, 0.0) + results[j][1]
