@@ -1,13 +1,14 @@
 # skylanes: two commands do all the set-up on a fresh clone (Python >= 3.11 and make).
 #   make demo   - create .venv/ if missing, install skylanes, run the main job
 #   make test   - same set-up plus test extras (and PostgreSQL and Chromium for the service
-#                 tests, via scripts/ensure-test-deps), then lint, type check and pytest
+#                 tests, via scripts/ensure-test-deps), then lint, type check, pytest, and
+#                 the kernels' property tests once more as plain Python (test-nojit)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 PYTEST_ARGS ?=
 
-.PHONY: demo test lint typecheck pytest bench clean clean-cache
+.PHONY: demo test lint typecheck pytest test-nojit bench clean clean-cache
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,7 +39,13 @@ pytest: $(VENV)/.installed-test
 	scripts/ensure-test-deps
 	SKYLANES_REQUIRE_POSTGRES=1 SKYLANES_REQUIRE_BROWSER=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
 
-test: lint typecheck pytest
+# The kernels' small property tests once more with NUMBA_DISABLE_JIT=1: every kernel runs as
+# the plain Python it is written as (what a debugger steps through; see docs/kernels.md),
+# with fewer examples each (tests/nojit.py)
+test-nojit: $(VENV)/.installed-test
+	NUMBA_DISABLE_JIT=1 $(BIN)/python -m pytest -m nojit -p no:cacheprovider tests
+
+test: lint typecheck pytest test-nojit
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python benchmarks/bench_graph.py
@@ -46,6 +53,7 @@ bench: $(VENV)/.installed-test
 clean: clean-cache
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
 
-# numba checks a cached kernel against its own file only (see src/skylanes/_numba.py)
+# Reclaims the disk space of numba's cache; never needed for correctness, since a cached
+# kernel is stamped with every kernel module's source (see src/skylanes/_numba.py)
 clean-cache:
 	find src -name '*.nbi' -delete -o -name '*.nbc' -delete

@@ -15,6 +15,7 @@ from skylanes.airspace import CompiledAirspace
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners.fast import fast_plan
 from skylanes.requests import GroupRequest
+from tests.nojit import examples
 from tests.test_airspace import random_walk
 
 UNIT = build_unit_graph(load_map("grid:3x4:15"), 10.0)
@@ -37,12 +38,13 @@ def lists_and_bits_agree(air: CompiledAirspace, first: int, last: int) -> None:
             assert bm.q_interval_at(*both, st_.pool_c, r, t) == bs.interval_at(*lists, r, t), where
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60, 3), deadline=None)
 @given(
     st.integers(0, 2**32 - 1),
     st.sampled_from(["free", "reserved"]),
     st.sampled_from([(64, 128), (64, 4096), (8192, 1 << 20)]),
 )
+@pytest.mark.nojit
 def test_lookups_match_the_lists_through_allocations_releases_and_advances(seed, hover, window):
     """Small windows make the lookups cross into the lists, grow and shift the window."""
     min_steps, max_steps = window
@@ -134,6 +136,7 @@ def test_lookups_cross_the_summary_words_of_a_long_window():
     lists_and_bits_agree(air, 8_090, 8_240)
 
 
+@pytest.mark.nojit
 def test_a_bitmap_that_cannot_grow_is_dropped_not_left_stale(monkeypatch):
     monkeypatch.setattr(bm, "MIN_STEPS", 64)
     air = CompiledAirspace(UNIT, hover="reserved")
@@ -150,6 +153,7 @@ def test_a_bitmap_that_cannot_grow_is_dropped_not_left_stale(monkeypatch):
     lists_and_bits_agree(air, 95, 115)
 
 
+@pytest.mark.nojit
 def test_a_pickled_airspace_plans_as_the_original():
     air = CompiledAirspace(UNIT, hover="reserved")
     rng = np.random.default_rng(9)

@@ -8,6 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from skylanes import _blockstore as bs
+from tests.nojit import examples
+
+pytestmark = pytest.mark.nojit
 
 N = 3  # resources; each conflicts only with itself, so the entries are what we add
 CONF_PTR = np.arange(N + 1, dtype=np.int64)
@@ -23,7 +26,7 @@ def interval_reference(store: bs.BlockStore, r: int, t: int) -> tuple[int, int]:
     return t, -(t + 2)
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=examples(80, 20), deadline=None)
 @given(st.lists(st.tuples(st.integers(0, N - 1), st.integers(0, 60)), max_size=80))
 def test_interval_at_is_one_search_for_three(entries):
     store = bs.BlockStore(N, reserve=64)
@@ -69,7 +72,7 @@ def test_a_pool_that_cannot_grow_any_more_says_so(monkeypatch):
     assert store.pool_t.dtype == np.int32
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60, 4), deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_merged_allocation_equals_shifted(seed):
     """One merge per list and one shift per step give the same lists, long ones included
@@ -108,7 +111,7 @@ def test_merged_allocation_equals_shifted(seed):
                 assert stores[0].count(r, t) == stores[1].count(r, t)
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=examples(80, 20), deadline=None)
 @given(
     st.lists(st.tuples(st.integers(0, N - 1), st.integers(0, 60)), max_size=120),
     st.lists(st.integers(0, 70), min_size=1, max_size=12),

@@ -14,6 +14,7 @@ from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.errors import InvalidRequestError
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners import validate_path
+from tests.nojit import examples
 from tests.test_airspace import random_walk
 
 UNIT = build_unit_graph(load_map("grid:3x4:15"), 10.0)
@@ -26,12 +27,13 @@ def same_state(ref: Airspace, fast: CompiledAirspace, horizon: int) -> None:
     assert ref.operations == fast.operations
 
 
-@settings(max_examples=90, deadline=None)
+@settings(max_examples=examples(90, 6), deadline=None)
 @given(
     st.integers(0, 2**32 - 1),
     st.sampled_from(["free", "reserved"]),
     st.sampled_from([None, True, False]),
 )
+@pytest.mark.nojit
 def test_random_allocate_release_advance(seed, hover, merge):
     """Against the plain airspace; allocations by merge, by shift, or chosen by length."""
     rng = np.random.default_rng(seed)

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from numba.cpython.unsafe.numbers import leading_zeros, trailing_zeros
 
 from skylanes._blockstore import (
     BIG,
@@ -38,7 +37,7 @@ from skylanes._blockstore import (
     next_free,
     prev_blocked,
 )
-from skylanes._numba import borrowed, jit, jit_inline
+from skylanes._numba import borrowed, jit, jit_inline, leading_zeros, trailing_zeros
 
 IntArray = npt.NDArray[np.int64]
 Int32Array = npt.NDArray[np.int32]
@@ -59,13 +58,13 @@ _ALL = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
 @jit_inline
 def _low_bit(x: np.uint64) -> int:  # pragma: no cover - compiled
     """Index of the lowest set bit of ``x`` (not 0)."""
-    return int(np.int64(trailing_zeros(x)))  # type: ignore[call-arg]
+    return int(np.int64(trailing_zeros(x)))
 
 
 @jit_inline
 def _leading(x: np.uint64) -> int:  # pragma: no cover - compiled
     """Zero bits above the highest set bit of ``x`` (not 0)."""
-    return int(np.int64(leading_zeros(x)))  # type: ignore[call-arg]
+    return int(np.int64(leading_zeros(x)))
 
 
 # The lists' lookups, for steps outside the window: compiled apart and called (not

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from skylanes.graph import _kernels, _reference, build_unit_graph, spatial_graph_from_segments
+from tests.nojit import examples
+
+pytestmark = pytest.mark.nojit
 
 coord = st.integers(min_value=0, max_value=8).map(lambda k: 5.0 * k)  # lattice: exact d pieces
 jitter = st.floats(min_value=-3.0, max_value=3.0, allow_nan=False)
@@ -42,7 +46,7 @@ def csr_pairs(unit) -> set[tuple[int, int]]:
     return set(zip(rows.tolist(), unit.conflict_idx.tolist(), strict=True))
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=examples(150, 20), deadline=None)
 @given(geometric_graphs())
 def test_conflict_sets_equal_brute_force(case):
     pts, edges, d = case
@@ -58,7 +62,7 @@ finite = st.floats(min_value=-50, max_value=50, allow_nan=False, allow_infinity=
 points = st.tuples(finite, finite, finite)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300, 100), deadline=None)
 @given(points, points, points, points, st.booleans(), st.booleans())
 def test_kernel_segment_distance_matches_reference(p0, p1, q0, q1, p_point, q_point):
     if p_point:
@@ -90,7 +94,7 @@ def test_segment_distance_known_values():
 tiny = st.floats(min_value=-2e-6, max_value=2e-6, allow_nan=False)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=examples(400, 50), deadline=None)
 @given(tiny, tiny, tiny, tiny, st.floats(min_value=-1e-3, max_value=1e-3, allow_nan=False))
 @example(-0.999e-6, 0.999e-6, 0.0, 0.0, 8e-4)  # fine at mid-step, too close early in it
 def test_straight_exemption_never_lets_drones_closer_than_d(dl1, dl2, dx, dy, bend):

@@ -19,6 +19,7 @@ from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.schedule import schedule_table
 from skylanes.trajectory import Trajectory
 from skylanes.verify import check_plan, check_separation
+from tests.nojit import examples
 from tests.test_airspace import random_walk
 
 D = 10.0
@@ -78,7 +79,8 @@ def check_answer(answer, before, request, semantics):
         assert check_plan(request, answer, semantics=semantics) == []
 
 
-@settings(max_examples=250, deadline=None)
+@pytest.mark.nojit
+@settings(max_examples=examples(250, 20), deadline=None)
 @given(instances(max_flight=False))
 def test_fast_is_exact_without_max_flight(case):
     unit, hover, semantics, seed, request = case
@@ -90,7 +92,8 @@ def test_fast_is_exact_without_max_flight(case):
     assert (answer.arrival if answer.approved else None) == brute.arrival
 
 
-@settings(max_examples=250, deadline=None)
+@pytest.mark.nojit
+@settings(max_examples=examples(250, 20), deadline=None)
 @given(instances(max_flight=True))
 def test_fast_is_exact_with_max_flight_by_default(case):
     """The greedy search, searched again with Pareto labels when a clock cut too early."""
@@ -103,7 +106,8 @@ def test_fast_is_exact_with_max_flight_by_default(case):
     assert (answer.arrival if answer.approved else None) == brute.arrival
 
 
-@settings(max_examples=150, deadline=None)
+@pytest.mark.nojit
+@settings(max_examples=examples(150, 15), deadline=None)
 @given(instances(max_flight=True))
 def test_greedy_clocks_are_sound_and_beat_the_reference(case):
     """``exact=False``: the greedy search alone, never worse than the paper's planner."""
@@ -123,7 +127,8 @@ def test_greedy_clocks_are_sound_and_beat_the_reference(case):
             assert answer.arrival <= paper.arrival
 
 
-@settings(max_examples=250, deadline=None)
+@pytest.mark.nojit
+@settings(max_examples=examples(250, 20), deadline=None)
 @given(instances(max_flight=True))
 def test_fast_with_pareto_labels_is_exact_with_max_flight(case):
     """Pareto labels, every later claim and take-off where a clock starts: the oracle's answer."""
@@ -166,7 +171,8 @@ def test_a_later_claim_starts_the_clock_later():
     assert default.approved and default.arrival == 5
 
 
-@settings(max_examples=60, deadline=None)
+@pytest.mark.nojit
+@settings(max_examples=examples(60, 10), deadline=None)
 @given(instances())
 def test_fast_admits_whatever_the_paper_admits_under_paper_semantics(case):
     unit, _, _, seed, request = case
@@ -295,7 +301,8 @@ def bound_cases(draw):
     return unit, ptr, flat, dwell, draw(st.integers(0, 40)), draw(st.booleans())
 
 
-@settings(max_examples=200, deadline=None)
+@pytest.mark.nojit
+@settings(max_examples=examples(200, 20), deadline=None)
 @given(bound_cases())
 def test_lower_bounds_from_the_hop_table_equal_the_search(case):
     from skylanes.graph.hops import hop_table
@@ -331,7 +338,8 @@ def test_hop_table_matches_breadth_first_search():
             np.testing.assert_array_equal(table[s], expect)
 
 
-@settings(max_examples=40, deadline=None)
+@pytest.mark.nojit
+@settings(max_examples=examples(40, 8), deadline=None)
 @given(instances())
 def test_fast_gives_the_same_plan_without_the_hop_table(case):
     from skylanes.planners import fast as fast_module
@@ -354,7 +362,8 @@ def test_fast_gives_the_same_plan_without_the_hop_table(case):
         assert with_table.reason == without.reason
 
 
-@settings(max_examples=80, deadline=None)
+@pytest.mark.nojit
+@settings(max_examples=examples(80, 10), deadline=None)
 @given(instances())
 def test_compiled_reconstruction_matches_the_reference(case):
     """The compiled trajectory rebuild gives what the plain Python one gives."""
@@ -387,7 +396,8 @@ def test_compiled_reconstruction_matches_the_reference(case):
     assert answer.visits == visits
 
 
-@settings(max_examples=120, deadline=None)
+@pytest.mark.nojit
+@settings(max_examples=examples(120, 10), deadline=None)
 @given(instances(), st.sampled_from([40, 60, 200]))
 def test_plans_do_not_depend_on_the_bitmap_window(case, offset):
     """A 64-step bitmap (growing to 256; the lists answer past it) gives the plans of one

@@ -26,6 +26,7 @@ from skylanes.sim import (
     simulate,
     write_requests,
 )
+from tests.nojit import examples
 
 UNIT = build_unit_graph(load_map("grid:6x6:30"), 10.0)
 
@@ -336,7 +337,8 @@ def test_parallel_rounds_answer_every_request_on_what_came_before(hover, semanti
         simulate(unit, stream[:3], workers=0)
 
 
-@settings(max_examples=100, deadline=None)
+@pytest.mark.nojit
+@settings(max_examples=examples(100, 30), deadline=None)
 @given(
     st.lists(st.integers(0, 70), min_size=1, max_size=60),
     st.integers(1, 70),
