@@ -1,8 +1,8 @@
 """The kernels' property tests as plain Python: ``make test-nojit``.
 
 ``make test-nojit`` runs the tests marked ``nojit`` with ``NUMBA_DISABLE_JIT=1``, where
-every kernel is the Python function it is written as: a hundred times slower, so those
-tests draw fewer examples there (:func:`examples`).
+every kernel is the Python function it is written as: far slower, so those tests draw
+fewer examples there (:func:`examples`).
 """
 
 from __future__ import annotations

@@ -115,8 +115,15 @@ def test_the_digest_follows_the_kernel_modules_and_what_they_import(tmp_path):
         pkg,
         {
             "_numba.py": "import numba\n",
-            "kernels.py": "from skylanes._numba import jit\nfrom skylanes.consts import K\n",
+            "kernels.py": """\
+                from skylanes._numba import jit
+                from skylanes.consts import K
+
+                def plain():
+                    from skylanes.late import Y  # (no kernel sees it)
+                """,
             "consts.py": "K = 1\n",
+            "late.py": "Y = 2\n",
             "sub/__init__.py": "",
             "sub/more.py": "import numba\nfrom skylanes.sub import X\n",
             "other.py": "import json\n",
@@ -125,8 +132,9 @@ def test_the_digest_follows_the_kernel_modules_and_what_they_import(tmp_path):
     names = {p.relative_to(pkg).as_posix() for p in _numba.kernel_modules(pkg)}
     assert names == {"_numba.py", "kernels.py", "consts.py", "sub/more.py", "sub/__init__.py"}
     before = _numba._digest(pkg)
-    (pkg / "other.py").write_text("import json  # edited\n", encoding="utf-8")
-    assert _numba._digest(pkg) == before  # not a kernel module
+    for name in ("other.py", "late.py"):  # not kernel modules
+        (pkg / name).write_text("Y = 3  # edited\n", encoding="utf-8")
+        assert _numba._digest(pkg) == before, name
     for name in sorted(names):
         path = pkg / name
         path.write_text(path.read_text(encoding="utf-8") + "# edited\n", encoding="utf-8")

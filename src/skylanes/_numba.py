@@ -10,12 +10,12 @@ only, so a kernel that calls (or inlines) a helper of another module would keep 
 helper after that module is edited. Every kernel of the package is therefore cached
 through a locator (:class:`_StampedInTree` and its two siblings) whose stamp also holds
 :func:`kernel_digest`: a hash of the source of every kernel module of the package (any
-module that imports numba or this module) and of every package module those import from.
-Editing any of them changes the stamp of every kernel, and numba then compiles afresh
-instead of loading what it cached (the stale entries are overwritten in place, with
-numba's own atomic writes, so processes starting at once need no lock). Nothing is
-deleted and nothing else is written, which suits read-only installs. ``make clean-cache``
-stays as a way to reclaim the disk space.
+module that imports numba or this module) and of every package module those import from
+at module level. Editing any of them changes the stamp of every kernel, and numba then
+compiles afresh instead of loading what it cached (the stale entries are overwritten in
+place, with numba's own atomic writes, so processes starting at once need no lock).
+Nothing is deleted and nothing else is written, which suits read-only installs.
+``make clean-cache`` stays as a way to reclaim the disk space.
 
 **``NUMBA_DISABLE_JIT=1``** turns every kernel into the plain Python function it is
 written as, so a debugger can step through it and coverage can see it.
@@ -67,7 +67,8 @@ PACKAGE_ROOT = Path(__file__).resolve().parent
 
 _PACKAGE = re.escape(__name__.rpartition(".")[0])  # skylanes
 _USES_NUMBA = re.compile(rf"^\s*(?:import|from)\s+(?:numba|{_PACKAGE}\._numba)\b", re.MULTILINE)
-_IMPORTS_FROM = re.compile(rf"^\s*from\s+({_PACKAGE}(?:\.\w+)*)\s+import\b", re.MULTILINE)
+# (at module level only: a kernel reads the module's globals, not a function's imports)
+_IMPORTS_FROM = re.compile(rf"^from\s+({_PACKAGE}(?:\.\w+)*)\s+import\b", re.MULTILINE)
 
 
 def _module_file(root: Path, name: str) -> Path | None:
@@ -84,8 +85,8 @@ def kernel_modules(root: Path = PACKAGE_ROOT) -> list[Path]:
     """The source files whose edits invalidate the cached kernels of the package ``root``.
 
     Those are the kernel modules (any module that imports ``numba`` or ``skylanes._numba``)
-    and the package modules they import names from: a kernel freezes the globals it reads
-    (constants, helpers, exception classes) when it is compiled.
+    and the package modules they import names from at module level: a kernel freezes the
+    globals it reads (constants, helpers, exception classes) when it is compiled.
 
     Parameters
     ----------
