@@ -25,9 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from numba.cpython.unsafe.numbers import leading_zeros, trailing_zeros
 
-from skylanes._numba import borrowed, jit, jit_inline
+from skylanes._numba import borrowed, jit, jit_inline, leading_zeros, trailing_zeros
 from skylanes.airspace._blockstore import (
     BIG,
     BlockStore,
@@ -59,13 +58,13 @@ _ALL = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
 @jit_inline
 def _low_bit(x: np.uint64) -> int:  # pragma: no cover - compiled
     """Index of the lowest set bit of ``x`` (not 0)."""
-    return int(np.int64(trailing_zeros(x)))  # type: ignore[call-arg]
+    return int(np.int64(trailing_zeros(x)))
 
 
 @jit_inline
 def _leading(x: np.uint64) -> int:  # pragma: no cover - compiled
     """Zero bits above the highest set bit of ``x`` (not 0)."""
-    return int(np.int64(leading_zeros(x)))  # type: ignore[call-arg]
+    return int(np.int64(leading_zeros(x)))
 
 
 # The lists' lookups, for steps outside the window: compiled apart and called (not
