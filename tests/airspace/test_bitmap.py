@@ -15,8 +15,8 @@ from skylanes.airspace import _blockstore as bs
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners.fast import fast_plan
 from skylanes.requests import GroupRequest
-from tests.nojit import examples
 from tests.airspace.test_airspace import random_walk
+from tests.nojit import examples
 
 UNIT = build_unit_graph(load_map("grid:3x4:15"), 10.0)
 

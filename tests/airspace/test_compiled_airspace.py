@@ -14,8 +14,8 @@ from skylanes.airspace._blockstore import BlockStore
 from skylanes.errors import InvalidRequestError
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners import validate_path
-from tests.nojit import examples
 from tests.airspace.test_airspace import random_walk
+from tests.nojit import examples
 
 UNIT = build_unit_graph(load_map("grid:3x4:15"), 10.0)
 

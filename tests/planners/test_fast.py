@@ -19,8 +19,8 @@ from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.schedule import schedule_table
 from skylanes.trajectory import Trajectory
 from skylanes.verify import check_plan, check_separation
-from tests.nojit import examples
 from tests.airspace.test_airspace import random_walk
+from tests.nojit import examples
 
 D = 10.0
 H = 24  # search horizon of every instance
