@@ -12,13 +12,16 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from skylanes import __version__
+from skylanes._extras import EXTRAS, require_extra
 from skylanes.errors import ParameterError, SkylanesError
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
+
+    from skylanes.experiments.config import ExperimentConfig
 
 logger = logging.getLogger(__name__)
 
@@ -26,8 +29,41 @@ EXIT_USAGE = 2
 EXIT_INTERNAL = 1
 
 
+HOVER = ("free", "reserved")
+SEMANTICS = ("paper", "skylanes")
+DEFAULT_HOVER = "reserved"
+"""The hover policy of ``simulate``, ``bench`` and ``demo`` unless told otherwise."""
+DEFAULT_SEMANTICS = "paper"
+"""The semantics of ``simulate`` and ``demo`` unless told otherwise."""
+
+_DEFAULTS_NOTE = (
+    "simulate, bench and demo plan with hover 'reserved' and the paper's semantics unless "
+    "told otherwise: every planner implements the paper's semantics (the paper's own planner "
+    "no other), and with reserved hover points the independent separation check must find "
+    "no violation. experiment takes both from its definition instead: fig4 ... fig9 fix "
+    "hover 'free' and the paper's semantics, the paper's model, to reproduce its figures."
+)
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Help that shows the default of every option that has one.
+
+    A default of ``None`` (or ``False`` for a flag) means "not given"; the option's help
+    says what that means.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
 class _Parser(argparse.ArgumentParser):
-    """An argument parser whose errors are one line, exit code 2."""
+    """An argument parser whose errors are one line, exit code 2, and whose help shows defaults."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:  # noqa: ANN401 - argparse's own
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
@@ -45,7 +81,7 @@ def _add_map_args(p: argparse.ArgumentParser, *, crop: bool = True) -> None:
         type=float,
         default=None,
         metavar="METRES",
-        help="safety distance and unit-edge length (default 10)",
+        help="safety distance and unit-edge length (default: 10, or a .npz graph's own)",
     )
     if crop:
         p.add_argument(
@@ -53,17 +89,43 @@ def _add_map_args(p: argparse.ArgumentParser, *, crop: bool = True) -> None:
         )
 
 
+def _add_policy_args(p: argparse.ArgumentParser, *, semantics: bool = True) -> None:
+    p.add_argument(
+        "--hover", choices=HOVER, default=DEFAULT_HOVER, help="hover policy of the airspace"
+    )
+    if semantics:
+        p.add_argument(
+            "--semantics",
+            choices=SEMANTICS,
+            default=DEFAULT_SEMANTICS,
+            help="paper: take off at t_s, MaxFlight between arrivals; skylanes: may wait on "
+            "the ground, MaxFlight from departures",
+        )
+
+
 def _parser() -> _Parser:
     parser = _Parser(
         prog="skylanes",
         description="Collision-free drone trajectories for UTM on a space-time graph.",
+        epilog=_DEFAULTS_NOTE,
     )
     parser.add_argument("--version", action="version", version=f"skylanes {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of failures")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
+    _add_graph_commands(sub)
+    _add_verify(sub)
+    _add_simulate(sub)
+    _add_bench(sub)
+    _add_experiment(sub)
+    _add_plot(sub)
+    _add_demo(sub)
+    _add_service_commands(sub)
+    return parser
 
+
+def _add_graph_commands(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers
     p = sub.add_parser("graph-stats", help="build the flight graph of a map and print its sizes")
     _add_map_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -76,6 +138,8 @@ def _parser() -> _Parser:
     _add_map_args(p)
     p.add_argument("-o", "--out", required=True, metavar="FILE", help="output .npz file")
 
+
+def _add_verify(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
     p = sub.add_parser(
         "verify",
         help="check separation and kinematics of a schedule table, from positions alone",
@@ -93,15 +157,22 @@ def _parser() -> _Parser:
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
+
+def _add_simulate(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
     p = sub.add_parser(
         "simulate",
         help="simulate a request stream on a map and verify the schedule",
         description="Exit code 0: done; 1: a run with hover 'reserved' produced a "
-        "separation violation; 2: bad input.",
+        "separation violation; 2: bad input. The planner, hover policy and semantics are "
+        "printed with the results.",
+        epilog=_DEFAULTS_NOTE,
     )
     _add_map_args(p)
     _add_workload_args(p)
-    p.add_argument("--planner", choices=["fast", "paper", "baseline"], default="fast")
+    _add_policy_args(p)
+    p.add_argument(
+        "--planner", choices=["fast", "paper", "baseline"], default="fast", help="group planner"
+    )
     p.add_argument(
         "--workload", choices=["groups", "delivery"], default="groups", help="request kind"
     )
@@ -109,7 +180,8 @@ def _parser() -> _Parser:
         "--algorithm",
         choices=["groups", "baseline"],
         default=None,
-        help="delivery planner: the group planner (--planner) or the paper's baseline",
+        help="delivery planner: the group planner (--planner, the default) or the paper's "
+        "baseline",
     )
     p.add_argument("--warehouses", type=int, default=1, help="delivery: warehouses (Nw)")
     p.add_argument("--chargers", type=int, default=0, help="delivery: chargers (Nch)")
@@ -122,7 +194,7 @@ def _parser() -> _Parser:
         "--workers",
         type=int,
         default=1,
-        help="threads planning at once (fast planner, group requests; default 1)",
+        help="threads planning at once (fast planner, group requests)",
     )
     p.add_argument(
         "--exact",
@@ -132,11 +204,17 @@ def _parser() -> _Parser:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
+
+def _add_bench(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
     p = sub.add_parser(
-        "bench", help="plan one stream with the paper's planner and with fast, side by side"
+        "bench",
+        help="plan one stream with the paper's planner and with fast, side by side",
+        description="Both planners plan under the paper's semantics, the only ones the "
+        "paper's planner implements.",
     )
     _add_map_args(p)
     _add_workload_args(p, duration=120.0)
+    _add_policy_args(p, semantics=False)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument(
         "--exact",
@@ -144,15 +222,20 @@ def _parser() -> _Parser:
         help="fast: exact with max_flight constraints too (Pareto labels; slower)",
     )
 
+
+def _add_experiment(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
     p = sub.add_parser(
         "experiment",
         help="run a sweep of the paper's Section V (fig4 ... fig9) on Dask",
         description="Every (point, iteration) is one Dask task; finished runs are kept in "
-        "DIR/runs/, so a rerun resumes. Exit code 0: done; 2: bad input.",
+        "DIR/runs/, so a rerun resumes. The hover policy and semantics come from the "
+        "definition (fig4 ... fig9: hover free, paper semantics, the paper's model) unless "
+        "--hover or --semantics is given; they are printed with the results. Needs the "
+        "'experiments' extra. Exit code 0: done; 2: bad input.",
     )
     p.add_argument("name", metavar="NAME", help="fig4 ... fig9, or a definition file (.toml)")
     p.add_argument("--quick", action="store_true", help="the short variant ([quick] table)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--scheduler", default=None, metavar="ADDRESS", help="join a cluster")
     where.add_argument("--slurm", action="store_true", help="start workers as SLURM jobs")
@@ -162,28 +245,64 @@ def _parser() -> _Parser:
     p.add_argument("--slurm-queue", default=None, help="SLURM: partition")
     p.add_argument("--slurm-account", default=None, help="SLURM: account")
     p.add_argument("--map", default=None, help="map to use instead of the definition's")
-    p.add_argument("--hover", choices=["free", "reserved"], default=None, help="fix the hover")
-    p.add_argument("--semantics", choices=["paper", "skylanes"], default=None)
-    p.add_argument("--iterations", type=int, default=None, help="override the iterations")
+    p.add_argument(
+        "--hover", choices=HOVER, default=None, help="fix the hover (default: the definition's)"
+    )
+    p.add_argument(
+        "--semantics",
+        choices=SEMANTICS,
+        default=None,
+        help="fix the semantics (default: the definition's)",
+    )
+    p.add_argument(
+        "--iterations", type=int, default=None, help="iterations (default: the definition's)"
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
+
+def _add_plot(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
     p = sub.add_parser("plot", help="draw an experiment's figure from its results table")
     p.add_argument("name", metavar="NAME", help="fig4 ... fig9, or a definition file (.toml)")
     p.add_argument("--results", required=True, metavar="DIR", help="the experiment's --out")
-    p.add_argument("--out", default=None, metavar="DIR", help="where to write (default DIR)")
+    p.add_argument("--out", default=None, metavar="DIR", help="where to write (default: DIR)")
 
-    p = sub.add_parser("demo", help="the main job: simulate traffic on the embedded map")
+
+def _add_demo(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
+    p = sub.add_parser(
+        "demo",
+        help="the main job: simulate traffic on the embedded map",
+        description="Simulates a stream of group requests (3 groups of 2) with the fast "
+        "planner, checks the schedule independently and draws a sample of the routes.",
+        epilog=_DEFAULTS_NOTE,
+    )
     p.add_argument("--map", default=None, help="map to use instead of the default (helsinki)")
     p.add_argument("--d", type=float, default=10.0, metavar="METRES", help="safety distance")
     p.add_argument("--out", default="skylanes-demo", metavar="DIR", help="output directory")
     p.add_argument("--duration", type=float, default=300.0, help="simulated seconds")
     p.add_argument("--rate", type=float, default=1.0, help="requests per second")
-    p.add_argument("--seed", type=int, default=0)
-    from skylanes.service._cli import add_parsers as add_service_parsers
+    _add_policy_args(p)
+    p.add_argument("--seed", type=int, default=0, help="seed of the request stream")
 
-    add_service_parsers(sub)
-    return parser
+
+_SERVICE_COMMANDS = {
+    "serve": "run the USS: the HTTP API for operators",
+    "operators": "manage the USS's operators and their API keys",
+}
+
+
+def _add_service_commands(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers
+    try:
+        from skylanes.service._cli import add_parsers
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in EXTRAS["service"]:
+            raise
+        # without the service extra the commands are listed; running one says what to install
+        for name, text in _SERVICE_COMMANDS.items():
+            p = sub.add_parser(name, help=f"{text} (needs skylanes[service])", add_help=False)
+            p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+        return
+    add_parsers(sub)
 
 
 def _add_workload_args(p: argparse.ArgumentParser, *, duration: float = 600.0) -> None:
@@ -192,9 +311,7 @@ def _add_workload_args(p: argparse.ArgumentParser, *, duration: float = 600.0) -
     p.add_argument("--groups", type=int, default=3, help="waypoint groups per request (k)")
     p.add_argument("--group-size", type=int, default=2, help="vertices per group (p)")
     p.add_argument("--leg-limit", type=int, default=200, help="max flight steps per leg")
-    p.add_argument("--hover", choices=["free", "reserved"], default="reserved")
-    p.add_argument("--semantics", choices=["paper", "skylanes"], default="paper")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the request stream")
 
 
 class _Progress:
@@ -421,7 +538,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"simulated {summary['requests']} requests on {unit.source} ({args.planner})")
+        print(
+            f"simulated {summary['requests']} requests on {unit.source} (planner {planner}, "
+            f"hover {args.hover}, {args.semantics} semantics)"
+        )
         print(_summary_table(summary))
         print(f"files in {Path(args.out).resolve()}: " + ", ".join(p.name for p in paths.values()))
     if args.hover == "reserved" and summary["violations"]:
@@ -501,25 +621,20 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     stream = generate_requests(unit, config)
     print(
         f"\nsimulating {len(stream)} requests ({config.rate:g}/s for {config.duration:g} s, "
-        f"{config.groups} groups of {config.group_size}, hover reserved, skylanes semantics, "
-        "fast planner)"
+        f"{config.groups} groups of {config.group_size}, fast planner, hover {args.hover}, "
+        f"{args.semantics} semantics)"
     )
     result = simulate(
         unit,
         stream,
         planner="fast",
-        hover="reserved",
-        semantics="skylanes",
+        hover=args.hover,
+        semantics=args.semantics,
         progress=_Progress("demo"),
     )
     summary, paths = write_run(unit, stream, result, args.out, extra={"map": unit.source})
     png = plot_routes(
-        unit,
-        result.trajectories,
-        Path(args.out) / "routes.png",
-        visits=result.visits,
-        seed=args.seed,
-        title=f"{unit.source}: approved routes (sample)",
+        unit, result, Path(args.out) / "routes.png", duration_s=config.duration, seed=args.seed
     )
     print(_summary_table(summary))
     verdict = "PASSED" if summary["violations"] == 0 and summary["kinematics_ok"] else "FAILED"
@@ -533,7 +648,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0 if verdict == "PASSED" else 1
 
 
+def _setting(config: ExperimentConfig, key: str) -> str:
+    """``reserved``, or ``free, reserved`` when swept: the value of ``key`` in every run."""
+    from skylanes.experiments.config import DEFAULTS
+
+    swept = dict(config.grid).get(key)
+    if swept is not None:
+        return ", ".join(str(v) for v in swept)
+    return str(dict(config.parameters).get(key, DEFAULTS[key]))
+
+
 def _cmd_experiment(args: argparse.Namespace) -> int:
+    require_extra("skylanes experiment", "experiments")
     from skylanes.experiments import load_config
     from skylanes.experiments.sweep import SlurmOptions, open_client, run_sweep
 
@@ -565,6 +691,9 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     out = {
         "experiment": config.name,
         "variant": config.variant,
+        "planner": _setting(config, "planner"),
+        "hover": _setting(config, "hover"),
+        "semantics": _setting(config, "semantics"),
         "runs": report.total,
         "skipped": report.skipped,
         "executed": report.executed,
@@ -576,7 +705,8 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         print(json.dumps(out))
     else:
         print(
-            f"{config.name} ({config.variant}): {report.total} runs, {report.skipped} already "
+            f"{config.name} ({config.variant}; planner {out['planner']}, hover {out['hover']}, "
+            f"{out['semantics']} semantics): {report.total} runs, {report.skipped} already "
             f"done, {report.executed} run in {report.seconds:.1f} s"
         )
         print(f"results: {report.results} and {report.csv.name}")
@@ -599,9 +729,6 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         config.name + ("-quick" if variants == ["quick"] else "")
     )
     title = f"{config.title}: {len(results)} runs"
-    for col in ("hover", "semantics"):
-        if col in results and results[col].nunique() == 1:
-            title += f", {col} {results[col].iloc[0]}"
     paths = plot_results(results, config.x, stem, title=title)
     print("wrote " + " and ".join(str(p) for p in paths))
     return 0
@@ -621,9 +748,12 @@ _COMMANDS = {
 
 
 def _command(name: str) -> Callable[[argparse.Namespace], int]:
+    if name in _COMMANDS:
+        return _COMMANDS[name]
+    require_extra(f"skylanes {name}", "service")
     from skylanes.service._cli import COMMANDS as SERVICE_COMMANDS
 
-    return {**_COMMANDS, **SERVICE_COMMANDS}[name]
+    return SERVICE_COMMANDS[name]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

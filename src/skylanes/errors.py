@@ -1,8 +1,9 @@
 """Every exception skylanes raises, in one tree whose branches say what went wrong.
 
 - :class:`InputError`: the caller's input is wrong (a bad parameter, map, graph file,
-  request, schedule or output path). The command line answers with one line and exit
-  code 2; the HTTP service with 422.
+  request, schedule or output path), or it asks for a part of skylanes whose optional
+  dependencies are not installed (:class:`MissingExtraError`). The command line answers
+  with one line and exit code 2; the HTTP service with 422.
 - :class:`NotFoundError`: the input names something that does not exist (an operation
   that holds nothing). Exit code 2; HTTP 404.
 - :class:`RefusalError`: the input is well formed but the rules refuse it: the airspace
@@ -43,6 +44,7 @@ __all__ = [
     "MapError",
     "MapFormatError",
     "MapNotFoundError",
+    "MissingExtraError",
     "NameTakenError",
     "NoDrivableRoadsError",
     "NotFoundError",
@@ -117,6 +119,24 @@ class ScheduleError(InputError):
 
 class OutputError(InputError, OSError):
     """An output file cannot be written (missing directory, a directory in the way, ...)."""
+
+
+class MissingExtraError(InputError):
+    """A command or function needs an optional extra that is not installed.
+
+    ``extra`` is the name to install (``pip install 'skylanes[EXTRA]'``), ``module`` the
+    first of its packages found missing.
+    """
+
+    reason = "missing_extra"
+
+    def __init__(self, what: str, extra: str, module: str) -> None:
+        super().__init__(
+            f"{what} needs the {extra!r} extra ({module} is not installed): "
+            f"pip install 'skylanes[{extra}]'"
+        )
+        self.extra = extra
+        self.module = module
 
 
 # -- names that do not exist -----------------------------------------------------------

@@ -133,38 +133,8 @@ class GroupRequest:
         if self.horizon is not None and self.horizon < 1:
             msg = f"horizon must be a positive number of steps, got {self.horizon}"
             raise InvalidRequestError(msg)
-        k = len(groups)
         for c in self.constraints:
-            if isinstance(c, MaxFlight):
-                if not 0 <= c.start < c.end < k:
-                    msg = f"{c}: needs 0 <= start < end < {k}"
-                    raise InvalidRequestError(msg)
-                if c.steps < 0:
-                    msg = f"{c}: steps must be >= 0"
-                    raise InvalidRequestError(msg)
-            elif isinstance(c, Deadline):
-                if not 0 <= c.group < k:
-                    msg = f"{c}: group out of range [0, {k})"
-                    raise InvalidRequestError(msg)
-                if c.step < self.earliest_departure:
-                    msg = f"{c}: deadline before the earliest departure {self.earliest_departure}"
-                    raise InvalidRequestError(msg)
-            elif isinstance(c, Dwell):
-                if not 0 <= c.group < k - 1:
-                    msg = (
-                        f"{c}: a dwell needs a group in [0, {k - 1}) "
-                        "(the flight ends on arrival at the last group)"
-                    )
-                    raise InvalidRequestError(msg)
-                if c.group == 0 and not c.ground:
-                    msg = f"{c}: a dwell at the start group is on the ground (before take-off)"
-                    raise InvalidRequestError(msg)
-                if c.steps < 0:
-                    msg = f"{c}: steps must be >= 0"
-                    raise InvalidRequestError(msg)
-            else:  # reachable from untyped callers
-                msg = f"unknown constraint {c!r}"  # type: ignore[unreachable]
-                raise InvalidRequestError(msg)
+            _check_constraint(c, len(groups), self.earliest_departure)
 
     @property
     def n_groups(self) -> int:
@@ -203,6 +173,44 @@ class GroupRequest:
                 f"airspace (now = {now})"
             )
             raise InvalidRequestError(msg)
+
+
+def _check_constraint(c: Constraint, k: int, earliest_departure: int) -> None:
+    """Raise :class:`InvalidRequestError` if ``c`` does not fit a request of ``k`` groups."""
+    if isinstance(c, MaxFlight):
+        if not 0 <= c.start < c.end < k:
+            msg = f"{c}: needs 0 <= start < end < {k}"
+            raise InvalidRequestError(msg)
+        if c.steps < 0:
+            msg = f"{c}: steps must be >= 0"
+            raise InvalidRequestError(msg)
+    elif isinstance(c, Deadline):
+        if not 0 <= c.group < k:
+            msg = f"{c}: group out of range [0, {k})"
+            raise InvalidRequestError(msg)
+        if c.step < earliest_departure:
+            msg = f"{c}: deadline before the earliest departure {earliest_departure}"
+            raise InvalidRequestError(msg)
+    elif isinstance(c, Dwell):
+        _check_dwell(c, k)
+    else:  # reachable from untyped callers
+        msg = f"unknown constraint {c!r}"  # type: ignore[unreachable]
+        raise InvalidRequestError(msg)
+
+
+def _check_dwell(c: Dwell, k: int) -> None:
+    if not 0 <= c.group < k - 1:
+        msg = (
+            f"{c}: a dwell needs a group in [0, {k - 1}) "
+            "(the flight ends on arrival at the last group)"
+        )
+        raise InvalidRequestError(msg)
+    if c.group == 0 and not c.ground:
+        msg = f"{c}: a dwell at the start group is on the ground (before take-off)"
+        raise InvalidRequestError(msg)
+    if c.steps < 0:
+        msg = f"{c}: steps must be >= 0"
+        raise InvalidRequestError(msg)
 
 
 def deadline_of(request: GroupRequest, group: int) -> int | None:

@@ -41,8 +41,9 @@ if TYPE_CHECKING:
     import pandas as pd
 
     from skylanes.graph.unit import UnitGraph
-    from skylanes.plans import Plan
+    from skylanes.plans import Plan, Visit
     from skylanes.requests import GroupRequest, Semantics
+    from skylanes.trajectory import Trajectory
 
 __all__ = [
     "KinematicsReport",
@@ -172,6 +173,68 @@ _THREADED_STEPS = 512
 """Schedules over at least this many time steps share the k-d trees among two threads."""
 
 
+@dataclass(frozen=True)
+class _AirborneSteps:
+    """The airborne steps of a schedule grouped by time, for the close-pair searches."""
+
+    m: Motions
+    step_len: FloatArray
+    mid: FloatArray
+    order: IntArray
+    spans: list[tuple[int, int]]
+
+    @classmethod
+    def of(cls, m: Motions, step_len: FloatArray) -> _AirborneSteps:
+        n = m.t.shape[0]
+        order = np.argsort(m.t, kind="stable")
+        cuts = np.flatnonzero(np.diff(m.t[order])) + 1
+        spans = list(zip([0, *cuts.tolist()], [*cuts.tolist(), n], strict=True))
+        return cls(m, step_len, 0.5 * (m.p0 + m.p1), order, spans)
+
+    def _close_pairs(self, part: list[tuple[int, int]], r: float) -> list[IntArray]:
+        from scipy.spatial import cKDTree
+
+        out = []
+        for lo, hi in part:
+            if hi - lo > 1:
+                rows = self.order[lo:hi]
+                pairs = cKDTree(self.mid[rows]).query_pairs(r=r, output_type="ndarray")
+                if pairs.size:
+                    out.append(rows[pairs])
+        return out
+
+    def pairs_within(self, r: float) -> IntArray | None:
+        """Airborne steps of two drones at one step whose midpoints are within ``r``."""
+        spans = self.spans
+        # the trees of different steps are independent: two threads share them (SciPy
+        # releases the GIL while it builds and queries); the pairs come back in step order
+        parts = 2 if len(spans) >= _THREADED_STEPS else 1
+        chunk = -(-len(spans) // parts)
+        if parts > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(max_workers=parts) as pool:
+                split = [spans[i : i + chunk] for i in range(0, len(spans), chunk)]
+                chunks = list(pool.map(self._close_pairs, split, [r] * len(split)))
+        else:
+            chunks = [self._close_pairs(spans, r)]
+        found = [p for c in chunks for p in c]
+        return np.concatenate(found) if found else None
+
+    def distances(self, both: IntArray, eps: float) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        """Closest approach of each pair during its step, and whether the two swap ends."""
+        m, step_len = self.m, self.step_len
+        a, b = both[:, 0], both[:, 1]
+        dist = _min_distance(m.p0[a] - m.p0[b], m.p1[a] - m.p1[b])
+        swap = (
+            (step_len[a] > eps)
+            & (step_len[b] > eps)
+            & (np.linalg.norm(m.p0[a] - m.p1[b], axis=1) <= eps)
+            & (np.linalg.norm(m.p1[a] - m.p0[b], axis=1) <= eps)
+        )
+        return dist, swap
+
+
 def check_separation(
     table: pd.DataFrame,
     *,
@@ -199,8 +262,6 @@ def check_separation(
     -------
     SeparationReport
     """
-    from scipy.spatial import cKDTree
-
     if not (math.isfinite(d) and d > 0):
         msg = f"d must be a positive number of metres, got {d!r}"
         raise ParameterError(msg)
@@ -211,65 +272,20 @@ def check_separation(
     if n < 2:
         return SeparationReport(m.operations, n, 0, 0, None, max_step)
     radius = 2.0 * d
-    mid = 0.5 * (m.p0 + m.p1)
-    order = np.argsort(m.t, kind="stable")
-    cuts = np.flatnonzero(np.diff(m.t[order])) + 1
-    spans = list(zip([0, *cuts.tolist()], [*cuts.tolist(), n], strict=True))
-
-    def pairs_within(r: float) -> npt.NDArray[np.int64] | None:
-        """Airborne steps of two drones at one step whose midpoints are within ``r``."""
-
-        def close_pairs(part: list[tuple[int, int]]) -> list[npt.NDArray[np.int64]]:
-            out = []
-            for lo, hi in part:
-                if hi - lo > 1:
-                    rows = order[lo:hi]
-                    pairs = cKDTree(mid[rows]).query_pairs(r=r, output_type="ndarray")
-                    if pairs.size:
-                        out.append(rows[pairs])
-            return out
-
-        # the trees of different steps are independent: two threads share them (SciPy
-        # releases the GIL while it builds and queries); the pairs come back in step order
-        parts = 2 if len(spans) >= _THREADED_STEPS else 1
-        chunk = -(-len(spans) // parts)
-        if parts > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(max_workers=parts) as pool:
-                split = [spans[i : i + chunk] for i in range(0, len(spans), chunk)]
-                chunks = list(pool.map(close_pairs, split))
-        else:
-            chunks = [close_pairs(spans)]
-        found = [p for c in chunks for p in c]
-        return np.concatenate(found) if found else None
-
-    def distances(
-        both: npt.NDArray[np.int64],
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
-        a, b = both[:, 0], both[:, 1]
-        dist = _min_distance(m.p0[a] - m.p0[b], m.p1[a] - m.p1[b])
-        swap = (
-            (step_len[a] > eps)
-            & (step_len[b] > eps)
-            & (np.linalg.norm(m.p0[a] - m.p1[b], axis=1) <= eps)
-            & (np.linalg.norm(m.p1[a] - m.p0[b], axis=1) <= eps)
-        )
-        return dist, swap
-
+    air = _AirborneSteps.of(m, step_len)
     # Two drones closer than `r` during a step have midpoints within r + max_step. Every
     # violation is closer than d, so midpoints within d + max_step find them all; the
     # closest pair among those within 2d is among them too when it is d or closer (any
     # pair not found stays farther than d). Only otherwise is the wider search needed.
-    both = pairs_within(d + max_step)
+    both = air.pairs_within(d + max_step)
     if both is None:
         both = np.empty((0, 2), dtype=np.int64)
-    dist, swap = distances(both)
+    dist, swap = air.distances(both, eps)
     close = dist[~swap & (dist < radius)]
     if not (close.size and close.min() <= d):
-        wide = pairs_within(radius + max_step)
+        wide = air.pairs_within(radius + max_step)
         if wide is not None:
-            wide_dist, wide_swap = distances(wide)
+            wide_dist, wide_swap = air.distances(wide, eps)
             close = wide_dist[~wide_swap & (wide_dist < radius)]
     a, b = both[:, 0], both[:, 1]
     moving_a, moving_b = step_len[a] > eps, step_len[b] > eps
@@ -388,21 +404,8 @@ def check_plan(request: GroupRequest, plan: Plan, *, semantics: Semantics = "pap
         problems.append(f"takes off at {tr.t0}, not at t_s = {request.earliest_departure}")
     previous = tr.t0
     for g, visit in enumerate(visits):
-        if visit.group != g:
-            problems.append(f"visit {g} is for group {visit.group}")
-        if visit.vertex not in request.groups[g]:
-            problems.append(f"group {g} visited at vertex {visit.vertex}, not in the group")
-        if visit.arrival < previous:
-            problems.append(f"group {g} visited at {visit.arrival}, before group {g - 1}")
+        problems.extend(_visit_problems(request, tr, visit, g, previous))
         previous = visit.departure
-        for t in range(visit.arrival, visit.departure + 1):
-            i = t - tr.t0
-            if not 0 <= i <= tr.n_steps or int(tr.vertices[i]) != visit.vertex:
-                problems.append(f"the trajectory is not at vertex {visit.vertex} at step {t}")
-                break
-        steps, _ = request.dwell(g)
-        if g < request.n_groups - 1 and visit.departure - visit.arrival != steps:
-            problems.append(f"group {g}: dwell of {visit.departure - visit.arrival}, not {steps}")
     if visits[-1].arrival != tr.t_end:
         problems.append(f"lands at {tr.t_end}, not at the last visit {visits[-1].arrival}")
     for c in request.max_flights():
@@ -416,4 +419,26 @@ def check_plan(request: GroupRequest, plan: Plan, *, semantics: Semantics = "pap
     )
     if request.horizon is not None and tr.t_end > request.earliest_departure + request.horizon:
         problems.append(f"lands at {tr.t_end}, beyond the horizon")
+    return problems
+
+
+def _visit_problems(
+    request: GroupRequest, tr: Trajectory, visit: Visit, g: int, previous: int
+) -> list[str]:
+    """What is wrong with ``visit`` of group ``g``, made after a departure at ``previous``."""
+    problems: list[str] = []
+    if visit.group != g:
+        problems.append(f"visit {g} is for group {visit.group}")
+    if visit.vertex not in request.groups[g]:
+        problems.append(f"group {g} visited at vertex {visit.vertex}, not in the group")
+    if visit.arrival < previous:
+        problems.append(f"group {g} visited at {visit.arrival}, before group {g - 1}")
+    for t in range(visit.arrival, visit.departure + 1):
+        i = t - tr.t0
+        if not 0 <= i <= tr.n_steps or int(tr.vertices[i]) != visit.vertex:
+            problems.append(f"the trajectory is not at vertex {visit.vertex} at step {t}")
+            break
+    steps, _ = request.dwell(g)
+    if g < request.n_groups - 1 and visit.departure - visit.arrival != steps:
+        problems.append(f"group {g}: dwell of {visit.departure - visit.arrival}, not {steps}")
     return problems

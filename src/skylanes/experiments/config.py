@@ -373,50 +373,16 @@ def parse_config(
     if workload not in _KEYS:
         msg = f"{where}: workload must be one of {', '.join(_KEYS)}, got {workload!r}"
         raise ParameterError(msg)
-    allowed = _KEYS[workload]
     params = _table(where, raw, "parameters")
     grid = _table(where, raw, "grid")
     iterations = _typed(where, raw, "iterations", int)
     if quick:
-        q = _table(where, raw, "quick")
-        bad = sorted(set(q) - _QUICK_KEYS)
-        if bad:
-            msg = f"{where}: unknown key(s) in [quick]: {', '.join(bad)}"
-            raise ParameterError(msg)
-        iterations = _typed(f"{where} [quick]", q, "iterations", int, iterations)
-        params = {**params, **_table(f"{where} [quick]", q, "parameters")}
-        grid = {**grid, **_table(f"{where} [quick]", q, "grid")}
+        iterations, params, grid = _with_quick(where, raw, iterations, params, grid)
     if iterations < 1:
         msg = f"{where}: iterations must be at least 1, got {iterations}"
         raise ParameterError(msg)
-    fixed: dict[str, Value] = {}
-    for key, value in params.items():
-        if key not in allowed:
-            msg = (
-                f"{where}: unknown parameter {key!r} for workload {workload!r}; "
-                f"allowed: {', '.join(allowed)}"
-            )
-            raise ParameterError(msg)
-        fixed[key] = _check_value(f"{where} [parameters]", key, value)
-    swept: list[tuple[str, tuple[Value, ...]]] = []
-    for key, values in grid.items():
-        if key not in allowed:
-            msg = (
-                f"{where}: unknown grid parameter {key!r} for workload {workload!r}; "
-                f"allowed: {', '.join(allowed)}"
-            )
-            raise ParameterError(msg)
-        if key in fixed:
-            msg = f"{where}: {key} is both fixed in [parameters] and swept in [grid]"
-            raise ParameterError(msg)
-        if not isinstance(values, list) or not values:
-            msg = f"{where}: grid {key} must be a non-empty list, got {values!r}"
-            raise ParameterError(msg)
-        checked = tuple(_check_value(f"{where} [grid]", key, v) for v in values)
-        if len(set(checked)) != len(checked):
-            msg = f"{where}: grid {key} lists a value twice: {list(checked)}"
-            raise ParameterError(msg)
-        swept.append((key, checked))
+    fixed = _fixed(where, params, workload)
+    swept = _swept(where, grid, workload, fixed)
     x = _typed(where, raw, "x", str)
     if x not in grid:
         msg = f"{where}: x axis {x!r} is not a swept parameter (grid: {', '.join(grid) or 'none'})"
@@ -442,6 +408,67 @@ def parse_config(
         variant="quick" if quick else "full",
         source=source,
     )
+
+
+def _with_quick(
+    where: str,
+    raw: Mapping[str, Any],
+    iterations: int,
+    params: dict[str, Any],
+    grid: dict[str, Any],
+) -> tuple[int, dict[str, Any], dict[str, Any]]:
+    """``iterations``, ``params`` and ``grid`` with the ``[quick]`` table's overrides."""
+    q = _table(where, raw, "quick")
+    bad = sorted(set(q) - _QUICK_KEYS)
+    if bad:
+        msg = f"{where}: unknown key(s) in [quick]: {', '.join(bad)}"
+        raise ParameterError(msg)
+    iterations = _typed(f"{where} [quick]", q, "iterations", int, iterations)
+    params = {**params, **_table(f"{where} [quick]", q, "parameters")}
+    grid = {**grid, **_table(f"{where} [quick]", q, "grid")}
+    return iterations, params, grid
+
+
+def _fixed(where: str, params: Mapping[str, Any], workload: str) -> dict[str, Value]:
+    """The checked ``[parameters]`` of a definition of ``workload``."""
+    allowed = _KEYS[workload]
+    fixed: dict[str, Value] = {}
+    for key, value in params.items():
+        if key not in allowed:
+            msg = (
+                f"{where}: unknown parameter {key!r} for workload {workload!r}; "
+                f"allowed: {', '.join(allowed)}"
+            )
+            raise ParameterError(msg)
+        fixed[key] = _check_value(f"{where} [parameters]", key, value)
+    return fixed
+
+
+def _swept(
+    where: str, grid: Mapping[str, Any], workload: str, fixed: Mapping[str, Value]
+) -> list[tuple[str, tuple[Value, ...]]]:
+    """The checked ``[grid]`` of a definition of ``workload`` whose fixed values are ``fixed``."""
+    allowed = _KEYS[workload]
+    swept: list[tuple[str, tuple[Value, ...]]] = []
+    for key, values in grid.items():
+        if key not in allowed:
+            msg = (
+                f"{where}: unknown grid parameter {key!r} for workload {workload!r}; "
+                f"allowed: {', '.join(allowed)}"
+            )
+            raise ParameterError(msg)
+        if key in fixed:
+            msg = f"{where}: {key} is both fixed in [parameters] and swept in [grid]"
+            raise ParameterError(msg)
+        if not isinstance(values, list) or not values:
+            msg = f"{where}: grid {key} must be a non-empty list, got {values!r}"
+            raise ParameterError(msg)
+        checked = tuple(_check_value(f"{where} [grid]", key, v) for v in values)
+        if len(set(checked)) != len(checked):
+            msg = f"{where}: grid {key} lists a value twice: {list(checked)}"
+            raise ParameterError(msg)
+        swept.append((key, checked))
+    return swept
 
 
 def _read_toml(text_of: Callable[[], str], where: str) -> dict[str, Any]:

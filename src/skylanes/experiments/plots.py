@@ -4,7 +4,10 @@ Three panels as in the paper's Figures 4-9: admission ratio, tour delay (group w
 or delay to client (delivery), and planning runtime (the sum of the planning times of all
 requests of a run, the paper's "runtime", on a log scale). Each line is one combination of
 the swept parameters other than the x axis; markers are the means over iterations and
-error bars one standard deviation (no bar with a single iteration).
+error bars one standard deviation (no bar with a single iteration). A caption under the
+title names the planner, the map, the simulated duration, the hover policy and the
+semantics (the values, or "see legend" when they are swept) and says what the markers and
+error bars are.
 """
 
 from __future__ import annotations
@@ -12,12 +15,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from skylanes.errors import ParameterError
+from skylanes.errors import OutputError, ParameterError
 
 if TYPE_CHECKING:
     import pandas as pd
+    from matplotlib.figure import Figure
 
-__all__ = ["PARAMETER_COLUMNS", "plot_results", "series_columns"]
+__all__ = ["PARAMETER_COLUMNS", "caption", "plot_results", "series_columns"]
 
 #: Parameter columns a results table may sweep, in legend order.
 PARAMETER_COLUMNS: tuple[str, ...] = (
@@ -63,14 +67,55 @@ def series_columns(results: pd.DataFrame, x: str) -> list[str]:
     return [c for c in PARAMETER_COLUMNS if c != x and c in results and results[c].nunique() > 1]
 
 
+_CAPTIONED = (
+    ("planner", "planner {}"),
+    ("map", "map {}"),
+    ("duration", "{} s simulated"),
+    ("hover", "hover {}"),
+    ("semantics", "{} semantics"),
+)
+
+
+def _shown(value: object) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def caption(results: pd.DataFrame) -> str:
+    """What a figure of ``results`` shows: its settings, and what its marks and bars are.
+
+    Examples
+    --------
+    >>> import pandas as pd
+    >>> rows = pd.DataFrame({"planner": ["fast", "fast"], "map": ["grid:5x5:20"] * 2,
+    ...                      "duration": [600.0, 600.0], "hover": ["free", "reserved"],
+    ...                      "semantics": ["paper"] * 2, "iteration": [0, 1]})
+    >>> print(caption(rows))
+    planner fast, map grid:5x5:20, 600 s simulated, hover: see legend, paper semantics
+    markers: mean over 2 iterations; error bars: one standard deviation over the iterations
+    """
+    parts = []
+    for col, text in _CAPTIONED:
+        if col not in results:
+            continue
+        values = results[col].unique()
+        parts.append(text.format(_shown(values[0])) if len(values) == 1 else f"{col}: see legend")
+    n = int(results["iteration"].nunique()) if "iteration" in results else 1
+    marks = (
+        f"markers: mean over {n} iterations; error bars: one standard deviation over the "
+        "iterations"
+        if n > 1
+        else "markers: one run each (a single iteration: no error bars)"
+    )
+    return ", ".join(parts) + "\n" + marks
+
+
 def _label(cols: list[str], values: tuple[object, ...]) -> str:
     parts = []
     for col, value in zip(cols, values, strict=True):
         if col == "algorithm":
             parts.append("w" if value == "groups" else "d")
         else:
-            shown = f"{value:g}" if isinstance(value, float) else str(value)
-            parts.append(_LABELS.get(col, col + " {}").format(shown))
+            parts.append(_LABELS.get(col, col + " {}").format(_shown(value)))
     return ", ".join(parts) or "all"
 
 
@@ -92,7 +137,7 @@ def plot_results(
     out_stem
         Output path without suffix; ``.png`` and ``.svg`` are written.
     title
-        Figure title.
+        Figure title; the :func:`caption` of ``results`` is written under it.
 
     Returns
     -------
@@ -164,12 +209,21 @@ def plot_results(
         fontsize="small",
         frameon=False,
     )
-    if title:
-        fig.suptitle(title)
-    stem = Path(out_stem)
-    stem.parent.mkdir(parents=True, exist_ok=True)
+    fig.suptitle((f"{title}\n" if title else "") + caption(results), fontsize="medium")
+    try:
+        return _save(fig, Path(out_stem))
+    finally:
+        plt.close(fig)
+
+
+def _save(fig: Figure, stem: Path) -> list[Path]:
+    """Write ``fig`` as ``stem.png`` and ``stem.svg``."""
     paths = [stem.parent / f"{stem.name}.png", stem.parent / f"{stem.name}.svg"]
-    fig.savefig(paths[0], dpi=110)
-    fig.savefig(paths[1])
-    plt.close(fig)
+    try:
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(paths[0], dpi=110)
+        fig.savefig(paths[1])
+    except OSError as exc:
+        msg = f"cannot write the figure to {stem.parent}: {exc.strerror or exc}"
+        raise OutputError(msg) from exc
     return paths

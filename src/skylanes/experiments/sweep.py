@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from skylanes._extras import require_extra
 from skylanes.errors import OutputError, ParameterError
 
 if TYPE_CHECKING:
@@ -339,11 +340,9 @@ class SlurmOptions:
 
 def make_slurm_cluster(options: SlurmOptions) -> Any:  # noqa: ANN401 (dask_jobqueue is untyped)
     """A ``dask_jobqueue.SLURMCluster`` for ``options``; no job is submitted until it scales."""
-    try:
-        from dask_jobqueue.slurm import SLURMCluster
-    except ImportError as exc:  # pragma: no cover - a declared dependency
-        msg = "--slurm needs dask-jobqueue (pip install dask-jobqueue)"
-        raise ParameterError(msg) from exc
+    require_extra("a SLURM cluster", "experiments")
+    from dask_jobqueue.slurm import SLURMCluster
+
     return SLURMCluster(
         cores=options.cores,
         processes=options.cores,
@@ -368,7 +367,13 @@ def open_client(
     A LocalCluster of ``workers`` single-threaded processes by default, an existing
     ``scheduler`` by address (given up after ``connect_timeout`` seconds), or a SLURM
     cluster scaled to ``workers`` worker processes.
+
+    Raises
+    ------
+    MissingExtraError
+        Dask is not installed (``pip install 'skylanes[experiments]'``).
     """
+    require_extra("a Dask cluster", "experiments")
     from distributed import Client, LocalCluster
 
     if workers < 1:

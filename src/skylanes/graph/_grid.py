@@ -9,7 +9,7 @@ import numpy as np
 from skylanes.errors import MapFormatError
 from skylanes.graph.spatial import SpatialGraph
 
-GRID_RE = re.compile(r"^grid:(\d+)x(\d+):(\d+(?:\.\d+)?)$")
+GRID_RE = re.compile(r"^grid:(\d+)x(\d+):([-+]?\d+(?:\.\d+)?)$")
 MAX_GRID_VERTICES = 50_000_000
 
 
@@ -44,7 +44,7 @@ def grid_graph(spec: str) -> SpatialGraph:
         msg = f"grid {spec!r} has more than {MAX_GRID_VERTICES:,} vertices"
         raise MapFormatError(msg)
     if spacing <= 0:
-        msg = f"grid spacing must be positive, got {spacing}"
+        msg = f"grid spacing must be positive, got {spacing:g} in {spec!r}"
         raise MapFormatError(msg)
     idx = np.arange(rows * cols, dtype=np.int64).reshape(rows, cols)
     rr, cc = np.divmod(np.arange(rows * cols, dtype=np.int64), cols)

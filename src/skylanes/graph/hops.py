@@ -53,13 +53,13 @@ def hop_ball(
 
 @jit
 def _hop_rows(
-    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray, table: HopTable, lo: int, hi: int
+    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray, rows: HopTable, first: int
 ) -> None:  # pragma: no cover - compiled
-    """Fill rows ``lo .. hi - 1`` of :func:`hop_table`'s table."""
+    """Fill ``rows``, the rows ``first, first + 1, ...`` of :func:`hop_table`'s table."""
     n = out_ptr.shape[0] - 1
-    for s in range(lo, hi):
-        dist = hop_distances(out_ptr, out_edge, edge_dst, s, HOP_UNREACHABLE - 1)
-        row = table[s]
+    for i in range(rows.shape[0]):
+        dist = hop_distances(out_ptr, out_edge, edge_dst, first + i, HOP_UNREACHABLE - 1)
+        row = rows[i]
         for v in range(n):
             if dist[v] >= 0:
                 row[v] = dist[v]
@@ -86,14 +86,14 @@ def hop_table(
     table = np.full((n, n), HOP_UNREACHABLE, dtype=np.uint16)
     parts = max(1, min(workers, n // 256))
     if parts == 1:
-        _hop_rows(out_ptr, out_edge, edge_dst, table, 0, n)
+        _hop_rows(out_ptr, out_edge, edge_dst, table, 0)
         return table
     from concurrent.futures import ThreadPoolExecutor
 
     cuts = np.linspace(0, n, parts + 1).astype(np.int64).tolist()
     with ThreadPoolExecutor(max_workers=parts, thread_name_prefix="skylanes-hops") as pool:
         done = [
-            pool.submit(_hop_rows, out_ptr, out_edge, edge_dst, table, lo, hi)
+            pool.submit(_hop_rows, out_ptr, out_edge, edge_dst, table[lo:hi], lo)
             for lo, hi in itertools.pairwise(cuts)
         ]
         for f in done:

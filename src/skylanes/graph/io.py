@@ -97,7 +97,7 @@ def open_flight_graph(source: str, *, d: float | None = None, crop: bool = False
     Raises
     ------
     ParameterError
-        ``crop`` or a different ``d`` with a built graph.
+        ``crop`` or a different ``d`` with a built graph; ``d`` not a positive number.
 
     Examples
     --------
@@ -111,8 +111,11 @@ def open_flight_graph(source: str, *, d: float | None = None, crop: bool = False
         if crop:
             msg = "--crop does not apply to a built graph (.npz); crop when building it"
             raise ParameterError(msg)
+        if d is not None and not (math.isfinite(d) and d > 0):
+            msg = f"d must be a positive number of metres, got {d!r}"
+            raise ParameterError(msg)
         unit = load_graph(source)
-        if d is not None and not (math.isfinite(d) and abs(d - unit.d) <= 1e-12):
+        if d is not None and abs(d - unit.d) > 1e-12:
             msg = f"{source} was built with d = {unit.d:g}; rebuild it for d = {d:g}"
             raise ParameterError(msg)
         return unit
@@ -130,6 +133,9 @@ def load_graph(path: str | Path) -> UnitGraph:
     path = Path(path)
     if not path.is_file():
         msg = f"graph file {path} not found"
+        raise GraphFileError(msg)
+    if not zipfile.is_zipfile(path):  # (numpy would try it as a pickle and advise allow_pickle)
+        msg = f"{path} is not a skylanes graph file (not a .npz archive written by graph-build)"
         raise GraphFileError(msg)
     try:
         with np.load(path, allow_pickle=False) as data:

@@ -38,6 +38,7 @@ EPS = 1e-6
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 Int32Array = npt.NDArray[np.int32]
+BoolArray = npt.NDArray[np.bool_]
 
 
 def _ro(a: npt.NDArray[np.generic]) -> npt.NDArray[np.generic]:
@@ -215,6 +216,34 @@ def _split_segments(
         [np.arange(n_nodes, dtype=np.int64), np.full(total_cuts, -1, dtype=np.int64)]
     )
 
+    piece_a, piece_b = _piece_ends(spatial, keep, n_pieces, total_cuts)
+    piece_edge = np.repeat(np.arange(n_seg, dtype=np.int64), n_pieces)
+
+    # Zero-length segments and pieces (duplicate nodes, polylines that come back to a cut
+    # point) join two vertex ids at one place: merge them rather than drop the link.
+    chord = np.linalg.norm(xyz[piece_b] - xyz[piece_a], axis=1)
+    degenerate = chord <= eps
+    drop_seg = ~keep & (spatial.edge_u != spatial.edge_v)
+    merge_a = np.concatenate([piece_a[degenerate], spatial.edge_u[drop_seg]])
+    merge_b = np.concatenate([piece_b[degenerate], spatial.edge_v[drop_seg]])
+    if merge_a.size:
+        rep = _merge_vertices(xyz.shape[0], merge_a, merge_b)
+        logger.debug("merging %d zero-length links between vertices", int(merge_a.size))
+        piece_a, piece_b = rep[piece_a], rep[piece_b]
+    good = ~degenerate & (piece_a != piece_b)
+    piece_a, piece_b, piece_edge = piece_a[good], piece_b[good], piece_edge[good]
+    return xyz, vertex_spatial, piece_a, piece_b, piece_edge
+
+
+def _piece_ends(
+    spatial: SpatialGraph, keep: BoolArray, n_pieces: IntArray, total_cuts: int
+) -> tuple[IntArray, IntArray]:
+    """The two end vertices of every piece of the kept segments, in segment order.
+
+    A kept segment ``i`` is the vertex sequence ``u, cuts..., v`` of ``n_pieces[i] + 1``
+    vertices; cut vertex ids are the number of spatial nodes plus a running cut index.
+    """
+    n_nodes = spatial.n_vertices
     # vertex sequence per kept segment: u, cuts..., v  (length n_pieces + 1)
     seq_len = np.where(keep, n_pieces + 1, 0)
     seq_ptr = np.concatenate(([0], np.cumsum(seq_len)))
@@ -232,22 +261,7 @@ def _split_segments(
     piece_mask[seq_ptr[kept + 1] - 1] = False  # a piece starts at every element but the last
     piece_a = seq[piece_mask]
     piece_b = seq[np.flatnonzero(piece_mask) + 1]
-    piece_edge = np.repeat(np.arange(n_seg, dtype=np.int64), n_pieces)
-
-    # Zero-length segments and pieces (duplicate nodes, polylines that come back to a cut
-    # point) join two vertex ids at one place: merge them rather than drop the link.
-    chord = np.linalg.norm(xyz[piece_b] - xyz[piece_a], axis=1)
-    degenerate = chord <= eps
-    drop_seg = ~keep & (spatial.edge_u != spatial.edge_v)
-    merge_a = np.concatenate([piece_a[degenerate], spatial.edge_u[drop_seg]])
-    merge_b = np.concatenate([piece_b[degenerate], spatial.edge_v[drop_seg]])
-    if merge_a.size:
-        rep = _merge_vertices(xyz.shape[0], merge_a, merge_b)
-        logger.debug("merging %d zero-length links between vertices", int(merge_a.size))
-        piece_a, piece_b = rep[piece_a], rep[piece_b]
-    good = ~degenerate & (piece_a != piece_b)
-    piece_a, piece_b, piece_edge = piece_a[good], piece_b[good], piece_edge[good]
-    return xyz, vertex_spatial, piece_a, piece_b, piece_edge
+    return piece_a, piece_b
 
 
 def _merge_vertices(n: int, a: IntArray, b: IntArray) -> IntArray:

@@ -113,6 +113,12 @@ def generate_requests(unit: UnitGraph, config: WorkloadConfig) -> list[StreamReq
     if unit.n_vertices < 2:
         msg = "the unit graph needs at least two vertices for a workload"
         raise ParameterError(msg)
+    if config.group_size > unit.n_vertices:
+        msg = (
+            f"group size {config.group_size} is larger than the map "
+            f"({unit.n_vertices} unit vertices)"
+        )
+        raise ParameterError(msg)
     from skylanes.planners.fast import hop_table_of
 
     hops = hop_table_of(unit)
@@ -142,8 +148,7 @@ def generate_requests(unit: UnitGraph, config: WorkloadConfig) -> list[StreamReq
             anchor.append(int(_ball_at(hops[v], config.leg_limit, j)) if size else v)
         groups = []
         for i in range(k):
-            size = min(p - 1, unit.n_vertices - 1)
-            others = rng.choice(unit.n_vertices - 1, size=size, replace=False)
+            others = rng.choice(unit.n_vertices - 1, size=p - 1, replace=False)
             others[others >= anchor[i]] += 1  # any vertex but the anchor
             groups.append((anchor[i], *(int(v) for v in others)))
         rid = len(out)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+
+from skylanes.errors import OutputError
 
 if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
@@ -14,24 +16,41 @@ if TYPE_CHECKING:
     from skylanes.plans import Visit
     from skylanes.trajectory import Trajectory
 
-__all__ = ["plot_routes"]
+__all__ = ["RouteSource", "plot_routes"]
+
+
+class RouteSource(Protocol):
+    """What :func:`plot_routes` reads of a run (a :class:`skylanes.sim.SimulationResult`)."""
+
+    @property
+    def trajectories(self) -> Mapping[str, Trajectory]:
+        """Every approved trajectory by operation id."""
+
+    @property
+    def visits(self) -> Mapping[str, Sequence[Visit]]:
+        """The group visits of every approved plan by operation id."""
+
+    @property
+    def settings(self) -> Mapping[str, Any]:
+        """The run's ``planner``, ``hover`` and ``semantics``."""
 
 
 def plot_routes(
     unit: UnitGraph,
-    trajectories: Mapping[str, Trajectory],
+    run: RouteSource,
     path: str | Path,
     *,
-    visits: Mapping[str, Sequence[Visit]] | None = None,
+    duration_s: float | None = None,
     sample: int = 6,
     seed: int = 0,
-    title: str | None = None,
 ) -> Path:
-    """Draw the unit graph and ``sample`` routes; mark start, waypoints and end.
+    """Draw the unit graph and ``sample`` routes of ``run``; mark start, waypoints and end.
 
     Start: green circle; intermediate group vertices: blue squares; end: red cross (as in
-    the paper's Figure 3(b)). Written as PNG (or any format matplotlib knows from the
-    suffix). Returns the path.
+    the paper's Figure 3(b)). The title names the map and how many routes are drawn; the
+    caption under it the planner, the simulated ``duration_s`` (when given), the hover
+    policy and the semantics of the run. Written as PNG (or any format matplotlib knows
+    from the suffix). Returns the path.
     """
     from pathlib import Path
 
@@ -51,6 +70,7 @@ def plot_routes(
     fig, ax = plt.subplots(figsize=(8, 8), dpi=120)
     ax.add_collection(LineCollection(list(pieces), colors="#b8b8b8", linewidths=0.6, zorder=1))
     rng = np.random.default_rng(seed)
+    trajectories, visits = run.trajectories, run.visits
     ops = sorted(trajectories)
     chosen = [ops[i] for i in sorted(rng.choice(len(ops), min(sample, len(ops)), replace=False))]
     colors = plt.get_cmap("tab10")
@@ -69,7 +89,10 @@ def plot_routes(
     ax.autoscale()
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(title or f"{unit.source}: {len(chosen)} of {len(ops)} approved routes")
+    ax.set_title(
+        f"{unit.source}: {len(chosen)} of {len(ops)} approved routes\n{_caption(run, duration_s)}",
+        fontsize="medium",
+    )
     if chosen:
         ax.legend(loc="upper right", fontsize=7, title="operation")
     ax.text(
@@ -81,7 +104,23 @@ def plot_routes(
         fontsize=7,
         color="#444444",
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, bbox_inches="tight")
+    except OSError as exc:
+        msg = f"cannot write the figure {path}: {exc.strerror or exc}"
+        raise OutputError(msg) from exc
+    finally:
+        plt.close(fig)
     return path
+
+
+def _caption(run: RouteSource, duration_s: float | None) -> str:
+    """``planner fast, 300 s simulated, hover reserved, paper semantics``."""
+    settings = run.settings
+    parts = [f"planner {settings.get('planner', '?')}"]
+    if duration_s is not None:
+        parts.append(f"{duration_s:g} s simulated")
+    parts.append(f"hover {settings.get('hover', '?')}")
+    parts.append(f"{settings.get('semantics', '?')} semantics")
+    return ", ".join(parts)
