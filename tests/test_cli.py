@@ -233,3 +233,276 @@ def test_inconsistent_npz_is_refused(capsys, tmp_path):
     assert code == 2 and "not a consistent" in err
     code, _, err = run(capsys, "graph-stats", str(target), "--d", "nan")
     assert code == 2
+
+
+# -- defaults: shown by every command's help, one pair for simulate, bench and demo --------
+
+
+def _subparsers():
+    import argparse
+
+    from skylanes.cli import _parser
+
+    parser = _parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices
+
+
+def test_every_help_shows_its_defaults():
+    import argparse
+
+    for name, sub in _subparsers().items():
+        text = " ".join(sub.format_help().split())
+        for action in sub._actions:
+            default = action.default
+            if not action.help or default in (None, False, argparse.SUPPRESS):
+                continue
+            if name in {"serve", "operators"} or not action.option_strings:
+                continue
+            shown = f"(default: {default})"
+            assert shown in text, f"{name} {action.option_strings[0]}: no {shown}"
+
+
+def test_simulate_help_shows_the_policy_defaults(capsys):
+    from skylanes.cli import _parser
+
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["simulate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for shown in (
+        "hover policy of the airspace (default: reserved)",
+        "(default: paper)",
+        "simulated seconds (default: 600.0)",
+        "group planner (default: fast)",
+    ):
+        assert shown in text
+
+
+def test_simulate_bench_and_demo_share_one_default_pair(capsys):
+    from skylanes.cli import DEFAULT_HOVER, DEFAULT_SEMANTICS, _parser
+
+    parser = _parser()
+    simulate = parser.parse_args(["simulate", "grid:2x2:10", "--out", "x"])
+    demo = parser.parse_args(["demo"])
+    bench = parser.parse_args(["bench", "grid:2x2:10"])
+    assert (simulate.hover, simulate.semantics) == (DEFAULT_HOVER, DEFAULT_SEMANTICS)
+    assert (demo.hover, demo.semantics) == (DEFAULT_HOVER, DEFAULT_SEMANTICS)
+    assert bench.hover == DEFAULT_HOVER
+    assert (DEFAULT_HOVER, DEFAULT_SEMANTICS) == ("reserved", "paper")
+    # experiment takes them from its definition, and says so
+    experiment = parser.parse_args(["experiment", "fig4", "--out", "x"])
+    assert (experiment.hover, experiment.semantics) == (None, None)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["experiment", "--help"])
+    assert "hover free, paper semantics" in " ".join(capsys.readouterr().out.split())
+
+
+def test_simulate_prints_planner_hover_and_semantics(capsys, tmp_path):
+    argv = ["simulate", "grid:4x4:20", "--duration", "20", "--out", str(tmp_path / "s")]
+    code, out, err = run(capsys, *argv)
+    assert code == 0, err
+    assert "(planner fast, hover reserved, paper semantics)" in out.splitlines()[0]
+    code, out, err = run(capsys, *argv, "--hover", "free", "--semantics", "skylanes", "--json")
+    assert code == 0, err
+    summary = json.loads(out)
+    assert (summary["planner"], summary["hover"], summary["semantics"]) == (
+        "fast",
+        "free",
+        "skylanes",
+    )
+
+
+# -- figures say what they show ------------------------------------------------------------
+
+
+def _svg_text(path):
+    return path.read_text(encoding="utf-8")
+
+
+def test_route_map_names_planner_duration_hover_and_semantics(tmp_path):
+    import matplotlib as mpl
+
+    from skylanes.graph import open_flight_graph
+    from skylanes.sim import WorkloadConfig, generate_requests, simulate
+    from skylanes.viz import plot_routes
+
+    unit = open_flight_graph("grid:4x4:20")
+    stream = generate_requests(unit, WorkloadConfig(rate=0.5, duration=20, seed=1))
+    result = simulate(unit, stream, hover="free", semantics="skylanes")
+    with mpl.rc_context({"svg.fonttype": "none"}):
+        path = plot_routes(unit, result, tmp_path / "r.svg", duration_s=20)
+    text = _svg_text(path)
+    assert "grid:4x4:20" in text
+    assert "planner fast, 20 s simulated, hover free, skylanes semantics" in text
+
+
+def test_sweep_figure_names_its_settings_and_error_bars(tmp_path):
+    import matplotlib as mpl
+    import pandas as pd
+
+    from skylanes.experiments.plots import plot_results
+
+    results = _fake_results(iterations=3)
+    with mpl.rc_context({"svg.fonttype": "none"}):
+        _, svg = plot_results(results, "rate", tmp_path / "f", title="T")
+    text = " ".join(_svg_text(svg).split())
+    for needle in (
+        "planner fast",
+        "map grid:4x4:20",
+        "600 s simulated",
+        "hover free",
+        "paper semantics",
+        "mean over 3 iterations",
+        "error bars: one standard deviation",
+    ):
+        assert needle in text, needle
+    one = results[results["iteration"] == 0]
+    swept = pd.concat([one, one.assign(hover="reserved")])
+    with mpl.rc_context({"svg.fonttype": "none"}):
+        _, svg = plot_results(swept, "rate", tmp_path / "g")
+    text = " ".join(_svg_text(svg).split())
+    assert "hover: see legend" in text and "no error bars" in text
+
+
+def _fake_results(iterations=2):
+    import pandas as pd
+
+    rows = [
+        {
+            "config": "fig4",
+            "variant": "full",
+            "map": "grid:4x4:20",
+            "iteration": it,
+            "rate": rate,
+            "duration": 600.0,
+            "planner": "fast",
+            "hover": "free",
+            "semantics": "paper",
+            "admission_ratio": 0.5 + 0.1 * it,
+            "mean_tour_delay_s": 30.0 + it,
+            "plan_seconds_total": 0.1 * (1 + it),
+        }
+        for it in range(iterations)
+        for rate in (0.5, 1.0)
+    ]
+    return pd.DataFrame(rows)
+
+
+# -- bad input: one line, exit 2 ------------------------------------------------------------
+
+
+def _one_line_exit_2(capsys, *argv):
+    code, _, err = run(capsys, *argv)
+    assert code == 2, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert "internal error" not in err and "Traceback" not in err
+    return err
+
+
+def test_group_size_larger_than_the_map_is_refused(capsys, tmp_path):
+    err = _one_line_exit_2(
+        capsys, "simulate", "grid:2x2:10", "--group-size", "5", "--out", str(tmp_path / "o")
+    )
+    assert "group size 5 is larger than the map (4 unit vertices)" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_plot_into_an_unwritable_place_is_bad_input(capsys, tmp_path):
+    results = tmp_path / "res"
+    results.mkdir()
+    _fake_results().to_parquet(results / "results.parquet")
+    (tmp_path / "afile").write_text("x")
+    err = _one_line_exit_2(
+        capsys, "plot", "fig4", "--results", str(results), "--out", str(tmp_path / "afile" / "d")
+    )
+    assert "cannot write the figure" in err
+
+
+def test_non_positive_d_on_a_saved_graph_says_d_must_be_positive(capsys, tmp_path):
+    target = tmp_path / "g.npz"
+    assert run(capsys, "graph-build", "grid:2x2:10", "-o", str(target))[0] == 0
+    for d in ("0", "-5"):
+        err = _one_line_exit_2(capsys, "graph-stats", str(target), "--d", d)
+        assert "d must be a positive number of metres" in err
+        assert "rebuild" not in err
+
+
+def test_npz_that_is_not_a_zip_is_not_a_skylanes_graph(capsys, tmp_path):
+    fake = tmp_path / "fake.npz"
+    fake.write_text("not a zip archive")
+    err = _one_line_exit_2(capsys, "graph-stats", str(fake))
+    assert "is not a skylanes graph file" in err
+    assert "allow_pickle" not in err
+
+
+@pytest.mark.parametrize("spacing", ["-3", "0", "-0.5"])
+def test_grid_spacing_must_be_positive(capsys, spacing):
+    err = _one_line_exit_2(capsys, "graph-stats", f"grid:5x5:{spacing}")
+    assert "grid spacing must be positive" in err
+    assert "malformed" not in err
+
+
+# -- the core runs without the service's and the sweeps' dependencies -----------------------
+
+_BLOCKED = """
+import sys
+for name in {blocked!r}:
+    sys.modules[name] = None  # `import name` now raises ModuleNotFoundError
+import importlib, pkgutil
+import skylanes
+core = [m.name for m in pkgutil.walk_packages(skylanes.__path__, "skylanes.")
+        if not m.name.startswith(("skylanes.service", "skylanes.experiments.sweep"))]
+for name in core:
+    importlib.import_module(name)
+from skylanes.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+SERVICE_AND_SWEEP_MODULES = [
+    "fastapi",
+    "fastapi_offline",
+    "starlette",
+    "uvicorn",
+    "httptools",
+    "uvloop",
+    "sqlalchemy",
+    "pydantic",
+    "pydantic_settings",
+    "psycopg",
+    "prometheus_client",
+    "dask",
+    "distributed",
+    "dask_jobqueue",
+]
+
+
+def _run_blocked(*argv):
+    code = _BLOCKED.format(blocked=SERVICE_AND_SWEEP_MODULES)
+    return subprocess.run(
+        [sys.executable, "-c", code, *argv],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=300,
+    )
+
+
+def test_core_imports_and_runs_without_service_and_dask():
+    proc = _run_blocked("graph-stats", "grid:3x3:25", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["unit_vertices"] == 33
+
+
+@pytest.mark.parametrize(
+    ("argv", "extra"),
+    [
+        (["experiment", "fig4", "--out", "unused"], "experiments"),
+        (["serve", "helsinki"], "service"),
+        (["operators", "list"], "service"),
+    ],
+)
+def test_a_command_without_its_extra_says_what_to_install(argv, extra):
+    proc = _run_blocked(*argv)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1, proc.stderr
+    assert f"pip install 'skylanes[{extra}]'" in proc.stderr
