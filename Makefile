@@ -1,7 +1,10 @@
 # skylanes: two commands do all the set-up on a fresh clone (Python >= 3.11 and make).
-#   make demo   - create .venv/ if missing, install skylanes, run the main job
-#   make test   - same set-up plus test extras (and PostgreSQL and Chromium for the service
-#                 tests, via scripts/ensure-test-deps), then lint, type check and pytest
+#   make demo   - create .venv/ if missing, install skylanes with every extra (.[all]: the
+#                 service and the Dask sweeps), run the main job
+#   make test   - same set-up plus the test tools (.[test], which includes .[all]; and
+#                 PostgreSQL and Chromium for the service tests, via
+#                 scripts/ensure-test-deps), then lint, type check and pytest
+# `pip install skylanes` alone is the core (graph, airspace, planners, verify, simulator).
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -14,7 +17,7 @@ $(BIN)/python:
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
 $(VENV)/.installed: pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e .
+	$(BIN)/python -m pip install --quiet -e ".[all]"
 	touch $@
 
 $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
