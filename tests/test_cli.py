@@ -506,3 +506,13 @@ def test_a_command_without_its_extra_says_what_to_install(argv, extra):
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.count("\n") == 1, proc.stderr
     assert f"pip install 'skylanes[{extra}]'" in proc.stderr
+
+
+def test_demo_prints_its_policy_and_passes_under_hover_free(capsys, tmp_path):
+    out_dir = tmp_path / "demo"
+    argv = ["demo", "--map", "grid:6x6:30", "--duration", "120", "--rate", "2"]
+    code, out, err = run(capsys, *argv, "--hover", "free", "--out", str(out_dir))
+    assert code == 0, out + err
+    assert "fast planner, hover free, paper semantics)" in out
+    assert "independent separation check: PASSED" in out
+    assert (out_dir / "routes.png").is_file()
