@@ -516,3 +516,13 @@ def test_demo_prints_its_policy_and_passes_under_hover_free(capsys, tmp_path):
     assert "fast planner, hover free, paper semantics)" in out
     assert "independent separation check: PASSED" in out
     assert (out_dir / "routes.png").is_file()
+
+
+def test_experiment_reports_the_definitions_policy():
+    from skylanes.cli import _setting
+    from skylanes.experiments import load_config
+
+    fig4 = load_config("fig4")
+    assert (_setting(fig4, "hover"), _setting(fig4, "semantics")) == ("free", "paper")
+    assert _setting(fig4.with_overrides(hover="reserved"), "hover") == "reserved"
+    assert _setting(fig4, "group_size") == "1, 2, 4"  # swept: every value

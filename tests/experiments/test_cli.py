@@ -45,6 +45,8 @@ def test_cli_experiment_and_plot(tiny, tmp_path, capsys):
     assert code == 0, captured.err
     info = json.loads(captured.out)
     assert (info["runs"], info["executed"], info["variant"]) == (1, 1, "quick")
+    # the definition sets neither: the defaults of every parameter, printed with the results
+    assert (info["planner"], info["hover"], info["semantics"]) == ("fast", "reserved", "paper")
     code = main(["plot", str(tiny), "--results", str(out)])
     captured = capsys.readouterr()
     assert code == 0, captured.err
