@@ -18,10 +18,10 @@ Nothing is deleted and nothing else is written, which suits read-only installs.
 ``make clean-cache`` stays as a way to reclaim the disk space.
 
 **``NUMBA_DISABLE_JIT=1``** turns every kernel into the plain Python function it is
-written as, so a debugger can step through it and coverage can see it.
-:func:`borrowed` and the bit counts (:func:`trailing_zeros`, :func:`leading_zeros`),
-which are numba intrinsics when compiled, then fall back to Python twins; with the JIT
-on, the kernels use the intrinsics themselves and the fallbacks cost nothing.
+written as, so a debugger can step through it. :func:`borrowed` and the bit counts
+(:func:`trailing_zeros`, :func:`leading_zeros`), which are numba intrinsics when
+compiled, then fall back to Python twins; with the JIT on, the kernels use the
+intrinsics themselves and the fallbacks cost nothing.
 """
 
 from __future__ import annotations
