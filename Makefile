@@ -1,13 +1,14 @@
 # skylanes: two commands do all the set-up on a fresh clone (Python >= 3.11 and make).
 #   make demo   - create .venv/ if missing, install skylanes, run the main job
 #   make test   - same set-up plus test extras (and PostgreSQL and Chromium for the service
-#                 tests, via scripts/ensure-test-deps), then lint, type check and pytest
+#                 tests, via scripts/ensure-test-deps), then lint, type check, the docs
+#                 (mkdocs, strict) and pytest
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 PYTEST_ARGS ?=
 
-.PHONY: demo test lint typecheck pytest bench clean clean-cache
+.PHONY: demo test lint typecheck pytest docs bench clean clean-cache
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,13 +39,18 @@ pytest: $(VENV)/.installed-test
 	scripts/ensure-test-deps
 	SKYLANES_REQUIRE_POSTGRES=1 SKYLANES_REQUIRE_BROWSER=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
 
-test: lint typecheck pytest
+# The docs and the API reference generated from the docstrings (mkdocs.yml); --strict
+# turns every warning (a dead link, a reference to a missing object) into a failure.
+docs: $(VENV)/.installed-test
+	$(BIN)/mkdocs build --strict --quiet
+
+test: lint typecheck docs pytest
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python benchmarks/bench_graph.py
 
 clean: clean-cache
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache site
 
 # numba checks a cached kernel against its own file only (see src/skylanes/_numba.py)
 clean-cache:

@@ -1,7 +1,7 @@
 """skylanes: collision-free drone trajectories for UAS Traffic Management.
 
 skylanes implements "Generalized Path Planning for UTM Systems With a Space-Time Graph"
-(the paper) and the shared model of ``MODEL.md``: a flight graph built from
+(the paper) and the model of ``docs/model.md``: a flight graph built from
 OpenStreetMap roads, cut into unit edges of at most ``d`` metres, with static conflict
 sets (PRUNE-RULE) between the resources drones use during one time step.
 

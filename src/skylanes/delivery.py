@@ -1,4 +1,4 @@
-"""Energy-constrained package delivery (UAS-ECDS, paper Section IV-D, MODEL.md section 7).
+"""Energy-constrained package delivery (UAS-ECDS, paper Section IV-D, docs/model.md section 7).
 
 A :class:`DeliveryRequest` ``(client, W_s, W_f, C, t_s, maxTimeClient, maxTimeWf)`` with a
 battery of ``H`` steps and a charge time. The operator tries the paper's four waypoint-group

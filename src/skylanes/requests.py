@@ -1,4 +1,4 @@
-"""Requests an operator sends to the USS (MODEL.md section 5, paper Figure 1).
+"""Requests an operator sends to the USS (docs/model.md section 5, paper Figure 1).
 
 * :class:`PathRequest` -- ``Request(path)``: a trajectory proposed by the operator, checked by
   VALIDATE_PATH.
@@ -6,7 +6,7 @@
   of each to visit, in order), an earliest departure ``t_s`` and time constraints:
   :class:`MaxFlight`, :class:`Deadline` and :class:`Dwell`.
 
-Two semantics exist (MODEL.md section 5): ``"paper"`` (departure at ``t_s`` exactly,
+Two semantics exist (docs/model.md section 5): ``"paper"`` (departure at ``t_s`` exactly,
 waiting anywhere is hovering, every time difference is measured between group *arrival*
 times) and ``"skylanes"`` (take-off may wait on the ground at a station; ``MaxFlight``
 counts from the *departure* of its origin group). The reference planner implements the

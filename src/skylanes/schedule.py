@@ -1,6 +1,6 @@
 """The schedule table: every approved trajectory, one row per operation per step.
 
-Columns (MODEL.md section 4): ``operation_id, t, vertex, x, y, z, airborne``; ``x, y, z``
+Columns (docs/model.md section 4): ``operation_id, t, vertex, x, y, z, airborne``; ``x, y, z``
 in metres in the graph's projected CRS, ``airborne`` true when the drone is in the air
 during ``[t, t + 1)``. The landing row and ground stops have ``airborne = false``.
 Parquet files carry the CRS and ``d`` in their schema metadata; every file also gets a

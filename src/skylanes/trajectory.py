@@ -1,4 +1,4 @@
-"""Trajectories: where a drone is at every integer step (MODEL.md section 4).
+"""Trajectories: where a drone is at every integer step (docs/model.md section 4).
 
 A trajectory is the sequence ``(t, v_t)`` for consecutive steps ``t0 .. t0 + n``. Step
 ``t -> t + 1`` is a unit edge ``(v_t, v_{t+1})``, a hover (``v_t == v_{t+1}``, in the

@@ -1,4 +1,4 @@
-"""Independent checks of a schedule: separation and kinematics (MODEL.md section 6).
+"""Independent checks of a schedule: separation and kinematics (docs/model.md section 6).
 
 Nothing here uses conflict sets or the airspace: the checks read positions from the
 schedule table alone and interpolate linearly within each step, so they can prove (or
@@ -370,7 +370,7 @@ def check_kinematics(
 
 
 def check_plan(request: GroupRequest, plan: Plan, *, semantics: Semantics = "paper") -> list[str]:
-    """Check a plan against its group request (MODEL.md section 6, "Requests").
+    """Check a plan against its group request (docs/model.md section 6, "Requests").
 
     Groups are visited in order, each at a vertex of its group where the trajectory is at
     that time (and stays for its dwell), every constraint holds, nothing departs before

@@ -1,4 +1,4 @@
-"""Hand-built cases for each rule and non-rule of PRUNE-RULE (MODEL.md section 3), d = 10."""
+"""Hand-built cases for each rule and non-rule of PRUNE-RULE (docs/model.md section 3), d = 10."""
 
 from __future__ import annotations
 

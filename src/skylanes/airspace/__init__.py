@@ -7,7 +7,7 @@ PRUNE-GRAPH). A resource is available at ``t`` when nothing in use at ``t`` conf
 with it, i.e. when its block count is zero. Counts, not bits, so releasing one operation
 never frees what another still blocks.
 
-Hover policy (MODEL.md section 3): ``"reserved"`` (default) makes a hovering drone use
+Hover policy (docs/model.md section 3): ``"reserved"`` (default) makes a hovering drone use
 ``h(v)`` like any other resource; ``"free"`` is the paper's model, where hover points are
 neither checked nor allocated.
 

@@ -48,7 +48,7 @@ DRIVABLE = frozenset(
         "road",
     }
 )
-"""The highway classes kept in the flight graph (MODEL.md section 2)."""
+"""The highway classes kept in the flight graph (docs/model.md section 2)."""
 
 BBox = tuple[float, float, float, float]
 """``(west, south, east, north)`` in WGS84 degrees, as osmnx orders it."""

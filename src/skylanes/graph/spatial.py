@@ -1,7 +1,7 @@
 """The spatial graph ``G(V, E)``: street segments with their polyline geometry.
 
 A :class:`SpatialGraph` is the input of the unit-graph construction. It is undirected
-(every street segment is flyable both ways, MODEL.md section 2), lives in one metric CRS
+(every street segment is flyable both ways, docs/model.md section 2), lives in one metric CRS
 (UTM for OpenStreetMap maps), and stores every polyline from its edge's ``u`` end to its
 ``v`` end, as arrays.
 """

@@ -1,12 +1,12 @@
 """The unit graph ``G_u(V_u, E_u)`` and its static conflict sets (PRUNE-RULE).
 
 Every spatial segment is cut *along its polyline* into pieces of length exactly ``d``
-plus one shorter remainder at its ``v`` end (MODEL.md section 2). A piece is flown as the
+plus one shorter remainder at its ``v`` end (docs/model.md section 2). A piece is flown as the
 straight chord between its two cut points, in one time step. Piece ``p`` gives the two
 directed unit edges ``2p`` (``a -> b``) and ``2p + 1`` (``b -> a``), so the reverse of edge
 ``e`` is ``e ^ 1``.
 
-Resources (MODEL.md section 3) are numbered ``0 .. E-1`` for the directed unit edges and
+Resources (docs/model.md section 3) are numbered ``0 .. E-1`` for the directed unit edges and
 ``E + v`` for the hover point of unit vertex ``v``. The conflict relation is stored as a
 symmetric CSR matrix over resources; every resource conflicts with itself.
 """
@@ -33,7 +33,7 @@ __all__ = ["EPS", "UnitGraph", "build_unit_graph", "compute_conflicts"]
 logger = logging.getLogger(__name__)
 
 EPS = 1e-6
-"""Distance tolerance in metres (MODEL.md section 3)."""
+"""Distance tolerance in metres (docs/model.md section 3)."""
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -270,7 +270,7 @@ def compute_conflicts(
     Candidate pairs come from a k-d tree over the midpoints of pieces and the hover points
     (two objects can only be closer than ``d`` when their midpoints are within ``d`` plus
     the longest piece), then the exact 3D segment distance and the three exceptions of
-    PRUNE-RULE decide (MODEL.md section 3).
+    PRUNE-RULE decide (docs/model.md section 3).
 
     Parameters
     ----------

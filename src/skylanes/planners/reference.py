@@ -2,7 +2,7 @@
 
 This module reads like the pseudocode of Section IV-B on purpose: plain Python, dicts and a
 binary heap, no cleverness. It answers a :class:`~skylanes.requests.GroupRequest` under the
-paper's semantics (MODEL.md section 5): take-off at ``t_s`` exactly, every wait is a hover,
+paper's semantics (docs/model.md section 5): take-off at ``t_s`` exactly, every wait is a hover,
 every time difference is measured between group *arrival* times. On success it allocates
 the trajectory in the airspace (line 29, PRUNE_GRAPH) and returns a :class:`Plan`.
 

@@ -65,7 +65,7 @@ def write_run(
     """Write a run's files into ``out``; return the summary (verified) and the paths.
 
     Files: ``requests.parquet`` (the stream, replayable), ``records.parquet`` (one row per
-    request), ``schedule.parquet`` (MODEL.md section 4, CRS recorded) and ``summary.json``.
+    request), ``schedule.parquet`` (docs/model.md section 4, CRS recorded) and ``summary.json``.
     """
     out = Path(out)
     try:

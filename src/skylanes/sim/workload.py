@@ -1,4 +1,4 @@
-"""Request streams of the paper's Section V (MODEL.md section 8), seeded and replayable.
+"""Request streams of the paper's Section V (docs/model.md section 8), seeded and replayable.
 
 Requests arrive as a Poisson process of rate ``lambda`` during the simulated time. Each
 has ``k`` groups of ``p`` random unit vertices, drawn so that a feasible path exists in the
