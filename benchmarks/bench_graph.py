@@ -1,11 +1,11 @@
 """Benchmark: flight-graph construction speed and size.
 
-Measures, on this machine:
+Measures:
 
 * the shared downtown Miami extract (cropped to its bounds, d = 10): OSM reading and the
-  osmnx pipeline, then the unit graph plus conflict sets (target: at most 2 s);
+  osmnx pipeline, then the unit graph plus conflict sets;
 * a synthetic grid of at least 1,000,000 directed unit edges, built in a fresh process
-  (target: at most 60 s and 3 GB peak memory);
+  (time and peak memory);
 * numba's first-run compile time (empty cache) against a cached run.
 
 Run with ``make bench`` or ``.venv/bin/python benchmarks/bench_graph.py [--json]``.
@@ -108,18 +108,12 @@ def main() -> None:
             f"{m['unit_edges']:,} directed unit edges"
         )
         print(f"  OSM read + osmnx pipeline   {m['osm_load_s_median']:.3f} s (median of 5)")
-        print(
-            f"  unit graph + conflict sets  {m['unit_plus_conflicts_s_median']:.3f} s "
-            "(target <= 2 s)"
-        )
+        print(f"  unit graph + conflict sets  {m['unit_plus_conflicts_s_median']:.3f} s")
     print(
         f"{s['source']}: {s['unit_edges']:,} directed unit edges, "
         f"{s['conflict_entries']:,} conflict entries"
     )
-    print(
-        f"  build {s['load_s'] + s['build_s']:.2f} s (target <= 60 s), "
-        f"peak RSS {s['peak_rss_mb']:.0f} MB (target <= 3072 MB)"
-    )
+    print(f"  build {s['load_s'] + s['build_s']:.2f} s, peak RSS {s['peak_rss_mb']:.0f} MB")
     print(
         f"numba: first run {c['first_run_build_s']:.2f} s (compiling), "
         f"cached run {c['cached_run_build_s']:.3f} s"

@@ -3,8 +3,7 @@
 * Miami (cropped, d = 10), rate 5/s, groups of 4: ``skylanes bench`` for 2 and 5 groups
   (the paper's planner and fast on the same stream, each on its own airspace).
 * A synthetic grid of at least 1,000,000 directed unit edges with 10,000 flights in the
-  air: median planning time per request and peak resident memory (targets: <= 50 ms,
-  <= 8 GB).
+  air: median planning time per request and peak resident memory.
 * The first-run compile time of the kernels (empty numba cache) against a cached run.
 
 Run: ``.venv/bin/python benchmarks/bench_planner.py [--duration 60] [--json]``.

@@ -99,9 +99,10 @@ def _summary(lat: list[float], codes: list[int], wall: float) -> dict[str, Any]:
 class _Connection:
     """One keep-alive HTTP/1.1 connection that POSTs JSON bodies, written for the load.
 
-    ``httpx`` spends about 3 ms of CPU per request, and the load generator shares the
-    server's two cores; this client writes pre-encoded requests and reads the status line,
-    the headers and a ``Content-Length`` body: a few tens of microseconds per request.
+    A general-purpose client such as ``httpx`` spends many times the server's planning
+    time in CPU per request, and the load generator shares the server's cores; this
+    client writes pre-encoded requests and reads the status line, the headers and a
+    ``Content-Length`` body, and little else.
     """
 
     def __init__(self, url: str, key: str, path: str) -> None:

@@ -2,9 +2,9 @@
 
 Runs ``skylanes simulate`` (map read from the OSM file, stream drawn, simulated, every
 schedule verified, files written) in a child process, as a user would, and prints its wall
-time and peak resident memory with the run's own summary. Defaults are the issue's scale
-target: 4,000 s at 5 requests/s, 5 groups of 4, hover ``reserved``, paper semantics,
-seed 0 (19,905 requests), the fast planner; target 60 s of wall time on this machine.
+time and peak resident memory with the run's own summary. Defaults are the paper's full
+load: 4,000 s at 5 requests/s, 5 groups of 4, hover ``reserved``, paper semantics,
+seed 0 (19,905 requests), the fast planner. Figures: ``docs/performance.md``.
 
 Run: ``.venv/bin/python benchmarks/bench_simulate.py [--workers 2] [--repeat 3]``; prints
 one JSON object (each run and the median wall time).
@@ -104,7 +104,6 @@ def main() -> None:
                 "workers": args.workers,
                 "runs": runs,
                 "wall_seconds_median": statistics.median(walls),
-                "target_seconds": 60,
             }
         )
     )

@@ -335,10 +335,10 @@ def shift(bits: Bits, meta: IntArray, gone: int) -> None:  # pragma: no cover - 
 def _zeroed_words(n: int) -> Bits:
     """``n`` zeroed words, on huge pages where the system gives them, committed now.
 
-    Fresh pages are dear on a VM: about 3 ms per MB on the 2-core test machine once the
-    process holds the hop table (huge pages or not). A bitmap left to fault lazily made
-    the first allocations on the Miami map pay 60-90 ms, a page for each row they touch;
-    the pages are written here instead, once.
+    Fresh pages are dear on a virtual machine, huge pages or not, once the process holds
+    the hop table. A bitmap left to fault lazily makes the first allocations pay for a
+    page of each row they touch, which shows in the first tenth of
+    ``benchmarks/bench_service.py``'s open loop; the pages are written here instead, once.
     """
     words = _reserve(2 * n, 2 * n).view(np.uint64)[:n]
     words[:] = 0  # (touches every page)

@@ -174,8 +174,8 @@ def fast_plan(
         Search with Pareto labels over the ``max_flight`` clocks from the start: keep a
         later label unless an earlier one has every clock started at least as late, and
         give every later claim (and, under ``skylanes`` semantics, every later take-off)
-        that starts a clock a label of its own. Exact, about 1.8x slower than the greedy
-        search under the paper load (see ``docs/fast-planner.md``).
+        that starts a clock a label of its own. Exact, and slower than the greedy search
+        (``benchmarks/bench_exactness.py`` measures it; see ``docs/fast-planner.md``).
     exact
         With ``pareto=False``: search greedily first (a later label at a vertex is
         dropped whatever its clocks, as in the paper, but labels of the same step are

@@ -285,7 +285,7 @@ class Uss:
                 raise ServiceStateError(msg) from exc
         air.advance(max(now, start))
         # the planners' bitmap, made now: its pages are written before the first request
-        # (fresh pages cost about 3 ms per MB on a VM; the Miami map's bitmap is 27 MB)
+        # (fresh pages are dear on a VM: see skylanes.airspace._bitmap._zeroed_words)
         air.bitmap()
         self.metrics.in_airspace.set(air.n_operations)
         logger.info("airspace rebuilt from storage: %d operations in flight", len(rows))
@@ -326,7 +326,7 @@ class Uss:
         decided = self._overlay.trajectories()
         if decided:
             # emptied in place, not made anew: a fresh store's first allocation pays for
-            # its pages (about 1.6 ms on the Miami map, against 0.06 ms reused)
+            # its pages, a reused one does not (benchmarks/bench_service.py shows it)
             self._overlay.clear()
             for op, trajectory in decided.items():
                 # checked against the airspace and the overlay when it was decided, and
