@@ -7,7 +7,8 @@
 * The commands of a console block preceded by ``<!-- run -->`` run, after the file's
   Python blocks and in the same directory, and exit 0.
 * A block preceded by ``<!-- no-test -->`` is left alone (its commands are still checked
-  against ``--help``).
+  against ``--help``), and so are inline commands such as ``skylanes simulate --exact``
+  in the prose.
 * Relative links of README.md (which mkdocs does not build) point at files that exist.
 """
 
@@ -117,14 +118,17 @@ def subcommands(*path: str) -> set[str]:
     return set(re.findall(r"^ {4}([a-z][a-z0-9-]*)(?:\s|$)", help_text(*path), re.M))
 
 
-def check_command(argv: list[str], where: str) -> None:
-    """Fail unless ``skylanes ARGV``'s subcommands and options exist."""
+def check_command(argv: list[str], where: str, *, whole: bool = True) -> None:
+    """Fail unless ``skylanes ARGV``'s subcommands and options exist.
+
+    ``whole``: the command must be complete (prose may name a group, ``skylanes operators``).
+    """
     path: list[str] = []
     words = list(argv)
     while words and not words[0].startswith("-") and words[0] in subcommands(*path):
         path.append(words.pop(0))
     assert path, f"{where}: `skylanes {' '.join(argv)}`: no such command"
-    assert not subcommands(*path), (
+    assert not whole or not subcommands(*path), (
         f"{where}: `skylanes {' '.join(argv)}`: `{' '.join(path)}` needs one of "
         f"{sorted(subcommands(*path))}"
     )
@@ -141,8 +145,19 @@ def _ids(paths: list[Path]) -> list[str]:
     return [str(p.relative_to(ROOT)) for p in paths]
 
 
+def _runnable(block: Block) -> bool:
+    return block.marker != NO_TEST and (
+        block.lang == "python" or (block.lang == "console" and block.marker == RUN)
+    )
+
+
+EXAMPLE_FILES = [p for p in DOC_FILES if any(_runnable(b) for b in blocks(p))]
+INLINE = re.compile(r"`(skylanes [^`]+)`")
+
+
 def test_the_docs_have_examples_of_each_kind() -> None:
-    # the collection below would pass vacuously if the fences were not found
+    # the tests below would pass vacuously if the fences were not found
+    assert {p.name for p in EXAMPLE_FILES} >= {"README.md", "planning.md", "delivery.md"}
     every = [b for p in DOC_FILES for b in blocks(p)]
     assert sum(b.lang == "python" and b.marker != NO_TEST for b in every) >= 5
     assert sum(b.lang == "console" and b.marker == RUN for b in every) >= 2
@@ -158,14 +173,21 @@ def test_console_commands_exist(path: Path) -> None:
 
 
 @pytest.mark.parametrize("path", DOC_FILES, ids=_ids(DOC_FILES))
+def test_inline_commands_exist(path: Path) -> None:
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        for span in INLINE.findall(line):
+            argv = shlex.split(span)[1:]
+            if argv and re.fullmatch(r"[a-z][a-z-]*", argv[0]):  # not `skylanes COMMAND`
+                check_command(argv, f"{path.relative_to(ROOT)}:{n}", whole=False)
+
+
+@pytest.mark.parametrize("path", EXAMPLE_FILES, ids=_ids(EXAMPLE_FILES))
 def test_examples_run(
     path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    todo = [b for b in blocks(path) if b.marker != NO_TEST]
+    todo = [b for b in blocks(path) if _runnable(b)]
     python = [b for b in todo if b.lang == "python"]
-    run = [b for b in todo if b.lang == "console" and b.marker == RUN]
-    if not python and not run:
-        pytest.skip(f"{path.name} has no example meant to run")
+    run = [b for b in todo if b.lang == "console"]
     if any("../shared/" in b.text for b in python + run) and not (SHARED / "maps").is_dir():
         pytest.skip(f"{path.name}'s examples read ../shared/maps/, not found at {SHARED}")
     # a working directory whose ../shared is the shared data, as from the repository root
