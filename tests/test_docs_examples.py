@@ -9,6 +9,7 @@
 * A block preceded by ``<!-- no-test -->`` is left alone (its commands are still checked
   against ``--help``), and so are inline commands such as ``skylanes simulate --exact``
   in the prose.
+* The ``toml`` blocks are valid experiment definitions.
 * Relative links of README.md (which mkdocs does not build) point at files that exist.
 """
 
@@ -18,6 +19,7 @@ import contextlib
 import io
 import re
 import shlex
+import tomllib
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -25,6 +27,7 @@ from pathlib import Path
 import pytest
 
 from skylanes.cli import main
+from skylanes.experiments import parse_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
@@ -237,3 +240,13 @@ def test_the_parser_of_this_test_finds_what_it_checks(tmp_path: Path) -> None:
         check_command(["graph-statz", "helsinki"], "here")
     with pytest.raises(AssertionError, match="needs one of"):
         check_command(["operators"], "here")
+
+
+def test_toml_examples_are_valid_definitions() -> None:
+    found = [b for p in DOC_FILES for b in blocks(p) if b.lang == "toml"]
+    assert found, "the docs show no experiment definition"
+    for block in found:
+        raw = tomllib.loads(block.text)
+        for quick in (False, True):
+            config = parse_config(raw, quick=quick, source=block.where())
+            assert config.name == raw["name"]
