@@ -3,15 +3,16 @@
 #                 service and the Dask sweeps), run the main job
 #   make test   - same set-up plus the test tools (.[test], which includes .[all]; and
 #                 PostgreSQL and Chromium for the service tests, via
-#                 scripts/ensure-test-deps), then lint, type check, pytest, and the
-#                 kernels' property tests once more as plain Python (test-nojit)
+#                 scripts/ensure-test-deps), then lint, type check, the docs (mkdocs,
+#                 strict), pytest, and the kernels' property tests once more as plain
+#                 Python (test-nojit)
 # `pip install skylanes` alone is the core (graph, airspace, planners, verify, simulator).
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 PYTEST_ARGS ?=
 
-.PHONY: demo test lint typecheck pytest test-nojit bench clean clean-cache
+.PHONY: demo test lint typecheck pytest test-nojit docs bench clean clean-cache
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -48,13 +49,18 @@ pytest: $(VENV)/.installed-test
 test-nojit: $(VENV)/.installed-test
 	NUMBA_DISABLE_JIT=1 $(BIN)/python -m pytest -m nojit -p no:cacheprovider tests
 
-test: lint typecheck pytest test-nojit
+# The docs and the API reference generated from the docstrings (mkdocs.yml); --strict
+# turns every warning (a dead link, a reference to a missing object) into a failure.
+docs: $(VENV)/.installed-test
+	$(BIN)/mkdocs build --strict --quiet
+
+test: lint typecheck docs pytest test-nojit
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python benchmarks/bench_graph.py
 
 clean: clean-cache
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache site
 
 # Reclaims the disk space of numba's cache; never needed for correctness, since a cached
 # kernel is stamped with every kernel module's source (see src/skylanes/_numba.py)
