@@ -9,6 +9,7 @@ nav:
   - Flight graph: graph.md
   - Airspace and planning: planning.md
   - The fast planner: fast-planner.md
+  - Kernels, stepped through: kernels.md
   - Simulation: simulation.md
   - Delivery: delivery.md
   - Experiments: experiments.md
