@@ -1,9 +1,10 @@
 """Benchmark: what exactness with ``max_flight`` costs the fast planner.
 
 Plans two workloads one request after another, allocating each approved plan, once per
-mode of :func:`skylanes.planners.fast.fast_plan`: greedy clocks (``exact=False``), the
-default exact mode (greedy, searched again with Pareto labels when a clock cut a label
-that might have led to an earlier arrival) and Pareto labels from the start:
+value of the ``clocks`` of :func:`skylanes.planners.fast.fast_plan`: ``greedy`` (one
+search), ``certified`` (its default: greedy, searched again with Pareto labels when a clock
+cut a label that might have led to an earlier arrival) and ``pareto`` (Pareto labels from
+the start):
 
 * **USS load**: the requests of ``benchmarks/bench_service.py`` (3 groups of 4, 200-step
   legs, ``skylanes`` semantics, departures spread over the hour after step 90);
@@ -32,15 +33,9 @@ from bench_service import MIAMI, _bodies
 from skylanes.airspace import CompiledAirspace
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners import fast as fast_module
-from skylanes.planners.fast import fast_plan, hop_table_of
-from skylanes.requests import GroupRequest, MaxFlight
+from skylanes.planners.fast import CLOCKS, Clocks, fast_plan, hop_table_of
+from skylanes.requests import GroupRequest, MaxFlight, Semantics
 from skylanes.sim.workload import WorkloadConfig, generate_requests
-
-MODES = {
-    "greedy": {"exact": False, "pareto": False},
-    "exact": {"exact": True, "pareto": False},
-    "pareto": {"exact": True, "pareto": True},
-}
 
 
 def _uss_stream(unit: Any, n: int) -> list[tuple[int, GroupRequest]]:
@@ -60,8 +55,8 @@ def _paper_stream(unit: Any, duration: float) -> list[tuple[int, GroupRequest]]:
 def _run(
     unit: Any,
     stream: list[tuple[int, GroupRequest]],
-    semantics: str,
-    mode: dict[str, bool],
+    semantics: Semantics,
+    clocks: Clocks,
 ) -> dict[str, Any]:
     air = CompiledAirspace(unit, hover="reserved")
     air.bitmap()  # (made before the clock starts, as the service does)
@@ -79,7 +74,7 @@ def _run(
             if arrival > air.now:
                 air.advance(arrival)
             t0 = time.perf_counter()
-            answer = fast_plan(air, request, semantics=semantics, **mode)  # type: ignore[arg-type]
+            answer = fast_plan(air, request, semantics=semantics, clocks=clocks, allocate=True)
             spent = time.perf_counter() - t0
             total += spent
             slowest = max(slowest, spent)
@@ -106,7 +101,7 @@ def main() -> None:
         sys.exit(f"bench_exactness: {MIAMI} not found (../shared is absent)")
     unit = build_unit_graph(load_map(str(MIAMI), crop_to_bounds=True), d=10.0)
     hop_table_of(unit)
-    workloads = {
+    workloads: dict[str, tuple[list[tuple[int, GroupRequest]], Semantics]] = {
         "uss": (_uss_stream(unit, args.uss), "skylanes"),
         "paper": (_paper_stream(unit, args.paper_duration), "paper"),
     }
@@ -114,10 +109,10 @@ def main() -> None:
     results: dict[str, dict[str, Any]] = {}
     for name, (stream, semantics) in workloads.items():
         results[name] = {}
-        for mode_name, mode in MODES.items():
-            res = _run(unit, stream, semantics, mode)
-            results[name][mode_name] = res
-            print(f"{name:>5} {mode_name:>6}: {res}", file=sys.stderr)
+        for clocks in CLOCKS:
+            res = _run(unit, stream, semantics, clocks)
+            results[name][clocks] = res
+            print(f"{name:>5} {clocks:>9}: {res}", file=sys.stderr)
     print(json.dumps(results))
 
 

@@ -80,7 +80,7 @@ def synthetic(flights: int = 10_000, measure: int = 200) -> dict[str, float]:
         if now > air.now:
             air.advance(now)
         t0 = time.perf_counter()
-        fast_plan(air, item.request, semantics="skylanes")
+        fast_plan(air, item.request, semantics="skylanes", allocate=True)
         ms = (time.perf_counter() - t0) * 1000
         if len(air.operations) >= flights:
             times.append(ms)

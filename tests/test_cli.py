@@ -233,3 +233,26 @@ def test_inconsistent_npz_is_refused(capsys, tmp_path):
     assert code == 2 and "not a consistent" in err
     code, _, err = run(capsys, "graph-stats", str(target), "--d", "nan")
     assert code == 2
+
+
+def test_clocks_is_one_word_with_one_set_of_values():
+    """The library, every command that takes ``--clocks`` and the USS settings agree."""
+    import argparse
+    import typing
+
+    from skylanes.cli import _parser
+    from skylanes.planners import CLOCKS
+    from skylanes.service.settings import ServiceSettings
+
+    assert CLOCKS == ("greedy", "certified", "pareto")
+    sub = next(a for a in _parser()._actions if isinstance(a, argparse._SubParsersAction))
+    found = {}
+    for name, command in sub.choices.items():
+        for action in command._actions:
+            assert "--exact" not in action.option_strings, name
+            if "--clocks" in action.option_strings:
+                found[name] = tuple(action.choices)
+    assert set(found) == {"simulate", "bench", "serve"}
+    assert all(choices == CLOCKS for choices in found.values())
+    field = ServiceSettings.model_fields["clocks"]
+    assert typing.get_args(field.annotation) == CLOCKS

@@ -57,7 +57,7 @@ def test_each_case_is_the_first_feasible(n, req, case, planner):
         # paper semantics measure battery between arrivals: the charge itself would count
         # against the next leg (case 4 then needs 16 > 15 steps), so charge instantly
         req = dataclasses.replace(req, charge_time=0)
-    result = plan_delivery(air, req, plan)
+    result = plan_delivery(air, req, plan, allocate=True)
     assert result.approved
     assert result.case == case
     assert result.tried[-1] == case
@@ -69,17 +69,21 @@ def test_each_case_is_the_first_feasible(n, req, case, planner):
 
 def test_a_charger_makes_an_infeasible_delivery_feasible():
     unit = line(10)
-    without = plan_delivery(CompiledAirspace(unit), delivery(8, (0,), (0,)), fast)
+    without = plan_delivery(CompiledAirspace(unit), delivery(8, (0,), (0,)), fast, allocate=True)
     assert not without.approved
     assert without.case is None
     assert "no case applies" in without.answer.message
-    with_charger = plan_delivery(CompiledAirspace(unit), delivery(8, (0,), (0,), (10,)), fast)
+    with_charger = plan_delivery(
+        CompiledAirspace(unit), delivery(8, (0,), (0,), (10,)), fast, allocate=True
+    )
     assert with_charger.case == 2
 
 
 def test_battery_accounting_at_the_charger():
     unit = line(10)
-    result = plan_delivery(CompiledAirspace(unit), delivery(8, (0,), (0,), (10,)), fast)
+    result = plan_delivery(
+        CompiledAirspace(unit), delivery(8, (0,), (0,), (10,)), fast, allocate=True
+    )
     start, _client, charger, end = result.answer.visits
     assert charger.vertex == 10
     assert charger.departure - charger.arrival == CHARGE  # charging on the ground
@@ -101,7 +105,7 @@ def test_deliveries_keep_separation():
         req = DeliveryRequest(
             (k * 7) % unit.n_vertices, houses, houses, chargers, k, 120, 300, 40, 3, f"d{k}"
         )
-        result = plan_delivery(air, req, fast)
+        result = plan_delivery(air, req, fast, allocate=True)
         if result.approved:
             approved[f"d{k}"] = result.answer.trajectory
     assert len(approved) > 10
@@ -121,7 +125,7 @@ def test_bad_delivery_requests():
     with pytest.raises(InvalidRequestError, match="battery"):
         DeliveryRequest(5, (0,), (0,), (), 0, 10, 100, 0)
     with pytest.raises(InvalidRequestError, match="not a unit vertex"):
-        plan_delivery(CompiledAirspace(unit), delivery(99, (0,), (0,)), fast)
+        plan_delivery(CompiledAirspace(unit), delivery(99, (0,), (0,)), fast, allocate=True)
 
 
 def test_chargers_and_warehouses():

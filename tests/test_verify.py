@@ -214,7 +214,11 @@ def test_export_airspace_then_verify_cli(tmp_path):
         groups = tuple(
             tuple(rng.choice(unit.n_vertices, 2, replace=False).tolist()) for _ in range(2)
         )
-        utm_compute_path(air, GroupRequest(groups, int(rng.integers(0, 10)), operation_id=f"o{k}"))
+        utm_compute_path(
+            air,
+            GroupRequest(groups, int(rng.integers(0, 10)), operation_id=f"o{k}"),
+            allocate=True,
+        )
     assert len(air.operations) > 5
     for suffix in (".parquet", ".csv"):
         path = export_airspace(air, tmp_path / f"s{suffix}")

@@ -25,6 +25,9 @@ logger = logging.getLogger(__name__)
 EXIT_USAGE = 2
 EXIT_INTERNAL = 1
 
+CLOCKS = ("greedy", "certified", "pareto")
+"""``--clocks``: :data:`skylanes.planners.fast.CLOCKS`, without importing the planners."""
+
 
 class _Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line, exit code 2."""
@@ -125,9 +128,11 @@ def _parser() -> _Parser:
         help="threads planning at once (fast planner, group requests; default 1)",
     )
     p.add_argument(
-        "--exact",
-        action="store_true",
-        help="fast planner: exact with max_flight constraints too (Pareto labels; slower)",
+        "--clocks",
+        choices=CLOCKS,
+        default="greedy",
+        help="fast planner, max_flight clocks: greedy (the paper's, default), certified or "
+        "pareto (exact, slower)",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -139,9 +144,11 @@ def _parser() -> _Parser:
     _add_workload_args(p, duration=120.0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument(
-        "--exact",
-        action="store_true",
-        help="fast: exact with max_flight constraints too (Pareto labels; slower)",
+        "--clocks",
+        choices=CLOCKS,
+        default="greedy",
+        help="fast, max_flight clocks: greedy (the paper's, default), certified or pareto "
+        "(exact, slower)",
     )
 
     p = sub.add_parser(
@@ -411,7 +418,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         semantics=args.semantics,
         progress=_Progress("simulate"),
         workers=args.workers,
-        exact=args.exact,
+        clocks=args.clocks,
     )
     logger.info("simulated in %.1f s", result.wall_seconds)
     extra = {"map": unit.source, "d": unit.d, "seed": args.seed, "workers": args.workers}
@@ -444,7 +451,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     unit, _ = _load_unit(args.map, args.d, crop=args.crop)
     assert isinstance(unit, UnitGraph)
     stream = _workload(args, unit)
-    out: dict[str, object] = {"map": unit.source, "requests": len(stream), "exact": args.exact}
+    out: dict[str, object] = {"map": unit.source, "requests": len(stream), "clocks": args.clocks}
     planners: dict[str, dict[str, object]] = {}
     for name in ("paper", "fast"):
         result = simulate(
@@ -454,7 +461,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             hover=args.hover,
             semantics="paper",
             progress=_Progress(f"bench {name}"),
-            exact=args.exact and name == "fast",
+            clocks=args.clocks if name == "fast" else "greedy",
         )
         s = result.summary()
         legs = result.records["groups"].to_numpy() - 1

@@ -23,12 +23,13 @@ Streams of deliveries for the simulator (paper Table 6) are drawn by
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
 from skylanes.errors import InvalidRequestError, ParameterError
 from skylanes.graph.hops import hop_distances
+from skylanes.plans import Plan, Rejection, RejectionReason
 from skylanes.requests import Constraint, Dwell, GroupRequest, MaxFlight
 
 if TYPE_CHECKING:
@@ -36,7 +37,6 @@ if TYPE_CHECKING:
 
     from skylanes.airspace import Airspace
     from skylanes.graph.unit import UnitGraph
-    from skylanes.plans import Plan, Rejection
 
 __all__ = [
     "DeliveryRequest",
@@ -46,6 +46,10 @@ __all__ = [
     "plan_delivery",
     "sample_warehouses",
 ]
+
+
+A = TypeVar("A", bound="Airspace")
+"""The airspace a delivery is planned on and its planner takes (plain or compiled)."""
 
 
 @dataclass(frozen=True)
@@ -174,16 +178,39 @@ def delivery_cases(request: DeliveryRequest) -> list[tuple[int, GroupRequest]]:
 
 
 def plan_delivery(
-    airspace: Airspace,
+    airspace: A,
     request: DeliveryRequest,
-    planner: Callable[[Airspace, GroupRequest], Plan | Rejection],
+    planner: Callable[[A, GroupRequest], Plan | Rejection],
+    *,
+    allocate: bool = False,
 ) -> DeliveryResult:
     """Try the four cases in the paper's order with ``planner``; keep the first approved.
 
     Case 1 is tried only when the idle-graph distance ``w -> client -> wf`` is within the
-    battery, as the paper says. ``planner`` allocates what it approves (as
-    :func:`~skylanes.planners.fast.fast_plan` and
-    :func:`~skylanes.planners.utm_compute_path` do).
+    battery, as the paper says.
+
+    Parameters
+    ----------
+    airspace
+        The airspace; read only, unless ``allocate``.
+    request
+        The delivery.
+    planner
+        Plans one case without allocating it, as every planner of
+        :mod:`skylanes.planners` does by default (for example
+        ``lambda a, r: fast_plan(a, r, semantics="skylanes")``).
+    allocate
+        Also allocate the approved case in the airspace. By default the airspace is not
+        changed.
+
+    Returns
+    -------
+    DeliveryResult
+
+    Raises
+    ------
+    InvalidRequestError
+        Vertices that are not in the airspace's unit graph, or what ``planner`` raises.
     """
     request.check_vertices(airspace.unit)
     tried: list[int] = []
@@ -195,11 +222,11 @@ def plan_delivery(
                 continue
         tried.append(case)
         last = planner(airspace, group_request)
-        if last.approved:
+        if isinstance(last, Plan):
+            if allocate:
+                airspace.allocate(last.operation_id, last.trajectory)
             return DeliveryResult(case, last, tuple(tried))
     if last is None:
-        from skylanes.plans import Rejection, RejectionReason
-
         last = Rejection(
             request.operation_id,
             RejectionReason.CONSTRAINT,

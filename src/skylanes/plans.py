@@ -63,7 +63,10 @@ class Visit:
 
 @dataclass(frozen=True)
 class Plan:
-    """An approved, allocated trajectory (and, for group requests, its group visits)."""
+    """An approved trajectory (and, for group requests, its group visits).
+
+    The planners allocate it in their airspace only when called with ``allocate=True``.
+    """
 
     operation_id: str
     trajectory: Trajectory

@@ -41,8 +41,8 @@ def cross():
 
 def test_corridor_follow_at_d_and_same_edge_conflict(corridor):
     air = Airspace(corridor)
-    assert validate_path(air, "a", Trajectory(0, [0, 1, 2, 3])).approved
-    same = validate_path(air, "b", Trajectory(0, [0, 1, 2, 3]))
+    assert validate_path(air, "a", Trajectory(0, [0, 1, 2, 3]), allocate=True).approved
+    same = validate_path(air, "b", Trajectory(0, [0, 1, 2, 3]), allocate=True)
     assert not same.approved
     assert same.reason is RejectionReason.CONFLICT
     assert (same.conflict.step, same.conflict.resource, same.conflict.holder) == (
@@ -51,34 +51,36 @@ def test_corridor_follow_at_d_and_same_edge_conflict(corridor):
         "a",
     )
     # one step later it follows exactly d behind: allowed
-    assert validate_path(air, "b", Trajectory(1, [0, 1, 2, 3])).approved
+    assert validate_path(air, "b", Trajectory(1, [0, 1, 2, 3]), allocate=True).approved
 
 
 def test_swap_on_two_way_segment_is_allowed(corridor):
     air = Airspace(corridor)
-    assert validate_path(air, "east", Trajectory(0, [0, 1, 2])).approved
-    assert validate_path(air, "west", Trajectory(0, [1, 0])).approved  # reverse lane, step 0
+    assert validate_path(air, "east", Trajectory(0, [0, 1, 2]), allocate=True).approved
+    assert validate_path(
+        air, "west", Trajectory(0, [1, 0]), allocate=True
+    ).approved  # reverse lane, step 0
     # but two drones flying into the same vertex from both sides conflict
-    assert not validate_path(air, "head-on", Trajectory(1, [3, 2])).approved
+    assert not validate_path(air, "head-on", Trajectory(1, [3, 2]), allocate=True).approved
 
 
 def test_crossing_waits_or_detours(cross):
     air = Airspace(cross)
-    assert validate_path(air, "ew", Trajectory(0, [2, 0, 1])).approved
-    r = validate_path(air, "ns", Trajectory(0, [4, 0, 3]))
+    assert validate_path(air, "ew", Trajectory(0, [2, 0, 1]), allocate=True).approved
+    r = validate_path(air, "ns", Trajectory(0, [4, 0, 3]), allocate=True)
     assert not r.approved and r.conflict.step == 0
     # under "reserved", hovering at 4 (10 m south of the junction) for a step is fine
-    assert validate_path(air, "ns", Trajectory(0, [4, 4, 4, 0, 3])).approved
+    assert validate_path(air, "ns", Trajectory(0, [4, 4, 4, 0, 3]), allocate=True).approved
 
 
 def test_hover_policies(cross):
     reserved, free = Airspace(cross, hover="reserved"), Airspace(cross, hover="free")
     for air in (reserved, free):
-        assert validate_path(air, "hover", Trajectory(0, [0, 0, 0])).approved
+        assert validate_path(air, "hover", Trajectory(0, [0, 0, 0]), allocate=True).approved
     # an edge leaving the hover point is blocked only when hovering is reserved
     tr = Trajectory(0, [1, 0])
-    assert not validate_path(reserved, "x", tr).approved
-    assert validate_path(free, "x", tr).approved
+    assert not validate_path(reserved, "x", tr, allocate=True).approved
+    assert validate_path(free, "x", tr, allocate=True).approved
     assert reserved.holdings("hover") == [
         (0, cross.hover_resource(0)),
         (1, cross.hover_resource(0)),
@@ -88,15 +90,17 @@ def test_hover_policies(cross):
 
 def test_ground_stop_uses_no_resource(corridor):
     air = Airspace(corridor)
-    validate_path(air, "a", Trajectory(0, [0, 1, 1, 2], ground=[False, True, False]))
+    validate_path(
+        air, "a", Trajectory(0, [0, 1, 1, 2], ground=[False, True, False]), allocate=True
+    )
     assert air.holdings("a") == [(0, corridor.find_edge(0, 1)), (2, corridor.find_edge(1, 2))]
 
 
 def test_release_keeps_the_other_operations_blocks(cross):
     air = Airspace(cross)
-    validate_path(air, "a", Trajectory(0, [2, 0]))
+    validate_path(air, "a", Trajectory(0, [2, 0]), allocate=True)
     # b is on the reverse lane of a: allowed, and it blocks much of the same
-    assert validate_path(air, "b", Trajectory(0, [0, 2])).approved
+    assert validate_path(air, "b", Trajectory(0, [0, 2]), allocate=True).approved
     probe = cross.find_edge(3, 0)  # conflicts with both a and b at step 0
     assert air.block_count(probe, 0) == 2
     air.release("a")
@@ -136,11 +140,11 @@ def test_allocate_is_atomic_and_ids_are_unique(corridor):
 def test_invalid_trajectories(corridor):
     air = Airspace(corridor, now=5)
     with pytest.raises(InvalidRequestError, match="not a unit edge"):
-        validate_path(air, "x", Trajectory(5, [0, 2]))
+        validate_path(air, "x", Trajectory(5, [0, 2]), allocate=True)
     with pytest.raises(InvalidRequestError, match="unknown unit vertex"):
-        validate_path(air, "x", Trajectory(5, [0, 99]))
+        validate_path(air, "x", Trajectory(5, [0, 99]), allocate=True)
     with pytest.raises(InvalidRequestError, match="in the past"):
-        validate_path(air, "x", Trajectory(4, [0, 1]))
+        validate_path(air, "x", Trajectory(4, [0, 1]), allocate=True)
     with pytest.raises(InvalidRequestError, match="consecutive"):
         Trajectory.from_path([(0, 5), (1, 7)])
     with pytest.raises(InvalidRequestError, match="ground but moves"):
@@ -151,8 +155,8 @@ def test_invalid_trajectories(corridor):
 
 def test_rolling_horizon_drops_the_past(corridor):
     air = Airspace(corridor)
-    validate_path(air, "a", Trajectory(0, [0, 1, 2, 3]))
-    validate_path(air, "b", Trajectory(10, [3, 2]))
+    validate_path(air, "a", Trajectory(0, [0, 1, 2, 3]), allocate=True)
+    validate_path(air, "b", Trajectory(10, [3, 2]), allocate=True)
     air.advance(2)
     assert air.now == 2
     assert air.holdings("a") == [(2, corridor.find_edge(2, 3))]
@@ -191,7 +195,7 @@ def test_random_traffic_passes_the_separation_check(seed, hover):
     approved = {}
     for k in range(60):
         tr = random_walk(GRID, rng, int(rng.integers(0, 8)), int(rng.integers(1, 8)))
-        if validate_path(air, f"op{k}", tr).approved:
+        if validate_path(air, f"op{k}", tr, allocate=True).approved:
             approved[f"op{k}"] = tr
     assert approved
     report = check_separation(schedule_table(GRID, approved), d=D)

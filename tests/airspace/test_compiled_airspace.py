@@ -50,7 +50,10 @@ def test_random_allocate_release_advance(seed, hover, merge):
                 assert fast.try_allocate(f"o{k}", tr) is fits
                 assert (f"o{k}" in ref.operations) is fits  # nothing held when it does not
                 continue
-            a, b = validate_path(ref, f"o{k}", tr), validate_path(fast, f"o{k}", tr)
+            a, b = (
+                validate_path(ref, f"o{k}", tr, allocate=True),
+                validate_path(fast, f"o{k}", tr, allocate=True),
+            )
             assert a.approved == b.approved
             if not a.approved:
                 assert a.conflict == b.conflict  # the same step, resources and holder
@@ -89,7 +92,8 @@ def test_pool_growth_and_shrink_keep_counts():
     for k in range(400):
         tr = random_walk(UNIT, rng, now + int(rng.integers(0, 5)), int(rng.integers(1, 12)))
         assert (
-            validate_path(ref, f"o{k}", tr).approved == validate_path(fast, f"o{k}", tr).approved
+            validate_path(ref, f"o{k}", tr, allocate=True).approved
+            == validate_path(fast, f"o{k}", tr, allocate=True).approved
         )
         if k % 20 == 19:
             now += 5
@@ -116,7 +120,7 @@ def test_pool_reuses_blocks_under_steady_traffic():
     now, used = 0, []
     for k in range(3000):
         tr = random_walk(UNIT, rng, now + int(rng.integers(0, 4)), int(rng.integers(2, 12)))
-        validate_path(fast, f"o{k}", tr)
+        validate_path(fast, f"o{k}", tr, allocate=True)
         if k % 10 == 9:
             now += 2
             fast.advance(now)

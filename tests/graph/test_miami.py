@@ -51,7 +51,7 @@ def test_random_traffic_on_a_miami_patch_keeps_separation():
         approved = {}
         for k in range(400):
             tr = random_walk(unit, rng, int(rng.integers(0, 20)), int(rng.integers(3, 30)))
-            if validate_path(air, f"op{k}", tr).approved:
+            if validate_path(air, f"op{k}", tr, allocate=True).approved:
                 approved[f"op{k}"] = tr
         assert len(approved) > 50
         report = check_separation(schedule_table(unit, approved), d=10)

@@ -34,8 +34,8 @@ def test_baseline_hovers_where_the_group_planner_detours():
     base_air, fast_air = Airspace(unit), CompiledAirspace(unit)
     for air in (base_air, fast_air):
         air.allocate("a", Trajectory(0, [1] * 11))  # hovers at the junction for 10 steps
-    base = baseline_plan(base_air, req)
-    fast = fast_plan(fast_air, req)
+    base = baseline_plan(base_air, req, allocate=True)
+    fast = fast_plan(fast_air, req, allocate=True)
     assert base.trajectory.vertices.tolist() == [0] * 11 + [1, 2]  # waits, then straight
     assert fast.trajectory.vertices.tolist() == [0, 5, 3, 6, 4, 7, 2]  # goes around
     assert fast.arrival < base.arrival
@@ -45,11 +45,16 @@ def test_baseline_respects_constraints_and_hover_availability():
     unit = detour_map()
     air = Airspace(unit)
     air.allocate("a", Trajectory(0, [1] * 11))
-    late = baseline_plan(air, GroupRequest(((0,), (2,)), 0, (MaxFlight(0, 1, 5),), "c"))
+    late = baseline_plan(
+        air, GroupRequest(((0,), (2,)), 0, (MaxFlight(0, 1, 5),), "c"), allocate=True
+    )
     assert late.reason is RejectionReason.CONSTRAINT
     # skylanes semantics: the wait happens on the ground, the flight starts at take-off
     sky = baseline_plan(
-        air, GroupRequest(((0,), (2,)), 0, (MaxFlight(0, 1, 5),), "d"), semantics="skylanes"
+        air,
+        GroupRequest(((0,), (2,)), 0, (MaxFlight(0, 1, 5),), "d"),
+        semantics="skylanes",
+        allocate=True,
     )
     assert sky.approved
     assert sky.trajectory.t0 == 10
@@ -76,6 +81,7 @@ def test_baseline_traffic_keeps_separation_and_delivers():
         air,
         DeliveryRequest(12, (0,), (0, 24), (6,), 0, 100, 200, 30, 2),
         lambda a, q: baseline_plan(a, q, semantics="skylanes"),
+        allocate=True,
     )
     assert r.approved
     assert np.isin(r.answer.trajectory.vertices, [12]).any()
@@ -84,10 +90,10 @@ def test_baseline_traffic_keeps_separation_and_delivers():
 def test_baseline_respects_the_horizon():
     unit = build_unit_graph(load_map("grid:3x3:20"), D)
     req = GroupRequest(((0,), (8,)), 0, (), "b", 3)  # 8 steps needed
-    r = baseline_plan(Airspace(unit), req)
+    r = baseline_plan(Airspace(unit), req, allocate=True)
     assert not r.approved
     assert r.reason is RejectionReason.HORIZON
     ok = GroupRequest(((0,), (8,)), 0, (), "c", 8)
-    plan = baseline_plan(Airspace(unit), ok)
+    plan = baseline_plan(Airspace(unit), ok, allocate=True)
     assert plan.approved
     assert check_plan(ok, plan) == []

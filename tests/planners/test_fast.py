@@ -67,7 +67,8 @@ def twin_airspaces(unit, hover, seed):
     for i in range(int(rng.integers(0, 14))):
         tr = random_walk(unit, rng, int(rng.integers(0, 8)), 6)
         assert (
-            validate_path(ref, f"bg{i}", tr).approved == validate_path(fast, f"bg{i}", tr).approved
+            validate_path(ref, f"bg{i}", tr, allocate=True).approved
+            == validate_path(fast, f"bg{i}", tr, allocate=True).approved
         )
     return ref, fast
 
@@ -84,7 +85,7 @@ def test_fast_is_exact_without_max_flight(case):
     unit, hover, semantics, seed, request = case
     ref, fast = twin_airspaces(unit, hover, seed)
     before = ref.copy()
-    answer = fast_plan(fast, request, semantics=semantics)
+    answer = fast_plan(fast, request, semantics=semantics, allocate=True)
     brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
     check_answer(answer, before, request, semantics)
     assert (answer.arrival if answer.approved else None) == brute.arrival
@@ -97,7 +98,7 @@ def test_fast_is_exact_with_max_flight_by_default(case):
     unit, hover, semantics, seed, request = case
     ref, fast = twin_airspaces(unit, hover, seed)
     before = ref.copy()
-    answer = fast_plan(fast, request, semantics=semantics)
+    answer = fast_plan(fast, request, semantics=semantics, allocate=True)
     brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
     check_answer(answer, before, request, semantics)
     assert (answer.arrival if answer.approved else None) == brute.arrival
@@ -106,18 +107,18 @@ def test_fast_is_exact_with_max_flight_by_default(case):
 @settings(max_examples=150, deadline=None)
 @given(instances(max_flight=True))
 def test_greedy_clocks_are_sound_and_beat_the_reference(case):
-    """``exact=False``: the greedy search alone, never worse than the paper's planner."""
+    """``clocks="greedy"``: one search, never worse than the paper's planner."""
     unit, hover, semantics, seed, request = case
     ref, fast = twin_airspaces(unit, hover, seed)
     before = ref.copy()
-    answer = fast_plan(fast, request, semantics=semantics, exact=False)
+    answer = fast_plan(fast, request, semantics=semantics, clocks="greedy", allocate=True)
     brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
     check_answer(answer, before, request, semantics)
     if answer.approved:
         assert brute.arrival is not None
         assert brute.arrival <= answer.arrival
     if semantics == "paper" and hover == "free":
-        paper = utm_compute_path(ref, request)
+        paper = utm_compute_path(ref, request, allocate=True)
         if paper.approved:
             assert answer.approved
             assert answer.arrival <= paper.arrival
@@ -130,7 +131,7 @@ def test_fast_with_pareto_labels_is_exact_with_max_flight(case):
     unit, hover, semantics, seed, request = case
     ref, fast = twin_airspaces(unit, hover, seed)
     before = ref.copy()
-    answer = fast_plan(fast, request, semantics=semantics, pareto=True)
+    answer = fast_plan(fast, request, semantics=semantics, clocks="pareto", allocate=True)
     brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
     check_answer(answer, before, request, semantics)
     assert (answer.arrival if answer.approved else None) == brute.arrival
@@ -152,18 +153,20 @@ def test_a_later_claim_starts_the_clock_later():
     request = GroupRequest(((0,), (1,), (3,)), 0, (MaxFlight(1, 2, 2),), "x", H)
     brute = brute_force_plan(ref, request, semantics="paper", max_steps=H)
     assert brute.arrival == 5
-    exact = fast_plan(fast, request, semantics="paper", pareto=True, allocate=False)
+    exact = fast_plan(fast, request, semantics="paper", clocks="pareto")
     assert exact.approved and exact.arrival == 5
     claim = exact.visits[1]
     assert claim.vertex == 1 and claim.arrival >= 3  # claimed after hovering there
     assert ref.first_conflict(exact.trajectory) is None
     assert check_plan(request, exact, semantics="paper") == []
-    greedy = fast_plan(fast, request, semantics="paper", allocate=False, exact=False)
+    greedy = fast_plan(fast, request, semantics="paper", clocks="greedy")
     assert not greedy.approved  # the first claim is too early and the later ones dominated
     # by default the greedy search sees that a clock cut a label below any answer, and
     # searches again with Pareto labels
-    default = fast_plan(fast, request, semantics="paper", allocate=False)
+    default = fast_plan(fast, request, semantics="paper")
     assert default.approved and default.arrival == 5
+    certified = fast_plan(fast, request, semantics="paper", clocks="certified")
+    assert certified.trajectory.path() == default.trajectory.path()
 
 
 @settings(max_examples=60, deadline=None)
@@ -171,8 +174,8 @@ def test_a_later_claim_starts_the_clock_later():
 def test_fast_admits_whatever_the_paper_admits_under_paper_semantics(case):
     unit, _, _, seed, request = case
     ref, fast = twin_airspaces(unit, "free", seed)
-    paper = utm_compute_path(ref, request)
-    answer = fast_plan(fast, request, semantics="paper")
+    paper = utm_compute_path(ref, request, allocate=True)
+    answer = fast_plan(fast, request, semantics="paper", allocate=True)
     if paper.approved:
         assert answer.approved
         assert answer.arrival <= paper.arrival
@@ -195,6 +198,7 @@ def test_planned_traffic_keeps_separation_and_is_deterministic(hover, semantics)
                 air,
                 GroupRequest(groups, int(rng.integers(0, 60)), operation_id=f"o{k}"),
                 semantics=semantics,
+                allocate=True,
             )
             out.append(r.trajectory.path() if r.approved else r.reason)
         runs.append(out)
@@ -213,13 +217,15 @@ def test_horizon_edge():
     exact = GroupRequest(((0,), (3,)), 5, operation_id="a", horizon=3)
     assert fast_plan(air, exact, allocate=False).arrival == 8
     short = GroupRequest(((0,), (3,)), 5, operation_id="a", horizon=2)
-    r = fast_plan(air, short)
+    r = fast_plan(air, short, allocate=True)
     assert not r.approved
     assert r.reason is RejectionReason.HORIZON
     assert (
-        fast_plan(air, GroupRequest(((0,), (3,)), 5, (Deadline(1, 7),), "c")).reason
+        fast_plan(air, GroupRequest(((0,), (3,)), 5, (Deadline(1, 7),), "c"), allocate=True).reason
         is (RejectionReason.CONSTRAINT)
-        or not fast_plan(air, GroupRequest(((0,), (3,)), 5, (Deadline(1, 7),), "c")).approved
+        or not fast_plan(
+            air, GroupRequest(((0,), (3,)), 5, (Deadline(1, 7),), "c"), allocate=True
+        ).approved
     )
 
 
@@ -235,7 +241,7 @@ def test_rolling_window_wrap_and_bounded_pool():
             tuple(rng.choice(unit.n_vertices, 2, replace=False).tolist()) for _ in range(2)
         )
         req = GroupRequest(groups, now + int(rng.integers(0, 5)), operation_id=f"o{k}")
-        a = fast_plan(fast, req, semantics="skylanes")
+        a = fast_plan(fast, req, semantics="skylanes", allocate=True)
         if a.approved:
             ref.allocate(a.operation_id, a.trajectory)  # the reference accepts it too
     for t in range(fast.now, fast.now + 30):
@@ -250,14 +256,16 @@ def test_rolling_window_wrap_and_bounded_pool():
 def test_fast_needs_a_compiled_airspace():
     unit = build_unit_graph(load_map("grid:1x3:10"), D)
     with pytest.raises(InvalidRequestError, match="CompiledAirspace"):
-        fast_plan(Airspace(unit), GroupRequest(((0,), (2,)), 0))
+        fast_plan(Airspace(unit), GroupRequest(((0,), (2,)), 0))  # type: ignore[arg-type]
     with pytest.raises(InvalidRequestError, match="semantics"):
         fast_plan(CompiledAirspace(unit), GroupRequest(((0,), (2,)), 0), semantics="x")  # type: ignore[arg-type]
+    with pytest.raises(InvalidRequestError, match="clocks"):
+        fast_plan(CompiledAirspace(unit), GroupRequest(((0,), (2,)), 0), clocks="exact")  # type: ignore[arg-type]
     air = CompiledAirspace(unit, now=4)
     with pytest.raises(InvalidRequestError, match="in the past"):
         fast_plan(air, GroupRequest(((0,), (2,)), 1))
     assert (
-        fast_plan(air, GroupRequest(((0,), (2,)), 4, operation_id="z")).trajectory
+        fast_plan(air, GroupRequest(((0,), (2,)), 4, operation_id="z"), allocate=True).trajectory
         == air.trajectories()["z"]
     )
     assert Trajectory(0, [0]).n_steps == 0
@@ -343,7 +351,7 @@ def test_fast_gives_the_same_plan_without_the_hop_table(case):
         for limit in (saved, 0):  # 0: every graph is "big", the bounds come from searches
             fast_module.HOP_TABLE_MAX_VERTICES = limit
             _, air = twin_airspaces(unit, hover, seed)
-            answers.append(fast_plan(air, request, semantics=semantics))
+            answers.append(fast_plan(air, request, semantics=semantics, allocate=True))
     finally:
         fast_module.HOP_TABLE_MAX_VERTICES = saved
     with_table, without = answers

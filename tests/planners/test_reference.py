@@ -34,7 +34,7 @@ def req(groups, t_s=0, *constraints, op="b", horizon=None):
 def test_corridor_second_drone_waits_for_the_first():
     air = Airspace(corridor(), hover="free")
     air.allocate("a", Trajectory(0, [0, 1, 2, 3]))
-    plan = utm_compute_path(air, req([[0], [3]]))
+    plan = utm_compute_path(air, req([[0], [3]]), allocate=True)
     assert plan.approved
     assert plan.trajectory.path() == [(0, 0), (0, 1), (1, 2), (2, 3), (3, 4)]
     assert air.holdings("b")  # PRUNE_GRAPH: allocated on success
@@ -44,11 +44,11 @@ def test_corridor_under_reserved_hover_cannot_wait_in_the_air_at_the_start():
     # paper semantics: take-off at t_s; hovering at 0 next to a's first edge is a conflict
     air = Airspace(corridor(), hover="reserved")
     air.allocate("a", Trajectory(0, [0, 1, 2, 3]))
-    r = utm_compute_path(air, req([[0], [3]]))
+    r = utm_compute_path(air, req([[0], [3]]), allocate=True)
     assert not r.approved
     assert r.reason is RejectionReason.NO_PATH
     # one step later it simply follows, d behind
-    assert utm_compute_path(air, req([[0], [3]], 1)).trajectory.path()[0] == (0, 1)
+    assert utm_compute_path(air, req([[0], [3]], 1), allocate=True).trajectory.path()[0] == (0, 1)
 
 
 def test_crossing_waits():
@@ -60,7 +60,7 @@ def test_crossing_waits():
     )
     air = Airspace(unit, hover="free")
     air.allocate("a", Trajectory(0, [2, 0, 1]))
-    plan = utm_compute_path(air, req([[4], [3]]))
+    plan = utm_compute_path(air, req([[4], [3]]), allocate=True)
     assert plan.trajectory.vertices.tolist() == [4, 4, 4, 0, 3]
 
 
@@ -76,44 +76,50 @@ def test_crossing_detours_around_a_long_hover():
     )
     air = Airspace(unit, hover="reserved")
     air.allocate("a", Trajectory(0, [1] * 11))  # hovers at J for 10 steps
-    plan = utm_compute_path(air, req([[0], [2]]))
+    plan = utm_compute_path(air, req([[0], [2]]), allocate=True)
     assert plan.trajectory.vertices.tolist() == [0, 5, 3, 6, 4, 7, 2]
 
 
 def test_swap_on_a_two_way_segment():
     air = Airspace(corridor(), hover="reserved")
     air.allocate("a", Trajectory(0, [0, 1]))
-    assert utm_compute_path(air, req([[1], [0]])).trajectory.path() == [(1, 0), (0, 1)]
+    assert utm_compute_path(air, req([[1], [0]]), allocate=True).trajectory.path() == [
+        (1, 0),
+        (0, 1),
+    ]
 
 
 def test_blocked_nearest_group_vertex_makes_it_choose_another():
     unit = build_unit_graph(load_map("grid:3x3:10"), D)  # vertex r * 3 + c at (10c, 10r)
     air = Airspace(unit, hover="reserved")
     air.allocate("a", Trajectory(0, [1] * 21))  # hovering at vertex 1 blocks its edges
-    plan = utm_compute_path(air, req([[0], [1, 6], [8]]))
+    plan = utm_compute_path(air, req([[0], [1, 6], [8]]), allocate=True)
     assert plan.trajectory.vertices.tolist() == [0, 3, 6, 7, 8]
     assert [v.vertex for v in plan.visits] == [0, 6, 8]
 
 
 def test_max_flight_makes_a_request_infeasible():
     air = Airspace(corridor())
-    r = utm_compute_path(air, req([[0], [3]], 0, MaxFlight(0, 1, 2)))
+    r = utm_compute_path(air, req([[0], [3]], 0, MaxFlight(0, 1, 2)), allocate=True)
     assert not r.approved
     assert r.reason is RejectionReason.CONSTRAINT
-    assert utm_compute_path(air, req([[0], [3]], 0, MaxFlight(0, 1, 3))).approved
+    assert utm_compute_path(air, req([[0], [3]], 0, MaxFlight(0, 1, 3)), allocate=True).approved
 
 
 def test_deadline_and_horizon():
     air = Airspace(corridor())
-    assert utm_compute_path(air, req([[0], [3]], 0, Deadline(1, 2))).reason is (
+    assert utm_compute_path(air, req([[0], [3]], 0, Deadline(1, 2)), allocate=True).reason is (
         RejectionReason.CONSTRAINT
     )
-    assert utm_compute_path(air, req([[0], [3]], 0, horizon=2)).reason is RejectionReason.HORIZON
+    assert (
+        utm_compute_path(air, req([[0], [3]], 0, horizon=2), allocate=True).reason
+        is RejectionReason.HORIZON
+    )
 
 
 def test_dwell_on_the_ground_between_groups():
     air = Airspace(corridor())
-    plan = utm_compute_path(air, req([[0], [1], [3]], 0, Dwell(1, 3, ground=True)))
+    plan = utm_compute_path(air, req([[0], [1], [3]], 0, Dwell(1, 3, ground=True)), allocate=True)
     assert plan.trajectory.vertices.tolist() == [0, 1, 1, 1, 1, 2, 3]
     assert plan.trajectory.ground_flags.tolist() == [False, True, True, True, False, False]
     assert [(v.arrival, v.departure) for v in plan.visits] == [(0, 0), (1, 4), (6, 6)]
@@ -123,9 +129,9 @@ def test_dwell_on_the_ground_between_groups():
 def test_bad_requests():
     air = Airspace(corridor(), now=3)
     with pytest.raises(InvalidRequestError, match="unknown unit vertex"):
-        utm_compute_path(air, req([[0], [42]], 3))
+        utm_compute_path(air, req([[0], [42]], 3), allocate=True)
     with pytest.raises(InvalidRequestError, match="in the past"):
-        utm_compute_path(air, req([[0], [3]], 1))
+        utm_compute_path(air, req([[0], [3]], 1), allocate=True)
     with pytest.raises(InvalidRequestError, match="empty"):
         req([[0], []])
     with pytest.raises(InvalidRequestError, match="at least two groups"):
@@ -145,7 +151,9 @@ def test_deterministic():
         out = []
         for k in range(30):
             groups = [rng.choice(unit.n_vertices, 2, replace=False).tolist() for _ in range(3)]
-            r = utm_compute_path(air, req(groups, int(rng.integers(0, 5)), op=f"o{k}"))
+            r = utm_compute_path(
+                air, req(groups, int(rng.integers(0, 5)), op=f"o{k}"), allocate=True
+            )
             out.append(r.trajectory.path() if r.approved else r.reason)
         plans.append(out)
     assert plans[0] == plans[1]
@@ -188,7 +196,9 @@ def background(unit, hover, seed):
     air = Airspace(unit, hover=hover)
     rng = np.random.default_rng(seed)
     for i in range(int(rng.integers(0, 12))):
-        validate_path(air, f"bg{i}", random_walk(unit, rng, int(rng.integers(0, 8)), 6))
+        validate_path(
+            air, f"bg{i}", random_walk(unit, rng, int(rng.integers(0, 8)), 6), allocate=True
+        )
     return air
 
 
@@ -198,7 +208,7 @@ def test_reference_against_brute_force(case):
     unit, hover, seed, request = case
     air = background(unit, hover, seed)
     before = air.copy()
-    answer = utm_compute_path(air, request)
+    answer = utm_compute_path(air, request, allocate=True)
     brute = brute_force_plan(before, request, semantics="paper", max_steps=24)
     if answer.approved:
         assert before.first_conflict(answer.trajectory) is None  # VALIDATE_PATH before
@@ -220,10 +230,12 @@ def test_path_request_through_validate_path():
     from skylanes.requests import PathRequest
 
     air = Airspace(corridor())
-    assert validate_path(air, PathRequest("p", Trajectory(0, [0, 1]))).approved
+    assert validate_path(air, PathRequest("p", Trajectory(0, [0, 1])), allocate=True).approved
     assert air.operations == ["p"]
     with pytest.raises(InvalidRequestError, match="not both"):
-        validate_path(air, PathRequest("q", Trajectory(0, [0, 1])), Trajectory(0, [0, 1]))
+        validate_path(
+            air, PathRequest("q", Trajectory(0, [0, 1])), Trajectory(0, [0, 1]), allocate=True
+        )
 
 
 @pytest.mark.parametrize("hover", ["reserved", "free"])
@@ -237,7 +249,7 @@ def test_planned_traffic_and_the_separation_check(hover):
     admitted = 0
     for k in range(150):
         groups = [rng.choice(unit.n_vertices, 2, replace=False).tolist() for _ in range(3)]
-        r = utm_compute_path(air, req(groups, int(rng.integers(0, 30)), op=f"o{k}"))
+        r = utm_compute_path(air, req(groups, int(rng.integers(0, 30)), op=f"o{k}"), allocate=True)
         admitted += r.approved
     assert admitted > 20
     report = check_separation(schedule_table(unit, air.trajectories()), d=D)

@@ -46,7 +46,8 @@ def test_bad_arguments_give_one_line_errors(argv, needle, capsys: pytest.Capture
 def test_a_taken_name_is_a_one_line_error(tmp_path, capsys: pytest.CaptureFixture[str]):
     db = f"sqlite:///{tmp_path / 'o.db'}"
     assert main(["operators", "add", "acme", "--db", db]) == 0
-    assert main(["operators", "add", "acme", "--db", db]) == 1  # a refusal by the rules, not bad input
+    # a refusal by the rules, not bad input
+    assert main(["operators", "add", "acme", "--db", db]) == 1
     assert "already exists" in capsys.readouterr().err
 
 
@@ -59,3 +60,24 @@ def test_serve_takes_options_then_environment_then_defaults(monkeypatch: pytest.
     assert _settings({}).db_url == "sqlite:///from-env.db"
     assert _settings({"hover": "reserved"}).hover == "reserved"
     assert _settings({}).step_seconds == 1.0
+
+
+def test_the_clocks_come_from_the_option_then_the_environment(monkeypatch: pytest.MonkeyPatch):
+    from skylanes.errors import ParameterError
+    from skylanes.service._cli import _settings
+
+    assert _settings({}).clocks == "greedy"  # the USS's default, for latency
+    monkeypatch.setenv("SKYLANES_CLOCKS", "certified")
+    assert _settings({}).clocks == "certified"
+    assert _settings({"clocks": "pareto"}).clocks == "pareto"
+    monkeypatch.setenv("SKYLANES_CLOCKS", "exact")
+    with pytest.raises(ParameterError, match="clocks"):
+        _settings({})
+
+
+@pytest.mark.parametrize("option", [["--clocks", "exact"], ["--exact"]])
+def test_serve_refuses_an_unknown_clocks_option(option, capsys: pytest.CaptureFixture[str]):
+    with pytest.raises(SystemExit) as exc:
+        main(["serve", "grid:2x2:20", "--db", "sqlite://", *option])
+    assert exc.value.code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

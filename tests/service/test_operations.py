@@ -362,8 +362,8 @@ def test_a_request_plans_while_another_is_decided(db_url: str, grid_unit: Any, m
     assert answers["bob"].status_code == 201, answers["bob"].text
 
 
-@pytest.mark.parametrize("exact", [False, True])
-def test_the_exact_setting_reaches_the_planner(db_url: str, grid_unit: Any, monkeypatch, exact):
+@pytest.mark.parametrize("clocks", ["greedy", "certified", "pareto"])
+def test_the_clocks_setting_reaches_the_planner(db_url: str, grid_unit: Any, monkeypatch, clocks):
     from skylanes.service import core
 
     from .conftest import FakeClock, add_operators, start_uss
@@ -372,12 +372,12 @@ def test_the_exact_setting_reaches_the_planner(db_url: str, grid_unit: Any, monk
     seen = []
 
     def spy(*args, **kwargs):
-        seen.append(kwargs.get("exact"))
+        seen.append(kwargs.get("clocks"))
         return real_plan(*args, **kwargs)
 
     monkeypatch.setattr(core, "fast_plan", spy)
     keys = add_operators(db_url, {"alice": "operator"})
-    with start_uss(db_url, grid_unit, FakeClock(), exact=exact) as client:
+    with start_uss(db_url, grid_unit, FakeClock(), clocks=clocks) as client:
         body = {
             "waypoint_groups": [[0], [15]],
             "earliest_departure": 12,
@@ -387,7 +387,7 @@ def test_the_exact_setting_reaches_the_planner(db_url: str, grid_unit: Any, monk
             "/v1/operations", json=body, headers={"Authorization": f"Bearer {keys['alice']}"}
         )
     assert r.status_code == 201, r.text
-    assert seen and all(e is exact for e in seen)
+    assert seen and all(e == clocks for e in seen)
 
 
 def test_rows_that_wait_for_a_commit_are_committed_together(uss: Harness, monkeypatch):

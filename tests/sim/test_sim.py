@@ -203,8 +203,12 @@ def test_simulate_cli_end_to_end(tmp_path, capsys):
         ),
         (["simulate", "grid:3x3:20", "--requests", "/none.jsonl", "--out", "x"], "not found"),
         (
-            ["simulate", "grid:3x3:20", "--planner", "paper", "--exact", "--out", "x"],
-            "only the fast planner",
+            ["simulate", "grid:3x3:20", "--planner", "paper", "--clocks", "pareto", "--out", "x"],
+            "needs the fast planner",
+        ),
+        (
+            ["simulate", "grid:3x3:20", "--clocks", "exact", "--out", "x"],
+            "invalid choice: 'exact'",
         ),
     ],
 )
@@ -232,26 +236,26 @@ def test_bench_cli(capsys):
             assert key in s
     assert out["planners"]["fast"]["admitted"] >= out["planners"]["paper"]["admitted"]
     assert out["speedup_median"] > 1
-    assert out["exact"] is False
+    assert out["clocks"] == "greedy"
 
 
-def test_bench_cli_exact_plans_the_fast_side_with_pareto_labels(capsys, monkeypatch):
+def test_bench_cli_clocks_reach_the_fast_side(capsys, monkeypatch):
     from skylanes.sim import runner
 
     real = runner.fast_plan
     modes = []
 
     def spy(*args, **kwargs):
-        modes.append(kwargs.get("pareto"))
+        modes.append(kwargs.get("clocks"))
         return real(*args, **kwargs)
 
     monkeypatch.setattr(runner, "fast_plan", spy)
     argv = ["bench", "grid:5x5:30", "--rate", "1", "--duration", "20", "--leg-limit", "30"]
-    code = main([*argv, "--exact", "--json"])
+    code = main([*argv, "--clocks", "pareto", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert code == 0
-    assert out["exact"] is True
-    assert modes and all(modes)  # every fast plan of the run was exact
+    assert out["clocks"] == "pareto"
+    assert modes and all(m == "pareto" for m in modes)  # every fast plan of the run
     assert out["planners"]["fast"]["admitted"] >= out["planners"]["paper"]["admitted"]
 
 
@@ -381,8 +385,9 @@ def test_compacting_the_pool_now_and_then_changes_no_answer(monkeypatch, workers
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_the_exact_mode_plans_with_pareto_labels(monkeypatch, workers):
-    """exact=True: every plan of the run is made in the planner's exact mode."""
+@pytest.mark.parametrize("clocks", ["greedy", "certified", "pareto"])
+def test_the_clocks_reach_every_plan_of_the_run(monkeypatch, workers, clocks):
+    """Every plan of the run is made with the clocks asked for (greedy by default)."""
     from skylanes.sim import runner
     from skylanes.sim.outputs import verify_result
 
@@ -390,12 +395,13 @@ def test_the_exact_mode_plans_with_pareto_labels(monkeypatch, workers):
     real = runner.fast_plan
 
     def spy(*args, **kwargs):
-        modes.append(kwargs.get("pareto"))
+        modes.append(kwargs.get("clocks"))
         return real(*args, **kwargs)
 
     monkeypatch.setattr(runner, "fast_plan", spy)
     stream = generate_requests(UNIT, WorkloadConfig(rate=1.0, duration=40, groups=3, seed=2))
-    result = simulate(UNIT, stream, hover="reserved", workers=workers, exact=True)
-    assert modes and all(m is True for m in modes)
-    assert result.settings["exact"] is True
+    given = {} if clocks == "greedy" else {"clocks": clocks}
+    result = simulate(UNIT, stream, hover="reserved", workers=workers, **given)
+    assert modes and all(m == clocks for m in modes)
+    assert result.settings.get("clocks", "greedy") == clocks
     assert verify_result(UNIT, result)["violations"] == 0

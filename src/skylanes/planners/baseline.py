@@ -9,6 +9,8 @@ where the space-time planners go around, the baseline waits.
 Semantics: ``paper`` (take-off at ``t_s``, every wait hovers) or ``skylanes`` (the first
 wait at the start is on the ground). Waiting in the air needs the hover point under the
 ``reserved`` policy; where it is taken the baseline fails (reason ``conflict``).
+
+Like the other planners it only reads the airspace, unless asked to allocate the plan.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from skylanes.errors import InvalidRequestError
 from skylanes.graph.hops import hop_distances
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
 from skylanes.trajectory import Trajectory
@@ -53,10 +56,49 @@ def _shortest_leg(unit: UnitGraph, sources: list[int], targets: set[int]) -> lis
     return path
 
 
-def baseline_plan(  # noqa: PLR0911 - one exit per reason a schedule fails
-    airspace: Airspace, request: GroupRequest, *, semantics: Semantics = "paper"
+def baseline_plan(
+    airspace: Airspace,
+    request: GroupRequest,
+    *,
+    semantics: Semantics = "paper",
+    allocate: bool = False,
 ) -> Plan | Rejection:
-    """Plan ``request`` the baseline way and allocate it on success."""
+    """Plan ``request`` the baseline way: shortest legs, waiting in place for traffic.
+
+    Parameters
+    ----------
+    airspace
+        The airspace; read only, unless ``allocate``.
+    request
+        The group request.
+    semantics
+        ``"paper"`` or ``"skylanes"`` (see :mod:`skylanes.requests`).
+    allocate
+        Also allocate the plan in the airspace. By default the airspace is not changed.
+
+    Returns
+    -------
+    Plan or Rejection
+
+    Raises
+    ------
+    InvalidRequestError
+        Unknown vertices, ``t_s`` before the airspace's ``now``, or an unknown
+        ``semantics``.
+    """
+    if semantics not in ("paper", "skylanes"):
+        msg = f"semantics must be 'paper' or 'skylanes', got {semantics!r}"
+        raise InvalidRequestError(msg)
+    answer = _schedule(airspace, request, semantics)
+    if allocate and isinstance(answer, Plan):
+        airspace.allocate(answer.operation_id, answer.trajectory)
+    return answer
+
+
+def _schedule(  # noqa: PLR0911 - one exit per reason a schedule fails
+    airspace: Airspace, request: GroupRequest, semantics: Semantics
+) -> Plan | Rejection:
+    """The baseline's plan of ``request``; the airspace is not changed."""
     unit = airspace.unit
     request.check_vertices(unit)
     request.check_departure(airspace.now)
@@ -126,7 +168,6 @@ def baseline_plan(  # noqa: PLR0911 - one exit per reason a schedule fails
     conflict = airspace.first_conflict(trajectory)
     if conflict is not None:  # pragma: no cover - each step was checked as it was taken
         return Rejection(op, RejectionReason.CONFLICT, conflict.describe(), conflict)
-    airspace.allocate(op, trajectory)
     return Plan(op, trajectory, tuple(visits))
 
 

@@ -15,10 +15,12 @@ CSR arrays and the airspace's compiled block store), in time order:
   at its own time: every vertex of group ``i`` seeds leg ``i + 1`` at its own earliest time.
   The first claim of the last group taken from the time-ordered queue is the answer.
 * **``max_flight``**: every label carries, for each open constraint, the step its clock
-  started. By default a later label at a vertex, layer and hover interval is dropped (as
-  the paper does, ties kept); with ``pareto=True`` it is kept unless an earlier one has
-  every clock started at least as late, and every later claim or take-off that starts a
-  clock gets a label, which makes the search exact with these constraints too.
+  started. With greedy clocks a later label at a vertex, layer and hover interval is
+  dropped (as the paper does, ties kept); with Pareto labels it is kept unless an earlier
+  one has every clock started at least as late, and every later claim or take-off that
+  starts a clock gets a label, which makes the search exact with these constraints too.
+  By default (``clocks="certified"``) the greedy answer is proven exact or the search is
+  made again with Pareto labels.
 
 Semantics: ``paper`` (take-off at ``t_s``; ``max_flight`` between arrivals) and
 ``skylanes`` (take-off may wait on the ground at the start; ``max_flight`` counts from the
@@ -35,11 +37,11 @@ from __future__ import annotations
 
 import threading
 import weakref
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
 
-from skylanes.airspace import Airspace, CompiledAirspace
+from skylanes.airspace import CompiledAirspace
 from skylanes.airspace._blockstore import BIG
 from skylanes.errors import InvalidRequestError
 from skylanes.graph.hops import hop_table
@@ -52,7 +54,11 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.requests import GroupRequest, Semantics
 
-__all__ = ["DEFAULT_HORIZON", "MAX_LABELS", "fast_plan"]
+__all__ = ["CLOCKS", "DEFAULT_HORIZON", "MAX_LABELS", "Clocks", "fast_plan"]
+
+Clocks = Literal["greedy", "certified", "pareto"]
+"""How :func:`fast_plan` treats the ``max_flight`` clocks (its ``clocks`` parameter)."""
+CLOCKS: tuple[Clocks, ...] = get_args(Clocks)
 
 DEFAULT_HORIZON = 2000
 """Search horizon in steps from ``t_s`` when the request has none."""
@@ -146,43 +152,53 @@ def _encode(request: GroupRequest) -> dict[str, np.ndarray]:
     }
 
 
+def _require_compiled(airspace: object) -> None:
+    """Refuse a plain airspace at run time too, for callers that mypy does not check."""
+    if not isinstance(airspace, CompiledAirspace):
+        msg = "the fast planner needs a CompiledAirspace (skylanes.airspace.CompiledAirspace)"
+        raise InvalidRequestError(msg)
+
+
 def fast_plan(
-    airspace: Airspace,
+    airspace: CompiledAirspace,
     request: GroupRequest,
     *,
     semantics: Semantics = "paper",
+    clocks: Clocks = "certified",
     default_horizon: int = DEFAULT_HORIZON,
-    allocate: bool = True,
-    pareto: bool = False,
-    exact: bool = True,
+    allocate: bool = False,
 ) -> Plan | Rejection:
-    """Plan a waypoint-group request with the compiled search; allocate it on success.
+    """Plan a waypoint-group request with the compiled search.
 
     Parameters
     ----------
     airspace
-        A :class:`~skylanes.airspace.CompiledAirspace`.
+        The airspace to plan on; read only, unless ``allocate``.
     request
         The request.
     semantics
         ``"paper"`` or ``"skylanes"``.
+    clocks
+        How the search treats the ``max_flight`` clocks (without ``max_flight``
+        constraints the three give the same plan):
+
+        * ``"greedy"``: one search with the paper's greedy clocks; a later label at a
+          vertex is dropped whatever its clocks (labels of the same step are kept when
+          their clocks differ). The fastest; not exact with ``max_flight``.
+        * ``"certified"`` (default): the greedy search, proven exact when no constraint
+          cut a label whose key is below the answer's arrival (or cut anything, when
+          there is no answer); otherwise searched again with Pareto labels. Exact.
+        * ``"pareto"``: Pareto labels over the clocks from the start: a later label is
+          kept unless an earlier one has every clock started at least as late, and every
+          later claim (and, under ``skylanes`` semantics, every later take-off) that
+          starts a clock gets a label of its own. Exact.
+
+        :mod:`skylanes.planners` says why each entry point has its default;
+        ``docs/fast-planner.md`` what each costs (``benchmarks/bench_exactness.py``).
     default_horizon
         Search horizon in steps from ``t_s`` when the request gives none.
     allocate
-        Allocate the plan in the airspace (default). ``False`` only plans.
-    pareto
-        Search with Pareto labels over the ``max_flight`` clocks from the start: keep a
-        later label unless an earlier one has every clock started at least as late, and
-        give every later claim (and, under ``skylanes`` semantics, every later take-off)
-        that starts a clock a label of its own. Exact, about 1.8x slower than the greedy
-        search under the paper load (see ``docs/fast-planner.md``).
-    exact
-        With ``pareto=False``: search greedily first (a later label at a vertex is
-        dropped whatever its clocks, as in the paper, but labels of the same step are
-        kept when their clocks differ), and search again with Pareto labels only if a
-        constraint cut a label whose key is below the answer's arrival (or cut anything,
-        when there is no answer): otherwise the greedy answer is provably the exact one.
-        ``exact=False`` keeps the greedy answer (faster; not exact with ``max_flight``).
+        Also allocate the plan in the airspace. By default the airspace is not changed.
 
     Returns
     -------
@@ -191,27 +207,34 @@ def fast_plan(
     Raises
     ------
     InvalidRequestError
-        Unknown vertices, ``t_s`` before the airspace's ``now``, or a plain airspace.
+        Unknown vertices, ``t_s`` before the airspace's ``now``, an unknown ``semantics``
+        or ``clocks``, or a plain :class:`~skylanes.airspace.Airspace`.
 
     Examples
     --------
-    >>> from skylanes.airspace import Airspace, CompiledAirspace
+    >>> from skylanes.airspace import CompiledAirspace
     >>> from skylanes.graph import build_unit_graph, load_map
     >>> from skylanes.requests import GroupRequest
     >>> unit = build_unit_graph(load_map("grid:1x3:10"), d=10)  # 0 - 1 - 2
     >>> air = CompiledAirspace(unit, hover="reserved")
-    >>> fast_plan(air, GroupRequest(((0,), (2,)), 0, operation_id="a")).trajectory.path()
+    >>> a = GroupRequest(((0,), (2,)), 0, operation_id="a")
+    >>> fast_plan(air, a, allocate=True).trajectory.path()
     [(0, 0), (1, 1), (2, 2)]
     >>> b = GroupRequest(((0,), (2,)), 0, operation_id="b")
     >>> fast_plan(air, b, semantics="skylanes").trajectory.path()  # waits on the ground
     [(0, 1), (1, 2), (2, 3)]
+    >>> air.operations  # b was only planned
+    ['a']
     """
-    if not isinstance(airspace, CompiledAirspace):
-        msg = "the fast planner needs a CompiledAirspace (skylanes.airspace.CompiledAirspace)"
-        raise InvalidRequestError(msg)
+    _require_compiled(airspace)
     if semantics not in ("paper", "skylanes"):
         msg = f"semantics must be 'paper' or 'skylanes', got {semantics!r}"
         raise InvalidRequestError(msg)
+    if clocks not in CLOCKS:
+        msg = f"clocks must be one of {', '.join(map(repr, CLOCKS))}, got {clocks!r}"
+        raise InvalidRequestError(msg)
+    pareto = clocks == "pareto"  # Pareto labels from the start
+    exact = clocks != "greedy"  # a greedy answer is proven exact, or searched again
     unit = airspace.unit
     request.check_vertices(unit)
     request.check_departure(airspace.now)

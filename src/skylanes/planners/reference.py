@@ -3,8 +3,9 @@
 This module reads like the pseudocode of Section IV-B on purpose: plain Python, dicts and a
 binary heap, no cleverness. It answers a :class:`~skylanes.requests.GroupRequest` under the
 paper's semantics (MODEL.md section 5): take-off at ``t_s`` exactly, every wait is a hover,
-every time difference is measured between group *arrival* times. On success it allocates
-the trajectory in the airspace (line 29, PRUNE_GRAPH) and returns a :class:`Plan`.
+every time difference is measured between group *arrival* times. It returns a
+:class:`Plan` or a :class:`Rejection`; the airspace is only read, unless the caller asks
+for the paper's line 29 (PRUNE_GRAPH: allocate the trajectory) with ``allocate=True``.
 
 Readings of the pseudocode
 --------------------------
@@ -62,12 +63,13 @@ import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from skylanes.errors import InvalidRequestError
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
 from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
     from skylanes.airspace import Airspace
-    from skylanes.requests import GroupRequest
+    from skylanes.requests import GroupRequest, Semantics
 
 __all__ = ["DEFAULT_INTERVAL", "utm_compute_path"]
 
@@ -227,19 +229,30 @@ def _trajectory(last: WGElement, n_groups: int) -> tuple[Trajectory, tuple[Visit
 
 
 def utm_compute_path(
-    airspace: Airspace, request: GroupRequest, *, default_interval: int = DEFAULT_INTERVAL
+    airspace: Airspace,
+    request: GroupRequest,
+    *,
+    semantics: Semantics = "paper",
+    default_interval: int = DEFAULT_INTERVAL,
+    allocate: bool = False,
 ) -> Plan | Rejection:
     """Algorithm 2, UTM_COMPUTE_PATH: plan a waypoint-group request the paper's way.
 
     Parameters
     ----------
     airspace
-        The space-time airspace (its unit graph is ``G_u``); the trajectory is allocated in
-        it on success (PRUNE_GRAPH).
+        The space-time airspace (its unit graph is ``G_u``); read only, unless
+        ``allocate``.
     request
         The waypoint groups, ``t_s`` and constraints.
+    semantics
+        ``"paper"``, the only semantics the paper's planner has (the parameter is there so
+        that every planner takes the same keywords).
     default_interval
         Search bound of a leg when no constraint gives one (reading 5).
+    allocate
+        Also allocate the trajectory in the airspace (line 29, PRUNE_GRAPH). By default the
+        airspace is not changed.
 
     Returns
     -------
@@ -248,7 +261,8 @@ def utm_compute_path(
     Raises
     ------
     InvalidRequestError
-        Unknown vertices, or ``t_s`` before the airspace's ``now``.
+        Unknown vertices, ``t_s`` before the airspace's ``now``, or ``semantics`` other
+        than ``"paper"``.
 
     Examples
     --------
@@ -257,12 +271,27 @@ def utm_compute_path(
     >>> from skylanes.requests import GroupRequest
     >>> unit = build_unit_graph(load_map("grid:1x3:10"), d=10)  # 0 - 1 - 2
     >>> air = Airspace(unit, hover="free")
-    >>> plan = utm_compute_path(air, GroupRequest(((0,), (2,)), 0, operation_id="a"))
-    >>> plan.trajectory.path()
+    >>> a = GroupRequest(((0,), (2,)), 0, operation_id="a")
+    >>> utm_compute_path(air, a, allocate=True).trajectory.path()
     [(0, 0), (1, 1), (2, 2)]
     >>> utm_compute_path(air, GroupRequest(((0,), (2,)), 0, operation_id="b")).trajectory.path()
     [(0, 0), (0, 1), (1, 2), (2, 3)]
+    >>> air.operations  # b was only planned
+    ['a']
     """
+    if semantics != "paper":
+        msg = f"the paper's planner has the paper's semantics only, got {semantics!r}"
+        raise InvalidRequestError(msg)
+    answer = _compute_path(airspace, request, default_interval)
+    if allocate and isinstance(answer, Plan):
+        airspace.allocate(answer.operation_id, answer.trajectory)  # line 29: PRUNE_GRAPH
+    return answer
+
+
+def _compute_path(
+    airspace: Airspace, request: GroupRequest, default_interval: int
+) -> Plan | Rejection:
+    """Algorithm 2 without its line 29: the plan, the airspace unchanged."""
     unit = airspace.unit
     request.check_vertices(unit)
     request.check_departure(airspace.now)
@@ -326,7 +355,7 @@ def utm_compute_path(
                         ):
                             ASSIGN_PATH(element, origin[u], _leg_path(u, pi, time))  # line 28
                             trajectory, visits = _trajectory(element, k)
-                            airspace.allocate(op, trajectory)  # line 29: PRUNE_GRAPH
+                            # line 29, PRUNE_GRAPH: utm_compute_path(allocate=True)
                             return Plan(op, trajectory, visits)  # line 30
                     enqueue(t + 1, u)  # line 32
                 elif (t + 1, v) not in in_q and _can_wait(airspace, v, int(t)):  # line 36

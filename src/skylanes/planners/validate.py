@@ -1,9 +1,10 @@
-"""VALIDATE_PATH (paper Algorithm 1): approve and allocate an operator's trajectory.
+"""VALIDATE_PATH (paper Algorithm 1): approve an operator's trajectory, and allocate it.
 
 The paper checks that every edge of the path is in the space-time graph at its step.
 Here a proposed trajectory is approved when every step is legal (a unit edge, a hover or a
-ground stop) and every resource it uses is available at its step; approval and allocation
-are one atomic act. A rejection names the first conflicting step, the resource, and the
+ground stop) and every resource it uses is available at its step. With ``allocate=True``
+approval and allocation are one atomic act (as the USS does it); by default the airspace
+is only read. A rejection names the first conflicting step, the resource, and the
 operation holding the resource that blocks it.
 """
 
@@ -26,18 +27,23 @@ def validate_path(
     airspace: Airspace,
     operation_id: str | PathRequest,
     trajectory: Trajectory | None = None,
+    *,
+    allocate: bool = False,
 ) -> Plan | Rejection:
-    """Validate ``trajectory`` against ``airspace`` and allocate it when it is free.
+    """Validate ``trajectory`` against ``airspace``; allocate it if asked and it is free.
 
     Parameters
     ----------
     airspace
-        The airspace; changed only on approval.
+        The airspace; read only, unless ``allocate``.
     operation_id
-        Id under which the trajectory is allocated, or a whole
-        :class:`~skylanes.requests.PathRequest` (then leave ``trajectory`` out).
+        Id of the operation, or a whole :class:`~skylanes.requests.PathRequest` (then
+        leave ``trajectory`` out).
     trajectory
         The proposed trajectory.
+    allocate
+        Also allocate an approved trajectory under ``operation_id``, in the same act. By
+        default the airspace is not changed.
 
     Returns
     -------
@@ -47,8 +53,8 @@ def validate_path(
     Raises
     ------
     InvalidRequestError
-        Illegal steps, unknown vertices, a take-off before the airspace's ``now``, or an
-        operation id already in use.
+        Illegal steps, unknown vertices, a take-off before the airspace's ``now``, or
+        (with ``allocate``) an operation id already in use.
 
     Examples
     --------
@@ -57,9 +63,9 @@ def validate_path(
     >>> from skylanes.trajectory import Trajectory
     >>> unit = build_unit_graph(load_map("grid:1x2:20"), d=10)
     >>> air = Airspace(unit)
-    >>> validate_path(air, "a", Trajectory(0, [0, 2, 1])).approved
+    >>> validate_path(air, "a", Trajectory(0, [0, 2, 1]), allocate=True).approved
     True
-    >>> validate_path(air, "b", Trajectory(1, [0, 2, 1])).approved  # d behind a: allowed
+    >>> validate_path(air, "b", Trajectory(1, [0, 2, 1]), allocate=True).approved  # d behind a
     True
     >>> # c flies 1 -> 2 at step 1: a is on the reverse lane (allowed), b comes head-on
     >>> r = validate_path(air, "c", Trajectory(1, [1, 2, 0]))
@@ -83,5 +89,6 @@ def validate_path(
             message=f"rejected: {conflict.describe()}",
             conflict=conflict,
         )
-    airspace.allocate(operation_id, trajectory)
+    if allocate:
+        airspace.allocate(operation_id, trajectory)
     return Plan(operation_id=operation_id, trajectory=trajectory)

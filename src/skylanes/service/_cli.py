@@ -37,10 +37,10 @@ def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
     p.add_argument("--semantics", choices=["paper", "skylanes"], default=None, help="(skylanes)")
     p.add_argument("--step-seconds", type=float, default=None, help="length of a time step (1)")
     p.add_argument(
-        "--exact",
-        action="store_true",
+        "--clocks",
+        choices=["greedy", "certified", "pareto"],
         default=None,
-        help="plan exactly with max_flight constraints too (slower; greedy clocks by default)",
+        help="max_flight clocks: greedy (default), certified or pareto (exact, slower)",
     )
     p.add_argument("--log-level", default="warning", help="uvicorn's log level")
 
@@ -72,7 +72,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         "hover": args.hover,
         "semantics": args.semantics,
         "step_seconds": args.step_seconds,
-        "exact": args.exact,
+        "clocks": args.clocks,
     }
     settings = _settings({k: v for k, v in given.items() if v is not None})
     app = create_app(settings)

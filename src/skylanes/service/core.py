@@ -306,7 +306,11 @@ class Uss:
         for merge in (False, True):  # both ways of allocating (see BlockStore.merge)
             scratch = CompiledAirspace(u, hover=self.settings.hover, merge=merge)
             plan = fast_plan(
-                scratch, request, semantics=self.settings.semantics, exact=self.settings.exact
+                scratch,
+                request,
+                semantics=self.settings.semantics,
+                clocks=self.settings.clocks,
+                allocate=True,
             )
             if isinstance(plan, Plan):
                 scratch.fits(plan.trajectory)
@@ -393,7 +397,7 @@ class Uss:
         op = str(uuid.uuid4())
 
         def run() -> Plan | Rejection:
-            return validate_path(self.airspace, op, trajectory)
+            return validate_path(self.airspace, op, trajectory, allocate=True)
 
         return self._submit(actor, "path", op, run, request, departure=departure)
 
@@ -419,7 +423,7 @@ class Uss:
                 semantics=semantics,
                 default_horizon=horizon,
                 allocate=allocate,
-                exact=self.settings.exact,
+                clocks=self.settings.clocks,
             )
 
         return self._submit(
@@ -444,15 +448,15 @@ class Uss:
         horizon = self.settings.default_horizon_steps
         case: list[int | None] = [None]
 
-        def planner(a: Any, r: GroupRequest) -> Plan | Rejection:  # noqa: ANN401
+        def planner(a: CompiledAirspace, r: GroupRequest) -> Plan | Rejection:
             return fast_plan(
-                a, r, semantics=semantics, default_horizon=horizon, exact=self.settings.exact
+                a, r, semantics=semantics, default_horizon=horizon, clocks=self.settings.clocks
             )
 
         def run() -> Plan | Rejection:
             delivery = build(op, self.airspace.now)
             self._check_lead(delivery.earliest_departure, self.airspace.now, "earliest departure")
-            result = plan_delivery(self.airspace, delivery, planner)
+            result = plan_delivery(self.airspace, delivery, planner, allocate=True)
             case[0] = result.case
             return result.answer
 

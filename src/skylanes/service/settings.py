@@ -35,11 +35,12 @@ class ServiceSettings(BaseSettings):
     )
     step_seconds: float = Field(1.0, ge=0.01, le=3600, description="length of a time step")
     default_horizon_steps: int = Field(3600, ge=1, description="search horizon by default")
-    exact: bool = Field(
-        default=False,
+    clocks: Literal["greedy", "certified", "pareto"] = Field(
+        "greedy",
         description=(
-            "plan exactly with max_flight constraints too (slower: searches again with "
-            "Pareto labels when a clock cut a label early); by default the clocks are greedy"
+            "max_flight clocks of the fast planner: greedy (the paper's, for latency), "
+            "certified (exact: searched again with Pareto labels when the greedy answer is "
+            "not proven) or pareto (exact); see skylanes.planners"
         ),
     )
     max_horizon_steps: int = Field(

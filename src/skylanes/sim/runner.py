@@ -18,9 +18,9 @@ import numpy as np
 
 from skylanes.airspace import Airspace, CompiledAirspace, HoverPolicy
 from skylanes.delivery import DeliveryRequest, plan_delivery
-from skylanes.errors import ParameterError, SkylanesError
+from skylanes.errors import InvalidRequestError, ParameterError, SkylanesError
 from skylanes.planners.baseline import baseline_plan
-from skylanes.planners.fast import fast_plan
+from skylanes.planners.fast import CLOCKS, fast_plan
 from skylanes.planners.reference import utm_compute_path
 from skylanes.plans import Plan
 from skylanes.requests import GroupRequest
@@ -31,6 +31,7 @@ if TYPE_CHECKING:
     import pandas as pd
 
     from skylanes.graph.unit import UnitGraph
+    from skylanes.planners.fast import Clocks
     from skylanes.plans import Rejection, Visit
     from skylanes.requests import Semantics
     from skylanes.sim.workload import StreamRequest
@@ -49,23 +50,29 @@ def make_planner(
     *,
     hover: HoverPolicy,
     semantics: Semantics,
-    exact: bool = False,
+    clocks: Clocks = "greedy",
 ) -> tuple[Airspace, Callable[[Airspace, GroupRequest], Plan | Rejection]]:
     """A fresh airspace and the planning function for planner ``name``.
 
-    ``exact``: the fast planner's exact mode with ``max_flight`` constraints, Pareto labels
-    from the start (``fast_plan(..., pareto=True)``, the quicker of its two exact modes
-    under the paper load); without it, its greedy clocks (``exact=False``), as the paper's
-    planner has them.
+    The function plans without allocating, as every planner does by default.
+    ``clocks``: how the fast planner treats the ``max_flight`` clocks (see
+    :mod:`skylanes.planners`); the simulator's default is the paper's greedy clocks, the
+    only ones the other planners have.
     """
-    if exact and name != "fast":
-        msg = "only the fast planner has an exact max_flight mode"
+    if clocks not in CLOCKS:
+        msg = f"clocks must be one of {', '.join(CLOCKS)}, got {clocks!r}"
+        raise ParameterError(msg)
+    if clocks != "greedy" and name != "fast":
+        msg = f"clocks {clocks!r} needs the fast planner: the others have greedy clocks only"
         raise ParameterError(msg)
     if name == "fast":
         air: Airspace = CompiledAirspace(unit, hover=hover)
 
         def plan_fast(a: Airspace, r: GroupRequest) -> Plan | Rejection:
-            return fast_plan(a, r, semantics=semantics, pareto=exact, exact=exact)
+            if not isinstance(a, CompiledAirspace):
+                msg = "the fast planner needs a CompiledAirspace"
+                raise InvalidRequestError(msg)
+            return fast_plan(a, r, semantics=semantics, clocks=clocks)
 
         return air, plan_fast
     if name == "baseline":
@@ -156,7 +163,7 @@ def simulate(
     semantics: Semantics = "paper",
     progress: Callable[[int, int], None] | None = None,
     workers: int = 1,
-    exact: bool = False,
+    clocks: Clocks = "greedy",
 ) -> SimulationResult:
     """Plan ``requests`` in arrival order on one fresh airspace.
 
@@ -178,15 +185,17 @@ def simulate(
         then committed in arrival order; a plan that meets one committed before it in its
         round is planned again (see :func:`_speculative_rounds`). Every request is still
         answered on everything admitted before it, first come, first served.
-    exact
-        The fast planner's exact mode with ``max_flight`` constraints (slower).
+    clocks
+        How the fast planner treats the ``max_flight`` clocks: ``"greedy"`` (the paper's,
+        the default here), ``"certified"`` or ``"pareto"`` (exact; see
+        :mod:`skylanes.planners` for why each entry point has its default).
     """
     import pandas as pd
 
     if not isinstance(workers, int) or workers < 1:
         msg = f"workers must be a positive integer, got {workers!r}"
         raise ParameterError(msg)
-    air, plan = make_planner(planner, unit, hover=hover, semantics=semantics, exact=exact)
+    air, plan = make_planner(planner, unit, hover=hover, semantics=semantics, clocks=clocks)
     ordered = sorted(requests, key=lambda r: (r.arrival_s, r.request_id))
     rows = []
     trajectories: dict[str, Trajectory] = {}
@@ -196,8 +205,9 @@ def simulate(
         if planner != "fast" or any(isinstance(r.request, DeliveryRequest) for r in ordered):
             msg = "more than one worker needs the fast planner and group requests"
             raise ParameterError(msg)
+        assert isinstance(air, CompiledAirspace)  # the fast planner's
         answers = _speculative_rounds(
-            air, ordered, workers, progress, semantics=semantics, exact=exact
+            air, ordered, workers, progress, semantics=semantics, clocks=clocks
         )
     else:
         answers = _sequential(air, plan, ordered, progress)
@@ -243,8 +253,8 @@ def simulate(
         records["delay_to_client_s"] = records["delay_to_client_s"].astype(float)
         records["case"] = records["case"].astype("Int64")
     settings: dict[str, Any] = {"planner": planner, "hover": hover, "semantics": semantics}
-    if exact:
-        settings["exact"] = True
+    if clocks != "greedy":
+        settings["clocks"] = clocks
     return SimulationResult(records, trajectories, wall, settings, visits)
 
 
@@ -290,10 +300,12 @@ def _sequential(
         case = None
         t0 = time.perf_counter()
         if isinstance(req, DeliveryRequest):
-            result = plan_delivery(air, req, plan)
+            result = plan_delivery(air, req, plan, allocate=True)
             answer, case = result.answer, result.case
         else:
             answer = plan(air, req)
+            if isinstance(answer, Plan):
+                air.allocate(answer.operation_id, answer.trajectory)
         out.append((item, answer, (time.perf_counter() - t0) * 1000.0, case))
         if progress is not None:
             progress(i + 1, len(ordered))
@@ -305,13 +317,13 @@ ROUND_PER_WORKER = 2
 
 
 def _speculative_rounds(
-    air: Airspace,
+    air: CompiledAirspace,
     ordered: Sequence[StreamRequest],
     workers: int,
     progress: Callable[[int, int], None] | None,
     *,
     semantics: Semantics,
-    exact: bool = False,
+    clocks: Clocks = "greedy",
 ) -> list[Answer]:
     """Plan rounds of requests in parallel threads, commit them in arrival order.
 
@@ -333,9 +345,7 @@ def _speculative_rounds(
     def attempt(req: GroupRequest | DeliveryRequest) -> tuple[Plan | Rejection, float]:
         assert isinstance(req, GroupRequest)
         t0 = time.perf_counter()
-        answer = fast_plan(
-            air, req, semantics=semantics, allocate=False, pareto=exact, exact=exact
-        )
+        answer = fast_plan(air, req, semantics=semantics, clocks=clocks)
         return answer, (time.perf_counter() - t0) * 1000.0
 
     out: list[Answer] = []
