@@ -48,7 +48,7 @@ __all__ = [
 ]
 
 
-A = TypeVar("A", bound="Airspace")
+AirspaceT = TypeVar("AirspaceT", bound="Airspace")
 """The airspace a delivery is planned on and its planner takes (plain or compiled)."""
 
 
@@ -178,9 +178,9 @@ def delivery_cases(request: DeliveryRequest) -> list[tuple[int, GroupRequest]]:
 
 
 def plan_delivery(
-    airspace: A,
+    airspace: AirspaceT,
     request: DeliveryRequest,
-    planner: Callable[[A, GroupRequest], Plan | Rejection],
+    planner: Callable[[AirspaceT, GroupRequest], Plan | Rejection],
     *,
     allocate: bool = False,
 ) -> DeliveryResult:

@@ -22,7 +22,7 @@ import numpy.typing as npt
 
 from skylanes._numba import jit
 from skylanes.delivery import DeliveryRequest, place_chargers, sample_warehouses
-from skylanes.errors import ParameterError, SkylanesError
+from skylanes.errors import InputError, NotFoundError, ParameterError
 from skylanes.graph.hops import hop_ball
 from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlight
 
@@ -199,7 +199,7 @@ def _constraint_from_json(d: dict[str, Any]) -> Constraint:
     if kind == "dwell":
         return Dwell(int(d["group"]), int(d["steps"]), bool(d.get("ground", True)))
     msg = f"unknown constraint type {kind!r}"
-    raise SkylanesError(msg)
+    raise InputError(msg)
 
 
 def _row(r: StreamRequest) -> dict[str, Any]:
@@ -253,7 +253,7 @@ def write_requests(requests: Sequence[StreamRequest], path: str | Path) -> Path:
                 fh.write(json.dumps(row) + "\n")
     else:
         msg = f"request stream file must end in .parquet or .jsonl, got {path.name!r}"
-        raise SkylanesError(msg)
+        raise InputError(msg)
     return path
 
 
@@ -276,7 +276,7 @@ def read_requests(path: str | Path) -> list[StreamRequest]:
     path = Path(path)
     if not path.is_file():
         msg = f"request stream {path} not found"
-        raise SkylanesError(msg)
+        raise NotFoundError(msg)
     try:
         if path.suffix == ".parquet":
             rows = pd.read_parquet(path).to_dict("records")
@@ -285,7 +285,7 @@ def read_requests(path: str | Path) -> list[StreamRequest]:
                 rows = [json.loads(line) for line in fh if line.strip()]
         else:
             msg = f"request stream file must end in .parquet or .jsonl, got {path.name!r}"
-            raise SkylanesError(msg)
+            raise InputError(msg)
         out: list[StreamRequest] = []
         for row in rows:
             horizon = int(row["horizon"])
@@ -318,7 +318,7 @@ def read_requests(path: str | Path) -> list[StreamRequest]:
             out.append(StreamRequest(int(row["request_id"]), float(row["arrival_s"]), req))
     except (KeyError, ValueError, TypeError, OSError) as exc:
         msg = f"{path} is not a skylanes request stream: {exc}"
-        raise SkylanesError(msg) from exc
+        raise InputError(msg) from exc
     return sorted(out, key=lambda r: (r.arrival_s, r.request_id))
 
 
