@@ -326,7 +326,8 @@ def test_a_request_plans_while_another_is_decided(db_url: str, grid_unit: Any, m
 
     def spy(*args, **kwargs):
         answer = real_plan(*args, **kwargs)
-        drafts.append(answer.operation_id)
+        if answer.operation_id != "warm-up":  # (the start-up's plans are no drafts)
+            drafts.append(answer.operation_id)
         return answer
 
     monkeypatch.setattr(core, "fast_plan", spy)
