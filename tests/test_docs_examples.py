@@ -7,7 +7,7 @@
 * The commands of a console block preceded by ``<!-- run -->`` run, after the file's
   Python blocks and in the same directory, and exit 0.
 * A block preceded by ``<!-- no-test -->`` is left alone (its commands are still checked
-  against ``--help``), and so are inline commands such as ``skylanes simulate --exact``
+  against ``--help``), and so are inline commands such as ``skylanes simulate --clocks pareto``
   in the prose.
 * The ``toml`` blocks are valid experiment definitions.
 * Relative links of README.md (which mkdocs does not build) point at files that exist.

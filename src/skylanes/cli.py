@@ -28,6 +28,9 @@ logger = logging.getLogger(__name__)
 EXIT_USAGE = 2
 EXIT_INTERNAL = 1
 
+CLOCKS = ("greedy", "certified", "pareto")
+"""``--clocks``: :data:`skylanes.planners.fast.CLOCKS`, without importing the planners."""
+
 
 HOVER = ("free", "reserved")
 SEMANTICS = ("paper", "skylanes")
@@ -197,9 +200,11 @@ def _add_simulate(sub: Any) -> None:  # noqa: ANN401 - argparse's private subpar
         help="threads planning at once (fast planner, group requests)",
     )
     p.add_argument(
-        "--exact",
-        action="store_true",
-        help="fast planner: exact with max_flight constraints too (Pareto labels; slower)",
+        "--clocks",
+        choices=CLOCKS,
+        default="greedy",
+        help="fast planner, max_flight clocks: greedy (the paper's, default), certified or "
+        "pareto (exact, slower)",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -217,9 +222,11 @@ def _add_bench(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparser
     _add_policy_args(p, semantics=False)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument(
-        "--exact",
-        action="store_true",
-        help="fast: exact with max_flight constraints too (Pareto labels; slower)",
+        "--clocks",
+        choices=CLOCKS,
+        default="greedy",
+        help="fast, max_flight clocks: greedy (the paper's, default), certified or pareto "
+        "(exact, slower)",
     )
 
 
@@ -528,7 +535,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         semantics=args.semantics,
         progress=_Progress("simulate"),
         workers=args.workers,
-        exact=args.exact,
+        clocks=args.clocks,
     )
     logger.info("simulated in %.1f s", result.wall_seconds)
     extra = {"map": unit.source, "d": unit.d, "seed": args.seed, "workers": args.workers}
@@ -564,7 +571,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     unit, _ = _load_unit(args.map, args.d, crop=args.crop)
     assert isinstance(unit, UnitGraph)
     stream = _workload(args, unit)
-    out: dict[str, object] = {"map": unit.source, "requests": len(stream), "exact": args.exact}
+    out: dict[str, object] = {"map": unit.source, "requests": len(stream), "clocks": args.clocks}
     planners: dict[str, dict[str, object]] = {}
     for name in ("paper", "fast"):
         result = simulate(
@@ -574,7 +581,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             hover=args.hover,
             semantics="paper",
             progress=_Progress(f"bench {name}"),
-            exact=args.exact and name == "fast",
+            clocks=args.clocks if name == "fast" else "greedy",
         )
         s = result.summary()
         legs = result.records["groups"].to_numpy() - 1

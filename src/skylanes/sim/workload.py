@@ -22,7 +22,7 @@ import numpy.typing as npt
 
 from skylanes._numba import jit
 from skylanes.delivery import DeliveryRequest, place_chargers, sample_warehouses
-from skylanes.errors import InputError, ParameterError
+from skylanes.errors import InputError, NotFoundError, ParameterError
 from skylanes.graph.hops import hop_ball
 from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlight
 
@@ -281,7 +281,7 @@ def read_requests(path: str | Path) -> list[StreamRequest]:
     path = Path(path)
     if not path.is_file():
         msg = f"request stream {path} not found"
-        raise InputError(msg)
+        raise NotFoundError(msg)
     try:
         if path.suffix == ".parquet":
             rows = pd.read_parquet(path).to_dict("records")
