@@ -46,7 +46,8 @@ def test_bad_arguments_give_one_line_errors(argv, needle, capsys: pytest.Capture
 def test_a_taken_name_is_a_one_line_error(tmp_path, capsys: pytest.CaptureFixture[str]):
     db = f"sqlite:///{tmp_path / 'o.db'}"
     assert main(["operators", "add", "acme", "--db", db]) == 0
-    assert main(["operators", "add", "acme", "--db", db]) == 1  # a refusal by the rules, not bad input
+    # a refusal by the rules, not bad input
+    assert main(["operators", "add", "acme", "--db", db]) == 1
     assert "already exists" in capsys.readouterr().err
 
 

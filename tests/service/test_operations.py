@@ -417,8 +417,8 @@ def test_rows_that_wait_for_a_commit_are_committed_together(uss: Harness, monkey
 
     def values(i: int) -> dict[str, Any]:
         return crud.operation_values(
-            operation_id=f"op-{i}", operator_id=alice, kind="path", t0=50 + i,
-            vertices=[0, 1], ground=[0], visits=[], request={},
+            operation_id=f"op-{i}", operator_id=alice, kind="path",
+            route=crud.Route(50 + i, [0, 1], [0]), request={},
         )  # fmt: skip
 
     def store_all(first: int) -> list[Any]:

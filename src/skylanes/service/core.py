@@ -1,38 +1,16 @@
-"""The USS core: one airspace, one lock, durable storage; no HTTP here.
+"""The facade the routers call: one USS over one airspace and one database; no HTTP here.
 
-Allocation is serialized, so two requests can never both win the same space-time
-resource. Waypoint-group requests are planned beside each other (``planning_threads`` at
-once, holding the airspace's lock shared: the planner only reads). Each plan is then
-*decided* alone, under a commit lock: it wins if it fits both the airspace and the
-allocations decided but not yet applied to it, which are kept in a small second airspace
-(the *overlay*) and go into the airspace as soon as nobody is reading it. So deciding
-never waits for a long search to end, and a search never sees the arrays change under it.
-A plan that meets an allocation decided meanwhile is drafted again once that allocation is
-in the airspace (waiting for it does not hold up new searches), and after two such tries
-planned alone, with everything applied. A plan that still fits is as early as one made
-now, since the airspace only gained traffic meanwhile (or, after a cancellation, the
-request is served as if it came first). Paths, deliveries, cancellations and state
-changes take the lock alone, with everything applied first.
-
-The approved operation is then committed to storage (outside the lock, so the next
-request plans while this one is written) and only then answered: an operation is durable
-before anyone is told it was approved. If the commit fails, the allocation is released
-and the request fails with a 5xx; until then, other requests see its resources as taken
-(a rejection in that window is against an allocation that did not last).
-
-On start-up the airspace is rebuilt from storage: every accepted or activated operation
-that has not landed is allocated again, in approval order, then the airspace advances to
-the present step.
-
-Time: step ``t`` covers ``[epoch + t * step_seconds, epoch + (t + 1) * step_seconds)``.
-The epoch is fixed when the database is created.
+How it stays correct (one allocation at a time, decided beside the searches, durable
+before it is answered) is told in :mod:`skylanes.service`. The parts live beside this
+module, each with its own locks: :mod:`~skylanes.service._overlay` (the airspace, its
+lock, and the allocations decided but not yet applied), :mod:`~skylanes.service._commit`
+(the group commit of new operations), :mod:`~skylanes.service._startup` (fingerprint,
+rebuild, warm-up) and :mod:`~skylanes.service._time` (steps and instants).
 """
 
 from __future__ import annotations
 
 import contextlib
-import datetime as dt
-import hashlib
 import logging
 import threading
 import time
@@ -40,60 +18,56 @@ import uuid
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from skylanes.airspace import CompiledAirspace
 from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import (
     InvalidRequestError,
     ServiceStateError,
-    SkylanesError,
     StorageError,
     TransitionError,
     UnknownOperationError,
 )
 from skylanes.planners.fast import fast_plan, hop_table_of
 from skylanes.planners.validate import validate_path
-from skylanes.plans import Plan
-from skylanes.requests import GroupRequest, MaxFlight
 from skylanes.service import crud
-from skylanes.service._locks import SharedLock
+from skylanes.service._commit import GroupCommit
+from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
+from skylanes.service._startup import check_meta, rebuild, warm_up
+from skylanes.service._time import StepClock, utcnow
 from skylanes.service._writer import WriterLock
 from skylanes.service.metrics import ServiceMetrics
 from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
+    import datetime as dt
     from collections.abc import Callable, Iterator
 
     from sqlalchemy.engine import Engine
     from sqlalchemy.orm import Session, sessionmaker
 
+    from skylanes.airspace import CompiledAirspace
     from skylanes.graph.unit import UnitGraph
-    from skylanes.plans import Rejection
+    from skylanes.plans import Plan, Rejection
+    from skylanes.requests import GroupRequest
+    from skylanes.service._locks import SharedLock
     from skylanes.service.db import OperationRow
     from skylanes.service.settings import ServiceSettings
 
 __all__ = [
+    "FITS",
+    "MAX_UNAPPLIED",
+    "MEETS_AIRSPACE",
+    "MEETS_OVERLAY",
+    "REDRAFTS",
     "Actor",
     "KeyRecord",
     "ServiceStateError",
+    "StorageError",
     "TransitionError",
     "Uss",
     "UssRejection",
 ]
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(eq=False)
-class _Queued:
-    """A row waiting for the group commit."""
-
-    values: dict[str, Any]
-    done: bool = False
-    row: OperationRow | None = None
-    error: BaseException | None = None
-
 
 TRANSITIONS: dict[str, tuple[str, ...]] = {
     "accepted": ("activated", "ended"),
@@ -128,11 +102,8 @@ class KeyRecord:
 
 
 KEY_CACHE_SECONDS = 5.0
-MAX_UNAPPLIED = 256
-"""Decided allocations past which a request waits to apply them (see ``Uss._apply_if_free``)."""
 REDRAFTS = 2
 """Drafts made again, each once the allocations it met are applied, before planning alone."""
-FITS, MEETS_OVERLAY, MEETS_AIRSPACE = 0, 1, 2
 
 
 @dataclass(frozen=True)
@@ -145,12 +116,19 @@ class UssRejection:
     conflict: dict[str, Any] | None = None
 
 
-def _utcnow() -> dt.datetime:
-    return dt.datetime.now(dt.UTC)
+@dataclass
+class _Job:
+    """One request to answer: how to plan it, and what to store with it."""
 
-
-def _iso(t: dt.datetime) -> str:
-    return t.astimezone(dt.UTC).isoformat().replace("+00:00", "Z")
+    kind: str
+    op: str
+    run: Callable[[], Plan | Rejection]
+    """Plans and allocates (holding the airspace alone)."""
+    request: dict[str, Any]
+    departure: int | None = None
+    case: list[int | None] | None = None
+    draft: Callable[[], Plan | Rejection] | None = None
+    """Plans without allocating (beside other searches), if the kind allows it."""
 
 
 class Uss:
@@ -181,188 +159,70 @@ class Uss:
         self.unit = unit
         self.engine = engine
         self.sessions = sessions
-        self.clock = clock or _utcnow
+        self.clock = clock or utcnow
         self.metrics = ServiceMetrics()
-        self.lock = SharedLock()
-        self._decide = threading.Lock()  # decides allocations of drafts, one at a time
-        self._applied = 0  # how many times the overlay went into the airspace
-        self._applied_cond = threading.Condition()
-        # one writer at a time: SQLite takes one anyway, and a writer that finds it taken
-        # sleeps (1, 2, 5, 10 ms, ...) before trying again. New operations wait in a queue
-        # and whoever holds this lock commits all of them in one transaction
-        self._writes = threading.Lock()
-        self._queue: list[_Queued] = []
-        self._queue_lock = threading.Lock()
+        self._commit = GroupCommit(sessions)
         self._planners = threading.BoundedSemaphore(settings.planning_threads)
         self._keys: dict[str, tuple[float, KeyRecord]] = {}
         self._key_generation = 0
         self._pending: dict[str, int] = {}  # approved, not yet committed: operation -> operator
-        self._step_us = round(settings.step_seconds * 1_000_000)
         self.writer = WriterLock(engine)  # one server per database, taken before anything
         try:
-            self.epoch = self._check_meta()
+            self.epoch = check_meta(sessions, unit, settings, self.clock)
+            self.steps = StepClock(self.epoch, settings.step_seconds, self.clock)
             hop_table_of(unit)  # the planner's lower bounds, built before the first request
-            self._warm_up()
-            self.airspace = self._rebuild()
-            self._overlay = self._new_overlay()
+            warm_up(unit, settings)
+            air = rebuild(sessions, unit, settings, self.now_step())
+            self._overlay = Overlay(air, self.now_step, self.metrics)
         except BaseException:
             self.writer.release()
             raise
 
-    # -- time ------------------------------------------------------------------------------
-    def _micros(self, when: dt.datetime) -> int:
-        """Microseconds from the epoch to ``when`` (exact integer arithmetic)."""
-        when = when if when.tzinfo is not None else when.replace(tzinfo=dt.UTC)
-        return (when - self.epoch) // dt.timedelta(microseconds=1)
+    # -- the parts -------------------------------------------------------------------------
+    @property
+    def airspace(self) -> CompiledAirspace:
+        """The airspace (read it holding :attr:`lock` shared, change it holding it alone)."""
+        return self._overlay.airspace
 
-    def now_step(self) -> int:
-        """The step the present instant falls in."""
-        return self._micros(self.clock()) // self._step_us
+    @property
+    def lock(self) -> SharedLock:
+        """The airspace's lock."""
+        return self._overlay.lock
 
-    def step_time(self, step: int) -> str:
-        """ISO 8601 UTC start of ``step``."""
-        return _iso(self.epoch + dt.timedelta(microseconds=step * self._step_us))
-
-    def to_step(self, value: int | dt.datetime, *, round_up: bool) -> int:
-        """A step from a step number or an instant (up for departures, down for deadlines)."""
-        if isinstance(value, int):
-            return value
-        us = self._micros(value)
-        return -(-us // self._step_us) if round_up else us // self._step_us
-
-    def stamp(self, step: int) -> dict[str, Any]:
-        """``{"step": ..., "time": ...}`` for responses."""
-        return {"step": step, "time": self.step_time(step)}
-
-    # -- start-up --------------------------------------------------------------------------
-    def _fingerprint(self) -> dict[str, str]:
-        u = self.unit
-        digest = hashlib.sha256()
-        for arr in (u.xyz, u.edge_src, u.edge_dst, np.array([u.d])):
-            digest.update(np.ascontiguousarray(arr).tobytes())
-        return {
-            "graph": (
-                f"{u.n_vertices} vertices, {u.n_edges} unit edges, d = {u.d:g} m, "
-                f"sha256 {digest.hexdigest()[:16]}"
-            ),
-            "hover": self.settings.hover,
-            "step_seconds": repr(self.settings.step_seconds),
-        }
-
-    def _check_meta(self) -> dt.datetime:
-        with self.sessions() as s:
-            epoch_text = crud.get_meta(s, key="epoch")
-            wanted = self._fingerprint()
-            if epoch_text is None:
-                now = self.clock().astimezone(dt.UTC).replace(second=0, microsecond=0)
-                crud.set_meta(s, key="epoch", value=now.isoformat())
-                for k, v in wanted.items():
-                    crud.set_meta(s, key=k, value=v)
-                s.commit()
-                logger.info("new USS database, epoch %s", now.isoformat())
-                return now
-            for k, v in wanted.items():
-                stored = crud.get_meta(s, key=k)
-                if stored is not None and stored != v:
-                    msg = (
-                        f"this database was created with {k} = {stored!r}, "
-                        f"not {v!r}; serve it with the same map and options or use another --db"
-                    )
-                    raise ServiceStateError(msg)
-            return dt.datetime.fromisoformat(epoch_text)
-
-    def _rebuild(self) -> CompiledAirspace:
-        now = self.now_step()
-        with self.sessions() as s:
-            rows = crud.live_operations(s, now=now)
-        start = min([now, *(r.t0 for r in rows)])
-        air = CompiledAirspace(self.unit, hover=self.settings.hover, now=start)
-        for r in rows:
-            try:
-                air.allocate(r.id, Trajectory(r.t0, r.vertices, r.ground))
-            except SkylanesError as exc:
-                msg = f"stored operation {r.id} cannot be allocated again: {exc}"
-                raise ServiceStateError(msg) from exc
-        air.advance(max(now, start))
-        # the planners' bitmap, made now: its pages are written before the first request
-        # (fresh pages cost about 3 ms per MB on a VM; the Miami map's bitmap is 27 MB)
-        air.bitmap()
-        self.metrics.in_airspace.set(air.n_operations)
-        logger.info("airspace rebuilt from storage: %d operations in flight", len(rows))
-        return air
-
-    def _warm_up(self) -> None:
-        """Plan, allocate and release one flight on a scratch airspace, before serving.
-
-        The first call of each compiled kernel loads it from numba's cache (tens of
-        milliseconds each); made here, it does not fall on the first requests. Nothing of
-        it reaches the airspace or storage.
-        """
-        u = self.unit
-        if u.n_edges == 0:
-            return
-        a, b = int(u.edge_src[0]), int(u.edge_dst[0])
-        request = GroupRequest(((a,), (b,)), 1, (MaxFlight(0, 1, 8),), operation_id="warm-up")
-        for merge in (False, True):  # both ways of allocating (see BlockStore.merge)
-            scratch = CompiledAirspace(u, hover=self.settings.hover, merge=merge)
-            plan = fast_plan(
-                scratch, request, semantics=self.settings.semantics, exact=self.settings.exact
-            )
-            if isinstance(plan, Plan):
-                scratch.fits(plan.trajectory)
-                scratch.release(request.operation_id)
-        logger.debug("compiled kernels loaded")
-
-    def _new_overlay(self) -> CompiledAirspace:
-        return CompiledAirspace(self.unit, hover=self.settings.hover, now=self.airspace.now)
+    @property
+    def _decide(self) -> threading.Lock:
+        """The overlay's decision lock."""
+        return self._overlay.decide_lock
 
     @property
     def operations_in_airspace(self) -> int:
         """Operations holding resources, decided ones not yet applied included."""
-        return self.airspace.n_operations + self._overlay.n_operations
+        return self._overlay.operations_held
 
-    def _advance(self) -> int:
-        """Apply the decided allocations, drop the past (under the lock alone); the present."""
-        decided = self._overlay.trajectories()
-        if decided:
-            # emptied in place, not made anew: a fresh store's first allocation pays for
-            # its pages (about 1.6 ms on the Miami map, against 0.06 ms reused)
-            self._overlay.clear()
-            for op, trajectory in decided.items():
-                # checked against the airspace and the overlay when it was decided, and
-                # the airspace has changed since only by applying the overlay
-                self.airspace.allocate(op, trajectory)
-            with self._applied_cond:
-                self._applied += 1
-                self._applied_cond.notify_all()
-        now = max(self.now_step(), self.airspace.now)
-        if now > self.airspace.now:
-            self.airspace.advance(now)
-            self._overlay.advance(now)
-        self.metrics.in_airspace.set(self.operations_in_airspace)
-        return now
+    def _alone(self) -> contextlib.AbstractContextManager[int]:
+        """Hold the airspace alone, everything decided applied (yields the present)."""
+        return self._overlay.alone()
 
-    @contextlib.contextmanager
-    def _alone(self) -> Iterator[int]:
-        """Hold the airspace alone, with everything decided applied; yields the present."""
-        with self.lock:
-            yield self._advance()
+    def _store(self, values: dict[str, Any]) -> OperationRow:
+        """Commit a new operation's row (the group commit); durable on return."""
+        return self._commit.store(values)
 
-    def _apply_if_free(self) -> None:
-        """Apply what is decided now if nobody reads the airspace; else leave it for later.
+    # -- time ------------------------------------------------------------------------------
+    def now_step(self) -> int:
+        """The step the present instant falls in."""
+        return self.steps.now_step()
 
-        Whoever leaves the airspace last applies it. Past :data:`MAX_UNAPPLIED` decided
-        allocations, the lock is awaited instead (a long search then holds it up).
-        """
-        if not self._overlay.n_operations and self.now_step() <= self.airspace.now:
-            return
-        with self.lock.exclusive_if_free() as got:
-            if got:
-                self._advance()
-                return
-        if self._overlay.n_operations >= MAX_UNAPPLIED:
-            with self._alone():
-                pass
+    def step_time(self, step: int) -> str:
+        """ISO 8601 UTC start of ``step``."""
+        return self.steps.step_time(step)
+
+    def to_step(self, value: int | dt.datetime, *, round_up: bool) -> int:
+        """A step from a step number or an instant (up for departures, down for deadlines)."""
+        return self.steps.to_step(value, round_up=round_up)
+
+    def stamp(self, step: int) -> dict[str, Any]:
+        """``{"step": ..., "time": ...}`` for responses."""
+        return self.steps.stamp(step)
 
     def _check_lead(self, step: int, now: int, what: str) -> None:
         if step <= now:  # the present step has begun: it is not free to plan any more
@@ -395,7 +255,7 @@ class Uss:
         def run() -> Plan | Rejection:
             return validate_path(self.airspace, op, trajectory)
 
-        return self._submit(actor, "path", op, run, request, departure=departure)
+        return self._submit(actor, _Job("path", op, run, request, departure=departure))
 
     def submit_groups(
         self, actor: Actor, *, build: Callable[[str, int], GroupRequest], request: dict[str, Any]
@@ -422,14 +282,9 @@ class Uss:
                 exact=self.settings.exact,
             )
 
-        return self._submit(
-            actor,
-            "groups",
-            op,
-            lambda: plan(allocate=True),
-            request,
-            draft=lambda: plan(allocate=False),
-        )
+        job = _Job("groups", op, lambda: plan(allocate=True), request)
+        job.draft = lambda: plan(allocate=False)
+        return self._submit(actor, job)
 
     def submit_delivery(
         self,
@@ -456,131 +311,111 @@ class Uss:
             case[0] = result.case
             return result.answer
 
-        return self._submit(actor, "delivery", op, run, request, case=case)
+        return self._submit(actor, _Job("delivery", op, run, request, case=case))
 
-    def _submit(
-        self,
-        actor: Actor,
-        kind: str,
-        op: str,
-        run: Callable[[], Plan | Rejection],
-        request: dict[str, Any],
-        *,
-        departure: int | None = None,
-        case: list[int | None] | None = None,
-        draft: Callable[[], Plan | Rejection] | None = None,
-    ) -> OperationRow | UssRejection:
-        """Answer a request: ``run()`` plans and allocates, alone.
+    def _submit(self, actor: Actor, job: _Job) -> OperationRow | UssRejection:
+        """Answer a request: ``job.run()`` plans and allocates, alone.
 
-        With ``draft`` (plans without allocating), the request is first planned beside
-        others, holding the lock shared; then, alone, the plan is allocated if it still
-        fits, or made again with ``run()`` if it does not. A rejection made on the shared
-        airspace stands.
+        With ``job.draft`` (plans without allocating), the request is first planned beside
+        others, holding the lock shared; then the plan is decided (allocated in the overlay
+        if it still fits), or made again with ``run()``, alone, if it does not. A rejection
+        made on the shared airspace stands.
         """
-        answer: Plan | Rejection | None = None
+        answer, spent = self._drafted(actor, job) if job.draft is not None else (None, 0.0)
+        if answer is None:
+            answer, alone = self._planned_alone(actor, job)
+            spent += alone
+        self.metrics.planning.labels(job.kind).observe(spent)
+        if not answer.approved:
+            rejection = self._rejection(actor, job.kind, answer)  # type: ignore[arg-type]
+            self.metrics.rejections.labels(job.kind, rejection.reason).inc()
+            return rejection
+        row = self._stored(self._values(actor, job, answer))  # type: ignore[arg-type]
+        self.metrics.approvals.labels(job.kind).inc()
+        self.metrics.in_airspace.set(self.operations_in_airspace)
+        return row
+
+    def _drafted(self, actor: Actor, job: _Job) -> tuple[Plan | Rejection | None, float]:
+        """Draft beside other searches and decide; ``None`` if it must be planned alone."""
+        assert job.draft is not None
         spent = 0.0
-        for _ in range(REDRAFTS + 1 if draft is not None else 0):
-            applied = self._applied
+        for _ in range(REDRAFTS + 1):
+            applied = self._overlay.applied
             with self._planner_slot() as free_slot, self.lock.shared():
                 t0 = time.perf_counter()
                 try:
-                    answer = draft()  # type: ignore[misc]
+                    answer = job.draft()
                 finally:  # planned: the next request may plan while this one is decided
                     free_slot()
-                verdict = self._decide_draft(op, answer) if answer.approved else FITS
-                if verdict == FITS and answer.approved:
-                    self._pending[op] = actor.id
-                spent += time.perf_counter() - t0
-            self._apply_if_free()
-            if verdict == FITS:
-                break
-            self.metrics.replans.inc()
-            answer = None  # it met an allocation made meanwhile: plan again
-            # one decided but not applied yet: draft again once it is applied (without
-            # holding up the searches in progress, as waiting for the lock alone would)
-            if verdict != MEETS_OVERLAY or not self._await_applied(applied):
-                break
-        if answer is None:
-            with self._alone() as now:  # plan and allocate alone, everything applied
-                if departure is not None:
-                    self._check_lead(departure, now, "departure")
-                t0 = time.perf_counter()
-                answer = run()
-                spent += time.perf_counter() - t0
+                verdict = FITS
                 if answer.approved:
-                    self._pending[op] = actor.id
-        self.metrics.planning.labels(kind).observe(spent)
-        if not answer.approved:
-            rejection = self._rejection(actor, kind, answer)  # type: ignore[arg-type]
-            self.metrics.rejections.labels(kind, rejection.reason).inc()
-            return rejection
-        plan: Plan = answer  # type: ignore[assignment]
+                    verdict = self._overlay.decide(job.op, answer.trajectory)  # type: ignore[union-attr]
+                    if verdict == FITS:
+                        self._pending[job.op] = actor.id
+                spent += time.perf_counter() - t0
+            self._overlay.apply_if_free()
+            if verdict == FITS:
+                return answer, spent
+            self.metrics.replans.inc()
+            # it met an allocation made meanwhile: plan again. One decided but not applied
+            # yet: draft again once it is applied (without holding up the searches in
+            # progress, as waiting for the lock alone would)
+            if verdict != MEETS_OVERLAY or not self._overlay.await_applied(applied):
+                break
+        return None, spent
+
+    def _planned_alone(self, actor: Actor, job: _Job) -> tuple[Plan | Rejection, float]:
+        """Plan and allocate holding the airspace alone, with everything decided applied."""
+        with self._alone() as now:
+            if job.departure is not None:
+                self._check_lead(job.departure, now, "departure")
+            t0 = time.perf_counter()
+            answer = job.run()
+            spent = time.perf_counter() - t0
+            if answer.approved:
+                self._pending[job.op] = actor.id
+        return answer, spent
+
+    @staticmethod
+    def _values(actor: Actor, job: _Job, plan: Plan) -> dict[str, Any]:
+        """The row of an approved plan."""
         tr = plan.trajectory
         visits = [
             {"group": v.group, "vertex": v.vertex, "arrival": v.arrival, "departure": v.departure}
             for v in plan.visits
         ]
-        # The commit runs outside the lock, so the next request plans while this one is
-        # written; nobody hears of the approval before the commit returns.
-        values = crud.operation_values(
-            operation_id=op,
+        return crud.operation_values(
+            operation_id=job.op,
             operator_id=actor.id,
-            kind=kind,
-            t0=tr.t0,
-            vertices=tr.vertices.tolist(),
-            ground=tr.ground_flags.astype(int).tolist(),
-            visits=visits,
-            request=request,
-            delivery_case=None if case is None else case[0],
+            kind=job.kind,
+            route=crud.Route(
+                tr.t0, tr.vertices.tolist(), tr.ground_flags.astype(int).tolist(), visits
+            ),
+            request=job.request,
+            delivery_case=None if job.case is None else job.case[0],
         )
+
+    def _stored(self, values: dict[str, Any]) -> OperationRow:
+        """Commit an approved operation (allocated already); release it if that fails.
+
+        The commit runs outside the lock, so the next request plans while this one is
+        written; nobody hears of the approval before the commit returns.
+        """
+        op = values["id"]
         try:
-            row = self._store(values)
+            return self._commit.store(values)
         except BaseException:
             # a commit can succeed and still raise (a connection lost during COMMIT): only
             # an operation that is really not stored gives its resources back
-            stored = self._lookup(op)
+            stored = self._commit.lookup(op)
             if stored is not None:
                 logger.warning("operation %s was stored although its commit raised", op)
-                row = stored
-            else:
-                with self._alone(), contextlib.suppress(UnknownOperationError):
-                    self.airspace.release(op)
-                self._pending.pop(op, None)
-                raise
+                return stored
+            with self._alone(), contextlib.suppress(UnknownOperationError):
+                self.airspace.release(op)
+            raise
         finally:
             self._pending.pop(op, None)
-        self.metrics.approvals.labels(kind).inc()
-        self.metrics.in_airspace.set(self.operations_in_airspace)
-        return row
-
-    def _store(self, values: dict[str, Any]) -> OperationRow:
-        """Commit a new operation's row (group commit); durable when this returns.
-
-        The row joins a queue; whoever then holds the write lock commits every queued row
-        in one transaction, so under load one commit (one ``fsync`` with SQLite) serves
-        several requests. A failed commit fails every request of its batch.
-        """
-        queued = _Queued(values)
-        with self._queue_lock:
-            self._queue.append(queued)
-        with self._writes:
-            if not queued.done:  # nobody took it yet: commit the whole queue
-                with self._queue_lock:
-                    batch, self._queue = self._queue, []
-                try:
-                    with self.sessions() as s:
-                        rows = crud.insert_operations(s, rows=[q.values for q in batch])
-                except BaseException as exc:
-                    for q in batch:
-                        q.error, q.done = exc, True
-                    raise  # (this request's own row was in the batch)
-                for q, row in zip(batch, rows, strict=True):
-                    q.row, q.done = row, True
-        if queued.error is not None:  # committed, and failed, by another request
-            msg = f"storing operation {values['id']} failed: {queued.error}"
-            raise StorageError(msg) from queued.error
-        assert queued.row is not None
-        return queued.row
 
     @contextlib.contextmanager
     def _planner_slot(self) -> Iterator[Callable[[], None]]:
@@ -597,48 +432,6 @@ class Uss:
             yield free
         finally:
             free()
-
-    def _decide_draft(self, op: str, plan: Plan | Rejection) -> int:
-        """Allocate a drafted plan in the overlay if it still fits (lock held shared).
-
-        It fits if every resource is available in the airspace (which nobody changes while
-        the lock is held shared, so this is checked beside other requests) and in the
-        overlay (which only the commit lock changes, so this is checked under it).
-        Returns :data:`FITS`, :data:`MEETS_OVERLAY` or :data:`MEETS_AIRSPACE`.
-        """
-        trajectory = plan.trajectory  # type: ignore[union-attr]
-        try:
-            # (planned on this airspace under the same hold of the lock, the plan fits it
-            # by construction: checked all the same, independently of the planner)
-            if not self.airspace.fits(trajectory):
-                return MEETS_AIRSPACE
-            with self._decide:
-                return FITS if self._overlay.try_allocate(op, trajectory) else MEETS_OVERLAY
-        except InvalidRequestError:  # it takes off before the present step now
-            return MEETS_AIRSPACE
-
-    def _await_applied(self, applied: int, timeout: float = 1.0) -> bool:
-        """Wait until the overlay of count ``applied`` is in the airspace; ``False`` on timeout.
-
-        Applies it itself when nobody reads the airspace.
-        """
-        deadline = time.monotonic() + timeout
-        while self._applied == applied:
-            if time.monotonic() > deadline:
-                return False
-            self._apply_if_free()
-            with self._applied_cond:
-                self._applied_cond.wait_for(lambda: self._applied != applied, timeout=0.005)
-        return True
-
-    def _lookup(self, op: str) -> OperationRow | None:
-        """The stored row of ``op``; ``None`` if absent or if storage cannot tell."""
-        try:
-            with self.sessions() as s:
-                return crud.get_operation(s, operation_id=op)
-        except Exception:
-            logger.exception("cannot tell whether operation %s was stored", op)
-            return None
 
     def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection:
         conflict = None
@@ -686,7 +479,7 @@ class Uss:
         TransitionError
             The life cycle does not allow the change.
         """
-        with self._alone() as now, self._writes, self.sessions() as s:
+        with self._alone() as now, self._commit.writing() as s:
             row = crud.get_operation(s, operation_id=operation_id)
             if row is None or row.operator_id != actor.id:
                 return None
@@ -706,10 +499,10 @@ class Uss:
                 self.metrics.in_airspace.set(self.operations_in_airspace)
             return row
 
-    def list_operations(self, actor: Actor, **filters: Any) -> list[OperationRow]:  # noqa: ANN401
-        """The actor's operations (filters as :func:`crud.list_operations`)."""
+    def list_operations(self, actor: Actor, where: crud.OperationFilter) -> list[OperationRow]:
+        """The actor's operations that ``where`` selects (see :func:`crud.list_operations`)."""
         with self.sessions() as s:
-            return list(crud.list_operations(s, operator_id=actor.id, **filters))
+            return list(crud.list_operations(s, operator_id=actor.id, where=where))
 
     # -- situational awareness -------------------------------------------------------------
     def occupancy(self, start: int, stop: int) -> tuple[int, list[tuple[int, list[int]]]]:

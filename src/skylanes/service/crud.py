@@ -6,6 +6,7 @@ These know nothing of HTTP or of the airspace: they read and write rows.
 from __future__ import annotations
 
 import datetime as dt
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import Table, insert, select
@@ -22,6 +23,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ACTIVE_STATES",
+    "OperationFilter",
+    "Route",
     "create_operator",
     "get_meta",
     "get_operation",
@@ -110,15 +113,37 @@ def set_operator_disabled(
     return row
 
 
+@dataclass(frozen=True)
+class Route:
+    """Where and when a new operation flies, as stored."""
+
+    t0: int
+    vertices: list[int]
+    ground: list[int]
+    """``1`` for a step on the ground (no airspace held), ``0`` for a step flown."""
+    visits: list[dict[str, int]] = field(default_factory=list)
+    """The waypoint groups' visits (``group``, ``vertex``, ``arrival``, ``departure``)."""
+
+
+@dataclass(frozen=True)
+class OperationFilter:
+    """Which operations a listing returns (see :func:`list_operations`)."""
+
+    state: str | None = None
+    from_step: int | None = None
+    """Flying at or after this step."""
+    to_step: int | None = None
+    """Flying at or before this step."""
+    limit: int = 100
+    offset: int = 0
+
+
 def operation_values(
     *,
     operation_id: str,
     operator_id: int,
     kind: str,
-    t0: int,
-    vertices: list[int],
-    ground: list[int],
-    visits: list[dict[str, int]],
+    route: Route,
     request: dict[str, Any],
     delivery_case: int | None = None,
 ) -> dict[str, Any]:
@@ -130,11 +155,11 @@ def operation_values(
         "kind": kind,
         "state": "accepted",
         "end_reason": None,
-        "t0": t0,
-        "t_end": t0 + len(vertices) - 1,
-        "vertices": vertices,
-        "ground": ground,
-        "visits": visits,
+        "t0": route.t0,
+        "t_end": route.t0 + len(route.vertices) - 1,
+        "vertices": route.vertices,
+        "ground": route.ground,
+        "visits": route.visits,
         "request": request,
         "delivery_case": delivery_case,
         "created_at": now,
@@ -166,26 +191,20 @@ def get_operation(session: Session, *, operation_id: str) -> OperationRow | None
 
 
 def list_operations(
-    session: Session,
-    *,
-    operator_id: int | None,
-    state: str | None = None,
-    from_step: int | None = None,
-    to_step: int | None = None,
-    limit: int = 100,
-    offset: int = 0,
+    session: Session, *, operator_id: int | None, where: OperationFilter | None = None
 ) -> Sequence[OperationRow]:
-    """Operations of ``operator_id`` (all when ``None``) overlapping ``[from, to]``."""
+    """Operations of ``operator_id`` (all when ``None``) that ``where`` selects."""
+    where = where or OperationFilter()
     q = select(OperationRow)
     if operator_id is not None:
         q = q.where(OperationRow.operator_id == operator_id)
-    if state is not None:
-        q = q.where(OperationRow.state == state)
-    if from_step is not None:
-        q = q.where(OperationRow.t_end >= from_step)
-    if to_step is not None:
-        q = q.where(OperationRow.t0 <= to_step)
-    q = q.order_by(OperationRow.seq).limit(limit).offset(offset)
+    if where.state is not None:
+        q = q.where(OperationRow.state == where.state)
+    if where.from_step is not None:
+        q = q.where(OperationRow.t_end >= where.from_step)
+    if where.to_step is not None:
+        q = q.where(OperationRow.t0 <= where.to_step)
+    q = q.order_by(OperationRow.seq).limit(where.limit).offset(where.offset)
     return session.scalars(q).all()
 
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 import uuid
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import APIRouter, Depends, HTTPException, Query, status
 from fastapi.responses import JSONResponse
 
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
+from skylanes.service import crud
 from skylanes.service.core import Actor, Uss, UssRejection
 from skylanes.service.db import OperatorRow
 from skylanes.service.deps import CallerDep, UssDep, public_operation
@@ -108,10 +109,7 @@ def create_operation(
     return public_operation(uss, answer, actor.name)
 
 
-@router.get("", response_model=OperationList, summary="Your operations")
-def list_operations(
-    uss: UssDep,
-    actor: CallerDep,
+def _listing(
     state: Literal["accepted", "activated", "ended"] | None = None,
     from_: Annotated[
         Step | Instant | None,
@@ -122,17 +120,25 @@ def list_operations(
     ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=MAX_STEP)] = 0,
+) -> dict[str, Any]:
+    """The listing's query parameters, as given."""
+    return {"state": state, "from": from_, "to": to, "limit": limit, "offset": offset}
+
+
+@router.get("", response_model=OperationList, summary="Your operations")
+def list_operations(
+    uss: UssDep, actor: CallerDep, query: Annotated[dict[str, Any], Depends(_listing)]
 ) -> Any:  # noqa: ANN401
     """Your operations in approval order, filtered by state and by the time they fly."""
-    rows = uss.list_operations(
-        actor,
-        state=state,
+    from_, to = query["from"], query["to"]
+    where = crud.OperationFilter(
+        state=query["state"],
         from_step=None if from_ is None else uss.to_step(from_, round_up=False),
         to_step=None if to is None else uss.to_step(to, round_up=False),
-        limit=limit,
-        offset=offset,
+        limit=query["limit"],
+        offset=query["offset"],
     )
-    ops = [public_operation(uss, r, actor.name) for r in rows]
+    ops = [public_operation(uss, r, actor.name) for r in uss.list_operations(actor, where)]
     return {"operations": ops, "count": len(ops)}
 
 
