@@ -133,3 +133,58 @@ def test_lookups_from_a_hint_equal_the_full_searches(entries, steps):
             w_end, iid, k = bs.interval_at_from(*args, r, t, k)
             assert (w_end, iid) == bs.interval_at(*args, r, t)
             assert k == bs.lower_bound(*args, r, t)
+
+
+def _conflicts(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    conf = [sorted({r, (r + 1) % n, int(rng.integers(n))}) for r in range(n)]
+    ptr = np.array([0, *np.cumsum([len(c) for c in conf])], dtype=np.int64)
+    return ptr, np.array([c for cs in conf for c in cs], dtype=np.int32)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([False, True]))
+def test_the_room_estimates_bound_what_allocations_take(seed, merge):
+    """``demand`` bounds what one allocation takes from the top of the pool, and
+    ``growth_bound`` of a batch's entries bounds the batch; each allocation's own
+    estimate, plus what the batch took before it, stays within twice the batch's."""
+    rng = np.random.default_rng(seed)
+    n = 5
+    ptr, idx = _conflicts(rng, n)
+    store = bs.BlockStore(n, reserve=1 << 16)
+    store.merge = merge
+    starts, lengths = rng.integers(0, 300, 12).tolist(), rng.integers(1, 200, 12).tolist()
+    steps = [
+        (np.arange(t, t + k, dtype=np.int64), rng.integers(0, n, k).astype(np.int64))
+        for t, k in zip(starts, lengths, strict=True)
+    ]
+    for times, res in steps[:4]:  # some lists with entries first
+        store.add(ptr, idx, times, res, +1)
+    batch = steps[4:]
+    pairs: dict[int, set[int]] = {}
+    for times, res in batch:
+        for t, r in zip(times.tolist(), res.tolist(), strict=True):
+            for c in idx[ptr[r] : ptr[r + 1]].tolist():
+                pairs.setdefault(c, set()).add(t)
+    lists = np.array(sorted(pairs), dtype=np.int64)
+    bound = store.growth_bound(lists, np.array([len(pairs[c]) for c in lists.tolist()]))
+    start = store.pool_used()
+    for times, res in batch:
+        estimate = int(bs.demand(store.cap, store.size, ptr, idx, res))
+        before = store.pool_used()
+        assert before - start + estimate <= 2 * bound
+        store.add(ptr, idx, times, res, +1)
+        assert store.pool_used() - before <= estimate
+    assert store.pool_used() - start <= bound
+
+
+def test_a_long_hover_into_long_lists_is_estimated_once_per_list():
+    """Once per list, not once per step and list: the estimate of a dwell of 1,000
+    steps into lists that already hold 2,000 is a few blocks, not steps x lists x cap."""
+    store = bs.BlockStore(N, reserve=1 << 16)
+    store.add(CONF_PTR, CONF_IDX, np.arange(2000, dtype=np.int64), np.zeros(2000, np.int64), +1)
+    dwell = np.zeros(1000, dtype=np.int64)
+    estimate = int(bs.demand(store.cap, store.size, CONF_PTR, CONF_IDX, dwell))
+    assert 3000 <= estimate <= 2 * 4096
+    lists, added = bs.touched_lists(CONF_PTR, CONF_IDX, dwell)
+    assert lists.tolist() == [0]
+    assert added.tolist() == [1000]

@@ -224,20 +224,83 @@ def interval_at(
 
 
 @jit
+def touched_lists(
+    conf_ptr: IntArray, conf_idx: Int32Array, resources: IntArray
+) -> tuple[IntArray, IntArray]:  # pragma: no cover - compiled
+    """``(lists, added)``: the distinct lists that blocking ``resources`` changes.
+
+    ``lists`` is sorted; ``added[i]`` counts the ``(list, step)`` pairs list ``lists[i]``
+    receives. A trajectory uses one resource per step, so that is at most the number of
+    entries the list gains.
+    """
+    n_pairs = 0
+    for k in range(resources.shape[0]):
+        r = resources[k]
+        n_pairs += conf_ptr[r + 1] - conf_ptr[r]
+    every = np.empty(n_pairs, dtype=np.int64)
+    p = 0
+    for k in range(resources.shape[0]):
+        r = resources[k]
+        for j in range(conf_ptr[r], conf_ptr[r + 1]):
+            every[p] = conf_idx[j]
+            p += 1
+    every.sort()
+    lists = np.empty(n_pairs, dtype=np.int64)
+    added = np.empty(n_pairs, dtype=np.int64)
+    m = 0
+    for p in range(n_pairs):
+        if m and lists[m - 1] == every[p]:
+            added[m - 1] += 1
+        else:
+            lists[m] = every[p]
+            added[m] = 1
+            m += 1
+    return lists[:m], added[:m]
+
+
+@jit
 def demand(
     cap: IntArray,
+    size: IntArray,
     conf_ptr: IntArray,
     conf_idx: Int32Array,
     resources: IntArray,
 ) -> int:  # pragma: no cover - compiled
-    """Upper bound of the fresh pool room that adding ``resources`` may take."""
+    """Upper bound of the fresh pool room that adding ``resources`` may take.
+
+    Counted once per distinct list: a list that gains ``n`` entries outgrows its block
+    only if ``size + n > cap``, and then ends in a block of ``F`` slots, the first
+    doubling of ``cap`` (or 4) that holds them. Growing one step at a time, it passes
+    through blocks of ``2 cap, 4 cap, ..., F`` slots, fewer than ``2 F`` in all; merging,
+    it takes one block of ``F``. (Blocks reused from the free lists take no fresh room.)
+    """
+    lists, added = touched_lists(conf_ptr, conf_idx, resources)
     total = 0
-    for k in range(resources.shape[0]):
-        r = resources[k]
-        for j in range(conf_ptr[r], conf_ptr[r + 1]):
-            c = conf_idx[j]
-            total += 2 * (cap[c] + 2)
+    for m in range(lists.shape[0]):
+        c = lists[m]
+        need = size[c] + added[m]
+        if need <= cap[c]:
+            continue
+        f = 4 if cap[c] == 0 else 2 * cap[c]
+        while f < need:
+            f *= 2
+        total += 2 * f
     return total
+
+
+def growth_bound(size: IntArray, cap: IntArray, lists: IntArray, added: IntArray) -> int:
+    """Upper bound of the fresh room for ``added[i]`` more entries in each list ``lists[i]``.
+
+    However the entries are split into allocations, and in whatever order they come: a
+    list's blocks from ``cap`` up to its last one, ``F``, add up to fewer than ``2 F``
+    slots, and ``F`` is below ``max(4, 2 need)``, ``need`` its final length; so fewer than
+    ``4 need + 8``. Each allocation's own estimate (:func:`demand`) is at most twice this
+    bound of the entries to come, so the pool has room for all of them if it has
+    ``2 * growth_bound`` free slots.
+    """
+    need = size[lists] + added
+    grows = need > cap[lists]
+    return int((4 * need[grows] + 8).sum())
 
 
 @jit_inline
@@ -734,6 +797,14 @@ class BlockStore:
         self.top[0] = top
         self.free_head[:] = -1
 
+    def room_left(self) -> int:
+        """Pool slots that can still be handed out (the pool grows up to its limit)."""
+        return _RESERVE_MAX - int(self.top[0])
+
+    def growth_bound(self, lists: IntArray, added: IntArray) -> int:
+        """:func:`growth_bound` of this store's lists."""
+        return growth_bound(self.size, self.cap, lists, added)
+
     def _ensure_room(self, needed: int) -> None:
         length = self.pool_t.shape[0]
         if int(self.top[0]) + needed <= length:
@@ -766,7 +837,7 @@ class BlockStore:
             msg = f"steps must lie within +-{STEP_LIMIT - 1:,} here (68 years of 1 s steps)"
             raise InvalidRequestError(msg)
         if delta > 0:
-            self._ensure_room(int(demand(self.cap, conf_ptr, conf_idx, resources)))
+            self._ensure_room(int(demand(self.cap, self.size, conf_ptr, conf_idx, resources)))
             merge = getattr(self, "merge", None)
             if merge is None:
                 merge = touched_size(self.size, conf_ptr, conf_idx, resources) >= MERGE_FROM

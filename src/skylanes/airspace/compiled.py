@@ -15,7 +15,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from skylanes.airspace._bitmap import Bitmap
-from skylanes.airspace._blockstore import BlockStore, Pool, first_blocked, step_resources
+from skylanes.airspace._blockstore import (
+    BlockStore,
+    Pool,
+    first_blocked,
+    step_resources,
+    touched_lists,
+)
 from skylanes.airspace.plain import Airspace, Held, HoverPolicy, IntArray
 from skylanes.errors import InvalidRequestError
 
@@ -125,6 +131,39 @@ class CompiledAirspace(Airspace):
         """
         st = self.store
         return st.head, st.size, st.pool_t, st.pool_c
+
+    def lists_of(self, trajectory: Trajectory) -> IntArray:
+        """The block lists that allocating ``trajectory`` changes (distinct, sorted).
+
+        Raises
+        ------
+        InvalidRequestError
+            As :meth:`step_resources`.
+        """
+        _, res = self.step_resources(trajectory)
+        lists, _ = touched_lists(self.unit.conflict_ptr, self.unit.conflict_idx, res)
+        return lists
+
+    def list_lengths(self, lists: IntArray) -> IntArray:
+        """How many entries each block list of ``lists`` holds."""
+        return self.store.size[lists].copy()
+
+    def growth_bound(self, lists: IntArray, added: IntArray) -> int:
+        """Upper bound of the pool room for ``added[i]`` more entries in each list ``lists[i]``.
+
+        In any number of allocations, in any order: a caller can keep room for
+        allocations it will make later (see :func:`skylanes.airspace._blockstore.growth_bound`).
+        """
+        return self.store.growth_bound(lists, added)
+
+    def room_left(self) -> int:
+        """Pool slots this airspace can still hand out before it is full.
+
+        An allocation that may take more (by its own estimate, which is at most twice
+        :meth:`growth_bound` of its entries) raises
+        :class:`~skylanes.errors.AirspaceFullError` and changes nothing.
+        """
+        return self.store.room_left()
 
     def block_count(self, resource: int, t: int) -> int:
         """How many resources in use at ``t`` conflict with ``resource``."""

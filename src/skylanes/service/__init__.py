@@ -32,9 +32,16 @@ cancellations and state changes take the lock alone, with everything applied fir
 
 The approved operation is then committed to storage (outside the lock, so the next
 request plans while this one is written) and only then answered: an operation is durable
-before anyone is told it was approved. If the commit fails, the allocation is released
-and the request fails with a 5xx; until then, other requests see its resources as taken
-(a rejection in that window is against an allocation that did not last).
+before anyone is told it was approved. If the commit fails, the request fails with a
+5xx, and the allocation is released once the operation is proved not stored (a commit
+can succeed and still raise); while storage cannot tell, the allocation stays held and
+the outcome is settled before a later commit. Until then, other requests see its
+resources as taken (a rejection in that window is against an allocation that did not
+last). Before each commit, the batch's transaction checks that this server still holds
+the database's writer lock; once it is lost, the server approves nothing more.
+
+A state change is written to storage first, without holding the airspace; an ended
+operation gives its resources back only once that is stored.
 
 On start-up the airspace is rebuilt from storage: every accepted or activated operation
 that has not landed is allocated again, in approval order, then the airspace advances to

@@ -15,17 +15,22 @@ import threading
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from skylanes.errors import StorageError
+from sqlalchemy.exc import IntegrityError
+
+from skylanes.errors import DatabaseInUseError, StorageError
 from skylanes.service import crud
+from skylanes.service.db import OperationRow
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Callable, Iterator
 
     from sqlalchemy.orm import Session, sessionmaker
 
-    from skylanes.service.db import OperationRow
 
-__all__ = ["GroupCommit"]
+__all__ = ["ABSENT", "STORED", "UNKNOWN", "GroupCommit"]
+
+STORED, ABSENT, UNKNOWN = "stored", "absent", "unknown"
+"""Outcomes of :meth:`GroupCommit.settle`."""
 
 logger = logging.getLogger(__name__)
 
@@ -47,13 +52,29 @@ class GroupCommit:
     ----------
     sessions
         Makes storage sessions.
+    read_proves_absence
+        Whether a row found absent after its commit raised was never stored (true of
+        SQLite, the only writer being this process; see :meth:`settle`).
+    guard
+        Called in each batch's transaction before its rows are written; raises to stop
+        the batch (the writer lock's check: :meth:`WriterLock.check`).
     """
 
-    def __init__(self, sessions: sessionmaker[Any]) -> None:
+    def __init__(
+        self,
+        sessions: sessionmaker[Any],
+        *,
+        read_proves_absence: bool,
+        guard: Callable[[Session], None] | None = None,
+    ) -> None:
         self.sessions = sessions
+        self._guard = guard
         self._writes = threading.Lock()  # one writer at a time
         self._queue: list[_Queued] = []
         self._queue_lock = threading.Lock()
+        self._read_proves_absence = read_proves_absence
+        self.unsettled: dict[str, dict[str, Any]] = {}
+        """Rows whose commit raised and whose outcome storage could not tell yet."""
 
     @contextlib.contextmanager
     def writing(self) -> Iterator[Session]:
@@ -69,6 +90,8 @@ class GroupCommit:
         StorageError
             The batch this row was committed in (by another request) failed; the
             request that committed it gets the storage's own exception.
+        DatabaseInUseError
+            The guard stopped the batch: nothing of it was written.
         """
         queued = _Queued(values)
         with self._queue_lock:
@@ -79,6 +102,8 @@ class GroupCommit:
                     batch, self._queue = self._queue, []
                 try:
                     with self.sessions() as s:
+                        if self._guard is not None:
+                            self._guard(s)
                         rows = crud.insert_operations(s, rows=[q.values for q in batch])
                 except BaseException as exc:
                     for q in batch:
@@ -88,15 +113,51 @@ class GroupCommit:
                     q.row, q.done = row, True
         if queued.error is not None:  # committed, and failed, by another request
             msg = f"storing operation {values['id']} failed: {queued.error}"
+            if isinstance(queued.error, DatabaseInUseError):  # (stopped before writing)
+                raise DatabaseInUseError(msg) from queued.error
             raise StorageError(msg) from queued.error
         assert queued.row is not None
         return queued.row
 
-    def lookup(self, op: str) -> OperationRow | None:
-        """The stored row of ``op``; ``None`` if absent or if storage cannot tell."""
+    def settle(self, values: dict[str, Any]) -> tuple[str, OperationRow | None]:
+        """Whether the row ``values`` is stored, after a commit of it raised.
+
+        Returns ``(STORED, row)``, ``(ABSENT, None)`` or ``(UNKNOWN, None)``. A commit can
+        succeed and still raise (a connection lost during ``COMMIT``), so "absent" must be
+        proved: with SQLite (in this process, the only writer) a read after the failed
+        commit proves it; elsewhere, a server may still commit a transaction whose client
+        is gone, so the proof is a row of the same id written as ``ended`` with the end
+        reason ``not_stored``: once it is in, the lost commit can never land. When
+        storage cannot tell, the answer is :data:`UNKNOWN`, and the row joins
+        :attr:`unsettled`, to be settled again later (:meth:`settle_unsettled`).
+        """
+        op = values["id"]
         try:
-            with self.sessions() as s:
-                return crud.get_operation(s, operation_id=op)
+            with self._writes, self.sessions() as s:
+                row = crud.get_operation(s, operation_id=op)
+                if row is not None:
+                    found: tuple[str, OperationRow | None] = (STORED, row)
+                elif self._read_proves_absence:
+                    found = (ABSENT, None)
+                else:
+                    crud.insert_unstored(s, values=values)
+                    found = (ABSENT, None)
+        except IntegrityError:  # the lost commit landed before the proof
+            found = (STORED, OperationRow(**values))
         except Exception:
             logger.exception("cannot tell whether operation %s was stored", op)
-            return None
+            self.unsettled[op] = values
+            return UNKNOWN, None
+        self.unsettled.pop(op, None)
+        return found
+
+    def settle_unsettled(self) -> list[str]:
+        """Settle the rows whose outcome was unknown; returns those found not stored."""
+        absent = []
+        for values in list(self.unsettled.values()):
+            outcome, _ = self.settle(values)
+            if outcome == ABSENT:
+                absent.append(values["id"])
+            elif outcome == STORED:
+                logger.warning("operation %s was stored although its commit raised", values["id"])
+        return absent

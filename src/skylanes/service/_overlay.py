@@ -8,17 +8,31 @@ second airspace (the *overlay*). The overlay goes into the airspace as soon as n
 is reading it (:meth:`Overlay.apply_if_free`, called by each request as it leaves), or
 when a request needs the airspace alone (:meth:`Overlay.alone`). So deciding never
 waits for a long search to end, and a search never sees the arrays change under it.
+
+A decided operation has been answered 201 (once stored), so applying it must not fail,
+and nothing decided may be dropped:
+
+- Room is checked when deciding: the airspace's block pool must have room for
+  everything decided (an upper bound, counted once per list each allocation changes),
+  or the decision is refused (503) and nothing is kept.
+- Applying moves each operation from the overlay into the airspace; if it fails
+  part-way (no memory left to grow), those not applied stay in the overlay, still
+  held, and are applied next time. The request that happened to apply it is not told
+  (it is not the one that failed).
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import threading
 import time
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from skylanes.airspace import CompiledAirspace
-from skylanes.errors import InvalidRequestError
+from skylanes.errors import AirspaceFullError, InvalidRequestError, UnknownOperationError
 from skylanes.service._locks import SharedLock
 
 if TYPE_CHECKING:
@@ -28,6 +42,8 @@ if TYPE_CHECKING:
     from skylanes.trajectory import Trajectory
 
 __all__ = ["FITS", "MAX_UNAPPLIED", "MEETS_AIRSPACE", "MEETS_OVERLAY", "Overlay"]
+
+logger = logging.getLogger(__name__)
 
 MAX_UNAPPLIED = 256
 """Decided allocations past which a request waits to apply them (see ``Overlay.apply_if_free``)."""
@@ -62,6 +78,7 @@ class Overlay:
         self._now_step = now_step
         self._metrics = metrics
         self._decided = CompiledAirspace(airspace.unit, hover=airspace.hover, now=airspace.now)
+        self._room = 0  # pool room the airspace may need to apply what is decided
         self._applied = 0  # how many times the overlay went into the airspace
         self._applied_cond = threading.Condition()
         metrics.in_airspace.set(airspace.n_operations)
@@ -93,6 +110,12 @@ class Overlay:
         the lock is held shared, so this is checked beside other requests) and in the
         overlay (which only the decision lock changes, so this is checked under it).
         Returns :data:`FITS`, :data:`MEETS_OVERLAY` or :data:`MEETS_AIRSPACE`.
+
+        Raises
+        ------
+        AirspaceFullError
+            The airspace might have no room for it when it is applied (nothing is kept):
+            a decision never passes when its application could fail for want of room.
         """
         try:
             # (planned on this airspace under the same hold of the lock, the plan fits it
@@ -100,30 +123,89 @@ class Overlay:
             if not self.airspace.fits(trajectory):
                 return MEETS_AIRSPACE
             with self.decide_lock:
-                return FITS if self._decided.try_allocate(op, trajectory) else MEETS_OVERLAY
+                return self._decide_alone(op, trajectory)
         except InvalidRequestError:  # it takes off before the present step now
             return MEETS_AIRSPACE
 
+    def _decide_alone(self, op: str, trajectory: Trajectory) -> int:
+        air = self.airspace
+        lists = air.lists_of(trajectory)
+        before = self._decided.list_lengths(lists)
+        if not self._decided.try_allocate(op, trajectory):
+            return MEETS_OVERLAY
+        after = self._decided.list_lengths(lists)
+        # the room the airspace's lists may take for everything decided, this one too
+        # (the overlay's lists hold, once each, the steps they will gain)
+        room = self._room + air.growth_bound(lists, after) - air.growth_bound(lists, before)
+        if 2 * room > air.room_left():  # (twice: see CompiledAirspace.room_left)
+            self._decided.release(op)
+            msg = "the airspace is full: it has no room for this operation"
+            raise AirspaceFullError(msg)
+        self._room = room
+        return FITS
+
+    def release(self, op: str) -> None:
+        """Give back what ``op`` holds, decided or applied (lock taken alone)."""
+        with self.lock:
+            if op in self._decided.operations:
+                self._decided.release(op)
+                self._room = self._room_of_decided()
+            else:
+                with contextlib.suppress(UnknownOperationError):
+                    self.airspace.release(op)
+            self._metrics.in_airspace.set(self.operations_held)
+
+    def _room_of_decided(self) -> int:
+        """The room of everything decided, counted again from the lists."""
+        lengths = self._decided.list_lengths(np.arange(self.airspace.unit.n_resources))
+        lists = np.flatnonzero(lengths)
+        return self.airspace.growth_bound(lists, lengths[lists])
+
     def advance(self) -> int:
-        """Apply the decided allocations, drop the past (under the lock alone); the present."""
-        decided = self._decided.trajectories()
-        if decided:
-            # emptied in place, not made anew: a fresh store's first allocation pays for
-            # its pages, a reused one does not
-            self._decided.clear()
-            for op, trajectory in decided.items():
-                # checked against the airspace and the overlay when it was decided, and
-                # the airspace has changed since only by applying the overlay
-                self.airspace.allocate(op, trajectory)
-            with self._applied_cond:
-                self._applied += 1
-                self._applied_cond.notify_all()
+        """Apply the decided allocations, drop the past (under the lock alone); the present.
+
+        Raises
+        ------
+        AirspaceFullError
+            An allocation could not be applied (no memory left to grow): those not yet
+            applied stay in the overlay, held, and are applied next time.
+        """
+        if self._decided.n_operations:
+            self._apply()
         now = max(self._now_step(), self.airspace.now)
         if now > self.airspace.now:
             self.airspace.advance(now)
             self._decided.advance(now)
         self._metrics.in_airspace.set(self.operations_held)
         return now
+
+    def _apply(self) -> None:
+        decided = self._decided.trajectories()
+        done: list[str] = []
+        try:
+            for op, trajectory in decided.items():
+                # checked against the airspace and the overlay when it was decided, and
+                # the airspace has changed since only by applying the overlay
+                self.airspace.allocate(op, trajectory)
+                done.append(op)
+        except BaseException as exc:
+            # those applied leave the overlay, the others stay in it: every decided
+            # operation is held in exactly one of the two
+            for op in done:
+                self._decided.release(op)
+            self._room = self._room_of_decided()
+            self._metrics.in_airspace.set(self.operations_held)
+            if isinstance(exc, MemoryError):
+                msg = f"no memory to apply {len(decided) - len(done)} decided operations"
+                raise AirspaceFullError(msg) from exc
+            raise
+        # emptied in place, not made anew: a fresh store's first allocation pays for its
+        # pages, a reused one does not
+        self._decided.clear()
+        self._room = 0
+        with self._applied_cond:
+            self._applied += 1
+            self._applied_cond.notify_all()
 
     @contextlib.contextmanager
     def alone(self) -> Iterator[int]:
@@ -135,17 +217,25 @@ class Overlay:
         """Apply what is decided now if nobody reads the airspace; else leave it for later.
 
         Whoever leaves the airspace last applies it. Past :data:`MAX_UNAPPLIED` decided
-        allocations, the lock is awaited instead (a long search then holds it up).
+        allocations, the lock is awaited instead (a long search then holds it up). A
+        failure to apply is logged, not raised: the caller's own request is not the one
+        that failed, and what is not applied stays held in the overlay.
         """
         if not self._decided.n_operations and self._now_step() <= self.airspace.now:
             return
         with self.lock.exclusive_if_free() as got:
             if got:
-                self.advance()
+                self._advance_or_log()
                 return
         if self._decided.n_operations >= MAX_UNAPPLIED:
-            with self.alone():
-                pass
+            with self.lock:
+                self._advance_or_log()
+
+    def _advance_or_log(self) -> None:
+        try:
+            self.advance()
+        except Exception:
+            logger.exception("decided operations not applied yet (kept, held)")
 
     def await_applied(self, applied: int, timeout: float = 1.0) -> bool:
         """Wait until the overlay of count ``applied`` is in the airspace; ``False`` on timeout.

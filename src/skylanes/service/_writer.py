@@ -5,6 +5,12 @@ approve flights the other cannot see. The lock makes the second one refuse to st
 ``flock`` on ``<database file>.lock`` for SQLite, a session-level advisory lock for
 PostgreSQL. Both are released by the operating system or the database when the process
 dies, even by SIGKILL.
+
+PostgreSQL's lock lives on one idle connection, which can die while the server runs
+(an idle timeout, a proxy, a killed backend), freeing the lock for a second server.
+So every commit of new operations first checks, inside its own transaction, that the
+lock's backend still holds it (:meth:`WriterLock.check`); once it does not, this server
+approves nothing more (503) until it is restarted.
 """
 
 from __future__ import annotations
@@ -20,12 +26,18 @@ from skylanes.errors import DatabaseInUseError
 
 if TYPE_CHECKING:
     from sqlalchemy.engine import Engine
+    from sqlalchemy.orm import Session
 
 __all__ = ["DatabaseInUseError", "WriterLock"]
 
 logger = logging.getLogger(__name__)
 
 _PG_KEY = 0x5C_71_A9_E5  # pg advisory lock key of skylanes
+# a bigint key below 2**32 shows in pg_locks as classid 0, objid the key, objsubid 1
+_HELD = text(
+    "SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND classid = 0 "
+    "AND objid = :k AND objsubid = 1 AND pid = :pid AND granted"
+)
 
 
 class WriterLock:
@@ -34,6 +46,9 @@ class WriterLock:
     def __init__(self, engine: Engine) -> None:
         self._file: IO[str] | None = None
         self._conn: Any = None
+        self._pid: int | None = None  # PostgreSQL: the backend holding the lock
+        self.lost = False
+        """Whether the lock was found lost (this server then approves nothing more)."""
         url = engine.url
         where = url.render_as_string(hide_password=True)
         backend = url.get_backend_name()
@@ -44,6 +59,7 @@ class WriterLock:
         elif backend == "postgresql":
             conn = engine.connect()
             got = conn.execute(text("SELECT pg_try_advisory_lock(:k)"), {"k": _PG_KEY}).scalar()
+            self._pid = conn.execute(text("SELECT pg_backend_pid()")).scalar()
             conn.commit()
             if not got:
                 conn.close()
@@ -52,6 +68,24 @@ class WriterLock:
             self._conn = conn
         else:
             logger.warning("no writer lock for %s: serve it from one process only", backend)
+
+    def check(self, session: Session) -> None:
+        """Raise :class:`DatabaseInUseError` if the lock is lost (in ``session``'s transaction).
+
+        With PostgreSQL, the lock's backend must still hold it: checked in the transaction
+        that is about to commit, so a row is never committed after a loss seen before.
+        """
+        if self.lost:
+            msg = "this server lost the database's writer lock; restart it"
+            raise DatabaseInUseError(msg)
+        if self._pid is None:
+            return
+        held = session.execute(_HELD, {"k": _PG_KEY, "pid": self._pid}).scalar()
+        if not held:
+            self.lost = True
+            logger.error("the writer lock's connection is gone: approving nothing more")
+            msg = "this server lost the database's writer lock; restart it"
+            raise DatabaseInUseError(msg)
 
     def _lock_file(self, path: Path, where: str) -> None:
         try:

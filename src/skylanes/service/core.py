@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import (
+    DatabaseInUseError,
     InvalidRequestError,
     ServiceStateError,
     StorageError,
@@ -29,7 +30,7 @@ from skylanes.errors import (
 from skylanes.planners.fast import fast_plan, hop_table_of
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
-from skylanes.service._commit import GroupCommit
+from skylanes.service._commit import UNKNOWN, GroupCommit
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
 from skylanes.service._startup import check_meta, rebuild, warm_up
 from skylanes.service._time import StepClock, utcnow
@@ -161,12 +162,14 @@ class Uss:
         self.sessions = sessions
         self.clock = clock or utcnow
         self.metrics = ServiceMetrics()
-        self._commit = GroupCommit(sessions)
+        sqlite = engine.url.get_backend_name() == "sqlite"
         self._planners = threading.BoundedSemaphore(settings.planning_threads)
         self._keys: dict[str, tuple[float, KeyRecord]] = {}
         self._key_generation = 0
+        self._keys_lock = threading.Lock()
         self._pending: dict[str, int] = {}  # approved, not yet committed: operation -> operator
         self.writer = WriterLock(engine)  # one server per database, taken before anything
+        self._commit = GroupCommit(sessions, read_proves_absence=sqlite, guard=self.writer.check)
         try:
             self.epoch = check_meta(sessions, unit, settings, self.clock)
             self.steps = StepClock(self.epoch, settings.step_seconds, self.clock)
@@ -321,6 +324,9 @@ class Uss:
         if it still fits), or made again with ``run()``, alone, if it does not. A rejection
         made on the shared airspace stands.
         """
+        if self.writer.lost:
+            msg = "this server lost the database's writer lock: it approves nothing more"
+            raise DatabaseInUseError(msg)
         answer, spent = self._drafted(actor, job) if job.draft is not None else (None, 0.0)
         if answer is None:
             answer, alone = self._planned_alone(actor, job)
@@ -330,7 +336,13 @@ class Uss:
             rejection = self._rejection(actor, job.kind, answer)  # type: ignore[arg-type]
             self.metrics.rejections.labels(job.kind, rejection.reason).inc()
             return rejection
-        row = self._stored(self._values(actor, job, answer))  # type: ignore[arg-type]
+        try:
+            values = self._values(actor, job, answer)  # type: ignore[arg-type]
+        except BaseException:
+            self._pending.pop(job.op, None)
+            self._overlay.release(job.op)  # allocated, never to be stored
+            raise
+        row = self._stored(values)
         self.metrics.approvals.labels(job.kind).inc()
         self.metrics.in_airspace.set(self.operations_in_airspace)
         return row
@@ -341,19 +353,11 @@ class Uss:
         spent = 0.0
         for _ in range(REDRAFTS + 1):
             applied = self._overlay.applied
-            with self._planner_slot() as free_slot, self.lock.shared():
-                t0 = time.perf_counter()
-                try:
-                    answer = job.draft()
-                finally:  # planned: the next request may plan while this one is decided
-                    free_slot()
-                verdict = FITS
-                if answer.approved:
-                    verdict = self._overlay.decide(job.op, answer.trajectory)  # type: ignore[union-attr]
-                    if verdict == FITS:
-                        self._pending[job.op] = actor.id
-                spent += time.perf_counter() - t0
-            self._overlay.apply_if_free()
+            try:
+                answer, verdict, took = self._draft_once(actor, job)
+            finally:  # whatever the draft did (a 422 too), the overlay may go in now
+                self._overlay.apply_if_free()
+            spent += took
             if verdict == FITS:
                 return answer, spent
             self.metrics.replans.inc()
@@ -363,6 +367,22 @@ class Uss:
             if verdict != MEETS_OVERLAY or not self._overlay.await_applied(applied):
                 break
         return None, spent
+
+    def _draft_once(self, actor: Actor, job: _Job) -> tuple[Plan | Rejection, int, float]:
+        """Draft holding the airspace shared, then decide: ``(answer, verdict, seconds)``."""
+        assert job.draft is not None
+        with self._planner_slot() as free_slot, self.lock.shared():
+            t0 = time.perf_counter()
+            try:
+                answer = job.draft()
+            finally:  # planned: the next request may plan while this one is decided
+                free_slot()
+            verdict = FITS
+            if answer.approved:
+                verdict = self._overlay.decide(job.op, answer.trajectory)  # type: ignore[union-attr]
+                if verdict == FITS:
+                    self._pending[job.op] = actor.id
+            return answer, verdict, time.perf_counter() - t0
 
     def _planned_alone(self, actor: Actor, job: _Job) -> tuple[Plan | Rejection, float]:
         """Plan and allocate holding the airspace alone, with everything decided applied."""
@@ -396,23 +416,34 @@ class Uss:
         )
 
     def _stored(self, values: dict[str, Any]) -> OperationRow:
-        """Commit an approved operation (allocated already); release it if that fails.
+        """Commit an approved operation (allocated already); release it if not stored.
 
         The commit runs outside the lock, so the next request plans while this one is
-        written; nobody hears of the approval before the commit returns.
+        written; nobody hears of the approval before the commit returns. A commit can
+        succeed and still raise (a connection lost during ``COMMIT``): only an operation
+        proved not stored gives its resources back. When storage cannot tell, they stay
+        held until it can (settled before a later commit), and the request fails.
         """
         op = values["id"]
+        for absent in self._commit.settle_unsettled() if self._commit.unsettled else ():
+            self._overlay.release(absent)
         try:
             return self._commit.store(values)
-        except BaseException:
-            # a commit can succeed and still raise (a connection lost during COMMIT): only
-            # an operation that is really not stored gives its resources back
-            stored = self._commit.lookup(op)
+        except DatabaseInUseError:  # stopped before anything was written
+            self._overlay.release(op)
+            raise
+        except BaseException as exc:
+            outcome, stored = self._commit.settle(values)
             if stored is not None:
                 logger.warning("operation %s was stored although its commit raised", op)
                 return stored
-            with self._alone(), contextlib.suppress(UnknownOperationError):
-                self.airspace.release(op)
+            if outcome == UNKNOWN:
+                msg = (
+                    f"storing operation {op} failed, and storage cannot tell yet whether it "
+                    "was stored: its airspace stays held until it can"
+                )
+                raise StorageError(msg) from exc
+            self._overlay.release(op)
             raise
         finally:
             self._pending.pop(op, None)
@@ -479,7 +510,8 @@ class Uss:
         TransitionError
             The life cycle does not allow the change.
         """
-        with self._alone() as now, self._commit.writing() as s:
+        with self._commit.writing() as s:  # (the airspace stays free meanwhile)
+            now = max(self.now_step(), self.airspace.now)
             row = crud.get_operation(s, operation_id=operation_id)
             if row is None or row.operator_id != actor.id:
                 return None
@@ -492,12 +524,14 @@ class Uss:
             row = crud.update_operation_state(
                 s, row=row, state=state, end_reason=reason if state == "ended" else None
             )
-            if state == "ended":
-                # the present step has begun and the drone may be flying it: keep it
-                with contextlib.suppress(UnknownOperationError):  # landed: nothing to free
-                    self.airspace.release(operation_id, since=now + 1)
-                self.metrics.in_airspace.set(self.operations_in_airspace)
-            return row
+        if state == "ended":
+            # stored as ended: only now are its resources given back (until then others
+            # see them taken). The present step has begun and the drone may be flying it:
+            # keep it
+            with self._alone() as present, contextlib.suppress(UnknownOperationError):
+                self.airspace.release(operation_id, since=present + 1)  # (landed: no-op)
+            self.metrics.in_airspace.set(self.operations_in_airspace)
+        return row
 
     def list_operations(self, actor: Actor, where: crud.OperationFilter) -> list[OperationRow]:
         """The actor's operations that ``where`` selects (see :func:`crud.list_operations`)."""
@@ -529,16 +563,18 @@ class Uss:
         if row is None:
             return None
         record = KeyRecord(row.id, row.name, row.role, row.key_hash, row.disabled)
-        if len(self._keys) > 10_000:
-            self._keys.clear()
-        if generation == self._key_generation:  # no change of operators since the read
-            self._keys[key_id] = (time.monotonic(), record)
+        with self._keys_lock:  # (a change of operators drops the cache under it too)
+            if len(self._keys) > 10_000:
+                self._keys.clear()
+            if generation == self._key_generation:  # no change of operators since the read
+                self._keys[key_id] = (time.monotonic(), record)
         return record
 
     def forget_keys(self) -> None:
         """Drop the key cache (after a change of operators)."""
-        self._key_generation += 1
-        self._keys.clear()
+        with self._keys_lock:
+            self._key_generation += 1
+            self._keys.clear()
 
     def session(self) -> Session:
         """A new storage session."""

@@ -31,6 +31,7 @@ __all__ = [
     "get_operator_by_key_id",
     "insert_operation",
     "insert_operations",
+    "insert_unstored",
     "list_operations",
     "list_operators",
     "live_operations",
@@ -178,6 +179,18 @@ def insert_operations(session: Session, *, rows: list[dict[str, Any]]) -> list[O
     session.connection().execute(insert(_OPERATIONS), rows)
     session.commit()
     return [OperationRow(**values) for values in rows]
+
+
+def insert_unstored(session: Session, *, values: dict[str, Any]) -> None:
+    """Write the row ``values`` as ``ended`` (``not_stored``), proving it was never stored.
+
+    For a row whose commit raised: if that commit landed after all, this one fails on
+    the row's unique id (:class:`sqlalchemy.exc.IntegrityError`); once this one is in,
+    that commit never lands.
+    """
+    row = {**values, "state": "ended", "end_reason": "not_stored"}
+    session.connection().execute(insert(_OPERATIONS), [row])
+    session.commit()
 
 
 def insert_operation(session: Session, **fields: Any) -> OperationRow:  # noqa: ANN401

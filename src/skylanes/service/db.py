@@ -8,7 +8,8 @@ the process and of the machine.
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any
+import threading
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import (
     JSON,
@@ -24,9 +25,15 @@ from sqlalchemy import (
 )
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, sessionmaker
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+from sqlalchemy.pool import StaticPool
 
 from skylanes.errors import ParameterError, StorageError
+
+if TYPE_CHECKING:
+    from typing import Self
+
+    from sqlalchemy.engine import URL
 
 __all__ = [
     "Base",
@@ -127,6 +134,8 @@ def make_engine(url: str) -> Engine:
     kwargs: dict[str, Any] = {}
     if parsed.get_backend_name() == "sqlite":
         kwargs["connect_args"] = {"check_same_thread": False}
+        if _in_memory(parsed):  # one database per connection: every thread uses the one
+            kwargs["poolclass"] = StaticPool
     else:
         kwargs.update(pool_size=8, max_overflow=8, pool_pre_ping=True)
     try:
@@ -147,6 +156,43 @@ def make_engine(url: str) -> Engine:
     return engine
 
 
+def _in_memory(url: URL) -> bool:
+    return url.get_backend_name() == "sqlite" and url.database in (None, "", ":memory:")
+
+
+class _SerialSession(Session):
+    """A session on an in-memory SQLite database: one connection for every thread.
+
+    Its transaction is the connection's, so sessions take turns (a lock held from
+    ``with`` to its end; sessions are only used that way here).
+    """
+
+    def __enter__(self) -> Self:
+        self.info["turn"].acquire()
+        try:
+            return super().__enter__()
+        except BaseException:
+            self.info["turn"].release()
+            raise
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            super().__exit__(*exc)
+        finally:
+            self.info["turn"].release()
+
+
 def make_sessionmaker(engine: Engine) -> sessionmaker[Any]:
-    """Sessions that keep loaded rows usable after commit."""
+    """Sessions that keep loaded rows usable after commit.
+
+    On an in-memory SQLite database (``sqlite://``), which lives in its one connection,
+    sessions take turns.
+    """
+    if _in_memory(engine.url):
+        return sessionmaker(
+            engine,
+            expire_on_commit=False,
+            class_=_SerialSession,
+            info={"turn": threading.RLock()},
+        )
     return sessionmaker(engine, expire_on_commit=False)
