@@ -33,6 +33,7 @@ from typing import ClassVar, Protocol
 class _Described(Protocol):
     def describe(self) -> str: ...
 
+
 __all__ = [
     "AirspaceFullError",
     "AllocationError",
