@@ -138,8 +138,7 @@ def test_a_decision_the_pool_has_no_room_for_is_refused_not_lost(
     hover = {"path": {"departure": 15, "vertices": [0] * (HOVER + 1)}}
     assert uss.post("alice", hover).status_code == 201
     # the pool may now grow only a little past what it holds
-    top = _blockstore._RESERVE_MAX - uss.state.airspace.room_left()
-    monkeypatch.setattr(_blockstore, "_RESERVE_MAX", top + 1000)
+    monkeypatch.setattr(_blockstore, "_RESERVE_MAX", uss.state.airspace.store.pool_used() + 1000)
     with uss.state.lock.shared():
         r = uss.post("bob", _long_dwell(0, 15 + HOVER + 10))
         assert r.status_code == 503, r.text
@@ -222,10 +221,10 @@ def test_a_commit_that_raises_after_succeeding_and_a_failing_lookup_keep_the_all
     r = uss.post("alice", body)
     monkeypatch.setattr(crud, "insert_operations", real_insert)
     monkeypatch.setattr(crud, "get_operation", real_get)
-    assert r.status_code == 503, r.text  # not told it was approved ...
-    assert len(uss.state._commit.unsettled) == 1
-    # ... but it is stored: its airspace stays held
+    # it is stored: its airspace stays held ...
     assert uss.post("bob", {"path": {"departure": 20, "vertices": route[::-1]}}).status_code == 409
+    assert r.status_code == 503, r.text  # ... though nobody could tell the operator so
+    assert len(uss.state._commit.unsettled) == 1
     # the next commit settles it: stored, so kept
     elsewhere = {"path": {"departure": 60, "vertices": unit_path(grid_unit, 12, 15)}}
     assert uss.post("bob", elsewhere).status_code == 201
@@ -250,9 +249,9 @@ def test_an_unknown_outcome_found_not_stored_later_gives_the_airspace_back(
     r = uss.post("alice", {"path": {"departure": 20, "vertices": route}})
     monkeypatch.setattr(crud, "insert_operations", real_insert)
     monkeypatch.setattr(crud, "get_operation", real_get)
-    assert r.status_code == 503, r.text
     again = {"path": {"departure": 20, "vertices": route[::-1]}}
     assert uss.post("bob", again).status_code == 409  # held while nobody can tell
+    assert r.status_code == 503, r.text
     elsewhere = {"path": {"departure": 60, "vertices": unit_path(grid_unit, 12, 15)}}
     assert uss.post("bob", elsewhere).status_code == 201  # settles it: never stored
     assert uss.state._commit.unsettled == {}
