@@ -54,7 +54,13 @@ class MaxFlight:
 
 @dataclass(frozen=True)
 class Deadline:
-    """The chosen vertex of group ``group`` is reached by absolute step ``step``."""
+    """The chosen vertex of group ``group`` is reached by absolute step ``step``.
+
+    On group 0 it bounds the take-off: the trajectory's first step (MODEL.md section 4),
+    which is ``t_s`` under paper semantics and may be later under skylanes semantics,
+    where the drone waits on the ground before it. A dwell at group 0 comes after that
+    step (the visit's arrival), before the drone leaves the ground.
+    """
 
     group: int
     step: int

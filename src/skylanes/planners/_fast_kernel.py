@@ -126,7 +126,8 @@ def _hopeless(
         return True  # (BIG only means "farther than every leg budget": no verdict here)
     for c in range(mf_start.shape[0]):
         if mf_start[c] <= g < mf_end[c]:
-            if mf_end[c] == g + 1:
+            # hnext is BIG beyond the largest leg budget: a verdict for legs only
+            if mf_end[c] == g + 1 and (hnext[g, v] < BIG or mf_start[c] == g):
                 need = t + hnext[g, v]
             elif mf_end[c] == k - 1:
                 need = t + hlb[g, v]
@@ -405,6 +406,30 @@ def search(
             table[lab, NBAG] = bag_head[cell]
             bag_head[cell] = lab
 
+            # -- a deadline on the start group: take off by it, hovering here if need be
+            if table[lab, KIND] == GROUND and deadline[0] < BIG:
+                # the ground label departs (or claims) by ``tk`` at the latest; a later
+                # departure takes off at ``tk`` and hovers here: one hover step from
+                # ``tk`` (a label of its own), since taking off earlier only starts the
+                # clocks earlier and needs more hover steps
+                tk = deadline[0] + s0
+                f = tk + 1 + hlb[g, v]
+                if f <= t_end and not (
+                    hover_reserved and q_blocked(bits, meta, head, size, pool_t, pool_c, h, tk)
+                ):
+                    for c in range(width):
+                        cur[c] = table[lab, REF + c]
+                    for c in range(m):
+                        if mf_start[c] == 0:
+                            cur[c] = tk
+                    if n == table.shape[0]:
+                        table_own = _grow(table)
+                        table = borrowed(table_own)
+                    _new_label(table, n, q_head, t_s, g, v, tk + 1, lab, MOVE, tk, 0, cur, f)
+                    n += 1
+                elif f > t_end:
+                    status_flags |= 2
+
             # -- claim the next group here --------------------------------------------
             if g + 1 < k:
                 member = False
@@ -413,30 +438,36 @@ def search(
                         member = True
                         break
                 if member:
-                    grounded = table[lab, KIND] == GROUND  # still on the ground at the start
+                    # still on the ground at the start: claiming here is the take-off, at
+                    # this step or any later one (on the ground until then)
+                    grounded = table[lab, KIND] == GROUND
                     g1 = g + 1
                     s = dwell_steps[g1] if g1 < k - 1 else 0
                     ground = dwell_ground[g1] if g1 < k - 1 else False
-                    # claim times: t, or later while hovering here before a ground dwell
-                    c_last = t
-                    if hover_reserved and ground and s > 0:
-                        c_last = min(w_end, t_end - s)
-                    elif not hover_reserved and ground and s > 0:
-                        c_last = t  # one seed covers every later claim (free hover)
                     # with Pareto labels, a clock that starts here makes every later claim
-                    # worth a label of its own (a later start, a later arrival)
-                    every = pareto and starts[g1]
-                    if every:
+                    # worth a label of its own (a later start, a later arrival); a claim
+                    # from the ground starts the start group's clocks too
+                    every = pareto and (starts[g1] or (grounded and starts[0]))
+                    # claim times: t, or later while hovering here before a ground dwell,
+                    # or later on the ground; one claim per hover interval of its seed
+                    # (``reserved``), each step with ``every``
+                    c_last = t
+                    if grounded:
+                        if hover_reserved or every:
+                            c_last = t_end - s  # (free: the first claim can hover for any)
+                    elif every:
                         if not hover_reserved:
                             c_last = t_end - s
                         elif ground or s == 0:
                             c_last = min(w_end, t_end - s)
                         else:  # hovering through the dwell too
                             c_last = min(w_end - s, t_end - s)
+                    elif hover_reserved and ground and s > 0:
+                        c_last = min(w_end, t_end - s)
                     tau = t + s
                     while tau - s <= c_last:
                         cl = tau - s
-                        ok = deadline[g1] >= cl
+                        ok = deadline[g1] >= cl and not (grounded and cl - s0 > deadline[0])
                         for c in range(m):
                             ref = cl if grounded and mf_start[c] == 0 else table[lab, REF + c]
                             if mf_end[c] == g1 and cl - ref > mf_steps[c]:
@@ -445,16 +476,17 @@ def search(
                             status_flags |= 1
                             min_cut = min(min_cut, tau + hlb[g1, v])
                             break
-                        if (
-                            not ground
-                            and s > 0
-                            and hover_reserved
-                            and (
-                                q_blocked(bits, meta, head, size, pool_t, pool_c, h, cl)
-                                or q_next_blocked(bits, meta, head, size, pool_t, h, cl) < cl + s
-                            )
-                        ):
-                            break  # (with ``every``, c_last keeps the dwell in the interval)
+                        if not ground and s > 0 and hover_reserved:
+                            # the dwell hovers: its steps need the hover point
+                            nb = cl
+                            if not q_blocked(bits, meta, head, size, pool_t, pool_c, h, cl):
+                                nb = q_next_blocked(bits, meta, head, size, pool_t, h, cl)
+                            if nb < cl + s:
+                                if not grounded:
+                                    break  # (with ``every``, c_last keeps it in the interval)
+                                # from the ground: the next step the dwell fits
+                                tau = q_next_free(bits, meta, head, size, pool_t, h, nb) + s
+                                continue
                         if tau > t_end:
                             status_flags |= 2
                             break
@@ -514,6 +546,8 @@ def search(
 
             # -- moves ----------------------------------------------------------------
             tau_c = later_deadline[g] - 1  # the constraints' bound on departures
+            if table[lab, KIND] == GROUND:  # the take-off: by the start group's deadline
+                tau_c = min(tau_c, deadline[0] + s0)
             for c in range(m):
                 if mf_start[c] <= g < mf_end[c] and not (
                     table[lab, KIND] == GROUND and mf_start[c] == 0

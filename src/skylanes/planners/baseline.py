@@ -87,6 +87,9 @@ def baseline_plan(  # noqa: PLR0911 - one exit per reason a schedule fails
             verts = [leg[0]] * (s0 + 1)
             ground = [True] * s0
             visits = [Visit(0, leg[0], t0, t0 + s0)]
+            problem = _check(request, visits, semantics)  # a deadline on the take-off
+            if problem:
+                return Rejection(op, RejectionReason.CONSTRAINT, problem)
             t = t0 + s0
         for v_next in leg[1:]:
             v = verts[-1]

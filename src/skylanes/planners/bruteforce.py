@@ -10,7 +10,12 @@ From a state at step ``t`` the drone may move along an available unit edge, hove
 the hover point is available; always under ``free``), or *claim* the next group when it
 stands on one of its vertices (then it dwells there as the request says). Under
 ``skylanes`` semantics it may also stay on the ground at its start before take-off (the
-trajectory then starts at the take-off).
+trajectory then starts at the take-off). A deadline on group 0 bounds the take-off (the
+trajectory's first step, group 0's arrival).
+
+The constraints are read from ``request.constraints`` here, not through the request's
+helpers (``max_flights``, ``deadlines``, ``dwell``), which the planners use: a misreading
+in one of them then shows as a disagreement instead of hiding in both.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from skylanes.plans import Visit
+from skylanes.requests import Deadline, Dwell, MaxFlight
 from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
@@ -69,6 +75,16 @@ def brute_force_plan(
     if request.horizon is not None:
         t_end = min(t_end, t_s + request.horizon)
     n_e = unit.n_edges
+    flights = [c for c in request.constraints if isinstance(c, MaxFlight)]
+    deadlines = [c for c in request.constraints if isinstance(c, Deadline)]
+    dwells = [c for c in request.constraints if isinstance(c, Dwell)]
+
+    def dwell(g: int) -> tuple[int, bool]:
+        """Steps and whether on the ground at group ``g`` (several dwells add up)."""
+        if g == k - 1:
+            return 0, True
+        mine = [c for c in dwells if c.group == g]
+        return sum(c.steps for c in mine), all(c.ground for c in mine)
 
     def hover_ok(v: int, t: int) -> bool:
         return airspace.available(n_e + v, t)
@@ -77,27 +93,28 @@ def brute_force_plan(
         return times[g][1] if semantics == "skylanes" else times[g][0]
 
     def claim_ok(times: Times, g: int, t: int) -> bool:
-        for c in request.max_flights():
+        for c in flights:
             if c.end == g and t - ref_time(times, c.start) > c.steps:
                 return False
-        return all(not (d.group == g and t > d.step) for d in request.deadlines())
+        return all(not (d.group == g and t > d.step) for d in deadlines)
 
     def alive(times: Times, t: int) -> bool:
         """No constraint towards a later group is already missed at ``t``."""
         g = len(times) - 1
-        for c in request.max_flights():
+        for c in flights:
             if c.start <= g < c.end and t - ref_time(times, c.start) > c.steps:
                 return False
-        return all(not (d.group > g and t > d.step) for d in request.deadlines())
+        return all(not (d.group > g and t > d.step) for d in deadlines)
 
     parent: dict[State, tuple[State, bool] | None] = {}  # state -> (previous, on ground)
 
     def seed(t0: int, s: int) -> State:
-        steps, ground = request.dwell(0)
+        steps, ground = dwell(0)
         return (t0, 0, s, ((t0, t0 + steps),), steps, ground)
 
     pending: dict[int, list[State]] = {}
     starts = [t_s] if semantics == "paper" else list(range(t_s, t_end + 1))
+    starts = [t0 for t0 in starts if claim_ok((), 0, t0)]  # group 0's deadline: the take-off
     for t0 in starts:
         for s in dict.fromkeys(request.groups[0]):
             st = seed(t0, s)
@@ -113,7 +130,7 @@ def brute_force_plan(
             i += 1
             _, g, v, times, left, _ = st
             if left == 0 and g + 1 < k and v in groups[g + 1] and claim_ok(times, g + 1, t):
-                steps, ground = request.dwell(g + 1) if g + 1 < k - 1 else (0, True)
+                steps, ground = dwell(g + 1)
                 new: State = (t, g + 1, v, (*times, (t, t + steps)), steps, ground)
                 if new not in parent:
                     parent[new] = (st, False)
