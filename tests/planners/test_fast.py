@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -14,62 +15,15 @@ from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners import utm_compute_path, validate_path
 from skylanes.planners.bruteforce import brute_force_plan
 from skylanes.planners.fast import fast_plan
-from skylanes.plans import RejectionReason
+from skylanes.plans import Plan, RejectionReason, Visit
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.schedule import schedule_table
 from skylanes.trajectory import Trajectory
 from skylanes.verify import check_plan, check_separation
-from tests.test_airspace import random_walk
 
-D = 10.0
-H = 24  # search horizon of every instance
-
-
-@st.composite
-def instances(draw, *, max_flight: bool | None = None):
-    rows, cols = draw(st.integers(2, 3)), draw(st.integers(2, 3))
-    spacing = draw(st.sampled_from([10, 15, 20]))
-    unit = build_unit_graph(load_map(f"grid:{rows}x{cols}:{spacing}"), D)
-    hover = draw(st.sampled_from(["free", "reserved"]))
-    semantics = draw(st.sampled_from(["paper", "skylanes"]))
-    seed = draw(st.integers(0, 2**32 - 1))
-    n = unit.n_vertices
-    k = draw(st.integers(2, 3))
-    groups, prev = [], set()
-    for _ in range(k):
-        g = draw(
-            st.lists(
-                st.sampled_from([v for v in range(n) if v not in prev]),
-                min_size=1,
-                max_size=3,
-                unique=True,
-            )
-        )
-        groups.append(g)
-        prev = set(g)
-    constraints = []
-    t_s = draw(st.integers(0, 4))
-    use_mf = draw(st.booleans()) if max_flight is None else max_flight
-    if use_mf:
-        a = draw(st.integers(0, k - 2))
-        constraints.append(MaxFlight(a, draw(st.integers(a + 1, k - 1)), draw(st.integers(1, 12))))
-    if draw(st.booleans()):
-        constraints.append(Deadline(draw(st.integers(1, k - 1)), t_s + draw(st.integers(2, 14))))
-    if k == 3 and draw(st.booleans()):
-        constraints.append(Dwell(1, draw(st.integers(1, 3)), ground=draw(st.booleans())))
-    request = GroupRequest(tuple(map(tuple, groups)), t_s, tuple(constraints), "x", H)
-    return unit, hover, semantics, seed, request
-
-
-def twin_airspaces(unit, hover, seed):
-    ref, fast = Airspace(unit, hover=hover), CompiledAirspace(unit, hover=hover)
-    rng = np.random.default_rng(seed)
-    for i in range(int(rng.integers(0, 14))):
-        tr = random_walk(unit, rng, int(rng.integers(0, 8)), 6)
-        assert (
-            validate_path(ref, f"bg{i}", tr).approved == validate_path(fast, f"bg{i}", tr).approved
-        )
-    return ref, fast
+from tests.planners import wide
+from tests.planners.model_brute import model_arrival
+from tests.planners.wide import D, H
 
 
 def check_answer(answer, before, request, semantics):
@@ -78,62 +32,50 @@ def check_answer(answer, before, request, semantics):
         assert check_plan(request, answer, semantics=semantics) == []
 
 
-@settings(max_examples=250, deadline=None)
-@given(instances(max_flight=False))
-def test_fast_is_exact_without_max_flight(case):
-    unit, hover, semantics, seed, request = case
-    ref, fast = twin_airspaces(unit, hover, seed)
-    before = ref.copy()
-    answer = fast_plan(fast, request, semantics=semantics)
-    brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
-    check_answer(answer, before, request, semantics)
-    assert (answer.arrival if answer.approved else None) == brute.arrival
+def _arrival(answer):
+    return answer.arrival if answer.approved else None
 
 
-@settings(max_examples=250, deadline=None)
-@given(instances(max_flight=True))
-def test_fast_is_exact_with_max_flight_by_default(case):
-    """The greedy search, searched again with Pareto labels when a clock cut too early."""
-    unit, hover, semantics, seed, request = case
-    ref, fast = twin_airspaces(unit, hover, seed)
-    before = ref.copy()
-    answer = fast_plan(fast, request, semantics=semantics)
-    brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
-    check_answer(answer, before, request, semantics)
-    assert (answer.arrival if answer.approved else None) == brute.arrival
+@settings(max_examples=300, deadline=None)
+@given(wide.instances())
+def test_fast_is_exact_on_wide_instances(inst):
+    """The default and the Pareto search give the oracle's arrival; the greedy one is sound.
+
+    The wide distribution (``tests/planners/wide.py``): groups sharing vertices with the
+    previous one (the start too), overlapping ``MaxFlight`` constraints, dwells and
+    deadlines on any group, dense background traffic, both hover policies and semantics.
+    Without ``MaxFlight`` the greedy search is exact too; under paper semantics with hover
+    ``free`` it admits whatever the paper's planner admits, no later.
+    """
+    request, semantics = inst.request, inst.semantics
+    ref, fast = inst.airspaces()
+    brute = brute_force_plan(ref, request, semantics=semantics, max_steps=H)
+    for kw in ({}, {"pareto": True}, {"exact": False}):
+        answer = fast_plan(fast, request, semantics=semantics, allocate=False, **kw)
+        check_answer(answer, ref, request, semantics)
+        if kw != {"exact": False} or not request.max_flights():
+            assert _arrival(answer) == brute.arrival, kw
+        elif answer.approved:
+            assert brute.arrival is not None
+            assert brute.arrival <= answer.arrival
+        if kw == {"exact": False} and semantics == "paper" and inst.hover == "free":
+            paper = utm_compute_path(ref.copy(), request)
+            if paper.approved:
+                assert answer.approved
+                assert answer.arrival <= paper.arrival
 
 
-@settings(max_examples=150, deadline=None)
-@given(instances(max_flight=True))
-def test_greedy_clocks_are_sound_and_beat_the_reference(case):
-    """``exact=False``: the greedy search alone, never worse than the paper's planner."""
-    unit, hover, semantics, seed, request = case
-    ref, fast = twin_airspaces(unit, hover, seed)
-    before = ref.copy()
-    answer = fast_plan(fast, request, semantics=semantics, exact=False)
-    brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
-    check_answer(answer, before, request, semantics)
-    if answer.approved:
-        assert brute.arrival is not None
-        assert brute.arrival <= answer.arrival
-    if semantics == "paper" and hover == "free":
-        paper = utm_compute_path(ref, request)
-        if paper.approved:
-            assert answer.approved
-            assert answer.arrival <= paper.arrival
-
-
-@settings(max_examples=250, deadline=None)
-@given(instances(max_flight=True))
-def test_fast_with_pareto_labels_is_exact_with_max_flight(case):
-    """Pareto labels, every later claim and take-off where a clock starts: the oracle's answer."""
-    unit, hover, semantics, seed, request = case
-    ref, fast = twin_airspaces(unit, hover, seed)
-    before = ref.copy()
-    answer = fast_plan(fast, request, semantics=semantics, pareto=True)
-    brute = brute_force_plan(before, request, semantics=semantics, max_steps=H)
-    check_answer(answer, before, request, semantics)
-    assert (answer.arrival if answer.approved else None) == brute.arrival
+@settings(max_examples=200, deadline=None)
+@given(wide.instances())
+def test_the_oracle_agrees_with_a_brute_force_from_the_model(inst):
+    """Two brute forces written apart (one from MODEL.md alone) give the same arrival."""
+    ref, _ = inst.airspaces()
+    brute = brute_force_plan(ref, inst.request, semantics=inst.semantics, max_steps=H)
+    assert brute.arrival == model_arrival(ref, inst.request, inst.semantics, H)
+    if brute.trajectory is not None:
+        assert ref.first_conflict(brute.trajectory) is None
+        plan = Plan("x", brute.trajectory, brute.visits)
+        assert check_plan(inst.request, plan, semantics=inst.semantics) == []
 
 
 def test_a_later_claim_starts_the_clock_later():
@@ -167,10 +109,10 @@ def test_a_later_claim_starts_the_clock_later():
 
 
 @settings(max_examples=60, deadline=None)
-@given(instances())
-def test_fast_admits_whatever_the_paper_admits_under_paper_semantics(case):
-    unit, _, _, seed, request = case
-    ref, fast = twin_airspaces(unit, "free", seed)
+@given(wide.instances())
+def test_fast_admits_whatever_the_paper_admits_under_paper_semantics(inst):
+    request = inst.request
+    ref, fast = dataclasses.replace(inst, hover="free").airspaces()
     paper = utm_compute_path(ref, request)
     answer = fast_plan(fast, request, semantics="paper")
     if paper.approved:
@@ -277,6 +219,117 @@ def test_a_grounded_start_claims_a_next_group_at_the_same_vertex():
     assert check_plan(tight, plan, semantics="skylanes") == []
 
 
+MODES = {"default": {}, "greedy": {"exact": False}, "pareto": {"pareto": True}}
+
+
+def _line_case(spec, hover, traffic, request, semantics):
+    """Every mode of ``fast_plan`` and the oracle on a small line: their arrivals."""
+    unit = build_unit_graph(load_map(spec), D)
+    fast, ref = CompiledAirspace(unit, hover=hover), Airspace(unit, hover=hover)
+    for i, tr in enumerate(traffic):
+        fast.allocate(f"bg{i}", tr)
+        ref.allocate(f"bg{i}", tr)
+    out = {}
+    for name, kw in MODES.items():
+        answer = fast_plan(fast, request, semantics=semantics, allocate=False, **kw)
+        check_answer(answer, ref, request, semantics)
+        out[name] = answer.arrival if answer.approved else answer.reason
+    brute = brute_force_plan(ref, request, semantics=semantics, max_steps=H)
+    out["oracle"] = brute.arrival
+    out["model"] = model_arrival(ref, request, semantics, H)
+    return out
+
+
+SAME_START = ((0,), (0,), (2,))  # group 1 at the start vertex, on the line 0 - 1 - 2
+
+
+@pytest.mark.parametrize("constraints", [(), (MaxFlight(1, 2, 10),)])
+def test_a_claim_from_the_ground_can_wait_on_the_ground(constraints):
+    """Group 1 is the start vertex, whose hover point is taken until step 3.
+
+    The drone waits on the ground, takes off by claiming group 1 at 3 and lands at 2 at 5.
+    Claiming at the first step and hovering is impossible (the hover point is taken), and
+    flying away and back lands at 7. The ``MaxFlight``, which never binds, must not make
+    the default keep 7.
+    """
+    request = GroupRequest(SAME_START, 0, constraints, "x", H)
+    out = _line_case("grid:1x3:10", "reserved", [Trajectory(0, [0, 0, 0, 0])], request, "skylanes")
+    assert out == dict.fromkeys([*MODES, "oracle", "model"], 5)
+
+
+@pytest.mark.parametrize("hover", ["free", "reserved"])
+def test_a_claim_from_the_ground_starts_the_clock_when_it_is_made(hover):
+    """Edge 0 -> 1 is taken during steps 0-2; the flight may last 2 steps from take-off.
+
+    Only a claim of group 1 at step 3, after waiting on the ground, meets the budget.
+    """
+    traffic = [Trajectory(t, [0, 1]) for t in range(3)]
+    request = GroupRequest(SAME_START, 0, (MaxFlight(0, 2, 2),), "x", H)
+    out = _line_case("grid:1x3:10", hover, traffic, request, "skylanes")
+    assert out["oracle"] == out["model"] == out["default"] == out["pareto"] == 5
+    if hover == "reserved":  # each blocked step of the hover point is its own interval
+        assert out["greedy"] == 5
+    else:  # one claim covers the later ones, which only the Pareto search tries
+        assert out["greedy"] is RejectionReason.CONSTRAINT
+
+
+def test_a_hovering_dwell_claimed_from_the_ground_waits_for_its_hover_point():
+    """A hovering dwell at group 1 (the start vertex) fits only from step 3 on."""
+    request = GroupRequest(SAME_START, 0, (Dwell(1, 2, ground=False),), "x", H)
+    out = _line_case("grid:1x3:10", "reserved", [Trajectory(0, [0, 0, 0, 0])], request, "skylanes")
+    assert out == dict.fromkeys([*MODES, "oracle", "model"], 7)  # dwell 3-5, then 2 steps
+
+
+@pytest.mark.parametrize("hover", ["free", "reserved"])
+@pytest.mark.parametrize("semantics", ["paper", "skylanes"])
+def test_a_bound_to_the_next_group_rules_only_on_legs(hover, semantics):
+    """A one-step leg to group 1 and a 10-step budget over the route to group 2.
+
+    The delivery planner's first case has this shape (``[ws, client, wf]`` with the
+    client's deadline as a ``MaxFlight`` from 0 to 1 and the battery from 0 to 2): the
+    route's last leg (3 steps) is longer than every leg budget plus one, which must not
+    make the route hopeless.
+    """
+    request = GroupRequest(
+        ((0,), (1,), (4,)), 0, (MaxFlight(0, 1, 1), MaxFlight(0, 2, 10)), "x", H
+    )
+    out = _line_case("grid:1x5:10", hover, [], request, semantics)
+    assert out == dict.fromkeys([*MODES, "oracle", "model"], 4)
+
+
+@pytest.mark.parametrize("hover", ["free", "reserved"])
+def test_a_deadline_on_the_start_group_bounds_the_take_off(hover):
+    """Another drone hovers at the start during steps 0-3; take off by step 0.
+
+    With hover ``reserved`` the drone cannot leave by then (the hover point and the edges
+    out of 0 conflict with the hoverer): no plan. With ``free`` it leaves at 0.
+    """
+    request = GroupRequest(((0,), (2,)), 0, (Deadline(0, 0),), "x", H)
+    out = _line_case("grid:1x3:10", hover, [Trajectory(0, [0] * 5)], request, "skylanes")
+    if hover == "reserved":
+        assert out["oracle"] is out["model"] is None
+        assert {out[m] for m in MODES} == {RejectionReason.CONSTRAINT}
+    else:
+        assert out == dict.fromkeys([*MODES, "oracle", "model"], 2)
+    late = Plan("x", Trajectory(3, [0, 1, 2]), (Visit(0, 0, 3, 3), Visit(1, 2, 5, 5)))
+    assert check_plan(request, late, semantics="skylanes") == [
+        "Deadline(group=0, step=0) violated: arrival 3"
+    ]
+
+
+def test_a_take_off_due_early_can_hover_until_the_way_is_free():
+    """Take off by step 1, but edge 0 -> 1 is taken during steps 0-3: hover at 0 first."""
+    request = GroupRequest(((0,), (2,)), 0, (Deadline(0, 1), Dwell(0, 1)), "x", H)
+    traffic = [Trajectory(t, [0, 1]) for t in range(4)]
+    for hover in ("free", "reserved"):
+        out = _line_case("grid:1x3:10", hover, traffic, request, "skylanes")
+        # free: ground step 0, airborne from 1, hovering 1-3, then 1 at 5 and 2 at 6;
+        # reserved: the hover point conflicts with the traffic on 0 -> 1 until step 4
+        expected = 6 if hover == "free" else RejectionReason.CONSTRAINT
+        assert out["default"] == out["pareto"] == out["greedy"] == expected
+        assert out["oracle"] == out["model"] == (6 if hover == "free" else None)
+
+
 @st.composite
 def bound_cases(draw):
     rows, cols = draw(st.integers(1, 4)), draw(st.integers(2, 4))
@@ -332,17 +385,17 @@ def test_hop_table_matches_breadth_first_search():
 
 
 @settings(max_examples=40, deadline=None)
-@given(instances())
-def test_fast_gives_the_same_plan_without_the_hop_table(case):
+@given(wide.instances())
+def test_fast_gives_the_same_plan_without_the_hop_table(inst):
     from skylanes.planners import fast as fast_module
 
-    unit, hover, semantics, seed, request = case
+    request, semantics = inst.request, inst.semantics
     answers = []
     saved = fast_module.HOP_TABLE_MAX_VERTICES
     try:
         for limit in (saved, 0):  # 0: every graph is "big", the bounds come from searches
             fast_module.HOP_TABLE_MAX_VERTICES = limit
-            _, air = twin_airspaces(unit, hover, seed)
+            _, air = inst.airspaces()
             answers.append(fast_plan(air, request, semantics=semantics))
     finally:
         fast_module.HOP_TABLE_MAX_VERTICES = saved
@@ -355,14 +408,14 @@ def test_fast_gives_the_same_plan_without_the_hop_table(case):
 
 
 @settings(max_examples=80, deadline=None)
-@given(instances())
-def test_compiled_reconstruction_matches_the_reference(case):
+@given(wide.instances())
+def test_compiled_reconstruction_matches_the_reference(inst):
     """The compiled trajectory rebuild gives what the plain Python one gives."""
     from skylanes.planners import _fast_kernel as fk
     from skylanes.planners import fast as fast_module
 
-    unit, hover, semantics, seed, request = case
-    _, air = twin_airspaces(unit, hover, seed)
+    request, semantics = inst.request, inst.semantics
+    _, air = inst.airspaces()
     seen = []
     search = fk.search
 
@@ -388,8 +441,8 @@ def test_compiled_reconstruction_matches_the_reference(case):
 
 
 @settings(max_examples=120, deadline=None)
-@given(instances(), st.sampled_from([40, 60, 200]))
-def test_plans_do_not_depend_on_the_bitmap_window(case, offset):
+@given(wide.instances(), st.sampled_from([40, 60, 200]))
+def test_plans_do_not_depend_on_the_bitmap_window(inst, offset):
     """A 64-step bitmap (growing to 256; the lists answer past it) gives the plans of one
     covering all.
 
@@ -399,12 +452,8 @@ def test_plans_do_not_depend_on_the_bitmap_window(case, offset):
     """
     from skylanes import _bitmap
 
-    unit, hover, semantics, seed, request = case
-    rng = np.random.default_rng(seed)
-    walks = [
-        random_walk(unit, rng, offset + int(rng.integers(0, 8)), 6)
-        for _ in range(int(rng.integers(0, 14)))
-    ]
+    unit, hover, semantics, request = inst.unit, inst.hover, inst.semantics, inst.request
+    walks = [Trajectory(tr.t0 + offset, tr.vertices) for tr in inst.traffic]
     moved = GroupRequest(
         request.groups,
         request.earliest_departure + offset,
