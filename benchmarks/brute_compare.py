@@ -26,12 +26,13 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from tests.planners.model_brute import model_arrival
+from tests.planners.wide import H, seeded
+
 from skylanes.planners import utm_compute_path
 from skylanes.planners.bruteforce import brute_force_plan
 from skylanes.planners.fast import fast_plan
 from skylanes.verify import check_plan
-from tests.planners.model_brute import model_arrival
-from tests.planners.wide import H, seeded
 
 MODES = {
     "fast-default": {},

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -12,7 +13,7 @@ from skylanes._blockstore import BIG
 from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.errors import InvalidRequestError
 from skylanes.graph import build_unit_graph, load_map
-from skylanes.planners import utm_compute_path, validate_path
+from skylanes.planners import utm_compute_path
 from skylanes.planners.bruteforce import brute_force_plan
 from skylanes.planners.fast import fast_plan
 from skylanes.plans import Plan, RejectionReason, Visit
@@ -20,7 +21,6 @@ from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.schedule import schedule_table
 from skylanes.trajectory import Trajectory
 from skylanes.verify import check_plan, check_separation
-
 from tests.planners import wide
 from tests.planners.model_brute import model_arrival
 from tests.planners.wide import D, H

@@ -14,16 +14,19 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 from hypothesis import strategies as st
 
 from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.graph import build_unit_graph, load_map
-from skylanes.graph.unit import UnitGraph
 from skylanes.planners import validate_path
 from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from skylanes.graph.unit import UnitGraph
 
 D = 10.0
 H = 24  # search horizon of every instance
@@ -88,10 +91,8 @@ def draw_instance(pick: Pick) -> Instance:
     groups: list[tuple[int, ...]] = []
     for _ in range(k):
         size = pick(1, 3)
-        if groups and pick(0, 2) == 0:  # share a vertex with the previous group
-            g = [groups[-1][pick(0, len(groups[-1]) - 1)]]
-        else:
-            g = []
+        share = bool(groups) and pick(0, 2) == 0  # a vertex of the previous group
+        g = [groups[-1][pick(0, len(groups[-1]) - 1)]] if share else []
         while len(g) < size:
             g.append(pick(0, n - 1))
         groups.append(tuple(dict.fromkeys(g)))
@@ -100,8 +101,7 @@ def draw_instance(pick: Pick) -> Instance:
     for _ in range(pick(0, 3)):
         a = pick(0, k - 2)
         constraints.append(MaxFlight(a, pick(a + 1, k - 1), pick(0, 14)))
-    for _ in range(pick(0, 2)):
-        constraints.append(Deadline(pick(0, k - 1), t_s + pick(0, 16)))
+    constraints.extend(Deadline(pick(0, k - 1), t_s + pick(0, 16)) for _ in range(pick(0, 2)))
     for g in range(k - 1):
         if pick(0, 2) == 0:
             ground = g == 0 or pick(0, 1) == 1
