@@ -22,8 +22,11 @@ CSR arrays and the airspace's compiled block store), in time order:
 
 Semantics: ``paper`` (take-off at ``t_s``; ``max_flight`` between arrivals) and
 ``skylanes`` (take-off may wait on the ground at the start; ``max_flight`` counts from the
-departure of its origin group, arrival plus dwell). See ``docs/fast-planner.md`` for why
-the search is exact, where it is not, and its cost.
+departure of its origin group, arrival plus dwell). Under ``skylanes`` a label still on the
+ground at the start takes off by a move or by claiming the next group at its own vertex,
+either at any later step (one label per hover interval it lands in), and no later than a
+deadline on group 0 allows (a later departure takes off then and hovers). See
+``docs/fast-planner.md`` for why the search is exact, where it is not, and its cost.
 
 Ties are broken deterministically: labels of one queue key (arrival plus bound) are taken
 last in, first out, so a label made on the key of the one just taken is taken next (a
