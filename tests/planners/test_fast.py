@@ -297,6 +297,21 @@ def test_a_bound_to_the_next_group_rules_only_on_legs(hover, semantics):
     assert out == dict.fromkeys([*MODES, "oracle", "model"], 4)
 
 
+def test_a_delivery_whose_last_leg_is_longer_than_the_client_budget():
+    """The delivery planner's first case: the client 1 step out, the final warehouse 3 on."""
+    from skylanes.delivery import DeliveryRequest, delivery_cases
+
+    delivery = DeliveryRequest(1, (0,), (4,), (), 0, 1, 10, 10, require_subset=False)
+    (case, request), *_ = delivery_cases(delivery)
+    assert case == 1
+    unit = build_unit_graph(load_map("grid:1x5:10"), D)
+    for semantics in ("paper", "skylanes"):
+        plan = fast_plan(CompiledAirspace(unit), request, semantics=semantics)
+        brute = brute_force_plan(Airspace(unit), request, semantics=semantics, max_steps=H)
+        assert plan.approved
+        assert plan.arrival == brute.arrival == 4
+
+
 @pytest.mark.parametrize("hover", ["free", "reserved"])
 def test_a_deadline_on_the_start_group_bounds_the_take_off(hover):
     """Another drone hovers at the start during steps 0-3; take off by step 0.
