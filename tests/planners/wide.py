@@ -117,9 +117,20 @@ def draw_instance(pick: Pick) -> Instance:
 
 
 @st.composite
-def instances(draw: st.DrawFn) -> Instance:
-    """Hypothesis strategy over :func:`draw_instance`."""
+def drawn(draw: st.DrawFn) -> Instance:
+    """Hypothesis strategy over :func:`draw_instance`, every choice a hypothesis draw."""
     return draw_instance(lambda lo, hi: draw(st.integers(lo, hi)))
+
+
+def instances() -> st.SearchStrategy[Instance]:
+    """Instances from seeds (the distribution of :func:`seeded`) and from hypothesis draws.
+
+    Hypothesis draws lean to small values (few walks, few constraints), which is good for
+    shrinking but rarely makes the crowded cases where planners go wrong; three examples
+    in four come from numpy seeds instead, the distribution ``brute_compare.py`` counts.
+    """
+    seeds = st.integers(0, 2**32 - 1).map(seeded)
+    return st.one_of(seeds, seeds, seeds, drawn())
 
 
 def seeded(seed: int) -> Instance:
