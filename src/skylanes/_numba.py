@@ -231,7 +231,8 @@ def _borrowed(a: A) -> A:
 
     Numba counts references to arrays with atomic instructions wherever a kernel binds an
     array to a new name, which inlined helpers do at every call: in the planner's loops
-    that was about 40% of the search. The view's count is a no-op. The caller must keep
+    those atomic instructions are a large share of the search (profile a plan with
+    ``perf`` to see them). The view's count is a no-op. The caller must keep
     ``a`` alive (an argument is, until the kernel returns) and must not let the view
     escape the kernel. Without the JIT, :func:`_borrowed_py` stands in for it.
     """
