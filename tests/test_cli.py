@@ -323,12 +323,12 @@ def test_route_map_names_planner_duration_hover_and_semantics(tmp_path):
     import matplotlib as mpl
 
     from skylanes.graph import open_flight_graph
-    from skylanes.sim import WorkloadConfig, generate_requests, simulate
+    from skylanes.sim import PlannerOptions, WorkloadConfig, generate_requests, simulate
     from skylanes.viz import plot_routes
 
     unit = open_flight_graph("grid:4x4:20")
     stream = generate_requests(unit, WorkloadConfig(rate=0.5, duration=20, seed=1))
-    result = simulate(unit, stream, hover="free", semantics="skylanes")
+    result = simulate(unit, stream, PlannerOptions(hover="free", semantics="skylanes"))
     with mpl.rc_context({"svg.fonttype": "none"}):
         path = plot_routes(unit, result, tmp_path / "r.svg", duration_s=20)
     text = _svg_text(path)

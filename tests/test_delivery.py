@@ -205,13 +205,15 @@ def test_delivery_simulation_cli_and_replay(tmp_path, capsys):
 
 
 def test_delay_to_client_uses_the_client_visit_even_when_the_client_is_a_charger(tmp_path):
-    from skylanes.sim import StreamRequest, read_requests, simulate, write_requests
+    from skylanes.sim import PlannerOptions, StreamRequest, read_requests, simulate, write_requests
 
     unit = line(28)
     # the client's vertex (14) is also a charger: the delay to the client must be measured
     # at the client's own visit, not at the first visit of that vertex
     req = DeliveryRequest(14, (0,), (0, 28), (7, 14, 21), 0, 200, 400, H, CHARGE, "d")
-    res = simulate(unit, [StreamRequest(0, 0.0, req)], planner="fast", semantics="skylanes")
+    res = simulate(
+        unit, [StreamRequest(0, 0.0, req)], PlannerOptions(planner="fast", semantics="skylanes")
+    )
     row = res.records.iloc[0]
     assert row["admitted"]
     visits = res.visits["d"]

@@ -517,7 +517,7 @@ def _summary_table(summary: dict[str, object]) -> str:
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from skylanes.graph import UnitGraph
-    from skylanes.sim import simulate
+    from skylanes.sim import PlannerOptions, simulate
     from skylanes.sim.outputs import write_run
 
     unit, seconds = _load_unit(args.map, args.d, crop=args.crop)
@@ -530,12 +530,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     result = simulate(
         unit,
         stream,  # type: ignore[arg-type]
-        planner=planner,
-        hover=args.hover,
-        semantics=args.semantics,
+        PlannerOptions(
+            planner=planner,
+            hover=args.hover,
+            semantics=args.semantics,
+            clocks=args.clocks,
+            workers=args.workers,
+        ),
         progress=_Progress("simulate"),
-        workers=args.workers,
-        clocks=args.clocks,
     )
     logger.info("simulated in %.1f s", result.wall_seconds)
     extra = {"map": unit.source, "d": unit.d, "seed": args.seed, "workers": args.workers}
@@ -566,7 +568,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     import numpy as np
 
     from skylanes.graph import UnitGraph
-    from skylanes.sim import simulate
+    from skylanes.sim import PlannerOptions, simulate
 
     unit, _ = _load_unit(args.map, args.d, crop=args.crop)
     assert isinstance(unit, UnitGraph)
@@ -577,11 +579,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         result = simulate(
             unit,
             stream,  # type: ignore[arg-type]
-            planner=name,
-            hover=args.hover,
-            semantics="paper",
+            PlannerOptions(
+                planner=name,
+                hover=args.hover,
+                semantics="paper",
+                clocks=args.clocks if name == "fast" else "greedy",
+            ),
             progress=_Progress(f"bench {name}"),
-            clocks=args.clocks if name == "fast" else "greedy",
         )
         s = result.summary()
         legs = result.records["groups"].to_numpy() - 1
@@ -613,7 +617,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from skylanes.graph import DEFAULT_MAP, UnitGraph, graph_stats
-    from skylanes.sim import WorkloadConfig, generate_requests, simulate
+    from skylanes.sim import PlannerOptions, WorkloadConfig, generate_requests, simulate
     from skylanes.sim.outputs import write_run
     from skylanes.viz import plot_routes
 
@@ -634,9 +638,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     result = simulate(
         unit,
         stream,
-        planner="fast",
-        hover=args.hover,
-        semantics=args.semantics,
+        PlannerOptions(planner="fast", hover=args.hover, semantics=args.semantics),
         progress=_Progress("demo"),
     )
     summary, paths = write_run(unit, stream, result, args.out, extra={"map": unit.source})

@@ -12,7 +12,7 @@ from skylanes.planners.fast import fast_plan
 from skylanes.plans import RejectionReason
 from skylanes.requests import GroupRequest, MaxFlight
 from skylanes.schedule import schedule_table
-from skylanes.sim import WorkloadConfig, generate_requests, simulate
+from skylanes.sim import PlannerOptions, WorkloadConfig, generate_requests, simulate
 from skylanes.trajectory import Trajectory
 from skylanes.verify import check_plan, check_separation
 
@@ -71,10 +71,10 @@ def test_baseline_traffic_keeps_separation_and_delivers():
     stream = generate_requests(
         unit, WorkloadConfig(rate=1, duration=200, groups=3, group_size=2, leg_limit=40, seed=5)
     )
-    res = simulate(unit, stream, planner="baseline", hover="reserved")
+    res = simulate(unit, stream, PlannerOptions(planner="baseline", hover="reserved"))
     assert res.summary()["admitted"] > 20
     assert check_separation(schedule_table(unit, res.trajectories), d=D).violations == 0
-    fast = simulate(unit, stream, planner="fast", hover="reserved")
+    fast = simulate(unit, stream, PlannerOptions(planner="fast", hover="reserved"))
     assert fast.summary()["admitted"] >= res.summary()["admitted"]
     air = Airspace(unit)
     r = plan_delivery(

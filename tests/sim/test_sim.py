@@ -19,6 +19,7 @@ from skylanes.graph.hops import hop_ball
 from skylanes.requests import GroupRequest, MaxFlight
 from skylanes.schedule import schedule_table
 from skylanes.sim import (
+    PlannerOptions,
     StreamRequest,
     WorkloadConfig,
     generate_requests,
@@ -71,7 +72,7 @@ def test_generator_gives_the_same_stream_with_and_without_the_hop_table(monkeypa
 def test_every_generated_request_is_admitted_alone():
     cfg = WorkloadConfig(rate=0.5, duration=80, groups=3, group_size=2, leg_limit=15, seed=3)
     for r in generate_requests(UNIT, cfg):
-        res = simulate(UNIT, [r], planner="fast", hover="reserved")
+        res = simulate(UNIT, [r], PlannerOptions(planner="fast", hover="reserved"))
         assert bool(res.records["admitted"].iloc[0]), r.request
 
 
@@ -97,7 +98,7 @@ def test_runner_bookkeeping_on_a_hand_checked_stream():
         StreamRequest(1, 0.7, GroupRequest(((0,), (3,)), 1, operation_id="b")),
         StreamRequest(2, 0.9, GroupRequest(((0,), (3,)), 1, (MaxFlight(0, 1, 3),), "c")),
     ]
-    res = simulate(unit, stream, planner="fast", hover="free", semantics="paper")
+    res = simulate(unit, stream, PlannerOptions(planner="fast", hover="free", semantics="paper"))
     rec = res.records.set_index("operation_id")
     # a flies 1..4; b must hover one step (lands at 5); c would too but may not (3 steps)
     assert rec.loc["a", "landing"] == 4 and rec.loc["a", "take_off"] == 1
@@ -108,12 +109,14 @@ def test_runner_bookkeeping_on_a_hand_checked_stream():
     assert s["admission_ratio"] == pytest.approx(2 / 3, abs=1e-6)
     assert s["mean_tour_delay_s"] == pytest.approx(((4 - 0.5) + (5 - 0.7)) / 2)
     assert s["peak_in_flight"] == 2
-    paper = simulate(unit, stream, planner="paper", hover="free", semantics="paper")
+    paper = simulate(
+        unit, stream, PlannerOptions(planner="paper", hover="free", semantics="paper")
+    )
     assert paper.records["admitted"].tolist() == res.records["admitted"].tolist()
     with pytest.raises(ParameterError, match="paper's semantics"):
-        simulate(unit, stream, planner="paper", semantics="skylanes")
+        simulate(unit, stream, PlannerOptions(planner="paper", semantics="skylanes"))
     with pytest.raises(ParameterError, match="unknown planner"):
-        simulate(unit, stream, planner="magic")
+        simulate(unit, stream, PlannerOptions(planner="magic"))
 
 
 def test_simulate_cli_end_to_end(tmp_path, capsys):
@@ -309,7 +312,11 @@ def test_parallel_rounds_answer_every_request_on_what_came_before(hover, semanti
 
     monkeypatch.setattr(runner, "fast_plan", counted)
     runs = [
-        simulate(unit, stream, planner="fast", hover=hover, semantics=semantics, workers=2)
+        simulate(
+            unit,
+            stream,
+            PlannerOptions(planner="fast", hover=hover, semantics=semantics, workers=2),
+        )
         for _ in range(2)
     ]
     assert len(attempts) > 2 * 160  # some plans met one committed before them: planned again
@@ -336,9 +343,9 @@ def test_parallel_rounds_answer_every_request_on_what_came_before(hover, semanti
     if hover == "reserved":
         assert report.violations == 0
     with pytest.raises(ParameterError, match="fast planner"):
-        simulate(unit, stream[:3], planner="paper", workers=2)
+        simulate(unit, stream[:3], PlannerOptions(planner="paper", workers=2))
     with pytest.raises(ParameterError, match="positive integer"):
-        simulate(unit, stream[:3], workers=0)
+        simulate(unit, stream[:3], PlannerOptions(workers=0))
 
 
 @pytest.mark.nojit
@@ -367,7 +374,7 @@ def test_compacting_the_pool_now_and_then_changes_no_answer(monkeypatch, workers
     stream = generate_requests(UNIT, WorkloadConfig(rate=2.0, duration=60, groups=3, seed=4))
     kept = {"hover": "reserved", "semantics": "paper", "workers": workers}
     monkeypatch.setattr(runner, "SHRINK_EVERY", 10**9)
-    plain = simulate(UNIT, stream, **kept)
+    plain = simulate(UNIT, stream, PlannerOptions(**kept))
     shrinks = []
     real = runner._Tidy.__call__
 
@@ -378,7 +385,7 @@ def test_compacting_the_pool_now_and_then_changes_no_answer(monkeypatch, workers
 
     monkeypatch.setattr(runner, "SHRINK_EVERY", 3)
     monkeypatch.setattr(runner._Tidy, "__call__", counted)
-    tidied = simulate(UNIT, stream, **kept)
+    tidied = simulate(UNIT, stream, PlannerOptions(**kept))
     assert len(shrinks) >= 10
     cols = ["request_id", "admitted", "reason", "take_off", "landing"]
     pd.testing.assert_frame_equal(plain.records[cols], tidied.records[cols])
@@ -403,7 +410,7 @@ def test_the_clocks_reach_every_plan_of_the_run(monkeypatch, workers, clocks):
     monkeypatch.setattr(runner, "fast_plan", spy)
     stream = generate_requests(UNIT, WorkloadConfig(rate=1.0, duration=40, groups=3, seed=2))
     given = {} if clocks == "greedy" else {"clocks": clocks}
-    result = simulate(UNIT, stream, hover="reserved", workers=workers, **given)
+    result = simulate(UNIT, stream, PlannerOptions(hover="reserved", workers=workers, **given))
     assert modes and all(m == clocks for m in modes)
     assert result.settings.get("clocks", "greedy") == clocks
     assert verify_result(UNIT, result)["violations"] == 0

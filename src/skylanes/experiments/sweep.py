@@ -97,7 +97,7 @@ def _warm_up(unit: UnitGraph) -> None:
     Loading the compiled kernels (numba's cache) is then paid here and not inside the first
     run's planning times.
     """
-    from skylanes.sim import WorkloadConfig, generate_requests, simulate
+    from skylanes.sim import PlannerOptions, WorkloadConfig, generate_requests, simulate
 
     stream = generate_requests(
         unit, WorkloadConfig(rate=1.0, duration=3.0, groups=2, group_size=2, leg_limit=20)
@@ -107,7 +107,8 @@ def _warm_up(unit: UnitGraph) -> None:
     for planner in ("fast", "baseline"):
         for sem in semantics:
             for hover in hovers:
-                simulate(unit, stream, planner=planner, hover=hover, semantics=sem)
+                options = PlannerOptions(planner=planner, hover=hover, semantics=sem)
+                simulate(unit, stream, options)
 
 
 def worker_graph(path: str) -> UnitGraph:
@@ -204,7 +205,7 @@ def execute_run(spec: RunSpec, graph_path: str, identity: dict[str, Any]) -> dic
     """
     import numpy as np
 
-    from skylanes.sim import simulate
+    from skylanes.sim import PlannerOptions, simulate
     from skylanes.sim.outputs import verify_result
 
     t0 = time.perf_counter()
@@ -216,9 +217,11 @@ def execute_run(spec: RunSpec, graph_path: str, identity: dict[str, Any]) -> dic
     result = simulate(
         unit,
         stream,
-        planner=planner,
-        hover=p["hover"],  # type: ignore[arg-type]
-        semantics=p["semantics"],  # type: ignore[arg-type]
+        PlannerOptions(
+            planner=planner,
+            hover=p["hover"],  # type: ignore[arg-type]
+            semantics=p["semantics"],  # type: ignore[arg-type]
+        ),
     )
     summary = result.summary()
     check = verify_result(unit, result)

@@ -15,6 +15,7 @@ Like the other planners it only reads the airspace, unless asked to allocate the
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -95,9 +96,27 @@ def baseline_plan(
     return answer
 
 
-def _schedule(  # noqa: PLR0911 - one exit per reason a schedule fails
-    airspace: Airspace, request: GroupRequest, semantics: Semantics
-) -> Plan | Rejection:
+Failure = tuple[RejectionReason, str]
+"""Why a schedule fails: the rejection's reason and message."""
+
+
+@dataclass
+class _Flight:
+    """The trajectory being scheduled: vertices, ground flags, visits, and the current step."""
+
+    t: int
+    verts: list[int] = field(default_factory=list)
+    ground: list[bool] = field(default_factory=list)
+    visits: list[Visit] = field(default_factory=list)
+
+    def step(self, v: int, *, ground: bool) -> None:
+        """Spend the current step going to (or staying at) ``v``."""
+        self.verts.append(v)
+        self.ground.append(ground)
+        self.t += 1
+
+
+def _schedule(airspace: Airspace, request: GroupRequest, semantics: Semantics) -> Plan | Rejection:
     """The baseline's plan of ``request``; the airspace is not changed."""
     unit = airspace.unit
     request.check_vertices(unit)
@@ -105,73 +124,108 @@ def _schedule(  # noqa: PLR0911 - one exit per reason a schedule fails
     op, k = request.operation_id, request.n_groups
     t_s = request.earliest_departure
     horizon = t_s + (request.horizon if request.horizon is not None else 10 * MAX_WAIT)
-    hover_res = unit.n_edges
-    verts: list[int] = []
-    ground: list[bool] = []
-    visits: list[Visit] = []
+    flight = _Flight(t=t_s)
     cur_sources = list(dict.fromkeys(request.groups[0]))
-    t = t_s
     for g in range(k - 1):
         leg = _shortest_leg(unit, cur_sources, set(request.groups[g + 1]))
         if leg is None:
             return Rejection(op, RejectionReason.NO_PATH, f"group {g + 1} is out of reach")
-        if g == 0:
-            s0, _ = request.dwell(0)
-            t0 = t_s
-            if semantics == "skylanes" and len(leg) > 1:  # wait on the ground, then go
-                e = unit.find_edge(leg[0], leg[1])
-                take_off = t_s + s0
-                while not airspace.available(e, take_off) and take_off < horizon:
-                    take_off += 1
-                if take_off >= horizon:
-                    return Rejection(op, RejectionReason.HORIZON, "no take-off within the horizon")
-                t0 = take_off - s0
-            verts = [leg[0]] * (s0 + 1)
-            ground = [True] * s0
-            visits = [Visit(0, leg[0], t0, t0 + s0)]
-            problem = _check(request, visits, semantics)  # a deadline on the take-off
-            if problem:
-                return Rejection(op, RejectionReason.CONSTRAINT, problem)
-            t = t0 + s0
-        for v_next in leg[1:]:
-            v = verts[-1]
-            e = unit.find_edge(v, v_next)
-            waited = 0
-            while not airspace.available(e, t):
-                if waited >= MAX_WAIT or t >= horizon:
-                    return Rejection(op, RejectionReason.HORIZON, "waited too long for an edge")
-                if not airspace.available(hover_res + v, t):
-                    return Rejection(
-                        op, RejectionReason.CONFLICT, f"cannot hover at {v} during step {t}"
-                    )
-                verts.append(v)
-                ground.append(False)
-                t += 1
-                waited += 1
-            verts.append(v_next)
-            ground.append(False)
-            t += 1
-        arrival = t
-        steps, gr = request.dwell(g + 1) if g + 1 < k - 1 else (0, True)
-        visits.append(Visit(g + 1, leg[-1], arrival, arrival + steps))
-        if request.horizon is not None and arrival > t_s + request.horizon:
-            return Rejection(op, RejectionReason.HORIZON, f"group {g + 1} beyond the horizon")
-        problem = _check(request, visits, semantics)
-        if problem:
-            return Rejection(op, RejectionReason.CONSTRAINT, problem)
-        for _ in range(steps):
-            if not gr and not airspace.available(hover_res + leg[-1], t):
-                return Rejection(op, RejectionReason.CONFLICT, f"cannot hover at {leg[-1]}")
-            verts.append(leg[-1])
-            ground.append(gr)
-            t += 1
+        failure = (
+            _take_off(airspace, request, leg, flight, semantics=semantics, horizon=horizon)
+            if g == 0
+            else None
+        )
+        failure = failure or _fly(airspace, leg, flight, horizon=horizon)
+        failure = failure or _arrive(airspace, request, flight, leg[-1], semantics=semantics)
+        if failure is not None:
+            return Rejection(op, *failure)
         cur_sources = [leg[-1]]
-    t0 = visits[0].arrival
-    trajectory = Trajectory(t0, np.array(verts, dtype=np.int64), ground=ground)
+    t0 = flight.visits[0].arrival
+    trajectory = Trajectory(t0, np.array(flight.verts, dtype=np.int64), ground=flight.ground)
     conflict = airspace.first_conflict(trajectory)
     if conflict is not None:  # pragma: no cover - each step was checked as it was taken
         return Rejection(op, RejectionReason.CONFLICT, conflict.describe(), conflict)
-    return Plan(op, trajectory, tuple(visits))
+    return Plan(op, trajectory, tuple(flight.visits))
+
+
+def _take_off(
+    airspace: Airspace,
+    request: GroupRequest,
+    leg: list[int],
+    flight: _Flight,
+    *,
+    semantics: Semantics,
+    horizon: int,
+) -> Failure | None:
+    """Group 0: its dwell on the ground, then the take-off along ``leg``.
+
+    Under ``skylanes`` semantics the drone waits on the ground until the first edge is
+    available; under ``paper`` semantics it takes off at ``t_s`` (plus the dwell).
+    """
+    s0, _ = request.dwell(0)
+    t_s = request.earliest_departure
+    t0 = t_s
+    if semantics == "skylanes" and len(leg) > 1:  # wait on the ground, then go
+        e = airspace.unit.find_edge(leg[0], leg[1])
+        take_off = t_s + s0
+        while not airspace.available(e, take_off) and take_off < horizon:
+            take_off += 1
+        if take_off >= horizon:
+            return RejectionReason.HORIZON, "no take-off within the horizon"
+        t0 = take_off - s0
+    flight.verts = [leg[0]] * (s0 + 1)
+    flight.ground = [True] * s0
+    flight.visits = [Visit(0, leg[0], t0, t0 + s0)]
+    problem = _check(request, flight.visits, semantics)  # a deadline on the take-off
+    if problem:
+        return RejectionReason.CONSTRAINT, problem
+    flight.t = t0 + s0
+    return None
+
+
+def _fly(airspace: Airspace, leg: list[int], flight: _Flight, *, horizon: int) -> Failure | None:
+    """Follow ``leg``, hovering in place while the next edge is not available."""
+    unit = airspace.unit
+    hover_res = unit.n_edges
+    for v_next in leg[1:]:
+        v = flight.verts[-1]
+        e = unit.find_edge(v, v_next)
+        waited = 0
+        while not airspace.available(e, flight.t):
+            if waited >= MAX_WAIT or flight.t >= horizon:
+                return RejectionReason.HORIZON, "waited too long for an edge"
+            if not airspace.available(hover_res + v, flight.t):
+                return RejectionReason.CONFLICT, f"cannot hover at {v} during step {flight.t}"
+            flight.step(v, ground=False)
+            waited += 1
+        flight.step(v_next, ground=False)
+    return None
+
+
+def _arrive(
+    airspace: Airspace,
+    request: GroupRequest,
+    flight: _Flight,
+    vertex: int,
+    *,
+    semantics: Semantics,
+) -> Failure | None:
+    """The visit of the next group at ``vertex``: its constraints, then its dwell."""
+    b = len(flight.visits)
+    arrival = flight.t
+    steps, gr = request.dwell(b) if b < request.n_groups - 1 else (0, True)
+    flight.visits.append(Visit(b, vertex, arrival, arrival + steps))
+    if request.horizon is not None and arrival > request.earliest_departure + request.horizon:
+        return RejectionReason.HORIZON, f"group {b} beyond the horizon"
+    problem = _check(request, flight.visits, semantics)
+    if problem:
+        return RejectionReason.CONSTRAINT, problem
+    hover = airspace.unit.n_edges + vertex
+    for _ in range(steps):
+        if not gr and not airspace.available(hover, flight.t):
+            return RejectionReason.CONFLICT, f"cannot hover at {vertex}"
+        flight.step(vertex, ground=gr)
+    return None
 
 
 def _check(request: GroupRequest, visits: list[Visit], semantics: Semantics) -> str | None:

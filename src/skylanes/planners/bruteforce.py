@@ -66,100 +66,158 @@ def brute_force_plan(
     max_steps
         Search horizon from ``t_s`` when the request's own bounds are longer.
     """
-    unit = airspace.unit
-    request.check_vertices(unit)
-    k = request.n_groups
-    groups = [set(g) for g in request.groups]
+    request.check_vertices(airspace.unit)
+    rules = _Rules.of(airspace, request, semantics)
     t_s = request.earliest_departure
     t_end = t_s + max_steps
     if request.horizon is not None:
         t_end = min(t_end, t_s + request.horizon)
-    n_e = unit.n_edges
-    flights = [c for c in request.constraints if isinstance(c, MaxFlight)]
-    deadlines = [c for c in request.constraints if isinstance(c, Deadline)]
-    dwells = [c for c in request.constraints if isinstance(c, Dwell)]
-
-    def dwell(g: int) -> tuple[int, bool]:
-        """Steps and whether on the ground at group ``g`` (several dwells add up)."""
-        if g == k - 1:
-            return 0, True
-        mine = [c for c in dwells if c.group == g]
-        return sum(c.steps for c in mine), all(c.ground for c in mine)
-
-    def hover_ok(v: int, t: int) -> bool:
-        return airspace.available(n_e + v, t)
-
-    def ref_time(times: Times, g: int) -> int:
-        return times[g][1] if semantics == "skylanes" else times[g][0]
-
-    def claim_ok(times: Times, g: int, t: int) -> bool:
-        for c in flights:
-            if c.end == g and t - ref_time(times, c.start) > c.steps:
-                return False
-        return all(not (d.group == g and t > d.step) for d in deadlines)
-
-    def alive(times: Times, t: int) -> bool:
-        """No constraint towards a later group is already missed at ``t``."""
-        g = len(times) - 1
-        for c in flights:
-            if c.start <= g < c.end and t - ref_time(times, c.start) > c.steps:
-                return False
-        return all(not (d.group > g and t > d.step) for d in deadlines)
-
     parent: dict[State, tuple[State, bool] | None] = {}  # state -> (previous, on ground)
-
-    def seed(t0: int, s: int) -> State:
-        steps, ground = dwell(0)
-        return (t0, 0, s, ((t0, t0 + steps),), steps, ground)
-
-    pending: dict[int, list[State]] = {}
-    starts = [t_s] if semantics == "paper" else list(range(t_s, t_end + 1))
-    starts = [t0 for t0 in starts if claim_ok((), 0, t0)]  # group 0's deadline: the take-off
-    for t0 in starts:
-        for s in dict.fromkeys(request.groups[0]):
-            st = seed(t0, s)
-            parent[st] = None
-            pending.setdefault(t0, []).append(st)
-
+    pending = _seeds(rules, request, parent, t_end)
     goal: State | None = None
     for t in range(t_s, t_end + 1):
         frontier = pending.pop(t, [])
-        i = 0
-        while i < len(frontier) and goal is None:  # claims happen within the step
-            st = frontier[i]
-            i += 1
-            _, g, v, times, left, _ = st
-            if left == 0 and g + 1 < k and v in groups[g + 1] and claim_ok(times, g + 1, t):
-                steps, ground = dwell(g + 1)
-                new: State = (t, g + 1, v, (*times, (t, t + steps)), steps, ground)
-                if new not in parent:
-                    parent[new] = (st, False)
-                    if g + 1 == k - 1:
-                        goal = new
-                    else:
-                        frontier.append(new)
+        goal = _claims(rules, parent, frontier, t)
         if goal is not None or t == t_end:
             break
         nxt = pending.setdefault(t + 1, [])
         for st in frontier:
-            _, g, v, times, left, ground = st
-            if g == k - 1:
-                continue
-            if left > 0:  # dwelling: stay, on the ground or hovering
-                if ground or hover_ok(v, t):
-                    _push(parent, nxt, (t + 1, g, v, times, left - 1, ground), st, ground=ground)
-                continue
-            if not alive(times, t + 1):
-                continue
-            if hover_ok(v, t):
-                _push(parent, nxt, (t + 1, g, v, times, 0, False), st, ground=False)
-            for e in unit.out_edges(v).tolist():
-                if airspace.available(e, t):
-                    u = int(unit.edge_dst[e])
-                    _push(parent, nxt, (t + 1, g, u, times, 0, False), st, ground=False)
+            _successors(rules, parent, nxt, st, t)
     if goal is None:
         return BruteForceResult(None, None)
     return _witness(parent, goal)
+
+
+@dataclass(frozen=True)
+class _Rules:
+    """The request's constraints, read from ``request.constraints``, on one airspace."""
+
+    airspace: Airspace
+    semantics: Semantics
+    k: int
+    groups: list[set[int]]
+    flights: list[MaxFlight]
+    deadlines: list[Deadline]
+    dwells: list[Dwell]
+
+    @classmethod
+    def of(cls, airspace: Airspace, request: GroupRequest, semantics: Semantics) -> _Rules:
+        """The rules of ``request`` on ``airspace`` under ``semantics``."""
+        cs = request.constraints
+        return cls(
+            airspace=airspace,
+            semantics=semantics,
+            k=request.n_groups,
+            groups=[set(g) for g in request.groups],
+            flights=[c for c in cs if isinstance(c, MaxFlight)],
+            deadlines=[c for c in cs if isinstance(c, Deadline)],
+            dwells=[c for c in cs if isinstance(c, Dwell)],
+        )
+
+    def dwell(self, g: int) -> tuple[int, bool]:
+        """Steps and whether on the ground at group ``g`` (several dwells add up)."""
+        if g == self.k - 1:
+            return 0, True
+        mine = [c for c in self.dwells if c.group == g]
+        return sum(c.steps for c in mine), all(c.ground for c in mine)
+
+    def hover_ok(self, v: int, t: int) -> bool:
+        """Whether the drone may hover at ``v`` during step ``t``."""
+        return self.airspace.available(self.airspace.unit.n_edges + v, t)
+
+    def ref_time(self, times: Times, g: int) -> int:
+        """The time a ``max_flight`` clock of group ``g`` starts at."""
+        return times[g][1] if self.semantics == "skylanes" else times[g][0]
+
+    def claim_ok(self, times: Times, g: int, t: int) -> bool:
+        """Whether group ``g`` may be claimed at ``t``: its constraints that end there."""
+        for c in self.flights:
+            if c.end == g and t - self.ref_time(times, c.start) > c.steps:
+                return False
+        return all(not (d.group == g and t > d.step) for d in self.deadlines)
+
+    def alive(self, times: Times, t: int) -> bool:
+        """No constraint towards a later group is already missed at ``t``."""
+        g = len(times) - 1
+        for c in self.flights:
+            if c.start <= g < c.end and t - self.ref_time(times, c.start) > c.steps:
+                return False
+        return all(not (d.group > g and t > d.step) for d in self.deadlines)
+
+    def seed(self, t0: int, s: int) -> State:
+        """Group 0 claimed at ``s`` at ``t0``, its dwell ahead."""
+        steps, ground = self.dwell(0)
+        return (t0, 0, s, ((t0, t0 + steps),), steps, ground)
+
+
+def _seeds(
+    rules: _Rules,
+    request: GroupRequest,
+    parent: dict[State, tuple[State, bool] | None],
+    t_end: int,
+) -> dict[int, list[State]]:
+    """The start states by step: at ``t_s``, or any step up to ``t_end`` (``skylanes``)."""
+    t_s = request.earliest_departure
+    pending: dict[int, list[State]] = {}
+    starts = [t_s] if rules.semantics == "paper" else list(range(t_s, t_end + 1))
+    starts = [t0 for t0 in starts if rules.claim_ok((), 0, t0)]  # group 0's deadline: take-off
+    for t0 in starts:
+        for s in dict.fromkeys(request.groups[0]):
+            st = rules.seed(t0, s)
+            parent[st] = None
+            pending.setdefault(t0, []).append(st)
+    return pending
+
+
+def _claims(
+    rules: _Rules,
+    parent: dict[State, tuple[State, bool] | None],
+    frontier: list[State],
+    t: int,
+) -> State | None:
+    """Add to ``frontier`` the claims made at ``t``; the goal state if the last is claimed."""
+    i = 0
+    while i < len(frontier):  # claims happen within the step
+        st = frontier[i]
+        i += 1
+        _, g, v, times, left, _ = st
+        if left == 0 and g + 1 < rules.k and v in rules.groups[g + 1]:
+            if not rules.claim_ok(times, g + 1, t):
+                continue
+            steps, ground = rules.dwell(g + 1)
+            new: State = (t, g + 1, v, (*times, (t, t + steps)), steps, ground)
+            if new not in parent:
+                parent[new] = (st, False)
+                if g + 1 == rules.k - 1:
+                    return new
+                frontier.append(new)
+    return None
+
+
+def _successors(
+    rules: _Rules,
+    parent: dict[State, tuple[State, bool] | None],
+    nxt: list[State],
+    st: State,
+    t: int,
+) -> None:
+    """Add to ``nxt`` the states at ``t + 1`` that follow ``st``: dwell, hover or move."""
+    _, g, v, times, left, ground = st
+    if g == rules.k - 1:
+        return
+    if left > 0:  # dwelling: stay, on the ground or hovering
+        if ground or rules.hover_ok(v, t):
+            _push(parent, nxt, (t + 1, g, v, times, left - 1, ground), st, ground=ground)
+        return
+    if not rules.alive(times, t + 1):
+        return
+    if rules.hover_ok(v, t):
+        _push(parent, nxt, (t + 1, g, v, times, 0, False), st, ground=False)
+    unit = rules.airspace.unit
+    for e in unit.out_edges(v).tolist():
+        if rules.airspace.available(e, t):
+            u = int(unit.edge_dst[e])
+            _push(parent, nxt, (t + 1, g, u, times, 0, False), st, ground=False)
 
 
 def _push(

@@ -150,6 +150,7 @@ def CHECK_TIME_CONSTRAINTS(  # noqa: N802
     b: int,
     arrival: float,
     source: WGElement,
+    *,
     request: GroupRequest,
     airspace: Airspace,
 ) -> bool:
@@ -292,8 +293,7 @@ def _compute_path(
     airspace: Airspace, request: GroupRequest, default_interval: int
 ) -> Plan | Rejection:
     """Algorithm 2 without its line 29: the plan, the airspace unchanged."""
-    unit = airspace.unit
-    request.check_vertices(unit)
+    request.check_vertices(airspace.unit)
     request.check_departure(airspace.now)
     op = request.operation_id
     k = request.n_groups  # line 1
@@ -308,74 +308,149 @@ def _compute_path(
             return Rejection(
                 op, RejectionReason.CONSTRAINT, f"the constraints leave no time for leg {i}"
             )
-        color: dict[int, str] = {}  # lines 7-11: absent means white, pi NIL, time infinity
-        pi: dict[int, int | None] = {}
-        time: dict[int, float] = {}
-        origin: dict[int, WGElement] = {}
-        Q: list[tuple[float, int, int]] = []  # line 12  # noqa: N806
-        in_q: set[tuple[float, int]] = set()
-        counter = itertools.count()  # FIFO among equal times (reading 9)
-
-        def enqueue(
-            t: float,
-            v: int,
-            q: list[tuple[float, int, int]] = Q,
-            seq: itertools.count[int] = counter,
-            members: set[tuple[float, int]] = in_q,
-        ) -> None:
-            heapq.heappush(q, (t, next(seq), v))
-            members.add((t, v))
-
-        for e in sources:  # lines 13-18
-            v = e.vertex
-            if v in color and time[v] <= e.departure:
-                continue
-            color[v], pi[v], time[v], origin[v] = "gray", None, e.departure, e
-            enqueue(e.departure, v)
-        targets = {e.vertex for e in WG[i + 1]}
-        last_leg = i == k - 2
-        stopped_by_time = False
-        while Q and not REACHED_ALL_GROUP_VERTICES(WG, i + 1, color):  # line 19 (reading 1)
-            t, _, v = heapq.heappop(Q)  # line 20
-            in_q.discard((t, v))
-            if t + 1 > t_s + t_max:  # line 19's time bound (reading 4)
-                stopped_by_time = True
-                break
-            for e_id in unit.out_edges(v).tolist():  # line 21
-                u = int(unit.edge_dst[e_id])
-                if u in color:  # line 22
-                    continue
-                if airspace.available(e_id, int(t)):  # line 23
-                    color[u], pi[u], time[u] = "gray", v, t + 1  # lines 24-26
-                    origin[u] = origin[v]
-                    if last_leg and u in targets:  # line 27
-                        element = next(x for x in WG[k - 1] if x.vertex == u)
-                        if CHECK_TIME_CONSTRAINTS(
-                            element, k - 1, t + 1, origin[u], request, airspace
-                        ):
-                            ASSIGN_PATH(element, origin[u], _leg_path(u, pi, time))  # line 28
-                            trajectory, visits = _trajectory(element, k)
-                            # line 29, PRUNE_GRAPH: utm_compute_path(allocate=True)
-                            return Plan(op, trajectory, visits)  # line 30
-                    enqueue(t + 1, u)  # line 32
-                elif (t + 1, v) not in in_q and _can_wait(airspace, v, int(t)):  # line 36
-                    enqueue(t + 1, v)
-        reached = [e for e in WG[i + 1] if e.vertex in color and pi[e.vertex] is not None]
-        if not last_leg:
-            for element in WG[i + 1]:  # lines 40-44
-                u = element.vertex
-                if u in color and CHECK_TIME_CONSTRAINTS(
-                    element, i + 1, time[u], origin[u], request, airspace
-                ):
-                    ASSIGN_PATH(element, origin[u], _leg_path(u, pi, time))
+        leg = _Leg(
+            i=i,
+            t_s=t_s,
+            t_max=t_max,
+            from_constraints=from_constraints,
+            last=i == k - 2,
+            group=WG[i + 1],
+        )
+        search = _LegSearch(airspace, request, leg)  # lines 7-12
+        search.seed(sources)  # lines 13-18
+        plan = search.run(WG)  # lines 19-36, with lines 27-30 on the last leg
+        if plan is not None:
+            return plan
+        if not leg.last:
+            search.assign_reached()  # lines 40-44
             if any(e.wgTime < INF for e in WG[i + 1]):
                 continue
+        return search.rejection()
+    return Rejection(  # line 46 (unreachable: the last leg returns above)  # pragma: no cover
+        op, RejectionReason.CONSTRAINT, f"no vertex of group {k - 1} meets the constraints"
+    )
+
+
+@dataclass(frozen=True)
+class _Leg:
+    """Leg ``i`` (from ``WG[i]`` to ``WG[i+1]``) and the bound its search runs under."""
+
+    i: int
+    t_s: float  # line 6: the earliest departure from WG[i]
+    t_max: int  # COMPUTE_INTERVAL_MAX_TIME
+    from_constraints: bool  # whether t_max comes from a constraint (or the default/horizon)
+    last: bool  # WG[i+1] is the last group
+    group: list[WGElement]  # WG[i+1]
+
+
+class _LegSearch:
+    """The search of one leg, lines 7-44 of Algorithm 2.
+
+    A vertex absent from ``color`` is white, with ``pi`` NIL and ``time`` infinity (lines
+    7-11); ``origin`` is the element of ``WG[i]`` the path to a vertex started from.
+    """
+
+    def __init__(self, airspace: Airspace, request: GroupRequest, leg: _Leg) -> None:
+        self.airspace = airspace
+        self.request = request
+        self.leg = leg
+        self.targets = {e.vertex for e in leg.group}
+        self.color: dict[int, str] = {}
+        self.pi: dict[int, int | None] = {}
+        self.time: dict[int, float] = {}
+        self.origin: dict[int, WGElement] = {}
+        self.Q: list[tuple[float, int, int]] = []  # line 12
+        self.in_q: set[tuple[float, int]] = set()
+        self.counter = itertools.count()  # FIFO among equal times (reading 9)
+        self.stopped_by_time = False
+
+    def enqueue(self, t: float, v: int) -> None:
+        """Put ``(v, t)`` in the queue."""
+        heapq.heappush(self.Q, (t, next(self.counter), v))
+        self.in_q.add((t, v))
+
+    def seed(self, sources: list[WGElement]) -> None:
+        """Lines 13-18: the vertices of ``WG[i]`` at their departure times, gray."""
+        for e in sources:
+            v = e.vertex
+            if v in self.color and self.time[v] <= e.departure:
+                continue
+            self.color[v], self.pi[v], self.time[v], self.origin[v] = "gray", None, e.departure, e
+            self.enqueue(e.departure, v)
+
+    def run(self, WG: list[list[WGElement]]) -> Plan | None:  # noqa: N803
+        """Lines 19-36: search until the next group is reached; the plan on the last leg."""
+        leg = self.leg
+        while self.Q and not REACHED_ALL_GROUP_VERTICES(WG, leg.i + 1, self.color):  # line 19
+            t, _, v = heapq.heappop(self.Q)  # line 20
+            self.in_q.discard((t, v))
+            if t + 1 > leg.t_s + leg.t_max:  # line 19's time bound (reading 4)
+                self.stopped_by_time = True
+                break
+            plan = self.expand(t, v)
+            if plan is not None:
+                return plan
+        return None
+
+    def expand(self, t: float, v: int) -> Plan | None:
+        """Lines 21-36 for the element ``(v, t)`` dequeued; the plan if line 30 returns."""
+        unit, airspace = self.airspace.unit, self.airspace
+        for e_id in unit.out_edges(v).tolist():  # line 21
+            u = int(unit.edge_dst[e_id])
+            if u in self.color:  # line 22
+                continue
+            if airspace.available(e_id, int(t)):  # line 23
+                self.color[u], self.pi[u], self.time[u] = "gray", v, t + 1  # lines 24-26
+                self.origin[u] = self.origin[v]
+                if self.leg.last and u in self.targets:  # line 27
+                    plan = self.finish(u, t + 1)
+                    if plan is not None:
+                        return plan
+                self.enqueue(t + 1, u)  # line 32
+            elif (t + 1, v) not in self.in_q and _can_wait(airspace, v, int(t)):  # line 36
+                self.enqueue(t + 1, v)
+        return None
+
+    def finish(self, u: int, arrival: float) -> Plan | None:
+        """Lines 27-30: the trajectory to ``u`` of the last group, if it meets the constraints."""
+        request, k = self.request, self.request.n_groups
+        element = next(x for x in self.leg.group if x.vertex == u)
+        if not CHECK_TIME_CONSTRAINTS(
+            element, k - 1, arrival, self.origin[u], request=request, airspace=self.airspace
+        ):
+            return None
+        ASSIGN_PATH(element, self.origin[u], _leg_path(u, self.pi, self.time))  # line 28
+        trajectory, visits = _trajectory(element, k)
+        # line 29, PRUNE_GRAPH: utm_compute_path(allocate=True)
+        return Plan(request.operation_id, trajectory, visits)  # line 30
+
+    def assign_reached(self) -> None:
+        """Lines 40-44: a path to each vertex of ``WG[i+1]`` reached within the constraints."""
+        b = self.leg.i + 1
+        for element in self.leg.group:
+            u = element.vertex
+            if u in self.color and CHECK_TIME_CONSTRAINTS(
+                element,
+                b,
+                self.time[u],
+                self.origin[u],
+                request=self.request,
+                airspace=self.airspace,
+            ):
+                ASSIGN_PATH(element, self.origin[u], _leg_path(u, self.pi, self.time))
+
+    def rejection(self) -> Rejection:
+        """Why the leg gave the next group no vertex (the rejection reasons above)."""
+        op, i = self.request.operation_id, self.leg.i
+        reached = [
+            e for e in self.leg.group if e.vertex in self.color and self.pi[e.vertex] is not None
+        ]
         if not reached:
             reason = (
                 RejectionReason.NO_PATH
-                if not stopped_by_time
+                if not self.stopped_by_time
                 else RejectionReason.CONSTRAINT
-                if from_constraints
+                if self.leg.from_constraints
                 else RejectionReason.HORIZON
             )
             return Rejection(op, reason, f"no vertex of group {i + 1} reached (leg {i})")
@@ -384,9 +459,6 @@ def _compute_path(
             RejectionReason.CONSTRAINT,
             f"the vertices of group {i + 1} reached all miss the time constraints",
         )
-    return Rejection(  # line 46 (unreachable: the last leg returns above)  # pragma: no cover
-        op, RejectionReason.CONSTRAINT, f"no vertex of group {k - 1} meets the constraints"
-    )
 
 
 def _can_wait(airspace: Airspace, v: int, t: int) -> bool:

@@ -37,7 +37,7 @@ if TYPE_CHECKING:
     from skylanes.sim.workload import StreamRequest
     from skylanes.trajectory import Trajectory
 
-__all__ = ["PLANNERS", "SimulationResult", "make_planner", "simulate"]
+__all__ = ["PLANNERS", "PlannerOptions", "SimulationResult", "make_planner", "simulate"]
 
 logger = logging.getLogger(__name__)
 
@@ -154,16 +154,46 @@ def peak_in_flight(trajectories: Iterable[Trajectory]) -> int:
     return best
 
 
+@dataclass(frozen=True)
+class PlannerOptions:
+    """How :func:`simulate` plans: the planner, the airspace's hover policy and its options.
+
+    Parameters
+    ----------
+    planner
+        ``"fast"``, ``"paper"`` or ``"baseline"``.
+    hover, semantics
+        Hover policy of the airspace and semantics of the requests.
+    clocks
+        How the fast planner treats the ``max_flight`` clocks: ``"greedy"`` (the paper's,
+        the default here), ``"certified"`` or ``"pareto"`` (exact; see
+        :mod:`skylanes.planners` for why each entry point has its default).
+    workers
+        Threads that plan at once (``fast`` planner and group requests only). With more
+        than one, rounds of requests are planned side by side on the same airspace and
+        then committed in arrival order; a plan that meets one committed before it in its
+        round is planned again (see :func:`_speculative_rounds`). Every request is still
+        answered on everything admitted before it, first come, first served.
+
+    Examples
+    --------
+    >>> PlannerOptions(planner="paper", hover="free")
+    PlannerOptions(planner='paper', hover='free', semantics='paper', clocks='greedy', workers=1)
+    """
+
+    planner: str = "fast"
+    hover: HoverPolicy = "reserved"
+    semantics: Semantics = "paper"
+    clocks: Clocks = "greedy"
+    workers: int = 1
+
+
 def simulate(
     unit: UnitGraph,
     requests: Sequence[StreamRequest],
+    options: PlannerOptions | None = None,
     *,
-    planner: str = "fast",
-    hover: HoverPolicy = "reserved",
-    semantics: Semantics = "paper",
     progress: Callable[[int, int], None] | None = None,
-    workers: int = 1,
-    clocks: Clocks = "greedy",
 ) -> SimulationResult:
     """Plan ``requests`` in arrival order on one fresh airspace.
 
@@ -173,25 +203,25 @@ def simulate(
         The flight graph.
     requests
         The stream (sorted by arrival here).
-    planner
-        ``"fast"``, ``"paper"`` or ``"baseline"``.
-    hover, semantics
-        Hover policy of the airspace and semantics of the requests.
+    options
+        The planner and its options (:class:`PlannerOptions`; its defaults when ``None``:
+        the fast planner, hover ``reserved``, the paper's semantics and greedy clocks, one
+        worker).
     progress
         Called as ``progress(done, total)`` after each request.
-    workers
-        Threads that plan at once (``fast`` planner and group requests only). With more
-        than one, rounds of requests are planned side by side on the same airspace and
-        then committed in arrival order; a plan that meets one committed before it in its
-        round is planned again (see :func:`_speculative_rounds`). Every request is still
-        answered on everything admitted before it, first come, first served.
-    clocks
-        How the fast planner treats the ``max_flight`` clocks: ``"greedy"`` (the paper's,
-        the default here), ``"certified"`` or ``"pareto"`` (exact; see
-        :mod:`skylanes.planners` for why each entry point has its default).
+
+    Raises
+    ------
+    ParameterError
+        An unknown planner or clocks, ``workers`` not a positive integer, more than one
+        worker with another planner than ``fast`` or with deliveries, or a combination the
+        planner does not have (see :func:`make_planner`).
     """
     import pandas as pd
 
+    opts = options if options is not None else PlannerOptions()
+    planner, hover, semantics = opts.planner, opts.hover, opts.semantics
+    workers, clocks = opts.workers, opts.clocks
     if not isinstance(workers, int) or workers < 1:
         msg = f"workers must be a positive integer, got {workers!r}"
         raise ParameterError(msg)
@@ -212,39 +242,11 @@ def simulate(
     else:
         answers = _sequential(air, plan, ordered, progress)
     for item, answer, plan_ms, case in answers:
-        req = item.request
-        if isinstance(req, DeliveryRequest):
-            visits_of = answer.visits if isinstance(answer, Plan) else ()
-            groups, size = len(visits_of), len(req.start_warehouses)
-        else:
-            groups, size = req.n_groups, max(len(g) for g in req.groups)
-        row: dict[str, Any] = {
-            "request_id": item.request_id,
-            "operation_id": req.operation_id,
-            "arrival_s": item.arrival_s,
-            "groups": groups,
-            "group_size": size,
-            "admitted": answer.approved,
-            "reason": None,
-            "take_off": None,
-            "landing": None,
-            "tour_delay_s": None,
-            "case": case,
-            "delay_to_client_s": None,
-            "plan_ms": plan_ms,
-        }
+        rows.append(_row(item, answer, plan_ms, case))
         if answer.approved:
-            tr = answer.trajectory  # type: ignore[union-attr]
-            trajectories[req.operation_id] = tr
-            visits[req.operation_id] = answer.visits  # type: ignore[union-attr]
-            row.update(take_off=tr.t0, landing=tr.t_end, tour_delay_s=tr.t_end - item.arrival_s)
-            if isinstance(req, DeliveryRequest):
-                client_group = 1 if case in (1, 2) else 2  # the client's place in its case
-                at_client = answer.visits[client_group].arrival  # type: ignore[union-attr]
-                row["delay_to_client_s"] = at_client - item.arrival_s
-        else:
-            row["reason"] = answer.reason.value  # type: ignore[union-attr]
-        rows.append(row)
+            op = item.request.operation_id
+            trajectories[op] = answer.trajectory  # type: ignore[union-attr]
+            visits[op] = answer.visits  # type: ignore[union-attr]
     wall = time.perf_counter() - wall0
     records = pd.DataFrame(rows)
     if len(records):
@@ -256,6 +258,43 @@ def simulate(
     if clocks != "greedy":
         settings["clocks"] = clocks
     return SimulationResult(records, trajectories, wall, settings, visits)
+
+
+def _row(
+    item: StreamRequest, answer: Plan | Rejection, plan_ms: float, case: int | None
+) -> dict[str, Any]:
+    """The record of one request: what was asked, the answer, and the planning time."""
+    req = item.request
+    if isinstance(req, DeliveryRequest):
+        visits_of = answer.visits if isinstance(answer, Plan) else ()
+        groups, size = len(visits_of), len(req.start_warehouses)
+    else:
+        groups, size = req.n_groups, max(len(g) for g in req.groups)
+    row: dict[str, Any] = {
+        "request_id": item.request_id,
+        "operation_id": req.operation_id,
+        "arrival_s": item.arrival_s,
+        "groups": groups,
+        "group_size": size,
+        "admitted": answer.approved,
+        "reason": None,
+        "take_off": None,
+        "landing": None,
+        "tour_delay_s": None,
+        "case": case,
+        "delay_to_client_s": None,
+        "plan_ms": plan_ms,
+    }
+    if answer.approved:
+        tr = answer.trajectory  # type: ignore[union-attr]
+        row.update(take_off=tr.t0, landing=tr.t_end, tour_delay_s=tr.t_end - item.arrival_s)
+        if isinstance(req, DeliveryRequest):
+            client_group = 1 if case in (1, 2) else 2  # the client's place in its case
+            at_client = answer.visits[client_group].arrival  # type: ignore[union-attr]
+            row["delay_to_client_s"] = at_client - item.arrival_s
+    else:
+        row["reason"] = answer.reason.value  # type: ignore[union-attr]
+    return row
 
 
 SHRINK_EVERY = 100
