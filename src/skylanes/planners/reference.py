@@ -379,7 +379,7 @@ class _LegSearch:
             self.enqueue(e.departure, v)
 
     def run(self, WG: list[list[WGElement]]) -> Plan | None:  # noqa: N803
-        """Lines 19-36: search until the next group is reached; the plan on the last leg."""
+        """Lines 19-36 (line 19 as readings 1 and 4); on the last leg, the plan if found."""
         leg = self.leg
         while self.Q and not REACHED_ALL_GROUP_VERTICES(WG, leg.i + 1, self.color):  # line 19
             t, _, v = heapq.heappop(self.Q)  # line 20
