@@ -510,3 +510,14 @@ def test_plans_do_not_depend_on_the_bitmap_window(inst, offset):
             answer = fast_plan(air, moved, semantics=semantics, allocate=False)
             plans.append(answer.trajectory.path() if answer.approved else answer.reason)
     assert plans[0] == plans[1]
+
+
+@pytest.mark.parametrize("horizon", [2**62, 2**31])
+def test_a_horizon_past_the_airspace_range_is_refused_with_a_typed_error(horizon):
+    # found by an independent attack: numpy's "array is too big" escaped before
+    unit = build_unit_graph(load_map("grid:1x3:10"), D)
+    air = CompiledAirspace(unit, hover="reserved")
+    with pytest.raises(InvalidRequestError, match="horizon must be"):
+        fast_plan(air, GroupRequest(((0,), (2,)), 0, horizon=horizon), semantics="skylanes")
+    with pytest.raises(InvalidRequestError, match="horizon must be"):
+        fast_plan(air, GroupRequest(((0,), (2,)), 0), default_horizon=horizon)

@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING, Literal, get_args
 import numpy as np
 
 from skylanes.airspace import CompiledAirspace
-from skylanes.airspace._blockstore import BIG
+from skylanes.airspace._blockstore import BIG, STEP_LIMIT
 from skylanes.errors import InvalidRequestError
 from skylanes.graph.hops import hop_table
 from skylanes.planners import _fast_kernel as fk
@@ -245,6 +245,12 @@ def fast_plan(
     k = request.n_groups
     t_s = request.earliest_departure
     horizon = request.horizon if request.horizon is not None else default_horizon
+    if not 0 < horizon < STEP_LIMIT - max(t_s, 0):
+        msg = (
+            f"horizon must be a positive number of steps that ends within the airspace's "
+            f"step range ({STEP_LIMIT} steps), got {horizon} from step {t_s}"
+        )
+        raise InvalidRequestError(msg)
     t_end = t_s + horizon
     enc = _encode(request)
     last_deadline = int(enc["deadline"][-1])
