@@ -3,20 +3,7 @@
 :class:`Airspace` is the model of :mod:`skylanes.airspace` written as plainly as it can
 be: every step in use is a key of a dict. :class:`~skylanes.airspace.CompiledAirspace`
 overrides its storage hooks (:data:`STORAGE_HOOKS`) with compiled arrays and must agree
-with it on every answer.
-
-Examples
---------
->>> from skylanes.graph import build_unit_graph, load_map
->>> from skylanes.trajectory import Trajectory
->>> unit = build_unit_graph(load_map("grid:1x2:20"), d=10)
->>> air = Airspace(unit)
->>> air.allocate("op1", Trajectory(0, [0, 2, 1]))
->>> air.available(unit.find_edge(0, 2), 0), air.available(unit.find_edge(0, 2), 1)
-(False, True)
->>> air.release("op1")
->>> air.available(unit.find_edge(0, 2), 0)
-True
+with it on every answer. The package docstring (:mod:`skylanes.airspace`) has an example.
 """
 
 from __future__ import annotations
