@@ -42,6 +42,7 @@ __all__ = [
     "GraphFileError",
     "InputError",
     "InvalidRequestError",
+    "InvalidZoneError",
     "MapError",
     "MapFormatError",
     "MapNotFoundError",
@@ -59,6 +60,7 @@ __all__ = [
     "StorageError",
     "TransitionError",
     "UnknownOperationError",
+    "ZoneFileError",
 ]
 
 
@@ -112,6 +114,19 @@ class InvalidRequestError(InputError):
     For example an unknown vertex, an empty group, an illegal step, non-consecutive times,
     or a departure in the past of the airspace.
     """
+
+
+class InvalidZoneError(InputError):
+    """An airspace constraint (zone) is malformed.
+
+    For example a self-intersecting or degenerate polygon, an empty altitude band, a window
+    that ends before it starts, an announcement after the start, or a zone past the size
+    limits (1,000 vertices, 10,000 km²).
+    """
+
+
+class ZoneFileError(InvalidZoneError):
+    """A zone file is missing, unreadable, or neither GeoJSON nor EUROCAE ED-269 JSON."""
 
 
 class ScheduleError(InputError):
