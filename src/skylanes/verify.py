@@ -12,6 +12,11 @@ refute) what the planners claim.
 * **Kinematics.** No step is longer than ``d + eps``; with a unit graph, every airborne
   step follows a unit edge or hovers, positions are those of the named vertices, and ground
   steps do not move.
+* **Zones.** No airborne drone is inside an active zone's volume (its margin included) at
+  any instant of a step: :func:`zone_incursions` projects each zone with pyproj and
+  computes the exact distance between the part of each step's segment inside the zone's
+  altitude band and the zone's shape, with its own geometry (no STRtree, nothing of
+  :mod:`skylanes.zones` but the zones' fields).
 
 Examples
 --------
@@ -38,21 +43,26 @@ from skylanes.errors import ParameterError, ScheduleError
 from skylanes.schedule import COLUMNS
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     import pandas as pd
 
     from skylanes.graph.unit import UnitGraph
     from skylanes.plans import Plan, Visit
     from skylanes.requests import GroupRequest, Semantics
     from skylanes.trajectory import Trajectory
+    from skylanes.zones import Zone
 
 __all__ = [
     "KinematicsReport",
     "Motions",
     "SeparationReport",
+    "ZoneReport",
     "check_kinematics",
     "check_plan",
     "check_separation",
     "motions",
+    "zone_incursions",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -442,3 +452,204 @@ def _visit_problems(
     if g < request.n_groups - 1 and visit.departure - visit.arrival != steps:
         problems.append(f"group {g}: dwell of {visit.departure - visit.arrival}, not {steps}")
     return problems
+
+
+# -- zones -----------------------------------------------------------------------------
+_ZONE_DENSIFY_DEG = 1e-3
+"""Polygon edges are straight in lon/lat: cut into equal parts of at most this many
+degrees before projecting (docs/model.md section 9)."""
+_CHUNK = 1 << 21
+"""Segment-edge pairs computed at once."""
+
+
+@dataclass(frozen=True)
+class ZoneReport:
+    """Result of :func:`zone_incursions`.
+
+    ``zone_incursions`` counts the (operation, step) pairs in which an airborne drone is
+    inside an active zone's volume; ``examples`` describes up to ``max_examples`` of
+    them (operation, step, zone), in operation and step order.
+    """
+
+    zones: int
+    airborne_steps: int
+    zone_incursions: int
+    examples: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return asdict(self)
+
+
+def _cross(ax: FloatArray, ay: FloatArray, bx: FloatArray, by: FloatArray) -> FloatArray:
+    return np.asarray(ax * by - ay * bx, dtype=np.float64)
+
+
+_XY = tuple[FloatArray, FloatArray]
+
+
+def _point_segment(p: _XY, a: _XY, b: _XY) -> FloatArray:
+    """Distance from points ``p`` to segments ``ab``, each an ``(x, y)`` pair (broadcast)."""
+    vx, vy = b[0] - a[0], b[1] - a[1]
+    wx, wy = p[0] - a[0], p[1] - a[1]
+    vv = vx * vx + vy * vy
+    tau = np.where(vv > 0, (wx * vx + wy * vy) / np.where(vv > 0, vv, 1.0), 0.0)
+    tau = np.clip(tau, 0.0, 1.0)
+    return np.asarray(np.hypot(wx - tau * vx, wy - tau * vy), dtype=np.float64)
+
+
+def _segments_to_rings(seg: FloatArray, rings: list[FloatArray]) -> FloatArray:
+    """Exact 2D distance from each segment ``(x0, y0, x1, y1)`` to a polygon's area."""
+    edges = np.vstack([np.column_stack([r[:-1], r[1:]]) for r in rings])  # (K, 4)
+    out = np.empty(seg.shape[0], dtype=np.float64)
+    rows = max(1, _CHUNK // max(edges.shape[0], 1))
+    ex0, ey0, ex1, ey1 = (edges[:, k][None, :] for k in range(4))
+    for lo in range(0, seg.shape[0], rows):
+        s = seg[lo : lo + rows]
+        ax, ay, bx, by = (s[:, k][:, None] for k in range(4))
+        # the segment's start inside the polygon (even-odd over every ring): distance 0
+        crosses = (ey0 > ay) != (ey1 > ay)
+        dy = np.where(ey1 != ey0, ey1 - ey0, 1.0)
+        inside = (crosses & (ax < ex0 + (ay - ey0) * (ex1 - ex0) / dy)).sum(axis=1) % 2 == 1
+        # a proper crossing of an edge: distance 0; otherwise the nearest endpoint pair
+        d1 = _cross(ex1 - ex0, ey1 - ey0, ax - ex0, ay - ey0)
+        d2 = _cross(ex1 - ex0, ey1 - ey0, bx - ex0, by - ey0)
+        d3 = _cross(bx - ax, by - ay, ex0 - ax, ey0 - ay)
+        d4 = _cross(bx - ax, by - ay, ex1 - ax, ey1 - ay)
+        proper = (d1 * d2 < 0) & (d3 * d4 < 0)
+        a, b, e0, e1 = (ax, ay), (bx, by), (ex0, ey0), (ex1, ey1)
+        near = np.minimum(
+            np.minimum(_point_segment(a, e0, e1), _point_segment(b, e0, e1)),
+            np.minimum(_point_segment(e0, a, b), _point_segment(e1, a, b)),
+        )
+        dist = np.where(proper, 0.0, near).min(axis=1)
+        out[lo : lo + rows] = np.where(inside, 0.0, dist)
+    return out
+
+
+def _dense_ring(lonlat: FloatArray) -> FloatArray:
+    n = np.maximum(np.ceil(np.abs(np.diff(lonlat, axis=0)).max(axis=1) / _ZONE_DENSIFY_DEG), 1)
+    pts = [
+        lonlat[i] + (lonlat[i + 1] - lonlat[i]) * (np.arange(int(k))[:, None] / k)
+        for i, k in enumerate(n.tolist())
+    ]
+    return np.vstack([*pts, lonlat[-1:]])
+
+
+def _band(m: Motions, lower: float, upper: float) -> tuple[FloatArray, FloatArray]:
+    """The part ``[lo, hi]`` of each step (as a fraction of it) spent inside the band."""
+    z0, z1 = m.p0[:, 2], m.p1[:, 2]
+    dz = z1 - z0
+    flat = np.abs(dz) < 1e-12
+    safe = np.where(flat, 1.0, dz)
+    with np.errstate(invalid="ignore"):
+        ta, tb = (lower - z0) / safe, (upper - z0) / safe
+    in_band = (z0 >= lower) & (z0 <= upper)
+    lo = np.where(flat, np.where(in_band, 0.0, 1.0), np.maximum(np.minimum(ta, tb), 0.0))
+    hi = np.where(flat, np.where(in_band, 1.0, 0.0), np.minimum(np.maximum(ta, tb), 1.0))
+    return lo, hi
+
+
+def _zone_hits(m: Motions, zone: Zone, crs: str) -> IntArray:
+    """The airborne steps (rows of ``m``) inside ``zone``'s volume."""
+    from pyproj import Proj, Transformer
+
+    start = -np.inf if zone.start is None else zone.start
+    end = np.inf if zone.end is None else zone.end
+    lo, hi = _band(m, zone.lower_m, zone.upper_m)
+    rows = np.flatnonzero((m.t >= start) & (m.t < end) & (lo <= hi))
+    if rows.size == 0:
+        return rows
+    d = m.p1[rows, :2] - m.p0[rows, :2]
+    seg = np.column_stack(
+        [m.p0[rows, :2] + lo[rows, None] * d, m.p0[rows, :2] + hi[rows, None] * d]
+    )
+    to_crs = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
+    if zone.polygon is None:
+        assert zone.center is not None
+        assert zone.radius_m is not None
+        lon, lat = zone.center
+        cx, cy = to_crs.transform(lon, lat)
+        k = Proj(crs).get_factors(lon, lat).tissot_semimajor
+        reach = zone.radius_m * k + zone.margin_m
+        if not math.isfinite(reach + cx + cy):
+            return rows[:0]
+        centre = (np.array([float(cx)]), np.array([float(cy)]))
+        dist = _point_segment(centre, (seg[:, 0], seg[:, 1]), (seg[:, 2], seg[:, 3]))
+        return rows[dist <= reach]
+    rings = []
+    for ring in [zone.polygon.exterior, *zone.polygon.interiors]:
+        dense = _dense_ring(np.asarray(ring.coords, dtype=np.float64)[:, :2])
+        x, y = to_crs.transform(dense[:, 0], dense[:, 1])
+        rings.append(np.column_stack([x, y]))
+    if not all(np.isfinite(r).all() for r in rings):
+        return rows[:0]
+    box_lo = rings[0].min(axis=0) - zone.margin_m
+    box_hi = rings[0].max(axis=0) + zone.margin_m
+    near = (
+        (np.maximum(seg[:, 0], seg[:, 2]) >= box_lo[0])
+        & (np.minimum(seg[:, 0], seg[:, 2]) <= box_hi[0])
+        & (np.maximum(seg[:, 1], seg[:, 3]) >= box_lo[1])
+        & (np.minimum(seg[:, 1], seg[:, 3]) <= box_hi[1])
+    )
+    rows, seg = rows[near], seg[near]
+    inside: IntArray = rows[_segments_to_rings(seg, rings) <= zone.margin_m]
+    return inside
+
+
+def zone_incursions(
+    table: pd.DataFrame,
+    zones: Sequence[Zone],
+    *,
+    crs: str,
+    max_examples: int = 10,
+    steps: Motions | None = None,
+) -> ZoneReport:
+    """Count the steps in which an airborne drone is inside an active zone, from positions.
+
+    A drone flies the straight segment between its positions at ``t`` and ``t + 1``. It
+    is inside a zone during step ``t`` when ``t`` is in the zone's window ``[start,
+    end)`` and some point of that segment within the altitude band ``[lower_m,
+    upper_m]`` is at most ``margin_m`` from the zone's shape, horizontally, in ``crs``
+    (docs/model.md section 9). The distance is computed exactly, not sampled. The
+    announcement is not looked at: a drone inside a zone announced after its take-off
+    is inside all the same.
+
+    Parameters
+    ----------
+    table
+        A schedule table (columns of :data:`skylanes.schedule.COLUMNS`).
+    zones
+        The zones (:func:`skylanes.zones.load_zones`).
+    crs
+        The projected CRS of the table's ``x, y`` (the schedule records it).
+    max_examples
+        How many incursions to describe.
+    steps
+        ``motions(table)``, when the caller has it already.
+    """
+    m = motions(table) if steps is None else steps
+    hit_rows: list[IntArray] = []
+    hit_zone: list[IntArray] = []
+    for k, zone in enumerate(zones):
+        rows = _zone_hits(m, zone, crs)
+        hit_rows.append(rows)
+        hit_zone.append(np.full(rows.shape[0], k, dtype=np.int64))
+    rows = np.concatenate(hit_rows) if hit_rows else np.empty(0, dtype=np.int64)
+    which = np.concatenate(hit_zone) if hit_zone else np.empty(0, dtype=np.int64)
+    unique, first = np.unique(rows, return_index=True)  # (airborne rows: one per op and step)
+    order = np.lexsort((m.t[unique], m.op[unique]))[:max_examples]
+    examples = [
+        {
+            "operation": m.op_names[m.op[unique[i]]],
+            "t": int(m.t[unique[i]]),
+            "zone": zones[int(which[first[i]])].id,
+        }
+        for i in order
+    ]
+    return ZoneReport(
+        zones=len(zones),
+        airborne_steps=int(m.t.shape[0]),
+        zone_incursions=int(unique.shape[0]),
+        examples=examples,
+    )
