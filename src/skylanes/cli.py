@@ -118,6 +118,7 @@ def _parser() -> _Parser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     _add_graph_commands(sub)
+    _add_zones(sub)
     _add_verify(sub)
     _add_simulate(sub)
     _add_bench(sub)
@@ -136,18 +137,55 @@ def _add_graph_commands(sub: Any) -> None:  # noqa: ANN401 - argparse's private 
     p = sub.add_parser("graph-export", help="write the unit graph as WGS84 GeoJSON")
     _add_map_args(p)
     p.add_argument("--geojson", required=True, metavar="FILE", help="output GeoJSON file")
+    p.add_argument(
+        "--zones",
+        default=None,
+        metavar="FILE",
+        help="mark the pieces these zones block (properties blocked and zones)",
+    )
+    _add_zone_time_args(p)
 
     p = sub.add_parser("graph-build", help="build a flight graph once and save it (.npz)")
     _add_map_args(p)
     p.add_argument("-o", "--out", required=True, metavar="FILE", help="output .npz file")
 
 
+def _add_zone_time_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--epoch",
+        default=None,
+        metavar="INSTANT",
+        help="zone files with ISO 8601 times: the instant at which step 0 starts",
+    )
+    p.add_argument(
+        "--step-seconds",
+        type=float,
+        default=None,
+        metavar="S",
+        help="zone files with ISO 8601 times: the length of one step (d / v_max)",
+    )
+
+
+def _add_zones(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
+    p = sub.add_parser(
+        "zones",
+        help="report what each zone of a GeoJSON or ED-269 file blocks in a map's flight graph",
+        description="Reads the zones (no-fly zones, temporary restrictions) of FILE and "
+        "counts the directed unit edges and hover points each blocks. Exit code 0: done; "
+        "2: bad input.",
+    )
+    _add_map_args(p)
+    p.add_argument("file", metavar="FILE", help="zones: GeoJSON or EUROCAE ED-269 JSON")
+    _add_zone_time_args(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
 def _add_verify(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
     p = sub.add_parser(
         "verify",
         help="check separation and kinematics of a schedule table, from positions alone",
-        description="Exit code 0: no violation; 1: violations or illegal steps found; "
-        "2: bad input.",
+        description="Exit code 0: no violation; 1: violations, illegal steps or zone "
+        "incursions found; 2: bad input.",
     )
     p.add_argument("schedule", metavar="SCHEDULE", help="schedule table (.parquet or .csv)")
     p.add_argument("--map", default=None, help="also check every step against this map")
@@ -158,6 +196,13 @@ def _add_verify(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
         metavar="METRES",
         help="safety distance (default: the schedule's recorded d, else 10)",
     )
+    p.add_argument(
+        "--zones",
+        default=None,
+        metavar="FILE",
+        help="also count zone incursions: steps in which a drone is inside an active zone",
+    )
+    _add_zone_time_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -389,13 +434,73 @@ def _cmd_graph_stats(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_zone_file(args: argparse.Namespace, path: str) -> list[Any]:
+    from skylanes.zones import load_zones
+
+    return load_zones(path, epoch=args.epoch, step_s=args.step_seconds)
+
+
 def _cmd_graph_export(args: argparse.Namespace) -> int:
     from skylanes.graph import UnitGraph, write_geojson
+    from skylanes.zones import write_blocked_geojson
 
+    zones = _load_zone_file(args, args.zones) if args.zones is not None else None
     unit, _ = _load_unit(args.map, args.d, crop=args.crop)
     assert isinstance(unit, UnitGraph)
-    path = write_geojson(unit, args.geojson)
+    if zones is None:
+        path = write_geojson(unit, args.geojson)
+    else:
+        path = write_blocked_geojson(unit, zones, args.geojson)
     print(f"wrote {unit.n_edges // 2:,} unit segments ({unit.n_edges:,} directed edges) to {path}")
+    return 0
+
+
+def _cmd_zones(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from skylanes.graph import UnitGraph
+    from skylanes.zones import blocked_resources
+
+    zones = _load_zone_file(args, args.file)
+    unit, _ = _load_unit(args.map, args.d, crop=args.crop)
+    assert isinstance(unit, UnitGraph)
+    t0 = time.perf_counter()
+    blocked = [blocked_resources(unit, z) for z in zones]
+    seconds = time.perf_counter() - t0
+    empty = np.empty(0, dtype=np.int64)
+    edges = np.unique(np.concatenate([b.edges for b in blocked] or [empty]))
+    verts = np.unique(np.concatenate([b.vertices for b in blocked] or [empty]))
+    per_zone = [
+        {
+            "id": z.id,
+            "edges": int(b.edges.shape[0]),
+            "hover_points": int(b.vertices.shape[0]),
+            "area_m2": round(z.area_m2, 1),
+        }
+        for z, b in zip(zones, blocked, strict=True)
+    ]
+    report = {
+        "zones": len(zones),
+        "blocked_edges": int(edges.shape[0]),
+        "blocked_hover_points": int(verts.shape[0]),
+        "per_zone": per_zone,
+        "seconds": round(seconds, 6),
+    }
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(
+        f"{len(zones)} zones on {unit.source} (d = {unit.d:g} m): {edges.shape[0]:,} of "
+        f"{unit.n_edges:,} directed unit edges and {verts.shape[0]:,} of "
+        f"{unit.n_vertices:,} hover points blocked, in {seconds:.3f} s"
+    )
+    width = max([len(z["id"]) for z in per_zone] + [4])
+    print(f"  {'zone':<{width}}  {'edges':>8}  {'hover points':>12}  {'area m2':>14}")
+    for z in per_zone:
+        print(
+            f"  {z['id']:<{width}}  {z['edges']:>8,}  {z['hover_points']:>12,}  "
+            f"{z['area_m2']:>14,.0f}"
+        )
     return 0
 
 
@@ -419,6 +524,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
     table, meta = read_schedule(args.schedule)
     d = args.d if args.d is not None else float(meta.get("d") or 10.0)
+    zones = _load_zone_file(args, args.zones) if args.zones is not None else None
     unit = None
     if args.map is not None:
         loaded, _ = _load_unit(args.map, d)
@@ -426,6 +532,18 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         unit = loaded
     sep = check_separation(table, d=d)
     kin = check_kinematics(table, d=d, unit=unit)
+    zone_report = None
+    if zones is not None:
+        from skylanes.verify import zone_incursions
+
+        crs = meta.get("crs") or (unit.crs if unit is not None else None)
+        if not isinstance(crs, str):
+            msg = (
+                f"{args.schedule} records no CRS (and --map gives none): zones in WGS84 "
+                "cannot be placed on its positions"
+            )
+            raise ParameterError(msg)
+        zone_report = zone_incursions(table, zones, crs=crs)
     report = sep.to_dict()
     report.update(
         d=d,
@@ -435,6 +553,13 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         wrong_positions=kin.wrong_position if unit is not None else None,
         kinematics_ok=kin.ok,
     )
+    if zone_report is not None:
+        report.update(
+            zones=zone_report.zones,
+            zone_incursions=zone_report.zone_incursions,
+            zone_examples=zone_report.examples,
+        )
+    incursions = zone_report.zone_incursions if zone_report is not None else 0
     if args.json:
         print(json.dumps(report))
     else:
@@ -449,11 +574,18 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         print(f"  min separation         {shown} (d = {d:g} m)")
         print(f"  longest step           {kin.max_step_m:.3f} m")
         print(f"  kinematics             {'ok' if kin.ok else 'FAILED'}")
+        if zone_report is not None:
+            print(f"  zone incursions        {incursions} ({zone_report.zones} zones)")
         for ex in sep.examples:
             print(f"  violation: {ex}")
         for text in kin.examples:
             print(f"  illegal step: {text}")
-    return 0 if sep.violations == 0 and kin.ok else 1
+        for ex in zone_report.examples if zone_report is not None else []:
+            print(
+                f"  zone incursion: operation {ex['operation']!r} in zone {ex['zone']!r} "
+                f"at step {ex['t']}"
+            )
+    return 0 if sep.violations == 0 and kin.ok and incursions == 0 else 1
 
 
 def _workload(args: argparse.Namespace, unit: object) -> list[object]:
@@ -751,6 +883,7 @@ _COMMANDS = {
     "graph-stats": _cmd_graph_stats,
     "graph-export": _cmd_graph_export,
     "graph-build": _cmd_graph_build,
+    "zones": _cmd_zones,
     "verify": _cmd_verify,
     "simulate": _cmd_simulate,
     "bench": _cmd_bench,
