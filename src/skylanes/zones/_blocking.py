@@ -107,7 +107,12 @@ def _index(unit: UnitGraph) -> _GraphIndex:
             a = unit.edge_src[0::2]
             b = unit.edge_dst[0::2]
             xy = unit.xyz[:, :2]
-            chords = shapely.linestrings(np.stack([xy[a], xy[b]], axis=1))
+            # a vertical piece has a point for its 2D chord (the tree misses a zero-length
+            # line in its dwithin queries)
+            flat = (xy[a] == xy[b]).all(axis=1)
+            chords = np.empty(a.shape[0], dtype=object)
+            chords[flat] = shapely.points(xy[a[flat]])
+            chords[~flat] = shapely.linestrings(np.stack([xy[a[~flat]], xy[b[~flat]]], axis=1))
             points = shapely.points(xy)
             z = unit.xyz[:, 2]
             found = _GraphIndex(
