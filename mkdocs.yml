@@ -7,6 +7,7 @@ nav:
   - Home: index.md
   - The model: model.md
   - Flight graph: graph.md
+  - Zones: zones.md
   - Airspace and planning: planning.md
   - The fast planner: fast-planner.md
   - Kernels, stepped through: kernels.md
@@ -19,6 +20,7 @@ nav:
   - Development: development.md
   - API reference:
       - api/graph.md
+      - api/zones.md
       - api/airspace.md
       - api/planners.md
       - api/requests.md
