@@ -19,14 +19,18 @@ from typing import TYPE_CHECKING
 
 import anyio.to_thread
 from fastapi import FastAPI, HTTPException, Request, status
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 
 from skylanes import __version__
 from skylanes.errors import SkylanesError
 from skylanes.graph import open_flight_graph
+from skylanes.service._http import BodyGate, json_safe
 from skylanes.service.core import Uss
 from skylanes.service.db import make_engine, make_sessionmaker
+from skylanes.service.deps import authenticate
 from skylanes.service.routers import airspace, deliveries, graph, health, operations, operators
 from skylanes.service.settings import ServiceSettings
 
@@ -168,7 +172,20 @@ def create_app(
     app.state.uss = uss
     for r in (operations, deliveries, airspace, graph, operators, health):
         app.include_router(r.router)
+    app.add_middleware(
+        BodyGate,
+        authenticate=lambda header: authenticate(uss, header),
+        max_body=settings.max_body_bytes,
+        body_timeout=settings.body_timeout_seconds,
+    )
     app.add_middleware(_Guard, max_body=settings.max_body_bytes, metrics=uss.metrics)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's own answer, made JSON-safe: an error may echo a number JSON cannot
+        # carry (NaN, inf), which would turn the 422 into a 500
+        detail = json_safe(jsonable_encoder(exc.errors()))
+        return JSONResponse({"detail": detail}, status_code=422)
 
     @app.exception_handler(SkylanesError)
     async def _skylanes_error(_request: Request, exc: SkylanesError) -> JSONResponse:

@@ -11,7 +11,15 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from skylanes.service.core import Actor, Uss
 from skylanes.service.security import parse_key, verify_secret
 
-__all__ = ["AdminDep", "CallerDep", "UssDep", "get_uss", "public_operation", "utc"]
+__all__ = [
+    "AdminDep",
+    "CallerDep",
+    "UssDep",
+    "authenticate",
+    "get_uss",
+    "public_operation",
+    "utc",
+]
 
 _bearer = HTTPBearer(auto_error=False, description="an operator's API key")
 
@@ -33,15 +41,27 @@ def _unauthorized(detail: str) -> HTTPException:
     )
 
 
-def caller(
-    uss: UssDep,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-) -> Actor:
-    """The operator whose key is in ``Authorization: Bearer KEY`` (401 otherwise)."""
-    if credentials is None or credentials.scheme.lower() != "bearer":
+def authenticate(uss: Uss, authorization: str | None) -> Actor:
+    """The operator whose key is in the ``Authorization`` header value (401 otherwise).
+
+    Raises
+    ------
+    fastapi.HTTPException
+        401, saying what is wrong: no header, another scheme than ``Bearer``, a malformed
+        key, or a key that is unknown, wrong or disabled.
+    """
+    scheme, _, key = (authorization or "").strip().partition(" ")
+    if not scheme:
         msg = "missing API key: send 'Authorization: Bearer KEY'"
         raise _unauthorized(msg)
-    parsed = parse_key(credentials.credentials)
+    if scheme.lower() != "bearer":
+        msg = f"the Authorization scheme must be Bearer, not {scheme!r}: send 'Bearer KEY'"
+        raise _unauthorized(msg)
+    key = key.strip()
+    if not key:
+        msg = "missing API key after 'Bearer': send 'Authorization: Bearer KEY'"
+        raise _unauthorized(msg)
+    parsed = parse_key(key)
     if parsed is None:
         msg = "malformed API key"
         raise _unauthorized(msg)
@@ -51,6 +71,22 @@ def caller(
         msg = "invalid or disabled API key"
         raise _unauthorized(msg)
     return Actor(id=row.id, name=row.name, role=row.role)
+
+
+def caller(
+    request: Request,
+    uss: UssDep,
+    _credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> Actor:
+    """The operator whose key is in ``Authorization: Bearer KEY`` (401 otherwise).
+
+    Requests with a body were authenticated before it was read (see
+    :class:`skylanes.service._http.BodyGate`); others are here.
+    """
+    known = request.scope.get("state", {}).get("actor")
+    if isinstance(known, Actor):
+        return known
+    return authenticate(uss, request.headers.get("authorization"))
 
 
 CallerDep = Annotated[Actor, Depends(caller)]

@@ -11,7 +11,7 @@ import datetime as dt
 import re
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag
 
 __all__ = [
     "MAX_CONSTRAINTS",
@@ -24,6 +24,7 @@ __all__ = [
     "HealthPublic",
     "Instant",
     "OccupancyPublic",
+    "OperationIn",
     "OperationList",
     "OperationPublic",
     "OperatorCreated",
@@ -126,6 +127,31 @@ class GroupOperationIn(_In):
     horizon_steps: Annotated[int, Field(ge=1, le=86_400)] | None = Field(
         None, description="cap on the whole flight, in steps from the earliest departure"
     )
+
+
+def _operation_kind(body: object) -> str | None:
+    """Which kind of request a body is, by its key: ``path`` or ``waypoint_groups``."""
+    if isinstance(body, dict):
+        if "path" in body:
+            return "path"
+        return "groups" if "waypoint_groups" in body else None
+    if isinstance(body, PathOperationIn):
+        return "path"
+    return "groups" if isinstance(body, GroupOperationIn) else None
+
+
+OperationIn = Annotated[
+    Annotated[PathOperationIn, Tag("path")] | Annotated[GroupOperationIn, Tag("groups")],
+    Discriminator(
+        _operation_kind,
+        custom_error_type="operation_kind",
+        custom_error_message=(
+            "a request has 'path' (a trajectory to validate) or 'waypoint_groups' (groups to plan)"
+        ),
+    ),
+]
+"""``Request(path)`` or ``Request(WG)``, told apart by their key; only the errors of the
+kind a body is are reported."""
 
 
 class DeliveryIn(_In):

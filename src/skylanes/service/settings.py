@@ -48,6 +48,18 @@ class ServiceSettings(BaseSettings):
     )
     max_lead_steps: int = Field(7 * 86_400, ge=1, description="how far ahead one may plan")
     max_body_bytes: int = Field(1 << 20, ge=1024)
+    header_timeout_seconds: float = Field(
+        10.0, gt=0, le=3600, description="time a client has to send a request's headers"
+    )
+    body_timeout_seconds: float = Field(
+        30.0, gt=0, le=3600, description="time a client has to send a request's whole body"
+    )
+    keep_alive_seconds: int = Field(
+        5, ge=1, le=3600, description="an idle kept-alive connection is closed after this"
+    )
+    max_connections: int = Field(
+        512, ge=1, description="connections served at once (more are answered 503)"
+    )
     max_occupancy_steps: int = Field(3600, ge=1)
     worker_threads: int = Field(8, ge=1, le=256, description="threads serving requests")
     planning_threads: int = Field(

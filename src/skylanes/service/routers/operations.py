@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Depends, HTTPException, Query, status
 from fastapi.responses import JSONResponse
 
+from skylanes.errors import InvalidRequestError
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.service import crud
 from skylanes.service.core import Actor, Uss, UssRejection
@@ -20,6 +21,7 @@ from skylanes.service.schemas import (
     GroupOperationIn,
     Instant,
     MaxFlightIn,
+    OperationIn,
     OperationList,
     OperationPublic,
     PathOperationIn,
@@ -78,9 +80,7 @@ def _name(uss: Uss, actor: Actor, operator_id: int) -> str:
     responses=REJECTED,
     summary="Request(path) or Request(WG): approved (201) or rejected (409)",
 )
-def create_operation(
-    body: PathOperationIn | GroupOperationIn, uss: UssDep, actor: CallerDep
-) -> Any:  # noqa: ANN401
+def create_operation(body: OperationIn, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
     """Validate an operator's path (VALIDATE_PATH) or plan waypoint groups (fast planner).
 
     The operation is stored durably before the 201 is sent.
@@ -131,10 +131,15 @@ def list_operations(
 ) -> Any:  # noqa: ANN401
     """Your operations in approval order, filtered by state and by the time they fly."""
     from_, to = query["from"], query["to"]
+    from_step = None if from_ is None else uss.to_step(from_, round_up=False)
+    to_step = None if to is None else uss.to_step(to, round_up=False)
+    if from_step is not None and to_step is not None and to_step < from_step:
+        msg = f"'to' (step {to_step}) is before 'from' (step {from_step})"
+        raise InvalidRequestError(msg)
     where = crud.OperationFilter(
         state=query["state"],
-        from_step=None if from_ is None else uss.to_step(from_, round_up=False),
-        to_step=None if to is None else uss.to_step(to, round_up=False),
+        from_step=from_step,
+        to_step=to_step,
         limit=query["limit"],
         offset=query["offset"],
     )
