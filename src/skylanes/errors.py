@@ -59,6 +59,7 @@ __all__ = [
     "StorageError",
     "TransitionError",
     "UnknownOperationError",
+    "UnknownOperatorError",
 ]
 
 
@@ -154,6 +155,10 @@ class UnknownOperationError(NotFoundError, KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else ""  # (KeyError would quote it)
+
+
+class UnknownOperatorError(NotFoundError):
+    """No operator has this name."""
 
 
 # -- refusals by the rules -------------------------------------------------------------

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import ssl
 import subprocess
 import sys
 import tempfile
@@ -39,8 +40,18 @@ class Server:
             self.kill()
 
 
-def start_server(db_url: str, *, map_: str = "grid:4x4:40", **options: Any) -> Server:
-    """Start ``skylanes serve`` and wait until ``/healthz`` answers."""
+def start_server(
+    db_url: str,
+    *,
+    map_: str = "grid:4x4:40",
+    env: dict[str, str] | None = None,
+    ca: Path | None = None,
+    **options: Any,
+) -> Server:
+    """Start ``skylanes serve`` and wait until ``/healthz`` answers.
+
+    ``env`` is added to the environment; with ``ca`` (a certificate) it serves HTTPS.
+    """
     port = _free_port()
     args = [sys.executable, "-m", "skylanes.cli", "serve", map_, "--db", db_url]
     args += ["--port", str(port)]
@@ -50,8 +61,10 @@ def start_server(db_url: str, *, map_: str = "grid:4x4:40", **options: Any) -> S
     # the server); SKYLANES_TEST_SERVER_LOG names it, else a temporary file
     log_path = os.environ.get("SKYLANES_TEST_SERVER_LOG")
     log = Path(log_path).open("ab") if log_path else tempfile.TemporaryFile()  # noqa: SIM115
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=log)
-    url = f"http://127.0.0.1:{port}"
+    proc = subprocess.Popen(
+        args, stdout=subprocess.DEVNULL, stderr=log, env={**os.environ, **(env or {})}
+    )
+    url = f"{'https' if ca else 'http'}://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while True:
         if proc.poll() is not None:
@@ -60,7 +73,9 @@ def start_server(db_url: str, *, map_: str = "grid:4x4:40", **options: Any) -> S
             msg = f"server exited with {proc.returncode}: {err}"
             raise RuntimeError(msg)
         try:
-            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+            verify = ssl.create_default_context(cafile=str(ca)) if ca else True
+            answer = httpx.get(f"{url}/healthz", timeout=1, verify=verify)
+            if answer.status_code == 200:
                 return Server(proc, url)
         except httpx.TransportError:
             pass

@@ -42,6 +42,12 @@ def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
         default=None,
         help="max_flight clocks: greedy (default), certified or pareto (exact, slower)",
     )
+    p.add_argument(
+        "--ssl-keyfile", default=None, metavar="PEM", help="serve HTTPS with this private key"
+    )
+    p.add_argument(
+        "--ssl-certfile", default=None, metavar="PEM", help="and this certificate (chain)"
+    )
     p.add_argument("--log-level", default="warning", help="uvicorn's log level")
 
     p = sub.add_parser("operators", help="manage the USS's operators and their API keys")
@@ -54,6 +60,18 @@ def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
     q.add_argument("--json", action="store_true", help="print {name, role, api_key} as JSON")
     q = osub.add_parser("list", help="list operators")
     q.add_argument("--db", default=None, metavar="URL", help="(SKYLANES_DB_URL, else the default)")
+    q = osub.add_parser(
+        "rotate-key", help="give an operator a new API key (printed once); the old one stops"
+    )
+    q.add_argument("name")
+    q.add_argument("--db", default=None, metavar="URL", help="(SKYLANES_DB_URL, else the default)")
+    q.add_argument("--json", action="store_true", help="print {name, role, api_key} as JSON")
+    for action, what in (("disable", "refuse its key"), ("enable", "accept its key again")):
+        q = osub.add_parser(action, help=f"{action} an operator: {what} (its operations stay)")
+        q.add_argument("name")
+        q.add_argument(
+            "--db", default=None, metavar="URL", help="(SKYLANES_DB_URL, else the default)"
+        )
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -75,17 +93,49 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         "clocks": args.clocks,
     }
     settings = _settings({k: v for k, v in given.items() if v is not None})
+    keyfile, certfile = _tls_files(args.ssl_keyfile, args.ssl_certfile)
     app = create_app(settings)
     from sqlalchemy.engine import make_url
 
+    from skylanes.service._http import header_timeout_protocol
+
     shown = make_url(settings.db_url).render_as_string(hide_password=True)
+    scheme = "https" if certfile else "http"
     print(
-        f"skylanes USS on http://{args.host}:{args.port} (docs at /docs), database {shown}",
+        f"skylanes USS on {scheme}://{args.host}:{args.port} (docs at /docs), database {shown}",
         file=sys.stderr,
         flush=True,
     )
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
+    uvicorn.run(
+        app,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        access_log=False,
+        http=header_timeout_protocol(settings.header_timeout_seconds),
+        timeout_keep_alive=settings.keep_alive_seconds,
+        limit_concurrency=settings.max_connections,
+        h11_max_incomplete_event_size=16 * 1024,  # (headers, should h11 be used)
+        ssl_keyfile=keyfile,
+        ssl_certfile=certfile,
+    )
     return 0
+
+
+def _tls_files(keyfile: str | None, certfile: str | None) -> tuple[str | None, str | None]:
+    """Uvicorn's TLS options, both or neither, each a readable file."""
+    from pathlib import Path
+
+    if (keyfile is None) != (certfile is None):
+        msg = "--ssl-keyfile and --ssl-certfile go together"
+        raise ParameterError(msg)
+    if keyfile is None or certfile is None:
+        return None, None
+    for option, path in (("--ssl-keyfile", keyfile), ("--ssl-certfile", certfile)):
+        if not Path(path).is_file():
+            msg = f"{option} {path}: no such file"
+            raise ParameterError(msg)
+    return keyfile, certfile
 
 
 def _settings(given: dict[str, Any]) -> ServiceSettings:
@@ -117,10 +167,24 @@ def _cmd_operators(args: argparse.Namespace) -> int:
                 else:
                     print(f"operator {row.name!r} (id {row.id}, {role}); its API key, shown once:")
                     print(key)
+            elif args.operators_command == "rotate-key":
+                row, key = crud.rotate_operator_key(s, name=args.name)
+                if args.json:
+                    shown = {"id": row.id, "name": row.name, "role": row.role, "api_key": key}
+                    print(json.dumps(shown))
+                else:
+                    print(f"operator {row.name!r} (id {row.id}): its new API key, shown once:")
+                    print(key)
+            elif args.operators_command in ("disable", "enable"):
+                disabled = args.operators_command == "disable"
+                row = crud.set_operator_disabled_by_name(s, name=args.name, disabled=disabled)
+                print(f"operator {row.name!r} (id {row.id}) {args.operators_command}d")
             else:
                 for r in crud.list_operators(s):
                     state = "disabled" if r.disabled else "active"
-                    print(f"{r.id:>5}  {r.name:<24} {r.role:<9} {state}")
+                    # (a name stored before the rule held is shown escaped)
+                    name = r.name if r.name.isprintable() and r.name.isascii() else ascii(r.name)
+                    print(f"{r.id:>5}  {name:<24} {r.role:<9} {state}")
     finally:
         engine.dispose()
     return 0

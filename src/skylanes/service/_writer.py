@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from sqlalchemy import text
 
 from skylanes.errors import DatabaseInUseError
+from skylanes.service.db import PRIVATE_MODE
 
 if TYPE_CHECKING:
     from sqlalchemy.engine import Engine
@@ -93,7 +95,7 @@ class WriterLock:
         except ImportError:  # pragma: no cover - not POSIX
             logger.warning("no writer lock on this platform: serve %s from one process", where)
             return
-        handle = path.open("a+")
+        handle = os.fdopen(os.open(path, os.O_RDWR | os.O_CREAT, PRIVATE_MODE), "a+")
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as exc:

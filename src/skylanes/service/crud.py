@@ -6,13 +6,14 @@ These know nothing of HTTP or of the airspace: they read and write rows.
 from __future__ import annotations
 
 import datetime as dt
+import re
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import Table, insert, select
 from sqlalchemy.exc import IntegrityError
 
-from skylanes.errors import NameTakenError, ParameterError
+from skylanes.errors import NameTakenError, ParameterError, UnknownOperatorError
 from skylanes.service.db import Meta, OperationRow, OperatorRow
 from skylanes.service.security import new_key
 
@@ -23,8 +24,10 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ACTIVE_STATES",
+    "OPERATOR_NAME_PATTERN",
     "OperationFilter",
     "Route",
+    "check_operator_name",
     "create_operator",
     "get_meta",
     "get_operation",
@@ -36,14 +39,46 @@ __all__ = [
     "list_operators",
     "live_operations",
     "operation_values",
+    "rotate_operator_key",
     "set_meta",
     "set_operator_disabled",
+    "set_operator_disabled_by_name",
     "update_operation_state",
 ]
 
 ACTIVE_STATES = ("accepted", "activated")
 _OPERATIONS: Table = OperationRow.__table__  # type: ignore[assignment]
 ROLES = ("operator", "admin")
+OPERATOR_NAME_PATTERN = r"^[A-Za-z0-9_.@-]{1,128}$"
+"""What an operator's name may be, through the API and the command line alike: 1 to 128
+letters, digits and ``_ . @ -`` (no spaces, no control characters)."""
+_OPERATOR_NAME = re.compile(OPERATOR_NAME_PATTERN)
+
+
+def check_operator_name(name: str) -> str:
+    """``name`` if it follows :data:`OPERATOR_NAME_PATTERN`.
+
+    Raises
+    ------
+    ParameterError
+        It does not.
+
+    Examples
+    --------
+    >>> check_operator_name("acme-drones")
+    'acme-drones'
+    >>> check_operator_name("acme" + chr(27) + "[2J")
+    Traceback (most recent call last):
+    ...
+    skylanes.errors.ParameterError: an operator name must have 1 to 128 characters ...
+    """
+    if not _OPERATOR_NAME.fullmatch(name):
+        msg = (
+            "an operator name must have 1 to 128 characters among A-Z a-z 0-9 _ . @ - "
+            f"(got {name!r})"
+        )
+        raise ParameterError(msg)
+    return name
 
 
 def get_meta(session: Session, *, key: str) -> str | None:
@@ -73,10 +108,7 @@ def create_operator(
     NameTakenError
         The name is taken.
     """
-    name = name.strip()
-    if not name or len(name) > 128:
-        msg = "an operator name must have 1 to 128 characters"
-        raise ParameterError(msg)
+    check_operator_name(name)
     if role not in ROLES:
         msg = f"role must be one of {', '.join(ROLES)}, got {role!r}"
         raise ParameterError(msg)
@@ -109,6 +141,45 @@ def set_operator_disabled(
     row = session.get(OperatorRow, operator_id)
     if row is None:
         return None
+    row.disabled = disabled
+    session.commit()
+    return row
+
+
+def _operator_named(session: Session, name: str) -> OperatorRow:
+    row = session.scalars(select(OperatorRow).where(OperatorRow.name == name)).first()
+    if row is None:
+        msg = f"no operator named {name!r}"
+        raise UnknownOperatorError(msg)
+    return row
+
+
+def rotate_operator_key(session: Session, *, name: str) -> tuple[OperatorRow, str]:
+    """Give operator ``name`` a new API key; the old one is refused from now on.
+
+    Returns the row and the new key (shown once, never stored).
+
+    Raises
+    ------
+    UnknownOperatorError
+        There is no such operator.
+    """
+    row = _operator_named(session, name)
+    key, key_id, digest = new_key()
+    row.key_id, row.key_hash = key_id, digest
+    session.commit()
+    return row, key
+
+
+def set_operator_disabled_by_name(session: Session, *, name: str, disabled: bool) -> OperatorRow:
+    """Disable or enable operator ``name`` (its operations stay).
+
+    Raises
+    ------
+    UnknownOperatorError
+        There is no such operator.
+    """
+    row = _operator_named(session, name)
     row.disabled = disabled
     session.commit()
     return row

@@ -8,7 +8,9 @@ the process and of the machine.
 from __future__ import annotations
 
 import datetime as dt
+import os
 import threading
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import (
@@ -36,6 +38,7 @@ if TYPE_CHECKING:
     from sqlalchemy.engine import URL
 
 __all__ = [
+    "PRIVATE_MODE",
     "Base",
     "Meta",
     "OperationRow",
@@ -145,6 +148,8 @@ def make_engine(url: str) -> Engine:
         msg = f"cannot use database URL {shown!r}: {exc}"
         raise ParameterError(msg) from exc
     if parsed.get_backend_name() == "sqlite":
+        if not _in_memory(parsed):
+            _private_file(Path(parsed.database or ""))
         event.listen(engine, "connect", _sqlite_pragmas)
     try:
         Base.metadata.create_all(engine)
@@ -154,6 +159,32 @@ def make_engine(url: str) -> Engine:
         msg = f"cannot open database {parsed.render_as_string(hide_password=True)}: {first}"
         raise StorageError(msg) from exc
     return engine
+
+
+PRIVATE_MODE = 0o600
+"""Mode of the files the service creates (the database, its WAL, shared memory, lock)."""
+
+
+def _private_file(path: Path) -> None:
+    """Create ``path`` readable by its owner only, if it does not exist.
+
+    SQLite gives the WAL and shared-memory files it makes the database file's mode, so
+    they are private too.
+
+    Raises
+    ------
+    StorageError
+        The file cannot be created.
+    """
+    if path.name.startswith("file:") or path.exists():  # (a URI, or a database made before)
+        return
+    try:
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, PRIVATE_MODE))
+    except FileExistsError:
+        return
+    except OSError as exc:
+        msg = f"cannot create database file {path}: {exc.strerror}"
+        raise StorageError(msg) from exc
 
 
 def _in_memory(url: URL) -> bool:

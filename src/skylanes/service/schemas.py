@@ -13,6 +13,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag
 
+from skylanes.service.crud import OPERATOR_NAME_PATTERN
+
 __all__ = [
     "MAX_CONSTRAINTS",
     "MAX_GROUPS",
@@ -245,7 +247,7 @@ class StateIn(_In):
 class OperatorIn(_In):
     """A new operator."""
 
-    name: str = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.@-]+$")
+    name: str = Field(min_length=1, max_length=128, pattern=OPERATOR_NAME_PATTERN)
     role: Literal["operator", "admin"] = "operator"
 
 
