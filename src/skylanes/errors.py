@@ -39,6 +39,7 @@ __all__ = [
     "AirspaceFullError",
     "AllocationError",
     "DatabaseInUseError",
+    "ForbiddenError",
     "GraphFileError",
     "InputError",
     "InvalidRequestError",
@@ -187,6 +188,13 @@ class NameTakenError(RefusalError):
     """A name that must be unique (an operator's) is taken."""
 
     reason = "name_taken"
+
+
+class ForbiddenError(RefusalError):
+    """The caller may see this but not change it (HTTP 403)."""
+
+    http_status = 403
+    reason = "forbidden"
 
 
 class TransitionError(RefusalError):

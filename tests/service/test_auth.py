@@ -47,7 +47,7 @@ def test_operators_cannot_read_or_change_each_others_operations(uss: Harness):
     # an admin may read it (oversight) but not change it
     assert uss.get("admin", f"/v1/operations/{oid}").json()["operator"] == "alice"
     h = uss.as_("admin")
-    assert uss.client.delete(f"/v1/operations/{oid}", headers=h).status_code == 404
+    assert uss.client.delete(f"/v1/operations/{oid}", headers=h).status_code == 403
 
 
 def test_only_admins_manage_operators(uss: Harness):

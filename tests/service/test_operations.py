@@ -172,7 +172,9 @@ def test_ending_a_flight_in_the_air_keeps_the_present_step(uss: Harness):
     uss.client.patch(f"/v1/operations/{op['id']}", json={"state": "activated"}, headers=h)
     uss.clock.step = 25  # airborne, flying step 25
     r = uss.client.patch(f"/v1/operations/{op['id']}", json={"state": "ended"}, headers=h)
-    assert (r.status_code, r.json()["end_reason"]) == (200, "completed")
+    assert (r.status_code, r.json()["end_reason"]) == (200, "ended_early")
+    assert r.json()["end"]["step"] == 25
+    assert r.json()["held_until"]["step"] == 26  # it held steps 20 .. 25
     occ = uss.get("bob", "/v1/airspace/occupancy", **{"from": 25, "to": 27}).json()
     steps = {s["step"]: s["resources"] for s in occ["steps"]}
     assert steps[25] == [uss.unit.find_edge(route[5], route[6])]  # still flying it
@@ -186,9 +188,9 @@ def test_a_landed_operation_cannot_be_activated(uss: Harness):
     h = uss.as_("alice")
     r = uss.client.patch(f"/v1/operations/{op['id']}", json={"state": "activated"}, headers=h)
     assert r.status_code == 409
-    assert "landed" in r.json()["detail"]
+    assert "ended" in r.json()["detail"]  # it landed: completed by itself
     r = uss.client.patch(f"/v1/operations/{op['id']}", json={"state": "ended"}, headers=h)
-    assert r.status_code == 200
+    assert r.status_code == 409
 
 
 def test_created_at_is_utc_on_every_read(uss: Harness):

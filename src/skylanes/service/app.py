@@ -31,7 +31,15 @@ from skylanes.service._http import BodyGate, json_safe
 from skylanes.service.core import Uss
 from skylanes.service.db import make_engine, make_sessionmaker
 from skylanes.service.deps import authenticate
-from skylanes.service.routers import airspace, deliveries, graph, health, operations, operators
+from skylanes.service.routers import (
+    airspace,
+    audit,
+    deliveries,
+    graph,
+    health,
+    operations,
+    operators,
+)
 from skylanes.service.settings import ServiceSettings
 
 if TYPE_CHECKING:
@@ -170,7 +178,7 @@ def create_app(
         redoc_url=None,
     )
     app.state.uss = uss
-    for r in (operations, deliveries, airspace, graph, operators, health):
+    for r in (operations, deliveries, airspace, graph, operators, audit, health):
         app.include_router(r.router)
     app.add_middleware(
         BodyGate,

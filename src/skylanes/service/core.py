@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import (
     DatabaseInUseError,
+    ForbiddenError,
     InvalidRequestError,
     ServiceStateError,
     StorageError,
@@ -89,6 +90,21 @@ class Actor:
     def is_admin(self) -> bool:
         """Whether the operator manages operators."""
         return self.role == "admin"
+
+
+def _ending(t0: int, t_end: int, now: int, actor_id: int) -> crud.Change:
+    """Ending an operation that departs at ``t0`` and arrives at ``t_end`` in step ``now``.
+
+    Examples
+    --------
+    >>> [(c.end_reason, c.held_until) for c in (_ending(20, 30, n, 1) for n in (10, 25, 30))]
+    [('cancelled', 20), ('ended_early', 26), ('completed', 30)]
+    """
+    if now < t0:
+        return crud.Change("ended", now, actor_id, "cancelled", held_until=t0)
+    if now >= t_end:
+        return crud.Change("ended", t_end, actor_id, "completed", held_until=t_end)
+    return crud.Change("ended", now, actor_id, "ended_early", held_until=now + 1)
 
 
 @dataclass(frozen=True)
@@ -168,6 +184,9 @@ class Uss:
         self._key_generation = 0
         self._keys_lock = threading.Lock()
         self._pending: dict[str, int] = {}  # approved, not yet committed: operation -> operator
+        self._landings = threading.Lock()
+        self._next_landing: int | None = None  # the next arrival to record (None: none)
+        self._landings_known = False  # whether _next_landing was looked up
         self.writer = WriterLock(engine)  # one server per database, taken before anything
         self._commit = GroupCommit(sessions, read_proves_absence=sqlite, guard=self.writer.check)
         try:
@@ -343,6 +362,9 @@ class Uss:
             self._overlay.release(job.op)  # allocated, never to be stored
             raise
         row = self._stored(values)
+        with self._landings:
+            if self._next_landing is None or row.t_end < self._next_landing:
+                self._next_landing = row.t_end  # (still to be looked up, if not known)
         self.metrics.approvals.labels(job.kind).inc()
         self.metrics.in_airspace.set(self.operations_in_airspace)
         return row
@@ -490,40 +512,70 @@ class Uss:
         return UssRejection(kind, str(answer.reason.value), answer.message, conflict)
 
     # -- life cycle ------------------------------------------------------------------------
+    def complete_landed(self) -> None:
+        """Record as ended (``completed``, at its arrival step) every operation that landed.
+
+        An operation moves to ``ended`` by itself at its arrival step; it is recorded
+        lazily, before anything reads or changes operations, so that every reader sees
+        it. A check costs nothing until the next arrival is due.
+        """
+        with self._landings:
+            now = self.now_step()
+            due = self._next_landing
+            if self._landings_known and (due is None or now < due):
+                return
+            with self._commit.writing() as s:
+                self._next_landing = crud.complete_landed(s, now=now)
+            self._landings_known = True
+
+    def may_read(self, actor: Actor, operator_id: int) -> bool:
+        """Whether ``actor`` may read an operation of ``operator_id``: its own; an admin all."""
+        return operator_id == actor.id or actor.is_admin
+
     def get(self, actor: Actor, operation_id: str) -> OperationRow | None:
-        """The operation if ``actor`` may see it (its own; an admin sees all)."""
+        """The operation if ``actor`` may read it (its own; an admin reads all)."""
+        self.complete_landed()
         with self.sessions() as s:
             row = crud.get_operation(s, operation_id=operation_id)
-        if row is None or (row.operator_id != actor.id and not actor.is_admin):
+        if row is None or not self.may_read(actor, row.operator_id):
             return None
         return row
 
-    def transition(
-        self, actor: Actor, operation_id: str, state: str, *, reason: str | None = None
-    ) -> OperationRow | None:
+    def transition(self, actor: Actor, operation_id: str, state: str) -> OperationRow | None:
         """Move an own operation to ``state``; ending it releases what it still holds.
 
-        Returns ``None`` when the operation is not the actor's (or does not exist).
+        Ending records when (the present step), why (``cancelled`` before its departure,
+        ``ended_early`` in flight; an operation that arrived is ``completed`` already)
+        and which part of the trajectory it held (the steps up to the present one).
+        Returns ``None`` when the operation is not one ``actor`` may read.
 
         Raises
         ------
         TransitionError
             The life cycle does not allow the change.
+        ForbiddenError
+            The operation is another operator's (an admin reads it, but changes only its
+            own).
         """
+        self.complete_landed()
         with self._commit.writing() as s:  # (the airspace stays free meanwhile)
             now = max(self.now_step(), self.airspace.now)
             row = crud.get_operation(s, operation_id=operation_id)
-            if row is None or row.operator_id != actor.id:
+            if row is None or not self.may_read(actor, row.operator_id):
                 return None
+            if row.operator_id != actor.id:
+                msg = f"operation {operation_id} is another operator's: an admin only reads it"
+                raise ForbiddenError(msg)
             if state not in TRANSITIONS[row.state]:
                 msg = f"operation {operation_id} is {row.state}; it cannot become {state}"
                 raise TransitionError(msg)
             if state == "activated" and row.t_end <= now:
                 msg = f"operation {operation_id} landed at step {row.t_end} (now is step {now})"
                 raise TransitionError(msg)
-            row = crud.update_operation_state(
-                s, row=row, state=state, end_reason=reason if state == "ended" else None
-            )
+            change = crud.Change(state, now, actor.id)
+            if state == "ended":
+                change = _ending(row.t0, row.t_end, now, actor.id)
+            row = crud.update_operation_state(s, row=row, change=change)
         if state == "ended":
             # stored as ended: only now are its resources given back (until then others
             # see them taken). The present step has begun and the drone may be flying it:
@@ -534,9 +586,36 @@ class Uss:
         return row
 
     def list_operations(self, actor: Actor, where: crud.OperationFilter) -> list[OperationRow]:
-        """The actor's operations that ``where`` selects (see :func:`crud.list_operations`)."""
+        """The operations ``actor`` may read that ``where`` selects (an admin reads all)."""
+        self.complete_landed()
         with self.sessions() as s:
-            return list(crud.list_operations(s, operator_id=actor.id, where=where))
+            mine = None if actor.is_admin else actor.id
+            return list(crud.list_operations(s, operator_id=mine, where=where))
+
+    def events(
+        self, actor: Actor, *, operation_id: str | None = None, limit: int = 100, offset: int = 0
+    ) -> list[Any] | None:
+        """Audit-log events ``actor`` may read: of one operation, or all (admins).
+
+        Returns ``None`` when the operation is not one ``actor`` may read.
+        """
+        self.complete_landed()
+        with self.sessions() as s:
+            if operation_id is not None:
+                row = crud.get_operation(s, operation_id=operation_id)
+                if row is None or not self.may_read(actor, row.operator_id):
+                    return None
+            mine = None if actor.is_admin else actor.id
+            return list(
+                crud.list_events(
+                    s, operation_id=operation_id, operator_id=mine, limit=limit, offset=offset
+                )
+            )
+
+    def operator_names(self) -> dict[int, str]:
+        """Every operator's name by id."""
+        with self.sessions() as s:
+            return {r.id: r.name for r in crud.list_operators(s)}
 
     # -- situational awareness -------------------------------------------------------------
     def occupancy(self, start: int, stop: int) -> tuple[int, list[tuple[int, list[int]]]]:

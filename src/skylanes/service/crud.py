@@ -10,11 +10,11 @@ import re
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import Table, insert, select
+from sqlalchemy import Table, func, insert, select
 from sqlalchemy.exc import IntegrityError
 
 from skylanes.errors import NameTakenError, ParameterError, UnknownOperatorError
-from skylanes.service.db import Meta, OperationRow, OperatorRow
+from skylanes.service.db import EventRow, Meta, OperationRow, OperatorRow
 from skylanes.service.security import new_key
 
 if TYPE_CHECKING:
@@ -25,9 +25,11 @@ if TYPE_CHECKING:
 __all__ = [
     "ACTIVE_STATES",
     "OPERATOR_NAME_PATTERN",
+    "Change",
     "OperationFilter",
     "Route",
     "check_operator_name",
+    "complete_landed",
     "create_operator",
     "get_meta",
     "get_operation",
@@ -35,6 +37,7 @@ __all__ = [
     "insert_operation",
     "insert_operations",
     "insert_unstored",
+    "list_events",
     "list_operations",
     "list_operators",
     "live_operations",
@@ -48,6 +51,7 @@ __all__ = [
 
 ACTIVE_STATES = ("accepted", "activated")
 _OPERATIONS: Table = OperationRow.__table__  # type: ignore[assignment]
+_EVENTS: Table = EventRow.__table__  # type: ignore[assignment]
 ROLES = ("operator", "admin")
 OPERATOR_NAME_PATTERN = r"^[A-Za-z0-9_.@-]{1,128}$"
 """What an operator's name may be, through the API and the command line alike: 1 to 128
@@ -227,6 +231,9 @@ def operation_values(
         "kind": kind,
         "state": "accepted",
         "end_reason": None,
+        "ended_step": None,
+        "held_until": None,
+        "trajectory_version": 1,
         "t0": route.t0,
         "t_end": route.t0 + len(route.vertices) - 1,
         "vertices": route.vertices,
@@ -246,8 +253,25 @@ def insert_operations(session: Session, *, rows: list[dict[str, Any]]) -> list[O
     ``rows`` come from :func:`operation_values`. Returns detached rows holding them.
     """
     # a plain Core insert on the session's connection: the ORM's bulk-insert machinery
-    # costs more than the write itself here
-    session.connection().execute(insert(_OPERATIONS), rows)
+    # costs more than the write itself here. Each approval is the first event of its
+    # operation's audit log, in the same transaction
+    connection = session.connection()
+    connection.execute(insert(_OPERATIONS), rows)
+    events = [
+        {
+            "operation_id": v["id"],
+            "operator_id": v["operator_id"],
+            "actor_id": v["operator_id"],
+            "from_state": None,
+            "to_state": "accepted",
+            "reason": None,
+            "step": None,
+            "trajectory_version": v["trajectory_version"],
+            "at": v["created_at"],
+        }
+        for v in rows
+    ]
+    connection.execute(insert(_EVENTS), events)
     session.commit()
     return [OperationRow(**values) for values in rows]
 
@@ -259,7 +283,7 @@ def insert_unstored(session: Session, *, values: dict[str, Any]) -> None:
     the row's unique id (:class:`sqlalchemy.exc.IntegrityError`); once this one is in,
     that commit never lands.
     """
-    row = {**values, "state": "ended", "end_reason": "not_stored"}
+    row = {**values, "state": "ended", "end_reason": "not_stored", "held_until": values["t0"]}
     session.connection().execute(insert(_OPERATIONS), [row])
     session.commit()
 
@@ -292,16 +316,88 @@ def list_operations(
     return session.scalars(q).all()
 
 
-def update_operation_state(
-    session: Session, *, row: OperationRow, state: str, end_reason: str | None = None
-) -> OperationRow:
-    """Change the state of ``row`` and commit."""
-    row.state = state
-    row.end_reason = end_reason
+@dataclass(frozen=True)
+class Change:
+    """A state change of an operation, as the audit log records it."""
+
+    state: str
+    step: int
+    """The step it takes effect in."""
+    actor_id: int | None
+    """Who makes it (``None``: the USS itself)."""
+    end_reason: str | None = None
+    held_until: int | None = None
+    """When ending: the operation held its resources of the steps before this one."""
+
+
+def update_operation_state(session: Session, *, row: OperationRow, change: Change) -> OperationRow:
+    """Change the state of ``row``, log the change, and commit both."""
+    before = row.state
+    row.state = change.state
+    if change.state == "ended":
+        row.end_reason = change.end_reason
+        row.ended_step = change.step
+        row.held_until = change.held_until
     row.updated_at = dt.datetime.now(dt.UTC)
     session.add(row)
+    session.add(_event(row, before, change))
     session.commit()
     return row
+
+
+def _event(row: OperationRow, before: str | None, change: Change) -> EventRow:
+    return EventRow(
+        operation_id=row.id,
+        operator_id=row.operator_id,
+        actor_id=change.actor_id,
+        from_state=before,
+        to_state=change.state,
+        reason=change.end_reason,
+        step=change.step,
+        trajectory_version=row.trajectory_version,
+        at=dt.datetime.now(dt.UTC),
+    )
+
+
+def complete_landed(session: Session, *, now: int) -> int | None:
+    """End every accepted or activated operation that arrived by step ``now``.
+
+    Each is ended ``completed`` at its arrival step, by the USS itself, and logged.
+    Returns the next arrival still to come (``None`` if none is).
+    """
+    landed = session.scalars(
+        select(OperationRow)
+        .where(OperationRow.state.in_(ACTIVE_STATES), OperationRow.t_end <= now)
+        .order_by(OperationRow.seq)
+    ).all()
+    for row in landed:
+        before = row.state
+        change = Change("ended", row.t_end, None, "completed", held_until=row.t_end)
+        row.state, row.end_reason = "ended", "completed"
+        row.ended_step, row.held_until = row.t_end, row.t_end
+        row.updated_at = dt.datetime.now(dt.UTC)
+        session.add(_event(row, before, change))
+    session.commit()
+    return session.scalars(
+        select(func.min(OperationRow.t_end)).where(OperationRow.state.in_(ACTIVE_STATES))
+    ).first()
+
+
+def list_events(
+    session: Session,
+    *,
+    operation_id: str | None = None,
+    operator_id: int | None = None,
+    limit: int = 100,
+    offset: int = 0,
+) -> Sequence[EventRow]:
+    """Audit-log events in the order they were recorded, of one operation or operator."""
+    q = select(EventRow)
+    if operation_id is not None:
+        q = q.where(EventRow.operation_id == operation_id)
+    if operator_id is not None:
+        q = q.where(EventRow.operator_id == operator_id)
+    return session.scalars(q.order_by(EventRow.id).limit(limit).offset(offset)).all()
 
 
 def live_operations(session: Session, *, now: int) -> Sequence[OperationRow]:

@@ -8,6 +8,7 @@ the process and of the machine.
 from __future__ import annotations
 
 import datetime as dt
+import logging
 import os
 import threading
 from pathlib import Path
@@ -22,8 +23,14 @@ from sqlalchemy import (
     Index,
     Integer,
     String,
+    Table,
     create_engine,
     event,
+    insert,
+    inspect,
+    select,
+    text,
+    update,
 )
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
@@ -32,14 +39,19 @@ from sqlalchemy.pool import StaticPool
 
 from skylanes.errors import ParameterError, StorageError
 
+logger = logging.getLogger(__name__)
+
 if TYPE_CHECKING:
     from typing import Self
 
     from sqlalchemy.engine import URL
 
 __all__ = [
+    "END_REASONS",
     "PRIVATE_MODE",
+    "SCHEMA_VERSION",
     "Base",
+    "EventRow",
     "Meta",
     "OperationRow",
     "OperatorRow",
@@ -92,6 +104,12 @@ class OperationRow(Base):
     kind: Mapped[str] = mapped_column(String(16))
     state: Mapped[str] = mapped_column(String(16))
     end_reason: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    """One of :data:`END_REASONS` once ended."""
+    ended_step: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    """The step in which it ended."""
+    held_until: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    """Once ended: it held its trajectory's resources of the steps before this one."""
+    trajectory_version: Mapped[int] = mapped_column(Integer, default=1)
     t0: Mapped[int] = mapped_column(BigInteger)
     t_end: Mapped[int] = mapped_column(BigInteger)
     vertices: Mapped[list[int]] = mapped_column(JSON)
@@ -106,6 +124,97 @@ class OperationRow(Base):
         Index("ix_operations_operator_state", "operator_id", "state"),
         Index("ix_operations_t_end", "t_end"),
     )
+
+
+END_REASONS = ("completed", "ended_early", "cancelled", "preempted", "diverted", "not_stored")
+"""Why an operation ended: it arrived (``completed``); its operator ended it in flight
+(``ended_early``) or before its departure (``cancelled``); the USS took its airspace for
+another (``preempted``) or replaced its trajectory (``diverted``; neither is made yet);
+or its commit failed and this row proves it was never stored (``not_stored``)."""
+
+
+class EventRow(Base):
+    """One state change of one operation: the audit log (rows are only ever added)."""
+
+    __tablename__ = "operation_events"
+
+    id: Mapped[int] = mapped_column(
+        BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True
+    )
+    operation_id: Mapped[str] = mapped_column(String(36))
+    operator_id: Mapped[int] = mapped_column(ForeignKey("operators.id"))
+    """The operation's operator."""
+    actor_id: Mapped[int | None] = mapped_column(ForeignKey("operators.id"), nullable=True)
+    """Who made the change; ``None`` for the USS itself (an arrival)."""
+    from_state: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    to_state: Mapped[str] = mapped_column(String(16))
+    reason: Mapped[str | None] = mapped_column(String(24), nullable=True)
+    step: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    """The step the change took effect in (``None``: not known, see ``at``)."""
+    trajectory_version: Mapped[int] = mapped_column(Integer, default=1)
+    at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
+    """When it was recorded."""
+
+    __table_args__ = (
+        Index("ix_operation_events_operation", "operation_id", "id"),
+        Index("ix_operation_events_operator", "operator_id", "id"),
+    )
+
+
+SCHEMA_VERSION = 2
+"""The version of the tables; a database of version 1 (no audit log, no end step) is
+upgraded on opening, one of a later version is refused."""
+
+_ADDED_IN_2 = {  # column -> its SQL type, added to an "operations" table of version 1
+    "ended_step": "BIGINT",
+    "held_until": "BIGINT",
+    "trajectory_version": "INTEGER NOT NULL DEFAULT 1",
+}
+
+
+def _upgrade(engine: Engine) -> None:
+    """Bring the tables of an existing database up to :data:`SCHEMA_VERSION`.
+
+    Version 1 lacked the end step, the held part and the trajectory version of an
+    operation, and the audit log: the columns are added (unknown, hence empty, for
+    operations ended before), and every operation gets one event recording its state at
+    the upgrade (reason ``recorded_at_upgrade``).
+
+    Raises
+    ------
+    StorageError
+        The database was made by a later version of skylanes.
+    """
+    meta: Table = Meta.__table__  # type: ignore[assignment]
+    with engine.begin() as conn:
+        stored = conn.execute(select(meta.c.value).where(meta.c.key == "schema")).scalar()
+        if stored is not None and int(stored) > SCHEMA_VERSION:
+            msg = (
+                f"this database has schema version {stored}, made by a later skylanes; "
+                f"this one knows versions up to {SCHEMA_VERSION}: upgrade skylanes"
+            )
+            raise StorageError(msg)
+        columns = {c["name"] for c in inspect(conn).get_columns("operations")}
+        missing = [c for c in _ADDED_IN_2 if c not in columns]
+        for column in missing:
+            conn.execute(text(f"ALTER TABLE operations ADD COLUMN {column} {_ADDED_IN_2[column]}"))
+        if missing:
+            conn.execute(
+                text(
+                    "INSERT INTO operation_events (operation_id, operator_id, actor_id, "
+                    "from_state, to_state, reason, step, trajectory_version, at) "
+                    "SELECT id, operator_id, NULL, NULL, state, 'recorded_at_upgrade', NULL, "
+                    "1, :at FROM operations ORDER BY seq"
+                ),
+                {"at": _utcnow()},
+            )
+            logger.warning("database upgraded to schema version %d", SCHEMA_VERSION)
+        if stored is None:
+            conn.execute(insert(meta).values(key="schema", value=str(SCHEMA_VERSION)))
+        elif int(stored) < SCHEMA_VERSION:
+            conn.execute(
+                update(meta).where(meta.c.key == "schema").values(value=str(SCHEMA_VERSION))
+            )
 
 
 def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:  # noqa: ANN401
@@ -153,6 +262,10 @@ def make_engine(url: str) -> Engine:
         event.listen(engine, "connect", _sqlite_pragmas)
     try:
         Base.metadata.create_all(engine)
+        _upgrade(engine)
+    except StorageError:
+        engine.dispose()
+        raise
     except SQLAlchemyError as exc:
         engine.dispose()
         first = str(exc).splitlines()[0]

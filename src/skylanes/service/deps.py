@@ -17,6 +17,7 @@ __all__ = [
     "UssDep",
     "authenticate",
     "get_uss",
+    "public_event",
     "public_operation",
     "utc",
 ]
@@ -107,6 +108,28 @@ def utc(when: dt.datetime) -> dt.datetime:
     return when.replace(tzinfo=dt.UTC) if when.tzinfo is None else when.astimezone(dt.UTC)
 
 
+def _held_until(uss: Uss, row: Any) -> dict[str, Any] | None:  # noqa: ANN401
+    if row.state != "ended":
+        return uss.stamp(row.t_end)
+    return None if row.held_until is None else uss.stamp(row.held_until)
+
+
+def public_event(uss: Uss, event: Any, names: dict[int, str]) -> dict[str, Any]:  # noqa: ANN401
+    """The ``EventPublic`` form of an audit-log row."""
+    return {
+        "id": event.id,
+        "operation": event.operation_id,
+        "operator": names.get(event.operator_id, "?"),
+        "actor": None if event.actor_id is None else names.get(event.actor_id, "?"),
+        "from_state": event.from_state,
+        "to_state": event.to_state,
+        "reason": event.reason,
+        "step": None if event.step is None else uss.stamp(event.step),
+        "trajectory_version": event.trajectory_version,
+        "at": utc(event.at),
+    }
+
+
 def public_operation(uss: Uss, row: Any, operator: str) -> dict[str, Any]:  # noqa: ANN401
     """The ``OperationPublic`` form of an operation row."""
     return {
@@ -115,6 +138,9 @@ def public_operation(uss: Uss, row: Any, operator: str) -> dict[str, Any]:  # no
         "kind": row.kind,
         "state": row.state,
         "end_reason": row.end_reason,
+        "end": None if row.ended_step is None else uss.stamp(row.ended_step),
+        "held_until": _held_until(uss, row),
+        "trajectory_version": row.trajectory_version or 1,
         "trajectory": {
             "departure": uss.stamp(row.t0),
             "arrival": uss.stamp(row.t_end),

@@ -22,6 +22,9 @@ __all__ = [
     "MAX_PATH_VERTICES",
     "ConflictPublic",
     "DeliveryIn",
+    "EndReason",
+    "EventList",
+    "EventPublic",
     "GroupOperationIn",
     "HealthPublic",
     "Instant",
@@ -195,18 +198,61 @@ class TrajectoryPublic(BaseModel):
     ground: list[bool]
 
 
+EndReason = Literal["completed", "ended_early", "cancelled", "preempted", "diverted", "not_stored"]
+"""Why an operation ended (see :data:`skylanes.service.db.END_REASONS`)."""
+State = Literal["accepted", "activated", "ended"]
+
+
 class OperationPublic(BaseModel):
     """An operation as its operator sees it."""
 
     id: str
     operator: str
     kind: Literal["path", "groups", "delivery"]
-    state: Literal["accepted", "activated", "ended"]
-    end_reason: str | None = None
+    state: State
+    end_reason: EndReason | None = Field(
+        None,
+        description=(
+            "completed (arrived), ended_early (ended by its operator in flight), cancelled "
+            "(before its departure), preempted or diverted (by the USS)"
+        ),
+    )
+    end: TimeStamp | None = Field(None, description="the step in which it ended")
+    held_until: TimeStamp | None = Field(
+        None,
+        description=(
+            "it holds (or held) the trajectory's resources of the steps from the departure "
+            "to this one, excluded: the arrival unless it ended early; the departure if it "
+            "held nothing; null if ended before this was recorded"
+        ),
+    )
+    trajectory_version: int = Field(1, description="the version of the trajectory held")
     trajectory: TrajectoryPublic
     visits: list[VisitPublic]
     delivery_case: int | None = None
     created_at: dt.datetime
+
+
+class EventPublic(BaseModel):
+    """One state change of an operation, from the audit log."""
+
+    id: int
+    operation: str
+    operator: str
+    actor: str | None = Field(description="who made the change; null for the USS itself")
+    from_state: State | None = Field(description="null when the operation was approved")
+    to_state: State
+    reason: str | None
+    step: TimeStamp | None = Field(description="the step the change took effect in")
+    trajectory_version: int
+    at: dt.datetime = Field(description="when it was recorded")
+
+
+class EventList(BaseModel):
+    """A page of the audit log, in the order it was recorded."""
+
+    events: list[EventPublic]
+    count: int
 
 
 class OperationList(BaseModel):

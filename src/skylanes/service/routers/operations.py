@@ -13,11 +13,12 @@ from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.service import crud
 from skylanes.service.core import Actor, Uss, UssRejection
 from skylanes.service.db import OperatorRow
-from skylanes.service.deps import CallerDep, UssDep, public_operation
+from skylanes.service.deps import CallerDep, UssDep, public_event, public_operation
 from skylanes.service.schemas import (
     MAX_STEP,
     DeadlineIn,
     DwellIn,
+    EventList,
     GroupOperationIn,
     Instant,
     MaxFlightIn,
@@ -125,11 +126,14 @@ def _listing(
     return {"state": state, "from": from_, "to": to, "limit": limit, "offset": offset}
 
 
-@router.get("", response_model=OperationList, summary="Your operations")
+@router.get("", response_model=OperationList, summary="Your operations (an admin: all)")
 def list_operations(
     uss: UssDep, actor: CallerDep, query: Annotated[dict[str, Any], Depends(_listing)]
 ) -> Any:  # noqa: ANN401
-    """Your operations in approval order, filtered by state and by the time they fly."""
+    """Your operations in approval order, filtered by state and by the time they fly.
+
+    An admin lists every operator's operations.
+    """
     from_, to = query["from"], query["to"]
     from_step = None if from_ is None else uss.to_step(from_, round_up=False)
     to_step = None if to is None else uss.to_step(to, round_up=False)
@@ -143,11 +147,13 @@ def list_operations(
         limit=query["limit"],
         offset=query["offset"],
     )
-    ops = [public_operation(uss, r, actor.name) for r in uss.list_operations(actor, where)]
+    rows = uss.list_operations(actor, where)
+    names = uss.operator_names() if any(r.operator_id != actor.id for r in rows) else {}
+    ops = [public_operation(uss, r, names.get(r.operator_id, actor.name)) for r in rows]
     return {"operations": ops, "count": len(ops)}
 
 
-def _own_or_404(uss: Uss, actor: Actor, operation_id: str) -> Any:  # noqa: ANN401
+def _readable_or_404(uss: Uss, actor: Actor, operation_id: str) -> Any:  # noqa: ANN401
     row = uss.get(actor, operation_id)
     if row is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no operation {operation_id} of yours")
@@ -158,13 +164,35 @@ def _own_or_404(uss: Uss, actor: Actor, operation_id: str) -> Any:  # noqa: ANN4
     "/{operation_id}", response_model=OperationPublic, responses=NOT_FOUND, summary="One operation"
 )
 def get_operation(operation_id: uuid.UUID, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
-    """An operation of yours (an admin may read any)."""
-    row = _own_or_404(uss, actor, str(operation_id))
+    """An operation of yours (an admin reads any)."""
+    row = _readable_or_404(uss, actor, str(operation_id))
     return public_operation(uss, row, _name(uss, actor, row.operator_id))
 
 
-def _change(uss: Uss, actor: Actor, operation_id: str, state: str, reason: str | None) -> Any:  # noqa: ANN401
-    row = uss.transition(actor, operation_id, state, reason=reason)
+@router.get(
+    "/{operation_id}/events",
+    response_model=EventList,
+    responses=NOT_FOUND,
+    summary="The audit log of one operation",
+)
+def operation_events(
+    operation_id: uuid.UUID,
+    uss: UssDep,
+    actor: CallerDep,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0, le=MAX_STEP)] = 0,
+) -> Any:  # noqa: ANN401
+    """Every state change of an operation of yours (an admin reads any), oldest first."""
+    events = uss.events(actor, operation_id=str(operation_id), limit=limit, offset=offset)
+    if events is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no operation {operation_id} of yours")
+    names = uss.operator_names()
+    out = [public_event(uss, e, names) for e in events]
+    return {"events": out, "count": len(out)}
+
+
+def _change(uss: Uss, actor: Actor, operation_id: str, state: str) -> Any:  # noqa: ANN401
+    row = uss.transition(actor, operation_id, state)
     if row is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no operation {operation_id} of yours")
     return public_operation(uss, row, actor.name)
@@ -173,21 +201,31 @@ def _change(uss: Uss, actor: Actor, operation_id: str, state: str, reason: str |
 @router.patch(
     "/{operation_id}",
     response_model=OperationPublic,
-    responses={**NOT_FOUND, status.HTTP_409_CONFLICT: {"description": "not allowed now"}},
+    responses={
+        **NOT_FOUND,
+        status.HTTP_403_FORBIDDEN: {"description": "another operator's (an admin reads it)"},
+        status.HTTP_409_CONFLICT: {"description": "not allowed now"},
+    },
     summary="Change state: accepted -> activated -> ended",
 )
 def change_state(operation_id: uuid.UUID, body: StateIn, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
-    """Activate (take-off) or end an operation of yours; ending frees what it still holds."""
-    reason = "completed" if body.state == "ended" else None
-    return _change(uss, actor, str(operation_id), body.state, reason)
+    """Activate (take-off) or end an operation of yours; ending frees what it still holds.
+
+    Ending records why: ``cancelled`` before the departure, ``ended_early`` in flight.
+    """
+    return _change(uss, actor, str(operation_id), body.state)
 
 
 @router.delete(
     "/{operation_id}",
     response_model=OperationPublic,
-    responses={**NOT_FOUND, status.HTTP_409_CONFLICT: {"description": "already ended"}},
+    responses={
+        **NOT_FOUND,
+        status.HTTP_403_FORBIDDEN: {"description": "another operator's (an admin reads it)"},
+        status.HTTP_409_CONFLICT: {"description": "already ended"},
+    },
     summary="Cancel: end the operation and release its resources",
 )
 def cancel_operation(operation_id: uuid.UUID, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
-    """Cancel an operation of yours that has not ended."""
-    return _change(uss, actor, str(operation_id), "ended", "cancelled")
+    """End an operation of yours that has not ended: the same as PATCH ``ended``."""
+    return _change(uss, actor, str(operation_id), "ended")
