@@ -54,7 +54,16 @@ def test_a_database_in_a_missing_directory_is_a_one_line_error(tmp_path, capsys)
     assert "o.db" in err
 
 
-NAMES = ["acme-drones", "a.b@c_d", "with space", "tab\tname", "esc\x1b[2Jname", "é", "a" * 128]
+NAMES = [
+    "acme-drones",
+    "a.b@c_d",
+    "with space",
+    "tab\tname",
+    "esc\x1b[2Jname",
+    "é",
+    "a" * 127,
+    "b" * 129,
+]
 
 
 def test_names_follow_one_rule_in_the_api_and_the_command_line(tmp_path: Path, grid_unit):
@@ -72,7 +81,7 @@ def test_names_follow_one_rule_in_the_api_and_the_command_line(tmp_path: Path, g
             r = client.post("/v1/operators", json={"name": name + "2"}, headers=h)
             assert r.status_code in (201, 422), (name, r.status_code)
             by_api[name] = r.status_code == 201
-    assert by_cli == by_api == {n: n in ("acme-drones", "a.b@c_d") for n in NAMES}
+    assert by_cli == by_api == {n: n in ("acme-drones", "a.b@c_d", "a" * 127) for n in NAMES}
 
 
 def test_operators_list_escapes_names_stored_before_the_rule(tmp_path: Path, capsys):
