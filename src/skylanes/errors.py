@@ -39,6 +39,7 @@ __all__ = [
     "AirspaceFullError",
     "AllocationError",
     "DatabaseInUseError",
+    "ForbiddenError",
     "GraphFileError",
     "InputError",
     "InvalidRequestError",
@@ -60,6 +61,7 @@ __all__ = [
     "StorageError",
     "TransitionError",
     "UnknownOperationError",
+    "UnknownOperatorError",
     "ZoneFileError",
 ]
 
@@ -171,6 +173,10 @@ class UnknownOperationError(NotFoundError, KeyError):
         return str(self.args[0]) if self.args else ""  # (KeyError would quote it)
 
 
+class UnknownOperatorError(NotFoundError):
+    """No operator has this name."""
+
+
 # -- refusals by the rules -------------------------------------------------------------
 class RefusalError(SkylanesError):
     """Well-formed input that the airspace or the life cycle refuses: exit 1, HTTP 409."""
@@ -197,6 +203,13 @@ class NameTakenError(RefusalError):
     """A name that must be unique (an operator's) is taken."""
 
     reason = "name_taken"
+
+
+class ForbiddenError(RefusalError):
+    """The caller may see this but not change it (HTTP 403)."""
+
+    http_status = 403
+    reason = "forbidden"
 
 
 class TransitionError(RefusalError):

@@ -6,14 +6,15 @@ These know nothing of HTTP or of the airspace: they read and write rows.
 from __future__ import annotations
 
 import datetime as dt
+import re
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import Table, insert, select
+from sqlalchemy import Table, func, insert, select
 from sqlalchemy.exc import IntegrityError
 
-from skylanes.errors import NameTakenError, ParameterError
-from skylanes.service.db import Meta, OperationRow, OperatorRow
+from skylanes.errors import NameTakenError, ParameterError, UnknownOperatorError
+from skylanes.service.db import EventRow, Meta, OperationRow, OperatorRow
 from skylanes.service.security import new_key
 
 if TYPE_CHECKING:
@@ -23,8 +24,12 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ACTIVE_STATES",
+    "OPERATOR_NAME_PATTERN",
+    "Change",
     "OperationFilter",
     "Route",
+    "check_operator_name",
+    "complete_landed",
     "create_operator",
     "get_meta",
     "get_operation",
@@ -32,18 +37,52 @@ __all__ = [
     "insert_operation",
     "insert_operations",
     "insert_unstored",
+    "list_events",
     "list_operations",
     "list_operators",
     "live_operations",
     "operation_values",
+    "rotate_operator_key",
     "set_meta",
     "set_operator_disabled",
+    "set_operator_disabled_by_name",
     "update_operation_state",
 ]
 
 ACTIVE_STATES = ("accepted", "activated")
 _OPERATIONS: Table = OperationRow.__table__  # type: ignore[assignment]
+_EVENTS: Table = EventRow.__table__  # type: ignore[assignment]
 ROLES = ("operator", "admin")
+OPERATOR_NAME_PATTERN = r"^[A-Za-z0-9_.@-]{1,128}$"
+"""What an operator's name may be, through the API and the command line alike: 1 to 128
+letters, digits and ``_ . @ -`` (no spaces, no control characters)."""
+_OPERATOR_NAME = re.compile(OPERATOR_NAME_PATTERN)
+
+
+def check_operator_name(name: str) -> str:
+    """``name`` if it follows :data:`OPERATOR_NAME_PATTERN`.
+
+    Raises
+    ------
+    ParameterError
+        It does not.
+
+    Examples
+    --------
+    >>> check_operator_name("acme-drones")
+    'acme-drones'
+    >>> check_operator_name("acme" + chr(27) + "[2J")
+    Traceback (most recent call last):
+    ...
+    skylanes.errors.ParameterError: an operator name must have 1 to 128 characters ...
+    """
+    if not _OPERATOR_NAME.fullmatch(name):
+        msg = (
+            "an operator name must have 1 to 128 characters among A-Z a-z 0-9 _ . @ - "
+            f"(got {name!r})"
+        )
+        raise ParameterError(msg)
+    return name
 
 
 def get_meta(session: Session, *, key: str) -> str | None:
@@ -73,10 +112,7 @@ def create_operator(
     NameTakenError
         The name is taken.
     """
-    name = name.strip()
-    if not name or len(name) > 128:
-        msg = "an operator name must have 1 to 128 characters"
-        raise ParameterError(msg)
+    check_operator_name(name)
     if role not in ROLES:
         msg = f"role must be one of {', '.join(ROLES)}, got {role!r}"
         raise ParameterError(msg)
@@ -109,6 +145,45 @@ def set_operator_disabled(
     row = session.get(OperatorRow, operator_id)
     if row is None:
         return None
+    row.disabled = disabled
+    session.commit()
+    return row
+
+
+def _operator_named(session: Session, name: str) -> OperatorRow:
+    row = session.scalars(select(OperatorRow).where(OperatorRow.name == name)).first()
+    if row is None:
+        msg = f"no operator named {name!r}"
+        raise UnknownOperatorError(msg)
+    return row
+
+
+def rotate_operator_key(session: Session, *, name: str) -> tuple[OperatorRow, str]:
+    """Give operator ``name`` a new API key; the old one is refused from now on.
+
+    Returns the row and the new key (shown once, never stored).
+
+    Raises
+    ------
+    UnknownOperatorError
+        There is no such operator.
+    """
+    row = _operator_named(session, name)
+    key, key_id, digest = new_key()
+    row.key_id, row.key_hash = key_id, digest
+    session.commit()
+    return row, key
+
+
+def set_operator_disabled_by_name(session: Session, *, name: str, disabled: bool) -> OperatorRow:
+    """Disable or enable operator ``name`` (its operations stay).
+
+    Raises
+    ------
+    UnknownOperatorError
+        There is no such operator.
+    """
+    row = _operator_named(session, name)
     row.disabled = disabled
     session.commit()
     return row
@@ -156,6 +231,9 @@ def operation_values(
         "kind": kind,
         "state": "accepted",
         "end_reason": None,
+        "ended_step": None,
+        "held_until": None,
+        "trajectory_version": 1,
         "t0": route.t0,
         "t_end": route.t0 + len(route.vertices) - 1,
         "vertices": route.vertices,
@@ -175,8 +253,25 @@ def insert_operations(session: Session, *, rows: list[dict[str, Any]]) -> list[O
     ``rows`` come from :func:`operation_values`. Returns detached rows holding them.
     """
     # a plain Core insert on the session's connection: the ORM's bulk-insert machinery
-    # costs more than the write itself here
-    session.connection().execute(insert(_OPERATIONS), rows)
+    # costs more than the write itself here. Each approval is the first event of its
+    # operation's audit log, in the same transaction
+    connection = session.connection()
+    connection.execute(insert(_OPERATIONS), rows)
+    events = [
+        {
+            "operation_id": v["id"],
+            "operator_id": v["operator_id"],
+            "actor_id": v["operator_id"],
+            "from_state": None,
+            "to_state": "accepted",
+            "reason": None,
+            "step": None,
+            "trajectory_version": v["trajectory_version"],
+            "at": v["created_at"],
+        }
+        for v in rows
+    ]
+    connection.execute(insert(_EVENTS), events)
     session.commit()
     return [OperationRow(**values) for values in rows]
 
@@ -188,7 +283,7 @@ def insert_unstored(session: Session, *, values: dict[str, Any]) -> None:
     the row's unique id (:class:`sqlalchemy.exc.IntegrityError`); once this one is in,
     that commit never lands.
     """
-    row = {**values, "state": "ended", "end_reason": "not_stored"}
+    row = {**values, "state": "ended", "end_reason": "not_stored", "held_until": values["t0"]}
     session.connection().execute(insert(_OPERATIONS), [row])
     session.commit()
 
@@ -221,16 +316,88 @@ def list_operations(
     return session.scalars(q).all()
 
 
-def update_operation_state(
-    session: Session, *, row: OperationRow, state: str, end_reason: str | None = None
-) -> OperationRow:
-    """Change the state of ``row`` and commit."""
-    row.state = state
-    row.end_reason = end_reason
+@dataclass(frozen=True)
+class Change:
+    """A state change of an operation, as the audit log records it."""
+
+    state: str
+    step: int
+    """The step it takes effect in."""
+    actor_id: int | None
+    """Who makes it (``None``: the USS itself)."""
+    end_reason: str | None = None
+    held_until: int | None = None
+    """When ending: the operation held its resources of the steps before this one."""
+
+
+def update_operation_state(session: Session, *, row: OperationRow, change: Change) -> OperationRow:
+    """Change the state of ``row``, log the change, and commit both."""
+    before = row.state
+    row.state = change.state
+    if change.state == "ended":
+        row.end_reason = change.end_reason
+        row.ended_step = change.step
+        row.held_until = change.held_until
     row.updated_at = dt.datetime.now(dt.UTC)
     session.add(row)
+    session.add(_event(row, before, change))
     session.commit()
     return row
+
+
+def _event(row: OperationRow, before: str | None, change: Change) -> EventRow:
+    return EventRow(
+        operation_id=row.id,
+        operator_id=row.operator_id,
+        actor_id=change.actor_id,
+        from_state=before,
+        to_state=change.state,
+        reason=change.end_reason,
+        step=change.step,
+        trajectory_version=row.trajectory_version,
+        at=dt.datetime.now(dt.UTC),
+    )
+
+
+def complete_landed(session: Session, *, now: int) -> int | None:
+    """End every accepted or activated operation that arrived by step ``now``.
+
+    Each is ended ``completed`` at its arrival step, by the USS itself, and logged.
+    Returns the next arrival still to come (``None`` if none is).
+    """
+    landed = session.scalars(
+        select(OperationRow)
+        .where(OperationRow.state.in_(ACTIVE_STATES), OperationRow.t_end <= now)
+        .order_by(OperationRow.seq)
+    ).all()
+    for row in landed:
+        before = row.state
+        change = Change("ended", row.t_end, None, "completed", held_until=row.t_end)
+        row.state, row.end_reason = "ended", "completed"
+        row.ended_step, row.held_until = row.t_end, row.t_end
+        row.updated_at = dt.datetime.now(dt.UTC)
+        session.add(_event(row, before, change))
+    session.commit()
+    return session.scalars(
+        select(func.min(OperationRow.t_end)).where(OperationRow.state.in_(ACTIVE_STATES))
+    ).first()
+
+
+def list_events(
+    session: Session,
+    *,
+    operation_id: str | None = None,
+    operator_id: int | None = None,
+    limit: int = 100,
+    offset: int = 0,
+) -> Sequence[EventRow]:
+    """Audit-log events in the order they were recorded, of one operation or operator."""
+    q = select(EventRow)
+    if operation_id is not None:
+        q = q.where(EventRow.operation_id == operation_id)
+    if operator_id is not None:
+        q = q.where(EventRow.operator_id == operator_id)
+    return session.scalars(q.order_by(EventRow.id).limit(limit).offset(offset)).all()
 
 
 def live_operations(session: Session, *, now: int) -> Sequence[OperationRow]:

@@ -11,7 +11,16 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from skylanes.service.core import Actor, Uss
 from skylanes.service.security import parse_key, verify_secret
 
-__all__ = ["AdminDep", "CallerDep", "UssDep", "get_uss", "public_operation", "utc"]
+__all__ = [
+    "AdminDep",
+    "CallerDep",
+    "UssDep",
+    "authenticate",
+    "get_uss",
+    "public_event",
+    "public_operation",
+    "utc",
+]
 
 _bearer = HTTPBearer(auto_error=False, description="an operator's API key")
 
@@ -33,15 +42,27 @@ def _unauthorized(detail: str) -> HTTPException:
     )
 
 
-def caller(
-    uss: UssDep,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-) -> Actor:
-    """The operator whose key is in ``Authorization: Bearer KEY`` (401 otherwise)."""
-    if credentials is None or credentials.scheme.lower() != "bearer":
+def authenticate(uss: Uss, authorization: str | None) -> Actor:
+    """The operator whose key is in the ``Authorization`` header value (401 otherwise).
+
+    Raises
+    ------
+    fastapi.HTTPException
+        401, saying what is wrong: no header, another scheme than ``Bearer``, a malformed
+        key, or a key that is unknown, wrong or disabled.
+    """
+    scheme, _, key = (authorization or "").strip().partition(" ")
+    if not scheme:
         msg = "missing API key: send 'Authorization: Bearer KEY'"
         raise _unauthorized(msg)
-    parsed = parse_key(credentials.credentials)
+    if scheme.lower() != "bearer":
+        msg = f"the Authorization scheme must be Bearer, not {scheme!r}: send 'Bearer KEY'"
+        raise _unauthorized(msg)
+    key = key.strip()
+    if not key:
+        msg = "missing API key after 'Bearer': send 'Authorization: Bearer KEY'"
+        raise _unauthorized(msg)
+    parsed = parse_key(key)
     if parsed is None:
         msg = "malformed API key"
         raise _unauthorized(msg)
@@ -51,6 +72,22 @@ def caller(
         msg = "invalid or disabled API key"
         raise _unauthorized(msg)
     return Actor(id=row.id, name=row.name, role=row.role)
+
+
+def caller(
+    request: Request,
+    uss: UssDep,
+    _credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> Actor:
+    """The operator whose key is in ``Authorization: Bearer KEY`` (401 otherwise).
+
+    Requests with a body were authenticated before it was read (see
+    :class:`skylanes.service._http.BodyGate`); others are here.
+    """
+    known = request.scope.get("state", {}).get("actor")
+    if isinstance(known, Actor):
+        return known
+    return authenticate(uss, request.headers.get("authorization"))
 
 
 CallerDep = Annotated[Actor, Depends(caller)]
@@ -71,6 +108,28 @@ def utc(when: dt.datetime) -> dt.datetime:
     return when.replace(tzinfo=dt.UTC) if when.tzinfo is None else when.astimezone(dt.UTC)
 
 
+def _held_until(uss: Uss, row: Any) -> dict[str, Any] | None:  # noqa: ANN401
+    if row.state != "ended":
+        return uss.stamp(row.t_end)
+    return None if row.held_until is None else uss.stamp(row.held_until)
+
+
+def public_event(uss: Uss, event: Any, names: dict[int, str]) -> dict[str, Any]:  # noqa: ANN401
+    """The ``EventPublic`` form of an audit-log row."""
+    return {
+        "id": event.id,
+        "operation": event.operation_id,
+        "operator": names.get(event.operator_id, "?"),
+        "actor": None if event.actor_id is None else names.get(event.actor_id, "?"),
+        "from_state": event.from_state,
+        "to_state": event.to_state,
+        "reason": event.reason,
+        "step": None if event.step is None else uss.stamp(event.step),
+        "trajectory_version": event.trajectory_version,
+        "at": utc(event.at),
+    }
+
+
 def public_operation(uss: Uss, row: Any, operator: str) -> dict[str, Any]:  # noqa: ANN401
     """The ``OperationPublic`` form of an operation row."""
     return {
@@ -79,6 +138,9 @@ def public_operation(uss: Uss, row: Any, operator: str) -> dict[str, Any]:  # no
         "kind": row.kind,
         "state": row.state,
         "end_reason": row.end_reason,
+        "end": None if row.ended_step is None else uss.stamp(row.ended_step),
+        "held_until": _held_until(uss, row),
+        "trajectory_version": row.trajectory_version or 1,
         "trajectory": {
             "departure": uss.stamp(row.t0),
             "arrival": uss.stamp(row.t_end),

@@ -11,7 +11,9 @@ import datetime as dt
 import re
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag
+
+from skylanes.service.crud import OPERATOR_NAME_PATTERN
 
 __all__ = [
     "MAX_CONSTRAINTS",
@@ -20,10 +22,14 @@ __all__ = [
     "MAX_PATH_VERTICES",
     "ConflictPublic",
     "DeliveryIn",
+    "EndReason",
+    "EventList",
+    "EventPublic",
     "GroupOperationIn",
     "HealthPublic",
     "Instant",
     "OccupancyPublic",
+    "OperationIn",
     "OperationList",
     "OperationPublic",
     "OperatorCreated",
@@ -128,6 +134,31 @@ class GroupOperationIn(_In):
     )
 
 
+def _operation_kind(body: object) -> str | None:
+    """Which kind of request a body is, by its key: ``path`` or ``waypoint_groups``."""
+    if isinstance(body, dict):
+        if "path" in body:
+            return "path"
+        return "groups" if "waypoint_groups" in body else None
+    if isinstance(body, PathOperationIn):
+        return "path"
+    return "groups" if isinstance(body, GroupOperationIn) else None
+
+
+OperationIn = Annotated[
+    Annotated[PathOperationIn, Tag("path")] | Annotated[GroupOperationIn, Tag("groups")],
+    Discriminator(
+        _operation_kind,
+        custom_error_type="operation_kind",
+        custom_error_message=(
+            "a request has 'path' (a trajectory to validate) or 'waypoint_groups' (groups to plan)"
+        ),
+    ),
+]
+"""``Request(path)`` or ``Request(WG)``, told apart by their key; only the errors of the
+kind a body is are reported."""
+
+
 class DeliveryIn(_In):
     """The UAS-ECDS delivery request (paper Section IV): warehouses, client, chargers."""
 
@@ -167,18 +198,61 @@ class TrajectoryPublic(BaseModel):
     ground: list[bool]
 
 
+EndReason = Literal["completed", "ended_early", "cancelled", "preempted", "diverted", "not_stored"]
+"""Why an operation ended (see :data:`skylanes.service.db.END_REASONS`)."""
+State = Literal["accepted", "activated", "ended"]
+
+
 class OperationPublic(BaseModel):
     """An operation as its operator sees it."""
 
     id: str
     operator: str
     kind: Literal["path", "groups", "delivery"]
-    state: Literal["accepted", "activated", "ended"]
-    end_reason: str | None = None
+    state: State
+    end_reason: EndReason | None = Field(
+        None,
+        description=(
+            "completed (arrived), ended_early (ended by its operator in flight), cancelled "
+            "(before its departure), preempted or diverted (by the USS)"
+        ),
+    )
+    end: TimeStamp | None = Field(None, description="the step in which it ended")
+    held_until: TimeStamp | None = Field(
+        None,
+        description=(
+            "it holds (or held) the trajectory's resources of the steps from the departure "
+            "to this one, excluded: the arrival unless it ended early; the departure if it "
+            "held nothing; null if ended before this was recorded"
+        ),
+    )
+    trajectory_version: int = Field(1, description="the version of the trajectory held")
     trajectory: TrajectoryPublic
     visits: list[VisitPublic]
     delivery_case: int | None = None
     created_at: dt.datetime
+
+
+class EventPublic(BaseModel):
+    """One state change of an operation, from the audit log."""
+
+    id: int
+    operation: str
+    operator: str
+    actor: str | None = Field(description="who made the change; null for the USS itself")
+    from_state: State | None = Field(description="null when the operation was approved")
+    to_state: State
+    reason: str | None
+    step: TimeStamp | None = Field(description="the step the change took effect in")
+    trajectory_version: int
+    at: dt.datetime = Field(description="when it was recorded")
+
+
+class EventList(BaseModel):
+    """A page of the audit log, in the order it was recorded."""
+
+    events: list[EventPublic]
+    count: int
 
 
 class OperationList(BaseModel):
@@ -219,7 +293,7 @@ class StateIn(_In):
 class OperatorIn(_In):
     """A new operator."""
 
-    name: str = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.@-]+$")
+    name: str = Field(min_length=1, max_length=128, pattern=OPERATOR_NAME_PATTERN)
     role: Literal["operator", "admin"] = "operator"
 
 
