@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import logging
+import time
 from typing import TYPE_CHECKING
 
 import anyio.to_thread
@@ -130,14 +131,17 @@ def create_app(
         A bad map, a database that cannot be opened, or one created with other settings.
     """
     settings = settings or ServiceSettings()
+    t0 = time.perf_counter()
     if unit is None:
         unit = open_flight_graph(settings.map, d=settings.d, crop=settings.crop)
+    loaded = time.perf_counter() - t0
     engine = make_engine(settings.db_url)
     try:
         uss = Uss(settings, unit, engine, make_sessionmaker(engine), clock=clock)
     except BaseException:
         engine.dispose()
         raise
+    uss.metrics.startup.labels("graph").set(loaded)
 
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:

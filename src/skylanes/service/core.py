@@ -171,15 +171,28 @@ class Uss:
         self.writer = WriterLock(engine)  # one server per database, taken before anything
         self._commit = GroupCommit(sessions, read_proves_absence=sqlite, guard=self.writer.check)
         try:
-            self.epoch = check_meta(sessions, unit, settings, self.clock)
+            with self._phase("storage"):
+                self.epoch = check_meta(sessions, unit, settings, self.clock)
             self.steps = StepClock(self.epoch, settings.step_seconds, self.clock)
-            hop_table_of(unit)  # the planner's lower bounds, built before the first request
-            warm_up(unit, settings)
-            air = rebuild(sessions, unit, settings, self.now_step())
+            with self._phase("bounds"):
+                hop_table_of(unit)  # the planner's lower bounds, made before the first request
+            with self._phase("warm_up"):
+                warm_up(unit, settings)
+            with self._phase("rebuild"):
+                air = rebuild(sessions, unit, settings, self.now_step())
             self._overlay = Overlay(air, self.now_step, self.metrics)
         except BaseException:
             self.writer.release()
             raise
+
+    @contextlib.contextmanager
+    def _phase(self, name: str) -> Iterator[None]:
+        """Time a phase of the start-up (the ``skylanes_startup_seconds`` metric, logged)."""
+        t0 = time.perf_counter()
+        yield
+        took = time.perf_counter() - t0
+        self.metrics.startup.labels(name).set(took)
+        logger.info("start-up: %s took %.3f s", name, took)
 
     # -- the parts -------------------------------------------------------------------------
     @property

@@ -17,7 +17,7 @@ __all__ = ["ServiceMetrics"]
 
 
 class ServiceMetrics:
-    """Requests, approvals, rejections by reason, planning latency, operations held."""
+    """Requests, approvals, rejections by reason, planning latency, operations held, start-up."""
 
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
@@ -51,6 +51,12 @@ class ServiceMetrics:
         self.in_airspace = Gauge(
             "skylanes_operations_in_airspace",
             "operations holding resources now",
+            registry=self.registry,
+        )
+        self.startup = Gauge(
+            "skylanes_startup_seconds",
+            "time the start-up spent, by phase (graph, storage, bounds, warm_up, rebuild)",
+            ["phase"],
             registry=self.registry,
         )
 
