@@ -11,9 +11,10 @@ from hypothesis import strategies as st
 
 from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.airspace._blockstore import BlockStore
-from skylanes.errors import InvalidRequestError
+from skylanes.errors import InvalidRequestError, SkylanesError
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners import validate_path
+from skylanes.trajectory import Trajectory
 from tests.airspace.test_airspace import random_walk
 from tests.nojit import examples
 
@@ -149,3 +150,68 @@ def test_compiled_errors():
     fast.allocate("near", Trajectory(STEP_LIMIT - 1, [u, v]))  # its one step is inside
     assert fast.block_count(0, STEP_LIMIT - 1) == 1
     assert fast.block_count(0, STEP_LIMIT - 2) == 0
+
+
+@settings(max_examples=examples(80, 6), deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["free", "reserved"]))
+@pytest.mark.nojit
+def test_allocate_all_at_once_equals_one_by_one(seed, hover):
+    """A rebuild's bulk load: the same counts, owners and order as allocating in turn.
+
+    Random walks are offered in turn to a plain airspace; the ones it accepts are then
+    loaded at once into an empty compiled airspace. Offered all together, with one that
+    the plain airspace refused among them, nothing is kept and the error is the one
+    allocating in order gives.
+    """
+    rng = np.random.default_rng(seed)
+    now = int(rng.integers(0, 5))
+    ref = Airspace(UNIT, hover=hover, now=now)
+    accepted, refused = [], []
+    for k in range(int(rng.integers(1, 40))):
+        walk = random_walk(UNIT, rng, now + int(rng.integers(0, 12)), int(rng.integers(1, 12)))
+        stays = walk.vertices[:-1] == walk.vertices[1:]  # some of them on the ground
+        tr = Trajectory(walk.t0, walk.vertices, stays & (rng.random(stays.shape[0]) < 0.5))
+        if ref.try_allocate(f"o{k}", tr):
+            accepted.append((f"o{k}", tr))
+        else:
+            refused.append((f"o{k}", tr))
+    fast = CompiledAirspace(UNIT, hover=hover, now=now)
+    fast.allocate_all(accepted)
+    same_state(ref, fast, now + 30)
+    assert fast.trajectories().keys() == ref.trajectories().keys()
+    assert fast.in_use_between(now, now + 30) == ref.in_use_between(now, now + 30)
+    for op, _ in accepted:
+        assert fast.holdings(op) == ref.holdings(op)
+    later = now + int(rng.integers(1, 15))
+    ref.advance(later)  # landings are forgotten alike
+    fast.advance(later)
+    same_state(ref, fast, later + 30)
+    if refused:
+        mixed = list(accepted)
+        mixed.insert(int(rng.integers(0, len(mixed) + 1)), refused[0])
+        one_by_one = Airspace(UNIT, hover=hover, now=now)
+        with pytest.raises(SkylanesError) as expected:
+            one_by_one.allocate_all(mixed)
+        assert not one_by_one.operations  # all or nothing
+        empty = CompiledAirspace(UNIT, hover=hover, now=now)
+        with pytest.raises(type(expected.value)) as got:
+            empty.allocate_all(mixed)
+        assert str(got.value) == str(expected.value)
+        assert not empty.operations
+        assert empty.store.entries() == 0
+        assert empty.fits(refused[0][1])  # nothing is left blocked
+
+
+def test_allocate_all_into_an_airspace_in_use_goes_one_by_one():
+    rng = np.random.default_rng(5)
+    fast = CompiledAirspace(UNIT, hover="reserved")
+    ref = Airspace(UNIT, hover="reserved")
+    first = random_walk(UNIT, rng, 0, 6)
+    fast.allocate("a", first)
+    ref.allocate("a", first)
+    more = [(f"b{k}", random_walk(UNIT, rng, 10 + 8 * k, 5)) for k in range(3)]
+    fast.allocate_all(more)
+    ref.allocate_all(more)
+    same_state(ref, fast, 50)
+    with pytest.raises(InvalidRequestError):  # an id already held
+        fast.allocate_all([("a", random_walk(UNIT, rng, 60, 3))])

@@ -411,6 +411,27 @@ def test_hop_table_matches_breadth_first_search():
             np.testing.assert_array_equal(table[s], expect)
 
 
+def test_hop_rows_made_on_demand_equal_the_table_and_the_planner_makes_only_its_own():
+    from skylanes.graph.hops import HopRows, hop_table
+    from skylanes.planners import fast as fast_module
+
+    unit = build_unit_graph(load_map("grid:12x12:30"), D)
+    table = hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst)
+    rows = HopRows(unit.out_ptr, unit.out_edge, unit.edge_dst)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        asked = rng.integers(0, unit.n_vertices, size=7)
+        got = rows.with_rows(asked)
+        np.testing.assert_array_equal(got[asked], table[asked])
+    np.testing.assert_array_equal(rows.full(workers=2), table)
+    # a fresh graph: planning makes the rows of the groups after the first, no others
+    fresh = build_unit_graph(load_map("grid:12x12:30"), D)
+    air = CompiledAirspace(fresh, hover="reserved")
+    plan = fast_plan(air, GroupRequest(((0, 1), (50, 60), (143,)), 0, operation_id="a"))
+    assert plan.approved
+    assert fast_module._hop_rows(fresh).made == 3
+
+
 @pytest.mark.nojit
 @settings(max_examples=examples(40, 5), deadline=None)
 @given(wide.instances())

@@ -167,6 +167,62 @@ def test_a_database_made_for_other_settings_is_refused(uss: Harness):
         )
 
 
+def test_a_restart_rebuilds_exactly_the_stored_airspace_and_refuses_a_conflicting_one(
+    uss: Harness,
+):
+    """The rebuild at once gives the airspace of allocating in order; a conflict is named."""
+    import pytest
+
+    from skylanes.airspace import CompiledAirspace
+    from skylanes.service import ServiceSettings, create_app, crud
+    from skylanes.service.core import ServiceStateError
+    from skylanes.service.db import make_engine, make_sessionmaker
+    from skylanes.trajectory import Trajectory
+
+    routes = [[0, 1, 2, 3], [15, 14, 13, 12], [0, 4, 8, 12], [3, 7, 11, 15], [5, 6, 10]]
+    for i, (a, *_, b) in enumerate(routes):
+        r = uss.post("alice", "/v1/operations", {"waypoint_groups": [[a], [b]]})
+        assert r.status_code in (201, 409), r.text
+        if i == 2:  # one of them hovering and standing on the ground too
+            line = unit_path(uss.unit, 5, 6)
+            verts = [line[0], line[0], *line]
+            ground = [True, False] + [False] * (len(line) - 1)
+            path = {"departure": 30, "vertices": verts, "ground": ground}
+            assert uss.post("bob", "/v1/operations", {"path": path}).status_code == 201
+    uss.client.__exit__(None, None, None)
+    engine = make_engine(uss.db_url)
+    sessions = make_sessionmaker(engine)
+    with sessions() as s:
+        rows = list(crud.live_operations(s, now=0))
+    assert len(rows) >= 4
+    in_turn = CompiledAirspace(uss.unit, hover=uss.settings.hover, now=11)
+    for row in rows:
+        in_turn.allocate(row.id, Trajectory(row.t0, row.vertices, row.ground))
+    settings = ServiceSettings(map="grid:4x4:40", db_url=uss.db_url)
+    app = create_app(settings, unit=uss.unit, clock=uss.clock)
+    rebuilt = app.state.uss.airspace
+    assert rebuilt.operations == in_turn.operations  # in approval order
+    for t in range(11, max(r.t_end for r in rows) + 2):
+        for res in range(uss.unit.n_resources):
+            assert rebuilt.block_count(res, t) == in_turn.block_count(res, t), (res, t)
+    app.state.uss.writer.release()
+    app.state.uss.engine.dispose()
+    # storage that holds two operations in conflict: the server refuses it, naming one
+    first = rows[0]
+    with sessions() as s:
+        crud.insert_operation(
+            s,
+            operation_id="00000000-0000-4000-8000-000000000001",
+            operator_id=first.operator_id,
+            kind="path",
+            route=crud.Route(first.t0, list(first.vertices), list(first.ground)),
+            request={},
+        )
+    engine.dispose()
+    with pytest.raises(ServiceStateError, match="00000000-0000-4000-8000-000000000001"):
+        create_app(settings, unit=uss.unit, clock=uss.clock)
+
+
 def test_a_second_server_on_the_same_database_is_refused(uss: Harness):
     import pytest
     from fastapi.testclient import TestClient

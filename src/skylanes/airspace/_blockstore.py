@@ -690,6 +690,150 @@ def compact(
     return pos
 
 
+@jit
+def _load_plan(
+    n_resources: int,
+    conf_ptr: IntArray,
+    conf_idx: Int32Array,
+    times: IntArray,
+    resources: IntArray,
+) -> tuple[IntArray, IntArray, IntArray, IntArray, int]:  # pragma: no cover - compiled
+    """What :func:`load` reads: ``(rptr, steps, tptr, tidx, bound)``.
+
+    ``steps[rptr[r]:rptr[r + 1]]`` are the steps at which resource ``r`` is used, sorted
+    (two counting sorts: by step, then by resource); ``tidx[tptr[c]:tptr[c + 1]]`` the
+    resources whose use blocks list ``c`` (the conflict sets transposed); ``bound`` the
+    pool slots the lists can take at most (each one's block for all its pairs).
+    """
+    n = times.shape[0]
+    t_min = times.min() if n else 0
+    span = (times.max() - t_min + 1) if n else 0
+    by_step = np.zeros(span + 1, dtype=np.int64)
+    for k in range(n):
+        by_step[times[k] - t_min + 1] += 1
+    for i in range(span):
+        by_step[i + 1] += by_step[i]
+    order = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        i = times[k] - t_min
+        order[by_step[i]] = k
+        by_step[i] += 1
+    rptr = np.zeros(n_resources + 1, dtype=np.int64)
+    for k in range(n):
+        rptr[resources[k] + 1] += 1
+    for r in range(n_resources):
+        rptr[r + 1] += rptr[r]
+    fill = rptr[:-1].copy()
+    steps = np.empty(n, dtype=np.int64)
+    for i in range(n):  # in step order, so each resource's steps come sorted
+        k = order[i]
+        r = resources[k]
+        steps[fill[r]] = times[k]
+        fill[r] += 1
+    tptr = np.zeros(n_resources + 1, dtype=np.int64)
+    for r in range(n_resources):
+        for j in range(conf_ptr[r], conf_ptr[r + 1]):
+            tptr[conf_idx[j] + 1] += 1
+    for c in range(n_resources):
+        tptr[c + 1] += tptr[c]
+    put = tptr[:-1].copy()
+    tidx = np.empty(tptr[n_resources], dtype=np.int64)
+    for r in range(n_resources):
+        for j in range(conf_ptr[r], conf_ptr[r + 1]):
+            c = conf_idx[j]
+            tidx[put[c]] = r
+            put[c] += 1
+    bound = 0
+    for c in range(n_resources):
+        pairs = 0
+        for j in range(tptr[c], tptr[c + 1]):
+            r = tidx[j]
+            pairs += rptr[r + 1] - rptr[r]
+        if pairs:
+            bound += 4 << size_class(pairs)
+    return rptr, steps, tptr, tidx, bound
+
+
+@jit
+def load(
+    base: IntArray,
+    head: IntArray,
+    size: IntArray,
+    cap: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    rptr: IntArray,
+    steps: IntArray,
+    tptr: IntArray,
+    tidx: IntArray,
+) -> tuple[int, int]:  # pragma: no cover - compiled
+    """Fill an empty store with the uses of many trajectories at once: ``(top, bad)``.
+
+    The same block counts as adding the trajectories one after another (:func:`apply`):
+    list ``c`` counts, at each step, the uses of the resources that block it
+    (:func:`_load_plan`). Each list is made whole, in order, into the smallest block that
+    holds it, the blocks one after another (as :func:`compact` leaves them): a
+    sequential write per list instead of a scattered one per use. ``bad`` is a resource
+    whose own list counts more than one use at a step it is used (a use that another
+    blocks: the trajectories cannot all be allocated), or -1.
+    """
+    n_resources = base.shape[0]
+    n = steps.shape[0]
+    t_min = steps.min() if n else 0
+    counts = np.zeros((steps.max() - t_min + 1) if n else 1, dtype=np.int64)
+    seen = np.empty(n, dtype=np.int64)  # a list's distinct steps, as first met
+    pos = 0
+    bad = -1
+    for c in range(n_resources):
+        lo = BIG
+        hi = -BIG
+        m = 0
+        for j in range(tptr[c], tptr[c + 1]):
+            r = tidx[j]
+            a = rptr[r]
+            b = rptr[r + 1]
+            if a == b:
+                continue
+            lo = min(lo, steps[a])
+            hi = max(hi, steps[b - 1])
+            for i in range(a, b):
+                x = steps[i] - t_min
+                if counts[x] == 0:
+                    seen[m] = steps[i]
+                    m += 1
+                counts[x] += 1
+        base[c] = pos
+        head[c] = pos
+        if m == 0:
+            size[c] = 0
+            cap[c] = 0
+            continue
+        for i in range(rptr[c], rptr[c + 1]):  # nothing else may block c where c is used
+            if counts[steps[i] - t_min] != 1:
+                bad = c
+        if hi - lo < 4 * m:  # dense: read the steps off the counts in order
+            w = pos
+            for t in range(lo, hi + 1):
+                x = counts[t - t_min]
+                if x:
+                    pool_t[w] = t
+                    pool_c[w] = x
+                    counts[t - t_min] = 0
+                    w += 1
+        else:  # sparse (steps far apart): sort the ones met
+            distinct = seen[:m]
+            distinct.sort()
+            for i in range(m):
+                t = distinct[i]
+                pool_t[pos + i] = t
+                pool_c[pos + i] = counts[t - t_min]
+                counts[t - t_min] = 0
+        size[c] = m
+        cap[c] = 4 << size_class(m)
+        pos += cap[c]
+    return pos, bad
+
+
 class BlockStore:
     """Block counts per (resource, step), in compiled-friendly arrays.
 
@@ -846,6 +990,38 @@ class BlockStore:
                 return
         apply(*self._lists(), conf_ptr, conf_idx, times, resources, delta, self.now)
 
+    def load(
+        self, conf_ptr: IntArray, conf_idx: Int32Array, times: IntArray, resources: IntArray
+    ) -> int:
+        """Fill this empty store with many trajectories' uses at once (see :func:`load`).
+
+        Returns -1, or a resource used where another use blocks it (the trajectories
+        cannot all be allocated): then the store is left empty again.
+
+        Raises
+        ------
+        InvalidRequestError
+            The store is not empty, or a step outside ``(-STEP_LIMIT, STEP_LIMIT)``
+            (nothing is changed).
+        """
+        if self.pool_used():
+            msg = "only an empty block store can be loaded"
+            raise InvalidRequestError(msg)
+        if times.size and not (int(times.min()) > -STEP_LIMIT and int(times.max()) < STEP_LIMIT):
+            msg = f"steps must lie within +-{STEP_LIMIT - 1:,} here (68 years of 1 s steps)"
+            raise InvalidRequestError(msg)
+        plan = _load_plan(self.n, conf_ptr, conf_idx, times, resources)
+        try:
+            self._ensure_room(int(plan[4]))
+            top, bad = load(*self._lists()[:6], *plan[:4])
+            self.top[0] = top
+        except BaseException:
+            self.clear()
+            raise
+        if bad >= 0:
+            self.clear()
+        return bad
+
     def _lists(
         self,
     ) -> tuple[IntArray, IntArray, IntArray, IntArray, Pool, Pool, IntArray, IntArray]:
@@ -937,3 +1113,52 @@ def step_resources(
         res[m] = e
         m += 1
     return times[:m], res[:m]
+
+
+@jit
+def step_resources_all(
+    out_ptr: IntArray,
+    out_edge: IntArray,
+    edge_dst: IntArray,
+    n_edges: int,
+    t0s: IntArray,
+    vptr: IntArray,
+    vertices: IntArray,
+    ground: npt.NDArray[np.bool_],
+    hover_reserved: bool,  # noqa: FBT001
+) -> tuple[IntArray, IntArray, IntArray]:  # pragma: no cover - compiled
+    """:func:`step_resources` of many trajectories: ``(times, resources, ptr)``.
+
+    Trajectory ``i`` departs at ``t0s[i]`` and visits ``vertices[vptr[i]:vptr[i + 1]]``,
+    with the ground flags ``ground[vptr[i] - i : vptr[i + 1] - i - 1]``; its uses are
+    ``times[ptr[i]:ptr[i + 1]]`` and ``resources[ptr[i]:ptr[i + 1]]`` (-1 for an illegal step).
+    """
+    n_ops = t0s.shape[0]
+    times = np.empty(max(vertices.shape[0] - n_ops, 0), dtype=np.int64)
+    res = np.empty(times.shape[0], dtype=np.int64)
+    ptr = np.zeros(n_ops + 1, dtype=np.int64)
+    m = 0
+    for i in range(n_ops):
+        lo = vptr[i]
+        g0 = lo - i
+        for j in range(vptr[i + 1] - lo - 1):
+            if ground[g0 + j]:
+                continue
+            u = vertices[lo + j]
+            v = vertices[lo + j + 1]
+            if u == v:
+                if hover_reserved:
+                    times[m] = t0s[i] + j
+                    res[m] = n_edges + u
+                    m += 1
+                continue
+            e = -1
+            for q in range(out_ptr[u], out_ptr[u + 1]):
+                if edge_dst[out_edge[q]] == v:
+                    e = out_edge[q]
+                    break
+            times[m] = t0s[i] + j
+            res[m] = e
+            m += 1
+        ptr[i + 1] = m
+    return times[:m], res[:m], ptr

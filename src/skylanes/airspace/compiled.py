@@ -9,6 +9,7 @@ of :mod:`skylanes.airspace._bitmap`.
 
 from __future__ import annotations
 
+import heapq
 import threading
 from typing import TYPE_CHECKING, Any
 
@@ -20,13 +21,14 @@ from skylanes.airspace._blockstore import (
     Pool,
     first_blocked,
     step_resources,
+    step_resources_all,
     touched_lists,
 )
 from skylanes.airspace.plain import Airspace, Held, HoverPolicy, IntArray
 from skylanes.errors import InvalidRequestError
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Iterable, Iterator
 
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
@@ -98,6 +100,71 @@ class CompiledAirspace(Airspace):
                 if bitmap is None:
                     bitmap = self._bitmap = Bitmap.build(self.store)
         return bitmap
+
+    def allocate_all(self, operations: Iterable[tuple[str, Trajectory]]) -> None:
+        """:meth:`Airspace.allocate_all`: all at once when the airspace is empty.
+
+        Into an empty airspace (nothing allocated since it was made or cleared), every
+        trajectory's steps are found in one compiled pass and the block lists are built
+        in another (:meth:`BlockStore.load`), with the same counts as allocating them one
+        after another; then every step is checked to be used by one trajectory only (its
+        own list counts 1 there), which holds exactly when :meth:`Airspace.allocate` in
+        order would refuse none of them. If anything would be refused, nothing is kept
+        and they are allocated one by one instead, to raise what
+        :meth:`Airspace.allocate` raises for the first. Otherwise (an airspace in use),
+        one by one.
+        """
+        ops = list(operations)
+        if self._ops or self._residual or self.store.pool_used() or not ops:
+            super().allocate_all(ops)
+            return
+        if len({op for op, _ in ops}) != len(ops) or not self._load(ops):
+            super().allocate_all(ops)  # (raises, for the first one refused)
+
+    def _load(self, ops: list[tuple[str, Trajectory]]) -> bool:
+        """Load ``ops`` into the empty store; ``False`` (nothing kept) if one is refused."""
+        unit = self.unit
+        trajectories = [tr for _, tr in ops]
+        t0s = np.array([tr.t0 for tr in trajectories], dtype=np.int64)
+        if int(t0s.min()) < self._now:
+            return False
+        lengths = np.array([tr.vertices.shape[0] for tr in trajectories], dtype=np.int64)
+        vptr = np.zeros(len(ops) + 1, dtype=np.int64)
+        np.cumsum(lengths, out=vptr[1:])
+        verts = np.concatenate([tr.vertices for tr in trajectories])
+        if verts.min() < 0 or verts.max() >= unit.n_vertices:
+            return False
+        ground = np.concatenate([tr.ground_flags for tr in trajectories])
+        times, res, ptr = step_resources_all(
+            unit.out_ptr,
+            unit.out_edge,
+            unit.edge_dst,
+            unit.n_edges,
+            t0s,
+            vptr,
+            verts,
+            ground,
+            self.hover == "reserved",
+        )
+        if (res < 0).any():
+            return False
+        try:
+            bad = self.store.load(unit.conflict_ptr, unit.conflict_idx, times, res)
+        except InvalidRequestError:  # a step out of the store's range
+            return False
+        if bad >= 0:
+            return False
+        self._bitmap = None  # (made again from the lists when a planner asks)
+        bounds = ptr.tolist()
+        for i, (op, tr) in enumerate(ops):  # what Airspace._commit records, in order
+            held = times[bounds[i] : bounds[i + 1]].copy(), res[bounds[i] : bounds[i + 1]].copy()
+            for arr in held:
+                arr.flags.writeable = False
+            self._ops[op] = held
+            self._trajectories[op] = tr
+            self._landings.append((tr.t_end, op))
+        heapq.heapify(self._landings)
+        return True
 
     def clear(self) -> None:
         """Release every operation at once (see :meth:`Airspace.clear`).

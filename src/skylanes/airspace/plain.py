@@ -19,7 +19,7 @@ from skylanes.errors import AllocationError, InvalidRequestError, UnknownOperati
 from skylanes.plans import Conflict
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Iterable, Iterator
 
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
@@ -274,6 +274,29 @@ class Airspace:
         if conflict is not None:
             raise AllocationError(conflict)
         self._commit(operation_id, trajectory, times, res)
+
+    def allocate_all(self, operations: Iterable[tuple[str, Trajectory]]) -> None:
+        """:meth:`allocate` each ``(operation_id, trajectory)`` in order, all or nothing.
+
+        The airspace ends as if each were allocated in turn. If one of them cannot be,
+        the error is the one :meth:`allocate` raises for the first that it refuses, and
+        nothing is changed. (:class:`~skylanes.airspace.CompiledAirspace` allocates them
+        all at once into an empty airspace: a service's rebuild after a restart.)
+
+        Raises
+        ------
+        AllocationError, InvalidRequestError
+            As :meth:`allocate`, for the first operation it refuses.
+        """
+        done: list[str] = []
+        try:
+            for op, trajectory in operations:
+                self.allocate(op, trajectory)
+                done.append(op)
+        except BaseException:
+            for op in reversed(done):
+                self.release(op)
+            raise
 
     def try_allocate(self, operation_id: str, trajectory: Trajectory) -> bool:
         """:meth:`allocate` if every resource is available; ``False`` (nothing changed) if not.

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import itertools
+import threading
 
 import numpy as np
 import numpy.typing as npt
 
 from skylanes._numba import jit
 
-__all__ = ["HOP_UNREACHABLE", "hop_ball", "hop_distances", "hop_table"]
+__all__ = ["HOP_UNREACHABLE", "HopRows", "hop_ball", "hop_distances", "hop_table"]
 
 IntArray = npt.NDArray[np.int64]
 HopTable = npt.NDArray[np.uint16]
@@ -99,3 +100,87 @@ def hop_table(
         for f in done:
             f.result()
     return table
+
+
+@jit
+def _fill_rows(
+    out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray, table: HopTable, sources: IntArray
+) -> None:  # pragma: no cover - compiled
+    """Fill the rows ``sources`` of :func:`hop_table`'s table, whatever they held."""
+    n = out_ptr.shape[0] - 1
+    for i in range(sources.shape[0]):
+        s = sources[i]
+        dist = hop_distances(out_ptr, out_edge, edge_dst, s, HOP_UNREACHABLE - 1)
+        row = table[s]
+        for v in range(n):
+            row[v] = dist[v] if dist[v] >= 0 else HOP_UNREACHABLE
+
+
+class HopRows:
+    """:func:`hop_table`, its rows made the first time they are asked for.
+
+    A row is one breadth-first search (a tenth of a millisecond for a city district), so
+    a planner that reads a few rows per request pays for them as they come instead of for
+    the whole table up front; the table's memory is committed only for the rows made
+    (``numpy.empty`` of a large array maps pages the kernel fills in when first written).
+    Several threads may ask at once: rows are made under a lock, and a row, once made,
+    never changes.
+
+    Examples
+    --------
+    >>> from skylanes.graph import build_unit_graph, load_map
+    >>> unit = build_unit_graph(load_map("grid:1x3:10"), d=10)  # 0 - 1 - 2
+    >>> rows = HopRows(unit.out_ptr, unit.out_edge, unit.edge_dst)
+    >>> rows.made
+    0
+    >>> rows.with_rows(np.array([2]))[2].tolist(), rows.made
+    ([2, 1, 0], 1)
+    >>> (rows.full() == hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst)).all()
+    np.True_
+    """
+
+    def __init__(self, out_ptr: IntArray, out_edge: IntArray, edge_dst: IntArray) -> None:
+        self._graph = (out_ptr, out_edge, edge_dst)
+        n = out_ptr.shape[0] - 1
+        self._table: HopTable = np.empty((n, n), dtype=np.uint16)
+        self._done = np.zeros(n, dtype=np.bool_)
+        self._lock = threading.Lock()
+
+    @property
+    def made(self) -> int:
+        """How many rows are made so far."""
+        return int(self._done.sum())
+
+    def with_rows(self, sources: IntArray) -> HopTable:
+        """The table, with (at least) the rows of the vertices ``sources`` made.
+
+        Only those rows may be read: the others may hold anything until they are made.
+        """
+        if self._done[sources].all():
+            return self._table
+        with self._lock:
+            missing = np.unique(sources[~self._done[sources]]).astype(np.int64)
+            if missing.size:
+                _fill_rows(*self._graph, self._table, missing)
+                self._done[missing] = True
+        return self._table
+
+    def full(self, *, workers: int = 2) -> HopTable:
+        """The whole table (the rows not made yet are made, by ``workers`` threads)."""
+        with self._lock:
+            missing = np.flatnonzero(~self._done).astype(np.int64)
+            parts = max(1, min(workers, missing.size // 256))
+            if parts == 1:
+                if missing.size:
+                    _fill_rows(*self._graph, self._table, missing)
+            else:
+                from concurrent.futures import ThreadPoolExecutor
+
+                chunks = np.array_split(missing, parts)
+                with ThreadPoolExecutor(parts, thread_name_prefix="skylanes-hops") as pool:
+                    for f in [
+                        pool.submit(_fill_rows, *self._graph, self._table, c) for c in chunks
+                    ]:
+                        f.result()
+            self._done[:] = True
+        return self._table

@@ -47,7 +47,7 @@ import numpy as np
 from skylanes.airspace import CompiledAirspace
 from skylanes.airspace._blockstore import BIG, STEP_LIMIT
 from skylanes.errors import InvalidRequestError
-from skylanes.graph.hops import hop_table
+from skylanes.graph.hops import HopRows
 from skylanes.planners import _fast_kernel as fk
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
 from skylanes.requests import Dwell
@@ -74,28 +74,43 @@ _LOCAL = threading.local()
 HOP_TABLE_MAX_VERTICES = 12_000
 """Graphs up to this many unit vertices get an all-pairs hop table (at most 288 MB)."""
 
-_HOPS: weakref.WeakKeyDictionary[UnitGraph, np.ndarray] = weakref.WeakKeyDictionary()
+_HOPS: weakref.WeakKeyDictionary[UnitGraph, HopRows] = weakref.WeakKeyDictionary()
 _HOPS_LOCK = threading.Lock()
 
 
-def hop_table_of(unit: UnitGraph) -> np.ndarray | None:
-    """The all-pairs hop table of ``unit``, built on first use; ``None`` for big graphs.
-
-    With it the per-request lower bounds are a few table rows instead of breadth-first
-    searches (the same values; the tests check both against each other). Building it
-    takes about a second for a city district (8,600 vertices), so a service calls this at
-    start-up.
-    """
+def _hop_rows(unit: UnitGraph) -> HopRows | None:
+    """The hop table of ``unit``, rows made as asked; ``None`` for big graphs."""
     if unit.n_vertices > HOP_TABLE_MAX_VERTICES:
         return None
-    table = _HOPS.get(unit)
-    if table is None:
-        with _HOPS_LOCK:  # one build even when threads plan at once
-            table = _HOPS.get(unit)
-            if table is None:
-                table = hop_table(unit.out_ptr, unit.out_edge, unit.edge_dst)
-                _HOPS[unit] = table
-    return table
+    rows = _HOPS.get(unit)
+    if rows is None:
+        with _HOPS_LOCK:
+            rows = _HOPS.get(unit)
+            if rows is None:
+                rows = _HOPS[unit] = HopRows(unit.out_ptr, unit.out_edge, unit.edge_dst)
+    return rows
+
+
+def hop_table_of(unit: UnitGraph) -> np.ndarray | None:
+    """The all-pairs hop table of ``unit``, whole; ``None`` for big graphs.
+
+    The planner itself reads only the rows of the vertices of a request's groups, made
+    the first time a request asks for them (:class:`~skylanes.graph.hops.HopRows`):
+    with them the per-request lower bounds are a few table rows instead of breadth-first
+    searches (the same values; the tests check both against each other). This makes
+    every row at once (about a second for a city district, 8,600 vertices), for callers
+    that read any row (the workload generator).
+    """
+    rows = _hop_rows(unit)
+    return None if rows is None else rows.full()
+
+
+def _tabled(unit: UnitGraph, enc: dict[str, np.ndarray]) -> np.ndarray | None:
+    """The hop table with the rows a request's bounds read (its groups but the first)."""
+    rows = _hop_rows(unit)
+    if rows is None:
+        return None
+    return rows.with_rows(enc["group_v"][enc["group_ptr"][1] :])
 
 
 def _scratch(unit: UnitGraph, k: int) -> np.ndarray:
@@ -354,7 +369,7 @@ def _bounds_pair(
     unit: UnitGraph, enc: dict[str, np.ndarray], limit_chain: int, limit_next: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(hlb, hnext)``: the bounds to the last group and to the next one."""
-    hops = hop_table_of(unit)
+    hops = _tabled(unit, enc)
     if hops is not None:
         pair: tuple[np.ndarray, np.ndarray] = fk.lower_bounds_pair_from_table(
             hops, enc["group_ptr"], enc["group_v"], enc["dwell_steps"], limit_chain, limit_next
@@ -366,7 +381,7 @@ def _bounds_pair(
 def _bounds(
     unit: UnitGraph, enc: dict[str, np.ndarray], limit: int, *, chain: bool = True
 ) -> np.ndarray:
-    hops = hop_table_of(unit)
+    hops = _tabled(unit, enc)
     if hops is not None:
         return fk.lower_bounds_from_table(
             hops, enc["group_ptr"], enc["group_v"], enc["dwell_steps"], limit, chain

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
+import json
 import logging
+import warnings
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -99,21 +101,83 @@ def rebuild(
         A stored operation cannot be allocated again (storage is inconsistent).
     """
     with sessions() as s:
-        rows = crud.live_operations(s, now=now)
-    start = min([now, *(r.t0 for r in rows)])
+        rows = crud.live_routes(s, now=now)
+    start = min([now, *(t0 for _, t0, _, _, _ in rows)])
     air = CompiledAirspace(unit, hover=settings.hover, now=start)
-    for r in rows:
-        try:
-            air.allocate(r.id, Trajectory(r.t0, r.vertices, r.ground))
-        except SkylanesError as exc:
-            msg = f"stored operation {r.id} cannot be allocated again: {exc}"
-            raise ServiceStateError(msg) from exc
+    try:
+        air.allocate_all(_trajectories(rows))  # (all at once: the same as one by one)
+    except (SkylanesError, ValueError, TypeError):
+        _name_the_inconsistent(unit, settings, start, rows)
+        raise
     air.advance(max(now, start))
-    # the planners' bitmap, made now: its pages are written before the first request
-    # (fresh pages are slow to fault in on a VM, and a large map's bitmap is many MB)
-    air.bitmap()
-    logger.info("airspace rebuilt from storage: %d operations in flight", len(rows))
+    logger.info("airspace rebuilt from storage: %d operations held", len(rows))
     return air
+
+
+def _trajectories(rows: list[tuple[str, int, int, str, str]]) -> list[tuple[str, Trajectory]]:
+    """The trajectories of :func:`crud.live_routes`' rows.
+
+    The lists' JSON texts are read as two runs of numbers (numpy's text parser), each
+    row's share known from its steps; rows the parser would not read so (not a plain
+    list of integers) are decoded one by one.
+    """
+    steps = sum(t_end - t0 for _, t0, t_end, _, _ in rows)
+    try:
+        verts = _numbers([v for _, _, _, v, _ in rows], steps + len(rows))
+        ground = _numbers([g for _, _, _, _, g in rows], steps)
+    except ValueError:
+        return [(op, Trajectory(t0, json.loads(v), json.loads(g))) for op, t0, _, v, g in rows]
+    out = []
+    vi = gi = 0
+    for op, t0, t_end, _, _ in rows:
+        n = t_end - t0
+        out.append((op, Trajectory(t0, verts[vi : vi + n + 1], ground[gi : gi + n])))
+        vi += n + 1
+        gi += n
+    return out
+
+
+def _numbers(texts: list[str], expected: int) -> np.ndarray:
+    """The ``expected`` integers of the JSON lists ``texts``, in one array.
+
+    Raises ``ValueError`` unless they are plain lists of that many integers in all.
+    """
+    pieces = []
+    for text in texts:
+        inner = text.strip()
+        if not (inner.startswith("[") and inner.endswith("]")):
+            raise ValueError(text[:40])
+        inner = inner[1:-1].strip()
+        if inner:
+            pieces.append(inner)
+    if not pieces:
+        if expected:
+            msg = "missing numbers"
+            raise ValueError(msg)
+        return np.zeros(0, dtype=np.int64)
+    with warnings.catch_warnings():  # (numpy warns of text it cannot read to its end)
+        warnings.simplefilter("error")
+        try:
+            values = np.fromstring(",".join(pieces), dtype=np.int64, sep=",")
+        except Warning as exc:
+            raise ValueError(str(exc)) from exc
+    if values.shape[0] != expected:  # (a float, a nested list or a length that differs)
+        msg = f"{values.shape[0]} numbers, {expected} expected"
+        raise ValueError(msg)
+    return values
+
+
+def _name_the_inconsistent(
+    unit: UnitGraph, settings: ServiceSettings, start: int, rows: list[Any]
+) -> None:
+    """Allocate ``rows`` one by one; raise naming the first that cannot be."""
+    air = CompiledAirspace(unit, hover=settings.hover, now=start)
+    for op, t0, _, vertices, ground in rows:
+        try:
+            air.allocate(op, Trajectory(t0, json.loads(vertices), json.loads(ground)))
+        except (SkylanesError, ValueError, TypeError) as exc:
+            msg = f"stored operation {op} cannot be allocated again: {exc}"
+            raise ServiceStateError(msg) from exc
 
 
 def warm_up(unit: UnitGraph, settings: ServiceSettings) -> None:

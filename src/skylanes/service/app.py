@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import logging
+import threading
 import time
 from typing import TYPE_CHECKING
 
@@ -154,6 +155,8 @@ def create_app(
         gc.freeze()
         young, middle, _ = gc.get_threshold()
         gc.set_threshold(young, middle, 1000)  # full passes rarely: they scan the airspace
+        # the kernels load from numba's cache beside the first answers, not before them
+        threading.Thread(target=uss.warm_up, name="skylanes-warm-up", daemon=True).start()
         yield
         uss.writer.release()
         engine.dispose()

@@ -27,7 +27,7 @@ from skylanes.errors import (
     TransitionError,
     UnknownOperationError,
 )
-from skylanes.planners.fast import fast_plan, hop_table_of
+from skylanes.planners.fast import fast_plan
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
 from skylanes.service._commit import UNKNOWN, GroupCommit
@@ -174,16 +174,32 @@ class Uss:
             with self._phase("storage"):
                 self.epoch = check_meta(sessions, unit, settings, self.clock)
             self.steps = StepClock(self.epoch, settings.step_seconds, self.clock)
-            with self._phase("bounds"):
-                hop_table_of(unit)  # the planner's lower bounds, made before the first request
-            with self._phase("warm_up"):
-                warm_up(unit, settings)
             with self._phase("rebuild"):
                 air = rebuild(sessions, unit, settings, self.now_step())
             self._overlay = Overlay(air, self.now_step, self.metrics)
         except BaseException:
             self.writer.release()
             raise
+
+    def warm_up(self) -> None:
+        """Load the compiled kernels (numba's cache) by planning on a scratch airspace.
+
+        Nothing of it reaches the airspace or storage. The app calls it in a thread of
+        its own once it serves: a request that plans meanwhile waits for the kernels it
+        needs to be loaded, as it would have without the warm-up, and every other answer
+        is served at once. A failure is logged, not raised: the kernels then load on
+        first use.
+        """
+        try:
+            with self._phase("warm_up"):
+                warm_up(self.unit, self.settings)
+                # the planners' bitmap, made before they ask: its pages are written
+                # before they read it (fresh pages are slow to fault in on a VM, and a
+                # large map's bitmap is many MB)
+                with self.lock.shared():
+                    self.airspace.bitmap()
+        except Exception:
+            logger.exception("the warm-up failed (the kernels load on first use)")
 
     @contextlib.contextmanager
     def _phase(self, name: str) -> Iterator[None]:

@@ -9,7 +9,7 @@ import datetime as dt
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import Table, insert, select
+from sqlalchemy import Table, Text, cast, insert, select
 from sqlalchemy.exc import IntegrityError
 
 from skylanes.errors import NameTakenError, ParameterError
@@ -35,6 +35,7 @@ __all__ = [
     "list_operations",
     "list_operators",
     "live_operations",
+    "live_routes",
     "operation_values",
     "set_meta",
     "set_operator_disabled",
@@ -241,3 +242,19 @@ def live_operations(session: Session, *, now: int) -> Sequence[OperationRow]:
         .order_by(OperationRow.seq)
     )
     return session.scalars(q).all()
+
+
+def live_routes(session: Session, *, now: int) -> list[tuple[str, int, int, str, str]]:
+    """``(id, t0, t_end, vertices, ground)`` of :func:`live_operations`, in the same order.
+
+    Only the columns the airspace needs, read without making ORM objects, the two
+    lists as the JSON text stored (a rebuild reads every operation held, and decodes
+    them all at once).
+    """
+    ops = _OPERATIONS.c
+    q = (
+        select(ops.id, ops.t0, ops.t_end, cast(ops.vertices, Text), cast(ops.ground, Text))
+        .where(ops.state.in_(ACTIVE_STATES), ops.t_end > now)
+        .order_by(ops.seq)
+    )
+    return [tuple(row) for row in session.connection().execute(q)]

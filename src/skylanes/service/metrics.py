@@ -55,7 +55,7 @@ class ServiceMetrics:
         )
         self.startup = Gauge(
             "skylanes_startup_seconds",
-            "time the start-up spent, by phase (graph, storage, bounds, warm_up, rebuild)",
+            "time the start-up spent, by phase (graph, storage, warm_up, rebuild)",
             ["phase"],
             registry=self.registry,
         )
