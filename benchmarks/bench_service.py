@@ -10,6 +10,10 @@ requests against it from this process:
 * **closed loop** with ``--clients`` connections, each sending its next request as soon
   as the previous one is answered: the sustained maximum.
 
+With ``--prefill N`` the database first holds the operations approved of ``N`` other
+requests of the same workload (``benchmarks/_prefill.py``), and the server starts on it,
+rebuilding its airspace as after a restart, before the measured load.
+
 Requests are those of the simulator's workload (``--groups`` groups of 4, 200-step legs),
 with departures spread over the next hour, as operators plan ahead. Every answer must be
 201 or 409. Prints one JSON object.
@@ -38,40 +42,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks._prefill import prefill, request_bodies
 from tests.service.server import start_server
 
 from skylanes.graph import build_unit_graph, load_map, save_graph
 from skylanes.service import crud
 from skylanes.service.db import make_engine, make_sessionmaker
-from skylanes.sim.workload import WorkloadConfig, generate_requests
 
 MIAMI = Path(__file__).resolve().parents[2] / "shared" / "maps" / "miami-downtown.osm.bz2"
-
-
-def _bodies(
-    unit: Any, n: int, groups: int, seed: int, now: int, lead: int = 60
-) -> list[dict[str, Any]]:
-    cfg = WorkloadConfig(
-        rate=10.0, duration=n / 10.0 * 1.5, groups=groups, group_size=4, seed=seed
-    )
-    stream = generate_requests(unit, cfg)[:n]
-    rng = np.random.default_rng(seed)
-    out = []
-    for s in stream:
-        r = s.request
-        cons = [
-            {"type": "max_flight", "start": c.start, "end": c.end, "steps": c.steps}
-            for c in r.constraints
-        ]
-        dep = now + lead + int(rng.integers(0, 3600))
-        out.append(
-            {
-                "waypoint_groups": [list(g) for g in r.groups],
-                "earliest_departure": dep,
-                "constraints": cons,
-            }
-        )
-    return out
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -215,6 +193,14 @@ def main() -> None:
     ap.add_argument("--groups", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--mode", choices=["both", "open_loop", "closed_loop"], default="both")
+    ap.add_argument(
+        "--prefill",
+        type=int,
+        default=0,
+        metavar="N",
+        help="first plan N other requests into the database (departing over the hour "
+        "ahead), so that the server starts as after a restart with them held",
+    )
     args = ap.parse_args()
     if not MIAMI.is_file():
         sys.exit(f"bench_service: {MIAMI} not found (../shared is absent)")
@@ -238,12 +224,20 @@ def main() -> None:
         with make_sessionmaker(engine)() as s:
             _, key = crud.create_operator(s, name="bench")
         engine.dispose()
+        if args.prefill:
+            filled = prefill(db, unit, graph, args.prefill, groups=args.groups, seed=args.seed + 1)
+            print(f"prefilled: {filled}", file=sys.stderr)
+        started = time.perf_counter()
         server = start_server(db, map_=str(graph))
+        ready_s = round(time.perf_counter() - started, 2)
         try:
-            now = httpx.get(f"{server.url}/healthz").json()["now"]["step"]
+            health = httpx.get(f"{server.url}/healthz").json()
+            now = health["now"]["step"]
+            held = health["operations_in_airspace"]
             lead = int(args.duration) + 30
             bodies = [
-                json.dumps(b).encode() for b in _bodies(unit, n, args.groups, args.seed, now, lead)
+                json.dumps(b).encode()
+                for b in request_bodies(unit, n, args.groups, args.seed, now, lead)
             ]
             cpu0 = _cpu_seconds(server.proc.pid)
             client0 = time.process_time()
@@ -264,6 +258,8 @@ def main() -> None:
                 if line.startswith('skylanes_planning_seconds_sum{kind="groups"}')
             )
             res["planning_ms_mean"] = round(1000 * planning / res["requests"], 2)
+            res["held_at_start"] = held
+            res["start_s"] = ready_s
         finally:
             server.stop()
         results[mode] = res

@@ -8,7 +8,8 @@
   that holds nothing). Exit code 2; HTTP 404.
 - :class:`RefusalError`: the input is well formed but the rules refuse it: the airspace
   (a resource is not available) or an operation's life cycle (an operation that has ended
-  cannot be activated). Exit code 1; HTTP 409.
+  cannot be activated). Exit code 1; HTTP 409 (429 for an operator over its quotas,
+  :class:`QuotaError`).
 - :class:`ServiceError`: the system's own trouble, not the caller's: storage that failed,
   a database in use by another server, storage that disagrees with the settings, an
   airspace out of room. Exit code 1; HTTP 503.
@@ -51,6 +52,7 @@ __all__ = [
     "NotFoundError",
     "OutputError",
     "ParameterError",
+    "QuotaError",
     "RefusalError",
     "ScheduleError",
     "ServiceError",
@@ -188,6 +190,21 @@ class TransitionError(RefusalError):
     """A state change the operation's life cycle does not allow."""
 
     reason = "invalid_transition"
+
+
+class QuotaError(RefusalError):
+    """An operator is over one of its limits (the service's quotas): HTTP 429.
+
+    ``retry_after`` is the number of seconds after which the same request may pass
+    (sent as ``Retry-After``).
+    """
+
+    http_status = 429
+    reason = "quota"
+
+    def __init__(self, message: str, *, retry_after: float) -> None:
+        super().__init__(message)
+        self.retry_after = retry_after
 
 
 # -- the system's own trouble ----------------------------------------------------------

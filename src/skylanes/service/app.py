@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import logging
-import threading
+import math
 import time
 from typing import TYPE_CHECKING
 
@@ -25,7 +25,7 @@ from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 
 from skylanes import __version__
-from skylanes.errors import SkylanesError
+from skylanes.errors import QuotaError, SkylanesError
 from skylanes.graph import open_flight_graph
 from skylanes.service.core import Uss
 from skylanes.service.db import make_engine, make_sessionmaker
@@ -155,8 +155,6 @@ def create_app(
         gc.freeze()
         young, middle, _ = gc.get_threshold()
         gc.set_threshold(young, middle, 1000)  # full passes rarely: they scan the airspace
-        # the kernels load from numba's cache beside the first answers, not before them
-        threading.Thread(target=uss.warm_up, name="skylanes-warm-up", daemon=True).start()
         yield
         uss.writer.release()
         engine.dispose()
@@ -182,8 +180,13 @@ def create_app(
         # the status follows from the error's branch in skylanes.errors
         if exc.http_status >= 500:
             logger.error("%s: %s", type(exc).__name__, exc)
+        headers = None
+        if isinstance(exc, QuotaError):  # when the same request may pass, in whole seconds
+            headers = {"Retry-After": str(max(1, math.ceil(exc.retry_after)))}
         return JSONResponse(
-            {"detail": str(exc), "reason": exc.reason}, status_code=exc.http_status
+            {"detail": str(exc), "reason": exc.reason},
+            status_code=exc.http_status,
+            headers=headers,
         )
 
     logger.info("USS ready: %s, %s", unit.source, engine.url.render_as_string(hide_password=True))

@@ -32,6 +32,7 @@ from skylanes.planners.validate import validate_path
 from skylanes.service import crud
 from skylanes.service._commit import UNKNOWN, GroupCommit
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
+from skylanes.service._quota import Quotas
 from skylanes.service._startup import check_meta, rebuild, warm_up
 from skylanes.service._time import StepClock, utcnow
 from skylanes.service._writer import WriterLock
@@ -168,6 +169,12 @@ class Uss:
         self._key_generation = 0
         self._keys_lock = threading.Lock()
         self._pending: dict[str, int] = {}  # approved, not yet committed: operation -> operator
+        self.quotas = Quotas(
+            max_live=settings.max_live_operations_per_operator,
+            rate=settings.operator_requests_per_second,
+            burst=settings.operator_burst,
+            step_seconds=settings.step_seconds,
+        )
         self.writer = WriterLock(engine)  # one server per database, taken before anything
         self._commit = GroupCommit(sessions, read_proves_absence=sqlite, guard=self.writer.check)
         try:
@@ -176,30 +183,28 @@ class Uss:
             self.steps = StepClock(self.epoch, settings.step_seconds, self.clock)
             with self._phase("rebuild"):
                 air = rebuild(sessions, unit, settings, self.now_step())
+                with sessions() as s:
+                    self.quotas.load(crud.live_owners(s, now=air.now))
             self._overlay = Overlay(air, self.now_step, self.metrics)
+            with self._phase("warm_up"):
+                self.warm_up()
         except BaseException:
             self.writer.release()
             raise
 
     def warm_up(self) -> None:
-        """Load the compiled kernels (numba's cache) by planning on a scratch airspace.
+        """Load the compiled kernels and make the planners' bitmap, before serving.
 
-        Nothing of it reaches the airspace or storage. The app calls it in a thread of
-        its own once it serves: a request that plans meanwhile waits for the kernels it
-        needs to be loaded, as it would have without the warm-up, and every other answer
-        is served at once. A failure is logged, not raised: the kernels then load on
-        first use.
+        The first call of each kernel in a process loads it from numba's cache (and the
+        first of all loads numba's own machinery), made here on a scratch airspace, so
+        that it does not fall on the first requests; nothing of it reaches the airspace
+        or storage. The bitmap is made now so that its pages are written before the
+        planners read it (fresh pages are slow to fault in on a VM, and a large map's
+        bitmap is many MB).
         """
-        try:
-            with self._phase("warm_up"):
-                warm_up(self.unit, self.settings)
-                # the planners' bitmap, made before they ask: its pages are written
-                # before they read it (fresh pages are slow to fault in on a VM, and a
-                # large map's bitmap is many MB)
-                with self.lock.shared():
-                    self.airspace.bitmap()
-        except Exception:
-            logger.exception("the warm-up failed (the kernels load on first use)")
+        warm_up(self.unit, self.settings)
+        with self.lock.shared():
+            self.airspace.bitmap()
 
     @contextlib.contextmanager
     def _phase(self, name: str) -> Iterator[None]:
@@ -356,6 +361,14 @@ class Uss:
         if self.writer.lost:
             msg = "this server lost the database's writer lock: it approves nothing more"
             raise DatabaseInUseError(msg)
+        with self.quotas.slot(actor.id, self.now_step()) as ticket:  # (429 past the limit)
+            row = self._answer(actor, job)
+            if not isinstance(row, UssRejection):
+                self.quotas.keep(ticket, job.op, row.t_end)
+            return row
+
+    def _answer(self, actor: Actor, job: _Job) -> OperationRow | UssRejection:
+        """:meth:`_submit` within the operator's quota."""
         answer, spent = self._drafted(actor, job) if job.draft is not None else (None, 0.0)
         if answer is None:
             answer, alone = self._planned_alone(actor, job)
@@ -554,6 +567,7 @@ class Uss:
                 s, row=row, state=state, end_reason=reason if state == "ended" else None
             )
         if state == "ended":
+            self.quotas.ended(operation_id)
             # stored as ended: only now are its resources given back (until then others
             # see them taken). The present step has begun and the drone may be flying it:
             # keep it

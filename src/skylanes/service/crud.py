@@ -35,6 +35,7 @@ __all__ = [
     "list_operations",
     "list_operators",
     "live_operations",
+    "live_owners",
     "live_routes",
     "operation_values",
     "set_meta",
@@ -258,3 +259,12 @@ def live_routes(session: Session, *, now: int) -> list[tuple[str, int, int, str,
         .order_by(ops.seq)
     )
     return [tuple(row) for row in session.connection().execute(q)]
+
+
+def live_owners(session: Session, *, now: int) -> list[tuple[int, str, int]]:
+    """``(operator_id, id, t_end)`` of :func:`live_operations` (for the quotas)."""
+    ops = _OPERATIONS.c
+    q = select(ops.operator_id, ops.id, ops.t_end).where(
+        ops.state.in_(ACTIVE_STATES), ops.t_end > now
+    )
+    return [(int(o), str(i), int(t)) for o, i, t in session.connection().execute(q)]

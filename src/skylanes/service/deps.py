@@ -50,6 +50,7 @@ def caller(
     if row is None or not verify_secret(secret, row.key_hash) or row.disabled:
         msg = "invalid or disabled API key"
         raise _unauthorized(msg)
+    uss.quotas.take(row.id)  # requests per second (QuotaError: 429 with Retry-After)
     return Actor(id=row.id, name=row.name, role=row.role)
 
 

@@ -56,3 +56,15 @@ class ServiceSettings(BaseSettings):
         le=64,
         description="waypoint-group requests planned at once (allocation stays serialized)",
     )
+    max_live_operations_per_operator: int = Field(
+        20_000,
+        ge=1,
+        description="operations one operator may hold at once (accepted or activated, "
+        "not landed); past it, requests for more get 429",
+    )
+    operator_requests_per_second: float = Field(
+        1000.0, gt=0, description="requests per second one operator may send, sustained"
+    )
+    operator_burst: int = Field(
+        2000, ge=1, description="requests one operator may send at once, above that rate"
+    )
