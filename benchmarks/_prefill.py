@@ -98,8 +98,9 @@ def prefill(
                 continue
             tr = plan.trajectory  # type: ignore[union-attr]
             visits = [
-                {"group": v.group, "vertex": v.vertex, "arrival": v.arrival, "departure": d}
-                for v, d in ((v, v.departure) for v in plan.visits)  # type: ignore[union-attr]
+                {"group": v.group, "vertex": v.vertex, "arrival": v.arrival}
+                | {"departure": v.departure}
+                for v in plan.visits  # type: ignore[union-attr]
             ]
             route = crud.Route(
                 tr.t0, tr.vertices.tolist(), tr.ground_flags.astype(int).tolist(), visits
