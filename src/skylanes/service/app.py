@@ -15,6 +15,8 @@ from __future__ import annotations
 import contextlib
 import gc
 import logging
+import math
+import time
 from typing import TYPE_CHECKING
 
 import anyio.to_thread
@@ -25,7 +27,7 @@ from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 
 from skylanes import __version__
-from skylanes.errors import SkylanesError
+from skylanes.errors import QuotaError, SkylanesError
 from skylanes.graph import open_flight_graph
 from skylanes.service._http import BodyGate, json_safe
 from skylanes.service.core import Uss
@@ -142,14 +144,17 @@ def create_app(
         A bad map, a database that cannot be opened, or one created with other settings.
     """
     settings = settings or ServiceSettings()
+    t0 = time.perf_counter()
     if unit is None:
         unit = open_flight_graph(settings.map, d=settings.d, crop=settings.crop)
+    loaded = time.perf_counter() - t0
     engine = make_engine(settings.db_url)
     try:
         uss = Uss(settings, unit, engine, make_sessionmaker(engine), clock=clock)
     except BaseException:
         engine.dispose()
         raise
+    uss.metrics.startup.labels("graph").set(loaded)
 
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -200,8 +205,13 @@ def create_app(
         # the status follows from the error's branch in skylanes.errors
         if exc.http_status >= 500:
             logger.error("%s: %s", type(exc).__name__, exc)
+        headers = None
+        if isinstance(exc, QuotaError):  # when the same request may pass, in whole seconds
+            headers = {"Retry-After": str(max(1, math.ceil(exc.retry_after)))}
         return JSONResponse(
-            {"detail": str(exc), "reason": exc.reason}, status_code=exc.http_status
+            {"detail": str(exc), "reason": exc.reason},
+            status_code=exc.http_status,
+            headers=headers,
         )
 
     logger.info("USS ready: %s, %s", unit.source, engine.url.render_as_string(hide_password=True))

@@ -28,11 +28,12 @@ from skylanes.errors import (
     TransitionError,
     UnknownOperationError,
 )
-from skylanes.planners.fast import fast_plan, hop_table_of
+from skylanes.planners.fast import fast_plan
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
 from skylanes.service._commit import UNKNOWN, GroupCommit
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
+from skylanes.service._quota import Quotas
 from skylanes.service._startup import check_meta, rebuild, warm_up
 from skylanes.service._time import StepClock, utcnow
 from skylanes.service._writer import WriterLock
@@ -187,18 +188,51 @@ class Uss:
         self._landings = threading.Lock()
         self._next_landing: int | None = None  # the next arrival to record (None: none)
         self._landings_known = False  # whether _next_landing was looked up
+        self.quotas = Quotas(
+            max_live=settings.max_live_operations_per_operator,
+            rate=settings.operator_requests_per_second,
+            burst=settings.operator_burst,
+            step_seconds=settings.step_seconds,
+        )
         self.writer = WriterLock(engine)  # one server per database, taken before anything
         self._commit = GroupCommit(sessions, read_proves_absence=sqlite, guard=self.writer.check)
         try:
-            self.epoch = check_meta(sessions, unit, settings, self.clock)
+            with self._phase("storage"):
+                self.epoch = check_meta(sessions, unit, settings, self.clock)
             self.steps = StepClock(self.epoch, settings.step_seconds, self.clock)
-            hop_table_of(unit)  # the planner's lower bounds, built before the first request
-            warm_up(unit, settings)
-            air = rebuild(sessions, unit, settings, self.now_step())
+            with self._phase("rebuild"):
+                air = rebuild(sessions, unit, settings, self.now_step())
+                with sessions() as s:
+                    self.quotas.load(crud.live_owners(s, now=air.now))
             self._overlay = Overlay(air, self.now_step, self.metrics)
+            with self._phase("warm_up"):
+                self.warm_up()
         except BaseException:
             self.writer.release()
             raise
+
+    def warm_up(self) -> None:
+        """Load the compiled kernels and make the planners' bitmap, before serving.
+
+        The first call of each kernel in a process loads it from numba's cache (and the
+        first of all loads numba's own machinery), made here on a scratch airspace, so
+        that it does not fall on the first requests; nothing of it reaches the airspace
+        or storage. The bitmap is made now so that its pages are written before the
+        planners read it (fresh pages are slow to fault in on a VM, and a large map's
+        bitmap is many MB).
+        """
+        warm_up(self.unit, self.settings)
+        with self.lock.shared():
+            self.airspace.bitmap()
+
+    @contextlib.contextmanager
+    def _phase(self, name: str) -> Iterator[None]:
+        """Time a phase of the start-up (the ``skylanes_startup_seconds`` metric, logged)."""
+        t0 = time.perf_counter()
+        yield
+        took = time.perf_counter() - t0
+        self.metrics.startup.labels(name).set(took)
+        logger.info("start-up: %s took %.3f s", name, took)
 
     # -- the parts -------------------------------------------------------------------------
     @property
@@ -346,6 +380,14 @@ class Uss:
         if self.writer.lost:
             msg = "this server lost the database's writer lock: it approves nothing more"
             raise DatabaseInUseError(msg)
+        with self.quotas.slot(actor.id, self.now_step()) as ticket:  # (429 past the limit)
+            row = self._answer(actor, job)
+            if not isinstance(row, UssRejection):
+                self.quotas.keep(ticket, job.op, row.t_end)
+            return row
+
+    def _answer(self, actor: Actor, job: _Job) -> OperationRow | UssRejection:
+        """:meth:`_submit` within the operator's quota."""
         answer, spent = self._drafted(actor, job) if job.draft is not None else (None, 0.0)
         if answer is None:
             answer, alone = self._planned_alone(actor, job)
@@ -577,6 +619,7 @@ class Uss:
                 change = _ending(row.t0, row.t_end, now, actor.id)
             row = crud.update_operation_state(s, row=row, change=change)
         if state == "ended":
+            self.quotas.ended(operation_id)
             # stored as ended: only now are its resources given back (until then others
             # see them taken). The present step has begun and the drone may be flying it:
             # keep it

@@ -10,7 +10,7 @@ import re
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import Table, func, insert, select
+from sqlalchemy import Table, Text, cast, func, insert, select
 from sqlalchemy.exc import IntegrityError
 
 from skylanes.errors import NameTakenError, ParameterError, UnknownOperatorError
@@ -41,6 +41,8 @@ __all__ = [
     "list_operations",
     "list_operators",
     "live_operations",
+    "live_owners",
+    "live_routes",
     "operation_values",
     "rotate_operator_key",
     "set_meta",
@@ -408,3 +410,28 @@ def live_operations(session: Session, *, now: int) -> Sequence[OperationRow]:
         .order_by(OperationRow.seq)
     )
     return session.scalars(q).all()
+
+
+def live_routes(session: Session, *, now: int) -> list[tuple[str, int, int, str, str]]:
+    """``(id, t0, t_end, vertices, ground)`` of :func:`live_operations`, in the same order.
+
+    Only the columns the airspace needs, read without making ORM objects, the two
+    lists as the JSON text stored (a rebuild reads every operation held, and decodes
+    them all at once).
+    """
+    ops = _OPERATIONS.c
+    q = (
+        select(ops.id, ops.t0, ops.t_end, cast(ops.vertices, Text), cast(ops.ground, Text))
+        .where(ops.state.in_(ACTIVE_STATES), ops.t_end > now)
+        .order_by(ops.seq)
+    )
+    return [tuple(row) for row in session.connection().execute(q)]
+
+
+def live_owners(session: Session, *, now: int) -> list[tuple[int, str, int]]:
+    """``(operator_id, id, t_end)`` of :func:`live_operations` (for the quotas)."""
+    ops = _OPERATIONS.c
+    q = select(ops.operator_id, ops.id, ops.t_end).where(
+        ops.state.in_(ACTIVE_STATES), ops.t_end > now
+    )
+    return [(int(o), str(i), int(t)) for o, i, t in session.connection().execute(q)]
