@@ -38,6 +38,7 @@ class _Described(Protocol):
 __all__ = [
     "AirspaceFullError",
     "AllocationError",
+    "BusyError",
     "DatabaseInUseError",
     "GraphFileError",
     "InputError",
@@ -59,6 +60,7 @@ __all__ = [
     "StorageError",
     "TransitionError",
     "UnknownOperationError",
+    "WorkBudgetError",
 ]
 
 
@@ -112,6 +114,16 @@ class InvalidRequestError(InputError):
     For example an unknown vertex, an empty group, an illegal step, non-consecutive times,
     or a departure in the past of the airspace.
     """
+
+
+class WorkBudgetError(InputError):
+    """A request needs more search work (labels, memory) than the budget it was given.
+
+    Raised before the search when the request cannot fit the budget at all, and when a
+    search spends the budget without an answer (the request is refused, not capped).
+    """
+
+    reason = "work_budget"
 
 
 class ScheduleError(InputError):
@@ -213,3 +225,13 @@ class ServiceStateError(ServiceError):
 
 class AirspaceFullError(ServiceError):
     """The airspace's storage cannot grow any more (the block pool is full)."""
+
+
+class BusyError(ServiceError):
+    """The service has no room to take the request now; ``retry_after`` seconds may help."""
+
+    reason = "busy"
+
+    def __init__(self, message: str, retry_after: int = 1) -> None:
+        super().__init__(message)
+        self.retry_after = retry_after

@@ -46,7 +46,7 @@ import numpy as np
 
 from skylanes.airspace import CompiledAirspace
 from skylanes.airspace._blockstore import BIG, STEP_LIMIT
-from skylanes.errors import InvalidRequestError
+from skylanes.errors import InvalidRequestError, WorkBudgetError
 from skylanes.graph.hops import hop_table
 from skylanes.planners import _fast_kernel as fk
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
@@ -57,7 +57,7 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.requests import GroupRequest, Semantics
 
-__all__ = ["CLOCKS", "DEFAULT_HORIZON", "MAX_LABELS", "Clocks", "fast_plan"]
+__all__ = ["CLOCKS", "DEFAULT_HORIZON", "MAX_LABELS", "Clocks", "WorkBudget", "fast_plan"]
 
 Clocks = Literal["greedy", "certified", "pareto"]
 """How :func:`fast_plan` treats the ``max_flight`` clocks (its ``clocks`` parameter)."""
@@ -111,19 +111,119 @@ def _scratch(unit: UnitGraph, k: int) -> np.ndarray:
     return arr
 
 
-LABELS_START = 16_384
-"""Rows of a thread's label table at first (it doubles when full, and is kept)."""
+LABELS_KEPT = 1 << 20
+"""Cells (int64) of the label table a thread keeps between searches (8 MiB).
+
+A search starts in it, as many rows as fit its width; one that needs more grows a table
+of its own (doubling), which is given back when the search ends.
+"""
 
 
-def _labels(width: int) -> np.ndarray:
-    """The label table of ``width`` columns of this thread (searches reuse it)."""
-    cache = getattr(_LOCAL, "labels", None)
-    if cache is None:
-        cache = _LOCAL.labels = {}
-    table = cache.get(width)
-    if table is None:
-        table = cache[width] = np.empty((LABELS_START, width), dtype=np.int64)
-    return table
+def _labels(width: int, rows: int) -> np.ndarray:
+    """The thread's kept label table as at most ``rows`` rows of ``width`` columns."""
+    flat = getattr(_LOCAL, "labels", None)
+    if flat is None:
+        flat = _LOCAL.labels = np.empty(LABELS_KEPT, dtype=np.int64)
+    rows = max(1, min(rows, flat.shape[0] // width))
+    return flat[: rows * width].reshape(rows, width)
+
+
+class WorkBudget:
+    """What one request may spend on its searches: labels in all, and memory in each.
+
+    One budget is shared by every search made for one request (a greedy search and its
+    exact repetition, a draft and a plan made again, the legs of a delivery): each search
+    may make at most the labels left, and holds at most ``memory`` bytes at once (its
+    label table, doubling included, its queue, bounds and scratch). A search that cannot
+    fit raises :class:`~skylanes.errors.WorkBudgetError` before it starts; one that spends
+    what is left without an answer raises it when it stops.
+
+    Parameters
+    ----------
+    labels
+        Labels all the searches together may make.
+    memory
+        Bytes one search may hold.
+
+    Examples
+    --------
+    >>> budget = WorkBudget(labels=100_000, memory=64 << 20)
+    >>> budget.labels_left, budget.spent
+    (100000, 0)
+    """
+
+    __slots__ = ("labels", "labels_left", "memory")
+
+    def __init__(self, labels: int, memory: int) -> None:
+        if labels < 1 or memory < 1:
+            msg = f"a work budget needs labels >= 1 and memory >= 1, got {labels}, {memory}"
+            raise InvalidRequestError(msg)
+        self.labels = labels
+        self.memory = memory
+        self.labels_left = labels
+
+    @property
+    def spent(self) -> int:
+        """Labels made so far."""
+        return self.labels - self.labels_left
+
+    def __repr__(self) -> str:
+        return f"WorkBudget(labels={self.labels}, memory={self.memory}, spent={self.spent})"
+
+
+def _table_rows(row_bytes: int, room: int) -> tuple[int, int]:
+    """``(first rows, last rows)`` of a label table that doubles within ``room`` bytes.
+
+    The table starts in the thread's kept one (``first`` rows, held throughout) and, when
+    full, is copied into one twice as long (both alive during the copy): the last size
+    ``R`` may be reached while ``first + R + R / 2`` rows are held.
+    """
+    first = max(1, min(LABELS_KEPT // (row_bytes // 8), room // row_bytes))
+    last = first
+    while (first + 3 * last) * row_bytes <= room:  # (doubling once more: first + 2L + L)
+        last *= 2
+    return first, last
+
+
+def _label_cap(
+    unit: UnitGraph, enc: dict[str, np.ndarray], span: int, width: int, budget: WorkBudget
+) -> tuple[int, int]:
+    """``(max labels, first rows)`` of one search within ``budget``; refuses what cannot fit.
+
+    Raises
+    ------
+    WorkBudgetError
+        The memory the search holds before its first label (queue, bounds, scratch), or
+        the labels it needs at the least (a seed per start vertex, a claim per group),
+        do not fit what is left of the budget.
+    """
+    k = len(enc["group_ptr"]) - 1
+    fixed = 8 * (3 * k * unit.n_vertices + span + 2)  # bounds (2), scratch, queue
+    row_bytes = 8 * width
+    # a search may make a few labels past its cap (a move along each out-edge of the
+    # label it expands, a take-off at a deadline, one claim) before it stops
+    slack = (int(np.diff(unit.out_ptr).max()) if unit.n_vertices else 0) + 3
+    need = int(enc["group_ptr"][1]) + k - 1
+    if fixed + (need + slack) * row_bytes > budget.memory:
+        msg = (
+            f"the request needs {(fixed + (need + slack) * row_bytes) / 2**20:.1f} MiB "
+            f"before its search can start ({k} groups over {unit.n_vertices} vertices, "
+            f"{span} steps, {row_bytes} bytes per label), over the "
+            f"{budget.memory / 2**20:.1f} MiB one search may hold here"
+        )
+        raise WorkBudgetError(msg)
+    first, last = _table_rows(row_bytes, budget.memory - fixed)
+    cap = min(budget.labels_left, last - slack)
+    if cap < need:
+        msg = (
+            f"the request's searches spent its work budget of {budget.labels} labels "
+            f"({budget.labels_left} left, at least {need} needed)"
+            if budget.spent
+            else f"the request needs at least {need} labels (a seed per start vertex, a "
+            f"claim per group), over its work budget of {budget.labels} labels"
+        )
+        raise WorkBudgetError(msg)
+    return cap, first
 
 
 def _encode(request: GroupRequest) -> dict[str, np.ndarray]:
@@ -170,6 +270,7 @@ def fast_plan(
     clocks: Clocks = "certified",
     default_horizon: int = DEFAULT_HORIZON,
     allocate: bool = False,
+    budget: WorkBudget | None = None,
 ) -> Plan | Rejection:
     """Plan a waypoint-group request with the compiled search.
 
@@ -202,6 +303,10 @@ def fast_plan(
         Search horizon in steps from ``t_s`` when the request gives none.
     allocate
         Also allocate the plan in the airspace. By default the airspace is not changed.
+    budget
+        The work the request may spend (see :class:`WorkBudget`), shared with its other
+        searches, which spends it. Without one, a search stops at :data:`MAX_LABELS`
+        labels (a rejection).
 
     Returns
     -------
@@ -212,6 +317,9 @@ def fast_plan(
     InvalidRequestError
         Unknown vertices, ``t_s`` before the airspace's ``now``, an unknown ``semantics``
         or ``clocks``, or a plain :class:`~skylanes.airspace.Airspace`.
+    WorkBudgetError
+        With a ``budget``: the request cannot fit it, or its search spent it without an
+        answer.
 
     Examples
     --------
@@ -261,11 +369,12 @@ def fast_plan(
     limit = min(span, min(routes) + 1) if routes else span
     # a next group farther than every leg's budget is out of reach: stop the search there
     legs = [c.steps for c in request.max_flights() if c.end == c.start + 1]
-    hlb, hnext = _bounds_pair(unit, enc, limit, min(span, max(legs) + 1) if legs else span)
     width = fk.REF + max(len(enc["mf_start"]), 1)
-    status, goal, table, cuts = _search(
-        airspace, enc, semantics, t_s, t_end, hlb, hnext, width, pareto=pareto
-    )
+    if budget is not None:  # refused before any work when it cannot fit
+        _label_cap(unit, enc, t_end - t_s + 2, width, budget)
+    hlb, hnext = _bounds_pair(unit, enc, limit, min(span, max(legs) + 1) if legs else span)
+    args = (airspace, enc, semantics, t_s, t_end, hlb, hnext, width, budget)
+    status, goal, table, cuts = _search_within(*args, pareto=pareto)
     if (
         exact
         and not pareto
@@ -274,9 +383,8 @@ def fast_plan(
         and cuts < (int(table[goal, fk.TIM]) if status == fk.FOUND else BIG)
     ):
         # a clock cut a label that might have led to an earlier arrival: be exact
-        status, goal, table, cuts = _search(
-            airspace, enc, semantics, t_s, t_end, hlb, hnext, width, pareto=True
-        )
+        del table  # (a table grown past the kept one is given back first)
+        status, goal, table, cuts = _search_within(*args, pareto=True)
     if status == fk.NO_PATH and (hlb[0, enc["group_v"][: enc["group_ptr"][1]]] >= BIG).all():
         unlimited = _bounds(unit, enc, BIG)
         if (unlimited[0, enc["group_v"][: enc["group_ptr"][1]]] < BIG).any():
@@ -299,7 +407,7 @@ def fast_plan(
     return Plan(op, trajectory, visits)
 
 
-def _search(
+def _search_within(
     airspace: CompiledAirspace,
     enc: dict[str, np.ndarray],
     semantics: Semantics,
@@ -308,14 +416,52 @@ def _search(
     hlb: np.ndarray,
     hnext: np.ndarray,
     width: int,
+    budget: WorkBudget | None,
     *,
     pareto: bool,
 ) -> tuple[int, int, np.ndarray, int]:
-    """One compiled search: ``(status, goal label, label table, least cut key)``."""
+    """:func:`_search` within ``budget`` (spending it), or within :data:`MAX_LABELS`."""
+    if budget is None:
+        cap, rows = MAX_LABELS, LABELS_KEPT // width
+    else:
+        cap, rows = _label_cap(airspace.unit, enc, t_end - t_s + 2, width, budget)
+    labels = _labels(width, rows)
+    found = _search(airspace, enc, semantics, t_s, t_end, hlb, hnext, labels, cap, pareto=pareto)
+    if budget is not None:
+        budget.labels_left -= found[2].shape[0]
+        if found[0] == fk.LIMIT:
+            msg = (
+                f"the search spent the request's work budget ({budget.labels} labels, "
+                f"{budget.memory / 2**20:.0f} MiB per search) without an answer: ask for "
+                "less (fewer or smaller groups, fewer max_flight constraints, a shorter "
+                "horizon)"
+            )
+            raise WorkBudgetError(msg)
+    return found
+
+
+def _search(
+    airspace: CompiledAirspace,
+    enc: dict[str, np.ndarray],
+    semantics: Semantics,
+    t_s: int,
+    t_end: int,
+    hlb: np.ndarray,
+    hnext: np.ndarray,
+    labels: np.ndarray,
+    max_labels: int,
+    *,
+    pareto: bool,
+) -> tuple[int, int, np.ndarray, int]:
+    """One compiled search: ``(status, goal label, label table, least cut key)``.
+
+    ``labels`` is where it starts its label table; a table it grows is its own, and is
+    given back with the returned one.
+    """
     unit = airspace.unit
     head, size, pool_t, pool_c = airspace.block_lists()
     bitmap = airspace.bitmap()
-    status, goal, table, buffer, cuts = fk.search(
+    status, goal, table, _buffer, cuts = fk.search(
         unit.out_ptr,
         unit.out_edge,
         unit.edge_dst,
@@ -339,14 +485,13 @@ def _search(
         enc["deadline"],
         t_s,
         t_end,
-        MAX_LABELS,
+        max_labels,
         _scratch(unit, len(enc["group_ptr"]) - 1),
         pareto,
         hlb,
         hnext,
-        _labels(width),
+        labels,
     )
-    _LOCAL.labels[width] = buffer  # (grown, maybe) kept for this thread's next search
     return int(status), int(goal), table, int(cuts)
 
 

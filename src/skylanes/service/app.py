@@ -23,7 +23,7 @@ from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 
 from skylanes import __version__
-from skylanes.errors import SkylanesError
+from skylanes.errors import BusyError, SkylanesError
 from skylanes.graph import open_flight_graph
 from skylanes.service.core import Uss
 from skylanes.service.db import make_engine, make_sessionmaker
@@ -174,9 +174,13 @@ def create_app(
     async def _skylanes_error(_request: Request, exc: SkylanesError) -> JSONResponse:
         # the status follows from the error's branch in skylanes.errors
         if exc.http_status >= 500:
-            logger.error("%s: %s", type(exc).__name__, exc)
+            log = logger.warning if isinstance(exc, BusyError) else logger.error
+            log("%s: %s", type(exc).__name__, exc)
+        headers = {"Retry-After": str(exc.retry_after)} if isinstance(exc, BusyError) else None
         return JSONResponse(
-            {"detail": str(exc), "reason": exc.reason}, status_code=exc.http_status
+            {"detail": str(exc), "reason": exc.reason},
+            status_code=exc.http_status,
+            headers=headers,
         )
 
     logger.info("USS ready: %s, %s", unit.source, engine.url.render_as_string(hide_password=True))

@@ -27,11 +27,12 @@ from skylanes.errors import (
     TransitionError,
     UnknownOperationError,
 )
-from skylanes.planners.fast import fast_plan, hop_table_of
+from skylanes.planners.fast import WorkBudget, fast_plan, hop_table_of
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
 from skylanes.service._commit import UNKNOWN, GroupCommit
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
+from skylanes.service._slots import PlannerSlots, Ticket
 from skylanes.service._startup import check_meta, rebuild, warm_up
 from skylanes.service._time import StepClock, utcnow
 from skylanes.service._writer import WriterLock
@@ -130,6 +131,8 @@ class _Job:
     case: list[int | None] | None = None
     draft: Callable[[], Plan | Rejection] | None = None
     """Plans without allocating (beside other searches), if the kind allows it."""
+    ticket: Ticket | None = None
+    """A planner slot awaited already (else the first draft waits for one here)."""
 
 
 class Uss:
@@ -163,7 +166,12 @@ class Uss:
         self.clock = clock or utcnow
         self.metrics = ServiceMetrics()
         sqlite = engine.url.get_backend_name() == "sqlite"
-        self._planners = threading.BoundedSemaphore(settings.planning_threads)
+        self.planners = PlannerSlots(
+            settings.planning_threads,
+            queue=settings.planning_queue,
+            retry_after=settings.retry_after_seconds,
+        )
+        """The planner slots (routes await one before they take a thread)."""
         self._keys: dict[str, tuple[float, KeyRecord]] = {}
         self._key_generation = 0
         self._keys_lock = threading.Lock()
@@ -239,6 +247,10 @@ class Uss:
             raise InvalidRequestError(msg)
 
     # -- planning --------------------------------------------------------------------------
+    def work_budget(self) -> WorkBudget:
+        """A new request's work budget (``max_search_labels``, ``max_search_mib``)."""
+        return WorkBudget(self.settings.max_search_labels, self.settings.max_search_mib << 20)
+
     def submit_path(
         self,
         actor: Actor,
@@ -261,12 +273,23 @@ class Uss:
         return self._submit(actor, _Job("path", op, run, request, departure=departure))
 
     def submit_groups(
-        self, actor: Actor, *, build: Callable[[str, int], GroupRequest], request: dict[str, Any]
+        self,
+        actor: Actor,
+        *,
+        build: Callable[[str, int], GroupRequest],
+        request: dict[str, Any],
+        ticket: Ticket | None = None,
     ) -> OperationRow | UssRejection:
-        """UTM_COMPUTE_PATH with the fast planner; ``build(op_id, now)`` makes the request."""
+        """UTM_COMPUTE_PATH with the fast planner; ``build(op_id, now)`` makes the request.
+
+        ``ticket``: a planner slot awaited already, used by the first draft (and given
+        back after it); without one, the first draft waits for a slot in this thread.
+        Every search of the request spends one :meth:`work_budget`.
+        """
         op = str(uuid.uuid4())
         semantics = self.settings.semantics
         horizon = self.settings.default_horizon_steps
+        budget = self.work_budget()
 
         def plan(*, allocate: bool) -> Plan | Rejection:
             now = max(self.now_step(), self.airspace.now)  # (the airspace may lag a little)
@@ -283,9 +306,10 @@ class Uss:
                 default_horizon=horizon,
                 allocate=allocate,
                 clocks=self.settings.clocks,
+                budget=budget,
             )
 
-        job = _Job("groups", op, lambda: plan(allocate=True), request)
+        job = _Job("groups", op, lambda: plan(allocate=True), request, ticket=ticket)
         job.draft = lambda: plan(allocate=False)
         return self._submit(actor, job)
 
@@ -296,15 +320,25 @@ class Uss:
         build: Callable[[str, int], DeliveryRequest],
         request: dict[str, Any],
     ) -> OperationRow | UssRejection:
-        """The UAS-ECDS delivery: the paper's four cases in order, planned with ``fast``."""
+        """The UAS-ECDS delivery: the paper's four cases in order, planned with ``fast``.
+
+        Its searches share one :meth:`work_budget` (the route holds a planner slot for
+        the whole of it).
+        """
         op = str(uuid.uuid4())
         semantics = self.settings.semantics
         horizon = self.settings.default_horizon_steps
         case: list[int | None] = [None]
+        budget = self.work_budget()
 
         def planner(a: CompiledAirspace, r: GroupRequest) -> Plan | Rejection:
             return fast_plan(
-                a, r, semantics=semantics, default_horizon=horizon, clocks=self.settings.clocks
+                a,
+                r,
+                semantics=semantics,
+                default_horizon=horizon,
+                clocks=self.settings.clocks,
+                budget=budget,
             )
 
         def run() -> Plan | Rejection:
@@ -371,7 +405,7 @@ class Uss:
     def _draft_once(self, actor: Actor, job: _Job) -> tuple[Plan | Rejection, int, float]:
         """Draft holding the airspace shared, then decide: ``(answer, verdict, seconds)``."""
         assert job.draft is not None
-        with self._planner_slot() as free_slot, self.lock.shared():
+        with self._planner_slot(job) as free_slot, self.lock.shared():
             t0 = time.perf_counter()
             try:
                 answer = job.draft()
@@ -449,20 +483,19 @@ class Uss:
             self._pending.pop(op, None)
 
     @contextlib.contextmanager
-    def _planner_slot(self) -> Iterator[Callable[[], None]]:
-        """Hold one of the ``planning_threads`` slots; the yielded ``free()`` ends it early."""
-        self._planners.acquire()
-        held = [True]
+    def _planner_slot(self, job: _Job) -> Iterator[Callable[[], None]]:
+        """Hold one of the ``planning_threads`` slots; the yielded ``free()`` ends it early.
 
-        def free() -> None:
-            if held[0]:
-                held[0] = False
-                self._planners.release()
-
+        The job's ticket, if it still holds one (awaited by the route), is that slot;
+        otherwise this thread waits for one.
+        """
+        ticket = job.ticket if job.ticket is not None and job.ticket.held else None
+        if ticket is None:
+            ticket = self.planners.acquire()
         try:
-            yield free
+            yield ticket.free
         finally:
-            free()
+            ticket.free()
 
     def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection:
         conflict = None

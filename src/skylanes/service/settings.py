@@ -56,3 +56,33 @@ class ServiceSettings(BaseSettings):
         le=64,
         description="waypoint-group requests planned at once (allocation stays serialized)",
     )
+    planning_queue: int = Field(
+        64,
+        ge=0,
+        le=100_000,
+        description=(
+            "waypoint-group and delivery requests that may wait for a planner slot (in the "
+            "event loop, holding no thread); one more is refused: 503 with Retry-After"
+        ),
+    )
+    retry_after_seconds: int = Field(
+        1, ge=1, le=3600, description="Retry-After of a 503 for want of a planner slot"
+    )
+    max_search_labels: int = Field(
+        1_000_000,
+        ge=1,
+        le=100_000_000,
+        description=(
+            "labels all the searches of one request may make together (its CPU budget); "
+            "a search that spends them without an answer is refused (422, work_budget)"
+        ),
+    )
+    max_search_mib: int = Field(
+        256,
+        ge=1,
+        le=1 << 20,
+        description=(
+            "MiB one search may hold (label table while it doubles, queue, bounds); a "
+            "request whose search cannot fit is refused before it starts (422)"
+        ),
+    )

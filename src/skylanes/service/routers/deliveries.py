@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
+import anyio.to_thread
 from fastapi import APIRouter, status
 
 from skylanes.delivery import DeliveryRequest
-from skylanes.service.core import UssRejection
+from skylanes.service.core import Actor, Uss, UssRejection
 from skylanes.service.deps import CallerDep, UssDep, public_operation
 from skylanes.service.routers.operations import REJECTED, rejection_response
 from skylanes.service.schemas import DeliveryIn, OperationPublic
@@ -24,11 +26,21 @@ router = APIRouter(prefix="/v1/deliveries", tags=["deliveries"])
     responses=REJECTED,
     summary="A delivery: the paper's four cases in order; the first that fits is approved",
 )
-def create_delivery(body: DeliveryIn, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
+async def create_delivery(body: DeliveryIn, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
     """Plan warehouse -> client -> warehouse, charging on the way when the battery needs it.
 
-    The response's ``delivery_case`` says which of the paper's cases (1-4) was used.
+    The response's ``delivery_case`` says which of the paper's cases (1-4) was used. The
+    request holds a planner slot throughout, awaited holding no thread (503 with
+    ``Retry-After`` when the queue is full).
     """
+    ticket = await uss.planners.wait()
+    try:
+        return await anyio.to_thread.run_sync(functools.partial(_delivery, body, uss, actor))
+    finally:
+        ticket.free()
+
+
+def _delivery(body: DeliveryIn, uss: Uss, actor: Actor) -> Any:  # noqa: ANN401
     request = body.model_dump(mode="json")
     when = body.earliest_departure
 

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import functools
 import uuid
 from typing import Annotated, Any, Literal
 
+import anyio.to_thread
 from fastapi import APIRouter, Depends, HTTPException, Query, status
 from fastapi.responses import JSONResponse
 
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.service import crud
+from skylanes.service._slots import Ticket
 from skylanes.service.core import Actor, Uss, UssRejection
 from skylanes.service.db import OperatorRow
 from skylanes.service.deps import CallerDep, UssDep, public_operation
@@ -78,32 +81,49 @@ def _name(uss: Uss, actor: Actor, operator_id: int) -> str:
     responses=REJECTED,
     summary="Request(path) or Request(WG): approved (201) or rejected (409)",
 )
-def create_operation(
+async def create_operation(
     body: PathOperationIn | GroupOperationIn, uss: UssDep, actor: CallerDep
 ) -> Any:  # noqa: ANN401
     """Validate an operator's path (VALIDATE_PATH) or plan waypoint groups (fast planner).
 
-    The operation is stored durably before the 201 is sent.
+    The operation is stored durably before the 201 is sent. A waypoint-group request
+    waits for a planner slot first, holding no thread (503 with ``Retry-After`` when the
+    queue is full).
     """
-    request = body.model_dump(mode="json")
     if isinstance(body, PathOperationIn):
-        p = body.path
-        departure = uss.to_step(p.departure, round_up=True)
-        answer = uss.submit_path(
-            actor, departure=departure, vertices=p.vertices, ground=p.ground, request=request
+        return await anyio.to_thread.run_sync(functools.partial(_path, body, uss, actor))
+    ticket = await uss.planners.wait()
+    try:
+        return await anyio.to_thread.run_sync(functools.partial(_groups, body, uss, actor, ticket))
+    finally:
+        ticket.free()
+
+
+def _path(body: PathOperationIn, uss: Uss, actor: Actor) -> Any:  # noqa: ANN401
+    request = body.model_dump(mode="json")
+    p = body.path
+    departure = uss.to_step(p.departure, round_up=True)
+    answer = uss.submit_path(
+        actor, departure=departure, vertices=p.vertices, ground=p.ground, request=request
+    )
+    if isinstance(answer, UssRejection):
+        return rejection_response(answer)
+    return public_operation(uss, answer, actor.name)
+
+
+def _groups(body: GroupOperationIn, uss: Uss, actor: Actor, ticket: Ticket) -> Any:  # noqa: ANN401
+    request = body.model_dump(mode="json")
+    groups = tuple(tuple(g) for g in body.waypoint_groups)
+    constraints = _constraints(uss, body)
+    when = body.earliest_departure
+
+    def build(op: str, now: int) -> GroupRequest:
+        t_s = now + 1 if when is None else uss.to_step(when, round_up=True)
+        return GroupRequest(
+            groups, t_s, tuple(constraints), operation_id=op, horizon=body.horizon_steps
         )
-    else:
-        groups = tuple(tuple(g) for g in body.waypoint_groups)
-        constraints = _constraints(uss, body)
-        when = body.earliest_departure
 
-        def build(op: str, now: int) -> GroupRequest:
-            t_s = now + 1 if when is None else uss.to_step(when, round_up=True)
-            return GroupRequest(
-                groups, t_s, tuple(constraints), operation_id=op, horizon=body.horizon_steps
-            )
-
-        answer = uss.submit_groups(actor, build=build, request=request)
+    answer = uss.submit_groups(actor, build=build, request=request, ticket=ticket)
     if isinstance(answer, UssRejection):
         return rejection_response(answer)
     return public_operation(uss, answer, actor.name)
