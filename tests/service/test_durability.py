@@ -33,7 +33,7 @@ def _stored(db_url: str) -> list[OperationRow]:
 def _occupancy(url: str, key: str, start: int, stop: int) -> dict[int, list[int]]:
     r = httpx.get(
         f"{url}/v1/airspace/occupancy",
-        params={"from": start, "to": stop},
+        params={"from": start, "to": stop, "view": "resources"},
         headers={"Authorization": f"Bearer {key}"},
         timeout=30,
     )
@@ -89,7 +89,7 @@ def _expected_occupancy(rows: list[OperationRow], start: int, stop: int) -> dict
 
 def test_sigkill_mid_stream_keeps_every_acknowledged_operation(db_url: str):
     names = {f"op{i}": "operator" for i in range(4)}
-    keys = add_operators(db_url, names)
+    keys = add_operators(db_url, {**names, "watch": "authority"})
     server = start_server(db_url, step_seconds=60)
     acked: list[dict[str, Any]] = []
     stop = threading.Event()
@@ -120,7 +120,7 @@ def test_sigkill_mid_stream_keeps_every_acknowledged_operation(db_url: str):
 
     # restart: the rebuilt airspace holds exactly the stored operations
     server = start_server(db_url, step_seconds=60)
-    key = keys["op0"]
+    key = keys["watch"]
     try:
         now = httpx.get(f"{server.url}/healthz").json()["now"]["step"]
         window = (now + 2, now + 62)  # steps of 60 s: safe from a tick of the clock

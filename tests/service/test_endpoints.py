@@ -41,7 +41,7 @@ def test_delivery_reports_the_case_used(uss: Harness):
 def test_occupancy_shows_what_an_operation_holds(uss: Harness):
     route = unit_path(uss.unit, 0, 1)
     uss.post("alice", "/v1/operations", {"path": {"departure": 20, "vertices": route}})
-    r = uss.get("bob", "/v1/airspace/occupancy", **{"from": 19, "to": 25})
+    r = uss.get("admin", "/v1/airspace/occupancy", **{"from": 19, "to": 25, "view": "resources"})
     assert r.status_code == 200
     occ = r.json()
     assert occ["now"]["step"] == 10
@@ -54,13 +54,12 @@ def test_occupancy_shows_what_an_operation_holds(uss: Harness):
     # far beyond the planning window there is nothing (found by schemathesis: was a 500)
     far = uss.get("bob", "/v1/airspace/occupancy", **{"from": 2**39, "to": 2**39 + 5})
     assert far.status_code == 200
-    assert far.json()["steps"] == []
+    assert far.json()["intervals"] == []
     assert uss.get("bob", "/v1/operations", **{"from": 2**62}).status_code == 422
     # flights may run past the planning window by a path's length: still shown
     lead = uss.settings.max_lead_steps
-    assert uss.get("bob", "/v1/airspace/occupancy", **{"from": lead, "to": lead + 5}).json()[
-        "steps"
-    ]
+    window = {"from": lead, "to": lead + 5, "view": "resources"}
+    assert uss.get("admin", "/v1/airspace/occupancy", **window).json()["steps"]
 
 
 def test_graph_is_geojson_in_wgs84(tmp_path):

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from typing import Any
 
-from .conftest import FakeClock, add_operators, start_uss
-from .helpers import separation_violations, trajectories_of
+from .conftest import FakeClock, Harness, add_operators, start_uss
+from .helpers import separation_violations, trajectories_of, unit_path
 
 HELD = 5
 
@@ -105,3 +106,73 @@ def test_waiting_for_a_planner_holds_no_worker_thread(db_url: str, grid_unit: An
     assert sorted(a.status_code for a in answers) == [201, 201, 201, 503, 503, 503]
     approved = [a.json() for a in answers if a.status_code == 201]
     assert separation_violations(grid_unit, trajectories_of(approved)) == 0
+
+
+def test_occupancy_does_not_stop_planning(uss: Harness):
+    """The occupancy is read beside searches (the lock held shared), not alone."""
+    route = unit_path(uss.unit, 0, 3)
+    uss.post("alice", "/v1/operations", {"path": {"departure": 20, "vertices": route}})
+    state = uss.client.app.state.uss
+    answers: list[Any] = []
+    window = {"from": 20, "to": 40}
+    with state.lock.shared():  # a search in progress
+        reader = threading.Thread(
+            target=lambda: answers.append(uss.get("bob", "/v1/airspace/occupancy", **window))
+        )
+        reader.start()
+        reader.join(5)
+        answered = bool(answers)
+    reader.join(10)
+    assert answered, "the occupancy waited for the search to end"
+    assert answers[0].status_code == 200
+
+
+def test_operators_see_counts_per_street_not_trajectories(uss: Harness):
+    route = unit_path(uss.unit, 0, 3)
+    uss.post("alice", "/v1/operations", {"path": {"departure": 20, "vertices": route}})
+    window = {"from": 20, "to": 40, "interval": 10}
+    r = uss.get("bob", "/v1/airspace/occupancy", **window)
+    assert r.status_code == 200, r.text
+    occ = r.json()
+    assert occ["view"] == "streets"
+    assert occ["steps"] is None
+    assert "resources" not in r.text
+    edges = [uss.unit.find_edge(a, b) for a, b in itertools.pairwise(route)]
+    for i, interval in enumerate(occ["intervals"]):
+        start = interval["start"]["step"]
+        assert start == 20 + 10 * i
+        flown = {int(uss.unit.edge_spatial[e]) for e in edges[start - 20 : start - 10]}
+        assert set(interval["streets"]) == flown
+        assert interval["operations"] == [1] * len(flown)  # one operation, however long
+    assert uss.get("bob", "/v1/airspace/occupancy", view="resources").status_code == 403
+    detail = uss.get("admin", "/v1/airspace/occupancy", view="resources", **{"from": 20})
+    assert detail.status_code == 200
+    assert detail.json()["steps"][0]["resources"] == [edges[0]]
+
+
+def test_an_authority_reads_every_resource_page_by_page(db_url: str, grid_unit: Any):
+    keys = add_operators(db_url, {"alice": "operator", "watch": "authority"})
+    with start_uss(db_url, grid_unit, FakeClock(), occupancy_page_entries=100) as client:
+        for i, (a, b) in enumerate([(0, 3), (12, 15), (3, 0)]):  # (the last, later)
+            body = {"path": {"departure": 20 + 40 * i, "vertices": unit_path(grid_unit, a, b)}}
+            assert (
+                client.post("/v1/operations", json=body, headers=_auth(keys["alice"])).status_code
+                == 201
+            )
+        whole, pages, start = {}, 0, 20
+        while start is not None:
+            params = {"from": start, "to": 400, "view": "resources"}
+            page = client.get(
+                "/v1/airspace/occupancy", params=params, headers=_auth(keys["watch"])
+            )
+            assert page.status_code == 200, page.text
+            body = page.json()
+            assert sum(1 + len(s["resources"]) for s in body["steps"]) <= 100
+            whole.update({s["step"]: s["resources"] for s in body["steps"]})
+            start, pages = body["next"], pages + 1
+        assert pages > 1
+        assert sorted(whole) == list(range(20, 401))
+        state = client.app.state.uss
+        with state.lock:
+            expected = {t: sorted(state.airspace.in_use(t)) for t in range(20, 401)}
+        assert whole == expected

@@ -173,7 +173,8 @@ def test_ending_a_flight_in_the_air_keeps_the_present_step(uss: Harness):
     uss.clock.step = 25  # airborne, flying step 25
     r = uss.client.patch(f"/v1/operations/{op['id']}", json={"state": "ended"}, headers=h)
     assert (r.status_code, r.json()["end_reason"]) == (200, "completed")
-    occ = uss.get("bob", "/v1/airspace/occupancy", **{"from": 25, "to": 27}).json()
+    window = {"from": 25, "to": 27, "view": "resources"}
+    occ = uss.get("admin", "/v1/airspace/occupancy", **window).json()
     steps = {s["step"]: s["resources"] for s in occ["steps"]}
     assert steps[25] == [uss.unit.find_edge(route[5], route[6])]  # still flying it
     assert steps[26] == []

@@ -225,6 +225,15 @@ class CompiledAirspace(Airspace):
         yield from self._ops.items()
         yield from self._residual.items()
 
+    def held_arrays(self) -> list[tuple[str, IntArray, IntArray]]:
+        """``(operation, steps, resources)`` of everything held, as a snapshot.
+
+        The arrays are never changed in place (a change replaces them), so the list stays
+        what it was when taken, and can be read after the airspace's lock is let go.
+        Steps before :attr:`now` may be among them.
+        """
+        return [(op, times, res) for op, (times, res) in self._holders()]
+
     def in_use(self, t: int) -> dict[int, str]:
         """Resources in use at step ``t`` and the operation holding each."""
         return self.in_use_between(t, t).get(t, {})

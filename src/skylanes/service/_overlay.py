@@ -144,6 +144,11 @@ class Overlay:
         self._room = room
         return FITS
 
+    def holdings(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """What the airspace and the overlay hold, as a snapshot (hold the lock shared)."""
+        with self.decide_lock:
+            return self.airspace.held_arrays() + self._decided.held_arrays()
+
     def release(self, op: str) -> None:
         """Give back what ``op`` holds, decided or applied (lock taken alone)."""
         with self.lock:

@@ -31,6 +31,7 @@ from skylanes.planners.fast import WorkBudget, fast_plan, hop_table_of
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
 from skylanes.service._commit import UNKNOWN, GroupCommit
+from skylanes.service._occupancy import Uses, uses_between
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
 from skylanes.service._slots import PlannerSlots, Ticket
 from skylanes.service._startup import check_meta, rebuild, warm_up
@@ -90,6 +91,11 @@ class Actor:
     def is_admin(self) -> bool:
         """Whether the operator manages operators."""
         return self.role == "admin"
+
+    @property
+    def sees_traffic(self) -> bool:
+        """Whether it may see others' traffic in detail (an authority or an admin)."""
+        return self.role in ("admin", "authority")
 
 
 @dataclass(frozen=True)
@@ -572,13 +578,16 @@ class Uss:
             return list(crud.list_operations(s, operator_id=actor.id, where=where))
 
     # -- situational awareness -------------------------------------------------------------
-    def occupancy(self, start: int, stop: int) -> tuple[int, list[tuple[int, list[int]]]]:
-        """Resources in use at each step of ``[start, stop]`` (clipped to the present)."""
-        with self._alone() as now:
-            first = max(start, now)
-            uses = self.airspace.in_use_between(first, stop)
-            steps = [(t, sorted(uses.get(t, {}))) for t in range(first, stop + 1)]
-        return now, steps
+    def occupancy(self, start: int, stop: int) -> tuple[int, Uses]:
+        """Resource uses at the steps of ``[start, stop]`` (clipped to the present).
+
+        Only a snapshot is taken holding the airspace's lock shared (planning goes on);
+        the uses are gathered after it is let go. Returns ``(now, uses)``.
+        """
+        with self.lock.shared():
+            now = max(self.now_step(), self.airspace.now)
+            holdings = self._overlay.holdings()
+        return now, uses_between(holdings, max(start, now), stop)
 
     # -- auth ------------------------------------------------------------------------------
     def operator_for_key(self, key_id: str) -> KeyRecord | None:

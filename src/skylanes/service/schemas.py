@@ -23,6 +23,7 @@ __all__ = [
     "GroupOperationIn",
     "HealthPublic",
     "Instant",
+    "OccupancyInterval",
     "OccupancyPublic",
     "OperationList",
     "OperationPublic",
@@ -220,7 +221,7 @@ class OperatorIn(_In):
     """A new operator."""
 
     name: str = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.@-]+$")
-    role: Literal["operator", "admin"] = "operator"
+    role: Literal["operator", "authority", "admin"] = "operator"
 
 
 class OperatorUpdate(_In):
@@ -253,12 +254,31 @@ class OccupancyStep(BaseModel):
     resources: list[int]
 
 
+class OccupancyInterval(BaseModel):
+    """Traffic per street during ``interval_steps`` steps from ``start``."""
+
+    start: TimeStamp
+    streets: list[int] = Field(description="street ids (the segments of /v1/graph)")
+    operations: list[int] = Field(
+        description="per street: how many operations use it during the interval"
+    )
+
+
 class OccupancyPublic(BaseModel):
-    """Resources in use per step (edge ids ``0 .. E-1``, hover points ``E + v``)."""
+    """Occupancy of a window: counts per street and interval, or resources per step.
+
+    ``view=streets`` (anyone): ``intervals``. ``view=resources`` (authorities and admins):
+    ``steps``, with edge ids ``0 .. E-1`` and hover points ``E + v``. A page holds at most
+    ``occupancy_page_entries`` numbers; ``next`` is the ``from`` of the next page.
+    """
 
     now: TimeStamp
+    view: Literal["streets", "resources"]
     n_edges: int
-    steps: list[OccupancyStep]
+    interval_steps: int | None = None
+    intervals: list[OccupancyInterval] | None = None
+    steps: list[OccupancyStep] | None = None
+    next: int | None = Field(None, description="ask again with from=next for the rest")
 
 
 class HealthPublic(BaseModel):
