@@ -58,7 +58,7 @@ def test_eight_concurrent_clients_never_share_a_resource(db_url: str):
         for k in keys.values():
             r = httpx.get(
                 f"{server.url}/v1/operations",
-                params={"limit": 1000},
+                params={"limit": 1000, "trajectory": "full"},
                 headers={"Authorization": f"Bearer {k}"},
             )
             approved += r.json()["operations"]

@@ -176,3 +176,40 @@ def test_an_authority_reads_every_resource_page_by_page(db_url: str, grid_unit: 
         with state.lock:
             expected = {t: sorted(state.airspace.in_use(t)) for t in range(20, 401)}
         assert whole == expected
+
+
+def test_listing_returns_summaries_compact_runs_and_pages_by_bytes(db_url: str, grid_unit: Any):
+    keys = add_operators(db_url, {"alice": "operator"})
+    hover = [70] * 3000  # hovering: one run of 3,000 steps
+    with start_uss(db_url, grid_unit, FakeClock(), max_list_bytes=40_000) as client:
+        for i in range(4):
+            body = {"path": {"departure": 20 + 3001 * i, "vertices": hover}}
+            assert (
+                client.post("/v1/operations", json=body, headers=_auth(keys["alice"])).status_code
+                == 201
+            )
+        listing = client.get("/v1/operations", headers=_auth(keys["alice"])).json()
+        assert listing["count"] == 4
+        assert listing["next_offset"] is None
+        summary = listing["operations"][0]["trajectory"]
+        assert summary["vertices"] is None and summary["vertex_runs"] is None
+        assert (summary["departure"]["step"], summary["arrival"]["step"]) == (20, 3019)
+        compact = client.get(
+            "/v1/operations", params={"trajectory": "compact"}, headers=_auth(keys["alice"])
+        ).json()
+        assert compact["operations"][0]["trajectory"]["vertex_runs"] == [[70, 3000]]
+        assert compact["operations"][0]["trajectory"]["ground_runs"] == [[False, 2999]]
+        # full trajectories: a page stops at the byte budget, the next goes on from there
+        seen, offset, pages = [], 0, 0
+        while offset is not None:
+            params = {"trajectory": "full", "offset": offset}
+            r = client.get("/v1/operations", params=params, headers=_auth(keys["alice"]))
+            assert len(r.content) <= 40_000 + 500
+            page = r.json()
+            assert page["count"] >= 1
+            seen += page["operations"]
+            offset, pages = page["next_offset"], pages + 1
+        assert pages == 4
+        assert [len(o["trajectory"]["vertices"]) for o in seen] == [3000] * 4
+        one = client.get(f"/v1/operations/{seen[0]['id']}", headers=_auth(keys["alice"])).json()
+        assert one["trajectory"]["vertices"] == hover

@@ -82,7 +82,7 @@ def test_waypoint_groups_are_planned_in_order_and_avoid_traffic(uss: Harness):
     t0 = op["trajectory"]["departure"]["step"]
     for v in visits:
         assert verts[v["arrival"]["step"] - t0] == v["vertex"]
-    everyone = uss.get("bob", "/v1/operations").json()["operations"] + [op]
+    everyone = uss.get("bob", "/v1/operations", trajectory="full").json()["operations"] + [op]
     assert separation_violations(uss.unit, trajectories_of(everyone)) == 0
 
 

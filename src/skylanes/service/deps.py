@@ -11,7 +11,15 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from skylanes.service.core import Actor, Uss
 from skylanes.service.security import parse_key, verify_secret
 
-__all__ = ["AdminDep", "CallerDep", "UssDep", "get_uss", "public_operation", "utc"]
+__all__ = [
+    "AdminDep",
+    "CallerDep",
+    "UssDep",
+    "get_uss",
+    "public_operation",
+    "runs",
+    "utc",
+]
 
 _bearer = HTTPBearer(auto_error=False, description="an operator's API key")
 
@@ -71,20 +79,48 @@ def utc(when: dt.datetime) -> dt.datetime:
     return when.replace(tzinfo=dt.UTC) if when.tzinfo is None else when.astimezone(dt.UTC)
 
 
-def public_operation(uss: Uss, row: Any, operator: str) -> dict[str, Any]:  # noqa: ANN401
-    """The ``OperationPublic`` form of an operation row."""
+def runs(values: list[Any]) -> list[list[Any]]:
+    """``values`` as runs ``[value, count]`` of equal neighbours.
+
+    >>> runs([4, 4, 4, 7, 4])
+    [[4, 3], [7, 1], [4, 1]]
+    """
+    out: list[list[Any]] = []
+    for v in values:
+        if out and out[-1][0] == v:
+            out[-1][1] += 1
+        else:
+            out.append([v, 1])
+    return out
+
+
+def public_operation(
+    uss: Uss,
+    row: Any,  # noqa: ANN401
+    operator: str,
+    *,
+    trajectory: str = "full",
+) -> dict[str, Any]:
+    """The ``OperationPublic`` form of an operation row.
+
+    ``trajectory``: ``full`` (a vertex and a ground flag per step), ``compact`` (runs of
+    equal vertices and of equal ground flags: hovering and ground steps in one run each)
+    or ``none`` (the departure, arrival and visits only).
+    """
+    path: dict[str, Any] = {"departure": uss.stamp(row.t0), "arrival": uss.stamp(row.t_end)}
+    if trajectory == "full":
+        path.update(vertices=row.vertices, ground=[bool(g) for g in row.ground])
+    elif trajectory == "compact":
+        path.update(
+            vertex_runs=runs(row.vertices), ground_runs=runs([bool(g) for g in row.ground])
+        )
     return {
         "id": row.id,
         "operator": operator,
         "kind": row.kind,
         "state": row.state,
         "end_reason": row.end_reason,
-        "trajectory": {
-            "departure": uss.stamp(row.t0),
-            "arrival": uss.stamp(row.t_end),
-            "vertices": row.vertices,
-            "ground": [bool(g) for g in row.ground],
-        },
+        "trajectory": path,
         "visits": [
             {
                 "group": v["group"],

@@ -27,6 +27,7 @@ __all__ = [
     "OccupancyPublic",
     "OperationList",
     "OperationPublic",
+    "OperationSummary",
     "OperatorCreated",
     "OperatorIn",
     "OperatorPublic",
@@ -168,25 +169,54 @@ class TrajectoryPublic(BaseModel):
     ground: list[bool]
 
 
-class OperationPublic(BaseModel):
-    """An operation as its operator sees it."""
-
+class _Operation(BaseModel):
     id: str
     operator: str
     kind: Literal["path", "groups", "delivery"]
     state: Literal["accepted", "activated", "ended"]
     end_reason: str | None = None
-    trajectory: TrajectoryPublic
     visits: list[VisitPublic]
     delivery_case: int | None = None
     created_at: dt.datetime
 
 
-class OperationList(BaseModel):
-    """A page of operations."""
+class OperationPublic(_Operation):
+    """An operation as its operator sees it."""
 
-    operations: list[OperationPublic]
+    trajectory: TrajectoryPublic
+
+
+class TrajectorySummary(BaseModel):
+    """A trajectory in a listing: its span, and its steps as asked (``trajectory=``).
+
+    ``compact``: ``vertex_runs`` are ``[vertex, count]`` (a vertex held ``count`` steps in a
+    row counts once: hovering and ground steps make one run), ``ground_runs`` are
+    ``[flag, count]`` over the steps. ``full``: ``vertices`` and ``ground`` as in
+    :class:`TrajectoryPublic`. ``none``: neither.
+    """
+
+    departure: TimeStamp
+    arrival: TimeStamp
+    vertices: list[int] | None = None
+    ground: list[bool] | None = None
+    vertex_runs: list[tuple[int, int]] | None = None
+    ground_runs: list[tuple[bool, int]] | None = None
+
+
+class OperationSummary(_Operation):
+    """An operation in a listing."""
+
+    trajectory: TrajectorySummary
+
+
+class OperationList(BaseModel):
+    """A page of operations: at most ``limit``, and at most ``max_list_bytes`` of them."""
+
+    operations: list[OperationSummary]
     count: int
+    next_offset: int | None = Field(
+        None, description="ask again with offset=next_offset for the rest"
+    )
 
 
 class ConflictPublic(BaseModel):

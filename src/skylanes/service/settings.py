@@ -48,6 +48,9 @@ class ServiceSettings(BaseSettings):
     )
     max_lead_steps: int = Field(7 * 86_400, ge=1, description="how far ahead one may plan")
     max_body_bytes: int = Field(1 << 20, ge=1024)
+    max_list_bytes: int = Field(
+        1 << 20, ge=1024, description="bytes of operations in one page of a listing"
+    )
     max_occupancy_steps: int = Field(3600, ge=1, description="longest occupancy window")
     occupancy_page_entries: int = Field(
         50_000, ge=100, le=10_000_000, description="numbers in one page of occupancy"

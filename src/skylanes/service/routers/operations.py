@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import json
 import uuid
 from typing import Annotated, Any, Literal
 
@@ -131,6 +132,7 @@ def _groups(body: GroupOperationIn, uss: Uss, actor: Actor, ticket: Ticket) -> A
 
 def _listing(
     state: Literal["accepted", "activated", "ended"] | None = None,
+    *,
     from_: Annotated[
         Step | Instant | None,
         Query(alias="from", description="flying at or after this step or instant"),
@@ -140,16 +142,32 @@ def _listing(
     ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=MAX_STEP)] = 0,
+    trajectory: Annotated[
+        Literal["none", "compact", "full"],
+        Query(description="the steps of each trajectory: none, runs (compact), or all"),
+    ] = "none",
 ) -> dict[str, Any]:
     """The listing's query parameters, as given."""
-    return {"state": state, "from": from_, "to": to, "limit": limit, "offset": offset}
+    return {
+        "state": state,
+        "from": from_,
+        "to": to,
+        "limit": limit,
+        "offset": offset,
+        "trajectory": trajectory,
+    }
 
 
 @router.get("", response_model=OperationList, summary="Your operations")
 def list_operations(
     uss: UssDep, actor: CallerDep, query: Annotated[dict[str, Any], Depends(_listing)]
 ) -> Any:  # noqa: ANN401
-    """Your operations in approval order, filtered by state and by the time they fly."""
+    """Your operations in approval order, filtered by state and by the time they fly.
+
+    Summaries by default (``trajectory=none``); a page holds at most ``limit``
+    operations and stops before ``max_list_bytes`` of them (at least one): ``next_offset``
+    then says where the rest begins.
+    """
     from_, to = query["from"], query["to"]
     where = crud.OperationFilter(
         state=query["state"],
@@ -158,8 +176,21 @@ def list_operations(
         limit=query["limit"],
         offset=query["offset"],
     )
-    ops = [public_operation(uss, r, actor.name) for r in uss.list_operations(actor, where)]
-    return {"operations": ops, "count": len(ops)}
+    rows = uss.list_operations(actor, where)
+    budget, size = uss.settings.max_list_bytes, 0
+    ops: list[dict[str, Any]] = []
+    for row in rows:
+        op = public_operation(uss, row, actor.name, trajectory=query["trajectory"])
+        size += len(json.dumps(op, default=str))
+        if ops and size > budget:
+            break
+        ops.append(op)
+    more = len(ops) < len(rows) or len(rows) == where.limit
+    return {
+        "operations": ops,
+        "count": len(ops),
+        "next_offset": where.offset + len(ops) if more else None,
+    }
 
 
 def _own_or_404(uss: Uss, actor: Actor, operation_id: str) -> Any:  # noqa: ANN401
