@@ -237,10 +237,12 @@ def main() -> None:
         engine = make_engine(db)
         with make_sessionmaker(engine)() as s:
             _, key = crud.create_operator(s, name="bench")
+            _, watch = crud.create_operator(s, name="watch", role="authority")
         engine.dispose()
         server = start_server(db, map_=str(graph))
         try:
-            now = httpx.get(f"{server.url}/healthz").json()["now"]["step"]
+            auth = {"Authorization": f"Bearer {watch}"}
+            now = httpx.get(f"{server.url}/healthz", headers=auth).json()["now"]["step"]
             lead = int(args.duration) + 30
             bodies = [
                 json.dumps(b).encode() for b in _bodies(unit, n, args.groups, args.seed, now, lead)
@@ -257,7 +259,7 @@ def main() -> None:
             res["server_cpu_ms_per_request"] = round(1000 * cpu / res["requests"], 2)
             client = time.process_time() - client0
             res["client_cpu_ms_per_request"] = round(1000 * client / res["requests"], 2)
-            metrics = httpx.get(f"{server.url}/metrics").text
+            metrics = httpx.get(f"{server.url}/metrics", headers=auth).text
             planning = next(
                 float(line.split()[-1])
                 for line in metrics.splitlines()

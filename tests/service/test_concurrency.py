@@ -45,7 +45,8 @@ def test_eight_concurrent_clients_never_share_a_resource(db_url: str):
     server = start_server(db_url, step_seconds=60)
     log: list[dict[str, Any]] = []
     try:
-        now = httpx.get(f"{server.url}/healthz").json()["now"]["step"]
+        auth = {"Authorization": f"Bearer {keys['op0']}"}
+        now = httpx.get(f"{server.url}/healthz", headers=auth).json()["now"]["step"]
         threads = [
             threading.Thread(target=_client, args=(server.url, k, i, now, log))
             for i, k in enumerate(keys.values())

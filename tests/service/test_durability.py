@@ -122,7 +122,8 @@ def test_sigkill_mid_stream_keeps_every_acknowledged_operation(db_url: str):
     server = start_server(db_url, step_seconds=60)
     key = keys["watch"]
     try:
-        now = httpx.get(f"{server.url}/healthz").json()["now"]["step"]
+        auth = {"Authorization": f"Bearer {key}"}
+        now = httpx.get(f"{server.url}/healthz", headers=auth).json()["now"]["step"]
         window = (now + 2, now + 62)  # steps of 60 s: safe from a tick of the clock
         assert _occupancy(server.url, key, *window) == _expected_occupancy(rows, *window)
         # a quiet crash: the airspace after restart equals the one before, step by step

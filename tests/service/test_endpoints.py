@@ -86,12 +86,12 @@ def test_graph_health_and_metrics(uss: Harness):
     g = uss.client.get("/v1/graph")
     assert g.status_code == 409  # a synthetic grid has no CRS
     assert "CRS" in g.json()["detail"]
-    h = uss.client.get("/healthz").json()
+    h = uss.get("bob", "/healthz").json()
     assert (h["status"], h["now"]["step"], h["hover"]) == ("ok", 10, "reserved")
     route = unit_path(uss.unit, 0, 1)
     uss.post("alice", "/v1/operations", {"path": {"departure": 20, "vertices": route}})
     uss.post("bob", "/v1/operations", {"path": {"departure": 20, "vertices": route[::-1]}})
-    text = uss.client.get("/metrics").text
+    text = uss.get("admin", "/metrics").text
     assert 'skylanes_approvals_total{kind="path"} 1.0' in text
     assert 'skylanes_rejections_total{kind="path",reason="conflict"} 1.0' in text
     assert 'skylanes_planning_seconds_count{kind="path"} 2.0' in text

@@ -213,3 +213,34 @@ def test_listing_returns_summaries_compact_runs_and_pages_by_bytes(db_url: str, 
         assert [len(o["trajectory"]["vertices"]) for o in seen] == [3000] * 4
         one = client.get(f"/v1/operations/{seen[0]['id']}", headers=_auth(keys["alice"])).json()
         assert one["trajectory"]["vertices"] == hover
+
+
+def test_health_without_a_key_is_minimal_and_metrics_need_a_key(uss: Harness):
+    assert uss.client.get("/healthz").json() == {"status": "ok"}
+    assert uss.client.get("/healthz", headers={"Authorization": "Bearer sky.x.y"}).json() == {
+        "status": "ok"
+    }
+    assert "now" in uss.get("bob", "/healthz").json()
+    assert uss.client.get("/metrics").status_code == 401
+    assert uss.get("bob", "/metrics").status_code == 403
+    r = uss.get("admin", "/metrics")
+    assert r.status_code == 200
+    assert "skylanes_http_requests_total" in r.text
+
+
+def test_metrics_on_a_listener_of_their_own(db_url: str, grid_unit: Any):
+    import socket
+
+    import httpx
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    keys = add_operators(db_url, {"admin": "admin"})
+    with start_uss(db_url, grid_unit, FakeClock(), metrics="off", metrics_port=port) as client:
+        assert client.get("/metrics", headers=_auth(keys["admin"])).status_code == 404
+        text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=5).text
+        assert "skylanes_http_requests_total" in text
+    public = start_uss(db_url, grid_unit, FakeClock(), metrics="public")
+    with public as client:
+        assert client.get("/metrics").status_code == 200

@@ -263,7 +263,7 @@ def test_a_draft_that_meets_an_allocation_made_meanwhile_is_planned_again(
         stolen["trajectory"].vertices.tolist(),
     )
     assert set(state.airspace.operations) == {"intruder", op["id"]}
-    assert "skylanes_replans_total 1.0" in uss.client.get("/metrics").text
+    assert "skylanes_replans_total 1.0" in uss.get("admin", "/metrics").text
 
 
 def test_an_approval_does_not_wait_for_a_search_in_progress(uss: Harness):
@@ -281,7 +281,7 @@ def test_an_approval_does_not_wait_for_a_search_in_progress(uss: Harness):
         a = first.json()["id"]
         assert state._overlay.operations == [a]
         assert a not in state.airspace.operations
-        assert uss.client.get("/healthz").json()["operations_in_airspace"] == 1
+        assert uss.get("bob", "/healthz").json()["operations_in_airspace"] == 1
         # the same request drafts the same trajectory on the airspace, which does not show
         # the first one yet; deciding finds the overlay's, so it must be drafted again once
         # the overlay is applied, and that waits for the search

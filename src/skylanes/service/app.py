@@ -21,6 +21,7 @@ import anyio.to_thread
 from fastapi import FastAPI, HTTPException, Request, status
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
+from prometheus_client import start_http_server
 
 from skylanes import __version__
 from skylanes.errors import BusyError, SkylanesError
@@ -48,8 +49,9 @@ Pre-flight conflict detection and resolution for drone operators (the paper's Fi
 
 Send `Request(path)` or `Request(WG)` to `POST /v1/operations` (or a delivery to
 `POST /v1/deliveries`); the USS answers `201 Approved(path)` or `409 Rejected`, with the
-reason and the first conflict. Every call but `/healthz`, `/metrics` and `/v1/graph` needs
-`Authorization: Bearer KEY` (create keys with `skylanes operators add NAME`).
+reason and the first conflict. Every call but `/healthz` (which says only `ok` without a
+key) and `/v1/graph` needs `Authorization: Bearer KEY` (create keys with
+`skylanes operators add NAME`); `/metrics` needs an authority's or an admin's key.
 """
 
 
@@ -150,9 +152,19 @@ def create_app(
         gc.freeze()
         young, middle, _ = gc.get_threshold()
         gc.set_threshold(young, middle, 1000)  # full passes rarely: they scan the airspace
-        yield
-        uss.writer.release()
-        engine.dispose()
+        listener = None
+        if settings.metrics_port is not None:  # the metrics on a listener of their own
+            listener, _ = start_http_server(
+                settings.metrics_port, addr=settings.metrics_host, registry=uss.metrics.registry
+            )
+        try:
+            yield
+        finally:
+            if listener is not None:
+                listener.shutdown()
+                listener.server_close()
+            uss.writer.release()
+            engine.dispose()
 
     # Swagger UI at /docs from files shipped with fastapi-offline: it works without
     # access to a CDN, as a USS on a closed network needs

@@ -14,6 +14,7 @@ from skylanes.service.security import parse_key, verify_secret
 __all__ = [
     "AdminDep",
     "CallerDep",
+    "OptionalCallerDep",
     "UssDep",
     "get_uss",
     "public_operation",
@@ -39,6 +40,20 @@ def _unauthorized(detail: str) -> HTTPException:
         detail=detail,
         headers={"WWW-Authenticate": "Bearer"},
     )
+
+
+def optional_caller(
+    uss: UssDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> Actor | None:
+    """The operator whose valid key is in ``Authorization``, if any (``None`` otherwise)."""
+    try:
+        return caller(uss, credentials)
+    except HTTPException:
+        return None
+
+
+OptionalCallerDep = Annotated[Actor | None, Depends(optional_caller)]
 
 
 def caller(

@@ -312,11 +312,11 @@ class OccupancyPublic(BaseModel):
 
 
 class HealthPublic(BaseModel):
-    """Liveness and a few facts."""
+    """Liveness; with a valid key, a few facts too."""
 
     status: Literal["ok"]
-    now: TimeStamp
-    operations_in_airspace: int
-    hover: str
-    semantics: str
-    step_seconds: float
+    now: TimeStamp | None = None
+    operations_in_airspace: int | None = None
+    hover: str | None = None
+    semantics: str | None = None
+    step_seconds: float | None = None

@@ -48,6 +48,19 @@ class ServiceSettings(BaseSettings):
     )
     max_lead_steps: int = Field(7 * 86_400, ge=1, description="how far ahead one may plan")
     max_body_bytes: int = Field(1 << 20, ge=1024)
+    metrics: Literal["key", "public", "off"] = Field(
+        "key",
+        description=(
+            "GET /metrics on the API's listener: key (an authority's or an admin's key), "
+            "public (no key), off (404; see metrics_port)"
+        ),
+    )
+    metrics_port: int | None = Field(
+        None, ge=1, le=65535, description="also serve the metrics, keyless, on this port"
+    )
+    metrics_host: str = Field(
+        "127.0.0.1", description="address of the metrics listener (metrics_port)"
+    )
     max_list_bytes: int = Field(
         1 << 20, ge=1024, description="bytes of operations in one page of a listing"
     )

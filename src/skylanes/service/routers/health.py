@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, HTTPException, Response, status
 from prometheus_client import CONTENT_TYPE_LATEST
 
-from skylanes.service.deps import UssDep
+from skylanes.service.deps import OptionalCallerDep, UssDep
 from skylanes.service.schemas import HealthPublic
 
 __all__ = ["router"]
@@ -15,9 +15,11 @@ __all__ = ["router"]
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", response_model=HealthPublic, summary="Liveness")
-def healthz(uss: UssDep) -> Any:  # noqa: ANN401
-    """``ok`` and the present step."""
+@router.get("/healthz", response_model=HealthPublic, response_model_exclude_none=True)
+def healthz(uss: UssDep, actor: OptionalCallerDep) -> Any:  # noqa: ANN401
+    """Liveness: ``ok``; with a valid key, also the present step and a few facts."""
+    if actor is None:
+        return {"status": "ok"}
     return {
         "status": "ok",
         "now": uss.stamp(uss.now_step()),
@@ -31,9 +33,33 @@ def healthz(uss: UssDep) -> Any:  # noqa: ANN401
 @router.get(
     "/metrics",
     response_class=Response,
-    responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text format"}},
+    responses={
+        200: {"content": {"text/plain": {}}, "description": "Prometheus text format"},
+        401: {"description": "no valid key (setting metrics=key)"},
+        403: {"description": "the key is neither an authority's nor an admin's"},
+        404: {"description": "not served here (setting metrics=off)"},
+    },
     summary="Prometheus metrics",
 )
-def metrics(uss: UssDep) -> Response:
-    """Requests, approvals, rejections by reason, planning latency."""
+def metrics(uss: UssDep, actor: OptionalCallerDep) -> Response:
+    """Requests, approvals, rejections by reason, planning latency.
+
+    By default it needs an authority's or an admin's key (``metrics=key``); ``public``
+    serves it to anyone, ``off`` not at all (``metrics_port`` serves it on a listener of
+    its own).
+    """
+    access = uss.settings.metrics
+    if access == "off":
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "the metrics are not served here")
+    if access == "key":
+        if actor is None:
+            raise HTTPException(
+                status.HTTP_401_UNAUTHORIZED,
+                "the metrics need an authority's or an admin's key",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
+        if not actor.sees_traffic:
+            raise HTTPException(
+                status.HTTP_403_FORBIDDEN, "the metrics need the authority or admin role"
+            )
     return Response(uss.metrics.render(), media_type=CONTENT_TYPE_LATEST)
