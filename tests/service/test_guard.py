@@ -42,7 +42,7 @@ def test_a_request_over_its_work_budget_is_refused(db_url: str, grid_unit: Any):
         )
         assert r.status_code == 422, r.text
         assert r.json()["reason"] == "work_budget"
-        assert "20000 labels" in r.json()["detail"]
+        assert "20000 labels" in r.json()["detail"], r.text
         # refused up front: more start vertices than labels to seed them
         few = {"waypoint_groups": [list(range(40)), [60]], "earliest_departure": 12}
     with start_uss(db_url, grid_unit, FakeClock(), max_search_labels=30) as client:
@@ -131,7 +131,10 @@ def test_operators_see_counts_per_street_not_trajectories(uss: Harness):
     route = unit_path(uss.unit, 0, 3)
     uss.post("alice", "/v1/operations", {"path": {"departure": 20, "vertices": route}})
     window = {"from": 20, "to": 40, "interval": 10}
-    r = uss.get("bob", "/v1/airspace/occupancy", **window)
+    # counts per step and street would trace a lone drone: operators get intervals
+    assert uss.get("bob", "/v1/airspace/occupancy", **window).status_code == 422
+    assert uss.get("bob", "/v1/airspace/occupancy", interval=60).status_code == 200
+    r = uss.get("admin", "/v1/airspace/occupancy", **window)
     assert r.status_code == 200, r.text
     occ = r.json()
     assert occ["view"] == "streets"

@@ -431,10 +431,10 @@ def _search_within(
         budget.labels_left -= found[2].shape[0]
         if found[0] == fk.LIMIT:
             msg = (
-                f"the search spent the request's work budget ({budget.labels} labels, "
-                f"{budget.memory / 2**20:.0f} MiB per search) without an answer: ask for "
-                "less (fewer or smaller groups, fewer max_flight constraints, a shorter "
-                "horizon)"
+                f"the search made its {cap} labels without an answer (the request's work "
+                f"budget: {budget.labels} labels in all, {budget.memory / 2**20:.0f} MiB "
+                "per search): ask for less (fewer or smaller groups, fewer max_flight "
+                "constraints, a shorter horizon)"
             )
             raise WorkBudgetError(msg)
     return found

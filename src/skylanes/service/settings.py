@@ -65,6 +65,12 @@ class ServiceSettings(BaseSettings):
         1 << 20, ge=1024, description="bytes of operations in one page of a listing"
     )
     max_occupancy_steps: int = Field(3600, ge=1, description="longest occupancy window")
+    occupancy_min_interval: int = Field(
+        60,
+        ge=1,
+        le=3600,
+        description="shortest interval of the street counts an operator may ask for, steps",
+    )
     occupancy_page_entries: int = Field(
         50_000, ge=100, le=10_000_000, description="numbers in one page of occupancy"
     )

@@ -53,16 +53,21 @@ async def occupancy(
 ) -> Any:  # noqa: ANN401
     """Traffic in ``[from, to]`` (the past is not kept), a page at a time.
 
-    ``view=streets``: per interval of ``interval`` steps, how many operations use each
-    street (a segment of the map; ``/v1/graph`` gives each unit edge's street). A hovering
-    drone counts on the street of its vertex's first edge. ``view=resources`` (an
-    authority or an admin): the resources in use at each step, edge ids
-    ``0 .. n_edges - 1`` and hover points ``n_edges + v``.
+    ``view=streets``: per interval of ``interval`` steps (for an operator at least
+    ``occupancy_min_interval``), how many operations use each street (a segment of the
+    map; ``/v1/graph`` gives each unit edge's street). A hovering drone counts on the
+    street of its vertex's first edge. ``view=resources`` (an authority or an admin): the
+    resources in use at each step, edge ids ``0 .. n_edges - 1`` and hover points
+    ``n_edges + v``.
     """
     if view == "resources" and not actor.sees_traffic:
         raise HTTPException(
             status.HTTP_403_FORBIDDEN, "view=resources needs the authority or admin role"
         )
+    least = uss.settings.occupancy_min_interval
+    if interval < least and not actor.sees_traffic:
+        msg = f"an operator's intervals are at least {least} steps long ({interval} asked)"
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, msg)
     now = uss.now_step()
     start = now if from_ is None else uss.to_step(from_, round_up=False)
     stop = start + 60 if to is None else uss.to_step(to, round_up=False)
