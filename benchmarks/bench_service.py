@@ -223,6 +223,7 @@ def main() -> None:
         engine = make_engine(db)
         with make_sessionmaker(engine)() as s:
             _, key = crud.create_operator(s, name="bench")
+            _, watch = crud.create_operator(s, name="watch", role="authority")
         engine.dispose()
         if args.prefill:
             filled = prefill(db, unit, graph, args.prefill, groups=args.groups, seed=args.seed + 1)
@@ -231,7 +232,8 @@ def main() -> None:
         server = start_server(db, map_=str(graph))
         ready_s = round(time.perf_counter() - started, 2)
         try:
-            health = httpx.get(f"{server.url}/healthz").json()
+            auth = {"Authorization": f"Bearer {watch}"}
+            health = httpx.get(f"{server.url}/healthz", headers=auth).json()
             now = health["now"]["step"]
             held = health["operations_in_airspace"]
             lead = int(args.duration) + 30
@@ -251,7 +253,7 @@ def main() -> None:
             res["server_cpu_ms_per_request"] = round(1000 * cpu / res["requests"], 2)
             client = time.process_time() - client0
             res["client_cpu_ms_per_request"] = round(1000 * client / res["requests"], 2)
-            metrics = httpx.get(f"{server.url}/metrics").text
+            metrics = httpx.get(f"{server.url}/metrics", headers=auth).text
             planning = next(
                 float(line.split()[-1])
                 for line in metrics.splitlines()

@@ -39,6 +39,7 @@ class _Described(Protocol):
 __all__ = [
     "AirspaceFullError",
     "AllocationError",
+    "BusyError",
     "DatabaseInUseError",
     "ForbiddenError",
     "GraphFileError",
@@ -65,6 +66,7 @@ __all__ = [
     "UnknownOperationError",
     "UnknownOperatorError",
     "ZoneFileError",
+    "WorkBudgetError",
 ]
 
 
@@ -131,6 +133,14 @@ class InvalidZoneError(InputError):
 
 class ZoneFileError(InvalidZoneError):
     """A zone file is missing, unreadable, or neither GeoJSON nor EUROCAE ED-269 JSON."""
+class WorkBudgetError(InputError):
+    """A request needs more search work (labels, memory) than the budget it was given.
+
+    Raised before the search when the request cannot fit the budget at all, and when a
+    search spends the budget without an answer (the request is refused, not capped).
+    """
+
+    reason = "work_budget"
 
 
 class ScheduleError(InputError):
@@ -258,3 +268,13 @@ class ServiceStateError(ServiceError):
 
 class AirspaceFullError(ServiceError):
     """The airspace's storage cannot grow any more (the block pool is full)."""
+
+
+class BusyError(ServiceError):
+    """The service has no room to take the request now; ``retry_after`` seconds may help."""
+
+    reason = "busy"
+
+    def __init__(self, message: str, retry_after: int = 1) -> None:
+        super().__init__(message)
+        self.retry_after = retry_after

@@ -82,7 +82,7 @@ def test_waypoint_groups_are_planned_in_order_and_avoid_traffic(uss: Harness):
     t0 = op["trajectory"]["departure"]["step"]
     for v in visits:
         assert verts[v["arrival"]["step"] - t0] == v["vertex"]
-    everyone = uss.get("bob", "/v1/operations").json()["operations"] + [op]
+    everyone = uss.get("bob", "/v1/operations", trajectory="full").json()["operations"] + [op]
     assert separation_violations(uss.unit, trajectories_of(everyone)) == 0
 
 
@@ -175,7 +175,8 @@ def test_ending_a_flight_in_the_air_keeps_the_present_step(uss: Harness):
     assert (r.status_code, r.json()["end_reason"]) == (200, "ended_early")
     assert r.json()["end"]["step"] == 25
     assert r.json()["held_until"]["step"] == 26  # it held steps 20 .. 25
-    occ = uss.get("bob", "/v1/airspace/occupancy", **{"from": 25, "to": 27}).json()
+    window = {"from": 25, "to": 27, "view": "resources"}
+    occ = uss.get("admin", "/v1/airspace/occupancy", **window).json()
     steps = {s["step"]: s["resources"] for s in occ["steps"]}
     assert steps[25] == [uss.unit.find_edge(route[5], route[6])]  # still flying it
     assert steps[26] == []
@@ -264,7 +265,7 @@ def test_a_draft_that_meets_an_allocation_made_meanwhile_is_planned_again(
         stolen["trajectory"].vertices.tolist(),
     )
     assert set(state.airspace.operations) == {"intruder", op["id"]}
-    assert "skylanes_replans_total 1.0" in uss.client.get("/metrics").text
+    assert "skylanes_replans_total 1.0" in uss.get("admin", "/metrics").text
 
 
 def test_an_approval_does_not_wait_for_a_search_in_progress(uss: Harness):
@@ -282,7 +283,7 @@ def test_an_approval_does_not_wait_for_a_search_in_progress(uss: Harness):
         a = first.json()["id"]
         assert state._overlay.operations == [a]
         assert a not in state.airspace.operations
-        assert uss.client.get("/healthz").json()["operations_in_airspace"] == 1
+        assert uss.get("bob", "/healthz").json()["operations_in_airspace"] == 1
         # the same request drafts the same trajectory on the airspace, which does not show
         # the first one yet; deciding finds the overlay's, so it must be drafted again once
         # the overlay is applied, and that waits for the search

@@ -25,9 +25,10 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
+from prometheus_client import start_http_server
 
 from skylanes import __version__
-from skylanes.errors import QuotaError, SkylanesError
+from skylanes.errors import BusyError, QuotaError, SkylanesError
 from skylanes.graph import open_flight_graph
 from skylanes.service._http import BodyGate, json_safe
 from skylanes.service.core import Uss
@@ -62,8 +63,9 @@ Pre-flight conflict detection and resolution for drone operators (the paper's Fi
 
 Send `Request(path)` or `Request(WG)` to `POST /v1/operations` (or a delivery to
 `POST /v1/deliveries`); the USS answers `201 Approved(path)` or `409 Rejected`, with the
-reason and the first conflict. Every call but `/healthz`, `/metrics` and `/v1/graph` needs
-`Authorization: Bearer KEY` (create keys with `skylanes operators add NAME`).
+reason and the first conflict. Every call but `/healthz` (which says only `ok` without a
+key) and `/v1/graph` needs `Authorization: Bearer KEY` (create keys with
+`skylanes operators add NAME`); `/metrics` needs an authority's or an admin's key.
 """
 
 
@@ -167,9 +169,19 @@ def create_app(
         gc.freeze()
         young, middle, _ = gc.get_threshold()
         gc.set_threshold(young, middle, 1000)  # full passes rarely: they scan the airspace
-        yield
-        uss.writer.release()
-        engine.dispose()
+        listener = None
+        if settings.metrics_port is not None:  # the metrics on a listener of their own
+            listener, _ = start_http_server(
+                settings.metrics_port, addr=settings.metrics_host, registry=uss.metrics.registry
+            )
+        try:
+            yield
+        finally:
+            if listener is not None:
+                listener.shutdown()
+                listener.server_close()
+            uss.writer.release()
+            engine.dispose()
 
     # Swagger UI at /docs from files shipped with fastapi-offline: it works without
     # access to a CDN, as a USS on a closed network needs
@@ -204,10 +216,13 @@ def create_app(
     async def _skylanes_error(_request: Request, exc: SkylanesError) -> JSONResponse:
         # the status follows from the error's branch in skylanes.errors
         if exc.http_status >= 500:
-            logger.error("%s: %s", type(exc).__name__, exc)
+            log = logger.warning if isinstance(exc, BusyError) else logger.error
+            log("%s: %s", type(exc).__name__, exc)
         headers = None
         if isinstance(exc, QuotaError):  # when the same request may pass, in whole seconds
             headers = {"Retry-After": str(max(1, math.ceil(exc.retry_after)))}
+        elif isinstance(exc, BusyError):
+            headers = {"Retry-After": str(exc.retry_after)}
         return JSONResponse(
             {"detail": str(exc), "reason": exc.reason},
             status_code=exc.http_status,

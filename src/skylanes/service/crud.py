@@ -54,7 +54,7 @@ __all__ = [
 ACTIVE_STATES = ("accepted", "activated")
 _OPERATIONS: Table = OperationRow.__table__  # type: ignore[assignment]
 _EVENTS: Table = EventRow.__table__  # type: ignore[assignment]
-ROLES = ("operator", "admin")
+ROLES = ("operator", "authority", "admin")
 OPERATOR_NAME_PATTERN = r"^[A-Za-z0-9_.@-]{1,128}$"
 """What an operator's name may be, through the API and the command line alike: 1 to 128
 letters, digits and ``_ . @ -`` (no spaces, no control characters)."""

@@ -14,11 +14,13 @@ from skylanes.service.security import parse_key, verify_secret
 __all__ = [
     "AdminDep",
     "CallerDep",
+    "OptionalCallerDep",
     "UssDep",
     "authenticate",
     "get_uss",
     "public_event",
     "public_operation",
+    "runs",
     "utc",
 ]
 
@@ -94,6 +96,20 @@ def caller(
 CallerDep = Annotated[Actor, Depends(caller)]
 
 
+def optional_caller(request: Request, uss: UssDep) -> Actor | None:
+    """The operator whose valid key is in ``Authorization``, if any (``None`` otherwise)."""
+    known = request.scope.get("state", {}).get("actor")
+    if isinstance(known, Actor):
+        return known
+    try:
+        return authenticate(uss, request.headers.get("authorization"))
+    except HTTPException:
+        return None
+
+
+OptionalCallerDep = Annotated[Actor | None, Depends(optional_caller)]
+
+
 def admin(actor: CallerDep) -> Actor:
     """The caller, who must be an admin (403 otherwise)."""
     if not actor.is_admin:
@@ -131,8 +147,41 @@ def public_event(uss: Uss, event: Any, names: dict[int, str]) -> dict[str, Any]:
     }
 
 
-def public_operation(uss: Uss, row: Any, operator: str) -> dict[str, Any]:  # noqa: ANN401
-    """The ``OperationPublic`` form of an operation row."""
+def runs(values: list[Any]) -> list[list[Any]]:
+    """``values`` as runs ``[value, count]`` of equal neighbours.
+
+    >>> runs([4, 4, 4, 7, 4])
+    [[4, 3], [7, 1], [4, 1]]
+    """
+    out: list[list[Any]] = []
+    for v in values:
+        if out and out[-1][0] == v:
+            out[-1][1] += 1
+        else:
+            out.append([v, 1])
+    return out
+
+
+def public_operation(
+    uss: Uss,
+    row: Any,  # noqa: ANN401
+    operator: str,
+    *,
+    trajectory: str = "full",
+) -> dict[str, Any]:
+    """The ``OperationPublic`` form of an operation row.
+
+    ``trajectory``: ``full`` (a vertex and a ground flag per step), ``compact`` (runs of
+    equal vertices and of equal ground flags: hovering and ground steps in one run each)
+    or ``none`` (the departure, arrival and visits only).
+    """
+    path: dict[str, Any] = {"departure": uss.stamp(row.t0), "arrival": uss.stamp(row.t_end)}
+    if trajectory == "full":
+        path.update(vertices=row.vertices, ground=[bool(g) for g in row.ground])
+    elif trajectory == "compact":
+        path.update(
+            vertex_runs=runs(row.vertices), ground_runs=runs([bool(g) for g in row.ground])
+        )
     return {
         "id": row.id,
         "operator": operator,
@@ -142,12 +191,7 @@ def public_operation(uss: Uss, row: Any, operator: str) -> dict[str, Any]:  # no
         "end": None if row.ended_step is None else uss.stamp(row.ended_step),
         "held_until": _held_until(uss, row),
         "trajectory_version": row.trajectory_version or 1,
-        "trajectory": {
-            "departure": uss.stamp(row.t0),
-            "arrival": uss.stamp(row.t_end),
-            "vertices": row.vertices,
-            "ground": [bool(g) for g in row.ground],
-        },
+        "trajectory": path,
         "visits": [
             {
                 "group": v["group"],

@@ -28,10 +28,12 @@ __all__ = [
     "GroupOperationIn",
     "HealthPublic",
     "Instant",
+    "OccupancyInterval",
     "OccupancyPublic",
     "OperationIn",
     "OperationList",
     "OperationPublic",
+    "OperationSummary",
     "OperatorCreated",
     "OperatorIn",
     "OperatorPublic",
@@ -203,9 +205,7 @@ EndReason = Literal["completed", "ended_early", "cancelled", "preempted", "diver
 State = Literal["accepted", "activated", "ended"]
 
 
-class OperationPublic(BaseModel):
-    """An operation as its operator sees it."""
-
+class _Operation(BaseModel):
     id: str
     operator: str
     kind: Literal["path", "groups", "delivery"]
@@ -227,7 +227,6 @@ class OperationPublic(BaseModel):
         ),
     )
     trajectory_version: int = Field(1, description="the version of the trajectory held")
-    trajectory: TrajectoryPublic
     visits: list[VisitPublic]
     delivery_case: int | None = None
     created_at: dt.datetime
@@ -255,11 +254,43 @@ class EventList(BaseModel):
     count: int
 
 
-class OperationList(BaseModel):
-    """A page of operations."""
+class OperationPublic(_Operation):
+    """An operation as its operator sees it."""
 
-    operations: list[OperationPublic]
+    trajectory: TrajectoryPublic
+
+
+class TrajectorySummary(BaseModel):
+    """A trajectory in a listing: its span, and its steps as asked (``trajectory=``).
+
+    ``compact``: ``vertex_runs`` are ``[vertex, count]`` (a vertex held ``count`` steps in a
+    row counts once: hovering and ground steps make one run), ``ground_runs`` are
+    ``[flag, count]`` over the steps. ``full``: ``vertices`` and ``ground`` as in
+    :class:`TrajectoryPublic`. ``none``: neither.
+    """
+
+    departure: TimeStamp
+    arrival: TimeStamp
+    vertices: list[int] | None = None
+    ground: list[bool] | None = None
+    vertex_runs: list[tuple[int, int]] | None = None
+    ground_runs: list[tuple[bool, int]] | None = None
+
+
+class OperationSummary(_Operation):
+    """An operation in a listing."""
+
+    trajectory: TrajectorySummary
+
+
+class OperationList(BaseModel):
+    """A page of operations: at most ``limit``, and at most ``max_list_bytes`` of them."""
+
+    operations: list[OperationSummary]
     count: int
+    next_offset: int | None = Field(
+        None, description="ask again with offset=next_offset for the rest"
+    )
 
 
 class ConflictPublic(BaseModel):
@@ -294,7 +325,7 @@ class OperatorIn(_In):
     """A new operator."""
 
     name: str = Field(min_length=1, max_length=128, pattern=OPERATOR_NAME_PATTERN)
-    role: Literal["operator", "admin"] = "operator"
+    role: Literal["operator", "authority", "admin"] = "operator"
 
 
 class OperatorUpdate(_In):
@@ -327,20 +358,39 @@ class OccupancyStep(BaseModel):
     resources: list[int]
 
 
+class OccupancyInterval(BaseModel):
+    """Traffic per street during ``interval_steps`` steps from ``start``."""
+
+    start: TimeStamp
+    streets: list[int] = Field(description="street ids (the segments of /v1/graph)")
+    operations: list[int] = Field(
+        description="per street: how many operations use it during the interval"
+    )
+
+
 class OccupancyPublic(BaseModel):
-    """Resources in use per step (edge ids ``0 .. E-1``, hover points ``E + v``)."""
+    """Occupancy of a window: counts per street and interval, or resources per step.
+
+    ``view=streets`` (anyone): ``intervals``. ``view=resources`` (authorities and admins):
+    ``steps``, with edge ids ``0 .. E-1`` and hover points ``E + v``. A page holds at most
+    ``occupancy_page_entries`` numbers; ``next`` is the ``from`` of the next page.
+    """
 
     now: TimeStamp
+    view: Literal["streets", "resources"]
     n_edges: int
-    steps: list[OccupancyStep]
+    interval_steps: int | None = None
+    intervals: list[OccupancyInterval] | None = None
+    steps: list[OccupancyStep] | None = None
+    next: int | None = Field(None, description="ask again with from=next for the rest")
 
 
 class HealthPublic(BaseModel):
-    """Liveness and a few facts."""
+    """Liveness; with a valid key, a few facts too."""
 
     status: Literal["ok"]
-    now: TimeStamp
-    operations_in_airspace: int
-    hover: str
-    semantics: str
-    step_seconds: float
+    now: TimeStamp | None = None
+    operations_in_airspace: int | None = None
+    hover: str | None = None
+    semantics: str | None = None
+    step_seconds: float | None = None

@@ -60,7 +60,32 @@ class ServiceSettings(BaseSettings):
     max_connections: int = Field(
         512, ge=1, description="connections served at once (more are answered 503)"
     )
-    max_occupancy_steps: int = Field(3600, ge=1)
+    metrics: Literal["key", "public", "off"] = Field(
+        "key",
+        description=(
+            "GET /metrics on the API's listener: key (an authority's or an admin's key), "
+            "public (no key), off (404; see metrics_port)"
+        ),
+    )
+    metrics_port: int | None = Field(
+        None, ge=1, le=65535, description="also serve the metrics, keyless, on this port"
+    )
+    metrics_host: str = Field(
+        "127.0.0.1", description="address of the metrics listener (metrics_port)"
+    )
+    max_list_bytes: int = Field(
+        1 << 20, ge=1024, description="bytes of operations in one page of a listing"
+    )
+    max_occupancy_steps: int = Field(3600, ge=1, description="longest occupancy window")
+    occupancy_min_interval: int = Field(
+        60,
+        ge=1,
+        le=3600,
+        description="shortest interval of the street counts an operator may ask for, steps",
+    )
+    occupancy_page_entries: int = Field(
+        50_000, ge=100, le=10_000_000, description="numbers in one page of occupancy"
+    )
     worker_threads: int = Field(8, ge=1, le=256, description="threads serving requests")
     planning_threads: int = Field(
         2,
@@ -79,4 +104,34 @@ class ServiceSettings(BaseSettings):
     )
     operator_burst: int = Field(
         2000, ge=1, description="requests one operator may send at once, above that rate"
+    )
+    planning_queue: int = Field(
+        64,
+        ge=0,
+        le=100_000,
+        description=(
+            "waypoint-group and delivery requests that may wait for a planner slot (in the "
+            "event loop, holding no thread); one more is refused: 503 with Retry-After"
+        ),
+    )
+    retry_after_seconds: int = Field(
+        1, ge=1, le=3600, description="Retry-After of a 503 for want of a planner slot"
+    )
+    max_search_labels: int = Field(
+        1_000_000,
+        ge=1,
+        le=100_000_000,
+        description=(
+            "labels all the searches of one request may make together (its CPU budget); "
+            "a search that spends them without an answer is refused (422, work_budget)"
+        ),
+    )
+    max_search_mib: int = Field(
+        256,
+        ge=1,
+        le=1 << 20,
+        description=(
+            "MiB one search may hold (label table while it doubles, queue, bounds); a "
+            "request whose search cannot fit is refused before it starts (422)"
+        ),
     )

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import functools
+import json
 import uuid
 from typing import Annotated, Any, Literal
 
+import anyio.to_thread
 from fastapi import APIRouter, Depends, HTTPException, Query, status
 from fastapi.responses import JSONResponse
 
 from skylanes.errors import InvalidRequestError
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.service import crud
+from skylanes.service._slots import Ticket
 from skylanes.service.core import Actor, Uss, UssRejection
 from skylanes.service.db import OperatorRow
 from skylanes.service.deps import CallerDep, UssDep, public_event, public_operation
@@ -81,30 +85,47 @@ def _name(uss: Uss, actor: Actor, operator_id: int) -> str:
     responses=REJECTED,
     summary="Request(path) or Request(WG): approved (201) or rejected (409)",
 )
-def create_operation(body: OperationIn, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
+async def create_operation(body: OperationIn, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
     """Validate an operator's path (VALIDATE_PATH) or plan waypoint groups (fast planner).
 
-    The operation is stored durably before the 201 is sent.
+    The operation is stored durably before the 201 is sent. A waypoint-group request
+    waits for a planner slot first, holding no thread (503 with ``Retry-After`` when the
+    queue is full).
     """
-    request = body.model_dump(mode="json")
     if isinstance(body, PathOperationIn):
-        p = body.path
-        departure = uss.to_step(p.departure, round_up=True)
-        answer = uss.submit_path(
-            actor, departure=departure, vertices=p.vertices, ground=p.ground, request=request
+        return await anyio.to_thread.run_sync(functools.partial(_path, body, uss, actor))
+    ticket = await uss.planners.wait()
+    try:
+        return await anyio.to_thread.run_sync(functools.partial(_groups, body, uss, actor, ticket))
+    finally:
+        ticket.free()
+
+
+def _path(body: PathOperationIn, uss: Uss, actor: Actor) -> Any:  # noqa: ANN401
+    request = body.model_dump(mode="json")
+    p = body.path
+    departure = uss.to_step(p.departure, round_up=True)
+    answer = uss.submit_path(
+        actor, departure=departure, vertices=p.vertices, ground=p.ground, request=request
+    )
+    if isinstance(answer, UssRejection):
+        return rejection_response(answer)
+    return public_operation(uss, answer, actor.name)
+
+
+def _groups(body: GroupOperationIn, uss: Uss, actor: Actor, ticket: Ticket) -> Any:  # noqa: ANN401
+    request = body.model_dump(mode="json")
+    groups = tuple(tuple(g) for g in body.waypoint_groups)
+    constraints = _constraints(uss, body)
+    when = body.earliest_departure
+
+    def build(op: str, now: int) -> GroupRequest:
+        t_s = now + 1 if when is None else uss.to_step(when, round_up=True)
+        return GroupRequest(
+            groups, t_s, tuple(constraints), operation_id=op, horizon=body.horizon_steps
         )
-    else:
-        groups = tuple(tuple(g) for g in body.waypoint_groups)
-        constraints = _constraints(uss, body)
-        when = body.earliest_departure
 
-        def build(op: str, now: int) -> GroupRequest:
-            t_s = now + 1 if when is None else uss.to_step(when, round_up=True)
-            return GroupRequest(
-                groups, t_s, tuple(constraints), operation_id=op, horizon=body.horizon_steps
-            )
-
-        answer = uss.submit_groups(actor, build=build, request=request)
+    answer = uss.submit_groups(actor, build=build, request=request, ticket=ticket)
     if isinstance(answer, UssRejection):
         return rejection_response(answer)
     return public_operation(uss, answer, actor.name)
@@ -112,6 +133,7 @@ def create_operation(body: OperationIn, uss: UssDep, actor: CallerDep) -> Any:  
 
 def _listing(
     state: Literal["accepted", "activated", "ended"] | None = None,
+    *,
     from_: Annotated[
         Step | Instant | None,
         Query(alias="from", description="flying at or after this step or instant"),
@@ -121,9 +143,20 @@ def _listing(
     ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=MAX_STEP)] = 0,
+    trajectory: Annotated[
+        Literal["none", "compact", "full"],
+        Query(description="the steps of each trajectory: none, runs (compact), or all"),
+    ] = "none",
 ) -> dict[str, Any]:
     """The listing's query parameters, as given."""
-    return {"state": state, "from": from_, "to": to, "limit": limit, "offset": offset}
+    return {
+        "state": state,
+        "from": from_,
+        "to": to,
+        "limit": limit,
+        "offset": offset,
+        "trajectory": trajectory,
+    }
 
 
 @router.get("", response_model=OperationList, summary="Your operations (an admin: all)")
@@ -132,7 +165,10 @@ def list_operations(
 ) -> Any:  # noqa: ANN401
     """Your operations in approval order, filtered by state and by the time they fly.
 
-    An admin lists every operator's operations.
+    An admin lists every operator's operations. Summaries by default
+    (``trajectory=none``); a page holds at most ``limit`` operations and stops before
+    ``max_list_bytes`` of them (at least one): ``next_offset`` then says where the rest
+    begins.
     """
     from_, to = query["from"], query["to"]
     from_step = None if from_ is None else uss.to_step(from_, round_up=False)
@@ -149,8 +185,21 @@ def list_operations(
     )
     rows = uss.list_operations(actor, where)
     names = uss.operator_names() if any(r.operator_id != actor.id for r in rows) else {}
-    ops = [public_operation(uss, r, names.get(r.operator_id, actor.name)) for r in rows]
-    return {"operations": ops, "count": len(ops)}
+    budget, size = uss.settings.max_list_bytes, 0
+    ops: list[dict[str, Any]] = []
+    for row in rows:
+        name = names.get(row.operator_id, actor.name)
+        op = public_operation(uss, row, name, trajectory=query["trajectory"])
+        size += len(json.dumps(op, default=str))
+        if ops and size > budget:
+            break
+        ops.append(op)
+    more = len(ops) < len(rows) or len(rows) == where.limit
+    return {
+        "operations": ops,
+        "count": len(ops),
+        "next_offset": where.offset + len(ops) if more else None,
+    }
 
 
 def _readable_or_404(uss: Uss, actor: Actor, operation_id: str) -> Any:  # noqa: ANN401
