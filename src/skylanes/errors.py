@@ -65,8 +65,8 @@ __all__ = [
     "TransitionError",
     "UnknownOperationError",
     "UnknownOperatorError",
-    "ZoneFileError",
     "WorkBudgetError",
+    "ZoneFileError",
 ]
 
 
@@ -133,6 +133,8 @@ class InvalidZoneError(InputError):
 
 class ZoneFileError(InvalidZoneError):
     """A zone file is missing, unreadable, or neither GeoJSON nor EUROCAE ED-269 JSON."""
+
+
 class WorkBudgetError(InputError):
     """A request needs more search work (labels, memory) than the budget it was given.
 

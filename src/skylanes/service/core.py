@@ -28,7 +28,7 @@ from skylanes.errors import (
     TransitionError,
     UnknownOperationError,
 )
-from skylanes.planners.fast import WorkBudget, fast_plan, hop_table_of
+from skylanes.planners.fast import WorkBudget, fast_plan
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
 from skylanes.service._commit import UNKNOWN, GroupCommit
