@@ -14,6 +14,9 @@
   disconnected.
 - :func:`json_safe`: replaces the numbers JSON cannot carry by text, so that a 422 that
   echoes what it was given is always JSON.
+- :func:`error_response`: the answer to a :class:`skylanes.errors.SkylanesError`, the same
+  from a route and from :class:`BodyGate` (a 429 of the request quota, met while the key
+  is checked, has its ``Retry-After`` either way).
 """
 
 from __future__ import annotations
@@ -30,13 +33,22 @@ from fastapi import HTTPException
 from fastapi.responses import JSONResponse
 from starlette.datastructures import Headers
 
+from skylanes.errors import BusyError, QuotaError, SkylanesError
+
 if TYPE_CHECKING:
     import asyncio
     from collections.abc import Callable, Mapping
 
     from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-__all__ = ["BODY_METHODS", "BodyGate", "header_timeout_protocol", "json_safe", "strict_json"]
+__all__ = [
+    "BODY_METHODS",
+    "BodyGate",
+    "error_response",
+    "header_timeout_protocol",
+    "json_safe",
+    "strict_json",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -98,6 +110,32 @@ def json_safe(value: Any) -> Any:  # noqa: ANN401 - any value an error may echo
     return value
 
 
+def error_response(exc: SkylanesError) -> JSONResponse:
+    """The HTTP answer to ``exc``: its branch's status, ``detail`` and ``reason``.
+
+    A :class:`~skylanes.errors.QuotaError` or :class:`~skylanes.errors.BusyError` also
+    says when to try again (``Retry-After``, in whole seconds).
+
+    Examples
+    --------
+    >>> from skylanes.errors import QuotaError
+    >>> r = error_response(QuotaError("over the limit", retry_after=2.5))
+    >>> r.status_code, r.headers["retry-after"], r.body
+    (429, '3', b'{"detail":"over the limit","reason":"quota"}')
+    """
+    if exc.http_status >= 500:
+        log = logger.warning if isinstance(exc, BusyError) else logger.error
+        log("%s: %s", type(exc).__name__, exc)
+    headers = None
+    if isinstance(exc, QuotaError):  # when the same request may pass, in whole seconds
+        headers = {"Retry-After": str(max(1, math.ceil(exc.retry_after)))}
+    elif isinstance(exc, BusyError):
+        headers = {"Retry-After": str(exc.retry_after)}
+    return JSONResponse(
+        {"detail": str(exc), "reason": exc.reason}, status_code=exc.http_status, headers=headers
+    )
+
+
 def _is_json(content_type: str | None) -> bool:
     if not content_type:
         return False
@@ -125,9 +163,10 @@ class BodyGate:
         The application.
     authenticate
         Called with the ``Authorization`` header (or ``None``) for requests to ``/v1/``;
-        returns the caller, or raises :class:`fastapi.HTTPException` (401). It runs in a
-        worker thread (it may read storage); the caller is put in the request's state
-        as ``actor``.
+        returns the caller, or raises :class:`fastapi.HTTPException` (401) or a
+        :class:`skylanes.errors.SkylanesError` (429 past the request quota, answered by
+        :func:`error_response`). It runs in a worker thread (it may read storage); the
+        caller is put in the request's state as ``actor``.
     max_body
         The largest body accepted, in bytes (413 beyond).
     body_timeout
@@ -159,6 +198,9 @@ class BodyGate:
                 )
             except HTTPException as exc:
                 await _answer(scope, send, exc.status_code, exc.detail, exc.headers)
+                return
+            except SkylanesError as exc:
+                await _send(error_response(exc), scope, send)
                 return
             scope.setdefault("state", {})["actor"] = actor
         if _has_body(headers) and not _is_json(headers.get("content-type")):
@@ -235,7 +277,10 @@ async def _answer(
     headers: Mapping[str, str] | None = None,
 ) -> None:
     response = JSONResponse({"detail": detail}, status_code=status, headers=dict(headers or {}))
+    await _send(response, scope, send)
 
+
+async def _send(response: JSONResponse, scope: Scope, send: Send) -> None:
     async def nothing() -> Message:  # the body is never read
         return {"type": "http.disconnect"}
 

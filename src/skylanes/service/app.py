@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import gc
 import logging
-import math
 import time
 from typing import TYPE_CHECKING
 
@@ -28,9 +27,9 @@ from fastapi_offline import FastAPIOffline
 from prometheus_client import start_http_server
 
 from skylanes import __version__
-from skylanes.errors import BusyError, QuotaError, SkylanesError
+from skylanes.errors import SkylanesError
 from skylanes.graph import open_flight_graph
-from skylanes.service._http import BodyGate, json_safe
+from skylanes.service._http import BodyGate, error_response, json_safe
 from skylanes.service.core import Uss
 from skylanes.service.db import make_engine, make_sessionmaker
 from skylanes.service.deps import authenticate
@@ -215,19 +214,7 @@ def create_app(
     @app.exception_handler(SkylanesError)
     async def _skylanes_error(_request: Request, exc: SkylanesError) -> JSONResponse:
         # the status follows from the error's branch in skylanes.errors
-        if exc.http_status >= 500:
-            log = logger.warning if isinstance(exc, BusyError) else logger.error
-            log("%s: %s", type(exc).__name__, exc)
-        headers = None
-        if isinstance(exc, QuotaError):  # when the same request may pass, in whole seconds
-            headers = {"Retry-After": str(max(1, math.ceil(exc.retry_after)))}
-        elif isinstance(exc, BusyError):
-            headers = {"Retry-After": str(exc.retry_after)}
-        return JSONResponse(
-            {"detail": str(exc), "reason": exc.reason},
-            status_code=exc.http_status,
-            headers=headers,
-        )
+        return error_response(exc)
 
     logger.info("USS ready: %s, %s", unit.source, engine.url.render_as_string(hide_password=True))
     return app
