@@ -26,6 +26,28 @@ def test_operators_add_and_list(tmp_path, capsys: pytest.CaptureFixture[str]):
     assert "sky." not in listing  # keys are never shown again
 
 
+def test_operators_add_takes_a_role(tmp_path, capsys: pytest.CaptureFixture[str]):
+    db = f"sqlite:///{tmp_path / 'o.db'}"
+    for name, option in (
+        ("watch", ["--role", "authority"]),
+        ("root", ["--role", "admin"]),
+        ("lead", ["--admin"]),
+        ("acme", ["--role", "operator"]),
+    ):
+        assert main(["operators", "add", name, *option, "--db", db, "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["name"] == name
+    assert main(["operators", "list", "--db", db]) == 0
+    roles = {line.split()[1]: line.split()[2] for line in capsys.readouterr().out.splitlines()}
+    assert roles == {"watch": "authority", "root": "admin", "lead": "admin", "acme": "operator"}
+    # --admin with another role is a contradiction; an unknown role is refused
+    assert main(["operators", "add", "x", "--admin", "--role", "authority", "--db", db]) == 2
+    assert "contradict" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["operators", "add", "y", "--role", "pilot", "--db", db])
+    assert exc.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [

@@ -258,7 +258,8 @@ def test_a_database_of_the_previous_schema_is_upgraded(db_url: str, grid_unit: A
             ("accepted", "recorded_at_upgrade")
         ]
         # the live one was rebuilt into the airspace: its space is taken
-        occupancy = client.get("/v1/airspace/occupancy", params={"from": 20, "to": 20}, headers=h)
+        window = {"from": 20, "to": 20, "view": "resources"}  # (an admin sees resources)
+        occupancy = client.get("/v1/airspace/occupancy", params=window, headers=h)
         assert occupancy.json()["steps"][0]["resources"]
     # opened again: nothing more to upgrade, nothing logged twice
     with start_uss(db_url, grid_unit, FakeClock()) as client:

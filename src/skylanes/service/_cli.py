@@ -55,7 +55,14 @@ def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
     osub.required = True
     q = osub.add_parser("add", help="add an operator; prints its API key once")
     q.add_argument("name")
-    q.add_argument("--admin", action="store_true", help="give it the admin role")
+    q.add_argument(
+        "--role",
+        choices=["operator", "authority", "admin"],
+        default=None,
+        help="its role (default operator): an authority also sees all traffic and the "
+        "metrics; an admin also manages operators",
+    )
+    q.add_argument("--admin", action="store_true", help="the same as --role admin")
     q.add_argument("--db", default=None, metavar="URL", help="(SKYLANES_DB_URL, else the default)")
     q.add_argument("--json", action="store_true", help="print {name, role, api_key} as JSON")
     q = osub.add_parser("list", help="list operators")
@@ -150,6 +157,14 @@ def _settings(given: dict[str, Any]) -> ServiceSettings:
         raise ParameterError(msg) from exc
 
 
+def _role(role: str | None, *, admin: bool) -> str:
+    """The role of ``operators add``: ``--role``, ``--admin`` (admin) or ``operator``."""
+    if admin and role not in (None, "admin"):
+        msg = f"--admin and --role {role} contradict each other: give one"
+        raise ParameterError(msg)
+    return "admin" if admin else role or "operator"
+
+
 def _cmd_operators(args: argparse.Namespace) -> int:
     from skylanes.service import crud
     from skylanes.service.db import make_engine, make_sessionmaker
@@ -158,7 +173,7 @@ def _cmd_operators(args: argparse.Namespace) -> int:
     try:
         with make_sessionmaker(engine)() as s:
             if args.operators_command == "add":
-                role = "admin" if args.admin else "operator"
+                role = _role(args.role, admin=args.admin)
                 row, key = crud.create_operator(s, name=args.name, role=role)
                 if args.json:
                     print(
