@@ -51,10 +51,12 @@ def _cpu_seconds(pid: int) -> float:
 
 
 def _operator_key(db_url: str) -> str:
+    """The key of a new authority: it plans, and reads ``/healthz`` whole and ``/metrics``."""
     engine = make_engine(db_url)
     try:
         with make_sessionmaker(engine)() as s:
-            _, key = crud.create_operator(s, name=f"bench-{time.monotonic_ns()}")
+            name = f"bench-{time.monotonic_ns()}"
+            _, key = crud.create_operator(s, name=name, role="authority")
     finally:
         engine.dispose()
     return key
@@ -88,19 +90,19 @@ def start_and_time(graph: Path, db_url: str, unit: Any) -> dict[str, Any]:
                 time.sleep(0.01)
             ready = time.perf_counter() - t0
             cpu = _cpu_seconds(proc.pid)
-            now = httpx.get(f"{url}/healthz").json()["now"]["step"]
-            body = request_bodies(unit, 1, 3, 7, now)[0]
             auth = {"Authorization": f"Bearer {key}"}
+            now = httpx.get(f"{url}/healthz", headers=auth).json()["now"]["step"]
+            body = request_bodies(unit, 1, 3, 7, now)[0]
             answer = httpx.post(f"{url}/v1/operations", json=body, headers=auth, timeout=60)
             first_plan = time.perf_counter() - t0
             if answer.status_code not in (201, 409):
                 sys.exit(f"unexpected {answer.status_code}: {answer.text[:200]}")
             phases = {}
-            for line in httpx.get(f"{url}/metrics").text.splitlines():
+            for line in httpx.get(f"{url}/metrics", headers=auth).text.splitlines():
                 if line.startswith("skylanes_startup_seconds{"):
                     name = line.split('phase="', 1)[1].split('"', 1)[0]
                     phases[name] = round(float(line.split()[-1]), 3)
-            held = httpx.get(f"{url}/healthz").json()["operations_in_airspace"]
+            held = httpx.get(f"{url}/healthz", headers=auth).json()["operations_in_airspace"]
         finally:
             proc.terminate()
             proc.wait(10)

@@ -19,13 +19,17 @@ call() {
 # field PATH: a field of the last answer, e.g. field '["id"]'
 field() { python3 -c "import json, sys; print(json.load(open(sys.argv[1]))$1)" "$OUT"; }
 
-# two operators, each with its API key (printed once; only its hash is stored)
+# two operators and an authority, each with its API key (printed once; only its hash
+# is stored)
 skylanes operators add acme-drones --db "$DB" --json > "$OUT"
 ACME="Authorization: Bearer $(field '["api_key"]')"
 skylanes operators add other-drones --db "$DB" --json > "$OUT"
 OTHER="Authorization: Bearer $(field '["api_key"]')"
+skylanes operators add city-watch --role authority --db "$DB" --json > "$OUT"
+WATCH="Authorization: Bearer $(field '["api_key"]')"
 
-call "$USS/healthz"
+# the present step (with a key; without one, /healthz says only that the USS is up)
+call "$USS/healthz" -H "$ACME"
 NOW=$(field '["now"]["step"]')
 
 # plan waypoint groups: one vertex of each group, in order, within 200 steps of flight
@@ -45,7 +49,7 @@ call -X POST "$USS/v1/operations" -H "$OTHER" -H "$JSON" -d '{"path": {
 # read: the operator's own operations only
 call "$USS/v1/operations/$FLIGHT" -H "$ACME"
 call "$USS/v1/operations/$FLIGHT" -H "$OTHER"
-# list: by state, and flying between two steps (or ISO 8601 instants)
+# list: by state, and flying between two steps (or ISO 8601 instants); summaries
 call "$USS/v1/operations?state=accepted&from=$NOW&to=$((NOW + 600))" -H "$ACME"
 
 # change state: take off, then end it (PATCH "ended" or DELETE) before its departure
@@ -62,9 +66,13 @@ call -X POST "$USS/v1/deliveries" -H "$ACME" -H "$JSON" -d '{
     "earliest_departure": '$((NOW + 120))',
     "max_time_client": 300, "max_time_wf": 600, "battery": 1000}'
 
-# which resources are in use, step by step (not whose)
-call "$USS/v1/airspace/occupancy?from=$DEPARTURE&to=$((DEPARTURE + 2))" -H "$ACME"
-curl -s "$USS/metrics" | grep -E '^skylanes_(approvals|rejections)_total'
+# an operator sees how many operations use each street per minute (not who, nor where
+# one drone goes)
+call "$USS/v1/airspace/occupancy?from=$DEPARTURE&to=$((DEPARTURE + 59))" -H "$ACME"
+# an authority sees the resources in use at each step, and the metrics
+call "$USS/v1/airspace/occupancy?from=$DEPARTURE&to=$((DEPARTURE + 2))&view=resources" \
+    -H "$WATCH"
+curl -s "$USS/metrics" -H "$WATCH" | grep -E '^skylanes_(approvals|rejections)_total'
 
 # refusals that say why: no key, another auth scheme, a body curl -d sends as a form
 call -X POST "$USS/v1/operations" -d '{"waypoint_groups": [[0], [15]]}'

@@ -77,11 +77,11 @@ def test_the_walkthrough_runs_literally_against_a_real_server(tmp_path: Path):
     shown = [int(s) for s in re.findall(r"^HTTP (\d{3})$", "\n".join(_blocks("text")), re.M)]
     statuses = [status for status, _ in answers]
     assert statuses == shown  # what the page shows is what the script gets
-    expected = [200, 201, 201, 409, 200, 404, 200, 200, 200, 200, 201, 201, 200]
+    expected = [200, 201, 201, 409, 200, 404, 200, 200, 200, 200, 201, 201, 200, 200]
     assert statuses == [*expected, 401, 401, 415]
     bodies = [json.loads(b) for _, b in answers[:-3]]
     health, groups, path, rejected, read, hidden, listed = bodies[:7]
-    activated, ended, events, freed, delivery, occupancy = bodies[7:13]
+    activated, ended, events, freed, delivery, streets, occupancy = bodies[7:14]
     assert groups["kind"] == "groups"
     assert [v["vertex"] for v in groups["visits"]][-1] == 15
     assert groups["trajectory"]["departure"]["step"] >= health["now"]["step"] + 10
@@ -91,6 +91,10 @@ def test_the_walkthrough_runs_literally_against_a_real_server(tmp_path: Path):
     assert read["id"] == path["id"]
     assert path["id"] in hidden["detail"]
     assert [o["id"] for o in listed["operations"]] == [groups["id"], path["id"]]
+    assert listed["next_offset"] is None
+    for summary in listed["operations"]:  # summaries: no steps unless asked for
+        assert summary["trajectory"]["vertices"] is None
+        assert summary["trajectory"]["departure"]["step"] > health["now"]["step"]
     assert activated["state"] == "activated"
     assert (ended["state"], ended["end_reason"]) == ("ended", "cancelled")
     assert ended["held_until"] == path["trajectory"]["departure"]  # it held nothing
@@ -102,6 +106,14 @@ def test_the_walkthrough_runs_literally_against_a_real_server(tmp_path: Path):
     assert freed["operator"] == "other-drones"
     assert delivery["kind"] == "delivery"
     assert delivery["delivery_case"] == 1
+    # an operator sees the other's flight as one operation on each of its streets, per minute
+    departure = path["trajectory"]["departure"]["step"]
+    assert (streets["view"], streets["interval_steps"]) == ("streets", 60)
+    assert [i["start"]["step"] for i in streets["intervals"]] == [departure]
+    assert streets["intervals"][0]["streets"]
+    assert set(streets["intervals"][0]["operations"]) == {1}
+    assert "steps" not in streets or streets["steps"] is None
+    assert occupancy["view"] == "resources"
     assert [s["step"] for s in occupancy["steps"]] == [
         path["trajectory"]["departure"]["step"] + i for i in range(3)
     ]
