@@ -53,6 +53,7 @@ __all__ = [
     "NameTakenError",
     "NoDrivableRoadsError",
     "NotFoundError",
+    "NotJsonError",
     "OutputError",
     "ParameterError",
     "QuotaError",
@@ -120,6 +121,10 @@ class InvalidRequestError(InputError):
     For example an unknown vertex, an empty group, an illegal step, non-consecutive times,
     or a departure in the past of the airspace.
     """
+
+
+class NotJsonError(InputError):
+    """A body that JSON (RFC 8259) does not allow: ``NaN``, ``Infinity``, ``1e400``."""
 
 
 class InvalidZoneError(InputError):

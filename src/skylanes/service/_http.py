@@ -33,7 +33,7 @@ from fastapi import HTTPException
 from fastapi.responses import JSONResponse
 from starlette.datastructures import Headers
 
-from skylanes.errors import BusyError, QuotaError, SkylanesError
+from skylanes.errors import BusyError, NotJsonError, QuotaError, SkylanesError
 
 if TYPE_CHECKING:
     import asyncio
@@ -56,20 +56,16 @@ BODY_METHODS = frozenset({"POST", "PUT", "PATCH"})
 """Methods whose requests carry a body."""
 
 
-class _NotJsonError(ValueError):
-    """A body that JSON (RFC 8259) does not allow."""
-
-
 def _no_constant(name: str) -> Any:  # noqa: ANN401 - json's parse_constant hook
     msg = f"{name} is not a JSON number (JSON has no NaN or Infinity)"
-    raise _NotJsonError(msg)
+    raise NotJsonError(msg)
 
 
 def _finite(text: str) -> float:
     value = float(text)
     if not math.isfinite(value):
         msg = f"the number {text} overflows a 64-bit float"
-        raise _NotJsonError(msg)
+        raise NotJsonError(msg)
     return value
 
 
@@ -88,7 +84,7 @@ def strict_json(body: bytes) -> Any:  # noqa: ANN401 - any JSON value
     >>> strict_json(b'{"a": NaN}')
     Traceback (most recent call last):
     ...
-    skylanes.service._http._NotJsonError: NaN is not a JSON number (JSON has no NaN or Infinity)
+    skylanes.errors.NotJsonError: NaN is not a JSON number (JSON has no NaN or Infinity)
     """
     return json.loads(body, parse_constant=_no_constant, parse_float=_finite)
 
