@@ -314,11 +314,6 @@ def test_a_service_started_on_two_conflicting_stored_operations_refuses_naming_o
         pass
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="_startup._trajectories cuts one run of numbers by each row's t_end: a row a "
-    "step longer than its t_end says gives its last vertex to the next row",
-)
 def test_rows_whose_lengths_disagree_with_their_arrival_are_not_spliced_together(
     graphs: dict[str, tuple[Any, Model]], stored: Any
 ):

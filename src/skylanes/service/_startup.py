@@ -119,11 +119,12 @@ def _trajectories(rows: list[tuple[str, int, int, str, str]]) -> list[tuple[str,
 
     The lists' JSON texts are read as two runs of numbers (numpy's text parser), each
     row's share known from its steps; rows the parser would not read so (not a plain
-    list of integers) are decoded one by one.
+    list of integers, or a list whose length disagrees with the row's steps) are decoded
+    one by one, each trajectory the lists as stored.
     """
-    steps = sum(t_end - t0 for _, t0, t_end, _, _ in rows)
+    steps = [t_end - t0 for _, t0, t_end, _, _ in rows]
     try:
-        verts = _numbers([v for _, _, _, v, _ in rows], steps + len(rows))
+        verts = _numbers([v for _, _, _, v, _ in rows], [n + 1 for n in steps])
         ground = _numbers([g for _, _, _, _, g in rows], steps)
     except ValueError:
         return [(op, Trajectory(t0, json.loads(v), json.loads(g))) for op, t0, _, v, g in rows]
@@ -137,19 +138,23 @@ def _trajectories(rows: list[tuple[str, int, int, str, str]]) -> list[tuple[str,
     return out
 
 
-def _numbers(texts: list[str], expected: int) -> np.ndarray:
-    """The ``expected`` integers of the JSON lists ``texts``, in one array.
+def _numbers(texts: list[str], lengths: list[int]) -> np.ndarray:
+    """The integers of the JSON lists ``texts``, in one array: ``lengths[i]`` in ``texts[i]``.
 
-    Raises ``ValueError`` unless they are plain lists of that many integers in all.
+    Raises ``ValueError`` unless they are plain lists of integers of those lengths.
     """
     pieces = []
-    for text in texts:
+    for text, length in zip(texts, lengths, strict=True):
         inner = text.strip()
         if not (inner.startswith("[") and inner.endswith("]")):
             raise ValueError(text[:40])
         inner = inner[1:-1].strip()
+        if (inner.count(",") + 1 if inner else 0) != length:  # (cut by the row's steps)
+            msg = f"a list of {length} numbers expected: {text[:40]}"
+            raise ValueError(msg)
         if inner:
             pieces.append(inner)
+    expected = sum(lengths)
     if not pieces:
         if expected:
             msg = "missing numbers"
