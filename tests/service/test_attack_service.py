@@ -237,11 +237,6 @@ def test_concurrent_requests_at_the_quota_never_pass_it_together(
         assert all(v == 0 for v in uss.quotas._reserved.values())
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="an unknown commit outcome gives the quota slot back though the operation "
-    "stays held (and is found stored later): the operator gets one more than its limit",
-)
 def test_an_operation_whose_commit_outcome_is_unknown_counts_against_the_quota(
     tmp_path: Path, grid_unit: Any, monkeypatch: pytest.MonkeyPatch
 ):
@@ -391,3 +386,35 @@ def test_nothing_is_released_before_its_step_has_passed(
         after = {"path": {"departure": flying + 1, "vertices": route[k + 1 :]}}
         assert client.post("/v1/operations", json=after, headers=auth["alice"]).status_code == 201
         _check_promise(model, grid_unit, url, client, auth["auth"], flying)
+
+
+def test_an_unknown_outcome_found_never_stored_gives_its_quota_back(
+    tmp_path: Path, grid_unit: Any, monkeypatch: pytest.MonkeyPatch
+):
+    url = f"sqlite:///{tmp_path / 'uss.db'}"
+    keys = add_operators(url, {"alice": "operator", "bob": "operator"})
+    auth = {who: {"Authorization": f"Bearer {key}"} for who, key in keys.items()}
+    real_insert, real_get = crud.insert_operations, crud.get_operation
+
+    def lost(*_args: Any, **_kwargs: Any) -> Any:
+        msg = "connection lost"
+        raise ConnectionError(msg)
+
+    with start_uss(url, grid_unit, FakeClock(), max_live_operations_per_operator=1) as client:
+        quiet = type(client)(client.app, raise_server_exceptions=False)
+        first = {"path": {"departure": 20, "vertices": unit_path(grid_unit, 0, 3)}}
+        monkeypatch.setattr(crud, "insert_operations", lost)
+        monkeypatch.setattr(crud, "get_operation", lost)
+        assert quiet.post("/v1/operations", json=first, headers=auth["alice"]).status_code == 503
+        monkeypatch.setattr(crud, "insert_operations", real_insert)
+        monkeypatch.setattr(crud, "get_operation", real_get)
+        elsewhere = {"path": {"departure": 20, "vertices": unit_path(grid_unit, 12, 15)}}
+        again = {"path": {"departure": 60, "vertices": unit_path(grid_unit, 3, 15)}}
+        # held while nobody can tell: alice is at her limit
+        assert client.post("/v1/operations", json=again, headers=auth["alice"]).status_code == 429
+        # bob's commit settles it: never stored, so its airspace and alice's slot come back
+        assert (
+            client.post("/v1/operations", json=elsewhere, headers=auth["bob"]).status_code == 201
+        )
+        assert client.post("/v1/operations", json=again, headers=auth["alice"]).status_code == 201
+        assert client.post("/v1/operations", json=first, headers=auth["bob"]).status_code == 429

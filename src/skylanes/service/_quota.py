@@ -165,6 +165,15 @@ class Quotas:
             self._add(ticket.operator, op, t_end)
             ticket.kept = True
 
+    def hold(self, operator: int, op: str, t_end: int) -> None:
+        """``op`` of ``operator`` holds airspace until ``t_end`` though its request failed.
+
+        An operation whose storage could not tell whether it was stored stays held: it
+        counts until it lands, or until it is found never stored (:meth:`ended`).
+        """
+        with self._lock:
+            self._add(operator, op, t_end)
+
     def ended(self, op: str) -> None:
         """``op`` ended (cancelled, completed, or never stored): it no longer counts."""
         with self._lock:

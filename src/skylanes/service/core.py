@@ -531,6 +531,7 @@ class Uss:
         op = values["id"]
         for absent in self._commit.settle_unsettled() if self._commit.unsettled else ():
             self._overlay.release(absent)
+            self.quotas.ended(absent)
         try:
             return self._commit.store(values)
         except DatabaseInUseError:  # stopped before anything was written
@@ -541,7 +542,8 @@ class Uss:
             if stored is not None:
                 logger.warning("operation %s was stored although its commit raised", op)
                 return stored
-            if outcome == UNKNOWN:
+            if outcome == UNKNOWN:  # held, so it counts against its operator's quota
+                self.quotas.hold(values["operator_id"], op, values["t_end"])
                 msg = (
                     f"storing operation {op} failed, and storage cannot tell yet whether it "
                     "was stored: its airspace stays held until it can"
