@@ -173,9 +173,39 @@ def test_a_storm_of_requests_past_every_limit_keeps_the_promise_and_gives_slots_
                 assert "budget" in answer.text or "work" in answer.text, answer.text
             return answer.status_code
 
-        with ThreadPoolExecutor(12) as pool:
-            for code in pool.map(send, bodies):
-                statuses[code] = statuses.get(code, 0) + 1
+        done = threading.Event()
+        snapshots = []
+
+        def read() -> None:  # occupancy read from snapshots while all this goes on
+            while not done.is_set():
+                seen = _held_by_service(client, auth["auth"], 10, 450)
+                by_step: dict[int, list[int]] = {}
+                for t, r in seen:
+                    by_step.setdefault(t, []).append(r)
+                for t, rs in by_step.items():  # never two conflicting resources at a step
+                    for i, r1 in enumerate(rs):
+                        assert not any(model.conflict(r1, r2) for r2 in rs[i + 1 :]), t
+                snapshots.append(len(seen))
+
+        errors: list[AssertionError] = []
+
+        def read_or_keep_the_error() -> None:
+            try:
+                read()
+            except AssertionError as exc:  # (raised again in the test's thread)
+                errors.append(exc)
+
+        reader = threading.Thread(target=read_or_keep_the_error)
+        reader.start()
+        try:
+            with ThreadPoolExecutor(12) as pool:
+                for code in pool.map(send, bodies):
+                    statuses[code] = statuses.get(code, 0) + 1
+        finally:
+            done.set()
+            reader.join()
+        assert not errors, errors
+        assert len(snapshots) > 1 and snapshots == sorted(snapshots)  # (approvals only add)
         assert set(statuses) <= {201, 409, 422, 429, 503}, statuses
         assert statuses.get(201, 0) >= 5, statuses
         # every limit back at rest
