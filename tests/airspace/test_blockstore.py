@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from skylanes.airspace import _blockstore as bs
+from tests.airspace.test_holds import check_lists
 from tests.nojit import examples
 
 pytestmark = pytest.mark.nojit
@@ -15,6 +16,14 @@ pytestmark = pytest.mark.nojit
 N = 3  # resources; each conflicts only with itself, so the entries are what we add
 CONF_PTR = np.arange(N + 1, dtype=np.int64)
 CONF_IDX = np.arange(N, dtype=np.int32)
+
+
+HOLDS = st.tuples(st.integers(0, N - 1), st.integers(0, 60), st.sampled_from([1, 1, 1, 2, 5, 9]))
+"""``(resource, step, steps)``: a step, or a hold of one resource (runs from 4 steps)."""
+
+
+def hold(store: bs.BlockStore, r: int, t: int, k: int) -> None:
+    store.add(CONF_PTR, CONF_IDX, np.arange(t, t + k), np.full(k, r), +1)
 
 
 def interval_reference(store: bs.BlockStore, r: int, t: int) -> tuple[int, int]:
@@ -27,11 +36,11 @@ def interval_reference(store: bs.BlockStore, r: int, t: int) -> tuple[int, int]:
 
 
 @settings(max_examples=examples(80, 20), deadline=None)
-@given(st.lists(st.tuples(st.integers(0, N - 1), st.integers(0, 60)), max_size=80))
+@given(st.lists(HOLDS, max_size=80))
 def test_interval_at_is_one_search_for_three(entries):
     store = bs.BlockStore(N, reserve=64)
-    for r, t in entries:  # adding the same step twice counts twice
-        store.add(CONF_PTR, CONF_IDX, np.array([t]), np.array([r]), +1)
+    for r, t, k in entries:  # adding the same step twice counts twice
+        hold(store, r, t, k)
     for r in range(N):
         for t in range(1, 64):
             assert bs.interval_at(store.head, store.size, store.pool_t, r, t) == (
@@ -100,27 +109,24 @@ def test_merged_allocation_equals_shifted(seed):
             now += int(rng.integers(1, 40))
             for s in stores:
                 s.advance(now)
+        for s in stores:
+            check_lists(s)
         for r in range(n):
-            for s in stores:
-                assert (np.diff(s.pool_t[s.head[r] : s.head[r] + s.size[r]]) > 0).all()
-            a, b = (s.pool_t[s.head[r] : s.head[r] + s.size[r]] for s in stores)
-            ca, cb = (s.pool_c[s.head[r] : s.head[r] + s.size[r]] for s in stores)
-            keep_a, keep_b = a >= now, b >= now  # (stale steps may be dropped at other times)
-            assert (a[keep_a] == b[keep_b]).all() and (ca[keep_a] == cb[keep_b]).all()
-            for t in range(now, now + 200, 7):
+            # (stale steps may be dropped at other times, and runs across now cut there)
+            for t in range(now, now + 400):
                 assert stores[0].count(r, t) == stores[1].count(r, t)
 
 
 @settings(max_examples=examples(80, 20), deadline=None)
 @given(
-    st.lists(st.tuples(st.integers(0, N - 1), st.integers(0, 60)), max_size=120),
+    st.lists(HOLDS, max_size=120),
     st.lists(st.integers(0, 70), min_size=1, max_size=12),
 )
 def test_lookups_from_a_hint_equal_the_full_searches(entries, steps):
     """Queries at later and later steps, each searched on from where the last one ended."""
     store = bs.BlockStore(N, reserve=64)
-    for r, t in entries:
-        store.add(CONF_PTR, CONF_IDX, np.array([t]), np.array([r]), +1)
+    for r, t, k in entries:
+        hold(store, r, t, k)
     args = (store.head, store.size, store.pool_t)
     for r in range(N):
         i = int(store.head[r])  # the list's start is a valid hint for any step
@@ -160,6 +166,10 @@ def test_the_room_estimates_bound_what_allocations_take(seed, merge):
         (np.arange(t, t + k, dtype=np.int64), rng.integers(0, n, k).astype(np.int64))
         for t, k in zip(starts, lengths, strict=True)
     ]
+    for _, res in steps:  # long holds (hovers) among the flights, some cut by others
+        if rng.random() < 0.4:
+            first = int(rng.integers(len(res)))
+            res[first : first + int(rng.integers(1, 120))] = res[first]
     for times, res in steps[:4]:  # some lists with entries first
         store.add(ptr, idx, times, res, +1)
     batch = steps[4:]
@@ -172,7 +182,7 @@ def test_the_room_estimates_bound_what_allocations_take(seed, merge):
     bound = store.growth_bound(lists, np.array([len(pairs[c]) for c in lists.tolist()]))
     start = store.pool_used()
     for times, res in batch:
-        estimate = int(bs.demand(store.cap, store.size, ptr, idx, res))
+        estimate = store.demand(ptr, idx, times, res, +1)
         before = store.pool_used()
         assert before - start + estimate <= 2 * bound
         store.add(ptr, idx, times, res, +1)
@@ -181,13 +191,14 @@ def test_the_room_estimates_bound_what_allocations_take(seed, merge):
 
 
 def test_a_long_hover_into_long_lists_is_estimated_once_per_list():
-    """Once per list, not once per step and list: the estimate of a dwell of 1,000
-    steps into lists that already hold 2,000 is a few blocks, not steps x lists x cap."""
+    """Once per list, not once per step and list: the estimate of a dwell of 2,000
+    steps across a list that already holds 2,000 separate ones (1,000 gaps to fill) is a
+    few blocks, not steps x lists x cap."""
     store = bs.BlockStore(N, reserve=1 << 16)
-    store.add(CONF_PTR, CONF_IDX, np.arange(2000, dtype=np.int64), np.zeros(2000, np.int64), +1)
-    dwell = np.zeros(1000, dtype=np.int64)
-    estimate = int(bs.demand(store.cap, store.size, CONF_PTR, CONF_IDX, dwell))
+    store.add(CONF_PTR, CONF_IDX, np.arange(0, 4000, 2), np.zeros(2000, np.int64), +1)
+    estimate = store.demand(CONF_PTR, CONF_IDX, np.arange(1, 2001), np.zeros(2000, np.int64), +1)
     assert 3000 <= estimate <= 2 * 4096
+    dwell = np.zeros(1000, dtype=np.int64)
     lists, added = bs.touched_lists(CONF_PTR, CONF_IDX, dwell)
     assert lists.tolist() == [0]
     assert added.tolist() == [1000]

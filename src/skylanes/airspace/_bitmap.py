@@ -29,13 +29,17 @@ import numpy.typing as npt
 from skylanes._numba import borrowed, jit, jit_inline, leading_zeros, trailing_zeros
 from skylanes.airspace._blockstore import (
     BIG,
+    RUN_MIN,
     BlockStore,
     Pool,
     _reserve,
     count_at,
+    group_end,
+    is_run_end,
     lower_bound,
     next_blocked,
     next_free,
+    piece_at,
     prev_blocked,
 )
 
@@ -237,6 +241,43 @@ def q_interval_at(
     return q_next_blocked(bits, meta, head, size, pool_t, r, t), before + 1
 
 
+@jit_inline
+def _set_steps(
+    bits: Bits, meta: IntArray, r: int, first: int, last: int
+) -> None:  # pragma: no cover
+    """Set the bits of row ``r`` for the steps ``[first, last]`` (inside the window)."""
+    b0, nw, sw, summary = meta[B0], meta[NW], meta[SW], meta[SUM]
+    p, q = first - b0, last - b0
+    w0, w1 = p >> 6, q >> 6
+    for w in range(w0, w1 + 1):
+        word = _ALL
+        if w == w0:
+            word &= _ALL << np.uint64(p & 63)
+        if w == w1:
+            word &= _ALL >> np.uint64(63 - (q & 63))
+        bits[r * nw + w] |= word
+        bits[summary + r * sw + (w >> 6)] |= _ONE << np.uint64(w & 63)
+
+
+@jit_inline
+def _clear_steps(
+    bits: Bits, meta: IntArray, r: int, first: int, last: int
+) -> None:  # pragma: no cover
+    """Clear the bits of row ``r`` for the steps ``[first, last]`` (inside the window)."""
+    b0, nw, sw, summary = meta[B0], meta[NW], meta[SW], meta[SUM]
+    p, q = first - b0, last - b0
+    w0, w1 = p >> 6, q >> 6
+    for w in range(w0, w1 + 1):
+        word = _ALL
+        if w == w0:
+            word &= _ALL << np.uint64(p & 63)
+        if w == w1:
+            word &= _ALL >> np.uint64(63 - (q & 63))
+        bits[r * nw + w] &= ~word
+        if bits[r * nw + w] == 0:
+            bits[summary + r * sw + (w >> 6)] &= ~(_ONE << np.uint64(w & 63))
+
+
 @jit
 def fill(
     bits: Bits,
@@ -251,18 +292,16 @@ def fill(
     """Set the bits of every blocked step of ``[first, stop)`` (inside the window)."""
     bits, meta = borrowed(bits), borrowed(meta)
     head, size, pool_t, pool_c = borrowed(head), borrowed(size), borrowed(pool_t), borrowed(pool_c)
-    nw, b0, sw, summary = meta[NW], meta[B0], meta[SW], meta[SUM]
     for r in range(head.shape[0]):
         i = lower_bound(head, size, pool_t, r, first)
         end = head[r] + size[r]
-        row = r * nw
+        if i < end and is_run_end(pool_t, i, end):
+            i -= 1  # a run across first
         while i < end and pool_t[i] < stop:
+            lo, hi, width = piece_at(pool_t, i, end)
             if pool_c[i] > 0:
-                p = pool_t[i] - b0
-                w = p >> 6
-                bits[row + w] |= _ONE << np.uint64(p & 63)
-                bits[summary + r * sw + (w >> 6)] |= _ONE << np.uint64(w & 63)
-            i += 1
+                _set_steps(bits, meta, r, max(lo, first), min(hi, stop - 1))
+            i += width
 
 
 @jit
@@ -281,33 +320,67 @@ def update(
 ) -> None:  # pragma: no cover - compiled
     """Bring the bits of an allocation's (``delta > 0``) or release's steps up to date.
 
-    Called after the lists changed: an allocation sets the bit of every resource that
-    conflicts with one it uses; a release clears those whose count fell to zero. The
+    Called after the lists changed: an allocation sets the bits of every resource that
+    conflicts with one it uses; a release clears those whose count fell to zero. A long
+    hold (:data:`~skylanes.airspace._blockstore.RUN_MIN` steps or more) is set word by
+    word, and a release of one clears the gaps between the pieces left in each list. The
     summary follows (a word's bit is set while the word is not zero).
     """
     bits, meta = borrowed(bits), borrowed(meta)
     head, size, pool_t, pool_c = borrowed(head), borrowed(size), borrowed(pool_t), borrowed(pool_c)
     conf_ptr, conf_idx = borrowed(conf_ptr), borrowed(conf_idx)
     times, resources = borrowed(times), borrowed(resources)
-    nw, b0, lo, end = meta[NW], meta[B0], meta[LO], meta[END]
+    nw, b0, lo, stop = meta[NW], meta[B0], meta[LO], meta[END]
     sw, summary = meta[SW], meta[SUM]
-    for k in range(times.shape[0]):
-        t = times[k]
-        if t < lo or t >= end:
-            continue
-        p = t - b0
-        word, bit = p >> 6, _ONE << np.uint64(p & 63)
-        sbit = _ONE << np.uint64(word & 63)
+    n = times.shape[0]
+    k = 0
+    while k < n:
         s = resources[k]
-        for j in range(conf_ptr[s], conf_ptr[s + 1]):
-            c = conf_idx[j]
-            if delta > 0:
-                bits[c * nw + word] |= bit
-                bits[summary + c * sw + (word >> 6)] |= sbit
-            elif count_at(head, size, pool_t, pool_c, c, t) == 0:
-                bits[c * nw + word] &= ~bit
-                if bits[c * nw + word] == 0:
-                    bits[summary + c * sw + (word >> 6)] &= ~sbit
+        m = group_end(times, resources, k)
+        if m - k + 1 >= RUN_MIN:
+            first, last = max(times[k], lo), min(times[m], stop - 1)
+            k = m + 1
+            if first > last:
+                continue
+            for j in range(conf_ptr[s], conf_ptr[s + 1]):
+                c = conf_idx[j]
+                if delta > 0:
+                    _set_steps(bits, meta, c, first, last)
+                    continue
+                end = head[c] + size[c]  # clear the gaps between the pieces left
+                cur = first
+                i = lower_bound(head, size, pool_t, c, first)
+                if i < end and is_run_end(pool_t, i, end):
+                    cur = pool_t[i] + 1
+                    i += 2
+                while cur <= last:
+                    if i < end and pool_t[i] <= last:
+                        p_lo, p_hi, width = piece_at(pool_t, i, end)
+                        if p_lo > cur:
+                            _clear_steps(bits, meta, c, cur, p_lo - 1)
+                        cur = p_hi + 1
+                        i += width
+                    else:
+                        _clear_steps(bits, meta, c, cur, last)
+                        break
+            continue
+        for q in range(k, m + 1):
+            t = times[q]
+            if t < lo or t >= stop:
+                continue
+            p = t - b0
+            word, bit = p >> 6, _ONE << np.uint64(p & 63)
+            sbit = _ONE << np.uint64(word & 63)
+            for j in range(conf_ptr[s], conf_ptr[s + 1]):
+                c = conf_idx[j]
+                if delta > 0:
+                    bits[c * nw + word] |= bit
+                    bits[summary + c * sw + (word >> 6)] |= sbit
+                elif count_at(head, size, pool_t, pool_c, c, t) == 0:
+                    bits[c * nw + word] &= ~bit
+                    if bits[c * nw + word] == 0:
+                        bits[summary + c * sw + (word >> 6)] &= ~sbit
+        k = m + 1
 
 
 @jit

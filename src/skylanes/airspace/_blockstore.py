@@ -62,6 +62,8 @@ STEP_LIMIT = (1 << 31) - 1
 _EAGER_MAX = 1 << 22
 MERGE_FROM = 128.0
 """Mean length of the lists an allocation touches from which it merges instead of shifts."""
+RUN_MIN = 4
+"""Steps from which a piece of a list is stored as a run (3 slots) instead of step by step."""
 
 
 def _reserve(n: int, at_least: int = 0) -> Pool:
@@ -134,6 +136,25 @@ def lower_bound_from(
 
 
 @jit_inline
+def is_run_end(pool_t: Pool, i: int, end: int) -> bool:  # pragma: no cover - compiled
+    """Whether slot ``i`` (of a list ending at ``end``) is the last step of a run.
+
+    A run's last step is stored twice (the second is its trailer), the only two equal
+    steps a list holds. A lookup's :func:`lower_bound` at a step ``t`` lands on a run's
+    last step exactly when ``t`` lies inside the run after its first step.
+    """
+    return i + 1 < end and pool_t[i + 1] == pool_t[i]
+
+
+@jit_inline
+def piece_at(pool_t: Pool, i: int, end: int) -> tuple[int, int, int]:  # pragma: no cover
+    """``(first, last, slots)`` of the piece that starts at slot ``i``: a step or a run."""
+    if i + 2 < end and pool_t[i + 1] == pool_t[i + 2]:
+        return int(pool_t[i]), int(pool_t[i + 1]), 3
+    return int(pool_t[i]), int(pool_t[i]), 1
+
+
+@jit_inline
 def next_free_from(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int, i: int
 ) -> tuple[int, int]:  # pragma: no cover - compiled
@@ -145,9 +166,16 @@ def next_free_from(
     i = lower_bound_from(head, size, pool_t, r, t, i)
     end = head[r] + size[r]
     cur = t
+    if i < end and is_run_end(pool_t, i, end):  # inside a run: free after its end
+        cur = pool_t[i] + 1
+        i += 2
     while i < end and pool_t[i] == cur:
-        cur += 1
-        i += 1
+        if i + 2 < end and pool_t[i + 1] == pool_t[i + 2]:  # a run from cur
+            cur = pool_t[i + 1] + 1
+            i += 3
+        else:
+            cur += 1
+            i += 1
     return cur, i
 
 
@@ -159,6 +187,8 @@ def interval_at_from(
     i = lower_bound_from(head, size, pool_t, r, t, i)
     first = head[r]
     end = first + size[r]
+    if i < end and is_run_end(pool_t, i, end):  # inside a run: t and t - 1 blocked
+        return t, -(t + 2), i
     before = pool_t[i - 1] + 1 if i > first else -BIG + 1
     if i < end and pool_t[i] == t:
         if i > first and pool_t[i - 1] == t - 1:
@@ -173,7 +203,8 @@ def count_at(
 ) -> int:  # pragma: no cover - compiled
     """Block count of resource ``r`` at step ``t``."""
     i = lower_bound(head, size, pool_t, r, t)
-    if i < head[r] + size[r] and pool_t[i] == t:
+    end = head[r] + size[r]
+    if i < end and (pool_t[i] == t or is_run_end(pool_t, i, end)):
         return int(pool_c[i])
     return 0
 
@@ -184,7 +215,10 @@ def next_blocked(
 ) -> int:  # pragma: no cover - compiled
     """First step ``>= t`` at which ``r`` is blocked (``BIG`` if none)."""
     i = lower_bound(head, size, pool_t, r, t)
-    if i < head[r] + size[r]:
+    end = head[r] + size[r]
+    if i < end:
+        if is_run_end(pool_t, i, end):
+            return t
         return int(pool_t[i])
     return BIG
 
@@ -203,6 +237,8 @@ def prev_blocked(
 ) -> int:  # pragma: no cover - compiled
     """Last step ``< t`` at which ``r`` is blocked (``-BIG`` if none)."""
     i = lower_bound(head, size, pool_t, r, t)
+    if i < head[r] + size[r] and is_run_end(pool_t, i, head[r] + size[r]):
+        return t - 1
     if i > head[r]:
         return int(pool_t[i - 1])
     return -BIG
@@ -258,27 +294,129 @@ def touched_lists(
     return lists[:m], added[:m]
 
 
+@jit_inline
+def group_end(times: IntArray, resources: IntArray, k: int) -> int:  # pragma: no cover
+    """Index of the last step of the hold that starts at step ``k`` of a trajectory.
+
+    A hold is a run of one resource over consecutive steps (a hover, mostly); a hold of
+    :data:`RUN_MIN` steps or more is written as one run into each list it blocks.
+    """
+    n = resources.shape[0]
+    r = resources[k]
+    m = k
+    while m + 1 < n and resources[m + 1] == r and times[m + 1] == times[m] + 1:
+        m += 1
+    return m
+
+
 @jit
 def demand(
-    cap: IntArray,
+    head: IntArray,
     size: IntArray,
+    cap: IntArray,
+    steps: IntArray,
+    pool_t: Pool,
     conf_ptr: IntArray,
     conf_idx: Int32Array,
+    times: IntArray,
     resources: IntArray,
+    delta: int,
 ) -> int:  # pragma: no cover - compiled
-    """Upper bound of the fresh pool room that adding ``resources`` may take.
+    """Upper bound of the fresh pool room that adding ``delta`` at ``(times, resources)`` takes.
 
-    Counted once per distinct list: a list that gains ``n`` entries outgrows its block
-    only if ``size + n > cap``, and then ends in a block of ``F`` slots, the first
-    doubling of ``cap`` (or 4) that holds them. Growing one step at a time, it passes
-    through blocks of ``2 cap, 4 cap, ..., F`` slots, fewer than ``2 F`` in all; merging,
-    it takes one block of ``F``. (Blocks reused from the free lists take no fresh room.)
+    Counted once per distinct list: a list that ends with ``need`` slots outgrows its
+    block only if ``need > cap``, and then ends in a block of ``F`` slots, the first
+    doubling of ``cap`` (or 4) that holds them; on the way it passes through blocks of
+    ``2 cap, 4 cap, ..., F`` slots, fewer than ``2 F`` in all. (Blocks reused from the
+    free lists take no fresh room.) ``need`` is the smaller of two bounds:
+
+    * the slots it has, plus what each piece of the change can add: a step, 1 (4 where
+      the list holds runs: a run cut around it); a hold of ``L`` steps, its gaps (at most
+      ``L`` slots, at most 3 per gap, and a gap per entry of the list in its span, plus
+      one) and 6 for the runs it cuts at its two ends; a release only cuts (4 or 6);
+    * the steps it holds, plus those the change adds: a list never holds more slots than
+      steps (a run has at least :data:`RUN_MIN`), a release never adds steps.
     """
-    lists, added = touched_lists(conf_ptr, conf_idx, resources)
+    n = resources.shape[0]
+    if delta < 0:  # a release cuts nothing in lists without runs
+        cuts = False
+        for k in range(n):
+            r = resources[k]
+            for j in range(conf_ptr[r], conf_ptr[r + 1]):
+                c = conf_idx[j]
+                cuts = cuts or steps[c] > size[c]
+        if not cuts:
+            return 0
+    n_single = 0
+    n_run = 0
+    k = 0
+    while k < n:
+        r = resources[k]
+        m = group_end(times, resources, k)
+        degree = conf_ptr[r + 1] - conf_ptr[r]
+        if m - k + 1 >= RUN_MIN:
+            n_run += degree
+        else:
+            n_single += degree * (m - k + 1)
+        k = m + 1
+    single = np.empty(n_single, dtype=np.int64)
+    run_c = np.empty(n_run, dtype=np.int64)
+    run_g = np.empty(n_run, dtype=np.int64)  # slots the hold may add to the list
+    run_s = np.empty(n_run, dtype=np.int64)  # steps it may add
+    ps = 0
+    pr = 0
+    k = 0
+    while k < n:
+        r = resources[k]
+        m = group_end(times, resources, k)
+        if m - k + 1 >= RUN_MIN:
+            a = times[k]
+            b = times[m]
+            for j in range(conf_ptr[r], conf_ptr[r + 1]):
+                c = conf_idx[j]
+                run_c[pr] = c
+                if delta > 0:
+                    i0 = lower_bound(head, size, pool_t, c, a)
+                    i1 = lower_bound_from(head, size, pool_t, c, b + 1, i0)
+                    run_g[pr] = min(b - a + 1, 3 * (i1 - i0 + 2)) + 6
+                    run_s[pr] = b - a + 1
+                else:
+                    run_g[pr] = 6 if steps[c] > size[c] else 0
+                    run_s[pr] = 0
+                pr += 1
+        else:
+            for _ in range(k, m + 1):
+                for j in range(conf_ptr[r], conf_ptr[r + 1]):
+                    single[ps] = conf_idx[j]
+                    ps += 1
+        k = m + 1
+    single.sort()
+    order = np.argsort(run_c)
     total = 0
-    for m in range(lists.shape[0]):
-        c = lists[m]
-        need = size[c] + added[m]
+    p = 0
+    q = 0
+    while p < n_single or q < n_run:
+        if q >= n_run or (p < n_single and single[p] <= run_c[order[q]]):
+            c = single[p]
+        else:
+            c = run_c[order[q]]
+        pairs = 0
+        while p < n_single and single[p] == c:
+            pairs += 1
+            p += 1
+        g = 0
+        s = 0
+        while q < n_run and run_c[order[q]] == c:
+            g += run_g[order[q]]
+            s += run_s[order[q]]
+            q += 1
+        has_runs = steps[c] > size[c]
+        if delta > 0:
+            g += pairs * (4 if has_runs else 1)
+            need = min(size[c] + g, steps[c] + s + pairs)
+        else:
+            g += pairs * (4 if has_runs else 0)
+            need = min(size[c] + g, steps[c])
         if need <= cap[c]:
             continue
         f = 4 if cap[c] == 0 else 2 * cap[c]
@@ -288,17 +426,18 @@ def demand(
     return total
 
 
-def growth_bound(size: IntArray, cap: IntArray, lists: IntArray, added: IntArray) -> int:
-    """Upper bound of the fresh room for ``added[i]`` more entries in each list ``lists[i]``.
+def growth_bound(steps: IntArray, cap: IntArray, lists: IntArray, added: IntArray) -> int:
+    """Upper bound of the fresh room for ``added[i]`` more steps in each list ``lists[i]``.
 
-    However the entries are split into allocations, and in whatever order they come: a
-    list's blocks from ``cap`` up to its last one, ``F``, add up to fewer than ``2 F``
-    slots, and ``F`` is below ``max(4, 2 need)``, ``need`` its final length; so fewer than
-    ``4 need + 8``. Each allocation's own estimate (:func:`demand`) is at most twice this
-    bound of the entries to come, so the pool has room for all of them if it has
-    ``2 * growth_bound`` free slots.
+    However the steps are split into allocations, in whatever order they come, with
+    releases between: a list never holds more slots than steps, so never more than
+    ``need``, the steps it holds now plus ``added``. Its blocks from ``cap`` up to its
+    last one, ``F``, add up to fewer than ``2 F`` slots, and ``F`` is below
+    ``max(4, 2 need)``; so fewer than ``4 need + 8``. Each allocation's own estimate
+    (:func:`demand`) is at most twice this bound of the steps to come, so the pool has
+    room for all of them if it has ``2 * growth_bound`` free slots.
     """
-    need = size[lists] + added
+    need = steps[lists] + added
     grows = need > cap[lists]
     return int((4 * need[grows] + 8).sum())
 
@@ -352,6 +491,7 @@ def _grow_to(
     head: IntArray,
     size: IntArray,
     cap: IntArray,
+    steps: IntArray,
     pool_t: Pool,
     pool_c: Pool,
     top: IntArray,
@@ -360,16 +500,25 @@ def _grow_to(
 ) -> None:  # pragma: no cover - compiled
     """Make room for ``added`` more entries on one side of list ``c``.
 
-    First its steps before ``now`` are dropped (the list's start moves on: nothing is
-    copied). If its block then holds them all but neither side has the room, the list is
-    packed to the block's start; if not, it moves into a block twice as large (or more),
-    placed with half the room before it and at least ``added`` after it, and the old
-    block goes on its class's free list.
+    First its pieces that end before ``now`` are dropped (the list's start moves on:
+    nothing is copied; a run that reaches ``now`` is kept whole). If its block then holds
+    them all but neither side has the room, the list is packed to the block's start; if
+    not, it moves into a block twice as large (or more), placed with half the room before
+    it and at least ``added`` after it, and the old block goes on its class's free list.
     """
-    stale = lower_bound(head, size, pool_t, c, now) - head[c]
-    if stale > 0:
-        head[c] += stale
-        size[c] -= stale
+    h = head[c]
+    end = h + size[c]
+    keep = lower_bound(head, size, pool_t, c, now)
+    if keep < end and is_run_end(pool_t, keep, end):
+        keep -= 1
+    if keep > h:
+        i = h
+        while i < keep:
+            first, last, width = piece_at(pool_t, i, end)
+            steps[c] -= last - first + 1
+            i += width
+        head[c] = keep
+        size[c] -= keep - h
     need = size[c] + added
     if need <= cap[c]:
         if head[c] - base[c] < added and base[c] + cap[c] - head[c] - size[c] < added:
@@ -403,12 +552,217 @@ def _grow_to(
     cap[c] = new_cap
 
 
+@jit_inline
+def _emit(
+    out_t: Pool, out_c: Pool, n: int, first: int, last: int, count: int
+) -> int:  # pragma: no cover - compiled
+    """Write the piece ``[first, last]`` of ``count`` at ``out[n:]``; return the new end.
+
+    :data:`RUN_MIN` steps or more make a run (3 slots), fewer make one entry a step.
+    """
+    if first > last:
+        return n
+    if last - first + 1 >= RUN_MIN:
+        out_t[n] = first
+        out_t[n + 1] = last
+        out_t[n + 2] = last
+        out_c[n] = count
+        out_c[n + 1] = count
+        out_c[n + 2] = count
+        return n + 3
+    for u in range(first, last + 1):
+        out_t[n] = u
+        out_c[n] = count
+        n += 1
+    return n
+
+
+@jit
+def add_range(
+    c: int,
+    a: int,
+    b: int,
+    delta: int,
+    base: IntArray,
+    head: IntArray,
+    size: IntArray,
+    cap: IntArray,
+    steps: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    top: IntArray,
+    free_head: IntArray,
+    now: int,
+) -> None:  # pragma: no cover - compiled
+    """Add ``delta`` to the count of list ``c`` at every step of ``[a, b]``.
+
+    The pieces of the list that meet ``[a, b]`` (the window) are written anew: those
+    inside change their count, those across ``a`` or ``b`` are cut in two, the gaps
+    between them (an allocation) become new pieces, counts that reach 0 go; what lies
+    before ``now`` is left out. Pieces are never joined, so a release finds its steps cut
+    as its allocation left them. The window is then replaced, shifting the shorter side
+    of the list (growing its block first if needed).
+    """
+    h = head[c]
+    end = h + size[c]
+    i0 = lower_bound(head, size, pool_t, c, a)
+    if i0 < end and is_run_end(pool_t, i0, end):
+        i0 -= 1
+    i1 = lower_bound_from(head, size, pool_t, c, b + 1, i0)
+    if i1 < end and is_run_end(pool_t, i1, end):
+        i1 += 2
+    w = i1 - i0
+    out_t = np.empty(4 * w + 12, dtype=pool_t.dtype)
+    out_c = np.empty(4 * w + 12, dtype=pool_c.dtype)
+    n = 0
+    gap = a  # the first step of [a, b] after the pieces seen so far
+    old_steps = 0
+    i = i0
+    while i < i1:
+        first, last, width = piece_at(pool_t, i, end)
+        count = pool_c[i]
+        old_steps += last - first + 1
+        if delta > 0 and first > gap:
+            n = _emit(out_t, out_c, n, max(gap, now), min(first - 1, b), delta)
+        n = _emit(out_t, out_c, n, max(first, now), min(last, a - 1), count)
+        if count + delta > 0:
+            n = _emit(out_t, out_c, n, max(first, a, now), min(last, b), count + delta)
+        n = _emit(out_t, out_c, n, max(first, b + 1, now), last, count)
+        gap = max(gap, last + 1)
+        i += width
+    if delta > 0:
+        n = _emit(out_t, out_c, n, max(gap, now), b, delta)
+    new_steps = 0
+    i = 0
+    while i < n:
+        first, last, width = piece_at(out_t, i, n)
+        new_steps += last - first + 1
+        i += width
+    diff = n - w
+    dst = i0
+    if diff > 0:
+        side = _side(c, diff, i0 - h, end - i1, base, head, size, cap)
+        if side == 0:  # (the window is kept: only pieces before it may be dropped)
+            _grow_to(
+                c, diff, base, head, size, cap, steps, pool_t, pool_c, top, free_head, min(now, a)
+            )
+            h = head[c]
+            end = h + size[c]
+            i0 = lower_bound(head, size, pool_t, c, a)
+            if i0 < end and is_run_end(pool_t, i0, end):
+                i0 -= 1
+            i1 = i0 + w
+            side = _side(c, diff, i0 - h, end - i1, base, head, size, cap)
+        if side < 0:
+            for m in range(h, i0):
+                pool_t[m - diff] = pool_t[m]
+                pool_c[m - diff] = pool_c[m]
+            head[c] = h - diff
+            dst = i0 - diff
+        else:
+            for m in range(end - 1, i1 - 1, -1):
+                pool_t[m + diff] = pool_t[m]
+                pool_c[m + diff] = pool_c[m]
+            dst = i0
+    elif diff < 0:
+        gone = -diff
+        if i0 - h <= end - i1:
+            for m in range(i0 - 1, h - 1, -1):
+                pool_t[m + gone] = pool_t[m]
+                pool_c[m + gone] = pool_c[m]
+            head[c] = h + gone
+            dst = i0 + gone
+        else:
+            for m in range(i1, end):
+                pool_t[m - gone] = pool_t[m]
+                pool_c[m - gone] = pool_c[m]
+    for m in range(n):
+        pool_t[dst + m] = out_t[m]
+        pool_c[dst + m] = out_c[m]
+    size[c] += diff
+    steps[c] += new_steps - old_steps
+
+
+@jit_inline
+def _add_step(
+    c: int,
+    t: int,
+    delta: int,
+    base: IntArray,
+    head: IntArray,
+    size: IntArray,
+    cap: IntArray,
+    steps: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    top: IntArray,
+    free_head: IntArray,
+    now: int,
+) -> None:  # pragma: no cover - compiled
+    """Add ``delta`` to the count of list ``c`` at one step ``t``.
+
+    A new entry opens a gap by shifting the entries on its shorter side (where its
+    block has room), a removed one closes its gap the same way; a step inside a run
+    cuts it (:func:`add_range`).
+    """
+    i = lower_bound(head, size, pool_t, c, t)
+    h = head[c]
+    end = h + size[c]
+    if i < end:
+        if is_run_end(pool_t, i, end) or (
+            pool_t[i] == t and i + 2 < end and pool_t[i + 1] == pool_t[i + 2]
+        ):
+            add_range(
+                c, t, t, delta, base, head, size, cap, steps, pool_t, pool_c, top, free_head, now
+            )
+            return
+        if pool_t[i] == t:
+            pool_c[i] += delta
+            if pool_c[i] == 0:  # remove the entry, shifting the shorter side over it
+                if i - h < end - 1 - i:
+                    for m in range(i, h, -1):
+                        pool_t[m] = pool_t[m - 1]
+                        pool_c[m] = pool_c[m - 1]
+                    head[c] = h + 1
+                else:
+                    for m in range(i, end - 1):
+                        pool_t[m] = pool_t[m + 1]
+                        pool_c[m] = pool_c[m + 1]
+                size[c] -= 1
+                steps[c] -= 1
+            return
+    if delta < 0:  # pragma: no cover - releasing what is not held
+        return
+    side = _side(c, 1, i - h, end - i, base, head, size, cap)
+    if side == 0:  # no room: drop the steps before now, else move the list
+        _grow_to(c, 1, base, head, size, cap, steps, pool_t, pool_c, top, free_head, min(now, t))
+        i = lower_bound(head, size, pool_t, c, t)
+        h = head[c]
+        end = h + size[c]
+        side = _side(c, 1, i - h, end - i, base, head, size, cap)
+    if side < 0:
+        for m in range(h - 1, i - 1):
+            pool_t[m] = pool_t[m + 1]
+            pool_c[m] = pool_c[m + 1]
+        head[c] = h - 1
+        i -= 1
+    else:
+        for m in range(end, i, -1):
+            pool_t[m] = pool_t[m - 1]
+            pool_c[m] = pool_c[m - 1]
+    pool_t[i] = t
+    pool_c[i] = delta
+    size[c] += 1
+    steps[c] += 1
+
+
 @jit
 def apply(
     base: IntArray,
     head: IntArray,
     size: IntArray,
     cap: IntArray,
+    steps: IntArray,
     pool_t: Pool,
     pool_c: Pool,
     top: IntArray,
@@ -423,60 +777,59 @@ def apply(
     """Add ``delta`` (+1 allocate, -1 release) to the block counts of a trajectory.
 
     Using ``resources[k]`` at ``times[k]`` blocks every resource conflicting with it at that
-    step. A new entry opens a gap by shifting the entries on its shorter side (where its
-    block has room), a removed one closes its gap the same way. The caller guarantees room
-    at the top of the pool (see :func:`demand`).
+    step. A hold of :data:`RUN_MIN` steps or more (:func:`group_end`) goes into each list
+    as one run (:func:`add_range`), other steps one by one (:func:`_add_step`). The caller
+    guarantees room at the top of the pool (see :func:`demand`).
     """
     # (views without reference counts: see skylanes._numba.borrowed)
     base, head, size, cap = borrowed(base), borrowed(head), borrowed(size), borrowed(cap)
-    pool_t, pool_c = borrowed(pool_t), borrowed(pool_c)
+    steps, pool_t, pool_c = borrowed(steps), borrowed(pool_t), borrowed(pool_c)
     top, free_head = borrowed(top), borrowed(free_head)
     conf_ptr, conf_idx = borrowed(conf_ptr), borrowed(conf_idx)
     times, resources = borrowed(times), borrowed(resources)
-    for k in range(resources.shape[0]):
+    n = resources.shape[0]
+    k = 0
+    while k < n:
         r = resources[k]
-        t = times[k]
-        for j in range(conf_ptr[r], conf_ptr[r + 1]):
-            c = conf_idx[j]
-            i = lower_bound(head, size, pool_t, c, t)
-            h = head[c]
-            end = h + size[c]
-            if i < end and pool_t[i] == t:
-                pool_c[i] += delta
-                if pool_c[i] == 0:  # remove the entry, shifting the shorter side over it
-                    if i - h < end - 1 - i:
-                        for m in range(i, h, -1):
-                            pool_t[m] = pool_t[m - 1]
-                            pool_c[m] = pool_c[m - 1]
-                        head[c] = h + 1
-                    else:
-                        for m in range(i, end - 1):
-                            pool_t[m] = pool_t[m + 1]
-                            pool_c[m] = pool_c[m + 1]
-                    size[c] -= 1
-                continue
-            if delta < 0:  # pragma: no cover - releasing what is not held
-                continue
-            side = _side(c, 1, i - h, end - i, base, head, size, cap)
-            if side == 0:  # no room: drop the steps before now, else move the list
-                _grow_to(c, 1, base, head, size, cap, pool_t, pool_c, top, free_head, now)
-                i = lower_bound(head, size, pool_t, c, t)
-                h = head[c]
-                end = h + size[c]
-                side = _side(c, 1, i - h, end - i, base, head, size, cap)
-            if side < 0:
-                for m in range(h - 1, i - 1):
-                    pool_t[m] = pool_t[m + 1]
-                    pool_c[m] = pool_c[m + 1]
-                head[c] = h - 1
-                i -= 1
-            else:
-                for m in range(end, i, -1):
-                    pool_t[m] = pool_t[m - 1]
-                    pool_c[m] = pool_c[m - 1]
-            pool_t[i] = t
-            pool_c[i] = delta
-            size[c] += 1
+        m = group_end(times, resources, k)
+        if m - k + 1 >= RUN_MIN:
+            for j in range(conf_ptr[r], conf_ptr[r + 1]):
+                add_range(
+                    conf_idx[j],
+                    times[k],
+                    times[m],
+                    delta,
+                    base,
+                    head,
+                    size,
+                    cap,
+                    steps,
+                    pool_t,
+                    pool_c,
+                    top,
+                    free_head,
+                    now,
+                )
+        else:
+            for q in range(k, m + 1):
+                t = times[q]
+                for j in range(conf_ptr[r], conf_ptr[r + 1]):
+                    _add_step(
+                        conf_idx[j],
+                        t,
+                        delta,
+                        base,
+                        head,
+                        size,
+                        cap,
+                        steps,
+                        pool_t,
+                        pool_c,
+                        top,
+                        free_head,
+                        now,
+                    )
+        k = m + 1
 
 
 @jit
@@ -500,6 +853,7 @@ def allocate_merged(
     head: IntArray,
     size: IntArray,
     cap: IntArray,
+    steps: IntArray,
     pool_t: Pool,
     pool_c: Pool,
     top: IntArray,
@@ -512,34 +866,46 @@ def allocate_merged(
 ) -> None:  # pragma: no cover - compiled
     """:func:`apply` with ``delta = +1``, one merge per list instead of one shift per step.
 
-    The ``(list, step)`` pairs are sorted, then each list takes all of its new steps at
-    once: the entries before the first new step or those after the last (the fewer, where
-    the block has room) shift once by the number of new steps, and the new steps are
-    merged into the window between. ``O(side + steps)`` per list instead of ``O(tail)``
-    per step. It pays off when the lists are long (an airspace planned an hour ahead);
-    for short ones the sort costs more than the shifts it saves.
+    The ``(list, step)`` pairs of the steps outside long holds are sorted, then each list
+    takes all of its new steps at once: the entries before the first new step or those
+    after the last (the fewer, where the block has room) shift once by the number of new
+    steps, and the new steps are merged into the window between. ``O(side + steps)`` per
+    list instead of ``O(tail)`` per step. It pays off when the lists are long (an
+    airspace planned an hour ahead); for short ones the sort costs more than the shifts it
+    saves. A list that holds runs takes its steps one by one (a step may cut a run), and
+    the long holds go in last, one run per list (:func:`add_range`).
     """
     # (views without reference counts: see skylanes._numba.borrowed)
     base, head, size, cap = borrowed(base), borrowed(head), borrowed(size), borrowed(cap)
-    pool_t, pool_c = borrowed(pool_t), borrowed(pool_c)
+    steps, pool_t, pool_c = borrowed(steps), borrowed(pool_t), borrowed(pool_c)
     top, free_head = borrowed(top), borrowed(free_head)
     conf_ptr, conf_idx = borrowed(conf_ptr), borrowed(conf_idx)
     times, resources = borrowed(times), borrowed(resources)
-    n_pairs = 0
-    for k in range(resources.shape[0]):
-        r = resources[k]
-        n_pairs += conf_ptr[r + 1] - conf_ptr[r]
-    if n_pairs == 0:
+    n_steps = resources.shape[0]
+    if n_steps == 0:
         return
+    n_pairs = 0
+    k = 0
+    while k < n_steps:
+        r = resources[k]
+        m = group_end(times, resources, k)
+        if m - k + 1 < RUN_MIN:
+            n_pairs += (m - k + 1) * (conf_ptr[r + 1] - conf_ptr[r])
+        k = m + 1
     t_min = times.min()
     keys = np.empty(n_pairs, dtype=np.int64)
     p = 0
-    for k in range(resources.shape[0]):
+    k = 0
+    while k < n_steps:
         r = resources[k]
-        dt = times[k] - t_min
-        for j in range(conf_ptr[r], conf_ptr[r + 1]):
-            keys[p] = (np.int64(conf_idx[j]) << 32) | dt
-            p += 1
+        m = group_end(times, resources, k)
+        if m - k + 1 < RUN_MIN:
+            for q in range(k, m + 1):
+                dt = times[q] - t_min
+                for j in range(conf_ptr[r], conf_ptr[r + 1]):
+                    keys[p] = (np.int64(conf_idx[j]) << 32) | dt
+                    p += 1
+        k = m + 1
     keys.sort()
     mask = np.int64(0xFFFFFFFF)
     p = 0
@@ -551,6 +917,14 @@ def allocate_merged(
             if q == p or keys[q] != keys[q - 1]:
                 distinct += 1
             q += 1
+        if steps[c] > size[c]:  # the list holds runs: step by step
+            for a in range(p, q):
+                u = (keys[a] & mask) + t_min
+                _add_step(
+                    c, u, 1, base, head, size, cap, steps, pool_t, pool_c, top, free_head, now
+                )
+            p = q
+            continue
         first = (keys[p] & mask) + t_min
         last = (keys[q - 1] & mask) + t_min
         # the window [i0, i1) of old entries among the new steps
@@ -578,7 +952,20 @@ def allocate_merged(
         if added > 0:
             side = _side(c, added, i0 - h, end - i1, base, head, size, cap)
             if side == 0:
-                _grow_to(c, added, base, head, size, cap, pool_t, pool_c, top, free_head, now)
+                _grow_to(
+                    c,
+                    added,
+                    base,
+                    head,
+                    size,
+                    cap,
+                    steps,
+                    pool_t,
+                    pool_c,
+                    top,
+                    free_head,
+                    min(now, first),
+                )
                 i0 = lower_bound(head, size, pool_t, c, first)
                 i1 = lower_bound_from(head, size, pool_t, c, last + 1, i0)
                 h = head[c]
@@ -641,20 +1028,65 @@ def allocate_merged(
                 w += 1
                 a += mult
         size[c] += added
+        steps[c] += added
         p = q
+    k = 0
+    while k < n_steps:  # the long holds, one run per list
+        r = resources[k]
+        m = group_end(times, resources, k)
+        if m - k + 1 >= RUN_MIN:
+            for j in range(conf_ptr[r], conf_ptr[r + 1]):
+                add_range(
+                    conf_idx[j],
+                    times[k],
+                    times[m],
+                    1,
+                    base,
+                    head,
+                    size,
+                    cap,
+                    steps,
+                    pool_t,
+                    pool_c,
+                    top,
+                    free_head,
+                    now,
+                )
+        k = m + 1
+
+
+@jit_inline
+def _live_start(
+    head: IntArray, size: IntArray, pool_t: Pool, r: int, now: int
+) -> int:  # pragma: no cover
+    """The first slot of list ``r`` that holds a step ``>= now`` (a run's start, across it)."""
+    i = lower_bound(head, size, pool_t, r, now)
+    if i < head[r] + size[r] and is_run_end(pool_t, i, head[r] + size[r]):
+        i -= 1
+    return i
 
 
 @jit
 def live_entries(
     head: IntArray, size: IntArray, pool_t: Pool, now: int
-) -> int:  # pragma: no cover - compiled
-    """Number of entries at steps ``>= now``."""
+) -> tuple[int, int]:  # pragma: no cover - compiled
+    """``(steps, slots)`` from ``now`` on: the blocked ``(resource, step)`` pairs, and slots.
+
+    The slots are those that hold the pairs (a run across ``now`` counts whole).
+    """
     # (views without reference counts: see skylanes._numba.borrowed)
     head, size, pool_t = borrowed(head), borrowed(size), borrowed(pool_t)
-    total = 0
+    n_steps = 0
+    n_slots = 0
     for r in range(head.shape[0]):
-        total += head[r] + size[r] - lower_bound(head, size, pool_t, r, now)
-    return total
+        end = head[r] + size[r]
+        i = _live_start(head, size, pool_t, r, now)
+        n_slots += end - i
+        while i < end:
+            first, last, width = piece_at(pool_t, i, end)
+            n_steps += last - max(first, now) + 1
+            i += width
+    return n_steps, n_slots
 
 
 @jit
@@ -663,28 +1095,36 @@ def compact(
     head: IntArray,
     size: IntArray,
     cap: IntArray,
+    steps: IntArray,
     pool_t: Pool,
     pool_c: Pool,
     now: int,
     new_t: Pool,
     new_c: Pool,
 ) -> int:  # pragma: no cover - compiled
-    """Copy the entries at steps ``>= now`` into ``new_t``/``new_c``; return the new top.
+    """Copy the pieces that reach ``now`` into ``new_t``/``new_c``; return the new top.
 
     Each list goes into the smallest block that holds it. ``new_t`` must have room for
-    ``live_entries`` rounded up per list (at most twice).
-    Updates ``base``, ``head``, ``size`` and ``cap`` in place.
+    the slots of :func:`live_entries` rounded up per list (at most twice).
+    Updates ``base``, ``head``, ``size``, ``cap`` and ``steps`` in place.
     """
     pos = 0
     for r in range(head.shape[0]):
-        i = lower_bound(head, size, pool_t, r, now)
-        keep = head[r] + size[r] - i
+        end = head[r] + size[r]
+        i = _live_start(head, size, pool_t, r, now)
+        keep = end - i
+        held = 0
         for m in range(keep):
             new_t[pos + m] = pool_t[i + m]
             new_c[pos + m] = pool_c[i + m]
+        while i < end:
+            first, last, width = piece_at(pool_t, i, end)
+            held += last - first + 1
+            i += width
         base[r] = pos
         head[r] = pos
         size[r] = keep
+        steps[r] = held
         cap[r] = 0 if keep == 0 else 4 << size_class(keep)
         pos += cap[r]
     return pos
@@ -712,6 +1152,8 @@ class BlockStore:
         self.head = np.zeros(n_resources, dtype=np.int64)
         self.size = np.zeros(n_resources, dtype=np.int64)
         self.cap = np.zeros(n_resources, dtype=np.int64)
+        self.steps = np.zeros(n_resources, dtype=np.int64)
+        """How many steps each list holds (its runs count every step): at least ``size``."""
         self.free_head = np.full(N_CLASSES, -1, dtype=np.int64)
         self.pool_t = _reserve(reserve)
         self.pool_c = _reserve(reserve)
@@ -743,7 +1185,7 @@ class BlockStore:
         state["pool_t"] = self.pool_t[:top].copy()
         state["pool_c"] = self.pool_c[:top].copy()
         state["length"] = int(self.pool_t.shape[0])
-        for name in ("base", "head", "size", "cap", "free_head", "top"):
+        for name in ("base", "head", "size", "cap", "steps", "free_head", "top"):
             state[name] = state[name].copy()
         return state
 
@@ -754,6 +1196,8 @@ class BlockStore:
         used_t, used_c = state.pop("pool_t"), state.pop("pool_c")
         if "base" not in state:  # pickled before blocks had room at both ends
             state["base"] = state["head"].copy()
+        if "steps" not in state:  # pickled before runs: one step per entry
+            state["steps"] = state["size"].copy()
         self.__dict__.update(state)
         used = used_t.shape[0]
         self.pool_t, self.pool_c = _reserve(length, used), _reserve(length, used)
@@ -761,8 +1205,27 @@ class BlockStore:
         self.pool_c[:used] = used_c
 
     def entries(self) -> int:
-        """Number of ``(resource, step)`` entries at steps from ``now`` on."""
-        return int(live_entries(self.head, self.size, self.pool_t, self.now))
+        """Number of blocked ``(resource, step)`` pairs at steps from ``now`` on.
+
+        What a store of one entry per step would hold; runs hold theirs in 3 slots each
+        (:meth:`slots`).
+        """
+        return int(live_entries(self.head, self.size, self.pool_t, self.now)[0])
+
+    def slots(self) -> int:
+        """Number of pool slots the lists use for their steps from ``now`` on."""
+        return int(live_entries(self.head, self.size, self.pool_t, self.now)[1])
+
+    def pieces(self, r: int) -> list[tuple[int, int, int]]:
+        """List ``r`` as ``(first, last, count)`` pieces: a step, or a run of steps."""
+        h, end = int(self.head[r]), int(self.head[r] + self.size[r])
+        out = []
+        i = h
+        while i < end:
+            first, last, width = piece_at(self.pool_t, i, end)
+            out.append((first, last, int(self.pool_c[i])))
+            i += width
+        return out
 
     def pool_used(self) -> int:
         """Pool slots handed out so far (blocks in use and on free lists)."""
@@ -787,6 +1250,7 @@ class BlockStore:
             self.head,
             self.size,
             self.cap,
+            self.steps,
             self.pool_t,
             self.pool_c,
             self.now,
@@ -802,8 +1266,32 @@ class BlockStore:
         return _RESERVE_MAX - int(self.top[0])
 
     def growth_bound(self, lists: IntArray, added: IntArray) -> int:
-        """:func:`growth_bound` of this store's lists."""
-        return growth_bound(self.size, self.cap, lists, added)
+        """:func:`growth_bound` of this store's lists (``added`` counts steps)."""
+        return growth_bound(self.steps, self.cap, lists, added)
+
+    def demand(
+        self,
+        conf_ptr: IntArray,
+        conf_idx: Int32Array,
+        times: IntArray,
+        resources: IntArray,
+        delta: int,
+    ) -> int:
+        """:func:`demand` of a change of this store: the fresh room it may take."""
+        return int(
+            demand(
+                self.head,
+                self.size,
+                self.cap,
+                self.steps,
+                self.pool_t,
+                conf_ptr,
+                conf_idx,
+                times,
+                resources,
+                delta,
+            )
+        )
 
     def _ensure_room(self, needed: int) -> None:
         length = self.pool_t.shape[0]
@@ -836,8 +1324,8 @@ class BlockStore:
         if times.size and not (int(times.min()) > -STEP_LIMIT and int(times.max()) < STEP_LIMIT):
             msg = f"steps must lie within +-{STEP_LIMIT - 1:,} here (68 years of 1 s steps)"
             raise InvalidRequestError(msg)
+        self._ensure_room(self.demand(conf_ptr, conf_idx, times, resources, delta))
         if delta > 0:
-            self._ensure_room(int(demand(self.cap, self.size, conf_ptr, conf_idx, resources)))
             merge = getattr(self, "merge", None)
             if merge is None:
                 merge = touched_size(self.size, conf_ptr, conf_idx, resources) >= MERGE_FROM
@@ -848,13 +1336,14 @@ class BlockStore:
 
     def _lists(
         self,
-    ) -> tuple[IntArray, IntArray, IntArray, IntArray, Pool, Pool, IntArray, IntArray]:
+    ) -> tuple[IntArray, IntArray, IntArray, IntArray, IntArray, Pool, Pool, IntArray, IntArray]:
         """The arrays the write kernels take first (the pool arrays may be replaced)."""
         return (
             self.base,
             self.head,
             self.size,
             self.cap,
+            self.steps,
             self.pool_t,
             self.pool_c,
             self.top,
@@ -867,6 +1356,7 @@ class BlockStore:
         self.head[:] = 0
         self.size[:] = 0
         self.cap[:] = 0
+        self.steps[:] = 0
         self.free_head[:] = -1
         self.top[0] = 0
 
