@@ -71,3 +71,21 @@ def test_the_worked_example_holds(monkeypatch, capsys):
     assert goal[: fk.IVAL] == [1, 2, 4, 2, fk.CLAIM, 4, 0]  # (IVAL, NBAG: never settled)
     assert goal[fk.NQ :] == [-1, unset, BIG]
     assert table.shape[0] == 4
+
+
+@pytest.mark.nojit
+def test_the_run_of_the_worked_example_holds():
+    """The doc's run: "other" hovering at 1 during steps 0 to 9 is 3 slots in list 0."""
+    from skylanes.airspace import CompiledAirspace
+    from skylanes.graph import build_unit_graph, load_map
+    from skylanes.trajectory import Trajectory
+
+    air = CompiledAirspace(build_unit_graph(load_map("grid:1x3:10"), 10.0))
+    air.allocate("other", Trajectory(0, [1] * 11))
+    st = air.store
+    assert (int(st.head[0]), int(st.size[0]), int(st.steps[0])) == (1, 3, 10)
+    assert st.pool_t[1:4].tolist() == [0, 9, 9]
+    assert st.pool_c[1:4].tolist() == [1, 1, 1]
+    text = DOC.read_text(encoding="utf-8")
+    for slot, step, count in ((1, 0, 1), (2, 9, 1), (3, 9, 1)):
+        assert re.search(rf"\| {slot} +\| {step} +\| {count} +\|", text)

@@ -1,23 +1,33 @@
 """A compiled store of block counts per resource and step (the fast airspace's core).
 
-Every resource ``r`` owns a sorted list of ``(t, count)`` entries, the steps at which
-``count > 0`` resources in use conflict with it. The lists live in one pool of arrays
-(``pool_t``, ``pool_c``): ``size[r]`` entries from ``head[r]``, inside a block of
-``cap[r]`` slots from ``base[r]``, with room on either side. Blocks come in power-of-two
-size classes (4, 8, 16, ...). A list that has no room on the side it needs first drops its
-entries before ``now`` (its start moves on; nothing is copied), then packs to its block's
-start if that makes the room; if not, it moves to a block of the next class, placed with
-room on both sides, and its old block goes on that class's free list (an intrusive stack
-threaded through ``pool_t``), to be reused by the next list that grows into it. Nothing
-is ever compacted behind the caller's back, so no allocation pays for the whole pool: the
-pool's footprint follows the peak traffic held, not the history.
+Every resource ``r`` owns a sorted list of pieces, the steps at which ``count > 0``
+resources in use conflict with it: a single step ``(t, count)`` in one slot, or a *run*
+of consecutive steps with one count in three, ``(first, count), (last, count), (last,
+count)``. The repeated last step marks the run (it is the only pair of equal steps a list
+holds), so a reader needs only the steps to tell a run from single steps
+(:func:`is_run_end`, :func:`piece_at`). A hold of one resource over :data:`RUN_MIN` steps
+or more (a hover) goes into each list it blocks as one run, whatever its length; short
+flights go in step by step, as before runs. ``steps[r]`` counts the steps list ``r`` holds,
+never fewer than its slots.
+
+The lists live in one pool of arrays (``pool_t``, ``pool_c``): ``size[r]`` slots from
+``head[r]``, inside a block of ``cap[r]`` slots from ``base[r]``, with room on either side.
+Blocks come in power-of-two size classes (4, 8, 16, ...). A list that has no room on the
+side it needs first drops its pieces before ``now`` (its start moves on; nothing is
+copied), then packs to its block's start if that makes the room; if not, it moves to a
+block of the next class, placed with room on both sides, and its old block goes on that
+class's free list (an intrusive stack threaded through ``pool_t``), to be reused by the
+next list that grows into it. Nothing is ever compacted behind the caller's back, so no
+allocation pays for the whole pool: the pool's footprint follows the peak traffic held,
+not the history.
 
 An allocation changes each list it touches once per step, shifting the entries on the
-shorter side of the new one (a release does the same to close the gap). When the lists
-are long (an airspace planned an hour ahead), it sorts its ``(list, step)`` pairs instead
-and gives each list all of its new steps at once (:func:`allocate_merged`):
-:meth:`BlockStore.add` picks by the mean length of the lists it touches
-(:data:`MERGE_FROM`). Readers only use ``head`` and ``size``.
+shorter side of the new one (a release does the same to close the gap); a hold rewrites
+the pieces it meets once (:func:`add_range`: cut across its ends, counts moved, gaps
+filled). When the lists are long (an airspace planned an hour ahead), it sorts its
+``(list, step)`` pairs instead and gives each list all of its new steps at once
+(:func:`allocate_merged`): :meth:`BlockStore.add` picks by the mean length of the lists it
+touches (:data:`MERGE_FROM`). Readers only use ``head``, ``size`` and the pool.
 
 The pool is a large *reservation* of virtual memory (``MAP_NORESERVE`` on Linux): pages
 are committed by the kernel only when first written, so growth costs a page fault now
@@ -1316,10 +1326,15 @@ class BlockStore:
     ) -> None:
         """Apply ``delta`` for a trajectory's ``(times, resources)``.
 
+        The room it may take (:func:`demand`) is made first, for a release too (it may
+        cut a run in two).
+
         Raises
         ------
         InvalidRequestError
             A step outside ``(-STEP_LIMIT, STEP_LIMIT)`` (nothing is changed).
+        AirspaceFullError
+            The pool cannot grow to that room (nothing is changed).
         """
         if times.size and not (int(times.min()) > -STEP_LIMIT and int(times.max()) < STEP_LIMIT):
             msg = f"steps must lie within +-{STEP_LIMIT - 1:,} here (68 years of 1 s steps)"

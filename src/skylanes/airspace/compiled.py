@@ -124,10 +124,11 @@ class CompiledAirspace(Airspace):
     def block_lists(self) -> tuple[IntArray, IntArray, Pool, Pool]:
         """``(head, size, pool_t, pool_c)``: the block lists, for compiled readers.
 
-        Each resource ``r`` has ``size[r]`` entries from ``head[r]`` in the pools: the
-        steps ``pool_t`` at which it is blocked, sorted, with their counts ``pool_c``
-        (:mod:`skylanes.airspace._blockstore`). Read-only for the caller, and valid until
-        the next change of the airspace.
+        Each resource ``r`` has ``size[r]`` slots from ``head[r]`` in the pools: the
+        steps ``pool_t`` at which it is blocked, sorted, with their counts ``pool_c``, a
+        run of steps in three slots (:mod:`skylanes.airspace._blockstore`: read them
+        through its lookups). Read-only for the caller, and valid until the next change
+        of the airspace.
         """
         st = self.store
         return st.head, st.size, st.pool_t, st.pool_c
@@ -145,11 +146,14 @@ class CompiledAirspace(Airspace):
         return lists
 
     def list_lengths(self, lists: IntArray) -> IntArray:
-        """How many entries each block list of ``lists`` holds."""
-        return self.store.size[lists].copy()
+        """How many steps each block list of ``lists`` holds (a run counts every step).
+
+        What :meth:`growth_bound` takes: a list never holds more slots than steps.
+        """
+        return self.store.steps[lists].copy()
 
     def growth_bound(self, lists: IntArray, added: IntArray) -> int:
-        """Upper bound of the pool room for ``added[i]`` more entries in each list ``lists[i]``.
+        """Upper bound of the pool room for ``added[i]`` more steps in each list ``lists[i]``.
 
         In any number of allocations, in any order: a caller can keep room for
         allocations it will make later (see :func:`skylanes.airspace._blockstore.growth_bound`).
