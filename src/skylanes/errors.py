@@ -60,6 +60,7 @@ __all__ = [
     "StorageError",
     "TransitionError",
     "UnknownOperationError",
+    "UnknownZoneError",
     "ZoneFileError",
 ]
 
@@ -166,6 +167,13 @@ class NotFoundError(SkylanesError, LookupError):
 
 class UnknownOperationError(NotFoundError, KeyError):
     """No operation with this id holds resources in the airspace."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""  # (KeyError would quote it)
+
+
+class UnknownZoneError(NotFoundError, KeyError):
+    """No zone with this id is in the airspace (or the service)."""
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else ""  # (KeyError would quote it)

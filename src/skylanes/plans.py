@@ -25,6 +25,10 @@ class RejectionReason(StrEnum):
     """The request reaches beyond the airspace's planning horizon."""
     INVALID = "invalid"
     """The request is malformed."""
+    ZONE = "zone"
+    """An airspace constraint (a zone) keeps the request out: the proposed trajectory
+    enters an active zone (VALIDATE_PATH, the baseline), or every vertex of a waypoint
+    group lies in zones that are active over the request's whole window."""
 
 
 @dataclass(frozen=True)
@@ -32,16 +36,21 @@ class Conflict:
     """The first conflict of a trajectory: at ``step`` its ``resource`` is blocked.
 
     ``blocking_resource`` is the resource in use that conflicts with it and ``holder``
-    the operation that holds that resource.
+    the operation that holds that resource. When an active zone blocks the resource
+    itself, ``zone`` is the zone's id, ``blocking_resource`` the resource and ``holder``
+    empty (a zone is held by no operation).
     """
 
     step: int
     resource: int
     blocking_resource: int
     holder: str
+    zone: str | None = None
 
     def describe(self) -> str:
         """A human sentence."""
+        if self.zone is not None:
+            return f"resource {self.resource} at step {self.step} lies in zone {self.zone!r}"
         return (
             f"resource {self.resource} at step {self.step} conflicts with resource "
             f"{self.blocking_resource} held by operation {self.holder!r}"
@@ -91,6 +100,8 @@ class Rejection:
     reason: RejectionReason
     message: str
     conflict: Conflict | None = None
+    zone: str | None = None
+    """The id of the zone behind a rejection with reason ``zone``."""
 
     @property
     def approved(self) -> bool:

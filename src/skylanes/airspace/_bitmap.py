@@ -384,6 +384,52 @@ def update(
 
 
 @jit
+def update_ranges(
+    bits: Bits,
+    meta: IntArray,
+    head: IntArray,
+    size: IntArray,
+    pool_t: Pool,
+    rows: IntArray,
+    first: int,
+    last: int,
+    delta: int,
+) -> None:  # pragma: no cover - compiled
+    """Bring the rows ``rows`` up to date over ``[first, last]`` after a zone's change.
+
+    Called after the lists changed (:meth:`~skylanes.airspace._blockstore.BlockStore.add_ranges`):
+    a zone sets the bits of its rows over its window; lifting it clears the gaps between
+    the pieces left in each list.
+    """
+    bits, meta = borrowed(bits), borrowed(meta)
+    head, size, pool_t, rows = borrowed(head), borrowed(size), borrowed(pool_t), borrowed(rows)
+    first, last = max(first, meta[LO]), min(last, meta[END] - 1)
+    if first > last:
+        return
+    for k in range(rows.shape[0]):
+        c = rows[k]
+        if delta > 0:
+            _set_steps(bits, meta, c, first, last)
+            continue
+        end = head[c] + size[c]
+        cur = first
+        i = lower_bound(head, size, pool_t, c, first)
+        if i < end and is_run_end(pool_t, i, end):
+            cur = pool_t[i] + 1
+            i += 2
+        while cur <= last:
+            if i < end and pool_t[i] <= last:
+                p_lo, p_hi, width = piece_at(pool_t, i, end)
+                if p_lo > cur:
+                    _clear_steps(bits, meta, c, cur, p_lo - 1)
+                cur = p_hi + 1
+                i += width
+            else:
+                _clear_steps(bits, meta, c, cur, last)
+                break
+
+
+@jit
 def shift(bits: Bits, meta: IntArray, gone: int) -> None:  # pragma: no cover - compiled
     """Move every row ``gone`` words to the left, in place, zeroing the words freed.
 
@@ -509,6 +555,14 @@ class Bitmap:
             delta,
         )
         return self
+
+    def add_ranges(
+        self, store: BlockStore, rows: IntArray, first: int, last: int, delta: int
+    ) -> None:
+        """Follow a zone's change of the lists (:func:`update_ranges`)."""
+        update_ranges(
+            self.bits, self.meta, store.head, store.size, store.pool_t, rows, first, last, delta
+        )
 
     def advance(self, store: BlockStore, now: int) -> None:
         """``now`` moved on: drop the bits before it, shifting rows once a quarter is past."""

@@ -1174,6 +1174,8 @@ class BlockStore:
         self.merge: bool | None = None
         """How :meth:`add` allocates: one merge per list (``True``), one shift per step
         (``False``), or by the mean length of the lists it touches (``None``)."""
+        self.zoned = np.zeros(n_resources, dtype=np.int64)
+        """How many ranges of :meth:`add_ranges` (zones) each list holds."""
 
     def _clone_pool(self, length: int, at_least: int) -> tuple[Pool, Pool]:
         top = int(self.top[0])
@@ -1195,7 +1197,7 @@ class BlockStore:
         state["pool_t"] = self.pool_t[:top].copy()
         state["pool_c"] = self.pool_c[:top].copy()
         state["length"] = int(self.pool_t.shape[0])
-        for name in ("base", "head", "size", "cap", "steps", "free_head", "top"):
+        for name in ("base", "head", "size", "cap", "steps", "free_head", "top", "zoned"):
             state[name] = state[name].copy()
         return state
 
@@ -1208,6 +1210,8 @@ class BlockStore:
             state["base"] = state["head"].copy()
         if "steps" not in state:  # pickled before runs: one step per entry
             state["steps"] = state["size"].copy()
+        if "zoned" not in state:  # pickled before zones
+            state["zoned"] = np.zeros(state["n"], dtype=np.int64)
         self.__dict__.update(state)
         used = used_t.shape[0]
         self.pool_t, self.pool_c = _reserve(length, used), _reserve(length, used)
@@ -1276,8 +1280,45 @@ class BlockStore:
         return _RESERVE_MAX - int(self.top[0])
 
     def growth_bound(self, lists: IntArray, added: IntArray) -> int:
-        """:func:`growth_bound` of this store's lists (``added`` counts steps)."""
-        return growth_bound(self.steps, self.cap, lists, added)
+        """:func:`growth_bound` of this store's lists (``added`` counts steps).
+
+        A list that holds ranges of :meth:`add_ranges` (zones, whose steps may reach
+        :data:`STEP_LIMIT`) is bounded by its slots instead: each step added cuts a run
+        into at most 4 more slots, and each range may be cut at its two ends (6).
+        """
+        steps = self.steps
+        zoned = self.zoned[lists]
+        if zoned.any():
+            steps = steps.copy()
+            held = np.minimum(self.steps[lists], self.size[lists] + 3 * added + 6 * zoned + 8)
+            steps[lists] = held
+        return growth_bound(steps, self.cap, lists, added)
+
+    def add_ranges(self, rows: IntArray, first: int, last: int, delta: int) -> None:
+        """Add ``delta`` to the count of each list of ``rows`` itself over ``[first, last]``.
+
+        A zone: one run per list whatever its length, counted by no conflict set; ``+1``
+        blocks, ``-1`` lifts. ``rows`` are distinct; ``last`` at most ``STEP_LIMIT - 2``.
+
+        Raises
+        ------
+        InvalidRequestError
+            A step outside ``(-STEP_LIMIT, STEP_LIMIT)`` (nothing is changed).
+        AirspaceFullError
+            The pool cannot grow to the room it may take (nothing is changed).
+        """
+        if not (first > -STEP_LIMIT and last < STEP_LIMIT):
+            msg = f"steps must lie within +-{STEP_LIMIT - 1:,} here (68 years of 1 s steps)"
+            raise InvalidRequestError(msg)
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+        first = max(first, self.now)
+        if first <= last and rows.size:
+            demand = range_demand(
+                self.head, self.size, self.cap, self.pool_t, rows, first, last, delta
+            )
+            self._ensure_room(int(demand))
+            apply_ranges(*self._lists(), rows, first, last, delta, self.now)
+        self.zoned[rows] += 1 if delta > 0 else -1
 
     def demand(
         self,
@@ -1374,6 +1415,7 @@ class BlockStore:
         self.steps[:] = 0
         self.free_head[:] = -1
         self.top[0] = 0
+        self.zoned[:] = 0
 
     def advance(self, now: int) -> None:
         """Steps before ``now`` no longer matter; lists drop them when they next grow."""
@@ -1385,6 +1427,69 @@ class BlockStore:
         if not used.any():
             return self.now - 1
         return max(int(self.pool_t[(self.head + self.size - 1)[used]].max()), self.now - 1)
+
+
+@jit
+def range_demand(
+    head: IntArray,
+    size: IntArray,
+    cap: IntArray,
+    pool_t: Pool,
+    rows: IntArray,
+    a: int,
+    b: int,
+    delta: int,
+) -> int:  # pragma: no cover - compiled
+    """Upper bound of the fresh pool room of ``delta`` over ``[a, b]`` in each list of ``rows``.
+
+    ``rows`` are distinct. Counted as :func:`demand` counts a hold's: the gaps a positive
+    change fills (at most 3 slots each, a gap per slot in the window, plus one) and 6 for
+    the pieces it cuts at its two ends.
+    """
+    total = 0
+    for k in range(rows.shape[0]):
+        c = rows[k]
+        g = 6
+        if delta > 0:
+            i0 = lower_bound(head, size, pool_t, c, a)
+            i1 = lower_bound_from(head, size, pool_t, c, b + 1, i0)
+            g += min(b - a + 1, 3 * (i1 - i0 + 2))
+        need = size[c] + g
+        if need <= cap[c]:
+            continue
+        f = 4 if cap[c] == 0 else 2 * cap[c]
+        while f < need:
+            f *= 2
+        total += 2 * f
+    return total
+
+
+@jit
+def apply_ranges(
+    base: IntArray,
+    head: IntArray,
+    size: IntArray,
+    cap: IntArray,
+    steps: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    top: IntArray,
+    free_head: IntArray,
+    rows: IntArray,
+    a: int,
+    b: int,
+    delta: int,
+    now: int,
+) -> None:  # pragma: no cover - compiled
+    """Add ``delta`` over ``[a, b]`` to each list of ``rows`` itself (not their conflicts).
+
+    A zone: one run per list (:func:`add_range`). The caller guarantees room at the top
+    of the pool (:func:`range_demand`).
+    """
+    for k in range(rows.shape[0]):
+        add_range(
+            rows[k], a, b, delta, base, head, size, cap, steps, pool_t, pool_c, top, free_head, now
+        )
 
 
 @jit

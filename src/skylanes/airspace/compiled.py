@@ -16,6 +16,7 @@ import numpy as np
 
 from skylanes.airspace._bitmap import Bitmap
 from skylanes.airspace._blockstore import (
+    STEP_LIMIT,
     BlockStore,
     Pool,
     first_blocked,
@@ -28,6 +29,7 @@ from skylanes.errors import InvalidRequestError
 if TYPE_CHECKING:
     from collections.abc import Iterator
 
+    from skylanes.airspace._zones import ZoneHold
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
 
@@ -277,6 +279,15 @@ class CompiledAirspace(Airspace):
             except BaseException:
                 self._bitmap = None
                 raise
+
+    def _add_zone_blocks(self, hold: ZoneHold, delta: int) -> None:
+        """A zone is one run in each of its resources' own lists (no conflict set)."""
+        first, end = hold.window_from(self._now)
+        last = STEP_LIMIT - 2 if end is None else min(end, STEP_LIMIT - 1) - 1
+        rows = hold.resources
+        self.store.add_ranges(rows, first, last, delta)
+        if self._bitmap is not None and first <= last and rows.size:
+            self._bitmap.add_ranges(self.store, rows, max(first, self._now), last, delta)
 
     def _drop_blocks_before(self, now: int) -> None:
         self.store.advance(now)

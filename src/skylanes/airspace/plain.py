@@ -15,7 +15,14 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from skylanes.errors import AllocationError, InvalidRequestError, UnknownOperationError
+from skylanes.airspace._zones import ZoneHold, hold_of
+from skylanes.errors import (
+    AllocationError,
+    InvalidRequestError,
+    InvalidZoneError,
+    UnknownOperationError,
+    UnknownZoneError,
+)
 from skylanes.plans import Conflict
 
 if TYPE_CHECKING:
@@ -23,8 +30,9 @@ if TYPE_CHECKING:
 
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
+    from skylanes.zones import Blocked, Zone
 
-__all__ = ["STORAGE_HOOKS", "Airspace", "Held", "HoverPolicy", "IntArray"]
+__all__ = ["STORAGE_HOOKS", "Airspace", "Held", "HoverPolicy", "IntArray", "ZoneHold"]
 
 HoverPolicy = Literal["free", "reserved"]
 
@@ -54,6 +62,7 @@ STORAGE_HOOKS = (
     "_add_blocks",
     "_drop_blocks_before",
     "_copy_blocks_to",
+    "_add_zone_blocks",
 )
 """The seam between the two twins: the storage hooks :class:`Airspace` implements with
 dicts and :class:`~skylanes.airspace.CompiledAirspace` overrides with compiled arrays.
@@ -62,7 +71,8 @@ Everything else (checks, owners' trajectories, landings, the order of a change) 
 code on :class:`Airspace` that calls only these. Block counts: ``block_count`` (read),
 ``_first_blocked`` (the first step of a trajectory that is not available), ``_add_blocks``
 (``+1`` / ``-1`` over conflict sets), ``_drop_blocks_before`` (the rolling horizon),
-``_copy_blocks_to``. Owners: ``_record_use``, ``_forget_use`` (a release, keeping the
+``_copy_blocks_to``, ``_add_zone_blocks`` (``+1`` / ``-1`` on a zone's own resources over
+its window). Owners: ``_record_use``, ``_forget_use`` (a release, keeping the
 steps being flown), ``_drop_use_before`` and ``_blocker`` (who holds what blocks a step).
 """
 
@@ -92,6 +102,8 @@ class Airspace:
         self._ops: dict[str, Held] = {}  # operation -> (steps, resources) it holds
         self._trajectories: dict[str, Trajectory] = {}
         self._landings: list[tuple[int, str]] = []  # heap of (landing step, operation)
+        self._zones: dict[str, ZoneHold] = {}  # zone id -> what it blocks and when
+        self._zones_of: dict[int, list[str]] = {}  # resource -> ids of the zones on it
 
     # -- queries -------------------------------------------------------------------------
     @property
@@ -123,13 +135,16 @@ class Airspace:
         other._ops = dict(self._ops)  # (the arrays are never changed in place)
         other._trajectories = dict(self._trajectories)
         other._landings = list(self._landings)
+        other._zones = dict(self._zones)
+        other._zones_of = {r: list(ids) for r, ids in self._zones_of.items()}
         self._copy_blocks_to(other)
         return other
 
     def clear(self) -> None:
         """Forget every operation and free every step at once; ``now`` stays.
 
-        Steps kept in use by a release with ``since`` are freed too. An airspace used as
+        Steps kept in use by a release with ``since`` are freed too, and zones are
+        removed. An airspace used as
         a scratch (the service's overlay of decided allocations) is emptied and used again
         instead of being made anew.
 
@@ -148,6 +163,8 @@ class Airspace:
         self._ops.clear()
         self._trajectories.clear()
         self._landings.clear()
+        self._zones.clear()
+        self._zones_of.clear()
 
     def holdings(self, operation_id: str) -> list[tuple[int, int]]:
         """The ``(step, resource)`` pairs that ``operation_id`` holds (from ``now`` on)."""
@@ -172,9 +189,15 @@ class Airspace:
         return {t: dict(self._use[t]) for t in steps}
 
     def block_count(self, resource: int, t: int) -> int:
-        """How many resources in use at ``t`` conflict with ``resource``."""
+        """How many resources in use at ``t`` conflict with ``resource``, and zones on it.
+
+        The zones that block ``resource`` itself at ``t`` count one each (from ``now`` on).
+        """
         blocks = self._block.get(t)
-        return 0 if blocks is None else blocks.get(resource, 0)
+        held = 0 if blocks is None else blocks.get(resource, 0)
+        if t < self._now or resource not in self._zones_of:
+            return held
+        return held + sum(self._zones[z].active(t) for z in self._zones_of[resource])
 
     def available(self, resource: int, t: int) -> bool:
         """Whether ``resource`` can be used during step ``t``.
@@ -187,6 +210,102 @@ class Airspace:
         if self.hover == "free" and resource >= self.unit.n_edges:
             return True
         return self.block_count(resource, t) == 0
+
+    # -- zones ---------------------------------------------------------------------------
+    @property
+    def zones(self) -> list[ZoneHold]:
+        """The zones in the airspace, in the order they were added."""
+        return list(self._zones.values())
+
+    def zone(self, zone_id: str) -> ZoneHold:
+        """The zone ``zone_id``.
+
+        Raises
+        ------
+        UnknownZoneError
+            No such zone in the airspace.
+        """
+        if zone_id not in self._zones:
+            msg = f"no zone {zone_id!r} in the airspace"
+            raise UnknownZoneError(msg)
+        return self._zones[zone_id]
+
+    def zones_at(self, resource: int, t: int) -> list[str]:
+        """Ids of the zones that block ``resource`` at step ``t``, in the order added."""
+        if t < self._now:
+            return []
+        return [z for z in self._zones_of.get(resource, ()) if self._zones[z].active(t)]
+
+    def add_zone(
+        self,
+        zone: Zone | Blocked,
+        *,
+        start: int | None = None,
+        end: int | None = None,
+        crs: str | None = None,
+    ) -> ZoneHold:
+        """Block a zone's resources over its window; returns what it blocks.
+
+        A :class:`~skylanes.zones.Zone` is placed on the graph
+        (:func:`~skylanes.zones.blocked_resources`, ``crs`` for a graph without one) and
+        keeps its window; a :class:`~skylanes.zones.Blocked` takes ``start`` and ``end``
+        (``None``: from the beginning, permanent). The zone blocks each resource itself,
+        at every step of ``[start, end)`` from ``now`` on, whatever is allocated there
+        already: operations approved before keep their plans (the simulator counts
+        their incursions). No operation holds it; :meth:`remove_zone` lifts it whole.
+
+        Raises
+        ------
+        InvalidZoneError
+            A zone with this id is already in the airspace, or the window or the
+            resources do not fit (:func:`skylanes.airspace._zones.hold_of`).
+
+        Examples
+        --------
+        >>> from skylanes.graph import build_unit_graph, load_map
+        >>> from skylanes.zones import Blocked
+        >>> import numpy as np
+        >>> unit = build_unit_graph(load_map("grid:1x2:20"), d=10)
+        >>> air = Airspace(unit)
+        >>> e = unit.find_edge(0, 2)
+        >>> held = air.add_zone(Blocked("crane", np.array([e]), np.array([], dtype=np.int64),
+        ...                             unit.n_edges), start=5, end=9)
+        >>> air.available(e, 4), air.available(e, 5), air.available(e, 9)
+        (True, False, True)
+        >>> air.remove_zone("crane")
+        >>> air.available(e, 5)
+        True
+        """
+        hold = hold_of(self.unit, zone, start=start, end=end, crs=crs)
+        if hold.zone_id in self._zones:
+            msg = f"zone {hold.zone_id!r} is already in the airspace; remove it first"
+            raise InvalidZoneError(msg)
+        self._add_zone_blocks(hold, +1)
+        self._zones[hold.zone_id] = hold
+        for r in hold.resources.tolist():
+            self._zones_of.setdefault(r, []).append(hold.zone_id)
+        return hold
+
+    def remove_zone(self, zone_id: str) -> None:
+        """Lift zone ``zone_id``: its resources are free again (unless something else blocks them).
+
+        Raises
+        ------
+        UnknownZoneError
+            No such zone in the airspace.
+        """
+        hold = self.zone(zone_id)
+        self._add_zone_blocks(hold, -1)
+        del self._zones[zone_id]
+        for r in hold.resources.tolist():
+            ids = self._zones_of[r]
+            ids.remove(zone_id)
+            if not ids:
+                del self._zones_of[r]
+
+    def _add_zone_blocks(self, hold: ZoneHold, delta: int) -> None:
+        """Storage of a zone's blocks: the plain twin reads the zones themselves."""
+        del hold, delta
 
     def resources(self, trajectory: Trajectory) -> Iterator[tuple[int, int]]:
         """The ``(step, resource)`` pairs a trajectory uses under this hover policy.
@@ -254,8 +373,12 @@ class Airspace:
         if k < 0:
             return None, (times, res)
         t, r = int(times[k]), int(res[k])
-        blocker, holder = self._blocker(r, t)
-        conflict = Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
+        zones = self.zones_at(r, t)
+        if zones:
+            conflict = Conflict(step=t, resource=r, blocking_resource=r, holder="", zone=zones[0])
+        else:
+            blocker, holder = self._blocker(r, t)
+            conflict = Conflict(step=t, resource=r, blocking_resource=blocker, holder=holder)
         return conflict, _no_holdings()
 
     # -- changes -------------------------------------------------------------------------
