@@ -230,6 +230,10 @@ class Airspace:
             raise UnknownZoneError(msg)
         return self._zones[zone_id]
 
+    def zones_on(self, resource: int) -> list[str]:
+        """Ids of the zones that block ``resource`` at some step, in the order added."""
+        return list(self._zones_of.get(resource, ()))
+
     def zones_at(self, resource: int, t: int) -> list[str]:
         """Ids of the zones that block ``resource`` at step ``t``, in the order added."""
         if t < self._now:

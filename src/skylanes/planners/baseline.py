@@ -22,6 +22,7 @@ import numpy as np
 
 from skylanes.errors import InvalidRequestError
 from skylanes.graph.hops import hop_distances
+from skylanes.planners._zones import closed_group, conflict_rejection, zone_failure
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
 from skylanes.trajectory import Trajectory
 
@@ -96,8 +97,22 @@ def baseline_plan(
     return answer
 
 
-Failure = tuple[RejectionReason, str]
-"""Why a schedule fails: the rejection's reason and message."""
+Failure = tuple[RejectionReason, str, None, str | None]
+"""Why a schedule fails: the rejection's reason, message, no conflict, and the zone."""
+
+
+def _fail(reason: RejectionReason, message: str) -> Failure:
+    return reason, message, None, None
+
+
+def _blocked(
+    airspace: Airspace, resource: int, t: int, reason: RejectionReason, text: str
+) -> Failure:
+    """A failure at an unavailable resource: reason ``zone`` when a zone blocks it."""
+    zone = zone_failure(airspace, resource, t)
+    if zone is not None:
+        return RejectionReason.ZONE, f"{text}: it lies in zone {zone!r} at step {t}", None, zone
+    return reason, text, None, None
 
 
 @dataclass
@@ -121,6 +136,9 @@ def _schedule(airspace: Airspace, request: GroupRequest, semantics: Semantics) -
     unit = airspace.unit
     request.check_vertices(unit)
     request.check_departure(airspace.now)
+    closed = closed_group(airspace, request)
+    if closed is not None:
+        return closed
     op, k = request.operation_id, request.n_groups
     t_s = request.earliest_departure
     horizon = t_s + (request.horizon if request.horizon is not None else 10 * MAX_WAIT)
@@ -138,13 +156,14 @@ def _schedule(airspace: Airspace, request: GroupRequest, semantics: Semantics) -
         failure = failure or _fly(airspace, leg, flight, horizon=horizon)
         failure = failure or _arrive(airspace, request, flight, leg[-1], semantics=semantics)
         if failure is not None:
-            return Rejection(op, *failure)
+            reason, text, _, zone = failure
+            return Rejection(op, reason, text, zone=zone)
         cur_sources = [leg[-1]]
     t0 = flight.visits[0].arrival
     trajectory = Trajectory(t0, np.array(flight.verts, dtype=np.int64), ground=flight.ground)
     conflict = airspace.first_conflict(trajectory)
     if conflict is not None:  # pragma: no cover - each step was checked as it was taken
-        return Rejection(op, RejectionReason.CONFLICT, conflict.describe(), conflict)
+        return conflict_rejection(op, conflict)
     return Plan(op, trajectory, tuple(flight.visits))
 
 
@@ -171,14 +190,16 @@ def _take_off(
         while not airspace.available(e, take_off) and take_off < horizon:
             take_off += 1
         if take_off >= horizon:
-            return RejectionReason.HORIZON, "no take-off within the horizon"
+            return _blocked(
+                airspace, e, horizon - 1, RejectionReason.HORIZON, "no take-off within the horizon"
+            )
         t0 = take_off - s0
     flight.verts = [leg[0]] * (s0 + 1)
     flight.ground = [True] * s0
     flight.visits = [Visit(0, leg[0], t0, t0 + s0)]
     problem = _check(request, flight.visits, semantics)  # a deadline on the take-off
     if problem:
-        return RejectionReason.CONSTRAINT, problem
+        return _fail(RejectionReason.CONSTRAINT, problem)
     flight.t = t0 + s0
     return None
 
@@ -193,9 +214,11 @@ def _fly(airspace: Airspace, leg: list[int], flight: _Flight, *, horizon: int) -
         waited = 0
         while not airspace.available(e, flight.t):
             if waited >= MAX_WAIT or flight.t >= horizon:
-                return RejectionReason.HORIZON, "waited too long for an edge"
+                text = f"waited too long for edge {e}"
+                return _blocked(airspace, e, flight.t, RejectionReason.HORIZON, text)
             if not airspace.available(hover_res + v, flight.t):
-                return RejectionReason.CONFLICT, f"cannot hover at {v} during step {flight.t}"
+                text = f"cannot hover at {v} during step {flight.t}"
+                return _blocked(airspace, hover_res + v, flight.t, RejectionReason.CONFLICT, text)
             flight.step(v, ground=False)
             waited += 1
         flight.step(v_next, ground=False)
@@ -216,14 +239,15 @@ def _arrive(
     steps, gr = request.dwell(b) if b < request.n_groups - 1 else (0, True)
     flight.visits.append(Visit(b, vertex, arrival, arrival + steps))
     if request.horizon is not None and arrival > request.earliest_departure + request.horizon:
-        return RejectionReason.HORIZON, f"group {b} beyond the horizon"
+        return _fail(RejectionReason.HORIZON, f"group {b} beyond the horizon")
     problem = _check(request, flight.visits, semantics)
     if problem:
-        return RejectionReason.CONSTRAINT, problem
+        return _fail(RejectionReason.CONSTRAINT, problem)
     hover = airspace.unit.n_edges + vertex
     for _ in range(steps):
         if not gr and not airspace.available(hover, flight.t):
-            return RejectionReason.CONFLICT, f"cannot hover at {vertex}"
+            text = f"cannot hover at {vertex}"
+            return _blocked(airspace, hover, flight.t, RejectionReason.CONFLICT, text)
         flight.step(vertex, ground=gr)
     return None
 

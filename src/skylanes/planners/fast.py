@@ -49,6 +49,7 @@ from skylanes.airspace._blockstore import BIG, STEP_LIMIT
 from skylanes.errors import InvalidRequestError
 from skylanes.graph.hops import hop_table
 from skylanes.planners import _fast_kernel as fk
+from skylanes.planners._zones import closed_group
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
 from skylanes.requests import Dwell
 from skylanes.trajectory import Trajectory
@@ -241,6 +242,9 @@ def fast_plan(
     unit = airspace.unit
     request.check_vertices(unit)
     request.check_departure(airspace.now)
+    closed = closed_group(airspace, request)
+    if closed is not None:
+        return closed
     op = request.operation_id
     k = request.n_groups
     t_s = request.earliest_departure

@@ -64,6 +64,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from skylanes.errors import InvalidRequestError
+from skylanes.planners._zones import closed_group
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
 from skylanes.trajectory import Trajectory
 
@@ -295,6 +296,9 @@ def _compute_path(
     """Algorithm 2 without its line 29: the plan, the airspace unchanged."""
     request.check_vertices(airspace.unit)
     request.check_departure(airspace.now)
+    closed = closed_group(airspace, request)  # (zones: before line 1, no search)
+    if closed is not None:
+        return closed
     op = request.operation_id
     k = request.n_groups  # line 1
     WG = INIT_GROUPS(request)  # line 2  # noqa: N806

@@ -5,7 +5,7 @@ Here a proposed trajectory is approved when every step is legal (a unit edge, a 
 ground stop) and every resource it uses is available at its step. With ``allocate=True``
 approval and allocation are one atomic act (as the USS does it); by default the airspace
 is only read. A rejection names the first conflicting step, the resource, and the
-operation holding the resource that blocks it.
+operation holding the resource that blocks it, or the zone that blocks it.
 """
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from skylanes.errors import InvalidRequestError
-from skylanes.plans import Plan, Rejection, RejectionReason
+from skylanes.planners._zones import conflict_rejection
+from skylanes.plans import Plan, Rejection
 from skylanes.requests import PathRequest
 
 if TYPE_CHECKING:
@@ -48,7 +49,9 @@ def validate_path(
     Returns
     -------
     Plan or Rejection
-        A :class:`Rejection` with reason ``conflict`` names the first conflict.
+        A :class:`Rejection` with reason ``conflict`` names the first conflict; one with
+        reason ``zone`` the zone the trajectory enters while it is active (in
+        ``zone`` and ``conflict.zone``).
 
     Raises
     ------
@@ -83,12 +86,7 @@ def validate_path(
         raise InvalidRequestError(msg)
     conflict = airspace.first_conflict(trajectory)
     if conflict is not None:
-        return Rejection(
-            operation_id=operation_id,
-            reason=RejectionReason.CONFLICT,
-            message=f"rejected: {conflict.describe()}",
-            conflict=conflict,
-        )
+        return conflict_rejection(operation_id, conflict)
     if allocate:
         airspace.allocate(operation_id, trajectory)
     return Plan(operation_id=operation_id, trajectory=trajectory)

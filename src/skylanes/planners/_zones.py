@@ -1,0 +1,98 @@
+"""What zones tell a planner before it searches, and how a zone names a rejection.
+
+A zone blocks each of its resources itself at every step of its window (docs/zones.md),
+so every planner keeps out of it by reading the airspace's availability; nothing here
+is needed for that. This module gives zones their own rejections: a request whose every
+vertex of some waypoint group lies in zones active over the request's whole window is
+refused at once, without a search (:func:`closed_group`), and a conflict with a zone
+becomes a rejection with reason ``zone`` (:func:`conflict_rejection`).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from skylanes.plans import Rejection, RejectionReason
+from skylanes.requests import deadline_of
+
+if TYPE_CHECKING:
+    from skylanes.airspace import Airspace
+    from skylanes.plans import Conflict
+    from skylanes.requests import GroupRequest
+
+__all__ = ["closed_group", "conflict_rejection", "group_window", "zone_failure"]
+
+_FOREVER = 1 << 62
+
+
+def group_window(request: GroupRequest, group: int) -> tuple[int, int | None]:
+    """``(first, last)``: the steps in which the request can be at group ``group``.
+
+    From ``t_s`` to the tightest deadline of that group or a later one (groups are
+    visited in order), or to ``t_s + horizon``; ``last`` is ``None`` when nothing bounds
+    it.
+    """
+    t_s = request.earliest_departure
+    bounds = [
+        d for g in range(group, request.n_groups) if (d := deadline_of(request, g)) is not None
+    ]
+    if request.horizon is not None:
+        bounds.append(t_s + request.horizon)
+    return t_s, (min(bounds) if bounds else None)
+
+
+def closed_group(airspace: Airspace, request: GroupRequest) -> Rejection | None:
+    """A rejection with reason ``zone`` if zones close a waypoint group; else ``None``.
+
+    A group is closed when each of its vertices lies in a zone (its hover point is one
+    of the zone's resources) that is active at every step of the group's window
+    (:func:`group_window`): every unit edge that reaches or leaves the vertex meets the
+    zone too, so no trajectory can visit it.
+    """
+    zones = airspace.zones
+    if not zones:
+        return None
+    by_id = {z.zone_id: z for z in zones}
+    n_edges = airspace.unit.n_edges
+    for g, group in enumerate(request.groups):
+        first, last = group_window(request, g)
+        closing: list[str] = []
+        for v in dict.fromkeys(group):
+            ids = [
+                zid
+                for zid in airspace.zones_on(n_edges + v)
+                if by_id[zid].covers(first, _FOREVER if last is None else last)
+            ]
+            if not ids:
+                break
+            closing += [z for z in ids if z not in closing]
+        else:
+            names = ", ".join(repr(z) for z in closing)
+            until = "on" if last is None else f"to {last}"
+            msg = (
+                f"every vertex of waypoint group {g} lies in zone {names} from step "
+                f"{first} {until}"
+            )
+            return Rejection(request.operation_id, RejectionReason.ZONE, msg, zone=closing[0])
+    return None
+
+
+def zone_failure(airspace: Airspace, resource: int, t: int) -> str | None:
+    """The id of the first zone that blocks ``resource`` at ``t``, if any."""
+    ids = airspace.zones_at(resource, t)
+    return ids[0] if ids else None
+
+
+def conflict_rejection(operation_id: str, conflict: Conflict) -> Rejection:
+    """The rejection of a trajectory's first conflict: reason ``zone`` for a zone's."""
+    if conflict.zone is not None:
+        return Rejection(
+            operation_id,
+            RejectionReason.ZONE,
+            f"rejected: {conflict.describe()}",
+            conflict,
+            zone=conflict.zone,
+        )
+    return Rejection(
+        operation_id, RejectionReason.CONFLICT, f"rejected: {conflict.describe()}", conflict
+    )
