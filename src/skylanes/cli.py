@@ -251,6 +251,13 @@ def _add_simulate(sub: Any) -> None:  # noqa: ANN401 - argparse's private subpar
         help="fast planner, max_flight clocks: greedy (the paper's, default), certified or "
         "pareto (exact, slower)",
     )
+    p.add_argument(
+        "--zones",
+        default=None,
+        metavar="FILE",
+        help="airspace constraints (GeoJSON or ED-269), each in force from its announce step",
+    )
+    _add_zone_time_args(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
@@ -643,6 +650,8 @@ def _summary_table(summary: dict[str, object]) -> str:
         "violations_with_hover",
         "min_separation_m",
         "max_step_m",
+        "zones",
+        "zone_incursions",
     ]
     return _stats_table({k: summary[k] for k in keys if k in summary and summary[k] is not None})
 
@@ -659,6 +668,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     stream = _workload(args, unit)
     logger.info("stream of %d requests in %.1f s", len(stream), time.perf_counter() - t0)
     planner = "baseline" if args.algorithm == "baseline" else args.planner
+    zones = _load_zone_file(args, args.zones) if args.zones is not None else []
     result = simulate(
         unit,
         stream,  # type: ignore[arg-type]
@@ -670,6 +680,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             workers=args.workers,
         ),
         progress=_Progress("simulate"),
+        zones=zones,
     )
     logger.info("simulated in %.1f s", result.wall_seconds)
     extra = {"map": unit.source, "d": unit.d, "seed": args.seed, "workers": args.workers}

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 from skylanes.errors import OutputError
 from skylanes.schedule import schedule_table, write_schedule
 from skylanes.sim.workload import write_requests
-from skylanes.verify import check_kinematics, check_separation, motions
+from skylanes.verify import check_kinematics, check_separation, motions, zone_incursions
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -33,6 +33,9 @@ def verify_result(
 ) -> dict[str, Any]:
     """The independent separation and kinematics check of a run's schedule.
 
+    With zones, also their incursions (:func:`skylanes.verify.zone_incursions`, from the
+    positions alone): ``zone_incursions`` and ``zone_incursion_examples``.
+
     ``table`` is the run's schedule table when the caller has it already.
     """
     if table is None:
@@ -42,7 +45,17 @@ def verify_result(
         kinematics = pool.submit(check_kinematics, table, d=unit.d, unit=unit, steps=steps)
         sep = check_separation(table, d=unit.d, steps=steps)
         kin = kinematics.result()
+    zones: dict[str, Any] = {}
+    if result.zones:
+        crs = result.zone_crs or unit.crs
+        assert crs is not None  # (the zones were placed in it)
+        report = zone_incursions(table, result.zones, crs=crs, steps=steps)
+        zones = {
+            "zone_incursions": report.zone_incursions,
+            "zone_incursion_examples": report.examples,
+        }
     return {
+        **zones,
         "violations": sep.violations,
         "violations_with_hover": sep.violations_with_hover,
         "min_separation_m": None

@@ -36,6 +36,7 @@ if TYPE_CHECKING:
     from skylanes.requests import Semantics
     from skylanes.sim.workload import StreamRequest
     from skylanes.trajectory import Trajectory
+    from skylanes.zones import Blocked, Zone
 
 __all__ = ["PLANNERS", "PlannerOptions", "SimulationResult", "make_planner", "simulate"]
 
@@ -99,6 +100,10 @@ class SimulationResult:
     wall_seconds: float
     settings: dict[str, Any] = field(default_factory=dict)
     visits: dict[str, tuple[Visit, ...]] = field(default_factory=dict)
+    zones: tuple[Zone, ...] = ()
+    """The zones of the run (each in the airspace from its ``announce`` step on)."""
+    zone_crs: str | None = None
+    """The CRS the zones were placed in (the graph's, unless it has none)."""
 
     def summary(self) -> dict[str, Any]:
         """The figures of the run (without the separation check)."""
@@ -194,8 +199,15 @@ def simulate(
     options: PlannerOptions | None = None,
     *,
     progress: Callable[[int, int], None] | None = None,
+    zones: Sequence[Zone] = (),
+    zone_crs: str | None = None,
 ) -> SimulationResult:
     """Plan ``requests`` in arrival order on one fresh airspace.
+
+    Each zone of ``zones`` goes into the airspace at its ``announce`` step (at the start
+    when it has none), before the first request planned from then on; flights approved
+    before keep their plans (:func:`skylanes.sim.outputs.verify_result` counts their
+    zone incursions).
 
     Parameters
     ----------
@@ -209,6 +221,10 @@ def simulate(
         worker).
     progress
         Called as ``progress(done, total)`` after each request.
+    zones
+        Airspace constraints (:func:`skylanes.zones.load_zones`).
+    zone_crs
+        The CRS to place the zones in when the graph has none (a ``grid:`` map).
 
     Raises
     ------
@@ -226,6 +242,8 @@ def simulate(
         msg = f"workers must be a positive integer, got {workers!r}"
         raise ParameterError(msg)
     air, plan = make_planner(planner, unit, hover=hover, semantics=semantics, clocks=clocks)
+    feed = ZoneFeed(unit, zones, crs=zone_crs)
+    feed(air)
     ordered = sorted(requests, key=lambda r: (r.arrival_s, r.request_id))
     rows = []
     trajectories: dict[str, Trajectory] = {}
@@ -236,11 +254,9 @@ def simulate(
             msg = "more than one worker needs the fast planner and group requests"
             raise ParameterError(msg)
         assert isinstance(air, CompiledAirspace)  # the fast planner's
-        answers = _speculative_rounds(
-            air, ordered, workers, progress, semantics=semantics, clocks=clocks
-        )
+        answers = _speculative_rounds(air, ordered, opts, progress, feed=feed)
     else:
-        answers = _sequential(air, plan, ordered, progress)
+        answers = _sequential(air, plan, ordered, progress, feed=feed)
     for item, answer, plan_ms, case in answers:
         rows.append(_row(item, answer, plan_ms, case))
         if answer.approved:
@@ -257,7 +273,10 @@ def simulate(
     settings: dict[str, Any] = {"planner": planner, "hover": hover, "semantics": semantics}
     if clocks != "greedy":
         settings["clocks"] = clocks
-    return SimulationResult(records, trajectories, wall, settings, visits)
+    if zones:
+        settings["zones"] = len(zones)
+    crs = zone_crs if zone_crs is not None else unit.crs
+    return SimulationResult(records, trajectories, wall, settings, visits, tuple(zones), crs)
 
 
 def _row(
@@ -318,6 +337,35 @@ class _Tidy:
             self.next = arrival_s + SHRINK_EVERY
 
 
+class ZoneFeed:
+    """The zones of a run, put into the airspace as their ``announce`` step comes.
+
+    Each zone is placed on the graph once, at the start; calling the feed with the
+    airspace adds those announced at or before its ``now``.
+    """
+
+    def __init__(self, unit: UnitGraph, zones: Sequence[Zone], *, crs: str | None = None) -> None:
+        from skylanes.zones import blocked_resources
+
+        placed = [(z, blocked_resources(unit, z, crs=crs)) for z in zones]
+        placed.sort(key=lambda p: -math.inf if p[0].announce is None else p[0].announce)
+        self._pending: list[tuple[Zone, Blocked]] = placed
+
+    @property
+    def next_announce(self) -> float:
+        """The announcement step of the next zone to come (``inf`` when none is left)."""
+        if not self._pending:
+            return math.inf
+        a = self._pending[0][0].announce
+        return -math.inf if a is None else a
+
+    def __call__(self, air: Airspace) -> None:
+        while self._pending and self.next_announce <= air.now:
+            zone, blocked = self._pending.pop(0)
+            air.add_zone(blocked, start=zone.start, end=zone.end)
+            logger.info("zone %s announced at step %d", zone.id, air.now)
+
+
 Answer = tuple["StreamRequest", "Plan | Rejection", float, "int | None"]
 """``(request, answer, planning milliseconds, delivery case)``."""
 
@@ -327,6 +375,8 @@ def _sequential(
     plan: Callable[[Airspace, GroupRequest], Plan | Rejection],
     ordered: Sequence[StreamRequest],
     progress: Callable[[int, int], None] | None,
+    *,
+    feed: ZoneFeed | None = None,
 ) -> list[Answer]:
     out: list[Answer] = []
     tidy = _Tidy(air)
@@ -335,6 +385,8 @@ def _sequential(
         if now > air.now:
             air.advance(now)
             tidy(item.arrival_s)
+        if feed is not None:
+            feed(air)
         req = item.request
         case = None
         t0 = time.perf_counter()
@@ -358,13 +410,14 @@ ROUND_PER_WORKER = 2
 def _speculative_rounds(
     air: CompiledAirspace,
     ordered: Sequence[StreamRequest],
-    workers: int,
+    opts: PlannerOptions,
     progress: Callable[[int, int], None] | None,
     *,
-    semantics: Semantics,
-    clocks: Clocks = "greedy",
+    feed: ZoneFeed | None = None,
 ) -> list[Answer]:
     """Plan rounds of requests in parallel threads, commit them in arrival order.
+
+    ``opts`` gives the workers, the semantics and the clocks.
 
     A round is the next ``ROUND_PER_WORKER * workers`` requests not yet answered. The
     airspace advances to the first one's arrival; every request of the round is planned
@@ -376,10 +429,13 @@ def _speculative_rounds(
     again in the next round, on the committed state (keeping older plans longer does not
     pay: they meet more commits and are planned again more often). So every request is answered on
     everything admitted before it, in arrival order, as in the sequential run; the
-    trajectories may differ from it where equally early ones tie. Planning time counts
+    trajectories may differ from it where equally early ones tie. A round ends before the
+    first request that arrives after a zone's announcement. Planning time counts
     every attempt of a request. Deterministic: it depends on the stream only.
     """
     from concurrent.futures import ThreadPoolExecutor
+
+    workers, semantics, clocks = opts.workers, opts.semantics, opts.clocks
 
     def attempt(req: GroupRequest | DeliveryRequest) -> tuple[Plan | Rejection, float]:
         assert isinstance(req, GroupRequest)
@@ -399,6 +455,10 @@ def _speculative_rounds(
                 air.advance(now)
                 tidy(ordered[i].arrival_s)
             batch = ordered[i : i + size]
+            if feed is not None:
+                feed(air)
+                # (the first arrives before the next announcement: fed above)
+                batch = [b for b in batch if math.floor(b.arrival_s) < feed.next_announce]
             results = list(pool.map(attempt, [item.request for item in batch]))
             first = i
             for k, (item, (answer, ms)) in enumerate(zip(batch, results, strict=True)):
