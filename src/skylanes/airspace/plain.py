@@ -307,6 +307,27 @@ class Airspace:
             if not ids:
                 del self._zones_of[r]
 
+    def operations_in_zone(self, zone_id: str) -> list[str]:
+        """Operations that hold a resource of zone ``zone_id`` at a step it blocks.
+
+        Allocated before the zone was added (nothing can be allocated into it after).
+
+        Raises
+        ------
+        UnknownZoneError
+            No such zone in the airspace.
+        """
+        hold = self.zone(zone_id)
+        first, end = hold.window_from(self._now)
+        out = []
+        for op, (times, res) in self._ops.items():
+            inside = (times >= first) & np.isin(res, hold.resources)
+            if end is not None:
+                inside &= times < end
+            if inside.any():
+                out.append(op)
+        return out
+
     def _add_zone_blocks(self, hold: ZoneHold, delta: int) -> None:
         """Storage of a zone's blocks: the plain twin reads the zones themselves."""
         del hold, delta

@@ -49,7 +49,14 @@ def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
     osub.required = True
     q = osub.add_parser("add", help="add an operator; prints its API key once")
     q.add_argument("name")
-    q.add_argument("--admin", action="store_true", help="give it the admin role")
+    who = q.add_mutually_exclusive_group()
+    who.add_argument("--admin", action="store_true", help="give it the admin role")
+    who.add_argument(
+        "--role",
+        choices=["operator", "admin", "authority"],
+        default=None,
+        help="its role: operator (default), admin, or authority (posts and lifts zones)",
+    )
     q.add_argument("--db", default=None, metavar="URL", help="(SKYLANES_DB_URL, else the default)")
     q.add_argument("--json", action="store_true", help="print {name, role, api_key} as JSON")
     q = osub.add_parser("list", help="list operators")
@@ -108,7 +115,7 @@ def _cmd_operators(args: argparse.Namespace) -> int:
     try:
         with make_sessionmaker(engine)() as s:
             if args.operators_command == "add":
-                role = "admin" if args.admin else "operator"
+                role = "admin" if args.admin else (args.role or "operator")
                 row, key = crud.create_operator(s, name=args.name, role=role)
                 if args.json:
                     print(

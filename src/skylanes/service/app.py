@@ -27,7 +27,15 @@ from skylanes.errors import SkylanesError
 from skylanes.graph import open_flight_graph
 from skylanes.service.core import Uss
 from skylanes.service.db import make_engine, make_sessionmaker
-from skylanes.service.routers import airspace, deliveries, graph, health, operations, operators
+from skylanes.service.routers import (
+    airspace,
+    deliveries,
+    graph,
+    health,
+    operations,
+    operators,
+    zones,
+)
 from skylanes.service.settings import ServiceSettings
 
 if TYPE_CHECKING:
@@ -166,7 +174,7 @@ def create_app(
         redoc_url=None,
     )
     app.state.uss = uss
-    for r in (operations, deliveries, airspace, graph, operators, health):
+    for r in (operations, deliveries, airspace, graph, operators, zones, health):
         app.include_router(r.router)
     app.add_middleware(_Guard, max_body=settings.max_body_bytes, metrics=uss.metrics)
 

@@ -35,6 +35,7 @@ from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS
 from skylanes.service._startup import check_meta, rebuild, warm_up
 from skylanes.service._time import StepClock, utcnow
 from skylanes.service._writer import WriterLock
+from skylanes.service._zones import ZoneBook
 from skylanes.service.metrics import ServiceMetrics
 from skylanes.trajectory import Trajectory
 
@@ -115,6 +116,7 @@ class UssRejection:
     reason: str
     message: str
     conflict: dict[str, Any] | None = None
+    zone: str | None = None
 
 
 @dataclass
@@ -177,6 +179,9 @@ class Uss:
             warm_up(unit, settings)
             air = rebuild(sessions, unit, settings, self.now_step())
             self._overlay = Overlay(air, self.now_step, self.metrics)
+            self.zones = ZoneBook(self)
+            """The zones in force (stored, in the airspace after the operations)."""
+            self.zones.restore()
         except BaseException:
             self.writer.release()
             raise
@@ -466,6 +471,8 @@ class Uss:
 
     def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection:
         conflict = None
+        if answer.zone is not None:  # (a zone is held by no operation: nobody to name)
+            return UssRejection(kind, str(answer.reason.value), answer.message, None, answer.zone)
         if answer.conflict is not None:
             c = answer.conflict
             owner = self._pending.get(c.holder)

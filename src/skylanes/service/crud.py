@@ -43,7 +43,7 @@ __all__ = [
 
 ACTIVE_STATES = ("accepted", "activated")
 _OPERATIONS: Table = OperationRow.__table__  # type: ignore[assignment]
-ROLES = ("operator", "admin")
+ROLES = ("operator", "admin", "authority")
 
 
 def get_meta(session: Session, *, key: str) -> str | None:

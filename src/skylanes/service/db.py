@@ -76,6 +76,17 @@ class OperatorRow(Base):
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
 
 
+class ZoneRow(Base):
+    """An airspace constraint in force: its GeoJSON Feature (times in steps)."""
+
+    __tablename__ = "zones"
+
+    id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    feature: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_by: Mapped[int] = mapped_column(ForeignKey("operators.id"))
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
+
+
 class OperationRow(Base):
     """An approved operation and its trajectory. ``seq`` is the order of approval."""
 

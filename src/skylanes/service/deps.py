@@ -11,7 +11,15 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from skylanes.service.core import Actor, Uss
 from skylanes.service.security import parse_key, verify_secret
 
-__all__ = ["AdminDep", "CallerDep", "UssDep", "get_uss", "public_operation", "utc"]
+__all__ = [
+    "AdminDep",
+    "AuthorityDep",
+    "CallerDep",
+    "UssDep",
+    "get_uss",
+    "public_operation",
+    "utc",
+]
 
 _bearer = HTTPBearer(auto_error=False, description="an operator's API key")
 
@@ -66,6 +74,16 @@ def admin(actor: CallerDep) -> Actor:
 AdminDep = Annotated[Actor, Depends(admin)]
 
 
+def authority(actor: CallerDep) -> Actor:
+    """The caller, who must be an authority or an admin (403 otherwise)."""
+    if actor.role not in ("authority", "admin"):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this needs the authority or admin role")
+    return actor
+
+
+AuthorityDep = Annotated[Actor, Depends(authority)]
+
+
 def utc(when: dt.datetime) -> dt.datetime:
     """``when`` as an aware UTC instant (SQLite hands stored instants back naive)."""
     return when.replace(tzinfo=dt.UTC) if when.tzinfo is None else when.astimezone(dt.UTC)
@@ -96,4 +114,5 @@ def public_operation(uss: Uss, row: Any, operator: str) -> dict[str, Any]:  # no
         ],
         "delivery_case": row.delivery_case,
         "created_at": utc(row.created_at),
+        "affected_by": uss.zones.affecting(row.id),
     }

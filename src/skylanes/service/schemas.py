@@ -179,6 +179,10 @@ class OperationPublic(BaseModel):
     visits: list[VisitPublic]
     delivery_case: int | None = None
     created_at: dt.datetime
+    affected_by: list[str] = Field(
+        default_factory=list,
+        description="ids of the zones in force that this operation crosses (approved before)",
+    )
 
 
 class OperationList(BaseModel):
@@ -208,6 +212,7 @@ class RejectionPublic(BaseModel):
     reason: str
     kind: str
     conflict: ConflictPublic | None = None
+    zone: str | None = Field(None, description="the zone behind a rejection with reason zone")
 
 
 class StateIn(_In):
@@ -220,7 +225,7 @@ class OperatorIn(_In):
     """A new operator."""
 
     name: str = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.@-]+$")
-    role: Literal["operator", "admin"] = "operator"
+    role: Literal["operator", "admin", "authority"] = "operator"
 
 
 class OperatorUpdate(_In):

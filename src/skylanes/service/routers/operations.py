@@ -47,6 +47,7 @@ def rejection_response(rejection: UssRejection) -> JSONResponse:
         reason=rejection.reason,
         kind=rejection.kind,
         conflict=rejection.conflict,
+        zone=rejection.zone,
     )
     return JSONResponse(status_code=status.HTTP_409_CONFLICT, content=body.model_dump())
 

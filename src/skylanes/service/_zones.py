@@ -1,0 +1,191 @@
+"""The zones of a USS: posted by an authority, stored, and in the airspace until lifted.
+
+A zone goes into the airspace the moment it is posted (the post is its announcement)
+and blocks its resources over its window from then on; approved operations that cross
+it keep their plans and are flagged (``affected_by``). Zones are stored as GeoJSON
+Features with their times in steps (table ``zones``) and put back into the airspace on
+start-up, after the stored operations (which were approved before them).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
+
+from skylanes.errors import InvalidZoneError, StorageError, UnknownZoneError
+from skylanes.service.db import ZoneRow
+from skylanes.zones import blocked_resources, parse_zones
+
+if TYPE_CHECKING:
+    from skylanes.service.core import Actor, Uss
+    from skylanes.zones import Blocked, Zone
+
+__all__ = ["ZoneBook"]
+
+logger = logging.getLogger(__name__)
+
+
+class ZoneBook:
+    """The zones in force in one USS (its airspace and its table ``zones``).
+
+    Parameters
+    ----------
+    uss
+        The USS; its airspace holds the zones, its database stores them.
+    """
+
+    def __init__(self, uss: Uss) -> None:
+        self._uss = uss
+        self._zones: dict[str, tuple[Zone, Blocked]] = {}
+        self._crossing: dict[str, set[str]] = {}  # zone -> operations crossing it
+        self._lock = threading.Lock()  # (one change of the zones at a time)
+
+    def restore(self) -> None:
+        """Put the stored zones into the airspace (at start-up, before any request).
+
+        Raises
+        ------
+        ServiceStateError
+            A stored zone is not valid any more.
+        """
+        from skylanes.errors import ServiceStateError
+
+        with self._uss.session() as s:
+            rows = list(s.scalars(select(ZoneRow).order_by(ZoneRow.created_at, ZoneRow.id)))
+        air = self._uss.airspace
+        for row in rows:
+            try:
+                (zone,) = parse_zones(row.feature)
+            except (InvalidZoneError, ValueError) as exc:
+                msg = f"stored zone {row.id!r} cannot be read again: {exc}"
+                raise ServiceStateError(msg) from exc
+            blocked = blocked_resources(self._uss.unit, zone)
+            air.add_zone(blocked, start=zone.start, end=zone.end)
+            self._zones[zone.id] = (zone, blocked)
+            self._crossing[zone.id] = set(air.operations_in_zone(zone.id))
+        if rows:
+            logger.info("%d zones back in the airspace", len(rows))
+
+    # -- reads ---------------------------------------------------------------------------
+    def affecting(self, operation_id: str) -> list[str]:
+        """Ids of the zones in force that ``operation_id`` crosses."""
+        return sorted(z for z, ops in self._crossing.items() if operation_id in ops)
+
+    def all(self) -> list[dict[str, Any]]:
+        """Every zone in force, as :meth:`get` gives it, in the order posted."""
+        return [self._public(z) for z in list(self._zones)]
+
+    def get(self, zone_id: str) -> dict[str, Any]:
+        """What zone ``zone_id`` is and blocks (``UnknownZoneError`` if not in force)."""
+        if zone_id not in self._zones:
+            msg = f"no zone {zone_id!r}"
+            raise UnknownZoneError(msg)
+        return self._public(zone_id)
+
+    def _public(self, zone_id: str) -> dict[str, Any]:
+        zone, blocked = self._zones[zone_id]
+        uss = self._uss
+        return {
+            "id": zone.id,
+            "reason": zone.reason,
+            "start": None if zone.start is None else uss.stamp(zone.start),
+            "end": None if zone.end is None else uss.stamp(zone.end),
+            "lower_m": zone.lower_m if math.isfinite(zone.lower_m) else None,
+            "upper_m": zone.upper_m if math.isfinite(zone.upper_m) else None,
+            "blocked_edges": int(blocked.edges.size),
+            "blocked_hover_points": int(blocked.vertices.size),
+            "crossing_operations": len(self._crossing.get(zone_id, ())),
+            "feature": zone.to_geojson(),
+        }
+
+    # -- changes -------------------------------------------------------------------------
+    def add(self, actor: Actor, doc: object) -> list[dict[str, Any]]:
+        """Put the zones of a GeoJSON Feature or FeatureCollection in force, all or none.
+
+        Times are steps or ISO 8601 instants (read with the service's epoch and step).
+
+        Raises
+        ------
+        InvalidZoneError
+            A bad document or zone, an id already in force, or a window already over
+            (nothing changes).
+        StorageError
+            The zones could not be stored (nothing changes).
+        """
+        uss = self._uss
+        if not (isinstance(doc, dict) and doc.get("type") in ("Feature", "FeatureCollection")):
+            msg = "a zone must be posted as a GeoJSON Feature or FeatureCollection"
+            raise InvalidZoneError(msg)
+        zones = parse_zones(doc, epoch=uss.epoch, step_s=uss.settings.step_seconds)
+        if not zones:
+            msg = "the document holds no zone"
+            raise InvalidZoneError(msg)
+        placed = [(z, blocked_resources(uss.unit, z)) for z in zones]
+        with self._lock, uss._alone() as now:
+            for z in zones:
+                if z.id in self._zones:
+                    msg = f"zone {z.id!r} is already in force; delete it first"
+                    raise InvalidZoneError(msg)
+                if z.end is not None and z.end <= now:
+                    msg = f"zone {z.id!r} ends at step {z.end}, which is past (now {now})"
+                    raise InvalidZoneError(msg)
+            air = uss.airspace
+            added: list[str] = []
+            try:
+                for z, b in placed:
+                    air.add_zone(b, start=z.start, end=z.end)
+                    added.append(z.id)
+                self._store(actor, zones)
+            except BaseException:
+                for zid in added:
+                    air.remove_zone(zid)
+                raise
+            for z, b in placed:
+                self._zones[z.id] = (z, b)
+                self._crossing[z.id] = set(air.operations_in_zone(z.id))
+        logger.info("zones in force: %s", ", ".join(z.id for z in zones))
+        return [self._public(z.id) for z in zones]
+
+    def _store(self, actor: Actor, zones: list[Zone]) -> None:
+        try:
+            with self._uss.session() as s:
+                for z in zones:
+                    s.add(ZoneRow(id=z.id, feature=z.to_geojson(), created_by=actor.id))
+                s.commit()
+        except SQLAlchemyError as exc:
+            msg = f"the zones could not be stored: {exc.__class__.__name__}"
+            raise StorageError(msg) from exc
+
+    def remove(self, zone_id: str) -> None:
+        """Lift zone ``zone_id``: its resources are free again, and it is deleted.
+
+        Raises
+        ------
+        UnknownZoneError
+            No such zone in force.
+        StorageError
+            The deletion could not be stored (the zone stays in force).
+        """
+        uss = self._uss
+        with self._lock, uss._alone():
+            if zone_id not in self._zones:
+                msg = f"no zone {zone_id!r}"
+                raise UnknownZoneError(msg)
+            try:
+                with uss.session() as s:
+                    row = s.get(ZoneRow, zone_id)
+                    if row is not None:
+                        s.delete(row)
+                    s.commit()
+            except SQLAlchemyError as exc:
+                msg = f"the zone's deletion could not be stored: {exc.__class__.__name__}"
+                raise StorageError(msg) from exc
+            uss.airspace.remove_zone(zone_id)
+            del self._zones[zone_id]
+            self._crossing.pop(zone_id, None)
+        logger.info("zone %s lifted", zone_id)
