@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
@@ -22,12 +22,36 @@ from skylanes.service.db import ZoneRow
 from skylanes.zones import blocked_resources, parse_zones
 
 if TYPE_CHECKING:
-    from skylanes.service.core import Actor, Uss
+    import contextlib
+    import datetime as dt
+
+    from sqlalchemy.orm import Session
+
+    from skylanes.airspace import CompiledAirspace
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.service.settings import ServiceSettings
     from skylanes.zones import Blocked, Zone
 
 __all__ = ["ZoneBook"]
 
 logger = logging.getLogger(__name__)
+
+
+class _Uss(Protocol):
+    """What the zone book needs of :class:`skylanes.service.core.Uss`."""
+
+    unit: UnitGraph
+    epoch: dt.datetime
+    settings: ServiceSettings
+
+    @property
+    def airspace(self) -> CompiledAirspace: ...
+
+    def session(self) -> Session: ...
+
+    def stamp(self, step: int) -> dict[str, Any]: ...
+
+    def _alone(self) -> contextlib.AbstractContextManager[int]: ...
 
 
 class ZoneBook:
@@ -39,7 +63,7 @@ class ZoneBook:
         The USS; its airspace holds the zones, its database stores them.
     """
 
-    def __init__(self, uss: Uss) -> None:
+    def __init__(self, uss: _Uss) -> None:
         self._uss = uss
         self._zones: dict[str, tuple[Zone, Blocked]] = {}
         self._crossing: dict[str, set[str]] = {}  # zone -> operations crossing it
@@ -104,7 +128,7 @@ class ZoneBook:
         }
 
     # -- changes -------------------------------------------------------------------------
-    def add(self, actor: Actor, doc: object) -> list[dict[str, Any]]:
+    def add(self, actor_id: int, doc: object) -> list[dict[str, Any]]:
         """Put the zones of a GeoJSON Feature or FeatureCollection in force, all or none.
 
         Times are steps or ISO 8601 instants (read with the service's epoch and step).
@@ -140,7 +164,7 @@ class ZoneBook:
                 for z, b in placed:
                     air.add_zone(b, start=z.start, end=z.end)
                     added.append(z.id)
-                self._store(actor, zones)
+                self._store(actor_id, zones)
             except BaseException:
                 for zid in added:
                     air.remove_zone(zid)
@@ -151,11 +175,11 @@ class ZoneBook:
         logger.info("zones in force: %s", ", ".join(z.id for z in zones))
         return [self._public(z.id) for z in zones]
 
-    def _store(self, actor: Actor, zones: list[Zone]) -> None:
+    def _store(self, actor_id: int, zones: list[Zone]) -> None:
         try:
             with self._uss.session() as s:
                 for z in zones:
-                    s.add(ZoneRow(id=z.id, feature=z.to_geojson(), created_by=actor.id))
+                    s.add(ZoneRow(id=z.id, feature=z.to_geojson(), created_by=actor_id))
                 s.commit()
         except SQLAlchemyError as exc:
             msg = f"the zones could not be stored: {exc.__class__.__name__}"

@@ -63,7 +63,7 @@ _ZONE_DOC = Body(
 )
 def post_zones(uss: UssDep, actor: AuthorityDep, doc: Annotated[dict[str, Any], _ZONE_DOC]) -> Any:  # noqa: ANN401
     """Block what the zones cover over their windows, from now on; all or none."""
-    return {"zones": uss.zones.add(actor, doc)}
+    return {"zones": uss.zones.add(actor.id, doc)}
 
 
 @router.get("", response_model=ZoneList, summary="The zones in force")
