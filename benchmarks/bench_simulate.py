@@ -1,10 +1,10 @@
 """Benchmark: the full paper load on the shared Miami map, the whole command timed.
 
 Runs ``skylanes simulate`` (map read from the OSM file, stream drawn, simulated, every
-schedule verified, files written) in a child process, as a user would, and prints its wall
-time and peak resident memory with the run's own summary. Defaults are the paper's full
-load: 4,000 s at 5 requests/s, 5 groups of 4, hover ``reserved``, paper semantics,
-seed 0 (19,905 requests), the fast planner. Figures: ``docs/performance.md``.
+schedule verified, files written) in a child process, as a user would, and prints its
+wall time, CPU time and peak resident memory with the run's own summary. Defaults are the
+paper's full load: 4,000 s at 5 requests/s, 5 groups of 4, hover ``reserved``, paper
+semantics, seed 0 (19,905 requests), the fast planner. Figures: ``docs/performance.md``.
 
 Run: ``.venv/bin/python benchmarks/bench_simulate.py [--workers 2] [--repeat 3]``; prints
 one JSON object (each run and the median wall time).
@@ -66,6 +66,7 @@ def run_once(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     summary = json.loads((out.parent / f"{out.name}.json").read_text())
     return {
         "wall_seconds": round(wall, 2),
+        "cpu_seconds": round(usage.ru_utime + usage.ru_stime, 2),
         "peak_rss_mb": round(usage.ru_maxrss / 1024),  # Linux: kilobytes
         "simulation_loop_seconds": summary["wall_seconds"],
         "requests": summary["requests"],
