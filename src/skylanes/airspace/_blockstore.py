@@ -783,13 +783,17 @@ def apply(
     resources: IntArray,
     delta: int,
     now: int,
-) -> None:  # pragma: no cover - compiled
+    room_made: int,
+) -> bool:  # pragma: no cover - compiled
     """Add ``delta`` (+1 allocate, -1 release) to the block counts of a trajectory.
 
     Using ``resources[k]`` at ``times[k]`` blocks every resource conflicting with it at that
     step. A hold of :data:`RUN_MIN` steps or more (:func:`group_end`) goes into each list
     as one run (:func:`add_range`), other steps one by one (:func:`_add_step`). The caller
-    guarantees room at the top of the pool (see :func:`demand`).
+    guarantees room at the top of the pool (see :func:`demand`), for an allocation always;
+    a release takes none unless it cuts a run: unless ``room_made`` (1), a release that meets
+    a list holding runs changes nothing and returns ``False`` (the caller makes the room
+    and calls again). Returns ``True`` once the change is made.
     """
     # (views without reference counts: see skylanes._numba.borrowed)
     base, head, size, cap = borrowed(base), borrowed(head), borrowed(size), borrowed(cap)
@@ -798,6 +802,12 @@ def apply(
     conf_ptr, conf_idx = borrowed(conf_ptr), borrowed(conf_idx)
     times, resources = borrowed(times), borrowed(resources)
     n = resources.shape[0]
+    if delta < 0 and room_made == 0:  # (a release cuts nothing in lists without runs)
+        for k in range(n):
+            r = resources[k]
+            for j in range(conf_ptr[r], conf_ptr[r + 1]):
+                if steps[conf_idx[j]] > size[conf_idx[j]]:
+                    return False
     k = 0
     while k < n:
         r = resources[k]
@@ -840,6 +850,7 @@ def apply(
                         now,
                     )
         k = m + 1
+    return True
 
 
 @jit
@@ -1339,6 +1350,9 @@ class BlockStore:
         if times.size and not (int(times.min()) > -STEP_LIMIT and int(times.max()) < STEP_LIMIT):
             msg = f"steps must lie within +-{STEP_LIMIT - 1:,} here (68 years of 1 s steps)"
             raise InvalidRequestError(msg)
+        args = (conf_ptr, conf_idx, times, resources, delta, self.now)
+        if delta < 0 and apply(*self._lists(), *args, 0):  # (no runs met: no room needed)
+            return
         self._ensure_room(self.demand(conf_ptr, conf_idx, times, resources, delta))
         if delta > 0:
             merge = getattr(self, "merge", None)
@@ -1347,7 +1361,7 @@ class BlockStore:
             if merge:
                 allocate_merged(*self._lists(), conf_ptr, conf_idx, times, resources, self.now)
                 return
-        apply(*self._lists(), conf_ptr, conf_idx, times, resources, delta, self.now)
+        apply(*self._lists(), *args, 1)
 
     def _lists(
         self,
