@@ -1,11 +1,14 @@
 """Benchmark: what a long hover costs the compiled airspace, and the common case beside it.
 
-Two parts, each in this process after a warm-up (numba's compile time is not counted):
+Two parts, each in this process after a warm-up (numba's compile time is not counted),
+timed in CPU time of this process (``time.process_time``: a busy machine slows the wall
+clock, not this):
 
 * ``hover``: one operation that flies one unit edge, hovers ``--hover-steps`` steps at a
   vertex of the map and flies on, allocated and released ``--repeat`` times into an empty
   airspace; the pool slots it takes (each slot is a step and a count, 8 bytes), the
-  ``(resource, step)`` pairs it blocks, and the median allocation and release times.
+  ``(resource, step)`` pairs it blocks, and the median allocation and release times (a
+  release of what was just allocated, at the same ``now``).
 * ``flights``: ``--flights`` short random walks (a resource a step, a hover now and then)
   allocated one after the other where they fit, as a planner's verdicts would be, then
   every resource's count read at every step of the horizon, then all released; the
@@ -58,12 +61,12 @@ def bench_hover(unit: UnitGraph, steps: int, repeat: int) -> dict[str, float]:
     tr = hover_trajectory(unit, 0, steps)
     alloc, release = [], []
     for k in range(repeat + 1):  # (the first is the warm-up)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         air.allocate("h", tr)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         slots, pairs = air.store.pool_used(), air.store.entries()
         air.release("h")
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         if k:
             alloc.append(t1 - t0)
             release.append(t2 - t1)
@@ -89,17 +92,17 @@ def bench_flights(unit: UnitGraph, n: int, repeat: int, seed: int) -> dict[str, 
     admitted = 0
     for k in range(repeat + 1):
         air = CompiledAirspace(unit)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         ops = [f"o{i}" for i, tr in enumerate(flights) if air.try_allocate(f"o{i}", tr)]
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         total = 0
         for r in range(0, unit.n_resources, 7):
             for t in range(0, horizon, 3):
                 total += air.block_count(r, t)
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         for op in ops:
             air.release(op)
-        t3 = time.perf_counter()
+        t3 = time.process_time()
         admitted = len(ops)
         if k:
             alloc.append(t1 - t0)
