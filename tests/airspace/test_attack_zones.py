@@ -321,15 +321,6 @@ def _cut_zone(n_cuts: int) -> CompiledAirspace:
     return air
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "the overlay reserves growth_bound(after) - growth_bound(before) per decision, "
-        "which does not add up to a bound when a list's held steps (a hover's run) or "
-        "its zoned slot bound already exceed its block: a step cutting a run then "
-        "reserves 4 slots while the allocation may take a whole new block"
-    ),
-)
 @pytest.mark.parametrize("kind", ["zone", "hover"])
 def test_a_decision_reserves_the_room_its_own_application_may_take(kind):
     """One step of a flight decided next to a zone's run (list 0: 15 slots in a block
@@ -346,10 +337,6 @@ def test_a_decision_reserves_the_room_its_own_application_may_take(kind):
     _apply_within_room(air, decider, air.store.pool_used())
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="as above: the service's room check lets through a decision it cannot apply",
-)
 def test_the_overlay_never_decides_what_it_cannot_apply(monkeypatch):
     """End to end through the service's overlay, with a pool that cannot grow past what
     the decision reserved: deciding passes, so applying must too."""

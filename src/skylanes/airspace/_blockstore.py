@@ -446,9 +446,14 @@ def growth_bound(steps: IntArray, cap: IntArray, lists: IntArray, added: IntArra
     ``max(4, 2 need)``; so fewer than ``4 need + 8``. Each allocation's own estimate
     (:func:`demand`) is at most twice this bound of the steps to come, so the pool has
     room for all of them if it has ``2 * growth_bound`` free slots.
+
+    A list that gains no step takes no room, even when the steps it holds already exceed
+    its block (a long hover's run, a zone's): so the bound of ``added`` is the sum of
+    the differences ``growth_bound(after) - growth_bound(before)`` over the allocations
+    that make it up, as the service counts a batch decision by decision.
     """
     need = steps[lists] + added
-    grows = need > cap[lists]
+    grows = (need > cap[lists]) & (added > 0)
     return int((4 * need[grows] + 8).sum())
 
 
