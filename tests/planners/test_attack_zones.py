@@ -252,14 +252,6 @@ def _hover_only(v: int) -> Blocked:
     return Blocked("h", np.array([], np.int64), np.array([v]), GRID.n_edges)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "closed_group treats a vertex whose hover point is in a zone as unreachable, "
-        "which holds for zones placed by blocked_resources but not for a Blocked that "
-        "add_zone accepts with the hover point alone: a drone lands there by an edge"
-    ),
-)
 @pytest.mark.parametrize("name", ["fast", "reference", "baseline"])
 def test_a_hover_point_alone_in_a_zone_does_not_close_the_group(name):
     cls = CompiledAirspace if name == "fast" else Airspace

@@ -46,24 +46,30 @@ def closed_group(airspace: Airspace, request: GroupRequest) -> Rejection | None:
 
     A group is closed when each of its vertices lies in a zone (its hover point is one
     of the zone's resources) that is active at every step of the group's window
-    (:func:`group_window`): every unit edge that reaches or leaves the vertex meets the
-    zone too, so no trajectory can visit it.
+    (:func:`group_window`), and so does every unit edge that reaches or leaves the
+    vertex (a zone placed by :func:`~skylanes.zones.blocked_resources` blocks them all
+    together; a hand-made :class:`~skylanes.zones.Blocked` may not), so no trajectory
+    can visit it.
     """
     zones = airspace.zones
     if not zones:
         return None
     by_id = {z.zone_id: z for z in zones}
-    n_edges = airspace.unit.n_edges
+    unit = airspace.unit
+    n_edges = unit.n_edges
     for g, group in enumerate(request.groups):
         first, last = group_window(request, g)
+        stop = _FOREVER if last is None else last
+
+        def covering(r: int, first: int = first, stop: int = stop) -> list[str]:
+            return [zid for zid in airspace.zones_on(r) if by_id[zid].covers(first, stop)]
+
         closing: list[str] = []
         for v in dict.fromkeys(group):
-            ids = [
-                zid
-                for zid in airspace.zones_on(n_edges + v)
-                if by_id[zid].covers(first, _FOREVER if last is None else last)
-            ]
-            if not ids:
+            ids = covering(n_edges + v)
+            out = unit.out_edge[unit.out_ptr[v] : unit.out_ptr[v + 1]].tolist()
+            # (the edges into v are the reverses of those out of it: e ^ 1)
+            if not ids or not all(covering(e) and covering(e ^ 1) for e in out):
                 break
             closing += [z for z in ids if z not in closing]
         else:
