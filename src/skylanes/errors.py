@@ -66,6 +66,7 @@ __all__ = [
     "TransitionError",
     "UnknownOperationError",
     "UnknownOperatorError",
+    "UnknownZoneError",
     "WorkBudgetError",
     "ZoneFileError",
 ]
@@ -194,6 +195,13 @@ class UnknownOperationError(NotFoundError, KeyError):
 
 class UnknownOperatorError(NotFoundError):
     """No operator has this name."""
+
+
+class UnknownZoneError(NotFoundError, KeyError):
+    """No zone with this id is in the airspace (or the service)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""  # (KeyError would quote it)
 
 
 # -- refusals by the rules -------------------------------------------------------------

@@ -17,6 +17,7 @@ import numpy as np
 
 from skylanes.airspace._bitmap import Bitmap
 from skylanes.airspace._blockstore import (
+    STEP_LIMIT,
     BlockStore,
     Pool,
     first_blocked,
@@ -30,6 +31,7 @@ from skylanes.errors import InvalidRequestError
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator
 
+    from skylanes.airspace._zones import ZoneHold
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
 
@@ -191,10 +193,11 @@ class CompiledAirspace(Airspace):
     def block_lists(self) -> tuple[IntArray, IntArray, Pool, Pool]:
         """``(head, size, pool_t, pool_c)``: the block lists, for compiled readers.
 
-        Each resource ``r`` has ``size[r]`` entries from ``head[r]`` in the pools: the
-        steps ``pool_t`` at which it is blocked, sorted, with their counts ``pool_c``
-        (:mod:`skylanes.airspace._blockstore`). Read-only for the caller, and valid until
-        the next change of the airspace.
+        Each resource ``r`` has ``size[r]`` slots from ``head[r]`` in the pools: the
+        steps ``pool_t`` at which it is blocked, sorted, with their counts ``pool_c``, a
+        run of steps in three slots (:mod:`skylanes.airspace._blockstore`: read them
+        through its lookups). Read-only for the caller, and valid until the next change
+        of the airspace.
         """
         st = self.store
         return st.head, st.size, st.pool_t, st.pool_c
@@ -212,11 +215,14 @@ class CompiledAirspace(Airspace):
         return lists
 
     def list_lengths(self, lists: IntArray) -> IntArray:
-        """How many entries each block list of ``lists`` holds."""
-        return self.store.size[lists].copy()
+        """How many steps each block list of ``lists`` holds (a run counts every step).
+
+        What :meth:`growth_bound` takes: a list never holds more slots than steps.
+        """
+        return self.store.steps[lists].copy()
 
     def growth_bound(self, lists: IntArray, added: IntArray) -> int:
-        """Upper bound of the pool room for ``added[i]`` more entries in each list ``lists[i]``.
+        """Upper bound of the pool room for ``added[i]`` more steps in each list ``lists[i]``.
 
         In any number of allocations, in any order: a caller can keep room for
         allocations it will make later (see :func:`skylanes.airspace._blockstore.growth_bound`).
@@ -349,6 +355,15 @@ class CompiledAirspace(Airspace):
             except BaseException:
                 self._bitmap = None
                 raise
+
+    def _add_zone_blocks(self, hold: ZoneHold, delta: int) -> None:
+        """A zone is one run in each of its resources' own lists (no conflict set)."""
+        first, end = hold.window_from(self._now)
+        last = STEP_LIMIT - 2 if end is None else min(end, STEP_LIMIT - 1) - 1
+        rows = hold.resources
+        self.store.add_ranges(rows, first, last, delta)
+        if self._bitmap is not None and first <= last and rows.size:
+            self._bitmap.add_ranges(self.store, rows, max(first, self._now), last, delta)
 
     def _drop_blocks_before(self, now: int) -> None:
         self.store.advance(now)

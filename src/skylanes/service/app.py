@@ -41,6 +41,7 @@ from skylanes.service.routers import (
     health,
     operations,
     operators,
+    zones,
 )
 from skylanes.service.settings import ServiceSettings
 
@@ -194,7 +195,7 @@ def create_app(
         redoc_url=None,
     )
     app.state.uss = uss
-    for r in (operations, deliveries, airspace, graph, operators, audit, health):
+    for r in (operations, deliveries, airspace, graph, operators, zones, audit, health):
         app.include_router(r.router)
     app.add_middleware(
         BodyGate,

@@ -39,6 +39,7 @@ from skylanes.service._slots import PlannerSlots, Ticket
 from skylanes.service._startup import check_meta, rebuild, warm_up
 from skylanes.service._time import StepClock, utcnow
 from skylanes.service._writer import WriterLock
+from skylanes.service._zones import ZoneBook
 from skylanes.service.metrics import ServiceMetrics
 from skylanes.trajectory import Trajectory
 
@@ -139,6 +140,7 @@ class UssRejection:
     reason: str
     message: str
     conflict: dict[str, Any] | None = None
+    zone: str | None = None
 
 
 @dataclass
@@ -219,6 +221,9 @@ class Uss:
                 with sessions() as s:
                     self.quotas.load(crud.live_owners(s, now=air.now))
             self._overlay = Overlay(air, self.now_step, self.metrics)
+            self.zones = ZoneBook(self)
+            """The zones in force (stored, in the airspace after the operations)."""
+            self.zones.restore()
             with self._phase("warm_up"):
                 self.warm_up()
         except BaseException:
@@ -571,6 +576,8 @@ class Uss:
 
     def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection:
         conflict = None
+        if answer.zone is not None:  # (a zone is held by no operation: nobody to name)
+            return UssRejection(kind, str(answer.reason.value), answer.message, None, answer.zone)
         if answer.conflict is not None:
             c = answer.conflict
             owner = self._pending.get(c.holder)

@@ -13,6 +13,7 @@ from skylanes.service.security import parse_key, verify_secret
 
 __all__ = [
     "AdminDep",
+    "AuthorityDep",
     "CallerDep",
     "OptionalCallerDep",
     "UssDep",
@@ -120,6 +121,16 @@ def admin(actor: CallerDep) -> Actor:
 AdminDep = Annotated[Actor, Depends(admin)]
 
 
+def authority(actor: CallerDep) -> Actor:
+    """The caller, who must be an authority or an admin (403 otherwise)."""
+    if actor.role not in ("authority", "admin"):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this needs the authority or admin role")
+    return actor
+
+
+AuthorityDep = Annotated[Actor, Depends(authority)]
+
+
 def utc(when: dt.datetime) -> dt.datetime:
     """``when`` as an aware UTC instant (SQLite hands stored instants back naive)."""
     return when.replace(tzinfo=dt.UTC) if when.tzinfo is None else when.astimezone(dt.UTC)
@@ -203,4 +214,5 @@ def public_operation(
         ],
         "delivery_case": row.delivery_case,
         "created_at": utc(row.created_at),
+        "affected_by": uss.zones.affecting(row.id),
     }

@@ -230,6 +230,10 @@ class _Operation(BaseModel):
     visits: list[VisitPublic]
     delivery_case: int | None = None
     created_at: dt.datetime
+    affected_by: list[str] = Field(
+        default_factory=list,
+        description="ids of the zones in force that this operation crosses (approved before)",
+    )
 
 
 class EventPublic(BaseModel):
@@ -313,6 +317,7 @@ class RejectionPublic(BaseModel):
     reason: str
     kind: str
     conflict: ConflictPublic | None = None
+    zone: str | None = Field(None, description="the zone behind a rejection with reason zone")
 
 
 class StateIn(_In):
