@@ -1576,8 +1576,11 @@ class BlockStore:
         plan = _load_plan(self.n, conf_ptr, conf_idx, times, resources)
         try:
             self._ensure_room(int(plan[4]))
-            top, bad = load(*self._lists()[:6], *plan[:4])
+            top, bad = load(
+                self.base, self.head, self.size, self.cap, self.pool_t, self.pool_c, *plan[:4]
+            )
             self.top[0] = top
+            self.steps[:] = self.size  # (one entry a step: no runs)
         except BaseException:
             self.clear()
             raise

@@ -17,6 +17,7 @@ import numpy as np
 
 from skylanes.airspace._bitmap import Bitmap
 from skylanes.airspace._blockstore import (
+    RUN_MIN,
     STEP_LIMIT,
     BlockStore,
     Pool,
@@ -148,8 +149,8 @@ class CompiledAirspace(Airspace):
             ground,
             self.hover == "reserved",
         )
-        if (res < 0).any():
-            return False
+        if (res < 0).any() or _has_hold(times, res):
+            return False  # (a hold is stored as runs, which the bulk load does not write)
         try:
             bad = self.store.load(unit.conflict_ptr, unit.conflict_idx, times, res)
         except InvalidRequestError:  # a step out of the store's range
@@ -374,3 +375,18 @@ class CompiledAirspace(Airspace):
         assert isinstance(other, CompiledAirspace)
         other.store = self.store.copy()
         other._residual = dict(self._residual)
+
+
+def _has_hold(times: IntArray, res: IntArray) -> bool:
+    """Whether one resource is used :data:`RUN_MIN` steps in a row somewhere in the uses.
+
+    >>> t = np.array([5, 6, 7, 8, 9]); r = np.array([3, 3, 3, 3, 4])
+    >>> _has_hold(t, r), _has_hold(t, np.array([3, 3, 3, 4, 4]))
+    (True, False)
+    """
+    if times.size < RUN_MIN:
+        return False
+    same = (res[1:] == res[:-1]) & (times[1:] == times[:-1] + 1)
+    # a hold of RUN_MIN steps is RUN_MIN - 1 'same' links in a row
+    window = np.lib.stride_tricks.sliding_window_view(same, RUN_MIN - 1)
+    return bool(window.all(axis=1).any())

@@ -278,6 +278,16 @@ def _require_compiled(airspace: object) -> None:
         raise InvalidRequestError(msg)
 
 
+def _check_options(semantics: object, clocks: object) -> None:
+    """Refuse an unknown ``semantics`` or ``clocks`` (:class:`InvalidRequestError`)."""
+    if semantics not in ("paper", "skylanes"):
+        msg = f"semantics must be 'paper' or 'skylanes', got {semantics!r}"
+        raise InvalidRequestError(msg)
+    if clocks not in CLOCKS:
+        msg = f"clocks must be one of {', '.join(map(repr, CLOCKS))}, got {clocks!r}"
+        raise InvalidRequestError(msg)
+
+
 def fast_plan(
     airspace: CompiledAirspace,
     request: GroupRequest,
@@ -354,12 +364,7 @@ def fast_plan(
     ['a']
     """
     _require_compiled(airspace)
-    if semantics not in ("paper", "skylanes"):
-        msg = f"semantics must be 'paper' or 'skylanes', got {semantics!r}"
-        raise InvalidRequestError(msg)
-    if clocks not in CLOCKS:
-        msg = f"clocks must be one of {', '.join(map(repr, CLOCKS))}, got {clocks!r}"
-        raise InvalidRequestError(msg)
+    _check_options(semantics, clocks)
     pareto = clocks == "pareto"  # Pareto labels from the start
     exact = clocks != "greedy"  # a greedy answer is proven exact, or searched again
     unit = airspace.unit
