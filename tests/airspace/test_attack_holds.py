@@ -77,9 +77,11 @@ class Oracle:
         return out
 
     def fits(self, pairs: list[tuple[int, int]]) -> bool:
+        asked = {t for t, _ in pairs}
         use: dict[int, set[int]] = {}
         for t, r in self.pairs():
-            use.setdefault(t, set()).add(r)
+            if t in asked:
+                use.setdefault(t, set()).add(r)
         for t, r in pairs:
             if t < self.now:
                 return False
@@ -144,7 +146,9 @@ def _sweep(head, size, pool_t, pool_c, bits, meta, lo, width, out):  # pragma: n
             out[4, r, k] = w
             out[5, r, k] = i
             if meta.shape[0] > 0:
-                out[6, r, k] = 1 if bm.q_blocked(bits, meta, head, size, pool_t, pool_c, r, t) else 0
+                out[6, r, k] = (
+                    1 if bm.q_blocked(bits, meta, head, size, pool_t, pool_c, r, t) else 0
+                )
                 out[7, r, k] = bm.q_next_blocked(bits, meta, head, size, pool_t, r, t)
                 out[8, r, k] = bm.q_next_free(bits, meta, head, size, pool_t, r, t)
                 out[9, r, k] = bm.q_prev_blocked(bits, meta, head, size, pool_t, r, t)
@@ -153,8 +157,17 @@ def _sweep(head, size, pool_t, pool_c, bits, meta, lo, width, out):  # pragma: n
                 out[11, r, k] = i
 
 
-def compare(store: bs.BlockStore, bitmap: bm.Bitmap | None, counts: np.ndarray, lo: int) -> int:
-    """Assert every lookup of ``store`` (and ``bitmap``) at ``[lo, lo + width)``; checks made."""
+def compare(
+    store: bs.BlockStore,
+    bitmap: bm.Bitmap | None,
+    counts: np.ndarray,
+    lo: int,
+    answers: list[np.ndarray] | None = None,
+) -> int:
+    """Assert every lookup of ``store`` (and ``bitmap``) at ``[lo, lo + width)``; checks made.
+
+    ``answers``, if given, receives the array of every answer.
+    """
     want = expected(counts, lo)
     n, width = counts.shape
     out = np.zeros((12, n, width), dtype=np.int64)
@@ -164,6 +177,8 @@ def compare(store: bs.BlockStore, bitmap: bm.Bitmap | None, counts: np.ndarray, 
         bits, meta = bitmap.bits, bitmap.meta
     _sweep(store.head, store.size, store.pool_t, store.pool_c, bits, meta, lo, width, out)
     known = want["known_before"]
+    if answers is not None:
+        answers.append(out)
 
     def same(got: np.ndarray, exp: np.ndarray, what: str, mask: np.ndarray | None = None) -> None:
         bad = got != exp if mask is None else (got != exp) & mask
@@ -318,7 +333,14 @@ def raw_change(rng: np.random.Generator, n: int, t0: int, longest: int) -> list[
     return pairs
 
 
-def run_store(seed: int, merge: bool | None, longest: int, n_ops: int, window: int) -> int:
+def run_store(
+    seed: int,
+    merge: bool | None,
+    longest: int,
+    n_ops: int,
+    window: int,
+    answers: list[np.ndarray] | None = None,
+) -> int:
     """Raw changes on a block store and its bitmap (counts above one on one resource too)."""
     rng = np.random.default_rng(seed)
     n = UNIT.n_resources
@@ -376,9 +398,11 @@ def run_store(seed: int, merge: bool | None, longest: int, n_ops: int, window: i
     ends = [t for t, _ in oracle.pairs()]
     hi = max([now + 70, *[t + 70 for t in ends]])
     counts = oracle.counts(now, hi)
-    checks += compare(store, bitmap, counts, now)
+    checks += compare(store, bitmap, counts, now, answers)
     if bitmap is None:
-        checks += compare(store, bm.Bitmap.build(store, min_steps=window), counts, now)
+        checks += compare(store, bm.Bitmap.build(store, min_steps=window), counts, now, answers)
+    if answers is not None:
+        answers.append(np.array([p for r in range(n) for p in store.pieces(r)]).reshape(-1))
     assert store.entries() == int((counts > 0).sum())
     return checks
 
@@ -440,3 +464,110 @@ def run_planner(seed: int, semantics: str, longest: int, n_requests: int) -> tup
             approved[f"p{k}"] = plan.trajectory
             oracle.held[f"p{k}"] = pairs
     return separated(UNIT, oracle.held), approved
+
+
+# -- the tests ---------------------------------------------------------------------------
+@settings(max_examples=examples(25, 3), deadline=None)
+@given(
+    st.integers(0, 2**32 - 1),
+    st.sampled_from([None, True, False]),
+    st.sampled_from([(64, 128), (64, 1 << 20), (4096, 8192)]),
+)
+@pytest.mark.nojit
+def test_raw_holds_answer_every_lookup_as_the_model(seed, merge, window):
+    """Holds of up to 3,000 steps (often at a word's end), the same hold twice (counts of
+    two on one resource), flights, releases from any step, the present moving by words,
+    compaction, pools of 8 entries and up: every lookup of the lists and of the bitmap
+    (windows of one word to many, hovers across their end) at every step from ``now``."""
+    start, most = window
+    longest = 300 if JIT_DISABLED else 3000
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(bm, "MAX_STEPS", most)
+        assert run_store(seed, merge, longest, 12 if JIT_DISABLED else 40, start) > 0
+
+
+@settings(max_examples=examples(12, 2), deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([None, True, False]))
+@pytest.mark.nojit
+def test_airspace_with_hostile_hovers_answers_as_the_model(seed, merge):
+    """Approvals (against the model's own availability), releases with ``since`` before,
+    inside and after a hover, ``advance``, ``compact``, ``clear``, a bitmap made at any
+    point and tiny pools: every lookup at every step, the room each change took within
+    its estimate, each estimate within twice the growth bound of its steps."""
+    longest = 200 if JIT_DISABLED else 10_000
+    assert run_airspace(seed, merge, longest, 10 if JIT_DISABLED else 40) > 0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_one_hover_of_50000_steps_among_others(seed):
+    """The longest hovers asked for: 50,000 steps, and others across it and its ends."""
+    rng = np.random.default_rng(seed)
+    air = CompiledAirspace(UNIT)
+    oracle = Oracle(UNIT)
+    v = HOT[seed]
+    hover = Trajectory(3, [v] * 50_001)
+    assert air.try_allocate("long", hover)
+    oracle.held["long"] = resources_of(UNIT, hover)
+    air.bitmap()
+    for k in range(60):
+        t0 = int(rng.choice([0, 1, 2, 49_990, 50_000, 50_003, int(rng.integers(0, 51_000))]))
+        tr = hostile_trajectory(UNIT, rng, t0, 300)
+        pairs = resources_of(UNIT, tr)
+        fits = oracle.fits(pairs)
+        assert air.try_allocate(f"o{k}", tr) == fits
+        if fits and pairs:
+            oracle.held[f"o{k}"] = pairs
+    assert compare(air.store, air.bitmap(), oracle.counts(0, 51_100), 0) > 0
+    since = int(rng.integers(10, 50_000))
+    air.release("long", since=since)  # the steps before since stay in use (still flying)
+    oracle.release("long", since)
+    air.advance(since - 5)
+    oracle.advance(since - 5)
+    assert compare(air.store, air.bitmap(), oracle.counts(since - 5, 51_100), since - 5) > 0
+
+
+@pytest.mark.parametrize(("seed", "semantics"), [(0, "paper"), (1, "skylanes"), (2, "skylanes")])
+def test_fast_plans_among_long_hovers_never_conflict(seed, semantics):
+    """``fast_plan(allocate=True)`` on an airspace full of hovers of up to 3,000 steps,
+    with hovering dwells of its own: no two operations use conflicting resources at one
+    step (the model, from the conflict sets), nor fail the separation check."""
+    from skylanes.schedule import schedule_table
+    from skylanes.verify import check_separation
+
+    pairs, approved = run_planner(seed, semantics, 3000, 30)
+    assert pairs > 0
+    report = check_separation(schedule_table(UNIT, approved), d=UNIT.d)
+    assert report.violations == 0, report.examples
+
+
+_DIGEST = """
+import hashlib, sys
+import numpy as np
+sys.path.insert(0, {root!r})
+from tests.airspace.test_attack_holds import run_store
+answers = []
+run_store({seed}, {merge}, 300, 25, 64, answers)
+print(hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in answers)).hexdigest())
+"""
+
+
+@pytest.mark.parametrize(("seed", "merge"), [(11, None), (12, True), (13, False)])
+def test_compiled_and_plain_kernels_give_the_same_answers(seed, merge):
+    """The same changes with ``NUMBA_DISABLE_JIT=1`` and without: every answer, and the
+    lists' pieces, bit for bit."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[2])
+    code = _DIGEST.format(root=root, seed=seed, merge=merge)
+    digests = []
+    for disabled in ("0", "1"):
+        env = {**os.environ, "NUMBA_DISABLE_JIT": disabled}
+        out = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        )
+        digests.append(out.stdout.strip())
+    assert digests[0] == digests[1]
+    assert len(digests[0]) == 64
