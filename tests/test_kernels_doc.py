@@ -71,3 +71,15 @@ def test_the_worked_example_holds(monkeypatch, capsys):
     assert goal[: fk.IVAL] == [1, 2, 4, 2, fk.CLAIM, 4, 0]  # (IVAL, NBAG: never settled)
     assert goal[fk.NQ :] == [-1, unset, BIG]
     assert table.shape[0] == 4
+
+
+def test_the_debugger_session_names_the_line_of_the_queue():
+    """The line ``grep`` prints in the doc's debugger session is the kernel's own."""
+    text = DOC.read_text(encoding="utf-8")
+    shown = re.search(r"^(\d+):(\s+lab = q_head\[slot\])$", text, re.MULTILINE)
+    stop = re.search(r"^\(Pdb\) b skylanes/planners/_fast_kernel\.py:(\d+)$", text, re.MULTILINE)
+    assert shown is not None
+    assert stop is not None
+    lines = Path(fk.__file__).read_text(encoding="utf-8").splitlines()
+    assert lines[int(shown.group(1)) - 1] == shown.group(2)
+    assert int(stop.group(1)) == int(shown.group(1)) + 1

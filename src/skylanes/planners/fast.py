@@ -126,7 +126,8 @@ def _labels(width: int) -> np.ndarray:
     return table
 
 
-def _encode(request: GroupRequest) -> dict[str, np.ndarray]:
+def _encode(request: GroupRequest) -> fk.Request:
+    """The request as the arrays the kernels read."""
     k = request.n_groups
     ptr = np.zeros(k + 1, dtype=np.int64)
     flat: list[int] = []
@@ -143,16 +144,16 @@ def _encode(request: GroupRequest) -> dict[str, np.ndarray]:
     for d in request.deadlines():
         deadline[d.group] = min(deadline[d.group], d.step)
     mfs = request.max_flights()
-    return {
-        "group_ptr": ptr,
-        "group_v": np.array(flat, dtype=np.int64),
-        "dwell_steps": dwell,
-        "dwell_ground": ground,
-        "mf_start": np.array([c.start for c in mfs], dtype=np.int64),
-        "mf_end": np.array([c.end for c in mfs], dtype=np.int64),
-        "mf_steps": np.array([c.steps for c in mfs], dtype=np.int64),
-        "deadline": deadline,
-    }
+    return fk.Request(
+        group_ptr=ptr,
+        group_v=np.array(flat, dtype=np.int64),
+        dwell_steps=dwell,
+        dwell_ground=ground,
+        mf_start=np.array([c.start for c in mfs], dtype=np.int64),
+        mf_end=np.array([c.end for c in mfs], dtype=np.int64),
+        mf_steps=np.array([c.steps for c in mfs], dtype=np.int64),
+        deadline=deadline,
+    )
 
 
 def _require_compiled(airspace: object) -> None:
@@ -253,7 +254,7 @@ def fast_plan(
         raise InvalidRequestError(msg)
     t_end = t_s + horizon
     enc = _encode(request)
-    last_deadline = int(enc["deadline"][-1])
+    last_deadline = int(enc.deadline[-1])
     t_end = min(t_end, last_deadline)
     span = t_end - t_s + 1
     # no remaining route is longer than a max_flight over the whole route: search no farther
@@ -262,24 +263,21 @@ def fast_plan(
     # a next group farther than every leg's budget is out of reach: stop the search there
     legs = [c.steps for c in request.max_flights() if c.end == c.start + 1]
     hlb, hnext = _bounds_pair(unit, enc, limit, min(span, max(legs) + 1) if legs else span)
-    width = fk.REF + max(len(enc["mf_start"]), 1)
-    status, goal, table, cuts = _search(
-        airspace, enc, semantics, t_s, t_end, hlb, hnext, width, pareto=pareto
-    )
+    bounds = fk.Bounds(hlb, hnext)
+    opts = fk.Options(t_s, t_end, semantics == "skylanes", pareto, MAX_LABELS)
+    status, goal, table, cuts = _search(airspace, enc, bounds, opts)
     if (
         exact
         and not pareto
-        and len(enc["mf_start"])
+        and len(enc.mf_start)
         and status != fk.LIMIT
         and cuts < (int(table[goal, fk.TIM]) if status == fk.FOUND else BIG)
     ):
         # a clock cut a label that might have led to an earlier arrival: be exact
-        status, goal, table, cuts = _search(
-            airspace, enc, semantics, t_s, t_end, hlb, hnext, width, pareto=True
-        )
-    if status == fk.NO_PATH and (hlb[0, enc["group_v"][: enc["group_ptr"][1]]] >= BIG).all():
+        status, goal, table, cuts = _search(airspace, enc, bounds, opts._replace(pareto=True))
+    if status == fk.NO_PATH and (hlb[0, enc.group_v[: enc.group_ptr[1]]] >= BIG).all():
         unlimited = _bounds(unit, enc, BIG)
-        if (unlimited[0, enc["group_v"][: enc["group_ptr"][1]]] < BIG).any():
+        if (unlimited[0, enc.group_v[: enc.group_ptr[1]]] < BIG).any():
             status = fk.HORIZON  # reachable in the idle graph, but not within the horizon
     if status == fk.HORIZON and t_end == last_deadline:
         status = fk.CONSTRAINT  # the search was cut by the last group's deadline
@@ -291,7 +289,7 @@ def fast_plan(
             fk.LIMIT: (RejectionReason.HORIZON, "the search reached its label limit"),
         }[int(status)]
         return Rejection(op, reason, text)
-    t0, verts, ground, rows = fk.reconstruct(table, int(goal), int(enc["dwell_steps"][0]))
+    t0, verts, ground, rows = fk.reconstruct(table, int(goal), int(enc.dwell_steps[0]))
     trajectory = Trajectory(int(t0), verts, ground=ground)
     visits = tuple(Visit(*row) for row in rows.tolist())
     if allocate:
@@ -300,84 +298,49 @@ def fast_plan(
 
 
 def _search(
-    airspace: CompiledAirspace,
-    enc: dict[str, np.ndarray],
-    semantics: Semantics,
-    t_s: int,
-    t_end: int,
-    hlb: np.ndarray,
-    hnext: np.ndarray,
-    width: int,
-    *,
-    pareto: bool,
+    airspace: CompiledAirspace, enc: fk.Request, bounds: fk.Bounds, opts: fk.Options
 ) -> tuple[int, int, np.ndarray, int]:
     """One compiled search: ``(status, goal label, label table, least cut key)``."""
     unit = airspace.unit
+    graph = fk.Graph(unit.out_ptr, unit.out_edge, unit.edge_dst, unit.n_edges, unit.n_vertices)
     head, size, pool_t, pool_c = airspace.block_lists()
     bitmap = airspace.bitmap()
-    status, goal, table, buffer, cuts = fk.search(
-        unit.out_ptr,
-        unit.out_edge,
-        unit.edge_dst,
-        unit.n_edges,
-        unit.n_vertices,
-        head,
-        size,
-        pool_t,
-        pool_c,
-        bitmap.bits,
-        bitmap.meta,
-        airspace.hover == "reserved",
-        semantics == "skylanes",
-        enc["group_ptr"],
-        enc["group_v"],
-        enc["dwell_steps"],
-        enc["dwell_ground"],
-        enc["mf_start"],
-        enc["mf_end"],
-        enc["mf_steps"],
-        enc["deadline"],
-        t_s,
-        t_end,
-        MAX_LABELS,
-        _scratch(unit, len(enc["group_ptr"]) - 1),
-        pareto,
-        hlb,
-        hnext,
-        _labels(width),
+    air = fk.Air(
+        head, size, pool_t, pool_c, bitmap.bits, bitmap.meta, airspace.hover == "reserved"
     )
+    width = fk.REF + max(len(enc.mf_start), 1)
+    scratch = fk.Scratch(_scratch(unit, len(enc.group_ptr) - 1), _labels(width))
+    status, goal, table, buffer, cuts = fk.search(graph, air, enc, bounds, opts, scratch)
     _LOCAL.labels[width] = buffer  # (grown, maybe) kept for this thread's next search
     return int(status), int(goal), table, int(cuts)
 
 
 def _bounds_pair(
-    unit: UnitGraph, enc: dict[str, np.ndarray], limit_chain: int, limit_next: int
+    unit: UnitGraph, enc: fk.Request, limit_chain: int, limit_next: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(hlb, hnext)``: the bounds to the last group and to the next one."""
     hops = hop_table_of(unit)
     if hops is not None:
         pair: tuple[np.ndarray, np.ndarray] = fk.lower_bounds_pair_from_table(
-            hops, enc["group_ptr"], enc["group_v"], enc["dwell_steps"], limit_chain, limit_next
+            hops, enc.group_ptr, enc.group_v, enc.dwell_steps, limit_chain, limit_next
         )
         return pair
     return _bounds(unit, enc, limit_chain), _bounds(unit, enc, limit_next, chain=False)
 
 
-def _bounds(
-    unit: UnitGraph, enc: dict[str, np.ndarray], limit: int, *, chain: bool = True
-) -> np.ndarray:
+def _bounds(unit: UnitGraph, enc: fk.Request, limit: int, *, chain: bool = True) -> np.ndarray:
     hops = hop_table_of(unit)
     if hops is not None:
         return fk.lower_bounds_from_table(
-            hops, enc["group_ptr"], enc["group_v"], enc["dwell_steps"], limit, chain
+            hops, enc.group_ptr, enc.group_v, enc.dwell_steps, limit, chain
         )
     return fk.lower_bounds(
         unit.out_ptr,
         unit.out_edge,
         unit.edge_dst,
-        enc["group_ptr"],
-        enc["group_v"],
-        enc["dwell_steps"],
+        enc.group_ptr,
+        enc.group_v,
+        enc.dwell_steps,
         limit,
         chain,
     )
