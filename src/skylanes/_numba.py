@@ -194,6 +194,20 @@ def jit(func: F) -> F:
     return cast("F", numba.njit(cache=True, nogil=True)(func))
 
 
+_INLINED: set[Callable[..., Any]] = set()
+"""The Python functions of the :func:`jit_inline` helpers."""
+
+
+def _into_kernel(expr: Any, caller: Any, callee: Any) -> bool:  # noqa: ANN401, ARG001
+    """Numba's inlining decision for a :func:`jit_inline` helper: inline into kernels only.
+
+    A helper called by another helper is inlined once that one is in the kernel (numba
+    looks at the inlined code again), so each helper's code is copied into the kernel
+    once per call site, and never first into a helper that is then copied in turn.
+    """
+    return caller.func_id.func not in _INLINED
+
+
 def jit_inline(func: F) -> F:
     """:func:`jit` for a small helper of other kernels, inlined into each caller.
 
@@ -202,7 +216,8 @@ def jit_inline(func: F) -> F:
     it is given, with a reference count taken and given back by atomic instructions,
     unless they are :func:`borrowed` views. The function stays callable from Python.
     """
-    return cast("F", numba.njit(cache=True, nogil=True, inline="always")(func))
+    _INLINED.add(func)
+    return cast("F", numba.njit(cache=True, nogil=True, inline=_into_kernel)(func))
 
 
 # ---------------------------------------------------------------------------------------

@@ -408,7 +408,9 @@ def _interval(air: Air, r: int, t: int) -> tuple[int, int]:  # pragma: no cover 
 @jit_inline
 def _grow(table: IntArray) -> IntArray:  # pragma: no cover - compiled
     out = np.empty((2 * table.shape[0], table.shape[1]), dtype=np.int64)
-    out[: table.shape[0]] = table
+    for i in range(table.shape[0]):  # (a loop: a slice assignment compiles its error text)
+        for c in range(table.shape[1]):
+            out[i, c] = table[i, c]
     return out
 
 
