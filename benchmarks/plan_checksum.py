@@ -5,8 +5,9 @@ semantics; the USS load, ``skylanes`` semantics; hover ``reserved``, cropped Mia
 request after another, allocating each approved plan, with the greedy clocks and the
 default mode (``certified``). Prints per stream and mode the admitted count, a SHA-256 over every
 answer (the trajectory's ``(vertex, step)`` path, or the rejection's reason) and the CPU
-and wall seconds spent planning. CPU seconds are steadier than wall time on a shared
-machine. Run it from each worktree (its own ``.venv``) and compare the lines.
+and wall seconds spent planning (the kernels are compiled or loaded before: not counted).
+CPU seconds are steadier than wall time on a shared machine. Run it from each worktree
+(its own ``.venv``) and compare the lines.
 
 Run: ``.venv/bin/python benchmarks/plan_checksum.py [--paper-duration 300] [--uss 2000]``.
 """
@@ -44,6 +45,10 @@ def main() -> None:
         "paper": (_paper_stream(unit, args.paper_duration), "paper"),
         "uss": (_uss_stream(unit, args.uss), "skylanes"),
     }
+    for stream, semantics in streams.values():  # compile (or load) the kernels first
+        for mode in MODES.values():
+            scratch = CompiledAirspace(unit, hover="reserved")
+            fast_plan(scratch, stream[0][1], semantics=semantics, **mode)  # type: ignore[arg-type]
     for name, (stream, semantics) in streams.items():
         for mode_name, mode in MODES.items():
             air = CompiledAirspace(unit, hover="reserved")

@@ -27,6 +27,7 @@ intrinsics themselves and the fallbacks cost nothing.
 from __future__ import annotations
 
 import hashlib
+import pickle
 import re
 from collections.abc import Callable
 from functools import cache
@@ -46,6 +47,7 @@ if TYPE_CHECKING:
 __all__ = [
     "JIT_DISABLED",
     "borrowed",
+    "cached",
     "jit",
     "jit_inline",
     "kernel_digest",
@@ -183,6 +185,30 @@ _STAMPED = [_StampedUserProvided, _StampedInTree, _StampedUserWide]
 if not any(cls in _cache_impl._locator_classes for cls in _STAMPED):
     # in numba's order of preference, before numba's own (which then serve other packages)
     _cache_impl._locator_classes[:0] = _STAMPED
+
+
+def cached(kernel: object) -> bool:
+    """Whether numba's cache holds ``kernel`` compiled from the current sources.
+
+    ``True`` when its cache index is there and stamped with today's sources (see
+    :class:`_KernelStamp`): its first call then loads it instead of compiling it. Always
+    ``True`` without the JIT (nothing is compiled) and ``False`` when the index cannot be
+    read (the kernel is then compiled, as numba would).
+
+    Parameters
+    ----------
+    kernel
+        A kernel of the package (made by :func:`jit`).
+    """
+    if JIT_DISABLED:
+        return True
+    cache_file = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
+    if cache_file is None:
+        return False
+    try:
+        return bool(cache_file._load_index())
+    except (OSError, EOFError, ValueError, pickle.UnpicklingError):
+        return False
 
 
 # ---------------------------------------------------------------------------------------

@@ -350,6 +350,16 @@ class _Progress:
         sys.stderr.flush()
 
 
+def _say_if_compiling(planner: str) -> None:
+    """One line on stderr when the planner's kernels are still to be compiled (first run)."""
+    if planner != "fast":
+        return
+    from skylanes.planners.warmup import compiling_message, kernels_cached
+
+    if not kernels_cached():
+        print(compiling_message(), file=sys.stderr, flush=True)
+
+
 def _load_unit(source: str, d: float | None, *, crop: bool = False) -> tuple[object, float]:
     """Load or build the unit graph of ``source``; returns it and the seconds it took."""
     from skylanes.graph import open_flight_graph
@@ -527,6 +537,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     stream = _workload(args, unit)
     logger.info("stream of %d requests in %.1f s", len(stream), time.perf_counter() - t0)
     planner = "baseline" if args.algorithm == "baseline" else args.planner
+    _say_if_compiling(planner)
     result = simulate(
         unit,
         stream,  # type: ignore[arg-type]
@@ -576,6 +587,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     out: dict[str, object] = {"map": unit.source, "requests": len(stream), "clocks": args.clocks}
     planners: dict[str, dict[str, object]] = {}
     for name in ("paper", "fast"):
+        _say_if_compiling(name)
         result = simulate(
             unit,
             stream,  # type: ignore[arg-type]
@@ -635,6 +647,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         f"{config.groups} groups of {config.group_size}, fast planner, hover {args.hover}, "
         f"{args.semantics} semantics)"
     )
+    _say_if_compiling("fast")
     result = simulate(
         unit,
         stream,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from skylanes.graph import build_unit_graph, load_map
 
@@ -195,3 +195,26 @@ def test_the_uss_caps_the_horizon(db_url: str, grid_unit):
         assert "limit of 100" in r.json()["detail"]
         body["horizon_steps"] = 100
         assert client.post("/v1/operations", json=body, headers=h).status_code == 201
+
+
+def test_the_start_up_warm_up_is_no_planning_time(db_url, grid_unit, monkeypatch):
+    from fastapi.testclient import TestClient
+
+    import skylanes.planners.warmup
+    from skylanes.service import create_app
+    from skylanes.service.settings import ServiceSettings
+
+    real, made = skylanes.planners.warmup.fast_plan, []
+
+    def plan(*args: Any, **kwargs: Any) -> Any:
+        made.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(skylanes.planners.warmup, "fast_plan", plan)
+    settings = ServiceSettings(map="grid:4x4:40", db_url=db_url, semantics="skylanes")
+    with TestClient(create_app(settings, unit=grid_unit)) as client:
+        # the kernels were called at start-up, with the settings the service plans with,
+        # and nothing of it was counted as planning
+        assert made and all(k["semantics"] == "skylanes" for k in made)
+        metrics = client.app.state.uss.metrics.render().decode()  # type: ignore[attr-defined]
+        assert "skylanes_planning_seconds_count" not in metrics

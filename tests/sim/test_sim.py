@@ -414,3 +414,53 @@ def test_the_clocks_reach_every_plan_of_the_run(monkeypatch, workers, clocks):
     assert modes and all(m == clocks for m in modes)
     assert result.settings.get("clocks", "greedy") == clocks
     assert verify_result(UNIT, result)["violations"] == 0
+
+
+class _FirstCallCompiles:
+    """A fake clock, and ``fast_plan`` whose first call in the process costs 100 s on it.
+
+    As numba's first call of the planner's kernels does, wherever that call is made.
+    """
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        import skylanes.planners.warmup
+        import skylanes.sim.runner
+        from skylanes.planners import fast
+
+        self.now = 0.0
+        self.calls = 0
+        self.real = fast.fast_plan
+        fake_time = type("FakeTime", (), {"perf_counter": staticmethod(lambda: self.now)})
+        monkeypatch.setattr(skylanes.sim.runner, "time", fake_time)
+        monkeypatch.setattr(skylanes.sim.runner, "fast_plan", self)
+        monkeypatch.setattr(skylanes.planners.warmup, "fast_plan", self)
+
+    def __call__(self, *args: object, **kwargs: object) -> object:
+        self.calls += 1
+        if self.calls == 1:
+            self.now += 100.0  # compiling
+        self.now += 0.001  # planning
+        return self.real(*args, **kwargs)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_compiling_the_kernels_is_no_planning_time(monkeypatch, workers):
+    clock = _FirstCallCompiles(monkeypatch)
+    stream = generate_requests(UNIT, WorkloadConfig(rate=1.0, duration=8.0, seed=3))
+    res = simulate(UNIT, stream, PlannerOptions(workers=workers))
+    assert clock.calls > len(stream)  # the warm-up planned first
+    plan_ms = res.records["plan_ms"].to_numpy()
+    assert plan_ms.max() < 1000.0  # a millisecond each on the fake clock, not 100 s
+    assert res.summary()["plan_seconds_total"] < 1.0
+    assert res.wall_seconds < 100.0
+
+
+def test_the_cli_says_when_it_compiles_the_kernels(monkeypatch, tmp_path, capsys):
+    import skylanes.planners.warmup
+
+    for cached in (False, True):
+        monkeypatch.setattr(skylanes.planners.warmup, "kernels_cached", lambda c=cached: c)
+        out = tmp_path / str(cached)
+        assert main(["demo", "--out", str(out), "--duration", "10"]) == 0
+        err = capsys.readouterr().err
+        assert ("compiling the planner's kernels (first run only" in err) is not cached

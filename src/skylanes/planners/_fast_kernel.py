@@ -60,9 +60,16 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from skylanes._numba import borrowed, jit, jit_inline
-from skylanes.airspace._bitmap import Bits, q_blocked, q_interval_at, q_next_blocked, q_next_free
-from skylanes.airspace._blockstore import BIG, Pool
+from skylanes._numba import borrowed, cached, jit, jit_inline
+from skylanes.airspace._bitmap import (
+    Bits,
+    fill,
+    q_blocked,
+    q_interval_at,
+    q_next_blocked,
+    q_next_free,
+)
+from skylanes.airspace._blockstore import BIG, Pool, apply
 from skylanes.graph.hops import HOP_UNREACHABLE
 
 IntArray = npt.NDArray[np.int64]
@@ -1076,3 +1083,12 @@ def reconstruct(
             nv += 1
         cur, prev_v = t, v
     return t0, verts[:pos], ground[: max(pos - 1, 0)], visits
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache holds the planner's main kernels, compiled from these sources.
+
+    The search, :func:`reconstruct`, the bounds and the airspace's kernels that planning
+    calls first (:func:`skylanes._numba.cached`).
+    """
+    return all(cached(k) for k in (search, reconstruct, lower_bounds_pair_from_table, fill, apply))

@@ -75,6 +75,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         "clocks": args.clocks,
     }
     settings = _settings({k: v for k, v in given.items() if v is not None})
+    from skylanes.planners.warmup import compiling_message, kernels_cached
+
+    if not kernels_cached():
+        print(compiling_message(), file=sys.stderr, flush=True)
     app = create_app(settings)
     from sqlalchemy.engine import make_url
 

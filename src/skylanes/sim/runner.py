@@ -3,7 +3,8 @@
 Requests are planned in arrival order. Before each, the airspace drops the steps that have
 passed (``advance`` to the request's arrival step), so it only holds traffic in flight. The
 planning time of each request is measured with a monotonic clock around the planner call
-alone (no I/O).
+alone (no I/O); the fast planner's kernels are compiled or loaded before the first one
+(:func:`skylanes.planners.warmup.warm_up`), so that is not planning time either.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from skylanes.errors import InvalidRequestError, ParameterError
 from skylanes.planners.baseline import baseline_plan
 from skylanes.planners.fast import CLOCKS, fast_plan
 from skylanes.planners.reference import utm_compute_path
+from skylanes.planners.warmup import warm_up
 from skylanes.plans import Plan
 from skylanes.requests import GroupRequest
 
@@ -227,6 +229,9 @@ def simulate(
         raise ParameterError(msg)
     air, plan = make_planner(planner, unit, hover=hover, semantics=semantics, clocks=clocks)
     ordered = sorted(requests, key=lambda r: (r.arrival_s, r.request_id))
+    if planner == "fast" and ordered:
+        # compile (first run) or load the kernels now: neither is planning time
+        warm_up(unit, hover=hover, semantics=semantics, clocks=clocks)
     rows = []
     trajectories: dict[str, Trajectory] = {}
     visits: dict[str, tuple[Visit, ...]] = {}
