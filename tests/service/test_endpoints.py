@@ -200,17 +200,17 @@ def test_the_uss_caps_the_horizon(db_url: str, grid_unit):
 def test_the_start_up_warm_up_is_no_planning_time(db_url, grid_unit, monkeypatch):
     from fastapi.testclient import TestClient
 
-    import skylanes.planners.warmup
+    import skylanes.service._startup
     from skylanes.service import create_app
     from skylanes.service.settings import ServiceSettings
 
-    real, made = skylanes.planners.warmup.fast_plan, []
+    real, made = skylanes.service._startup.fast_plan, []
 
     def plan(*args: Any, **kwargs: Any) -> Any:
         made.append(kwargs)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(skylanes.planners.warmup, "fast_plan", plan)
+    monkeypatch.setattr(skylanes.service._startup, "fast_plan", plan)
     settings = ServiceSettings(map="grid:4x4:40", db_url=db_url, semantics="skylanes")
     with TestClient(create_app(settings, unit=grid_unit)) as client:
         # the kernels were called at start-up, with the settings the service plans with,

@@ -237,7 +237,9 @@ def touched_lists(
     for k in range(resources.shape[0]):
         r = resources[k]
         n_pairs += conf_ptr[r + 1] - conf_ptr[r]
-    every = np.empty(n_pairs, dtype=np.int64)
+    # conf_idx's type: the sort is then the one symmetric_csr compiles (numba compiles a
+    # sort for each element type)
+    every = np.empty(n_pairs, dtype=np.int32)
     p = 0
     for k in range(resources.shape[0]):
         r = resources[k]

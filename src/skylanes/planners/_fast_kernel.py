@@ -412,8 +412,13 @@ def _interval(air: Air, r: int, t: int) -> tuple[int, int]:  # pragma: no cover 
     return q_interval_at(air.bits, air.meta, air.head, air.size, air.pool_t, air.pool_c, r, t)
 
 
-@jit_inline
+@jit
 def _grow(table: IntArray) -> IntArray:  # pragma: no cover - compiled
+    """``table`` copied into one twice as long.
+
+    Compiled apart and called (not inlined): it runs when the table is full, which is
+    rare, and is called from five places, which would each get a copy of it.
+    """
     out = np.empty((2 * table.shape[0], table.shape[1]), dtype=np.int64)
     for i in range(table.shape[0]):  # (a loop: a slice assignment compiles its error text)
         for c in range(table.shape[1]):

@@ -4,7 +4,8 @@ The planner's kernels are compiled by numba on their first call after an install
 cached on disk for the processes after it (:mod:`skylanes._numba`). :func:`warm_up`
 makes that first call on a scratch airspace of the graph, so that neither the compile
 nor the load from the cache falls inside the first request's planning time: the
-simulator (:func:`skylanes.sim.simulate`) and the service call it before they plan.
+simulator (:func:`skylanes.sim.simulate`) calls it before it plans (the service's
+start-up makes a warm-up of its own, which also decides and releases).
 :func:`kernels_cached` tells beforehand whether the compile is still to come, for a
 line that says so.
 """
@@ -18,7 +19,6 @@ from typing import TYPE_CHECKING
 from skylanes.airspace import CompiledAirspace
 from skylanes.planners import _fast_kernel as fk
 from skylanes.planners.fast import fast_plan, hop_table_of
-from skylanes.plans import Plan
 from skylanes.requests import GroupRequest, MaxFlight
 
 if TYPE_CHECKING:
@@ -59,12 +59,12 @@ def warm_up(
     semantics: Semantics = "paper",
     clocks: Clocks = "certified",
 ) -> float:
-    """Plan, allocate and release one flight on scratch airspaces of ``unit``, and advance.
+    """Plan and allocate one flight on a scratch airspace of ``unit``.
 
-    Every kernel that planning on ``unit`` calls is then compiled (first run) or loaded
-    from the cache, with the argument types it gets there, and the graph's hop table is
-    built (:func:`~skylanes.planners.fast.hop_table_of`). Nothing of it reaches any other
-    airspace.
+    What the simulator times for each request: the kernels it calls are then compiled
+    (first run) or loaded from the cache, with the argument types they get there, and the
+    graph's hop table is built (:func:`~skylanes.planners.fast.hop_table_of`). Nothing of
+    it reaches any other airspace.
 
     Parameters
     ----------
@@ -85,15 +85,8 @@ def warm_up(
     if unit.n_edges:
         a, b = int(unit.edge_src[0]), int(unit.edge_dst[0])
         request = GroupRequest(((a,), (b,)), 1, (MaxFlight(0, 1, 8),), operation_id="warm-up")
-        for merge in (False, True):  # both ways of allocating (see BlockStore.merge)
-            scratch = CompiledAirspace(unit, hover=hover, merge=merge)
-            scratch.bitmap()
-            plan = fast_plan(scratch, request, semantics=semantics, clocks=clocks, allocate=True)
-            if isinstance(plan, Plan):
-                scratch.fits(plan.trajectory)
-                scratch.release(request.operation_id)
-                scratch.advance(plan.trajectory.t0 + 1)
-                scratch.compact()
+        scratch = CompiledAirspace(unit, hover=hover)
+        fast_plan(scratch, request, semantics=semantics, clocks=clocks, allocate=True)
     seconds = time.perf_counter() - t0
     logger.debug("the planner's kernels ready in %.1f s", seconds)
     return seconds

@@ -19,7 +19,9 @@ import numpy as np
 
 from skylanes.airspace import CompiledAirspace
 from skylanes.errors import ServiceStateError, SkylanesError
-from skylanes.planners.warmup import warm_up as planner_warm_up
+from skylanes.planners.fast import fast_plan
+from skylanes.plans import Plan
+from skylanes.requests import GroupRequest, MaxFlight
 from skylanes.service import crud
 from skylanes.trajectory import Trajectory
 
@@ -115,14 +117,26 @@ def rebuild(
 
 
 def warm_up(unit: UnitGraph, settings: ServiceSettings) -> None:
-    """Compile or load the planner's kernels on scratch airspaces, before serving.
+    """Plan, allocate and release one flight on a scratch airspace, before serving.
 
-    The first call of each compiled kernel compiles it on the first run after an install
-    and loads it from numba's cache after that (:func:`skylanes.planners.warmup.warm_up`);
-    made here, neither falls on the first requests nor counts in their planning time.
-    Nothing of it reaches the airspace or storage.
+    The first call of each compiled kernel loads it from numba's cache (tens of
+    milliseconds each); made here, it does not fall on the first requests. Nothing of it
+    reaches the airspace or storage.
     """
-    seconds = planner_warm_up(
-        unit, hover=settings.hover, semantics=settings.semantics, clocks=settings.clocks
-    )
-    logger.debug("compiled kernels ready in %.1f s", seconds)
+    if unit.n_edges == 0:
+        return
+    a, b = int(unit.edge_src[0]), int(unit.edge_dst[0])
+    request = GroupRequest(((a,), (b,)), 1, (MaxFlight(0, 1, 8),), operation_id="warm-up")
+    for merge in (False, True):  # both ways of allocating (see BlockStore.merge)
+        scratch = CompiledAirspace(unit, hover=settings.hover, merge=merge)
+        plan = fast_plan(
+            scratch,
+            request,
+            semantics=settings.semantics,
+            clocks=settings.clocks,
+            allocate=True,
+        )
+        if isinstance(plan, Plan):
+            scratch.fits(plan.trajectory)
+            scratch.release(request.operation_id)
+    logger.debug("compiled kernels loaded")
