@@ -34,7 +34,7 @@ logger = logging.getLogger(__name__)
 COMPILING = "compiling the planner's kernels (first run only, about {seconds} s)..."
 """The line to show before a :func:`warm_up` that compiles (``seconds``: a rough figure)."""
 
-FIRST_COMPILE_SECONDS = 10
+FIRST_COMPILE_SECONDS = 20
 """About how long the first compile of the planner's kernels takes, for :data:`COMPILING`."""
 
 
