@@ -48,7 +48,7 @@ def main() -> None:
     for stream, semantics in streams.values():  # compile (or load) the kernels first
         for mode in MODES.values():
             scratch = CompiledAirspace(unit, hover="reserved")
-            fast_plan(scratch, stream[0][1], semantics=semantics, **mode)  # type: ignore[arg-type]
+            fast_plan(scratch, stream[0][1], semantics=semantics, allocate=True, **mode)  # type: ignore[arg-type]
     for name, (stream, semantics) in streams.items():
         for mode_name, mode in MODES.items():
             air = CompiledAirspace(unit, hover="reserved")

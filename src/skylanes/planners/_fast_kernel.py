@@ -413,6 +413,17 @@ def _interval(air: Air, r: int, t: int) -> tuple[int, int]:  # pragma: no cover 
 
 
 @jit
+def _interval_called(air: Air, r: int, t: int) -> tuple[int, int]:  # pragma: no cover - compiled
+    """:func:`_interval` compiled apart and called, not inlined.
+
+    For :func:`_settle`, which looks up the hover interval only of the labels made without
+    one (seeds, claims, take-offs by a deadline): few against the moves, whose lookup
+    (:func:`_moves`) stays inlined. One copy of the lookup less in the search to compile.
+    """
+    return _interval(air, r, t)
+
+
+@jit
 def _grow(table: IntArray) -> IntArray:  # pragma: no cover - compiled
     """``table`` copied into one twice as long.
 
@@ -583,7 +594,7 @@ def _settle(
     elif not air.reserved:
         iid, w_end = FREE_ID, BIG
     else:
-        w_end, iid = _interval(air, graph.n_edges + v, t)
+        w_end, iid = _interval_called(air, graph.n_edges + v, t)
     cell = g * graph.n_vertices + v
     _load_refs(table, lab, work.mine)
     m = req.mf_start.shape[0]
