@@ -89,3 +89,15 @@ def test_the_run_of_the_worked_example_holds():
     text = DOC.read_text(encoding="utf-8")
     for slot, step, count in ((1, 0, 1), (2, 9, 1), (3, 9, 1)):
         assert re.search(rf"\| {slot} +\| {step} +\| {count} +\|", text)
+
+
+def test_the_debugger_session_names_the_line_of_the_queue():
+    """The line ``grep`` prints in the doc's debugger session is the kernel's own."""
+    text = DOC.read_text(encoding="utf-8")
+    shown = re.search(r"^(\d+):(\s+lab = q_head\[slot\])$", text, re.MULTILINE)
+    stop = re.search(r"^\(Pdb\) b skylanes/planners/_fast_kernel\.py:(\d+)$", text, re.MULTILINE)
+    assert shown is not None
+    assert stop is not None
+    lines = Path(fk.__file__).read_text(encoding="utf-8").splitlines()
+    assert lines[int(shown.group(1)) - 1] == shown.group(2)
+    assert int(stop.group(1)) == int(shown.group(1)) + 1

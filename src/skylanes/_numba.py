@@ -27,6 +27,7 @@ intrinsics themselves and the fallbacks cost nothing.
 from __future__ import annotations
 
 import hashlib
+import pickle
 import re
 from collections.abc import Callable
 from functools import cache
@@ -46,6 +47,7 @@ if TYPE_CHECKING:
 __all__ = [
     "JIT_DISABLED",
     "borrowed",
+    "cached",
     "jit",
     "jit_inline",
     "kernel_digest",
@@ -185,6 +187,30 @@ if not any(cls in _cache_impl._locator_classes for cls in _STAMPED):
     _cache_impl._locator_classes[:0] = _STAMPED
 
 
+def cached(kernel: object) -> bool:
+    """Whether numba's cache holds ``kernel`` compiled from the current sources.
+
+    ``True`` when its cache index is there and stamped with today's sources (see
+    :class:`_KernelStamp`): its first call then loads it instead of compiling it. Always
+    ``True`` without the JIT (nothing is compiled) and ``False`` when the index cannot be
+    read (the kernel is then compiled, as numba would).
+
+    Parameters
+    ----------
+    kernel
+        A kernel of the package (made by :func:`jit`).
+    """
+    if JIT_DISABLED:
+        return True
+    cache_file = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
+    if cache_file is None:
+        return False
+    try:
+        return bool(cache_file._load_index())
+    except (OSError, EOFError, ValueError, pickle.UnpicklingError):
+        return False
+
+
 # ---------------------------------------------------------------------------------------
 # The decorators
 
@@ -192,6 +218,20 @@ if not any(cls in _cache_impl._locator_classes for cls in _STAMPED):
 def jit(func: F) -> F:
     """Compile ``func`` in nopython mode with an on-disk cache, keeping its signature."""
     return cast("F", numba.njit(cache=True, nogil=True)(func))
+
+
+_INLINED: set[Callable[..., Any]] = set()
+"""The Python functions of the :func:`jit_inline` helpers."""
+
+
+def _into_kernel(expr: Any, caller: Any, callee: Any) -> bool:  # noqa: ANN401, ARG001
+    """Numba's inlining decision for a :func:`jit_inline` helper: inline into kernels only.
+
+    A helper called by another helper is inlined once that one is in the kernel (numba
+    looks at the inlined code again), so each helper's code is copied into the kernel
+    once per call site, and never first into a helper that is then copied in turn.
+    """
+    return caller.func_id.func not in _INLINED
 
 
 def jit_inline(func: F) -> F:
@@ -202,7 +242,8 @@ def jit_inline(func: F) -> F:
     it is given, with a reference count taken and given back by atomic instructions,
     unless they are :func:`borrowed` views. The function stays callable from Python.
     """
-    return cast("F", numba.njit(cache=True, nogil=True, inline="always")(func))
+    _INLINED.add(func)
+    return cast("F", numba.njit(cache=True, nogil=True, inline=_into_kernel)(func))
 
 
 # ---------------------------------------------------------------------------------------

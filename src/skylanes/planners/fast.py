@@ -106,12 +106,12 @@ def hop_table_of(unit: UnitGraph) -> np.ndarray | None:
     return None if rows is None else rows.full()
 
 
-def _tabled(unit: UnitGraph, enc: dict[str, np.ndarray]) -> np.ndarray | None:
+def _tabled(unit: UnitGraph, enc: fk.Request) -> np.ndarray | None:
     """The hop table with the rows a request's bounds read (its groups but the first)."""
     rows = _hop_rows(unit)
     if rows is None:
         return None
-    return rows.with_rows(enc["group_v"][enc["group_ptr"][1] :])
+    return rows.with_rows(enc.group_v[enc.group_ptr[1] :])
 
 
 def _scratch(unit: UnitGraph, k: int) -> np.ndarray:
@@ -202,7 +202,7 @@ def _table_rows(row_bytes: int, room: int) -> tuple[int, int]:
 
 
 def _label_cap(
-    unit: UnitGraph, enc: dict[str, np.ndarray], span: int, width: int, budget: WorkBudget
+    unit: UnitGraph, enc: fk.Request, span: int, width: int, budget: WorkBudget
 ) -> tuple[int, int]:
     """``(max labels, first rows)`` of one search within ``budget``; refuses what cannot fit.
 
@@ -213,13 +213,13 @@ def _label_cap(
         the labels it needs at the least (a seed per start vertex, a claim per group),
         do not fit what is left of the budget.
     """
-    k = len(enc["group_ptr"]) - 1
+    k = len(enc.group_ptr) - 1
     fixed = 8 * (3 * k * unit.n_vertices + span + 2)  # bounds (2), scratch, queue
     row_bytes = 8 * width
     # a search may make a few labels past its cap (a move along each out-edge of the
     # label it expands, a take-off at a deadline, one claim) before it stops
     slack = (int(np.diff(unit.out_ptr).max()) if unit.n_vertices else 0) + 3
-    need = int(enc["group_ptr"][1]) + k - 1
+    need = int(enc.group_ptr[1]) + k - 1
     if fixed + (need + slack) * row_bytes > budget.memory:
         msg = (
             f"the request needs {(fixed + (need + slack) * row_bytes) / 2**20:.1f} MiB "
@@ -242,7 +242,8 @@ def _label_cap(
     return cap, first
 
 
-def _encode(request: GroupRequest) -> dict[str, np.ndarray]:
+def _encode(request: GroupRequest) -> fk.Request:
+    """The request as the arrays the kernels read."""
     k = request.n_groups
     ptr = np.zeros(k + 1, dtype=np.int64)
     flat: list[int] = []
@@ -259,16 +260,16 @@ def _encode(request: GroupRequest) -> dict[str, np.ndarray]:
     for d in request.deadlines():
         deadline[d.group] = min(deadline[d.group], d.step)
     mfs = request.max_flights()
-    return {
-        "group_ptr": ptr,
-        "group_v": np.array(flat, dtype=np.int64),
-        "dwell_steps": dwell,
-        "dwell_ground": ground,
-        "mf_start": np.array([c.start for c in mfs], dtype=np.int64),
-        "mf_end": np.array([c.end for c in mfs], dtype=np.int64),
-        "mf_steps": np.array([c.steps for c in mfs], dtype=np.int64),
-        "deadline": deadline,
-    }
+    return fk.Request(
+        group_ptr=ptr,
+        group_v=np.array(flat, dtype=np.int64),
+        dwell_steps=dwell,
+        dwell_ground=ground,
+        mf_start=np.array([c.start for c in mfs], dtype=np.int64),
+        mf_end=np.array([c.end for c in mfs], dtype=np.int64),
+        mf_steps=np.array([c.steps for c in mfs], dtype=np.int64),
+        deadline=deadline,
+    )
 
 
 def _require_compiled(airspace: object) -> None:
@@ -288,7 +289,7 @@ def _check_options(semantics: object, clocks: object) -> None:
         raise InvalidRequestError(msg)
 
 
-def fast_plan(
+def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work budget
     airspace: CompiledAirspace,
     request: GroupRequest,
     *,
@@ -385,7 +386,7 @@ def fast_plan(
         raise InvalidRequestError(msg)
     t_end = t_s + horizon
     enc = _encode(request)
-    last_deadline = int(enc["deadline"][-1])
+    last_deadline = int(enc.deadline[-1])
     t_end = min(t_end, last_deadline)
     span = t_end - t_s + 1
     # no remaining route is longer than a max_flight over the whole route: search no farther
@@ -393,25 +394,27 @@ def fast_plan(
     limit = min(span, min(routes) + 1) if routes else span
     # a next group farther than every leg's budget is out of reach: stop the search there
     legs = [c.steps for c in request.max_flights() if c.end == c.start + 1]
-    width = fk.REF + max(len(enc["mf_start"]), 1)
+    width = fk.REF + max(len(enc.mf_start), 1)
     if budget is not None:  # refused before any work when it cannot fit
         _label_cap(unit, enc, t_end - t_s + 2, width, budget)
     hlb, hnext = _bounds_pair(unit, enc, limit, min(span, max(legs) + 1) if legs else span)
-    args = (airspace, enc, semantics, t_s, t_end, hlb, hnext, width, budget)
-    status, goal, table, cuts = _search_within(*args, pareto=pareto)
+    bounds = fk.Bounds(hlb, hnext)
+    opts = fk.Options(t_s, t_end, semantics == "skylanes", pareto, MAX_LABELS)
+    status, goal, table, cuts = _search_within(airspace, enc, bounds, opts, budget)
     if (
         exact
         and not pareto
-        and len(enc["mf_start"])
+        and len(enc.mf_start)
         and status != fk.LIMIT
         and cuts < (int(table[goal, fk.TIM]) if status == fk.FOUND else BIG)
     ):
         # a clock cut a label that might have led to an earlier arrival: be exact
         del table  # (a table grown past the kept one is given back first)
-        status, goal, table, cuts = _search_within(*args, pareto=True)
-    if status == fk.NO_PATH and (hlb[0, enc["group_v"][: enc["group_ptr"][1]]] >= BIG).all():
+        opts = opts._replace(pareto=True)
+        status, goal, table, cuts = _search_within(airspace, enc, bounds, opts, budget)
+    if status == fk.NO_PATH and (hlb[0, enc.group_v[: enc.group_ptr[1]]] >= BIG).all():
         unlimited = _bounds(unit, enc, BIG)
-        if (unlimited[0, enc["group_v"][: enc["group_ptr"][1]]] < BIG).any():
+        if (unlimited[0, enc.group_v[: enc.group_ptr[1]]] < BIG).any():
             status = fk.HORIZON  # reachable in the idle graph, but not within the horizon
     if status == fk.HORIZON and t_end == last_deadline:
         status = fk.CONSTRAINT  # the search was cut by the last group's deadline
@@ -423,7 +426,7 @@ def fast_plan(
             fk.LIMIT: (RejectionReason.HORIZON, "the search reached its label limit"),
         }[int(status)]
         return Rejection(op, reason, text)
-    t0, verts, ground, rows = fk.reconstruct(table, int(goal), int(enc["dwell_steps"][0]))
+    t0, verts, ground, rows = fk.reconstruct(table, int(goal), int(enc.dwell_steps[0]))
     trajectory = Trajectory(int(t0), verts, ground=ground)
     visits = tuple(Visit(*row) for row in rows.tolist())
     if allocate:
@@ -433,24 +436,18 @@ def fast_plan(
 
 def _search_within(
     airspace: CompiledAirspace,
-    enc: dict[str, np.ndarray],
-    semantics: Semantics,
-    t_s: int,
-    t_end: int,
-    hlb: np.ndarray,
-    hnext: np.ndarray,
-    width: int,
+    enc: fk.Request,
+    bounds: fk.Bounds,
+    opts: fk.Options,
     budget: WorkBudget | None,
-    *,
-    pareto: bool,
 ) -> tuple[int, int, np.ndarray, int]:
     """:func:`_search` within ``budget`` (spending it), or within :data:`MAX_LABELS`."""
+    width = fk.REF + max(len(enc.mf_start), 1)
     if budget is None:
         cap, rows = MAX_LABELS, LABELS_KEPT // width
     else:
-        cap, rows = _label_cap(airspace.unit, enc, t_end - t_s + 2, width, budget)
-    labels = _labels(width, rows)
-    found = _search(airspace, enc, semantics, t_s, t_end, hlb, hnext, labels, cap, pareto=pareto)
+        cap, rows = _label_cap(airspace.unit, enc, opts.t_end - opts.t_s + 2, width, budget)
+    found = _search(airspace, enc, bounds, opts._replace(max_labels=cap), _labels(width, rows))
     if budget is not None:
         budget.labels_left -= found[2].shape[0]
         if found[0] == fk.LIMIT:
@@ -466,16 +463,10 @@ def _search_within(
 
 def _search(
     airspace: CompiledAirspace,
-    enc: dict[str, np.ndarray],
-    semantics: Semantics,
-    t_s: int,
-    t_end: int,
-    hlb: np.ndarray,
-    hnext: np.ndarray,
+    enc: fk.Request,
+    bounds: fk.Bounds,
+    opts: fk.Options,
     labels: np.ndarray,
-    max_labels: int,
-    *,
-    pareto: bool,
 ) -> tuple[int, int, np.ndarray, int]:
     """One compiled search: ``(status, goal label, label table, least cut key)``.
 
@@ -483,70 +474,43 @@ def _search(
     given back with the returned one.
     """
     unit = airspace.unit
+    graph = fk.Graph(unit.out_ptr, unit.out_edge, unit.edge_dst, unit.n_edges, unit.n_vertices)
     head, size, pool_t, pool_c = airspace.block_lists()
     bitmap = airspace.bitmap()
-    status, goal, table, _buffer, cuts = fk.search(
-        unit.out_ptr,
-        unit.out_edge,
-        unit.edge_dst,
-        unit.n_edges,
-        unit.n_vertices,
-        head,
-        size,
-        pool_t,
-        pool_c,
-        bitmap.bits,
-        bitmap.meta,
-        airspace.hover == "reserved",
-        semantics == "skylanes",
-        enc["group_ptr"],
-        enc["group_v"],
-        enc["dwell_steps"],
-        enc["dwell_ground"],
-        enc["mf_start"],
-        enc["mf_end"],
-        enc["mf_steps"],
-        enc["deadline"],
-        t_s,
-        t_end,
-        max_labels,
-        _scratch(unit, len(enc["group_ptr"]) - 1),
-        pareto,
-        hlb,
-        hnext,
-        labels,
+    air = fk.Air(
+        head, size, pool_t, pool_c, bitmap.bits, bitmap.meta, airspace.hover == "reserved"
     )
+    scratch = fk.Scratch(_scratch(unit, len(enc.group_ptr) - 1), labels)
+    status, goal, table, _buffer, cuts = fk.search(graph, air, enc, bounds, opts, scratch)
     return int(status), int(goal), table, int(cuts)
 
 
 def _bounds_pair(
-    unit: UnitGraph, enc: dict[str, np.ndarray], limit_chain: int, limit_next: int
+    unit: UnitGraph, enc: fk.Request, limit_chain: int, limit_next: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(hlb, hnext)``: the bounds to the last group and to the next one."""
     hops = _tabled(unit, enc)
     if hops is not None:
         pair: tuple[np.ndarray, np.ndarray] = fk.lower_bounds_pair_from_table(
-            hops, enc["group_ptr"], enc["group_v"], enc["dwell_steps"], limit_chain, limit_next
+            hops, enc.group_ptr, enc.group_v, enc.dwell_steps, limit_chain, limit_next
         )
         return pair
     return _bounds(unit, enc, limit_chain), _bounds(unit, enc, limit_next, chain=False)
 
 
-def _bounds(
-    unit: UnitGraph, enc: dict[str, np.ndarray], limit: int, *, chain: bool = True
-) -> np.ndarray:
+def _bounds(unit: UnitGraph, enc: fk.Request, limit: int, *, chain: bool = True) -> np.ndarray:
     hops = _tabled(unit, enc)
     if hops is not None:
         return fk.lower_bounds_from_table(
-            hops, enc["group_ptr"], enc["group_v"], enc["dwell_steps"], limit, chain
+            hops, enc.group_ptr, enc.group_v, enc.dwell_steps, limit, chain
         )
     return fk.lower_bounds(
         unit.out_ptr,
         unit.out_edge,
         unit.edge_dst,
-        enc["group_ptr"],
-        enc["group_v"],
-        enc["dwell_steps"],
+        enc.group_ptr,
+        enc.group_v,
+        enc.dwell_steps,
         limit,
         chain,
     )

@@ -101,6 +101,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     }
     settings = _settings({k: v for k, v in given.items() if v is not None})
     keyfile, certfile = _tls_files(args.ssl_keyfile, args.ssl_certfile)
+    from skylanes.planners.warmup import compiling_message, kernels_cached
+
+    if not kernels_cached():
+        print(compiling_message(), file=sys.stderr, flush=True)
     app = create_app(settings)
     from sqlalchemy.engine import make_url
 
