@@ -29,7 +29,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_service import MIAMI, _bodies
+from bench_service import MIAMI, request_bodies
 from skylanes.airspace import CompiledAirspace
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.planners import fast as fast_module
@@ -40,7 +40,7 @@ from skylanes.sim.workload import WorkloadConfig, generate_requests
 
 def _uss_stream(unit: Any, n: int) -> list[tuple[int, GroupRequest]]:
     out = []
-    for i, b in enumerate(_bodies(unit, n, 3, 0, 0, 90)):
+    for i, b in enumerate(request_bodies(unit, n, 3, 0, 0, 90)):
         groups = tuple(tuple(g) for g in b["waypoint_groups"])
         cons = tuple(MaxFlight(c["start"], c["end"], c["steps"]) for c in b["constraints"])
         out.append((0, GroupRequest(groups, b["earliest_departure"], cons, f"u{i}")))
