@@ -37,8 +37,8 @@ def path(departure: int) -> dict:
     return {"path": {"departure": departure, "vertices": ROUTE}}
 
 
-def test_an_authority_closes_and_lifts_a_zone(tmp_path):
-    url = f"sqlite:///{tmp_path / 'uss.db'}"
+def test_an_authority_closes_and_lifts_a_zone(db_url):
+    url = db_url
     keys = add_operators(
         url, {"admin": "admin", "alice": "operator", "bob": "operator", "fire": "authority"}
     )
@@ -109,8 +109,8 @@ def test_an_authority_closes_and_lifts_a_zone(tmp_path):
         assert client.get("/v1/zones", headers=as_("bob")).json()["zones"] == []
 
 
-def test_zones_with_instants_use_the_service_epoch(tmp_path):
-    url = f"sqlite:///{tmp_path / 'uss.db'}"
+def test_zones_with_instants_use_the_service_epoch(db_url):
+    url = db_url
     keys = add_operators(url, {"fire": "authority"})
     doc = json.loads(json.dumps(FIRE))
     doc["properties"].update(start="2026-12-01T12:00:30Z", end="2026-12-01T12:01:00Z")
@@ -125,8 +125,8 @@ def test_zones_with_instants_use_the_service_epoch(tmp_path):
         assert (zone["start"]["step"], zone["end"]["step"]) == (30, 60)
 
 
-def test_operators_add_an_authority(tmp_path, capsys):
-    url = f"sqlite:///{tmp_path / 'uss.db'}"
+def test_operators_add_an_authority(db_url, capsys):
+    url = db_url
     code = main(["operators", "add", "fire", "--role", "authority", "--db", url, "--json"])
     out = capsys.readouterr().out
     assert code == 0 and json.loads(out)["role"] == "authority"
