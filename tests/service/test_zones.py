@@ -4,17 +4,24 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from fastapi.testclient import TestClient
+from sqlalchemy import select
+from sqlalchemy.exc import OperationalError
 
 from skylanes.cli import main
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.service import ServiceSettings, create_app
+from skylanes.service.db import ZoneRow, make_engine, make_sessionmaker
 from tests.zones.helpers import LOCAL, square
 
 from .conftest import FakeClock, add_operators
 from .helpers import unit_path
+
+if TYPE_CHECKING:
+    import pytest
 
 UNIT = replace(build_unit_graph(load_map("grid:4x4:40"), d=10.0), crs=LOCAL)
 
@@ -130,3 +137,102 @@ def test_operators_add_an_authority(db_url, capsys):
     code = main(["operators", "add", "fire", "--role", "authority", "--db", url, "--json"])
     out = capsys.readouterr().out
     assert code == 0 and json.loads(out)["role"] == "authority"
+
+
+# -- commits that raise: the airspace and storage agree, and a stored zone is in force --
+def _stored_zone_ids(url: str) -> set[str]:
+    engine = make_engine(url)
+    try:
+        with make_sessionmaker(engine)() as s:
+            return set(s.scalars(select(ZoneRow.id)))
+    finally:
+        engine.dispose()
+
+
+def _commits(state: Any, monkeypatch: pytest.MonkeyPatch, *, land: bool) -> None:
+    """Every commit of the USS's sessions raises; it went through first if ``land``."""
+    real = state.session
+
+    def lossy() -> Any:
+        s = real()
+        commit = s.commit
+
+        def fails() -> None:
+            if land:
+                commit()
+            statement, msg = "COMMIT", "connection lost during COMMIT"
+            raise OperationalError(statement, {}, ConnectionError(msg))
+
+        s.commit = fails
+        return s
+
+    monkeypatch.setattr(state, "session", lossy)
+
+
+def _in_force_here(client: TestClient, key: str) -> bool:
+    """Whether the airspace keeps a path through the fire out (reason ``zone``)."""
+    r = client.post("/v1/operations", json=path(40), headers={"Authorization": f"Bearer {key}"})
+    if r.status_code == 201:  # give the airspace back for the next question
+        client.delete(
+            f"/v1/operations/{r.json()['id']}", headers={"Authorization": f"Bearer {key}"}
+        )
+        return False
+    assert r.status_code == 409 and r.json()["zone"] == "fire", r.text
+    return True
+
+
+def test_a_zone_whose_commit_raises_after_it_landed_is_in_force(db_url, monkeypatch):
+    keys = add_operators(db_url, {"fire": "authority", "alice": "operator"})
+    clock = FakeClock()
+    auth = {"Authorization": f"Bearer {keys['fire']}"}
+    with start(db_url, clock) as client:
+        _commits(client.app.state.uss, monkeypatch, land=True)
+        r = client.post("/v1/zones", json=FIRE, headers=auth)
+        monkeypatch.undo()
+        assert _stored_zone_ids(db_url) == {"fire"}
+        # stored, so in force: no path through it (before: lifted from the airspace, 503)
+        assert _in_force_here(client, keys["alice"])
+        assert r.status_code == 201, r.text
+        assert [z["id"] for z in client.get("/v1/zones", headers=auth).json()["zones"]] == ["fire"]
+    with start(db_url, clock) as client:  # and a restart agrees
+        assert _in_force_here(client, keys["alice"])
+
+
+def test_a_zone_whose_commit_fails_is_in_force_wherever_it_may_be_stored(db_url, monkeypatch):
+    keys = add_operators(db_url, {"fire": "authority", "alice": "operator"})
+    clock = FakeClock()
+    auth = {"Authorization": f"Bearer {keys['fire']}"}
+    with start(db_url, clock) as client:
+        _commits(client.app.state.uss, monkeypatch, land=False)
+        r = client.post("/v1/zones", json=FIRE, headers=auth)
+        monkeypatch.undo()
+        assert r.status_code == 503, r.text
+        stored = _stored_zone_ids(db_url)
+        assert stored == set()
+        # SQLite (this process its only writer) proves it absent: nothing changed; a
+        # server-side database cannot, so the zone stays in force here (the safe side)
+        assert _in_force_here(client, keys["alice"]) is db_url.startswith("postgresql")
+        # posted again: stored and in force
+        again = client.post("/v1/zones", json=FIRE, headers=auth)
+        if db_url.startswith("postgresql"):
+            assert again.status_code == 422 and "already" in again.text
+            assert client.delete("/v1/zones/fire", headers=auth).status_code == 204
+            again = client.post("/v1/zones", json=FIRE, headers=auth)
+        assert again.status_code == 201, again.text
+        assert _stored_zone_ids(db_url) == {"fire"}
+        assert _in_force_here(client, keys["alice"])
+
+
+def test_a_lift_whose_commit_raises_after_it_landed_lifts_the_zone(db_url, monkeypatch):
+    keys = add_operators(db_url, {"fire": "authority", "alice": "operator"})
+    clock = FakeClock()
+    auth = {"Authorization": f"Bearer {keys['fire']}"}
+    with start(db_url, clock) as client:
+        assert client.post("/v1/zones", json=FIRE, headers=auth).status_code == 201
+        _commits(client.app.state.uss, monkeypatch, land=True)
+        r = client.delete("/v1/zones/fire", headers=auth)
+        monkeypatch.undo()
+        assert _stored_zone_ids(db_url) == set()
+        assert r.status_code == 204, r.text
+        assert not _in_force_here(client, keys["alice"])
+        assert client.get("/v1/zones", headers=auth).json()["zones"] == []

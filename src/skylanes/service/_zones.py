@@ -36,6 +36,9 @@ __all__ = ["ZoneBook"]
 
 logger = logging.getLogger(__name__)
 
+_STORED, _ABSENT, _UNKNOWN = "stored", "absent", "unknown"
+"""Outcomes of :meth:`ZoneBook._settle`."""
+
 
 class _Uss(Protocol):
     """What the zone book needs of :class:`skylanes.service.core.Uss`."""
@@ -139,7 +142,9 @@ class ZoneBook:
             A bad document or zone, an id already in force, or a window already over
             (nothing changes).
         StorageError
-            The zones could not be stored (nothing changes).
+            The zones could not be stored (nothing changes), or their commit raised and
+            storage could not tell whether it landed: they are then in force (a zone that
+            may be stored is never left out of the airspace) and the message says so.
         """
         uss = self._uss
         if not (isinstance(doc, dict) and doc.get("type") in ("Feature", "FeatureCollection")):
@@ -164,7 +169,7 @@ class ZoneBook:
                 for z, b in placed:
                     air.add_zone(b, start=z.start, end=z.end)
                     added.append(z.id)
-                self._store(actor_id, zones)
+                uncertain = self._store(actor_id, zones)
             except BaseException:
                 for zid in added:
                     air.remove_zone(zid)
@@ -172,10 +177,28 @@ class ZoneBook:
             for z, b in placed:
                 self._zones[z.id] = (z, b)
                 self._crossing[z.id] = set(air.operations_in_zone(z.id))
+        if uncertain is not None:
+            ids = ", ".join(repr(z.id) for z in zones)
+            msg = (
+                f"the zones {ids} are in force, but whether they are stored is unknown "
+                "(a restart may lift them): delete them and post them again"
+            )
+            raise StorageError(msg) from uncertain
         logger.info("zones in force: %s", ", ".join(z.id for z in zones))
         return [self._public(z.id) for z in zones]
 
-    def _store(self, actor_id: int, zones: list[Zone]) -> None:
+    def _store(self, actor_id: int, zones: list[Zone]) -> StorageError | None:
+        """Store ``zones``; the error if that may have failed but may have landed too.
+
+        A commit can land and still raise, and a stored zone must be in force, so a failed
+        commit is settled (:meth:`_settle`): stored, it returns ``None``; proved absent,
+        it raises; unknown, it returns the error (the zones are then kept in force).
+
+        Raises
+        ------
+        StorageError
+            The zones are not stored.
+        """
         try:
             with self._uss.session() as s:
                 for z in zones:
@@ -183,7 +206,39 @@ class ZoneBook:
                 s.commit()
         except SQLAlchemyError as exc:
             msg = f"the zones could not be stored: {exc.__class__.__name__}"
-            raise StorageError(msg) from exc
+            error = StorageError(msg)
+            outcome = self._settle(actor_id, zones)
+            if outcome == _ABSENT:
+                raise error from exc
+            if outcome == _UNKNOWN:
+                error.__cause__ = exc
+                return error
+        return None
+
+    def _settle(self, actor_id: int, zones: list[Zone]) -> str:
+        """Whether ``zones`` are stored after their commit raised: stored, absent or unknown.
+
+        A read proves them absent only with SQLite (this process its only writer); a
+        database server may still commit a transaction whose client is gone, so there
+        they are written again (a row already there is kept): once that commit is in,
+        they are stored whatever the lost one does. Any failure here leaves it unknown.
+        """
+        ids = [z.id for z in zones]
+        try:
+            with self._uss.session() as s:
+                found = set(s.scalars(select(ZoneRow.id).where(ZoneRow.id.in_(ids))))
+                if found == set(ids):
+                    return _STORED
+                if not found and s.get_bind().dialect.name == "sqlite":
+                    return _ABSENT
+                for z in zones:
+                    if z.id not in found:
+                        s.merge(ZoneRow(id=z.id, feature=z.to_geojson(), created_by=actor_id))
+                s.commit()
+        except Exception:
+            logger.exception("cannot tell whether the zones %s are stored", ", ".join(ids))
+            return _UNKNOWN
+        return _STORED
 
     def remove(self, zone_id: str) -> None:
         """Lift zone ``zone_id``: its resources are free again, and it is deleted.
@@ -193,7 +248,8 @@ class ZoneBook:
         UnknownZoneError
             No such zone in force.
         StorageError
-            The deletion could not be stored (the zone stays in force).
+            The deletion could not be stored (the zone stays in force). A deletion whose
+            commit raised but which storage shows done lifts the zone.
         """
         uss = self._uss
         with self._lock, uss._alone():
@@ -207,9 +263,21 @@ class ZoneBook:
                         s.delete(row)
                     s.commit()
             except SQLAlchemyError as exc:
-                msg = f"the zone's deletion could not be stored: {exc.__class__.__name__}"
-                raise StorageError(msg) from exc
+                # a deletion can land and still raise: lift the zone once it is gone; while
+                # that is unknown it stays in force (the safe side)
+                if not self._gone(zone_id):
+                    msg = f"the zone's deletion could not be stored: {exc.__class__.__name__}"
+                    raise StorageError(msg) from exc
             uss.airspace.remove_zone(zone_id)
             del self._zones[zone_id]
             self._crossing.pop(zone_id, None)
         logger.info("zone %s lifted", zone_id)
+
+    def _gone(self, zone_id: str) -> bool:
+        """Whether zone ``zone_id`` is absent from storage (``False`` when it cannot tell)."""
+        try:
+            with self._uss.session() as s:
+                return s.get(ZoneRow, zone_id) is None
+        except Exception:
+            logger.exception("cannot tell whether zone %s is deleted", zone_id)
+            return False
