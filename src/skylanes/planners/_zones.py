@@ -51,21 +51,26 @@ def closed_group(airspace: Airspace, request: GroupRequest) -> Rejection | None:
     together; a hand-made :class:`~skylanes.zones.Blocked` may not), so no trajectory
     can visit it.
     """
-    zones = airspace.zones
-    if not zones:
+    if not airspace.zones:
         return None
-    by_id = {z.zone_id: z for z in zones}
     unit = airspace.unit
     n_edges = unit.n_edges
     for g, group in enumerate(request.groups):
+        vertices = list(dict.fromkeys(group))
+        # (most groups have a vertex whose hover point no zone blocks: open, whatever
+        # the window; the window is worked out only for the others)
+        if not all(airspace.zones_on(n_edges + v) for v in vertices):
+            continue
         first, last = group_window(request, g)
         stop = _FOREVER if last is None else last
 
         def covering(r: int, first: int = first, stop: int = stop) -> list[str]:
-            return [zid for zid in airspace.zones_on(r) if by_id[zid].covers(first, stop)]
+            return [
+                zid for zid in airspace.zones_on(r) if airspace.zone(zid).covers(first, stop)
+            ]
 
         closing: list[str] = []
-        for v in dict.fromkeys(group):
+        for v in vertices:
             ids = covering(n_edges + v)
             out = unit.out_edge[unit.out_ptr[v] : unit.out_ptr[v + 1]].tolist()
             # (the edges into v are the reverses of those out of it: e ^ 1)
