@@ -7,7 +7,13 @@ Measures, on the shared Miami extract (cropped to its bounds, d = 10):
   after the trees are built: the median over ``--repeat`` calls, each on a zone shifted a
   little so that nothing is reused between calls but the trees;
 * the same for a circle of 1 km² (radius 564 m), and for the square with a 50 m margin;
-* the independent check ``zone_incursions`` of a schedule of random walks against it.
+* the independent check ``zone_incursions`` of a schedule of random walks against it;
+* 100 static zones (permanent circles of ``--static-radius`` metres around seeded unit
+  vertices, ``benchmarks/_zonesets.py``) added one by one with
+  ``CompiledAirspace.add_zone``, each placed on the graph by it (``blocked_resources``):
+  on a fresh airspace, and on one that holds the random walks with the planners' bitmap
+  made; the median of ``--static-repeat`` fresh airspaces each, in this process (the
+  kernels compiled or loaded from the cache before).
 
 Run with ``.venv/bin/python benchmarks/bench_zones.py [--repeat N] [--json]``.
 """
@@ -25,7 +31,9 @@ from pathlib import Path
 import numpy as np
 from pyproj import Transformer
 
-MIAMI = Path(__file__).resolve().parents[2] / "shared" / "maps" / "miami-downtown.osm.bz2"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._zonesets import MIAMI, static_circles
 
 
 def _square(unit, cx, cy, side, **kwargs):
@@ -60,9 +68,48 @@ def _median_ms(unit, make, repeat):
     return 1e3 * statistics.median(times), 1e3 * max(times), sizes[0]
 
 
+def _add_static(unit, trajectories, args) -> dict[str, object]:
+    """100 permanent circles added to a fresh airspace, then to one holding traffic."""
+    from skylanes.airspace import CompiledAirspace
+
+    zones = static_circles(unit, 100, args.static_radius)
+
+    def fresh() -> CompiledAirspace:
+        return CompiledAirspace(unit)
+
+    def busy() -> CompiledAirspace:
+        air = CompiledAirspace(unit)
+        for op, tr in trajectories.items():
+            air.try_allocate(f"walk{op}", tr)
+        air.bitmap()  # as a planner leaves it
+        return air
+
+    warm = fresh()  # the kernels: compiled, or loaded from the cache
+    warm.add_zone(zones[0])
+    result: dict[str, object] = {"radius_m": args.static_radius}
+    for name, make in (("fresh_airspace", fresh), ("with_traffic_and_bitmap", busy)):
+        times = []
+        for _ in range(args.static_repeat):
+            air = make()
+            t0 = time.perf_counter()
+            for zone in zones:
+                air.add_zone(zone)
+            times.append(time.perf_counter() - t0)
+        resources = {int(r) for z in air.zones for r in z.resources}
+        result[name] = {
+            "median_ms": round(1e3 * statistics.median(times), 1),
+            "max_ms": round(1e3 * max(times), 1),
+            "operations_held": len(air.operations),
+            "resources_blocked": len(resources),
+        }
+    return result
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=50)
+    parser.add_argument("--static-radius", type=float, default=20.0)
+    parser.add_argument("--static-repeat", type=int, default=5)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     if not MIAMI.is_file():
@@ -117,6 +164,7 @@ def main() -> int:
         "incursions": report.zone_incursions,
         "seconds": round(time.perf_counter() - t0, 3),
     }
+    out["add_100_static_zones"] = _add_static(unit, trajectories, args)
     if args.json:
         print(json.dumps(out))
     else:
