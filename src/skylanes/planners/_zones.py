@@ -65,9 +65,7 @@ def closed_group(airspace: Airspace, request: GroupRequest) -> Rejection | None:
         stop = _FOREVER if last is None else last
 
         def covering(r: int, first: int = first, stop: int = stop) -> list[str]:
-            return [
-                zid for zid in airspace.zones_on(r) if airspace.zone(zid).covers(first, stop)
-            ]
+            return [zid for zid in airspace.zones_on(r) if airspace.zone(zid).covers(first, stop)]
 
         closing: list[str] = []
         for v in vertices:
