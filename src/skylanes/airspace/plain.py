@@ -503,6 +503,92 @@ class Airspace:
         self._forget_use(operation_id, times, res, cut)
         self._add_blocks(times[keep], res[keep], -1)
 
+    def replace(self, operation_id: str, trajectory: Trajectory, *, since: int) -> None:
+        """Swap the steps ``operation_id`` holds from ``since`` on for ``trajectory``'s.
+
+        An in-flight replan: ``trajectory`` must be the operation's own up to ``since``
+        (the same take-off, vertices and ground flags; or take off at ``since`` or later
+        when the operation's does too). Its steps from ``since`` on are checked as if
+        the operation held nothing from there (its own old steps block nothing), then the
+        old steps from ``since`` on are released and the new ones allocated in one act;
+        the steps before ``since`` stay as they are. If a new step is not available,
+        nothing is changed.
+
+        Raises
+        ------
+        UnknownOperationError
+            The operation holds nothing here.
+        InvalidRequestError
+            ``since`` before ``now``, illegal steps, or a ``trajectory`` that is not the
+            operation's before ``since``.
+        AllocationError
+            A new step is not available (nothing is changed).
+
+        Examples
+        --------
+        >>> from skylanes.graph import build_unit_graph, load_map
+        >>> from skylanes.trajectory import Trajectory
+        >>> air = Airspace(build_unit_graph(load_map("grid:1x3:10"), d=10))  # 0 - 1 - 2
+        >>> air.allocate("a", Trajectory(0, [0, 1, 2]))
+        >>> air.replace("a", Trajectory(0, [0, 1, 0]), since=1)
+        >>> air.trajectories()["a"].path()
+        [(0, 0), (1, 1), (0, 2)]
+        """
+        if operation_id not in self._ops:
+            msg = f"no operation {operation_id!r} in the airspace"
+            raise UnknownOperationError(msg)
+        since = int(since)
+        if since < self._now:
+            msg = f"since = {since} is in the past of the airspace (now = {self._now})"
+            raise InvalidRequestError(msg)
+        _check_same_until(self._trajectories[operation_id], trajectory, since)
+        self._check_vertices(trajectory)
+        pairs = [(t, r) for t, r in self.resources(trajectory) if t >= since]
+        new_t = np.array([t for t, _ in pairs], dtype=np.int64)
+        new_r = np.array([r for _, r in pairs], dtype=np.int64)
+        times, res = self._ops[operation_id]
+        tail = times >= since
+        own = dict(zip(times[tail].tolist(), res[tail].tolist(), strict=True))
+        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        for t, r in pairs:
+            count = self.block_count(r, t)
+            mine = own.get(t)
+            if mine is not None:
+                conf = conf_idx[conf_ptr[mine] : conf_ptr[mine + 1]]
+                j = int(np.searchsorted(conf, r))
+                count -= int(j < conf.shape[0] and conf[j] == r)
+            if count > 0:
+                raise AllocationError(self._conflict_besides(operation_id, r, t))
+        old_t, old_r = times[tail], res[tail]
+        self._add_blocks(old_t, old_r, -1)
+        try:
+            self._add_blocks(new_t, new_r, +1)
+        except BaseException:
+            self._add_blocks(old_t, old_r, +1)
+            raise
+        self._forget_use(operation_id, old_t, old_r, since)
+        self._record_use(operation_id, new_t, new_r)
+        held_t = np.concatenate([times[~tail], new_t])
+        held_r = np.concatenate([res[~tail], new_r])
+        held_t.flags.writeable = False
+        held_r.flags.writeable = False
+        self._ops[operation_id] = (held_t, held_r)
+        self._trajectories[operation_id] = trajectory
+        heapq.heappush(self._landings, (trajectory.t_end, operation_id))
+
+    def _conflict_besides(self, operation_id: str, resource: int, t: int) -> Conflict:
+        """The conflict of ``resource`` at ``t`` with a zone or another operation's step."""
+        zones = self.zones_at(resource, t)
+        if zones:
+            return Conflict(t, resource, resource, "", zone=zones[0])
+        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        use = self.in_use(t)
+        for c in conf_idx[conf_ptr[resource] : conf_ptr[resource + 1]].tolist():
+            if c in use and use[c] != operation_id:
+                return Conflict(t, resource, c, use[c])
+        msg = "block count without a blocking resource"  # pragma: no cover - invariant
+        raise AssertionError(msg)  # pragma: no cover
+
     def advance(self, now: int) -> None:
         """Drop every step before ``now``; operations that have landed are forgotten."""
         if now < self._now:
@@ -582,3 +668,30 @@ class Airspace:
                 return c, use[c]
         msg = "block count without a blocking resource"  # pragma: no cover - invariant
         raise AssertionError(msg)  # pragma: no cover
+
+
+def _check_same_until(old: Trajectory, new: Trajectory, since: int) -> None:
+    """Refuse a ``new`` trajectory that is not ``old`` before step ``since``.
+
+    Raises
+    ------
+    InvalidRequestError
+        Another take-off, vertex or ground flag at a step before ``since``.
+    """
+    if old.t0 >= since:  # not in the air before since: any take-off from since on
+        if new.t0 < since:
+            msg = f"the new trajectory takes off at step {new.t0}, before since = {since}"
+            raise InvalidRequestError(msg)
+        return
+    if new.t0 != old.t0:
+        msg = f"the new trajectory takes off at step {new.t0}, not {old.t0} as the old one"
+        raise InvalidRequestError(msg)
+    n = min(since, old.t_end) - old.t0  # the steps that stay
+    if (
+        new.n_steps < n
+        or (old.t_end < since and new.t_end != old.t_end)
+        or not np.array_equal(new.vertices[: n + 1], old.vertices[: n + 1])
+        or not np.array_equal(new.ground_flags[:n], old.ground_flags[:n])
+    ):
+        msg = f"the new trajectory is not the old one before step {since}"
+        raise InvalidRequestError(msg)

@@ -1,0 +1,435 @@
+"""In-flight replanning: move an approved operation's remaining route, or land it, or hold.
+
+:func:`replan` is called for an operation that is flying (or about to) when the airspace
+has changed under it, typically when a zone is announced across its route
+(``Airspace.operations_in_zone``). The answer needs ``lead`` steps to reach the drone, so
+the operation keeps everything up to ``now + lead`` and only what follows is planned
+again, with the fast planner, from the vertex the drone holds then:
+
+1. **unchanged**: nothing the operation holds from ``now + lead`` on is blocked by
+   anything but itself (a zone that does not cross it): nothing is changed;
+2. **rerouted**: its remaining waypoint groups under its original time constraints;
+3. **diverted**: the nearest reachable landing site (the earliest arrival);
+4. **holding**: it hovers at that vertex for as long as the hover point is free (up to
+   ``hold`` steps) and must be replanned again before that ends.
+
+Every outcome but the first releases the old steps from ``now + lead`` on and allocates
+the new ones in one act (:meth:`~skylanes.airspace.Airspace.replace`); a plan that is not
+found changes nothing. docs/inflight.md describes the contract.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from skylanes.airspace import CompiledAirspace
+from skylanes.errors import InvalidRequestError
+from skylanes.planners.fast import DEFAULT_HORIZON, _check_options, _require_compiled, fast_plan
+from skylanes.plans import Plan, Visit
+from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlight
+from skylanes.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from skylanes.planners.fast import Clocks
+    from skylanes.requests import Semantics
+
+__all__ = ["MAX_LEAD", "Outcome", "Replanned", "replan"]
+
+Outcome = Literal["rerouted", "diverted", "holding", "unchanged"]
+"""What :func:`replan` did."""
+
+MAX_LEAD = 10
+"""The largest ``lead`` :func:`replan` takes, in steps."""
+
+
+@dataclass(frozen=True)
+class Replanned:
+    """The answer of :func:`replan`.
+
+    Attributes
+    ----------
+    outcome
+        ``"unchanged"``, ``"rerouted"``, ``"diverted"`` or ``"holding"``.
+    trajectory
+        The operation's trajectory now allocated, from its original take-off: its steps
+        before ``since`` are the old ones.
+    version
+        The ``version`` given to :func:`replan`, plus one when the trajectory changed.
+    visits
+        The group visits of a rerouted trajectory (the old ones before ``since``); the
+        visits kept from the old plan otherwise.
+    since
+        The first step that was planned again (``now + lead``, or the end of a dwell in
+        progress then).
+    landing
+        The landing site of a diverted operation, else ``None``.
+    reason
+        Why the remaining groups (and, when holding, the landing sites) could not be
+        reached, else ``None``.
+    """
+
+    outcome: Outcome
+    trajectory: Trajectory
+    version: int
+    visits: tuple[Visit, ...] = ()
+    since: int = 0
+    landing: int | None = None
+    reason: str | None = None
+
+    @property
+    def changed(self) -> bool:
+        """Whether the airspace now holds another trajectory for the operation."""
+        return self.outcome != "unchanged"
+
+
+def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
+    airspace: CompiledAirspace,
+    request: GroupRequest,
+    trajectory: Trajectory,
+    now: int,
+    *,
+    lead: int = 3,
+    visits: Sequence[Visit] | None = None,
+    landing_sites: Sequence[int] | None = None,
+    semantics: Semantics = "paper",
+    clocks: Clocks = "certified",
+    hold: int = 30,
+    version: int = 0,
+    default_horizon: int = DEFAULT_HORIZON,
+) -> Replanned:
+    """Plan again what an approved operation flies after ``now + lead``.
+
+    Parameters
+    ----------
+    airspace
+        The airspace that holds the operation (``request.operation_id``), with whatever
+        changed since it was approved (a zone added, say). Changed only as the outcome
+        says.
+    request
+        The operation's original request: its groups, earliest departure, constraints
+        and horizon.
+    trajectory
+        Its approved trajectory, the one the airspace holds.
+    now
+        The present step (at least the airspace's ``now``).
+    lead
+        The steps the answer needs to reach the drone, ``1 .. MAX_LEAD``: everything up
+        to ``now + lead`` is kept as it is. A dwell in progress at ``now + lead`` is kept
+        to its end, and an operation that has not taken off by then keeps its take-off
+        step (the first step planned again is :attr:`Replanned.since`).
+    visits
+        The plan's group visits (:attr:`~skylanes.plans.Plan.visits`). Without them they
+        are found from the trajectory: each group at the first vertex of it that the
+        trajectory reaches after the previous group (staying there for its dwell), the
+        last group at the landing.
+    landing_sites
+        Unit vertices to divert to when the remaining groups cannot be reached; by
+        default the vertices of the request's first group (back to where it came from).
+    semantics
+        The request's semantics (``"paper"`` or ``"skylanes"``), which say when its
+        ``max_flight`` clocks started. A drone in the air is planned under paper
+        semantics whatever they are (it cannot wait on the ground), with its
+        constraints converted to mean the same.
+    clocks
+        As for :func:`~skylanes.planners.fast_plan`.
+    hold
+        The most steps a holding operation hovers (``0``: it keeps nothing after
+        ``since``).
+    version
+        The version of the operation's current plan, returned as it is when nothing
+        changes and plus one otherwise.
+    default_horizon
+        As for :func:`~skylanes.planners.fast_plan`.
+
+    Returns
+    -------
+    Replanned
+
+    Raises
+    ------
+    InvalidRequestError
+        A ``lead`` outside ``1 .. MAX_LEAD``, ``now`` before the airspace's, an operation
+        the airspace does not hold with this trajectory, visits that do not fit the
+        request, unknown landing sites, or an unknown ``semantics`` or ``clocks``.
+
+    Notes
+    -----
+    The remaining route is the request from the vertex ``p`` held at ``since``:
+    ``((p,), WG_{j+1}, ..., WG_{n-1})`` when the drone has left group ``j``. Deadlines
+    keep their absolute steps; a ``max_flight`` whose clock has started keeps its start
+    (what is left of it bounds the flight from ``since``), the others are unchanged; the
+    request's horizon keeps its absolute end. A deadline already passed or a clock
+    already run out makes the remaining groups unreachable. A diversion is bounded by
+    what is left of the tightest clock that has started.
+
+    Examples
+    --------
+    >>> from skylanes.airspace import CompiledAirspace
+    >>> from skylanes.graph import build_unit_graph, load_map
+    >>> from skylanes.planners import fast_plan
+    >>> from skylanes.zones import Blocked
+    >>> unit = build_unit_graph(load_map("grid:3x3:10"), d=10)
+    >>> air = CompiledAirspace(unit)
+    >>> request = GroupRequest(((0,), (8,)), 0, operation_id="a")
+    >>> plan = fast_plan(air, request, allocate=True)
+    >>> u, v = plan.trajectory.vertices[3:5].tolist()  # its piece during step 3
+    >>> piece = np.array(sorted([unit.find_edge(u, v), unit.find_edge(v, u)]))
+    >>> _ = air.add_zone(Blocked("x", piece, np.array([], dtype=np.int64), unit.n_edges))
+    >>> answer = replan(air, request, plan.trajectory, 0, lead=2, visits=plan.visits)
+    >>> answer.outcome, answer.since, answer.trajectory.path()[:3] == plan.trajectory.path()[:3]
+    ('rerouted', 2, True)
+    >>> air.trajectories()["a"] is answer.trajectory, air.operations_in_zone("x")
+    (True, [])
+    """
+    _check_options(semantics, clocks)
+    seen, sites = _checked(airspace, request, trajectory, now, lead, hold, visits, landing_sites)
+    op = request.operation_id
+    since = max(now + lead, trajectory.t0)
+    for v in seen:  # a dwell in progress is flown to its end
+        if v.arrival <= since < v.departure:
+            since = v.departure
+    j = max(v.group for v in seen if v.departure <= since)
+    if since >= trajectory.t_end or j == request.n_groups - 1:
+        return Replanned("unchanged", trajectory, version, seen, since)
+    if not _blocked_ahead(airspace, op, since):
+        return Replanned("unchanged", trajectory, version, seen, since)
+
+    p = int(trajectory.vertices[since - trajectory.t0])
+    grounded = j == 0 and since == seen[0].departure
+    scratch = airspace.copy()  # the old steps from `since` on released, to plan on
+    assert isinstance(scratch, CompiledAirspace)
+    scratch.release(op, since=since)
+    prefix = _prefix(trajectory, since)
+
+    split = _Split(request, seen, j, since, p, grounded, semantics)
+    found = _remainder(split)
+    reason: str
+    if isinstance(found, str):
+        reason = found
+    else:
+        sub, sub_semantics = found
+        answer = fast_plan(
+            scratch, sub, semantics=sub_semantics, clocks=clocks, default_horizon=default_horizon
+        )
+        if isinstance(answer, Plan):
+            new, new_visits = _join(prefix, since, answer, seen[: j + 1], j)
+            airspace.replace(op, new, since=since)
+            return Replanned("rerouted", new, version + 1, new_visits, since)
+        reason = f"remaining groups: {answer.message}"
+
+    divert = _diversion(split, sites)
+    answer = fast_plan(
+        scratch, divert, semantics="paper", clocks=clocks, default_horizon=default_horizon
+    )
+    if isinstance(answer, Plan):
+        new, _ = _join(prefix, since, answer, seen[: j + 1], j)
+        airspace.replace(op, new, since=since)
+        landing = int(answer.trajectory.vertices[-1])
+        return Replanned("diverted", new, version + 1, seen[: j + 1], since, landing, reason)
+    reason = f"{reason}; landing sites: {answer.message}"
+
+    new = _hold(scratch, prefix, p, 0 if grounded else hold)
+    airspace.replace(op, new, since=since)
+    return Replanned("holding", new, version + 1, seen[: j + 1], since, None, reason)
+
+
+def _checked(  # noqa: PLR0913, PLR0917 - the arguments of replan it checks
+    airspace: CompiledAirspace,
+    request: GroupRequest,
+    trajectory: Trajectory,
+    now: int,
+    lead: int,
+    hold: int,
+    visits: Sequence[Visit] | None,
+    landing_sites: Sequence[int] | None,
+) -> tuple[tuple[Visit, ...], tuple[int, ...]]:
+    """The visits and landing sites of :func:`replan`, after checking its arguments."""
+    _require_compiled(airspace)
+    if isinstance(lead, bool) or not isinstance(lead, int) or not 1 <= lead <= MAX_LEAD:
+        msg = f"lead must be a whole number of steps in [1, {MAX_LEAD}], got {lead!r}"
+        raise InvalidRequestError(msg)
+    if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
+        msg = f"hold must be a whole number of steps >= 0, got {hold!r}"
+        raise InvalidRequestError(msg)
+    if now < airspace.now:
+        msg = f"now = {now} is in the past of the airspace (now = {airspace.now})"
+        raise InvalidRequestError(msg)
+    op = request.operation_id
+    held = airspace.trajectories().get(op)
+    if (
+        held is None
+        or held.t0 != trajectory.t0
+        or not np.array_equal(held.vertices, trajectory.vertices)
+        or not np.array_equal(held.ground_flags, trajectory.ground_flags)
+    ):
+        msg = f"the airspace does not hold operation {op!r} with this trajectory"
+        raise InvalidRequestError(msg)
+    request.check_vertices(airspace.unit)
+    seen = tuple(visits) if visits is not None else _visits_of(request, trajectory)
+    _check_visits(request, trajectory, seen)
+    sites = tuple(int(v) for v in (request.groups[0] if landing_sites is None else landing_sites))
+    if not sites or min(sites) < 0 or max(sites) >= airspace.unit.n_vertices:
+        msg = f"landing_sites must be unit vertices of the graph, got {sites!r}"
+        raise InvalidRequestError(msg)
+
+    return seen, sites
+
+
+@dataclass(frozen=True)
+class _Split:
+    """Where the old plan is cut: the request, its visits, the last group left, the step."""
+
+    request: GroupRequest
+    seen: tuple[Visit, ...]
+    j: int
+    since: int
+    p: int
+    grounded: bool
+    semantics: Semantics
+
+
+def _blocked_ahead(airspace: CompiledAirspace, op: str, since: int) -> bool:
+    """Whether a step ``op`` holds from ``since`` on is blocked by anything but itself."""
+    return any(airspace.block_count(r, t) > 1 for t, r in airspace.holdings(op) if t >= since)
+
+
+def _hold(scratch: CompiledAirspace, prefix: Trajectory, p: int, hold: int) -> Trajectory:
+    """``prefix`` then a hover at ``p`` while its hover point is free, up to ``hold`` steps."""
+    steps, hover, since = 0, scratch.unit.n_edges + p, prefix.t_end
+    while steps < hold and scratch.available(hover, since + steps):
+        steps += 1
+    verts = np.concatenate([prefix.vertices, np.full(steps, p, dtype=np.int64)])
+    ground = np.concatenate([prefix.ground_flags, np.zeros(steps, dtype=np.bool_)])
+    return Trajectory(prefix.t0, verts, ground=ground)
+
+
+def _prefix(trajectory: Trajectory, since: int) -> Trajectory:
+    """The trajectory up to step ``since`` (its vertex there included)."""
+    n = since - trajectory.t0
+    return Trajectory(
+        trajectory.t0, trajectory.vertices[: n + 1], ground=trajectory.ground_flags[:n]
+    )
+
+
+def _join(
+    prefix: Trajectory, since: int, plan: Plan, kept: Sequence[Visit], j: int
+) -> tuple[Trajectory, tuple[Visit, ...]]:
+    """``prefix`` then ``plan`` (from ``since`` on, waiting on the ground before it)."""
+    sub = plan.trajectory
+    moved = tuple(Visit(v.group + j, v.vertex, v.arrival, v.departure) for v in plan.visits[1:])
+    if prefix.n_steps == 0 and prefix.t0 == since:  # not in the air yet: a new take-off
+        first = plan.visits[0] if plan.visits else Visit(0, int(sub.vertices[0]), sub.t0, sub.t0)
+        return sub, (Visit(0, first.vertex, first.arrival, first.departure), *moved)
+    wait = sub.t0 - since  # (on the ground, under skylanes semantics)
+    verts = np.concatenate(
+        [prefix.vertices, np.full(wait, sub.vertices[0], dtype=np.int64), sub.vertices[1:]]
+    )
+    ground = np.concatenate([prefix.ground_flags, np.ones(wait, dtype=np.bool_), sub.ground_flags])
+    return Trajectory(prefix.t0, verts, ground=ground), (*kept, *moved)
+
+
+def _clock_start(visit: Visit, semantics: Semantics) -> int:
+    """The step at which a ``max_flight`` from ``visit``'s group starts counting."""
+    return visit.departure if semantics == "skylanes" else visit.arrival
+
+
+def _remainder(split: _Split) -> tuple[GroupRequest, Semantics] | str:
+    """The request of the remaining groups from ``p`` at ``since``, or why there is none."""
+    request, seen, j, since = split.request, split.seen, split.j, split.since
+    grounded, semantics = split.grounded, split.semantics
+    # on the ground the request keeps its semantics; in the air it is flown as the paper's
+    sub_semantics: Semantics = semantics if grounded else "paper"
+    out: list[Constraint] = []
+    for c in request.constraints:
+        if isinstance(c, Deadline) and c.group > j:
+            if c.step < since:
+                return f"the deadline of group {c.group} (step {c.step}) has passed"
+            out.append(Deadline(c.group - j, c.step))
+        elif isinstance(c, Dwell) and c.group > j:
+            out.append(Dwell(c.group - j, c.steps, c.ground))
+        elif isinstance(c, MaxFlight) and c.end > j:
+            if c.start > j:  # not started: the same, counted as sub_semantics counts it
+                extra = request.dwell(c.start)[0] if semantics != sub_semantics else 0
+                out.append(MaxFlight(c.start - j, c.end - j, c.steps + extra))
+            elif grounded and semantics == "skylanes":  # starts at the take-off still to come
+                out.append(MaxFlight(0, c.end - j, c.steps))
+            else:
+                left = c.steps - (since - _clock_start(seen[c.start], semantics))
+                if left < 0:
+                    return f"the max_flight clock from group {c.start} ran out"
+                out.append(MaxFlight(0, c.end - j, left))
+    horizon = None
+    if request.horizon is not None:
+        horizon = request.earliest_departure + request.horizon - since
+        if horizon < 1:
+            return "the request's horizon has passed"
+    sub = GroupRequest(
+        ((split.p,), *request.groups[j + 1 :]),
+        since,
+        tuple(out),
+        operation_id=request.operation_id,
+        horizon=horizon,
+    )
+    return sub, sub_semantics
+
+
+def _diversion(split: _Split, sites: tuple[int, ...]) -> GroupRequest:
+    """The request from ``p`` at ``since`` to the landing ``sites``, within the clocks left."""
+    request, seen, j, since = split.request, split.seen, split.j, split.since
+    grounded, semantics = split.grounded, split.semantics
+    left: list[int] = []
+    for c in request.max_flights():
+        if c.start <= j < c.end:
+            if grounded and semantics == "skylanes":
+                left.append(c.steps)
+            else:
+                left.append(max(0, c.steps - (since - _clock_start(seen[c.start], semantics))))
+    constraints = (MaxFlight(0, 1, min(left)),) if left else ()
+    return GroupRequest(((split.p,), sites), since, constraints, operation_id=request.operation_id)
+
+
+def _visits_of(request: GroupRequest, trajectory: Trajectory) -> tuple[Visit, ...]:
+    """The group visits of ``trajectory``: each group at its first fitting vertex."""
+    verts = trajectory.vertices.tolist()
+    t0, n = trajectory.t0, trajectory.n_steps
+    d0 = request.dwell(0)[0]
+    out = [Visit(0, verts[0], t0, t0 + d0)]
+    i = min(d0, n)
+    for g in range(1, request.n_groups - 1):
+        dwell = request.dwell(g)[0]
+        members = set(request.groups[g])
+        while i <= n and not (
+            verts[i] in members
+            and i + dwell <= n
+            and all(v == verts[i] for v in verts[i : i + dwell + 1])
+        ):
+            i += 1
+        if i > n:
+            msg = f"the trajectory does not visit group {g} of the request"
+            raise InvalidRequestError(msg)
+        out.append(Visit(g, verts[i], t0 + i, t0 + i + dwell))
+        i += dwell
+    out.append(Visit(request.n_groups - 1, verts[-1], trajectory.t_end, trajectory.t_end))
+    return tuple(out)
+
+
+def _check_visits(request: GroupRequest, trajectory: Trajectory, seen: Sequence[Visit]) -> None:
+    """Refuse visits that are not one per group, in order, on the trajectory."""
+    ok = len(seen) == request.n_groups and all(v.group == g for g, v in enumerate(seen))
+    for v in seen if ok else ():
+        i = v.arrival - trajectory.t0
+        ok = (
+            ok
+            and 0 <= i <= trajectory.n_steps
+            and v.departure >= v.arrival
+            and int(trajectory.vertices[i]) == v.vertex
+            and v.vertex in request.groups[v.group]
+        )
+    if not ok:
+        msg = "visits must be one per waypoint group, in order, on the trajectory"
+        raise InvalidRequestError(msg)
