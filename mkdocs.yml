@@ -10,6 +10,7 @@ nav:
   - Zones: zones.md
   - Airspace and planning: planning.md
   - The fast planner: fast-planner.md
+  - In-flight replanning: inflight.md
   - Kernels, stepped through: kernels.md
   - Simulation: simulation.md
   - Delivery: delivery.md

@@ -14,6 +14,9 @@ keeps the plan allocates it by asking for it.
 * :func:`baseline_plan` -- the paper's baseline: shortest legs, waiting in place.
 * :func:`brute_force_plan` -- the exhaustive oracle of the tests, for small graphs. It
   returns the earliest arrival and a witness, and never allocates.
+* :func:`replan` -- in-flight replanning of an approved operation (rerouted, diverted,
+  holding or unchanged), with the fast planner; it changes the airspace as its answer
+  says (docs/inflight.md).
 
 The planners of waypoint-group requests take the same keywords: ``semantics`` (``"paper"``
 by default, see :mod:`skylanes.requests`) and ``allocate`` (``False``).
@@ -57,14 +60,17 @@ from skylanes.planners.baseline import baseline_plan
 from skylanes.planners.bruteforce import brute_force_plan
 from skylanes.planners.fast import CLOCKS, Clocks, fast_plan
 from skylanes.planners.reference import utm_compute_path
+from skylanes.planners.replan import Replanned, replan
 from skylanes.planners.validate import validate_path
 
 __all__ = [
     "CLOCKS",
     "Clocks",
+    "Replanned",
     "baseline_plan",
     "brute_force_plan",
     "fast_plan",
+    "replan",
     "utm_compute_path",
     "validate_path",
 ]
