@@ -12,7 +12,7 @@ from skylanes.errors import AllocationError, InvalidRequestError
 from skylanes.planners import fast_plan
 from skylanes.planners.replan import replan
 from skylanes.plans import Plan
-from skylanes.requests import GroupRequest, MaxFlight
+from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.schedule import schedule_table
 from skylanes.trajectory import Trajectory
 from skylanes.verify import check_separation, zone_incursions
@@ -257,3 +257,55 @@ def test_replanning_every_operation_in_a_new_zone_keeps_the_promises(
     flying = air.trajectories()
     assert violations(flying) == 0
     assert incursions(flying, [zone], announce + lead) == 0
+
+
+def test_a_deadline_the_detour_misses_diverts() -> None:
+    air = CompiledAirspace(GRID)
+    request = GroupRequest(((WEST,), (EAST,)), 0, (Deadline(1, 5),), operation_id="a")
+    plan = approve(air, request)
+    air.add_zone(square("mid", 15, 15, 25, 25))  # the detour lands at step 6
+    answer = replan(air, request, plan.trajectory, 0, lead=1, visits=plan.visits)
+    assert answer.outcome == "diverted"
+    assert answer.reason is not None
+    assert "constraint" in answer.reason or "meets" in answer.reason
+    loose = GroupRequest(((WEST,), (EAST,)), 0, (Deadline(1, 6),), operation_id="b")
+    air2 = CompiledAirspace(GRID)
+    plan2 = approve(air2, loose)
+    air2.add_zone(square("mid", 15, 15, 25, 25))
+    assert replan(air2, loose, plan2.trajectory, 0, lead=1).outcome == "rerouted"
+
+
+def test_the_visits_are_found_from_the_trajectory_when_not_given() -> None:
+    zone = square("mid", 15, 15, 25, 25)
+    answers = []
+    for given_visits in (True, False):
+        air = CompiledAirspace(GRID)
+        request = GroupRequest(
+            ((WEST,), (vertex_at(10, 20),), (EAST,)), 0, (MaxFlight(1, 2, 5),), operation_id="a"
+        )
+        plan = approve(air, request)
+        air.add_zone(zone)
+        visits = plan.visits if given_visits else None
+        answers.append(replan(air, request, plan.trajectory, 0, lead=1, visits=visits))
+    assert answers[0].outcome == answers[1].outcome == "rerouted"
+    assert answers[0].trajectory.path() == answers[1].trajectory.path()
+    assert [v.group for v in answers[0].visits] == [0, 1, 2]
+    # the clock of max_flight(1, 2) started at group 1 (step 1): at most 5 steps from there
+    assert answers[0].visits[2].arrival - answers[0].visits[1].arrival <= 5
+
+
+def test_a_dwell_in_progress_is_kept_to_its_end() -> None:
+    air = CompiledAirspace(GRID)
+    mid = vertex_at(10, 20)
+    request = GroupRequest(
+        ((WEST,), (mid,), (EAST,)), 0, (Dwell(1, 4, ground=True),), operation_id="a"
+    )
+    plan = approve(air, request)
+    assert plan.visits[1].arrival == 1 and plan.visits[1].departure == 5
+    air.add_zone(square("mid", 15, 15, 25, 25))
+    answer = replan(air, request, plan.trajectory, 0, lead=2, visits=plan.visits)
+    assert answer.since == 5
+    assert answer.outcome == "rerouted"
+    assert answer.trajectory.path()[:6] == plan.trajectory.path()[:6]
+    assert answer.trajectory.ground_flags[1:5].all()
+    assert incursions(air.trajectories(), [square("mid", 15, 15, 25, 25)], 0) == 0
