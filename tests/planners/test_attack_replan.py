@@ -1,0 +1,314 @@
+"""Hostile but valid inputs for in-flight replanning, against a brute-force oracle.
+
+The oracle is written from docs/model.md alone and shares no code with
+:mod:`skylanes.airspace`: the conflict sets come from the unit graph's coordinates
+(PRUNE-RULE and its three exceptions), the resources of a trajectory from its moves, and
+the block count of a resource at a step is the number of resources in use then whose
+conflict set holds it, plus the zones whose own resources hold it then.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+import pytest
+
+from skylanes.airspace import Airspace, CompiledAirspace
+from skylanes.airspace import _blockstore
+from skylanes.airspace._bitmap import Bitmap
+from skylanes.errors import AirspaceFullError, AllocationError, InvalidRequestError
+from skylanes.planners import fast_plan
+from skylanes.planners.replan import replan
+from skylanes.plans import Plan
+from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
+from skylanes.schedule import schedule_table
+from skylanes.trajectory import Trajectory
+from skylanes.verify import check_separation
+from skylanes.zones import Blocked
+from tests.zones.helpers import grid, two_layers
+
+EPS = 1e-6
+GRID = grid("grid:4x4:10")
+LAYERS = two_layers()
+
+
+# -- the oracle ---------------------------------------------------------------------------
+def _seg_dist(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray) -> float:
+    """Least 3D distance between segments [p1, q1] and [p2, q2] (points allowed)."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e, f = float(d1 @ d1), float(d2 @ d2), float(d2 @ r)
+    if a <= 1e-18 and e <= 1e-18:
+        return float(np.linalg.norm(r))
+    if a <= 1e-18:
+        s, t = 0.0, min(max(f / e, 0.0), 1.0)
+    else:
+        c = float(d1 @ r)
+        if e <= 1e-18:
+            s, t = min(max(-c / a, 0.0), 1.0), 0.0
+        else:
+            b = float(d1 @ d2)
+            den = a * e - b * b
+            s = min(max((b * f - c * e) / den, 0.0), 1.0) if den > 1e-18 else 0.0
+            t = (b * s + f) / e
+            if t < 0.0:
+                s, t = min(max(-c / a, 0.0), 1.0), 0.0
+            elif t > 1.0:
+                s, t = min(max((b - c) / a, 0.0), 1.0), 1.0
+    return float(np.linalg.norm((p1 + d1 * s) - (p2 + d2 * t)))
+
+
+def _follow_ok(a: np.ndarray, u: np.ndarray, v: np.ndarray, d: float) -> bool:
+    """Two drones flying (a, u) and (u, v) in the same step stay at least d - eps apart."""
+    # gap(s) = (u - a) + s ((v - u) - (u - a)): linear in s, its norm is convex
+    g0, g1 = u - a, (v - u) - (u - a)
+    den = float(g1 @ g1)
+    s = 0.0 if den == 0 else min(max(-float(g0 @ g1) / den, 0.0), 1.0)
+    return float(np.linalg.norm(g0 + s * g1)) >= d - EPS
+
+
+class Oracle:
+    """The model's resources and conflicts of one unit graph, by brute force."""
+
+    def __init__(self, unit: Any) -> None:
+        self.unit = unit
+        xyz = np.asarray(unit.xyz, dtype=float)
+        src, dst = np.asarray(unit.edge_src), np.asarray(unit.edge_dst)
+        n_e, n_v, d = len(src), len(xyz), float(unit.d)
+        self.n_edges, self.n = n_e, n_e + n_v
+        self.edge = {(int(u), int(v)): e for e, (u, v) in enumerate(zip(src, dst, strict=True))}
+        ends = [(int(src[e]), int(dst[e])) for e in range(n_e)] + [(v, v) for v in range(n_v)]
+        length = [float(np.linalg.norm(xyz[b] - xyz[a])) for a, b in ends]
+        conf: list[set[int]] = [set() for _ in range(self.n)]
+        for i in range(self.n):
+            a1, b1 = ends[i]
+            for j in range(i, self.n):
+                a2, b2 = ends[j]
+                if _seg_dist(xyz[a1], xyz[b1], xyz[a2], xyz[b2]) >= d - EPS:
+                    continue
+                if i < n_e and j < n_e and i != j:
+                    if a1 == b2 and b1 == a2:  # an edge and its reverse
+                        continue
+                    full = abs(length[i] - d) <= EPS and abs(length[j] - d) <= EPS
+                    if full and b1 == a2 and _follow_ok(xyz[a1], xyz[b1], xyz[b2], d):
+                        continue
+                    if full and b2 == a1 and _follow_ok(xyz[a2], xyz[b2], xyz[b1], d):
+                        continue
+                conf[i].add(j)
+                conf[j].add(i)
+        self.conf = conf
+
+    def uses(self, tr: Trajectory) -> list[tuple[int, int]]:
+        """``(step, resource)`` of every airborne step (hover points reserved)."""
+        verts, ground = tr.vertices.tolist(), tr.ground_flags.tolist()
+        out = []
+        for i in range(len(verts) - 1):
+            if ground[i]:
+                continue
+            u, v = verts[i], verts[i + 1]
+            out.append((tr.t0 + i, self.n_edges + u if u == v else self.edge[(u, v)]))
+        return out
+
+    def counts(
+        self,
+        held: dict[str, Trajectory],
+        zones: list[tuple[set[int], int, int]],
+        first: int,
+        last: int,
+    ) -> np.ndarray:
+        """Block counts ``[t - first, r]`` over ``[first, last)``."""
+        out = np.zeros((last - first, self.n), dtype=np.int64)
+        for tr in held.values():
+            for t, r in self.uses(tr):
+                if first <= t < last:
+                    out[t - first, sorted(self.conf[r])] += 1
+        for res, start, end in zones:
+            for t in range(max(first, start), min(last, end)):
+                out[t - first, sorted(res)] += 1
+        return out
+
+    def separation_faults(self, held: dict[str, Trajectory]) -> list[tuple[int, str, str]]:
+        """Steps at which two operations use conflicting resources."""
+        at: dict[int, list[tuple[str, int]]] = defaultdict(list)
+        for op, tr in held.items():
+            for t, r in self.uses(tr):
+                at[t].append((op, r))
+        out = []
+        for t, uses in at.items():
+            for i, (a, ra) in enumerate(uses):
+                out += [(t, a, b) for b, rb in uses[i + 1 :] if b != a and rb in self.conf[ra]]
+        return out
+
+
+ORACLE = {id(GRID): Oracle(GRID), id(LAYERS): Oracle(LAYERS)}
+
+
+def air_counts(air: Airspace, n: int, first: int, last: int) -> np.ndarray:
+    return np.array([[air.block_count(r, t) for r in range(n)] for t in range(first, last)])
+
+
+def state(air: Airspace, n: int, last: int = 80) -> tuple[Any, ...]:
+    """Everything a failed change must leave as it was."""
+    trs = air.trajectories()
+    return (
+        air_counts(air, n, air.now, last).tobytes(),
+        sorted(air.operations),
+        {op: (tr.t0, tr.vertices.tolist(), tr.ground_flags.tolist()) for op, tr in trs.items()},
+        {op: sorted(air.holdings(op)) for op in trs},
+        {t: air.in_use(t) for t in range(air.now, last)},
+    )
+
+
+def test_the_oracle_conflicts_are_the_graphs() -> None:
+    """The oracle's own conflict sets are the unit graph's (a check of both)."""
+    for unit in (GRID, LAYERS):
+        oracle = ORACLE[id(unit)]
+        for r in range(unit.n_resources):
+            assert set(unit.conflicts(r).tolist()) == oracle.conf[r], r
+
+
+# -- random traffic -------------------------------------------------------------------------
+def _pieces(unit: Any) -> list[np.ndarray]:
+    seen: dict[tuple[int, int], list[int]] = {}
+    for e, (u, v) in enumerate(zip(unit.edge_src.tolist(), unit.edge_dst.tolist(), strict=True)):
+        seen.setdefault((min(u, v), max(u, v)), []).append(e)
+    return [np.array(sorted(es)) for es in seen.values()]
+
+
+def random_request(rng: np.random.Generator, unit: Any, k: int) -> GroupRequest:
+    n = unit.n_vertices
+    n_groups = int(rng.integers(2, 4))
+    groups = tuple(
+        tuple(sorted({int(v) for v in rng.choice(n, size=int(rng.integers(1, 3)), replace=False)}))
+        for _ in range(n_groups)
+    )
+    t_s = int(rng.integers(0, 8))
+    cons: list[Any] = []
+    if n_groups > 2 and rng.random() < 0.5:
+        cons.append(Dwell(1, int(rng.integers(1, 4)), ground=bool(rng.random() < 0.5)))
+    if rng.random() < 0.4:
+        cons.append(MaxFlight(0, n_groups - 1, int(rng.integers(8, 30))))
+    if rng.random() < 0.3:
+        cons.append(Deadline(n_groups - 1, t_s + int(rng.integers(8, 30))))
+    return GroupRequest(groups, t_s, tuple(cons), operation_id=f"op{k}")
+
+
+def random_zone(rng: np.random.Generator, unit: Any, name: str, announce: int) -> Blocked:
+    pieces = _pieces(unit)
+    pick = rng.choice(len(pieces), size=int(rng.integers(1, 5)), replace=False)
+    edges = np.unique(np.concatenate([pieces[i] for i in pick]))
+    hovers = np.unique(rng.choice(unit.n_vertices, size=int(rng.integers(0, 3))))
+    return Blocked(name, edges, hovers.astype(np.int64), unit.n_edges)
+
+
+class World:
+    """A compiled airspace, its plain twin and what the oracle needs to know."""
+
+    def __init__(self, unit: Any, semantics: str = "paper") -> None:
+        self.unit, self.oracle = unit, ORACLE[id(unit)]
+        self.air, self.twin = CompiledAirspace(unit), Airspace(unit)
+        self.requests: dict[str, GroupRequest] = {}
+        self.visits: dict[str, Any] = {}
+        self.zones: list[tuple[set[int], int, int]] = []
+        self.semantics = semantics
+
+    def traffic(self, rng: np.random.Generator, n: int) -> None:
+        for k in range(n):
+            req = random_request(rng, self.unit, k)
+            plan = fast_plan(self.air, req, semantics=self.semantics, allocate=True)
+            if isinstance(plan, Plan):
+                self.twin.allocate(req.operation_id, plan.trajectory)
+                self.requests[req.operation_id] = req
+                self.visits[req.operation_id] = plan.visits
+
+    def zone(self, blocked: Blocked, start: int, end: int) -> None:
+        self.air.add_zone(blocked, start=start, end=end)
+        self.twin.add_zone(blocked, start=start, end=end)
+        self.zones.append((set(blocked.resources.tolist()), start, end))
+
+    def check(self, last: int = 90) -> int:
+        """Both twins' counts are the oracle's; no two operations conflict."""
+        held = self.air.trajectories()
+        expect = self.oracle.counts(held, self.zones, self.air.now, last)
+        got = air_counts(self.air, self.oracle.n, self.air.now, last)
+        assert np.array_equal(got, expect), np.argwhere(got != expect)[:5]
+        assert np.array_equal(air_counts(self.twin, self.oracle.n, self.air.now, last), expect)
+        assert self.oracle.separation_faults(held) == []
+        if held and self.unit is GRID:
+            assert check_separation(schedule_table(self.unit, held)).violations == 0
+        return 3
+
+    def zone_entries(self, tr: Trajectory, since: int) -> list[tuple[int, int]]:
+        return [
+            (t, r)
+            for t, r in self.oracle.uses(tr)
+            if t >= since and any(r in res and s <= t < e for res, s, e in self.zones)
+        ]
+
+    def replan(self, op: str, now: int, lead: int, **kw: Any) -> Any:
+        held = self.air.trajectories()[op]
+        visits = self.visits[op]
+        before = state(self.air, self.oracle.n)
+        try:
+            answer = replan(
+                self.air,
+                self.requests[op],
+                held,
+                now,
+                lead=lead,
+                visits=visits,
+                semantics=self.semantics,
+                **kw,
+            )
+        except (InvalidRequestError, AllocationError):
+            assert state(self.air, self.oracle.n) == before
+            raise
+        new = self.air.trajectories()[op]
+        assert new is answer.trajectory
+        since = answer.since
+        assert since >= min(now + lead, max(held.t0, now + lead))
+        # the steps before since are the drone's, unchanged
+        if held.t0 < since:
+            n = min(since, held.t_end) - held.t0
+            assert new.t0 == held.t0
+            assert new.vertices[: n + 1].tolist() == held.vertices[: n + 1].tolist()
+            assert new.ground_flags[:n].tolist() == held.ground_flags[:n].tolist()
+        if answer.changed:
+            assert self.zone_entries(new, since) == [], (op, answer)
+            self.twin.replace(op, new, since=since)
+            self.visits[op] = answer.visits
+        return answer
+
+
+@pytest.mark.parametrize("seed", range(12))
+@pytest.mark.parametrize("order", ["random", "id", "earliest"])
+def test_random_traffic_and_zones_replanned_in_every_order(seed: int, order: str) -> None:
+    rng = np.random.default_rng(1000 * seed + len(order))
+    world = World(GRID, "paper" if seed % 2 else "skylanes")
+    world.traffic(rng, 8)
+    checks = world.check()
+    for z in range(2):
+        announce = int(rng.integers(0, 10))
+        start = announce + int(rng.integers(0, 4))
+        blocked = random_zone(rng, GRID, f"z{z}", announce)
+        world.zone(blocked, start, start + int(rng.integers(5, 40)))
+        ops = world.air.operations_in_zone(f"z{z}")
+        if order == "random":
+            ops = [ops[i] for i in rng.permutation(len(ops))]
+        elif order == "earliest":
+            ops = sorted(ops, key=lambda o: (world.air.trajectories()[o].t0, o))
+        lead = int(rng.choice([1, 2, 3, 10]))
+        for op in ops:
+            if op not in world.air.trajectories():
+                continue
+            world.replan(op, announce, lead)
+            checks += world.check()
+            # the same operation again, at once: nothing left to move, or moved again
+            if op in world.air.trajectories() and len(world.visits[op]) == len(
+                world.requests[op].groups
+            ):
+                again = world.replan(op, announce, lead)
+                assert again.outcome == "unchanged" or again.since > announce + lead - 1
+                checks += world.check()
+    assert checks > 0
