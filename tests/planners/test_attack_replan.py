@@ -10,13 +10,12 @@ conflict set holds it, plus the zones whose own resources hold it then.
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
 
-from skylanes.airspace import Airspace, CompiledAirspace
-from skylanes.airspace import _blockstore
+from skylanes.airspace import Airspace, CompiledAirspace, _blockstore
 from skylanes.airspace._bitmap import Bitmap
 from skylanes.errors import AirspaceFullError, AllocationError, InvalidRequestError
 from skylanes.planners import fast_plan
@@ -24,10 +23,12 @@ from skylanes.planners.replan import replan
 from skylanes.plans import Plan
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.schedule import schedule_table
-from skylanes.trajectory import Trajectory
 from skylanes.verify import check_separation
 from skylanes.zones import Blocked
 from tests.zones.helpers import grid, two_layers
+
+if TYPE_CHECKING:
+    from skylanes.trajectory import Trajectory
 
 EPS = 1e-6
 GRID = grid("grid:4x4:10")
@@ -312,3 +313,135 @@ def test_random_traffic_and_zones_replanned_in_every_order(seed: int, order: str
                 assert again.outcome == "unchanged" or again.since > announce + lead - 1
                 checks += world.check()
     assert checks > 0
+
+
+# -- fault injection: the swap fails part-way ---------------------------------------------
+WEST_EAST = GroupRequest(((4,), (7,)), 0, operation_id="a")  # along the row y = 10
+
+
+def _crossed() -> tuple[World, Trajectory, Trajectory, int]:
+    """An operation, a zone across it, and the new trajectory a replan would swap in."""
+    world = World(GRID)
+    world.traffic(np.random.default_rng(7), 5)
+    plan = fast_plan(world.air, WEST_EAST, allocate=True)
+    assert isinstance(plan, Plan)
+    world.twin.allocate("a", plan.trajectory)
+    world.requests["a"], world.visits["a"] = WEST_EAST, plan.visits
+    old = plan.trajectory
+    u, v = old.vertices[2:4].tolist()
+    piece = np.array(sorted([GRID.find_edge(u, v), GRID.find_edge(v, u)]))
+    world.zone(Blocked("x", piece, np.array([], dtype=np.int64), GRID.n_edges), 0, 50)
+    probe = world.air.copy()
+    answer = replan(probe, WEST_EAST, old, 0, lead=1, visits=plan.visits)
+    assert answer.outcome == "rerouted"
+    return world, old, answer.trajectory, answer.since
+
+
+class _FailingBlocks(dict):  # type: ignore[type-arg]
+    """The plain twin's per-step block dicts: one MemoryError after ``left`` more steps."""
+
+    left = 10**9
+
+    def setdefault(self, key: Any, default: Any = None) -> Any:
+        _FailingBlocks.left -= 1
+        if _FailingBlocks.left == -1:  # once: the memory is there again after
+            raise MemoryError
+        return super().setdefault(key, default)
+
+
+@pytest.mark.parametrize(
+    "after",
+    [
+        0,
+        *(
+            pytest.param(
+                k,
+                marks=pytest.mark.xfail(
+                    strict=True,
+                    reason="Airspace._add_blocks changes the counts step by step and undoes "
+                    "nothing when it raises: replace puts the old steps back but the new steps "
+                    "added before the failure stay blocked",
+                ),
+            )
+            for k in (1, 2, 3)
+        ),
+    ],
+)
+def test_plain_replace_that_runs_out_of_memory_part_way_changes_nothing(after: int) -> None:
+    world, _, new, since = _crossed()
+    twin = world.twin
+    n = world.oracle.n
+    twin._block = _FailingBlocks(twin._block)
+    before = state(twin, n)
+    times = twin._ops["a"][0]
+    released = int((times >= since).sum())  # the old steps go first, one step each
+    added = len([t for t, _ in world.oracle.uses(new) if t >= since])
+    assert added > after
+    _FailingBlocks.left = released + after  # fail on the new steps, after `after` of them
+    with pytest.raises(MemoryError):
+        twin.replace("a", new, since=since)
+    _FailingBlocks.left = 10**9
+    assert state(twin, n) == before
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="CompiledAirspace._add_blocks re-raises a failed bitmap update after the block "
+    "lists took the change: replace puts the old steps back and the new ones stay too",
+)
+def test_compiled_replace_whose_bitmap_update_fails_changes_nothing(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    world, _, new, since = _crossed()
+    air, n = world.air, world.oracle.n
+    air.bitmap()  # the planners' bitmap, followed by every change
+    before = state(air, n)
+    calls = []
+
+    def fail(self: Bitmap, *args: Any) -> Bitmap:
+        calls.append(args[-1])
+        if args[-1] > 0:
+            raise KeyboardInterrupt
+        return original(self, *args)
+
+    original = Bitmap.add
+    monkeypatch.setattr(Bitmap, "add", fail)
+    with pytest.raises(KeyboardInterrupt):
+        air.replace("a", new, since=since)
+    monkeypatch.setattr(Bitmap, "add", original)
+    assert calls[:2] == [-1, 1]
+    assert state(air, n) == before
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="with a pool that cannot grow, the release of the old steps may succeed, the "
+    "new steps not fit, and putting the old ones back not fit either: replace raises "
+    "AirspaceFullError with the operation's old steps from since on no longer blocked",
+)
+def test_compiled_replace_with_a_full_pool_changes_nothing(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    world, _, new, since = _crossed()
+    n, fulls, swapped = world.oracle.n, 0, 0
+    for room in range(0, 400, 10):  # from no room at all to enough for the swap
+        air = world.air.copy()
+        assert isinstance(air, CompiledAirspace)
+        store, top = air.store, int(air.store.top[0])
+        before = state(air, n)
+        with monkeypatch.context() as m:
+            m.setattr(_blockstore, "_RESERVE_MAX", top + room)
+            m.setattr(store, "pool_t", store.pool_t[: top + room].copy())
+            m.setattr(store, "pool_c", store.pool_c[: top + room].copy())
+            try:
+                air.replace("a", new, since=since)
+            except AirspaceFullError:
+                fulls += 1
+                assert state(air, n) == before, room
+            else:
+                swapped += 1
+                world_after = World(GRID)
+                world_after.air, world_after.twin = air, air
+                world_after.zones = world.zones
+                world_after.check()
+    assert fulls and swapped
