@@ -349,24 +349,7 @@ class _FailingBlocks(dict):  # type: ignore[type-arg]
         return super().setdefault(key, default)
 
 
-@pytest.mark.parametrize(
-    "after",
-    [
-        0,
-        *(
-            pytest.param(
-                k,
-                marks=pytest.mark.xfail(
-                    strict=True,
-                    reason="Airspace._add_blocks changes the counts step by step and undoes "
-                    "nothing when it raises: replace puts the old steps back but the new steps "
-                    "added before the failure stay blocked",
-                ),
-            )
-            for k in (1, 2, 3)
-        ),
-    ],
-)
+@pytest.mark.parametrize("after", [0, 1, 2, 3])
 def test_plain_replace_that_runs_out_of_memory_part_way_changes_nothing(after: int) -> None:
     world, _, new, since = _crossed()
     twin = world.twin
@@ -384,11 +367,6 @@ def test_plain_replace_that_runs_out_of_memory_part_way_changes_nothing(after: i
     assert state(twin, n) == before
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="CompiledAirspace._add_blocks re-raises a failed bitmap update after the block "
-    "lists took the change: replace puts the old steps back and the new ones stay too",
-)
 def test_compiled_replace_whose_bitmap_update_fails_changes_nothing(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -413,12 +391,6 @@ def test_compiled_replace_whose_bitmap_update_fails_changes_nothing(
     assert state(air, n) == before
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="with a pool that cannot grow, the release of the old steps may succeed, the "
-    "new steps not fit, and putting the old ones back not fit either: replace raises "
-    "AirspaceFullError with the operation's old steps from since on no longer blocked",
-)
 def test_compiled_replace_with_a_full_pool_changes_nothing(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

@@ -357,6 +357,15 @@ class CompiledAirspace(Airspace):
                 self._bitmap = None
                 raise
 
+    def _save_blocks(self, times: IntArray) -> object:
+        del times  # (the lists share one pool: the store is copied whole)
+        return self.store.copy()
+
+    def _restore_blocks(self, saved: object) -> None:
+        assert isinstance(saved, BlockStore)
+        self.store = saved
+        self._bitmap = None  # (made again from the lists when a planner asks)
+
     def _add_zone_blocks(self, hold: ZoneHold, delta: int) -> None:
         """A zone is one run in each of its resources' own lists (no conflict set)."""
         first, end = hold.window_from(self._now)

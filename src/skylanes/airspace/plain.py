@@ -511,8 +511,10 @@ class Airspace:
         when the operation's does too). Its steps from ``since`` on are checked as if
         the operation held nothing from there (its own old steps block nothing), then the
         old steps from ``since`` on are released and the new ones allocated in one act;
-        the steps before ``since`` stay as they are. If a new step is not available,
-        nothing is changed.
+        the steps before ``since`` stay as they are. If a new step is not available, or
+        the swap fails part-way (no memory, a full block pool), nothing is changed: the
+        block counts it touches are copied first and put back (the compiled twin copies
+        its block store).
 
         Raises
         ------
@@ -560,11 +562,14 @@ class Airspace:
             if count > 0:
                 raise AllocationError(self._conflict_besides(operation_id, r, t))
         old_t, old_r = times[tail], res[tail]
-        self._add_blocks(old_t, old_r, -1)
+        # a change that fails part-way (or whose undo would not fit) is rolled back from a
+        # copy of the counts it touches, not by applying the opposite change
+        saved = self._save_blocks(np.concatenate([old_t, new_t]))
         try:
+            self._add_blocks(old_t, old_r, -1)
             self._add_blocks(new_t, new_r, +1)
         except BaseException:
-            self._add_blocks(old_t, old_r, +1)
+            self._restore_blocks(saved)
             raise
         self._forget_use(operation_id, old_t, old_r, since)
         self._record_use(operation_id, new_t, new_r)
@@ -640,6 +645,19 @@ class Airspace:
     def _drop_blocks_before(self, now: int) -> None:
         for t in _past_keys(self._block, self._now, now):
             del self._block[t]
+
+    def _save_blocks(self, times: IntArray) -> object:
+        """A copy of the block counts at ``times``, for :meth:`_restore_blocks`."""
+        return {t: dict(self._block[t]) if t in self._block else None for t in set(times.tolist())}
+
+    def _restore_blocks(self, saved: object) -> None:
+        """Put back the block counts :meth:`_save_blocks` copied."""
+        assert isinstance(saved, dict)
+        for t, blocks in saved.items():
+            if blocks is None:
+                self._block.pop(t, None)
+            else:
+                self._block[t] = defaultdict(int, blocks)
 
     def _copy_blocks_to(self, other: Airspace) -> None:
         other._block = {t: defaultdict(int, b) for t, b in self._block.items()}
