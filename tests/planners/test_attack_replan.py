@@ -417,3 +417,87 @@ def test_compiled_replace_with_a_full_pool_changes_nothing(
                 world_after.zones = world.zones
                 world_after.check()
     assert fulls and swapped
+
+
+# -- the moments of a flight: before take-off, at it, in a dwell, before landing -----------
+def _dwelling(semantics: str, ground: bool, tight: int | None) -> tuple[World, str]:
+    """One operation 4 -> 6 (dwell) -> 3 ... on the 4x4 grid, with traffic around it."""
+    world = World(GRID, semantics)
+    world.traffic(np.random.default_rng(3), 4)
+    cons: list[Any] = [Dwell(1, 3, ground=ground)]
+    req = GroupRequest(((0,), (10,), (15,)), 2, tuple(cons), operation_id="a")
+    plan = fast_plan(world.air, req, semantics=semantics, allocate=True)
+    assert isinstance(plan, Plan)
+    if tight is not None:  # a battery with `tight` steps to spare over the approved flight
+        world.air.release("a")
+        start = plan.visits[0].departure if semantics == "skylanes" else plan.visits[0].arrival
+        steps = plan.trajectory.t_end - start + tight
+        req = GroupRequest(req.groups, 2, (*cons, MaxFlight(0, 2, steps)), operation_id="a")
+        plan = fast_plan(world.air, req, semantics=semantics, allocate=True)
+        assert isinstance(plan, Plan)
+    world.twin.allocate("a", plan.trajectory)
+    world.requests["a"], world.visits["a"] = req, plan.visits
+    return world, "a"
+
+
+def _moments(world: World, op: str) -> set[int]:
+    tr, visits = world.air.trajectories()[op], world.visits[op]
+    dwell = visits[1]
+    return {
+        max(0, tr.t0 - 1),
+        tr.t0,
+        dwell.arrival,
+        dwell.arrival + 1,
+        dwell.departure - 1,
+        dwell.departure,
+        tr.t_end - 1,
+    }
+
+
+@pytest.mark.parametrize("semantics", ["paper", "skylanes"])
+@pytest.mark.parametrize("ground", [False, True])
+@pytest.mark.parametrize("tight", [None, 0, 1, 3])
+def test_replans_at_every_moment_of_a_flight_with_lead_1_and_10(
+    semantics: str, ground: bool, tight: int | None
+) -> None:
+    checks = 0
+    base, op = _dwelling(semantics, ground, tight)
+    for lead in (1, 2, 10):
+        for now in sorted(_moments(base, op)):
+            for zone_at in ("all", "after"):
+                world, _ = _dwelling(semantics, ground, tight)
+                tr = world.air.trajectories()[op]
+                # block every piece and hover point the operation uses from `start` on
+                start = now if zone_at == "all" else now + lead
+                uses = [r for t, r in world.oracle.uses(tr) if t >= start]
+                if not uses:
+                    continue
+                edges = sorted({e for r in uses if r < GRID.n_edges for e in _piece_of(r)})
+                hovers = sorted({r - GRID.n_edges for r in uses if r >= GRID.n_edges})
+                blocked = Blocked(
+                    "z",
+                    np.array(edges, dtype=np.int64),
+                    np.array(hovers, dtype=np.int64),
+                    GRID.n_edges,
+                )
+                world.zone(blocked, now, now + 60)
+                answer = world.replan(op, now, lead)
+                checks += world.check()
+                assert answer.since >= now + lead or answer.since >= tr.t_end
+                if answer.outcome == "diverted":
+                    assert answer.landing in (0,)
+                # tight batteries: the remainder keeps the clock
+                if tight is not None and answer.outcome in ("rerouted", "diverted"):
+                    new = answer.trajectory
+                    visits = world.visits[op] if answer.outcome == "rerouted" else None
+                    if visits is not None:
+                        first = visits[0]
+                        clock = first.departure if semantics == "skylanes" else first.arrival
+                        mf = world.requests[op].max_flights()[0]
+                        assert new.t_end - clock <= mf.steps, (now, lead, answer)
+    assert checks > 0
+
+
+def _piece_of(e: int) -> list[int]:
+    u, v = int(GRID.edge_src[e]), int(GRID.edge_dst[e])
+    return [e, GRID.find_edge(v, u)]
