@@ -501,3 +501,24 @@ def test_replans_at_every_moment_of_a_flight_with_lead_1_and_10(
 def _piece_of(e: int) -> list[int]:
     u, v = int(GRID.edge_src[e]), int(GRID.edge_dst[e])
     return [e, GRID.find_edge(v, u)]
+
+
+# -- a holding operation must be replanned again before its hold ends ----------------------
+@pytest.mark.xfail(
+    strict=True,
+    reason="Replanned.visits of a holding (or diverted) operation hold only the groups "
+    "left, which replan refuses ('visits must be one per waypoint group'), and without "
+    "visits the trajectory does not visit the later groups: it cannot be replanned again",
+)
+def test_a_holding_operation_can_be_replanned_again_when_the_zone_is_lifted() -> None:
+    world, op = _dwelling("paper", False, 0)
+    everything = Blocked("z", np.arange(GRID.n_edges), np.array([], dtype=np.int64), GRID.n_edges)
+    world.zone(everything, 5, 10)
+    answer = world.replan(op, 5, 1)
+    assert answer.outcome == "holding"
+    world.air.remove_zone("z")
+    world.twin.remove_zone("z")
+    world.zones = []
+    again = world.replan(op, 6, 1)
+    assert again.outcome == "rerouted"
+    world.check()
