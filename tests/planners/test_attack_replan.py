@@ -522,3 +522,30 @@ def test_a_holding_operation_can_be_replanned_again_when_the_zone_is_lifted() ->
     again = world.replan(op, 6, 1)
     assert again.outcome == "rerouted"
     world.check()
+
+
+# -- the airspace moved on to `now`, on the 2D grid and on two layers ----------------------
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("unit", [GRID, LAYERS], ids=["grid", "layers"])
+def test_random_replans_after_the_airspace_advanced(seed: int, unit: Any) -> None:
+    rng = np.random.default_rng(50 + seed)
+    world = World(unit, "skylanes" if seed % 2 else "paper")
+    world.traffic(rng, 10)
+    checks = world.check()
+    now = 0
+    for z in range(3):
+        now += int(rng.integers(0, 5))
+        world.air.advance(now)
+        world.twin.advance(now)
+        start = now + int(rng.integers(0, 3))
+        world.zone(random_zone(rng, unit, f"z{z}", now), start, start + int(rng.integers(3, 30)))
+        checks += world.check()
+        lead = int(rng.integers(1, 11))
+        for op in world.air.operations_in_zone(f"z{z}"):
+            if len(world.visits[op]) != len(world.requests[op].groups):
+                continue  # (a holding or diverted operation: see above)
+            answer = world.replan(op, now, lead, hold=int(rng.integers(0, 6)))
+            checks += world.check()
+            if answer.outcome == "holding":
+                assert answer.trajectory.t_end <= answer.since + 6
+    assert checks > 0
