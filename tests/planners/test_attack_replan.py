@@ -188,6 +188,8 @@ def random_request(rng: np.random.Generator, unit: Any, k: int) -> GroupRequest:
     cons: list[Any] = []
     if n_groups > 2 and rng.random() < 0.5:
         cons.append(Dwell(1, int(rng.integers(1, 4)), ground=bool(rng.random() < 0.5)))
+    if rng.random() < 0.3:  # a dwell at the start (on the ground: charging)
+        cons.append(Dwell(0, int(rng.integers(1, 5)), ground=True))
     if rng.random() < 0.4:
         cons.append(MaxFlight(0, n_groups - 1, int(rng.integers(8, 30))))
     if rng.random() < 0.3:
@@ -549,3 +551,39 @@ def test_random_replans_after_the_airspace_advanced(seed: int, unit: Any) -> Non
             if answer.outcome == "holding":
                 assert answer.trajectory.t_end <= answer.since + 6
     assert checks > 0
+
+
+@pytest.mark.parametrize("spare", [0, 1, 2, 5])
+@pytest.mark.parametrize("lead", [1, 3, 10])
+def test_a_nearly_missed_deadline_is_kept_or_the_drone_diverts(spare: int, lead: int) -> None:
+    for now in range(0, 12):
+        world = World(GRID)
+        world.traffic(np.random.default_rng(11), 4)
+        probe = GroupRequest(((0,), (10,), (15,)), 1, (Dwell(1, 2, ground=True),))
+        plan = fast_plan(world.air, probe)
+        assert isinstance(plan, Plan)
+        due = plan.trajectory.t_end + spare
+        req = GroupRequest(
+            probe.groups, 1, (*probe.constraints, Deadline(2, due)), operation_id="a"
+        )
+        plan = fast_plan(world.air, req, allocate=True)
+        assert isinstance(plan, Plan)
+        world.twin.allocate("a", plan.trajectory)
+        world.requests["a"], world.visits["a"] = req, plan.visits
+        tr = plan.trajectory
+        later = [r for t, r in world.oracle.uses(tr) if t >= now + lead]
+        if not later:
+            continue
+        edges = sorted({e for r in later if r < GRID.n_edges for e in _piece_of(r)})
+        world.zone(
+            Blocked("z", np.array(edges[:2]), np.array([], dtype=np.int64), GRID.n_edges),
+            now,
+            now + 40,
+        )
+        answer = world.replan("a", now, lead)
+        world.check()
+        if answer.outcome == "rerouted":
+            assert answer.trajectory.t_end <= due
+            assert answer.trajectory.vertices[-1] == 15
+        elif answer.outcome == "diverted":
+            assert answer.reason is not None
