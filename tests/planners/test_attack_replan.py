@@ -10,7 +10,7 @@ conflict set holds it, plus the zones whose own resources hold it then.
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,12 +23,10 @@ from skylanes.planners.replan import replan
 from skylanes.plans import Plan
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.schedule import schedule_table
+from skylanes.trajectory import Trajectory
 from skylanes.verify import check_separation
 from skylanes.zones import Blocked
 from tests.zones.helpers import grid, two_layers
-
-if TYPE_CHECKING:
-    from skylanes.trajectory import Trajectory
 
 EPS = 1e-6
 GRID = grid("grid:4x4:10")
@@ -556,7 +554,7 @@ def test_random_replans_after_the_airspace_advanced(seed: int, unit: Any) -> Non
 @pytest.mark.parametrize("spare", [0, 1, 2, 5])
 @pytest.mark.parametrize("lead", [1, 3, 10])
 def test_a_nearly_missed_deadline_is_kept_or_the_drone_diverts(spare: int, lead: int) -> None:
-    for now in range(0, 12):
+    for now in range(12):
         world = World(GRID)
         world.traffic(np.random.default_rng(11), 4)
         probe = GroupRequest(((0,), (10,), (15,)), 1, (Dwell(1, 2, ground=True),))
@@ -587,3 +585,78 @@ def test_a_nearly_missed_deadline_is_kept_or_the_drone_diverts(spare: int, lead:
             assert answer.trajectory.vertices[-1] == 15
         elif answer.outcome == "diverted":
             assert answer.reason is not None
+
+
+# -- Airspace.replace alone, against the oracle -------------------------------------------
+def _walk(rng: np.random.Generator, unit: Any, start: int, n: int) -> tuple[list[int], list[bool]]:
+    verts, ground = [start], []
+    for _ in range(n):
+        u = verts[-1]
+        nbrs = unit.neighbors(u).tolist()
+        if rng.random() < 0.2 or not nbrs:
+            verts.append(u)
+            ground.append(bool(rng.random() < 0.3))
+        else:
+            verts.append(int(rng.choice(nbrs)))
+            ground.append(False)
+    return verts, ground
+
+
+@pytest.mark.parametrize("seed", range(10))
+@pytest.mark.parametrize("unit", [GRID, LAYERS], ids=["grid", "layers"])
+def test_replace_accepts_exactly_what_the_oracle_finds_free(seed: int, unit: Any) -> None:
+    rng = np.random.default_rng(900 + seed)
+    oracle = ORACLE[id(unit)]
+    airs = [CompiledAirspace(unit), Airspace(unit)]
+    zones: list[tuple[set[int], int, int]] = []
+    held: dict[str, Trajectory] = {}
+    for k in range(12):  # traffic by random walks, kept where the oracle finds it free
+        verts, ground = _walk(rng, unit, int(rng.integers(unit.n_vertices)), 12)
+        tr = Trajectory(int(rng.integers(0, 10)), verts, ground=ground)
+        ok = airs[0].fits(tr)
+        assert ok == airs[1].fits(tr)
+        if ok:
+            for air in airs:
+                air.allocate(f"w{k}", tr)
+            held[f"w{k}"] = tr
+    blocked = random_zone(rng, unit, "z", 0)
+    for air in airs:
+        air.add_zone(blocked, start=3, end=15)
+    zones.append((set(blocked.resources.tolist()), 3, 15))
+    accepted = refused = 0
+    for _ in range(60):
+        op = sorted(held)[int(rng.integers(len(held)))]
+        old = held[op]
+        since = int(rng.integers(old.t0, old.t_end + 1))
+        i = since - old.t0
+        tail_v, tail_g = _walk(rng, unit, int(old.vertices[i]), int(rng.integers(0, 10)))
+        new = Trajectory(
+            old.t0,
+            [*old.vertices[:i].tolist(), *tail_v],
+            ground=[*old.ground_flags[:i].tolist(), *tail_g],
+        )
+        others = {o: t for o, t in held.items() if o != op}
+        free = oracle.counts(others, zones, 0, 40)
+        want = all(free[t, r] == 0 for t, r in oracle.uses(new) if t >= since)
+        befores = [state(air, oracle.n, 40) for air in airs]
+        outcomes = []
+        for air, before in zip(airs, befores, strict=True):
+            try:
+                air.replace(op, new, since=since)
+            except (AllocationError, InvalidRequestError) as e:
+                outcomes.append(type(e).__name__)
+                assert state(air, oracle.n, 40) == before
+            else:
+                outcomes.append("ok")
+        assert outcomes[0] == outcomes[1], outcomes
+        assert (outcomes[0] == "ok") == want, (op, since, outcomes)
+        if want:
+            held[op] = new
+            accepted += 1
+        else:
+            refused += 1
+        expect = oracle.counts(held, zones, 0, 40)
+        for air in airs:
+            assert np.array_equal(air_counts(air, oracle.n, 0, 40), expect)
+        assert oracle.separation_faults(held) == []
+    assert accepted and refused
