@@ -175,7 +175,9 @@ def _pieces(unit: Any) -> list[np.ndarray]:
     return [np.array(sorted(es)) for es in seen.values()]
 
 
-def random_request(rng: np.random.Generator, unit: Any, k: int) -> GroupRequest:
+def random_request(
+    rng: np.random.Generator, unit: Any, k: int, *, start_dwell: bool = True
+) -> GroupRequest:
     n = unit.n_vertices
     n_groups = int(rng.integers(2, 4))
     groups = tuple(
@@ -186,7 +188,7 @@ def random_request(rng: np.random.Generator, unit: Any, k: int) -> GroupRequest:
     cons: list[Any] = []
     if n_groups > 2 and rng.random() < 0.5:
         cons.append(Dwell(1, int(rng.integers(1, 4)), ground=bool(rng.random() < 0.5)))
-    if rng.random() < 0.3:  # a dwell at the start (on the ground: charging)
+    if start_dwell and rng.random() < 0.3:  # a dwell at the start (on the ground: charging)
         cons.append(Dwell(0, int(rng.integers(1, 5)), ground=True))
     if rng.random() < 0.4:
         cons.append(MaxFlight(0, n_groups - 1, int(rng.integers(8, 30))))
@@ -214,9 +216,9 @@ class World:
         self.zones: list[tuple[set[int], int, int]] = []
         self.semantics = semantics
 
-    def traffic(self, rng: np.random.Generator, n: int) -> None:
+    def traffic(self, rng: np.random.Generator, n: int, *, start_dwell: bool = True) -> None:
         for k in range(n):
-            req = random_request(rng, self.unit, k)
+            req = random_request(rng, self.unit, k, start_dwell=start_dwell)
             plan = fast_plan(self.air, req, semantics=self.semantics, allocate=True)
             if isinstance(plan, Plan):
                 self.twin.allocate(req.operation_id, plan.trajectory)
@@ -322,7 +324,7 @@ WEST_EAST = GroupRequest(((4,), (7,)), 0, operation_id="a")  # along the row y =
 def _crossed() -> tuple[World, Trajectory, Trajectory, int]:
     """An operation, a zone across it, and the new trajectory a replan would swap in."""
     world = World(GRID)
-    world.traffic(np.random.default_rng(7), 5)
+    world.traffic(np.random.default_rng(7), 5, start_dwell=False)  # (a full pool bites here)
     plan = fast_plan(world.air, WEST_EAST, allocate=True)
     assert isinstance(plan, Plan)
     world.twin.allocate("a", plan.trajectory)
@@ -660,3 +662,31 @@ def test_replace_accepts_exactly_what_the_oracle_finds_free(seed: int, unit: Any
             assert np.array_equal(air_counts(air, oracle.n, 0, 40), expect)
         assert oracle.separation_faults(held) == []
     assert accepted and refused
+
+
+@pytest.mark.parametrize("fault", [MemoryError, AirspaceFullError, KeyboardInterrupt])
+def test_a_replan_whose_swap_fails_leaves_the_airspace_as_it_was(
+    monkeypatch: pytest.MonkeyPatch, fault: type[BaseException]
+) -> None:
+    world, old, _, _ = _crossed()
+    air, n = world.air, world.oracle.n
+    air.bitmap()
+    before = state(air, n)
+    live, add = air.store, _blockstore.BlockStore.add
+
+    def failing(self: _blockstore.BlockStore, *args: Any) -> None:
+        add(self, *args)
+        if self is live and args[-1] > 0:  # the new steps, after the old ones were released
+            raise fault
+
+    monkeypatch.setattr(_blockstore.BlockStore, "add", failing)
+    with pytest.raises(fault):
+        replan(air, WEST_EAST, old, 0, lead=1, visits=world.visits["a"])
+    monkeypatch.setattr(_blockstore.BlockStore, "add", add)
+    assert state(air, n) == before
+    assert air.trajectories()["a"] is old
+    # and the airspace still works: the same replan goes through now
+    answer = replan(air, WEST_EAST, old, 0, lead=1, visits=world.visits["a"])
+    assert answer.outcome == "rerouted"
+    world.twin.replace("a", answer.trajectory, since=answer.since)
+    world.check()
