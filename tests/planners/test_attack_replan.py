@@ -224,6 +224,7 @@ class World:
                 self.twin.allocate(req.operation_id, plan.trajectory)
                 self.requests[req.operation_id] = req
                 self.visits[req.operation_id] = plan.visits
+                self.check_request(req.operation_id, plan.trajectory, plan.visits)  # (the check)
 
     def zone(self, blocked: Blocked, start: int, end: int) -> None:
         self.air.add_zone(blocked, start=start, end=end)
@@ -241,6 +242,30 @@ class World:
         if held and self.unit is GRID:
             assert check_separation(schedule_table(self.unit, held)).violations == 0
         return 3
+
+    def clock(self, visit: Any) -> int:
+        return int(visit.departure if self.semantics == "skylanes" else visit.arrival)
+
+    def check_request(self, op: str, tr: Trajectory, visits: Any) -> None:
+        """The model's request invariant (section 6), from the visits and the trajectory."""
+        req = self.requests[op]
+        assert [v.group for v in visits] == list(range(len(req.groups)))
+        verts, t0 = tr.vertices.tolist(), tr.t0
+        for v, prev in zip(visits, (None, *visits[:-1]), strict=True):
+            assert v.vertex in req.groups[v.group]
+            assert verts[v.arrival - t0] == v.vertex
+            assert v.departure - v.arrival == req.dwell(v.group)[0]
+            assert set(verts[v.arrival - t0 : v.departure - t0 + 1]) == {v.vertex}
+            if prev is not None:
+                assert v.arrival >= prev.departure
+        assert visits[-1].arrival == tr.t_end
+        assert tr.t0 >= req.earliest_departure
+        for c in req.constraints:
+            if isinstance(c, Deadline):
+                assert visits[c.group].arrival <= c.step, (op, c, visits)
+            elif isinstance(c, MaxFlight):
+                start = self.clock(visits[c.start])
+                assert visits[c.end].arrival - start <= c.steps, (op, c, visits)
 
     def zone_entries(self, tr: Trajectory, since: int) -> list[tuple[int, int]]:
         return [
@@ -277,6 +302,15 @@ class World:
             assert new.t0 == held.t0
             assert new.vertices[: n + 1].tolist() == held.vertices[: n + 1].tolist()
             assert new.ground_flags[:n].tolist() == held.ground_flags[:n].tolist()
+        if answer.outcome == "rerouted":
+            self.check_request(op, new, answer.visits)
+        if answer.outcome == "diverted":  # a started battery lasts until the landing
+            req, seen = self.requests[op], self.visits[op]
+            j = len(answer.visits) - 1
+            assert int(new.vertices[-1]) == answer.landing
+            for c in req.max_flights():
+                if c.start <= j < c.end:
+                    assert new.t_end - self.clock(seen[c.start]) <= c.steps, (op, answer)
         if answer.changed:
             assert self.zone_entries(new, since) == [], (op, answer)
             self.twin.replace(op, new, since=since)
