@@ -638,12 +638,15 @@ def _walk(rng: np.random.Generator, unit: Any, start: int, n: int) -> tuple[list
     return verts, ground
 
 
-@pytest.mark.parametrize("seed", range(10))
+@pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("unit", [GRID, LAYERS], ids=["grid", "layers"])
-def test_replace_accepts_exactly_what_the_oracle_finds_free(seed: int, unit: Any) -> None:
+@pytest.mark.parametrize("merge", [None, True, False], ids=["auto", "merged", "in-place"])
+def test_replace_accepts_exactly_what_the_oracle_finds_free(
+    seed: int, unit: Any, merge: bool | None
+) -> None:
     rng = np.random.default_rng(900 + seed)
     oracle = ORACLE[id(unit)]
-    airs = [CompiledAirspace(unit), Airspace(unit)]
+    airs = [CompiledAirspace(unit, merge=merge), Airspace(unit)]
     zones: list[tuple[set[int], int, int]] = []
     held: dict[str, Trajectory] = {}
     for k in range(12):  # traffic by random walks, kept where the oracle finds it free
