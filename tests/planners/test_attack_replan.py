@@ -662,11 +662,18 @@ def test_replace_accepts_exactly_what_the_oracle_finds_free(
     for air in airs:
         air.add_zone(blocked, start=3, end=15)
     zones.append((set(blocked.resources.tolist()), 3, 15))
-    accepted = refused = 0
+    accepted = refused = now = 0
     for _ in range(60):
+        if rng.random() < 0.15:  # time moves on: landed operations are forgotten
+            now += int(rng.integers(1, 3))
+            for air in airs:
+                air.advance(now)
+            held = {o: t for o, t in held.items() if t.t_end > now}
+            if not held:
+                break
         op = sorted(held)[int(rng.integers(len(held)))]
         old = held[op]
-        since = int(rng.integers(old.t0, old.t_end + 1))
+        since = int(rng.integers(max(old.t0, now), old.t_end + 1))
         i = since - old.t0
         tail_v, tail_g = _walk(rng, unit, int(old.vertices[i]), int(rng.integers(0, 10)))
         new = Trajectory(
@@ -675,7 +682,7 @@ def test_replace_accepts_exactly_what_the_oracle_finds_free(
             ground=[*old.ground_flags[:i].tolist(), *tail_g],
         )
         others = {o: t for o, t in held.items() if o != op}
-        free = oracle.counts(others, zones, 0, 40)
+        free = oracle.counts(others, zones, 0, 40)  # (rows before now are not read)
         want = all(free[t, r] == 0 for t, r in oracle.uses(new) if t >= since)
         befores = [state(air, oracle.n, 40) for air in airs]
         outcomes = []
@@ -694,9 +701,10 @@ def test_replace_accepts_exactly_what_the_oracle_finds_free(
             accepted += 1
         else:
             refused += 1
-        expect = oracle.counts(held, zones, 0, 40)
+        expect = oracle.counts(held, zones, now, 40)
         for air in airs:
-            assert np.array_equal(air_counts(air, oracle.n, 0, 40), expect)
+            assert np.array_equal(air_counts(air, oracle.n, now, 40), expect)
+            assert sorted(air.operations) == sorted(held)
         assert oracle.separation_faults(held) == []
     assert accepted and refused
 
