@@ -304,6 +304,44 @@ def fill(
             i += width
 
 
+@jit_inline
+def _refresh_steps(
+    bits: Bits,
+    meta: IntArray,
+    head: IntArray,
+    size: IntArray,
+    pool_t: Pool,
+    c: int,
+    first: int,
+    last: int,
+    delta: int,
+) -> None:  # pragma: no cover - compiled
+    """Bring row ``c`` up to date over ``[first, last]`` after its list changed there.
+
+    An allocation (``delta > 0``) sets every bit; a release clears the gaps between the
+    pieces left in the list.
+    """
+    if delta > 0:
+        _set_steps(bits, meta, c, first, last)
+        return
+    end = head[c] + size[c]
+    cur = first
+    i = lower_bound(head, size, pool_t, c, first)
+    if i < end and is_run_end(pool_t, i, end):
+        cur = pool_t[i] + 1
+        i += 2
+    while cur <= last:
+        if i < end and pool_t[i] <= last:
+            p_lo, p_hi, width = piece_at(pool_t, i, end)
+            if p_lo > cur:
+                _clear_steps(bits, meta, c, cur, p_lo - 1)
+            cur = p_hi + 1
+            i += width
+        else:
+            _clear_steps(bits, meta, c, cur, last)
+            break
+
+
 @jit
 def update(
     bits: Bits,
@@ -344,25 +382,7 @@ def update(
                 continue
             for j in range(conf_ptr[s], conf_ptr[s + 1]):
                 c = conf_idx[j]
-                if delta > 0:
-                    _set_steps(bits, meta, c, first, last)
-                    continue
-                end = head[c] + size[c]  # clear the gaps between the pieces left
-                cur = first
-                i = lower_bound(head, size, pool_t, c, first)
-                if i < end and is_run_end(pool_t, i, end):
-                    cur = pool_t[i] + 1
-                    i += 2
-                while cur <= last:
-                    if i < end and pool_t[i] <= last:
-                        p_lo, p_hi, width = piece_at(pool_t, i, end)
-                        if p_lo > cur:
-                            _clear_steps(bits, meta, c, cur, p_lo - 1)
-                        cur = p_hi + 1
-                        i += width
-                    else:
-                        _clear_steps(bits, meta, c, cur, last)
-                        break
+                _refresh_steps(bits, meta, head, size, pool_t, c, first, last, delta)
             continue
         for q in range(k, m + 1):
             t = times[q]
@@ -407,26 +427,7 @@ def update_ranges(
     if first > last:
         return
     for k in range(rows.shape[0]):
-        c = rows[k]
-        if delta > 0:
-            _set_steps(bits, meta, c, first, last)
-            continue
-        end = head[c] + size[c]
-        cur = first
-        i = lower_bound(head, size, pool_t, c, first)
-        if i < end and is_run_end(pool_t, i, end):
-            cur = pool_t[i] + 1
-            i += 2
-        while cur <= last:
-            if i < end and pool_t[i] <= last:
-                p_lo, p_hi, width = piece_at(pool_t, i, end)
-                if p_lo > cur:
-                    _clear_steps(bits, meta, c, cur, p_lo - 1)
-                cur = p_hi + 1
-                i += width
-            else:
-                _clear_steps(bits, meta, c, cur, last)
-                break
+        _refresh_steps(bits, meta, head, size, pool_t, rows[k], first, last, delta)
 
 
 @jit

@@ -254,8 +254,18 @@ def unit_graph_geojson(unit: UnitGraph) -> dict[str, Any]:
 
 def write_geojson(unit: UnitGraph, path: str | Path) -> Path:
     """Write :func:`unit_graph_geojson` to ``path``; returns the path."""
+    return dump_geojson(unit_graph_geojson(unit), path)
+
+
+def dump_geojson(doc: dict[str, Any], path: str | Path) -> Path:
+    """Write the GeoJSON document ``doc`` to ``path`` (compact); returns the path.
+
+    Raises
+    ------
+    OutputError
+        ``path`` cannot be written.
+    """
     path = Path(path)
-    doc = unit_graph_geojson(unit)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with path.open("w", encoding="utf-8") as fh:

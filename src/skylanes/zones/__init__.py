@@ -22,7 +22,8 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from skylanes.errors import InvalidZoneError, OutputError, ZoneFileError
+from skylanes.errors import InvalidZoneError, ZoneFileError
+from skylanes.graph.io import dump_geojson
 from skylanes.zones._blocking import (
     DENSIFY_DEG,
     TOLERANCE_M,
@@ -185,13 +186,4 @@ def write_blocked_geojson(
     unit: UnitGraph, zones: Sequence[Zone], path: str | Path, *, crs: str | None = None
 ) -> Path:
     """Write :func:`blocked_geojson` to ``path``; returns the path."""
-    path = Path(path)
-    doc = blocked_geojson(unit, zones, crs=crs)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with path.open("w", encoding="utf-8") as fh:
-            json.dump(doc, fh, separators=(",", ":"))
-    except OSError as exc:
-        msg = f"cannot write GeoJSON file {path}: {exc.strerror or exc}"
-        raise OutputError(msg) from exc
-    return path
+    return dump_geojson(blocked_geojson(unit, zones, crs=crs), path)
