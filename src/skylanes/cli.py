@@ -124,6 +124,7 @@ def _parser() -> _Parser:
     _add_bench(sub)
     _add_experiment(sub)
     _add_plot(sub)
+    _add_view(sub)
     _add_demo(sub)
     _add_service_commands(sub)
     return parser
@@ -325,6 +326,93 @@ def _add_plot(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers
     p.add_argument("name", metavar="NAME", help="fig4 ... fig9, or a definition file (.toml)")
     p.add_argument("--results", required=True, metavar="DIR", help="the experiment's --out")
     p.add_argument("--out", default=None, metavar="DIR", help="where to write (default: DIR)")
+
+
+def _add_view(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
+    p = sub.add_parser(
+        "view",
+        help="write the airspace viewer of a simulation's output folder (one HTML file)",
+        description="Writes one self-contained HTML page (nothing is fetched when it is "
+        "opened) with the unit graph, the run's zones, every drone in time and the "
+        "occupancy per street. The map, d and crop come from RUN_DIR/summary.json unless "
+        "given.",
+    )
+    p.add_argument("run_dir", metavar="RUN_DIR", help="the --out folder of skylanes simulate")
+    p.add_argument(
+        "--out", default=None, metavar="FILE.html", help="the page (default: RUN_DIR/view.html)"
+    )
+    p.add_argument("--map", default=None, metavar="MAP", help="the map the run was made on")
+    p.add_argument("--d", type=float, default=None, metavar="METRES", help="its safety distance")
+    p.add_argument(
+        "--crop",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="crop the map to its recorded bounds (default: as the run did)",
+    )
+    p.add_argument(
+        "--zones",
+        default=None,
+        metavar="FILE",
+        help="zones to show (default: RUN_DIR/zones.geojson when the run had zones)",
+    )
+    p.add_argument(
+        "--serve", action="store_true", help="then serve the page on a local port until Ctrl-C"
+    )
+    p.add_argument("--port", type=int, default=0, help="--serve: the port (0: any free one)")
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from skylanes.viz.viewer import read_run, write_page
+
+    t0 = time.perf_counter()
+    data = read_run(
+        args.run_dir, map_source=args.map, d=args.d, crop=args.crop, zones_file=args.zones
+    )
+    out = Path(args.out) if args.out is not None else Path(args.run_dir) / "view.html"
+    path = write_page(data, out)
+    size = path.stat().st_size / 1e6
+    print(
+        f"wrote {path} ({size:.1f} MB: {data['traffic']['count']:,} operations, "
+        f"{len(data['zones'])} zones) in {time.perf_counter() - t0:.1f} s"
+    )
+    if args.serve:
+        _serve_file(path, args.port)
+    return 0
+
+
+def _serve_file(path: Path, port: int) -> None:
+    """Serve ``path`` alone at ``http://127.0.0.1:PORT/`` until interrupted."""
+    import http.server
+    import webbrowser
+
+    body = path.read_bytes()
+
+    class _Page(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            if self.path not in ("/", f"/{path.name}"):
+                self.send_error(404)
+                return
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html; charset=utf-8")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, format: str, *args: Any) -> None:  # noqa: A002, ANN401
+            logger.info(format, *args)
+
+    try:
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", port), _Page)
+    except OSError as exc:
+        msg = f"cannot serve on port {port}: {exc.strerror or exc}"
+        raise ParameterError(msg) from exc
+    url = f"http://127.0.0.1:{server.server_address[1]}/"
+    print(f"serving the page at {url} (Ctrl-C to stop)", flush=True)
+    webbrowser.open(url)
+    try:
+        server.serve_forever()
+    finally:
+        server.server_close()
 
 
 def _add_demo(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
@@ -694,7 +782,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         zones=zones,
     )
     logger.info("simulated in %.1f s", result.wall_seconds)
-    extra = {"map": unit.source, "d": unit.d, "seed": args.seed, "workers": args.workers}
+    extra = {
+        "map": unit.source,
+        "d": unit.d,
+        "crop": args.crop,
+        "seed": args.seed,
+        "workers": args.workers,
+    }
     t0 = time.perf_counter()
     summary, paths = write_run(unit, stream, result, args.out, extra=extra)  # type: ignore[arg-type]
     logger.info("verified and wrote the files in %.1f s", time.perf_counter() - t0)
@@ -913,6 +1007,7 @@ _COMMANDS = {
     "bench": _cmd_bench,
     "experiment": _cmd_experiment,
     "plot": _cmd_plot,
+    "view": _cmd_view,
     "demo": _cmd_demo,
 }
 

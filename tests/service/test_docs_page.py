@@ -7,12 +7,10 @@ after rendering must show the title and the operations.
 
 from __future__ import annotations
 
-import os
-import shutil
 import subprocess
 from typing import TYPE_CHECKING
 
-import pytest
+from tests.browser import FLAGS, chromium
 
 from .server import start_server
 
@@ -20,33 +18,16 @@ if TYPE_CHECKING:
     from pathlib import Path
 
 
-def _chromium() -> str:
-    found = shutil.which("chromium") or shutil.which("chromium-browser")
-    if found is None:
-        reason = "Chromium not found (make test installs it: scripts/ensure-test-deps)"
-        if os.environ.get("SKYLANES_REQUIRE_BROWSER") == "1":
-            pytest.fail(reason)
-        pytest.skip(reason)
-    return found
-
-
 def _render(url: str, profile: Path) -> str:
     """The DOM of ``url`` once its scripts ran (headless Chromium)."""
     flags = [
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-quic",
-        "--no-first-run",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
+        *FLAGS,
         f"--user-data-dir={profile}",
         "--virtual-time-budget=15000",
         "--dump-dom",
     ]
     done = subprocess.run(
-        [_chromium(), *flags, url], capture_output=True, text=True, timeout=120, check=False
+        [chromium(), *flags, url], capture_output=True, text=True, timeout=120, check=False
     )
     assert done.returncode == 0, done.stderr[-2000:]
     return done.stdout

@@ -78,7 +78,9 @@ def write_run(
     """Write a run's files into ``out``; return the summary (verified) and the paths.
 
     Files: ``requests.parquet`` (the stream, replayable), ``records.parquet`` (one row per
-    request), ``schedule.parquet`` (docs/model.md section 4, CRS recorded) and ``summary.json``.
+    request), ``schedule.parquet`` (docs/model.md section 4, CRS recorded) and ``summary.json``;
+    a run with zones also ``zones.geojson`` (its zones, times in steps; the summary's
+    ``zone_crs`` is the CRS they were placed in), which ``skylanes view`` shows.
     """
     out = Path(out)
     try:
@@ -109,13 +111,21 @@ def write_run(
         time.perf_counter() - t2,
     )
     summary = {**result.summary(), **(extra or {}), **checks}
+    if result.zones:
+        summary["zone_crs"] = result.zone_crs
     paths = {
         "requests": requests_path,
         "schedule": schedule_path,
         "records": out / "records.parquet",
         "summary": out / "summary.json",
     }
+    if result.zones:
+        paths["zones"] = out / "zones.geojson"
     try:
+        if result.zones:
+            features = [z.to_geojson() for z in result.zones]
+            doc = {"type": "FeatureCollection", "features": features}
+            paths["zones"].write_text(json.dumps(doc) + "\n", encoding="utf-8")
         result.records.to_parquet(paths["records"], index=False)
         paths["summary"].write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     except OSError as exc:

@@ -1,0 +1,686 @@
+/* skylanes airspace viewer: the unit graph, zones and flights on a 2D canvas.
+ *
+ * Data (columnar, typed arrays in base64) comes either inside the page (a run written by
+ * `skylanes view`) or from the USS that serves the page (/view), polled by LiveFeed.
+ * Nothing else is fetched. window.skylanesViewer is a small read-only hook for tests and
+ * benchmarks.
+ */
+(function () {
+  "use strict";
+
+  const NEVER = 2147483647;
+  const COLORS = {
+    graph: "#c3c9d1",
+    moving: "#1565c0",
+    hovering: "#f9a825",
+    grounded: "#757575",
+    rerouted: "#2e7d32",
+    nonconforming: "#c2185b",
+    zoneFill: "rgba(211, 47, 47, 0.28)",
+    zoneLine: "rgba(198, 40, 40, 0.9)",
+    selected: "#6a1b9a",
+    ghost: "rgba(106, 27, 154, 0.45)",
+  };
+  const HEAT = ["#ffe082", "#ffca28", "#ffa000", "#ff6f00", "#e64a19", "#c62828", "#8e0000"];
+
+  // ---- decoding ---------------------------------------------------------------------
+  function bytes(b64) {
+    const s = atob(b64);
+    const n = s.length;
+    const out = new Uint8Array(n);
+    for (let i = 0; i < n; i++) out[i] = s.charCodeAt(i);
+    return out;
+  }
+  function dec(b64, Type) {
+    const u = bytes(b64);
+    return new Type(u.buffer, 0, u.byteLength / Type.BYTES_PER_ELEMENT);
+  }
+  const VERTEX_TYPES = { u16: Uint16Array, i32: Int32Array };
+
+  function decodeGraph(g) {
+    return {
+      source: g.source, crs: g.crs, d: g.d, origin: g.origin, size: g.size,
+      nVertices: g.n_vertices, nEdges: g.n_edges,
+      xy: dec(g.xy, Float32Array),
+      pieces: dec(g.pieces, Int32Array),
+      pieceStreet: dec(g.piece_street, Int32Array),
+    };
+  }
+
+  function decodeZones(zones) {
+    return zones.map((z) => ({
+      id: z.id, reason: z.reason || "",
+      start: z.start === null || z.start === undefined ? -Infinity : z.start,
+      end: z.end === null || z.end === undefined ? Infinity : z.end,
+      rings: z.rings.map((r) => dec(r, Float32Array)),
+      pieces: dec(z.pieces, Int32Array),
+      hover: dec(z.hover, Int32Array),
+    }));
+  }
+
+  function decodeTraffic(tr) {
+    const n = tr.count;
+    const VT = VERTEX_TYPES[tr.vertex_type];
+    const t = {
+      count: n, ids: tr.ids,
+      t0: dec(tr.t0, Int32Array), lengths: dec(tr.lengths, Int32Array),
+      version: dec(tr.version, Int32Array),
+      rerouted: dec(tr.marks.rerouted, Int32Array),
+      nonconforming: dec(tr.marks.nonconforming, Int32Array),
+      vertices: dec(tr.vertices, VT), air: bytes(tr.airborne),
+      info: tr.info || {}, extra: tr.extra || null, versions: null,
+    };
+    t.offsets = new Int32Array(n + 1);
+    let maxLen = 0;
+    for (let k = 0; k < n; k++) {
+      t.offsets[k + 1] = t.offsets[k] + t.lengths[k];
+      if (t.lengths[k] > maxLen) maxLen = t.lengths[k];
+    }
+    t.maxLen = maxLen;
+    // operations by take-off step: the ones in the air at s have t0 in (s - maxLen, s]
+    t.order = Int32Array.from({ length: n }, (_, k) => k).sort((a, b) => t.t0[a] - t.t0[b]);
+    t.sortedT0 = Int32Array.from(t.order, (k) => t.t0[k]);
+    t.index = new Map(tr.ids.map((id, k) => [id, k]));
+    if (tr.versions) {
+      const v = tr.versions;
+      const old = {
+        count: v.count, op: dec(v.op, Int32Array), version: dec(v.version, Int32Array),
+        t0: dec(v.t0, Int32Array), lengths: dec(v.lengths, Int32Array),
+        vertices: dec(v.vertices, VT), air: bytes(v.airborne),
+      };
+      old.offsets = new Int32Array(old.count + 1);
+      for (let k = 0; k < old.count; k++) old.offsets[k + 1] = old.offsets[k] + old.lengths[k];
+      t.versions = old;
+    }
+    return t;
+  }
+
+  function decodeOccupancy(o) {
+    return {
+      interval: o.interval, max: o.max,
+      starts: dec(o.starts, Int32Array), ptr: dec(o.ptr, Int32Array),
+      streets: dec(o.streets, Int32Array), counts: dec(o.counts, Int32Array),
+    };
+  }
+
+  // the service's streets view ({intervals: [{start, streets, operations}]}) as columns
+  function occupancyFromService(page) {
+    const starts = [], ptr = [0], streets = [], counts = [];
+    let max = 0;
+    for (const iv of page.intervals) {
+      starts.push(iv.start.step);
+      for (let j = 0; j < iv.streets.length; j++) {
+        streets.push(iv.streets[j]);
+        counts.push(iv.operations[j]);
+        if (iv.operations[j] > max) max = iv.operations[j];
+      }
+      ptr.push(streets.length);
+    }
+    return {
+      interval: page.interval_steps, max,
+      starts: Int32Array.from(starts), ptr: Int32Array.from(ptr),
+      streets: Int32Array.from(streets), counts: Int32Array.from(counts),
+    };
+  }
+
+  // ---- state ------------------------------------------------------------------------
+  const $ = (id) => document.getElementById(id);
+  const canvas = $("map");
+  const ctx = canvas.getContext("2d");
+  const S = {
+    ready: false, mode: "run", graph: null, zones: [], traffic: null, occupancy: null,
+    tMin: 0, tMax: 1, t: 0, playing: false, speed: 10, selected: -1,
+    view: { scale: 1, x: 0, y: 0 }, dpr: window.devicePixelRatio || 1,
+    layers: { graph: true, zones: true, heat: false },
+    drawn: 0, counts: { moving: 0, hovering: 0, grounded: 0, rerouted: 0, nonconforming: 0 },
+    activeZones: [], screen: new Float32Array(0), screenOp: new Int32Array(0),
+    frames: 0, lastFrameMs: 0, frameTimes: [], step_s: null, epoch: null, live: null,
+    streetPieces: null, graphLayer: null, heatLayer: null, heatKey: "", dirty: true,
+  };
+
+  // ---- geometry ---------------------------------------------------------------------
+  function fit() {
+    const w = canvas.clientWidth, h = canvas.clientHeight;
+    const [gw, gh] = S.graph.size;
+    const scale = Math.min(w / Math.max(gw, 1), h / Math.max(gh, 1)) * 0.94;
+    S.view = { scale, x: (w - gw * scale) / 2, y: (h + gh * scale) / 2 };
+  }
+  const sx = (x) => S.view.x + x * S.view.scale;
+  const sy = (y) => S.view.y - y * S.view.scale;
+
+  function resize() {
+    S.dpr = window.devicePixelRatio || 1;
+    canvas.width = Math.max(1, Math.round(canvas.clientWidth * S.dpr));
+    canvas.height = Math.max(1, Math.round(canvas.clientHeight * S.dpr));
+    S.graphLayer = null;
+    S.heatKey = "";
+    S.dirty = true;
+  }
+
+  function offscreen() {
+    const c = document.createElement("canvas");
+    c.width = canvas.width;
+    c.height = canvas.height;
+    const g = c.getContext("2d");
+    g.setTransform(S.dpr, 0, 0, S.dpr, 0, 0);
+    return [c, g];
+  }
+
+  function strokePieces(g, list, count) {
+    const xy = S.graph.xy, p = S.graph.pieces;
+    g.beginPath();
+    for (let j = 0; j < count; j++) {
+      const k = list === null ? j : list[j];
+      const a = p[2 * k], b = p[2 * k + 1];
+      g.moveTo(sx(xy[2 * a]), sy(xy[2 * a + 1]));
+      g.lineTo(sx(xy[2 * b]), sy(xy[2 * b + 1]));
+    }
+    g.stroke();
+  }
+
+  function graphLayer() {
+    if (S.graphLayer) return S.graphLayer;
+    const [c, g] = offscreen();
+    g.strokeStyle = COLORS.graph;
+    g.lineWidth = 1;
+    strokePieces(g, null, S.graph.pieces.length / 2);
+    S.graphLayer = c;
+    return c;
+  }
+
+  function streetPieces() {
+    if (S.streetPieces) return S.streetPieces;
+    const st = S.graph.pieceStreet;
+    let n = 0;
+    for (let k = 0; k < st.length; k++) if (st[k] + 1 > n) n = st[k] + 1;
+    const ptr = new Int32Array(n + 1);
+    for (let k = 0; k < st.length; k++) ptr[st[k] + 1]++;
+    for (let s = 0; s < n; s++) ptr[s + 1] += ptr[s];
+    const fill = ptr.slice(0, n), idx = new Int32Array(st.length);
+    for (let k = 0; k < st.length; k++) idx[fill[st[k]]++] = k;
+    S.streetPieces = { ptr, idx, n };
+    return S.streetPieces;
+  }
+
+  // the interval of the occupancy counts that holds step s
+  function heatInterval(s) {
+    const o = S.occupancy;
+    if (!o || !o.starts.length) return -1;
+    let lo = 0, hi = o.starts.length - 1, found = -1;
+    while (lo <= hi) {
+      const mid = (lo + hi) >> 1;
+      if (o.starts[mid] <= s) { found = mid; lo = mid + 1; } else hi = mid - 1;
+    }
+    if (found < 0 || s >= o.starts[found] + o.interval) return -1;
+    return found;
+  }
+
+  function heatLayer(s) {
+    const k = heatInterval(s);
+    const key = k + ":" + S.view.scale + ":" + S.view.x + ":" + S.view.y + ":" + canvas.width;
+    if (S.heatKey === key) return S.heatLayer;
+    S.heatKey = key;
+    if (k < 0) { S.heatLayer = null; return null; }
+    const o = S.occupancy, sp = streetPieces();
+    const [c, g] = offscreen();
+    g.lineWidth = 4;
+    g.lineCap = "round";
+    const buckets = HEAT.map(() => []);
+    const top = Math.max(o.max, 1);
+    for (let j = o.ptr[k]; j < o.ptr[k + 1]; j++) {
+      const street = o.streets[j];
+      if (street >= sp.n) continue;
+      const b = Math.min(HEAT.length - 1, Math.floor((o.counts[j] / top) * HEAT.length));
+      for (let q = sp.ptr[street]; q < sp.ptr[street + 1]; q++) buckets[b].push(sp.idx[q]);
+    }
+    buckets.forEach((list, b) => {
+      if (!list.length) return;
+      g.strokeStyle = HEAT[b];
+      strokePieces(g, list, list.length);
+    });
+    S.heatLayer = c;
+    return c;
+  }
+
+  // ---- drones -----------------------------------------------------------------------
+  function bit(bits, i) { return (bits[i >> 3] >> (i & 7)) & 1; }
+
+  function upperBound(arr, x) {
+    let lo = 0, hi = arr.length;
+    while (lo < hi) { const m = (lo + hi) >> 1; if (arr[m] <= x) lo = m + 1; else hi = m; }
+    return lo;
+  }
+
+  // the drones in the air at time t: from take-off to landing, ground stops included
+  function positions(t) {
+    const tr = S.traffic;
+    const s = Math.floor(t), f = t - s;
+    const xy = S.graph.xy;
+    const hi = upperBound(tr.sortedT0, s);
+    const lo = upperBound(tr.sortedT0, s - tr.maxLen);
+    const cap = hi - lo;
+    if (S.screen.length < 2 * cap) {
+      S.screen = new Float32Array(2 * cap);
+      S.screenOp = new Int32Array(cap);
+      S.screenKind = new Uint8Array(cap);
+    }
+    let n = 0;
+    const c = { moving: 0, hovering: 0, grounded: 0, rerouted: 0, nonconforming: 0 };
+    for (let q = lo; q < hi; q++) {
+      const k = tr.order[q];
+      const i = s - tr.t0[k];
+      if (i >= tr.lengths[k] - 1) continue; // landed (or not yet: i < 0 cannot happen)
+      const row = tr.offsets[k] + i;
+      const a = tr.vertices[row], b = tr.vertices[row + 1];
+      const air = bit(tr.air, row);
+      let x = xy[2 * a], y = xy[2 * a + 1];
+      if (air && a !== b) {
+        x += (xy[2 * b] - x) * f;
+        y += (xy[2 * b + 1] - y) * f;
+      }
+      let kind = 0; // 0 moving, 1 hovering, 2 grounded
+      if (!air) { kind = 2; c.grounded++; } else if (a === b) { kind = 1; c.hovering++; } else c.moving++;
+      if (tr.rerouted[k] <= s) c.rerouted++;
+      if (tr.nonconforming[k] <= s) c.nonconforming++;
+      S.screen[2 * n] = sx(x);
+      S.screen[2 * n + 1] = sy(y);
+      S.screenOp[n] = k;
+      S.screenKind[n] = kind;
+      n++;
+    }
+    S.drawn = n;
+    S.counts = c;
+    return n;
+  }
+
+  function drawDrones(n, s) {
+    const tr = S.traffic;
+    const r = n > 1500 ? 2.2 : 3.2;
+    const paths = [new Path2D(), new Path2D(), new Path2D()];
+    const rings = { rerouted: new Path2D(), nonconforming: new Path2D() };
+    for (let j = 0; j < n; j++) {
+      const x = S.screen[2 * j], y = S.screen[2 * j + 1];
+      paths[S.screenKind[j]].rect(x - r, y - r, 2 * r, 2 * r);
+      const k = S.screenOp[j];
+      if (tr.rerouted[k] <= s) { rings.rerouted.moveTo(x + r + 2.5, y); rings.rerouted.arc(x, y, r + 2.5, 0, 6.2832); }
+      if (tr.nonconforming[k] <= s) { rings.nonconforming.moveTo(x + r + 4.5, y); rings.nonconforming.arc(x, y, r + 4.5, 0, 6.2832); }
+    }
+    const fills = [COLORS.moving, COLORS.hovering, COLORS.grounded];
+    for (let q = 0; q < 3; q++) { ctx.fillStyle = fills[q]; ctx.fill(paths[q]); }
+    ctx.lineWidth = 1.6;
+    ctx.strokeStyle = COLORS.rerouted; ctx.stroke(rings.rerouted);
+    ctx.strokeStyle = COLORS.nonconforming; ctx.stroke(rings.nonconforming);
+  }
+
+  function zoneActive(z, s) { return z.start <= s && s < z.end; }
+
+  function drawZones(s) {
+    const active = [];
+    for (const z of S.zones) {
+      if (!zoneActive(z, s)) continue;
+      active.push(z.id);
+      if (!S.layers.zones) continue;
+      ctx.fillStyle = COLORS.zoneFill;
+      ctx.strokeStyle = COLORS.zoneLine;
+      ctx.lineWidth = 1.5;
+      if (z.rings.length) {
+        ctx.beginPath();
+        for (const ring of z.rings) {
+          for (let i = 0; i < ring.length; i += 2) {
+            const x = sx(ring[i]), y = sy(ring[i + 1]);
+            if (i === 0) ctx.moveTo(x, y); else ctx.lineTo(x, y);
+          }
+          ctx.closePath();
+        }
+        ctx.fill("evenodd");
+        ctx.stroke();
+      }
+      ctx.lineWidth = 3;
+      strokePieces(ctx, z.pieces, z.pieces.length);
+    }
+    S.activeZones = active;
+  }
+
+  function trajectoryPath(vertices, offset, length) {
+    const xy = S.graph.xy;
+    const path = new Path2D();
+    for (let i = 0; i < length; i++) {
+      const v = vertices[offset + i];
+      if (i === 0) path.moveTo(sx(xy[2 * v]), sy(xy[2 * v + 1]));
+      else path.lineTo(sx(xy[2 * v]), sy(xy[2 * v + 1]));
+    }
+    return path;
+  }
+
+  function drawSelection() {
+    const k = S.selected;
+    if (k < 0) return;
+    const tr = S.traffic;
+    const old = tr.versions;
+    if (old) {
+      ctx.setLineDash([5, 4]);
+      ctx.strokeStyle = COLORS.ghost;
+      ctx.lineWidth = 2;
+      for (let j = 0; j < old.count; j++) {
+        if (old.op[j] === k) ctx.stroke(trajectoryPath(old.vertices, old.offsets[j], old.lengths[j]));
+      }
+      ctx.setLineDash([]);
+    }
+    ctx.strokeStyle = COLORS.selected;
+    ctx.lineWidth = 3;
+    ctx.stroke(trajectoryPath(tr.vertices, tr.offsets[k], tr.lengths[k]));
+    const xy = S.graph.xy;
+    const first = tr.vertices[tr.offsets[k]], last = tr.vertices[tr.offsets[k + 1] - 1];
+    ctx.fillStyle = "#2ca02c";
+    ctx.beginPath(); ctx.arc(sx(xy[2 * first]), sy(xy[2 * first + 1]), 5, 0, 6.2832); ctx.fill();
+    ctx.fillStyle = "#d62728";
+    ctx.beginPath(); ctx.arc(sx(xy[2 * last]), sy(xy[2 * last + 1]), 5, 0, 6.2832); ctx.fill();
+  }
+
+  function draw() {
+    const t0 = performance.now();
+    const s = Math.floor(S.t);
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    ctx.clearRect(0, 0, canvas.width, canvas.height);
+    if (S.layers.graph) ctx.drawImage(graphLayer(), 0, 0);
+    if (S.layers.heat) {
+      const h = heatLayer(s);
+      if (h) ctx.drawImage(h, 0, 0);
+    }
+    ctx.setTransform(S.dpr, 0, 0, S.dpr, 0, 0);
+    drawZones(s);
+    drawSelection();
+    const n = S.traffic ? positions(S.t) : 0;
+    if (n) drawDrones(n, s);
+    S.frames++;
+    S.lastFrameMs = performance.now() - t0;
+    S.dirty = false;
+    updateClock();
+  }
+
+  // ---- controls ---------------------------------------------------------------------
+  function stepLabel(s) {
+    let text = "step " + s;
+    if (S.epoch !== null && S.step_s) {
+      const when = new Date(Date.parse(S.epoch) + s * S.step_s * 1000);
+      text += " · " + when.toISOString().slice(11, 19) + " UTC";
+    }
+    return text;
+  }
+
+  function updateClock() {
+    const s = Math.floor(S.t);
+    $("clock").textContent = stepLabel(s);
+    const c = S.counts;
+    $("status").textContent = S.drawn + " drones in the air (" + c.moving + " flying, " +
+      c.hovering + " hovering, " + c.grounded + " on the ground" +
+      (c.rerouted ? ", " + c.rerouted + " rerouted" : "") +
+      (c.nonconforming ? ", " + c.nonconforming + " nonconforming" : "") + ")" +
+      (S.activeZones.length ? " · zones in force: " + S.activeZones.join(", ") : "");
+    const slider = $("time");
+    if (document.activeElement !== slider) slider.value = String(S.t);
+    const hl = $("heat-legend");
+    hl.hidden = !S.layers.heat;
+    if (S.occupancy) {
+      const k = heatInterval(s);
+      $("heat-window").textContent = k < 0 ? "no traffic here" :
+        "steps " + S.occupancy.starts[k] + "–" + (S.occupancy.starts[k] + S.occupancy.interval - 1);
+    }
+  }
+
+  function setTime(t) {
+    S.t = Math.min(Math.max(t, S.tMin), S.tMax);
+    S.dirty = true;
+  }
+
+  function setRange(tMin, tMax) {
+    S.tMin = tMin;
+    S.tMax = Math.max(tMax, tMin + 1);
+    const slider = $("time");
+    slider.min = String(S.tMin);
+    slider.max = String(S.tMax);
+    setTime(S.t);
+  }
+
+  let lastTick = null;
+  function tick(now) {
+    if (S.playing && lastTick !== null) {
+      const dt = Math.min((now - lastTick) / 1000, 0.25);
+      if (S.live && S.live.follow) setTime(S.live.nowStep());
+      else {
+        setTime(S.t + dt * S.speed);
+        if (S.t >= S.tMax) setPlaying(false);
+      }
+      S.dirty = true;
+    }
+    lastTick = now;
+    if (S.dirty && S.ready) draw();
+    requestAnimationFrame(tick);
+  }
+
+  function setPlaying(on) {
+    S.playing = on;
+    if (on && S.t >= S.tMax && !S.live) setTime(S.tMin);
+    $("play").innerHTML = on ? "&#10074;&#10074;" : "&#9654;";
+  }
+
+  function esc(text) {
+    return String(text).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" })[c]);
+  }
+
+  function select(k) {
+    S.selected = k;
+    S.dirty = true;
+    const box = $("details");
+    if (k < 0) { box.innerHTML = '<p class="hint">Click a drone to see its operation.</p>'; return; }
+    const tr = S.traffic;
+    const t0 = tr.t0[k], tEnd = t0 + tr.lengths[k] - 1;
+    const rows = [["take-off", stepLabel(t0)], ["landing", stepLabel(tEnd)],
+      ["flight", (tEnd - t0) + " steps"], ["version", tr.version[k]]];
+    if (tr.rerouted[k] !== NEVER) rows.push(["rerouted", "from " + stepLabel(tr.rerouted[k])]);
+    if (tr.nonconforming[k] !== NEVER) rows.push(["nonconforming", "from " + stepLabel(tr.nonconforming[k])]);
+    for (const [name, values] of Object.entries(tr.info)) {
+      const v = values[k];
+      if (v !== null && v !== undefined) rows.push([name.replace(/_/g, " "), typeof v === "number" ? +v.toFixed(3) : v]);
+    }
+    const versions = [];
+    if (tr.versions) {
+      const old = tr.versions;
+      for (let j = 0; j < old.count; j++) {
+        if (old.op[j] === k) versions.push("version " + old.version[j] + ": " + stepLabel(old.t0[j]) + " to " + stepLabel(old.t0[j] + old.lengths[j] - 1));
+      }
+    }
+    versions.push("version " + tr.version[k] + " (current): " + stepLabel(t0) + " to " + stepLabel(tEnd));
+    box.innerHTML = '<h2 id="selected-id">' + esc(tr.ids[k]) + "</h2><table>" +
+      rows.map(([a, b]) => "<tr><td>" + esc(a) + "</td><td>" + esc(b) + "</td></tr>").join("") +
+      '</table><p>Versions</p><ul class="versions">' + versions.map((v) => "<li>" + esc(v) + "</li>").join("") + "</ul>";
+  }
+
+  function pick(px, py) {
+    let best = -1, bestD = 100; // within 10 px
+    for (let j = 0; j < S.drawn; j++) {
+      const dx = S.screen[2 * j] - px, dy = S.screen[2 * j + 1] - py;
+      const d = dx * dx + dy * dy;
+      if (d < bestD) { bestD = d; best = S.screenOp[j]; }
+    }
+    return best;
+  }
+
+  function bindControls() {
+    $("play").addEventListener("click", () => setPlaying(!S.playing));
+    $("speed").addEventListener("change", (e) => { S.speed = Number(e.target.value); });
+    $("time").addEventListener("input", (e) => setTime(Number(e.target.value)));
+    for (const name of ["graph", "zones", "heat"]) {
+      $("layer-" + name).addEventListener("change", (e) => { S.layers[name] = e.target.checked; S.dirty = true; });
+    }
+    document.addEventListener("keydown", (e) => {
+      if (e.code === "Space" && e.target.tagName !== "INPUT") { e.preventDefault(); setPlaying(!S.playing); }
+    });
+    let drag = null;
+    canvas.addEventListener("mousedown", (e) => { drag = { x: e.offsetX, y: e.offsetY, vx: S.view.x, vy: S.view.y, moved: false }; });
+    window.addEventListener("mouseup", (e) => {
+      if (drag && !drag.moved && e.target === canvas) select(pick(e.offsetX, e.offsetY));
+      drag = null;
+    });
+    canvas.addEventListener("mousemove", (e) => {
+      if (!drag) return;
+      const dx = e.offsetX - drag.x, dy = e.offsetY - drag.y;
+      if (Math.abs(dx) + Math.abs(dy) > 3) drag.moved = true;
+      if (drag.moved) {
+        S.view.x = drag.vx + dx; S.view.y = drag.vy + dy;
+        S.graphLayer = null; S.dirty = true;
+      }
+    });
+    canvas.addEventListener("wheel", (e) => {
+      e.preventDefault();
+      const z = Math.exp(-e.deltaY * 0.0015);
+      S.view.x = e.offsetX - (e.offsetX - S.view.x) * z;
+      S.view.y = e.offsetY - (e.offsetY - S.view.y) * z;
+      S.view.scale *= z;
+      S.graphLayer = null; S.dirty = true;
+    }, { passive: false });
+    window.addEventListener("resize", () => { resize(); });
+  }
+
+  // ---- loading ----------------------------------------------------------------------
+  function summary(text) { $("summary").innerHTML = text; }
+
+  function loadRun(data) {
+    S.mode = "run";
+    S.graph = decodeGraph(data.graph);
+    S.zones = decodeZones(data.zones || []);
+    S.traffic = decodeTraffic(data.traffic);
+    S.occupancy = data.occupancy ? decodeOccupancy(data.occupancy) : null;
+    $("title").textContent = data.title || "skylanes viewer";
+    summary("<p>" + esc(S.graph.source) + ": " + S.traffic.count + " operations, " +
+      S.zones.length + " zones, d = " + S.graph.d + " m</p>");
+    resize();
+    fit();
+    setRange(data.t_min, data.t_max);
+    setTime(data.t_min);
+    S.ready = true;
+  }
+
+  /* LiveFeed: the USS's own endpoints, polled. Each refresh reads what changed since the
+   * last: the zones in force, the traffic the caller may see in full (its own operations;
+   * an authority and an admin: every one), and the occupancy per street (everybody's).
+   * An event stream plugs in at onEvent(): a message naming what changed calls refresh()
+   * for that part at once, and the polling interval can then grow. */
+  class LiveFeed {
+    constructor(key) {
+      this.key = key;
+      this.follow = true;
+      this.interval = 5000;
+      this.timer = null;
+      this.window = 900; // steps ahead of now that the page shows
+      this.nowAt = null; // [step, performance.now() when read]
+    }
+    async get(path) {
+      const r = await fetch(path, { headers: { Authorization: "Bearer " + this.key }, cache: "no-store" });
+      if (!r.ok) {
+        let detail = r.statusText;
+        try { detail = (await r.json()).detail || detail; } catch (_e) { /* not JSON */ }
+        throw new Error(r.status + ": " + detail);
+      }
+      return r.json();
+    }
+    nowStep() {
+      if (!this.nowAt) return S.t;
+      return this.nowAt[0] + (performance.now() - this.nowAt[1]) / 1000 / (S.step_s || 1);
+    }
+    async start() {
+      const g = await (await fetch("/v1/view/graph", { cache: "no-store" })).json();
+      S.graph = decodeGraph(g);
+      resize();
+      fit();
+      await this.refresh("all");
+      this.timer = setInterval(() => this.refresh("all").catch((e) => this.fail(e)), this.interval);
+      S.ready = true;
+      S.dirty = true;
+    }
+    onEvent(kind) { // "zones", "operations" or "occupancy": refresh that part now
+      return this.refresh(kind).catch((e) => this.fail(e));
+    }
+    fail(e) { $("status").textContent = "USS: " + e.message; }
+    async refresh(kind) {
+      const tr = await this.get("/v1/view/traffic?window=" + this.window);
+      S.step_s = tr.step_s;
+      S.epoch = tr.epoch;
+      this.nowAt = [tr.now, performance.now()];
+      const from = tr.now, to = tr.now + this.window;
+      if (kind === "all" || kind === "operations") {
+        S.traffic = decodeTraffic(tr.traffic);
+        if (S.selected >= S.traffic.count) S.selected = -1;
+      }
+      if (kind === "all" || kind === "zones") {
+        S.zones = decodeZones((await this.get("/v1/view/zones")).zones);
+      }
+      if (kind === "all" || kind === "occupancy") {
+        const o = await this.get("/v1/airspace/occupancy?view=streets&interval=60&from=" + from + "&to=" + to);
+        S.occupancy = occupancyFromService(o);
+        S.heatKey = "";
+      }
+      setRange(from, to);
+      if (this.follow) setTime(this.nowStep());
+      summary("<p>" + esc(S.graph.source) + " · signed in as " + esc(tr.caller) + " (" + esc(tr.role) +
+        "): " + (tr.scope === "all" ? "every operation in full" : "your operations in full, the others as occupancy") +
+        " · " + S.traffic.count + " shown, " + S.zones.length + " zones</p>");
+      S.dirty = true;
+    }
+  }
+
+  function startLive() {
+    S.mode = "live";
+    const form = $("connect");
+    form.hidden = false;
+    const go = (key) => {
+      const feed = new LiveFeed(key);
+      S.live = feed;
+      feed.start().then(() => { form.hidden = true; setPlaying(true); }).catch((e) => feed.fail(e));
+    };
+    form.addEventListener("submit", (e) => {
+      e.preventDefault();
+      const key = $("key").value.trim();
+      sessionStorage.setItem("skylanes-key", key);
+      go(key);
+    });
+    const known = sessionStorage.getItem("skylanes-key");
+    if (known) { $("key").value = known; go(known); }
+  }
+
+  window.skylanesViewer = Object.freeze({
+    state() {
+      return {
+        ready: S.ready, mode: S.mode, t: S.t, step: Math.floor(S.t), tMin: S.tMin, tMax: S.tMax,
+        playing: S.playing, speed: S.speed, drawn: S.drawn, counts: { ...S.counts },
+        activeZones: S.activeZones.slice(), zones: S.zones.map((z) => z.id),
+        operations: S.traffic ? S.traffic.count : 0,
+        selected: S.selected < 0 ? null : S.traffic.ids[S.selected],
+        frames: S.frames, lastFrameMs: S.lastFrameMs, layers: { ...S.layers },
+      };
+    },
+    // where operation `id` is drawn now (CSS pixels in the canvas), or null
+    screenOf(id) {
+      for (let j = 0; j < S.drawn; j++) {
+        if (S.traffic.ids[S.screenOp[j]] === id) return [S.screen[2 * j], S.screen[2 * j + 1]];
+      }
+      return null;
+    },
+    drawnIds() {
+      return Array.from(S.screenOp.subarray(0, S.drawn), (k) => S.traffic.ids[k]);
+    },
+    // a point inside zone `id` on the screen (the middle of its first blocked piece)
+    zonePoint(id) {
+      const z = S.zones.find((q) => q.id === id);
+      if (!z || !z.pieces.length) return null;
+      const p = S.graph.pieces, xy = S.graph.xy, k = z.pieces[0];
+      const a = p[2 * k], b = p[2 * k + 1];
+      return [sx((xy[2 * a] + xy[2 * b]) / 2), sy((xy[2 * a + 1] + xy[2 * b + 1]) / 2)];
+    },
+  });
+
+  bindControls();
+  const data = JSON.parse($("skylanes-data").textContent);
+  if (data) loadRun(data); else startLive();
+  requestAnimationFrame(tick);
+})();

@@ -1,0 +1,151 @@
+"""The viewer's data: columns decoded back equal the schedule; occupancy by brute force."""
+
+from __future__ import annotations
+
+import base64
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from skylanes.cli import main
+from skylanes.errors import ScheduleError
+from skylanes.viz.viewer import NEVER, page_html, read_run, run_payload, street_of_resource
+from tests.zones.helpers import grid
+
+from .conftest import MAP
+
+
+def _dec(text: str, dtype: str) -> np.ndarray:
+    return np.frombuffer(base64.b64decode(text), dtype=dtype)
+
+
+def test_the_traffic_columns_are_the_schedule(small_run):
+    data = read_run(small_run.folder)
+    tr = data["traffic"]
+    table = small_run.table.sort_values(["operation_id", "t"])
+    ids = sorted(table["operation_id"].unique())
+    assert tr["ids"] == ids
+    lengths = _dec(tr["lengths"], "<i4")
+    t0 = _dec(tr["t0"], "<i4")
+    assert lengths.tolist() == table.groupby("operation_id").size().loc[ids].tolist()
+    assert t0.tolist() == table.groupby("operation_id")["t"].min().loc[ids].tolist()
+    vtype = {"u16": "<u2", "i32": "<i4"}[tr["vertex_type"]]
+    assert _dec(tr["vertices"], vtype).tolist() == table["vertex"].tolist()
+    air = np.unpackbits(_dec(tr["airborne"], "u1"), bitorder="little")[: len(table)]
+    assert air.astype(bool).tolist() == table["airborne"].tolist()
+    assert set(tr["info"]) >= {"request_id", "arrival_s", "tour_delay_s"}
+    assert (_dec(tr["marks"]["rerouted"], "<i4") == NEVER).all()
+    assert tr["versions"] is None
+    assert [z["id"] for z in data["zones"]] == ["closure"]
+    assert data["zones"][0]["start"] == 40 and _dec(data["zones"][0]["pieces"], "<i4").size
+
+
+def test_occupancy_counts_each_operation_once_per_street_and_interval(small_run):
+    unit = grid(MAP)
+    occ = read_run(small_run.folder)["occupancy"]
+    street = street_of_resource(unit)
+    expected: dict[int, dict[int, set[str]]] = {}
+    table = small_run.table.sort_values(["operation_id", "t"])
+    first = int(table["t"].min())
+    for op, rows in table.groupby("operation_id"):
+        v, t, air = rows["vertex"].tolist(), rows["t"].tolist(), rows["airborne"].tolist()
+        for i in range(len(v) - 1):
+            if not air[i]:
+                continue
+            res = unit.n_edges + v[i] if v[i] == v[i + 1] else unit.find_edge(v[i], v[i + 1])
+            k = (t[i] - first) // occ["interval"]
+            expected.setdefault(k, {}).setdefault(int(street[res]), set()).add(op)
+    starts, ptr = _dec(occ["starts"], "<i4"), _dec(occ["ptr"], "<i4")
+    streets, counts = _dec(occ["streets"], "<i4"), _dec(occ["counts"], "<i4")
+    got = {
+        int((s - first) // occ["interval"]): dict(
+            zip(
+                streets[ptr[j] : ptr[j + 1]].tolist(),
+                counts[ptr[j] : ptr[j + 1]].tolist(),
+                strict=True,
+            )
+        )
+        for j, s in enumerate(starts)
+    }
+    assert got == {k: {s: len(ops) for s, ops in v.items()} for k, v in expected.items()}
+    assert occ["max"] == max(counts)
+
+
+def versioned_table():
+    """Operation ``a`` rerouted at step 11 (version 2), ``b`` as planned."""
+    unit = grid("grid:3x3:10")
+    rows = [
+        # op "a": version 1 went straight 0 -> 1 -> 2, version 2 detours from step 11
+        ("a", 10, 0, True, 1, False),
+        ("a", 11, 1, True, 1, False),
+        ("a", 12, 2, False, 1, False),
+        ("a", 10, 0, True, 2, False),
+        ("a", 11, 1, True, 2, True),
+        ("a", 12, 4, True, 2, True),
+        ("a", 13, 5, True, 2, True),
+        ("a", 14, 2, False, 2, True),
+        ("b", 20, 8, True, 1, False),
+        ("b", 21, 7, False, 1, False),
+    ]
+    table = pd.DataFrame(
+        rows, columns=["operation_id", "t", "vertex", "airborne", "version", "rerouted"]
+    )
+    xyz = unit.xyz[table["vertex"]]
+    table = table.assign(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2])
+    return unit, table
+
+
+def test_versions_and_marks_come_from_optional_columns():
+    unit, table = versioned_table()
+    tr = run_payload(unit, table)["traffic"]
+    assert tr["ids"] == ["a", "b"]
+    assert _dec(tr["version"], "<i4").tolist() == [2, 1]
+    assert _dec(tr["lengths"], "<i4").tolist() == [5, 2]
+    assert _dec(tr["marks"]["rerouted"], "<i4").tolist() == [11, NEVER]
+    assert (_dec(tr["marks"]["nonconforming"], "<i4") == NEVER).all()
+    old = tr["versions"]
+    assert old["count"] == 1
+    assert _dec(old["op"], "<i4").tolist() == [0]
+    assert _dec(old["version"], "<i4").tolist() == [1]
+    assert _dec(old["vertices"], "<u2").tolist() == [0, 1, 2]
+
+
+def test_a_schedule_that_jumps_is_refused():
+    unit = grid("grid:3x3:10")
+    table = pd.DataFrame(
+        {"operation_id": ["a", "a"], "t": [0, 1], "vertex": [0, 8], "airborne": [True, False]}
+    ).assign(x=0.0, y=0.0, z=0.0)
+    with pytest.raises(ScheduleError, match="no unit edge joins"):
+        run_payload(unit, table)
+
+
+def test_nothing_in_the_data_closes_the_script():
+    unit = grid("grid:2x2:10")
+    table = pd.DataFrame(
+        {
+            "operation_id": ["</script><b>x"] * 2,
+            "t": [0, 1],
+            "vertex": [0, 1],
+            "airborne": [True, False],
+        }
+    ).assign(x=0.0, y=0.0, z=0.0)
+    html = page_html(run_payload(unit, table))
+    assert "</script><b>" not in html
+    blob = html.split('id="skylanes-data">', 1)[1].split("</script>", 1)[0]
+    assert json.loads(blob)["traffic"]["ids"] == ["</script><b>x"]
+
+
+def test_view_of_a_folder_without_a_schedule_is_one_line(tmp_path, capsys):
+    assert main(["view", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no schedule.parquet" in err
+
+
+def test_view_writes_the_page_beside_the_run(small_run, capsys):
+    assert main(["view", str(small_run.folder)]) == 0
+    page = small_run.folder / "view.html"
+    assert page.is_file() and "wrote" in capsys.readouterr().out
+    html = page.read_text(encoding="utf-8")
+    assert "<script src" not in html and "http://" not in html and "https://" not in html

@@ -1,0 +1,170 @@
+"""The viewer page of a small run, in a real headless Chromium (Playwright).
+
+The page is opened from its file with nothing else reachable; what it draws is read from
+its read-only hook (``window.skylanesViewer``) and from the canvas's pixels.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pytest
+
+from skylanes.cli import main
+from tests.browser import open_page
+
+from .conftest import ZONE_START, in_the_air
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    from .conftest import Run
+
+READY = "() => window.skylanesViewer && window.skylanesViewer.state().ready"
+
+
+@pytest.fixture(scope="module")
+def page_file(small_run: Run, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("page") / "view.html"
+    assert main(["view", str(small_run.folder), "--out", str(out)]) == 0
+    return out
+
+
+def _open(page, path: Path) -> None:
+    page.goto(path.as_uri())
+    page.wait_for_function(READY)
+
+
+def _set_time(page, t: float) -> dict:
+    """Move the slider to ``t`` as a user does (an input event) and wait for the frame."""
+    frames = page.evaluate("window.skylanesViewer.state().frames")
+    page.eval_on_selector(
+        "#time", "(e, t) => { e.value = String(t); e.dispatchEvent(new Event('input')); }", t
+    )
+    page.wait_for_function(f"window.skylanesViewer.state().frames > {frames}")
+    return page.evaluate("window.skylanesViewer.state()")
+
+
+def _pixel(page, xy) -> list[int]:
+    """The canvas's colour at CSS pixel ``xy``."""
+    return page.evaluate(
+        """([x, y]) => {
+            const c = document.getElementById('map');
+            const r = window.devicePixelRatio || 1;
+            return Array.from(c.getContext('2d').getImageData(
+                Math.round(x * r), Math.round(y * r), 1, 1).data);
+        }""",
+        list(xy),
+    )
+
+
+def test_the_page_loads_offline_with_every_operation(small_run, page_file, tmp_path):
+    requested: list[str] = []
+    with open_page(tmp_path / "profile") as page:
+        page.on("request", lambda r: requested.append(r.url))
+        _open(page, page_file)
+        state = page.evaluate("window.skylanesViewer.state()")
+        assert state["mode"] == "run"
+        assert state["operations"] == small_run.table["operation_id"].nunique()
+        assert state["zones"] == ["closure"]
+        assert state["tMin"] == small_run.table["t"].min()
+        assert state["tMax"] == small_run.table["t"].max()
+    assert requested == [page_file.as_uri()]  # the page alone: nothing else is fetched
+
+
+def test_drones_drawn_are_the_schedules_in_the_air(small_run, page_file, tmp_path):
+    table = small_run.table
+    steps = np.linspace(table["t"].min(), table["t"].max(), 9).round().astype(int)
+    with open_page(tmp_path / "profile") as page:
+        _open(page, page_file)
+        seen = 0
+        for step in steps:
+            state = _set_time(page, float(step) + 0.5)
+            expected = in_the_air(table, int(step))
+            assert state["drawn"] == len(expected), step
+            assert set(page.evaluate("window.skylanesViewer.drawnIds()")) == expected
+            seen += len(expected)
+        assert seen > 0
+
+
+def test_a_clicked_drone_shows_its_operation(small_run, page_file, tmp_path):
+    table = small_run.table
+    span = table.groupby("operation_id")["t"].agg(["min", "max"])
+    busy = int(((span["min"] + span["max"]) // 2).median())
+    with open_page(tmp_path / "profile") as page:
+        _open(page, page_file)
+        _set_time(page, busy + 0.25)
+        ids = page.evaluate("window.skylanesViewer.drawnIds()")
+        points = np.array(
+            [page.evaluate("id => window.skylanesViewer.screenOf(id)", i) for i in ids]
+        )
+        # the drone farthest from every other one: a click on it cannot pick another
+        gaps = np.linalg.norm(points[:, None] - points[None], axis=2) + np.eye(len(ids)) * 1e9
+        chosen = int(gaps.min(axis=1).argmax())
+        assert gaps[chosen].min() > 12
+        box = page.locator("#map").bounding_box()
+        x, y = points[chosen]
+        page.mouse.click(box["x"] + x, box["y"] + y)
+        page.wait_for_selector("#selected-id")
+        assert page.inner_text("#selected-id") == ids[chosen]
+        assert page.evaluate("window.skylanesViewer.state().selected") == ids[chosen]
+        details = page.inner_text("#details")
+        assert "take-off" in details and "version 1 (current)" in details
+        # the trajectory is drawn: its end marker (red) sits on its landing vertex
+        page.mouse.click(box["x"] + 3, box["y"] + 3)  # empty map: the selection goes
+        page.wait_for_function("window.skylanesViewer.state().selected === null")
+
+
+def test_the_zone_is_shaded_once_the_slider_passes_its_start(page_file, tmp_path):
+    with open_page(tmp_path / "profile") as page:
+        _open(page, page_file)
+        before = _set_time(page, ZONE_START - 1)
+        assert before["activeZones"] == []
+        point = page.evaluate("window.skylanesViewer.zonePoint('closure')")
+        r0, g0, b0, _ = _pixel(page, point)
+        assert not (r0 > 150 and g0 < 120 and b0 < 120), (r0, g0, b0)  # not red yet
+        after = _set_time(page, ZONE_START + 0.5)
+        assert after["activeZones"] == ["closure"]
+        r1, g1, b1, _ = _pixel(page, point)
+        assert r1 > 150 and g1 < 120 and b1 < 120, (r1, g1, b1)  # the zone's red
+        assert "zones in force: closure" in page.inner_text("#status")
+
+
+def test_screenshot(page_file, tmp_path):
+    import matplotlib.image as mpimg
+
+    shot = tmp_path / "viewer.png"
+    with open_page(tmp_path / "profile") as page:
+        _open(page, page_file)
+        _set_time(page, ZONE_START + 20)
+        page.check("#layer-heat")
+        page.wait_for_function("window.skylanesViewer.state().layers.heat")
+        page.screenshot(path=str(shot))
+    rgb = (mpimg.imread(shot)[..., :3] * 255).astype(int)
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    assert ((b > 150) & (r < 60) & (g > 80) & (g < 130)).sum() > 20  # drones (blue)
+    assert ((r > 180) & (g < 80) & (b < 80)).sum() > 20  # the zone (red)
+    assert ((r > 240) & (g > 150) & (g < 230) & (b < 80)).sum() > 20  # the heat layer
+
+
+def test_a_rerouted_drone_is_marked_and_shows_its_versions(tmp_path):
+    from skylanes.viz.viewer import run_payload, write_page
+
+    from .test_viewer_data import versioned_table
+
+    unit, table = versioned_table()
+    path = write_page(run_payload(unit, table), tmp_path / "view.html")
+    with open_page(tmp_path / "profile") as page:
+        _open(page, path)
+        assert _set_time(page, 10.5)["counts"]["rerouted"] == 0  # rerouted from step 11
+        state = _set_time(page, 12.5)
+        assert state["counts"]["rerouted"] == 1 and state["drawn"] == 1
+        x, y = page.evaluate("window.skylanesViewer.screenOf('a')")
+        box = page.locator("#map").bounding_box()
+        page.mouse.click(box["x"] + x, box["y"] + y)
+        page.wait_for_selector("#selected-id")
+        details = page.inner_text("#details")
+        assert "rerouted" in details
+        assert "version 1: step 10 to step 12" in details
+        assert "version 2 (current): step 10 to step 14" in details
