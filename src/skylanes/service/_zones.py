@@ -107,6 +107,10 @@ class ZoneBook:
         """Every zone in force, as :meth:`get` gives it, in the order posted."""
         return [self._public(z) for z in list(self._zones)]
 
+    def placed(self) -> list[tuple[Zone, Blocked]]:
+        """Every zone in force and what it blocks, in the order posted."""
+        return list(self._zones.values())
+
     def get(self, zone_id: str) -> dict[str, Any]:
         """What zone ``zone_id`` is and blocks (``UnknownZoneError`` if not in force)."""
         if zone_id not in self._zones:

@@ -41,6 +41,7 @@ from skylanes.service.routers import (
     health,
     operations,
     operators,
+    view,
     zones,
 )
 from skylanes.service.settings import ServiceSettings
@@ -195,7 +196,7 @@ def create_app(
         redoc_url=None,
     )
     app.state.uss = uss
-    for r in (operations, deliveries, airspace, graph, operators, zones, audit, health):
+    for r in (operations, deliveries, airspace, graph, operators, zones, view, audit, health):
         app.include_router(r.router)
     app.add_middleware(
         BodyGate,

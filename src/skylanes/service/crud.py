@@ -31,6 +31,7 @@ __all__ = [
     "check_operator_name",
     "complete_landed",
     "create_operator",
+    "flying_between",
     "get_meta",
     "get_operation",
     "get_operator_by_key_id",
@@ -410,6 +411,23 @@ def live_operations(session: Session, *, now: int) -> Sequence[OperationRow]:
         .order_by(OperationRow.seq)
     )
     return session.scalars(q).all()
+
+
+def flying_between(
+    session: Session, *, operator_id: int | None, first: int, last: int, limit: int
+) -> Sequence[OperationRow]:
+    """Accepted or activated operations in the air at some step of ``[first, last]``.
+
+    Those of ``operator_id`` (all when ``None``), by approval order, at most ``limit``.
+    """
+    q = select(OperationRow).where(
+        OperationRow.state.in_(ACTIVE_STATES),
+        OperationRow.t_end > first,
+        OperationRow.t0 <= last,
+    )
+    if operator_id is not None:
+        q = q.where(OperationRow.operator_id == operator_id)
+    return session.scalars(q.order_by(OperationRow.seq).limit(limit)).all()
 
 
 def live_routes(session: Session, *, now: int) -> list[tuple[str, int, int, str, str]]:

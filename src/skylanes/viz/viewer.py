@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     import pandas as pd
 
     from skylanes.graph.unit import UnitGraph
-    from skylanes.zones import Zone
+    from skylanes.zones import Blocked, Zone
 
 __all__ = [
     "FORMAT",
@@ -110,11 +110,17 @@ def graph_payload(unit: UnitGraph) -> dict[str, Any]:
 
 
 def zones_payload(
-    unit: UnitGraph, zones: Sequence[Zone], *, crs: str | None = None
+    unit: UnitGraph,
+    zones: Sequence[Zone],
+    *,
+    crs: str | None = None,
+    blocked: Sequence[Blocked] | None = None,
 ) -> list[dict[str, Any]]:
     """Each zone's window, outline in map coordinates and blocked pieces and hover points.
 
-    ``crs``: the CRS to place the zones in when the graph has none.
+    ``crs``: the CRS to place the zones in when the graph has none; ``blocked``: what each
+    zone blocks, when known already (else found with
+    :func:`~skylanes.zones.blocked_resources`).
     """
     from shapely.geometry import Point, Polygon
 
@@ -123,8 +129,8 @@ def zones_payload(
 
     origin = unit.xyz[:, :2].min(axis=0) if unit.n_vertices else np.zeros(2)
     out = []
-    for zone in zones:
-        blocked = blocked_resources(unit, zone, crs=crs)
+    for i, zone in enumerate(zones):
+        held = blocked[i] if blocked is not None else blocked_resources(unit, zone, crs=crs)
         shape, reach = project_zone(zone, crs or unit.crs or "EPSG:4326")
         rings: list[str] = []
         if isinstance(shape, Point):
@@ -141,8 +147,8 @@ def zones_payload(
                 "end": zone.end,
                 "announce": zone.announce,
                 "rings": rings,
-                "pieces": b64(np.unique(blocked.edges // 2), "<i4"),
-                "hover": b64(blocked.vertices, "<i4"),
+                "pieces": b64(np.unique(held.edges // 2), "<i4"),
+                "hover": b64(held.vertices, "<i4"),
             }
         )
     return out

@@ -603,7 +603,7 @@
     }
     fail(e) { $("status").textContent = "USS: " + e.message; }
     async refresh(kind) {
-      const tr = await this.get("/v1/view/traffic?window=" + this.window);
+      const tr = await this.get("/v1/view/traffic");
       S.step_s = tr.step_s;
       S.epoch = tr.epoch;
       this.nowAt = [tr.now, performance.now()];
@@ -616,12 +616,18 @@
         S.zones = decodeZones((await this.get("/v1/view/zones")).zones);
       }
       if (kind === "all" || kind === "occupancy") {
-        const o = await this.get("/v1/airspace/occupancy?view=streets&interval=60&from=" + from + "&to=" + to);
+        const interval = Math.max(60, tr.occupancy_interval);
+        const o = await this.get("/v1/airspace/occupancy?view=streets&interval=" + interval + "&from=" + from + "&to=" + to);
         S.occupancy = occupancyFromService(o);
         S.heatKey = "";
       }
       setRange(from, to);
       if (this.follow) setTime(this.nowStep());
+      if (tr.scope === "own" && !this.heatShown) { // the others' traffic: as occupancy only
+        this.heatShown = true;
+        S.layers.heat = true;
+        $("layer-heat").checked = true;
+      }
       summary("<p>" + esc(S.graph.source) + " · signed in as " + esc(tr.caller) + " (" + esc(tr.role) +
         "): " + (tr.scope === "all" ? "every operation in full" : "your operations in full, the others as occupancy") +
         " · " + S.traffic.count + " shown, " + S.zones.length + " zones</p>");

@@ -1,0 +1,142 @@
+"""The viewer in the service: ``/view`` and the columns it reads, role by role.
+
+An operator sees its own operations in full and the rest as occupancy; an authority every
+trajectory (other operators' without their ids or names); an admin everything. The page
+itself is opened in headless Chromium against a running ``skylanes serve``.
+"""
+
+from __future__ import annotations
+
+import base64
+
+import httpx
+import numpy as np
+from fastapi.testclient import TestClient
+
+from skylanes.service import ServiceSettings, create_app
+from tests.browser import open_page
+from tests.zones.helpers import square
+
+from .conftest import FakeClock, add_operators
+from .helpers import unit_path
+from .server import start_server
+from .test_zones import UNIT, node
+
+FIRE = square("fire", 30, 30, 50, 50, start=15, end=500, reason="fire").to_geojson()
+ROLES = {"admin": "admin", "alice": "operator", "bob": "operator", "fire": "authority"}
+
+
+def _dec(text: str, dtype: str) -> np.ndarray:
+    return np.frombuffer(base64.b64decode(text), dtype=dtype)
+
+
+def _rows(traffic: dict) -> dict[str, list[int]]:
+    lengths = _dec(traffic["lengths"], "<i4")
+    verts = _dec(traffic["vertices"], {"u16": "<u2", "i32": "<i4"}[traffic["vertex_type"]])
+    cuts = np.cumsum(lengths)[:-1]
+    return {i: v.tolist() for i, v in zip(traffic["ids"], np.split(verts, cuts), strict=True)}
+
+
+def test_each_role_sees_what_it_may(tmp_path):
+    url = f"sqlite:///{tmp_path / 'uss.db'}"
+    keys = add_operators(url, ROLES)
+
+    def as_(who):
+        return {"Authorization": f"Bearer {keys[who]}"}
+
+    settings = ServiceSettings(map="grid:4x4:40", db_url=url)
+    with TestClient(create_app(settings, unit=UNIT, clock=FakeClock())) as client:
+        routes = {
+            "alice": [unit_path(UNIT, node(0, 0), node(120, 0)), unit_path(UNIT, 0, 5)],
+            "bob": [unit_path(UNIT, node(0, 120), node(120, 120))],
+        }
+        made: dict[str, list[str]] = {"alice": [], "bob": []}
+        for who, paths in routes.items():
+            for k, route in enumerate(paths):
+                body = {"path": {"departure": 20 + 3 * k, "vertices": route}}
+                r = client.post("/v1/operations", json=body, headers=as_(who))
+                assert r.status_code == 201, r.text
+                made[who].append(r.json()["id"])
+        assert client.post("/v1/zones", json=FIRE, headers=as_("fire")).status_code == 201
+
+        assert client.get("/v1/view/traffic").status_code == 401
+        mine = client.get("/v1/view/traffic", headers=as_("alice")).json()
+        assert (mine["scope"], mine["caller"], mine["now"]) == ("own", "alice", 10)
+        got = _rows(mine["traffic"])
+        assert set(got) == set(made["alice"])
+        for op, route in zip(made["alice"], routes["alice"], strict=True):
+            assert got[op] == route
+        t0 = _dec(mine["traffic"]["t0"], "<i4").tolist()
+        assert t0 == [20, 23]
+        air = np.unpackbits(_dec(mine["traffic"]["airborne"], "u1"), bitorder="little")
+        n = len(routes["alice"][0])
+        assert air[: n - 1].all() and not air[n - 1]  # flown, then landed
+        assert mine["traffic"]["info"]["operator"] == ["alice", "alice"]
+
+        seen = client.get("/v1/view/traffic", headers=as_("fire")).json()
+        assert seen["scope"] == "all" and seen["traffic"]["count"] == 3
+        assert not set(seen["traffic"]["ids"]) & {*made["alice"], *made["bob"]}
+        assert seen["traffic"]["info"]["operator"] == [None, None, None]
+        assert sorted(_rows(seen["traffic"]).values()) == sorted(
+            [*routes["alice"], *routes["bob"]]
+        )
+        everything = client.get("/v1/view/traffic", headers=as_("admin")).json()
+        assert everything["traffic"]["ids"] == [*made["alice"], *made["bob"]]
+        assert everything["traffic"]["info"]["operator"] == ["alice", "alice", "bob"]
+
+        # a window that excludes them; a window backwards
+        later = client.get("/v1/view/traffic", params={"from": 100}, headers=as_("admin"))
+        assert later.json()["traffic"]["count"] == 0
+        r = client.get("/v1/view/traffic", params={"from": 50, "to": 40}, headers=as_("bob"))
+        assert r.status_code == 422
+
+        graph = client.get("/v1/view/graph").json()  # public, like /v1/graph
+        xy = _dec(graph["xy"], "<f4").reshape(-1, 2)
+        assert np.allclose(xy + graph["origin"], UNIT.xyz[:, :2], atol=1e-3)
+        pieces = _dec(graph["pieces"], "<i4").reshape(-1, 2)
+        assert pieces.tolist() == np.column_stack([UNIT.edge_src, UNIT.edge_dst])[0::2].tolist()
+
+        assert client.get("/v1/view/zones").status_code == 401
+        (zone,) = client.get("/v1/view/zones", headers=as_("bob")).json()["zones"]
+        listed = client.get("/v1/zones/fire", headers=as_("bob")).json()
+        assert (zone["id"], zone["start"], zone["end"]) == ("fire", 15, 500)
+        assert 2 * _dec(zone["pieces"], "<i4").size == listed["blocked_edges"]
+        assert _dec(zone["hover"], "<i4").size == listed["blocked_hover_points"]
+        ring = _dec(zone["rings"][0], "<f4").reshape(-1, 2) + graph["origin"]
+        assert np.allclose(ring.min(axis=0), [30, 30], atol=0.5)
+
+        page = client.get("/view")
+        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+        assert "skylanes-data" in page.text and "<script src" not in page.text
+
+
+def test_the_page_reads_the_uss_it_is_served_by(tmp_path):
+    url = f"sqlite:///{tmp_path / 'uss.db'}"
+    keys = add_operators(url, {"alice": "operator", "bob": "operator"})
+    server = start_server(url)
+    try:
+        with httpx.Client(base_url=server.url, timeout=30) as http:
+            now = http.get("/healthz", headers={"Authorization": f"Bearer {keys['alice']}"})
+            start = now.json()["now"]["step"] + 5
+            unit = http.get("/v1/view/graph").json()
+            n = unit["n_vertices"]
+            made = []
+            for who, (a, b) in (("alice", (0, n - 1)), ("alice", (3, n - 4)), ("bob", (1, 2))):
+                body = {"waypoint_groups": [[a], [b]], "earliest_departure": start}
+                r = http.post(
+                    "/v1/operations", json=body, headers={"Authorization": f"Bearer {keys[who]}"}
+                )
+                assert r.status_code == 201, r.text
+                made.append((who, r.json()["id"]))
+        with open_page(tmp_path / "profile") as page:
+            page.goto(f"{server.url}/view")
+            page.fill("#key", keys["alice"])
+            page.click("#connect button")
+            page.wait_for_function("() => window.skylanesViewer.state().ready")
+            state = page.evaluate("window.skylanesViewer.state()")
+            assert state["mode"] == "live" and state["operations"] == 2
+            assert "your operations in full" in page.inner_text("#summary")
+            assert state["layers"]["heat"]  # the others' traffic: as occupancy
+            page.wait_for_function("() => window.skylanesViewer.state().drawn === 2")
+    finally:
+        server.stop()
