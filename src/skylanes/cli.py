@@ -370,9 +370,10 @@ def _cmd_view(args: argparse.Namespace) -> int:
     )
     out = Path(args.out) if args.out is not None else Path(args.run_dir) / "view.html"
     path = write_page(data, out)
-    size = path.stat().st_size / 1e6
+    size = path.stat().st_size
+    shown = f"{size / 1e6:.1f} MB" if size >= 1e6 else f"{size / 1e3:.0f} kB"
     print(
-        f"wrote {path} ({size:.1f} MB: {data['traffic']['count']:,} operations, "
+        f"wrote {path} ({shown}: {data['traffic']['count']:,} operations, "
         f"{len(data['zones'])} zones) in {time.perf_counter() - t0:.1f} s"
     )
     if args.serve:

@@ -145,7 +145,8 @@ def test_screenshot(page_file, tmp_path):
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
     assert ((b > 150) & (r < 60) & (g > 80) & (g < 130)).sum() > 20  # drones (blue)
     assert ((r > 180) & (g < 80) & (b < 80)).sum() > 20  # the zone (red)
-    assert ((r > 240) & (g > 150) & (g < 230) & (b < 80)).sum() > 20  # the heat layer
+    heat = (r > 240) & (g > 150) & (g < 235) & (b < g - 50)  # orange: the heat layer
+    assert heat.sum() > 20
 
 
 def test_a_rerouted_drone_is_marked_and_shows_its_versions(tmp_path):

@@ -134,7 +134,7 @@
     layers: { graph: true, zones: true, heat: false },
     drawn: 0, counts: { moving: 0, hovering: 0, grounded: 0, rerouted: 0, nonconforming: 0 },
     activeZones: [], screen: new Float32Array(0), screenOp: new Int32Array(0),
-    frames: 0, lastFrameMs: 0, frameTimes: [], step_s: null, epoch: null, live: null,
+    frames: 0, lastFrameMs: 0, firstFrameAt: null, frameTimes: [], step_s: null, epoch: null, live: null,
     streetPieces: null, graphLayer: null, heatLayer: null, heatKey: "", dirty: true,
   };
 
@@ -223,8 +223,9 @@
     if (k < 0) { S.heatLayer = null; return null; }
     const o = S.occupancy, sp = streetPieces();
     const [c, g] = offscreen();
-    g.lineWidth = 4;
+    g.lineWidth = 3.5;
     g.lineCap = "round";
+    g.globalAlpha = 0.6;
     const buckets = HEAT.map(() => []);
     const top = Math.max(o.max, 1);
     for (let j = o.ptr[k]; j < o.ptr[k + 1]; j++) {
@@ -366,9 +367,14 @@
       }
       ctx.setLineDash([]);
     }
+    const path = trajectoryPath(tr.vertices, tr.offsets[k], tr.lengths[k]);
+    ctx.lineJoin = "round";
+    ctx.strokeStyle = "#ffffff";
+    ctx.lineWidth = 6;
+    ctx.stroke(path);
     ctx.strokeStyle = COLORS.selected;
     ctx.lineWidth = 3;
-    ctx.stroke(trajectoryPath(tr.vertices, tr.offsets[k], tr.lengths[k]));
+    ctx.stroke(path);
     const xy = S.graph.xy;
     const first = tr.vertices[tr.offsets[k]], last = tr.vertices[tr.offsets[k + 1] - 1];
     ctx.fillStyle = "#2ca02c";
@@ -392,8 +398,17 @@
     drawSelection();
     const n = S.traffic ? positions(S.t) : 0;
     if (n) drawDrones(n, s);
+    for (let j = 0; j < n && S.selected >= 0; j++) {
+      if (S.screenOp[j] !== S.selected) continue;
+      ctx.strokeStyle = COLORS.selected;
+      ctx.lineWidth = 2.5;
+      ctx.beginPath();
+      ctx.arc(S.screen[2 * j], S.screen[2 * j + 1], 9, 0, 6.2832);
+      ctx.stroke();
+    }
     S.frames++;
     S.lastFrameMs = performance.now() - t0;
+    if (S.firstFrameAt === null) S.firstFrameAt = performance.now();
     S.dirty = false;
     updateClock();
   }
@@ -552,7 +567,7 @@
     S.traffic = decodeTraffic(data.traffic);
     S.occupancy = data.occupancy ? decodeOccupancy(data.occupancy) : null;
     $("title").textContent = data.title || "skylanes viewer";
-    summary("<p>" + esc(S.graph.source) + ": " + S.traffic.count + " operations, " +
+    summary("<p>" + esc(S.graph.source.split("/").pop()) + ": " + S.traffic.count + " operations, " +
       S.zones.length + " zones, d = " + S.graph.d + " m</p>");
     resize();
     fit();
@@ -663,6 +678,8 @@
         operations: S.traffic ? S.traffic.count : 0,
         selected: S.selected < 0 ? null : S.traffic.ids[S.selected],
         frames: S.frames, lastFrameMs: S.lastFrameMs, layers: { ...S.layers },
+        // milliseconds from the start of the page's navigation to its first frame drawn
+        firstFrameMs: S.firstFrameAt,
       };
     },
     // where operation `id` is drawn now (CSS pixels in the canvas), or null
