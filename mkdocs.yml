@@ -13,6 +13,7 @@ nav:
   - In-flight replanning: inflight.md
   - Kernels, stepped through: kernels.md
   - Simulation: simulation.md
+  - The airspace viewer: viewer.md
   - Delivery: delivery.md
   - Experiments: experiments.md
   - Reproduction: reproduction.md
@@ -31,6 +32,7 @@ nav:
       - api/schedule.md
       - api/delivery.md
       - api/sim.md
+      - api/viz.md
       - api/experiments.md
       - api/service.md
       - api/errors.md
