@@ -356,6 +356,12 @@ def _add_view(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers
         help="zones to show (default: RUN_DIR/zones.geojson when the run had zones)",
     )
     p.add_argument(
+        "--basemap",
+        action="store_true",
+        help="add the buildings, water and green areas of the map's OpenStreetMap file "
+        "(a layer of the page, off until turned on)",
+    )
+    p.add_argument(
         "--serve", action="store_true", help="then serve the page on a local port until Ctrl-C"
     )
     p.add_argument("--port", type=int, default=0, help="--serve: the port (0: any free one)")
@@ -366,7 +372,12 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     data = read_run(
-        args.run_dir, map_source=args.map, d=args.d, crop=args.crop, zones_file=args.zones
+        args.run_dir,
+        map_source=args.map,
+        d=args.d,
+        crop=args.crop,
+        zones_file=args.zones,
+        basemap=args.basemap,
     )
     out = Path(args.out) if args.out is not None else Path(args.run_dir) / "view.html"
     path = write_page(data, out)

@@ -427,7 +427,11 @@ def run_payload(
     records: pd.DataFrame | None = None,
     title: str | None = None,
 ) -> dict[str, Any]:
-    """Everything a written page shows of a run: graph, zones, traffic, occupancy."""
+    """Everything a written page shows of a run: graph, zones, traffic, occupancy.
+
+    Its ``basemap`` is ``None``: set it to areas to draw under the graph when the page's
+    basemap layer is turned on (as :func:`read_run` does with ``basemap=True``).
+    """
     traffic, occupancy = schedule_traffic(unit, table, records)
     t = table["t"].to_numpy(dtype=np.int64)
     return {
@@ -440,6 +444,7 @@ def run_payload(
         "zones": zones_payload(unit, zones, crs=zone_crs) if zones else [],
         "traffic": traffic,
         "occupancy": occupancy,
+        "basemap": None,
     }
 
 
@@ -481,12 +486,14 @@ def read_run(
     d: float | None = None,
     crop: bool | None = None,
     zones_file: str | Path | None = None,
+    basemap: bool = False,
 ) -> dict[str, Any]:
     """The page data of a simulation's output folder (``skylanes simulate --out DIR``).
 
     Reads ``schedule.parquet``, ``records.parquet`` (when there), ``summary.json`` (the
     map, ``d`` and crop it ran on, unless given) and the run's zones (``zones.geojson``,
-    written by runs with zones, unless ``zones_file`` names a file).
+    written by runs with zones, unless ``zones_file`` names a file). With ``basemap``, the
+    buildings, water and green areas of the map's OpenStreetMap file go in too.
 
     Raises
     ------
@@ -494,6 +501,8 @@ def read_run(
         No schedule in the folder, or one that does not fit the map.
     ParameterError
         No map given and none recorded in ``summary.json``.
+    MapFormatError
+        A basemap asked of a map that is no OpenStreetMap file.
     """
     import pandas as pd
 
@@ -537,7 +546,7 @@ def read_run(
         zones_file = run / "zones.geojson"
     zones = load_zones(zones_file) if zones_file is not None else []
     zone_crs = summary.get("zone_crs")
-    return run_payload(
+    data = run_payload(
         unit,
         table,
         zones=zones,
@@ -545,3 +554,8 @@ def read_run(
         records=records,
         title=f"skylanes: {run.resolve().name} on {Path(str(unit.source)).name}",
     )
+    if basemap:
+        from skylanes.viz._basemap import basemap_payload
+
+        data["basemap"] = basemap_payload(unit, str(source))
+    return data

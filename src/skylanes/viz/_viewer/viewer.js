@@ -21,6 +21,8 @@
     selected: "#6a1b9a",
     ghost: "rgba(106, 27, 154, 0.45)",
   };
+  // building, water, green, other land use (the basemap's kinds)
+  const AREAS = [["#e4ded6", "#d3cbc0"], ["#b9dbe8", "#9ec9d9"], ["#d9ecc9", "#c3deac"], ["#efefec", "#e2e2dc"]];
   const HEAT = ["#ffe082", "#ffca28", "#ffa000", "#ff6f00", "#e64a19", "#c62828", "#8e0000"];
 
   // ---- decoding ---------------------------------------------------------------------
@@ -95,6 +97,15 @@
     return t;
   }
 
+  function decodeBasemap(b) {
+    if (!b) return null;
+    return {
+      count: b.count, kinds: bytes(b.kinds),
+      polygonRings: dec(b.polygon_rings, Int32Array), ringPoints: dec(b.ring_points, Int32Array),
+      xy: dec(b.xy, Float32Array),
+    };
+  }
+
   function decodeOccupancy(o) {
     return {
       interval: o.interval, max: o.max,
@@ -131,7 +142,7 @@
     ready: false, mode: "run", graph: null, zones: [], traffic: null, occupancy: null,
     tMin: 0, tMax: 1, t: 0, playing: false, speed: 10, selected: -1,
     view: { scale: 1, x: 0, y: 0 }, dpr: window.devicePixelRatio || 1,
-    layers: { graph: true, zones: true, heat: false },
+    layers: { graph: true, zones: true, heat: false, basemap: false }, basemap: null,
     drawn: 0, counts: { moving: 0, hovering: 0, grounded: 0, rerouted: 0, nonconforming: 0 },
     activeZones: [], screen: new Float32Array(0), screenOp: new Int32Array(0),
     frames: 0, lastFrameMs: 0, firstFrameAt: null, frameTimes: [], step_s: null, epoch: null, live: null,
@@ -178,9 +189,33 @@
     g.stroke();
   }
 
+  function drawBasemap(g) {
+    const b = S.basemap;
+    for (let kind = AREAS.length - 1; kind >= 0; kind--) {
+      g.beginPath();
+      for (let k = 0; k < b.count; k++) {
+        if (b.kinds[k] !== kind) continue;
+        for (let r = b.polygonRings[k]; r < b.polygonRings[k + 1]; r++) {
+          for (let i = b.ringPoints[r]; i < b.ringPoints[r + 1]; i++) {
+            const x = sx(b.xy[2 * i]), y = sy(b.xy[2 * i + 1]);
+            if (i === b.ringPoints[r]) g.moveTo(x, y); else g.lineTo(x, y);
+          }
+          g.closePath();
+        }
+      }
+      g.fillStyle = AREAS[kind][0];
+      g.strokeStyle = AREAS[kind][1];
+      g.lineWidth = 0.8;
+      g.fill("evenodd");
+      g.stroke();
+    }
+  }
+
   function graphLayer() {
     if (S.graphLayer) return S.graphLayer;
     const [c, g] = offscreen();
+    if (S.layers.basemap && S.basemap) drawBasemap(g);
+    if (!S.layers.graph) { S.graphLayer = c; return c; }
     g.strokeStyle = COLORS.graph;
     g.lineWidth = 1;
     strokePieces(g, null, S.graph.pieces.length / 2);
@@ -388,7 +423,7 @@
     const s = Math.floor(S.t);
     ctx.setTransform(1, 0, 0, 1, 0, 0);
     ctx.clearRect(0, 0, canvas.width, canvas.height);
-    if (S.layers.graph) ctx.drawImage(graphLayer(), 0, 0);
+    if (S.layers.graph || (S.layers.basemap && S.basemap)) ctx.drawImage(graphLayer(), 0, 0);
     if (S.layers.heat) {
       const h = heatLayer(s);
       if (h) ctx.drawImage(h, 0, 0);
@@ -525,8 +560,12 @@
     $("play").addEventListener("click", () => setPlaying(!S.playing));
     $("speed").addEventListener("change", (e) => { S.speed = Number(e.target.value); });
     $("time").addEventListener("input", (e) => setTime(Number(e.target.value)));
-    for (const name of ["graph", "zones", "heat"]) {
-      $("layer-" + name).addEventListener("change", (e) => { S.layers[name] = e.target.checked; S.dirty = true; });
+    for (const name of ["graph", "zones", "heat", "basemap"]) {
+      $("layer-" + name).addEventListener("change", (e) => {
+        S.layers[name] = e.target.checked;
+        S.graphLayer = null;
+        S.dirty = true;
+      });
     }
     document.addEventListener("keydown", (e) => {
       if (e.code === "Space" && e.target.tagName !== "INPUT") { e.preventDefault(); setPlaying(!S.playing); }
@@ -566,6 +605,8 @@
     S.zones = decodeZones(data.zones || []);
     S.traffic = decodeTraffic(data.traffic);
     S.occupancy = data.occupancy ? decodeOccupancy(data.occupancy) : null;
+    S.basemap = decodeBasemap(data.basemap);
+    $("basemap-toggle").hidden = !S.basemap;
     $("title").textContent = data.title || "skylanes viewer";
     summary("<p>" + esc(S.graph.source.split("/").pop()) + ": " + S.traffic.count + " operations, " +
       S.zones.length + " zones, d = " + S.graph.d + " m</p>");
@@ -675,6 +716,7 @@
         ready: S.ready, mode: S.mode, t: S.t, step: Math.floor(S.t), tMin: S.tMin, tMax: S.tMax,
         playing: S.playing, speed: S.speed, drawn: S.drawn, counts: { ...S.counts },
         activeZones: S.activeZones.slice(), zones: S.zones.map((z) => z.id),
+        basemapAreas: S.basemap ? S.basemap.count : 0,
         operations: S.traffic ? S.traffic.count : 0,
         selected: S.selected < 0 ? null : S.traffic.ids[S.selected],
         frames: S.frames, lastFrameMs: S.lastFrameMs, layers: { ...S.layers },
@@ -689,6 +731,8 @@
       }
       return null;
     },
+    // where the map point (x, y), in metres from the graph's origin, is on the screen
+    toScreen(x, y) { return [sx(x), sy(y)]; },
     drawnIds() {
       return Array.from(S.screenOp.subarray(0, S.drawn), (k) => S.traffic.ids[k]);
     },
