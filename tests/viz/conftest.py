@@ -7,8 +7,15 @@ from typing import TYPE_CHECKING
 
 import pytest
 
+from skylanes.requests import Dwell, GroupRequest
 from skylanes.schedule import read_schedule
-from skylanes.sim import PlannerOptions, WorkloadConfig, generate_requests, simulate
+from skylanes.sim import (
+    PlannerOptions,
+    StreamRequest,
+    WorkloadConfig,
+    generate_requests,
+    simulate,
+)
 from skylanes.sim.outputs import write_run
 from tests.zones.helpers import grid, square
 
@@ -35,13 +42,37 @@ def small_run(tmp_path_factory: pytest.TempPathFactory) -> Run:
     stream = generate_requests(
         unit, WorkloadConfig(rate=0.5, duration=120, groups=2, group_size=2, seed=3)
     )
+    # a stop in the air and one on the ground at a corner of the grid, on the way across
+    corner, far = 0, unit.n_vertices - 1
+    for k, dwell in enumerate((Dwell(1, 6, ground=False), Dwell(1, 6, ground=True))):
+        groups = ((far,), (corner,), (far,))
+        request = GroupRequest(groups, 10 + k, (dwell,), operation_id=f"stop-{k}")
+        stream.append(StreamRequest(1000 + k, 9.5 + k, request))
     result = simulate(unit, stream, PlannerOptions(planner="fast"), zones=[ZONE])
     folder = tmp_path_factory.mktemp("run")
     summary, paths = write_run(unit, stream, result, folder, extra={"map": MAP, "d": unit.d})
     assert summary["violations"] == 0 and summary["zone_incursions"] == 0
     table, _ = read_schedule(paths["schedule"])
     assert table["operation_id"].nunique() >= 20
+    assert {"stop-0", "stop-1"} <= set(table["operation_id"])
     return Run(folder, table)
+
+
+def kinds_at(table: pd.DataFrame, step: int) -> dict[str, int]:
+    """How many drones fly, hover and stand on the ground at ``step`` (from the schedule)."""
+    out = {"moving": 0, "hovering": 0, "grounded": 0}
+    for _, rows in table.groupby("operation_id"):
+        here = rows[rows["t"] == step]
+        after = rows[rows["t"] == step + 1]
+        if here.empty or after.empty:
+            continue
+        if not bool(here["airborne"].iloc[0]):
+            out["grounded"] += 1
+        elif int(here["vertex"].iloc[0]) == int(after["vertex"].iloc[0]):
+            out["hovering"] += 1
+        else:
+            out["moving"] += 1
+    return out
 
 
 def in_the_air(table: pd.DataFrame, step: int) -> set[str]:

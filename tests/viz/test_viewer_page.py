@@ -14,7 +14,7 @@ import pytest
 from skylanes.cli import main
 from tests.browser import open_page
 
-from .conftest import ZONE_START, in_the_air
+from .conftest import ZONE_START, in_the_air, kinds_at
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -75,17 +75,26 @@ def test_the_page_loads_offline_with_every_operation(small_run, page_file, tmp_p
 
 def test_drones_drawn_are_the_schedules_in_the_air(small_run, page_file, tmp_path):
     table = small_run.table
-    steps = np.linspace(table["t"].min(), table["t"].max(), 9).round().astype(int)
+    steps = np.linspace(table["t"].min(), table["t"].max(), 9).round().astype(int).tolist()
+    # and the steps the two stops are made at (in the air, on the ground)
+    for op in ("stop-0", "stop-1"):
+        rows = table[table["operation_id"] == op]
+        still = rows["vertex"].to_numpy()[1:] == rows["vertex"].to_numpy()[:-1]
+        steps.append(int(rows["t"].to_numpy()[:-1][still][2]))
     with open_page(tmp_path / "profile") as page:
         _open(page, page_file)
-        seen = 0
+        seen = hovering = grounded = 0
         for step in steps:
             state = _set_time(page, float(step) + 0.5)
             expected = in_the_air(table, int(step))
             assert state["drawn"] == len(expected), step
             assert set(page.evaluate("window.skylanesViewer.drawnIds()")) == expected
+            kinds = kinds_at(table, int(step))
+            assert {k: state["counts"][k] for k in kinds} == kinds, step
             seen += len(expected)
-        assert seen > 0
+            hovering += kinds["hovering"]
+            grounded += kinds["grounded"]
+        assert seen > 0 and hovering > 0 and grounded > 0
 
 
 def test_a_clicked_drone_shows_its_operation(small_run, page_file, tmp_path):
@@ -169,3 +178,36 @@ def test_a_rerouted_drone_is_marked_and_shows_its_versions(tmp_path):
         assert "rerouted" in details
         assert "version 1: step 10 to step 12" in details
         assert "version 2 (current): step 10 to step 14" in details
+
+
+def test_play_moves_time_on_at_the_speed_chosen(page_file, tmp_path):
+    with open_page(tmp_path / "profile") as page:
+        _open(page, page_file)
+        _set_time(page, 5)
+        page.select_option("#speed", "30")
+        page.click("#play")
+        page.wait_for_timeout(1000)
+        page.click("#play")  # pause
+        t = page.evaluate("window.skylanesViewer.state()")
+        assert not t["playing"]
+        assert 5 + 30 * 0.5 < t["t"] < 5 + 30 * 2  # about one second at 30 steps a second
+        page.wait_for_timeout(300)
+        assert page.evaluate("window.skylanesViewer.state().t") == t["t"]  # paused
+
+
+def test_a_graph_of_more_than_65535_vertices_sends_int32_vertices(
+    small_run, tmp_path, monkeypatch
+):
+    from skylanes.viz import viewer
+
+    monkeypatch.setattr(viewer, "_vertex_dtype", lambda n: ("<i4", "i32"))
+    data = viewer.read_run(small_run.folder)
+    assert data["traffic"]["vertex_type"] == "i32"
+    path = viewer.write_page(data, tmp_path / "view.html")
+    table = small_run.table
+    span = table.groupby("operation_id")["t"].agg(["min", "max"])
+    busy = int(((span["min"] + span["max"]) // 2).median())
+    with open_page(tmp_path / "profile") as page:
+        _open(page, path)
+        state = _set_time(page, busy + 0.5)
+        assert state["drawn"] == len(in_the_air(table, busy)) > 0
