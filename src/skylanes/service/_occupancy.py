@@ -18,10 +18,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from skylanes.viz.viewer import street_of_resource
+
 if TYPE_CHECKING:
     import numpy.typing as npt
-
-    from skylanes.graph.unit import UnitGraph
 
     IntArray = npt.NDArray[np.int64]
 
@@ -58,12 +58,6 @@ def uses_between(holdings: list[tuple[str, IntArray, IntArray]], first: int, las
         empty = np.empty(0, dtype=np.int64)
         return Uses(empty, empty, empty)
     return Uses(np.concatenate(steps), np.concatenate(res), np.concatenate(ops))
-
-
-def street_of_resource(unit: UnitGraph) -> np.ndarray:
-    """``(E + V,)``: the street of each resource (a hover point: its vertex's first edge's)."""
-    first_edge = unit.out_edge[np.minimum(unit.out_ptr[:-1], max(unit.out_edge.size - 1, 0))]
-    return np.concatenate([unit.edge_spatial, unit.edge_spatial[first_edge]]).astype(np.int64)
 
 
 def streets_per_interval(

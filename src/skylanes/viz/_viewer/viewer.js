@@ -145,7 +145,7 @@
     layers: { graph: true, zones: true, heat: false, basemap: false }, basemap: null,
     drawn: 0, counts: { moving: 0, hovering: 0, grounded: 0, rerouted: 0, nonconforming: 0 },
     activeZones: [], screen: new Float32Array(0), screenOp: new Int32Array(0),
-    frames: 0, lastFrameMs: 0, firstFrameAt: null, frameTimes: [], step_s: null, epoch: null, live: null,
+    frames: 0, lastFrameMs: 0, firstFrameAt: null, step_s: null, epoch: null, live: null,
     streetPieces: null, graphLayer: null, heatLayer: null, heatKey: "", dirty: true,
   };
 
