@@ -43,10 +43,14 @@ __all__ = [
     "NEVER",
     "OCCUPANCY_INTERVAL",
     "TrafficColumns",
+    "b64",
     "graph_payload",
+    "occupancy_payload",
     "page_html",
     "read_run",
     "run_payload",
+    "schedule_traffic",
+    "street_of_resource",
     "traffic_payload",
     "write_page",
     "zones_payload",
@@ -124,8 +128,7 @@ def zones_payload(
     """
     from shapely.geometry import Point, Polygon
 
-    from skylanes.zones import blocked_resources
-    from skylanes.zones._blocking import project_zone
+    from skylanes.zones import blocked_resources, project_zone
 
     origin = unit.xyz[:, :2].min(axis=0) if unit.n_vertices else np.zeros(2)
     out = []
@@ -476,6 +479,7 @@ def write_page(data: dict[str, Any], path: str | Path) -> Path:
     except OSError as exc:
         msg = f"cannot write the page {path}: {exc.strerror or exc}"
         raise OutputError(msg) from exc
+    logger.info("viewer page %s: %d bytes", path, path.stat().st_size)
     return path
 
 

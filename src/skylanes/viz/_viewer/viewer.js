@@ -621,7 +621,9 @@
    * last: the zones in force, the traffic the caller may see in full (its own operations;
    * an authority and an admin: every one), and the occupancy per street (everybody's).
    * An event stream plugs in at onEvent(): a message naming what changed calls refresh()
-   * for that part at once, and the polling interval can then grow. */
+   * for that part at once, and the polling interval can then grow. (A browser's
+   * EventSource sends no Authorization header: read such a stream with fetch() and its
+   * body's reader, which send the key as every other request here does.) */
   class LiveFeed {
     constructor(key) {
       this.key = key;
