@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from skylanes.errors import MapFormatError
+from skylanes.viz._columns import b64
 
 if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
@@ -116,8 +117,6 @@ def basemap_payload(unit: UnitGraph, source: str) -> dict[str, Any]:
     import shapely
     from pyproj import Transformer
     from shapely.geometry import MultiPolygon, Polygon
-
-    from skylanes.viz.viewer import b64
 
     if unit.crs is None:
         msg = f"{unit.source} has no geographic reference: no basemap can be placed on it"

@@ -16,7 +16,6 @@ marked from the first row where one is true).
 
 from __future__ import annotations
 
-import base64
 import json
 import logging
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from skylanes.errors import OutputError, ScheduleError
+from skylanes.viz._columns import b64
 
 if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
@@ -66,17 +66,6 @@ NEVER = 2**31 - 1
 """The step of a mark that an operation never gets (``rerouted``, ``nonconforming``)."""
 MARKS = ("rerouted", "nonconforming")
 """The marks an operation may get from a step on (optional schedule columns)."""
-
-
-def b64(array: npt.ArrayLike, dtype: str) -> str:
-    """``array`` as little-endian ``dtype`` bytes in base64 (what the page decodes).
-
-    Examples
-    --------
-    >>> b64([1.5, 2.0], "<f4")
-    'AADAPwAAAEA='
-    """
-    return base64.b64encode(np.ascontiguousarray(array, dtype=dtype).tobytes()).decode("ascii")
 
 
 def _vertex_dtype(n_vertices: int) -> tuple[str, str]:
