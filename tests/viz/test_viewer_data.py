@@ -149,3 +149,39 @@ def test_view_writes_the_page_beside_the_run(small_run, capsys):
     assert page.is_file() and "wrote" in capsys.readouterr().out
     html = page.read_text(encoding="utf-8")
     assert "<script src" not in html and "http://" not in html and "https://" not in html
+
+
+def test_view_serve_serves_the_page_on_a_local_port(small_run, tmp_path):
+    import os
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    import httpx
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "page.html"
+    args = [sys.executable, "-m", "skylanes.cli", "view", str(small_run.folder)]
+    args += ["--out", str(out), "--serve", "--port", str(port)]
+    env = {**os.environ, "BROWSER": "true"}  # (no browser is opened by the test)
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                answer = httpx.get(f"http://127.0.0.1:{port}/", timeout=1)
+                break
+            except httpx.TransportError:
+                assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+                assert time.monotonic() < deadline, "the page was not served within 60 s"
+                time.sleep(0.2)
+        assert answer.status_code == 200
+        assert answer.headers["content-type"] == "text/html; charset=utf-8"
+        assert answer.content == out.read_bytes()
+        assert httpx.get(f"http://127.0.0.1:{port}/other", timeout=5).status_code == 404
+    finally:
+        proc.terminate()
+        proc.wait(10)
