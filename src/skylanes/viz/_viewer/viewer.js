@@ -597,6 +597,7 @@
   }
 
   // ---- loading ----------------------------------------------------------------------
+  function plural(n, word) { return n.toLocaleString("en-US") + " " + word + (n === 1 ? "" : "s"); }
   function summary(text) { $("summary").innerHTML = text; }
 
   function loadRun(data) {
@@ -608,8 +609,8 @@
     S.basemap = decodeBasemap(data.basemap);
     $("basemap-toggle").hidden = !S.basemap;
     $("title").textContent = data.title || "skylanes viewer";
-    summary("<p>" + esc(S.graph.source.split("/").pop()) + ": " + S.traffic.count + " operations, " +
-      S.zones.length + " zones, d = " + S.graph.d + " m</p>");
+    summary("<p>" + esc(S.graph.source.split("/").pop()) + ": " + plural(S.traffic.count, "operation") +
+      ", " + plural(S.zones.length, "zone") + ", d = " + S.graph.d + " m</p>");
     resize();
     fit();
     setRange(data.t_min, data.t_max);
@@ -688,7 +689,7 @@
       }
       summary("<p>" + esc(S.graph.source) + " · signed in as " + esc(tr.caller) + " (" + esc(tr.role) +
         "): " + (tr.scope === "all" ? "every operation in full" : "your operations in full, the others as occupancy") +
-        " · " + S.traffic.count + " shown, " + S.zones.length + " zones</p>");
+        " · " + S.traffic.count.toLocaleString("en-US") + " shown, " + plural(S.zones.length, "zone") + "</p>");
       S.dirty = true;
     }
   }
