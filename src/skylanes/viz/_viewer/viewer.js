@@ -648,7 +648,7 @@
       return this.nowAt[0] + (performance.now() - this.nowAt[1]) / 1000 / (S.step_s || 1);
     }
     async start() {
-      const g = await (await fetch("/v1/view/graph", { cache: "no-store" })).json();
+      const g = await (await fetch("v1/view/graph", { cache: "no-store" })).json();
       S.graph = decodeGraph(g);
       resize();
       fit();
@@ -662,7 +662,7 @@
     }
     fail(e) { $("status").textContent = "USS: " + e.message; }
     async refresh(kind) {
-      const tr = await this.get("/v1/view/traffic");
+      const tr = await this.get("v1/view/traffic");
       S.step_s = tr.step_s;
       S.epoch = tr.epoch;
       this.nowAt = [tr.now, performance.now()];
@@ -672,11 +672,11 @@
         if (S.selected >= S.traffic.count) S.selected = -1;
       }
       if (kind === "all" || kind === "zones") {
-        S.zones = decodeZones((await this.get("/v1/view/zones")).zones);
+        S.zones = decodeZones((await this.get("v1/view/zones")).zones);
       }
       if (kind === "all" || kind === "occupancy") {
         const interval = Math.max(60, tr.occupancy_interval);
-        const o = await this.get("/v1/airspace/occupancy?view=streets&interval=" + interval + "&from=" + from + "&to=" + to);
+        const o = await this.get("v1/airspace/occupancy?view=streets&interval=" + interval + "&from=" + from + "&to=" + to);
         S.occupancy = occupancyFromService(o);
         S.heatKey = "";
       }
