@@ -41,6 +41,7 @@ __all__ = [
     "AllocationError",
     "BusyError",
     "DatabaseInUseError",
+    "EndedIntentError",
     "ForbiddenError",
     "GraphFileError",
     "InputError",
@@ -191,6 +192,10 @@ class UnknownOperationError(NotFoundError, KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else ""  # (KeyError would quote it)
+
+
+class EndedIntentError(NotFoundError):
+    """An operation has ended: ASTM F3548 keeps no operational intent of it."""
 
 
 class UnknownOperatorError(NotFoundError):
