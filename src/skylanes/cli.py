@@ -120,6 +120,7 @@ def _parser() -> _Parser:
     _add_graph_commands(sub)
     _add_zones(sub)
     _add_verify(sub)
+    _add_intents(sub)
     _add_simulate(sub)
     _add_bench(sub)
     _add_experiment(sub)
@@ -204,6 +205,51 @@ def _add_verify(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
     )
     _add_zone_time_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _add_intents(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
+    p = sub.add_parser(
+        "intents",
+        help="write a schedule's operations as ASTM F3548 operational intents (JSON)",
+        description="Every operation of SCHEDULE becomes an operational intent whose 4D "
+        "volumes contain its trajectory with the margin d / 2, in WGS84 (docs/f3548.md). "
+        "Exit code 0: written; 2: bad input.",
+    )
+    p.add_argument("schedule", metavar="SCHEDULE", help="schedule table (.parquet or .csv)")
+    p.add_argument("--map", required=True, help="the map (or .npz graph) the schedule is on")
+    p.add_argument(
+        "--epoch", required=True, metavar="INSTANT", help="ISO 8601 instant at which step 0 starts"
+    )
+    p.add_argument("--out", required=True, metavar="FILE", help="output JSON file")
+    p.add_argument(
+        "--step-seconds",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="the length of one step (d / v_max)",
+    )
+    p.add_argument(
+        "--altitude-offset",
+        type=float,
+        default=0.0,
+        metavar="METRES",
+        help="the map's WGS84 height of z = 0 (an altitude is z + offset)",
+    )
+    p.add_argument("--manager", default="skylanes", help="the USS publishing the intents")
+    p.add_argument(
+        "--uss-base-url",
+        default="http://localhost:8000",
+        metavar="URL",
+        help="the base URL of this USS's F3548 API",
+    )
+    p.add_argument(
+        "--max-substeps",
+        type=int,
+        default=8,
+        metavar="N",
+        help="the finest cut of the volumes in time, in pieces per step",
+    )
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
 def _add_simulate(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
@@ -605,6 +651,76 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return 0 if sep.violations == 0 and kin.ok and incursions == 0 else 1
 
 
+def _schedule_on_map(table: Any, unit: Any, path: str) -> None:  # noqa: ANN401 - pandas
+    """Refuse a schedule whose rows are not at their vertices of ``unit``."""
+    import numpy as np
+
+    from skylanes.errors import ScheduleError
+
+    verts = table["vertex"].to_numpy()
+    if verts.size and (verts.min() < 0 or verts.max() >= unit.n_vertices):
+        msg = f"{path} names unit vertices that {unit.source} does not have"
+        raise ScheduleError(msg)
+    xyz = table[["x", "y", "z"]].to_numpy(dtype=np.float64)
+    if verts.size and not np.allclose(xyz, unit.xyz[verts], rtol=0.0, atol=1e-6):
+        msg = f"the positions of {path} are not those of its vertices on {unit.source}"
+        raise ScheduleError(msg)
+
+
+def _cmd_intents(args: argparse.Namespace) -> int:
+    from skylanes.errors import OutputError
+    from skylanes.graph import UnitGraph
+    from skylanes.intents import IntentConfig, schedule_intents
+    from skylanes.schedule import read_schedule
+
+    config = IntentConfig(
+        args.epoch,
+        step_s=args.step_seconds,
+        altitude_offset_m=args.altitude_offset,
+        manager=args.manager,
+        uss_base_url=args.uss_base_url,
+        max_substeps=args.max_substeps,
+    )
+    table, meta = read_schedule(args.schedule)
+    recorded = meta.get("d")
+    unit, _ = _load_unit(args.map, float(recorded) if recorded else None)
+    assert isinstance(unit, UnitGraph)
+    if recorded and abs(float(recorded) - unit.d) > 1e-9:
+        msg = f"{args.schedule} was planned with d = {recorded}, {args.map} is built with {unit.d}"
+        raise ParameterError(msg)
+    crs = meta.get("crs") or unit.crs
+    if not isinstance(crs, str):
+        msg = f"neither {args.schedule} nor {args.map} records a CRS: intents are in WGS84"
+        raise ParameterError(msg)
+    _schedule_on_map(table, unit, args.schedule)
+    intents = schedule_intents(table, d=unit.d, crs=crs, config=config)
+    out = Path(args.out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps([i.to_dict() for i in intents]), encoding="utf-8")
+    except OSError as exc:
+        msg = f"cannot write {out}: {exc.strerror or exc}"
+        raise OutputError(msg) from exc
+    ratios = [i.envelope.ratio for i in intents]
+    summary = {
+        "operations": len(intents),
+        "volumes": sum(len(i.envelope.volumes) for i in intents),
+        "max_vertices": max((i.envelope.n_vertices for i in intents), default=0),
+        "mean_ratio": round(sum(ratios) / len(ratios), 4) if ratios else None,
+        "out": str(out),
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        shown = "n/a" if summary["mean_ratio"] is None else f"{summary['mean_ratio']:.3f}"
+        print(
+            f"wrote {len(intents):,} operational intents ({summary['volumes']:,} volumes, "
+            f"at most {summary['max_vertices']:,} vertices each) to {out}; envelope / "
+            f"swept volume {shown} on average"
+        )
+    return 0
+
+
 def _workload(args: argparse.Namespace, unit: object) -> list[object]:
     from skylanes.graph import UnitGraph
     from skylanes.sim import WorkloadConfig, generate_requests, read_requests
@@ -909,6 +1025,7 @@ _COMMANDS = {
     "graph-build": _cmd_graph_build,
     "zones": _cmd_zones,
     "verify": _cmd_verify,
+    "intents": _cmd_intents,
     "simulate": _cmd_simulate,
     "bench": _cmd_bench,
     "experiment": _cmd_experiment,

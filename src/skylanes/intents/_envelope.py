@@ -166,16 +166,51 @@ def _grown(margin: float, quad_segs: int) -> float:
     return margin / math.cos(math.pi / (4 * quad_segs))
 
 
+def _outlines(
+    paths: npt.NDArray[np.object_],
+    originals: npt.NDArray[np.object_],
+    distance: float,
+    arcs: _Arcs,
+) -> npt.NDArray[np.object_]:
+    """The buffers of ``paths``, without holes, that keep ``originals`` ``arcs.margin`` inside.
+
+    GEOS rounds the number of segments of a join to the nearest whole number (a join can
+    cut a little deeper than a chord of the nominal resolution) and simplifies its input
+    a little; a vertex within 1 mm of the one before it is dropped. The clearance of every
+    outline is then measured, and the outlines that fall short are buffered again, farther
+    by the shortfall.
+    """
+    grow = np.full(paths.shape[0], distance)
+    shapes = shapely.buffer(paths, grow, quad_segs=arcs.quad_segs)
+    for _ in range(_GROW_ROUNDS):
+        shapes = np.array(
+            [Polygon(p.exterior) if p.interiors else p for p in shapes.tolist()], dtype=object
+        )
+        # GEOS leaves some vertices a hair apart, which WGS84 coordinates would merge
+        shapes = shapely.remove_repeated_points(shapes, tolerance=_REPEATED_M)
+        clearance = shapely.distance(shapely.get_exterior_ring(shapes), originals)
+        short = np.flatnonzero(clearance < arcs.margin)
+        if short.size == 0:
+            return shapes
+        grow[short] += (arcs.margin - clearance[short]) / math.cos(math.pi / 4) + 1e-6
+        shapes[short] = shapely.buffer(paths[short], grow[short], quad_segs=arcs.quad_segs)
+    msg = "an outline could not be grown to its margin"  # pragma: no cover - GEOS bug
+    raise AssertionError(msg)
+
+
+_GROW_ROUNDS = 8
+_REPEATED_M = 1e-3
+
+
 def _volumes(
     polygons: npt.NDArray[np.object_],
     z: tuple[FloatArray, FloatArray],
     times: tuple[FloatArray, FloatArray],
     margin: float,
 ) -> Iterator[EnvelopeVolume]:
-    exteriors = [Polygon(p.exterior) if p.interiors else p for p in polygons.tolist()]
     z_lo, z_hi = z
     t_lo, t_hi = times
-    for i, poly in enumerate(exteriors):
+    for i, poly in enumerate(polygons.tolist()):
         yield EnvelopeVolume(
             poly,
             float(z_lo[i]) - margin,
@@ -203,7 +238,8 @@ def _fine(
     still = ~runs.moving
     if still.any():
         a, b = runs.starts[still], runs.ends[still]
-        disks = shapely.buffer(shapely.points(xyz[a, :2]), grown, quad_segs=quad_segs)
+        centres = shapely.points(xyz[a, :2])
+        disks = _outlines(centres, centres, grown, arcs)
         zs = xyz[a, 2]
         vols = _volumes(disks, (zs, zs), (t0 + a.astype(float), t0 + b.astype(float)), margin)
         out.extend((float(s), v) for s, v in zip(a.tolist(), vols, strict=True))
@@ -220,7 +256,7 @@ def _fine(
         cuts = p[:, None, :] + frac[None, :, None] * (q - p)[:, None, :]
         ends = np.stack([cuts[:, :-1], cuts[:, 1:]], axis=2).reshape(-1, 2, 3)
         lines = shapely.linestrings(ends[:, :, :2])
-        shapes = shapely.buffer(lines, grown, quad_segs=quad_segs)
+        shapes = _outlines(lines, lines, grown, arcs)
         start = (steps[:, None] + frac[None, :-1]).ravel()
         stop = (steps[:, None] + frac[None, 1:]).ravel()
         zs = ends[:, :, 2]
@@ -245,15 +281,21 @@ def _coarse(
         cuts = [*range(s, e, steps_per_piece), e]
         bounds.extend(itertools.pairwise(cuts))
     grown = _grown(margin + _SIMPLIFY_M, quad_segs)
-    paths = []
+    paths, originals = [], []
     for a, b in bounds:
         pts = xyz[a : b + 1, :2]
         if (pts == pts[0]).all():
             paths.append(shapely.points(pts[0]))
+            originals.append(paths[-1])
         else:
             line = shapely.linestrings(pts)
-            paths.append(shapely.simplify(line, _SIMPLIFY_M, preserve_topology=False))
-    shapes = shapely.buffer(np.array(paths, dtype=object), grown, quad_segs=quad_segs)
+            # noded and dissolved: GEOS buffers a path that doubles back on itself wrongly
+            simple = shapely.simplify(line, _SIMPLIFY_M, preserve_topology=False)
+            paths.append(shapely.union_all(simple))
+            originals.append(line)
+    shapes = _outlines(
+        np.array(paths, dtype=object), np.array(originals, dtype=object), grown, arcs
+    )
     z_lo = np.array([xyz[a : b + 1, 2].min() for a, b in bounds])
     z_hi = np.array([xyz[a : b + 1, 2].max() for a, b in bounds])
     t_lo = np.array([t0 + a for a, _ in bounds], dtype=np.float64)
