@@ -187,7 +187,9 @@ def _outlines(
             [Polygon(p.exterior) if p.interiors else p for p in shapes.tolist()], dtype=object
         )
         # GEOS leaves some vertices a hair apart, which WGS84 coordinates would merge
-        shapes = shapely.remove_repeated_points(shapes, tolerance=_REPEATED_M)
+        shapes = np.asarray(
+            shapely.remove_repeated_points(shapes, tolerance=_REPEATED_M), dtype=object
+        )
         clearance = shapely.distance(shapely.get_exterior_ring(shapes), originals)
         short = np.flatnonzero(clearance < arcs.margin)
         if short.size == 0:
