@@ -25,19 +25,11 @@ from skylanes.intents import (
 )
 from skylanes.plans import Plan
 from skylanes.trajectory import Trajectory
-from tests.conftest import small_osm_xml
 from tests.intents import _oracle
 
 EPOCH = dt.datetime(2026, 3, 1, 12, 0, tzinfo=dt.UTC)
 UTM = "EPSG:32617"  # Miami's zone
 ORIGIN = np.array([580_000.0, 2_850_000.0, 0.0])
-
-
-@pytest.fixture(scope="module")
-def small_unit(tmp_path_factory):
-    path = tmp_path_factory.mktemp("map") / "small.osm"
-    path.write_text(small_osm_xml(), encoding="utf-8")
-    return build_unit_graph(load_map(path), d=10)
 
 
 def _check(intent, xyz, t0, *, d, crs, config, per_step=13, rng=None, which="volumes"):
@@ -370,12 +362,10 @@ def test_a_single_position_gets_one_step():
 
 
 # -- a simulation's schedule -------------------------------------------------------------
-def test_a_simulation_schedule_is_contained(small_unit):
+def test_a_simulation_schedule_is_contained(small_unit, small_simulation):
     from skylanes.schedule import schedule_table
-    from skylanes.sim import PlannerOptions, WorkloadConfig, generate_requests, simulate
 
-    stream = generate_requests(small_unit, WorkloadConfig(rate=0.3, duration=60, seed=3))
-    res = simulate(small_unit, stream, PlannerOptions(planner="paper"))
+    res = small_simulation
     assert len(res.trajectories) >= 5
     table = schedule_table(small_unit, res.trajectories)
     config = IntentConfig(EPOCH, altitude_offset_m=30.0)
