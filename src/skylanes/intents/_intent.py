@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import itertools
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -146,11 +147,14 @@ class IntentConfig:
             msg = f"max_substeps must be at least 1, got {self.max_substeps}"
             raise ParameterError(msg)
 
-    def instant(self, step: float, *, round_up: bool) -> dt.datetime:
-        """The instant of a (fractional) step, rounded outwards to the microsecond."""
+    def micros(self, step: float, *, round_up: bool) -> int:
+        """Microseconds from the epoch to a (fractional) step, rounded up or down."""
         micros = step * self.step_s * 1e6
-        whole = math.ceil(micros) if round_up else math.floor(micros)
-        return self.epoch + dt.timedelta(microseconds=whole)
+        return math.ceil(micros) if round_up else math.floor(micros)
+
+    def instant(self, step: float, *, round_up: bool) -> dt.datetime:
+        """The instant of a (fractional) step, rounded up or down to the microsecond."""
+        return self.epoch + dt.timedelta(microseconds=self.micros(step, round_up=round_up))
 
 
 @lru_cache(maxsize=32)
@@ -160,36 +164,60 @@ def _to_wgs84(crs: str) -> Transformer:
     return Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
 
 
-def _time(config: IntentConfig, step: float, *, round_up: bool) -> Time:
-    from implicitdict import StringBasedDateTime
-    from uas_standards.astm.f3548.v21.api import Time
+class _Clock:
+    """The F3548 ``Time`` of the steps of one intent, each made once."""
 
-    return Time(value=StringBasedDateTime(config.instant(step, round_up=round_up)))
+    def __init__(self, config: IntentConfig) -> None:
+        self.config = config
+        self.made: dict[int, Time] = {}
+
+    def __call__(self, step: float, *, round_up: bool) -> Time:
+        from implicitdict import StringBasedDateTime
+        from uas_standards.astm.f3548.v21.api import Time
+
+        micros = self.config.micros(step, round_up=round_up)
+        found = self.made.get(micros)
+        if found is None:
+            when = self.config.epoch + dt.timedelta(microseconds=micros)
+            found = Time(value=StringBasedDateTime(when))
+            self.made[micros] = found
+        return found
 
 
-def _volume4d(vol: EnvelopeVolume, crs: str, config: IntentConfig) -> Volume4D:
-    from uas_standards.astm.f3548.v21 import api
-
-    ring = np.asarray(vol.polygon.exterior.coords, dtype=np.float64)[:-1, :2]
-    lon, lat = _to_wgs84(crs).transform(ring[:, 0], ring[:, 1])
-    lon, lat = np.asarray(lon, dtype=np.float64), np.asarray(lat, dtype=np.float64)
+def _lonlat(env: Envelope, crs: str) -> list[list[tuple[float, float]]]:
+    """The outline of every volume in WGS84 degrees, to :data:`_DEGREE_DIGITS` places."""
+    rings = [np.asarray(v.polygon.exterior.coords, dtype=np.float64)[:-1, :2] for v in env.volumes]
+    xy = np.concatenate(rings)
+    lon, lat = _to_wgs84(crs).transform(xy[:, 0], xy[:, 1])
+    lon = np.round(np.asarray(lon, dtype=np.float64), _DEGREE_DIGITS)
+    lat = np.round(np.asarray(lat, dtype=np.float64), _DEGREE_DIGITS)
     if not (np.isfinite(lon).all() and np.isfinite(lat).all()):
         msg = f"positions cannot be placed on the globe from the CRS {crs}"
         raise MapFormatError(msg)
-    outline = api.Polygon(
-        vertices=[
-            api.LatLngPoint(lng=x, lat=y) for x, y in zip(lon.tolist(), lat.tolist(), strict=True)
-        ]
-    )
-    offset = float(config.altitude_offset_m)
+    cuts = np.cumsum([r.shape[0] for r in rings])[:-1]
+    pairs = list(zip(lon.tolist(), lat.tolist(), strict=True))
+    bounds = [0, *cuts.tolist(), len(pairs)]
+    return [pairs[a:b] for a, b in itertools.pairwise(bounds)]
+
+
+_DEGREE_DIGITS = 8
+"""Decimal places of the degrees: a vertex moves by at most 0.6 mm (well inside
+:data:`skylanes.intents.TOLERANCE_M`)."""
+
+
+def _volume4d(vol: EnvelopeVolume, outline: list[tuple[float, float]], clock: _Clock) -> Volume4D:
+    from uas_standards.astm.f3548.v21 import api
+
+    polygon = api.Polygon(vertices=[api.LatLngPoint(lng=x, lat=y) for x, y in outline])
+    offset = float(clock.config.altitude_offset_m)
     return api.Volume4D(
         volume=api.Volume3D(
-            outline_polygon=outline,
+            outline_polygon=polygon,
             altitude_lower=api.Altitude(value=vol.z_low + offset),
             altitude_upper=api.Altitude(value=vol.z_high + offset),
         ),
-        time_start=_time(config, vol.t_start, round_up=False),
-        time_end=_time(config, vol.t_end, round_up=True),
+        time_start=clock(vol.t_start, round_up=False),
+        time_end=clock(vol.t_end, round_up=True),
     )
 
 
@@ -249,7 +277,11 @@ def intent_from_envelope(
     if state is None:
         msg = f"operation {operation_id!r} has ended: F3548 keeps no intent of it"
         raise EndedIntentError(msg)
-    volumes = [_volume4d(v, crs, config) for v in env.volumes]
+    clock = _Clock(config)
+    volumes = [
+        _volume4d(v, outline, clock)
+        for v, outline in zip(env.volumes, _lonlat(env, crs), strict=True)
+    ]
     nominal = [] if status.state is IntentState.CONTINGENT else volumes
     off_nominal = volumes if status.state in _OFF_NOMINAL else []
     reference = api.OperationalIntentReference(
@@ -259,8 +291,8 @@ def intent_from_envelope(
         version=status.version,
         state=state,
         ovn=status.ovn,
-        time_start=_time(config, min(v.t_start for v in env.volumes), round_up=False),
-        time_end=_time(config, max(v.t_end for v in env.volumes), round_up=True),
+        time_start=clock(min(v.t_start for v in env.volumes), round_up=False),
+        time_end=clock(max(v.t_end for v in env.volumes), round_up=True),
         uss_base_url=config.uss_base_url,
         subscription_id=entity_id(f"subscription/{eid}", config.manager),
     )
