@@ -17,11 +17,13 @@ nav:
   - Experiments: experiments.md
   - Reproduction: reproduction.md
   - The USS service: service.md
+  - ASTM F3548 intents: f3548.md
   - Performance: performance.md
   - Development: development.md
   - API reference:
       - api/graph.md
       - api/zones.md
+      - api/intents.md
       - api/airspace.md
       - api/planners.md
       - api/requests.md

@@ -249,6 +249,13 @@ def _add_intents(sub: Any) -> None:  # noqa: ANN401 - argparse's private subpars
         metavar="N",
         help="the finest cut of the volumes in time, in pieces per step",
     )
+    p.add_argument(
+        "--max-vertices",
+        type=int,
+        default=10_000,
+        metavar="N",
+        help="the most polygon vertices of one intent (at most F3548's 10,000)",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
@@ -680,6 +687,7 @@ def _cmd_intents(args: argparse.Namespace) -> int:
         manager=args.manager,
         uss_base_url=args.uss_base_url,
         max_substeps=args.max_substeps,
+        max_vertices=args.max_vertices,
     )
     table, meta = read_schedule(args.schedule)
     recorded = meta.get("d")

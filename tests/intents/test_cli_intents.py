@@ -73,9 +73,14 @@ def test_intents_of_a_simulation(capsys, tmp_path, small_map, small_unit, schedu
 def test_intents_prints_a_summary(capsys, tmp_path, small_map, schedule_file):
     target = tmp_path / "i.json"
     argv = ["intents", str(schedule_file), "--map", str(small_map), "--epoch", EPOCH]
-    code, out, err = run(capsys, *argv, "--out", str(target), "--max-substeps", "2")
+    code, out, err = run(
+        capsys, *argv, "--out", str(target), "--max-substeps", "2", "--max-vertices", "500"
+    )
     assert code == 0, err
     assert out.startswith("wrote ") and "operational intents" in out and str(target) in out
+    for item in json.loads(target.read_text(encoding="utf-8")):
+        details = _oracle.parse(item["operational_intent"]).details
+        assert sum(len(v.volume.outline_polygon.vertices) for v in details.volumes) <= 500
 
 
 def _one_line_error(capsys, *argv: str, match: str) -> None:
@@ -96,6 +101,7 @@ def _one_line_error(capsys, *argv: str, match: str) -> None:
         (["--epoch", EPOCH, "--max-substeps", "0"], "max_substeps"),
         (["--epoch", EPOCH, "--uss-base-url", "uss.example"], "base URL"),
         (["--epoch", EPOCH, "--altitude-offset", "nan"], "finite"),
+        (["--epoch", EPOCH, "--max-vertices", "20000"], "F3548"),
     ],
 )
 def test_bad_options_are_one_line(capsys, tmp_path, small_map, schedule_file, extra, match):
