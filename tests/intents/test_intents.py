@@ -388,3 +388,20 @@ def test_a_simulation_schedule_is_contained(small_unit, small_simulation):
         # the same as the library's answer for the operation
         direct = operational_intent(Plan(f.operation_id, tr), small_unit, config)
         assert _oracle.parse(direct) == _oracle.parse(body["operational_intent"])
+
+
+def test_what_the_budget_leaves_refines_steps_spread_over_the_flight():
+    ang = np.repeat(np.random.default_rng(1).uniform(0, 2 * math.pi, 30), 10)
+    steps = np.column_stack([10 * np.cos(ang), 10 * np.sin(ang), np.zeros(300)])
+    xyz = ORIGIN + np.vstack([[0.0, 0.0, 0.0], np.cumsum(steps, axis=0)])
+    env = envelope(xyz, 0, 5.0)
+    assert MAX_VERTICES - (4 * env.quad_segs + 2) < env.n_vertices <= MAX_VERTICES
+    m = math.floor(env.pieces_per_step)
+    assert m < env.pieces_per_step < m + 1
+    starts = np.array([math.floor(v.t_start) for v in env.volumes])
+    counts = np.bincount(starts, minlength=300)
+    assert set(counts.tolist()) == {m, m + 1}
+    assert all((part == m + 1).any() for part in np.array_split(counts, 10))
+    config = IntentConfig(EPOCH, crs=UTM)
+    intent = intent_from_envelope("op", env, crs=UTM, config=config)
+    _check(intent, xyz, 0, d=10.0, crs=UTM, config=config, per_step=5)

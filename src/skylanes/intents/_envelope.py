@@ -103,9 +103,10 @@ class Envelope:
     t_start, t_end
         The trajectory's first and last instant, in steps.
     pieces_per_step
-        How finely time was cut for the moving parts: ``k`` pieces per step when at least
-        1, ``1 / k`` (``k`` steps per piece) when less. Stationary runs (hovers and ground
-        stops at one place) are always one piece each.
+        How finely time was cut for the moving parts: pieces per moving step on average
+        when at least 1 (every step gets ``m`` or ``m + 1``), ``1 / k`` (``k`` steps per
+        piece) when less. Stationary runs (hovers and ground stops at one place) are always
+        one piece each.
     quad_segs
         The arcs' resolution (segments per quarter circle).
     """
@@ -231,9 +232,9 @@ class _Arcs:
 
 
 def _fine(
-    xyz: FloatArray, t0: int, runs: _Runs, substeps: int, arcs: _Arcs
+    xyz: FloatArray, t0: int, runs: _Runs, substeps: npt.NDArray[np.int64], arcs: _Arcs
 ) -> list[EnvelopeVolume]:
-    """Stationary runs as one disk each, moving steps cut into ``substeps`` pieces."""
+    """Stationary runs as one disk each, moving step ``i`` cut into ``substeps[i]`` pieces."""
     out: list[tuple[float, EnvelopeVolume]] = []
     margin, quad_segs = arcs.margin, arcs.quad_segs
     grown = _grown(margin, quad_segs)
@@ -245,27 +246,34 @@ def _fine(
         zs = xyz[a, 2]
         vols = _volumes(disks, (zs, zs), (t0 + a.astype(float), t0 + b.astype(float)), margin)
         out.extend((float(s), v) for s, v in zip(a.tolist(), vols, strict=True))
-    if runs.moving.any():
-        steps = np.concatenate(
-            [
-                np.arange(s, e)
-                for s, e in zip(runs.starts[runs.moving], runs.ends[runs.moving], strict=True)
-            ]
-        )
-        frac = np.arange(substeps + 1, dtype=np.float64) / substeps
-        p, q = xyz[steps], xyz[steps + 1]
-        # (steps, substeps + 1, 3): the positions at the cuts, interpolated linearly
-        cuts = p[:, None, :] + frac[None, :, None] * (q - p)[:, None, :]
-        ends = np.stack([cuts[:, :-1], cuts[:, 1:]], axis=2).reshape(-1, 2, 3)
-        lines = shapely.linestrings(ends[:, :, :2])
+    steps = _moving_steps(runs)
+    if steps.size:
+        # piece j of k of a step runs over the fractions [j / k, (j + 1) / k] of it
+        step = np.repeat(steps, substeps)
+        k = np.repeat(substeps, substeps).astype(np.float64)
+        j = np.arange(step.shape[0]) - np.repeat(np.cumsum(substeps) - substeps, substeps)
+        f0, f1 = j / k, (j + 1) / k
+        p, q = xyz[step], xyz[step + 1]
+        a_pos = p + f0[:, None] * (q - p)  # the positions at the cuts, interpolated linearly
+        b_pos = p + f1[:, None] * (q - p)
+        lines = shapely.linestrings(np.stack([a_pos[:, :2], b_pos[:, :2]], axis=1))
         shapes = _outlines(lines, lines, grown, arcs)
-        start = (steps[:, None] + frac[None, :-1]).ravel()
-        stop = (steps[:, None] + frac[None, 1:]).ravel()
-        zs = ends[:, :, 2]
-        vols = _volumes(shapes, (zs.min(axis=1), zs.max(axis=1)), (t0 + start, t0 + stop), margin)
+        z_lo = np.minimum(a_pos[:, 2], b_pos[:, 2])
+        z_hi = np.maximum(a_pos[:, 2], b_pos[:, 2])
+        start = step + f0
+        vols = _volumes(shapes, (z_lo, z_hi), (t0 + start, t0 + step + f1), margin)
         out.extend((float(s), v) for s, v in zip(start.tolist(), vols, strict=True))
     out.sort(key=lambda item: item[0])
     return [v for _, v in out]
+
+
+def _moving_steps(runs: _Runs) -> npt.NDArray[np.int64]:
+    """The steps of the moving runs, in order."""
+    parts = [
+        np.arange(s, e, dtype=np.int64)
+        for s, e in zip(runs.starts[runs.moving], runs.ends[runs.moving], strict=True)
+    ]
+    return np.concatenate([np.zeros(0, dtype=np.int64), *parts])
 
 
 def _coarse(
@@ -305,22 +313,38 @@ def _coarse(
     return list(_volumes(shapes, (z_lo, z_hi), (t_lo, t_hi), margin))
 
 
-def _fine_vertices(xyz: FloatArray, runs: _Runs, quad_segs: int) -> tuple[int, int]:
-    """Vertices of the fine cut: ``(fixed, per_substep)``.
+def _fine_costs(xyz: FloatArray, runs: _Runs, quad_segs: int) -> tuple[int, npt.NDArray[np.int64]]:
+    """Vertices of the fine cut: those of the disks, and those of one piece of each step.
 
-    The total is ``fixed + substeps * per_substep``: a disk has ``4 q`` vertices, a
-    piece that moves horizontally ``4 q + 2``.
+    A disk has ``4 q`` vertices, a piece that moves horizontally ``4 q + 2`` (a stadium),
+    one that only climbs or descends ``4 q``.
     """
-    still = int((~runs.moving).sum())
-    moves = np.concatenate(
-        [np.zeros(0, dtype=np.bool_)]
-        + [
-            (xyz[s + 1 : e + 1, :2] != xyz[s:e, :2]).any(axis=1)
-            for s, e in zip(runs.starts[runs.moving], runs.ends[runs.moving], strict=True)
-        ]
-    )
-    flat = int(moves.shape[0] - moves.sum())  # steps that only climb or descend
-    return 4 * quad_segs * still, (4 * quad_segs + 2) * int(moves.sum()) + 4 * quad_segs * flat
+    steps = _moving_steps(runs)
+    horizontal = (xyz[steps + 1, :2] != xyz[steps, :2]).any(axis=1)
+    disks = 4 * quad_segs * int((~runs.moving).sum())
+    return disks, np.where(horizontal, 4 * quad_segs + 2, 4 * quad_segs).astype(np.int64)
+
+
+def _substeps(
+    costs: npt.NDArray[np.int64], budget: int, max_substeps: int
+) -> npt.NDArray[np.int64] | None:
+    """Pieces per moving step: as many as the budget allows, spread evenly.
+
+    Every step gets ``m`` pieces, the most that fit (at most ``max_substeps``), and what is
+    left of the budget gives one piece more to steps spread evenly over the flight.
+    ``None`` when not even one piece per step fits.
+    """
+    n = costs.shape[0]
+    total = int(costs.sum())
+    m = max_substeps if total == 0 else min(max_substeps, budget // total)
+    if m < 1:
+        return None
+    out = np.full(n, m, dtype=np.int64)
+    if m < max_substeps and n:
+        extra = min(n, (budget - m * total) // int(costs.max()))
+        if extra:
+            out[(np.arange(extra) * n) // extra] += 1
+    return out
 
 
 def _coarse_ladder(n: int) -> Iterator[int]:
@@ -336,13 +360,13 @@ def _candidates(
 ) -> Iterator[tuple[float, int, list[EnvelopeVolume]]]:
     runs = _runs(xyz)
     for q in QUAD_SEGS:
-        fixed, per = _fine_vertices(xyz, runs, q)
-        fits = max_substeps if per == 0 else (max_vertices - fixed) // per
-        substeps = min(max_substeps, fits)
-        if substeps >= 1:
+        disks, costs = _fine_costs(xyz, runs, q)
+        substeps = _substeps(costs, max_vertices - disks, max_substeps)
+        if substeps is not None:
             vols = _fine(xyz, t0, runs, substeps, _Arcs(margin, q))
             if sum(v.n_vertices for v in vols) <= max_vertices:
-                yield float(substeps), q, vols
+                mean = float(substeps.mean()) if substeps.size else float(max_substeps)
+                yield mean, q, vols
                 continue
         for k in _coarse_ladder(xyz.shape[0] - 1):
             vols = _coarse(xyz, t0, runs, k, _Arcs(margin, q))
