@@ -21,7 +21,7 @@ from skylanes.errors import QuotaError
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable, Iterator
 
-__all__ = ["Quotas", "Ticket"]
+__all__ = ["Quotas", "RateLimit", "Ticket"]
 
 
 class Ticket:
@@ -180,3 +180,72 @@ class Quotas:
             operator = self._live.pop(op, None)
             if operator is not None:
                 self._count[operator] -= 1
+
+
+class RateLimit:
+    """Requests per second per key (a token bucket each), for one kind of request.
+
+    Parameters
+    ----------
+    what
+        What is counted, for the error message (``"telemetry posts"``).
+    per
+        What a key is (``"operation"``).
+    rate, burst
+        Requests per second, sustained, and at once.
+    clock
+        Monotonic seconds (tests pass a fake one).
+
+    Examples
+    --------
+    >>> r = RateLimit("telemetry posts", "operation", rate=2.0, burst=1, clock=lambda: 0.0)
+    >>> r.take("a"); r.take("b")
+    >>> try:
+    ...     r.take("a")
+    ... except QuotaError as exc:
+    ...     print(exc.retry_after)
+    0.5
+    """
+
+    def __init__(
+        self,
+        what: str,
+        per: str,
+        *,
+        rate: float,
+        burst: int,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.what, self.per = what, per
+        self.rate, self.burst = rate, burst
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._buckets: dict[object, tuple[float, float]] = {}
+
+    def take(self, key: object) -> None:
+        """Count one request of ``key``.
+
+        Raises
+        ------
+        QuotaError
+            Its bucket is empty; ``retry_after`` is when the next token comes.
+        """
+        now = self._clock()
+        with self._lock:
+            if len(self._buckets) > 100_000:  # (full buckets only: the rest are refilled)
+                self._buckets = {
+                    k: (t, w)
+                    for k, (t, w) in self._buckets.items()
+                    if t + (now - w) * self.rate < self.burst
+                }
+            tokens, then = self._buckets.get(key, (float(self.burst), now))
+            tokens = min(float(self.burst), tokens + (now - then) * self.rate)
+            if tokens < 1.0:
+                self._buckets[key] = (tokens, now)
+                wait = (1.0 - tokens) / self.rate
+                msg = (
+                    f"over the limit of {self.rate:g} {self.what} per second per {self.per} "
+                    f"(bursts of {self.burst}); retry in {wait:.2f} s"
+                )
+                raise QuotaError(msg, retry_after=wait)
+            self._buckets[key] = (tokens - 1.0, now)

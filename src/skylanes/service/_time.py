@@ -10,6 +10,8 @@ from __future__ import annotations
 import datetime as dt
 from typing import TYPE_CHECKING, Any
 
+from skylanes.errors import InvalidRequestError
+
 if TYPE_CHECKING:
     from collections.abc import Callable
 
@@ -67,6 +69,20 @@ class StepClock:
     def step_time(self, step: int) -> str:
         """ISO 8601 UTC start of ``step``."""
         return iso(self.epoch + dt.timedelta(microseconds=step * self.step_us))
+
+    def instant(self, step: int) -> dt.datetime:
+        """The start of ``step`` (aware, UTC).
+
+        Raises
+        ------
+        InvalidRequestError
+            The step is beyond the dates Python can hold.
+        """
+        try:
+            return self.epoch + dt.timedelta(microseconds=step * self.step_us)
+        except OverflowError as exc:
+            msg = f"step {step} is out of the range of dates"
+            raise InvalidRequestError(msg) from exc
 
     def to_step(self, value: int | dt.datetime, *, round_up: bool) -> int:
         """A step from a step number or an instant (up for departures, down for deadlines)."""

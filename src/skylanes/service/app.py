@@ -39,6 +39,7 @@ from skylanes.service.routers import (
     deliveries,
     graph,
     health,
+    inflight,
     operations,
     operators,
     zones,
@@ -195,7 +196,7 @@ def create_app(
         redoc_url=None,
     )
     app.state.uss = uss
-    for r in (operations, deliveries, airspace, graph, operators, zones, audit, health):
+    for r in (operations, inflight, deliveries, airspace, graph, operators, zones, audit, health):
         app.include_router(r.router)
     app.add_middleware(
         BodyGate,

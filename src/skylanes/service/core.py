@@ -32,6 +32,7 @@ from skylanes.planners.fast import WorkBudget, fast_plan
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
 from skylanes.service._commit import UNKNOWN, GroupCommit
+from skylanes.service._inflight import InFlight
 from skylanes.service._occupancy import Uses, uses_between
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
 from skylanes.service._quota import Quotas
@@ -78,6 +79,8 @@ logger = logging.getLogger(__name__)
 TRANSITIONS: dict[str, tuple[str, ...]] = {
     "accepted": ("activated", "ended"),
     "activated": ("ended",),
+    "nonconforming": ("ended",),
+    "contingent": ("ended",),
     "ended": (),
 }
 
@@ -221,6 +224,8 @@ class Uss:
                 with sessions() as s:
                     self.quotas.load(crud.live_owners(s, now=air.now))
             self._overlay = Overlay(air, self.now_step, self.metrics)
+            self.inflight = InFlight(self)
+            """Replans, their versions and their events."""
             self.zones = ZoneBook(self)
             """The zones in force (stored, in the airspace after the operations)."""
             self.zones.restore()
@@ -425,6 +430,7 @@ class Uss:
         if self.writer.lost:
             msg = "this server lost the database's writer lock: it approves nothing more"
             raise DatabaseInUseError(msg)
+        self.inflight.check_not_stuck()
         with self.quotas.slot(actor.id, self.now_step()) as ticket:  # (429 past the limit)
             row = self._answer(actor, job)
             if not isinstance(row, UssRejection):
@@ -617,6 +623,11 @@ class Uss:
             with self._commit.writing() as s:
                 self._next_landing = crud.complete_landed(s, now=now)
             self._landings_known = True
+
+    def forget_landing(self) -> None:
+        """Look the next arrival up again (a replan moved one)."""
+        with self._landings:
+            self._landings_known = False
 
     def may_read(self, actor: Actor, operator_id: int) -> bool:
         """Whether ``actor`` may read an operation of ``operator_id``: its own; an admin all."""

@@ -14,7 +14,14 @@ from sqlalchemy import Table, Text, cast, func, insert, select
 from sqlalchemy.exc import IntegrityError
 
 from skylanes.errors import NameTakenError, ParameterError, UnknownOperatorError
-from skylanes.service.db import EventRow, Meta, OperationRow, OperatorRow
+from skylanes.service.db import (
+    EventRow,
+    Meta,
+    OperationRow,
+    OperatorRow,
+    TelemetryRow,
+    VersionRow,
+)
 from skylanes.service.security import new_key
 
 if TYPE_CHECKING:
@@ -26,11 +33,16 @@ __all__ = [
     "ACTIVE_STATES",
     "OPERATOR_NAME_PATTERN",
     "Change",
+    "Note",
     "OperationFilter",
+    "Replan",
     "Route",
+    "add_notes",
+    "add_telemetry",
     "check_operator_name",
     "complete_landed",
     "create_operator",
+    "events_after",
     "get_meta",
     "get_operation",
     "get_operator_by_key_id",
@@ -40,6 +52,8 @@ __all__ = [
     "list_events",
     "list_operations",
     "list_operators",
+    "list_telemetry",
+    "list_versions",
     "live_operations",
     "live_owners",
     "live_routes",
@@ -48,12 +62,16 @@ __all__ = [
     "set_meta",
     "set_operator_disabled",
     "set_operator_disabled_by_name",
+    "store_replans",
     "update_operation_state",
+    "versions_of",
 ]
 
-ACTIVE_STATES = ("accepted", "activated")
+ACTIVE_STATES = ("accepted", "activated", "nonconforming", "contingent")
+"""States of an operation that holds airspace (until it lands)."""
 _OPERATIONS: Table = OperationRow.__table__  # type: ignore[assignment]
 _EVENTS: Table = EventRow.__table__  # type: ignore[assignment]
+_VERSIONS: Table = VersionRow.__table__  # type: ignore[assignment]
 ROLES = ("operator", "authority", "admin")
 OPERATOR_NAME_PATTERN = r"^[A-Za-z0-9_.@-]{1,128}$"
 """What an operator's name may be, through the API and the command line alike: 1 to 128
@@ -435,3 +453,202 @@ def live_owners(session: Session, *, now: int) -> list[tuple[int, str, int]]:
         ops.state.in_(ACTIVE_STATES), ops.t_end > now
     )
     return [(int(o), str(i), int(t)) for o, i, t in session.connection().execute(q)]
+
+
+# -- in flight ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Note:
+    """An in-flight event of an operation for its audit log (and its operator's stream).
+
+    ``kind`` is the event's ``reason``: ``affected_by_zone``, ``nonconforming``,
+    ``replanned``, ``diverted``, ``contingent`` or ``unchanged``.
+    """
+
+    operation_id: str
+    kind: str
+    step: int
+    actor_id: int | None
+    detail: dict[str, Any] = field(default_factory=dict)
+    to_state: str | None = None
+    """The state it moves to (``None``: it stays in its state)."""
+
+
+@dataclass(frozen=True)
+class Replan:
+    """A new trajectory version of an operation, to be stored in one act with its notes."""
+
+    operation_id: str
+    old_version: int
+    """The version the operation holds now (the change applies to it only)."""
+    route: Route
+    outcome: str
+    since: int
+    step: int
+    cause: str
+    reason: str | None
+
+
+def _version_values(
+    operation_id: str, version: int, route: Route, **more: object
+) -> dict[str, Any]:
+    return {
+        "since": None,
+        "step": None,
+        "cause": None,
+        "reason": None,
+        "operation_id": operation_id,
+        "version": version,
+        "t0": route.t0,
+        "t_end": route.t0 + len(route.vertices) - 1,
+        "vertices": route.vertices,
+        "ground": route.ground,
+        "visits": route.visits,
+        "created_at": dt.datetime.now(dt.UTC),
+        **more,
+    }
+
+
+def store_replans(
+    session: Session, *, replans: list[Replan], notes: list[Note], commit: bool = True
+) -> None:
+    """Store new trajectory versions and in-flight events in one transaction.
+
+    Each operation's row is updated to its new version (the row is read locked, and
+    must still hold ``old_version``); the old version is kept in ``trajectory_versions``
+    (version 1 is copied there by the first change). The notes are then logged in
+    order, each moving its operation to its ``to_state``, and record the version the
+    operation holds once the replans are in. With ``commit=False`` the caller commits
+    (other rows go into the same transaction).
+
+    Raises
+    ------
+    ServiceStateError
+        An operation does not hold the version the change was made against.
+    """
+    from skylanes.errors import ServiceStateError, TransitionError
+
+    ops = [r.operation_id for r in replans] + [n.operation_id for n in notes]
+    rows = {
+        r.id: r
+        for r in session.scalars(
+            select(OperationRow).where(OperationRow.id.in_(sorted(set(ops)))).with_for_update()
+        )
+    }
+    if replans:
+        have = set(
+            session.scalars(
+                select(VersionRow.operation_id).where(
+                    VersionRow.operation_id.in_([r.operation_id for r in replans]),
+                    VersionRow.version == 1,
+                )
+            )
+        )
+    now = dt.datetime.now(dt.UTC)
+    versions: list[dict[str, Any]] = []
+    for change in replans:
+        row = rows.get(change.operation_id)
+        if row is None or row.trajectory_version != change.old_version:
+            held = None if row is None else row.trajectory_version
+            msg = (
+                f"operation {change.operation_id} holds version {held}, not "
+                f"{change.old_version}: the change was made against another"
+            )
+            raise ServiceStateError(msg)
+        if row.state not in ACTIVE_STATES:
+            msg = f"operation {row.id} is {row.state}: it flies no plan to change"
+            raise TransitionError(msg)
+        if change.operation_id not in have:
+            first = Route(row.t0, list(row.vertices), list(row.ground), list(row.visits))
+            if row.trajectory_version == 1:
+                versions.append(_version_values(row.id, 1, first, outcome="approved"))
+        new = change.old_version + 1
+        versions.append(
+            _version_values(
+                row.id,
+                new,
+                change.route,
+                outcome=change.outcome,
+                since=change.since,
+                step=change.step,
+                cause=change.cause,
+                reason=None if change.reason is None else change.reason[:1024],
+            )
+        )
+        row.t0, row.t_end = change.route.t0, change.route.t0 + len(change.route.vertices) - 1
+        row.vertices, row.ground = change.route.vertices, change.route.ground
+        row.visits, row.trajectory_version = change.route.visits, new
+        row.updated_at = now
+    if versions:
+        session.connection().execute(insert(_VERSIONS), versions)
+    for note in notes:
+        row = rows[note.operation_id]
+        before = row.state
+        if note.to_state is not None:
+            row.state, row.updated_at = note.to_state, now
+        session.add(
+            EventRow(
+                operation_id=row.id,
+                operator_id=row.operator_id,
+                actor_id=note.actor_id,
+                from_state=before,
+                to_state=row.state,
+                reason=note.kind,
+                step=note.step,
+                trajectory_version=row.trajectory_version,
+                at=now,
+                detail=note.detail or None,
+            )
+        )
+    if commit:
+        session.commit()
+
+
+def add_notes(session: Session, *, notes: list[Note]) -> None:
+    """Record in-flight events (no new version) and commit them."""
+    store_replans(session, replans=[], notes=notes)
+
+
+def versions_of(session: Session, *, operation_ids: list[str]) -> dict[str, int]:
+    """The trajectory version each of ``operation_ids`` holds now (those that exist)."""
+    q = select(OperationRow.id, OperationRow.trajectory_version).where(
+        OperationRow.id.in_(operation_ids)
+    )
+    return {str(i): int(v) for i, v in session.connection().execute(q)}
+
+
+def list_versions(session: Session, *, operation_id: str) -> Sequence[VersionRow]:
+    """The stored trajectory versions of an operation, oldest first (none if it has one)."""
+    q = select(VersionRow).where(VersionRow.operation_id == operation_id)
+    return session.scalars(q.order_by(VersionRow.version)).all()
+
+
+def add_telemetry(
+    session: Session, *, operation_id: str, operator_id: int, positions: list[dict[str, Any]]
+) -> list[TelemetryRow]:
+    """Store reported positions (``time``, ``lon``, ``lat``, ``altitude_m``) and commit."""
+    now = dt.datetime.now(dt.UTC)
+    rows = [
+        TelemetryRow(operation_id=operation_id, operator_id=operator_id, received_at=now, **p)
+        for p in positions
+    ]
+    session.add_all(rows)
+    session.commit()
+    return rows
+
+
+def list_telemetry(
+    session: Session, *, operation_id: str, limit: int = 100, offset: int = 0
+) -> Sequence[TelemetryRow]:
+    """Reported positions of an operation, in the order received."""
+    q = select(TelemetryRow).where(TelemetryRow.operation_id == operation_id)
+    return session.scalars(q.order_by(TelemetryRow.id).limit(limit).offset(offset)).all()
+
+
+def events_after(
+    session: Session, *, operator_id: int | None, after: int, limit: int = 100
+) -> Sequence[EventRow]:
+    """Audit-log events of ``operator_id`` (every operator's: ``None``) after id ``after``."""
+    q = select(EventRow).where(EventRow.id > after)
+    if operator_id is not None:
+        q = q.where(EventRow.operator_id == operator_id)
+    return session.scalars(q.order_by(EventRow.id).limit(limit)).all()

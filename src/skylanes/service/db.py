@@ -19,6 +19,7 @@ from sqlalchemy import (
     BigInteger,
     Boolean,
     DateTime,
+    Float,
     ForeignKey,
     Index,
     Integer,
@@ -55,6 +56,8 @@ __all__ = [
     "Meta",
     "OperationRow",
     "OperatorRow",
+    "TelemetryRow",
+    "VersionRow",
     "make_engine",
     "make_sessionmaker",
 ]
@@ -165,6 +168,8 @@ class EventRow(Base):
     trajectory_version: Mapped[int] = mapped_column(Integer, default=1)
     at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
     """When it was recorded."""
+    detail: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True, default=None)
+    """What an in-flight event says besides its kind (the zones, the outcome, ...)."""
 
     __table_args__ = (
         Index("ix_operation_events_operation", "operation_id", "id"),
@@ -172,14 +177,75 @@ class EventRow(Base):
     )
 
 
-SCHEMA_VERSION = 2
-"""The version of the tables; a database of version 1 (no audit log, no end step) is
-upgraded on opening, one of a later version is refused."""
+class VersionRow(Base):
+    """One numbered trajectory of an operation (rows are only ever added).
 
-_ADDED_IN_2 = {  # column -> its SQL type, added to an "operations" table of version 1
-    "ended_step": "BIGINT",
-    "held_until": "BIGINT",
-    "trajectory_version": "INTEGER NOT NULL DEFAULT 1",
+    An operation's first trajectory is version 1; each replan that changes it adds the
+    next. The operation's row holds the newest; this table keeps them all once there is
+    more than one (version 1 is copied here by the first change, in its transaction).
+    """
+
+    __tablename__ = "trajectory_versions"
+
+    id: Mapped[int] = mapped_column(
+        BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True
+    )
+    operation_id: Mapped[str] = mapped_column(String(36))
+    version: Mapped[int] = mapped_column(Integer)
+    outcome: Mapped[str] = mapped_column(String(16))
+    """``approved`` (version 1), ``rerouted``, ``diverted`` or ``holding``."""
+    since: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    """The first step planned again (``None`` for version 1)."""
+    step: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    """The present step when it was planned (``None`` for version 1)."""
+    t0: Mapped[int] = mapped_column(BigInteger)
+    t_end: Mapped[int] = mapped_column(BigInteger)
+    vertices: Mapped[list[int]] = mapped_column(JSON)
+    ground: Mapped[list[int]] = mapped_column(JSON)
+    visits: Mapped[list[dict[str, int]]] = mapped_column(JSON, default=list)
+    cause: Mapped[str | None] = mapped_column(String(24), nullable=True)
+    """What asked for it: ``operator``, ``zone``, ``telemetry``, ``comm_loss``, ``hold``."""
+    reason: Mapped[str | None] = mapped_column(String(1024), nullable=True)
+    """Why the groups (then the landing sites) could not be reached, if they could not."""
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
+
+    __table_args__ = (
+        Index("ix_trajectory_versions_operation", "operation_id", "version", unique=True),
+    )
+
+
+class TelemetryRow(Base):
+    """One reported position of an operation's drone (rows are only ever added)."""
+
+    __tablename__ = "telemetry"
+
+    id: Mapped[int] = mapped_column(
+        BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True
+    )
+    operation_id: Mapped[str] = mapped_column(String(36))
+    operator_id: Mapped[int] = mapped_column(ForeignKey("operators.id"))
+    time: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
+    """When the drone was there (as it reports)."""
+    lon: Mapped[float] = mapped_column(Float)
+    lat: Mapped[float] = mapped_column(Float)
+    altitude_m: Mapped[float] = mapped_column(Float)
+    received_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
+
+    __table_args__ = (Index("ix_telemetry_operation", "operation_id", "id"),)
+
+
+SCHEMA_VERSION = 3
+"""The version of the tables; a database of an earlier version is upgraded on opening,
+one of a later version is refused. Version 1 had no audit log and no end step; version
+2 no trajectory versions, telemetry, or event details."""
+
+_ADDED: dict[str, dict[str, str]] = {  # table -> column -> its SQL type, added on upgrade
+    "operations": {  # (in version 2)
+        "ended_step": "BIGINT",
+        "held_until": "BIGINT",
+        "trajectory_version": "INTEGER NOT NULL DEFAULT 1",
+    },
+    "operation_events": {"detail": "JSON"},  # (in version 3)
 }
 
 
@@ -189,7 +255,9 @@ def _upgrade(engine: Engine) -> None:
     Version 1 lacked the end step, the held part and the trajectory version of an
     operation, and the audit log: the columns are added (unknown, hence empty, for
     operations ended before), and every operation gets one event recording its state at
-    the upgrade (reason ``recorded_at_upgrade``).
+    the upgrade (reason ``recorded_at_upgrade``). Version 2 lacked the events' details
+    (added, empty) and the tables of trajectory versions and telemetry (made new by
+    ``create_all``, empty: every operation then has its one trajectory, version 1).
 
     Raises
     ------
@@ -205,11 +273,13 @@ def _upgrade(engine: Engine) -> None:
                 f"this one knows versions up to {SCHEMA_VERSION}: upgrade skylanes"
             )
             raise StorageError(msg)
-        columns = {c["name"] for c in inspect(conn).get_columns("operations")}
-        missing = [c for c in _ADDED_IN_2 if c not in columns]
-        for column in missing:
-            conn.execute(text(f"ALTER TABLE operations ADD COLUMN {column} {_ADDED_IN_2[column]}"))
-        if missing:
+        missing: dict[str, list[str]] = {}
+        for table, added in _ADDED.items():
+            columns = {c["name"] for c in inspect(conn).get_columns(table)}
+            missing[table] = [c for c in added if c not in columns]
+            for column in missing[table]:
+                conn.execute(text(f"ALTER TABLE {table} ADD COLUMN {column} {added[column]}"))
+        if missing["operations"]:
             conn.execute(
                 text(
                     "INSERT INTO operation_events (operation_id, operator_id, actor_id, "
@@ -219,6 +289,7 @@ def _upgrade(engine: Engine) -> None:
                 ),
                 {"at": _utcnow()},
             )
+        if any(missing.values()):
             logger.warning("database upgraded to schema version %d", SCHEMA_VERSION)
         if stored is None:
             conn.execute(insert(meta).values(key="schema", value=str(SCHEMA_VERSION)))

@@ -155,6 +155,7 @@ def public_event(uss: Uss, event: Any, names: dict[int, str]) -> dict[str, Any]:
         "step": None if event.step is None else uss.stamp(event.step),
         "trajectory_version": event.trajectory_version,
         "at": utc(event.at),
+        "detail": getattr(event, "detail", None),
     }
 
 

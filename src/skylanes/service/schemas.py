@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 import re
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag
 
@@ -202,7 +202,10 @@ class TrajectoryPublic(BaseModel):
 
 EndReason = Literal["completed", "ended_early", "cancelled", "preempted", "diverted", "not_stored"]
 """Why an operation ended (see :data:`skylanes.service.db.END_REASONS`)."""
-State = Literal["accepted", "activated", "ended"]
+State = Literal["accepted", "activated", "nonconforming", "contingent", "ended"]
+"""ASTM F3548's states: ``nonconforming`` (off its plan, being replanned) and
+``contingent`` (holding: it reached neither its groups nor a landing site) are set by
+the USS."""
 
 
 class _Operation(BaseModel):
@@ -249,6 +252,14 @@ class EventPublic(BaseModel):
     step: TimeStamp | None = Field(description="the step the change took effect in")
     trajectory_version: int
     at: dt.datetime = Field(description="when it was recorded")
+    detail: dict[str, Any] | None = Field(
+        None,
+        description=(
+            "what an in-flight event says besides its reason: the zones (affected_by_zone), "
+            "the outcome, cause, version, first step planned again, landing site and why "
+            "(replanned, diverted, contingent, unchanged), the deviation (nonconforming)"
+        ),
+    )
 
 
 class EventList(BaseModel):
@@ -399,3 +410,80 @@ class HealthPublic(BaseModel):
     hover: str | None = None
     semantics: str | None = None
     step_seconds: float | None = None
+
+
+# -- in flight ---------------------------------------------------------------------------
+MAX_POSITIONS = 100
+
+
+class ReplanPublic(BaseModel):
+    """What a replan did, and the operation as it is now."""
+
+    outcome: Literal["rerouted", "diverted", "holding", "unchanged"]
+    version: int = Field(description="the trajectory version the operation now holds")
+    since: TimeStamp = Field(description="the first step planned again (before it, unchanged)")
+    landing: int | None = Field(None, description="a diverted operation's landing site")
+    reason: str | None = Field(
+        None, description="why the groups (and the landing sites) could not be reached"
+    )
+    operation: OperationPublic
+
+
+class VersionPublic(BaseModel):
+    """One numbered trajectory of an operation."""
+
+    version: int
+    outcome: Literal["approved", "rerouted", "diverted", "holding"]
+    cause: str | None = Field(description="operator, zone, telemetry, comm_loss or hold")
+    since: TimeStamp | None = Field(description="the first step planned again (none: approved)")
+    planned_at: TimeStamp | None = Field(description="the present step when it was planned")
+    reason: str | None
+    trajectory: TrajectoryPublic
+    visits: list[VisitPublic]
+
+
+class VersionList(BaseModel):
+    """Every trajectory of an operation, oldest first; the last is the one it holds."""
+
+    versions: list[VersionPublic]
+    count: int
+
+
+class PositionIn(_In):
+    """Where the drone was at an instant (WGS 84, altitude above the ground)."""
+
+    time: When
+    lon: Annotated[float, Field(ge=-180, le=180)]
+    lat: Annotated[float, Field(ge=-90, le=90)]
+    altitude_m: Annotated[float, Field(ge=-1000, le=100_000)]
+
+
+class TelemetryIn(_In):
+    """Positions of one operation's drone, oldest first."""
+
+    positions: list[PositionIn] = Field(min_length=1, max_length=MAX_POSITIONS)
+
+
+class PositionPublic(BaseModel):
+    """A reported position, as stored."""
+
+    time: dt.datetime
+    lon: float
+    lat: float
+    altitude_m: float
+    received_at: dt.datetime
+
+
+class TelemetryAnswer(BaseModel):
+    """Positions stored, and what the USS made of them."""
+
+    stored: int
+    state: State = Field(description="the operation's state after them")
+    trajectory_version: int
+
+
+class TelemetryList(BaseModel):
+    """An operation's reported positions, in the order received."""
+
+    positions: list[PositionPublic]
+    count: int

@@ -126,6 +126,39 @@ class ServiceSettings(BaseSettings):
             "a search that spends them without an answer is refused (422, work_budget)"
         ),
     )
+    replan_lead_steps: int = Field(
+        3,
+        ge=1,
+        le=10,
+        description=(
+            "steps a replan's answer needs to reach the drone: it keeps its plan up to "
+            "now + this, and only what follows is planned again"
+        ),
+    )
+    replan_hold_steps: int = Field(
+        30,
+        ge=0,
+        le=3600,
+        description="the most steps a drone that can reach nothing holds its hover point",
+    )
+    telemetry_per_second: float = Field(
+        5.0,
+        gt=0,
+        le=1000,
+        description="telemetry posts one operation may send per second, sustained (then 429)",
+    )
+    telemetry_burst: int = Field(
+        5, ge=1, le=10_000, description="telemetry posts one operation may send at once"
+    )
+    events_stream_seconds: float = Field(
+        300.0,
+        gt=0,
+        le=86_400,
+        description=(
+            "an event stream (GET /v1/events) ends after this; the client reconnects with "
+            "Last-Event-ID and misses nothing"
+        ),
+    )
     max_search_mib: int = Field(
         256,
         ge=1,

@@ -14,23 +14,22 @@ from fastapi.responses import JSONResponse
 from skylanes.errors import InvalidRequestError
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.service import crud
+from skylanes.service._inflight import constraints_of
 from skylanes.service._slots import Ticket
 from skylanes.service.core import Actor, Uss, UssRejection
 from skylanes.service.db import OperatorRow
 from skylanes.service.deps import CallerDep, UssDep, public_event, public_operation
 from skylanes.service.schemas import (
     MAX_STEP,
-    DeadlineIn,
-    DwellIn,
     EventList,
     GroupOperationIn,
     Instant,
-    MaxFlightIn,
     OperationIn,
     OperationList,
     OperationPublic,
     PathOperationIn,
     RejectionPublic,
+    State,
     StateIn,
     Step,
 )
@@ -60,15 +59,7 @@ def rejection_response(rejection: UssRejection) -> JSONResponse:
 
 
 def _constraints(uss: Uss, body: GroupOperationIn) -> list[MaxFlight | Deadline | Dwell]:
-    out: list[MaxFlight | Deadline | Dwell] = []
-    for c in body.constraints:
-        if isinstance(c, MaxFlightIn):
-            out.append(MaxFlight(c.start, c.end, c.steps))
-        elif isinstance(c, DeadlineIn):
-            out.append(Deadline(c.group, uss.to_step(c.at, round_up=False)))
-        elif isinstance(c, DwellIn):
-            out.append(Dwell(c.group, c.steps, c.ground))
-    return out
+    return constraints_of(body, uss.to_step)
 
 
 def _name(uss: Uss, actor: Actor, operator_id: int) -> str:
@@ -133,7 +124,7 @@ def _groups(body: GroupOperationIn, uss: Uss, actor: Actor, ticket: Ticket) -> A
 
 
 def _listing(
-    state: Literal["accepted", "activated", "ended"] | None = None,
+    state: State | None = None,
     *,
     from_: Annotated[
         Step | Instant | None,

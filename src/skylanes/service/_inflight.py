@@ -1,0 +1,547 @@
+"""Flights that change after approval: replans, their versions, and their durable events.
+
+A replan moves what an approved operation flies after ``now + lead``
+(:func:`skylanes.planners.replan.replan`). In the service it is made in three acts,
+holding the airspace alone throughout:
+
+1. **planned on a copy** of the airspace, which the replans of a batch change one after
+   another (each sees the ones before it), the real airspace untouched;
+2. **stored** in one transaction: each operation's row moves to its new version (only
+   if it still holds the version the change was made against), the old version is kept
+   in ``trajectory_versions``, and the events go into the audit log. Nothing is told to
+   anyone before this commit returns;
+3. **applied** to the airspace: the same swaps (``Airspace.replace``), in the same order,
+   on an airspace equal to the copy before them, so each fits as it did there.
+
+A commit that raises is settled as for new operations: the rows are read again (with
+their locks taken, so a transaction still in flight ends first); if the new versions are
+there, the swaps are applied; if the old ones are, nothing changed. If storage cannot
+tell, or a swap fails after the commit, the airspace may disagree with storage: the
+service then approves nothing more (503) until it is restarted, and the restart rebuilds
+the airspace from storage.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import itertools
+import logging
+import threading
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from sqlalchemy import select
+
+from skylanes.airspace import CompiledAirspace
+from skylanes.delivery import DeliveryRequest, delivery_cases
+from skylanes.errors import (
+    DatabaseInUseError,
+    ForbiddenError,
+    InvalidRequestError,
+    ServiceStateError,
+    StorageError,
+    TransitionError,
+)
+from skylanes.planners.replan import Replanned, replan
+from skylanes.plans import Visit
+from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
+from skylanes.service import crud
+from skylanes.service._quota import RateLimit
+from skylanes.service.db import OperationRow
+from skylanes.service.schemas import DeadlineIn, DeliveryIn, DwellIn, GroupOperationIn, MaxFlightIn
+from skylanes.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterable
+
+    from sqlalchemy.orm import Session
+
+    from skylanes.service.core import Actor, Uss
+
+__all__ = ["NOTE_OF_OUTCOME", "Change", "InFlight", "constraints_of", "state_after"]
+
+logger = logging.getLogger(__name__)
+
+NOTE_OF_OUTCOME = {
+    "rerouted": "replanned",
+    "diverted": "diverted",
+    "holding": "contingent",
+    "unchanged": "unchanged",
+}
+"""The event each outcome of a replan is recorded (and announced) as."""
+
+_FLYING = ("activated", "nonconforming", "contingent")
+
+
+def state_after(state: str, outcome: str) -> str:
+    """The state of an operation in ``state`` once a replan ended in ``outcome``.
+
+    A holding operation is ``contingent`` (ASTM F3548: it cannot keep to an intent); a
+    rerouted or diverted one flies its new plan (``activated``, or still ``accepted``
+    before its take-off); ``unchanged`` changes nothing.
+
+    Examples
+    --------
+    >>> [state_after("nonconforming", o) for o in ("rerouted", "holding", "unchanged")]
+    ['activated', 'contingent', 'nonconforming']
+    >>> state_after("accepted", "diverted")
+    'accepted'
+    """
+    if outcome == "holding":
+        return "contingent"
+    if outcome == "unchanged":
+        return state
+    return "activated" if state in _FLYING else state
+
+
+def constraints_of(
+    body: GroupOperationIn, to_step: Callable[..., int]
+) -> list[MaxFlight | Deadline | Dwell]:
+    """The constraints of a waypoint-group request (deadlines read with ``to_step``)."""
+    out: list[MaxFlight | Deadline | Dwell] = []
+    for c in body.constraints:
+        if isinstance(c, MaxFlightIn):
+            out.append(MaxFlight(c.start, c.end, c.steps))
+        elif isinstance(c, DeadlineIn):
+            out.append(Deadline(c.group, to_step(c.at, round_up=False)))
+        elif isinstance(c, DwellIn):
+            out.append(Dwell(c.group, c.steps, c.ground))
+    return out
+
+
+@dataclass(frozen=True)
+class Flight:
+    """What a replan needs of a stored operation."""
+
+    row: OperationRow
+    request: GroupRequest
+    trajectory: Trajectory
+    visits: tuple[Visit, ...] | None
+    landing_sites: tuple[int, ...]
+
+
+@dataclass
+class Change:
+    """One replanned operation of a batch: its flight, the answer, and why it was asked."""
+
+    flight: Flight
+    answer: Replanned
+    cause: str
+    notes: list[crud.Note] = field(default_factory=list)
+
+
+class InFlight:
+    """The in-flight side of a USS: replans and their storage.
+
+    Parameters
+    ----------
+    uss
+        The USS (its airspace, storage and settings).
+    """
+
+    def __init__(self, uss: Uss) -> None:
+        self._uss = uss
+        self.stuck: str | None = None
+        """Why the airspace may disagree with storage (then nothing more is approved)."""
+        self.changed = threading.Condition()
+        """Notified after every commit of events (the event streams wait on it)."""
+        self.generation = 0
+        """Bumped after every commit of events."""
+        self.telemetry_rate = RateLimit(
+            "telemetry posts",
+            "operation",
+            rate=uss.settings.telemetry_per_second,
+            burst=uss.settings.telemetry_burst,
+        )
+
+    # -- reading operations ------------------------------------------------------------
+    def flight(self, row: OperationRow) -> Flight:
+        """The request, trajectory, visits and landing sites of a stored operation.
+
+        A waypoint-group operation replans its own request; a path, the way from its
+        first vertex to its last (landing back at the first or at the last); a delivery,
+        the case that was approved (landing at one of its warehouses).
+        """
+        uss = self._uss
+        trajectory = Trajectory(row.t0, row.vertices, row.ground)
+        visits: tuple[Visit, ...] | None = tuple(
+            Visit(v["group"], v["vertex"], v["arrival"], v["departure"]) for v in row.visits
+        )
+        first, last = int(row.vertices[0]), int(row.vertices[-1])
+        if row.kind == "groups":
+            body = GroupOperationIn.model_validate(row.request)
+            when = body.earliest_departure
+            t_s = row.t0 if when is None else uss.to_step(when, round_up=True)
+            request = GroupRequest(
+                tuple(tuple(g) for g in body.waypoint_groups),
+                min(t_s, row.t0),
+                tuple(constraints_of(body, uss.to_step)),
+                operation_id=row.id,
+                horizon=body.horizon_steps,
+            )
+            sites = (*request.groups[0], *request.groups[-1])
+        elif row.kind == "delivery":
+            d = DeliveryIn.model_validate(row.request)
+            delivery = DeliveryRequest(
+                client=d.client,
+                start_warehouses=tuple(d.start_warehouses),
+                final_warehouses=tuple(d.final_warehouses),
+                chargers=tuple(d.chargers),
+                earliest_departure=row.t0,
+                max_time_client=d.max_time_client,
+                max_time_wf=d.max_time_wf,
+                battery=d.battery,
+                charge_time=d.charge_time,
+                operation_id=row.id,
+            )
+            found = [r for case, r in delivery_cases(delivery) if case == row.delivery_case]
+            if not found:
+                msg = f"operation {row.id} has no delivery case {row.delivery_case}"
+                raise ServiceStateError(msg)
+            request = found[0]
+            sites = (*d.start_warehouses, *d.final_warehouses)
+        else:  # a path: from its first vertex to its last
+            request = GroupRequest(((first,), (last,)), row.t0, operation_id=row.id)
+            visits = None  # (found from the trajectory)
+            sites = (first, last)
+        if visits is not None and len(visits) != request.n_groups:
+            visits = None
+        return Flight(row, request, trajectory, visits, tuple(dict.fromkeys(sites)))
+
+    def _own_live(self, s: Session, actor: Actor, operation_id: str) -> OperationRow | None:
+        """The operation if ``actor`` may read it; raises unless it may change it now."""
+        row = crud.get_operation(s, operation_id=operation_id)
+        if row is None or not self._uss.may_read(actor, row.operator_id):
+            return None
+        if row.operator_id != actor.id:
+            msg = f"operation {operation_id} is another operator's: an admin only reads it"
+            raise ForbiddenError(msg)
+        if row.state not in crud.ACTIVE_STATES:
+            msg = f"operation {operation_id} is {row.state}: it flies no plan to change"
+            raise TransitionError(msg)
+        return row
+
+    # -- telemetry ---------------------------------------------------------------------
+    def report(
+        self, actor: Actor, operation_id: str, positions: list[dict[str, Any]]
+    ) -> OperationRow | None:
+        """Store positions of an operation of ``actor``'s (durable on return).
+
+        ``positions`` hold ``time`` (aware), ``lon``, ``lat`` and ``altitude_m``, oldest
+        first. Returns the operation (``None``: no such operation of ``actor``'s).
+
+        Raises
+        ------
+        QuotaError
+            More than ``telemetry_per_second`` posts for this operation (429).
+        InvalidRequestError
+            Times out of order, or later than the present step's end.
+        ForbiddenError, TransitionError
+            Another operator's operation; one that has ended.
+        """
+        uss = self._uss
+        uss.complete_landed()
+        with uss.sessions() as s:
+            row = self._own_live(s, actor, operation_id)
+        if row is None:
+            return None
+        self.telemetry_rate.take(operation_id)
+        times = [p["time"] for p in positions]
+        if any(b < a for a, b in itertools.pairwise(times)):
+            msg = "positions must be given oldest first"
+            raise InvalidRequestError(msg)
+        latest = uss.clock() + dt.timedelta(seconds=uss.settings.step_seconds)
+        if times[-1] > latest:
+            msg = f"a position at {times[-1].isoformat()} is in the future"
+            raise InvalidRequestError(msg)
+        with uss._commit.writing() as s:
+            crud.add_telemetry(
+                s, operation_id=operation_id, operator_id=actor.id, positions=positions
+            )
+        return row
+
+    def positions(
+        self, actor: Actor, operation_id: str, *, limit: int, offset: int
+    ) -> list[Any] | None:
+        """Reported positions of an operation ``actor`` may read (``None``: none such)."""
+        with self._uss.sessions() as s:
+            row = crud.get_operation(s, operation_id=operation_id)
+            if row is None or not self._uss.may_read(actor, row.operator_id):
+                return None
+            return list(
+                crud.list_telemetry(s, operation_id=operation_id, limit=limit, offset=offset)
+            )
+
+    def versions(self, actor: Actor, operation_id: str) -> list[dict[str, Any]] | None:
+        """Every trajectory version of an operation ``actor`` may read, oldest first."""
+        with self._uss.sessions() as s:
+            row = crud.get_operation(s, operation_id=operation_id)
+            if row is None or not self._uss.may_read(actor, row.operator_id):
+                return None
+            stored = list(crud.list_versions(s, operation_id=operation_id))
+        out = [
+            {
+                "version": v.version,
+                "outcome": v.outcome,
+                "cause": v.cause,
+                "since": v.since,
+                "step": v.step,
+                "reason": v.reason,
+                "t0": v.t0,
+                "t_end": v.t_end,
+                "vertices": v.vertices,
+                "ground": v.ground,
+                "visits": v.visits,
+            }
+            for v in stored
+        ]
+        if not out:  # one version: the row's own
+            out = [
+                {
+                    "version": row.trajectory_version,
+                    "outcome": "approved",
+                    "cause": None,
+                    "since": None,
+                    "step": None,
+                    "reason": None,
+                    "t0": row.t0,
+                    "t_end": row.t_end,
+                    "vertices": row.vertices,
+                    "ground": row.ground,
+                    "visits": row.visits,
+                }
+            ]
+        return out
+
+    def events_after(self, actor: Actor, after: int, limit: int = 100) -> list[Any]:
+        """The audit-log events of ``actor``'s operations after id ``after`` (admin: all)."""
+        with self._uss.sessions() as s:
+            mine = None if actor.is_admin else actor.id
+            return list(crud.events_after(s, operator_id=mine, after=after, limit=limit))
+
+    def check_not_stuck(self) -> None:
+        """Raise :class:`ServiceStateError` if the airspace may disagree with storage."""
+        if self.stuck is not None:
+            msg = f"{self.stuck}: this server approves nothing more; restart it"
+            raise ServiceStateError(msg)
+
+    # -- replanning one operation ------------------------------------------------------
+    def replan_one(
+        self, actor: Actor, operation_id: str, *, cause: str = "operator"
+    ) -> tuple[OperationRow, Replanned] | None:
+        """Replan an operation of ``actor`` from its plan at the present step.
+
+        Returns the stored row and the answer (``None``: no such operation of
+        ``actor``'s). The outcome is recorded in the audit log; a changed trajectory is
+        a new version, stored before this returns.
+
+        Raises
+        ------
+        ForbiddenError
+            Another operator's operation (an admin reads it, but changes only its own).
+        TransitionError
+            The operation has ended or landed.
+        StorageError, ServiceStateError
+            The change could not be stored (nothing changed), or it is not known whether
+            it was (then nothing more is approved until a restart).
+        """
+        uss = self._uss
+        self.check_not_stuck()
+        uss.complete_landed()
+        with uss._alone() as now:
+            with uss.sessions() as s:
+                row = self._own_live(s, actor, operation_id)
+            if row is None:
+                return None
+            flight = self.flight(row)
+            air = uss.airspace
+            if row.t_end <= now or not _holds(air, row.id, flight.trajectory):
+                msg = f"operation {operation_id} landed at step {row.t_end} (now is step {now})"
+                raise TransitionError(msg)
+            scratch = air.copy()
+            assert isinstance(scratch, CompiledAirspace)
+            answer = self._replan(scratch, flight, now)
+            change = Change(flight, answer, cause)
+            change.notes.append(self._outcome_note(change, now, actor.id))
+            self._commit([change], now)
+        uss.forget_landing()
+        with uss.sessions() as s:
+            stored = crud.get_operation(s, operation_id=operation_id)
+        assert stored is not None
+        return stored, answer
+
+    def _replan(self, scratch: CompiledAirspace, flight: Flight, now: int) -> Replanned:
+        """The library replan of ``flight`` at ``now`` on ``scratch`` (changed if it moves)."""
+        settings = self._uss.settings
+        return replan(
+            scratch,
+            flight.request,
+            flight.trajectory,
+            now,
+            lead=settings.replan_lead_steps,
+            visits=flight.visits,
+            landing_sites=flight.landing_sites,
+            semantics=settings.semantics,
+            clocks=settings.clocks,
+            hold=settings.replan_hold_steps,
+            version=flight.row.trajectory_version,
+            default_horizon=settings.default_horizon_steps,
+        )
+
+    @staticmethod
+    def _outcome_note(change: Change, now: int, actor_id: int | None) -> crud.Note:
+        answer, row = change.answer, change.flight.row
+        detail: dict[str, Any] = {
+            "outcome": answer.outcome,
+            "cause": change.cause,
+            "version": answer.version,
+            "since": answer.since,
+        }
+        if answer.landing is not None:
+            detail["landing"] = answer.landing
+        if answer.reason is not None:
+            detail["reason"] = answer.reason[:1024]
+        after = state_after(row.state, answer.outcome)
+        return crud.Note(
+            row.id,
+            NOTE_OF_OUTCOME[answer.outcome],
+            now,
+            actor_id,
+            detail,
+            to_state=after if after != row.state else None,
+        )
+
+    # -- storing and applying ----------------------------------------------------------
+    def _commit(
+        self,
+        changes: list[Change],
+        now: int,
+        *,
+        extra: Callable[[Session], None] | None = None,
+    ) -> None:
+        """Store ``changes`` (and ``extra``'s rows) in one transaction, then apply them.
+
+        Held with the airspace alone; the changes' answers were made on a copy of it.
+
+        Raises
+        ------
+        StorageError
+            Not stored (nothing changed), or not known (then :attr:`stuck` is set).
+        TransitionError, ServiceStateError
+            An operation ended, or changed version, meanwhile (nothing was stored).
+        """
+        uss = self._uss
+        replans = [_replan_row(c, now) for c in changes if c.answer.changed]
+        notes = [n for c in changes for n in c.notes]
+        try:
+            with uss._commit.writing() as s:
+                uss.writer.check(s)
+                if extra is not None:
+                    extra(s)
+                crud.store_replans(s, replans=replans, notes=notes, commit=False)
+                s.commit()
+        except (DatabaseInUseError, TransitionError, ServiceStateError):
+            raise  # (refused before anything was written)
+        except BaseException as exc:
+            outcome = self._settle(replans)
+            if outcome == "absent":
+                msg = f"the replans could not be stored: {exc.__class__.__name__}"
+                raise StorageError(msg) from exc
+            if outcome == "unknown":
+                self.stuck = "storage cannot tell whether replans were stored"
+                msg = f"{self.stuck}; the airspace keeps the old plans"
+                raise StorageError(msg) from exc
+            logger.warning("replans stored although their commit raised: %s", exc)
+        self._apply(changes)
+        self._notify()
+
+    def _settle(self, replans: list[crud.Replan]) -> str:
+        """Whether ``replans`` were stored after their commit raised.
+
+        The rows are read with their locks taken: a transaction still holding them (a
+        commit whose client is gone) ends first. Without replans nothing of the airspace
+        depends on it (``"absent"``).
+        """
+        if not replans:
+            return "absent"
+        ids = [r.operation_id for r in replans]
+        try:
+            with self._uss._commit.writing() as s:
+                q = (
+                    select(OperationRow.id, OperationRow.trajectory_version)
+                    .where(OperationRow.id.in_(ids))
+                    .with_for_update()
+                )
+                held = {str(i): int(v) for i, v in s.execute(q)}
+                s.rollback()
+        except Exception:
+            logger.exception("cannot tell whether replans were stored")
+            return "unknown"
+        if all(held.get(r.operation_id) == r.old_version + 1 for r in replans):
+            return "stored"
+        if all(held.get(r.operation_id) == r.old_version for r in replans):
+            return "absent"
+        return "unknown"
+
+    def _apply(self, changes: Iterable[Change]) -> None:
+        """Swap the stored changes into the airspace, in the order they were planned."""
+        air = self._uss.airspace
+        for c in changes:
+            if not c.answer.changed:
+                continue
+            try:
+                air.replace(c.flight.row.id, c.answer.trajectory, since=c.answer.since)
+            except BaseException:
+                self.stuck = f"operation {c.flight.row.id}'s stored replan did not go in"
+                logger.exception(self.stuck)
+                raise
+
+    def _notify(self) -> None:
+        with self.changed:
+            self.generation += 1
+            self.changed.notify_all()
+
+    def note(self, notes: list[crud.Note]) -> None:
+        """Record in-flight events that change no trajectory (durable on return)."""
+        with self._uss._commit.writing() as s:
+            crud.add_notes(s, notes=notes)
+        self._notify()
+
+    def wait(self, generation: int, timeout: float) -> int:
+        """Wait until events newer than ``generation`` are stored (or ``timeout`` s)."""
+        with self.changed:
+            if self.generation == generation:
+                self.changed.wait(timeout)
+            return self.generation
+
+
+def _holds(air: CompiledAirspace, op: str, trajectory: Trajectory) -> bool:
+    """Whether ``air`` holds ``op`` with ``trajectory``."""
+    held = air.trajectories().get(op)
+    return (
+        held is not None
+        and held.t0 == trajectory.t0
+        and np.array_equal(held.vertices, trajectory.vertices)
+        and np.array_equal(held.ground_flags, trajectory.ground_flags)
+    )
+
+
+def _replan_row(change: Change, now: int) -> crud.Replan:
+    answer = change.answer
+    tr = answer.trajectory
+    visits = [
+        {"group": v.group, "vertex": v.vertex, "arrival": v.arrival, "departure": v.departure}
+        for v in answer.visits
+    ]
+    route = crud.Route(tr.t0, tr.vertices.tolist(), tr.ground_flags.astype(int).tolist(), visits)
+    return crud.Replan(
+        change.flight.row.id,
+        change.flight.row.trajectory_version,
+        route,
+        answer.outcome,
+        answer.since,
+        now,
+        change.cause,
+        answer.reason,
+    )

@@ -1,0 +1,221 @@
+"""Flights after approval in the service: replans, versions, telemetry, their events."""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import select
+
+from skylanes.graph import build_unit_graph, load_map
+from skylanes.service import ServiceSettings, create_app
+from skylanes.service.db import OperationRow, make_engine, make_sessionmaker
+from skylanes.trajectory import Trajectory
+from tests.zones.helpers import LOCAL, square
+
+from .conftest import EPOCH, FakeClock, add_operators
+from .helpers import separation_violations, unit_path
+
+UNIT = replace(build_unit_graph(load_map("grid:4x4:40"), d=10.0), crs=LOCAL)
+
+
+def node(x: float, y: float) -> int:
+    d = np.linalg.norm(UNIT.xyz[:, :2] - np.array([x, y]), axis=1)
+    return int(np.argmin(d))
+
+
+ROUTE = unit_path(UNIT, node(0, 40), node(120, 40))  # along y = 40, through (40, 40)
+FIRE = square("fire", 30, 30, 50, 50, start=15, end=500, reason="fire").to_geojson()
+
+
+class Uss:
+    """A USS app on a database, with an admin, two operators and an authority."""
+
+    def __init__(self, url: str, clock: FakeClock | None = None, **settings: Any) -> None:
+        self.url = url
+        self.keys = add_operators(
+            url, {"admin": "admin", "alice": "operator", "bob": "operator", "fire": "authority"}
+        )
+        self.clock = clock or FakeClock()
+        self.settings = settings
+
+    def client(self) -> TestClient:
+        s = ServiceSettings(map="grid:4x4:40", db_url=self.url, **self.settings)
+        return TestClient(create_app(s, unit=UNIT, clock=self.clock))
+
+    def as_(self, who: str) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.keys[who]}"}
+
+
+@pytest.fixture
+def uss(db_url: str) -> Uss:
+    return Uss(db_url)
+
+
+def _rows(url: str) -> dict[str, OperationRow]:
+    engine = make_engine(url)
+    try:
+        with make_sessionmaker(engine)() as s:
+            return {r.id: r for r in s.scalars(select(OperationRow))}
+    finally:
+        engine.dispose()
+
+
+def _held(client: TestClient) -> dict[str, Trajectory]:
+    return client.app.state.uss.airspace.trajectories()  # type: ignore[attr-defined,no-any-return]
+
+
+def _same(a: Trajectory, b: Trajectory) -> bool:
+    return (
+        a.t0 == b.t0
+        and np.array_equal(a.vertices, b.vertices)
+        and np.array_equal(a.ground_flags, b.ground_flags)
+    )
+
+
+def _zone_without_reroute(client: TestClient, doc: dict[str, Any]) -> None:
+    """Put a zone in the airspace, crossing operations keeping their plans."""
+    from skylanes.zones import blocked_resources, parse_zones
+
+    core = client.app.state.uss  # type: ignore[attr-defined]
+    with core._alone():
+        for z in parse_zones(doc):
+            core.airspace.add_zone(blocked_resources(UNIT, z), start=z.start, end=z.end)
+
+
+def _in_zone(tr: Trajectory, since: int) -> list[int]:
+    """Steps from ``since`` at which ``tr`` stands on a vertex inside the fire square."""
+    xy = UNIT.xyz[tr.vertices, :2]
+    inside = (xy[:, 0] >= 30) & (xy[:, 0] <= 50) & (xy[:, 1] >= 30) & (xy[:, 1] <= 50)
+    steps = tr.t0 + np.flatnonzero(inside)
+    return [int(t) for t in steps if t >= since]
+
+
+def test_replan_without_a_change_is_recorded_and_keeps_version_1(uss: Uss):
+    with uss.client() as c:
+        r = c.post(
+            "/v1/operations",
+            json={"path": {"departure": 20, "vertices": ROUTE}},
+            headers=uss.as_("bob"),
+        )
+        assert r.status_code == 201, r.text
+        op = r.json()["id"]
+        r = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("bob"))
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["outcome"] == "unchanged" and body["version"] == 1
+        assert body["operation"]["trajectory"]["vertices"] == ROUTE
+        versions = c.get(f"/v1/operations/{op}/versions", headers=uss.as_("bob")).json()
+        assert [v["version"] for v in versions["versions"]] == [1]
+        assert versions["versions"][0]["outcome"] == "approved"
+        events = c.get(f"/v1/operations/{op}/events", headers=uss.as_("bob")).json()["events"]
+        assert [e["reason"] for e in events] == [None, "unchanged"]
+        # another operator's operation is not there; an admin reads it but may not replan it
+        assert c.post(f"/v1/operations/{op}/replan", headers=uss.as_("alice")).status_code == 404
+        r = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("admin"))
+        assert r.status_code == 403, r.text
+        # an ended operation has no plan to change
+        assert c.delete(f"/v1/operations/{op}", headers=uss.as_("bob")).status_code == 200
+        r = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("bob"))
+        assert r.status_code == 409, r.text
+
+
+def test_a_replan_around_a_zone_is_a_stored_version_and_survives_a_restart(uss: Uss):
+    with uss.client() as c:
+        r = c.post(
+            "/v1/operations",
+            json={"path": {"departure": 20, "vertices": ROUTE}},
+            headers=uss.as_("bob"),
+        )
+        op = r.json()["id"]
+        other = c.post(
+            "/v1/operations",
+            json={"waypoint_groups": [[node(0, 0)], [node(120, 120)]], "earliest_departure": 18},
+            headers=uss.as_("alice"),
+        )
+        assert other.status_code == 201, other.text
+        # a zone put in force without rerouting anything (as zones posted before were)
+        _zone_without_reroute(c, FIRE)
+        uss.clock.step = 12
+        r = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("bob"))
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["outcome"] == "rerouted" and body["version"] == 2
+        new = body["operation"]["trajectory"]
+        tr = Trajectory(new["departure"]["step"], new["vertices"], new["ground"])
+        assert _in_zone(tr, 15) == []
+        assert new["vertices"][0] == ROUTE[0] and new["vertices"][-1] == ROUTE[-1]
+        assert body["operation"]["trajectory_version"] == 2
+        assert _same(_held(c)[op], tr)
+        held = _held(c)
+        assert separation_violations(UNIT, held) == 0
+        versions = c.get(f"/v1/operations/{op}/versions", headers=uss.as_("bob")).json()
+        assert [(v["version"], v["outcome"]) for v in versions["versions"]] == [
+            (1, "approved"),
+            (2, "rerouted"),
+        ]
+        assert versions["versions"][0]["trajectory"]["vertices"] == ROUTE
+        assert versions["versions"][1]["cause"] == "operator"
+        events = c.get(f"/v1/operations/{op}/events", headers=uss.as_("bob")).json()["events"]
+        assert events[-1]["reason"] == "replanned" and events[-1]["trajectory_version"] == 2
+        assert events[-1]["detail"]["outcome"] == "rerouted"
+    # the airspace rebuilt on restart equals the stored versions
+    rows = _rows(uss.url)
+    with uss.client() as c:
+        held = _held(c)
+        assert set(held) == {r.id for r in rows.values() if r.state != "ended"}
+        for r in rows.values():
+            assert _same(held[r.id], Trajectory(r.t0, r.vertices, r.ground))
+        assert rows[op].trajectory_version == 2
+
+
+def test_telemetry_is_stored_read_back_and_rate_limited(uss: Uss):
+    with uss.client() as c:
+        r = c.post(
+            "/v1/operations",
+            json={"path": {"departure": 20, "vertices": ROUTE}},
+            headers=uss.as_("bob"),
+        )
+        op = r.json()["id"]
+        at = (EPOCH + dt.timedelta(seconds=10)).isoformat()
+        one = {"positions": [{"time": at, "lon": 24.9, "lat": 60.1, "altitude_m": 30.0}]}
+        r = c.post(f"/v1/operations/{op}/telemetry", json=one, headers=uss.as_("bob"))
+        assert r.status_code == 202, r.text
+        assert r.json() == {"stored": 1, "state": "accepted", "trajectory_version": 1}
+        two = {
+            "positions": [
+                {"time": 9, "lon": 24.9, "lat": 60.1, "altitude_m": 30.0},
+                {"time": 10, "lon": 24.91, "lat": 60.1, "altitude_m": 31.0},
+            ]
+        }
+        r = c.post(f"/v1/operations/{op}/telemetry", json=two, headers=uss.as_("bob"))
+        assert r.status_code == 202, r.text
+        got = c.get(f"/v1/operations/{op}/telemetry", headers=uss.as_("bob")).json()
+        assert got["count"] == 3
+        assert [p["altitude_m"] for p in got["positions"]] == [30.0, 30.0, 31.0]
+        assert got["positions"][1]["time"].startswith("2026-12-01T12:00:09")
+        # others: not there; out of order, or in the future: 422
+        r = c.post(f"/v1/operations/{op}/telemetry", json=one, headers=uss.as_("alice"))
+        assert r.status_code == 404
+        assert c.get(f"/v1/operations/{op}/telemetry", headers=uss.as_("alice")).status_code == 404
+        backwards = {"positions": list(reversed(two["positions"]))}
+        r = c.post(f"/v1/operations/{op}/telemetry", json=backwards, headers=uss.as_("bob"))
+        assert r.status_code == 422, r.text
+        future = {"positions": [{"time": 500, "lon": 24.9, "lat": 60.1, "altitude_m": 30.0}]}
+        r = c.post(f"/v1/operations/{op}/telemetry", json=future, headers=uss.as_("bob"))
+        assert r.status_code == 422, r.text
+        # past the burst, 429 with Retry-After, and nothing stored
+        statuses = [
+            c.post(f"/v1/operations/{op}/telemetry", json=one, headers=uss.as_("bob")).status_code
+            for _ in range(6)
+        ]
+        assert 429 in statuses
+        r = c.post(f"/v1/operations/{op}/telemetry", json=one, headers=uss.as_("bob"))
+        assert r.status_code == 429 and int(r.headers["retry-after"]) >= 1
+        assert "telemetry posts per second per operation" in r.json()["detail"]
+        stored = c.get(f"/v1/operations/{op}/telemetry", headers=uss.as_("bob")).json()["count"]
+        assert stored == 3 + statuses.count(202)
