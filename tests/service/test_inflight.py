@@ -12,7 +12,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select
 
 from skylanes.graph import build_unit_graph, load_map
-from skylanes.service import ServiceSettings, create_app
+from skylanes.service import ServiceSettings, create_app, crud
 from skylanes.service.db import OperationRow, make_engine, make_sessionmaker
 from skylanes.trajectory import Trajectory
 from tests.zones.helpers import LOCAL, square
@@ -219,3 +219,117 @@ def test_telemetry_is_stored_read_back_and_rate_limited(uss: Uss):
         assert "telemetry posts per second per operation" in r.json()["detail"]
         stored = c.get(f"/v1/operations/{op}/telemetry", headers=uss.as_("bob")).json()["count"]
         assert stored == 3 + statuses.count(202)
+
+
+def _crossing_op(c: TestClient, uss: Uss) -> str:
+    """Bob's path through the fire square, the zone then put in force under it."""
+    r = c.post(
+        "/v1/operations",
+        json={"path": {"departure": 20, "vertices": ROUTE}},
+        headers=uss.as_("bob"),
+    )
+    assert r.status_code == 201, r.text
+    _zone_without_reroute(c, FIRE)
+    uss.clock.step = 12
+    return str(r.json()["id"])
+
+
+def _failing_store(monkeypatch: pytest.MonkeyPatch, *, landed: bool) -> list[int]:
+    """Make the next store of replans raise: after its commit landed, or instead of it."""
+    from sqlalchemy.exc import OperationalError
+
+    original = crud.store_replans
+    calls: list[int] = []
+
+    def store(session: Any, **kwargs: Any) -> None:
+        original(session, **kwargs)
+        calls.append(1)
+        if len(calls) == 1:
+            if landed:
+                session.commit()
+            msg = "connection lost during COMMIT"
+            raise OperationalError(msg, None, Exception(msg))
+
+    monkeypatch.setattr(crud, "store_replans", store)
+    return calls
+
+
+def test_a_replan_whose_commit_raises_but_landed_is_kept_and_applied(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+):
+    with uss.client() as c:
+        op = _crossing_op(c, uss)
+        _failing_store(monkeypatch, landed=True)
+        r = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("bob"))
+        assert r.status_code == 200, r.text
+        assert r.json()["outcome"] == "rerouted" and r.json()["version"] == 2
+        row = _rows(uss.url)[op]
+        assert row.trajectory_version == 2
+        assert _same(_held(c)[op], Trajectory(row.t0, row.vertices, row.ground))
+
+
+def test_a_replan_whose_commit_fails_changes_nothing_and_can_be_made_again(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+):
+    with uss.client() as c:
+        op = _crossing_op(c, uss)
+        before = _held(c)[op]
+        _failing_store(monkeypatch, landed=False)
+        r = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("bob"))
+        assert r.status_code == 503, r.text
+        assert "could not be stored" in r.json()["detail"]
+        assert _same(_held(c)[op], before)  # the airspace keeps the old plan
+        row = _rows(uss.url)[op]
+        assert row.trajectory_version == 1 and row.vertices == ROUTE
+        events = c.get(f"/v1/operations/{op}/events", headers=uss.as_("bob")).json()["events"]
+        assert [e["reason"] for e in events] == [None]
+        versions = c.get(f"/v1/operations/{op}/versions", headers=uss.as_("bob")).json()
+        assert versions["count"] == 1
+        # the same replan goes through afterwards
+        r = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("bob"))
+        assert r.status_code == 200, r.text
+        assert r.json()["outcome"] == "rerouted" and r.json()["version"] == 2
+        assert _same(_held(c)[op], Trajectory(*_route_of(_rows(uss.url)[op])))
+
+
+def _route_of(row: OperationRow) -> tuple[int, list[int], list[int]]:
+    return row.t0, row.vertices, row.ground
+
+
+def test_a_replan_storage_cannot_settle_stops_approvals_until_a_restart(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+):
+    from sqlalchemy.exc import OperationalError
+
+    import skylanes.service._inflight as inflight
+
+    with uss.client() as c:
+        op = _crossing_op(c, uss)
+        _failing_store(monkeypatch, landed=True)
+
+        def unreadable(*_args: Any, **_kwargs: Any) -> Any:
+            msg = "server gone"
+            raise OperationalError(msg, None, Exception(msg))
+
+        monkeypatch.setattr(inflight, "select", unreadable)
+        r = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("bob"))
+        assert r.status_code == 503, r.text
+        assert "cannot tell" in r.json()["detail"]
+        # storage holds the new version, the airspace the old: nothing more is approved
+        body = {"path": {"departure": 30, "vertices": ROUTE[:3]}}
+        r = c.post("/v1/operations", json=body, headers=uss.as_("alice"))
+        assert r.status_code == 503, r.text
+        assert "restart" in r.json()["detail"]
+        r = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("bob"))
+        assert r.status_code == 503, r.text
+    monkeypatch.undo()
+    with uss.client() as c:  # a restart rebuilds the airspace from storage
+        row = _rows(uss.url)[op]
+        assert row.trajectory_version == 2
+        assert _same(_held(c)[op], Trajectory(*_route_of(row)))
+        r = c.post(
+            "/v1/operations",
+            json={"path": {"departure": 30, "vertices": ROUTE[:3]}},
+            headers=uss.as_("alice"),
+        )
+        assert r.status_code in (201, 409), r.text
