@@ -333,3 +333,43 @@ def test_a_replan_storage_cannot_settle_stops_approvals_until_a_restart(
             headers=uss.as_("alice"),
         )
         assert r.status_code in (201, 409), r.text
+
+
+def test_a_database_of_schema_version_2_is_upgraded(db_url: str):
+    from sqlalchemy import create_engine, inspect, text
+
+    uss = Uss(db_url)
+    with uss.client() as c:
+        r = c.post(
+            "/v1/operations",
+            json={"path": {"departure": 20, "vertices": ROUTE}},
+            headers=uss.as_("bob"),
+        )
+        op = r.json()["id"]
+    engine = create_engine(db_url)
+    with engine.begin() as conn:  # back to version 2: no versions, telemetry, or details
+        conn.execute(text("DROP TABLE trajectory_versions"))
+        conn.execute(text("DROP TABLE telemetry"))
+        conn.execute(text("ALTER TABLE operation_events DROP COLUMN detail"))
+        conn.execute(text("UPDATE skylanes_meta SET value = '2' WHERE key = 'schema'"))
+    engine.dispose()
+    with uss.client() as c:
+        tables = inspect(c.app.state.uss.engine)  # type: ignore[attr-defined]
+        assert "detail" in {col["name"] for col in tables.get_columns("operation_events")}
+        _zone_without_reroute(c, FIRE)
+        uss.clock.step = 12
+        r = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("bob"))
+        assert r.status_code == 200, r.text
+        assert r.json()["outcome"] == "rerouted"
+        events = c.get(f"/v1/operations/{op}/events", headers=uss.as_("bob")).json()["events"]
+        assert [(e["reason"], e["detail"] is None) for e in events] == [
+            (None, True),
+            ("replanned", False),
+        ]
+        versions = c.get(f"/v1/operations/{op}/versions", headers=uss.as_("bob")).json()
+        assert versions["count"] == 2
+    engine = create_engine(db_url)
+    with engine.connect() as conn:
+        schema = conn.execute(text("SELECT value FROM skylanes_meta WHERE key = 'schema'"))
+        assert schema.scalar() == "3"
+    engine.dispose()

@@ -96,7 +96,7 @@ def test_bodies_are_poisoned_as_intended() -> None:
 def test_no_request_causes_a_server_error(target: Target) -> None:
     schema = schemathesis.openapi.from_asgi("/openapi.json", target.app)
     operations = [result.ok() for result in schema.get_all_operations()]
-    assert len(operations) >= 14
+    assert len(operations) >= 19
     for operation in operations:
 
         @SETTINGS
@@ -106,6 +106,8 @@ def test_no_request_causes_a_server_error(target: Target) -> None:
             pick=st.integers(0, 10**6),
         )
         def check(case: schemathesis.Case, token: str | None, pick: int) -> None:
+            if case.path == "/v1/events":  # a stream: only what is stored, then its end
+                case.query = {**(case.query or {}), "wait": 0}
             if token is not None and isinstance(case.body, dict | list | int | float):
                 where = _leaves(case.body)
                 case.body = _poisoned(case.body, where[pick % len(where)], token)
