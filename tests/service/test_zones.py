@@ -65,11 +65,13 @@ def test_an_authority_closes_and_lifts_a_zone(db_url):
         (zone,) = r.json()["zones"]
         assert zone["id"] == "fire" and zone["reason"] == "fire"
         assert zone["blocked_edges"] > 0 and zone["blocked_hover_points"] > 0
-        assert zone["crossing_operations"] == 1
         assert zone["start"]["step"] == 15 and zone["end"]["step"] == 500
-        # bob's operation, approved before, keeps its plan and is flagged
+        # bob's operation, approved before, was rerouted around it before the answer
+        assert r.json()["outcomes"]["affected"] == 1
+        assert r.json()["outcomes"]["rerouted"] == 1
+        assert zone["crossing_operations"] == 0
         ops = client.get("/v1/operations", headers=as_("bob")).json()["operations"]
-        assert [o["affected_by"] for o in ops] == [["fire"]]
+        assert [(o["affected_by"], o["trajectory_version"]) for o in ops] == [([], 2)]
         # alice's request through it is rejected with the zone's id
         r = client.post("/v1/operations", json=path(40), headers=as_("alice"))
         assert r.status_code == 409, r.text
@@ -103,7 +105,7 @@ def test_an_authority_closes_and_lifts_a_zone(db_url):
         r = client.post("/v1/operations", json=path(40), headers=as_("alice"))
         assert r.status_code == 409 and r.json()["zone"] == "fire"
         ops = client.get("/v1/operations", headers=as_("bob")).json()["operations"]
-        assert [o["affected_by"] for o in ops] == [["fire"]]
+        assert [(o["affected_by"], o["trajectory_version"]) for o in ops] == [([], 2)]
         assert client.delete("/v1/zones/fire", headers=as_("alice")).status_code == 403
         assert client.delete("/v1/zones/fire", headers=as_("fire")).status_code == 204
         assert client.delete("/v1/zones/fire", headers=as_("fire")).status_code == 404

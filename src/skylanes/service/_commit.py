@@ -82,6 +82,12 @@ class GroupCommit:
         with self._writes, self.sessions() as s:
             yield s
 
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[None]:
+        """Hold the write lock (for a writer that makes its own sessions)."""
+        with self._writes:
+            yield
+
     def store(self, values: dict[str, Any]) -> OperationRow:
         """Commit a new operation's row (``crud.operation_values``); durable on return.
 

@@ -27,6 +27,7 @@ import datetime as dt
 import itertools
 import logging
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -36,6 +37,7 @@ from sqlalchemy import select
 from skylanes.airspace import CompiledAirspace
 from skylanes.delivery import DeliveryRequest, delivery_cases
 from skylanes.errors import (
+    BusyError,
     DatabaseInUseError,
     ForbiddenError,
     InvalidRequestError,
@@ -72,6 +74,8 @@ NOTE_OF_OUTCOME = {
 """The event each outcome of a replan is recorded (and announced) as."""
 
 _FLYING = ("activated", "nonconforming", "contingent")
+PENDING_WAIT_SECONDS = 2.0
+"""How long a zone's batch waits for approvals of operations it crosses to be stored."""
 
 
 def state_after(state: str, outcome: str) -> str:
@@ -371,6 +375,81 @@ class InFlight:
         assert stored is not None
         return stored, answer
 
+    # -- a batch: the operations a new zone crosses -------------------------------------
+    def reroute(
+        self,
+        affected: list[str],
+        zones: list[str],
+        now: int,
+        *,
+        extra: Callable[[Session], None],
+        extra_settle: Callable[[], str],
+    ) -> tuple[dict[str, int], str]:
+        """Replan every operation in ``affected`` (crossing new ``zones``), in one batch.
+
+        Held with the airspace alone, the zones in it already. The new versions, the
+        events (``affected_by_zone``, then each outcome) and ``extra``'s rows (the zones)
+        are stored in one transaction, then the airspace takes the new versions. Returns
+        the outcome counts and ``"stored"`` (or ``"unknown"``: see :meth:`_commit`).
+
+        Raises
+        ------
+        BusyError
+            An affected operation's approval is still being stored (try again).
+        StorageError
+            Nothing was stored (nothing changed, the zones aside, which the caller takes
+            out again), or it is not known (then nothing more is approved).
+        """
+        uss = self._uss
+        self.check_not_stuck()
+        rows = self._stored_rows(affected)
+        flights = [self.flight(rows[op]) for op in affected]
+        scratch = uss.airspace.copy()
+        assert isinstance(scratch, CompiledAirspace)
+        changes: list[Change] = []
+        for f in flights:  # each replanned on what the previous ones left
+            answer = self._replan(scratch, f, now)
+            change = Change(f, answer, "zone")
+            change.notes.append(
+                crud.Note(f.row.id, "affected_by_zone", now, None, {"zones": zones})
+            )
+            change.notes.append(self._outcome_note(change, now, None))
+            changes.append(change)
+        outcome = self._commit(changes, now, extra=extra, extra_settle=extra_settle)
+        if changes:
+            uss.forget_landing()
+        counts = {"affected": len(changes)}
+        for kind in ("rerouted", "diverted", "holding", "landed", "cancelled", "unchanged"):
+            counts[kind] = sum(c.answer.outcome == kind for c in changes)
+        return counts, outcome
+
+    def _stored_rows(self, operations: list[str]) -> dict[str, OperationRow]:
+        """The stored rows of ``operations``, waiting a little for approvals being stored.
+
+        Raises
+        ------
+        BusyError
+            One is still not stored after :data:`PENDING_WAIT_SECONDS`.
+        """
+        uss = self._uss
+        deadline = time.monotonic() + PENDING_WAIT_SECONDS
+        while True:
+            with uss.sessions() as s:
+                found = {
+                    r.id: r
+                    for r in s.scalars(select(OperationRow).where(OperationRow.id.in_(operations)))
+                }
+            missing = [op for op in operations if op not in found]
+            if not missing:
+                return found
+            if time.monotonic() > deadline:
+                msg = (
+                    f"{len(missing)} operations the zone crosses are still being stored: "
+                    "post it again"
+                )
+                raise BusyError(msg, retry_after=1)
+            time.sleep(0.01)
+
     def _replan(self, scratch: CompiledAirspace, flight: Flight, now: int) -> Replanned:
         """The library replan of ``flight`` at ``now`` on ``scratch`` (changed if it moves)."""
         settings = self._uss.settings
@@ -419,10 +498,13 @@ class InFlight:
         now: int,
         *,
         extra: Callable[[Session], None] | None = None,
-    ) -> None:
+        extra_settle: Callable[[], str] | None = None,
+    ) -> str:
         """Store ``changes`` (and ``extra``'s rows) in one transaction, then apply them.
 
         Held with the airspace alone; the changes' answers were made on a copy of it.
+        Returns ``"stored"``, or ``"unknown"`` when the commit raised, nothing is
+        replanned, and ``extra_settle`` (which settles ``extra``'s rows) cannot tell.
 
         Raises
         ------
@@ -435,7 +517,7 @@ class InFlight:
         replans = [_replan_row(c, now) for c in changes if c.answer.changed]
         notes = [n for c in changes for n in c.notes]
         try:
-            with uss._commit.writing() as s:
+            with uss._commit.locked(), uss.session() as s:
                 uss.writer.check(s)
                 if extra is not None:
                     extra(s)
@@ -444,9 +526,14 @@ class InFlight:
         except (DatabaseInUseError, TransitionError, ServiceStateError):
             raise  # (refused before anything was written)
         except BaseException as exc:
-            outcome = self._settle(replans)
+            if replans or extra_settle is None:
+                outcome = self._settle(replans)
+            else:  # (only the extra rows: they say)
+                outcome = extra_settle()
+                if outcome == "unknown":
+                    return outcome
             if outcome == "absent":
-                msg = f"the replans could not be stored: {exc.__class__.__name__}"
+                msg = f"the changes could not be stored: {exc.__class__.__name__}"
                 raise StorageError(msg) from exc
             if outcome == "unknown":
                 self.stuck = "storage cannot tell whether replans were stored"
@@ -455,6 +542,7 @@ class InFlight:
             logger.warning("replans stored although their commit raised: %s", exc)
         self._apply(changes)
         self._notify()
+        return "stored"
 
     def _settle(self, replans: list[crud.Replan]) -> str:
         """Whether ``replans`` were stored after their commit raised.
@@ -467,7 +555,7 @@ class InFlight:
             return "absent"
         ids = [r.operation_id for r in replans]
         try:
-            with self._uss._commit.writing() as s:
+            with self._uss._commit.locked(), self._uss.session() as s:
                 q = (
                     select(OperationRow.id, OperationRow.trajectory_version)
                     .where(OperationRow.id.in_(ids))

@@ -29,6 +29,7 @@ if TYPE_CHECKING:
 
     from skylanes.airspace import CompiledAirspace
     from skylanes.graph.unit import UnitGraph
+    from skylanes.service._inflight import InFlight
     from skylanes.service.settings import ServiceSettings
     from skylanes.zones import Blocked, Zone
 
@@ -46,6 +47,7 @@ class _Uss(Protocol):
     unit: UnitGraph
     epoch: dt.datetime
     settings: ServiceSettings
+    inflight: InFlight
 
     @property
     def airspace(self) -> CompiledAirspace: ...
@@ -131,10 +133,13 @@ class ZoneBook:
         }
 
     # -- changes -------------------------------------------------------------------------
-    def add(self, actor_id: int, doc: object) -> list[dict[str, Any]]:
+    def add(self, actor_id: int, doc: object) -> tuple[list[dict[str, Any]], dict[str, int]]:
         """Put the zones of a GeoJSON Feature or FeatureCollection in force, all or none.
 
         Times are steps or ISO 8601 instants (read with the service's epoch and step).
+        Every approved operation that crosses them is replanned in one batch
+        (:meth:`~skylanes.service._inflight.InFlight.reroute`), stored in the same
+        transaction as the zones. Returns the zones and the outcome counts.
 
         Raises
         ------
@@ -145,6 +150,8 @@ class ZoneBook:
             The zones could not be stored (nothing changes), or their commit raised and
             storage could not tell whether it landed: they are then in force (a zone that
             may be stored is never left out of the airspace) and the message says so.
+        BusyError
+            An operation they cross is still being stored (nothing changes).
         """
         uss = self._uss
         if not (isinstance(doc, dict) and doc.get("type") in ("Feature", "FeatureCollection")):
@@ -169,51 +176,37 @@ class ZoneBook:
                 for z, b in placed:
                     air.add_zone(b, start=z.start, end=z.end)
                     added.append(z.id)
-                uncertain = self._store(actor_id, zones)
+                crossing = sorted({op for z in zones for op in air.operations_in_zone(z.id)})
+                counts, stored = uss.inflight.reroute(
+                    crossing,
+                    [z.id for z in zones],
+                    now,
+                    extra=lambda s: self._rows(s, actor_id, zones),
+                    extra_settle=lambda: self._settle(actor_id, zones),
+                )
             except BaseException:
-                for zid in added:
-                    air.remove_zone(zid)
+                if uss.inflight.stuck is None:  # (else they may be stored: kept in force)
+                    for zid in added:
+                        air.remove_zone(zid)
                 raise
             for z, b in placed:
                 self._zones[z.id] = (z, b)
                 self._crossing[z.id] = set(air.operations_in_zone(z.id))
-        if uncertain is not None:
+        if stored == _UNKNOWN:
             ids = ", ".join(repr(z.id) for z in zones)
             msg = (
                 f"the zones {ids} are in force, but whether they are stored is unknown "
                 "(a restart may lift them): delete them and post them again"
             )
-            raise StorageError(msg) from uncertain
-        logger.info("zones in force: %s", ", ".join(z.id for z in zones))
-        return [self._public(z.id) for z in zones]
+            raise StorageError(msg)
+        logger.info("zones in force: %s (%s)", ", ".join(z.id for z in zones), counts)
+        return [self._public(z.id) for z in zones], counts
 
-    def _store(self, actor_id: int, zones: list[Zone]) -> StorageError | None:
-        """Store ``zones``; the error if that may have failed but may have landed too.
-
-        A commit can land and still raise, and a stored zone must be in force, so a failed
-        commit is settled (:meth:`_settle`): stored, it returns ``None``; proved absent,
-        it raises; unknown, it returns the error (the zones are then kept in force).
-
-        Raises
-        ------
-        StorageError
-            The zones are not stored.
-        """
-        try:
-            with self._uss.session() as s:
-                for z in zones:
-                    s.add(ZoneRow(id=z.id, feature=z.to_geojson(), created_by=actor_id))
-                s.commit()
-        except SQLAlchemyError as exc:
-            msg = f"the zones could not be stored: {exc.__class__.__name__}"
-            error = StorageError(msg)
-            outcome = self._settle(actor_id, zones)
-            if outcome == _ABSENT:
-                raise error from exc
-            if outcome == _UNKNOWN:
-                error.__cause__ = exc
-                return error
-        return None
+    @staticmethod
+    def _rows(session: Session, actor_id: int, zones: list[Zone]) -> None:
+        """Add the zones' rows to ``session`` (committed with the batch's replans)."""
+        for z in zones:
+            session.add(ZoneRow(id=z.id, feature=z.to_geojson(), created_by=actor_id))
 
     def _settle(self, actor_id: int, zones: list[Zone]) -> str:
         """Whether ``zones`` are stored after their commit raised: stored, absent or unknown.

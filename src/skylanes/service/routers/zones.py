@@ -44,6 +44,26 @@ class ZoneList(BaseModel):
     zones: list[ZonePublic]
 
 
+class Outcomes(BaseModel):
+    """What became of the approved operations new zones cross (replanned at once)."""
+
+    affected: int = Field(description="operations that crossed them when they were posted")
+    rerouted: int = Field(description="through their remaining waypoint groups")
+    diverted: int = Field(description="to the nearest reachable landing site")
+    holding: int = Field(description="at a reserved hover point (contingent)")
+    landed: int = 0
+    cancelled: int = Field(0, description="not departed, and no way found")
+    unchanged: int = Field(
+        description="crossing them only within the next replan_lead_steps (kept as planned)"
+    )
+
+
+class ZonesPosted(ZoneList):
+    """Zones put in force, and what became of the operations they crossed."""
+
+    outcomes: Outcomes
+
+
 _ZONE_DOC = Body(
     description="a GeoJSON Feature or FeatureCollection of Polygons, MultiPolygons or Points "
     "with radius_m; properties id, lower_m, upper_m, start, end, margin_m, reason "
@@ -54,16 +74,22 @@ _ZONE_DOC = Body(
 @router.post(
     "",
     status_code=status.HTTP_201_CREATED,
-    response_model=ZoneList,
+    response_model=ZonesPosted,
     responses={
         403: {"description": "not an authority or an admin"},
         422: {"description": "a bad zone (nothing changes)"},
     },
-    summary="Put zones in force (authority or admin)",
+    summary="Put zones in force (authority or admin); reroute what crosses them",
 )
 def post_zones(uss: UssDep, actor: AuthorityDep, doc: Annotated[dict[str, Any], _ZONE_DOC]) -> Any:  # noqa: ANN401
-    """Block what the zones cover over their windows, from now on; all or none."""
-    return {"zones": uss.zones.add(actor.id, doc)}
+    """Block what the zones cover over their windows, from now on; all or none.
+
+    Every approved operation that crosses them after the next ``replan_lead_steps``
+    steps is replanned before the answer is sent, in one batch stored with the zones;
+    each operator hears of its own in ``GET /v1/events``.
+    """
+    zones, outcomes = uss.zones.add(actor.id, doc)
+    return {"zones": zones, "outcomes": outcomes}
 
 
 @router.get("", response_model=ZoneList, summary="The zones in force")
