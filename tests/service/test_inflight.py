@@ -373,3 +373,147 @@ def test_a_database_of_schema_version_2_is_upgraded(db_url: str):
         schema = conn.execute(text("SELECT value FROM skylanes_meta WHERE key = 'schema'"))
         assert schema.scalar() == "3"
     engine.dispose()
+
+
+COLUMN = unit_path(UNIT, node(40, 0), node(40, 120))  # along x = 40, through (40, 40)
+
+
+def _crossing_traffic(c: TestClient, uss: Uss) -> list[str]:
+    """Three operations of two operators through the fire square, before it is posted."""
+    ops = []
+    for who, dep, route in (("bob", 20, ROUTE), ("alice", 40, COLUMN), ("bob", 60, ROUTE[::-1])):
+        r = c.post(
+            "/v1/operations",
+            json={"path": {"departure": dep, "vertices": route}},
+            headers=uss.as_(who),
+        )
+        assert r.status_code == 201, r.text
+        ops.append(str(r.json()["id"]))
+    return ops
+
+
+def _unchanged(c: TestClient, uss: Uss, ops: list[str], before: dict[str, Trajectory]) -> None:
+    """Nothing of the batch is anywhere: airspace, operations, versions, events, zones."""
+    held = _held(c)
+    assert all(_same(held[op], before[op]) for op in ops)
+    rows = _rows(uss.url)
+    assert all(rows[op].trajectory_version == 1 for op in ops)
+    for op in ops:
+        who = "alice" if rows[op].operator_id == rows[ops[1]].operator_id else "bob"
+        events = c.get(f"/v1/operations/{op}/events", headers=uss.as_(who)).json()["events"]
+        assert [e["reason"] for e in events] == [None]
+    assert c.get("/v1/zones", headers=uss.as_("fire")).json()["zones"] == []
+    # not in force: a path through it is approved (and given back)
+    r = c.post(
+        "/v1/operations",
+        json={"path": {"departure": 200, "vertices": ROUTE}},
+        headers=uss.as_("alice"),
+    )
+    assert r.status_code == 201, r.text
+    assert (
+        c.delete(f"/v1/operations/{r.json()['id']}", headers=uss.as_("alice")).status_code == 200
+    )
+
+
+def _all_rerouted(c: TestClient, uss: Uss, ops: list[str], answer: Any) -> None:
+    assert answer.status_code == 201, answer.text
+    outcomes = answer.json()["outcomes"]
+    assert outcomes["affected"] == 3 and outcomes["rerouted"] == 3
+    rows = _rows(uss.url)
+    held = _held(c)
+    for op in ops:
+        assert rows[op].trajectory_version == 2
+        tr = Trajectory(*_route_of(rows[op]))
+        assert _same(held[op], tr) and _in_zone(tr, 15) == []
+    assert separation_violations(UNIT, held) == 0
+
+
+def test_an_exception_half_way_through_a_zone_batch_changes_nothing(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+):
+    import skylanes.service._inflight as inflight
+    from skylanes.errors import AirspaceFullError
+
+    with uss.client() as c:
+        ops = _crossing_traffic(c, uss)
+        before = dict(_held(c))
+        real = inflight.replan
+        calls: list[int] = []
+
+        def second_fails(*args: Any, **kwargs: Any) -> Any:
+            calls.append(1)
+            if len(calls) == 2:
+                msg = "no memory left to grow"
+                raise AirspaceFullError(msg)
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(inflight, "replan", second_fails)
+        r = c.post("/v1/zones", json=FIRE, headers=uss.as_("fire"))
+        assert r.status_code == 503, r.text
+        assert len(calls) == 2  # (the first operation was replanned, on the copy)
+        monkeypatch.undo()
+        _unchanged(c, uss, ops, before)
+        # posted again, the whole batch goes through
+        _all_rerouted(c, uss, ops, c.post("/v1/zones", json=FIRE, headers=uss.as_("fire")))
+
+
+def _lossy_sessions(core: Any, monkeypatch: pytest.MonkeyPatch, *, land: bool) -> None:
+    """Every commit of the USS's own sessions raises; it went through first if ``land``."""
+    from sqlalchemy.exc import OperationalError
+
+    real = core.session
+
+    def lossy() -> Any:
+        s = real()
+        commit = s.commit
+
+        def fails() -> None:
+            if land:
+                commit()
+            statement, msg = "COMMIT", "connection lost during COMMIT"
+            raise OperationalError(statement, {}, ConnectionError(msg))
+
+        s.commit = fails
+        return s
+
+    monkeypatch.setattr(core, "session", lossy)
+
+
+def test_a_zone_batch_whose_commit_raises_after_landing_is_kept_and_applied(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+):
+    with uss.client() as c:
+        ops = _crossing_traffic(c, uss)
+        _lossy_sessions(c.app.state.uss, monkeypatch, land=True)  # type: ignore[attr-defined]
+        r = c.post("/v1/zones", json=FIRE, headers=uss.as_("fire"))
+        monkeypatch.undo()
+        _all_rerouted(c, uss, ops, r)
+    with uss.client() as c:  # and the restart agrees
+        rows = _rows(uss.url)
+        held = _held(c)
+        assert all(_same(held[op], Trajectory(*_route_of(rows[op]))) for op in ops)
+
+
+def test_a_zone_batch_whose_commit_fails_changes_nothing(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+):
+    with uss.client() as c:
+        ops = _crossing_traffic(c, uss)
+        before = dict(_held(c))
+        core = c.app.state.uss  # type: ignore[attr-defined]
+        real = crud.store_replans
+
+        def fails_before_commit(session: Any, **kwargs: Any) -> None:
+            from sqlalchemy.exc import OperationalError
+
+            real(session, **kwargs)
+            statement, msg = "INSERT", "disk full"
+            raise OperationalError(statement, {}, OSError(msg))
+
+        monkeypatch.setattr(crud, "store_replans", fails_before_commit)
+        r = c.post("/v1/zones", json=FIRE, headers=uss.as_("fire"))
+        monkeypatch.undo()
+        assert r.status_code == 503, r.text
+        assert core.inflight.stuck is None
+        _unchanged(c, uss, ops, before)
+        _all_rerouted(c, uss, ops, c.post("/v1/zones", json=FIRE, headers=uss.as_("fire")))
