@@ -597,6 +597,25 @@ def _zone_hits(m: Motions, zone: Zone, crs: str) -> IntArray:
     return inside
 
 
+def _after_lead(m: Motions, rows: IntArray, first: int) -> IntArray:
+    """``rows`` (ascending) from step ``first`` on, without the way out of a drone inside then."""
+    rows = rows[m.t[rows] >= first]
+    if rows.size == 0:
+        return rows
+    keep = np.ones(rows.shape[0], dtype=bool)
+    for start in np.flatnonzero(m.t[rows] == first).tolist():  # inside then: its way out
+        k = start
+        keep[k] = False
+        while (
+            k + 1 < rows.shape[0]
+            and m.op[rows[k + 1]] == m.op[rows[k]]
+            and m.t[rows[k + 1]] == m.t[rows[k]] + 1
+        ):
+            k += 1
+            keep[k] = False
+    return rows[keep]
+
+
 def zone_incursions(
     table: pd.DataFrame,
     zones: Sequence[Zone],
@@ -604,6 +623,7 @@ def zone_incursions(
     crs: str,
     max_examples: int = 10,
     steps: Motions | None = None,
+    lead: int | None = None,
 ) -> ZoneReport:
     """Count the steps in which an airborne drone is inside an active zone, from positions.
 
@@ -613,7 +633,14 @@ def zone_incursions(
     upper_m]`` is at most ``margin_m`` from the zone's shape, horizontally, in ``crs``
     (docs/model.md section 9). The distance is computed exactly, not sampled. The
     announcement is not looked at: a drone inside a zone announced after its take-off
-    is inside all the same.
+    is inside all the same, unless ``lead`` is given.
+
+    With ``lead`` (the steps an in-flight replan needs to reach a drone), a zone
+    announced at step ``T`` counts only the steps from ``T + lead`` on, and not the way
+    out of a drone already inside it at ``T + lead``: the steps inside from ``T + lead``
+    on, one after the other without a break, of a drone inside at ``T + lead``. What is
+    counted then is a drone that enters the zone after ``T + lead`` (or comes back). A
+    zone without an announcement counts every step, as without ``lead``.
 
     Parameters
     ----------
@@ -627,12 +654,16 @@ def zone_incursions(
         How many incursions to describe.
     steps
         ``motions(table)``, when the caller has it already.
+    lead
+        The replanning lead in steps (``None``: every step inside counts).
     """
     m = motions(table) if steps is None else steps
     hit_rows: list[IntArray] = []
     hit_zone: list[IntArray] = []
     for k, zone in enumerate(zones):
         rows = _zone_hits(m, zone, crs)
+        if lead is not None and zone.announce is not None:
+            rows = _after_lead(m, rows, zone.announce + lead)
         hit_rows.append(rows)
         hit_zone.append(np.full(rows.shape[0], k, dtype=np.int64))
     rows = np.concatenate(hit_rows) if hit_rows else np.empty(0, dtype=np.int64)

@@ -268,11 +268,20 @@ class World:
                 assert visits[c.end].arrival - start <= c.steps, (op, c, visits)
 
     def zone_entries(self, tr: Trajectory, since: int) -> list[tuple[int, int]]:
-        return [
+        """Zone steps from ``since`` on, but the way out of a drone inside one then."""
+        out = [
             (t, r)
             for t, r in self.oracle.uses(tr)
             if t >= since and any(r in res and s <= t < e for res, s, e in self.zones)
         ]
+        if not tr.t0 <= since <= tr.t_end:
+            return out
+        here = self.unit.n_edges + int(tr.vertices[since - tr.t0])
+        if any(here in res and s <= since < e for res, s, e in self.zones):
+            while out and out[0][0] == since:  # inside at since: its way out
+                out.pop(0)
+                since += 1
+        return out
 
     def replan(self, op: str, now: int, lead: int, **kw: Any) -> Any:
         held = self.air.trajectories()[op]
@@ -292,6 +301,11 @@ class World:
         except (InvalidRequestError, AllocationError):
             assert state(self.air, self.oracle.n) == before
             raise
+        if answer.outcome == "cancelled":  # not taken off: it holds nothing any more
+            assert op not in self.air.trajectories()
+            assert held.t0 >= answer.since or not (~held.ground_flags).any()
+            self.twin.release(op)
+            return answer
         new = self.air.trajectories()[op]
         assert new is answer.trajectory
         since = answer.since
@@ -313,7 +327,9 @@ class World:
                     assert new.t_end - self.clock(seen[c.start]) <= c.steps, (op, answer)
         if answer.changed:
             assert self.zone_entries(new, since) == [], (op, answer)
-            self.twin.replace(op, new, since=since)
+            self.twin.replace(
+                op, new, since=since, rejoin=answer.rejoined, through=answer.left_zones
+            )
             self.visits[op] = answer.visits
         return answer
 
@@ -540,12 +556,6 @@ def _piece_of(e: int) -> list[int]:
 
 
 # -- a holding operation must be replanned again before its hold ends ----------------------
-@pytest.mark.xfail(
-    strict=True,
-    reason="Replanned.visits of a holding (or diverted) operation hold only the groups "
-    "left, which replan refuses ('visits must be one per waypoint group'), and without "
-    "visits the trajectory does not visit the later groups: it cannot be replanned again",
-)
 def test_a_holding_operation_can_be_replanned_again_when_the_zone_is_lifted() -> None:
     world, op = _dwelling("paper", False, 0)
     everything = Blocked("z", np.arange(GRID.n_edges), np.array([], dtype=np.int64), GRID.n_edges)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -134,7 +136,7 @@ def test_a_run_out_clock_diverts_within_what_is_left() -> None:
     assert answer.trajectory.t_end <= 5  # back home within the battery
 
 
-def test_everything_blocked_holds_in_place() -> None:
+def test_everything_blocked_lands_in_place() -> None:
     air = CompiledAirspace(GRID)
     request = GroupRequest(((WEST,), (EAST,)), 0, operation_id="a")
     plan = approve(air, request)
@@ -142,9 +144,13 @@ def test_everything_blocked_holds_in_place() -> None:
     everything = square("all", -5, -5, 45, 45, start=2)
     air.add_zone(everything)
     answer = replan(air, request, plan.trajectory, 0, lead=2, visits=plan.visits, hold=5)
-    assert answer.outcome == "holding"
+    # inside the zone at step 2, with no way out of it: it lands where it is
+    assert answer.outcome == "landed"
+    assert answer.landing == int(plan.trajectory.vertices[2])
+    assert answer.reason is not None
+    assert "no way out" in answer.reason or "cover" in answer.reason
     assert answer.trajectory.path()[:3] == plan.trajectory.path()[:3]
-    # the hover point at `here` lies in the zone too: nothing is kept after step 2
+    # nothing is kept after step 2
     assert answer.trajectory.t_end == 2
     assert air.holdings("a") == [(t, r) for t, r in air.resources(answer.trajectory)]
 
@@ -250,13 +256,19 @@ def test_replanning_every_operation_in_a_new_zone_keeps_the_promises(
             visits=plans[op].visits,
             semantics="skylanes",
         )
-        assert (
-            answer.trajectory.path()[: answer.since - answer.trajectory.t0 + 1]
-            == (plans[op].trajectory.path()[: answer.since - plans[op].trajectory.t0 + 1])
-        )
+        old, new = plans[op].trajectory, answer.trajectory
+        if old.t0 < answer.since:  # in the air before since: those steps are kept
+            n = answer.since - old.t0 + 1
+            assert new.path()[:n] == old.path()[:n]
+        else:  # not taken off: it takes off at since or later (waiting on the ground)
+            assert new.t0 >= answer.since
     flying = air.trajectories()
     assert violations(flying) == 0
-    assert incursions(flying, [zone], announce + lead) == 0
+    # announced at `announce`: no drone inside it from announce + lead on, but on its
+    # way out when it was inside then (counted independently, from the positions)
+    known = dataclasses.replace(zone, start=announce, announce=announce)
+    table = schedule_table(GRID, flying)
+    assert zone_incursions(table, [known], crs=LOCAL, lead=lead).zone_incursions == 0
 
 
 def test_a_deadline_the_detour_misses_diverts() -> None:

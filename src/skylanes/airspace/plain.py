@@ -26,7 +26,7 @@ from skylanes.errors import (
 from skylanes.plans import Conflict
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Iterator
+    from collections.abc import Iterable, Iterator, Sequence
 
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
@@ -503,7 +503,15 @@ class Airspace:
         self._forget_use(operation_id, times, res, cut)
         self._add_blocks(times[keep], res[keep], -1)
 
-    def replace(self, operation_id: str, trajectory: Trajectory, *, since: int) -> None:
+    def replace(
+        self,
+        operation_id: str,
+        trajectory: Trajectory,
+        *,
+        since: int,
+        rejoin: bool = False,
+        through: Sequence[str] = (),
+    ) -> None:
         """Swap the steps ``operation_id`` holds from ``since`` on for ``trajectory``'s.
 
         An in-flight replan: ``trajectory`` must be the operation's own up to ``since``
@@ -515,6 +523,14 @@ class Airspace:
         the swap fails part-way (no memory, a full block pool), nothing is changed: the
         block counts it touches are copied first and put back (the compiled twin copies
         its block store).
+
+        With ``rejoin``, ``trajectory`` starts at ``since`` or later, anywhere: a drone off
+        its plan that comes back to the graph there (later only on the ground). The old
+        steps before ``since`` stay held until they pass, and ``trajectory`` becomes the
+        operation's.
+
+        ``through`` names zones whose own blocks the new steps may use: a drone inside
+        a zone when it is announced leaves it (no operation's step is ever let through).
 
         Raises
         ------
@@ -543,24 +559,21 @@ class Airspace:
         if since < self._now:
             msg = f"since = {since} is in the past of the airspace (now = {self._now})"
             raise InvalidRequestError(msg)
-        _check_same_until(self._trajectories[operation_id], trajectory, since)
+        if rejoin:
+            if trajectory.t0 < since:
+                msg = f"a rejoining trajectory starts at {trajectory.t0}, before since = {since}"
+                raise InvalidRequestError(msg)
+        else:
+            _check_same_until(self._trajectories[operation_id], trajectory, since)
         self._check_vertices(trajectory)
+        passing = [self.zone(z) for z in through]
         pairs = [(t, r) for t, r in self.resources(trajectory) if t >= since]
         new_t = np.array([t for t, _ in pairs], dtype=np.int64)
         new_r = np.array([r for _, r in pairs], dtype=np.int64)
         times, res = self._ops[operation_id]
         tail = times >= since
         own = dict(zip(times[tail].tolist(), res[tail].tolist(), strict=True))
-        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
-        for t, r in pairs:
-            count = self.block_count(r, t)
-            mine = own.get(t)
-            if mine is not None:
-                conf = conf_idx[conf_ptr[mine] : conf_ptr[mine + 1]]
-                j = int(np.searchsorted(conf, r))
-                count -= int(j < conf.shape[0] and conf[j] == r)
-            if count > 0:
-                raise AllocationError(self._conflict_besides(operation_id, r, t))
+        self._check_swap(operation_id, pairs, own, passing)
         old_t, old_r = times[tail], res[tail]
         # a change that fails part-way (or whose undo would not fit) is rolled back from a
         # copy of the counts it touches, not by applying the opposite change
@@ -580,6 +593,32 @@ class Airspace:
         self._ops[operation_id] = (held_t, held_r)
         self._trajectories[operation_id] = trajectory
         heapq.heappush(self._landings, (trajectory.t_end, operation_id))
+
+    def _check_swap(
+        self,
+        operation_id: str,
+        pairs: list[tuple[int, int]],
+        own: dict[int, int],
+        passing: list[ZoneHold],
+    ) -> None:
+        """Refuse a new step of :meth:`replace` blocked by anything else.
+
+        Anything else than the operation's own step then and the zones ``passing``.
+        """
+        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        for t, r in pairs:
+            count = self.block_count(r, t)
+            mine = own.get(t)
+            if mine is not None:
+                conf = conf_idx[conf_ptr[mine] : conf_ptr[mine + 1]]
+                j = int(np.searchsorted(conf, r))
+                count -= int(j < conf.shape[0] and conf[j] == r)
+            for hold in passing:
+                if hold.active(t):
+                    k = int(np.searchsorted(hold.resources, r))
+                    count -= int(k < hold.resources.shape[0] and hold.resources[k] == r)
+            if count > 0:
+                raise AllocationError(self._conflict_besides(operation_id, r, t))
 
     def _conflict_besides(self, operation_id: str, resource: int, t: int) -> Conflict:
         """The conflict of ``resource`` at ``t`` with a zone or another operation's step."""

@@ -20,10 +20,11 @@ found changes nothing. docs/inflight.md describes the contract.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+import numpy.typing as npt
 
 from skylanes.airspace import CompiledAirspace
 from skylanes.errors import InvalidRequestError
@@ -31,6 +32,7 @@ from skylanes.planners.fast import DEFAULT_HORIZON, _check_options, _require_com
 from skylanes.plans import Plan, Visit
 from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.trajectory import Trajectory
+from skylanes.zones import Blocked
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -38,13 +40,16 @@ if TYPE_CHECKING:
     from skylanes.planners.fast import Clocks
     from skylanes.requests import Semantics
 
-__all__ = ["MAX_LEAD", "Outcome", "Replanned", "replan"]
+__all__ = ["MAX_LEAD", "REACH_TOLERANCE_M", "Outcome", "Replanned", "replan"]
 
-Outcome = Literal["rerouted", "diverted", "holding", "unchanged"]
+Outcome = Literal["unchanged", "rerouted", "diverted", "holding", "landed", "cancelled"]
 """What :func:`replan` did."""
 
 MAX_LEAD = 10
 """The largest ``lead`` :func:`replan` takes, in steps."""
+
+REACH_TOLERANCE_M = 1e-6
+"""Metres a drone off its plan may lie beyond ``lead * d`` of a vertex it rejoins at."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +76,13 @@ class Replanned:
     reason
         Why the remaining groups (and, when holding, the landing sites) could not be
         reached, else ``None``.
+    left_zones
+        The zones the drone was inside at ``since`` and leaves by the fastest way out
+        (its new steps may use their resources: pass them on as ``through`` to replay
+        the swap with :meth:`~skylanes.airspace.Airspace.replace`).
+    rejoined
+        Whether the drone was off its plan and rejoins the graph at ``since`` (replay
+        with ``rejoin=True``).
     """
 
     outcome: Outcome
@@ -80,6 +92,8 @@ class Replanned:
     since: int = 0
     landing: int | None = None
     reason: str | None = None
+    left_zones: tuple[str, ...] = ()
+    rejoined: bool = False
 
     @property
     def changed(self) -> bool:
@@ -101,6 +115,8 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
     hold: int = 30,
     version: int = 0,
     default_horizon: int = DEFAULT_HORIZON,
+    diverted_to: int | None = None,
+    position: npt.ArrayLike | None = None,
 ) -> Replanned:
     """Plan again what an approved operation flies after ``now + lead``.
 
@@ -145,6 +161,17 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
         changes and plus one otherwise.
     default_horizon
         As for :func:`~skylanes.planners.fast_plan`.
+    diverted_to
+        The landing site of an operation diverted before (:attr:`Replanned.landing`):
+        it is replanned towards that site, then the other ``landing_sites``, then held.
+        Give it with the visits that diversion returned.
+    position
+        The drone's reported position at ``now`` in graph coordinates ``(x, y, z)``
+        (:func:`skylanes.conformance.graph_position` converts longitude, latitude and
+        altitude), when it is off its plan. It rejoins the graph at the nearest unit
+        vertex it can reach by ``since`` at the model's speed (``d`` per step): the old
+        steps before ``since`` stay held, and the new plan starts there at ``since``. A
+        drone whose nearest reachable vertex is its own at ``since`` is on its plan.
 
     Returns
     -------
@@ -155,7 +182,9 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
     InvalidRequestError
         A ``lead`` outside ``1 .. MAX_LEAD``, ``now`` before the airspace's, an operation
         the airspace does not hold with this trajectory, visits that do not fit the
-        request, unknown landing sites, or an unknown ``semantics`` or ``clocks``.
+        request, unknown landing sites, or an unknown ``semantics`` or ``clocks``; a
+        ``position`` that is not three finite numbers, has no unit vertex within reach,
+        or comes after the plan's landing.
 
     Notes
     -----
@@ -188,54 +217,236 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
     """
     _check_options(semantics, clocks)
     seen, sites = _checked(airspace, request, trajectory, now, lead, hold, visits, landing_sites)
+    target = None if diverted_to is None else _checked_site(airspace, diverted_to)
     op = request.operation_id
     since = max(now + lead, trajectory.t0)
     for v in seen:  # a dwell in progress is flown to its end
         if v.arrival <= since < v.departure:
             since = v.departure
     j = max(v.group for v in seen if v.departure <= since)
-    if since >= trajectory.t_end or j == request.n_groups - 1:
-        return Replanned("unchanged", trajectory, version, seen, since)
-    if not _blocked_ahead(airspace, op, since):
-        return Replanned("unchanged", trajectory, version, seen, since)
+    rejoin_at = None
+    if position is not None:
+        rejoin_at = _rejoin_vertex(airspace, trajectory, now, since, position)
+        if rejoin_at == int(trajectory.vertices[since - trajectory.t0]):
+            rejoin_at = None  # back on its own vertex at since: on its plan again
+    if rejoin_at is None:
+        complete = len(seen) == request.n_groups
+        holding = not complete and target is None
+        if (
+            since >= trajectory.t_end
+            or (complete and j == request.n_groups - 1)
+            or (not holding and not _blocked_ahead(airspace, op, since))
+        ):
+            return Replanned("unchanged", trajectory, version, seen, since)
 
-    p = int(trajectory.vertices[since - trajectory.t0])
-    grounded = j == 0 and since == seen[0].departure
+    i = since - trajectory.t0
+    grounded = j == 0 and not bool((~trajectory.ground_flags[:i]).any())
+    p = int(trajectory.vertices[i]) if rejoin_at is None else rejoin_at
     scratch = airspace.copy()  # the old steps from `since` on released, to plan on
     assert isinstance(scratch, CompiledAirspace)
     scratch.release(op, since=since)
-    prefix = _prefix(trajectory, since)
+    job = _Job(
+        airspace,
+        scratch,
+        _Split(request, seen, j, since, p, grounded=grounded, semantics=semantics),
+        _prefix(trajectory, since) if rejoin_at is None else Trajectory(since, [rejoin_at]),
+        since,
+        version,
+        rejoin=rejoin_at is not None,
+        options=(clocks, default_horizon),
+    )
+    inside = [] if grounded else scratch.zones_at(scratch.unit.n_edges + p, since)
+    if inside and rejoin_at is None and i > 0 and trajectory.ground_flags[i - 1]:
+        reason = f"on the ground inside zone {inside[0]!r}: it stays there"
+        return job.done("landed", job.prefix, landing=p, reason=reason)
+    if inside:  # inside a zone at since: out by the fastest way first
+        escaped = _escape(scratch, job.split, inside, clocks)
+        if isinstance(escaped, str):
+            return job.done("landed", job.prefix, landing=p, reason=escaped)
+        job.leave(escaped, tuple(inside))
+    return _fall_back(job, sites, target, hold)
 
-    split = _Split(request, seen, j, since, p, grounded, semantics)
-    found = _remainder(split)
-    reason: str
-    if isinstance(found, str):
-        reason = found
-    else:
-        sub, sub_semantics = found
+
+def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int) -> Replanned:
+    """Reroute, else divert, else hold, else land (or cancel before the take-off)."""
+    split, clocks, horizon = job.split, job.options[0], job.options[1]
+    reason = _remainder(split) if target is None else "the operation is diverted"
+    if not isinstance(reason, str):
+        sub, sub_semantics = reason
         answer = fast_plan(
-            scratch, sub, semantics=sub_semantics, clocks=clocks, default_horizon=default_horizon
+            job.scratch, sub, semantics=sub_semantics, clocks=clocks, default_horizon=horizon
         )
         if isinstance(answer, Plan):
-            new, new_visits = _join(prefix, since, answer, seen[: j + 1], j)
-            airspace.replace(op, new, since=since)
-            return Replanned("rerouted", new, version + 1, new_visits, since)
+            return job.done("rerouted", *job.join(answer, in_air=not split.grounded))
         reason = f"remaining groups: {answer.message}"
+    if split.grounded:  # not in the air yet: it does not take off
+        job.airspace.release(split.request.operation_id)
+        kept, since = job.kept, job.since
+        return Replanned("cancelled", job.prefix, job.version + 1, kept, since, None, reason)
+    for goal in (sites,) if target is None else ((target,), sites):
+        answer = fast_plan(
+            job.scratch,
+            _diversion(split, goal),
+            semantics="paper",
+            clocks=clocks,
+            default_horizon=horizon,
+        )
+        if isinstance(answer, Plan):
+            new, _ = job.join(answer, in_air=True)
+            landing = int(answer.trajectory.vertices[-1])
+            return job.done("diverted", new, job.kept, landing=landing, reason=reason)
+        reason = f"{reason}; landing sites: {answer.message}"
+    new = _hold(job.scratch, job.prefix, split.p, hold)
+    if new.t_end == job.prefix.t_end:  # its hover point is not free: it lands where it is
+        return job.done("landed", new, job.kept, landing=split.p, reason=reason)
+    return job.done("holding", new, job.kept, reason=reason)
 
-    divert = _diversion(split, sites)
-    answer = fast_plan(
-        scratch, divert, semantics="paper", clocks=clocks, default_horizon=default_horizon
-    )
+
+@dataclass
+class _Job:
+    """One replan under way: the airspaces, where the old plan is cut, what is kept."""
+
+    airspace: CompiledAirspace
+    scratch: CompiledAirspace
+    split: _Split
+    prefix: Trajectory
+    since: int
+    version: int
+    rejoin: bool
+    options: tuple[Clocks, int]
+    through: tuple[str, ...] = ()
+
+    @property
+    def kept(self) -> tuple[Visit, ...]:
+        """The visits of the groups left by ``since``."""
+        return self.split.seen[: self.split.j + 1]
+
+    def leave(self, escape: Trajectory, zones: tuple[str, ...]) -> None:
+        """Fly ``escape`` out of ``zones`` first: the rest is planned from where it ends."""
+        self.prefix = _joined(self.prefix, escape, self.split.since)
+        self.through = zones
+        s = self.split
+        end, exit_at = escape.t_end, int(escape.vertices[-1])
+        self.split = _Split(
+            s.request, s.seen, s.j, end, exit_at, grounded=False, semantics=s.semantics
+        )
+
+    def join(self, plan: Plan, *, in_air: bool) -> tuple[Trajectory, tuple[Visit, ...]]:
+        """The prefix then ``plan``, and the visits."""
+        return _join(self.prefix, self.split.since, plan, self.kept, self.split.j, in_air=in_air)
+
+    def done(
+        self,
+        outcome: Outcome,
+        new: Trajectory,
+        visits: tuple[Visit, ...] = (),
+        *,
+        landing: int | None = None,
+        reason: str | None = None,
+    ) -> Replanned:
+        """Swap the old steps from ``since`` on for ``new``'s, in one act, and answer."""
+        op = self.split.request.operation_id
+        self.airspace.replace(op, new, since=self.since, rejoin=self.rejoin, through=self.through)
+        kept = visits or self.kept
+        return Replanned(
+            outcome,
+            new,
+            self.version + 1,
+            kept,
+            self.since,
+            landing,
+            reason,
+            left_zones=self.through,
+            rejoined=self.rejoin,
+        )
+
+
+def _checked_site(airspace: CompiledAirspace, site: int) -> int:
+    if isinstance(site, bool) or not 0 <= int(site) < airspace.unit.n_vertices:
+        msg = f"diverted_to must be a unit vertex of the graph, got {site!r}"
+        raise InvalidRequestError(msg)
+    return int(site)
+
+
+def _rejoin_vertex(
+    airspace: CompiledAirspace,
+    trajectory: Trajectory,
+    now: int,
+    since: int,
+    position: npt.ArrayLike,
+) -> int:
+    """The nearest unit vertex to ``position`` a drone there at ``now`` reaches by ``since``."""
+    q = np.asarray(position, dtype=np.float64).reshape(-1)
+    if q.shape[0] != 3 or not np.isfinite(q).all():
+        msg = f"position must be three finite graph coordinates x, y, z, got {position!r}"
+        raise InvalidRequestError(msg)
+    if since > trajectory.t_end:
+        msg = (
+            f"the operation's plan ends at step {trajectory.t_end}, before since = {since}: "
+            "nothing it holds keeps it until it rejoins"
+        )
+        raise InvalidRequestError(msg)
+    unit = airspace.unit
+    reach = (since - now) * float(unit.d) + REACH_TOLERANCE_M
+    dist = np.linalg.norm(np.asarray(unit.xyz, dtype=np.float64) - q, axis=1)
+    best = int(np.argmin(dist))
+    if dist[best] > reach:
+        msg = (
+            f"no unit vertex within {reach:g} m of position {q.tolist()}: the drone cannot "
+            f"reach the graph by step {since}"
+        )
+        raise InvalidRequestError(msg)
+    return best
+
+
+def _zones_holding(airspace: CompiledAirspace, p: int, since: int) -> list[str]:
+    """Ids of the zones that block the hover point of ``p`` at step ``since``."""
+    return airspace.zones_at(airspace.unit.n_edges + p, since)
+
+
+def _escape(
+    scratch: CompiledAirspace, split: _Split, inside: list[str], clocks: Clocks
+) -> Trajectory | str:
+    """The fastest way from ``p`` out of the zones ``inside``, or why there is none.
+
+    Planned on ``scratch`` without those zones to the nearest vertex whose hover point
+    none of them blocks, and allocated there (the zones are put back after); the rest is
+    then planned on ``scratch`` from where the escape ends.
+    """
+    holds = [scratch.zone(z) for z in inside]
+    n_e = scratch.unit.n_edges
+    blocked = np.unique(np.concatenate([h.resources for h in holds]))
+    hovers = blocked[blocked >= n_e] - n_e
+    exits = np.setdiff1d(np.arange(scratch.unit.n_vertices, dtype=np.int64), hovers)
+    if exits.shape[0] == 0:
+        return "the zones cover every vertex"
+    for h in holds:
+        scratch.remove_zone(h.zone_id)
+    try:
+        out = _diversion(split, tuple(exits.tolist()))
+        answer = fast_plan(scratch, out, semantics="paper", clocks=clocks)
+        if isinstance(answer, Plan):
+            scratch.allocate(split.request.operation_id + _ESCAPE, answer.trajectory)
+    finally:
+        for h in holds:
+            edges = h.resources[h.resources < n_e]
+            verts = h.resources[h.resources >= n_e] - n_e
+            scratch.add_zone(Blocked(h.zone_id, edges, verts, n_e), start=h.start, end=h.end)
     if isinstance(answer, Plan):
-        new, _ = _join(prefix, since, answer, seen[: j + 1], j)
-        airspace.replace(op, new, since=since)
-        landing = int(answer.trajectory.vertices[-1])
-        return Replanned("diverted", new, version + 1, seen[: j + 1], since, landing, reason)
-    reason = f"{reason}; landing sites: {answer.message}"
+        return answer.trajectory
+    return f"no way out of zone {inside[0]!r}: {answer.message}"
 
-    new = _hold(scratch, prefix, p, 0 if grounded else hold)
-    airspace.replace(op, new, since=since)
-    return Replanned("holding", new, version + 1, seen[: j + 1], since, None, reason)
+
+_ESCAPE = "\x00escape"
+"""Suffix of the id under which an escape is held on the scratch airspace."""
+
+
+def _joined(prefix: Trajectory, tail: Trajectory, since: int) -> Trajectory:
+    """``prefix`` (ending at ``since``) then ``tail`` (taking off there at ``since``)."""
+    assert tail.t0 == since
+    verts = np.concatenate([prefix.vertices, tail.vertices[1:]])
+    ground = np.concatenate([prefix.ground_flags, tail.ground_flags])
+    return Trajectory(prefix.t0, verts, ground=ground)
 
 
 def _checked(  # noqa: PLR0913, PLR0917 - the arguments of replan it checks
@@ -289,8 +500,8 @@ class _Split:
     j: int
     since: int
     p: int
-    grounded: bool
-    semantics: Semantics
+    grounded: bool = field(kw_only=True)
+    semantics: Semantics = field(kw_only=True)
 
 
 def _blocked_ahead(airspace: CompiledAirspace, op: str, since: int) -> bool:
@@ -317,12 +528,12 @@ def _prefix(trajectory: Trajectory, since: int) -> Trajectory:
 
 
 def _join(
-    prefix: Trajectory, since: int, plan: Plan, kept: Sequence[Visit], j: int
+    prefix: Trajectory, since: int, plan: Plan, kept: Sequence[Visit], j: int, *, in_air: bool
 ) -> tuple[Trajectory, tuple[Visit, ...]]:
     """``prefix`` then ``plan`` (from ``since`` on, waiting on the ground before it)."""
     sub = plan.trajectory
     moved = tuple(Visit(v.group + j, v.vertex, v.arrival, v.departure) for v in plan.visits[1:])
-    if prefix.n_steps == 0 and prefix.t0 == since:  # not in the air yet: a new take-off
+    if not in_air and prefix.n_steps == 0:  # not in the air yet: a new take-off
         first = plan.visits[0] if plan.visits else Visit(0, int(sub.vertices[0]), sub.t0, sub.t0)
         return sub, (Visit(0, first.vertex, first.arrival, first.departure), *moved)
     wait = sub.t0 - since  # (on the ground, under skylanes semantics)
@@ -420,16 +631,22 @@ def _visits_of(request: GroupRequest, trajectory: Trajectory) -> tuple[Visit, ..
 
 def _check_visits(request: GroupRequest, trajectory: Trajectory, seen: Sequence[Visit]) -> None:
     """Refuse visits that are not one per group, in order, on the trajectory."""
-    ok = len(seen) == request.n_groups and all(v.group == g for g, v in enumerate(seen))
+    ok = 1 <= len(seen) <= request.n_groups and all(v.group == g for g, v in enumerate(seen))
     for v in seen if ok else ():
         i = v.arrival - trajectory.t0
+        if i < 0:  # flown on an earlier plan (before a drone off its plan rejoined)
+            ok = ok and v.departure >= v.arrival and v.departure <= trajectory.t0
+            continue
         ok = (
             ok
-            and 0 <= i <= trajectory.n_steps
+            and i <= trajectory.n_steps
             and v.departure >= v.arrival
             and int(trajectory.vertices[i]) == v.vertex
-            and v.vertex in request.groups[v.group]
+            and (v.group == 0 or v.vertex in request.groups[v.group])
         )
     if not ok:
-        msg = "visits must be one per waypoint group, in order, on the trajectory"
+        msg = (
+            "visits must be one per waypoint group left so far, in order, on the trajectory "
+            "(all of them for a plan that reaches its groups)"
+        )
         raise InvalidRequestError(msg)
