@@ -69,6 +69,8 @@ NOTE_OF_OUTCOME = {
     "rerouted": "replanned",
     "diverted": "diverted",
     "holding": "contingent",
+    "landed": "landed",
+    "cancelled": "cancelled",
     "unchanged": "unchanged",
 }
 """The event each outcome of a replan is recorded (and announced) as."""
@@ -82,18 +84,21 @@ def state_after(state: str, outcome: str) -> str:
     """The state of an operation in ``state`` once a replan ended in ``outcome``.
 
     A holding operation is ``contingent`` (ASTM F3548: it cannot keep to an intent); a
-    rerouted or diverted one flies its new plan (``activated``, or still ``accepted``
-    before its take-off); ``unchanged`` changes nothing.
+    rerouted, diverted or landed one flies its new plan (``activated``, or still
+    ``accepted`` before its take-off); a cancelled one has ended; ``unchanged`` changes
+    nothing.
 
     Examples
     --------
     >>> [state_after("nonconforming", o) for o in ("rerouted", "holding", "unchanged")]
     ['activated', 'contingent', 'nonconforming']
-    >>> state_after("accepted", "diverted")
-    'accepted'
+    >>> state_after("accepted", "diverted"), state_after("accepted", "cancelled")
+    ('accepted', 'ended')
     """
     if outcome == "holding":
         return "contingent"
+    if outcome == "cancelled":
+        return "ended"
     if outcome == "unchanged":
         return state
     return "activated" if state in _FLYING else state
@@ -123,6 +128,8 @@ class Flight:
     trajectory: Trajectory
     visits: tuple[Visit, ...] | None
     landing_sites: tuple[int, ...]
+    diverted_to: int | None = None
+    """The landing site of an operation diverted before."""
 
 
 @dataclass
@@ -172,7 +179,7 @@ class InFlight:
         visits: tuple[Visit, ...] | None = tuple(
             Visit(v["group"], v["vertex"], v["arrival"], v["departure"]) for v in row.visits
         )
-        first, last = int(row.vertices[0]), int(row.vertices[-1])
+        first, last = int(row.vertices[0]), int(row.vertices[-1])  # (a path's as proposed)
         if row.kind == "groups":
             body = GroupOperationIn.model_validate(row.request)
             when = body.earliest_departure
@@ -205,13 +212,20 @@ class InFlight:
                 raise ServiceStateError(msg)
             request = found[0]
             sites = (*d.start_warehouses, *d.final_warehouses)
-        else:  # a path: from its first vertex to its last
-            request = GroupRequest(((first,), (last,)), row.t0, operation_id=row.id)
-            visits = None  # (found from the trajectory)
-            sites = (first, last)
-        if visits is not None and len(visits) != request.n_groups:
-            visits = None
-        return Flight(row, request, trajectory, visits, tuple(dict.fromkeys(sites)))
+        else:  # a path: from its first vertex to its last, as proposed
+            verts = row.request.get("path", {}).get("vertices") or [first, last]
+            origin, goal = int(verts[0]), int(verts[-1])
+            request = GroupRequest(((origin,), (goal,)), row.t0, operation_id=row.id)
+            sites = (origin, goal)
+        if not visits:
+            visits = None  # (found from the trajectory: a path's, as approved)
+        diverted_to = None
+        if row.trajectory_version > 1:
+            with uss.sessions() as s:
+                newest = crud.list_versions(s, operation_id=row.id)[-1]
+            if newest.outcome == "diverted":
+                diverted_to = newest.landing
+        return Flight(row, request, trajectory, visits, tuple(dict.fromkeys(sites)), diverted_to)
 
     def _own_live(self, s: Session, actor: Actor, operation_id: str) -> OperationRow | None:
         """The operation if ``actor`` may read it; raises unless it may change it now."""
@@ -332,9 +346,17 @@ class InFlight:
 
     # -- replanning one operation ------------------------------------------------------
     def replan_one(
-        self, actor: Actor, operation_id: str, *, cause: str = "operator"
+        self,
+        actor: Actor,
+        operation_id: str,
+        *,
+        cause: str = "operator",
+        position: tuple[float, float, float] | None = None,
     ) -> tuple[OperationRow, Replanned] | None:
         """Replan an operation of ``actor`` from its plan at the present step.
+
+        ``position``: where the drone is now, in graph coordinates, when it is off its
+        plan (it rejoins the graph at the nearest unit vertex it can reach).
 
         Returns the stored row and the answer (``None``: no such operation of
         ``actor``'s). The outcome is recorded in the audit log; a changed trajectory is
@@ -365,7 +387,7 @@ class InFlight:
                 raise TransitionError(msg)
             scratch = air.copy()
             assert isinstance(scratch, CompiledAirspace)
-            answer = self._replan(scratch, flight, now)
+            answer = self._replan(scratch, flight, now, position)
             change = Change(flight, answer, cause)
             change.notes.append(self._outcome_note(change, now, actor.id))
             self._commit([change], now)
@@ -419,7 +441,7 @@ class InFlight:
         if changes:
             uss.forget_landing()
         counts = {"affected": len(changes)}
-        for kind in ("rerouted", "diverted", "holding", "landed", "cancelled", "unchanged"):
+        for kind in NOTE_OF_OUTCOME:
             counts[kind] = sum(c.answer.outcome == kind for c in changes)
         return counts, outcome
 
@@ -450,7 +472,13 @@ class InFlight:
                 raise BusyError(msg, retry_after=1)
             time.sleep(0.01)
 
-    def _replan(self, scratch: CompiledAirspace, flight: Flight, now: int) -> Replanned:
+    def _replan(
+        self,
+        scratch: CompiledAirspace,
+        flight: Flight,
+        now: int,
+        position: tuple[float, float, float] | None = None,
+    ) -> Replanned:
         """The library replan of ``flight`` at ``now`` on ``scratch`` (changed if it moves)."""
         settings = self._uss.settings
         return replan(
@@ -466,6 +494,8 @@ class InFlight:
             hold=settings.replan_hold_steps,
             version=flight.row.trajectory_version,
             default_horizon=settings.default_horizon_steps,
+            diverted_to=flight.diverted_to,
+            position=position,
         )
 
     @staticmethod
@@ -578,8 +608,14 @@ class InFlight:
         for c in changes:
             if not c.answer.changed:
                 continue
+            a, op = c.answer, c.flight.row.id
             try:
-                air.replace(c.flight.row.id, c.answer.trajectory, since=c.answer.since)
+                if a.outcome == "cancelled":  # (it does not take off: forgotten)
+                    air.release(op)
+                else:
+                    air.replace(
+                        op, a.trajectory, since=a.since, rejoin=a.rejoined, through=a.left_zones
+                    )
             except BaseException:
                 self.stuck = f"operation {c.flight.row.id}'s stored replan did not go in"
                 logger.exception(self.stuck)
@@ -632,4 +668,6 @@ def _replan_row(change: Change, now: int) -> crud.Replan:
         now,
         change.cause,
         answer.reason,
+        answer.landing,
+        answer.rejoined,
     )

@@ -22,10 +22,11 @@ import numpy as np
 from skylanes.airspace import CompiledAirspace
 from skylanes.errors import ServiceStateError, SkylanesError
 from skylanes.planners.fast import fast_plan
-from skylanes.plans import Plan
+from skylanes.plans import Plan, Visit
 from skylanes.requests import GroupRequest, MaxFlight
 from skylanes.service import crud
 from skylanes.trajectory import Trajectory
+from skylanes.versions import History, Version
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -102,16 +103,54 @@ def rebuild(
     """
     with sessions() as s:
         rows = crud.live_routes(s, now=now)
-    start = min([now, *(t0 for _, t0, _, _, _ in rows)])
+        rejoined = crud.rejoined_versions(s, now=now)
+    held = _trajectories(rows) + _before_rejoins(rejoined, now)
+    start = min([now, *(tr.t0 for _, tr in held)])
     air = CompiledAirspace(unit, hover=settings.hover, now=start)
     try:
-        air.allocate_all(_trajectories(rows))  # (all at once: the same as one by one)
+        air.allocate_all(held)  # (all at once: the same as one by one)
     except (SkylanesError, ValueError, TypeError):
         _name_the_inconsistent(unit, settings, start, rows)
         raise
     air.advance(max(now, start))
     logger.info("airspace rebuilt from storage: %d operations held", len(rows))
     return air
+
+
+def _before_rejoins(rejoined: dict[str, list[Any]], now: int) -> list[tuple[str, Trajectory]]:
+    """The steps operations that rejoined the graph hold of their versions before.
+
+    A drone off its plan that rejoins the graph at ``since`` keeps the steps of its
+    previous version before ``since`` (:class:`skylanes.versions.History`): each such
+    stretch, still to come at ``now``, is held as ``"<id>@<n>"``.
+    """
+    out = []
+    for op, versions in rejoined.items():
+        history = History(
+            op,
+            tuple(
+                Version(
+                    v.version - 1,
+                    v.outcome,
+                    Trajectory(v.t0, v.vertices, v.ground),
+                    tuple(
+                        Visit(x["group"], x["vertex"], x["arrival"], x["departure"])
+                        for x in v.visits
+                    ),
+                    v.t0 if v.since is None else v.since,
+                    v.landing,
+                    v.reason,
+                    bool(v.rejoined),
+                )
+                for v in versions
+            ),
+        )
+        out += [
+            (key, tr)
+            for key, tr in history.flown_trajectories().items()
+            if key != op and tr.t_end > now
+        ]
+    return out
 
 
 def _trajectories(rows: list[tuple[str, int, int, str, str]]) -> list[tuple[str, Trajectory]]:

@@ -41,6 +41,15 @@ _STORED, _ABSENT, _UNKNOWN = "stored", "absent", "unknown"
 """Outcomes of :meth:`ZoneBook._settle`."""
 
 
+def _operations_in(air: CompiledAirspace, zone_id: str) -> set[str]:
+    """The operations crossing a zone.
+
+    Not the steps a rejoined drone keeps of a version before (held as ``"<id>@<n>"``):
+    they come before the rejoin and cannot change.
+    """
+    return {op for op in air.operations_in_zone(zone_id) if "@" not in op}
+
+
 class _Uss(Protocol):
     """What the zone book needs of :class:`skylanes.service.core.Uss`."""
 
@@ -96,7 +105,7 @@ class ZoneBook:
             blocked = blocked_resources(self._uss.unit, zone)
             air.add_zone(blocked, start=zone.start, end=zone.end)
             self._zones[zone.id] = (zone, blocked)
-            self._crossing[zone.id] = set(air.operations_in_zone(zone.id))
+            self._crossing[zone.id] = _operations_in(air, zone.id)
         if rows:
             logger.info("%d zones back in the airspace", len(rows))
 
@@ -176,7 +185,7 @@ class ZoneBook:
                 for z, b in placed:
                     air.add_zone(b, start=z.start, end=z.end)
                     added.append(z.id)
-                crossing = sorted({op for z in zones for op in air.operations_in_zone(z.id)})
+                crossing = sorted({op for z in zones for op in _operations_in(air, z.id)})
                 counts, stored = uss.inflight.reroute(
                     crossing,
                     [z.id for z in zones],
@@ -191,7 +200,7 @@ class ZoneBook:
                 raise
             for z, b in placed:
                 self._zones[z.id] = (z, b)
-                self._crossing[z.id] = set(air.operations_in_zone(z.id))
+                self._crossing[z.id] = _operations_in(air, z.id)
         if stored == _UNKNOWN:
             ids = ", ".join(repr(z.id) for z in zones)
             msg = (

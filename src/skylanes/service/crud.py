@@ -58,6 +58,7 @@ __all__ = [
     "live_owners",
     "live_routes",
     "operation_values",
+    "rejoined_versions",
     "rotate_operator_key",
     "set_meta",
     "set_operator_disabled",
@@ -446,6 +447,27 @@ def live_routes(session: Session, *, now: int) -> list[tuple[str, int, int, str,
     return [tuple(row) for row in session.connection().execute(q)]
 
 
+def rejoined_versions(session: Session, *, now: int) -> dict[str, list[VersionRow]]:
+    """Every version of each live operation that rejoined the graph off its plan once.
+
+    Such an operation holds, beside its trajectory, the steps before each rejoin of the
+    versions before it (see :attr:`VersionRow.rejoined`). Oldest first, by operation.
+    """
+    live = select(OperationRow.id).where(
+        OperationRow.state.in_(ACTIVE_STATES), OperationRow.t_end > now
+    )
+    rejoined = select(VersionRow.operation_id).where(VersionRow.rejoined.is_(True))
+    q = (
+        select(VersionRow)
+        .where(VersionRow.operation_id.in_(live), VersionRow.operation_id.in_(rejoined))
+        .order_by(VersionRow.operation_id, VersionRow.version)
+    )
+    out: dict[str, list[VersionRow]] = {}
+    for v in session.scalars(q):
+        out.setdefault(v.operation_id, []).append(v)
+    return out
+
+
 def live_owners(session: Session, *, now: int) -> list[tuple[int, str, int]]:
     """``(operator_id, id, t_end)`` of :func:`live_operations` (for the quotas)."""
     ops = _OPERATIONS.c
@@ -486,6 +508,8 @@ class Replan:
     step: int
     cause: str
     reason: str | None
+    landing: int | None = None
+    rejoined: bool = False
 
 
 def _version_values(
@@ -496,6 +520,8 @@ def _version_values(
         "step": None,
         "cause": None,
         "reason": None,
+        "landing": None,
+        "rejoined": False,
         "operation_id": operation_id,
         "version": version,
         "t0": route.t0,
@@ -544,6 +570,7 @@ def store_replans(
             )
         )
     now = dt.datetime.now(dt.UTC)
+    states = {op: row.state for op, row in rows.items()}  # (as the notes find them)
     versions: list[dict[str, Any]] = []
     for change in replans:
         row = rows.get(change.operation_id)
@@ -572,19 +599,25 @@ def store_replans(
                 step=change.step,
                 cause=change.cause,
                 reason=None if change.reason is None else change.reason[:1024],
+                landing=change.landing,
+                rejoined=change.rejoined,
             )
         )
         row.t0, row.t_end = change.route.t0, change.route.t0 + len(change.route.vertices) - 1
         row.vertices, row.ground = change.route.vertices, change.route.ground
         row.visits, row.trajectory_version = change.route.visits, new
         row.updated_at = now
+        if change.outcome == "cancelled":  # it does not take off: it held nothing
+            row.state, row.end_reason = "ended", "cancelled"
+            row.ended_step, row.held_until = change.step, row.t0
     if versions:
         session.connection().execute(insert(_VERSIONS), versions)
     for note in notes:
         row = rows[note.operation_id]
-        before = row.state
+        before = states[row.id]
         if note.to_state is not None:
-            row.state, row.updated_at = note.to_state, now
+            states[row.id] = row.state = note.to_state
+            row.updated_at = now
         session.add(
             EventRow(
                 operation_id=row.id,

@@ -193,7 +193,8 @@ class VersionRow(Base):
     operation_id: Mapped[str] = mapped_column(String(36))
     version: Mapped[int] = mapped_column(Integer)
     outcome: Mapped[str] = mapped_column(String(16))
-    """``approved`` (version 1), ``rerouted``, ``diverted`` or ``holding``."""
+    """``approved`` (version 1), ``rerouted``, ``diverted``, ``holding``, ``landed`` or
+    ``cancelled``."""
     since: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
     """The first step planned again (``None`` for version 1)."""
     step: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
@@ -207,6 +208,12 @@ class VersionRow(Base):
     """What asked for it: ``operator``, ``zone``, ``telemetry``, ``comm_loss``, ``hold``."""
     reason: Mapped[str | None] = mapped_column(String(1024), nullable=True)
     """Why the groups (then the landing sites) could not be reached, if they could not."""
+    landing: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    """The landing site of a diverted or landed version."""
+    rejoined: Mapped[bool] = mapped_column(Boolean, default=False)
+    """Whether the drone was off its plan and rejoins the graph at ``since``: the
+    trajectory starts there, and the previous version's steps before ``since`` stay
+    held (the airspace is rebuilt with both)."""
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
 
     __table_args__ = (
