@@ -36,6 +36,7 @@ NOW=$(field '["now"]["step"]')
 call -X POST "$USS/v1/operations" -H "$ACME" -H "$JSON" -d '{
     "waypoint_groups": [[0, 4], [15]], "earliest_departure": '$((NOW + 10))',
     "constraints": [{"type": "max_flight", "start": 0, "end": 1, "steps": 200}]}'
+PLANNED=$(field '["id"]')
 
 # propose a path (VALIDATE_PATH): a unit vertex per step from the departure
 DEPARTURE=$((NOW + 60))
@@ -73,6 +74,16 @@ call "$USS/v1/airspace/occupancy?from=$DEPARTURE&to=$((DEPARTURE + 59))" -H "$AC
 call "$USS/v1/airspace/occupancy?from=$DEPARTURE&to=$((DEPARTURE + 2))&view=resources" \
     -H "$WATCH"
 curl -s "$USS/metrics" -H "$WATCH" | grep -E '^skylanes_(approvals|rejections)_total'
+
+# in flight: replan the planned flight from its plan (nothing blocks it: unchanged),
+# its numbered versions, its drone's reported positions
+call -X POST "$USS/v1/operations/$PLANNED/replan" -H "$ACME"
+call "$USS/v1/operations/$PLANNED/versions" -H "$ACME"
+call -X POST "$USS/v1/operations/$PLANNED/telemetry" -H "$ACME" -H "$JSON" -d '{
+    "positions": [{"time": '$NOW', "lon": 24.9384, "lat": 60.1699, "altitude_m": 0}]}'
+call "$USS/v1/operations/$PLANNED/telemetry" -H "$ACME"
+# the operator's event stream (Server-Sent Events): here what is stored, then its end
+call -N "$USS/v1/events?wait=0" -H "$ACME"
 
 # refusals that say why: no key, another auth scheme, a body curl -d sends as a form
 call -X POST "$USS/v1/operations" -d '{"waypoint_groups": [[0], [15]]}'

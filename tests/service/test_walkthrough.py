@@ -78,10 +78,23 @@ def test_the_walkthrough_runs_literally_against_a_real_server(tmp_path: Path):
     statuses = [status for status, _ in answers]
     assert statuses == shown  # what the page shows is what the script gets
     expected = [200, 201, 201, 409, 200, 404, 200, 200, 200, 200, 201, 201, 200, 200]
-    assert statuses == [*expected, 401, 401, 415]
-    bodies = [json.loads(b) for _, b in answers[:-3]]
+    in_flight = [200, 200, 202, 200, 200]
+    assert statuses == [*expected, *in_flight, 401, 401, 415]
+    bodies = [json.loads(b.splitlines()[-1]) for _, b in answers[:-4]]  # (after metrics)
     health, groups, path, rejected, read, hidden, listed = bodies[:7]
     activated, ended, events, freed, delivery, streets, occupancy = bodies[7:14]
+    replanned, versions, reported, positions = bodies[14:18]
+    assert (replanned["outcome"], replanned["version"]) == ("unchanged", 1)
+    assert replanned["operation"]["id"] == groups["id"]
+    assert [v["outcome"] for v in versions["versions"]] == ["approved"]
+    assert versions["versions"][0]["trajectory"] == groups["trajectory"]
+    assert reported == {"stored": 1, "state": "accepted", "trajectory_version": 1}
+    assert positions["count"] == 1 and positions["positions"][0]["lat"] == 60.1699
+    stream = answers[-4][1]
+    kinds = re.findall(r"^event: (\w+)$", stream, re.M)
+    ids = [int(i) for i in re.findall(r"^id: (\d+)$", stream, re.M)]
+    assert kinds[0] == "accepted" and kinds[-1] == "unchanged" and "ended" in kinds
+    assert ids == sorted(ids)
     assert groups["kind"] == "groups"
     assert [v["vertex"] for v in groups["visits"]][-1] == 15
     assert groups["trajectory"]["departure"]["step"] >= health["now"]["step"] + 10

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import json
 import time
 import uuid
 from typing import TYPE_CHECKING, Annotated, Any
@@ -17,6 +16,7 @@ from skylanes.errors import InvalidRequestError
 from skylanes.service.deps import CallerDep, UssDep, public_event, public_operation, utc
 from skylanes.service.schemas import (
     MAX_STEP,
+    EventPublic,
     ReplanPublic,
     TelemetryAnswer,
     TelemetryIn,
@@ -204,7 +204,7 @@ def _last_event_id(header: str | None, after: int | None) -> int:
 def _frame(uss: Uss, event: Any, names: dict[int, str]) -> str:  # noqa: ANN401
     """One server-sent event: ``id``, ``event`` (its kind) and ``data`` (JSON)."""
     kind = event.reason if event.reason in EVENT_KINDS else event.to_state
-    data = json.dumps(public_event(uss, event, names), default=str, separators=(",", ":"))
+    data = EventPublic.model_validate(public_event(uss, event, names)).model_dump_json()
     return f"id: {event.id}\nevent: {kind}\ndata: {data}\n\n"
 
 
