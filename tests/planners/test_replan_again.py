@@ -203,3 +203,38 @@ def test_a_replan_of_another_version_is_refused_by_the_history() -> None:
     assert answer.changed
     with pytest.raises(InvalidRequestError):
         history.record(answer)
+
+
+@pytest.mark.parametrize("moment", ["first", "hover", "last"])
+def test_a_deviation_at_the_first_step_in_a_hover_and_at_the_last_step(moment: str) -> None:
+    from skylanes.requests import Dwell
+
+    air = CompiledAirspace(GRID)
+    mid = vertex_at(20, 20)
+    request = GroupRequest(((WEST,), (mid,), (EAST,)), 0, (Dwell(1, 3),), operation_id="a")
+    plan = approve(air, request)  # hovers at (20, 20) during steps 2 .. 4
+    south = GroupRequest(((vertex_at(0, 10),), (vertex_at(40, 10),)), 0, operation_id="b")
+    other = approve(air, south)
+    tr = plan.trajectory
+    now = {"first": tr.t0, "hover": 3, "last": tr.t_end - 1}[moment]
+    here = planned_position = GRID.xyz[int(tr.vertices[now - tr.t0])]
+    q = [planned_position[0], planned_position[1] + 4.0, planned_position[2]]  # 4 m north
+    assert float(np.linalg.norm(np.subtract(q, here))) > 2.5  # beyond conformance_m
+    history = History.approved("a", tr, plan.visits)
+    answer = replan(air, request, tr, now, lead=1, position=q, **history.replan_args())
+    history = history.record(answer)
+    # its nearest vertex is its own at now: back on its plan at since when that is still
+    # its vertex then (a hover, or the last step), else it rejoins where it is
+    assert answer.outcome in ("unchanged", "rerouted")
+    if answer.rejoined:
+        assert int(answer.trajectory.vertices[0]) == int(tr.vertices[now - tr.t0])
+    final = history.current.trajectory
+    assert int(final.vertices[-1]) == EAST
+    flown = {**history.flown_trajectories(), "b": other.trajectory}
+    table = schedule_table(GRID, flown)
+    assert check_separation(table).violations == 0
+    assert check_kinematics(table, unit=GRID, d=GRID.d).ok
+    if answer.outcome == "rerouted":  # the middle group is still visited, for its dwell
+        assert [v.group for v in answer.visits] == [0, 1, 2]
+        dwell = answer.visits[1]
+        assert dwell.departure - dwell.arrival == 3

@@ -40,7 +40,7 @@ if TYPE_CHECKING:
     from skylanes.planners.fast import Clocks
     from skylanes.requests import Semantics
 
-__all__ = ["MAX_LEAD", "REACH_TOLERANCE_M", "Outcome", "Replanned", "replan"]
+__all__ = ["MAX_LEAD", "REACH_TOLERANCE_M", "Outcome", "Replanned", "hold_at", "replan"]
 
 Outcome = Literal["unchanged", "rerouted", "diverted", "holding", "landed", "cancelled"]
 """What :func:`replan` did."""
@@ -229,6 +229,8 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
         rejoin_at = _rejoin_vertex(airspace, trajectory, now, since, position)
         if rejoin_at == int(trajectory.vertices[since - trajectory.t0]):
             rejoin_at = None  # back on its own vertex at since: on its plan again
+        else:  # (off its plan at its landing: it still has to reach the last group)
+            j = min(j, request.n_groups - 2)
     if rejoin_at is None:
         complete = len(seen) == request.n_groups
         holding = not complete and target is None
@@ -265,6 +267,68 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
             return job.done("landed", job.prefix, landing=p, reason=escaped)
         job.leave(escaped, tuple(inside))
     return _fall_back(job, sites, target, hold)
+
+
+def hold_at(  # noqa: PLR0913 - replan's keywords
+    airspace: CompiledAirspace,
+    request: GroupRequest,
+    trajectory: Trajectory,
+    at: int,
+    *,
+    visits: Sequence[Visit] | None = None,
+    hold: int = 30,
+    version: int = 0,
+) -> Replanned:
+    """Make an operation hover at the vertex its plan holds at step ``at``: a lost link.
+
+    A drone that has lost its link flies its plan until a threshold, then hovers where
+    it is by itself (it cannot be told anything): its steps up to ``at`` are kept, the
+    rest released, and its hover point there reserved from ``at`` for as long as it is
+    free, up to ``hold`` steps, in one act. When it is not free at ``at`` the drone
+    lands there (``"landed"``); an operation that has not taken off by ``at`` does not
+    (``"cancelled"``), and one that has landed by then is left as it is
+    (``"unchanged"``). Once the link is back, :func:`replan` replans the holding
+    operation with the visits returned here.
+
+    Parameters
+    ----------
+    airspace, request, trajectory, visits, hold, version
+        As for :func:`replan`.
+    at
+        The step from which it hovers (at least the airspace's ``now``).
+
+    Returns
+    -------
+    Replanned
+
+    Raises
+    ------
+    InvalidRequestError
+        As for :func:`replan`.
+    """
+    seen, _ = _checked(airspace, request, trajectory, at, 1, hold, visits, None)
+    op = request.operation_id
+    at = max(at, trajectory.t0)
+    if at >= trajectory.t_end:
+        return Replanned("unchanged", trajectory, version, seen, at)
+    j = max(v.group for v in seen if v.departure <= at) if seen[0].departure <= at else 0
+    kept = seen[: j + 1]
+    i = at - trajectory.t0
+    if not bool((~trajectory.ground_flags[:i]).any()):  # still on the ground
+        airspace.release(op)
+        return Replanned("cancelled", _prefix(trajectory, at), version + 1, kept, at)
+    scratch = airspace.copy()
+    assert isinstance(scratch, CompiledAirspace)
+    scratch.release(op, since=at)
+    prefix = _prefix(trajectory, at)
+    p = int(trajectory.vertices[i])
+    # on the ground (a dwell) it stays there
+    new = prefix if trajectory.ground_flags[i - 1] else _hold(scratch, prefix, p, hold)
+    airspace.replace(op, new, since=at)
+    reason = "the link is lost"
+    if new.t_end == prefix.t_end:
+        return Replanned("landed", new, version + 1, kept, at, p, reason)
+    return Replanned("holding", new, version + 1, kept, at, None, reason)
 
 
 def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int) -> Replanned:
