@@ -431,13 +431,13 @@ def _all_rerouted(c: TestClient, uss: Uss, ops: list[str], answer: Any) -> None:
 def test_an_exception_half_way_through_a_zone_batch_changes_nothing(
     uss: Uss, monkeypatch: pytest.MonkeyPatch
 ):
-    import skylanes.service._inflight as inflight
+    import skylanes.planners.reroute as batch
     from skylanes.errors import AirspaceFullError
 
     with uss.client() as c:
         ops = _crossing_traffic(c, uss)
         before = dict(_held(c))
-        real = inflight.replan
+        real = batch.replan
         calls: list[int] = []
 
         def second_fails(*args: Any, **kwargs: Any) -> Any:
@@ -447,7 +447,7 @@ def test_an_exception_half_way_through_a_zone_batch_changes_nothing(
                 raise AirspaceFullError(msg)
             return real(*args, **kwargs)
 
-        monkeypatch.setattr(inflight, "replan", second_fails)
+        monkeypatch.setattr(batch, "replan", second_fails)
         r = c.post("/v1/zones", json=FIRE, headers=uss.as_("fire"))
         assert r.status_code == 503, r.text
         assert len(calls) == 2  # (the first operation was replanned, on the copy)

@@ -45,6 +45,7 @@ from skylanes.errors import (
     StorageError,
     TransitionError,
 )
+from skylanes.planners import reroute as reroute_lib
 from skylanes.planners.replan import Replanned, replan
 from skylanes.plans import Visit
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
@@ -53,6 +54,7 @@ from skylanes.service._quota import RateLimit
 from skylanes.service.db import OperationRow
 from skylanes.service.schemas import DeadlineIn, DeliveryIn, DwellIn, GroupOperationIn, MaxFlightIn
 from skylanes.trajectory import Trajectory
+from skylanes.versions import History, Version
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable
@@ -126,10 +128,13 @@ class Flight:
     row: OperationRow
     request: GroupRequest
     trajectory: Trajectory
-    visits: tuple[Visit, ...] | None
     landing_sites: tuple[int, ...]
-    diverted_to: int | None = None
-    """The landing site of an operation diverted before."""
+    history: History
+    """Its versions (numbered from 0 in the library, from 1 in the service)."""
+
+    def batch(self) -> reroute_lib.Flight:
+        """What the library's batch needs of it."""
+        return reroute_lib.Flight(self.request, self.history, self.landing_sites)
 
 
 @dataclass
@@ -217,15 +222,17 @@ class InFlight:
             origin, goal = int(verts[0]), int(verts[-1])
             request = GroupRequest(((origin,), (goal,)), row.t0, operation_id=row.id)
             sites = (origin, goal)
-        if not visits:
-            visits = None  # (found from the trajectory: a path's, as approved)
-        diverted_to = None
+        if not visits:  # (a path's, as approved: its take-off and its landing)
+            visits = (
+                Visit(0, first, row.t0, row.t0),
+                Visit(request.n_groups - 1, last, row.t_end, row.t_end),
+            )
         if row.trajectory_version > 1:
             with uss.sessions() as s:
-                newest = crud.list_versions(s, operation_id=row.id)[-1]
-            if newest.outcome == "diverted":
-                diverted_to = newest.landing
-        return Flight(row, request, trajectory, visits, tuple(dict.fromkeys(sites)), diverted_to)
+                history = history_of(row.id, list(crud.list_versions(s, operation_id=row.id)))
+        else:
+            history = History.approved(row.id, trajectory, visits)
+        return Flight(row, request, trajectory, tuple(dict.fromkeys(sites)), history)
 
     def _own_live(self, s: Session, actor: Actor, operation_id: str) -> OperationRow | None:
         """The operation if ``actor`` may read it; raises unless it may change it now."""
@@ -425,24 +432,33 @@ class InFlight:
         uss = self._uss
         self.check_not_stuck()
         rows = self._stored_rows(affected)
-        flights = [self.flight(rows[op]) for op in affected]
+        flights = {op: self.flight(rows[op]) for op in affected}
         scratch = uss.airspace.copy()
         assert isinstance(scratch, CompiledAirspace)
+        settings = uss.settings
+        done = reroute_lib.reroute(
+            scratch,
+            {op: f.batch() for op, f in flights.items()},
+            zones,
+            now,
+            lead=settings.replan_lead_steps,
+            semantics=settings.semantics,
+            clocks=settings.clocks,
+            hold=settings.replan_hold_steps,
+        )
         changes: list[Change] = []
-        for f in flights:  # each replanned on what the previous ones left
-            answer = self._replan(scratch, f, now)
-            change = Change(f, answer, "zone")
-            change.notes.append(
-                crud.Note(f.row.id, "affected_by_zone", now, None, {"zones": zones})
-            )
+        for op in done.order:  # (earliest incursion first: the order they were planned in)
+            change = Change(flights[op], done.answers[op], "zone")
+            change.notes.append(crud.Note(op, "affected_by_zone", now, None, {"zones": zones}))
             change.notes.append(self._outcome_note(change, now, None))
             changes.append(change)
         outcome = self._commit(changes, now, extra=extra, extra_settle=extra_settle)
         if changes:
             uss.forget_landing()
-        counts = {"affected": len(changes)}
-        for kind in NOTE_OF_OUTCOME:
-            counts[kind] = sum(c.answer.outcome == kind for c in changes)
+        counts = {"affected": len(changes), **dict.fromkeys(NOTE_OF_OUTCOME, 0)}
+        for c in changes:
+            counts[c.answer.outcome] += 1
+        counts["unchanged"] += len(affected) - len(changes)  # (crossing within the lead)
         return counts, outcome
 
     def _stored_rows(self, operations: list[str]) -> dict[str, OperationRow]:
@@ -487,15 +503,13 @@ class InFlight:
             flight.trajectory,
             now,
             lead=settings.replan_lead_steps,
-            visits=flight.visits,
             landing_sites=flight.landing_sites,
             semantics=settings.semantics,
             clocks=settings.clocks,
             hold=settings.replan_hold_steps,
-            version=flight.row.trajectory_version,
             default_horizon=settings.default_horizon_steps,
-            diverted_to=flight.diverted_to,
             position=position,
+            **flight.history.replan_args(),
         )
 
     @staticmethod
@@ -504,7 +518,7 @@ class InFlight:
         detail: dict[str, Any] = {
             "outcome": answer.outcome,
             "cause": change.cause,
-            "version": answer.version,
+            "version": row.trajectory_version + int(answer.changed),
             "since": answer.since,
         }
         if answer.landing is not None:
@@ -670,4 +684,29 @@ def _replan_row(change: Change, now: int) -> crud.Replan:
         answer.reason,
         answer.landing,
         answer.rejoined,
+    )
+
+
+def history_of(operation_id: str, versions: list[Any]) -> History:
+    """The library's history of an operation from its stored versions (rows, oldest first).
+
+    Stored versions count from 1, the library's from 0.
+    """
+    return History(
+        operation_id,
+        tuple(
+            Version(
+                v.version - 1,
+                v.outcome,
+                Trajectory(v.t0, v.vertices, v.ground),
+                tuple(
+                    Visit(x["group"], x["vertex"], x["arrival"], x["departure"]) for x in v.visits
+                ),
+                v.t0 if v.since is None else v.since,
+                v.landing,
+                v.reason,
+                bool(v.rejoined),
+            )
+            for v in versions
+        ),
     )

@@ -22,11 +22,11 @@ import numpy as np
 from skylanes.airspace import CompiledAirspace
 from skylanes.errors import ServiceStateError, SkylanesError
 from skylanes.planners.fast import fast_plan
-from skylanes.plans import Plan, Visit
+from skylanes.plans import Plan
 from skylanes.requests import GroupRequest, MaxFlight
 from skylanes.service import crud
+from skylanes.service._inflight import history_of
 from skylanes.trajectory import Trajectory
-from skylanes.versions import History, Version
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -126,25 +126,7 @@ def _before_rejoins(rejoined: dict[str, list[Any]], now: int) -> list[tuple[str,
     """
     out = []
     for op, versions in rejoined.items():
-        history = History(
-            op,
-            tuple(
-                Version(
-                    v.version - 1,
-                    v.outcome,
-                    Trajectory(v.t0, v.vertices, v.ground),
-                    tuple(
-                        Visit(x["group"], x["vertex"], x["arrival"], x["departure"])
-                        for x in v.visits
-                    ),
-                    v.t0 if v.since is None else v.since,
-                    v.landing,
-                    v.reason,
-                    bool(v.rejoined),
-                )
-                for v in versions
-            ),
-        )
+        history = history_of(op, versions)
         out += [
             (key, tr)
             for key, tr in history.flown_trajectories().items()
