@@ -181,22 +181,23 @@ def test_telemetry_is_stored_read_back_and_rate_limited(uss: Uss):
             headers=uss.as_("bob"),
         )
         op = r.json()["id"]
+        lon, lat = _lonlat(*UNIT.xyz[ROUTE[0], :2])  # where it waits to take off
         at = (EPOCH + dt.timedelta(seconds=10)).isoformat()
-        one = {"positions": [{"time": at, "lon": 24.9, "lat": 60.1, "altitude_m": 30.0}]}
+        one = {"positions": [{"time": at, "lon": lon, "lat": lat, "altitude_m": 0.0}]}
         r = c.post(f"/v1/operations/{op}/telemetry", json=one, headers=uss.as_("bob"))
         assert r.status_code == 202, r.text
         assert r.json() == {"stored": 1, "state": "accepted", "trajectory_version": 1}
         two = {
             "positions": [
-                {"time": 9, "lon": 24.9, "lat": 60.1, "altitude_m": 30.0},
-                {"time": 10, "lon": 24.91, "lat": 60.1, "altitude_m": 31.0},
+                {"time": 9, "lon": lon, "lat": lat, "altitude_m": 0.0},
+                {"time": 10, "lon": lon, "lat": lat, "altitude_m": 1.0},
             ]
         }
         r = c.post(f"/v1/operations/{op}/telemetry", json=two, headers=uss.as_("bob"))
         assert r.status_code == 202, r.text
         got = c.get(f"/v1/operations/{op}/telemetry", headers=uss.as_("bob")).json()
         assert got["count"] == 3
-        assert [p["altitude_m"] for p in got["positions"]] == [30.0, 30.0, 31.0]
+        assert [p["altitude_m"] for p in got["positions"]] == [0.0, 0.0, 1.0]
         assert got["positions"][1]["time"].startswith("2026-12-01T12:00:09")
         # others: not there; out of order, or in the future: 422
         r = c.post(f"/v1/operations/{op}/telemetry", json=one, headers=uss.as_("alice"))
@@ -205,7 +206,7 @@ def test_telemetry_is_stored_read_back_and_rate_limited(uss: Uss):
         backwards = {"positions": list(reversed(two["positions"]))}
         r = c.post(f"/v1/operations/{op}/telemetry", json=backwards, headers=uss.as_("bob"))
         assert r.status_code == 422, r.text
-        future = {"positions": [{"time": 500, "lon": 24.9, "lat": 60.1, "altitude_m": 30.0}]}
+        future = {"positions": [{"time": 500, "lon": lon, "lat": lat, "altitude_m": 0.0}]}
         r = c.post(f"/v1/operations/{op}/telemetry", json=future, headers=uss.as_("bob"))
         assert r.status_code == 422, r.text
         # past the burst, 429 with Retry-After, and nothing stored
@@ -517,3 +518,118 @@ def test_a_zone_batch_whose_commit_fails_changes_nothing(
         assert core.inflight.stuck is None
         _unchanged(c, uss, ops, before)
         _all_rerouted(c, uss, ops, c.post("/v1/zones", json=FIRE, headers=uss.as_("fire")))
+
+
+def _lonlat(x: float, y: float) -> tuple[float, float]:
+    from pyproj import Transformer
+
+    lon, lat = Transformer.from_crs(LOCAL, "EPSG:4326", always_xy=True).transform(x, y)
+    return float(lon), float(lat)
+
+
+def _report(c: TestClient, uss: Uss, op: str, x: float, y: float) -> Any:
+    lon, lat = _lonlat(x, y)
+    at = uss.clock().isoformat()
+    body = {"positions": [{"time": at, "lon": lon, "lat": lat, "altitude_m": 0.0}]}
+    return c.post(f"/v1/operations/{op}/telemetry", json=body, headers=uss.as_("bob"))
+
+
+def _flying(c: TestClient, uss: Uss) -> str:
+    """Bob's path along y = 40, taken off at step 11; the clock at step 14."""
+    r = c.post(
+        "/v1/operations",
+        json={"path": {"departure": 11, "vertices": ROUTE}},
+        headers=uss.as_("bob"),
+    )
+    assert r.status_code == 201, r.text
+    op = str(r.json()["id"])
+    r = c.patch(f"/v1/operations/{op}", json={"state": "activated"}, headers=uss.as_("bob"))
+    assert r.status_code == 200, r.text
+    uss.clock.step = 14
+    return op
+
+
+def _uses(c: TestClient) -> list[tuple[int, int]]:
+    """Every (step, resource) the airspace holds from the present on."""
+    air = c.app.state.uss.airspace  # type: ignore[attr-defined]
+    return sorted(
+        (int(t), int(r))
+        for _, times, res in air.held_arrays()
+        for t, r in zip(times.tolist(), res.tolist(), strict=True)
+        if t > air.now
+    )
+
+
+def _planned_xy(row_or_traj: Trajectory, step: float) -> tuple[float, float]:
+    from skylanes.conformance import planned_positions
+
+    x, y, _ = planned_positions(UNIT, row_or_traj, [step])[0]
+    return float(x), float(y)
+
+
+def test_a_drone_off_its_plan_is_nonconforming_and_replanned_from_where_it_is(db_url: str):
+    uss = Uss(db_url, monitor_seconds=0)
+    with uss.client() as c:
+        op = _flying(c, uss)
+        plan = Trajectory(11, ROUTE)
+        x, y = _planned_xy(plan, 14.5)
+        # within conformance_m (d / 4 = 2.5 m): nothing happens
+        r = _report(c, uss, op, x + 1.0, y)
+        assert r.status_code == 202, r.text
+        assert r.json() == {"stored": 1, "state": "activated", "trajectory_version": 1}
+        # 8 m off: nonconforming, then replanned from there (it rejoins the graph)
+        uss.clock.step = 14.2
+        x, y = _planned_xy(plan, 14.7)
+        r = _report(c, uss, op, x, y + 8.0)
+        assert r.status_code == 202, r.text
+        assert r.json()["trajectory_version"] == 2
+        assert r.json()["state"] == "activated"
+        events = c.get(f"/v1/operations/{op}/events", headers=uss.as_("bob")).json()["events"]
+        assert [e["reason"] for e in events][-2:] == ["nonconforming", "replanned"]
+        assert events[-2]["to_state"] == "nonconforming"
+        assert events[-2]["detail"]["reason"] == "deviation"
+        assert events[-2]["detail"]["deviation_m"] > 2.5
+        assert events[-1]["detail"]["cause"] == "telemetry"
+        versions = c.get(f"/v1/operations/{op}/versions", headers=uss.as_("bob")).json()
+        assert [v["cause"] for v in versions["versions"]] == [None, "telemetry"]
+        held = dict(_held(c))
+        assert separation_violations(UNIT, held) == 0
+        before = _uses(c)
+        assert {t for t, _ in before if t < 17} == {15, 16}  # (the steps kept before since)
+    # the restart rebuilds what it held: the new version, and the steps kept before it
+    with uss.client() as c:
+        assert _uses(c) == before
+        assert sorted(_held(c)) == sorted([op, f"{op}@0"])
+
+
+def test_a_silent_drone_holds_after_comm_loss_s_and_is_replanned_once_heard(db_url: str):
+    uss = Uss(db_url, monitor_seconds=0)
+    with uss.client() as c:
+        op = _flying(c, uss)
+        core = c.app.state.uss  # type: ignore[attr-defined]
+        uss.clock.step = 15  # unheard for 4.5 s since the take-off: within comm_loss_s
+        assert core.inflight.tick() == {"silent": 0, "retried": 0}
+        uss.clock.step = 16.6  # past 5 s
+        assert core.inflight.tick()["silent"] == 1
+        row = _rows(uss.url)[op]
+        assert (row.state, row.trajectory_version) == ("contingent", 2)
+        tr = Trajectory(*_route_of(row))
+        plan = Trajectory(11, ROUTE)
+        k = 18 - 11  # it hovers where its plan is at the next step
+        assert tr.vertices[k:].tolist() == [plan.vertices[k]] * (tr.t_end - 18 + 1)
+        events = c.get(f"/v1/operations/{op}/events", headers=uss.as_("bob")).json()["events"]
+        assert [(e["reason"], e["to_state"]) for e in events][-2:] == [
+            ("nonconforming", "nonconforming"),
+            ("contingent", "contingent"),
+        ]
+        assert events[-2]["detail"]["reason"] == "comm_loss"
+        assert separation_violations(UNIT, _held(c)) == 0
+        # heard again, where it hovers: replanned from there to its destination
+        uss.clock.step = 19
+        x, y = UNIT.xyz[plan.vertices[k], :2]
+        r = _report(c, uss, op, float(x), float(y))
+        assert r.status_code == 202, r.text
+        assert (r.json()["state"], r.json()["trajectory_version"]) == ("activated", 3)
+        row = _rows(uss.url)[op]
+        assert row.vertices[-1] == ROUTE[-1]
+        assert separation_violations(UNIT, _held(c)) == 0

@@ -35,6 +35,7 @@ import numpy as np
 from sqlalchemy import select
 
 from skylanes.airspace import CompiledAirspace
+from skylanes.conformance import ConformanceSettings, ConformanceState, FlightState, graph_position
 from skylanes.delivery import DeliveryRequest, delivery_cases
 from skylanes.errors import (
     BusyError,
@@ -46,7 +47,7 @@ from skylanes.errors import (
     TransitionError,
 )
 from skylanes.planners import reroute as reroute_lib
-from skylanes.planners.replan import Replanned, replan
+from skylanes.planners.replan import Replanned, hold_at, replan
 from skylanes.plans import Visit
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.service import crud
@@ -164,6 +165,11 @@ class InFlight:
         """Notified after every commit of events (the event streams wait on it)."""
         self.generation = 0
         """Bumped after every commit of events."""
+        self._states: dict[str, FlightState] = {}  # monitored drones (in memory)
+        self._states_lock = threading.RLock()
+        self._retried_at = -1  # the step holding operations were last tried again at
+        self._monitor: threading.Thread | None = None
+        self._stop = threading.Event()
         self.telemetry_rate = RateLimit(
             "telemetry posts",
             "operation",
@@ -284,7 +290,245 @@ class InFlight:
             crud.add_telemetry(
                 s, operation_id=operation_id, operator_id=actor.id, positions=positions
             )
-        return row
+        if uss.unit.crs is None:  # (no map coordinates: positions are only stored)
+            return row
+        return self._conform(actor, row, positions)
+
+    # -- conformance -------------------------------------------------------------------
+    def conformance(self) -> ConformanceSettings:
+        """The thresholds of conformance monitoring (from the settings)."""
+        settings = self._uss.settings
+        return ConformanceSettings(
+            conformance_m=settings.conformance_m,
+            comm_loss_s=settings.comm_loss_s,
+            step_s=settings.step_seconds,
+        )
+
+    def _seconds(self, when: dt.datetime) -> float:
+        """Seconds from the epoch to ``when``."""
+        return self._uss.steps.micros(when) / 1e6
+
+    def _state_of(self, row: OperationRow) -> FlightState:
+        """The monitored state of ``row``'s drone (its last report read from storage)."""
+        known = self._states.get(row.id)
+        if known is not None:
+            return known
+        with self._uss.sessions() as s:
+            last = crud.last_telemetry(s, operation_id=row.id)
+        state: ConformanceState = "conforming"
+        if row.state in ("nonconforming", "contingent"):
+            state = row.state  # type: ignore[assignment]
+        heard = None if last is None else self._seconds(last.time)
+        return FlightState(state=state, last_report_s=heard)
+
+    def _conform(
+        self, actor: Actor, row: OperationRow, positions: list[dict[str, Any]]
+    ) -> OperationRow:
+        """Compare reports with the plan; a drone off it is nonconforming and replanned.
+
+        A drone found farther than ``conformance_m`` from its plan becomes
+        ``nonconforming`` (recorded and announced), then is replanned from where it last
+        was (it rejoins the graph at the nearest unit vertex it can reach). A contingent
+        drone that is heard again (its link back) is replanned from where it is too.
+        """
+        uss = self._uss
+        xyz = graph_position(
+            uss.unit,
+            [p["lon"] for p in positions],
+            [p["lat"] for p in positions],
+            [p["altitude_m"] for p in positions],
+        )
+        settings = self.conformance()
+        trajectory = Trajectory(row.t0, row.vertices, row.ground)
+        with self._states_lock:
+            state = before = self._state_of(row)
+            for p, at in zip(positions, xyz, strict=True):
+                state = state.report(settings, uss.unit, trajectory, self._seconds(p["time"]), at)
+            self._states[row.id] = state
+        off = state.state == "nonconforming" and before.state != "nonconforming"
+        back = False
+        if row.state == "contingent":  # held for a lost link, and heard again
+            with uss.sessions() as s:
+                causes = crud.newest_causes(s, operation_ids=[row.id])
+            back = causes.get(row.id) == "comm_loss"
+        if not (off or back) or state.position is None:
+            return row
+        now = uss.now_step()
+        if off:
+            detail = {"reason": "deviation", "deviation_m": round(state.deviation_m, 3)}
+            note = crud.Note(row.id, "nonconforming", now, None, detail, "nonconforming")
+            self.note([note])
+        try:
+            done = self.replan_one(actor, row.id, cause="telemetry", position=state.position)
+        except InvalidRequestError as exc:  # (nowhere it can reach: it stays nonconforming)
+            logger.warning("operation %s cannot be replanned from its position: %s", row.id, exc)
+            done = None
+        with uss.sessions() as s:
+            stored = crud.get_operation(s, operation_id=row.id)
+        assert stored is not None
+        if done is not None:
+            with self._states_lock:
+                self._states[row.id] = state.replanned(done[1], self._seconds(uss.clock()))
+        return stored
+
+    def start(self) -> None:
+        """Start looking for silent drones and retrying holding ones (a daemon thread)."""
+        every = self._uss.settings.monitor_seconds
+        if every <= 0 or self._monitor is not None:
+            return
+
+        def run() -> None:
+            while not self._stop.wait(every):
+                try:
+                    self.tick()
+                except Exception:
+                    logger.exception("the in-flight monitor failed; it goes on")
+
+        self._monitor = threading.Thread(target=run, name="skylanes-monitor", daemon=True)
+        self._monitor.start()
+
+    def stop(self) -> None:
+        """Stop the monitor thread."""
+        self._stop.set()
+        if self._monitor is not None:
+            self._monitor.join(5)
+            self._monitor = None
+
+    def tick(self) -> dict[str, int]:
+        """One look at the flights: silent drones hold, holding ones are tried again.
+
+        A drone flying (between take-off and landing) unheard for more than
+        ``comm_loss_s`` is ``nonconforming``: its plan stayed reserved until then, and
+        it now hovers where its plan is at the next step, its hover point reserved
+        (:func:`~skylanes.planners.replan.hold_at`; the operation is ``contingent``).
+        Every holding operation is then replanned again, towards its groups, then a
+        landing site (:func:`~skylanes.planners.reroute.retry_holding`). Returns how
+        many went silent and how many were retried.
+        """
+        uss = self._uss
+        if self.stuck is not None or uss.writer.lost:
+            return {"silent": 0, "retried": 0}
+        uss.complete_landed()
+        settings = self.conformance()
+        now_s = self._seconds(uss.clock())
+        with uss.sessions() as s:
+            flying = list(crud.flying(s, now=uss.now_step()))
+        silent = []
+        with self._states_lock:
+            for row in flying:
+                if row.state != "activated":
+                    continue
+                trajectory = Trajectory(row.t0, row.vertices, row.ground)
+                state = self._state_of(row)
+                after = state.silence(settings, trajectory, now_s)
+                self._states[row.id] = after
+                if after.state == "nonconforming" and state.state != "nonconforming":
+                    silent.append(row.id)
+        held = self._hold_silent(silent) if silent else 0
+        retried = self._retry_holding()
+        return {"silent": held, "retried": retried}
+
+    def _hold_silent(self, operations: list[str]) -> int:
+        """Make the silent drones hold, in one transaction."""
+        uss = self._uss
+        with uss._alone() as now:
+            rows = self._stored_rows(operations)
+            scratch = uss.airspace.copy()
+            assert isinstance(scratch, CompiledAirspace)
+            changes = []
+            for op in operations:
+                row = rows[op]
+                if row.state not in crud.ACTIVE_STATES or not _holds(
+                    uss.airspace, op, Trajectory(row.t0, row.vertices, row.ground)
+                ):
+                    continue
+                flight = self.flight(row)
+                args = flight.history.replan_args()
+                answer = hold_at(
+                    scratch,
+                    flight.request,
+                    flight.trajectory,
+                    now + 1,
+                    visits=args["visits"],
+                    hold=uss.settings.replan_hold_steps,
+                    version=args["version"],
+                )
+                change = Change(flight, answer, "comm_loss")
+                change.notes.append(
+                    crud.Note(
+                        op,
+                        "nonconforming",
+                        now,
+                        None,
+                        {"reason": "comm_loss", "comm_loss_s": uss.settings.comm_loss_s},
+                        "nonconforming",
+                    )
+                )
+                change.notes.append(self._outcome_note(change, now, None, state="nonconforming"))
+                changes.append(change)
+            if changes:
+                self._commit(changes, now)
+        if changes:
+            uss.forget_landing()
+        return len(changes)
+
+    def _retry_holding(self) -> int:
+        """Replan again every holding operation (towards its groups, then a landing site).
+
+        Once a step; not a drone held for a lost link (it cannot be told a new plan: it
+        is replanned once heard again). An answer that holds again is kept only when the
+        hover ends within ``2 * replan_lead_steps + 1`` steps (it then hovers longer):
+        until then the operation keeps the hover it holds, not a new version each step.
+        The answers left out hold no more than they did, so the others still fit.
+        """
+        uss = self._uss
+        step = uss.now_step()
+        if step <= self._retried_at:
+            return 0
+        self._retried_at = step
+        with uss.sessions() as s:
+            flying = crud.flying(s, now=uss.now_step())
+        contingent = [r.id for r in flying if r.state == "contingent"]
+        with uss.sessions() as s:  # (a drone held for a lost link cannot be told a new plan)
+            causes = crud.newest_causes(s, operation_ids=contingent)
+        holding = [op for op in contingent if causes.get(op) != "comm_loss"]
+        if not holding:
+            return 0
+        settings = uss.settings
+        with uss._alone() as now:
+            rows = self._stored_rows(holding)
+            flights = {
+                op: self.flight(r)
+                for op, r in rows.items()
+                if r.state == "contingent"
+                and _holds(uss.airspace, op, Trajectory(r.t0, r.vertices, r.ground))
+            }
+            scratch = uss.airspace.copy()
+            assert isinstance(scratch, CompiledAirspace)
+            done = reroute_lib.retry_holding(
+                scratch,
+                {op: f.batch() for op, f in flights.items()},
+                now,
+                lead=settings.replan_lead_steps,
+                semantics=settings.semantics,
+                clocks=settings.clocks,
+                hold=settings.replan_hold_steps,
+            )
+            changes = []
+            soon = 2 * settings.replan_lead_steps + 1
+            for op in done.order:
+                change = Change(flights[op], done.answers[op], "hold")
+                again = change.answer.outcome == "holding"
+                if again and flights[op].row.t_end - now > soon:
+                    continue
+                if change.answer.changed:
+                    change.notes.append(self._outcome_note(change, now, None))
+                    changes.append(change)
+            if changes:
+                self._commit(changes, now)
+        if changes:
+            uss.forget_landing()
+        return len(changes)
 
     def positions(
         self, actor: Actor, operation_id: str, *, limit: int, offset: int
@@ -513,7 +757,10 @@ class InFlight:
         )
 
     @staticmethod
-    def _outcome_note(change: Change, now: int, actor_id: int | None) -> crud.Note:
+    def _outcome_note(
+        change: Change, now: int, actor_id: int | None, *, state: str | None = None
+    ) -> crud.Note:
+        """The event of a replan's outcome (``state``: the one it is in by then)."""
         answer, row = change.answer, change.flight.row
         detail: dict[str, Any] = {
             "outcome": answer.outcome,
@@ -525,14 +772,15 @@ class InFlight:
             detail["landing"] = answer.landing
         if answer.reason is not None:
             detail["reason"] = answer.reason[:1024]
-        after = state_after(row.state, answer.outcome)
+        before = row.state if state is None else state
+        after = state_after(before, answer.outcome)
         return crud.Note(
             row.id,
             NOTE_OF_OUTCOME[answer.outcome],
             now,
             actor_id,
             detail,
-            to_state=after if after != row.state else None,
+            to_state=after if after != before else None,
         )
 
     # -- storing and applying ----------------------------------------------------------

@@ -175,9 +175,11 @@ def create_app(
             listener, _ = start_http_server(
                 settings.metrics_port, addr=settings.metrics_host, registry=uss.metrics.registry
             )
+        uss.inflight.start()  # (silent drones, holding ones retried)
         try:
             yield
         finally:
+            uss.inflight.stop()
             if listener is not None:
                 listener.shutdown()
                 listener.server_close()

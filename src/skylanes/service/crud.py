@@ -43,12 +43,14 @@ __all__ = [
     "complete_landed",
     "create_operator",
     "events_after",
+    "flying",
     "get_meta",
     "get_operation",
     "get_operator_by_key_id",
     "insert_operation",
     "insert_operations",
     "insert_unstored",
+    "last_telemetry",
     "list_events",
     "list_operations",
     "list_operators",
@@ -57,6 +59,7 @@ __all__ = [
     "live_operations",
     "live_owners",
     "live_routes",
+    "newest_causes",
     "operation_values",
     "rejoined_versions",
     "rotate_operator_key",
@@ -675,6 +678,37 @@ def list_telemetry(
     """Reported positions of an operation, in the order received."""
     q = select(TelemetryRow).where(TelemetryRow.operation_id == operation_id)
     return session.scalars(q.order_by(TelemetryRow.id).limit(limit).offset(offset)).all()
+
+
+def newest_causes(session: Session, *, operation_ids: list[str]) -> dict[str, str | None]:
+    """What asked for the version each operation holds (those replanned at least once)."""
+    if not operation_ids:
+        return {}
+    newest = (
+        select(VersionRow.operation_id, func.max(VersionRow.version).label("v"))
+        .where(VersionRow.operation_id.in_(operation_ids))
+        .group_by(VersionRow.operation_id)
+        .subquery()
+    )
+    q = select(VersionRow.operation_id, VersionRow.cause).join(
+        newest,
+        (VersionRow.operation_id == newest.c.operation_id) & (VersionRow.version == newest.c.v),
+    )
+    return {str(op): cause for op, cause in session.connection().execute(q)}
+
+
+def last_telemetry(session: Session, *, operation_id: str) -> TelemetryRow | None:
+    """The last position received for an operation, if any."""
+    q = select(TelemetryRow).where(TelemetryRow.operation_id == operation_id)
+    return session.scalars(q.order_by(TelemetryRow.id.desc()).limit(1)).first()
+
+
+def flying(session: Session, *, now: int) -> Sequence[OperationRow]:
+    """Live operations whose plan has begun by step ``now`` and not ended."""
+    q = select(OperationRow).where(
+        OperationRow.state.in_(ACTIVE_STATES), OperationRow.t0 <= now, OperationRow.t_end > now
+    )
+    return session.scalars(q.order_by(OperationRow.seq)).all()
 
 
 def events_after(

@@ -141,6 +141,34 @@ class ServiceSettings(BaseSettings):
         le=3600,
         description="the most steps a drone that can reach nothing holds its hover point",
     )
+    conformance_m: float | None = Field(
+        None,
+        gt=0,
+        le=10_000,
+        description=(
+            "metres a reported position may lie from the plan's at its instant before the "
+            "drone is nonconforming and replanned from where it is (default d / 4: two "
+            "conforming drones stay at least d / 2 apart)"
+        ),
+    )
+    comm_loss_s: float = Field(
+        5.0,
+        gt=0,
+        le=3600,
+        description=(
+            "seconds a flying drone may go unheard before it is nonconforming and holds "
+            "(its plan stays reserved until then)"
+        ),
+    )
+    monitor_seconds: float = Field(
+        0.5,
+        ge=0,
+        le=60,
+        description=(
+            "how often the USS looks for silent drones and retries holding ones (0: never "
+            "by itself)"
+        ),
+    )
     telemetry_per_second: float = Field(
         5.0,
         gt=0,
