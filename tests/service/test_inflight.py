@@ -633,3 +633,28 @@ def test_a_silent_drone_holds_after_comm_loss_s_and_is_replanned_once_heard(db_u
         row = _rows(uss.url)[op]
         assert row.vertices[-1] == ROUTE[-1]
         assert separation_violations(UNIT, _held(c)) == 0
+
+
+def test_a_replan_from_the_drones_reported_position(db_url: str):
+    uss = Uss(db_url, monitor_seconds=0)
+    with uss.client() as c:
+        op = _flying(c, uss)
+        x, y = _planned_xy(Trajectory(11, ROUTE), 14.5)
+        lon, lat = _lonlat(x, y + 12.0)
+        body = {"position": {"lon": lon, "lat": lat, "altitude_m": 0.0}}
+        r = c.post(f"/v1/operations/{op}/replan", json=body, headers=uss.as_("bob"))
+        assert r.status_code == 200, r.text
+        answer = r.json()
+        assert answer["outcome"] == "rerouted" and answer["version"] == 2
+        tr = answer["operation"]["trajectory"]
+        assert tr["departure"]["step"] == answer["since"]["step"] == 17  # it rejoins there
+        assert tr["vertices"][-1] == ROUTE[-1]
+        versions = c.get(f"/v1/operations/{op}/versions", headers=uss.as_("bob")).json()
+        assert [v["rejoined"] for v in versions["versions"]] == [False, True]
+        assert separation_violations(UNIT, _held(c)) == 0
+        # a position no vertex is within reach of (a kilometre away): 422, nothing changes
+        lon, lat = _lonlat(x + 1000.0, y)
+        body = {"position": {"lon": lon, "lat": lat, "altitude_m": 0.0}}
+        r = c.post(f"/v1/operations/{op}/replan", json=body, headers=uss.as_("bob"))
+        assert r.status_code == 422, r.text
+        assert _rows(uss.url)[op].trajectory_version == 2

@@ -416,10 +416,30 @@ class HealthPublic(BaseModel):
 MAX_POSITIONS = 100
 
 
+class ReportedPosition(_In):
+    """Where the drone is now (WGS 84, altitude in the flight graph's datum)."""
+
+    lon: Annotated[float, Field(ge=-180, le=180)]
+    lat: Annotated[float, Field(ge=-90, le=90)]
+    altitude_m: Annotated[float, Field(ge=-1000, le=100_000)]
+
+
+class ReplanIn(_In):
+    """A replan: from the plan, or from where the drone is (off its plan)."""
+
+    position: ReportedPosition | None = Field(
+        None,
+        description=(
+            "where the drone is now, when it is off its plan: it rejoins the graph at the "
+            "nearest unit vertex it can reach by the first step planned again"
+        ),
+    )
+
+
 class ReplanPublic(BaseModel):
     """What a replan did, and the operation as it is now."""
 
-    outcome: Literal["rerouted", "diverted", "holding", "unchanged"]
+    outcome: Literal["rerouted", "diverted", "holding", "landed", "cancelled", "unchanged"]
     version: int = Field(description="the trajectory version the operation now holds")
     since: TimeStamp = Field(description="the first step planned again (before it, unchanged)")
     landing: int | None = Field(None, description="a diverted operation's landing site")
@@ -433,8 +453,14 @@ class VersionPublic(BaseModel):
     """One numbered trajectory of an operation."""
 
     version: int
-    outcome: Literal["approved", "rerouted", "diverted", "holding"]
-    cause: str | None = Field(description="operator, zone, telemetry, comm_loss or hold")
+    outcome: Literal["approved", "rerouted", "diverted", "holding", "landed", "cancelled"]
+    cause: str | None = Field(
+        description="operator, zone, telemetry, comm_loss or hold (a holding one retried)"
+    )
+    rejoined: bool = Field(
+        default=False, description="the drone was off its plan and rejoins the graph at since"
+    )
+    landing: int | None = Field(None, description="the landing site of a diverted or landed one")
     since: TimeStamp | None = Field(description="the first step planned again (none: approved)")
     planned_at: TimeStamp | None = Field(description="the present step when it was planned")
     reason: str | None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 import time
 import uuid
 from typing import TYPE_CHECKING, Annotated, Any
@@ -12,11 +13,13 @@ import anyio.to_thread
 from fastapi import APIRouter, Header, HTTPException, Query, Request, status
 from fastapi.responses import StreamingResponse
 
+from skylanes.conformance import graph_position
 from skylanes.errors import InvalidRequestError
 from skylanes.service.deps import CallerDep, UssDep, public_event, public_operation, utc
 from skylanes.service.schemas import (
     MAX_STEP,
     EventPublic,
+    ReplanIn,
     ReplanPublic,
     TelemetryAnswer,
     TelemetryIn,
@@ -60,8 +63,14 @@ def _missing(operation_id: object) -> HTTPException:
     responses=_ERRORS,
     summary="Plan again what an operation of yours flies after the next few steps",
 )
-def replan_operation(operation_id: uuid.UUID, uss: UssDep, actor: CallerDep) -> Any:  # noqa: ANN401
+def replan_operation(
+    operation_id: uuid.UUID, uss: UssDep, actor: CallerDep, body: ReplanIn | None = None
+) -> Any:  # noqa: ANN401
     """Replan from the vertex the plan holds ``replan_lead_steps`` steps from now.
+
+    With the drone's ``position`` (off its plan), it rejoins the graph at the nearest
+    unit vertex it can reach by then instead (422 if there is none, or the graph has no
+    coordinate system); its plan's steps until then stay reserved.
 
     The steps up to then are kept; the rest is planned again through the remaining
     waypoint groups under the original constraints (``rerouted``), else to the nearest
@@ -71,7 +80,15 @@ def replan_operation(operation_id: uuid.UUID, uss: UssDep, actor: CallerDep) -> 
     version, stored before the answer is sent; the outcome is in the audit log and the
     event stream.
     """
-    done = uss.inflight.replan_one(actor, str(operation_id))
+    position = None
+    if body is not None and body.position is not None:
+        p = body.position
+        x, y, z = graph_position(uss.unit, p.lon, p.lat, p.altitude_m)[0].tolist()
+        if not all(math.isfinite(v) for v in (x, y, z)):
+            msg = "the position is outside the flight graph's coordinate system"
+            raise InvalidRequestError(msg)
+        position = (x, y, z)
+    done = uss.inflight.replan_one(actor, str(operation_id), position=position)
     if done is None:
         raise _missing(operation_id)
     row, answer = done
@@ -104,6 +121,8 @@ def operation_versions(operation_id: uuid.UUID, uss: UssDep, actor: CallerDep) -
             "since": None if v["since"] is None else uss.stamp(v["since"]),
             "planned_at": None if v["step"] is None else uss.stamp(v["step"]),
             "reason": v["reason"],
+            "rejoined": v["rejoined"],
+            "landing": v["landing"],
             "trajectory": {
                 "departure": uss.stamp(v["t0"]),
                 "arrival": uss.stamp(v["t_end"]),
