@@ -607,16 +607,19 @@ def test_a_silent_drone_holds_after_comm_loss_s_and_is_replanned_once_heard(db_u
     with uss.client() as c:
         op = _flying(c, uss)
         core = c.app.state.uss  # type: ignore[attr-defined]
-        uss.clock.step = 15  # unheard for 4.5 s since the take-off: within comm_loss_s
+        # (the fake clock is half a step into its step) unheard for 3.5 s since the
+        # take-off, 4.5 s a step ahead: within comm_loss_s
         assert core.inflight.tick() == {"silent": 0, "retried": 0}
-        uss.clock.step = 16.6  # past 5 s
+        uss.clock.step = 14.6  # 5.1 s a step ahead: it hovers from step 16 = 11 + 5 s
+        assert _rows(uss.url)[op].state == "activated"
         assert core.inflight.tick()["silent"] == 1
         row = _rows(uss.url)[op]
         assert (row.state, row.trajectory_version) == ("contingent", 2)
         tr = Trajectory(*_route_of(row))
         plan = Trajectory(11, ROUTE)
-        k = 18 - 11  # it hovers where its plan is at the next step
-        assert tr.vertices[k:].tolist() == [plan.vertices[k]] * (tr.t_end - 18 + 1)
+        k = 16 - 11  # it hovers where its plan is once comm_loss_s has passed
+        assert tr.vertices[: k + 1].tolist() == plan.vertices[: k + 1].tolist()
+        assert tr.vertices[k:].tolist() == [plan.vertices[k]] * (tr.t_end - 16 + 1)
         events = c.get(f"/v1/operations/{op}/events", headers=uss.as_("bob")).json()["events"]
         assert [(e["reason"], e["to_state"]) for e in events][-2:] == [
             ("nonconforming", "nonconforming"),

@@ -26,6 +26,7 @@ from __future__ import annotations
 import datetime as dt
 import itertools
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -413,24 +414,35 @@ class InFlight:
         now_s = self._seconds(uss.clock())
         with uss.sessions() as s:
             flying = list(crud.flying(s, now=uss.now_step()))
-        silent = []
+        silent: list[tuple[str, float]] = []
         with self._states_lock:
             for row in flying:
                 if row.state != "activated":
                     continue
                 trajectory = Trajectory(row.t0, row.vertices, row.ground)
                 state = self._state_of(row)
-                after = state.silence(settings, trajectory, now_s)
+                # looked at one step ahead: the hover is reserved before it begins
+                after = state.silence(settings, trajectory, now_s + settings.step_s)
                 self._states[row.id] = after
                 if after.state == "nonconforming" and state.state != "nonconforming":
-                    silent.append(row.id)
+                    take_off = row.t0 * settings.step_s
+                    silent.append((row.id, max(state.last_report_s or take_off, take_off)))
         held = self._hold_silent(silent) if silent else 0
         retried = self._retry_holding()
         return {"silent": held, "retried": retried}
 
-    def _hold_silent(self, operations: list[str]) -> int:
-        """Make the silent drones hold, in one transaction."""
+    def _hold_silent(self, silent: list[tuple[str, float]]) -> int:
+        """Make the silent drones hold, in one transaction (``(operation, last heard s)``).
+
+        A drone unheard for ``comm_loss_s`` flies its plan to the next step boundary,
+        then hovers at the vertex its plan holds there: that step is
+        ``ceil((heard + comm_loss_s) / step_s)``, the rule the drone follows by itself.
+        The monitor looks one step ahead, so the hover is reserved before it begins.
+        """
         uss = self._uss
+        operations = [op for op, _ in silent]
+        heard = dict(silent)
+        step_s, loss = uss.settings.step_seconds, uss.settings.comm_loss_s
         with uss._alone() as now:
             rows = self._stored_rows(operations)
             scratch = uss.airspace.copy()
@@ -448,7 +460,7 @@ class InFlight:
                     scratch,
                     flight.request,
                     flight.trajectory,
-                    now + 1,
+                    max(now + 1, math.ceil((heard[op] + loss) / step_s - 1e-9)),
                     visits=args["visits"],
                     hold=uss.settings.replan_hold_steps,
                     version=args["version"],
