@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import json
 from dataclasses import replace
 from typing import Any
 
@@ -173,7 +174,8 @@ def test_a_replan_around_a_zone_is_a_stored_version_and_survives_a_restart(uss: 
         assert rows[op].trajectory_version == 2
 
 
-def test_telemetry_is_stored_read_back_and_rate_limited(uss: Uss):
+def test_telemetry_is_stored_read_back_and_rate_limited(db_url: str):
+    uss = Uss(db_url, telemetry_per_second=0.01)  # (5 at once, then hardly any refill)
     with uss.client() as c:
         r = c.post(
             "/v1/operations",
@@ -661,3 +663,32 @@ def test_a_replan_from_the_drones_reported_position(db_url: str):
         r = c.post(f"/v1/operations/{op}/replan", json=body, headers=uss.as_("bob"))
         assert r.status_code == 422, r.text
         assert _rows(uss.url)[op].trajectory_version == 2
+
+
+def test_each_operator_hears_its_own_outcomes_of_a_zone(uss: Uss):
+    import re
+
+    with uss.client() as c:
+        ops = _crossing_traffic(c, uss)  # bob, alice, bob
+        r = c.post("/v1/zones", json=FIRE, headers=uss.as_("fire"))
+        assert r.status_code == 201, r.text
+        heard = {}
+        for who in ("alice", "bob", "fire"):
+            stream = c.get("/v1/events", params={"wait": 0}, headers=uss.as_(who))
+            assert stream.status_code == 200
+            kinds = re.findall(r"^event: (\w+)$", stream.text, re.M)
+            data = [
+                json.loads(line[len("data: ") :])
+                for line in stream.text.splitlines()
+                if line.startswith("data: ")
+            ]
+            heard[who] = [(k, d["operation"]) for k, d in zip(kinds, data, strict=True)]
+        in_flight = ("affected_by_zone", "replanned")
+        assert [x for x in heard["alice"] if x[0] in in_flight] == [
+            ("affected_by_zone", ops[1]),
+            ("replanned", ops[1]),
+        ]
+        assert sorted(x for x in heard["bob"] if x[0] in in_flight) == sorted(
+            [(k, op) for op in (ops[0], ops[2]) for k in in_flight]
+        )
+        assert heard["fire"] == []  # (an authority has no operations of its own)

@@ -168,6 +168,7 @@ class InFlight:
         """Bumped after every commit of events."""
         self._states: dict[str, FlightState] = {}  # monitored drones (in memory)
         self._states_lock = threading.RLock()
+        self._recent: set[str] = set()  # reported since the monitor last looked
         self._retried_at = -1  # the step holding operations were last tried again at
         self._monitor: threading.Thread | None = None
         self._stop = threading.Event()
@@ -346,6 +347,7 @@ class InFlight:
             for p, at in zip(positions, xyz, strict=True):
                 state = state.report(settings, uss.unit, trajectory, self._seconds(p["time"]), at)
             self._states[row.id] = state
+            self._recent.add(row.id)  # (kept until the next look, even before take-off)
         off = state.state == "nonconforming" and before.state != "nonconforming"
         back = False
         if row.state == "contingent":  # held for a lost link, and heard again
@@ -416,6 +418,11 @@ class InFlight:
             flying = list(crud.flying(s, now=uss.now_step()))
         silent: list[tuple[str, float]] = []
         with self._states_lock:
+            live = {row.id for row in flying}
+            for op in [op for op in self._states if op not in live]:  # (landed, ended)
+                if op not in self._recent:
+                    del self._states[op]
+            self._recent = set()
             for row in flying:
                 if row.state != "activated":
                     continue
