@@ -24,6 +24,7 @@ nav:
       - api/zones.md
       - api/airspace.md
       - api/planners.md
+      - api/inflight.md
       - api/requests.md
       - api/plans.md
       - api/trajectory.md

@@ -202,6 +202,14 @@ def _add_verify(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
         metavar="FILE",
         help="also count zone incursions: steps in which a drone is inside an active zone",
     )
+    p.add_argument(
+        "--lead",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="zones: count from each zone's announce + STEPS on, but the way out of a drone "
+        "inside it then (default: the lead the schedule records, if any)",
+    )
     _add_zone_time_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -255,9 +263,33 @@ def _add_simulate(sub: Any) -> None:  # noqa: ANN401 - argparse's private subpar
         "--zones",
         default=None,
         metavar="FILE",
-        help="airspace constraints (GeoJSON or ED-269), each in force from its announce step",
+        help="airspace constraints (GeoJSON or ED-269), each in force from its announce step; "
+        "the flights one crosses are rerouted then (fast planner, one worker, groups)",
     )
     _add_zone_time_args(p)
+    p.add_argument(
+        "--lead",
+        type=int,
+        default=3,
+        metavar="STEPS",
+        help="in-flight replanning: the steps an answer needs to reach a drone (1 to 10)",
+    )
+    p.add_argument(
+        "--deviations",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="each flight deviates once with probability P (a navigation error beyond "
+        "conformance_m, at a random step) and is replanned from where it is",
+    )
+    p.add_argument(
+        "--comm-loss",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="each flight loses its link once with probability P (past comm_loss_s it "
+        "hovers, then is replanned)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
@@ -560,7 +592,11 @@ def _cmd_verify(args: argparse.Namespace) -> int:
                 "cannot be placed on its positions"
             )
             raise ParameterError(msg)
-        zone_report = zone_incursions(table, zones, crs=crs)
+        lead = args.lead if args.lead is not None else meta.get("lead")
+        if lead is not None and (not isinstance(lead, int) or lead < 0):
+            msg = f"--lead must be a whole number of steps >= 0, got {lead!r}"
+            raise ParameterError(msg)
+        zone_report = zone_incursions(table, zones, crs=crs, lead=lead)
     report = sep.to_dict()
     report.update(
         d=d,
@@ -668,7 +704,7 @@ def _summary_table(summary: dict[str, object]) -> str:
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from skylanes.graph import UnitGraph
-    from skylanes.sim import PlannerOptions, simulate
+    from skylanes.sim import InFlightOptions, PlannerOptions, simulate
     from skylanes.sim.outputs import write_run
 
     unit, seconds = _load_unit(args.map, args.d, crop=args.crop)
@@ -679,6 +715,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     logger.info("stream of %d requests in %.1f s", len(stream), time.perf_counter() - t0)
     planner = "baseline" if args.algorithm == "baseline" else args.planner
     zones = _load_zone_file(args, args.zones) if args.zones is not None else []
+    replans = planner == "fast" and args.workload == "groups" and args.workers == 1
+    inflight = None
+    if replans or args.deviations or args.comm_loss:
+        inflight = InFlightOptions(
+            lead=args.lead, deviations=args.deviations, comm_loss=args.comm_loss, seed=args.seed
+        )
     _say_if_compiling(planner)
     result = simulate(
         unit,
@@ -692,6 +734,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         ),
         progress=_Progress("simulate"),
         zones=zones,
+        inflight=inflight,
     )
     logger.info("simulated in %.1f s", result.wall_seconds)
     extra = {"map": unit.source, "d": unit.d, "seed": args.seed, "workers": args.workers}
@@ -706,6 +749,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             f"hover {args.hover}, {args.semantics} semantics)"
         )
         print(_summary_table(summary))
+        for block in ("disruption", "deviations"):
+            if block in summary:
+                parts = ", ".join(f"{k} {v}" for k, v in summary[block].items())
+                print(f"{block}: {parts}")
         print(f"files in {Path(args.out).resolve()}: " + ", ".join(p.name for p in paths.values()))
     if args.hover == "reserved" and summary["violations"]:
         ex = summary["violation_examples"][0]

@@ -152,12 +152,18 @@ def _dtype(column: str) -> str:
 
 
 def write_schedule(
-    table: pd.DataFrame, path: str | Path, *, crs: str | None, d: float | None = None
+    table: pd.DataFrame,
+    path: str | Path,
+    *,
+    crs: str | None,
+    d: float | None = None,
+    lead: int | None = None,
 ) -> Path:
     """Write a schedule table as Parquet (``.parquet``) or CSV (``.csv``).
 
-    The CRS (and ``d``) go into the Parquet schema metadata and a ``<file>.json`` sidecar.
-    A table without ``lon, lat`` gets them, from ``x, y`` in ``crs``.
+    The CRS (and ``d``, and the in-flight replanning ``lead`` of a run that replanned)
+    go into the Parquet schema metadata and a ``<file>.json`` sidecar. A table without
+    ``lon, lat`` gets them, from ``x, y`` in ``crs``.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -169,6 +175,8 @@ def write_schedule(
         raise ScheduleError(msg)
     columns = list(COLUMNS + GEO_COLUMNS)
     meta = {"crs": crs, "d": d, "columns": columns, "lonlat_crs": "EPSG:4326"}
+    if lead is not None:
+        meta["lead"] = lead
     if path.suffix not in (".parquet", ".csv"):
         msg = f"schedule file must end in .parquet or .csv, got {path.name!r}"
         raise ScheduleError(msg)

@@ -71,11 +71,23 @@ def test_simulate_cli_with_zones(tmp_path, capsys):
     write_requests(stream(), requests)
     out = tmp_path / "run"
     argv = ["simulate", str(graph), "--requests", str(requests), "--zones", str(zones)]
-    code = main([*argv, "--out", str(out), "--json"])
+    code = main([*argv, "--out", str(out), "--json", "--lead", "1"])
     captured = capsys.readouterr()
     assert code == 0, captured.err
     summary = json.loads(captured.out)
-    assert summary["zone_incursions"] == 1 and summary["rejections"] == {"zone": 1}
-    assert json.loads((out / "summary.json").read_text())["zone_incursions"] == 1
+    # "before" is in the zone at step 3 = announce + lead: rerouted out of it at once
+    assert summary["rejections"] == {"zone": 1}
+    assert summary["disruption"]["affected"] == 1
+    assert summary["disruption"]["inside_at_announce"] == 1
+    assert summary["disruption"]["rerouted"] == 1
+    assert summary["zone_incursions"] == 0 and summary["violations"] == 0
+    assert json.loads((out / "summary.json").read_text())["zone_incursions"] == 0
+    # the independent check reads the lead the schedule records
+    schedule = str(out / "schedule.parquet")
+    assert main(["verify", schedule, "--zones", str(zones), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["zone_incursions"] == 0
+    # counted from the announcement itself, the way out of the zone is an incursion
+    assert main(["verify", schedule, "--zones", str(zones), "--lead", "0"]) == 1
+    capsys.readouterr()
     code = main([*argv[:-1], str(tmp_path / "missing.geojson"), "--out", str(out)])
     assert code == 2 and "missing.geojson" in capsys.readouterr().err

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from skylanes.sim.runner import PlannerOptions, SimulationResult, simulate
+from skylanes.sim.runner import InFlightOptions, PlannerOptions, SimulationResult, simulate
 from skylanes.sim.workload import (
     DeliveryWorkload,
     StreamRequest,
@@ -15,6 +15,7 @@ from skylanes.sim.workload import (
 
 __all__ = [
     "DeliveryWorkload",
+    "InFlightOptions",
     "PlannerOptions",
     "SimulationResult",
     "StreamRequest",

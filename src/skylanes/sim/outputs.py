@@ -34,7 +34,9 @@ def verify_result(
     """The independent separation and kinematics check of a run's schedule.
 
     With zones, also their incursions (:func:`skylanes.verify.zone_incursions`, from the
-    positions alone): ``zone_incursions`` and ``zone_incursion_examples``.
+    positions alone): ``zone_incursions`` and ``zone_incursion_examples``. A run that
+    replanned in flight counts them with its ``lead``: from each zone's ``announce +
+    lead`` on, but the way out of a drone inside it then.
 
     ``table`` is the run's schedule table when the caller has it already.
     """
@@ -49,7 +51,7 @@ def verify_result(
     if result.zones:
         crs = result.zone_crs or unit.crs
         assert crs is not None  # (the zones were placed in it)
-        report = zone_incursions(table, result.zones, crs=crs, steps=steps)
+        report = zone_incursions(table, result.zones, crs=crs, steps=steps, lead=result.lead)
         zones = {
             "zone_incursions": report.zone_incursions,
             "zone_incursion_examples": report.examples,
@@ -78,7 +80,9 @@ def write_run(
     """Write a run's files into ``out``; return the summary (verified) and the paths.
 
     Files: ``requests.parquet`` (the stream, replayable), ``records.parquet`` (one row per
-    request), ``schedule.parquet`` (docs/model.md section 4, CRS recorded) and ``summary.json``.
+    request), ``schedule.parquet`` (docs/model.md section 4, CRS recorded), ``summary.json``
+    and, for a run that replanned in flight, ``versions.parquet`` (one row per version of
+    every flight; the schedule holds what each flew).
     """
     out = Path(out)
     try:
@@ -95,7 +99,9 @@ def write_run(
         written = pool.submit(
             lambda: (
                 write_requests(requests, out / "requests.parquet"),
-                write_schedule(table, out / "schedule.parquet", crs=unit.crs, d=unit.d),
+                write_schedule(
+                    table, out / "schedule.parquet", crs=unit.crs, d=unit.d, lead=result.lead
+                ),
             )
         )
         checks = verify_result(unit, result, table=table)
@@ -115,8 +121,12 @@ def write_run(
         "records": out / "records.parquet",
         "summary": out / "summary.json",
     }
+    if result.versions is not None:
+        paths["versions"] = out / "versions.parquet"
     try:
         result.records.to_parquet(paths["records"], index=False)
+        if result.versions is not None:
+            result.versions.to_parquet(paths["versions"], index=False)
         paths["summary"].write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     except OSError as exc:
         msg = f"cannot write into {out}: {exc.strerror or exc}"

@@ -26,6 +26,7 @@ from skylanes.planners.reference import utm_compute_path
 from skylanes.planners.warmup import warm_up
 from skylanes.plans import Plan
 from skylanes.requests import GroupRequest
+from skylanes.sim._inflight import InFlight, InFlightOptions
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable, Sequence
@@ -40,7 +41,14 @@ if TYPE_CHECKING:
     from skylanes.trajectory import Trajectory
     from skylanes.zones import Blocked, Zone
 
-__all__ = ["PLANNERS", "PlannerOptions", "SimulationResult", "make_planner", "simulate"]
+__all__ = [
+    "PLANNERS",
+    "InFlightOptions",
+    "PlannerOptions",
+    "SimulationResult",
+    "make_planner",
+    "simulate",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -106,6 +114,12 @@ class SimulationResult:
     """The zones of the run (each in the airspace from its ``announce`` step on)."""
     zone_crs: str | None = None
     """The CRS the zones were placed in (the graph's, unless it has none)."""
+    lead: int | None = None
+    """The in-flight replanning lead (``None``: no in-flight replanning)."""
+    versions: pd.DataFrame | None = None
+    """Every version of every flight, with in-flight replanning."""
+    inflight: dict[str, Any] = field(default_factory=dict)
+    """The summary's ``disruption`` and ``deviations`` blocks, with in-flight replanning."""
 
     def summary(self) -> dict[str, Any]:
         """The figures of the run (without the separation check)."""
@@ -129,6 +143,7 @@ class SimulationResult:
             "peak_in_flight": peak_in_flight(self.trajectories.values()),
             "rejections": {str(k): int(v) for k, v in reasons.items()},
             **self._delivery_summary(),
+            **self.inflight,
         }
 
     def _delivery_summary(self) -> dict[str, Any]:
@@ -195,7 +210,7 @@ class PlannerOptions:
     workers: int = 1
 
 
-def simulate(
+def simulate(  # noqa: PLR0913 - the run's parts
     unit: UnitGraph,
     requests: Sequence[StreamRequest],
     options: PlannerOptions | None = None,
@@ -203,13 +218,18 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     zones: Sequence[Zone] = (),
     zone_crs: str | None = None,
+    inflight: InFlightOptions | None = None,
 ) -> SimulationResult:
     """Plan ``requests`` in arrival order on one fresh airspace.
 
     Each zone of ``zones`` goes into the airspace at its ``announce`` step (at the start
-    when it has none), before the first request planned from then on; flights approved
-    before keep their plans (:func:`skylanes.sim.outputs.verify_result` counts their
-    zone incursions).
+    when it has none), before the first request planned from then on. Without
+    ``inflight``, flights approved before keep their plans
+    (:func:`skylanes.sim.outputs.verify_result` counts their zone incursions); with it,
+    the flights a zone crosses after ``announce + lead`` are rerouted at its
+    announcement, and flights deviate and lose their links as it says (see
+    :mod:`skylanes.sim._inflight`): the result's trajectories are then what each flight
+    flies (every version's flown part) and its ``versions`` table lists every version.
 
     Parameters
     ----------
@@ -227,13 +247,17 @@ def simulate(
         Airspace constraints (:func:`skylanes.zones.load_zones`).
     zone_crs
         The CRS to place the zones in when the graph has none (a ``grid:`` map).
+    inflight
+        In-flight replanning (:class:`~skylanes.sim._inflight.InFlightOptions`): the fast
+        planner, one worker and group requests only.
 
     Raises
     ------
     ParameterError
         An unknown planner or clocks, ``workers`` not a positive integer, more than one
-        worker with another planner than ``fast`` or with deliveries, or a combination the
-        planner does not have (see :func:`make_planner`).
+        worker with another planner than ``fast`` or with deliveries, a combination the
+        planner does not have (see :func:`make_planner`), or ``inflight`` with another
+        planner, more than one worker or deliveries.
     """
     import pandas as pd
 
@@ -247,6 +271,7 @@ def simulate(
     feed = ZoneFeed(unit, zones, crs=zone_crs)
     feed(air)
     ordered = sorted(requests, key=lambda r: (r.arrival_s, r.request_id))
+    tracker = _tracker(air, opts, ordered, inflight, feed)
     if planner == "fast" and ordered:
         # compile (first run) or load the kernels now: neither is planning time
         warm_up(unit, hover=hover, semantics=semantics, clocks=clocks)
@@ -261,7 +286,7 @@ def simulate(
         assert isinstance(air, CompiledAirspace)  # the fast planner's
         answers = _speculative_rounds(air, ordered, opts, progress, feed=feed)
     else:
-        answers = _sequential(air, plan, ordered, progress, feed=feed)
+        answers = _sequential(air, plan, ordered, progress, feed=feed, tracker=tracker)
     for item, answer, plan_ms, case in answers:
         rows.append(_row(item, answer, plan_ms, case))
         if answer.approved:
@@ -281,7 +306,46 @@ def simulate(
     if zones:
         settings["zones"] = len(zones)
     crs = zone_crs if zone_crs is not None else unit.crs
-    return SimulationResult(records, trajectories, wall, settings, visits, tuple(zones), crs)
+    result = SimulationResult(records, trajectories, wall, settings, visits, tuple(zones), crs)
+    if tracker is not None:
+        _finish(air, tracker, result)
+    return result
+
+
+def _finish(air: Airspace, tracker: InFlight, result: SimulationResult) -> None:
+    """The flights flown to their landings; the result gets what they flew."""
+    tracker.run_until(max([air.now, *(tr.t_end for tr in air.trajectories().values())]))
+    result.trajectories = tracker.flown()
+    result.lead = tracker.opts.lead
+    result.versions = tracker.versions_table()
+    result.inflight = {"disruption": tracker.disruption(), "deviations": tracker.deviations()}
+    result.settings["lead"] = result.lead
+
+
+def _tracker(
+    air: Airspace,
+    opts: PlannerOptions,
+    ordered: Sequence[StreamRequest],
+    inflight: InFlightOptions | None,
+    feed: ZoneFeed,
+) -> InFlight | None:
+    """The in-flight part of a run, or ``None`` without ``inflight``.
+
+    Raises
+    ------
+    ParameterError
+        Another planner than ``fast``, more than one worker, or deliveries.
+    """
+    if inflight is None:
+        return None
+    if opts.planner != "fast" or opts.workers != 1:
+        msg = "in-flight replanning needs the fast planner and one worker"
+        raise ParameterError(msg)
+    if any(isinstance(r.request, DeliveryRequest) for r in ordered):
+        msg = "in-flight replanning plans group requests only, not deliveries"
+        raise ParameterError(msg)
+    assert isinstance(air, CompiledAirspace)
+    return InFlight(air, inflight, semantics=opts.semantics, clocks=opts.clocks, feed=feed)
 
 
 def _row(
@@ -382,11 +446,14 @@ def _sequential(
     progress: Callable[[int, int], None] | None,
     *,
     feed: ZoneFeed | None = None,
+    tracker: InFlight | None = None,
 ) -> list[Answer]:
     out: list[Answer] = []
     tidy = _Tidy(air)
     for i, item in enumerate(ordered):
         now = math.floor(item.arrival_s)
+        if tracker is not None:
+            tracker.run_until(now)  # (zones announced by then, with their reroutes)
         if now > air.now:
             air.advance(now)
             tidy(item.arrival_s)
@@ -402,6 +469,8 @@ def _sequential(
             answer = plan(air, req)
             if isinstance(answer, Plan):
                 air.allocate(answer.operation_id, answer.trajectory)
+                if tracker is not None:
+                    tracker.approved(req, answer)
         out.append((item, answer, (time.perf_counter() - t0) * 1000.0, case))
         if progress is not None:
             progress(i + 1, len(ordered))
