@@ -25,7 +25,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -43,7 +43,6 @@ if TYPE_CHECKING:
     from skylanes.planners.replan import Replanned
     from skylanes.plans import Plan
     from skylanes.requests import GroupRequest, Semantics
-    from skylanes.sim.runner import ZoneFeed
     from skylanes.trajectory import Trajectory
 
 __all__ = ["InFlight", "InFlightOptions"]
@@ -101,7 +100,20 @@ class InFlightOptions:
                 raise ParameterError(msg)
 
 
-_ZONE, _DEVIATE, _SILENT, _HEARD = 0, 1, 2, 3
+_DEVIATE, _SILENT, _HEARD = 1, 2, 3
+
+
+class ZoneFeed(Protocol):
+    """The zones of a run, added to the airspace as their announcement comes."""
+
+    @property
+    def next_announce(self) -> float:
+        """The announcement step of the next zone (``inf`` when none is left)."""
+        ...  # pragma: no cover - a protocol
+
+    def __call__(self, air: CompiledAirspace) -> None:
+        """Add the zones announced at or before the airspace's ``now``."""
+        ...  # pragma: no cover - a protocol
 
 
 @dataclass
