@@ -551,14 +551,15 @@ def _flying(c: TestClient, uss: Uss) -> str:
     return op
 
 
-def _uses(c: TestClient) -> list[tuple[int, int]]:
-    """Every (step, resource) the airspace holds from the present on."""
+def _uses(c: TestClient, after: int | None = None) -> list[tuple[int, int]]:
+    """Every (step, resource) the airspace holds after step ``after`` (the airspace's now)."""
     air = c.app.state.uss.airspace  # type: ignore[attr-defined]
+    first = air.now if after is None else after
     return sorted(
         (int(t), int(r))
         for _, times, res in air.held_arrays()
         for t, r in zip(times.tolist(), res.tolist(), strict=True)
-        if t > air.now
+        if t > first
     )
 
 
