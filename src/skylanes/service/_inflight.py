@@ -414,8 +414,8 @@ class InFlight:
         uss.complete_landed()
         settings = self.conformance()
         now_s = self._seconds(uss.clock())
-        with uss.sessions() as s:
-            flying = list(crud.flying(s, now=uss.now_step()))
+        with uss.sessions() as s:  # (the activated, and the contingent: silent ones known)
+            flying = list(crud.flying(s, now=uss.now_step(), states=("activated", "contingent")))
         silent: list[tuple[str, float]] = []
         with self._states_lock:
             live = {row.id for row in flying}
@@ -506,8 +506,8 @@ class InFlight:
             return 0
         self._retried_at = step
         with uss.sessions() as s:
-            flying = crud.flying(s, now=uss.now_step())
-        contingent = [r.id for r in flying if r.state == "contingent"]
+            flying = crud.flying(s, now=uss.now_step(), states=("contingent",))
+        contingent = [r.id for r in flying]
         with uss.sessions() as s:  # (a drone held for a lost link cannot be told a new plan)
             causes = crud.newest_causes(s, operation_ids=contingent)
         holding = [op for op in contingent if causes.get(op) != "comm_loss"]

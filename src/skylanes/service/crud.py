@@ -703,10 +703,12 @@ def last_telemetry(session: Session, *, operation_id: str) -> TelemetryRow | Non
     return session.scalars(q.order_by(TelemetryRow.id.desc()).limit(1)).first()
 
 
-def flying(session: Session, *, now: int) -> Sequence[OperationRow]:
-    """Live operations whose plan has begun by step ``now`` and not ended."""
+def flying(
+    session: Session, *, now: int, states: Sequence[str] = ACTIVE_STATES
+) -> Sequence[OperationRow]:
+    """Operations in ``states`` whose plan has begun by step ``now`` and not ended."""
     q = select(OperationRow).where(
-        OperationRow.state.in_(ACTIVE_STATES), OperationRow.t0 <= now, OperationRow.t_end > now
+        OperationRow.state.in_(states), OperationRow.t0 <= now, OperationRow.t_end > now
     )
     return session.scalars(q.order_by(OperationRow.seq)).all()
 
