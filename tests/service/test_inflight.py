@@ -693,3 +693,43 @@ def test_each_operator_hears_its_own_outcomes_of_a_zone(uss: Uss):
             [(k, op) for op in (ops[0], ops[2]) for k in in_flight]
         )
         assert heard["fire"] == []  # (an authority has no operations of its own)
+
+
+def test_a_drone_nowhere_near_the_graph_stays_nonconforming_until_near_it_again(db_url: str):
+    uss = Uss(db_url, monitor_seconds=0)
+    with uss.client() as c:
+        op = _flying(c, uss)
+        plan = Trajectory(11, ROUTE)
+        x, y = _planned_xy(plan, 14.5)
+        r = _report(c, uss, op, x + 1000.0, y)  # no vertex within reach: no replan
+        assert r.status_code == 202, r.text
+        assert (r.json()["state"], r.json()["trajectory_version"]) == ("nonconforming", 1)
+        assert _rows(uss.url)[op].vertices == ROUTE
+        uss.clock.step = 14.3
+        x, y = _planned_xy(plan, 14.8)
+        r = _report(c, uss, op, x, y)  # near its plan again: replanned from there
+        assert r.status_code == 202, r.text
+        assert (r.json()["state"], r.json()["trajectory_version"]) == ("activated", 2)
+        events = c.get(f"/v1/operations/{op}/events", headers=uss.as_("bob")).json()["events"]
+        assert [(e["reason"], e["to_state"]) for e in events][-2:] == [
+            ("nonconforming", "nonconforming"),
+            ("replanned", "activated"),
+        ]
+        assert separation_violations(UNIT, _held(c)) == 0
+
+
+def test_a_drone_ahead_of_its_plan_at_its_vertex_to_come_is_conforming_again(db_url: str):
+    uss = Uss(db_url, monitor_seconds=0)
+    with uss.client() as c:
+        op = _flying(c, uss)  # now step 14: a replan keeps its plan up to step 17
+        ahead = ROUTE[17 - 11]  # where its plan is at step 17
+        x, y = UNIT.xyz[ahead, :2]
+        r = _report(c, uss, op, float(x), float(y))  # 30 m ahead: nonconforming
+        assert r.status_code == 202, r.text
+        # it rejoins its own plan there: nothing changes, and it conforms again
+        assert (r.json()["state"], r.json()["trajectory_version"]) == ("activated", 1)
+        events = c.get(f"/v1/operations/{op}/events", headers=uss.as_("bob")).json()["events"]
+        assert [(e["reason"], e["to_state"]) for e in events][-2:] == [
+            ("nonconforming", "nonconforming"),
+            ("unchanged", "activated"),
+        ]

@@ -23,6 +23,7 @@ the airspace from storage.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import itertools
 import logging
@@ -348,7 +349,10 @@ class InFlight:
                 state = state.report(settings, uss.unit, trajectory, self._seconds(p["time"]), at)
             self._states[row.id] = state
             self._recent.add(row.id)  # (kept until the next look, even before take-off)
-        off = state.state == "nonconforming" and before.state != "nonconforming"
+        # off its plan: newly, or still (a replan that found no way is tried again)
+        off = state.state == "nonconforming" and (
+            before.state != "nonconforming" or row.state == "nonconforming"
+        )
         back = False
         if row.state == "contingent":  # held for a lost link, and heard again
             with uss.sessions() as s:
@@ -357,21 +361,25 @@ class InFlight:
         if not (off or back) or state.position is None:
             return row
         now = uss.now_step()
-        if off:
+        if off and row.state != "nonconforming":
             detail = {"reason": "deviation", "deviation_m": round(state.deviation_m, 3)}
             note = crud.Note(row.id, "nonconforming", now, None, detail, "nonconforming")
             self.note([note])
         try:
             done = self.replan_one(actor, row.id, cause="telemetry", position=state.position)
-        except InvalidRequestError as exc:  # (nowhere it can reach: it stays nonconforming)
+        except (InvalidRequestError, TransitionError) as exc:  # (it stays nonconforming)
             logger.warning("operation %s cannot be replanned from its position: %s", row.id, exc)
             done = None
         with uss.sessions() as s:
             stored = crud.get_operation(s, operation_id=row.id)
         assert stored is not None
         if done is not None:
+            when = self._seconds(uss.clock())
+            after = state.replanned(done[1], when)
+            if done[0].state == "activated" and not done[1].changed:  # back on its plan
+                after = dataclasses.replace(state, state="conforming", since_s=when, reason=None)
             with self._states_lock:
-                self._states[row.id] = state.replanned(done[1], self._seconds(uss.clock()))
+                self._states[row.id] = after
         return stored
 
     def start(self) -> None:
@@ -797,6 +805,12 @@ class InFlight:
             detail["reason"] = answer.reason[:1024]
         before = row.state if state is None else state
         after = state_after(before, answer.outcome)
+        if (
+            answer.outcome == "unchanged"
+            and before == "nonconforming"
+            and change.cause == "telemetry"
+        ):
+            after = "activated"  # (reported back on its plan, which nothing blocks)
         return crud.Note(
             row.id,
             NOTE_OF_OUTCOME[answer.outcome],
