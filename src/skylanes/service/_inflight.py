@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from pyproj.exceptions import ProjError
 from sqlalchemy import select
 
 from skylanes.airspace import CompiledAirspace
@@ -335,12 +336,17 @@ class InFlight:
         drone that is heard again (its link back) is replanned from where it is too.
         """
         uss = self._uss
-        xyz = graph_position(
-            uss.unit,
-            [p["lon"] for p in positions],
-            [p["lat"] for p in positions],
-            [p["altitude_m"] for p in positions],
-        )
+        try:
+            xyz = graph_position(
+                uss.unit,
+                [p["lon"] for p in positions],
+                [p["lat"] for p in positions],
+                [p["altitude_m"] for p in positions],
+            )
+        except ProjError:
+            xyz = np.full((len(positions), 3), np.inf)
+        if not np.isfinite(xyz).all():  # (outside the map's projection: nowhere near it)
+            xyz = np.where(np.isfinite(xyz), xyz, 1e12)
         settings = self.conformance()
         trajectory = Trajectory(row.t0, row.vertices, row.ground)
         with self._states_lock:

@@ -12,6 +12,7 @@ import anyio
 import anyio.to_thread
 from fastapi import APIRouter, Header, HTTPException, Query, Request, status
 from fastapi.responses import StreamingResponse
+from pyproj.exceptions import ProjError
 
 from skylanes.conformance import graph_position
 from skylanes.errors import InvalidRequestError
@@ -83,7 +84,11 @@ def replan_operation(
     position = None
     if body is not None and body.position is not None:
         p = body.position
-        x, y, z = graph_position(uss.unit, p.lon, p.lat, p.altitude_m)[0].tolist()
+        try:
+            x, y, z = graph_position(uss.unit, p.lon, p.lat, p.altitude_m)[0].tolist()
+        except ProjError as exc:
+            msg = f"the position cannot be put in the flight graph's coordinates: {exc}"
+            raise InvalidRequestError(msg) from exc
         if not all(math.isfinite(v) for v in (x, y, z)):
             msg = "the position is outside the flight graph's coordinate system"
             raise InvalidRequestError(msg)
