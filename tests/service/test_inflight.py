@@ -733,3 +733,20 @@ def test_a_drone_ahead_of_its_plan_at_its_vertex_to_come_is_conforming_again(db_
             ("nonconforming", "nonconforming"),
             ("unchanged", "activated"),
         ]
+
+
+def test_a_zone_over_an_approval_still_being_stored_waits_then_is_refused(uss: Uss):
+    pending = "00000000-0000-4000-8000-000000000001"
+    with uss.client() as c:
+        core = c.app.state.uss  # type: ignore[attr-defined]
+        with core._alone():  # allocated, its row not written yet (as during its commit)
+            core.airspace.allocate(pending, Trajectory(20, ROUTE))
+        r = c.post("/v1/zones", json=FIRE, headers=uss.as_("fire"))
+        assert r.status_code == 503, r.text
+        assert "still being stored" in r.json()["detail"] and "retry-after" in r.headers
+        assert c.get("/v1/zones", headers=uss.as_("fire")).json()["zones"] == []
+        assert _same(_held(c)[pending], Trajectory(20, ROUTE))
+        with core._alone():  # (its commit failed: released)
+            core.airspace.release(pending)
+        r = c.post("/v1/zones", json=FIRE, headers=uss.as_("fire"))
+        assert r.status_code == 201, r.text
