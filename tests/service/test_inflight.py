@@ -750,3 +750,35 @@ def test_a_zone_over_an_approval_still_being_stored_waits_then_is_refused(uss: U
             core.airspace.release(pending)
         r = c.post("/v1/zones", json=FIRE, headers=uss.as_("fire"))
         assert r.status_code == 201, r.text
+
+
+def test_a_closed_destination_diverts_a_flight_and_cancels_one_not_departed(db_url: str):
+    uss = Uss(db_url, monitor_seconds=0)
+    closed = square("pad", 100, 20, 140, 60, start=17, reason="closed").to_geojson()  # (for good)
+    with uss.client() as c:
+        flying = _flying(c, uss)  # took off at step 11, now step 14
+        r = c.post(
+            "/v1/operations",
+            json={"path": {"departure": 40, "vertices": ROUTE}},
+            headers=uss.as_("alice"),
+        )
+        later = r.json()["id"]
+        r = c.post("/v1/zones", json=closed, headers=uss.as_("fire"))
+        assert r.status_code == 201, r.text
+        outcomes = r.json()["outcomes"]
+        assert (outcomes["diverted"], outcomes["cancelled"]) == (1, 1), outcomes
+        rows = _rows(uss.url)
+        assert rows[flying].vertices[-1] == ROUTE[0]  # back where it came from
+        versions = c.get(f"/v1/operations/{flying}/versions", headers=uss.as_("bob")).json()
+        assert versions["versions"][-1]["landing"] == ROUTE[0]
+        assert (rows[later].state, rows[later].end_reason) == ("ended", "cancelled")
+        assert later not in _held(c)  # it held nothing
+        events = c.get(f"/v1/operations/{later}/events", headers=uss.as_("alice")).json()
+        assert [(e["reason"], e["to_state"]) for e in events["events"]][-1] == (
+            "cancelled",
+            "ended",
+        )
+        uss.clock.step = rows[flying].t_end + 1
+        done = c.get(f"/v1/operations/{flying}", headers=uss.as_("bob")).json()
+        assert (done["state"], done["end_reason"]) == ("ended", "diverted")
+        assert separation_violations(UNIT, _held(c)) == 0

@@ -386,18 +386,21 @@ def _event(row: OperationRow, before: str | None, change: Change) -> EventRow:
 def complete_landed(session: Session, *, now: int) -> int | None:
     """End every accepted or activated operation that arrived by step ``now``.
 
-    Each is ended ``completed`` at its arrival step, by the USS itself, and logged.
-    Returns the next arrival still to come (``None`` if none is).
+    Each is ended at its arrival step, by the USS itself, and logged: ``completed``, or
+    ``diverted`` when the version it flew last was a diversion (or a landing where it
+    was). Returns the next arrival still to come (``None`` if none is).
     """
     landed = session.scalars(
         select(OperationRow)
         .where(OperationRow.state.in_(ACTIVE_STATES), OperationRow.t_end <= now)
         .order_by(OperationRow.seq)
     ).all()
+    outcomes = _newest_outcomes(session, [r.id for r in landed if r.trajectory_version > 1])
     for row in landed:
         before = row.state
-        change = Change("ended", row.t_end, None, "completed", held_until=row.t_end)
-        row.state, row.end_reason = "ended", "completed"
+        why = "diverted" if outcomes.get(row.id) in ("diverted", "landed") else "completed"
+        change = Change("ended", row.t_end, None, why, held_until=row.t_end)
+        row.state, row.end_reason = "ended", why
         row.ended_step, row.held_until = row.t_end, row.t_end
         row.updated_at = dt.datetime.now(dt.UTC)
         session.add(_event(row, before, change))
@@ -682,6 +685,16 @@ def list_telemetry(
 
 def newest_causes(session: Session, *, operation_ids: list[str]) -> dict[str, str | None]:
     """What asked for the version each operation holds (those replanned at least once)."""
+    return {op: c for op, (c, _) in _newest(session, operation_ids).items()}
+
+
+def _newest_outcomes(session: Session, operation_ids: list[str]) -> dict[str, str]:
+    """The outcome of the version each operation holds (those replanned at least once)."""
+    return {op: o for op, (_, o) in _newest(session, operation_ids).items()}
+
+
+def _newest(session: Session, operation_ids: list[str]) -> dict[str, tuple[str | None, str]]:
+    """``(cause, outcome)`` of the version each operation holds (replanned at least once)."""
     if not operation_ids:
         return {}
     newest = (
@@ -690,11 +703,11 @@ def newest_causes(session: Session, *, operation_ids: list[str]) -> dict[str, st
         .group_by(VersionRow.operation_id)
         .subquery()
     )
-    q = select(VersionRow.operation_id, VersionRow.cause).join(
+    q = select(VersionRow.operation_id, VersionRow.cause, VersionRow.outcome).join(
         newest,
         (VersionRow.operation_id == newest.c.operation_id) & (VersionRow.version == newest.c.v),
     )
-    return {str(op): cause for op, cause in session.connection().execute(q)}
+    return {str(op): (cause, str(o)) for op, cause, o in session.connection().execute(q)}
 
 
 def last_telemetry(session: Session, *, operation_id: str) -> TelemetryRow | None:

@@ -142,9 +142,11 @@ class OperationRow(Base):
 
 END_REASONS = ("completed", "ended_early", "cancelled", "preempted", "diverted", "not_stored")
 """Why an operation ended: it arrived (``completed``); its operator ended it in flight
-(``ended_early``) or before its departure (``cancelled``); the USS took its airspace for
-another (``preempted``) or replaced its trajectory (``diverted``; neither is made yet);
-or its commit failed and this row proves it was never stored (``not_stored``)."""
+(``ended_early``) or before its departure (``cancelled``, also a replan that found no
+way before the take-off); it landed on a diversion (``diverted``: its last version was
+one, or a landing where it was); the USS took its airspace for another (``preempted``;
+not made yet); or its commit failed and this row proves it was never stored
+(``not_stored``)."""
 
 
 class EventRow(Base):
