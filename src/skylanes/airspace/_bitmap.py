@@ -510,6 +510,14 @@ class Bitmap:
         bitmap._fill(store, lo, bitmap.end)
         return bitmap
 
+    def copy(self) -> Bitmap:
+        """An independent copy (the same window and bits)."""
+        other = object.__new__(Bitmap)
+        other.__dict__.update(self.__dict__)
+        other.bits = self.bits.copy()
+        other.meta = self.meta.copy()
+        return other
+
     @property
     def end(self) -> int:
         """The first step after the window."""

@@ -384,6 +384,8 @@ class CompiledAirspace(Airspace):
         assert isinstance(other, CompiledAirspace)
         other.store = self.store.copy()
         other._residual = dict(self._residual)
+        # the planners' bitmap goes along (built again from the store it costs far more)
+        other._bitmap = None if self._bitmap is None else self._bitmap.copy()
 
 
 def _has_hold(times: IntArray, res: IntArray) -> bool:

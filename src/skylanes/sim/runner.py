@@ -39,6 +39,7 @@ if TYPE_CHECKING:
     from skylanes.requests import Semantics
     from skylanes.sim.workload import StreamRequest
     from skylanes.trajectory import Trajectory
+    from skylanes.versions import History
     from skylanes.zones import Blocked, Zone
 
 __all__ = [
@@ -120,6 +121,8 @@ class SimulationResult:
     """Every version of every flight, with in-flight replanning."""
     inflight: dict[str, Any] = field(default_factory=dict)
     """The summary's ``disruption`` and ``deviations`` blocks, with in-flight replanning."""
+    histories: dict[str, History] = field(default_factory=dict)
+    """Every flight's versions, with in-flight replanning."""
 
     def summary(self) -> dict[str, Any]:
         """The figures of the run (without the separation check)."""
@@ -318,6 +321,7 @@ def _finish(air: Airspace, tracker: InFlight, result: SimulationResult) -> None:
     result.trajectories = tracker.flown()
     result.lead = tracker.opts.lead
     result.versions = tracker.versions_table()
+    result.histories = {op: f.history for op, f in tracker.flights.items()}
     result.inflight = {"disruption": tracker.disruption(), "deviations": tracker.deviations()}
     result.settings["lead"] = result.lead
 
