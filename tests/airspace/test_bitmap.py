@@ -166,3 +166,26 @@ def test_a_pickled_airspace_plans_as_the_original():
     after = fast_plan(copy, request, semantics="skylanes", allocate=False)
     assert after.trajectory.path() == before.trajectory.path()
     assert air.copy().bitmap() is not air.bitmap()
+
+
+def test_a_copy_takes_its_own_bitmap_along() -> None:
+    rng = np.random.default_rng(4)
+    air = CompiledAirspace(UNIT)
+    for k in range(6):
+        tr = random_walk(UNIT, rng, int(rng.integers(0, 5)), 12)
+        if air.fits(tr):
+            air.allocate(f"a{k}", tr)
+    original = air.bitmap()
+    before = original.bits.copy()
+    other = air.copy()
+    assert isinstance(other, CompiledAirspace)
+    assert other._bitmap is not None and other._bitmap is not original
+    other.release(other.operations[0])
+    for k in range(20):
+        tr = random_walk(UNIT, rng, 1, 12)
+        if other.fits(tr):
+            other.allocate(f"b{k}", tr)
+            break
+    lists_and_bits_agree(other, 0, 30)  # kept in step with the copy's changes
+    assert np.array_equal(air.bitmap().bits, before)  # and the original's untouched
+    lists_and_bits_agree(air, 0, 30)
