@@ -27,6 +27,7 @@ nav:
       - api/intents.md
       - api/airspace.md
       - api/planners.md
+      - api/inflight.md
       - api/requests.md
       - api/plans.md
       - api/trajectory.md

@@ -39,6 +39,7 @@ from skylanes.service.routers import (
     deliveries,
     graph,
     health,
+    inflight,
     operations,
     operators,
     view,
@@ -175,9 +176,11 @@ def create_app(
             listener, _ = start_http_server(
                 settings.metrics_port, addr=settings.metrics_host, registry=uss.metrics.registry
             )
+        uss.inflight.start()  # (silent drones, holding ones retried)
         try:
             yield
         finally:
+            uss.inflight.stop()
             if listener is not None:
                 listener.shutdown()
                 listener.server_close()
@@ -196,7 +199,18 @@ def create_app(
         redoc_url=None,
     )
     app.state.uss = uss
-    for r in (operations, deliveries, airspace, graph, operators, zones, view, audit, health):
+    for r in (
+        operations,
+        inflight,
+        deliveries,
+        airspace,
+        graph,
+        operators,
+        zones,
+        view,
+        audit,
+        health,
+    ):
         app.include_router(r.router)
     app.add_middleware(
         BodyGate,
