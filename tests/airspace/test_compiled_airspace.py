@@ -215,3 +215,44 @@ def test_allocate_all_into_an_airspace_in_use_goes_one_by_one():
     same_state(ref, fast, 50)
     with pytest.raises(InvalidRequestError):  # an id already held
         fast.allocate_all([("a", random_walk(UNIT, rng, 60, 3))])
+
+
+@pytest.mark.parametrize("merge", [True, False])
+def test_kernels_get_read_only_steps(monkeypatch, merge):
+    """Allocations, releases and replans hand the kernels read-only ``(times, resources)``.
+
+    The airspace's stored arrays are read-only and the ones made for a call (a release's
+    steps from now on, a replan's old tail) are not; numba compiles a kernel again for
+    each, so the store and the bitmap pass both as read-only (one compile each).
+    """
+    from skylanes.airspace import _bitmap, _blockstore
+
+    seen: list[tuple[str, bool, bool]] = []
+    # where (times, resources) are among each kernel's arguments, counted from the end:
+    # apply(..., times, resources, delta, now, room_made), allocate_merged(..., times,
+    # resources, now), update(..., times, resources, delta)
+    where = {"apply": -5, "allocate_merged": -3, "update": -3}
+    kernels = [(_blockstore, "apply"), (_blockstore, "allocate_merged"), (_bitmap, "update")]
+    for module, name in kernels:
+        kernel = getattr(module, name)
+
+        def wrapper(*args, _kernel=kernel, _name=name):
+            times, resources = args[where[_name]], args[where[_name] + 1]
+            assert times.dtype == resources.dtype == np.int64
+            seen.append((_name, times.flags.writeable, resources.flags.writeable))
+            return _kernel(*args)
+
+        monkeypatch.setattr(module, name, wrapper)
+    air = CompiledAirspace(UNIT, merge=merge)
+    air.bitmap()  # (so that changes update it)
+    a, b = int(UNIT.edge_src[0]), int(UNIT.edge_dst[0])
+    tr = Trajectory(2, np.array([a, b, a, b, a]), np.zeros(4, dtype=bool))
+    air.allocate("x", tr)
+    air.advance(3)
+    air.release("x", since=3)  # (a release of the steps from now on: a fresh array)
+    air.allocate("y", Trajectory(4, np.array([a, b, a]), np.zeros(2, dtype=bool)))
+    air.replace("y", Trajectory(4, np.array([a, b, b, a]), np.zeros(3, dtype=bool)), since=5)
+    names = {name for name, _, _ in seen}
+    assert "update" in names
+    assert names & {"apply", "allocate_merged"}
+    assert [s for s in seen if s[1] or s[2]] == []

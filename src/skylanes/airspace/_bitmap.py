@@ -34,6 +34,7 @@ from skylanes.airspace._blockstore import (
     Pool,
     _reserve,
     count_at,
+    frozen,
     group_end,
     is_run_end,
     lower_bound,
@@ -533,6 +534,7 @@ class Bitmap:
         bitmap twice as long (built from the lists), while that stays within
         :data:`MAX_BYTES` and :data:`MAX_STEPS`. Steps farther ahead are left to the lists.
         """
+        times, resources = frozen(times), frozen(resources)  # (one type: see frozen)
         last = int(times.max()) if delta > 0 and times.size else -BIG
         if last >= self.end:
             words = int(self.meta[NW])

@@ -76,6 +76,21 @@ RUN_MIN = 4
 """Steps from which a piece of a list is stored as a run (3 slots) instead of step by step."""
 
 
+def frozen(a: IntArray) -> IntArray:
+    """``a`` as a read-only array: itself if it is one, else a read-only view of it.
+
+    The kernels that take a trajectory's ``(times, resources)`` are called with the
+    airspace's stored arrays (read-only) and with arrays made for the call (writable);
+    numba compiles a kernel once per array type it meets, and read-only is a type of its
+    own. Passing both as read-only compiles each kernel once.
+    """
+    if not a.flags.writeable:
+        return a
+    view = a.view()
+    view.flags.writeable = False
+    return view
+
+
 def _reserve(n: int, at_least: int = 0) -> Pool:
     """A zeroed int32 pool of ``n`` entries whose memory is committed only when used.
 
@@ -94,6 +109,16 @@ def _reserve(n: int, at_least: int = 0) -> Pool:
                 buf.madvise(mmap.MADV_HUGEPAGE)
             return np.frombuffer(buf, dtype=np.int32)
     return np.zeros(max(at_least, min(n, _EAGER_MAX)), dtype=np.int32)
+
+
+@jit_inline
+def _i64(x: int) -> int:  # pragma: no cover - compiled
+    """``x`` as an ``int64``, for the arguments of a kernel called from other kernels.
+
+    Numba compiles a called kernel once per argument types: a list index read from the
+    ``int32`` conflict sets, or a literal ``1``, would each give it a copy of its own.
+    """
+    return int(np.int64(x))
 
 
 @jit_inline
@@ -730,7 +755,20 @@ def _add_step(
             pool_t[i] == t and i + 2 < end and pool_t[i + 1] == pool_t[i + 2]
         ):
             add_range(
-                c, t, t, delta, base, head, size, cap, steps, pool_t, pool_c, top, free_head, now
+                _i64(c),
+                t,
+                t,
+                _i64(delta),
+                base,
+                head,
+                size,
+                cap,
+                steps,
+                pool_t,
+                pool_c,
+                top,
+                free_head,
+                now,
             )
             return
         if pool_t[i] == t:
@@ -752,7 +790,20 @@ def _add_step(
         return
     side = _side(c, 1, i - h, end - i, base, head, size, cap)
     if side == 0:  # no room: drop the steps before now, else move the list
-        _grow_to(c, 1, base, head, size, cap, steps, pool_t, pool_c, top, free_head, min(now, t))
+        _grow_to(
+            _i64(c),
+            _i64(1),
+            base,
+            head,
+            size,
+            cap,
+            steps,
+            pool_t,
+            pool_c,
+            top,
+            free_head,
+            min(now, t),
+        )
         i = lower_bound(head, size, pool_t, c, t)
         h = head[c]
         end = h + size[c]
@@ -822,7 +873,7 @@ def apply(
         if m - k + 1 >= RUN_MIN:
             for j in range(conf_ptr[r], conf_ptr[r + 1]):
                 add_range(
-                    conf_idx[j],
+                    _i64(conf_idx[j]),
                     times[k],
                     times[m],
                     delta,
@@ -1065,10 +1116,10 @@ def allocate_merged(
         if m - k + 1 >= RUN_MIN:
             for j in range(conf_ptr[r], conf_ptr[r + 1]):
                 add_range(
-                    conf_idx[j],
+                    _i64(conf_idx[j]),
                     times[k],
                     times[m],
-                    1,
+                    _i64(1),
                     base,
                     head,
                     size,
@@ -1539,6 +1590,7 @@ class BlockStore:
         AirspaceFullError
             The pool cannot grow to that room (nothing is changed).
         """
+        times, resources = frozen(times), frozen(resources)  # (one type: see frozen)
         if times.size and not (int(times.min()) > -STEP_LIMIT and int(times.max()) < STEP_LIMIT):
             msg = f"steps must lie within +-{STEP_LIMIT - 1:,} here (68 years of 1 s steps)"
             raise InvalidRequestError(msg)
@@ -1688,7 +1740,20 @@ def apply_ranges(
     """
     for k in range(rows.shape[0]):
         add_range(
-            rows[k], a, b, delta, base, head, size, cap, steps, pool_t, pool_c, top, free_head, now
+            _i64(rows[k]),
+            a,
+            b,
+            delta,
+            base,
+            head,
+            size,
+            cap,
+            steps,
+            pool_t,
+            pool_c,
+            top,
+            free_head,
+            now,
         )
 
 
