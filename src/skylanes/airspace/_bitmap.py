@@ -73,33 +73,55 @@ def _leading(x: np.uint64) -> int:  # pragma: no cover - compiled
 
 
 # The lists' lookups, for steps outside the window: compiled apart and called (not
-# inlined at every lookup of the search, which would add half again to its compile time)
+# inlined at every lookup of the search, which would add half again to its compile time),
+# all four in one kernel (each kernel compiled costs its own fixed time)
+_FAR_BLOCKED, _FAR_NEXT_BLOCKED, _FAR_NEXT_FREE, _FAR_PREV_BLOCKED = range(4)
+
+
 @jit
+def _far(
+    kind: int, head: IntArray, size: IntArray, pool_t: Pool, pool_c: Pool, r: int, t: int
+) -> int:  # pragma: no cover - compiled
+    """The lists' lookup ``kind`` (one of ``_FAR_*``) of ``r`` at ``t``.
+
+    ``pool_c`` is read by ``_FAR_BLOCKED`` only (the others are given ``pool_t`` for it).
+    """
+    if kind == _FAR_BLOCKED:
+        return 1 if count_at(head, size, pool_t, pool_c, r, t) > 0 else 0
+    if kind == _FAR_NEXT_BLOCKED:
+        return next_blocked(head, size, pool_t, r, t)
+    if kind == _FAR_NEXT_FREE:
+        return next_free(head, size, pool_t, r, t)
+    return prev_blocked(head, size, pool_t, r, t)
+
+
+# (the kind goes in as an int64, not as a literal: one compile of _far for the four)
+@jit_inline
 def _far_blocked(
     head: IntArray, size: IntArray, pool_t: Pool, pool_c: Pool, r: int, t: int
 ) -> bool:  # pragma: no cover - compiled
-    return count_at(head, size, pool_t, pool_c, r, t) > 0
+    return _far(int(np.int64(_FAR_BLOCKED)), head, size, pool_t, pool_c, r, t) != 0
 
 
-@jit
+@jit_inline
 def _far_next_blocked(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
-    return next_blocked(head, size, pool_t, r, t)
+    return _far(int(np.int64(_FAR_NEXT_BLOCKED)), head, size, pool_t, pool_t, r, t)
 
 
-@jit
+@jit_inline
 def _far_next_free(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
-    return next_free(head, size, pool_t, r, t)
+    return _far(int(np.int64(_FAR_NEXT_FREE)), head, size, pool_t, pool_t, r, t)
 
 
-@jit
+@jit_inline
 def _far_prev_blocked(
     head: IntArray, size: IntArray, pool_t: Pool, r: int, t: int
 ) -> int:  # pragma: no cover - compiled
-    return prev_blocked(head, size, pool_t, r, t)
+    return _far(int(np.int64(_FAR_PREV_BLOCKED)), head, size, pool_t, pool_t, r, t)
 
 
 @jit_inline

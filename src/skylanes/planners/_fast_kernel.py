@@ -722,7 +722,7 @@ def _claim_refs(
             refs[c] = cl + s if opts.skylanes else cl
 
 
-@jit_inline
+@jit
 def _claims(
     graph: Graph,
     air: Air,
@@ -739,6 +739,11 @@ def _claims(
 
     Returns ``(table owner, table, labels, goal, cut flags, least cut key)``: ``goal`` is
     the claim of the last group (``NONE``: none).
+
+    Compiled apart and called (not inlined): it runs only for the labels at a vertex of
+    the next group, few against the moves, and numba's compile time grows faster than
+    the length of the function it compiles, so the search and this compile in less time
+    apart than together. The helpers it calls are inlined into it.
     """
     table = borrowed(table_own)
     k = req.group_ptr.shape[0] - 1
