@@ -22,8 +22,8 @@ import numpy as np
 from skylanes.airspace import CompiledAirspace
 from skylanes.errors import ServiceStateError, SkylanesError
 from skylanes.planners.fast import fast_plan
+from skylanes.planners.warmup import exercise_airspace, search_aside, warm_up_request
 from skylanes.plans import Plan
-from skylanes.requests import GroupRequest, MaxFlight
 from skylanes.service import crud
 from skylanes.trajectory import Trajectory
 
@@ -190,12 +190,21 @@ def warm_up(unit: UnitGraph, settings: ServiceSettings) -> None:
 
     The first call of each compiled kernel loads it from numba's cache (tens of
     milliseconds each); made here, it does not fall on the first requests. Nothing of it
-    reaches the airspace or storage.
+    reaches the airspace or storage. On a first run (nothing cached) the search compiles
+    in a second process while this one compiles the airspace's kernels
+    (:func:`skylanes.planners.warmup.search_aside`).
     """
     if unit.n_edges == 0:
         return
-    a, b = int(unit.edge_src[0]), int(unit.edge_dst[0])
-    request = GroupRequest(((a,), (b,)), 1, (MaxFlight(0, 1, 8),), operation_id="warm-up")
+    request = warm_up_request(unit)
+    scratch = CompiledAirspace(unit, hover=settings.hover, merge=False)
+    aside = search_aside(scratch, request, semantics=settings.semantics, clocks=settings.clocks)
+    if aside is not None:
+        try:  # meanwhile: the airspace's kernels, both ways of allocating
+            exercise_airspace(scratch, request)
+            exercise_airspace(CompiledAirspace(unit, hover=settings.hover, merge=True), request)
+        finally:
+            aside.wait()
     for merge in (False, True):  # both ways of allocating (see BlockStore.merge)
         scratch = CompiledAirspace(unit, hover=settings.hover, merge=merge)
         plan = fast_plan(
