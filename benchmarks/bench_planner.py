@@ -4,7 +4,8 @@
   (the paper's planner and fast on the same stream, each on its own airspace).
 * A synthetic grid of at least 1,000,000 directed unit edges with 10,000 flights in the
   air: median planning time per request and peak resident memory.
-* The first-run compile time of the kernels (empty numba cache) against a cached run.
+* The first-run compile time of the kernels (empty numba cache) against a cached run, and
+  that of the warm-up, which compiles the search in a second process.
 
 Run: ``.venv/bin/python benchmarks/bench_planner.py [--duration 60] [--json]``.
 """
@@ -95,29 +96,56 @@ def synthetic(flights: int = 10_000, measure: int = 200) -> dict[str, float]:
     }
 
 
+_CPU = (
+    "import resource;"
+    "s=resource.getrusage(resource.RUSAGE_SELF);"
+    "c=resource.getrusage(resource.RUSAGE_CHILDREN);"
+    "print(time.perf_counter()-t, s.ru_utime+s.ru_stime, c.ru_utime+c.ru_stime)"
+)
+
+
 def compile_times() -> dict[str, float]:
-    code = (
+    """First runs with an empty numba cache: wall time, this process's CPU, its children's.
+
+    ``first_run``: import and a first plan (``fast_plan`` compiles everything it calls in
+    the process). ``warm_up``: import and :func:`skylanes.planners.warmup.warm_up`, as the
+    simulator, ``skylanes demo`` and the service start, which compiles the search in a
+    second process meanwhile. ``cached_run``: the first again, the cache filled.
+    """
+    plan = (
         "import time; t=time.perf_counter();"
         "from skylanes.graph import build_unit_graph, load_map;"
         "from skylanes.airspace import CompiledAirspace;"
         "from skylanes.planners.fast import fast_plan;"
         "from skylanes.requests import GroupRequest;"
         "u=build_unit_graph(load_map('grid:3x3:20'),10);"
-        "fast_plan(CompiledAirspace(u), GroupRequest(((0,),(8,)),0));"
-        "print(time.perf_counter()-t)"
+        "fast_plan(CompiledAirspace(u), GroupRequest(((0,),(8,)),0));" + _CPU
     )
-    with tempfile.TemporaryDirectory() as cache:
+    warm = (
+        "import time; t=time.perf_counter();"
+        "from skylanes.graph import build_unit_graph, load_map;"
+        "from skylanes.planners.warmup import warm_up;"
+        "warm_up(build_unit_graph(load_map('grid:3x3:20'),10));" + _CPU
+    )
+
+    def timed(code: str, cache: str) -> tuple[float, float, float]:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+        )
+        wall, cpu, children = (float(x) for x in out.stdout.split())
+        return wall, cpu, children
 
-        def timed() -> float:
-            out = subprocess.run(
-                [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
-            )
-            return float(out.stdout)
-
-        cold = timed()  # compiles into the empty cache
-        warm = timed()  # loads from it
-    return {"first_run_s": cold, "cached_run_s": warm}
+    result: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as cache:
+        for name, code in (("first_run", plan), ("cached_run", plan)):
+            wall, cpu, _ = timed(code, cache)  # (the first compiles into the empty cache)
+            result[f"{name}_s"], result[f"{name}_cpu_s"] = wall, cpu
+    with tempfile.TemporaryDirectory() as cache:
+        wall, cpu, children = timed(warm, cache)
+        result["warm_up_s"], result["warm_up_cpu_s"] = wall, cpu
+        result["warm_up_children_cpu_s"] = children
+    return result
 
 
 def main() -> None:
@@ -143,7 +171,9 @@ def main() -> None:
         print(f"  speedup median: {bench['speedup_median']}")
     c = result["compile"]
     print(
-        f"numba: first run {c['first_run_s']:.1f} s (compiling), cached {c['cached_run_s']:.1f} s"
+        f"numba: first run {c['first_run_s']:.1f} s (compiling; CPU {c['first_run_cpu_s']:.1f} s),"
+        f" cached {c['cached_run_s']:.1f} s; first warm-up {c['warm_up_s']:.1f} s (CPU "
+        f"{c['warm_up_cpu_s']:.1f} s here, {c['warm_up_children_cpu_s']:.1f} s in the child)"
     )
     if "synthetic" in result:
         s = result["synthetic"]
