@@ -99,3 +99,60 @@ def test_the_search_is_compiled_aside_for_the_types_fast_plan_gives_it(
     fast_plan(air, GroupRequest(((3,), (8,)), 3, operation_id="c"), semantics=semantics)
     assert len(given) >= 3
     assert all(types == wanted for types in given)
+
+
+def test_a_cancelled_compile_aside_leaves_no_child():
+    import numpy as np
+
+    from skylanes._aside import compile_aside
+    from skylanes.airspace._blockstore import touched_size
+
+    args = (
+        np.zeros(4, dtype=np.int64),
+        np.arange(5, dtype=np.int64),
+        np.arange(4, dtype=np.int32),
+        np.arange(3, dtype=np.int64),
+    )
+    aside = compile_aside(touched_size, args)
+    assert aside is not None
+    child = aside._child
+    assert child is not None
+    aside.cancel()
+    assert child.poll() is not None  # stopped and reaped
+    assert aside.wait() is False  # nothing left to wait for
+
+
+def test_the_warm_up_plans_only_once_the_search_compiled_aside(monkeypatch):
+    """First run: the child starts, the airspace's kernels meanwhile, then the plan."""
+    import skylanes.planners.warmup as wu
+
+    events: list[object] = []
+    real_aside, real_exercise, real_plan = wu.compile_aside, wu.exercise_airspace, wu.fast_plan
+
+    def aside(kernel, args):
+        started = real_aside(kernel, args)
+        events.append(("aside", kernel.py_func.__name__))
+        real_wait = started.wait
+
+        def wait(timeout=None):
+            done = real_wait(timeout)
+            events.append(("waited", done))
+            return done
+
+        started.wait = wait
+        return started
+
+    def exercise(scratch, request):
+        events.append("exercise")
+        real_exercise(scratch, request)
+
+    def plan(*args, **kwargs):
+        events.append("plan")
+        return real_plan(*args, **kwargs)
+
+    monkeypatch.setattr(wu, "cached", lambda kernel: False)  # (as on a first run)
+    monkeypatch.setattr(wu, "compile_aside", aside)
+    monkeypatch.setattr(wu, "exercise_airspace", exercise)
+    monkeypatch.setattr(wu, "fast_plan", plan)
+    wu.warm_up(UNIT, hover="reserved", semantics="skylanes")
+    assert events == [("aside", "search"), "exercise", ("waited", True), "plan"]

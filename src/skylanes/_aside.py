@@ -67,6 +67,13 @@ class Aside:
             return False
         return True
 
+    def cancel(self) -> None:
+        """Stop the child (the caller gave up: an error, an interrupt) and forget it."""
+        child, self._child = self._child, None
+        if child is not None:
+            child.kill()
+            child.wait()
+
 
 def compile_aside(kernel: Any, args: tuple[Any, ...]) -> Aside | None:  # noqa: ANN401
     """Start compiling ``kernel`` for the types of ``args`` in a child process.

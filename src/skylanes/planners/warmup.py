@@ -168,9 +168,12 @@ def warm_up(
             hop_table_of(unit)
             if aside is not None:  # meanwhile: the airspace's kernels (no search)
                 exercise_airspace(scratch, request)
-        finally:
+        except BaseException:
             if aside is not None:
-                aside.wait()
+                aside.cancel()
+            raise
+        if aside is not None:
+            aside.wait()
         fast_plan(scratch, request, semantics=semantics, clocks=clocks, allocate=True)
     else:
         hop_table_of(unit)

@@ -203,8 +203,10 @@ def warm_up(unit: UnitGraph, settings: ServiceSettings) -> None:
         try:  # meanwhile: the airspace's kernels, both ways of allocating
             exercise_airspace(scratch, request)
             exercise_airspace(CompiledAirspace(unit, hover=settings.hover, merge=True), request)
-        finally:
-            aside.wait()
+        except BaseException:
+            aside.cancel()
+            raise
+        aside.wait()
     for merge in (False, True):  # both ways of allocating (see BlockStore.merge)
         scratch = CompiledAirspace(unit, hover=settings.hover, merge=merge)
         plan = fast_plan(
