@@ -27,8 +27,10 @@ class RejectionReason(StrEnum):
     """The request is malformed."""
     ZONE = "zone"
     """An airspace constraint (a zone) keeps the request out: the proposed trajectory
-    enters an active zone (VALIDATE_PATH, the baseline), or every vertex of a waypoint
-    group lies in zones that are active over the request's whole window."""
+    enters an active zone (VALIDATE_PATH, the baseline), every vertex of a waypoint
+    group lies in zones that are active over the request's whole window, or a search
+    failed that succeeds with the zones in force disregarded (and its plan then crosses
+    them): see ``docs/zones.md``."""
 
 
 @dataclass(frozen=True)
@@ -101,7 +103,15 @@ class Rejection:
     message: str
     conflict: Conflict | None = None
     zone: str | None = None
-    """The id of the zone behind a rejection with reason ``zone``."""
+    """The id of the zone behind a rejection with reason ``zone`` (the first of ``zones``)."""
+    zones: tuple[str, ...] = ()
+    """The ids of every zone behind a rejection with reason ``zone``: for a search, the
+    zones the plan found with the zones disregarded crosses, in the order it meets
+    them; otherwise ``(zone,)``."""
+
+    def __post_init__(self) -> None:
+        if self.zone is not None and not self.zones:
+            object.__setattr__(self, "zones", (self.zone,))
 
     @property
     def approved(self) -> bool:

@@ -1159,6 +1159,45 @@ def compact(
 
 
 @jit
+def gather(
+    rows: IntArray,
+    head: IntArray,
+    size: IntArray,
+    steps: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    new_base: IntArray,
+    new_head: IntArray,
+    new_size: IntArray,
+    new_cap: IntArray,
+    new_steps: IntArray,
+    new_t: Pool,
+    new_c: Pool,
+) -> int:  # pragma: no cover - compiled
+    """Copy the lists ``rows`` whole into ``new_t``/``new_c`` as lists ``0, 1, ...``.
+
+    Each goes into the smallest block that holds it (as :func:`compact` packs them);
+    ``new_t`` must have room for twice their slots plus 4 per list. Fills the ``new_*``
+    arrays and returns the new top.
+    """
+    pos = 0
+    for k in range(rows.shape[0]):
+        r = rows[k]
+        h = head[r]
+        n = size[r]
+        for m in range(n):
+            new_t[pos + m] = pool_t[h + m]
+            new_c[pos + m] = pool_c[h + m]
+        new_base[k] = pos
+        new_head[k] = pos
+        new_size[k] = n
+        new_steps[k] = steps[r]
+        new_cap[k] = 0 if n == 0 else 4 << size_class(n)
+        pos += new_cap[k]
+    return pos
+
+
+@jit
 def _load_plan(
     n_resources: int,
     conf_ptr: IntArray,
@@ -1402,6 +1441,37 @@ class BlockStore:
             out.append((first, last, int(self.pool_c[i])))
             i += width
         return out
+
+    def subset(self, rows: IntArray) -> BlockStore:
+        """A store of the lists ``rows`` (distinct), copied whole: list ``i`` is ``rows[i]``.
+
+        Costs what those lists hold, not the pool: the fast planner's zone-free search
+        reads the lists of the zones' resources from such a copy, with the zones taken
+        out (:meth:`skylanes.airspace.CompiledAirspace.zone_free_lists`).
+        """
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+        m = int(rows.shape[0])
+        slots = int(self.size[rows].sum())
+        other = BlockStore(m, reserve=max(2 * slots + 4 * m + 64, _RESERVE_MIN))
+        other.now = self.now
+        other.merge = self.merge
+        other.zoned = self.zoned[rows].copy()
+        other.top[0] = gather(
+            rows,
+            self.head,
+            self.size,
+            self.steps,
+            self.pool_t,
+            self.pool_c,
+            other.base,
+            other.head,
+            other.size,
+            other.cap,
+            other.steps,
+            other.pool_t,
+            other.pool_c,
+        )
+        return other
 
     def pool_used(self) -> int:
         """Pool slots handed out so far (blocks in use and on free lists)."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import heapq
 import threading
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -36,7 +36,23 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
 
-__all__ = ["CompiledAirspace"]
+__all__ = ["CompiledAirspace", "ZoneFreeLists"]
+
+
+class ZoneFreeLists(NamedTuple):
+    """The block lists of the zones' resources with the zones taken out.
+
+    What the fast planner reads, for those resources, when it searches with the zones
+    disregarded (:meth:`CompiledAirspace.zone_free_lists`): ``zmap[r]`` is resource
+    ``r``'s list in ``head .. pool_c`` (as :meth:`CompiledAirspace.block_lists`), or -1
+    for a resource no zone blocks (read from the airspace itself).
+    """
+
+    zmap: IntArray
+    head: IntArray
+    size: IntArray
+    pool_t: Pool
+    pool_c: Pool
 
 
 class CompiledAirspace(Airspace):
@@ -202,6 +218,29 @@ class CompiledAirspace(Airspace):
         """
         st = self.store
         return st.head, st.size, st.pool_t, st.pool_c
+
+    def zone_free_lists(self) -> ZoneFreeLists:
+        """The block lists of every resource a zone blocks, without the zones.
+
+        A copy of those lists (the rest of the store is not copied), with each zone's run
+        taken out again from ``now`` on: only the operations' blocks remain. Valid until
+        the next change of the airspace; the airspace itself is not changed.
+        """
+        holds = self.zones
+        n = self.unit.n_resources
+        if not holds:
+            empty = np.empty(0, dtype=np.int64)
+            return ZoneFreeLists(np.full(n, -1, dtype=np.int64), empty, empty, *_EMPTY_POOLS)
+        rows = np.unique(np.concatenate([h.resources for h in holds]))
+        sub = self.store.subset(rows)
+        for hold in holds:
+            first, end = hold.window_from(self._now)
+            last = STEP_LIMIT - 2 if end is None else min(end, STEP_LIMIT - 1) - 1
+            if first <= last and hold.resources.size:
+                sub.add_ranges(np.searchsorted(rows, hold.resources), first, last, -1)
+        zmap = np.full(n, -1, dtype=np.int64)
+        zmap[rows] = np.arange(rows.shape[0], dtype=np.int64)
+        return ZoneFreeLists(zmap, sub.head, sub.size, sub.pool_t, sub.pool_c)
 
     def lists_of(self, trajectory: Trajectory) -> IntArray:
         """The block lists that allocating ``trajectory`` changes (distinct, sorted).
@@ -384,6 +423,9 @@ class CompiledAirspace(Airspace):
         assert isinstance(other, CompiledAirspace)
         other.store = self.store.copy()
         other._residual = dict(self._residual)
+
+
+_EMPTY_POOLS = (np.empty(0, dtype=np.int32), np.empty(0, dtype=np.int32))
 
 
 def _has_hold(times: IntArray, res: IntArray) -> bool:

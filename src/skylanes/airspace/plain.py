@@ -199,17 +199,22 @@ class Airspace:
             return held
         return held + sum(self._zones[z].active(t) for z in self._zones_of[resource])
 
-    def available(self, resource: int, t: int) -> bool:
+    def available(self, resource: int, t: int, *, zones: bool = True) -> bool:
         """Whether ``resource`` can be used during step ``t``.
 
         Hover points are always available under the ``free`` policy. Steps before ``now``
-        are never available.
+        are never available. With ``zones=False`` the zones are disregarded: only the
+        operations' resources in use count (what a planner asks to tell whether the
+        zones alone keep a request out).
         """
         if t < self._now:
             return False
         if self.hover == "free" and resource >= self.unit.n_edges:
             return True
-        return self.block_count(resource, t) == 0
+        count = self.block_count(resource, t)
+        if not zones and count and resource in self._zones_of:
+            count -= len(self.zones_at(resource, t))
+        return count == 0
 
     # -- zones ---------------------------------------------------------------------------
     @property

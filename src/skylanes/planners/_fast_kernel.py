@@ -69,7 +69,15 @@ from skylanes.airspace._bitmap import (
     q_next_blocked,
     q_next_free,
 )
-from skylanes.airspace._blockstore import BIG, Pool, apply
+from skylanes.airspace._blockstore import (
+    BIG,
+    Pool,
+    apply,
+    count_at,
+    interval_at,
+    next_blocked,
+    next_free,
+)
 from skylanes.graph.hops import HOP_UNREACHABLE
 
 IntArray = npt.NDArray[np.int64]
@@ -139,6 +147,20 @@ class Air(NamedTuple):
     """The bitmap's window."""
     reserved: bool
     """Whether hovering needs the hover point (hover ``reserved``)."""
+    zone_free: bool
+    """Whether the zones are disregarded: then the resources of ``zmap`` are read from the
+    lists ``zhead .. zpool_c`` (theirs without the zones), the others as always."""
+    zmap: IntArray
+    """With ``zone_free``: each resource's row in the zone-free lists, -1 for a resource
+    no zone blocks (empty otherwise)."""
+    zhead: IntArray
+    """The zone-free lists (:meth:`skylanes.airspace.CompiledAirspace.zone_free_lists`)."""
+    zsize: IntArray
+    """Their lengths."""
+    zpool_t: Pool
+    """Their steps."""
+    zpool_c: Pool
+    """Their counts."""
 
 
 class Request(NamedTuple):
@@ -370,6 +392,12 @@ def _borrow_air(air: Air) -> Air:  # pragma: no cover - compiled
         borrowed(air.bits),
         borrowed(air.meta),
         air.reserved,
+        air.zone_free,
+        borrowed(air.zmap),
+        borrowed(air.zhead),
+        borrowed(air.zsize),
+        borrowed(air.zpool_t),
+        borrowed(air.zpool_c),
     )
 
 
@@ -388,27 +416,58 @@ def _borrow_request(req: Request) -> Request:  # pragma: no cover - compiled
     )
 
 
+# The lookups of a zone-free search in the zone-free lists (Air.zmap): compiled apart and
+# called, as the bitmap's own fallbacks to the lists are (only a search that explains a
+# rejection takes them)
+@jit
+def _zf_blocked(air: Air, z: int, t: int) -> bool:  # pragma: no cover - compiled
+    return count_at(air.zhead, air.zsize, air.zpool_t, air.zpool_c, z, t) > 0
+
+
+@jit
+def _zf_next_blocked(air: Air, z: int, t: int) -> int:  # pragma: no cover - compiled
+    return next_blocked(air.zhead, air.zsize, air.zpool_t, z, t)
+
+
+@jit
+def _zf_next_free(air: Air, z: int, t: int) -> int:  # pragma: no cover - compiled
+    return next_free(air.zhead, air.zsize, air.zpool_t, z, t)
+
+
+@jit
+def _zf_interval(air: Air, z: int, t: int) -> tuple[int, int]:  # pragma: no cover - compiled
+    return interval_at(air.zhead, air.zsize, air.zpool_t, z, t)
+
+
 @jit_inline
 def _blocked(air: Air, r: int, t: int) -> bool:  # pragma: no cover - compiled
     """Whether resource ``r`` is blocked at step ``t``."""
+    if air.zone_free and air.zmap[r] >= 0:
+        return _zf_blocked(air, air.zmap[r], t)
     return q_blocked(air.bits, air.meta, air.head, air.size, air.pool_t, air.pool_c, r, t)
 
 
 @jit_inline
 def _next_blocked(air: Air, r: int, t: int) -> int:  # pragma: no cover - compiled
     """The first step ``>= t`` at which ``r`` is blocked (``BIG``: never)."""
+    if air.zone_free and air.zmap[r] >= 0:
+        return _zf_next_blocked(air, air.zmap[r], t)
     return q_next_blocked(air.bits, air.meta, air.head, air.size, air.pool_t, r, t)
 
 
 @jit_inline
 def _next_free(air: Air, r: int, t: int) -> int:  # pragma: no cover - compiled
     """The first step ``>= t`` at which ``r`` is free."""
+    if air.zone_free and air.zmap[r] >= 0:
+        return _zf_next_free(air, air.zmap[r], t)
     return q_next_free(air.bits, air.meta, air.head, air.size, air.pool_t, r, t)
 
 
 @jit_inline
 def _interval(air: Air, r: int, t: int) -> tuple[int, int]:  # pragma: no cover - compiled
     """``(end, id)`` of the free run of ``r`` around ``t`` (see ``q_interval_at``)."""
+    if air.zone_free and air.zmap[r] >= 0:
+        return _zf_interval(air, air.zmap[r], t)
     return q_interval_at(air.bits, air.meta, air.head, air.size, air.pool_t, air.pool_c, r, t)
 
 

@@ -4,23 +4,37 @@ A zone blocks each of its resources itself at every step of its window (docs/zon
 so every planner keeps out of it by reading the airspace's availability; nothing here
 is needed for that. This module gives zones their own rejections: a request whose every
 vertex of some waypoint group lies in zones active over the request's whole window is
-refused at once, without a search (:func:`closed_group`), and a conflict with a zone
-becomes a rejection with reason ``zone`` (:func:`conflict_rejection`).
+refused at once, without a search (:func:`closed_group`), a conflict with a zone
+becomes a rejection with reason ``zone`` (:func:`conflict_rejection`), and a search
+that fails is told apart (:func:`zone_cause`): it failed *because of zones* when the
+same planner, with the zones in force disregarded (the operations' resources still
+respected), plans the request, and that plan uses a resource of some zone at a step
+the zone blocks. Those zones are the ones the rejection names (:func:`zones_crossed`).
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from skylanes.plans import Rejection, RejectionReason
+from skylanes.plans import Plan, Rejection, RejectionReason
 from skylanes.requests import deadline_of
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from skylanes.airspace import Airspace
     from skylanes.plans import Conflict
     from skylanes.requests import GroupRequest
+    from skylanes.trajectory import Trajectory
 
-__all__ = ["closed_group", "conflict_rejection", "group_window", "zone_failure"]
+__all__ = [
+    "closed_group",
+    "conflict_rejection",
+    "group_window",
+    "zone_cause",
+    "zone_failure",
+    "zones_crossed",
+]
 
 _FOREVER = 1 << 62
 
@@ -82,7 +96,13 @@ def closed_group(airspace: Airspace, request: GroupRequest) -> Rejection | None:
                 f"every vertex of waypoint group {g} lies in zone {names} from step "
                 f"{first} {until}"
             )
-            return Rejection(request.operation_id, RejectionReason.ZONE, msg, zone=closing[0])
+            return Rejection(
+                request.operation_id,
+                RejectionReason.ZONE,
+                msg,
+                zone=closing[0],
+                zones=tuple(closing),
+            )
     return None
 
 
@@ -105,3 +125,53 @@ def conflict_rejection(operation_id: str, conflict: Conflict) -> Rejection:
     return Rejection(
         operation_id, RejectionReason.CONFLICT, f"rejected: {conflict.describe()}", conflict
     )
+
+
+def zones_crossed(airspace: Airspace, trajectory: Trajectory) -> tuple[str, ...]:
+    """Ids of the zones that block a resource of ``trajectory`` at a step it uses it.
+
+    In the order the trajectory meets them (the zones on one resource and step in the
+    order they were added), each once; the resources are those the airspace's hover
+    policy makes the trajectory use (:meth:`~skylanes.airspace.Airspace.resources`).
+    """
+    if not airspace.zones:
+        return ()
+    out: dict[str, None] = {}
+    for t, r in airspace.resources(trajectory):
+        for z in airspace.zones_at(r, t):
+            out.setdefault(z, None)
+    return tuple(out)
+
+
+def zone_cause(
+    airspace: Airspace,
+    rejection: Rejection,
+    zone_free: Callable[[], Plan | Rejection | None],
+) -> Rejection:
+    """``rejection`` with reason ``zone`` if the zones in force caused it, else itself.
+
+    ``zone_free`` plans the same request with the same planner and the zones
+    disregarded (the operations' resources still respected): it is called only when the
+    airspace holds zones and the rejection is a search's (no reason ``zone`` or
+    ``invalid`` already), and returns a plan, a rejection, or ``None`` (no answer within
+    the search's limits). The zones caused the rejection when that plan exists and
+    crosses a zone (:func:`zones_crossed`): the rejection names those zones, and lifting
+    them is enough for that plan to fit. A zone-free plan that crosses no zone (an
+    inexact search may find it with the zones lifted and miss it with them in force)
+    leaves the rejection as it was.
+    """
+    if not airspace.zones or rejection.reason in (RejectionReason.ZONE, RejectionReason.INVALID):
+        return rejection
+    free = zone_free()
+    if not isinstance(free, Plan):
+        return rejection
+    ids = zones_crossed(airspace, free.trajectory)
+    if not ids:
+        return rejection
+    names = ", ".join(repr(z) for z in ids)
+    msg = (
+        f"zone {names} keeps the request out: with the zones disregarded it is planned "
+        f"(arrival at step {free.arrival}) through {'it' if len(ids) == 1 else 'them'}; "
+        f"with them, {rejection.reason.value}: {rejection.message}"
+    )
+    return Rejection(rejection.operation_id, RejectionReason.ZONE, msg, zone=ids[0], zones=ids)

@@ -13,6 +13,12 @@ stands on one of its vertices (then it dwells there as the request says). Under
 trajectory then starts at the take-off). A deadline on group 0 bounds the take-off (the
 trajectory's first step, group 0's arrival).
 
+When nothing is found and the airspace holds zones, the search is made again with the
+zones disregarded (the operations' resources still respected): the zones its earliest
+trajectory uses at a step they block are the ones that keep the request out
+(``BruteForceResult.zones``, the oracle of the planners' rejections with reason
+``zone``; found here from the zones' own resources and windows).
+
 The constraints are read from ``request.constraints`` here, not through the request's
 helpers (``max_flights``, ``deadlines``, ``dwell``), which the planners use: a misreading
 in one of them then shows as a disagreement instead of hiding in both.
@@ -44,6 +50,10 @@ class BruteForceResult:
     arrival: int | None
     trajectory: Trajectory | None
     visits: tuple[Visit, ...] = ()
+    zones: tuple[str, ...] = ()
+    """When nothing is found: the zones the earliest trajectory found with the zones
+    disregarded uses at a step they block, in the order it meets them (empty when the
+    request is infeasible without them too, or that trajectory crosses none)."""
 
 
 def brute_force_plan(
@@ -67,7 +77,28 @@ def brute_force_plan(
         Search horizon from ``t_s`` when the request's own bounds are longer.
     """
     request.check_vertices(airspace.unit)
-    rules = _Rules.of(airspace, request, semantics)
+    found = _search(_Rules.of(airspace, request, semantics), request, max_steps)
+    if found.arrival is not None or not airspace.zones:
+        return found
+    free = _search(_Rules.of(airspace, request, semantics, zones=False), request, max_steps)
+    if free.trajectory is None:
+        return found
+    return BruteForceResult(None, None, zones=_crossed(airspace, free.trajectory))
+
+
+def _crossed(airspace: Airspace, trajectory: Trajectory) -> tuple[str, ...]:
+    """The zones whose resources ``trajectory`` uses at a step of their window."""
+    held = [(hold, set(hold.resources.tolist())) for hold in airspace.zones]
+    out: list[str] = []
+    for t, r in airspace.resources(trajectory):
+        for hold, resources in held:
+            if hold.zone_id not in out and hold.active(t) and r in resources:
+                out.append(hold.zone_id)
+    return tuple(out)
+
+
+def _search(rules: _Rules, request: GroupRequest, max_steps: int) -> BruteForceResult:
+    """The exhaustive search under ``rules``."""
     t_s = request.earliest_departure
     t_end = t_s + max_steps
     if request.horizon is not None:
@@ -99,12 +130,22 @@ class _Rules:
     flights: list[MaxFlight]
     deadlines: list[Deadline]
     dwells: list[Dwell]
+    zones: bool = True
+    """``False``: the zones in force are disregarded."""
 
     @classmethod
-    def of(cls, airspace: Airspace, request: GroupRequest, semantics: Semantics) -> _Rules:
+    def of(
+        cls,
+        airspace: Airspace,
+        request: GroupRequest,
+        semantics: Semantics,
+        *,
+        zones: bool = True,
+    ) -> _Rules:
         """The rules of ``request`` on ``airspace`` under ``semantics``."""
         cs = request.constraints
         return cls(
+            zones=zones,
             airspace=airspace,
             semantics=semantics,
             k=request.n_groups,
@@ -123,7 +164,7 @@ class _Rules:
 
     def hover_ok(self, v: int, t: int) -> bool:
         """Whether the drone may hover at ``v`` during step ``t``."""
-        return self.airspace.available(self.airspace.unit.n_edges + v, t)
+        return self.airspace.available(self.airspace.unit.n_edges + v, t, zones=self.zones)
 
     def ref_time(self, times: Times, g: int) -> int:
         """The time a ``max_flight`` clock of group ``g`` starts at."""
@@ -215,7 +256,7 @@ def _successors(
         _push(parent, nxt, (t + 1, g, v, times, 0, False), st, ground=False)
     unit = rules.airspace.unit
     for e in unit.out_edges(v).tolist():
-        if rules.airspace.available(e, t):
+        if rules.airspace.available(e, t, zones=rules.zones):
             u = int(unit.edge_dst[e])
             _push(parent, nxt, (t + 1, g, u, times, 0, False), st, ground=False)
 

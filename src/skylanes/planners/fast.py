@@ -46,15 +46,18 @@ import numpy as np
 
 from skylanes.airspace import CompiledAirspace
 from skylanes.airspace._blockstore import BIG, STEP_LIMIT
+from skylanes.airspace.compiled import ZoneFreeLists
 from skylanes.errors import InvalidRequestError, WorkBudgetError
 from skylanes.graph.hops import HopRows
 from skylanes.planners import _fast_kernel as fk
-from skylanes.planners._zones import closed_group
+from skylanes.planners._zones import closed_group, zone_cause
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
 from skylanes.requests import Dwell
 from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from skylanes.graph.unit import UnitGraph
     from skylanes.requests import GroupRequest, Semantics
 
@@ -70,6 +73,15 @@ MAX_LABELS = 5_000_000
 """Safety cap on the labels of one search."""
 
 _LOCAL = threading.local()
+
+_NO_ZONE_FREE = ZoneFreeLists(
+    np.empty(0, dtype=np.int64),
+    np.empty(0, dtype=np.int64),
+    np.empty(0, dtype=np.int64),
+    np.empty(0, dtype=np.int32),
+    np.empty(0, dtype=np.int32),
+)
+"""The ``Air`` fields of a search that reads the zones as the airspace holds them."""
 
 
 HOP_TABLE_MAX_VERTICES = 12_000
@@ -298,6 +310,7 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
     default_horizon: int = DEFAULT_HORIZON,
     allocate: bool = False,
     budget: WorkBudget | None = None,
+    explain: bool = True,
 ) -> Plan | Rejection:
     """Plan a waypoint-group request with the compiled search.
 
@@ -334,6 +347,13 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
         The work the request may spend (see :class:`WorkBudget`), shared with its other
         searches, which spends it. Without one, a search stops at :data:`MAX_LABELS`
         labels (a rejection).
+    explain
+        When the search fails in an airspace that holds zones, search again with the
+        zones disregarded, to tell a rejection the zones caused (reason ``zone``, naming
+        the zones that plan would cross: :func:`skylanes.planners._zones.zone_cause`).
+        That search is made with what is left of ``budget`` but does not spend it, and
+        one that reaches its label limit explains nothing. ``False``: one search only,
+        and a search's rejection keeps its search reason.
 
     Returns
     -------
@@ -400,18 +420,9 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
     hlb, hnext = _bounds_pair(unit, enc, limit, min(span, max(legs) + 1) if legs else span)
     bounds = fk.Bounds(hlb, hnext)
     opts = fk.Options(t_s, t_end, semantics == "skylanes", pareto, MAX_LABELS)
-    status, goal, table, cuts = _search_within(airspace, enc, bounds, opts, budget)
-    if (
-        exact
-        and not pareto
-        and len(enc.mf_start)
-        and status != fk.LIMIT
-        and cuts < (int(table[goal, fk.TIM]) if status == fk.FOUND else BIG)
-    ):
-        # a clock cut a label that might have led to an earlier arrival: be exact
-        del table  # (a table grown past the kept one is given back first)
-        opts = opts._replace(pareto=True)
-        status, goal, table, cuts = _search_within(airspace, enc, bounds, opts, budget)
+    status, goal, table = _certified(
+        lambda o: _search_within(airspace, enc, bounds, o, budget), enc, opts, exact=exact
+    )
     if status == fk.NO_PATH and (hlb[0, enc.group_v[: enc.group_ptr[1]]] >= BIG).all():
         unlimited = _bounds(unit, enc, BIG)
         if (unlimited[0, enc.group_v[: enc.group_ptr[1]]] < BIG).any():
@@ -425,13 +436,61 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
             fk.HORIZON: (RejectionReason.HORIZON, f"no trajectory within {horizon} steps"),
             fk.LIMIT: (RejectionReason.HORIZON, "the search reached its label limit"),
         }[int(status)]
-        return Rejection(op, reason, text)
+        rejection = Rejection(op, reason, text)
+        if not explain or status == fk.LIMIT or not airspace.zones:
+            return rejection
+        del table  # (a table grown past the kept one is given back first)
+
+        def zone_free() -> Plan | None:
+            lists = airspace.zone_free_lists()
+            found = _certified(
+                lambda o: _search_within(airspace, enc, bounds, o, budget, zone_free=lists),
+                enc,
+                opts,
+                exact=exact,
+            )
+            return None if found[0] != fk.FOUND else _plan(op, enc, found[2], found[1])
+
+        return zone_cause(airspace, rejection, zone_free)
+    plan = _plan(op, enc, table, goal)
+    if allocate:
+        airspace.allocate(op, plan.trajectory)
+    return plan
+
+
+def _plan(op: str, enc: fk.Request, table: np.ndarray, goal: int) -> Plan:
+    """The plan of the goal label ``goal`` of a search's label table."""
     t0, verts, ground, rows = fk.reconstruct(table, int(goal), int(enc.dwell_steps[0]))
     trajectory = Trajectory(int(t0), verts, ground=ground)
     visits = tuple(Visit(*row) for row in rows.tolist())
-    if allocate:
-        airspace.allocate(op, trajectory)
     return Plan(op, trajectory, visits)
+
+
+def _certified(
+    run: Callable[[fk.Options], tuple[int, int, np.ndarray, int]],
+    enc: fk.Request,
+    opts: fk.Options,
+    *,
+    exact: bool,
+) -> tuple[int, int, np.ndarray]:
+    """``(status, goal, table)`` of the search ``run``, made again with Pareto labels if needed.
+
+    With ``exact`` (clocks ``certified``), a greedy search a ``max_flight`` clock may
+    have cut short of an earlier arrival is made again with Pareto labels.
+    """
+    status, goal, table, cuts = run(opts)
+    if (
+        exact
+        and not opts.pareto
+        and len(enc.mf_start)
+        and status != fk.LIMIT
+        and cuts < (int(table[goal, fk.TIM]) if status == fk.FOUND else BIG)
+    ):
+        # a clock cut a label that might have led to an earlier arrival: be exact
+        del table  # (a table grown past the kept one is given back first)
+        opts = opts._replace(pareto=True)
+        status, goal, table, cuts = run(opts)
+    return status, goal, table
 
 
 def _search_within(
@@ -440,15 +499,33 @@ def _search_within(
     bounds: fk.Bounds,
     opts: fk.Options,
     budget: WorkBudget | None,
+    *,
+    zone_free: ZoneFreeLists | None = None,
 ) -> tuple[int, int, np.ndarray, int]:
-    """:func:`_search` within ``budget`` (spending it), or within :data:`MAX_LABELS`."""
+    """:func:`_search` within ``budget`` (spending it), or within :data:`MAX_LABELS`.
+
+    With ``zone_free`` (a search that explains a rejection): within what is left of
+    ``budget`` without spending it; ``LIMIT`` (no table) when it cannot fit it.
+    """
     width = fk.REF + max(len(enc.mf_start), 1)
     if budget is None:
         cap, rows = MAX_LABELS, LABELS_KEPT // width
+    elif zone_free is not None:
+        try:
+            cap, rows = _label_cap(airspace.unit, enc, opts.t_end - opts.t_s + 2, width, budget)
+        except WorkBudgetError:
+            return fk.LIMIT, -1, np.empty((0, width), dtype=np.int64), BIG
     else:
         cap, rows = _label_cap(airspace.unit, enc, opts.t_end - opts.t_s + 2, width, budget)
-    found = _search(airspace, enc, bounds, opts._replace(max_labels=cap), _labels(width, rows))
-    if budget is not None:
+    found = _search(
+        airspace,
+        enc,
+        bounds,
+        opts._replace(max_labels=cap),
+        _labels(width, rows),
+        zone_free=zone_free,
+    )
+    if budget is not None and zone_free is None:
         budget.labels_left -= found[2].shape[0]
         if found[0] == fk.LIMIT:
             msg = (
@@ -467,18 +544,29 @@ def _search(
     bounds: fk.Bounds,
     opts: fk.Options,
     labels: np.ndarray,
+    *,
+    zone_free: ZoneFreeLists | None = None,
 ) -> tuple[int, int, np.ndarray, int]:
     """One compiled search: ``(status, goal label, label table, least cut key)``.
 
     ``labels`` is where it starts its label table; a table it grows is its own, and is
-    given back with the returned one.
+    given back with the returned one. With ``zone_free`` the zones are disregarded.
     """
     unit = airspace.unit
     graph = fk.Graph(unit.out_ptr, unit.out_edge, unit.edge_dst, unit.n_edges, unit.n_vertices)
     head, size, pool_t, pool_c = airspace.block_lists()
     bitmap = airspace.bitmap()
+    zf = _NO_ZONE_FREE if zone_free is None else zone_free
     air = fk.Air(
-        head, size, pool_t, pool_c, bitmap.bits, bitmap.meta, airspace.hover == "reserved"
+        head,
+        size,
+        pool_t,
+        pool_c,
+        bitmap.bits,
+        bitmap.meta,
+        airspace.hover == "reserved",
+        zone_free is not None,
+        *zf,
     )
     scratch = fk.Scratch(_scratch(unit, len(enc.group_ptr) - 1), labels)
     status, goal, table, _buffer, cuts = fk.search(graph, air, enc, bounds, opts, scratch)

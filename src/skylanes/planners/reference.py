@@ -52,7 +52,10 @@ the text around it:
 Rejections: ``no_path`` when a leg's search reaches no vertex of the next group before its
 queue empties, ``constraint`` when the vertices it reaches all fail the constraints (or the
 constraints leave no time), ``horizon`` when the search ran out of the default interval or
-the request's horizon.
+the request's horizon; ``zone`` instead of any of them when the same search with the zones
+in force disregarded plans the request through a zone
+(:func:`skylanes.planners._zones.zone_cause`), or at once when zones close a waypoint
+group.
 """
 
 from __future__ import annotations
@@ -61,15 +64,16 @@ import heapq
 import itertools
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from skylanes.errors import InvalidRequestError
-from skylanes.planners._zones import closed_group
+from skylanes.planners._zones import closed_group, zone_cause
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
 from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
     from skylanes.airspace import Airspace
+    from skylanes.graph.unit import UnitGraph
     from skylanes.requests import GroupRequest, Semantics
 
 __all__ = ["DEFAULT_INTERVAL", "utm_compute_path"]
@@ -77,6 +81,35 @@ __all__ = ["DEFAULT_INTERVAL", "utm_compute_path"]
 INF = math.inf
 DEFAULT_INTERVAL = 1000
 """Search bound of a leg, in steps, when no constraint gives one."""
+
+
+class Reads(Protocol):
+    """What the search reads of the airspace: the unit graph and availability."""
+
+    @property
+    def unit(self) -> UnitGraph:
+        """The unit graph ``G_u``."""
+        ...
+
+    def available(self, resource: int, t: int) -> bool:
+        """Whether ``resource`` can be used during step ``t``."""
+        ...
+
+
+class _ZoneFree:
+    """An airspace read with its zones disregarded (the operations' resources count)."""
+
+    def __init__(self, airspace: Airspace) -> None:
+        self.airspace = airspace
+
+    @property
+    def unit(self) -> UnitGraph:
+        """The airspace's unit graph."""
+        return self.airspace.unit
+
+    def available(self, resource: int, t: int) -> bool:
+        """:meth:`Airspace.available` with ``zones=False``."""
+        return self.airspace.available(resource, t, zones=False)
 
 
 @dataclass
@@ -153,7 +186,7 @@ def CHECK_TIME_CONSTRAINTS(  # noqa: N802
     source: WGElement,
     *,
     request: GroupRequest,
-    airspace: Airspace,
+    airspace: Reads,
 ) -> bool:
     """Reading 6: the constraints that end at group ``b``, for this vertex and arrival.
 
@@ -285,20 +318,31 @@ def utm_compute_path(
         msg = f"the paper's planner has the paper's semantics only, got {semantics!r}"
         raise InvalidRequestError(msg)
     answer = _compute_path(airspace, request, default_interval)
+    if isinstance(answer, Rejection):  # (a failed search: did the zones cause it?)
+        answer = zone_cause(
+            airspace,
+            answer,
+            lambda: _compute_path(airspace, request, default_interval, zones=False),
+        )
     if allocate and isinstance(answer, Plan):
         airspace.allocate(answer.operation_id, answer.trajectory)  # line 29: PRUNE_GRAPH
     return answer
 
 
 def _compute_path(
-    airspace: Airspace, request: GroupRequest, default_interval: int
+    airspace: Airspace, request: GroupRequest, default_interval: int, *, zones: bool = True
 ) -> Plan | Rejection:
-    """Algorithm 2 without its line 29: the plan, the airspace unchanged."""
+    """Algorithm 2 without its line 29: the plan, the airspace unchanged.
+
+    ``zones=False`` disregards the zones in force (:func:`~skylanes.planners._zones.zone_cause`).
+    """
     request.check_vertices(airspace.unit)
     request.check_departure(airspace.now)
-    closed = closed_group(airspace, request)  # (zones: before line 1, no search)
-    if closed is not None:
-        return closed
+    if zones:
+        closed = closed_group(airspace, request)  # (before line 1, no search)
+        if closed is not None:
+            return closed
+    reads: Reads = airspace if zones else _ZoneFree(airspace)
     op = request.operation_id
     k = request.n_groups  # line 1
     WG = INIT_GROUPS(request)  # line 2  # noqa: N806
@@ -320,7 +364,7 @@ def _compute_path(
             last=i == k - 2,
             group=WG[i + 1],
         )
-        search = _LegSearch(airspace, request, leg)  # lines 7-12
+        search = _LegSearch(reads, request, leg)  # lines 7-12
         search.seed(sources)  # lines 13-18
         plan = search.run(WG)  # lines 19-36, with lines 27-30 on the last leg
         if plan is not None:
@@ -354,7 +398,7 @@ class _LegSearch:
     7-11); ``origin`` is the element of ``WG[i]`` the path to a vertex started from.
     """
 
-    def __init__(self, airspace: Airspace, request: GroupRequest, leg: _Leg) -> None:
+    def __init__(self, airspace: Reads, request: GroupRequest, leg: _Leg) -> None:
         self.airspace = airspace
         self.request = request
         self.leg = leg
@@ -465,6 +509,6 @@ class _LegSearch:
         )
 
 
-def _can_wait(airspace: Airspace, v: int, t: int) -> bool:
+def _can_wait(airspace: Reads, v: int, t: int) -> bool:
     """Reading 8: hovering at ``v`` during step ``t``."""
     return airspace.available(airspace.unit.hover_resource(v), t)

@@ -213,8 +213,13 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
         reason = found
     else:
         sub, sub_semantics = found
-        answer = fast_plan(
-            scratch, sub, semantics=sub_semantics, clocks=clocks, default_horizon=default_horizon
+        answer = fast_plan(  # (a failed reroute diverts: no second search to explain it)
+            scratch,
+            sub,
+            semantics=sub_semantics,
+            clocks=clocks,
+            default_horizon=default_horizon,
+            explain=False,
         )
         if isinstance(answer, Plan):
             new, new_visits = _join(prefix, since, answer, seen[: j + 1], j)
@@ -224,7 +229,12 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
 
     divert = _diversion(split, sites)
     answer = fast_plan(
-        scratch, divert, semantics="paper", clocks=clocks, default_horizon=default_horizon
+        scratch,
+        divert,
+        semantics="paper",
+        clocks=clocks,
+        default_horizon=default_horizon,
+        explain=False,
     )
     if isinstance(answer, Plan):
         new, _ = _join(prefix, since, answer, seen[: j + 1], j)
