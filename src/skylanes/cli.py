@@ -663,7 +663,12 @@ def _summary_table(summary: dict[str, object]) -> str:
         "zones",
         "zone_incursions",
     ]
-    return _stats_table({k: summary[k] for k in keys if k in summary and summary[k] is not None})
+    stats = {k: summary[k] for k in keys if k in summary and summary[k] is not None}
+    for key in ("rejections", "zone_rejections"):  # by reason; by zone (reason zone)
+        counts = summary.get(key)
+        if isinstance(counts, dict) and counts:
+            stats[key] = ", ".join(f"{k} {v:,}" for k, v in counts.items())
+    return _stats_table(stats)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:

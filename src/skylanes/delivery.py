@@ -187,7 +187,10 @@ def plan_delivery(
     """Try the four cases in the paper's order with ``planner``; keep the first approved.
 
     Case 1 is tried only when the idle-graph distance ``w -> client -> wf`` is within the
-    battery, as the paper says.
+    battery, as the paper says. When every case is rejected, the answer is the rejection
+    of the first case refused with reason ``zone`` (the zones alone keep it out: the case
+    the delivery would take with them lifted, for a planner that explains its rejections
+    so), else that of the last case tried.
 
     Parameters
     ----------
@@ -215,6 +218,7 @@ def plan_delivery(
     request.check_vertices(airspace.unit)
     tried: list[int] = []
     last: Plan | Rejection | None = None
+    by_zone: Rejection | None = None  # the first case the zones alone keep out
     for case, group_request in delivery_cases(request):
         if case == 1:
             idle = _idle_round_trip(airspace.unit, request)
@@ -226,6 +230,10 @@ def plan_delivery(
             if allocate:
                 airspace.allocate(last.operation_id, last.trajectory)
             return DeliveryResult(case, last, tuple(tried))
+        if by_zone is None and last.reason is RejectionReason.ZONE:
+            by_zone = last
+    if by_zone is not None:
+        return DeliveryResult(None, by_zone, tuple(tried))
     if last is None:
         last = Rejection(
             request.operation_id,

@@ -141,6 +141,7 @@ class UssRejection:
     message: str
     conflict: dict[str, Any] | None = None
     zone: str | None = None
+    zones: tuple[str, ...] = ()
 
 
 @dataclass
@@ -577,7 +578,9 @@ class Uss:
     def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection:
         conflict = None
         if answer.zone is not None:  # (a zone is held by no operation: nobody to name)
-            return UssRejection(kind, str(answer.reason.value), answer.message, None, answer.zone)
+            return UssRejection(
+                kind, str(answer.reason.value), answer.message, None, answer.zone, answer.zones
+            )
         if answer.conflict is not None:
             c = answer.conflict
             owner = self._pending.get(c.holder)

@@ -318,6 +318,11 @@ class RejectionPublic(BaseModel):
     kind: str
     conflict: ConflictPublic | None = None
     zone: str | None = Field(None, description="the zone behind a rejection with reason zone")
+    zones: list[str] = Field(
+        default_factory=list,
+        description="every zone behind a rejection with reason zone (zone is the first): for "
+        "a search, the zones its plan with the zones disregarded would cross",
+    )
 
 
 class StateIn(_In):

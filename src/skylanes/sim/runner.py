@@ -24,7 +24,7 @@ from skylanes.planners.baseline import baseline_plan
 from skylanes.planners.fast import CLOCKS, fast_plan
 from skylanes.planners.reference import utm_compute_path
 from skylanes.planners.warmup import warm_up
-from skylanes.plans import Plan
+from skylanes.plans import Plan, Rejection
 from skylanes.requests import GroupRequest
 
 if TYPE_CHECKING:
@@ -34,7 +34,7 @@ if TYPE_CHECKING:
 
     from skylanes.graph.unit import UnitGraph
     from skylanes.planners.fast import Clocks
-    from skylanes.plans import Rejection, Visit
+    from skylanes.plans import Visit
     from skylanes.requests import Semantics
     from skylanes.sim.workload import StreamRequest
     from skylanes.trajectory import Trajectory
@@ -128,8 +128,20 @@ class SimulationResult:
             "wall_seconds": round(self.wall_seconds, 3),
             "peak_in_flight": peak_in_flight(self.trajectories.values()),
             "rejections": {str(k): int(v) for k, v in reasons.items()},
+            **self._zone_summary(),
             **self._delivery_summary(),
         }
+
+    def _zone_summary(self) -> dict[str, Any]:
+        """``zone_rejections``: per zone, the rejections with reason ``zone`` that name it."""
+        if not self.zones or "rejection_zones" not in self.records:
+            return {}
+        named = self.records["rejection_zones"].dropna()
+        counts: dict[str, int] = {}
+        for ids in named.tolist():
+            for z in str(ids).split(","):
+                counts[z] = counts.get(z, 0) + 1
+        return {"zone_rejections": dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))}
 
     def _delivery_summary(self) -> dict[str, Any]:
         rec = self.records
@@ -302,6 +314,7 @@ def _row(
         "group_size": size,
         "admitted": answer.approved,
         "reason": None,
+        "rejection_zones": None,
         "take_off": None,
         "landing": None,
         "tour_delay_s": None,
@@ -317,7 +330,10 @@ def _row(
             at_client = answer.visits[client_group].arrival  # type: ignore[union-attr]
             row["delay_to_client_s"] = at_client - item.arrival_s
     else:
-        row["reason"] = answer.reason.value  # type: ignore[union-attr]
+        assert isinstance(answer, Rejection)
+        row["reason"] = answer.reason.value
+        if answer.zones:  # (reason zone: the zones named, comma-separated)
+            row["rejection_zones"] = ",".join(answer.zones)
     return row
 
 

@@ -55,6 +55,7 @@ def rejection_response(rejection: UssRejection) -> JSONResponse:
         kind=rejection.kind,
         conflict=rejection.conflict,
         zone=rejection.zone,
+        zones=list(rejection.zones),
     )
     return JSONResponse(status_code=status.HTTP_409_CONFLICT, content=body.model_dump())
 
