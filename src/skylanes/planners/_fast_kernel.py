@@ -14,7 +14,8 @@ word or two instead of a binary search.
 
 **What the search takes.** :func:`search` takes six bundles (named tuples, which numba
 passes as one value each): :class:`Graph` (the unit graph's out-edges), :class:`Air` (the
-airspace's block lists, its bitmap and its hover policy), :class:`Request` (the request,
+airspace's block lists, its bitmap and its hover policy, and the lists a search with the
+zones disregarded reads for the zones' resources), :class:`Request` (the request,
 encoded by :func:`skylanes.planners.fast._encode`), :class:`Bounds` (the A* bounds of
 :func:`lower_bounds`), :class:`Options` (the search's time window and switches) and
 :class:`Scratch` (the buffers a caller keeps between searches). Its steps are small
