@@ -9,9 +9,9 @@ import pytest
 
 from skylanes.cli import main
 from skylanes.graph import save_graph
-from skylanes.requests import Deadline, GroupRequest
+from skylanes.requests import Deadline, Dwell, GroupRequest
 from skylanes.sim import PlannerOptions, StreamRequest, simulate, write_requests
-from tests.planners.test_zone_rejections import CORNER, EAST, GRID, WALL_30, WEST
+from tests.planners.test_zone_rejections import CORNER, EAST, GRID, WALL_30, WEST, vertex_at
 
 
 def stream() -> list[StreamRequest]:
@@ -59,3 +59,28 @@ def test_simulate_cli_counts_rejections_by_zone(tmp_path, capsys):
     text = capsys.readouterr().out
     assert code == 0
     assert "zone 1" in text and "constraint 1" in text and "wall 1" in text
+
+
+def test_planning_ahead_tells_zone_rejections_apart_as_the_sequential_run():
+    """Planned ahead in one round, the second request would be told apart on an empty
+    airspace (the wall alone keeps it out); in arrival order the first request's drone
+    hovers over the east vertex and keeps it out with or without the wall: the reason
+    is the time constraints in both runs."""
+    north_of_east = vertex_at(40, 30)
+    hover = GroupRequest(
+        ((north_of_east,), (EAST,), (north_of_east,)),
+        0,
+        (Dwell(1, 60, ground=False),),
+        "hover",
+        horizon=100,
+    )
+    late = GroupRequest(((WEST,), (EAST,)), 2, (Deadline(1, 20),), "across")
+    items = [StreamRequest(0, 0.5, hover), StreamRequest(1, 0.6, late)]
+    reasons = {}
+    for workers in (1, 2):
+        opts = PlannerOptions(planner="fast", hover="reserved", workers=workers)
+        res = simulate(GRID, items, opts, zones=[WALL_30])
+        rec = res.records.set_index("operation_id")
+        assert bool(rec.loc["hover", "admitted"])
+        reasons[workers] = rec.loc["across", "reason"]
+    assert reasons == {1: "constraint", 2: "constraint"}

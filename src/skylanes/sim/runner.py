@@ -24,7 +24,7 @@ from skylanes.planners.baseline import baseline_plan
 from skylanes.planners.fast import CLOCKS, fast_plan
 from skylanes.planners.reference import utm_compute_path
 from skylanes.planners.warmup import warm_up
-from skylanes.plans import Plan, Rejection
+from skylanes.plans import Plan, Rejection, RejectionReason
 from skylanes.requests import GroupRequest
 
 if TYPE_CHECKING:
@@ -424,6 +424,11 @@ def _sequential(
     return out
 
 
+def _for_zones(answer: Rejection) -> bool:
+    """Whether a rejection names zones (reason ``zone``)."""
+    return answer.reason is RejectionReason.ZONE and answer.conflict is None
+
+
 ROUND_PER_WORKER = 2
 """Requests per worker in one round of :func:`_speculative_rounds`."""
 
@@ -446,8 +451,10 @@ def _speculative_rounds(
     GIL). Then, in order: a rejection stands (on more traffic there is no more room); a
     plan that is still conflict-free after the commits before it is allocated (it is as
     good as a plan made on them: the same search would find no earlier arrival); at the
-    first plan that is not, the round stops, and that request and the rest are planned
-    again in the next round, on the committed state (keeping older plans longer does not
+    first plan that is not (or the first rejection for zones after a commit of the round:
+    told apart with the zones lifted on fewer flights, it might not be on more), the round
+    stops, and that request and the rest are planned again in the next round, on the
+    committed state (keeping older plans longer does not
     pay: they meet more commits and are planned again more often). So every request is answered on
     everything admitted before it, in arrival order, as in the sequential run; the
     trajectories may differ from it where equally early ones tie. A round ends before the
@@ -482,11 +489,17 @@ def _speculative_rounds(
                 batch = [b for b in batch if math.floor(b.arrival_s) < feed.next_announce]
             results = list(pool.map(attempt, [item.request for item in batch]))
             first = i
+            committed = False  # whether a plan of this round went in before
             for k, (item, (answer, ms)) in enumerate(zip(batch, results, strict=True)):
                 total = spent.pop(i, 0.0) + ms
-                if isinstance(answer, Plan) and not air.try_allocate(
-                    answer.operation_id, answer.trajectory
-                ):
+                if isinstance(answer, Plan):
+                    again = not air.try_allocate(answer.operation_id, answer.trajectory)
+                    committed = committed or not again
+                else:
+                    # a rejection for zones was told apart on fewer flights: the flights
+                    # committed since may leave no room even without the zones
+                    again = committed and _for_zones(answer)
+                if again:
                     if k == 0:  # pragma: no cover - planned on this very state
                         msg = f"the planner returned a conflicting plan for {item}"
                         raise AssertionError(msg)
