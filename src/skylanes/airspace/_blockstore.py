@@ -1452,7 +1452,8 @@ class BlockStore:
         rows = np.ascontiguousarray(rows, dtype=np.int64)
         m = int(rows.shape[0])
         slots = int(self.size[rows].sum())
-        other = BlockStore(m, reserve=max(2 * slots + 4 * m + 64, _RESERVE_MIN))
+        # (room for the runs a caller takes out, which may cut pieces: virtual memory)
+        other = BlockStore(m, reserve=max(4 * slots + 64 * m, _RESERVE_MIN))
         other.now = self.now
         other.merge = self.merge
         other.zoned = self.zoned[rows].copy()

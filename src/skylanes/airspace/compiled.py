@@ -91,6 +91,7 @@ class CompiledAirspace(Airspace):
         self._residual: dict[str, Held] = {}  # released in flight: steps still in use
         self._bitmap: Bitmap | None = None
         self._bitmap_lock = threading.Lock()
+        self._zone_layout_of: tuple[list[ZoneHold], _ZoneLayout] | None = None
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle without the bitmap (made again from the lists when asked)."""
@@ -102,6 +103,7 @@ class CompiledAirspace(Airspace):
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self.__dict__.setdefault("_bitmap", None)
+        self.__dict__.setdefault("_zone_layout_of", None)
         self._bitmap_lock = threading.Lock()
 
     def bitmap(self) -> Bitmap:
@@ -231,16 +233,42 @@ class CompiledAirspace(Airspace):
         if not holds:
             empty = np.empty(0, dtype=np.int64)
             return ZoneFreeLists(np.full(n, -1, dtype=np.int64), empty, empty, *_EMPTY_POOLS)
-        rows = np.unique(np.concatenate([h.resources for h in holds]))
-        sub = self.store.subset(rows)
-        for hold in holds:
-            first, end = hold.window_from(self._now)
+        layout = self._zone_layout(holds)
+        sub = self.store.subset(layout.rows)
+        for (start, end), runs in layout.windows.items():
+            first = self._now if start is None else max(start, self._now)
             last = STEP_LIMIT - 2 if end is None else min(end, STEP_LIMIT - 1) - 1
-            if first <= last and hold.resources.size:
-                sub.add_ranges(np.searchsorted(rows, hold.resources), first, last, -1)
-        zmap = np.full(n, -1, dtype=np.int64)
+            if first <= last:
+                for local in runs:
+                    sub.add_ranges(local, first, last, -1)
+        return ZoneFreeLists(layout.zmap, sub.head, sub.size, sub.pool_t, sub.pool_c)
+
+    def _zone_layout(self, holds: list[ZoneHold]) -> _ZoneLayout:
+        """Where the zones' resources lie in :meth:`zone_free_lists` (kept per zone set)."""
+        kept = self._zone_layout_of
+        if (
+            kept is not None
+            and len(kept[0]) == len(holds)
+            and all(a is b for a, b in zip(kept[0], holds, strict=True))
+        ):
+            return kept[1]
+        rows = np.unique(np.concatenate([h.resources for h in holds]))
+        by_window: dict[tuple[int | None, int | None], list[IntArray]] = {}
+        for hold in holds:
+            if hold.resources.size:
+                by_window.setdefault((hold.start, hold.end), []).append(hold.resources)
+        windows: dict[tuple[int | None, int | None], list[IntArray]] = {}
+        for window, parts in by_window.items():
+            res, times = np.unique(np.concatenate(parts), return_counts=True)
+            # a resource under k zones of one window is taken out k times
+            windows[window] = [
+                np.searchsorted(rows, res[times >= k]) for k in range(1, int(times.max()) + 1)
+            ]
+        zmap = np.full(self.unit.n_resources, -1, dtype=np.int64)
         zmap[rows] = np.arange(rows.shape[0], dtype=np.int64)
-        return ZoneFreeLists(zmap, sub.head, sub.size, sub.pool_t, sub.pool_c)
+        layout = _ZoneLayout(rows, zmap, windows)
+        self._zone_layout_of = (list(holds), layout)
+        return layout
 
     def lists_of(self, trajectory: Trajectory) -> IntArray:
         """The block lists that allocating ``trajectory`` changes (distinct, sorted).
@@ -426,6 +454,18 @@ class CompiledAirspace(Airspace):
 
 
 _EMPTY_POOLS = (np.empty(0, dtype=np.int32), np.empty(0, dtype=np.int32))
+
+
+class _ZoneLayout(NamedTuple):
+    """Where the zones' resources lie in :meth:`CompiledAirspace.zone_free_lists`.
+
+    ``rows``: the resources, sorted; ``zmap``: each resource's row (-1: none); per window
+    ``(start, end)``, the rows to take a run out of, once per zone of it on them.
+    """
+
+    rows: IntArray
+    zmap: IntArray
+    windows: dict[tuple[int | None, int | None], list[IntArray]]
 
 
 def _has_hold(times: IntArray, res: IntArray) -> bool:

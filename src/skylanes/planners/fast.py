@@ -437,7 +437,7 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
             fk.LIMIT: (RejectionReason.HORIZON, "the search reached its label limit"),
         }[int(status)]
         rejection = Rejection(op, reason, text)
-        if not explain or status == fk.LIMIT or not airspace.zones:
+        if not explain or status == fk.LIMIT or not _zones_met(airspace, table, t_s, t_end):
             return rejection
         del table  # (a table grown past the kept one is given back first)
 
@@ -456,6 +456,40 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
     if allocate:
         airspace.allocate(op, plan.trajectory)
     return plan
+
+
+def _zones_met(airspace: CompiledAirspace, table: np.ndarray, t_s: int, t_end: int) -> bool:
+    """Whether a failed search may have met a zone: else the zones did not cause it.
+
+    The search reads the airspace only at the resources around the vertices of its
+    labels (their out-edges and hover points, and the hover points the edges lead to).
+    When no zone active within ``[t_s, t_end]`` blocks any of them, the same search with
+    the zones disregarded reads the same answers everywhere and fails the same way (and
+    a plan within ``[t_s, t_end]`` could cross no other zone): no second search is needed.
+    """
+    unit = airspace.unit
+    holds = [
+        h
+        for h in airspace.zones
+        if (h.start is None or h.start <= t_end) and (h.end is None or t_s < h.end)
+    ]
+    if not holds or not table.shape[0]:
+        return False
+    zoned = np.zeros(unit.n_resources, dtype=np.bool_)
+    zoned[np.concatenate([h.resources for h in holds])] = True
+    seen = np.zeros(unit.n_vertices, dtype=np.bool_)
+    seen[table[:, fk.VER]] = True
+    verts = np.flatnonzero(seen)
+    if zoned[unit.n_edges + verts].any():
+        return True
+    first, last = unit.out_ptr[verts], unit.out_ptr[verts + 1]
+    counts = last - first
+    total = int(counts.sum())
+    if not total:
+        return False
+    starts = np.repeat(first - np.cumsum(counts) + counts, counts)
+    edges = unit.out_edge[starts + np.arange(total)]
+    return bool(zoned[edges].any() or zoned[unit.n_edges + unit.edge_dst[edges]].any())
 
 
 def _plan(op: str, enc: fk.Request, table: np.ndarray, goal: int) -> Plan:
