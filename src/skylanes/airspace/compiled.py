@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import heapq
 import threading
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -36,7 +36,23 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.trajectory import Trajectory
 
-__all__ = ["CompiledAirspace"]
+__all__ = ["CompiledAirspace", "ZoneFreeLists"]
+
+
+class ZoneFreeLists(NamedTuple):
+    """The block lists of the zones' resources with the zones taken out.
+
+    What the fast planner reads, for those resources, when it searches with the zones
+    disregarded (:meth:`CompiledAirspace.zone_free_lists`): ``zmap[r]`` is resource
+    ``r``'s list in ``head .. pool_c`` (as :meth:`CompiledAirspace.block_lists`), or -1
+    for a resource no zone blocks (read from the airspace itself).
+    """
+
+    zmap: IntArray
+    head: IntArray
+    size: IntArray
+    pool_t: Pool
+    pool_c: Pool
 
 
 class CompiledAirspace(Airspace):
@@ -75,6 +91,7 @@ class CompiledAirspace(Airspace):
         self._residual: dict[str, Held] = {}  # released in flight: steps still in use
         self._bitmap: Bitmap | None = None
         self._bitmap_lock = threading.Lock()
+        self._zone_layout_of: tuple[list[ZoneHold], _ZoneLayout] | None = None
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle without the bitmap (made again from the lists when asked)."""
@@ -86,6 +103,7 @@ class CompiledAirspace(Airspace):
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self.__dict__.setdefault("_bitmap", None)
+        self.__dict__.setdefault("_zone_layout_of", None)
         self._bitmap_lock = threading.Lock()
 
     def bitmap(self) -> Bitmap:
@@ -202,6 +220,55 @@ class CompiledAirspace(Airspace):
         """
         st = self.store
         return st.head, st.size, st.pool_t, st.pool_c
+
+    def zone_free_lists(self) -> ZoneFreeLists:
+        """The block lists of every resource a zone blocks, without the zones.
+
+        A copy of those lists (the rest of the store is not copied), with each zone's run
+        taken out again from ``now`` on: only the operations' blocks remain. Valid until
+        the next change of the airspace; the airspace itself is not changed.
+        """
+        holds = self.zones
+        n = self.unit.n_resources
+        if not holds:
+            empty = np.empty(0, dtype=np.int64)
+            return ZoneFreeLists(np.full(n, -1, dtype=np.int64), empty, empty, *_EMPTY_POOLS)
+        layout = self._zone_layout(holds)
+        sub = self.store.subset(layout.rows)
+        for (start, end), runs in layout.windows.items():
+            first = self._now if start is None else max(start, self._now)
+            last = STEP_LIMIT - 2 if end is None else min(end, STEP_LIMIT - 1) - 1
+            if first <= last:
+                for local in runs:
+                    sub.add_ranges(local, first, last, -1)
+        return ZoneFreeLists(layout.zmap, sub.head, sub.size, sub.pool_t, sub.pool_c)
+
+    def _zone_layout(self, holds: list[ZoneHold]) -> _ZoneLayout:
+        """Where the zones' resources lie in :meth:`zone_free_lists` (kept per zone set)."""
+        kept = self._zone_layout_of
+        if (
+            kept is not None
+            and len(kept[0]) == len(holds)
+            and all(a is b for a, b in zip(kept[0], holds, strict=True))
+        ):
+            return kept[1]
+        rows = np.unique(np.concatenate([h.resources for h in holds]))
+        by_window: dict[tuple[int | None, int | None], list[IntArray]] = {}
+        for hold in holds:
+            if hold.resources.size:
+                by_window.setdefault((hold.start, hold.end), []).append(hold.resources)
+        windows: dict[tuple[int | None, int | None], list[IntArray]] = {}
+        for window, parts in by_window.items():
+            res, times = np.unique(np.concatenate(parts), return_counts=True)
+            # a resource under k zones of one window is taken out k times
+            windows[window] = [
+                np.searchsorted(rows, res[times >= k]) for k in range(1, int(times.max()) + 1)
+            ]
+        zmap = np.full(self.unit.n_resources, -1, dtype=np.int64)
+        zmap[rows] = np.arange(rows.shape[0], dtype=np.int64)
+        layout = _ZoneLayout(rows, zmap, windows)
+        self._zone_layout_of = (list(holds), layout)
+        return layout
 
     def lists_of(self, trajectory: Trajectory) -> IntArray:
         """The block lists that allocating ``trajectory`` changes (distinct, sorted).
@@ -386,6 +453,21 @@ class CompiledAirspace(Airspace):
         other._residual = dict(self._residual)
         # the planners' bitmap goes along (built again from the store it costs far more)
         other._bitmap = None if self._bitmap is None else self._bitmap.copy()
+
+
+_EMPTY_POOLS = (np.empty(0, dtype=np.int32), np.empty(0, dtype=np.int32))
+
+
+class _ZoneLayout(NamedTuple):
+    """Where the zones' resources lie in :meth:`CompiledAirspace.zone_free_lists`.
+
+    ``rows``: the resources, sorted; ``zmap``: each resource's row (-1: none); per window
+    ``(start, end)``, the rows to take a run out of, once per zone of it on them.
+    """
+
+    rows: IntArray
+    zmap: IntArray
+    windows: dict[tuple[int | None, int | None], list[IntArray]]
 
 
 def _has_hold(times: IntArray, res: IntArray) -> bool:

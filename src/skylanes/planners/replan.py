@@ -337,8 +337,13 @@ def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int)
     reason = _remainder(split) if target is None else "the operation is diverted"
     if not isinstance(reason, str):
         sub, sub_semantics = reason
-        answer = fast_plan(
-            job.scratch, sub, semantics=sub_semantics, clocks=clocks, default_horizon=horizon
+        answer = fast_plan(  # (a failed reroute diverts: no second search to explain it)
+            job.scratch,
+            sub,
+            semantics=sub_semantics,
+            clocks=clocks,
+            default_horizon=horizon,
+            explain=False,
         )
         if isinstance(answer, Plan):
             return job.done("rerouted", *job.join(answer, in_air=not split.grounded))
@@ -354,6 +359,7 @@ def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int)
             semantics="paper",
             clocks=clocks,
             default_horizon=horizon,
+            explain=False,
         )
         if isinstance(answer, Plan):
             new, _ = job.join(answer, in_air=True)
@@ -488,7 +494,7 @@ def _escape(
         scratch.remove_zone(h.zone_id)
     try:
         out = _diversion(split, tuple(exits.tolist()))
-        answer = fast_plan(scratch, out, semantics="paper", clocks=clocks)
+        answer = fast_plan(scratch, out, semantics="paper", clocks=clocks, explain=False)
         if isinstance(answer, Plan):
             scratch.allocate(split.request.operation_id + _ESCAPE, answer.trajectory)
     finally:

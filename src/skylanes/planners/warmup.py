@@ -25,7 +25,9 @@ from skylanes.planners import _fast_kernel as fk
 from skylanes.planners.fast import (
     LABELS_KEPT,
     MAX_LABELS,
+    _air,
     _encode,
+    _graph,
     _labels,
     _scratch,
     fast_plan,
@@ -117,17 +119,14 @@ def search_arguments(
     unit = scratch.unit
     enc = _encode(request)
     k = len(enc.group_ptr) - 1
-    graph = fk.Graph(unit.out_ptr, unit.out_edge, unit.edge_dst, unit.n_edges, unit.n_vertices)
-    head, size, pool_t, pool_c = scratch.block_lists()
-    bitmap = scratch.bitmap()
-    air = fk.Air(head, size, pool_t, pool_c, bitmap.bits, bitmap.meta, scratch.hover == "reserved")
     # (the bounds as lower_bounds_pair_from_table makes them: C-contiguous int64 tables)
     bound = np.zeros((k, unit.n_vertices), dtype=np.int64)
     t_s = request.earliest_departure
     opts = fk.Options(t_s, t_s + 1, semantics == "skylanes", clocks == "pareto", MAX_LABELS)
     width = fk.REF + max(len(enc.mf_start), 1)
     labels = _labels(width, LABELS_KEPT // width)
-    return (graph, air, enc, fk.Bounds(bound, bound), opts, fk.Scratch(_scratch(unit, k), labels))
+    scratch_ = fk.Scratch(_scratch(unit, k), labels)
+    return (_graph(unit), _air(scratch), enc, fk.Bounds(bound, bound), opts, scratch_)
 
 
 def warm_up(

@@ -24,7 +24,7 @@ from skylanes.planners.baseline import baseline_plan
 from skylanes.planners.fast import CLOCKS, fast_plan
 from skylanes.planners.reference import utm_compute_path
 from skylanes.planners.warmup import warm_up
-from skylanes.plans import Plan
+from skylanes.plans import Plan, Rejection, RejectionReason
 from skylanes.requests import GroupRequest
 from skylanes.sim._inflight import InFlight, InFlightOptions
 
@@ -35,7 +35,7 @@ if TYPE_CHECKING:
 
     from skylanes.graph.unit import UnitGraph
     from skylanes.planners.fast import Clocks
-    from skylanes.plans import Rejection, Visit
+    from skylanes.plans import Visit
     from skylanes.requests import Semantics
     from skylanes.sim.workload import StreamRequest
     from skylanes.trajectory import Trajectory
@@ -145,9 +145,21 @@ class SimulationResult:
             "wall_seconds": round(self.wall_seconds, 3),
             "peak_in_flight": peak_in_flight(self.trajectories.values()),
             "rejections": {str(k): int(v) for k, v in reasons.items()},
+            **self._zone_summary(),
             **self._delivery_summary(),
             **self.inflight,
         }
+
+    def _zone_summary(self) -> dict[str, Any]:
+        """``zone_rejections``: per zone, the rejections with reason ``zone`` that name it."""
+        if not self.zones or "rejection_zones" not in self.records:
+            return {}
+        named = self.records["rejection_zones"].dropna()
+        counts: dict[str, int] = {}
+        for ids in named.tolist():
+            for z in str(ids).split(","):
+                counts[z] = counts.get(z, 0) + 1
+        return {"zone_rejections": dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))}
 
     def _delivery_summary(self) -> dict[str, Any]:
         rec = self.records
@@ -370,6 +382,7 @@ def _row(
         "group_size": size,
         "admitted": answer.approved,
         "reason": None,
+        "rejection_zones": None,
         "take_off": None,
         "landing": None,
         "tour_delay_s": None,
@@ -385,7 +398,10 @@ def _row(
             at_client = answer.visits[client_group].arrival  # type: ignore[union-attr]
             row["delay_to_client_s"] = at_client - item.arrival_s
     else:
-        row["reason"] = answer.reason.value  # type: ignore[union-attr]
+        assert isinstance(answer, Rejection)
+        row["reason"] = answer.reason.value
+        if answer.zones:  # (reason zone: the zones named, comma-separated)
+            row["rejection_zones"] = ",".join(answer.zones)
     return row
 
 
@@ -481,6 +497,11 @@ def _sequential(
     return out
 
 
+def _for_zones(answer: Rejection) -> bool:
+    """Whether a rejection names zones (reason ``zone``)."""
+    return answer.reason is RejectionReason.ZONE and answer.conflict is None
+
+
 ROUND_PER_WORKER = 2
 """Requests per worker in one round of :func:`_speculative_rounds`."""
 
@@ -503,8 +524,10 @@ def _speculative_rounds(
     GIL). Then, in order: a rejection stands (on more traffic there is no more room); a
     plan that is still conflict-free after the commits before it is allocated (it is as
     good as a plan made on them: the same search would find no earlier arrival); at the
-    first plan that is not, the round stops, and that request and the rest are planned
-    again in the next round, on the committed state (keeping older plans longer does not
+    first plan that is not (or the first rejection for zones after a commit of the round:
+    told apart with the zones lifted on fewer flights, it might not be on more), the round
+    stops, and that request and the rest are planned again in the next round, on the
+    committed state (keeping older plans longer does not
     pay: they meet more commits and are planned again more often). So every request is answered on
     everything admitted before it, in arrival order, as in the sequential run; the
     trajectories may differ from it where equally early ones tie. A round ends before the
@@ -539,11 +562,17 @@ def _speculative_rounds(
                 batch = [b for b in batch if math.floor(b.arrival_s) < feed.next_announce]
             results = list(pool.map(attempt, [item.request for item in batch]))
             first = i
+            committed = False  # whether a plan of this round went in before
             for k, (item, (answer, ms)) in enumerate(zip(batch, results, strict=True)):
                 total = spent.pop(i, 0.0) + ms
-                if isinstance(answer, Plan) and not air.try_allocate(
-                    answer.operation_id, answer.trajectory
-                ):
+                if isinstance(answer, Plan):
+                    again = not air.try_allocate(answer.operation_id, answer.trajectory)
+                    committed = committed or not again
+                else:
+                    # a rejection for zones was told apart on fewer flights: the flights
+                    # committed since may leave no room even without the zones
+                    again = committed and _for_zones(answer)
+                if again:
                     if k == 0:  # pragma: no cover - planned on this very state
                         msg = f"the planner returned a conflicting plan for {item}"
                         raise AssertionError(msg)
