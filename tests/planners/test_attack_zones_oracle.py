@@ -34,6 +34,8 @@ from skylanes.planners import (
 from skylanes.plans import Plan, RejectionReason
 from skylanes.requests import Deadline, GroupRequest
 from skylanes.schedule import schedule_table
+from skylanes.sim import PlannerOptions, StreamRequest, simulate
+from skylanes.sim.outputs import verify_result
 from skylanes.verify import check_separation, zone_incursions
 from skylanes.zones import Zone, blocked_resources
 from tests.nojit import examples
@@ -87,8 +89,9 @@ def _drawn(zone_id: str, spec: tuple, **fields) -> Drawn:
     )
 
 
-def oracle_blocked(unit, drawn: Drawn) -> set[int]:
-    """Resources the zone blocks, by the model's words, one resource at a time."""
+def oracle_blocked(unit, drawn: Drawn, slack: float = SLACK) -> set[int]:
+    """Resources the zone blocks, by the model's words, one resource at a time (those
+    within ``margin + slack`` of the shape)."""
     z = drawn.zone
     xyz = unit.xyz
     out = set()
@@ -97,11 +100,11 @@ def oracle_blocked(unit, drawn: Drawn) -> set[int]:
         pa, pb = xyz[a], xyz[b]
         chord = Point(pa[:2]) if np.allclose(pa[:2], pb[:2]) else LineString([pa[:2], pb[:2]])
         lo, hi = min(pa[2], pb[2]), max(pa[2], pb[2])
-        if drawn.distance(chord) <= z.margin_m + SLACK and hi >= z.lower_m and lo <= z.upper_m:
+        if drawn.distance(chord) <= z.margin_m + slack and hi >= z.lower_m and lo <= z.upper_m:
             out.add(e)
     for v in range(unit.n_vertices):
         p = xyz[v]
-        if drawn.distance(Point(p[:2])) <= z.margin_m + SLACK and z.lower_m <= p[2] <= z.upper_m:
+        if drawn.distance(Point(p[:2])) <= z.margin_m + slack and z.lower_m <= p[2] <= z.upper_m:
             out.add(unit.n_edges + v)
     return out
 
@@ -312,3 +315,90 @@ def test_random_zones_and_plans_against_the_oracle(graph, hover, data):
             if zs and hover == "reserved":
                 rep = zone_incursions(table[table.operation_id == op], zs, crs=LOCAL)
                 assert rep.zone_incursions == 0, (op, rep)
+
+
+# -- the simulator: zones announced along the way, one worker and two ----------------------
+SIM_GRID = grid("grid:5x5:10")
+
+
+@st.composite
+def sim_instances(draw):
+    n = SIM_GRID.n_vertices
+    stream = []
+    for i in range(draw(st.integers(4, 16))):
+        arrival = draw(st.floats(0, 20))
+        t_s = int(arrival) + draw(st.integers(0, 3))
+        a, b = draw(st.integers(0, n - 1)), draw(st.integers(0, n - 1))
+        cons = (Deadline(1, t_s + draw(st.integers(4, 16))),) if draw(st.booleans()) else ()
+        req = GroupRequest(((a,), (b,)), t_s, cons, operation_id=f"q{i}", horizon=30)
+        stream.append(StreamRequest(i, arrival, req))
+    stream.sort(key=lambda s: s.arrival_s)
+    zones = []
+    for k in range(draw(st.integers(1, 4))):
+        announce = draw(st.one_of(st.none(), st.integers(0, 15)))
+        start = draw(st.one_of(st.none(), st.integers(0, 20))) if announce is None else None
+        if announce is not None:
+            start = announce + draw(st.integers(0, 5))
+        length = draw(st.one_of(st.none(), st.integers(1, 15)))
+        d = _drawn(
+            f"s{k}",
+            draw(shapes()),
+            margin_m=draw(_margin),
+            start=start,
+            end=None if length is None else (start or 0) + length,
+            announce=announce,
+        )
+        zones.append(d)
+    return stream, zones
+
+
+@settings(max_examples=examples(20, 3), deadline=None)
+@given(sim_instances())
+def test_simulate_with_zones_announced_along_the_way(inst):
+    """Zones announced after some flights were approved: plans made after an announcement
+    keep out of the zone (the oracle), the flights approved before keep their plans and
+    their steps in it are the summary's ``zone_incursions`` (every clear crossing of the
+    oracle's resources counted, none outside its conservative blocking); two workers
+    give the sequential run's decisions and reasons."""
+    stream, drawn = inst
+    zones = [d.zone for d in drawn]
+    runs = {}
+    for workers in (1, 2):
+        opts = PlannerOptions(planner="fast", hover="reserved", workers=workers)
+        runs[workers] = simulate(SIM_GRID, stream, opts, zones=zones)
+    res = runs[1]
+    planned_at = {s.request.operation_id: int(s.arrival_s) for s in stream}
+
+    def crossings(slack: float) -> set[tuple[str, int, str]]:
+        blocked = [(d.zone, oracle_blocked(SIM_GRID, d, slack)) for d in drawn]
+        out = set()
+        for op, tr in res.trajectories.items():
+            for t, r in used(SIM_GRID, tr, "reserved"):
+                for z, b in blocked:
+                    if r in b and active(z, t):
+                        known = z.announce is None or z.announce <= planned_at[op]
+                        assert not known, (op, t, r, z.id)
+                        out.add((op, t, z.id))
+        return out
+
+    # within the oracle's conservative blocking, and every clear crossing counted (a
+    # chord that only touches the shape is a matter of rounding for the exact check)
+    loose, sure = crossings(SLACK), crossings(-1e-5)
+    table = schedule_table(SIM_GRID, res.trajectories)
+    rep = zone_incursions(table, zones, crs=LOCAL, max_examples=10**6)
+    # (one example per operation and step, naming one of the zones it is in)
+    found = {(x["operation"], int(x["t"])) for x in rep.examples}
+    event(f"incursions: {bool(found)}")
+    sure_pairs, loose_pairs = {(o, t) for o, t, _ in sure}, {(o, t) for o, t, _ in loose}
+    assert sure_pairs <= found <= loose_pairs, (sure, found, loose)
+    assert {(x["operation"], int(x["t"]), x["zone"]) for x in rep.examples} <= loose
+    assert verify_result(SIM_GRID, res)["zone_incursions"] == rep.zone_incursions == len(found)
+    one = runs[1].records.set_index("operation_id")
+    two = runs[2].records.set_index("operation_id")
+    for s in stream:  # in arrival order, until the two runs' plans part (ties)
+        op = s.request.operation_id
+        cols = ["admitted", "reason", "rejection_zones"]
+        assert one.loc[op, cols].fillna("").tolist() == two.loc[op, cols].fillna("").tolist(), op
+        a, b = runs[1].trajectories.get(op), runs[2].trajectories.get(op)
+        if (a is None) != (b is None) or (a is not None and a != b):
+            break
