@@ -14,7 +14,6 @@ must agree with the oracle on every resource and step.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -36,13 +35,11 @@ from skylanes.requests import Deadline, GroupRequest
 from skylanes.schedule import schedule_table
 from skylanes.sim import PlannerOptions, StreamRequest, simulate
 from skylanes.sim.outputs import verify_result
+from skylanes.trajectory import Trajectory
 from skylanes.verify import check_separation, zone_incursions
 from skylanes.zones import Zone, blocked_resources
 from tests.nojit import examples
 from tests.zones.helpers import LOCAL, grid, lonlat, two_layers
-
-if TYPE_CHECKING:
-    from skylanes.trajectory import Trajectory
 
 GRID = grid("grid:4x4:10")  # 0..30 m both ways
 LAYERS = two_layers()  # 3x3 at z = 0 and z = 50, joined by vertical segments
@@ -402,3 +399,52 @@ def test_simulate_with_zones_announced_along_the_way(inst):
         a, b = runs[1].trajectories.get(op), runs[2].trajectories.get(op)
         if (a is None) != (b is None) or (a is not None and a != b):
             break
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_hundreds_of_zones_added_removed_and_time_moving_on(seed):
+    """300 zones of a few resources each (many on the same resources, windows of one step,
+    from now, permanent), a third of them removed again at random, time moved on between
+    changes, a flight in between: both twins' availability is the oracle's throughout."""
+    from skylanes.zones import Blocked
+
+    rng = np.random.default_rng(seed)
+    unit = GRID
+    air, plain = CompiledAirspace(unit), Airspace(unit)
+    tr = Trajectory(2, [0, 1, 2, 3, 3, 2])
+    assert validate_path(air, "f", tr, allocate=True).approved
+    assert validate_path(plain, "f", tr, allocate=True).approved
+    held: dict[str, tuple[set[int], int | None, int | None]] = {}
+    now = 0
+    for k in range(300):
+        if k % 50 == 49:
+            now += int(rng.integers(0, 3))
+            air.advance(now)
+            plain.advance(now)
+        if held and rng.random() < 0.35:
+            zid = str(rng.choice(sorted(held)))
+            air.remove_zone(zid)
+            plain.remove_zone(zid)
+            del held[zid]
+            continue
+        res = np.unique(rng.integers(0, unit.n_resources, size=int(rng.integers(1, 4))))
+        edges, hovers = res[res < unit.n_edges], res[res >= unit.n_edges] - unit.n_edges
+        start = None if rng.random() < 0.2 else now + int(rng.integers(-2, 10))
+        end = None if rng.random() < 0.3 else (start or 0) + int(rng.choice([1, 1, 2, 7]))
+        if end is not None and end <= max(start or 0, 0):
+            end = max(start or 0, 0) + 1
+        b = Blocked(f"b{k}", edges.astype(np.int64), hovers.astype(np.int64), unit.n_edges)
+        air.add_zone(b, start=start, end=end)
+        plain.add_zone(b, start=start, end=end)
+        held[b.zone_id] = (set(res.tolist()), start, end)
+    used_now = {(t, r) for t, r in used(unit, tr, "reserved")}
+    for t in range(now, now + 25):
+        for r in range(unit.n_resources):
+            conf = unit.conflict_idx[unit.conflict_ptr[r] : unit.conflict_ptr[r + 1]].tolist()
+            free = not any((t, c) in used_now for c in conf)
+            zoned = any(
+                r in s and (a is None or a <= t) and (e is None or t < e)
+                for s, a, e in held.values()
+            )
+            assert air.available(r, t) == plain.available(r, t) == (free and not zoned), (r, t)
+            assert air.available(r, t, zones=False) == free
