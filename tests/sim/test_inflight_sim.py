@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from skylanes.conformance import ConformanceSettings
@@ -159,3 +160,28 @@ def test_bad_in_flight_settings_are_refused() -> None:
         simulate(GRID, traffic(1), PlannerOptions(planner="paper"), inflight=InFlightOptions())
     with pytest.raises(ParameterError):
         simulate(GRID, traffic(1), PlannerOptions(workers=2), inflight=InFlightOptions())
+
+
+def test_the_versions_table_holds_each_versions_trajectory_and_cause() -> None:
+    zone = dataclasses.replace(square("z", 12, 12, 38, 38), start=10, end=30, announce=10)
+    opts = InFlightOptions(lead=2, deviations=0.3, seed=1)
+    res = simulate(GRID, traffic(5), PlannerOptions(), zones=[zone], inflight=opts)
+    v = res.versions
+    assert v is not None
+    for op, history in res.histories.items():
+        rows = v[v["operation_id"] == op].sort_values("version")
+        assert rows["version"].tolist() == [x.number for x in history.versions]
+        for row, version in zip(rows.to_dict("records"), history.versions, strict=True):
+            tr = version.trajectory
+            assert list(row["vertices"]) == tr.vertices.tolist()
+            assert list(row["ground"]) == tr.ground_flags.tolist()
+            assert row["take_off"] == tr.t0
+            if version.number == 0:
+                assert pd.isna(row["cause"]) and pd.isna(row["step"])
+            else:
+                assert row["cause"] in {"zone", "telemetry", "comm_loss", "hold"}
+                assert row["step"] <= row["since"]
+    causes = set(v["cause"].dropna())
+    assert {"zone", "telemetry"} <= causes
+    zoned = v[v["cause"] == "zone"]
+    assert (zoned["step"] == 10).all()  # planned when the zone was announced

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -10,6 +11,7 @@ import pytest
 from skylanes.requests import Dwell, GroupRequest
 from skylanes.schedule import read_schedule
 from skylanes.sim import (
+    InFlightOptions,
     PlannerOptions,
     StreamRequest,
     WorkloadConfig,
@@ -56,6 +58,46 @@ def small_run(tmp_path_factory: pytest.TempPathFactory) -> Run:
     assert table["operation_id"].nunique() >= 20
     assert {"stop-0", "stop-1"} <= set(table["operation_id"])
     return Run(folder, table)
+
+
+REPLANNED_MAP = "grid:6x6:10"
+ANNOUNCE = 10
+# over the middle of the grid, announced at step 10 while flights cross it
+STORM = dataclasses.replace(
+    square("storm", 12, 12, 38, 38), start=ANNOUNCE, end=30, announce=ANNOUNCE, reason="storm"
+)
+
+
+@dataclass(frozen=True)
+class Replanned:
+    folder: Path
+    table: pd.DataFrame
+    versions: pd.DataFrame
+
+
+@pytest.fixture(scope="session")
+def replanned_run(tmp_path_factory: pytest.TempPathFactory) -> Replanned:
+    """A run with a zone announced in flight (and deviations): flights rerouted."""
+    import numpy as np
+    import pandas as pd
+
+    unit = grid(REPLANNED_MAP)
+    rng = np.random.default_rng(5)
+    stream = []
+    for k in range(40):
+        a, b = (int(v) for v in rng.choice(unit.n_vertices, size=2, replace=False))
+        arrival = float(rng.uniform(0, 30))
+        request = GroupRequest(((a,), (b,)), int(np.ceil(arrival)), operation_id=f"op{k}")
+        stream.append(StreamRequest(k, arrival, request))
+    opts = InFlightOptions(lead=2, deviations=0.3, seed=1)
+    result = simulate(unit, stream, PlannerOptions(), zones=[STORM], inflight=opts)
+    folder = tmp_path_factory.mktemp("replanned")
+    extra = {"map": REPLANNED_MAP, "d": unit.d}
+    summary, paths = write_run(unit, stream, result, folder, extra=extra)
+    assert summary["violations"] == 0 and summary["zone_incursions"] == 0
+    assert summary["disruption"]["rerouted"] > 0
+    table, _ = read_schedule(paths["schedule"])
+    return Replanned(folder, table, pd.read_parquet(paths["versions"]))
 
 
 def kinds_at(table: pd.DataFrame, step: int) -> dict[str, int]:

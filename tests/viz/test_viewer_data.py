@@ -74,42 +74,87 @@ def test_occupancy_counts_each_operation_once_per_street_and_interval(small_run)
 
 
 def versioned_table():
-    """Operation ``a`` rerouted at step 11 (version 2), ``b`` as planned."""
+    """Operation ``a`` rerouted at step 11 (version 2), ``b`` as planned.
+
+    The schedule holds what each flew; the versions table (as a run writes it, numbered
+    from 0) every version of ``a`` and ``b``'s one.
+    """
     unit = grid("grid:3x3:10")
     rows = [
         # op "a": version 1 went straight 0 -> 1 -> 2, version 2 detours from step 11
-        ("a", 10, 0, True, 1, False),
-        ("a", 11, 1, True, 1, False),
-        ("a", 12, 2, False, 1, False),
-        ("a", 10, 0, True, 2, False),
-        ("a", 11, 1, True, 2, True),
-        ("a", 12, 4, True, 2, True),
-        ("a", 13, 5, True, 2, True),
-        ("a", 14, 2, False, 2, True),
-        ("b", 20, 8, True, 1, False),
-        ("b", 21, 7, False, 1, False),
+        ("a", 10, 0, True),
+        ("a", 11, 1, True),
+        ("a", 12, 4, True),
+        ("a", 13, 5, True),
+        ("a", 14, 2, False),
+        ("b", 20, 8, True),
+        ("b", 21, 7, False),
     ]
-    table = pd.DataFrame(
-        rows, columns=["operation_id", "t", "vertex", "airborne", "version", "rerouted"]
-    )
+    table = pd.DataFrame(rows, columns=["operation_id", "t", "vertex", "airborne"])
     xyz = unit.xyz[table["vertex"]]
     table = table.assign(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2])
-    return unit, table
+    versions = pd.DataFrame(
+        [
+            ("a", 0, "approved", 10, 10, None, None, [0, 1, 2], [False, False]),
+            ("a", 1, "rerouted", 11, 10, 9, "zone", [0, 1, 4, 5, 2], [False] * 4),
+            ("b", 0, "approved", 20, 20, None, None, [8, 7], [False]),
+        ],
+        columns=[
+            "operation_id",
+            "version",
+            "outcome",
+            "since",
+            "take_off",
+            "step",
+            "cause",
+            "vertices",
+            "ground",
+        ],
+    ).astype({"step": "Int64"})
+    return unit, table, versions
 
 
-def test_versions_and_marks_come_from_optional_columns():
-    unit, table = versioned_table()
-    tr = run_payload(unit, table)["traffic"]
+def test_versions_and_marks_come_from_the_versions_table():
+    unit, table, versions = versioned_table()
+    plain = run_payload(unit, table)["traffic"]
+    assert _dec(plain["version"], "<i4").tolist() == [1, 1]
+    assert plain["versions"] is None
+    assert all((_dec(m, "<i4") == NEVER).all() for m in plain["marks"].values())
+    tr = run_payload(unit, table, versions=versions)["traffic"]
     assert tr["ids"] == ["a", "b"]
-    assert _dec(tr["version"], "<i4").tolist() == [2, 1]
+    assert _dec(tr["version"], "<i4").tolist() == [2, 1]  # shown from 1
     assert _dec(tr["lengths"], "<i4").tolist() == [5, 2]
     assert _dec(tr["marks"]["rerouted"], "<i4").tolist() == [11, NEVER]
-    assert (_dec(tr["marks"]["nonconforming"], "<i4") == NEVER).all()
+    for mark in ("diverted", "holding", "nonconforming"):
+        assert (_dec(tr["marks"][mark], "<i4") == NEVER).all()
     old = tr["versions"]
-    assert old["count"] == 1
-    assert _dec(old["op"], "<i4").tolist() == [0]
-    assert _dec(old["version"], "<i4").tolist() == [1]
-    assert _dec(old["vertices"], "<u2").tolist() == [0, 1, 2]
+    assert old["count"] == 2  # a's two versions (b has one: nothing to show)
+    assert _dec(old["op"], "<i4").tolist() == [0, 0]
+    assert _dec(old["version"], "<i4").tolist() == [1, 2]
+    assert old["outcome"] == ["approved", "rerouted"]
+    assert _dec(old["since"], "<i4").tolist() == [10, 11]
+    assert _dec(old["vertices"], "<u2").tolist() == [0, 1, 2, 0, 1, 4, 5, 2]
+    air = np.unpackbits(_dec(old["airborne"], "u1"), bitorder="little")[:8]
+    assert air.tolist() == [1, 1, 0, 1, 1, 1, 1, 0]
+
+
+def test_a_deviation_marks_its_drone_nonconforming_and_stretches_share_versions():
+    unit, table, versions = versioned_table()
+    # "a" deviated: seen at step 9, it rejoined at step 11 (its first stretch "a@0")
+    first = table[(table["operation_id"] == "a") & (table["t"] <= 11)]
+    table = pd.concat([first.assign(operation_id="a@0"), table[table["t"] >= 11]])
+    versions = versions.assign(cause=[None, "telemetry", None])
+    tr = run_payload(unit, table, versions=versions)["traffic"]
+    assert tr["ids"] == ["a", "a@0", "b"]
+    assert _dec(tr["version"], "<i4").tolist() == [2, 1, 1]
+    assert _dec(tr["marks"]["nonconforming"], "<i4").tolist() == [9, 9, NEVER]
+    assert _dec(tr["versions"]["op"], "<i4").tolist() == [0, 0, 1, 1]
+
+
+def test_a_versions_table_without_trajectories_is_refused():
+    unit, table, versions = versioned_table()
+    with pytest.raises(ScheduleError, match="no vertices column"):
+        run_payload(unit, table, versions=versions.drop(columns="vertices"))
 
 
 def test_a_schedule_that_jumps_is_refused():

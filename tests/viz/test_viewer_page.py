@@ -163,8 +163,8 @@ def test_a_rerouted_drone_is_marked_and_shows_its_versions(tmp_path):
 
     from .test_viewer_data import versioned_table
 
-    unit, table = versioned_table()
-    path = write_page(run_payload(unit, table), tmp_path / "view.html")
+    unit, table, versions = versioned_table()
+    path = write_page(run_payload(unit, table, versions=versions), tmp_path / "view.html")
     with open_page(tmp_path / "profile") as page:
         _open(page, path)
         assert _set_time(page, 10.5)["counts"]["rerouted"] == 0  # rerouted from step 11
@@ -175,9 +175,59 @@ def test_a_rerouted_drone_is_marked_and_shows_its_versions(tmp_path):
         page.mouse.click(box["x"] + x, box["y"] + y)
         page.wait_for_selector("#selected-id")
         details = page.inner_text("#details")
-        assert "rerouted" in details
-        assert "version 1: step 10 to step 12" in details
-        assert "version 2 (current): step 10 to step 14" in details
+        assert "rerouted\tfrom step 11" in details
+        assert "version 1 approved (dashed): step 10 to step 12" in details
+        assert "version 2 rerouted (drawn solid) from step 11: step 10 to step 14" in details
+
+
+def _ring(page, xy, radius: float) -> list[list[int]]:
+    """The canvas's colours on a circle of ``radius`` CSS pixels around ``xy``."""
+    return [
+        _pixel(page, (xy[0] + radius * np.cos(a), xy[1] + radius * np.sin(a)))
+        for a in np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ]
+
+
+def _clear_time(page, op: str, steps) -> tuple[float, list[float]]:
+    """A time at which ``op``'s drone is drawn more than 14 px from every other one."""
+    for step in steps:
+        _set_time(page, step + 0.5)
+        me = page.evaluate("id => window.skylanesViewer.screenOf(id)", op)
+        others = [
+            page.evaluate("id => window.skylanesViewer.screenOf(id)", i)
+            for i in page.evaluate("window.skylanesViewer.drawnIds()")
+            if i != op
+        ]
+        if me and all(np.hypot(me[0] - o[0], me[1] - o[1]) > 14 for o in others):
+            return step + 0.5, me
+    pytest.fail(f"{op} is never drawn apart from the others")
+
+
+def test_view_of_a_run_replanned_in_flight_shows_versions_and_marks(replanned_run, tmp_path):
+    out = tmp_path / "view.html"
+    assert main(["view", str(replanned_run.folder), "--out", str(out)]) == 0
+    v = replanned_run.versions
+    last = v.groupby("operation_id")["version"].transform("max")
+    rerouted = v[(v["outcome"] == "rerouted") & (v["cause"] == "zone") & (last == 1)]
+    op = str(rerouted["operation_id"].iloc[0])
+    since = int(rerouted["since"].iloc[0])
+    rows = replanned_run.table[replanned_run.table["operation_id"] == op]
+    with open_page(tmp_path / "profile") as page:
+        _open(page, out)
+        _, (x, y) = _clear_time(page, op, range(since, int(rows["t"].max())))
+        state = page.evaluate("window.skylanesViewer.state()")
+        assert state["counts"]["rerouted"] >= 1
+        # its ring: the rerouted green around the drone
+        assert any(g > r + 40 and g > b + 30 for r, g, b, _ in _ring(page, (x, y), 5.7))
+        box = page.locator("#map").bounding_box()
+        page.mouse.click(box["x"] + x, box["y"] + y)
+        page.wait_for_selector("#selected-id")
+        assert page.inner_text("#selected-id") == op
+        assert page.evaluate("window.skylanesViewer.state().version") == 2
+        details = page.inner_text("#details")
+        assert "version 1 approved (dashed)" in details
+        assert f"version 2 rerouted (drawn solid) from step {since}" in details
+        assert f"rerouted\tfrom step {since}" in details
 
 
 def test_play_moves_time_on_at_the_speed_chosen(page_file, tmp_path):

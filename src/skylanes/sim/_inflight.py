@@ -157,6 +157,7 @@ class InFlight:
         self.batch_seconds = 0.0
         self.replan_ms_max = 0.0
         self.zone_affected: set[str] = set()
+        self._made: dict[tuple[str, int], tuple[int, str]] = {}
 
     # -- approvals and draws ----------------------------------------------------------
     def approved(self, request: GroupRequest, plan: Plan) -> None:
@@ -236,14 +237,16 @@ class InFlight:
         for op in out.order:
             self.zone_counts.add(out.answers[op])
             self.zone_affected.add(op)
-            self._record(op, out.histories[op], out.answers[op], step)
+            self._record(op, out.histories[op], out.answers[op], step, "zone")
         logger.info("zones %s at step %d: %s", ids, step, out.counts())
 
     def _flying(self) -> dict[str, Flight]:
         held = self.air.trajectories()
         return {op: f for op, f in self.flights.items() if op in held}
 
-    def _record(self, op: str, history: History, answer: Replanned, step: int) -> None:
+    def _record(self, op: str, history: History, answer: Replanned, step: int, cause: str) -> None:
+        if history.number != self.flights[op].history.number:
+            self._made[op, history.number] = (step, cause)
         self.flights[op] = replace(self.flights[op], history=history)
         if history.status == "holding":
             self.holding.add(op)
@@ -265,7 +268,7 @@ class InFlight:
             hold=self.opts.hold,
         )
         for op in out.order:
-            self._record(op, out.histories[op], out.answers[op], step)
+            self._record(op, out.histories[op], out.answers[op], step, "hold")
 
     def _event(self, kind: int, op: str, payload: Any, step: int) -> None:  # noqa: ANN401
         flight = self.flights.get(op)
@@ -306,7 +309,7 @@ class InFlight:
             **flight.history.replan_args(),
         )
         self.deviation_counts.add(answer)
-        self._record(op, flight.history.record(answer), answer, step)
+        self._record(op, flight.history.record(answer), answer, step, "telemetry")
 
     def _silent(self, op: str, flight: Flight, tr: Trajectory, back: int, step: int) -> None:
         state = self.states[op].silence(self.opts.conformance, tr, float(step))
@@ -318,7 +321,7 @@ class InFlight:
         hold = self.opts.hold + (back - step) + self.opts.lead
         answer = hold_at(self.air, flight.request, tr, step, hold=hold, **args)
         self.deviation_counts.add(answer)
-        self._record(op, flight.history.record(answer), answer, step)
+        self._record(op, flight.history.record(answer), answer, step, "comm_loss")
         if answer.outcome == "holding":
             self.silent.add(op)
             self._push(back, _HEARD, op, None)
@@ -351,25 +354,40 @@ class InFlight:
         return self.deviation_counts.to_dict()
 
     def versions_table(self) -> pd.DataFrame:
-        """One row per version of every flight (``versions.parquet``)."""
+        """One row per version of every flight (``versions.parquet``).
+
+        Columns: ``operation_id``, ``version`` (0: as approved), ``outcome``, ``since``,
+        ``take_off``, ``landing``, ``landing_vertex``, ``rejoined``, ``reason``, ``step``
+        (the step it was planned at; ``None`` for version 0), ``cause`` (what asked for
+        it: ``zone``, ``telemetry`` (a deviation), ``comm_loss`` or ``hold`` (a holding
+        flight replanned again)), and the version's whole trajectory: ``vertices`` (one
+        per step from ``take_off`` to ``landing``) and ``ground`` (one flag per step).
+        """
         import pandas as pd
 
-        rows = [
-            {
-                "operation_id": f.history.operation_id,
-                "version": v.number,
-                "outcome": v.outcome,
-                "since": v.since,
-                "take_off": v.trajectory.t0,
-                "landing": v.trajectory.t_end,
-                "landing_vertex": v.landing,
-                "rejoined": v.rejoined,
-                "reason": v.reason,
-            }
-            for f in self.flights.values()
-            for v in f.history.versions
-        ]
+        rows = []
+        for f in self.flights.values():
+            op = f.history.operation_id
+            for v in f.history.versions:
+                step, cause = self._made.get((op, v.number), (None, None))
+                rows.append(
+                    {
+                        "operation_id": op,
+                        "version": v.number,
+                        "outcome": v.outcome,
+                        "since": v.since,
+                        "take_off": v.trajectory.t0,
+                        "landing": v.trajectory.t_end,
+                        "landing_vertex": v.landing,
+                        "rejoined": v.rejoined,
+                        "reason": v.reason,
+                        "step": step,
+                        "cause": cause,
+                        "vertices": v.trajectory.vertices.tolist(),
+                        "ground": v.trajectory.ground_flags.tolist(),
+                    }
+                )
         table = pd.DataFrame(rows)
         if len(table):
-            table = table.astype({"landing_vertex": "Int64"})
+            table = table.astype({"landing_vertex": "Int64", "step": "Int64", "cause": "string"})
         return table

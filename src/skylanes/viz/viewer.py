@@ -8,10 +8,12 @@ as ``Float32Array``, the schedule's vertices as ``Uint16Array`` or ``Int32Array`
 airborne flags as bits), never one object per row. Nothing is fetched when a written page
 is opened: its script, style and data are inside it.
 
-Optional columns of a schedule table are shown when present: ``version`` (the plan's
-version on that row; an operation with several has its earlier versions drawn as ghosts
-when selected), ``rerouted`` and ``nonconforming`` (booleans per row; an operation is
-marked from the first row where one is true).
+A run that replanned in flight has a versions table (``versions.parquet``, one row per
+version of every flight, see :meth:`skylanes.sim.SimulationResult.versions`): a selected
+operation shows each of its versions, the earlier ones drawn dashed, and a drone is
+marked ``rerouted``, ``diverted`` or ``holding`` from the first step its version with that
+outcome decides (its ``since``), and ``nonconforming`` from the step a deviation was
+seen (a version whose ``cause`` is ``telemetry``).
 """
 
 from __future__ import annotations
@@ -64,8 +66,8 @@ OCCUPANCY_INTERVAL = 60
 """Steps per interval of the occupancy heat layer of a written page."""
 NEVER = 2**31 - 1
 """The step of a mark that an operation never gets (``rerouted``, ``nonconforming``)."""
-MARKS = ("rerouted", "nonconforming")
-"""The marks an operation may get from a step on (optional schedule columns)."""
+MARKS = ("rerouted", "diverted", "holding", "nonconforming")
+"""The marks an operation may get from a step on (from its versions)."""
 
 
 def _vertex_dtype(n_vertices: int) -> tuple[str, str]:
@@ -167,8 +169,11 @@ class TrafficColumns:
     info
         Per operation, columns shown when one is selected (``{"name": [values]}``).
     versions
-        Earlier versions of the trajectories: ``{"op": [operation index], "version":
-        [...], "t0": [...], "lengths": [...], "vertices": [...], "airborne": [...]}``.
+        Every version of the trajectories of operations with more than one, shown when
+        one is selected (the earlier ones dashed): ``{"op": [operation index],
+        "version": [...], "outcome": [...], "since": [...], "t0": [...], "lengths":
+        [...], "vertices": [...], "airborne": [...]}`` (``since``: the first step the
+        version decides).
     """
 
     ids: Sequence[str]
@@ -226,6 +231,8 @@ def traffic_payload(unit: UnitGraph, columns: TrafficColumns) -> dict[str, Any]:
             "count": len(versions["op"]),
             "op": b64(versions["op"], "<i4"),
             "version": b64(versions["version"], "<i4"),
+            "outcome": [str(o) for o in versions["outcome"]],
+            "since": b64(versions["since"], "<i4"),
             "t0": b64(versions["t0"], "<i4"),
             "lengths": b64(versions["lengths"], "<i4"),
             "vertices": b64(versions["vertices"], vdt),
@@ -317,13 +324,6 @@ def _per_operation(table: pd.DataFrame) -> dict[str, Any]:
     lengths = np.diff(np.r_[starts, ids.size])
     op_of_row = np.repeat(np.arange(starts.size), lengths)
     t = table["t"].to_numpy(dtype=np.int64)
-    marks = {}
-    for column in MARKS:
-        if column in table.columns:
-            marked = table[column].fillna(value=False).to_numpy(dtype=bool)
-            since = np.full(starts.size, NEVER, dtype=np.int64)
-            np.minimum.at(since, op_of_row[marked], t[marked])
-            marks[column] = since
     return {
         "ids": [str(i) for i in ids[starts]],
         "starts": starts,
@@ -331,37 +331,93 @@ def _per_operation(table: pd.DataFrame) -> dict[str, Any]:
         "op_of_row": op_of_row,
         "t": t,
         "t0": t[starts] if starts.size else np.array([], np.int64),
-        "marks": marks,
     }
 
 
-def _split_versions(table: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame | None]:
-    """The current rows (each operation's highest ``version``) and the earlier ones."""
-    if "version" not in table.columns:
-        return table, None
-    version = table["version"].fillna(1).astype(np.int64)
-    latest = version.groupby(table["operation_id"]).transform("max")
-    current = version == latest
-    if current.all():
-        return table.assign(version=version), None
-    return table[current].assign(version=version[current]), table[~current].assign(
-        version=version[~current]
-    )
+def _operation_of(schedule_id: str, known: set[str]) -> str:
+    """The operation a schedule id belongs to (``"a@2"``: a stretch of ``a`` flown before)."""
+    base, at, number = schedule_id.rpartition("@")
+    return base if at and number.isdigit() and base in known else schedule_id
+
+
+def _version_columns(
+    ids: Sequence[str], versions: pd.DataFrame
+) -> tuple[npt.NDArray[np.int64], dict[str, Any], dict[str, Any] | None]:
+    """The version, marks and earlier versions of each schedule operation.
+
+    ``versions`` is a run's versions table (numbered from 0; shown from 1, as the
+    service numbers them).
+
+    Raises
+    ------
+    ScheduleError
+        A versions table without the columns a run writes.
+    """
+    import pandas as pd
+
+    need = {"operation_id", "version", "outcome", "since", "take_off", "vertices", "ground"}
+    if missing := sorted(need - set(versions.columns)):
+        msg = f"the versions table has no {', '.join(missing)} column"
+        raise ScheduleError(msg)
+    n = len(ids)
+    v = versions.sort_values(["operation_id", "version"], kind="stable")
+    known = set(v["operation_id"].astype(str))
+    owner = [_operation_of(i, known) for i in ids]
+    version = np.ones(n, dtype=np.int64)
+    marks = {m: np.full(n, NEVER, dtype=np.int64) for m in MARKS}
+    by_op: dict[str, list[dict[str, Any]]] = {}
+    for row in v.to_dict("records"):
+        by_op.setdefault(str(row["operation_id"]), []).append(row)
+    op_idx: list[int] = []
+    old: dict[str, list[Any]] = {k: [] for k in ("version", "outcome", "since", "t0", "lengths")}
+    verts: list[int] = []
+    air: list[bool] = []
+    for k, (sid, op) in enumerate(zip(ids, owner, strict=True)):
+        rows = by_op.get(op)
+        if not rows:
+            continue
+        base, at, number = sid.rpartition("@")
+        version[k] = (int(number) if at and base == op else int(rows[-1]["version"])) + 1
+        for row in rows:
+            since = int(row["since"])
+            outcome = str(row["outcome"])
+            if outcome in marks and int(row["version"]) > 0:
+                marks[outcome][k] = min(marks[outcome][k], since)
+            if str(row.get("cause")) == "telemetry" and pd.notna(row.get("step")):
+                marks["nonconforming"][k] = min(marks["nonconforming"][k], int(row["step"]))
+        if len(rows) < 2:
+            continue
+        for row in rows:
+            path = [int(x) for x in row["vertices"]]
+            ground = [bool(x) for x in row["ground"]]
+            op_idx.append(k)
+            old["version"].append(int(row["version"]) + 1)
+            old["outcome"].append(str(row["outcome"]))
+            old["since"].append(int(row["since"]))
+            old["t0"].append(int(row["take_off"]))
+            old["lengths"].append(len(path))
+            verts.extend(path)
+            air.extend([not g for g in ground[: len(path) - 1]] + [False])
+    earlier = None
+    if op_idx:
+        earlier = {"op": op_idx, **old, "vertices": verts, "airborne": air}
+    return version, marks, earlier
 
 
 def schedule_traffic(
-    unit: UnitGraph, table: pd.DataFrame, records: pd.DataFrame | None = None
+    unit: UnitGraph,
+    table: pd.DataFrame,
+    records: pd.DataFrame | None = None,
+    versions: pd.DataFrame | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The traffic and the occupancy of a schedule table (and the run's records).
+    """The traffic and the occupancy of a schedule table (the run's records and versions).
 
     Raises
     ------
     ScheduleError
         A table whose rows are not sorted by operation and step, or which leaves the graph.
     """
-    table = table.sort_values(["operation_id", "t"], kind="stable").reset_index(drop=True)
-    current, earlier = _split_versions(table)
-    current = current.reset_index(drop=True)
+    current = table.sort_values(["operation_id", "t"], kind="stable").reset_index(drop=True)
     cols = _per_operation(current)
     verts = current["vertex"].to_numpy(dtype=np.int64)
     air = current["airborne"].to_numpy(dtype=bool)
@@ -373,25 +429,9 @@ def schedule_traffic(
             if name in rec.columns:
                 values = rec[name].astype(object).where(rec[name].notna(), None).tolist()
                 info[name] = [v.item() if isinstance(v, np.generic) else v for v in values]
-    version = None
-    versions = None
-    if "version" in current.columns:
-        version = current["version"].to_numpy(dtype=np.int64)[cols["starts"]]
-    if earlier is not None:
-        index = {op: i for i, op in enumerate(cols["ids"])}
-        earlier = earlier.sort_values(["operation_id", "version", "t"], kind="stable")
-        key = earlier["operation_id"].astype(str) + "\x00" + earlier["version"].astype(str)
-        k = key.to_numpy()
-        starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-        ids = earlier["operation_id"].astype(str).to_numpy()[starts]
-        versions = {
-            "op": [index.get(i, -1) for i in ids],
-            "version": earlier["version"].to_numpy()[starts],
-            "t0": earlier["t"].to_numpy()[starts],
-            "lengths": np.diff(np.r_[starts, k.size]),
-            "vertices": earlier["vertex"].to_numpy(dtype=np.int64),
-            "airborne": earlier["airborne"].to_numpy(dtype=bool),
-        }
+    version = marks = earlier = None
+    if versions is not None and len(versions):
+        version, marks, earlier = _version_columns(cols["ids"], versions)
     traffic = traffic_payload(
         unit,
         TrafficColumns(
@@ -401,9 +441,9 @@ def schedule_traffic(
             verts,
             air,
             version=version,
-            marks=cols["marks"],
+            marks=marks,
             info=info,
-            versions=versions,
+            versions=earlier,
         ),
     )
     occupancy = occupancy_payload(unit, cols["t"], cols["op_of_row"], verts, air)
@@ -417,19 +457,22 @@ def run_payload(
     zones: Sequence[Zone] = (),
     zone_crs: str | None = None,
     records: pd.DataFrame | None = None,
-    title: str | None = None,
+    versions: pd.DataFrame | None = None,
 ) -> dict[str, Any]:
     """Everything a written page shows of a run: graph, zones, traffic, occupancy.
+
+    ``versions``: the run's versions table (``versions.parquet``), when it replanned in
+    flight.
 
     Its ``basemap`` is ``None``: set it to areas to draw under the graph when the page's
     basemap layer is turned on (as :func:`read_run` does with ``basemap=True``).
     """
-    traffic, occupancy = schedule_traffic(unit, table, records)
+    traffic, occupancy = schedule_traffic(unit, table, records, versions)
     t = table["t"].to_numpy(dtype=np.int64)
     return {
         "format": FORMAT,
         "mode": "run",
-        "title": title or f"skylanes: {unit.source}",
+        "title": f"skylanes: {unit.source}",
         "t_min": int(t.min()) if t.size else 0,
         "t_max": int(t.max()) if t.size else 0,
         "graph": graph_payload(unit),
@@ -472,6 +515,21 @@ def write_page(data: dict[str, Any], path: str | Path) -> Path:
     return path
 
 
+def _read_tables(run: Path) -> dict[str, pd.DataFrame | None]:
+    """A run's ``records`` and ``versions`` tables (``None`` when not in the folder)."""
+    import pandas as pd
+
+    tables: dict[str, pd.DataFrame | None] = {"records": None, "versions": None}
+    for name in tables:
+        if (run / f"{name}.parquet").is_file():
+            try:
+                tables[name] = pd.read_parquet(run / f"{name}.parquet")
+            except (OSError, ValueError) as exc:
+                msg = f"cannot read {run / f'{name}.parquet'}: {exc}"
+                raise ScheduleError(msg) from exc
+    return tables
+
+
 def read_run(
     run_dir: str | Path,
     *,
@@ -483,7 +541,8 @@ def read_run(
 ) -> dict[str, Any]:
     """The page data of a simulation's output folder (``skylanes simulate --out DIR``).
 
-    Reads ``schedule.parquet``, ``records.parquet`` (when there), ``summary.json`` (the
+    Reads ``schedule.parquet``, ``records.parquet`` and ``versions.parquet`` (when
+    there: a run that replanned in flight), ``summary.json`` (the
     map, ``d`` and crop it ran on, unless given) and the run's zones (``zones.geojson``,
     written by runs with zones, unless ``zones_file`` names a file). With ``basemap``, the
     buildings, water and green areas of the map's OpenStreetMap file go in too.
@@ -497,8 +556,6 @@ def read_run(
     MapFormatError
         A basemap asked of a map that is no OpenStreetMap file.
     """
-    import pandas as pd
-
     from skylanes.errors import ParameterError
     from skylanes.graph import open_flight_graph
     from skylanes.schedule import read_schedule
@@ -528,13 +585,7 @@ def read_run(
     if crop is None:
         crop = bool(summary.get("crop", False))
     unit = open_flight_graph(str(source), d=d, crop=crop)
-    records = None
-    if (run / "records.parquet").is_file():
-        try:
-            records = pd.read_parquet(run / "records.parquet")
-        except (OSError, ValueError) as exc:
-            msg = f"cannot read {run / 'records.parquet'}: {exc}"
-            raise ScheduleError(msg) from exc
+    tables = _read_tables(run)
     if zones_file is None and (run / "zones.geojson").is_file():
         zones_file = run / "zones.geojson"
     zones = load_zones(zones_file) if zones_file is not None else []
@@ -544,9 +595,10 @@ def read_run(
         table,
         zones=zones,
         zone_crs=zone_crs if isinstance(zone_crs, str) else None,
-        records=records,
-        title=f"skylanes: {run.resolve().name} on {Path(str(unit.source)).name}",
+        records=tables["records"],
+        versions=tables["versions"],
     )
+    data["title"] = f"skylanes: {run.resolve().name} on {Path(str(unit.source)).name}"
     if basemap:
         from skylanes.viz._basemap import basemap_payload
 

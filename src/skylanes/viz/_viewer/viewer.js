@@ -15,7 +15,10 @@
     hovering: "#f9a825",
     grounded: "#757575",
     rerouted: "#2e7d32",
+    diverted: "#ef6c00",
+    holding: "#00838f",
     nonconforming: "#c2185b",
+    affected: "#6d4c41",
     zoneFill: "rgba(211, 47, 47, 0.28)",
     zoneLine: "rgba(198, 40, 40, 0.9)",
     selected: "#6a1b9a",
@@ -23,6 +26,12 @@
   };
   // building, water, green, other land use (the basemap's kinds)
   const AREAS = [["#e4ded6", "#d3cbc0"], ["#b9dbe8", "#9ec9d9"], ["#d9ecc9", "#c3deac"], ["#efefec", "#e2e2dc"]];
+  const MARKS = ["rerouted", "diverted", "holding", "nonconforming"];
+  // the mark an event of the USS's stream gives its drone (live)
+  const EVENT_MARKS = {
+    replanned: "rerouted", diverted: "diverted", contingent: "holding",
+    nonconforming: "nonconforming", affected_by_zone: "affected",
+  };
   const HEAT = ["#ffe082", "#ffca28", "#ffa000", "#ff6f00", "#e64a19", "#c62828", "#8e0000"];
 
   // ---- decoding ---------------------------------------------------------------------
@@ -67,8 +76,7 @@
       count: n, ids: tr.ids,
       t0: dec(tr.t0, Int32Array), lengths: dec(tr.lengths, Int32Array),
       version: dec(tr.version, Int32Array),
-      rerouted: dec(tr.marks.rerouted, Int32Array),
-      nonconforming: dec(tr.marks.nonconforming, Int32Array),
+      marks: Object.fromEntries(MARKS.map((m) => [m, tr.marks[m] ? dec(tr.marks[m], Int32Array) : new Int32Array(n).fill(NEVER)])),
       vertices: dec(tr.vertices, VT), air: bytes(tr.airborne),
       info: tr.info || {}, extra: tr.extra || null, versions: null,
     };
@@ -87,7 +95,7 @@
       const v = tr.versions;
       const old = {
         count: v.count, op: dec(v.op, Int32Array), version: dec(v.version, Int32Array),
-        t0: dec(v.t0, Int32Array), lengths: dec(v.lengths, Int32Array),
+        outcome: v.outcome, since: dec(v.since, Int32Array), t0: dec(v.t0, Int32Array), lengths: dec(v.lengths, Int32Array),
         vertices: dec(v.vertices, VT), air: bytes(v.airborne),
       };
       old.offsets = new Int32Array(old.count + 1);
@@ -143,7 +151,7 @@
     tMin: 0, tMax: 1, t: 0, playing: false, speed: 10, selected: -1,
     view: { scale: 1, x: 0, y: 0 }, dpr: window.devicePixelRatio || 1,
     layers: { graph: true, zones: true, heat: false, basemap: false }, basemap: null,
-    drawn: 0, counts: { moving: 0, hovering: 0, grounded: 0, rerouted: 0, nonconforming: 0 },
+    drawn: 0, counts: { moving: 0, hovering: 0, grounded: 0, rerouted: 0, diverted: 0, holding: 0, nonconforming: 0 },
     activeZones: [], screen: new Float32Array(0), screenOp: new Int32Array(0),
     frames: 0, lastFrameMs: 0, firstFrameAt: null, step_s: null, epoch: null, live: null,
     streetPieces: null, graphLayer: null, heatLayer: null, heatKey: "", dirty: true,
@@ -301,7 +309,7 @@
       S.screenKind = new Uint8Array(cap);
     }
     let n = 0;
-    const c = { moving: 0, hovering: 0, grounded: 0, rerouted: 0, nonconforming: 0 };
+    const c = { moving: 0, hovering: 0, grounded: 0, rerouted: 0, diverted: 0, holding: 0, nonconforming: 0 };
     for (let q = lo; q < hi; q++) {
       const k = tr.order[q];
       const i = s - tr.t0[k];
@@ -316,8 +324,7 @@
       }
       let kind = 0; // 0 moving, 1 hovering, 2 grounded
       if (!air) { kind = 2; c.grounded++; } else if (a === b) { kind = 1; c.hovering++; } else c.moving++;
-      if (tr.rerouted[k] <= s) c.rerouted++;
-      if (tr.nonconforming[k] <= s) c.nonconforming++;
+      for (const m of MARKS) if (tr.marks[m][k] <= s || liveMark(k) === m) c[m]++;
       S.screen[2 * n] = sx(x);
       S.screen[2 * n + 1] = sy(y);
       S.screenOp[n] = k;
@@ -329,23 +336,39 @@
     return n;
   }
 
+  // the mark the event stream last gave operation k (live only), or null
+  function liveMark(k) {
+    if (!S.live || !S.live.marks.size) return null;
+    return S.live.marks.get(S.traffic.ids[k]) || null;
+  }
+
   function drawDrones(n, s) {
     const tr = S.traffic;
     const r = n > 1500 ? 2.2 : 3.2;
     const paths = [new Path2D(), new Path2D(), new Path2D()];
-    const rings = { rerouted: new Path2D(), nonconforming: new Path2D() };
+    const rings = Object.fromEntries([...MARKS, "affected"].map((m) => [m, new Path2D()]));
     for (let j = 0; j < n; j++) {
       const x = S.screen[2 * j], y = S.screen[2 * j + 1];
       paths[S.screenKind[j]].rect(x - r, y - r, 2 * r, 2 * r);
       const k = S.screenOp[j];
-      if (tr.rerouted[k] <= s) { rings.rerouted.moveTo(x + r + 2.5, y); rings.rerouted.arc(x, y, r + 2.5, 0, 6.2832); }
-      if (tr.nonconforming[k] <= s) { rings.nonconforming.moveTo(x + r + 4.5, y); rings.nonconforming.arc(x, y, r + 4.5, 0, 6.2832); }
+      // a ring per mark: rerouted, diverted and holding (a version's outcome) share the
+      // inner ring (a drone has the latest), nonconforming the outer one
+      let outcome = null;
+      for (const m of MARKS.slice(0, 3)) if (tr.marks[m][k] <= s && (outcome === null || tr.marks[m][k] >= tr.marks[outcome][k])) outcome = m;
+      const live = liveMark(k);
+      if (live && live !== "nonconforming") outcome = live; // (the newest news)
+      if (outcome) { rings[outcome].moveTo(x + r + 2.5, y); rings[outcome].arc(x, y, r + 2.5, 0, 6.2832); }
+      if (tr.marks.nonconforming[k] <= s || live === "nonconforming") {
+        rings.nonconforming.moveTo(x + r + 4.5, y); rings.nonconforming.arc(x, y, r + 4.5, 0, 6.2832);
+      }
     }
     const fills = [COLORS.moving, COLORS.hovering, COLORS.grounded];
     for (let q = 0; q < 3; q++) { ctx.fillStyle = fills[q]; ctx.fill(paths[q]); }
     ctx.lineWidth = 1.6;
-    ctx.strokeStyle = COLORS.rerouted; ctx.stroke(rings.rerouted);
-    ctx.strokeStyle = COLORS.nonconforming; ctx.stroke(rings.nonconforming);
+    for (const m of MARKS) { ctx.strokeStyle = COLORS[m]; ctx.stroke(rings[m]); }
+    ctx.setLineDash([3, 2]);
+    ctx.strokeStyle = COLORS.affected; ctx.stroke(rings.affected);
+    ctx.setLineDash([]);
   }
 
   function zoneActive(z, s) { return z.start <= s && s < z.end; }
@@ -398,7 +421,7 @@
       ctx.strokeStyle = COLORS.ghost;
       ctx.lineWidth = 2;
       for (let j = 0; j < old.count; j++) {
-        if (old.op[j] === k) ctx.stroke(trajectoryPath(old.vertices, old.offsets[j], old.lengths[j]));
+        if (old.op[j] === k && old.version[j] !== tr.version[k]) ctx.stroke(trajectoryPath(old.vertices, old.offsets[j], old.lengths[j]));
       }
       ctx.setLineDash([]);
     }
@@ -464,8 +487,7 @@
     const c = S.counts;
     $("status").textContent = S.drawn + " drones in the air (" + c.moving + " flying, " +
       c.hovering + " hovering, " + c.grounded + " on the ground" +
-      (c.rerouted ? ", " + c.rerouted + " rerouted" : "") +
-      (c.nonconforming ? ", " + c.nonconforming + " nonconforming" : "") + ")" +
+      MARKS.map((m) => (c[m] ? ", " + c[m] + " " + m : "")).join("") + ")" +
       (S.activeZones.length ? " · zones in force: " + S.activeZones.join(", ") : "");
     const slider = $("time");
     if (document.activeElement !== slider) slider.value = String(S.t);
@@ -527,20 +549,23 @@
     const t0 = tr.t0[k], tEnd = t0 + tr.lengths[k] - 1;
     const rows = [["take-off", stepLabel(t0)], ["landing", stepLabel(tEnd)],
       ["flight", (tEnd - t0) + " steps"], ["version", tr.version[k]]];
-    if (tr.rerouted[k] !== NEVER) rows.push(["rerouted", "from " + stepLabel(tr.rerouted[k])]);
-    if (tr.nonconforming[k] !== NEVER) rows.push(["nonconforming", "from " + stepLabel(tr.nonconforming[k])]);
+    for (const m of MARKS) if (tr.marks[m][k] !== NEVER) rows.push([m, "from " + stepLabel(tr.marks[m][k])]);
+    const live = liveMark(k);
+    if (live) rows.push(["last event", live]);
     for (const [name, values] of Object.entries(tr.info)) {
       const v = values[k];
       if (v !== null && v !== undefined) rows.push([name.replace(/_/g, " "), typeof v === "number" ? +v.toFixed(3) : v]);
     }
     const versions = [];
-    if (tr.versions) {
-      const old = tr.versions;
-      for (let j = 0; j < old.count; j++) {
-        if (old.op[j] === k) versions.push("version " + old.version[j] + ": " + stepLabel(old.t0[j]) + " to " + stepLabel(old.t0[j] + old.lengths[j] - 1));
-      }
+    const old = tr.versions;
+    for (let j = 0; old && j < old.count; j++) {
+      if (old.op[j] !== k) continue;
+      const shown = old.version[j] === tr.version[k];
+      versions.push("version " + old.version[j] + " " + old.outcome[j] + (shown ? " (drawn solid)" : " (dashed)") +
+        (old.outcome[j] === "approved" ? "" : " from " + stepLabel(old.since[j])) + ": " +
+        stepLabel(old.t0[j]) + " to " + stepLabel(old.t0[j] + old.lengths[j] - 1));
     }
-    versions.push("version " + tr.version[k] + " (current): " + stepLabel(t0) + " to " + stepLabel(tEnd));
+    if (!versions.length) versions.push("version " + tr.version[k] + " (current): " + stepLabel(t0) + " to " + stepLabel(tEnd));
     box.innerHTML = '<h2 id="selected-id">' + esc(tr.ids[k]) + "</h2><table>" +
       rows.map(([a, b]) => "<tr><td>" + esc(a) + "</td><td>" + esc(b) + "</td></tr>").join("") +
       '</table><p>Versions</p><ul class="versions">' + versions.map((v) => "<li>" + esc(v) + "</li>").join("") + "</ul>";
@@ -618,24 +643,37 @@
     S.ready = true;
   }
 
-  /* LiveFeed: the USS's own endpoints, polled. Each refresh reads what changed since the
-   * last: the zones in force, the traffic the caller may see in full (its own operations;
-   * an authority and an admin: every one), and the occupancy per street (everybody's).
-   * An event stream plugs in at onEvent(): a message naming what changed calls refresh()
-   * for that part at once, and the polling interval can then grow. (A browser's
-   * EventSource sends no Authorization header: read such a stream with fetch() and its
-   * body's reader, which send the key as every other request here does.) */
+  /* LiveFeed: the USS's own endpoints. A refresh reads the zones in force, the traffic
+   * the caller may see in full (its own operations, with their earlier versions; an
+   * authority and an admin: every one), and the occupancy per street (everybody's).
+   * The USS's event stream (GET v1/events, Server-Sent Events) says when something
+   * changed: it is read with fetch() and its body's reader (a browser's EventSource
+   * sends no Authorization header), resumes after the last event seen (Last-Event-ID)
+   * when it ends or breaks, and each event of an operation's flight (replanned,
+   * diverted, contingent, nonconforming, affected_by_zone) marks that drone and
+   * refreshes the traffic at once; new and ended operations refresh it too. The
+   * polling goes on, slower while the stream is open. */
   class LiveFeed {
     constructor(key) {
       this.key = key;
       this.follow = true;
-      this.interval = 5000;
+      this.interval = 5000; // polling while no stream is open
+      this.slowInterval = 30000; // and while one is
+      this.lastPoll = 0;
       this.timer = null;
       this.window = 900; // steps ahead of now that the page shows
       this.nowAt = null; // [step, performance.now() when read]
+      this.lastEventId = null;
+      this.streaming = false;
+      this.events = 0; // events read
+      this.retryMs = 1000;
+      this.marks = new Map(); // operation id -> the mark its latest event gave it
+      this.wanted = new Set(); // parts to refresh once the one under way is done
+      this.busy = null;
     }
+    headers() { return { Authorization: "Bearer " + this.key }; }
     async get(path) {
-      const r = await fetch(path, { headers: { Authorization: "Bearer " + this.key }, cache: "no-store" });
+      const r = await fetch(path, { headers: this.headers(), cache: "no-store" });
       if (!r.ok) {
         let detail = r.statusText;
         try { detail = (await r.json()).detail || detail; } catch (_e) { /* not JSON */ }
@@ -653,12 +691,87 @@
       resize();
       fit();
       await this.refresh("all");
-      this.timer = setInterval(() => this.refresh("all").catch((e) => this.fail(e)), this.interval);
+      this.lastPoll = performance.now();
+      this.timer = setInterval(() => {
+        const every = this.streaming ? this.slowInterval : this.interval;
+        if (performance.now() - this.lastPoll >= every) this.onEvent("all");
+      }, 1000);
       S.ready = true;
       S.dirty = true;
+      this.listen();
     }
-    onEvent(kind) { // "zones", "operations" or "occupancy": refresh that part now
-      return this.refresh(kind).catch((e) => this.fail(e));
+    // refresh a part now ("all", "zones", "operations" or "occupancy"), one at a time
+    onEvent(kind) {
+      this.wanted.add(kind);
+      if (!this.busy) {
+        this.busy = (async () => {
+          while (this.wanted.size) {
+            const parts = this.wanted.has("all") ? ["all"] : [...this.wanted];
+            this.wanted.clear();
+            for (const part of parts) {
+              try { await this.refresh(part); } catch (e) { this.fail(e); }
+            }
+          }
+          this.busy = null;
+        })();
+      }
+      return this.busy;
+    }
+    // the event stream, read for as long as the page is open
+    async listen() {
+      for (;;) {
+        try {
+          const headers = { ...this.headers(), Accept: "text/event-stream" };
+          if (this.lastEventId !== null) headers["Last-Event-ID"] = this.lastEventId;
+          const r = await fetch("v1/events", { headers, cache: "no-store" });
+          if (!r.ok) throw new Error(r.status + ": the event stream: " + r.statusText);
+          this.streaming = true;
+          const reader = r.body.pipeThrough(new TextDecoderStream()).getReader();
+          let buffer = "";
+          for (;;) {
+            const { value, done } = await reader.read();
+            if (done) break;
+            buffer = (buffer + value).replace(/\r\n?/g, "\n");
+            let cut;
+            while ((cut = buffer.indexOf("\n\n")) >= 0) {
+              this.frame(buffer.slice(0, cut));
+              buffer = buffer.slice(cut + 2);
+            }
+          }
+        } catch (e) {
+          this.fail(e);
+        }
+        this.streaming = false;
+        await new Promise((ok) => setTimeout(ok, this.retryMs));
+      }
+    }
+    // one server-sent event: its id, kind and data (JSON)
+    frame(text) {
+      let id = null, kind = "message";
+      const data = [];
+      for (const line of text.split("\n")) {
+        if (!line || line[0] === ":") continue;
+        const colon = line.indexOf(":");
+        const field = colon < 0 ? line : line.slice(0, colon);
+        let value = colon < 0 ? "" : line.slice(colon + 1);
+        if (value[0] === " ") value = value.slice(1);
+        if (field === "id") id = value;
+        else if (field === "event") kind = value;
+        else if (field === "data") data.push(value);
+        else if (field === "retry" && /^\d+$/.test(value)) this.retryMs = Number(value);
+      }
+      if (id !== null) this.lastEventId = id;
+      if (!data.length) return;
+      this.events++;
+      let event = null;
+      try { event = JSON.parse(data.join("\n")); } catch (_e) { return; }
+      const mark = EVENT_MARKS[kind];
+      if (mark && event && event.operation) {
+        this.marks.set(String(event.operation), mark);
+        if (mark === "affected") $("affected-legend").hidden = false;
+      }
+      if (kind === "ended" && event && event.operation) this.marks.delete(String(event.operation));
+      this.onEvent(kind === "affected_by_zone" ? "all" : "operations");
     }
     fail(e) { $("status").textContent = "USS: " + e.message; }
     async refresh(kind) {
@@ -667,9 +780,12 @@
       S.epoch = tr.epoch;
       this.nowAt = [tr.now, performance.now()];
       const from = tr.now, to = tr.now + this.window;
+      if (kind === "all") this.lastPoll = performance.now();
       if (kind === "all" || kind === "operations") {
+        const chosen = S.selected >= 0 ? S.traffic.ids[S.selected] : null;
         S.traffic = decodeTraffic(tr.traffic);
-        if (S.selected >= S.traffic.count) S.selected = -1;
+        const again = chosen === null ? undefined : S.traffic.index.get(chosen);
+        if (again === undefined) select(-1); else select(again); // (its details anew)
       }
       if (kind === "all" || kind === "zones") {
         S.zones = decodeZones((await this.get("v1/view/zones")).zones);
@@ -725,6 +841,11 @@
         frames: S.frames, lastFrameMs: S.lastFrameMs, layers: { ...S.layers },
         // milliseconds from the start of the page's navigation to its first frame drawn
         firstFrameMs: S.firstFrameAt,
+        version: S.selected < 0 ? null : S.traffic.version[S.selected],
+        live: S.live ? {
+          streaming: S.live.streaming, events: S.live.events, lastEventId: S.live.lastEventId,
+          marks: Object.fromEntries(S.live.marks),
+        } : null,
       };
     },
     // where operation `id` is drawn now (CSS pixels in the canvas), or null
