@@ -8,14 +8,17 @@ itself is opened in headless Chromium against a running ``skylanes serve``.
 from __future__ import annotations
 
 import base64
+from dataclasses import replace
 
 import httpx
 import numpy as np
 from fastapi.testclient import TestClient
 
+from skylanes.graph import build_unit_graph, load_map
+from skylanes.graph.io import save_graph
 from skylanes.service import ServiceSettings, create_app
 from tests.browser import open_page
-from tests.zones.helpers import square
+from tests.zones.helpers import LOCAL, square
 
 from .conftest import FakeClock, add_operators
 from .helpers import unit_path
@@ -23,7 +26,13 @@ from .server import start_server
 from .test_zones import UNIT, node
 
 FIRE = square("fire", 30, 30, 50, 50, start=15, end=500, reason="fire").to_geojson()
+GRID = replace(build_unit_graph(load_map("grid:6x6:40"), d=10.0), crs=LOCAL)
+LEAD = 3  # the service's default replan_lead_steps
 ROLES = {"admin": "admin", "alice": "operator", "bob": "operator", "fire": "authority"}
+
+
+def node6(x: float, y: float) -> int:
+    return int(np.argmin(np.linalg.norm(GRID.xyz[:, :2] - np.array([x, y]), axis=1)))
 
 
 def _dec(text: str, dtype: str) -> np.ndarray:
@@ -57,8 +66,6 @@ def test_each_role_sees_what_it_may(tmp_path):
                 r = client.post("/v1/operations", json=body, headers=as_(who))
                 assert r.status_code == 201, r.text
                 made[who].append(r.json()["id"])
-        assert client.post("/v1/zones", json=FIRE, headers=as_("fire")).status_code == 201
-
         assert client.get("/v1/view/traffic").status_code == 401
         mine = client.get("/v1/view/traffic", headers=as_("alice")).json()
         assert (mine["scope"], mine["caller"], mine["now"]) == ("own", "alice", 10)
@@ -95,6 +102,31 @@ def test_each_role_sees_what_it_may(tmp_path):
         assert np.allclose(xy + graph["origin"], UNIT.xyz[:, :2], atol=1e-3)
         pieces = _dec(graph["pieces"], "<i4").reshape(-1, 2)
         assert pieces.tolist() == np.column_stack([UNIT.edge_src, UNIT.edge_dst])[0::2].tolist()
+
+        # a zone posted: what it reroutes is shown as flown now, with its versions (to
+        # its operator only)
+        assert mine["traffic"]["versions"] is None
+        assert client.post("/v1/zones", json=FIRE, headers=as_("fire")).status_code == 201
+        mine = client.get("/v1/view/traffic", headers=as_("alice")).json()["traffic"]
+        version = dict(zip(mine["ids"], _dec(mine["version"], "<i4").tolist(), strict=True))
+        changed = [op for op in made["alice"] if version[op] > 1]
+        assert changed  # (the fire crosses alice's first route)
+        old = mine["versions"]
+        assert old is not None
+        owners = [mine["ids"][k] for k in _dec(old["op"], "<i4").tolist()]
+        assert sorted(set(owners)) == sorted(changed)
+        numbers = _dec(old["version"], "<i4").tolist()
+        verts = _dec(old["vertices"], {"u16": "<u2", "i32": "<i4"}[mine["vertex_type"]])
+        pieces = np.split(verts, np.cumsum(_dec(old["lengths"], "<i4"))[:-1])
+        for op, number, path, outcome in zip(owners, numbers, pieces, old["outcome"], strict=True):
+            stored = client.get(f"/v1/operations/{op}/versions", headers=as_("alice")).json()
+            (same,) = [v for v in stored["versions"] if v["version"] == number]
+            assert path.tolist() == same["trajectory"]["vertices"]
+            assert outcome == same["outcome"]
+        marks = _dec(mine["marks"][old["outcome"][-1]], "<i4")
+        assert marks[mine["ids"].index(owners[-1])] == _dec(old["since"], "<i4")[-1]
+        again = client.get("/v1/view/traffic", headers=as_("fire")).json()["traffic"]
+        assert again["versions"] is None  # an authority: the others' versions are not shown
 
         assert client.get("/v1/view/zones").status_code == 401
         (zone,) = client.get("/v1/view/zones", headers=as_("bob")).json()["zones"]
@@ -138,5 +170,64 @@ def test_the_page_reads_the_uss_it_is_served_by(tmp_path):
             assert "your operations in full" in page.inner_text("#summary")
             assert state["layers"]["heat"]  # the others' traffic: as occupancy
             page.wait_for_function("() => window.skylanesViewer.state().drawn === 2")
+    finally:
+        server.stop()
+
+
+def test_the_live_page_shows_a_replan_from_the_event_stream_without_a_reload(tmp_path):
+    url = f"sqlite:///{tmp_path / 'uss.db'}"
+    keys = add_operators(url, {"alice": "operator", "fire": "authority"})
+    graph = save_graph(GRID, tmp_path / "grid.npz")
+    server = start_server(url, map_=str(graph), step_seconds=60)
+    try:
+        alice = httpx.Client(
+            base_url=server.url, headers={"Authorization": f"Bearer {keys['alice']}"}, timeout=30
+        )
+        now = alice.get("/healthz").json()["now"]["step"]
+        # straight across the middle of the grid, from the next step on
+        route = unit_path(GRID, node6(0, 100), node6(200, 100))
+        body = {"path": {"departure": now + 1, "vertices": route}}
+        r = alice.post("/v1/operations", json=body)
+        assert r.status_code == 201, r.text
+        op = r.json()["id"]
+        with open_page(tmp_path / "profile") as page:
+            page.goto(f"{server.url}/view")
+            page.fill("#key", keys["alice"])
+            page.click("#connect button")
+            page.wait_for_function("() => window.skylanesViewer.state().ready")
+            page.wait_for_function("() => window.skylanesViewer.state().live.streaming")
+            page.evaluate("window.notReloaded = true")
+            first = page.evaluate("id => window.skylanesViewer.operation(id)", op)
+            assert first["version"] == 1 and first["versions"] == [] and first["event"] is None
+            state = page.evaluate("window.skylanesViewer.state()")
+            assert state["live"]["lastEventId"] is not None  # (its approval, read)
+
+            # an authority closes the middle of the grid: the flight is rerouted
+            now = alice.get("/healthz").json()["now"]["step"]
+            storm = square("storm", 70, 70, 130, 130, start=now + LEAD + 2).to_geojson()
+            r = httpx.post(
+                f"{server.url}/v1/zones",
+                json=storm,
+                headers={"Authorization": f"Bearer {keys['fire']}"},
+                timeout=60,
+            )
+            assert r.status_code == 201, r.text
+            assert r.json()["outcomes"]["rerouted"] == 1
+            # the stream's events refresh the page at once (its polling, while the
+            # stream is open, is every 30 s)
+            page.wait_for_function(
+                "id => (window.skylanesViewer.operation(id) || {}).version === 2",
+                arg=op,
+                timeout=10_000,
+            )
+            got = page.evaluate("id => window.skylanesViewer.operation(id)", op)
+            stored = alice.get(f"/v1/operations/{op}/versions").json()["versions"]
+            assert got["versions"] == [[1, "approved"], [2, "rerouted"]]
+            assert got["marks"]["rerouted"] == stored[1]["since"]["step"]
+            assert got["event"] in {"rerouted", "affected"}
+            assert page.evaluate("window.notReloaded") is True
+            page.wait_for_function(
+                "() => window.skylanesViewer.state().zones.includes('storm')", timeout=10_000
+            )
     finally:
         server.stop()

@@ -679,6 +679,14 @@ def list_versions(session: Session, *, operation_id: str) -> Sequence[VersionRow
     return session.scalars(q.order_by(VersionRow.version)).all()
 
 
+def stored_versions(session: Session, *, operation_ids: Sequence[str]) -> Sequence[VersionRow]:
+    """The stored trajectory versions of several operations, by operation then version."""
+    if not operation_ids:
+        return []
+    q = select(VersionRow).where(VersionRow.operation_id.in_(list(operation_ids)))
+    return session.scalars(q.order_by(VersionRow.operation_id, VersionRow.version)).all()
+
+
 def add_telemetry(
     session: Session, *, operation_id: str, operator_id: int, positions: list[dict[str, Any]]
 ) -> list[TelemetryRow]:

@@ -4,8 +4,10 @@ The page is the one ``skylanes view`` writes, without data: it asks for a key an
 reads this USS. ``/v1/view/graph`` (public, like ``/v1/graph``) is the unit graph in the
 map's projected coordinates; ``/v1/view/zones`` the zones in force with their outlines and
 what they block; ``/v1/view/traffic`` the trajectories the caller may see in full, as
-columns (base64 typed arrays, see :mod:`skylanes.viz.viewer`). The rest of the traffic
-the page shows as ``/v1/airspace/occupancy`` counts it.
+columns (base64 typed arrays, see :mod:`skylanes.viz.viewer`), with every version of
+the caller's own operations that were replanned. The rest of the traffic the page shows
+as ``/v1/airspace/occupancy`` counts it. The page listens to ``/v1/events`` to know
+when to read the traffic again.
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from skylanes.service import crud
 from skylanes.service.deps import CallerDep, UssDep
 from skylanes.service.schemas import Instant, Step
 from skylanes.viz.viewer import (
+    MARKS,
+    NEVER,
     TrafficColumns,
     graph_payload,
     page_html,
@@ -31,8 +35,13 @@ from skylanes.viz.viewer import (
 )
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    import numpy.typing as npt
+
     from skylanes.graph import UnitGraph
     from skylanes.service.core import Actor, Uss
+    from skylanes.service.db import OperationRow, VersionRow
 
 __all__ = ["router"]
 
@@ -92,7 +101,11 @@ class TrafficColumnsPublic(BaseModel):
     vertices: str = Field(description="the vertex of every step")
     airborne: str = Field(description="bits, least significant first: in the air then")
     info: dict[str, list[Any]] = Field(description="per operation, shown when selected")
-    versions: dict[str, Any] | None = Field(description="earlier versions (none kept here)")
+    versions: dict[str, Any] | None = Field(
+        description="every version of the caller's operations that have more than one "
+        "(op: the index of its operation; version, outcome, since, t0, lengths, vertices, "
+        "airborne as the operations'); none when there are none"
+    )
 
 
 class TrafficPublic(BaseModel):
@@ -181,6 +194,42 @@ async def view_traffic(
     return await anyio.to_thread.run_sync(_traffic, uss, actor, (now, start, stop))
 
 
+def _versions(
+    stored: Sequence[VersionRow], rows: Sequence[OperationRow], now: int
+) -> tuple[dict[str, npt.NDArray[np.int64]], dict[str, Any] | None]:
+    """The marks of ``rows`` and the versions of those ``stored`` has (see TrafficColumns).
+
+    A version's outcome (``rerouted``, ``diverted``, ``holding``) marks its operation
+    from the version's ``since``; a ``nonconforming`` operation is marked from ``now``.
+    """
+    index = {r.id: k for k, r in enumerate(rows)}
+    marks = {m: np.full(len(rows), NEVER, dtype=np.int64) for m in MARKS}
+    for k, r in enumerate(rows):
+        if r.state == "nonconforming":
+            marks["nonconforming"][k] = now
+    cols: dict[str, list[Any]] = {
+        k: [] for k in ("op", "version", "outcome", "since", "t0", "lengths")
+    }
+    vertices: list[int] = []
+    airborne: list[bool] = []
+    for v in stored:
+        k = index[v.operation_id]
+        since = v.t0 if v.since is None else v.since
+        if v.outcome in marks:
+            marks[v.outcome][k] = min(int(marks[v.outcome][k]), since)
+        cols["op"].append(k)
+        cols["version"].append(v.version)
+        cols["outcome"].append(v.outcome)
+        cols["since"].append(since)
+        cols["t0"].append(v.t0)
+        cols["lengths"].append(len(v.vertices))
+        vertices.extend(v.vertices)
+        airborne.extend([not g for g in v.ground[: len(v.vertices) - 1]] + [False])
+    if not cols["op"]:
+        return marks, None
+    return marks, {**cols, "vertices": vertices, "airborne": airborne}
+
+
 def _traffic(uss: Uss, actor: Actor, window: tuple[int, int, int]) -> dict[str, Any]:
     now, start, stop = window
     uss.complete_landed()
@@ -213,6 +262,8 @@ def _traffic(uss: Uss, actor: Actor, window: tuple[int, int, int]) -> dict[str, 
         for r, n in zip(rows, lengths, strict=True):
             airborne[at : at + n - 1] = ~np.asarray(r.ground, dtype=bool)[: n - 1]
             at += n
+        own = [r.id for r in rows if r.operator_id == actor.id and (r.trajectory_version or 1) > 1]
+        marks, versions = _versions(crud.stored_versions(s, operation_ids=own), rows, now)
         columns = TrafficColumns(
             ids,
             [r.t0 for r in rows],
@@ -220,6 +271,8 @@ def _traffic(uss: Uss, actor: Actor, window: tuple[int, int, int]) -> dict[str, 
             vertices,
             airborne,
             version=[r.trajectory_version or 1 for r in rows],
+            marks=marks,
+            versions=versions,
             info={
                 "operator": operators,
                 "kind": [r.kind for r in rows],

@@ -855,6 +855,20 @@
       }
       return null;
     },
+    // what the page holds of operation `id`: its version, every version it shows (with
+    // the outcome of each), the steps it is marked from, and its latest event's mark
+    operation(id) {
+      const tr = S.traffic;
+      const k = tr ? tr.index.get(id) : undefined;
+      if (k === undefined) return null;
+      const versions = [];
+      for (let j = 0; tr.versions && j < tr.versions.count; j++) {
+        if (tr.versions.op[j] === k) versions.push([tr.versions.version[j], tr.versions.outcome[j]]);
+      }
+      const marks = {};
+      for (const m of MARKS) marks[m] = tr.marks[m][k] === NEVER ? null : tr.marks[m][k];
+      return { version: tr.version[k], versions, marks, event: liveMark(k) };
+    },
     // where the map point (x, y), in metres from the graph's origin, is on the screen
     toScreen(x, y) { return [sx(x), sy(y)]; },
     drawnIds() {
