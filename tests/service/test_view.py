@@ -178,7 +178,9 @@ def test_the_live_page_shows_a_replan_from_the_event_stream_without_a_reload(tmp
     url = f"sqlite:///{tmp_path / 'uss.db'}"
     keys = add_operators(url, {"alice": "operator", "fire": "authority"})
     graph = save_graph(GRID, tmp_path / "grid.npz")
-    server = start_server(url, map_=str(graph), step_seconds=60)
+    # each stream ends after a second: the page opens the next after the last event read
+    env = {"SKYLANES_EVENTS_STREAM_SECONDS": "1"}
+    server = start_server(url, map_=str(graph), step_seconds=60, env=env)
     try:
         alice = httpx.Client(
             base_url=server.url, headers={"Authorization": f"Bearer {keys['alice']}"}, timeout=30
@@ -199,8 +201,10 @@ def test_the_live_page_shows_a_replan_from_the_event_stream_without_a_reload(tmp
             page.evaluate("window.notReloaded = true")
             first = page.evaluate("id => window.skylanesViewer.operation(id)", op)
             assert first["version"] == 1 and first["versions"] == [] and first["event"] is None
-            state = page.evaluate("window.skylanesViewer.state()")
-            assert state["live"]["lastEventId"] is not None  # (its approval, read)
+            page.wait_for_function("() => window.skylanesViewer.state().live.opened >= 3")
+            live = page.evaluate("window.skylanesViewer.state().live")
+            assert live["events"] == 1  # its approval, read once: each stream resumed after it
+            assert live["lastEventId"] is not None
 
             # an authority closes the middle of the grid: the flight is rerouted
             now = alice.get("/healthz").json()["now"]["step"]
@@ -226,6 +230,11 @@ def test_the_live_page_shows_a_replan_from_the_event_stream_without_a_reload(tmp
             assert got["marks"]["rerouted"] == stored[1]["since"]["step"]
             assert got["event"] in {"rerouted", "affected"}
             assert page.evaluate("window.notReloaded") is True
+            stored_events = alice.get(f"/v1/operations/{op}/events").json()
+            page.wait_for_function(
+                "n => window.skylanesViewer.state().live.events === n",
+                arg=len(stored_events["events"]),
+            )
             page.wait_for_function(
                 "() => window.skylanesViewer.state().zones.includes('storm')", timeout=10_000
             )

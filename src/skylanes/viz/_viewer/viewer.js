@@ -666,6 +666,7 @@
       this.lastEventId = null;
       this.streaming = false;
       this.events = 0; // events read
+      this.opened = 0; // streams opened
       this.retryMs = 1000;
       this.marks = new Map(); // operation id -> the mark its latest event gave it
       this.wanted = new Set(); // parts to refresh once the one under way is done
@@ -726,6 +727,7 @@
           const r = await fetch("v1/events", { headers, cache: "no-store" });
           if (!r.ok) throw new Error(r.status + ": the event stream: " + r.statusText);
           this.streaming = true;
+          this.opened++;
           const reader = r.body.pipeThrough(new TextDecoderStream()).getReader();
           let buffer = "";
           for (;;) {
@@ -844,6 +846,7 @@
         version: S.selected < 0 ? null : S.traffic.version[S.selected],
         live: S.live ? {
           streaming: S.live.streaming, events: S.live.events, lastEventId: S.live.lastEventId,
+          opened: S.live.opened,
           marks: Object.fromEntries(S.live.marks),
         } : null,
       };
