@@ -115,7 +115,9 @@ def dense_page(unit: Any, out: Path) -> tuple[Path, int, int]:
         parts.append(table)
     table = pd.concat(parts, ignore_index=True)
     step, count = busiest_step(table)
-    page = write_page(run_payload(unit, table, title="two runs of Miami"), out / "dense.html")
+    data = run_payload(unit, table)
+    data["title"] = "two runs of Miami"
+    page = write_page(data, out / "dense.html")
     return page, step, count
 
 
