@@ -27,6 +27,7 @@
   // building, water, green, other land use (the basemap's kinds)
   const AREAS = [["#e4ded6", "#d3cbc0"], ["#b9dbe8", "#9ec9d9"], ["#d9ecc9", "#c3deac"], ["#efefec", "#e2e2dc"]];
   const MARKS = ["rerouted", "diverted", "holding", "nonconforming"];
+  const OUTCOMES = MARKS.slice(0, 3); // the marks of a version's outcome
   // the mark an event of the USS's stream gives its drone (live)
   const EVENT_MARKS = {
     replanned: "rerouted", diverted: "diverted", contingent: "holding",
@@ -324,7 +325,8 @@
       }
       let kind = 0; // 0 moving, 1 hovering, 2 grounded
       if (!air) { kind = 2; c.grounded++; } else if (a === b) { kind = 1; c.hovering++; } else c.moving++;
-      for (const m of MARKS) if (tr.marks[m][k] <= s || liveMark(k) === m) c[m]++;
+      const live = liveMark(k);
+      for (const m of MARKS) if (tr.marks[m][k] <= s || live === m) c[m]++;
       S.screen[2 * n] = sx(x);
       S.screen[2 * n + 1] = sy(y);
       S.screenOp[n] = k;
@@ -354,7 +356,7 @@
       // a ring per mark: rerouted, diverted and holding (a version's outcome) share the
       // inner ring (a drone has the latest), nonconforming the outer one
       let outcome = null;
-      for (const m of MARKS.slice(0, 3)) if (tr.marks[m][k] <= s && (outcome === null || tr.marks[m][k] >= tr.marks[outcome][k])) outcome = m;
+      for (const m of OUTCOMES) if (tr.marks[m][k] <= s && (outcome === null || tr.marks[m][k] >= tr.marks[outcome][k])) outcome = m;
       const live = liveMark(k);
       if (live && live !== "nonconforming") outcome = live; // (the newest news)
       if (outcome) { rings[outcome].moveTo(x + r + 2.5, y); rings[outcome].arc(x, y, r + 2.5, 0, 6.2832); }
