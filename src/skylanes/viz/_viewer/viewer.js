@@ -1,7 +1,8 @@
 /* skylanes airspace viewer: the unit graph, zones and flights on a 2D canvas.
  *
  * Data (columnar, typed arrays in base64) comes either inside the page (a run written by
- * `skylanes view`) or from the USS that serves the page (/view), polled by LiveFeed.
+ * `skylanes view`) or from the USS that serves the page (/view), read by LiveFeed as its
+ * event stream says something changed.
  * Nothing else is fetched. window.skylanesViewer is a small read-only hook for tests and
  * benchmarks.
  */
