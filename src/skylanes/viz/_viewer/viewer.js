@@ -23,7 +23,7 @@
     zoneFill: "rgba(211, 47, 47, 0.28)",
     zoneLine: "rgba(198, 40, 40, 0.9)",
     selected: "#6a1b9a",
-    ghost: "rgba(106, 27, 154, 0.45)",
+    ghost: "rgba(106, 27, 154, 0.75)",
   };
   // building, water, green, other land use (the basemap's kinds)
   const AREAS = [["#e4ded6", "#d3cbc0"], ["#b9dbe8", "#9ec9d9"], ["#d9ecc9", "#c3deac"], ["#efefec", "#e2e2dc"]];
