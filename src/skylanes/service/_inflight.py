@@ -31,7 +31,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from pyproj.exceptions import ProjError
@@ -61,15 +61,51 @@ from skylanes.trajectory import Trajectory
 from skylanes.versions import History, Version
 
 if TYPE_CHECKING:
+    import contextlib
     from collections.abc import Callable, Iterable
 
-    from sqlalchemy.orm import Session
+    from sqlalchemy.orm import Session, sessionmaker
 
-    from skylanes.service.core import Actor, Uss
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.service._actor import Actor
+    from skylanes.service._commit import GroupCommit
+    from skylanes.service._time import StepClock
+    from skylanes.service._writer import WriterLock
+    from skylanes.service.settings import ServiceSettings
 
 __all__ = ["NOTE_OF_OUTCOME", "Change", "InFlight", "constraints_of", "state_after"]
 
 logger = logging.getLogger(__name__)
+
+
+class _Uss(Protocol):
+    """What in-flight replanning needs of :class:`skylanes.service.core.Uss`."""
+
+    unit: UnitGraph
+    settings: ServiceSettings
+    sessions: sessionmaker[Any]
+    clock: Callable[[], dt.datetime]
+    steps: StepClock
+    writer: WriterLock
+    _commit: GroupCommit
+
+    @property
+    def airspace(self) -> CompiledAirspace: ...
+
+    def session(self) -> Session: ...
+
+    def _alone(self) -> contextlib.AbstractContextManager[int]: ...
+
+    def now_step(self) -> int: ...
+
+    def to_step(self, value: int | dt.datetime, *, round_up: bool) -> int: ...
+
+    def complete_landed(self) -> None: ...
+
+    def forget_landing(self) -> None: ...
+
+    def may_read(self, actor: Actor, operator_id: int) -> bool: ...
+
 
 NOTE_OF_OUTCOME = {
     "rerouted": "replanned",
@@ -160,7 +196,7 @@ class InFlight:
         The USS (its airspace, storage and settings).
     """
 
-    def __init__(self, uss: Uss) -> None:
+    def __init__(self, uss: _Uss) -> None:
         self._uss = uss
         self.stuck: str | None = None
         """Why the airspace may disagree with storage (then nothing more is approved)."""

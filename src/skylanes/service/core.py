@@ -31,6 +31,7 @@ from skylanes.errors import (
 from skylanes.planners.fast import WorkBudget, fast_plan
 from skylanes.planners.validate import validate_path
 from skylanes.service import crud
+from skylanes.service._actor import Actor
 from skylanes.service._commit import UNKNOWN, GroupCommit
 from skylanes.service._inflight import InFlight
 from skylanes.service._occupancy import Uses, uses_between
@@ -83,25 +84,6 @@ TRANSITIONS: dict[str, tuple[str, ...]] = {
     "contingent": ("ended",),
     "ended": (),
 }
-
-
-@dataclass(frozen=True)
-class Actor:
-    """Who is calling: the authenticated operator."""
-
-    id: int
-    name: str
-    role: str
-
-    @property
-    def is_admin(self) -> bool:
-        """Whether the operator manages operators."""
-        return self.role == "admin"
-
-    @property
-    def sees_traffic(self) -> bool:
-        """Whether it may see others' traffic in detail (an authority or an admin)."""
-        return self.role in ("admin", "authority")
 
 
 def _ending(t0: int, t_end: int, now: int, actor_id: int) -> crud.Change:
