@@ -104,7 +104,7 @@ def test_each_role_sees_what_it_may(tmp_path):
         assert pieces.tolist() == np.column_stack([UNIT.edge_src, UNIT.edge_dst])[0::2].tolist()
 
         # a zone posted: what it reroutes is shown as flown now, with its versions (to
-        # its operator only)
+        # its operator, and to an authority without whose they are)
         assert mine["traffic"]["versions"] is None
         assert client.post("/v1/zones", json=FIRE, headers=as_("fire")).status_code == 201
         mine = client.get("/v1/view/traffic", headers=as_("alice")).json()["traffic"]
@@ -125,8 +125,14 @@ def test_each_role_sees_what_it_may(tmp_path):
             assert outcome == same["outcome"]
         marks = _dec(mine["marks"][old["outcome"][-1]], "<i4")
         assert marks[mine["ids"].index(owners[-1])] == _dec(old["since"], "<i4")[-1]
-        again = client.get("/v1/view/traffic", headers=as_("fire")).json()["traffic"]
-        assert again["versions"] is None  # an authority: the others' versions are not shown
+        # an authority sees the same versions and marks, without alice's ids
+        seen = client.get("/v1/view/traffic", headers=as_("fire")).json()["traffic"]
+        assert seen["versions"] is not None
+        assert not set(seen["ids"]) & set(made["alice"])
+        assert _dec(seen["versions"]["version"], "<i4").tolist() == numbers
+        assert seen["versions"]["outcome"] == old["outcome"]
+        k = _dec(seen["versions"]["op"], "<i4")[-1]
+        assert _dec(seen["marks"][old["outcome"][-1]], "<i4")[k] == _dec(old["since"], "<i4")[-1]
 
         assert client.get("/v1/view/zones").status_code == 401
         (zone,) = client.get("/v1/view/zones", headers=as_("bob")).json()["zones"]

@@ -176,10 +176,10 @@ async def view_traffic(
 ) -> Any:  # noqa: ANN401
     """Operations accepted or activated that fly in ``[from, to]``.
 
-    An operator sees its own; an authority and an admin every operator's (an authority
-    without other operators' ids or names: ``#1``, ``#2``, ... in this answer, as the
-    privacy rule of the occupancy has it). Everybody sees the rest of the traffic as
-    ``/v1/airspace/occupancy`` counts it.
+    An operator sees its own; an authority and an admin every operator's, with their
+    versions and marks (an authority without other operators' ids or names: ``#1``,
+    ``#2``, ... in this answer, as the privacy rule of the occupancy has it). Everybody
+    sees the rest of the traffic as ``/v1/airspace/occupancy`` counts it.
     """
     now = uss.now_step()
     start = now if from_ is None else uss.to_step(from_, round_up=False)
@@ -262,8 +262,9 @@ def _traffic(uss: Uss, actor: Actor, window: tuple[int, int, int]) -> dict[str, 
         for r, n in zip(rows, lengths, strict=True):
             airborne[at : at + n - 1] = ~np.asarray(r.ground, dtype=bool)[: n - 1]
             at += n
-        own = [r.id for r in rows if r.operator_id == actor.id and (r.trajectory_version or 1) > 1]
-        marks, versions = _versions(crud.stored_versions(s, operation_ids=own), rows, now)
+        shown = [r for r in rows if everyone or r.operator_id == actor.id]
+        replanned = [r.id for r in shown if (r.trajectory_version or 1) > 1]
+        marks, versions = _versions(crud.stored_versions(s, operation_ids=replanned), rows, now)
         columns = TrafficColumns(
             ids,
             [r.t0 for r in rows],
