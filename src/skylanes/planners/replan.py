@@ -242,7 +242,7 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
             return Replanned("unchanged", trajectory, version, seen, since)
 
     i = since - trajectory.t0
-    grounded = j == 0 and not bool((~trajectory.ground_flags[:i]).any())
+    grounded = j == 0 and not _took_off(trajectory, seen, i)
     p = int(trajectory.vertices[i]) if rejoin_at is None else rejoin_at
     scratch = airspace.copy()  # the old steps from `since` on released, to plan on
     assert isinstance(scratch, CompiledAirspace)
@@ -314,7 +314,7 @@ def hold_at(  # noqa: PLR0913 - replan's keywords
     j = max(v.group for v in seen if v.departure <= at) if seen[0].departure <= at else 0
     kept = seen[: j + 1]
     i = at - trajectory.t0
-    if not bool((~trajectory.ground_flags[:i]).any()):  # still on the ground
+    if not _took_off(trajectory, seen, i):  # still on the ground
         airspace.release(op)
         return Replanned("cancelled", _prefix(trajectory, at), version + 1, kept, at)
     scratch = airspace.copy()
@@ -323,12 +323,22 @@ def hold_at(  # noqa: PLR0913 - replan's keywords
     prefix = _prefix(trajectory, at)
     p = int(trajectory.vertices[i])
     # on the ground (a dwell) it stays there
-    new = prefix if trajectory.ground_flags[i - 1] else _hold(scratch, prefix, p, hold)
+    on_ground = i > 0 and bool(trajectory.ground_flags[i - 1])
+    new = prefix if on_ground else _hold(scratch, prefix, p, hold)
     airspace.replace(op, new, since=at)
     reason = "the link is lost"
     if new.t_end == prefix.t_end:
         return Replanned("landed", new, version + 1, kept, at, p, reason)
     return Replanned("holding", new, version + 1, kept, at, None, reason)
+
+
+def _took_off(trajectory: Trajectory, seen: Sequence[Visit], i: int) -> bool:
+    """Whether the drone is in the air, or has been, by step ``i`` of ``trajectory``.
+
+    A trajectory that a drone off its plan rejoined the graph with starts in the air: its
+    first group was left on an earlier version (its visit comes before the take-off).
+    """
+    return seen[0].arrival < trajectory.t0 or bool((~trajectory.ground_flags[:i]).any())
 
 
 def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int) -> Replanned:
