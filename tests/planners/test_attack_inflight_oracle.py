@@ -88,6 +88,7 @@ class Flown:
         # zone id -> (polygon, first step checked, end (exclusive) or None)
         self.zones: dict[str, list[Any]] = {}
         self.exempt: set[tuple[str, str, int]] = set()  # (op, zone, step) on a way out
+        self.off_graph: set[tuple[str, int]] = set()  # (op, step) flown off the graph
         self.serial = 0
 
     # ----------------------------------------------------------------- actions
@@ -123,6 +124,8 @@ class Flown:
         elif answer.rejoined:
             assert new.t0 == s
             self._cut(op, s)
+            # until since it flies off the graph, to the vertex it rejoins at
+            self.off_graph.update((op, t) for t in range(now, s))
         else:
             n = s - old.t0
             assert new.t0 == old.t0, (op, new.t0, old.t0)
@@ -271,6 +274,8 @@ class Flown:
                     nxt = where.get(t + 1)
                     if t not in self.steps[op] or (op, zid, t) in self.exempt:
                         continue
+                    if (op, t) in self.off_graph:
+                        continue
                     chord = Point(XY[v]) if nxt in (None, v) else LineString([XY[v], XY[nxt]])
                     assert not chord.intersects(poly), f"{op} enters {zid} at step {t}"
 
@@ -415,3 +420,25 @@ def test_a_rejoined_drone_that_loses_its_link_is_not_cancelled_in_the_air() -> N
     book.lose_link(0)
     book.check()
     assert book.histories[op].status != "cancelled"
+
+
+def test_a_drone_off_its_plan_rejoins_outside_an_active_zone_when_it_can() -> None:
+    book = run([("plan", A, B, 0), ("plan", C, D, 1), ("plan", D, C, 0), ("advance", 1, 1)])
+    book.announce((5.0, 0.0, 40.0, 20.0), 1, None)
+    book.check()
+    hold = book.air.zones[0]
+    inside = set((hold.resources[hold.resources >= N_E] - N_E).tolist())
+    # op1 reported 2.83 m from vertex (40, 20), on the zone's edge; (40, 30) is 7.2 m away
+    position = np.array([40.2, 22.82, 0.0])
+    old = book.air.trajectories()["op1"]
+    answer = replan(
+        book.air, book.requests["op1"], old, 1, lead=2, position=position,
+        **book.histories["op1"].replan_args(),
+    )  # fmt: skip
+    book.take("op1", answer, 1, 2, old)
+    book.check()
+    dist = np.linalg.norm(np.asarray(UNIT.xyz) - position, axis=1)
+    free = [v for v in range(UNIT.n_vertices) if v not in inside and dist[v] <= 20.0]
+    assert free, "the case needs a vertex outside the zone within reach"
+    assert answer.rejoined
+    assert int(answer.trajectory.vertices[0]) not in inside, "sent into the zone to rejoin"
