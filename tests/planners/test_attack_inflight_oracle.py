@@ -89,6 +89,7 @@ class Flown:
         self.zones: dict[str, list[Any]] = {}
         self.exempt: set[tuple[str, str, int]] = set()  # (op, zone, step) on a way out
         self.off_graph: set[tuple[str, int]] = set()  # (op, step) flown off the graph
+        self.hovers: dict[str, tuple[set[int], int]] = {}  # zone -> hover points, start
         self.serial = 0
 
     # ----------------------------------------------------------------- actions
@@ -185,7 +186,11 @@ class Flown:
             assert position is not None
             dist = np.linalg.norm(np.asarray(UNIT.xyz) - position, axis=1)
             at = int(answer.trajectory.vertices[0])
-            assert dist[at] <= dist.min() + 1e-9
+            reach = (answer.since - self.now) * float(UNIT.d) + REACH_TOLERANCE_M
+            near = [v for v in range(UNIT.n_vertices) if dist[v] <= reach]
+            free = [v for v in near if not self.zoned(v, answer.since)] or near
+            assert dist[at] <= min(dist[v] for v in free) + 1e-9, (at, free)
+            assert free == near or at in free, "rejoined inside a zone with a way around"
             assert dist[at] <= (answer.since - self.now) * float(UNIT.d) + REACH_TOLERANCE_M
         self.take(op, answer, self.now, lead, old)
 
@@ -199,6 +204,7 @@ class Flown:
         blocked = blocked_resources(UNIT, zone)
         self.air.add_zone(blocked, start=self.now, end=end)
         self.zones[zid] = [box(x0, y0, x1, y1), self.now + lead, end]
+        self.hovers[zid] = (set(blocked.vertices.tolist()), self.now)
         self.batch([zid], lead)
 
     def batch(self, zids: list[str], lead: int) -> None:
@@ -206,6 +212,14 @@ class Flown:
         done = reroute(self.air, self.flights(), zids, self.now, lead=lead)
         for op in done.order:
             self.take(op, done.answers[op], self.now, lead, held[op])
+
+    def zoned(self, v: int, t: int) -> bool:
+        """Whether a zone active at step ``t`` blocks the hover point of ``v``."""
+        for zid, (verts, start) in self.hovers.items():
+            end = self.zones[zid][2]
+            if v in verts and start <= t and (end is None or t < end):
+                return True
+        return False
 
     def lift(self, k: int) -> None:
         live = sorted(h.zone_id for h in self.air.zones)

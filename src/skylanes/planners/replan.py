@@ -169,7 +169,8 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
         The drone's reported position at ``now`` in graph coordinates ``(x, y, z)``
         (:func:`skylanes.conformance.graph_position` converts longitude, latitude and
         altitude), when it is off its plan. It rejoins the graph at the nearest unit
-        vertex it can reach by ``since`` at the model's speed (``d`` per step): the old
+        vertex it can reach by ``since`` at the model's speed (``d`` per step), outside
+        the zones active then when one is within reach: the old
         steps before ``since`` stay held, and the new plan starts there at ``since``. A
         drone whose nearest reachable vertex is its own at ``since`` is on its plan.
 
@@ -455,7 +456,11 @@ def _rejoin_vertex(
     since: int,
     position: npt.ArrayLike,
 ) -> int:
-    """The nearest unit vertex to ``position`` a drone there at ``now`` reaches by ``since``."""
+    """The unit vertex a drone at ``position`` at ``now`` rejoins the graph at, by ``since``.
+
+    The nearest one it can reach, outside the zones active at ``since`` when one is in
+    reach.
+    """
     q = np.asarray(position, dtype=np.float64).reshape(-1)
     if q.shape[0] != 3 or not np.isfinite(q).all():
         msg = f"position must be three finite graph coordinates x, y, z, got {position!r}"
@@ -476,6 +481,12 @@ def _rejoin_vertex(
             f"reach the graph by step {since}"
         )
         raise InvalidRequestError(msg)
+    # the nearest one outside the zones active at since, when one is within reach (else
+    # the nearest: it leaves the zone by the fastest way out from there)
+    near = np.flatnonzero(dist <= reach)
+    for v in near[np.argsort(dist[near], kind="stable")].tolist():
+        if not _zones_holding(airspace, int(v), since):
+            return int(v)
     return best
 
 
