@@ -16,6 +16,7 @@ shapely, nothing of the service's or ``skylanes.verify``'s):
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import threading
 from collections import defaultdict
@@ -24,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import httpx
 import numpy as np
+import pytest
 from pyproj import Transformer
 from shapely.geometry import LineString, Point, box
 from sqlalchemy import select
@@ -40,16 +42,23 @@ from .server import start_server
 if TYPE_CHECKING:
     from pathlib import Path
 
+
+class Model:
+    """The model data of one unit graph: positions, conflict sets, edge ids."""
+
+    def __init__(self, unit: Any) -> None:
+        self.unit = unit
+        self.xy = np.asarray(unit.xyz, dtype=float)[:, :2]
+        self.n_e = n_e = unit.n_edges
+        ptr, idx = unit.conflict_ptr, unit.conflict_idx
+        self.conf = [set(idx[ptr[r] : ptr[r + 1]].tolist()) for r in range(n_e + unit.n_vertices)]
+        pairs = zip(unit.edge_src, unit.edge_dst, strict=True)
+        self.edge = {(int(u), int(v)): e for e, (u, v) in enumerate(pairs)}
+
+
 UNIT = replace(build_unit_graph(load_map("grid:5x5:40"), d=10.0), crs=LOCAL)
-XY = np.asarray(UNIT.xyz, dtype=float)[:, :2]
-N_E = UNIT.n_edges
-CONF = [
-    set(UNIT.conflict_idx[UNIT.conflict_ptr[r] : UNIT.conflict_ptr[r + 1]].tolist())
-    for r in range(N_E + UNIT.n_vertices)
-]
-EDGE = {
-    (int(u), int(v)): e for e, (u, v) in enumerate(zip(UNIT.edge_src, UNIT.edge_dst, strict=True))
-}
+M = Model(UNIT)
+XY = M.xy
 LEAD = 3  # the service's default replan_lead_steps
 BOXES = [(50.0, 50.0, 110.0, 110.0), (90.0, 90.0, 150.0, 150.0), (0.0, 60.0, 40.0, 100.0)]
 _TO_LONLAT = Transformer.from_crs(LOCAL, "EPSG:4326", always_xy=True)
@@ -83,16 +92,16 @@ def _stored(db_url: str) -> tuple[dict[str, Any], dict[str, list[Any]]]:
     return rows, versions
 
 
-def _uses(t0: int, verts: list[int], ground: list[int]) -> dict[int, int]:
+def _uses(m: Model, t0: int, verts: list[int], ground: list[int]) -> dict[int, int]:
     out = {}
     for i in range(len(verts) - 1):
         if not ground[i]:
             u, v = verts[i], verts[i + 1]
-            out[t0 + i] = N_E + u if u == v else EDGE[u, v]
+            out[t0 + i] = m.n_e + u if u == v else m.edge[u, v]
     return out
 
 
-def _flown(rows: dict[str, Any], versions: dict[str, list[Any]]) -> dict[str, Any]:
+def _flown(m: Model, rows: dict[str, Any], versions: dict[str, list[Any]]) -> dict[str, Any]:
     """op -> (step -> resource, step -> vertex, steps exempt from the zones, off-graph)."""
     out: dict[str, Any] = {}
     for op, row in rows.items():
@@ -100,7 +109,7 @@ def _flown(rows: dict[str, Any], versions: dict[str, list[Any]]) -> dict[str, An
         if row.state == "ended" and row.end_reason == "cancelled":
             continue
         if not vs:
-            out[op] = (_uses(row.t0, row.vertices, row.ground), {}, set(), set())
+            out[op] = (_uses(m, row.t0, row.vertices, row.ground), {}, [], set())
             continue
         steps: dict[int, int] = {}
         where: dict[int, int] = {}
@@ -108,7 +117,7 @@ def _flown(rows: dict[str, Any], versions: dict[str, list[Any]]) -> dict[str, An
         sinces = [v.since if v.since is not None else -(10**9) for v in vs]
         for k, v in enumerate(vs):
             lo, hi = sinces[k], sinces[k + 1] if k + 1 < len(vs) else 10**12
-            uses = _uses(v.t0, v.vertices, v.ground)
+            uses = _uses(m, v.t0, v.vertices, v.ground)
             steps.update({t: r for t, r in uses.items() if lo <= t < hi})
             where.update(
                 {v.t0 + i: int(x) for i, x in enumerate(v.vertices) if lo <= v.t0 + i < hi}
@@ -137,7 +146,9 @@ def _occupancy(url: str, key: str, start: int, stop: int) -> dict[int, set[int]]
     return out
 
 
-def _check(rows: dict[str, Any], versions: dict[str, list[Any]], zones: list[Any]) -> int:
+def _check(
+    m: Model, rows: dict[str, Any], versions: dict[str, list[Any]], zones: list[Any]
+) -> int:
     """The oracle; returns how many versions replanned something."""
     changed = 0
     for op, vs in versions.items():
@@ -157,7 +168,7 @@ def _check(rows: dict[str, Any], versions: dict[str, list[Any]], zones: list[Any
                 assert new.t0 == old.t0, op
                 assert new.vertices[: n + 1] == old.vertices[: n + 1], (op, new.since)
                 assert new.ground[:n] == old.ground[:n], (op, new.since)
-    flown = _flown(rows, versions)
+    flown = _flown(m, rows, versions)
     at: dict[int, list[tuple[str, int]]] = defaultdict(list)
     for op, (steps, *_) in flown.items():
         for t, r in steps.items():
@@ -165,12 +176,12 @@ def _check(rows: dict[str, Any], versions: dict[str, list[Any]], zones: list[Any
     for t, uses in at.items():
         for i, (a, ra) in enumerate(uses):
             for b, rb in uses[i + 1 :]:
-                assert rb not in CONF[ra], f"{a} and {b} conflict at step {t}"
+                assert rb not in m.conf[ra], f"{a} and {b} conflict at step {t}"
     for zone, poly, announce in zones:
-        hovers = set(blocked_resources(UNIT, zone).vertices.tolist())
+        hovers = set(blocked_resources(m.unit, zone).vertices.tolist())
         for op, (steps, where, sinces, off) in flown.items():
             exempt: set[int] = set()
-            for s in sinces if isinstance(sinces, list) else []:
+            for s in sinces:
                 t = s
                 while where.get(t) in hovers:  # inside when its version starts: the way out
                     exempt.add(t)
@@ -179,7 +190,7 @@ def _check(rows: dict[str, Any], versions: dict[str, list[Any]], zones: list[Any
                 if t < announce + LEAD or t not in steps or t in exempt or t in off:
                     continue
                 nxt = where.get(t + 1, v)
-                chord = Point(XY[v]) if nxt == v else LineString([XY[v], XY[nxt]])
+                chord = Point(m.xy[v]) if nxt == v else LineString([m.xy[v], m.xy[nxt]])
                 assert not chord.intersects(poly), f"{op} enters {zone.id} at step {t}"
     return changed
 
@@ -255,10 +266,10 @@ def test_concurrent_replans_zone_posts_and_requests_keep_every_promise(
         assert len(zones) == len(BOXES)
         end = _now(url, keys["fire"])
         rows, versions = _stored(db_url)
-        changed = _check(rows, versions, zones)
+        changed = _check(M, rows, versions, zones)
         assert changed > 0
         # the server holds exactly what the drones fly from now on
-        flown = _flown(rows, versions)
+        flown = _flown(M, rows, versions)
         want: dict[int, set[int]] = defaultdict(set)
         for steps, *_ in flown.values():
             for t, r in steps.items():
@@ -270,3 +281,91 @@ def test_concurrent_replans_zone_posts_and_requests_keep_every_promise(
         assert got == dict(want)
     finally:
         server.stop()
+
+
+# -- a fault half-way through a zone's batch, in process ---------------------------------
+def _in_process(db_url: str) -> Any:
+    from .test_inflight import Uss
+
+    return Uss(db_url, monitor_seconds=0)
+
+
+def _held(c: Any) -> dict[str, tuple[int, list[int], list[int]]]:
+    air = c.app.state.uss.airspace
+    return {
+        op: (tr.t0, tr.vertices.tolist(), tr.ground_flags.astype(int).tolist())
+        for op, tr in air.trajectories().items()
+    }
+
+
+@pytest.mark.parametrize("where", ["planning", "storing"])
+def test_a_fault_half_way_through_a_zone_batch_changes_nothing_then_the_batch_goes_in(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, where: str
+) -> None:
+    from skylanes.planners import reroute as reroute_lib
+    from skylanes.service import crud
+
+    from .test_inflight import UNIT as SMALL
+    from .test_inflight import node
+
+    db_url = f"sqlite:///{tmp_path / 'uss.db'}"
+    uss = _in_process(db_url)
+    ends = [((0, 40), (120, 40)), ((0, 80), (120, 80)), ((40, 0), (40, 120)), ((80, 0), (80, 120))]
+    with uss.client() as c:
+        for i in range(8):
+            a, b = (node(*e) for e in ends[i % 4][:: 1 if i < 4 else -1])
+            body = {
+                "waypoint_groups": [[a], [b]],
+                "earliest_departure": int(uss.clock.step) + 2 + i,
+            }
+            who = "alice" if i % 2 else "bob"
+            r = c.post("/v1/operations", json=body, headers=uss.as_(who))
+            assert r.status_code == 201, r.text
+        before = _held(c)
+        rows0, versions0 = _stored(db_url)
+        zone = square("storm", 30, 30, 90, 90, start=int(uss.clock.step)).to_geojson()
+        calls: list[int] = []
+        real_replan, real_store = reroute_lib.replan, crud.store_replans
+
+        def failing_replan(*args: Any, **kwargs: Any) -> Any:
+            calls.append(1)
+            if len(calls) == 2:  # the second of the batch
+                msg = "injected"
+                raise MemoryError(msg)
+            return real_replan(*args, **kwargs)
+
+        def failing_store(session: Any, **kwargs: Any) -> Any:
+            calls.append(2)
+            real_store(session, **kwargs)
+            session.flush()  # half of it written, then the fault
+            msg = "injected"
+            raise OSError(msg)
+
+        if where == "planning":
+            monkeypatch.setattr(reroute_lib, "replan", failing_replan)
+        else:
+            monkeypatch.setattr(crud, "store_replans", failing_store)
+        with contextlib.suppress(MemoryError, OSError):
+            r = c.post("/v1/zones", json=zone, headers=uss.as_("fire"))
+            assert r.status_code >= 500, r.text
+        monkeypatch.undo()
+        assert len(calls) >= 2 if where == "planning" else calls == [2], calls
+        assert _held(c) == before, "the airspace changed after a failed batch"
+        assert c.app.state.uss.airspace.zones == [], "the zone stayed in force"
+        rows1, versions1 = _stored(db_url)
+        assert {k: v.trajectory_version for k, v in rows1.items()} == {
+            k: v.trajectory_version for k, v in rows0.items()
+        }
+        assert sum(map(len, versions1.values())) == sum(map(len, versions0.values()))
+        # the same zone again, without the fault: it goes in, checked by the oracle
+        r = c.post("/v1/zones", json=zone, headers=uss.as_("fire"))
+        assert r.status_code == 201, r.text
+        assert r.json()["outcomes"]["affected"] > 1
+        rows, versions = _stored(db_url)
+        held = _held(c)
+        for op, row in rows.items():
+            if op in held:
+                assert held[op] == (row.t0, row.vertices, [int(g) for g in row.ground]), op
+        z = square("storm", 30, 30, 90, 90, start=int(uss.clock.step))
+        step = int(uss.clock.step)
+        assert _check(Model(SMALL), rows, versions, [(z, box(30, 30, 90, 90), step)]) > 1
