@@ -369,3 +369,33 @@ def test_a_fault_half_way_through_a_zone_batch_changes_nothing_then_the_batch_go
         z = square("storm", 30, 30, 90, 90, start=int(uss.clock.step))
         step = int(uss.clock.step)
         assert _check(Model(SMALL), rows, versions, [(z, box(30, 30, 90, 90), step)]) > 1
+
+
+def test_a_drone_rejoined_off_its_plan_then_crossed_by_a_zone_at_the_same_step_stays_flying(
+    tmp_path: Path,
+) -> None:
+    from .test_inflight import ROUTE, _lonlat, node
+
+    uss = _in_process(f"sqlite:///{tmp_path / 'uss.db'}")
+    with uss.client() as c:
+        body = {"path": {"departure": 20, "vertices": ROUTE}}
+        r = c.post("/v1/operations", json=body, headers=uss.as_("bob"))
+        assert r.status_code == 201, r.text
+        op = r.json()["id"]
+        uss.clock.step = 21
+        lon, lat = _lonlat(0.0, 52.0)  # off its plan, by the vertex (0, 50)
+        body = {"position": {"lon": lon, "lat": lat, "altitude_m": 0.0}}
+        r = c.post(f"/v1/operations/{op}/replan", json=body, headers=uss.as_("bob"))
+        assert r.status_code == 200, r.text
+        assert r.json()["operation"]["trajectory"]["vertices"][0] == node(0, 50)
+        air = c.app.state.uss.airspace
+        flying = {t: dict(air.in_use(t)) for t in range(21, 24)}
+        assert all(op in u.values() for u in flying.values())
+        # at the same step, a zone over its destination: it cannot get there any more
+        zone = square("dest", 110, 30, 130, 50, start=21).to_geojson()
+        r = c.post("/v1/zones", json=zone, headers=uss.as_("fire"))
+        assert r.status_code == 201, r.text
+        assert r.json()["outcomes"]["cancelled"] == 0, r.json()["outcomes"]
+        row = c.get(f"/v1/operations/{op}", headers=uss.as_("bob")).json()
+        assert row["state"] != "ended", row
+        assert {t: dict(air.in_use(t)) for t in range(21, 24)} == flying
