@@ -350,7 +350,7 @@ def run(actions: list[tuple[Any, ...]]) -> Flown:
 
 
 @settings(
-    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True
+    max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True
 )
 @given(st.lists(_action, min_size=4, max_size=25))
 def test_random_sequences_keep_every_promise_by_the_oracle(actions: list[tuple[Any, ...]]) -> None:

@@ -81,7 +81,7 @@ def oracle(flown: dict[str, Any], zones: list[Any], lead: int) -> None:
 zone_box: dict[str, tuple[float, float, float, float]] = {}
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 10_000),
     lead=st.sampled_from([1, 2, 3, 10]),
