@@ -169,7 +169,8 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
         The drone's reported position at ``now`` in graph coordinates ``(x, y, z)``
         (:func:`skylanes.conformance.graph_position` converts longitude, latitude and
         altitude), when it is off its plan. It rejoins the graph at the nearest unit
-        vertex it can reach by ``since`` at the model's speed (``d`` per step): the old
+        vertex it can reach by ``since`` at the model's speed (``d`` per step), outside
+        the zones active then when one is within reach: the old
         steps before ``since`` stay held, and the new plan starts there at ``since``. A
         drone whose nearest reachable vertex is its own at ``since`` is on its plan.
 
@@ -242,7 +243,7 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
             return Replanned("unchanged", trajectory, version, seen, since)
 
     i = since - trajectory.t0
-    grounded = j == 0 and not bool((~trajectory.ground_flags[:i]).any())
+    grounded = j == 0 and not _took_off(trajectory, seen, i)
     p = int(trajectory.vertices[i]) if rejoin_at is None else rejoin_at
     scratch = airspace.copy()  # the old steps from `since` on released, to plan on
     assert isinstance(scratch, CompiledAirspace)
@@ -314,7 +315,7 @@ def hold_at(  # noqa: PLR0913 - replan's keywords
     j = max(v.group for v in seen if v.departure <= at) if seen[0].departure <= at else 0
     kept = seen[: j + 1]
     i = at - trajectory.t0
-    if not bool((~trajectory.ground_flags[:i]).any()):  # still on the ground
+    if not _took_off(trajectory, seen, i):  # still on the ground
         airspace.release(op)
         return Replanned("cancelled", _prefix(trajectory, at), version + 1, kept, at)
     scratch = airspace.copy()
@@ -323,12 +324,22 @@ def hold_at(  # noqa: PLR0913 - replan's keywords
     prefix = _prefix(trajectory, at)
     p = int(trajectory.vertices[i])
     # on the ground (a dwell) it stays there
-    new = prefix if trajectory.ground_flags[i - 1] else _hold(scratch, prefix, p, hold)
+    on_ground = i > 0 and bool(trajectory.ground_flags[i - 1])
+    new = prefix if on_ground else _hold(scratch, prefix, p, hold)
     airspace.replace(op, new, since=at)
     reason = "the link is lost"
     if new.t_end == prefix.t_end:
         return Replanned("landed", new, version + 1, kept, at, p, reason)
     return Replanned("holding", new, version + 1, kept, at, None, reason)
+
+
+def _took_off(trajectory: Trajectory, seen: Sequence[Visit], i: int) -> bool:
+    """Whether the drone is in the air, or has been, by step ``i`` of ``trajectory``.
+
+    A trajectory that a drone off its plan rejoined the graph with starts in the air: its
+    first group was left on an earlier version (its visit comes before the take-off).
+    """
+    return seen[0].arrival < trajectory.t0 or bool((~trajectory.ground_flags[:i]).any())
 
 
 def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int) -> Replanned:
@@ -445,7 +456,11 @@ def _rejoin_vertex(
     since: int,
     position: npt.ArrayLike,
 ) -> int:
-    """The nearest unit vertex to ``position`` a drone there at ``now`` reaches by ``since``."""
+    """The unit vertex a drone at ``position`` at ``now`` rejoins the graph at, by ``since``.
+
+    The nearest one it can reach, outside the zones active at ``since`` when one is in
+    reach.
+    """
     q = np.asarray(position, dtype=np.float64).reshape(-1)
     if q.shape[0] != 3 or not np.isfinite(q).all():
         msg = f"position must be three finite graph coordinates x, y, z, got {position!r}"
@@ -466,6 +481,12 @@ def _rejoin_vertex(
             f"reach the graph by step {since}"
         )
         raise InvalidRequestError(msg)
+    # the nearest one outside the zones active at since, when one is within reach (else
+    # the nearest: it leaves the zone by the fastest way out from there)
+    near = np.flatnonzero(dist <= reach)
+    for v in near[np.argsort(dist[near], kind="stable")].tolist():
+        if not _zones_holding(airspace, int(v), since):
+            return int(v)
     return best
 
 
