@@ -33,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._zonesets import MIAMI, miami_unit
+from benchmarks._zonesets import MIAMI, draw_circle_over_graph, miami_unit
 
 
 def _in_air(trajectories: dict[str, Any], at: int) -> dict[str, Any]:
@@ -59,11 +59,8 @@ def _figure(
 
     mpl.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.collections import LineCollection
-    from matplotlib.patches import Circle
 
     xyz = unit.xyz
-    x0, y0 = xyz[:, 0].min(), xyz[:, 1].min()
     moved = sorted(
         op
         for op, h in result.histories.items()
@@ -71,17 +68,10 @@ def _figure(
     )
     rng = np.random.default_rng(0)
     chosen = sorted(rng.choice(moved, min(sample, len(moved)), replace=False).tolist())
-    pieces = np.stack(
-        [xyz[unit.edge_src[0::2], :2] - (x0, y0), xyz[unit.edge_dst[0::2], :2] - (x0, y0)],
-        axis=1,
-    )
     fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
-    ax.add_collection(LineCollection(list(pieces), colors="#c8c8c8", linewidths=0.5, zorder=1))
-    cx, cy = centre_xy[0] - x0, centre_xy[1] - y0
-    ax.add_patch(
-        Circle((cx, cy), radius, facecolor="#1f77b4", alpha=0.15, edgecolor="#1f77b4", zorder=2)
+    x0, y0 = draw_circle_over_graph(
+        ax, unit, centre_xy, radius, label="weather cell", color="#1f77b4", text_color="#104070"
     )
-    ax.text(cx, cy + radius + 40, "weather cell", ha="center", color="#104070", fontsize=8)
     colors = plt.get_cmap("tab10")
     for i, op in enumerate(chosen):
         c = colors(i % 10)

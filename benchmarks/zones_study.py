@@ -33,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._zonesets import MIAMI, miami_unit
+from benchmarks._zonesets import MIAMI, draw_circle_over_graph, miami_unit
 
 
 def _busiest(unit, trajectories, radius: float) -> tuple[int, int]:
@@ -95,27 +95,17 @@ def _figure(unit, base, zoned, centre_xy, radius, path: Path, caption: str, samp
 
     mpl.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.collections import LineCollection
-    from matplotlib.patches import Circle
 
     xyz = unit.xyz
-    x0, y0 = xyz[:, 0].min(), xyz[:, 1].min()
     both = sorted(set(base.trajectories) & set(zoned.trajectories))
     crossed = _crossing(unit, {op: base.trajectories[op] for op in both}, centre_xy, radius)
     moved = [op for op in both if op in crossed]
     rng = np.random.default_rng(0)
     chosen = sorted(rng.choice(moved, min(sample, len(moved)), replace=False).tolist())
-    pieces = np.stack(
-        [xyz[unit.edge_src[0::2], :2] - (x0, y0), xyz[unit.edge_dst[0::2], :2] - (x0, y0)],
-        axis=1,
-    )
     fig, ax = plt.subplots(figsize=(8, 8), dpi=120)
-    ax.add_collection(LineCollection(list(pieces), colors="#c8c8c8", linewidths=0.5, zorder=1))
-    cx, cy = centre_xy[0] - x0, centre_xy[1] - y0
-    ax.add_patch(
-        Circle((cx, cy), radius, facecolor="#d62728", alpha=0.15, edgecolor="#d62728", zorder=2)
+    x0, y0 = draw_circle_over_graph(
+        ax, unit, centre_xy, radius, label="zone (stadium)", color="#d62728", text_color="#a01010"
     )
-    ax.text(cx, cy + radius + 40, "zone (stadium)", ha="center", color="#a01010", fontsize=8)
     colors = plt.get_cmap("tab10")
     for i, op in enumerate(chosen):
         c = colors(i % 10)
