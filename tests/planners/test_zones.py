@@ -109,6 +109,40 @@ def test_baseline_names_the_zone_it_waits_for():
     assert answer.reason is RejectionReason.ZONE and answer.zone == "wall"
 
 
+def test_baseline_names_every_zone_its_schedule_meets():
+    """Two overlapping walls across the line: the rejection names both (lifting only the
+    first would still leave the line blocked), and lifting both lets the baseline through."""
+    line = [vertex_at(GRID, x, 20) for x in (0, 10, 20, 30, 40)]
+    request = GroupRequest(((line[0],), (line[-1],)), 0, operation_id="b", horizon=100)
+    for cls in (Airspace, CompiledAirspace):
+        air = cls(GRID)
+        air.add_zone(square("a", 15, 15, 25, 25))
+        air.add_zone(square("b", 12, 12, 28, 28))
+        answer = baseline_plan(air, request)
+        assert answer.reason is RejectionReason.ZONE and set(answer.zones) == {"a", "b"}
+        air.remove_zone("a")
+        answer = baseline_plan(air, request)
+        assert answer.reason is RejectionReason.ZONE and answer.zones == ("b",)
+        air.remove_zone("b")
+        assert baseline_plan(air, request).approved
+
+
+def test_baseline_blocked_by_zones_and_by_traffic_is_not_rejected_for_the_zones():
+    """A wall across the line and a flight holding the line's first edge for the whole
+    horizon: with the wall lifted the baseline still cannot go, so the reason is not
+    ``zone`` (the message still names the wall where the schedule met it)."""
+    line = [vertex_at(GRID, x, 20) for x in (0, 10, 20, 30, 40)]
+    request = GroupRequest(((line[1],), (line[-1],)), 0, operation_id="b", horizon=30)
+    air = Airspace(GRID)
+    # another drone hovers at the middle for the whole horizon
+    air.allocate("other", Trajectory(0, [line[2]] * 41, ground=[False] * 40))
+    air.add_zone(square("wall", 15, 15, 25, 25))
+    answer = baseline_plan(air, request)
+    assert not answer.approved and answer.reason is not RejectionReason.ZONE
+    air.remove_zone("wall")
+    assert baseline_plan(air, request).reason is answer.reason
+
+
 @pytest.mark.parametrize("deadline", [None, 40])
 def test_a_group_inside_zones_for_its_whole_window_is_rejected_without_a_search(deadline):
     """Every vertex of the last group in an active zone: reason zone, before any search

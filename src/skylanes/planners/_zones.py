@@ -32,7 +32,6 @@ __all__ = [
     "conflict_rejection",
     "group_window",
     "zone_cause",
-    "zone_failure",
     "zones_crossed",
 ]
 
@@ -104,12 +103,6 @@ def closed_group(airspace: Airspace, request: GroupRequest) -> Rejection | None:
                 zones=tuple(closing),
             )
     return None
-
-
-def zone_failure(airspace: Airspace, resource: int, t: int) -> str | None:
-    """The id of the first zone that blocks ``resource`` at ``t``, if any."""
-    ids = airspace.zones_at(resource, t)
-    return ids[0] if ids else None
 
 
 def conflict_rejection(operation_id: str, conflict: Conflict) -> Rejection:

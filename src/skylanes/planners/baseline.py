@@ -8,7 +8,9 @@ where the space-time planners go around, the baseline waits.
 
 Semantics: ``paper`` (take-off at ``t_s``, every wait hovers) or ``skylanes`` (the first
 wait at the start is on the ground). Waiting in the air needs the hover point under the
-``reserved`` policy; where it is taken the baseline fails (reason ``conflict``).
+``reserved`` policy; where it is taken the baseline fails (reason ``conflict``). A failure
+has reason ``zone`` when the zones in force caused it: the same schedule with them
+disregarded succeeds, and the zones that schedule crosses are named.
 
 Like the other planners it only reads the airspace, unless asked to allocate the plan.
 """
@@ -22,7 +24,7 @@ import numpy as np
 
 from skylanes.errors import InvalidRequestError
 from skylanes.graph.hops import hop_distances
-from skylanes.planners._zones import closed_group, conflict_rejection, zone_failure
+from skylanes.planners._zones import closed_group, conflict_rejection, zone_cause
 from skylanes.plans import Plan, Rejection, RejectionReason, Visit
 from skylanes.trajectory import Trajectory
 
@@ -92,34 +94,45 @@ def baseline_plan(
         msg = f"semantics must be 'paper' or 'skylanes', got {semantics!r}"
         raise InvalidRequestError(msg)
     answer = _schedule(airspace, request, semantics)
+    if isinstance(answer, Rejection):
+        answer = zone_cause(
+            airspace, answer, lambda: _schedule(airspace, request, semantics, zones=False)
+        )
     if allocate and isinstance(answer, Plan):
         airspace.allocate(answer.operation_id, answer.trajectory)
     return answer
 
 
-Failure = tuple[RejectionReason, str, None, str | None]
-"""Why a schedule fails: the rejection's reason, message, no conflict, and the zone."""
-
-
-def _fail(reason: RejectionReason, message: str) -> Failure:
-    return reason, message, None, None
+Failure = tuple[RejectionReason, str]
+"""Why a schedule fails: the rejection's reason and message."""
 
 
 def _blocked(
     airspace: Airspace, resource: int, t: int, reason: RejectionReason, text: str
 ) -> Failure:
-    """A failure at an unavailable resource: reason ``zone`` when a zone blocks it."""
-    zone = zone_failure(airspace, resource, t)
-    if zone is not None:
-        return RejectionReason.ZONE, f"{text}: it lies in zone {zone!r} at step {t}", None, zone
-    return reason, text, None, None
+    """A failure at an unavailable resource, naming the zones that block it there.
+
+    The reason stays ``reason``: whether the zones *caused* the failure is decided by
+    scheduling once more with them disregarded (:func:`baseline_plan`).
+    """
+    ids = airspace.zones_at(resource, t)
+    if ids:
+        names = ", ".join(repr(z) for z in ids)
+        return reason, f"{text}: it lies in zone {names} at step {t}"
+    return reason, text
 
 
 @dataclass
 class _Flight:
-    """The trajectory being scheduled: vertices, ground flags, visits, and the current step."""
+    """The trajectory being scheduled: vertices, ground flags, visits, and the current step.
+
+    Scheduled before ``horizon``, with the zones in force respected unless ``zones`` is
+    false.
+    """
 
     t: int
+    horizon: int
+    zones: bool
     verts: list[int] = field(default_factory=list)
     ground: list[bool] = field(default_factory=list)
     visits: list[Visit] = field(default_factory=list)
@@ -131,8 +144,13 @@ class _Flight:
         self.t += 1
 
 
-def _schedule(airspace: Airspace, request: GroupRequest, semantics: Semantics) -> Plan | Rejection:
-    """The baseline's plan of ``request``; the airspace is not changed."""
+def _schedule(
+    airspace: Airspace, request: GroupRequest, semantics: Semantics, *, zones: bool = True
+) -> Plan | Rejection:
+    """The baseline's plan of ``request``; the airspace is not changed.
+
+    ``zones=False`` disregards the zones in force (the operations' resources still count).
+    """
     unit = airspace.unit
     request.check_vertices(unit)
     request.check_departure(airspace.now)
@@ -142,26 +160,23 @@ def _schedule(airspace: Airspace, request: GroupRequest, semantics: Semantics) -
     op, k = request.operation_id, request.n_groups
     t_s = request.earliest_departure
     horizon = t_s + (request.horizon if request.horizon is not None else 10 * MAX_WAIT)
-    flight = _Flight(t=t_s)
+    flight = _Flight(t=t_s, horizon=horizon, zones=zones)
     cur_sources = list(dict.fromkeys(request.groups[0]))
     for g in range(k - 1):
         leg = _shortest_leg(unit, cur_sources, set(request.groups[g + 1]))
         if leg is None:
             return Rejection(op, RejectionReason.NO_PATH, f"group {g + 1} is out of reach")
         failure = (
-            _take_off(airspace, request, leg, flight, semantics=semantics, horizon=horizon)
-            if g == 0
-            else None
+            _take_off(airspace, request, leg, flight, semantics=semantics) if g == 0 else None
         )
-        failure = failure or _fly(airspace, leg, flight, horizon=horizon)
+        failure = failure or _fly(airspace, leg, flight)
         failure = failure or _arrive(airspace, request, flight, leg[-1], semantics=semantics)
         if failure is not None:
-            reason, text, _, zone = failure
-            return Rejection(op, reason, text, zone=zone)
+            return Rejection(op, *failure)
         cur_sources = [leg[-1]]
     t0 = flight.visits[0].arrival
     trajectory = Trajectory(t0, np.array(flight.verts, dtype=np.int64), ground=flight.ground)
-    conflict = airspace.first_conflict(trajectory)
+    conflict = airspace.first_conflict(trajectory) if zones else None
     if conflict is not None:  # pragma: no cover - each step was checked as it was taken
         return conflict_rejection(op, conflict)
     return Plan(op, trajectory, tuple(flight.visits))
@@ -174,7 +189,6 @@ def _take_off(
     flight: _Flight,
     *,
     semantics: Semantics,
-    horizon: int,
 ) -> Failure | None:
     """Group 0: its dwell on the ground, then the take-off along ``leg``.
 
@@ -186,25 +200,24 @@ def _take_off(
     t0 = t_s
     if semantics == "skylanes" and len(leg) > 1:  # wait on the ground, then go
         e = airspace.unit.find_edge(leg[0], leg[1])
-        take_off = t_s + s0
-        while not airspace.available(e, take_off) and take_off < horizon:
+        take_off, last = t_s + s0, flight.horizon
+        while not airspace.available(e, take_off, zones=flight.zones) and take_off < last:
             take_off += 1
-        if take_off >= horizon:
-            return _blocked(
-                airspace, e, horizon - 1, RejectionReason.HORIZON, "no take-off within the horizon"
-            )
+        if take_off >= last:
+            text = "no take-off within the horizon"
+            return _blocked(airspace, e, last - 1, RejectionReason.HORIZON, text)
         t0 = take_off - s0
     flight.verts = [leg[0]] * (s0 + 1)
     flight.ground = [True] * s0
     flight.visits = [Visit(0, leg[0], t0, t0 + s0)]
     problem = _check(request, flight.visits, semantics)  # a deadline on the take-off
     if problem:
-        return _fail(RejectionReason.CONSTRAINT, problem)
+        return RejectionReason.CONSTRAINT, problem
     flight.t = t0 + s0
     return None
 
 
-def _fly(airspace: Airspace, leg: list[int], flight: _Flight, *, horizon: int) -> Failure | None:
+def _fly(airspace: Airspace, leg: list[int], flight: _Flight) -> Failure | None:
     """Follow ``leg``, hovering in place while the next edge is not available."""
     unit = airspace.unit
     hover_res = unit.n_edges
@@ -212,11 +225,11 @@ def _fly(airspace: Airspace, leg: list[int], flight: _Flight, *, horizon: int) -
         v = flight.verts[-1]
         e = unit.find_edge(v, v_next)
         waited = 0
-        while not airspace.available(e, flight.t):
-            if waited >= MAX_WAIT or flight.t >= horizon:
+        while not airspace.available(e, flight.t, zones=flight.zones):
+            if waited >= MAX_WAIT or flight.t >= flight.horizon:
                 text = f"waited too long for edge {e}"
                 return _blocked(airspace, e, flight.t, RejectionReason.HORIZON, text)
-            if not airspace.available(hover_res + v, flight.t):
+            if not airspace.available(hover_res + v, flight.t, zones=flight.zones):
                 text = f"cannot hover at {v} during step {flight.t}"
                 return _blocked(airspace, hover_res + v, flight.t, RejectionReason.CONFLICT, text)
             flight.step(v, ground=False)
@@ -239,13 +252,13 @@ def _arrive(
     steps, gr = request.dwell(b) if b < request.n_groups - 1 else (0, True)
     flight.visits.append(Visit(b, vertex, arrival, arrival + steps))
     if request.horizon is not None and arrival > request.earliest_departure + request.horizon:
-        return _fail(RejectionReason.HORIZON, f"group {b} beyond the horizon")
+        return RejectionReason.HORIZON, f"group {b} beyond the horizon"
     problem = _check(request, flight.visits, semantics)
     if problem:
-        return _fail(RejectionReason.CONSTRAINT, problem)
+        return RejectionReason.CONSTRAINT, problem
     hover = airspace.unit.n_edges + vertex
     for _ in range(steps):
-        if not gr and not airspace.available(hover, flight.t):
+        if not gr and not airspace.available(hover, flight.t, zones=flight.zones):
             text = f"cannot hover at {vertex}"
             return _blocked(airspace, hover, flight.t, RejectionReason.CONFLICT, text)
         flight.step(vertex, ground=gr)
