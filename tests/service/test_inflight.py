@@ -174,6 +174,32 @@ def test_a_replan_around_a_zone_is_a_stored_version_and_survives_a_restart(uss: 
         assert rows[op].trajectory_version == 2
 
 
+def test_a_rerouted_operation_counts_against_its_operators_quota_until_its_new_landing(
+    db_url: str,
+):
+    uss = Uss(db_url, max_live_operations_per_operator=1)
+    with uss.client() as c:
+        r = c.post(
+            "/v1/operations",
+            json={"path": {"departure": 20, "vertices": ROUTE}},
+            headers=uss.as_("bob"),
+        )
+        op, old_end = r.json()["id"], 20 + len(ROUTE) - 1
+        _zone_without_reroute(c, FIRE)
+        uss.clock.step = 12
+        body = c.post(f"/v1/operations/{op}/replan", headers=uss.as_("bob")).json()
+        assert body["outcome"] == "rerouted"
+        new_end = body["operation"]["trajectory"]["arrival"]["step"]
+        assert new_end > old_end
+        later = {"waypoint_groups": [[node(0, 0)], [node(0, 120)]], "earliest_departure": 600}
+        uss.clock.step = old_end  # the first plan would have landed: the detour still flies
+        r = c.post("/v1/operations", json=later, headers=uss.as_("bob"))
+        assert r.status_code == 429, r.text
+        uss.clock.step = new_end
+        r = c.post("/v1/operations", json=later, headers=uss.as_("bob"))
+        assert r.status_code == 201, r.text
+
+
 def test_telemetry_is_stored_read_back_and_rate_limited(db_url: str):
     uss = Uss(db_url, telemetry_per_second=0.01)  # (5 at once, then hardly any refill)
     with uss.client() as c:

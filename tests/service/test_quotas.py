@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from skylanes.service._quota import Quotas
+
 from .conftest import FakeClock, add_operators, start_uss
 from .helpers import unit_path
 
@@ -84,3 +86,22 @@ def test_an_operator_past_its_request_rate_gets_429_with_retry_after(db_url: str
         assert client.post("/v1/operations", json=body, headers=auth["alice"]).status_code == 429
         assert client.get("/v1/operations", headers=auth["bob"]).status_code == 200
         assert client.get("/healthz").status_code == 200  # (no key, no quota)
+
+
+def test_a_moved_landing_counts_until_the_new_step_and_once():
+    q = Quotas(max_live=5, rate=1.0, burst=1, step_seconds=1.0, clock=lambda: 0.0)
+    q.load([(1, "a", 10), (1, "b", 10)])
+    q.moved("a", 20)  # later
+    q.moved("b", 5)  # earlier
+    assert q.held(1, 4) == 2
+    assert q.held(1, 5) == 1  # b landed at its new step
+    assert q.held(1, 15) == 1  # a still flies past its first landing
+    q.moved("a", 30)
+    assert q.held(1, 25) == 1
+    assert q.held(1, 30) == 0
+    q.load([(2, "c", 10)])
+    q.moved("c", 40)
+    q.ended("c")
+    assert q.held(2, 10) == q.held(2, 50) == 0
+    q.moved("gone", 99)  # not live: nothing to move
+    assert q.held(3, 0) == 0

@@ -69,6 +69,7 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.service._actor import Actor
     from skylanes.service._commit import GroupCommit
+    from skylanes.service._quota import Quotas
     from skylanes.service._time import StepClock
     from skylanes.service._writer import WriterLock
     from skylanes.service.settings import ServiceSettings
@@ -88,6 +89,7 @@ class _Uss(Protocol):
     steps: StepClock
     writer: WriterLock
     _commit: GroupCommit
+    quotas: Quotas
 
     @property
     def airspace(self) -> CompiledAirspace: ...
@@ -953,10 +955,12 @@ class InFlight:
             try:
                 if a.outcome == "cancelled":  # (it does not take off: forgotten)
                     air.release(op)
+                    self._uss.quotas.ended(op)
                 else:
                     air.replace(
                         op, a.trajectory, since=a.since, rejoin=a.rejoined, through=a.left_zones
                     )
+                    self._uss.quotas.moved(op, a.trajectory.t_end)
             except BaseException:
                 self.stuck = f"operation {c.flight.row.id}'s stored replan did not go in"
                 logger.exception(self.stuck)

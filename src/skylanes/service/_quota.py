@@ -75,6 +75,7 @@ class Quotas:
         self._buckets: dict[int, tuple[float, float]] = {}  # operator -> (tokens, when)
         self._landings: dict[int, list[tuple[int, str]]] = {}  # operator -> heap of (t_end, op)
         self._live: dict[str, int] = {}  # live operation -> its operator
+        self._ends: dict[str, int] = {}  # live operation -> its landing step
         self._count: dict[int, int] = {}  # operator -> its live operations
         self._reserved: dict[int, int] = {}  # operator -> slots taken by requests in progress
 
@@ -111,15 +112,23 @@ class Quotas:
     def _add(self, operator: int, op: str, t_end: int) -> None:
         if op not in self._live:
             self._live[op] = operator
+            self._ends[op] = t_end
             self._count[operator] = self._count.get(operator, 0) + 1
             heapq.heappush(self._landings.setdefault(operator, []), (t_end, op))
+
+    def _current(self, entry: tuple[int, str]) -> bool:
+        """Whether a landing entry is its live operation's present landing step."""
+        t_end, op = entry
+        return op in self._live and self._ends.get(op) == t_end
 
     def _held(self, operator: int, now: int) -> int:
         """Live operations of ``operator`` at step ``now`` (landed ones forgotten)."""
         heap = self._landings.get(operator, [])
-        while heap and (heap[0][0] <= now or heap[0][1] not in self._live):
-            _, op = heapq.heappop(heap)
-            if self._live.pop(op, None) is not None:  # (landed; an ended one was counted off)
+        while heap and (heap[0][0] <= now or not self._current(heap[0])):
+            entry = heapq.heappop(heap)
+            if self._current(entry):  # landed (an ended one was counted off, a moved one kept)
+                self._live.pop(entry[1])
+                self._ends.pop(entry[1])
                 self._count[operator] -= 1
         return self._count.get(operator, 0)
 
@@ -174,10 +183,20 @@ class Quotas:
         with self._lock:
             self._add(operator, op, t_end)
 
+    def moved(self, op: str, t_end: int) -> None:
+        """``op`` was replanned: it is live until ``t_end`` now (earlier or later)."""
+        with self._lock:
+            operator = self._live.get(op)
+            if operator is None or self._ends[op] == t_end:
+                return
+            self._ends[op] = t_end
+            heapq.heappush(self._landings.setdefault(operator, []), (t_end, op))
+
     def ended(self, op: str) -> None:
         """``op`` ended (cancelled, completed, or never stored): it no longer counts."""
         with self._lock:
             operator = self._live.pop(op, None)
+            self._ends.pop(op, None)
             if operator is not None:
                 self._count[operator] -= 1
 
