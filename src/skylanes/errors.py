@@ -53,6 +53,7 @@ __all__ = [
     "MissingExtraError",
     "NameTakenError",
     "NoDrivableRoadsError",
+    "NoTelemetryError",
     "NotFoundError",
     "NotJsonError",
     "OutputError",
@@ -65,6 +66,7 @@ __all__ = [
     "SkylanesError",
     "StorageError",
     "TransitionError",
+    "UnauthorizedError",
     "UnknownOperationError",
     "UnknownOperatorError",
     "UnknownZoneError",
@@ -242,6 +244,20 @@ class ForbiddenError(RefusalError):
 
     http_status = 403
     reason = "forbidden"
+
+
+class UnauthorizedError(RefusalError):
+    """A caller that cannot be identified: no credentials, or ones not valid (HTTP 401)."""
+
+    http_status = 401
+    reason = "unauthorized"
+
+
+class NoTelemetryError(RefusalError):
+    """An operation whose drone has not been heard yet: no position to share (HTTP 412)."""
+
+    http_status = 412
+    reason = "no_telemetry"
 
 
 class TransitionError(RefusalError):

@@ -29,6 +29,7 @@ from prometheus_client import start_http_server
 from skylanes import __version__
 from skylanes.errors import SkylanesError
 from skylanes.graph import open_flight_graph
+from skylanes.service._f3548 import F3548Desk
 from skylanes.service._http import BodyGate, error_response, json_safe
 from skylanes.service.core import Uss
 from skylanes.service.db import make_engine, make_sessionmaker
@@ -45,6 +46,7 @@ from skylanes.service.routers import (
     view,
     zones,
 )
+from skylanes.service.routers import uss as uss_api
 from skylanes.service.settings import ServiceSettings
 
 if TYPE_CHECKING:
@@ -158,6 +160,12 @@ def create_app(
     except BaseException:
         engine.dispose()
         raise
+    try:
+        desk = F3548Desk(uss)
+    except BaseException:
+        uss.writer.release()
+        engine.dispose()
+        raise
     uss.metrics.startup.labels("graph").set(loaded)
 
     @contextlib.asynccontextmanager
@@ -199,6 +207,7 @@ def create_app(
         redoc_url=None,
     )
     app.state.uss = uss
+    app.state.f3548 = desk  # (the /uss/v1 API: docs/f3548.md)
     for r in (
         operations,
         inflight,
@@ -210,6 +219,7 @@ def create_app(
         view,
         audit,
         health,
+        uss_api,
     ):
         app.include_router(r.router)
     app.add_middleware(

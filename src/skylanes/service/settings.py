@@ -196,3 +196,35 @@ class ServiceSettings(BaseSettings):
             "request whose search cannot fit is refused before it starts (422)"
         ),
     )
+    # -- ASTM F3548 (docs/f3548.md) -----------------------------------------------------
+    uss_manager: str = Field(
+        "skylanes",
+        min_length=1,
+        max_length=128,
+        description="this USS's name in F3548 intents (their manager; it names their ids)",
+    )
+    uss_base_url: str = Field(
+        "http://localhost:8000",
+        pattern=r"^https?://[^/\s]+(/[^\s]*[^/\s])?$",
+        description="the base URL of this USS's /uss/v1 API, as peers reach it (no final /)",
+    )
+    altitude_offset_m: float = Field(
+        0.0,
+        ge=-10_000,
+        le=10_000,
+        description="WGS84 height of the flight graph's z = 0, metres (altitudes in intents)",
+    )
+    uss_audience: str | None = Field(
+        None,
+        min_length=1,
+        description="the audience peers' tokens must name (default: uss_base_url's host)",
+    )
+    uss_public_key: str | None = Field(
+        None, description="PEM file of the RSA public key that signs peers' tokens"
+    )
+    uss_jwks: str | None = Field(
+        None, description="JWKS file of the RSA public keys that sign peers' tokens"
+    )
+    uss_issuer: str | None = Field(
+        None, description="the issuer peers' tokens must name (default: any)"
+    )
