@@ -1,7 +1,7 @@
 """The F3548 USS-to-USS API (``/uss/v1``): our intents for peers, peers' intents for us.
 
 Every body is read back with InterUSS's ``uas-standards`` types; peers authenticate with
-RS256 JWTs signed by a key pair made here.
+RS256 JWTs signed by a key pair made here (conftest.py).
 """
 
 from __future__ import annotations
@@ -9,144 +9,58 @@ from __future__ import annotations
 import json
 import time
 import uuid
-from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import jwt
-import numpy as np
 import pytest
-from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric import rsa
 from fastapi.testclient import TestClient
-from implicitdict import ImplicitDict
 from uas_standards.astm.f3548.v21 import api
 
-from skylanes.graph import build_unit_graph, load_map
-from skylanes.intents import IntentConfig, entity_id, intent_status, operational_intent
-from skylanes.plans import Plan
-from skylanes.schedule import schedule_table
-from skylanes.service import ServiceSettings, create_app
+from skylanes.intents import entity_id, intent_status
+from skylanes.service import create_app
 from skylanes.service._f3548 import ZONE_PREFIX
 from skylanes.trajectory import Trajectory
-from skylanes.verify import check_separation
-from tests.zones.helpers import LOCAL
+from tests.service.conftest import EPOCH, FakeClock, add_operators
+from tests.service.helpers import trajectories_of
 
-from .conftest import EPOCH, FakeClock, add_operators
-from .helpers import trajectories_of, unit_path
+from .conftest import (
+    ACROSS,
+    AUDIENCE,
+    CMSA,
+    OFFSET,
+    ROUTE,
+    SC,
+    UNIT,
+    Uss,
+    lonlat,
+    notify,
+    parse,
+    peer_intent,
+    seconds,
+    separation_violations,
+    settings_for,
+    submit_path,
+    token,
+)
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
     from pathlib import Path
-
-UNIT = replace(build_unit_graph(load_map("grid:4x4:40"), d=10.0), crs=LOCAL)
-AUDIENCE = "uss1.example"
-SC = "utm.strategic_coordination"
-CMSA = "utm.conformance_monitoring_sa"
-OFFSET = 30.0  # (the map's z = 0 is 30 m above the ellipsoid)
-
-
-def separation_violations(unit: Any, trajectories: dict[str, Trajectory]) -> int:
-    """Every violation of the independent separation check, hovering or not."""
-    table = schedule_table(unit, trajectories)
-    return int(check_separation(table, d=unit.d).violations)
-
-
-def node(x: float, y: float) -> int:
-    return int(np.argmin(np.linalg.norm(UNIT.xyz[:, :2] - np.array([x, y]), axis=1)))
-
-
-ROUTE = unit_path(UNIT, node(0, 40), node(120, 40))  # along y = 40
-ACROSS = unit_path(UNIT, node(80, 0), node(80, 120))  # along x = 80, crossing it at (80, 40)
-
-
-@pytest.fixture(scope="module")
-def keys() -> tuple[rsa.RSAPrivateKey, rsa.RSAPrivateKey]:
-    """This USS's authorization server's key, and another one."""
-    return (
-        rsa.generate_private_key(public_exponent=65537, key_size=2048),
-        rsa.generate_private_key(public_exponent=65537, key_size=2048),
-    )
-
-
-def _pem(key: rsa.RSAPrivateKey) -> bytes:
-    return key.public_key().public_bytes(
-        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
-    )
-
-
-def token(key: Any, *, scope: str = SC, sub: str = "uss2", **claims: Any) -> str:
-    body = {"sub": sub, "aud": AUDIENCE, "exp": int(time.time()) + 300, "scope": scope}
-    body.update(claims)
-    body = {k: v for k, v in body.items() if v is not None}
-    return jwt.encode(body, key, algorithm="RS256", headers=claims.pop("headers", None))
-
-
-@dataclass
-class Uss:
-    client: TestClient
-    clock: FakeClock
-    keys: dict[str, str]
-    signer: rsa.RSAPrivateKey
-
-    def as_(self, who: str) -> dict[str, str]:
-        return {"Authorization": f"Bearer {self.keys[who]}"}
-
-    def peer(self, scope: str = SC, sub: str = "uss2") -> dict[str, str]:
-        return {"Authorization": f"Bearer {token(self.signer, scope=scope, sub=sub)}"}
-
-
-def _settings(url: str, **overrides: Any) -> ServiceSettings:
-    values = {
-        "map": "grid:4x4:40",
-        "db_url": url,
-        "uss_base_url": f"https://{AUDIENCE}/skylanes",
-        "altitude_offset_m": OFFSET,
-        "monitor_seconds": 0,
-    }
-    values.update(overrides)
-    return ServiceSettings(**values)
-
-
-@pytest.fixture
-def pem_file(tmp_path: Path, keys: Any) -> str:
-    path = tmp_path / "authority.pem"
-    path.write_bytes(_pem(keys[0]))
-    return str(path)
-
-
-@pytest.fixture
-def uss(db_url: str, pem_file: str, keys: Any) -> Iterator[Uss]:
-    names = add_operators(db_url, {"alice": "operator", "bob": "operator", "fire": "authority"})
-    clock = FakeClock()
-    app = create_app(_settings(db_url, uss_public_key=pem_file), unit=UNIT, clock=clock)
-    with TestClient(app) as client:
-        yield Uss(client, clock, names, keys[0])
-
-
-def _path(c: TestClient, who: dict[str, str], departure: int, route: list[int]) -> Any:
-    return c.post(
-        "/v1/operations", json={"path": {"departure": departure, "vertices": route}}, headers=who
-    )
-
-
-def _parse(response: Any, kind: type) -> Any:
-    return ImplicitDict.parse(response.json(), kind)
 
 
 # -- our intents ----------------------------------------------------------------------------
 def test_details_carry_the_version_ovn_and_state_of_each_trajectory(uss: Uss) -> None:
     c = uss.client
-    r = _path(c, uss.as_("bob"), 20, ROUTE)
+    r = submit_path(c, uss.as_("bob"), 20, ROUTE)
     assert r.status_code == 201, r.text
     op = r.json()["id"]
     eid = entity_id(op, "skylanes")
     r = c.get(f"/uss/v1/operational_intents/{eid}", headers=uss.peer())
     assert r.status_code == 200, r.text
-    first = _parse(r, api.GetOperationalIntentDetailsResponse).operational_intent
+    first = parse(r, api.GetOperationalIntentDetailsResponse).operational_intent
     ref = first.reference
     assert (ref.id, ref.manager, ref.version, ref.state) == (eid, "skylanes", 1, "Accepted")
     assert ref.uss_base_url == f"https://{AUDIENCE}/skylanes"
-    assert ref.time_start.value.datetime == EPOCH + _s(20)
+    assert ref.time_start.value.datetime == EPOCH + seconds(20)
     volumes = first.details.volumes
     assert volumes and not first.details.off_nominal_volumes
     # altitudes: the graph's z = 0 (the route's height) is OFFSET above the ellipsoid
@@ -161,20 +75,20 @@ def test_details_carry_the_version_ovn_and_state_of_each_trajectory(uss: Uss) ->
     r = c.patch(f"/v1/operations/{op}", json={"state": "activated"}, headers=uss.as_("bob"))
     assert r.status_code == 200, r.text
     r = c.get(f"/uss/v1/operational_intents/{eid}", headers=uss.peer())
-    active = _parse(r, api.GetOperationalIntentDetailsResponse).operational_intent.reference
+    active = parse(r, api.GetOperationalIntentDetailsResponse).operational_intent.reference
     assert (active.version, active.state) == (1, "Activated") and active.ovn != ref.ovn
     # a zone across it: a new trajectory, the next version and another OVN
     square = {
         "type": "Feature",
         "properties": {"id": "fire", "start": 15, "end": 500},
-        "geometry": {"type": "Point", "coordinates": list(_lonlat(60, 40))},
+        "geometry": {"type": "Point", "coordinates": list(lonlat(60, 40))},
     }
     square["properties"]["radius_m"] = 12
     uss.clock.step = 12
     r = c.post("/v1/zones", json=square, headers=uss.as_("fire"))
     assert r.status_code == 201 and r.json()["outcomes"]["rerouted"] == 1, r.text
     r = c.get(f"/uss/v1/operational_intents/{eid}", headers=uss.peer())
-    second = _parse(r, api.GetOperationalIntentDetailsResponse).operational_intent.reference
+    second = parse(r, api.GetOperationalIntentDetailsResponse).operational_intent.reference
     assert second.version == 2 and second.ovn not in (ref.ovn, active.ovn)
     assert second.ovn == intent_status(eid, 1, "activated").ovn
     # ended: no intent any more
@@ -182,36 +96,23 @@ def test_details_carry_the_version_ovn_and_state_of_each_trajectory(uss: Uss) ->
     assert r.status_code == 200, r.text
     r = c.get(f"/uss/v1/operational_intents/{eid}", headers=uss.peer())
     assert r.status_code == 404
-    assert "ended" in _parse(r, api.ErrorResponse).message
-
-
-def _s(seconds: float) -> Any:
-    import datetime as dt
-
-    return dt.timedelta(seconds=seconds)
-
-
-def _lonlat(x: float, y: float) -> tuple[float, float]:
-    from pyproj import Transformer
-
-    lon, lat = Transformer.from_crs(LOCAL, "EPSG:4326", always_xy=True).transform(x, y)
-    return float(lon), float(lat)
+    assert "ended" in parse(r, api.ErrorResponse).message
 
 
 def test_unknown_and_malformed_intents(uss: Uss) -> None:
     c = uss.client
     r = c.get(f"/uss/v1/operational_intents/{uuid.uuid4()}", headers=uss.peer())
     assert r.status_code == 404
-    assert _parse(r, api.ErrorResponse).message
+    assert parse(r, api.ErrorResponse).message
     r = c.get("/uss/v1/operational_intents/not-a-uuid", headers=uss.peer())
-    assert r.status_code == 400 and "UUID" in _parse(r, api.ErrorResponse).message
+    assert r.status_code == 400 and "UUID" in parse(r, api.ErrorResponse).message
     r = c.get(f"/uss/v1/operational_intents/{uuid.uuid4()}/telemetry", headers=uss.peer(CMSA))
     assert r.status_code == 404
 
 
 def test_telemetry_is_shared_only_off_nominal(uss: Uss) -> None:
     c = uss.client
-    r = _path(c, uss.as_("bob"), 11, ROUTE)
+    r = submit_path(c, uss.as_("bob"), 11, ROUTE)
     op = r.json()["id"]
     eid = entity_id(op, "skylanes")
     r = c.patch(f"/v1/operations/{op}", json={"state": "activated"}, headers=uss.as_("bob"))
@@ -219,14 +120,14 @@ def test_telemetry_is_shared_only_off_nominal(uss: Uss) -> None:
     url = f"/uss/v1/operational_intents/{eid}/telemetry"
     r = c.get(url, headers=uss.peer(CMSA))
     assert r.status_code == 409 and "Activated" not in r.text  # (it says activated)
-    assert "not Nonconforming or Contingent" in _parse(r, api.ErrorResponse).message
+    assert "not Nonconforming or Contingent" in parse(r, api.ErrorResponse).message
     assert c.get(url, headers=uss.peer(SC)).status_code == 403  # (the scope it needs)
     # 8 m off its plan: nonconforming (then replanned from there)
     uss.clock.step = 14.2
     from skylanes.conformance import planned_positions
 
     x, y, _ = planned_positions(UNIT, Trajectory(11, ROUTE), [14.7])[0]
-    lon, lat = _lonlat(float(x), float(y) + 8.0)
+    lon, lat = lonlat(float(x), float(y) + 8.0)
     at = uss.clock().isoformat()
     report = {"positions": [{"time": at, "lon": lon, "lat": lat, "altitude_m": 2.0}]}
     core = c.app.state.uss  # type: ignore[attr-defined]
@@ -247,7 +148,7 @@ def test_telemetry_is_shared_only_off_nominal(uss: Uss) -> None:
     assert states, "no replan was asked for"
     got = states[0]
     assert got.status_code == 200, got.text
-    answer = _parse(got, api.GetOperationalIntentTelemetryResponse)
+    answer = parse(got, api.GetOperationalIntentTelemetryResponse)
     assert answer.operational_intent_id == eid
     position = answer.telemetry.position
     assert (position.longitude, position.latitude) == pytest.approx((lon, lat))
@@ -258,7 +159,7 @@ def test_telemetry_is_shared_only_off_nominal(uss: Uss) -> None:
 # -- authentication -------------------------------------------------------------------------
 def test_tokens_are_checked_for_signature_audience_scope_and_expiry(uss: Uss, keys: Any) -> None:
     c = uss.client
-    r = _path(c, uss.as_("bob"), 20, ROUTE)
+    r = submit_path(c, uss.as_("bob"), 20, ROUTE)
     url = f"/uss/v1/operational_intents/{entity_id(r.json()['id'], 'skylanes')}"
     own, other = keys
 
@@ -266,7 +167,7 @@ def test_tokens_are_checked_for_signature_audience_scope_and_expiry(uss: Uss, ke
         headers = {} if bearer is None else {"Authorization": bearer}
         r = c.get(url, headers=headers)
         if r.status_code != 200:
-            _parse(r, api.ErrorResponse)
+            parse(r, api.ErrorResponse)
         return r.status_code
 
     assert status(f"Bearer {token(own)}") == 200
@@ -314,7 +215,7 @@ def test_a_jwks_file_names_keys_by_id(db_url: str, tmp_path: Path, keys: Any) ->
     path = tmp_path / "jwks.json"
     path.write_text(json.dumps(jwks))
     add_operators(db_url, {"alice": "operator"})
-    app = create_app(_settings(db_url, uss_jwks=str(path)), unit=UNIT, clock=FakeClock())
+    app = create_app(settings_for(db_url, uss_jwks=str(path)), unit=UNIT, clock=FakeClock())
     url = f"/uss/v1/operational_intents/{uuid.uuid4()}"
     with TestClient(app) as c:
 
@@ -332,7 +233,7 @@ def test_a_jwks_file_names_keys_by_id(db_url: str, tmp_path: Path, keys: Any) ->
 
 
 def test_unconfigured_keys_refuse_every_token(db_url: str, keys: Any) -> None:
-    app = create_app(_settings(db_url), unit=UNIT, clock=FakeClock())
+    app = create_app(settings_for(db_url), unit=UNIT, clock=FakeClock())
     with TestClient(app) as c:
         headers = {"Authorization": f"Bearer {token(keys[0])}"}
         r = c.get(f"/uss/v1/operational_intents/{uuid.uuid4()}", headers=headers)
@@ -345,104 +246,80 @@ def test_a_bad_key_file_stops_the_start(db_url: str, tmp_path: Path) -> None:
     path = tmp_path / "bad.pem"
     path.write_text("not a key")
     with pytest.raises(ParameterError, match="no PEM public key"):
-        create_app(_settings(db_url, uss_public_key=str(path)), unit=UNIT, clock=FakeClock())
+        create_app(settings_for(db_url, uss_public_key=str(path)), unit=UNIT, clock=FakeClock())
     with pytest.raises(ParameterError, match="cannot read"):
         create_app(
-            _settings(db_url, uss_jwks=str(tmp_path / "none")), unit=UNIT, clock=FakeClock()
+            settings_for(db_url, uss_jwks=str(tmp_path / "none")), unit=UNIT, clock=FakeClock()
         )
 
 
 # -- peers' intents -------------------------------------------------------------------------
-def peer_intent(
-    operation: str, t0: int, route: list[int], *, version: int = 0, manager: str = "uss2"
-) -> tuple[str, dict[str, Any]]:
-    """A peer's intent for a flight on our graph, and its notification."""
-    config = IntentConfig(
-        EPOCH, altitude_offset_m=OFFSET, manager=manager, uss_base_url="https://uss2.example"
-    )
-    eid = entity_id(operation, manager)
-    intent = operational_intent(
-        Plan(operation, Trajectory(t0, route)),
-        UNIT,
-        replace(config, crs=LOCAL),
-        status=intent_status(eid, version, "accepted"),
-    )
-    body = {
-        "operational_intent_id": eid,
-        "operational_intent": json.loads(json.dumps(intent)),
-        "subscriptions": [{"subscription_id": str(uuid.uuid4()), "notification_index": 3}],
-    }
-    ImplicitDict.parse(body, api.PutOperationalIntentDetailsParameters)
-    return eid, body
-
-
-def _notify(uss: Uss, body: dict[str, Any], sub: str = "uss2") -> Any:
-    return uss.client.post("/uss/v1/operational_intents", json=body, headers=uss.peer(sub=sub))
-
-
 def test_a_peer_intent_blocks_its_volumes_until_deleted_or_replaced(uss: Uss) -> None:
     c = uss.client
     eid, body = peer_intent("theirs", 40, ROUTE)
-    r = _notify(uss, body)
+    r = notify(uss, body)
     assert r.status_code == 204, r.text
     desk = c.app.state.f3548  # type: ignore[attr-defined]
     held = desk.held()[eid]
     assert held and all(z.startswith(f"{ZONE_PREFIX}{eid}.") for z in held)
     # a path through it, in its window, is rejected for the peer's zone
-    r = _path(c, uss.as_("alice"), 42, ROUTE)
+    r = submit_path(c, uss.as_("alice"), 42, ROUTE)
     assert r.status_code == 409, r.text
     assert r.json()["reason"] == "zone" and r.json()["zone"].startswith(f"{ZONE_PREFIX}{eid}.")
-    assert _path(c, uss.as_("alice"), 100, ROUTE).status_code == 201  # (after its window)
+    assert submit_path(c, uss.as_("alice"), 100, ROUTE).status_code == 201  # (after its window)
     # the same version again changes nothing; another peer may not touch it
-    assert _notify(uss, body).status_code == 204
+    assert notify(uss, body).status_code == 204
     assert desk.held()[eid] == held
     gone = {"operational_intent_id": eid, "subscriptions": []}
-    r = _notify(uss, gone, sub="uss3")
-    assert r.status_code == 403 and _parse(r, api.ErrorResponse).message
+    r = notify(uss, gone, sub="uss3")
+    assert r.status_code == 403 and parse(r, api.ErrorResponse).message
     # replaced by a version elsewhere in time: the old window is free, the new one blocked
     _, later = peer_intent("theirs", 200, ROUTE, version=1)
-    assert _notify(uss, later).status_code == 204
+    assert notify(uss, later).status_code == 204
     assert not set(desk.held()[eid]) & set(held)
-    assert _path(c, uss.as_("alice"), 202, ROUTE).status_code == 409
-    assert _path(c, uss.as_("alice"), 42, ROUTE).status_code == 201
+    assert submit_path(c, uss.as_("alice"), 202, ROUTE).status_code == 409
+    assert submit_path(c, uss.as_("alice"), 42, ROUTE).status_code == 201
     # deleted: free again
-    assert _notify(uss, gone).status_code == 204
+    assert notify(uss, gone).status_code == 204
     assert eid not in desk.held()
-    assert _path(c, uss.as_("alice"), 203, ROUTE).status_code == 201
-    assert _notify(uss, gone).status_code == 204  # (deleting it again: nothing to do)
+    assert submit_path(c, uss.as_("alice"), 203, ROUTE).status_code == 201
+    assert notify(uss, gone).status_code == 204  # (deleting it again: nothing to do)
 
 
 def test_peer_intents_are_back_after_a_restart(db_url: str, pem_file: str, keys: Any) -> None:
     names = add_operators(db_url, {"alice": "operator"})
     clock = FakeClock()
-    settings = _settings(db_url, uss_public_key=pem_file)
+    settings = settings_for(db_url, uss_public_key=pem_file)
     with TestClient(create_app(settings, unit=UNIT, clock=clock)) as c:
         uss = Uss(c, clock, names, keys[0])
         eid, body = peer_intent("theirs", 40, ROUTE)
-        assert _notify(uss, body).status_code == 204
+        assert notify(uss, body).status_code == 204
     with TestClient(create_app(settings, unit=UNIT, clock=clock)) as c:
         uss = Uss(c, clock, names, keys[0])
-        assert _path(c, uss.as_("alice"), 42, ROUTE).status_code == 409
+        assert submit_path(c, uss.as_("alice"), 42, ROUTE).status_code == 409
         assert (
-            _notify(
+            notify(
                 uss, {"operational_intent_id": eid, "subscriptions": []}, sub="uss3"
             ).status_code
             == 403
         )
-        assert _notify(uss, {"operational_intent_id": eid, "subscriptions": []}).status_code == 204
-        assert _path(c, uss.as_("alice"), 42, ROUTE).status_code == 201
+        assert notify(uss, {"operational_intent_id": eid, "subscriptions": []}).status_code == 204
+        assert submit_path(c, uss.as_("alice"), 42, ROUTE).status_code == 201
 
 
 def test_a_peer_intent_across_an_approved_flight_reroutes_it(uss: Uss) -> None:
     c = uss.client
-    ours = [_path(c, uss.as_("bob"), 20, ROUTE), _path(c, uss.as_("alice"), 21, ROUTE[::-1])]
+    ours = [
+        submit_path(c, uss.as_("bob"), 20, ROUTE),
+        submit_path(c, uss.as_("alice"), 21, ROUTE[::-1]),
+    ]
     assert all(r.status_code == 201 for r in ours), [r.text for r in ours]
     # the peer's drone crosses y = 40 at x = 80 in step 28, when bob is there
     peer = Trajectory(24, ACROSS)
     everyone = {**trajectories_of(_ops(uss)), "peer": peer}
     assert separation_violations(UNIT, everyone) > 0
     _, body = peer_intent("crossing", peer.t0, ACROSS)
-    r = _notify(uss, body)
+    r = notify(uss, body)
     assert r.status_code == 204, r.text
     ops = _ops(uss)
     assert {o["trajectory_version"] for o in ops if o["operator"] == "bob"} == {2}
@@ -479,7 +356,7 @@ def test_bad_notifications_are_refused_with_400(uss: Uss) -> None:
     del vol["outline_polygon"]
     cases.append(shapeless)
     for body in cases:
-        r = _notify(uss, body)
+        r = notify(uss, body)
         assert r.status_code == 400, (body, r.text)
-        assert _parse(r, api.ErrorResponse).message
+        assert parse(r, api.ErrorResponse).message
     assert uss.client.app.state.f3548.held() == {}  # type: ignore[attr-defined]
