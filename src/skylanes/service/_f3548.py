@@ -23,6 +23,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import hashlib
 import json
@@ -346,30 +347,54 @@ class F3548Desk:
             tag = _tag(ovn)
             if held is not None and held.tag == tag:  # (this version is in force)
                 return {}
-            counts: dict[str, int] = {}
-            placed: tuple[str, ...] = ()
-            for attempt in range(2):  # (a step may end between the check and the lock)
-                now = self._uss.now_step()
-                live = [z for z in zones if z.end is None or z.end > now]
-                named = [
-                    _renamed(z, f"{ZONE_PREFIX}{entity}.{tag}.{i}") for i, z in enumerate(live)
-                ]
-                if not named:
-                    break
-                doc = {"type": "FeatureCollection", "features": [z.to_geojson() for z in named]}
-                try:
-                    _, counts = self._uss.zones.add(operator_id, doc)
-                except InvalidZoneError:
-                    if attempt:
-                        raise
-                    continue
-                placed = tuple(z.id for z in named)
-                break
+            try:
+                placed, counts = self._place(operator_id, f"{ZONE_PREFIX}{entity}.{tag}", zones)
+            except BaseException:
+                # (zones in force whatever was raised, a commit of unknown outcome say, stay
+                # held by the peer, with the old ones, until it replaces or deletes them)
+                prefix = f"{ZONE_PREFIX}{entity}.{tag}."
+                stuck = tuple(z.id for z, _ in self._uss.zones.placed() if z.id.startswith(prefix))
+                if stuck:
+                    old = () if held is None else held.zones
+                    self._held[entity] = _Held(peer, tag, (*old, *stuck))
+                raise
             if held is not None:
                 self._lift(held.zones)
             self._held[entity] = _Held(peer, tag, placed)
         logger.info("peer %s: intent %s in force as %d zones", subject, entity, len(placed))
         return counts
+
+    def _place(
+        self, operator_id: int, prefix: str, zones: list[Zone]
+    ) -> tuple[tuple[str, ...], dict[str, int]]:
+        """Put ``zones`` in force as ``<prefix>.<n>``, those whose windows are not over.
+
+        A window beyond what any request may reach (``max_lead_steps`` and
+        ``max_horizon_steps`` from now) is cut there: a start is moved to that step, and
+        an end beyond it becomes none (permanent, until the peer lifts the intent).
+        """
+        settings = self._uss.settings
+        for attempt in range(2):  # (a step may end between the check and the lock)
+            now = self._uss.now_step()
+            far = now + settings.max_lead_steps + settings.max_horizon_steps
+            named = []
+            for i, z in enumerate(zones):
+                if z.end is not None and z.end <= now:
+                    continue
+                start = None if z.start is None else min(z.start, far)
+                end = None if z.end is None or z.end > far else z.end
+                named.append(dataclasses.replace(z, id=f"{prefix}.{i}", start=start, end=end))
+            if not named:
+                break
+            doc = {"type": "FeatureCollection", "features": [z.to_geojson() for z in named]}
+            try:
+                _, counts = self._uss.zones.add(operator_id, doc)
+            except InvalidZoneError:
+                if attempt:
+                    raise
+                continue
+            return tuple(z.id for z in named), counts
+        return (), {}
 
     def _lift(self, zones: tuple[str, ...]) -> None:
         for zone_id in zones:
@@ -462,12 +487,6 @@ def _entity(value: object) -> str:
     except ValueError as exc:
         msg = f"an entity id is a UUID, not {str(value)[:64]!r}"
         raise InvalidRequestError(msg) from exc
-
-
-def _renamed(zone: Zone, zone_id: str) -> Zone:
-    import dataclasses
-
-    return dataclasses.replace(zone, id=zone_id)
 
 
 def _hull(ring: list[tuple[float, float]]) -> list[tuple[float, float]]:

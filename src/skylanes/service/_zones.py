@@ -167,13 +167,7 @@ class ZoneBook:
             An operation they cross is still being stored (nothing changes).
         """
         uss = self._uss
-        if not (isinstance(doc, dict) and doc.get("type") in ("Feature", "FeatureCollection")):
-            msg = "a zone must be posted as a GeoJSON Feature or FeatureCollection"
-            raise InvalidZoneError(msg)
-        zones = parse_zones(doc, epoch=uss.epoch, step_s=uss.settings.step_seconds)
-        if not zones:
-            msg = "the document holds no zone"
-            raise InvalidZoneError(msg)
+        zones = self._parse(doc)
         placed = [(z, blocked_resources(uss.unit, z)) for z in zones]
         with self._lock, uss._alone() as now:
             for z in zones:
@@ -214,6 +208,29 @@ class ZoneBook:
             raise StorageError(msg)
         logger.info("zones in force: %s (%s)", ", ".join(z.id for z in zones), counts)
         return [self._public(z.id) for z in zones], counts
+
+    def _parse(self, doc: object) -> list[Zone]:
+        """The zones of a posted document (``InvalidZoneError`` for a bad one).
+
+        A window whose steps no instant can name (past the year 9999) is refused too.
+        """
+        uss = self._uss
+        if not (isinstance(doc, dict) and doc.get("type") in ("Feature", "FeatureCollection")):
+            msg = "a zone must be posted as a GeoJSON Feature or FeatureCollection"
+            raise InvalidZoneError(msg)
+        zones = parse_zones(doc, epoch=uss.epoch, step_s=uss.settings.step_seconds)
+        if not zones:
+            msg = "the document holds no zone"
+            raise InvalidZoneError(msg)
+        for zone in zones:
+            for step in (zone.start, zone.end):
+                try:
+                    if step is not None:
+                        uss.stamp(step)
+                except OverflowError:
+                    msg = f"zone {zone.id!r}: step {step} is beyond any instant that can be told"
+                    raise InvalidZoneError(msg) from None
+        return zones
 
     @staticmethod
     def _rows(session: Session, actor_id: int, zones: list[Zone]) -> None:

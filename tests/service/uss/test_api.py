@@ -360,3 +360,46 @@ def test_bad_notifications_are_refused_with_400(uss: Uss) -> None:
         assert r.status_code == 400, (body, r.text)
         assert parse(r, api.ErrorResponse).message
     assert uss.client.app.state.f3548.held() == {}  # type: ignore[attr-defined]
+
+
+def test_windows_beyond_reach_block_until_lifted(uss: Uss) -> None:
+    """A volume of the year 9999 (beyond any step a request may reach) is permanent."""
+    eid, body = peer_intent("far", 40, ROUTE)
+    for v in body["operational_intent"]["details"]["volumes"]:
+        v["time_start"]["value"] = "1970-01-01T00:00:00Z"
+        v["time_end"]["value"] = "9999-12-31T23:59:59Z"
+    r = notify(uss, body)
+    assert r.status_code == 204, r.text
+    zones = uss.client.get("/v1/zones", headers=uss.as_("alice"))
+    assert zones.status_code == 200, zones.text
+    assert {z["end"] for z in zones.json()["zones"]} == {None}
+    assert submit_path(uss.client, uss.as_("alice"), 5000, ROUTE).status_code == 409
+    assert notify(uss, {"operational_intent_id": eid, "subscriptions": []}).status_code == 204
+    assert uss.client.get("/v1/zones", headers=uss.as_("alice")).json()["zones"] == []
+    assert submit_path(uss.client, uss.as_("alice"), 5000, ROUTE).status_code == 201
+
+
+def test_zones_in_force_after_a_failed_notification_stay_held(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Zones that went in force although their post raised are lifted with the intent."""
+    from skylanes.errors import StorageError
+
+    book = uss.client.app.state.uss.zones  # type: ignore[attr-defined]
+    real = book.add
+
+    def in_force_but_unknown(*args: Any, **kwargs: Any) -> Any:
+        real(*args, **kwargs)
+        msg = "whether they are stored is unknown"
+        raise StorageError(msg)
+
+    monkeypatch.setattr(book, "add", in_force_but_unknown)
+    eid, body = peer_intent("theirs", 40, ROUTE)
+    r = notify(uss, body)
+    assert r.status_code == 503, r.text
+    monkeypatch.undo()
+    assert submit_path(uss.client, uss.as_("alice"), 42, ROUTE).status_code == 409
+    assert notify(uss, body).status_code == 204  # (this version: held already)
+    assert notify(uss, {"operational_intent_id": eid, "subscriptions": []}).status_code == 204
+    assert uss.client.get("/v1/zones", headers=uss.as_("alice")).json()["zones"] == []
+    assert submit_path(uss.client, uss.as_("alice"), 42, ROUTE).status_code == 201
