@@ -205,7 +205,21 @@ class F3548Desk:
         ServiceStateError
             The map has no geographic reference: intents cannot be placed on the globe.
         """
-        row = self._operation(entity)
+        return self.details_of(self._operation(entity))
+
+    def details_of(self, row: OperationRow) -> bytes:
+        """The ``GetOperationalIntentDetailsResponse`` of a live operation, as JSON.
+
+        Raises
+        ------
+        NotFoundError
+            The operation has ended (F3548 keeps no intent of it).
+        ServiceStateError
+            The map has no geographic reference.
+        """
+        if row.state not in crud.ACTIVE_STATES:
+            msg = f"operation {row.id} has ended: F3548 keeps no intent of it"
+            raise NotFoundError(msg)
         key = (row.id, int(row.trajectory_version or 1), row.state)
         with self._cache_lock:
             body = self._cache.get(key)

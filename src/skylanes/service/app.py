@@ -41,6 +41,7 @@ from skylanes.service.routers import (
     graph,
     health,
     inflight,
+    intents,
     operations,
     operators,
     view,
@@ -210,6 +211,7 @@ def create_app(
     app.state.f3548 = desk  # (the /uss/v1 API: docs/f3548.md)
     for r in (
         operations,
+        intents,
         inflight,
         deliveries,
         airspace,

@@ -403,3 +403,43 @@ def test_zones_in_force_after_a_failed_notification_stay_held(
     assert notify(uss, {"operational_intent_id": eid, "subscriptions": []}).status_code == 204
     assert uss.client.get("/v1/zones", headers=uss.as_("alice")).json()["zones"] == []
     assert submit_path(uss.client, uss.as_("alice"), 42, ROUTE).status_code == 201
+
+
+def test_details_are_built_once_per_version_and_state(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from skylanes.service import _f3548
+
+    built: list[str] = []
+    real = _f3548.operational_intent
+
+    def counted(operation: Any, *args: Any, **kwargs: Any) -> Any:
+        built.append(operation.operation_id)
+        return real(operation, *args, **kwargs)
+
+    monkeypatch.setattr(_f3548, "operational_intent", counted)
+    c = uss.client
+    op = submit_path(c, uss.as_("bob"), 20, ROUTE).json()["id"]
+    url = f"/uss/v1/operational_intents/{entity_id(op, 'skylanes')}"
+    bodies = [c.get(url, headers=uss.peer()).content for _ in range(3)]
+    assert built == [op] and len(set(bodies)) == 1
+    c.patch(f"/v1/operations/{op}", json={"state": "activated"}, headers=uss.as_("bob"))
+    assert c.get(url, headers=uss.peer()).content != bodies[0]
+    assert c.get(url, headers=uss.peer()).status_code == 200
+    assert built == [op, op]
+
+
+def test_an_operator_reads_its_own_intent(uss: Uss) -> None:
+    c = uss.client
+    op = submit_path(c, uss.as_("bob"), 20, ROUTE).json()["id"]
+    r = c.get(f"/v1/operations/{op}/intent", headers=uss.as_("bob"))
+    assert r.status_code == 200, r.text
+    intent = parse(r, api.GetOperationalIntentDetailsResponse).operational_intent
+    assert intent.reference.id == entity_id(op, "skylanes")
+    peer = c.get(f"/uss/v1/operational_intents/{intent.reference.id}", headers=uss.peer())
+    assert peer.content == r.content
+    assert c.get(f"/v1/operations/{op}/intent", headers=uss.as_("alice")).status_code == 404
+    assert c.get(f"/v1/operations/{op}/intent").status_code == 401
+    c.patch(f"/v1/operations/{op}", json={"state": "ended"}, headers=uss.as_("bob"))
+    r = c.get(f"/v1/operations/{op}/intent", headers=uss.as_("bob"))
+    assert r.status_code == 404 and "ended" in r.json()["detail"]
