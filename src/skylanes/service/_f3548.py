@@ -47,7 +47,6 @@ from skylanes.errors import (
     NoTelemetryError,
     NotFoundError,
     RefusalError,
-    ServiceStateError,
 )
 from skylanes.intents import IntentConfig, entity_id, intent_status, operational_intent
 from skylanes.plans import Plan
@@ -187,12 +186,6 @@ class F3548Desk:
             raise NotFoundError(msg)
         return row
 
-    def status(self, row: OperationRow) -> tuple[str, int, str, str]:
-        """The entity id, F3548 version, OVN and state of an operation's intent."""
-        eid = entity_id(row.id, self.config.manager)
-        found = intent_status(eid, (row.trajectory_version or 1) - 1, row.state)
-        return eid, found.version, found.ovn, found.state.value
-
     def details(self, entity: str) -> bytes:
         """The ``GetOperationalIntentDetailsResponse`` of intent ``entity``, as JSON.
 
@@ -201,9 +194,8 @@ class F3548Desk:
         InvalidRequestError
             ``entity`` is not a UUID.
         NotFoundError
-            No live operation of this USS has this intent.
-        ServiceStateError
-            The map has no geographic reference: intents cannot be placed on the globe.
+            No live operation of this USS has this intent, or the map has no geographic
+            reference (no intent can be placed on the globe).
         """
         return self.details_of(self._operation(entity))
 
@@ -213,9 +205,8 @@ class F3548Desk:
         Raises
         ------
         NotFoundError
-            The operation has ended (F3548 keeps no intent of it).
-        ServiceStateError
-            The map has no geographic reference.
+            The operation has ended (F3548 keeps no intent of it), or the map has no
+            geographic reference (no intent can be placed on the globe).
         """
         if row.state not in crud.ACTIVE_STATES:
             msg = f"operation {row.id} has ended: F3548 keeps no intent of it"
@@ -227,8 +218,8 @@ class F3548Desk:
                 self._cache.move_to_end(key)
                 return body
         if self._uss.unit.crs is None:
-            msg = f"{self._uss.unit.source} has no CRS: this USS cannot place intents on the globe"
-            raise ServiceStateError(msg)
+            msg = f"{self._uss.unit.source} has no CRS: this USS places no intents on the globe"
+            raise NotFoundError(msg)
         eid = entity_id(row.id, self.config.manager)
         status = intent_status(eid, key[1] - 1, row.state)
         plan = Plan(row.id, Trajectory(row.t0, row.vertices, row.ground))

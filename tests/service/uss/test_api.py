@@ -443,3 +443,17 @@ def test_an_operator_reads_its_own_intent(uss: Uss) -> None:
     c.patch(f"/v1/operations/{op}", json={"state": "ended"}, headers=uss.as_("bob"))
     r = c.get(f"/v1/operations/{op}/intent", headers=uss.as_("bob"))
     assert r.status_code == 404 and "ended" in r.json()["detail"]
+
+
+def test_a_map_without_a_crs_publishes_no_intent(db_url: str, pem_file: str, keys: Any) -> None:
+    from dataclasses import replace
+
+    names = add_operators(db_url, {"bob": "operator"})
+    flat = replace(UNIT, crs=None)
+    app = create_app(settings_for(db_url, uss_public_key=pem_file), unit=flat, clock=FakeClock())
+    with TestClient(app) as c:
+        uss = Uss(c, FakeClock(), names, keys[0])
+        op = submit_path(c, uss.as_("bob"), 20, ROUTE).json()["id"]
+        r = c.get(f"/uss/v1/operational_intents/{entity_id(op, 'skylanes')}", headers=uss.peer())
+        assert r.status_code == 404 and "no CRS" in parse(r, api.ErrorResponse).message
+        assert c.get(f"/v1/operations/{op}/intent", headers=uss.as_("bob")).status_code == 404
