@@ -363,8 +363,9 @@ class F3548Desk:
                     old = () if held is None else held.zones
                     self._held[entity] = _Held(peer, tag, (*old, *stuck))
                 raise
-            if held is not None:
-                self._lift(held.zones)
+            old = () if held is None else held.zones
+            self._held[entity] = _Held(peer, tag, (*placed, *old))  # (until the old are lifted)
+            self._lift(old)
             self._held[entity] = _Held(peer, tag, placed)
         logger.info("peer %s: intent %s in force as %d zones", subject, entity, len(placed))
         return counts
@@ -412,7 +413,7 @@ class F3548Desk:
         """The OVN of a peer's intent and its volumes as zones (ids given later)."""
         try:
             reference, details = intent.reference, intent.details
-            if str(reference.id) != entity:
+            if _entity(reference.id) != entity:
                 msg = f"the intent's id {reference.id} is not {entity}"
                 raise InvalidRequestError(msg)
             ovn = reference.get("ovn")

@@ -457,3 +457,28 @@ def test_a_map_without_a_crs_publishes_no_intent(db_url: str, pem_file: str, key
         r = c.get(f"/uss/v1/operational_intents/{entity_id(op, 'skylanes')}", headers=uss.peer())
         assert r.status_code == 404 and "no CRS" in parse(r, api.ErrorResponse).message
         assert c.get(f"/v1/operations/{op}/intent", headers=uss.as_("bob")).status_code == 404
+
+
+def test_a_replacement_whose_lift_fails_keeps_both_versions_held(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from skylanes.errors import StorageError
+
+    c = uss.client
+    eid, first = peer_intent("theirs", 40, ROUTE)
+    assert notify(uss, first).status_code == 204
+    book = c.app.state.uss.zones  # type: ignore[attr-defined]
+
+    def fails(zone_id: str) -> None:
+        msg = f"the zone's deletion could not be stored: {zone_id}"
+        raise StorageError(msg)
+
+    monkeypatch.setattr(book, "remove", fails)
+    _, second = peer_intent("theirs", 200, ROUTE, version=1)
+    second["operational_intent"]["reference"]["id"] = eid.upper()  # (any case of the UUID)
+    assert notify(uss, second).status_code == 503
+    monkeypatch.undo()
+    assert submit_path(c, uss.as_("alice"), 42, ROUTE).status_code == 409  # (the old one)
+    assert submit_path(c, uss.as_("alice"), 202, ROUTE).status_code == 409  # (the new one)
+    assert notify(uss, {"operational_intent_id": eid, "subscriptions": []}).status_code == 204
+    assert c.get("/v1/zones", headers=uss.as_("alice")).json()["zones"] == []
