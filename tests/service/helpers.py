@@ -45,8 +45,8 @@ def trajectories_of(ops: list[dict[str, Any]]) -> dict[str, Trajectory]:
 
 
 def separation_violations(unit: Any, trajectories: dict[str, Trajectory]) -> int:
-    """Violations of the independent separation check (hover included)."""
+    """Every violation of the independent separation check, hovering or not."""
     if not trajectories:
         return 0
     table: pd.DataFrame = schedule_table(unit, trajectories)
-    return int(check_separation(table, d=unit.d).violations_with_hover)
+    return int(check_separation(table, d=unit.d).violations)

@@ -20,10 +20,8 @@ from uas_standards.astm.f3548.v21 import api
 from skylanes.graph import build_unit_graph, load_map
 from skylanes.intents import IntentConfig, entity_id, intent_status, operational_intent
 from skylanes.plans import Plan
-from skylanes.schedule import schedule_table
 from skylanes.service import ServiceSettings, create_app
 from skylanes.trajectory import Trajectory
-from skylanes.verify import check_separation
 from tests.service.conftest import EPOCH, FakeClock, add_operators
 from tests.service.helpers import unit_path
 from tests.zones.helpers import LOCAL
@@ -37,12 +35,6 @@ AUDIENCE = "uss1.example"
 SC = "utm.strategic_coordination"
 CMSA = "utm.conformance_monitoring_sa"
 OFFSET = 30.0  # (the map's z = 0 is 30 m above the ellipsoid)
-
-
-def separation_violations(unit: Any, trajectories: dict[str, Trajectory]) -> int:
-    """Every violation of the independent separation check, hovering or not."""
-    table = schedule_table(unit, trajectories)
-    return int(check_separation(table, d=unit.d).violations)
 
 
 def node(x: float, y: float) -> int:

@@ -21,7 +21,7 @@ from skylanes.service import create_app
 from skylanes.service._f3548 import ZONE_PREFIX
 from skylanes.trajectory import Trajectory
 from tests.service.conftest import EPOCH, FakeClock, add_operators
-from tests.service.helpers import trajectories_of
+from tests.service.helpers import separation_violations, trajectories_of
 
 from .conftest import (
     ACROSS,
@@ -37,7 +37,6 @@ from .conftest import (
     parse,
     peer_intent,
     seconds,
-    separation_violations,
     settings_for,
     submit_path,
     token,
