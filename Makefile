@@ -11,6 +11,9 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 PYTEST_ARGS ?=
+# one worker per core, each test file on one worker (its module fixtures built once);
+# `make test PYTEST_XDIST=` runs them in one process
+PYTEST_XDIST ?= -n auto --dist loadfile
 
 .PHONY: demo test lint typecheck pytest test-nojit docs bench clean clean-cache
 
@@ -41,13 +44,13 @@ typecheck: $(VENV)/.installed-test
 # PostgreSQL and Chromium first if they are missing.
 pytest: $(VENV)/.installed-test
 	scripts/ensure-test-deps
-	SKYLANES_REQUIRE_POSTGRES=1 SKYLANES_REQUIRE_BROWSER=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
+	SKYLANES_REQUIRE_POSTGRES=1 SKYLANES_REQUIRE_BROWSER=1 $(BIN)/python -m pytest $(PYTEST_XDIST) $(PYTEST_ARGS)
 
 # The kernels' small property tests once more with NUMBA_DISABLE_JIT=1: every kernel runs as
 # the plain Python it is written as (what a debugger steps through; see docs/kernels.md),
 # with fewer examples each (tests/nojit.py)
 test-nojit: $(VENV)/.installed-test
-	NUMBA_DISABLE_JIT=1 $(BIN)/python -m pytest -m nojit -p no:cacheprovider tests
+	NUMBA_DISABLE_JIT=1 $(BIN)/python -m pytest $(PYTEST_XDIST) -m nojit -p no:cacheprovider tests
 
 # The docs and the API reference generated from the docstrings (mkdocs.yml); --strict
 # turns every warning (a dead link, a reference to a missing object) into a failure.

@@ -127,6 +127,9 @@ class Flown:
             self._cut(op, s)
             # until since it flies off the graph, to the vertex it rejoins at
             self.off_graph.update((op, t) for t in range(now, s))
+        elif s == old.t0:  # planned again from its take-off: nothing kept, it may go later
+            assert new.t0 >= old.t0, (op, new.t0, old.t0)
+            self._cut(op, s)
         else:
             n = s - old.t0
             assert new.t0 == old.t0, (op, new.t0, old.t0)

@@ -74,7 +74,10 @@ def postgres_url() -> Iterator[str]:
         if os.environ.get("SKYLANES_REQUIRE_POSTGRES") == "1":
             pytest.fail(reason + "; `make test` installs them (scripts/ensure-test-deps)")
         pytest.skip(reason)
-    data = Path(tempfile.mkdtemp(prefix="skylanes-pg-", dir="/tmp"))
+    # in memory where the machine has it: a database per test is made and thrown away
+    shm = Path("/dev/shm")
+    where = shm if shm.is_dir() and os.access(shm, os.W_OK) else Path(tempfile.gettempdir())
+    data = Path(tempfile.mkdtemp(prefix="skylanes-pg-", dir=where))
     run_as: list[str] = []
     if os.geteuid() == 0:  # PostgreSQL refuses to run as root
         user = pwd.getpwnam("postgres")

@@ -165,6 +165,9 @@ def _check(
                 assert new.since >= new.step + LEAD, (op, new.step, new.since)
             if not new.rejoined and new.outcome != "cancelled":
                 n = new.since - old.t0
+                if n == 0:  # replanned from its take-off: nothing kept, it may go later
+                    assert new.t0 >= old.t0, op
+                    continue
                 assert new.t0 == old.t0, op
                 assert new.vertices[: n + 1] == old.vertices[: n + 1], (op, new.since)
                 assert new.ground[:n] == old.ground[:n], (op, new.since)

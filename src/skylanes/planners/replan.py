@@ -136,8 +136,9 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
     lead
         The steps the answer needs to reach the drone, ``1 .. MAX_LEAD``: everything up
         to ``now + lead`` is kept as it is. A dwell in progress at ``now + lead`` is kept
-        to its end, and an operation that has not taken off by then keeps its take-off
-        step (the first step planned again is :attr:`Replanned.since`).
+        to its end, and an operation that has not taken off by then is planned again from
+        its take-off step (the first step planned again is :attr:`Replanned.since`; the
+        new plan may take off later, waiting on the ground).
     visits
         The plan's group visits (:attr:`~skylanes.plans.Plan.visits`). Without them they
         are found from the trajectory: each group at the first vertex of it that the
