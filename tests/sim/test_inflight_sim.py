@@ -25,6 +25,7 @@ KEYS = {
     "holding",
     "landed",
     "cancelled",
+    "after_holding",
     "inside_at_announce",
     "extra_delay_s_mean",
     "replan_batch_seconds",
@@ -91,6 +92,25 @@ def test_zones_announced_during_the_run_are_rerouted_around(seed: int) -> None:
     first = versions.groupby("operation_id")["outcome"].first()
     assert (first == "approved").all()
     assert int((versions["version"] > 0).sum()) >= changed
+
+
+def test_what_the_flights_a_zone_left_holding_became_is_counted() -> None:
+    zones, lead = announced(20)
+    opts = InFlightOptions(lead=lead)
+    res = simulate(
+        GRID, traffic(20, n=90, span=20.0), PlannerOptions(), zones=zones, inflight=opts
+    )
+    d = res.summary()["disruption"]
+    assert d["holding"] >= 1
+    assert sum(d["after_holding"].values()) == d["holding"]
+    versions = res.versions
+    assert versions is not None
+    zone = versions[versions["cause"] == "zone"]
+    held = set(zone.loc[zone["outcome"] == "holding", "operation_id"])
+    last = versions[versions["operation_id"].isin(held)].groupby("operation_id")["outcome"].last()
+    assert d["after_holding"] == {k: int((last == k).sum()) for k in d["after_holding"]}
+    assert d["after_holding"]["holding"] < d["holding"]  # retried: some went on
+    checked(res, lead)
 
 
 def test_the_zones_of_those_runs_do_cross_flights() -> None:

@@ -24,6 +24,7 @@ import heapq
 import logging
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -48,6 +49,9 @@ if TYPE_CHECKING:
 __all__ = ["InFlight", "InFlightOptions"]
 
 logger = logging.getLogger(__name__)
+
+AFTER_HOLDING = ("rerouted", "diverted", "holding", "landed")
+"""What a flight a zone's batch left holding became once retried (its latest version)."""
 
 
 @dataclass(frozen=True)
@@ -157,6 +161,7 @@ class InFlight:
         self.batch_seconds = 0.0
         self.replan_ms_max = 0.0
         self.zone_affected: set[str] = set()
+        self.zone_held: set[str] = set()  # left holding by a zone's batch
         self._made: dict[tuple[str, int], tuple[int, str]] = {}
 
     # -- approvals and draws ----------------------------------------------------------
@@ -237,6 +242,8 @@ class InFlight:
         for op in out.order:
             self.zone_counts.add(out.answers[op])
             self.zone_affected.add(op)
+            if out.answers[op].outcome == "holding":
+                self.zone_held.add(op)
             self._record(op, out.histories[op], out.answers[op], step, "zone")
         logger.info("zones %s at step %d: %s", ids, step, out.counts())
 
@@ -341,8 +348,10 @@ class InFlight:
             h = self.flights[op].history
             if h.current.outcome != "cancelled":
                 delays.append(h.current.trajectory.t_end - h.versions[0].trajectory.t_end)
+        later = Counter[str](self.flights[op].history.current.outcome for op in self.zone_held)
         return {
             **self.zone_counts.to_dict(),
+            "after_holding": {k: later.get(k, 0) for k in AFTER_HOLDING},
             "inside_at_announce": self.inside,
             "extra_delay_s_mean": round(float(np.mean(delays)), 4) if delays else None,
             "replan_batch_seconds": round(self.batch_seconds, 6),
