@@ -47,6 +47,7 @@ __all__ = [
     "InputError",
     "InvalidRequestError",
     "InvalidZoneError",
+    "LaggingError",
     "MapError",
     "MapFormatError",
     "MapNotFoundError",
@@ -63,6 +64,7 @@ __all__ = [
     "ServiceError",
     "ServiceStateError",
     "SkylanesError",
+    "StaleAirspaceError",
     "StorageError",
     "TransitionError",
     "UnknownOperationError",
@@ -298,3 +300,15 @@ class BusyError(ServiceError):
     def __init__(self, message: str, retry_after: int = 1) -> None:
         super().__init__(message)
         self.retry_after = retry_after
+
+
+class StaleAirspaceError(BusyError):
+    """Another server changed the shared airspace meanwhile: the change may be tried again."""
+
+    reason = "stale"
+
+
+class LaggingError(BusyError):
+    """The server is too far behind the shared log of changes to approve anything now."""
+
+    reason = "lagging"

@@ -230,6 +230,10 @@ def test_a_second_server_on_the_same_database_is_refused(uss: Harness):
     from skylanes.service._writer import DatabaseInUseError
 
     settings = ServiceSettings(map="grid:4x4:40", db_url=uss.db_url)
+    if uss.db_url.startswith("postgresql"):  # several servers share a PostgreSQL database
+        with TestClient(create_app(settings, unit=uss.unit, clock=uss.clock)) as client:
+            assert client.get("/healthz").status_code == 200
+        return
     with pytest.raises(DatabaseInUseError, match="another skylanes server"):
         create_app(settings, unit=uss.unit, clock=uss.clock)
     # once the first one stops, the database is free again

@@ -259,10 +259,12 @@ def test_an_unknown_outcome_found_not_stored_later_gives_the_airspace_back(
     assert _promise_holds(db_url, grid_unit, clock, uss) == 2
 
 
-# -- the writer lock -----------------------------------------------------------------------
-def test_a_killed_lock_connection_stops_approvals(db_url: str, grid_unit: Any, postgres_url: str):
+# -- the connection to the database cut -----------------------------------------------
+def test_connections_cut_under_load_answer_503_and_keep_nothing_half_done(
+    db_url: str, grid_unit: Any, postgres_url: str
+):
     if not db_url.startswith("postgresql"):
-        pytest.skip("the lock of SQLite is a file lock, held by this process")
+        pytest.skip("SQLite has no connection to cut")
     import psycopg
     from sqlalchemy.engine import make_url
 
@@ -272,25 +274,45 @@ def test_a_killed_lock_connection_stops_approvals(db_url: str, grid_unit: Any, p
     conninfo = f"host={u.host} port={u.port} user={u.username} dbname={u.database}"
     with start_uss(db_url, grid_unit, clock) as client:
         uss = Uss(TestClient(client.app, raise_server_exceptions=False), keys)
-        body = {"path": {"departure": 20, "vertices": unit_path(grid_unit, 0, 3)}}
-        assert uss.post("alice", body).status_code == 201
-        with psycopg.connect(conninfo, autocommit=True) as conn:
-            killed = conn.execute(
-                "SELECT pg_terminate_backend(pid) FROM pg_locks l "
-                "JOIN pg_database d ON d.oid = l.database "
-                "WHERE l.locktype = 'advisory' AND d.datname = %s",
-                (make_url(db_url).database,),
-            ).fetchall()
-        assert killed == [(True,)]
-        time.sleep(0.2)  # (the backend exits)
-        # a second server could take the database now: this one approves nothing more
-        other = {"path": {"departure": 40, "vertices": unit_path(grid_unit, 12, 15)}}
-        r = uss.post("bob", other)
-        assert r.status_code == 503, r.text
-        assert "writer lock" in r.json()["detail"]
-        assert uss.post("bob", {"waypoint_groups": [[5], [6]]}).status_code == 503
-        assert [row.vertices[0] for row in _live(db_url)] == [0]
-        assert _promise_holds(db_url, grid_unit, clock, None) == 1
+        answers: list[int] = []
+        stop = threading.Event()
+
+        def load(who: str, a: int, b: int) -> None:
+            dep = 20
+            while not stop.is_set():
+                body = {"waypoint_groups": [[a], [b]], "earliest_departure": dep}
+                answers.append(uss.post(who, body).status_code)
+                dep += 3
+
+        workers = [
+            threading.Thread(target=load, args=("alice", 0, 15)),
+            threading.Thread(target=load, args=("bob", 15, 0)),
+        ]
+        for w in workers:
+            w.start()
+        time.sleep(0.3)
+        with psycopg.connect(conninfo, autocommit=True) as conn:  # every connection cut
+            for _ in range(3):
+                conn.execute(
+                    "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                    "WHERE datname = %s AND pid <> pg_backend_pid()",
+                    (make_url(db_url).database,),
+                )
+                time.sleep(0.1)
+        time.sleep(0.3)
+        stop.set()
+        for w in workers:
+            w.join(30)
+        assert set(answers) <= {201, 409, 503}, answers  # (never a 500)
+        assert 201 in answers
+        # and it goes on approving once the database answers again
+        r = uss.post("bob", {"waypoint_groups": [[5], [6]], "earliest_departure": 400})
+        assert r.status_code == 201, r.text
+        held = set(client.app.state.uss.airspace.operations)  # type: ignore[attr-defined]
+    # everything stored is separated, and held by a restart; what was not stored is
+    # not held either (the airspace held nothing that storage does not)
+    assert held >= {r.id for r in _live(db_url) if r.t_end > clock.step}
+    _promise_holds(db_url, grid_unit, clock, None)
 
 
 # -- the rest ------------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.exc import IntegrityError
 
-from skylanes.errors import DatabaseInUseError, StorageError
+from skylanes.errors import AllocationError, DatabaseInUseError, StorageError
 from skylanes.service import crud
 from skylanes.service.db import OperationRow
 
@@ -25,6 +25,8 @@ if TYPE_CHECKING:
     from collections.abc import Callable, Iterator
 
     from sqlalchemy.orm import Session, sessionmaker
+
+    from skylanes.plans import Conflict
 
 
 __all__ = ["ABSENT", "STORED", "UNKNOWN", "GroupCommit"]
@@ -56,8 +58,13 @@ class GroupCommit:
         Whether a row found absent after its commit raised was never stored (true of
         SQLite, the only writer being this process; see :meth:`settle`).
     guard
-        Called in each batch's transaction before its rows are written; raises to stop
-        the batch (the writer lock's check: :meth:`WriterLock.check`).
+        Called in each batch's transaction with its rows before they are written; raises
+        to stop the batch (the writer lock's check: :meth:`WriterLock.check`), or returns
+        the rows to refuse, by operation id, each with the conflict it meets (several
+        servers on one database: :meth:`skylanes.service._replica.Replica.guard`).
+    record
+        Called in each batch's transaction with the ids of the rows written (the log of
+        changes of several servers: :meth:`skylanes.service._replica.Replica.record`).
     """
 
     def __init__(
@@ -65,10 +72,12 @@ class GroupCommit:
         sessions: sessionmaker[Any],
         *,
         read_proves_absence: bool,
-        guard: Callable[[Session], None] | None = None,
+        guard: Callable[[Session, list[dict[str, Any]]], dict[str, Conflict]] | None = None,
+        record: Callable[[Session, list[str]], None] | None = None,
     ) -> None:
         self.sessions = sessions
         self._guard = guard
+        self._record = record
         self._writes = threading.Lock()  # one writer at a time
         self._queue: list[_Queued] = []
         self._queue_lock = threading.Lock()
@@ -98,6 +107,9 @@ class GroupCommit:
             request that committed it gets the storage's own exception.
         DatabaseInUseError
             The guard stopped the batch: nothing of it was written.
+        AllocationError
+            The guard refused this row (another server's change meets it); it was not
+            written, the rest of the batch was.
         """
         queued = _Queued(values)
         with self._queue_lock:
@@ -107,16 +119,14 @@ class GroupCommit:
                 with self._queue_lock:
                     batch, self._queue = self._queue, []
                 try:
-                    with self.sessions() as s:
-                        if self._guard is not None:
-                            self._guard(s)
-                        rows = crud.insert_operations(s, rows=[q.values for q in batch])
+                    self._write(batch)
                 except BaseException as exc:
                     for q in batch:
-                        q.error, q.done = exc, True
+                        if not q.done:
+                            q.error, q.done = exc, True
                     raise  # (this request's own row was in the batch)
-                for q, row in zip(batch, rows, strict=True):
-                    q.row, q.done = row, True
+        if isinstance(queued.error, AllocationError):  # (refused, the rest written)
+            raise AllocationError(queued.error.conflict)
         if queued.error is not None:  # committed, and failed, by another request
             msg = f"storing operation {values['id']} failed: {queued.error}"
             if isinstance(queued.error, DatabaseInUseError):  # (stopped before writing)
@@ -124,6 +134,22 @@ class GroupCommit:
             raise StorageError(msg) from queued.error
         assert queued.row is not None
         return queued.row
+
+    def _write(self, batch: list[_Queued]) -> None:
+        """Commit ``batch`` in one transaction; those the guard refuses are not written."""
+        with self.sessions() as s:
+            lost = {} if self._guard is None else self._guard(s, [q.values for q in batch])
+            for q in batch:
+                if q.values["id"] in lost:
+                    q.error, q.done = AllocationError(lost[q.values["id"]]), True
+            kept = [q for q in batch if not q.done]
+            if not kept:
+                return
+            if self._record is not None:
+                self._record(s, [q.values["id"] for q in kept])
+            rows = crud.insert_operations(s, rows=[q.values for q in kept])
+        for q, row in zip(kept, rows, strict=True):
+            q.row, q.done = row, True
 
     def settle(self, values: dict[str, Any]) -> tuple[str, OperationRow | None]:
         """Whether the row ``values`` is stored, after a commit of it raised.

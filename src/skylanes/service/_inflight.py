@@ -46,6 +46,7 @@ from skylanes.errors import (
     ForbiddenError,
     InvalidRequestError,
     ServiceStateError,
+    StaleAirspaceError,
     StorageError,
     TransitionError,
 )
@@ -69,6 +70,7 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.service._actor import Actor
     from skylanes.service._commit import GroupCommit
+    from skylanes.service._replica import Replica
     from skylanes.service._time import StepClock
     from skylanes.service._writer import WriterLock
     from skylanes.service.settings import ServiceSettings
@@ -88,6 +90,7 @@ class _Uss(Protocol):
     steps: StepClock
     writer: WriterLock
     _commit: GroupCommit
+    replica: Replica | None
 
     @property
     def airspace(self) -> CompiledAirspace: ...
@@ -95,6 +98,16 @@ class _Uss(Protocol):
     def session(self) -> Session: ...
 
     def _alone(self) -> contextlib.AbstractContextManager[int]: ...
+
+    def log_guard(
+        self,
+        session: Session,
+        kind: str,
+        ids: list[str],
+        claims: list[tuple[str, Trajectory]] | None = None,
+        *,
+        strict: bool = False,
+    ) -> None: ...
 
     def now_step(self) -> int: ...
 
@@ -351,7 +364,7 @@ class InFlight:
     def _state_of(self, row: OperationRow) -> FlightState:
         """The monitored state of ``row``'s drone (its last report read from storage)."""
         known = self._states.get(row.id)
-        if known is not None:
+        if known is not None and self._uss.replica is None:
             return known
         with self._uss.sessions() as s:
             last = crud.last_telemetry(s, operation_id=row.id)
@@ -359,6 +372,10 @@ class InFlight:
         if row.state in ("nonconforming", "contingent"):
             state = row.state  # type: ignore[assignment]
         heard = None if last is None else self._seconds(last.time)
+        if known is not None:  # (another server on the database may have heard it since)
+            if heard is not None and heard > (known.last_report_s or -math.inf):
+                return dataclasses.replace(known, last_report_s=heard)
+            return known
         return FlightState(state=state, last_report_s=heard)
 
     def _conform(
@@ -461,6 +478,8 @@ class InFlight:
         uss = self._uss
         if self.stuck is not None or uss.writer.lost:
             return {"silent": 0, "retried": 0}
+        if uss.replica is not None and not uss.replica.leads_monitor():
+            return {"silent": 0, "retried": 0}  # (another server on the database runs it)
         uss.complete_landed()
         settings = self.conformance()
         now_s = self._seconds(uss.clock())
@@ -769,7 +788,7 @@ class InFlight:
             change.notes.append(crud.Note(op, "affected_by_zone", now, None, {"zones": zones}))
             change.notes.append(self._outcome_note(change, now, None))
             changes.append(change)
-        outcome = self._commit(changes, now, extra=extra, extra_settle=extra_settle)
+        outcome = self._commit(changes, now, extra=extra, extra_settle=extra_settle, zones=zones)
         if changes:
             uss.forget_landing()
         counts = {"affected": len(changes), **dict.fromkeys(NOTE_OF_OUTCOME, 0)}
@@ -870,10 +889,14 @@ class InFlight:
         *,
         extra: Callable[[Session], None] | None = None,
         extra_settle: Callable[[], str] | None = None,
+        zones: list[str] | None = None,
     ) -> str:
         """Store ``changes`` (and ``extra``'s rows) in one transaction, then apply them.
 
         Held with the airspace alone; the changes' answers were made on a copy of it.
+        ``zones``: the zones posted with them. With several servers on one database the
+        change is logged; zones are posted only on an airspace holding every change
+        committed, and new trajectories only if no change of another server met them.
         Returns ``"stored"``, or ``"unknown"`` when the commit raised, nothing is
         replanned, and ``extra_settle`` (which settles ``extra``'s rows) cannot tell.
 
@@ -887,14 +910,23 @@ class InFlight:
         uss = self._uss
         replans = [_replan_row(c, now) for c in changes if c.answer.changed]
         notes = [n for c in changes for n in c.notes]
+        claims = [
+            (c.flight.row.id, c.answer.trajectory)
+            for c in changes
+            if c.answer.changed and c.answer.outcome != "cancelled"
+        ]
         try:
             with uss._commit.locked(), uss.session() as s:
                 uss.writer.check(s)
+                if zones:
+                    uss.log_guard(s, "zone", zones, claims, strict=True)
+                elif replans:
+                    uss.log_guard(s, "replan", [r.operation_id for r in replans], claims)
                 if extra is not None:
                     extra(s)
                 crud.store_replans(s, replans=replans, notes=notes, commit=False)
                 s.commit()
-        except (DatabaseInUseError, TransitionError, ServiceStateError):
+        except (DatabaseInUseError, TransitionError, ServiceStateError, StaleAirspaceError):
             raise  # (refused before anything was written)
         except BaseException as exc:
             if replans or extra_settle is None:

@@ -1,4 +1,4 @@
-"""One USS per database: an exclusive lock held for the life of the server.
+"""One USS per SQLite database: an exclusive lock held for the life of the server.
 
 Each server keeps its airspace in memory, so two servers on one database would each
 approve flights the other cannot see. The lock makes the second one refuse to start:
@@ -11,6 +11,10 @@ PostgreSQL's lock lives on one idle connection, which can die while the server r
 So every commit of new operations first checks, inside its own transaction, that the
 lock's backend still holds it (:meth:`WriterLock.check`); once it does not, this server
 approves nothing more (503) until it is restarted.
+
+Several servers may share a PostgreSQL database instead (``shared=True``, what the
+service does): they order their changes through a shared log
+(:mod:`~skylanes.service._replica`), and no lock is taken here.
 """
 
 from __future__ import annotations
@@ -43,9 +47,12 @@ _HELD = text(
 
 
 class WriterLock:
-    """Take the database's writer lock, or raise :class:`DatabaseInUseError`."""
+    """Take the database's writer lock, or raise :class:`DatabaseInUseError`.
 
-    def __init__(self, engine: Engine) -> None:
+    With ``shared``, a PostgreSQL database is not locked (several servers share it).
+    """
+
+    def __init__(self, engine: Engine, *, shared: bool = False) -> None:
         self._file: IO[str] | None = None
         self._conn: Any = None
         self._pid: int | None = None  # PostgreSQL: the backend holding the lock
@@ -58,6 +65,8 @@ class WriterLock:
             if url.database in (None, "", ":memory:"):
                 return  # private to this process
             self._lock_file(Path(url.database).with_name(Path(url.database).name + ".lock"), where)
+        elif backend == "postgresql" and shared:
+            return
         elif backend == "postgresql":
             conn = engine.connect()
             got = conn.execute(text("SELECT pg_try_advisory_lock(:k)"), {"k": _PG_KEY}).scalar()

@@ -17,7 +17,12 @@ from typing import TYPE_CHECKING, Any, Protocol
 from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 
-from skylanes.errors import InvalidZoneError, StorageError, UnknownZoneError
+from skylanes.errors import (
+    InvalidZoneError,
+    StaleAirspaceError,
+    StorageError,
+    UnknownZoneError,
+)
 from skylanes.service.db import ZoneRow
 from skylanes.zones import blocked_resources, parse_zones
 
@@ -31,12 +36,15 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.service._inflight import InFlight
     from skylanes.service.settings import ServiceSettings
+    from skylanes.trajectory import Trajectory
     from skylanes.zones import Blocked, Zone
 
 __all__ = ["ZoneBook"]
 
 logger = logging.getLogger(__name__)
 
+_ATTEMPTS = 5
+"""Times a zone is posted before another server's changes meanwhile fail it (503)."""
 _STORED, _ABSENT, _UNKNOWN = "stored", "absent", "unknown"
 """Outcomes of :meth:`ZoneBook._settle`."""
 
@@ -66,6 +74,16 @@ class _Uss(Protocol):
     def stamp(self, step: int) -> dict[str, Any]: ...
 
     def _alone(self) -> contextlib.AbstractContextManager[int]: ...
+
+    def log_guard(
+        self,
+        session: Session,
+        kind: str,
+        ids: list[str],
+        claims: list[tuple[str, Trajectory]] | None = None,
+        *,
+        strict: bool = False,
+    ) -> None: ...
 
 
 class ZoneBook:
@@ -108,6 +126,15 @@ class ZoneBook:
             self._crossing[zone.id] = _operations_in(air, zone.id)
         if rows:
             logger.info("%d zones back in the airspace", len(rows))
+
+    def reload(self) -> None:
+        """Forget the zones and put the stored ones into the airspace again (a rebuild).
+
+        Held with the airspace alone (as every change of the zones is).
+        """
+        self._zones.clear()
+        self._crossing.clear()
+        self.restore()
 
     # -- reads ---------------------------------------------------------------------------
     def affecting(self, operation_id: str) -> list[str]:
@@ -175,6 +202,28 @@ class ZoneBook:
             msg = "the document holds no zone"
             raise InvalidZoneError(msg)
         placed = [(z, blocked_resources(uss.unit, z)) for z in zones]
+        for attempt in range(_ATTEMPTS):
+            try:
+                counts, stored = self._add_once(actor_id, zones, placed)
+                break
+            except StaleAirspaceError:  # (another server changed the airspace meanwhile)
+                if attempt == _ATTEMPTS - 1:
+                    raise
+        if stored == _UNKNOWN:
+            ids = ", ".join(repr(z.id) for z in zones)
+            msg = (
+                f"the zones {ids} are in force, but whether they are stored is unknown "
+                "(a restart may lift them): delete them and post them again"
+            )
+            raise StorageError(msg)
+        logger.info("zones in force: %s (%s)", ", ".join(z.id for z in zones), counts)
+        return [self._public(z.id) for z in zones], counts
+
+    def _add_once(
+        self, actor_id: int, zones: list[Zone], placed: list[tuple[Zone, Blocked]]
+    ) -> tuple[dict[str, int], str]:
+        """:meth:`add` on the airspace as it is now: ``(counts, stored)``."""
+        uss = self._uss
         with self._lock, uss._alone() as now:
             for z in zones:
                 if z.id in self._zones:
@@ -205,15 +254,7 @@ class ZoneBook:
             for z, b in placed:
                 self._zones[z.id] = (z, b)
                 self._crossing[z.id] = _operations_in(air, z.id)
-        if stored == _UNKNOWN:
-            ids = ", ".join(repr(z.id) for z in zones)
-            msg = (
-                f"the zones {ids} are in force, but whether they are stored is unknown "
-                "(a restart may lift them): delete them and post them again"
-            )
-            raise StorageError(msg)
-        logger.info("zones in force: %s (%s)", ", ".join(z.id for z in zones), counts)
-        return [self._public(z.id) for z in zones], counts
+        return counts, stored
 
     @staticmethod
     def _rows(session: Session, actor_id: int, zones: list[Zone]) -> None:
@@ -237,6 +278,7 @@ class ZoneBook:
                     return _STORED
                 if not found and s.get_bind().dialect.name == "sqlite":
                     return _ABSENT
+                self._uss.log_guard(s, "zone", ids)
                 for z in zones:
                     if z.id not in found:
                         s.merge(ZoneRow(id=z.id, feature=z.to_geojson(), created_by=actor_id))
@@ -264,6 +306,7 @@ class ZoneBook:
                 raise UnknownZoneError(msg)
             try:
                 with uss.session() as s:
+                    uss.log_guard(s, "zone", [zone_id])
                     row = s.get(ZoneRow, zone_id)
                     if row is not None:
                         s.delete(row)

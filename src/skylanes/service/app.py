@@ -25,9 +25,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 from prometheus_client import start_http_server
+from sqlalchemy.exc import SQLAlchemyError
 
 from skylanes import __version__
-from skylanes.errors import SkylanesError
+from skylanes.errors import SkylanesError, StorageError
 from skylanes.graph import open_flight_graph
 from skylanes.service._http import BodyGate, error_response, json_safe
 from skylanes.service.core import Uss
@@ -177,9 +178,13 @@ def create_app(
                 settings.metrics_port, addr=settings.metrics_host, registry=uss.metrics.registry
             )
         uss.inflight.start()  # (silent drones, holding ones retried)
+        if uss.replica is not None:  # (the changes of the other servers, applied)
+            uss.replica.start(uss.sync)
         try:
             yield
         finally:
+            if uss.replica is not None:
+                uss.replica.stop()
             uss.inflight.stop()
             if listener is not None:
                 listener.shutdown()
@@ -231,6 +236,14 @@ def create_app(
     async def _skylanes_error(_request: Request, exc: SkylanesError) -> JSONResponse:
         # the status follows from the error's branch in skylanes.errors
         return error_response(exc)
+
+    @app.exception_handler(SQLAlchemyError)
+    async def _storage_error(_request: Request, exc: SQLAlchemyError) -> JSONResponse:
+        # the database did not answer (a connection cut, a server restarting): 503, and
+        # nothing half-done, each change being one transaction
+        logger.warning("storage failed: %s", str(exc).splitlines()[0])
+        msg = f"storage failed ({exc.__class__.__name__}); try again"
+        return error_response(StorageError(msg))
 
     logger.info("USS ready: %s, %s", unit.source, engine.url.render_as_string(hide_password=True))
     return app

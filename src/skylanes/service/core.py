@@ -20,9 +20,11 @@ from typing import TYPE_CHECKING, Any
 
 from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import (
+    AllocationError,
     DatabaseInUseError,
     ForbiddenError,
     InvalidRequestError,
+    LaggingError,
     ServiceStateError,
     StorageError,
     TransitionError,
@@ -30,6 +32,7 @@ from skylanes.errors import (
 )
 from skylanes.planners.fast import WorkBudget, fast_plan
 from skylanes.planners.validate import validate_path
+from skylanes.plans import Rejection, RejectionReason
 from skylanes.service import crud
 from skylanes.service._actor import Actor
 from skylanes.service._commit import UNKNOWN, GroupCommit
@@ -37,6 +40,7 @@ from skylanes.service._inflight import InFlight
 from skylanes.service._occupancy import Uses, uses_between
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
 from skylanes.service._quota import Quotas
+from skylanes.service._replica import Replica
 from skylanes.service._slots import PlannerSlots, Ticket
 from skylanes.service._startup import check_meta, rebuild, warm_up
 from skylanes.service._time import StepClock, utcnow
@@ -54,7 +58,7 @@ if TYPE_CHECKING:
 
     from skylanes.airspace import CompiledAirspace
     from skylanes.graph.unit import UnitGraph
-    from skylanes.plans import Plan, Rejection
+    from skylanes.plans import Conflict, Plan
     from skylanes.requests import GroupRequest
     from skylanes.service._locks import SharedLock
     from skylanes.service.db import OperationRow
@@ -196,13 +200,24 @@ class Uss:
             burst=settings.operator_burst,
             step_seconds=settings.step_seconds,
         )
-        self.writer = WriterLock(engine)  # one server per database, taken before anything
-        self._commit = GroupCommit(sessions, read_proves_absence=sqlite, guard=self.writer.check)
+        shared = engine.url.get_backend_name() == "postgresql"
+        self.replica: Replica | None = Replica(self) if shared else None
+        """The shared log of changes, with PostgreSQL (several servers on one database)."""
+        # one server per SQLite database, taken before anything
+        self.writer = WriterLock(engine, shared=shared)
+        self._commit = GroupCommit(
+            sessions,
+            read_proves_absence=sqlite,
+            guard=self._guard,
+            record=None if self.replica is None else self._record_new,
+        )
         try:
             with self._phase("storage"):
                 self.epoch = check_meta(sessions, unit, settings, self.clock)
             self.steps = StepClock(self.epoch, settings.step_seconds, self.clock)
             with self._phase("rebuild"):
+                if self.replica is not None:
+                    self.replica.position()
                 air = rebuild(sessions, unit, settings, self.now_step())
                 with sessions() as s:
                     self.quotas.load(crud.live_owners(s, now=air.now))
@@ -262,9 +277,73 @@ class Uss:
         """Operations holding resources, decided ones not yet applied included."""
         return self._overlay.operations_held
 
-    def _alone(self) -> contextlib.AbstractContextManager[int]:
-        """Hold the airspace alone, everything decided applied (yields the present)."""
-        return self._overlay.alone()
+    @contextlib.contextmanager
+    def _alone(self) -> Iterator[int]:
+        """Hold the airspace alone, everything decided applied (yields the present).
+
+        With several servers on one database, the changes the others committed are
+        applied first.
+        """
+        with self._overlay.alone() as now:
+            if self.replica is not None:
+                self.replica.catch_up()
+            yield now
+
+    def sync(self) -> None:
+        """Apply the changes other servers committed (several servers on one database)."""
+        with self._alone():
+            pass
+
+    def _guard(self, session: Session, rows: list[dict[str, Any]]) -> dict[str, Conflict]:
+        """The group commit's guard: the writer lock held, and the rows that still fit."""
+        self.writer.check(session)
+        if self.replica is None:
+            return {}
+        claims = [(v["id"], Trajectory(v["t0"], v["vertices"], v["ground"])) for v in rows]
+        return self.replica.guard(session, claims)
+
+    def _record_new(self, session: Session, ids: list[str]) -> None:
+        assert self.replica is not None
+        self.replica.record(session, "op", ids)
+
+    def log_guard(
+        self,
+        session: Session,
+        kind: str,
+        ids: list[str],
+        claims: list[tuple[str, Trajectory]] | None = None,
+        *,
+        strict: bool = False,
+    ) -> None:
+        """Order a change of the airspace after the others' and log it (several servers).
+
+        Called in the change's transaction before it writes. Does nothing with SQLite.
+
+        Raises
+        ------
+        StaleAirspaceError
+            A new trajectory of ``claims`` meets another server's change committed
+            meanwhile, or (``strict``) another server changed the airspace at all.
+        """
+        if self.replica is None:
+            return
+        lost = self.replica.guard(session, claims or [], strict=strict)
+        if lost:
+            from skylanes.errors import StaleAirspaceError
+
+            op, conflict = next(iter(lost.items()))
+            msg = (
+                f"another server's change meets the new trajectory of {op} "
+                f"({conflict.describe()}); try again"
+            )
+            raise StaleAirspaceError(msg)
+        self.replica.record(session, kind, ids)
+
+    def lag(self) -> tuple[int, float]:
+        """How far behind the shared log this server is: ``(changes, seconds)``."""
+        if self.replica is None:
+            return 0, 0.0
+        return self.replica.behind, self.replica.lag_seconds()
 
     def _store(self, values: dict[str, Any]) -> OperationRow:
         """Commit a new operation's row (the group commit); durable on return."""
@@ -413,6 +492,14 @@ class Uss:
         if self.writer.lost:
             msg = "this server lost the database's writer lock: it approves nothing more"
             raise DatabaseInUseError(msg)
+        if self.replica is not None:
+            behind, seconds = self.lag()
+            if seconds > self.settings.max_lag_s:
+                msg = (
+                    f"this server is {seconds:.1f} s behind the shared log of changes "
+                    f"({behind} not applied): it approves nothing until it catches up"
+                )
+                raise LaggingError(msg)
         self.inflight.check_not_stuck()
         with self.quotas.slot(actor.id, self.now_step()) as ticket:  # (429 past the limit)
             row = self._answer(actor, job)
@@ -437,7 +524,12 @@ class Uss:
             self._pending.pop(job.op, None)
             self._overlay.release(job.op)  # allocated, never to be stored
             raise
-        row = self._stored(values)
+        try:
+            row = self._stored(values)
+        except AllocationError as lost:  # another server's change took its space first
+            rejection = self._met(actor, job.kind, job.op, lost.conflict)  # type: ignore[arg-type]
+            self.metrics.rejections.labels(job.kind, rejection.reason).inc()
+            return rejection
         with self._landings:
             if self._next_landing is None or row.t_end < self._next_landing:
                 self._next_landing = row.t_end  # (still to be looked up, if not known)
@@ -528,8 +620,10 @@ class Uss:
             self.quotas.ended(absent)
         try:
             return self._commit.store(values)
-        except DatabaseInUseError:  # stopped before anything was written
+        except (DatabaseInUseError, AllocationError):  # refused before anything was written
             self._overlay.release(op)
+            if self.replica is not None:
+                self.replica.forget(op)
             raise
         except BaseException as exc:
             outcome, stored = self._commit.settle(values)
@@ -562,6 +656,15 @@ class Uss:
             yield ticket.free
         finally:
             ticket.free()
+
+    def _met(self, actor: Actor, kind: str, op: str, c: Conflict) -> UssRejection:
+        """The rejection of an approval that met another server's change at its commit."""
+        if c.zone is not None:
+            return UssRejection(
+                kind, RejectionReason.ZONE.value, c.describe(), None, c.zone, (c.zone,)
+            )
+        reason = RejectionReason.CONFLICT
+        return self._rejection(actor, kind, Rejection(op, reason, c.describe(), conflict=c))
 
     def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection:
         conflict = None
@@ -661,6 +764,7 @@ class Uss:
             change = crud.Change(state, now, actor.id)
             if state == "ended":
                 change = _ending(row.t0, row.t_end, now, actor.id)
+                self.log_guard(s, "end", [operation_id])
             row = crud.update_operation_state(s, row=row, change=change)
         if state == "ended":
             self.quotas.ended(operation_id)

@@ -52,6 +52,7 @@ __all__ = [
     "PRIVATE_MODE",
     "SCHEMA_VERSION",
     "Base",
+    "ChangeRow",
     "EventRow",
     "Meta",
     "OperationRow",
@@ -221,6 +222,28 @@ class VersionRow(Base):
     __table_args__ = (
         Index("ix_trajectory_versions_operation", "operation_id", "version", unique=True),
     )
+
+
+class ChangeRow(Base):
+    """One committed change of the airspace, in the order of commit (rows are only added).
+
+    Written only with PostgreSQL, where several servers share one database: each
+    server's airspace is a replica that applies the changes of the others in this order
+    (:mod:`skylanes.service._replica`). ``kind`` is ``op`` (new operations), ``end``
+    (ended operations), ``replan`` (new trajectories) or ``zone`` (zones posted or
+    lifted); ``ids`` names what changed, whose stored rows say how.
+    """
+
+    __tablename__ = "skylanes_changes"
+
+    seq: Mapped[int] = mapped_column(
+        BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True
+    )
+    instance: Mapped[str] = mapped_column(String(32))
+    """The server that made the change (a new id each time a server starts)."""
+    kind: Mapped[str] = mapped_column(String(16))
+    ids: Mapped[list[str]] = mapped_column(JSON)
+    at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
 
 
 class TelemetryRow(Base):

@@ -160,6 +160,25 @@ class ServiceSettings(BaseSettings):
             "(its plan stays reserved until then)"
         ),
     )
+    sync_poll_s: float = Field(
+        0.5,
+        gt=0,
+        le=60,
+        description=(
+            "with PostgreSQL (several servers on one database): how often a server looks "
+            "at the shared log of changes when it hears of none (changes of the others "
+            "are announced and applied at once)"
+        ),
+    )
+    max_lag_s: float = Field(
+        5.0,
+        gt=0,
+        le=3600,
+        description=(
+            "with PostgreSQL: a server whose airspace has not been known to hold every "
+            "committed change for this long approves nothing (503) until it catches up"
+        ),
+    )
     monitor_seconds: float = Field(
         0.5,
         ge=0,
