@@ -527,6 +527,7 @@ class Uss:
         try:
             row = self._stored(values)
         except AllocationError as lost:  # another server's change took its space first
+            self.sync()  # (the next request plans on the airspace with it)
             rejection = self._met(actor, job.kind, job.op, lost.conflict)  # type: ignore[arg-type]
             self.metrics.rejections.labels(job.kind, rejection.reason).inc()
             return rejection

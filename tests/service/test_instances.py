@@ -1,0 +1,241 @@
+"""Several servers on one PostgreSQL database: one airspace, whichever server is asked."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from skylanes.airspace import Airspace
+from skylanes.service import ServiceSettings, create_app
+from skylanes.service.db import OperationRow, make_engine, make_sessionmaker
+from skylanes.trajectory import Trajectory
+
+from .conftest import FakeClock, add_operators, new_postgres_database
+from .helpers import separation_violations
+from .server import Server, start_server
+from .test_concurrency import _client
+from .test_durability import UNIT
+from .test_zones import FIRE, ROUTE, path
+from .test_zones import UNIT as PLACED  # (the grid with a CRS: zones can be placed)
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterator
+
+
+@pytest.fixture
+def pg_db(postgres_url: str) -> str:
+    """A fresh PostgreSQL database."""
+    return new_postgres_database(postgres_url)
+
+
+def _stored(db_url: str) -> list[OperationRow]:
+    engine = make_engine(db_url)
+    try:
+        with make_sessionmaker(engine)() as s:
+            rows = s.query(OperationRow).order_by(OperationRow.seq).all()
+            return [r for r in rows if r.end_reason != "not_stored"]
+    finally:
+        engine.dispose()
+
+
+def _servers(db_url: str, n: int) -> list[Server]:
+    """``n`` servers on one database, started at once."""
+    out: list[Server | BaseException] = [RuntimeError("not started")] * n
+
+    def one(i: int) -> None:
+        try:
+            out[i] = start_server(db_url, step_seconds=60)
+        except RuntimeError as exc:  # (raised below)
+            out[i] = exc
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    servers = [s for s in out if isinstance(s, Server)]
+    if len(servers) < n:
+        for s in servers:
+            s.stop()
+        raise next(e for e in out if isinstance(e, BaseException))
+    return servers
+
+
+def test_eight_clients_over_two_servers_never_share_a_resource(pg_db: str):
+    keys = add_operators(pg_db, {f"op{i}": "operator" for i in range(8)})
+    servers = _servers(pg_db, 2)
+    log: list[dict[str, Any]] = []
+    try:
+        auth = {"Authorization": f"Bearer {keys['op0']}"}
+        now = httpx.get(f"{servers[0].url}/healthz", headers=auth).json()["now"]["step"]
+        threads = [
+            threading.Thread(target=_client, args=(servers[i % 2].url, k, i, now, log))
+            for i, k in enumerate(keys.values())
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+    finally:
+        for s in servers:
+            s.stop()
+
+    assert len(log) == 8 * 25
+    stored = _stored(pg_db)
+    n_ok = sum(e["status"] == 201 for e in log)
+    assert n_ok == len(stored)
+    assert {e["answer"]["id"] for e in log if e["status"] == 201} == {r.id for r in stored}
+    assert 0 < n_ok < len(log)  # crowded: some win, some lose
+    trajs = {r.id: Trajectory(r.t0, r.vertices, r.ground) for r in stored}
+    assert separation_violations(UNIT, trajs) == 0
+
+    # every rejected path names a real conflict with a stored operation
+    air = Airspace(UNIT, hover="reserved", now=now)
+    for oid, tr in trajs.items():
+        air.allocate(oid, tr)
+    conf_ptr, conf_idx = UNIT.conflict_ptr, UNIT.conflict_idx
+    rejected = [e for e in log if e["status"] == 409]
+    assert rejected
+    for e in rejected:
+        c = e["answer"]["conflict"]
+        assert c is not None, e["answer"]
+        assert c["blocking_resource"] in air.in_use(c["step"])
+        assert (
+            c["blocking_resource"]
+            in conf_idx[conf_ptr[c["resource"]] : conf_ptr[c["resource"] + 1]]
+        )
+        if "path" in e["body"]:
+            p = e["body"]["path"]
+            proposed = Trajectory(p["departure"], p["vertices"])
+            assert (c["step"], c["resource"]) in set(air.resources(proposed))
+            assert air.first_conflict(proposed) is not None
+
+
+# -- propagation, two servers in this process (one clock) ---------------------------------
+@pytest.fixture
+def two(pg_db: str) -> Iterator[tuple[TestClient, TestClient, dict[str, str]]]:
+    keys = add_operators(pg_db, {"fire": "authority", "alice": "operator", "bob": "operator"})
+    clock = FakeClock()
+    settings = ServiceSettings(map="grid:4x4:40", db_url=pg_db, sync_poll_s=0.2)
+    with (
+        TestClient(create_app(settings, unit=PLACED, clock=clock)) as a,
+        TestClient(create_app(settings, unit=PLACED, clock=clock)) as b,
+    ):
+        yield a, b, keys
+
+
+def _as(keys: dict[str, str], who: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {keys[who]}"}
+
+
+def _soon(check: Callable[[], bool], within: float = 1.0) -> bool:
+    """Whether ``check()`` holds within ``within`` seconds."""
+    deadline = time.monotonic() + within
+    while True:
+        if check():
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+
+
+def _zones(client: TestClient, keys: dict[str, str]) -> list[str]:
+    zones = client.get("/v1/zones", headers=_as(keys, "alice")).json()["zones"]
+    return [z["id"] for z in zones]
+
+
+def _held(client: TestClient) -> set[str]:
+    return set(client.app.state.uss.airspace.operations)  # type: ignore[attr-defined]
+
+
+def test_an_approval_on_one_server_holds_its_space_on_the_other(two):
+    a, b, keys = two
+    op = a.post("/v1/operations", json=path(20), headers=_as(keys, "alice"))
+    assert op.status_code == 201, op.text
+    oid = op.json()["id"]
+    # refused on the other server at once (its commit checks the log), naming the holder
+    r = b.post("/v1/operations", json=path(20), headers=_as(keys, "alice"))
+    assert r.status_code == 409, r.text
+    assert r.json()["conflict"]["holder_operation"] == oid
+    # and its airspace takes it without waiting for a write of its own
+    assert _soon(lambda: oid in _held(b))
+
+
+def test_a_cancellation_on_one_server_frees_the_space_on_the_other(two):
+    a, b, keys = two
+    op = a.post("/v1/operations", json=path(20), headers=_as(keys, "alice")).json()
+    assert _soon(lambda: op["id"] in _held(b))
+    r = a.patch(f"/v1/operations/{op['id']}", json={"state": "ended"}, headers=_as(keys, "alice"))
+    assert r.status_code == 200, r.text
+    assert _soon(lambda: op["id"] not in _held(b))
+    again = b.post("/v1/operations", json=path(20), headers=_as(keys, "bob"))
+    assert again.status_code == 201, again.text
+
+
+def test_a_zone_posted_on_one_server_is_in_force_on_the_other(two):
+    a, b, keys = two
+    r = a.post("/v1/zones", json=FIRE, headers=_as(keys, "fire"))
+    assert r.status_code == 201, r.text
+    through = b.post("/v1/operations", json=path(40), headers=_as(keys, "alice"))
+    assert through.status_code == 409, through.text
+    assert through.json()["zone"] == "fire"
+    assert _soon(lambda: _zones(b, keys) == ["fire"])
+    # lifted on the other one: free again on the first
+    assert b.delete("/v1/zones/fire", headers=_as(keys, "fire")).status_code == 204
+    assert _soon(lambda: _zones(a, keys) == [])
+    assert a.post("/v1/operations", json=path(40), headers=_as(keys, "alice")).status_code == 201
+
+
+def test_a_reroute_made_by_one_server_is_held_on_the_other(two):
+    a, b, keys = two
+    op = a.post("/v1/operations", json=path(20), headers=_as(keys, "alice")).json()
+    assert op["trajectory"]["vertices"] == ROUTE
+    # the zone is posted on the other server: it reroutes the operation approved on the first
+    r = b.post("/v1/zones", json=FIRE, headers=_as(keys, "fire"))
+    assert r.status_code == 201, r.text
+    after = a.get(f"/v1/operations/{op['id']}", headers=_as(keys, "alice")).json()
+    tr = after["trajectory"]
+    assert tr["vertices"] != ROUTE  # (rerouted around the fire)
+
+    def holds_new() -> bool:
+        held = a.app.state.uss.airspace.trajectories().get(op["id"])  # type: ignore[attr-defined]
+        return held is not None and held.vertices.tolist() == tr["vertices"]
+
+    assert _soon(holds_new)
+    # the new trajectory's space is taken on the first server too
+    body = {"path": {"departure": tr["departure"]["step"], "vertices": tr["vertices"]}}
+    taken = a.post("/v1/operations", json=body, headers=_as(keys, "alice"))
+    assert taken.status_code == 409, taken.text
+    assert taken.json()["conflict"]["holder_operation"] == op["id"]
+
+
+def test_an_approval_planned_on_a_stale_airspace_is_refused_at_its_commit(two):
+    a, b, keys = two
+    b.app.state.uss.replica.stop()  # type: ignore[attr-defined]  # (b hears of nothing)
+    first = a.post("/v1/operations", json=path(20), headers=_as(keys, "alice"))
+    assert first.status_code == 201, first.text
+    oid = first.json()["id"]
+    assert oid not in _held(b)  # b's airspace does not know it yet
+    # planned on b's airspace, the fastest way is the one a approved: refused when it
+    # commits, naming the operation that holds the space
+    body = {"waypoint_groups": [[ROUTE[0]], [ROUTE[-1]]], "earliest_departure": 20}
+    r = b.post("/v1/operations", json=body, headers=_as(keys, "alice"))
+    assert r.status_code == 409, r.text
+    assert r.json()["conflict"]["holder_operation"] == oid
+    stored = {x.id: Trajectory(x.t0, x.vertices, x.ground) for x in _stored(_db(b))}
+    assert list(stored) == [oid]
+    # the next request catches up first: planned around it
+    again = b.post("/v1/operations", json=body, headers=_as(keys, "alice"))
+    assert again.status_code == 201, again.text
+    both = {x.id: Trajectory(x.t0, x.vertices, x.ground) for x in _stored(_db(b))}
+    assert len(both) == 2
+    assert separation_violations(PLACED, both) == 0
+
+
+def _db(client: TestClient) -> str:
+    return str(client.app.state.uss.settings.db_url)  # type: ignore[attr-defined]
