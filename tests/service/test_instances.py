@@ -239,3 +239,38 @@ def test_an_approval_planned_on_a_stale_airspace_is_refused_at_its_commit(two):
 
 def _db(client: TestClient) -> str:
     return str(client.app.state.uss.settings.db_url)  # type: ignore[attr-defined]
+
+
+def test_a_server_behind_the_log_says_so_and_approves_nothing_until_it_catches_up(pg_db):
+    keys = add_operators(pg_db, {"admin": "admin", "alice": "operator"})
+    clock = FakeClock()
+    settings = ServiceSettings(
+        map="grid:4x4:40", db_url=pg_db, sync_poll_s=0.1, max_lag_s=0.5, metrics="public"
+    )
+    with (
+        TestClient(create_app(settings, unit=PLACED, clock=clock)) as a,
+        TestClient(create_app(settings, unit=PLACED, clock=clock)) as b,
+    ):
+        health = b.get("/healthz", headers=_as(keys, "admin")).json()
+        assert health["status"] == "ok"
+        assert health["log_lag_seconds"] <= 0.5
+        b.app.state.uss.replica.stop()  # type: ignore[attr-defined]  # (it hears nothing)
+        assert (
+            a.post("/v1/operations", json=path(20), headers=_as(keys, "alice")).status_code == 201
+        )
+        time.sleep(0.7)
+        r = b.get("/healthz", headers=_as(keys, "admin"))
+        assert r.status_code == 503 and r.json()["status"] == "lagging", r.text
+        assert r.json()["log_lag_seconds"] > 0.5
+        assert b.get("/healthz").status_code == 503  # (a load balancer's probe, no key)
+        assert "skylanes_log_lag_seconds" in b.get("/metrics").text
+        refused = b.post("/v1/operations", json=path(60), headers=_as(keys, "alice"))
+        assert refused.status_code == 503 and refused.json()["reason"] == "lagging"
+        b.app.state.uss.sync()  # type: ignore[attr-defined]  # caught up
+        r = b.get("/healthz", headers=_as(keys, "admin"))
+        assert r.status_code == 200 and r.json()["log_lag_seconds"] == 0, r.text
+        assert (
+            b.post("/v1/operations", json=path(60), headers=_as(keys, "alice")).status_code == 201
+        )
+        # and a's health is untouched
+        assert a.get("/healthz").status_code == 200

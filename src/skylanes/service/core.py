@@ -203,6 +203,9 @@ class Uss:
         shared = engine.url.get_backend_name() == "postgresql"
         self.replica: Replica | None = Replica(self) if shared else None
         """The shared log of changes, with PostgreSQL (several servers on one database)."""
+        if self.replica is not None:
+            self.metrics.log_behind.set_function(lambda: self.lag()[0])
+            self.metrics.log_lag.set_function(lambda: self.lag()[1])
         # one server per SQLite database, taken before anything
         self.writer = WriterLock(engine, shared=shared)
         self._commit = GroupCommit(
@@ -344,6 +347,11 @@ class Uss:
         if self.replica is None:
             return 0, 0.0
         return self.replica.behind, self.replica.lag_seconds()
+
+    @property
+    def lagging(self) -> bool:
+        """Whether it is too far behind the shared log to approve (``max_lag_s``)."""
+        return self.lag()[1] > self.settings.max_lag_s
 
     def _store(self, values: dict[str, Any]) -> OperationRow:
         """Commit a new operation's row (the group commit); durable on return."""
@@ -492,14 +500,13 @@ class Uss:
         if self.writer.lost:
             msg = "this server lost the database's writer lock: it approves nothing more"
             raise DatabaseInUseError(msg)
-        if self.replica is not None:
+        if self.lagging:
             behind, seconds = self.lag()
-            if seconds > self.settings.max_lag_s:
-                msg = (
-                    f"this server is {seconds:.1f} s behind the shared log of changes "
-                    f"({behind} not applied): it approves nothing until it catches up"
-                )
-                raise LaggingError(msg)
+            msg = (
+                f"this server is {seconds:.1f} s behind the shared log of changes "
+                f"({behind} not applied): it approves nothing until it catches up"
+            )
+            raise LaggingError(msg)
         self.inflight.check_not_stuck()
         with self.quotas.slot(actor.id, self.now_step()) as ticket:  # (429 past the limit)
             row = self._answer(actor, job)

@@ -53,6 +53,17 @@ class ServiceMetrics:
             "operations holding resources now",
             registry=self.registry,
         )
+        self.log_behind = Gauge(
+            "skylanes_log_behind_changes",
+            "changes of other servers on the database not applied here yet (PostgreSQL)",
+            registry=self.registry,
+        )
+        self.log_lag = Gauge(
+            "skylanes_log_lag_seconds",
+            "seconds since this server's airspace was last known to hold every change "
+            "committed to the database (PostgreSQL; 0 when up to date)",
+            registry=self.registry,
+        )
         self.startup = Gauge(
             "skylanes_startup_seconds",
             "time the start-up spent, by phase (graph, storage, warm_up, rebuild)",

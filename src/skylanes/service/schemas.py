@@ -409,12 +409,27 @@ class OccupancyPublic(BaseModel):
 class HealthPublic(BaseModel):
     """Liveness; with a valid key, a few facts too."""
 
-    status: Literal["ok"]
+    status: Literal["ok", "lagging"]
     now: TimeStamp | None = None
     operations_in_airspace: int | None = None
     hover: str | None = None
     semantics: str | None = None
     step_seconds: float | None = None
+    log_behind_changes: int | None = Field(
+        None,
+        description=(
+            "several servers on one PostgreSQL database: changes of the others not "
+            "applied here yet"
+        ),
+    )
+    log_lag_seconds: float | None = Field(
+        None,
+        description=(
+            "several servers on one PostgreSQL database: seconds since this server's "
+            "airspace was last known to hold every committed change (0: up to date); "
+            "past max_lag_s it approves nothing and /healthz answers 503 (lagging)"
+        ),
+    )
 
 
 # -- in flight ---------------------------------------------------------------------------

@@ -15,13 +15,31 @@ __all__ = ["router"]
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", response_model=HealthPublic, response_model_exclude_none=True)
-def healthz(uss: UssDep, actor: OptionalCallerDep) -> Any:  # noqa: ANN401
-    """Liveness: ``ok``; with a valid key, also the present step and a few facts."""
+@router.get(
+    "/healthz",
+    response_model=HealthPublic,
+    response_model_exclude_none=True,
+    responses={503: {"description": "lagging: too far behind the shared log to approve"}},
+)
+def healthz(uss: UssDep, actor: OptionalCallerDep, response: Response) -> Any:  # noqa: ANN401
+    """Liveness: ``ok``; with a valid key, also the present step and a few facts.
+
+    With several servers on one PostgreSQL database, ``lagging`` (503) while this one is
+    too far behind the shared log of changes to approve (a load balancer then sends the
+    requests elsewhere); with a key, how far behind it is.
+    """
+    status_ = "ok"
+    if uss.lagging:
+        status_ = "lagging"
+        response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
     if actor is None:
-        return {"status": "ok"}
+        return {"status": status_}
+    behind, lag_s = uss.lag()
+    shared = uss.replica is not None
     return {
-        "status": "ok",
+        "status": status_,
+        "log_behind_changes": behind if shared else None,
+        "log_lag_seconds": round(lag_s, 3) if shared else None,
         "now": uss.stamp(uss.now_step()),
         "operations_in_airspace": uss.operations_in_airspace,
         "hover": uss.settings.hover,
