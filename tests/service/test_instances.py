@@ -7,6 +7,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 import httpx
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -16,9 +17,9 @@ from skylanes.service.db import OperationRow, make_engine, make_sessionmaker
 from skylanes.trajectory import Trajectory
 
 from .conftest import FakeClock, add_operators, new_postgres_database
-from .helpers import separation_violations
+from .helpers import separation_violations, unit_path
 from .server import Server, start_server
-from .test_concurrency import _client
+from .test_concurrency import CROSS, _client
 from .test_durability import UNIT
 from .test_zones import FIRE, ROUTE, path
 from .test_zones import UNIT as PLACED  # (the grid with a CRS: zones can be placed)
@@ -274,3 +275,103 @@ def test_a_server_behind_the_log_says_so_and_approves_nothing_until_it_catches_u
         )
         # and a's health is untouched
         assert a.get("/healthz").status_code == 200
+
+
+# -- failover ---------------------------------------------------------------------------
+def _load(
+    urls: list[str],
+    key: str,
+    seed: int,
+    now: int,
+    stop: threading.Event,
+    acked: list[str],
+    answered: list[int],
+) -> None:
+    """Path requests into the crossing, round robin; one that gets no answer is retried."""
+    rng = np.random.default_rng(seed)
+    headers = {"Authorization": f"Bearer {key}"}
+    turn = seed
+    while not stop.is_set():
+        a, b = CROSS[int(rng.integers(len(CROSS)))]
+        dep = now + 2 + int(rng.integers(0, 40))
+        body = {"path": {"departure": dep, "vertices": unit_path(UNIT, a, b)}}
+        for _ in range(len(urls)):
+            turn += 1
+            try:
+                r = httpx.post(
+                    f"{urls[turn % len(urls)]}/v1/operations",
+                    json=body,
+                    headers=headers,
+                    timeout=10,
+                )
+            except httpx.TransportError:  # (the server is gone: the other one)
+                continue
+            assert r.status_code in (201, 409), r.text
+            answered.append(r.status_code)
+            if r.status_code == 201:
+                acked.append(r.json()["id"])
+            break
+
+
+def test_a_server_killed_under_load_loses_nothing_acknowledged(pg_db: str):
+    keys = add_operators(pg_db, {f"op{i}": "operator" for i in range(4)} | {"me": "operator"})
+    first, second = _servers(pg_db, 2)
+    urls = [first.url, second.url]
+    me = {"Authorization": f"Bearer {keys['me']}"}
+    stop = threading.Event()
+    acked: list[str] = []
+    answered: list[int] = []
+    restarted = None
+    try:
+        now = httpx.get(f"{first.url}/healthz", headers=me).json()["now"]["step"]
+        clients = [
+            threading.Thread(
+                target=_load, args=(urls, keys[f"op{i}"], i, now, stop, acked, answered)
+            )
+            for i in range(4)
+        ]
+        for c in clients:
+            c.start()
+        time.sleep(0.5)
+        # an approval on the first server, which then dies at once
+        body = {"path": {"departure": now + 60, "vertices": unit_path(UNIT, 0, 15)}}
+        r = httpx.post(f"{first.url}/v1/operations", json=body, headers=me, timeout=10)
+        assert r.status_code == 201, r.text
+        first.kill()
+        # the first request to the survivor for the same space is refused, naming it
+        again = httpx.post(f"{second.url}/v1/operations", json=body, headers=me, timeout=10)
+        assert again.status_code == 409, again.text
+        assert again.json()["conflict"]["holder_operation"] == r.json()["id"]
+        # it keeps answering the load, and approving
+        n = len(answered)
+        time.sleep(0.5)
+        assert len(answered) > n
+        later = {"path": {"departure": now + 300, "vertices": unit_path(UNIT, 3, 12)}}
+        ok = httpx.post(f"{second.url}/v1/operations", json=later, headers=me, timeout=10)
+        assert ok.status_code == 201, ok.text
+        acked.append(ok.json()["id"])
+        # the killed one restarts, catches up and rejoins while the other goes on
+        restarted = start_server(pg_db, step_seconds=60)
+        urls[0] = restarted.url
+        time.sleep(0.5)
+        taken = httpx.post(f"{restarted.url}/v1/operations", json=body, headers=me, timeout=10)
+        assert taken.status_code == 409, taken.text
+        stop.set()
+        for c in clients:
+            c.join(30)
+        fresh = {"path": {"departure": now + 70, "vertices": unit_path(UNIT, 15, 0)}}
+        made = httpx.post(f"{restarted.url}/v1/operations", json=fresh, headers=me, timeout=10)
+        if made.status_code == 201:  # (the crossing may be taken by the load by then)
+            seen = httpx.post(f"{second.url}/v1/operations", json=fresh, headers=me, timeout=10)
+            assert seen.status_code == 409, seen.text
+    finally:
+        stop.set()
+        for s in (first, second, restarted):
+            if s is not None:
+                s.stop()
+    stored = _stored(pg_db)
+    ids = {x.id for x in stored}
+    assert set(acked) <= ids  # no acknowledged operation lost
+    assert r.json()["id"] in ids
+    trajs = {x.id: Trajectory(x.t0, x.vertices, x.ground) for x in stored}
+    assert separation_violations(UNIT, trajs) == 0
