@@ -18,6 +18,7 @@ nav:
   - Experiments: experiments.md
   - Reproduction: reproduction.md
   - The USS service: service.md
+  - Running several servers: deploy.md
   - ASTM F3548 intents: f3548.md
   - Performance: performance.md
   - Development: development.md
