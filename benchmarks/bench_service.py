@@ -14,11 +14,16 @@ With ``--prefill N`` the database first holds the operations approved of ``N`` o
 requests of the same workload (``benchmarks/_prefill.py``), and the server starts on it,
 rebuilding its airspace as after a restart, before the measured load.
 
+With ``--instances N`` (N > 1) the database is PostgreSQL (``--db-url``, else a server
+of its own started in a temporary directory, ``fsync`` on), ``N`` servers share it, and
+the connections of the load go to them in turn (a plain round robin).
+
 Requests are those of the simulator's workload (``--groups`` groups of 4, 200-step legs),
 with departures spread over the next hour, as operators plan ahead. Every answer must be
 201 or 409. Prints one JSON object.
 
-Run: ``.venv/bin/python benchmarks/bench_service.py [--rate 200] [--duration 20]``.
+Run: ``.venv/bin/python benchmarks/bench_service.py [--rate 200] [--duration 20]
+[--instances 2]``.
 """
 
 from __future__ import annotations
@@ -43,7 +48,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._prefill import prefill, request_bodies
-from tests.service.server import start_server
+from tests.service.conftest import new_postgres_database, throwaway_postgres
+from tests.service.server import Server, start_server
 
 from skylanes.graph import build_unit_graph, load_map, save_graph
 from skylanes.service import crud
@@ -124,7 +130,7 @@ def _check(status: int, data: bytes) -> None:
 
 
 async def _open_loop(
-    url: str, key: str, bodies: list[bytes], rate: float, connections: int = 64
+    urls: list[str], key: str, bodies: list[bytes], rate: float, connections: int = 64
 ) -> dict[str, Any]:
     """Send request ``i`` at ``t0 + i / rate``, whatever the server's pace.
 
@@ -138,7 +144,7 @@ async def _open_loop(
     t0 = time.perf_counter()
     schedule = iter(enumerate(bodies))
 
-    async def worker() -> None:
+    async def worker(url: str) -> None:
         conn = _Connection(url, key, "/v1/operations")
         try:
             for i, body in schedule:
@@ -151,7 +157,7 @@ async def _open_loop(
         finally:
             await conn.close()
 
-    await asyncio.gather(*(worker() for _ in range(connections)))
+    await asyncio.gather(*(worker(urls[c % len(urls)]) for c in range(connections)))
     res = _summary(lat, codes, time.perf_counter() - t0)
     # the airspace fills as the run goes on: latency per tenth of the schedule
     tenth = max(1, len(lat) // 10)
@@ -162,13 +168,15 @@ async def _open_loop(
     return res
 
 
-async def _closed_loop(url: str, key: str, bodies: list[bytes], clients: int) -> dict[str, Any]:
+async def _closed_loop(
+    urls: list[str], key: str, bodies: list[bytes], clients: int
+) -> dict[str, Any]:
     lat: list[float] = []
     codes: list[int] = []
     queue = list(reversed(bodies))
     t0 = time.perf_counter()
 
-    async def worker() -> None:
+    async def worker(url: str) -> None:
         conn = _Connection(url, key, "/v1/operations")
         try:
             while queue:
@@ -181,7 +189,7 @@ async def _closed_loop(url: str, key: str, bodies: list[bytes], clients: int) ->
         finally:
             await conn.close()
 
-    await asyncio.gather(*(worker() for _ in range(clients)))
+    await asyncio.gather(*(worker(urls[c % len(urls)]) for c in range(clients)))
     return _summary(lat, codes, time.perf_counter() - t0)
 
 
@@ -201,7 +209,29 @@ def main() -> None:
         help="first plan N other requests into the database (departing over the hour "
         "ahead), so that the server starts as after a restart with them held",
     )
+    ap.add_argument(
+        "--instances",
+        type=int,
+        default=1,
+        metavar="N",
+        help="N servers on one PostgreSQL database (1: one server on SQLite)",
+    )
+    ap.add_argument(
+        "--db-url",
+        default=None,
+        metavar="URL",
+        help="with --instances: a PostgreSQL server to make the databases on (else one "
+        "of its own)",
+    )
     args = ap.parse_args()
+    with contextlib.ExitStack() as stack:
+        pg = None
+        if args.instances > 1:
+            pg = args.db_url or stack.enter_context(throwaway_postgres(fsync=True))
+        _run(args, pg)
+
+
+def _run(args: argparse.Namespace, pg: str | None) -> None:
     if not MIAMI.is_file():
         sys.exit(f"bench_service: {MIAMI} not found (../shared is absent)")
     tmp = Path(tempfile.mkdtemp(prefix="skylanes-bench-"))
@@ -209,6 +239,8 @@ def main() -> None:
     graph = save_graph(unit, tmp / "miami.npz")
     results: dict[str, Any] = {
         "map": f"Miami cropped: {unit.n_vertices} vertices, {unit.n_edges} unit edges",
+        "instances": args.instances,
+        "storage": "sqlite" if pg is None else "postgresql",
         "groups": args.groups,
         "group_size": 4,
     }
@@ -219,7 +251,7 @@ def main() -> None:
     gc.freeze()
     modes = ("closed_loop", "open_loop") if args.mode == "both" else (args.mode,)
     for mode in modes:
-        db = f"sqlite:///{tmp / f'{mode}.db'}"
+        db = f"sqlite:///{tmp / f'{mode}.db'}" if pg is None else new_postgres_database(pg)
         engine = make_engine(db)
         with make_sessionmaker(engine)() as s:
             _, key = crud.create_operator(s, name="bench")
@@ -229,11 +261,13 @@ def main() -> None:
             filled = prefill(db, unit, graph, args.prefill, groups=args.groups, seed=args.seed + 1)
             print(f"prefilled: {filled}", file=sys.stderr)
         started = time.perf_counter()
-        server = start_server(db, map_=str(graph))
-        ready_s = round(time.perf_counter() - started, 2)
+        servers: list[Server] = []
         try:
+            servers += [start_server(db, map_=str(graph)) for _ in range(args.instances)]
+            ready_s = round(time.perf_counter() - started, 2)
+            urls = [srv.url for srv in servers]
             auth = {"Authorization": f"Bearer {watch}"}
-            health = httpx.get(f"{server.url}/healthz", headers=auth).json()
+            health = httpx.get(f"{urls[0]}/healthz", headers=auth).json()
             now = health["now"]["step"]
             held = health["operations_in_airspace"]
             lead = int(args.duration) + 30
@@ -241,29 +275,32 @@ def main() -> None:
                 json.dumps(b).encode()
                 for b in request_bodies(unit, n, args.groups, args.seed, now, lead)
             ]
-            cpu0 = _cpu_seconds(server.proc.pid)
+            cpu0 = sum(_cpu_seconds(srv.proc.pid) for srv in servers)
             client0 = time.process_time()
             if mode == "open_loop":
-                res = asyncio.run(_open_loop(server.url, key, bodies, args.rate))
+                res = asyncio.run(_open_loop(urls, key, bodies, args.rate))
                 res["offered_per_s"] = args.rate
             else:
-                res = asyncio.run(_closed_loop(server.url, key, bodies, args.clients))
+                res = asyncio.run(_closed_loop(urls, key, bodies, args.clients))
                 res["clients"] = args.clients
-            cpu = _cpu_seconds(server.proc.pid) - cpu0
+            cpu = sum(_cpu_seconds(srv.proc.pid) for srv in servers) - cpu0
             res["server_cpu_ms_per_request"] = round(1000 * cpu / res["requests"], 2)
             client = time.process_time() - client0
             res["client_cpu_ms_per_request"] = round(1000 * client / res["requests"], 2)
-            metrics = httpx.get(f"{server.url}/metrics", headers=auth).text
-            planning = next(
-                float(line.split()[-1])
-                for line in metrics.splitlines()
-                if line.startswith('skylanes_planning_seconds_sum{kind="groups"}')
-            )
+            planning = 0.0
+            for url in urls:
+                metrics = httpx.get(f"{url}/metrics", headers=auth).text
+                planning += next(
+                    float(line.split()[-1])
+                    for line in metrics.splitlines()
+                    if line.startswith('skylanes_planning_seconds_sum{kind="groups"}')
+                )
             res["planning_ms_mean"] = round(1000 * planning / res["requests"], 2)
             res["held_at_start"] = held
             res["start_s"] = ready_s
         finally:
-            server.stop()
+            for srv in servers:
+                srv.stop()
         results[mode] = res
         print(f"{mode}: {res}", file=sys.stderr)
     print(json.dumps(results))

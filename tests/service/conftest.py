@@ -61,19 +61,22 @@ def _pg_bin(name: str) -> str | None:
     return None
 
 
-@pytest.fixture(scope="session")
-def postgres_url() -> Iterator[str]:
-    """A PostgreSQL server's URL (maintenance database), for the whole session."""
-    given = os.environ.get("SKYLANES_TEST_POSTGRES_URL")
-    if given:
-        yield given
-        return
+@contextlib.contextmanager
+def throwaway_postgres(*, fsync: bool = False) -> Iterator[str]:
+    """A PostgreSQL server of its own in a temporary directory; yields its URL.
+
+    ``fsync=False`` (the tests): the data is thrown away and the skylanes process is what
+    the tests kill; a benchmark that measures commits keeps it on.
+
+    Raises
+    ------
+    FileNotFoundError
+        The PostgreSQL binaries (initdb, postgres) are not found.
+    """
     initdb, postgres = _pg_bin("initdb"), _pg_bin("postgres")
     if initdb is None or postgres is None:
-        reason = "PostgreSQL binaries (initdb, postgres) not found"
-        if os.environ.get("SKYLANES_REQUIRE_POSTGRES") == "1":
-            pytest.fail(reason + "; `make test` installs them (scripts/ensure-test-deps)")
-        pytest.skip(reason)
+        msg = "PostgreSQL binaries (initdb, postgres) not found"
+        raise FileNotFoundError(msg)
     data = Path(tempfile.mkdtemp(prefix="skylanes-pg-", dir="/tmp"))
     run_as: list[str] = []
     if os.geteuid() == 0:  # PostgreSQL refuses to run as root
@@ -101,7 +104,7 @@ def postgres_url() -> Iterator[str]:
             "-c",
             "max_connections=200",
             "-c",
-            "fsync=off",  # a throwaway server: the skylanes process is what the tests kill
+            f"fsync={'on' if fsync else 'off'}",
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -134,6 +137,22 @@ def postgres_url() -> Iterator[str]:
         with contextlib.suppress(subprocess.TimeoutExpired):
             server.wait(10)
         shutil.rmtree(data, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def postgres_url() -> Iterator[str]:
+    """A PostgreSQL server's URL (maintenance database), for the whole session."""
+    given = os.environ.get("SKYLANES_TEST_POSTGRES_URL")
+    if given:
+        yield given
+        return
+    if _pg_bin("initdb") is None or _pg_bin("postgres") is None:
+        reason = "PostgreSQL binaries (initdb, postgres) not found"
+        if os.environ.get("SKYLANES_REQUIRE_POSTGRES") == "1":
+            pytest.fail(reason + "; `make test` installs them (scripts/ensure-test-deps)")
+        pytest.skip(reason)
+    with throwaway_postgres() as url:
+        yield url
 
 
 def new_postgres_database(server_url: str) -> str:

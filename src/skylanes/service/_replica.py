@@ -130,6 +130,7 @@ class Replica:
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
+        self._listened = False  # (whether the listening thread was ever started)
         self._leader: Any = None  # the connection holding MONITOR_KEY, if this one leads
         self.rebuilds = 0
         """How many times the airspace was rebuilt from storage to take a change."""
@@ -149,7 +150,13 @@ class Replica:
 
     # -- lag -------------------------------------------------------------------------------
     def lag_seconds(self) -> float:
-        """Seconds since the airspace was last known to hold every committed change."""
+        """Seconds since the airspace was last known to hold every committed change.
+
+        0 until the listening thread is started (a server without it is caught up by
+        its own writes, each checked against the log all the same).
+        """
+        if not self._listened:
+            return 0.0
         if not self.behind and time.monotonic() - self._synced <= self._uss.settings.sync_poll_s:
             return 0.0
         return max(0.0, time.monotonic() - self._synced)
@@ -373,6 +380,8 @@ class Replica:
         """
         if self._thread is not None:
             return
+        self._listened = True
+        self._synced = time.monotonic()
 
         def run() -> None:
             while not self._stop.is_set():
