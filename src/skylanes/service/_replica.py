@@ -36,9 +36,10 @@ import time
 import uuid
 from typing import TYPE_CHECKING, Any, Protocol
 
+import numpy as np
 from sqlalchemy import Table, func, insert, select, text
 
-from skylanes.airspace import Airspace
+from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.errors import (
     InvalidRequestError,
     SkylanesError,
@@ -57,7 +58,6 @@ if TYPE_CHECKING:
     from sqlalchemy.engine import Engine
     from sqlalchemy.orm import Session, sessionmaker
 
-    from skylanes.airspace import CompiledAirspace
     from skylanes.graph.unit import UnitGraph
     from skylanes.plans import Conflict
     from skylanes.service._commit import GroupCommit
@@ -65,7 +65,7 @@ if TYPE_CHECKING:
     from skylanes.service._zones import ZoneBook
     from skylanes.service.settings import ServiceSettings
 
-__all__ = ["CHANNEL", "Replica"]
+__all__ = ["CHANNEL", "Replica", "blocked_claims"]
 
 logger = logging.getLogger(__name__)
 
@@ -97,6 +97,48 @@ class _Uss(Protocol):
     def airspace(self) -> CompiledAirspace: ...
 
     def now_step(self) -> int: ...
+
+
+def blocked_claims(
+    air: CompiledAirspace,
+    held: Sequence[tuple[str, Trajectory]],
+    claims: Sequence[tuple[str, Trajectory]],
+) -> list[tuple[str, Trajectory]]:
+    """The ``claims`` that use a resource the ``held`` trajectories block, at some step.
+
+    What :meth:`~skylanes.airspace.Airspace.first_conflict` finds on an airspace holding
+    ``held`` alone, without its zones, in a few array operations: a held resource at a
+    step blocks every resource of its conflict set at that step (``air`` only gives the
+    steps' resources under its hover policy).
+
+    Examples
+    --------
+    >>> from skylanes.graph import build_unit_graph, load_map
+    >>> unit = build_unit_graph(load_map("grid:1x2:20"), d=10)
+    >>> air = CompiledAirspace(unit)
+    >>> a, later = Trajectory(5, [0, 2]), Trajectory(9, [0, 2])
+    >>> [op for op, _ in blocked_claims(air, [("a", a)], [("b", a), ("c", later)])]
+    ['b']
+    """
+    if not held or not claims:
+        return []
+    unit = air.unit
+    conf_ptr, conf_idx = unit.conflict_ptr, unit.conflict_idx
+    pairs = [air.step_resources(tr) for _, tr in held]
+    times = np.concatenate([t for t, _ in pairs])
+    res = np.concatenate([r for _, r in pairs])
+    counts = conf_ptr[res + 1] - conf_ptr[res]
+    total = int(counts.sum())
+    first = np.repeat(np.cumsum(counts) - counts, counts)
+    blocked = conf_idx[np.repeat(conf_ptr[res], counts) + np.arange(total) - first]
+    n = np.int64(unit.n_resources)
+    keys = np.unique(np.repeat(times, counts).astype(np.int64) * n + blocked)
+    out = []
+    for op, tr in claims:
+        t, r = air.step_resources(tr)
+        if np.isin(t.astype(np.int64) * n + r, keys, assume_unique=False).any():
+            out.append((op, tr))
+    return out
 
 
 class _DoubtError(Exception):
@@ -214,10 +256,16 @@ class Replica:
         if ops:
             q = select(OperationRow).where(OperationRow.id.in_(ops)).order_by(OperationRow.seq)
             routes = [r for r in session.scalars(q) if r.state in crud.ACTIVE_STATES]
-        start = min([tr.t0 for _, tr in claims] + [r.t0 for r in routes])
+        held = [(r.id, Trajectory(r.t0, r.vertices, r.ground)) for r in routes]
+        suspects = list(claims)
+        if not zones:  # (the common case, screened at once: only those it flags are named)
+            suspects = blocked_claims(self._uss.airspace, held, claims)
+        if not suspects:
+            return {}
+        start = min([tr.t0 for _, tr in suspects] + [tr.t0 for _, tr in held])
         scratch = Airspace(self._uss.unit, hover=self._uss.settings.hover, now=start)
-        for r in routes:  # (committed together: they never conflict)
-            scratch.allocate(r.id, Trajectory(r.t0, r.vertices, r.ground))
+        for op, tr in held:  # (committed together: they never conflict)
+            scratch.allocate(op, tr)
         if zones:
             for z in session.scalars(select(ZoneRow).where(ZoneRow.id.in_(zones))):
                 for zone in parse_zones(z.feature):
@@ -225,7 +273,7 @@ class Replica:
                         blocked_resources(self._uss.unit, zone), start=zone.start, end=zone.end
                     )
         lost = {}
-        for op, tr in claims:
+        for op, tr in suspects:
             conflict = scratch.first_conflict(tr)
             if conflict is not None:
                 lost[op] = conflict

@@ -18,6 +18,7 @@ import warnings
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from sqlalchemy.exc import IntegrityError
 
 from skylanes.airspace import CompiledAirspace
 from skylanes.errors import ServiceStateError, SkylanesError
@@ -74,12 +75,19 @@ def check_meta(
         wanted = fingerprint(unit, settings)
         if epoch_text is None:
             now = clock().astimezone(dt.UTC).replace(second=0, microsecond=0)
-            crud.set_meta(s, key="epoch", value=now.isoformat())
-            for k, v in wanted.items():
-                crud.set_meta(s, key=k, value=v)
-            s.commit()
-            logger.info("new USS database, epoch %s", now.isoformat())
-            return now
+            try:
+                crud.set_meta(s, key="epoch", value=now.isoformat())
+                for k, v in wanted.items():
+                    crud.set_meta(s, key=k, value=v)
+                s.commit()
+            except IntegrityError:  # another server made it at the same moment: its stands
+                s.rollback()
+                epoch_text = crud.get_meta(s, key="epoch")
+                if epoch_text is None:
+                    raise
+            else:
+                logger.info("new USS database, epoch %s", now.isoformat())
+                return now
         for k, v in wanted.items():
             stored = crud.get_meta(s, key=k)
             if stored is not None and stored != v:

@@ -117,6 +117,10 @@ class KeyRecord:
 
 
 KEY_CACHE_SECONDS = 5.0
+REPLANS_AFTER_LOST = 2
+"""Plans made again of a request refused for meeting an approval that was then refused."""
+LOST_WAIT_S = 2.0
+"""How long a refusal waits for the outcome of the approval it met (see ``_met_a_lost``)."""
 REDRAFTS = 2
 """Drafts made again, each once the allocations it met are applied, before planning alone."""
 
@@ -516,10 +520,17 @@ class Uss:
 
     def _answer(self, actor: Actor, job: _Job) -> OperationRow | UssRejection:
         """:meth:`_submit` within the operator's quota."""
-        answer, spent = self._drafted(actor, job) if job.draft is not None else (None, 0.0)
-        if answer is None:
-            answer, alone = self._planned_alone(actor, job)
-            spent += alone
+        spent = 0.0
+        for _ in range(REPLANS_AFTER_LOST + 1):
+            drafted, took = self._drafted(actor, job) if job.draft is not None else (None, 0.0)
+            spent += took
+            if drafted is None:
+                answer, alone = self._planned_alone(actor, job)
+                spent += alone
+            else:
+                answer = drafted
+            if answer.approved or not self._met_a_lost(answer):  # type: ignore[arg-type]
+                break
         self.metrics.planning.labels(job.kind).observe(spent)
         if not answer.approved:
             rejection = self._rejection(actor, job.kind, answer)  # type: ignore[arg-type]
@@ -664,6 +675,25 @@ class Uss:
             yield ticket.free
         finally:
             ticket.free()
+
+    def _met_a_lost(self, answer: Rejection) -> bool:
+        """Whether ``answer`` met an approval of this server that another's change then beat.
+
+        With several servers on one database, an approval decided here may still be
+        refused at its commit; a request refused for meeting it waits for that outcome,
+        and is planned again if it was refused (its conflict was never real).
+        """
+        holder = None if answer.conflict is None else answer.conflict.holder
+        if self.replica is None or not holder or holder not in self._pending:
+            return False
+        deadline = time.monotonic() + LOST_WAIT_S
+        while holder in self._pending and time.monotonic() < deadline:
+            time.sleep(0.002)
+        if holder in self._pending:
+            return False
+        return (
+            holder not in self.airspace.trajectories() and holder not in self._overlay.operations
+        )
 
     def _met(self, actor: Actor, kind: str, op: str, c: Conflict) -> UssRejection:
         """The rejection of an approval that met another server's change at its commit."""

@@ -340,6 +340,9 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:  # noqa: ANN40
     cursor.close()
 
 
+_CREATE_KEY = 0x5C_71_A9_E8  # PostgreSQL: one server at a time makes the tables
+
+
 def make_engine(url: str) -> Engine:
     """An engine for ``url`` with the service's tables created.
 
@@ -375,7 +378,12 @@ def make_engine(url: str) -> Engine:
             _private_file(Path(parsed.database or ""))
         event.listen(engine, "connect", _sqlite_pragmas)
     try:
-        Base.metadata.create_all(engine)
+        if parsed.get_backend_name() == "postgresql":  # (servers starting at once on it)
+            with engine.begin() as conn:
+                conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _CREATE_KEY})
+                Base.metadata.create_all(conn)
+        else:
+            Base.metadata.create_all(engine)
         _upgrade(engine)
     except StorageError:
         engine.dispose()
