@@ -215,26 +215,25 @@ def test_a_reroute_made_by_one_server_is_held_on_the_other(two):
     assert taken.json()["conflict"]["holder_operation"] == op["id"]
 
 
-def test_an_approval_planned_on_a_stale_airspace_is_refused_at_its_commit(two):
+def test_an_approval_planned_on_a_stale_airspace_is_planned_again_at_its_commit(two):
     a, b, keys = two
     b.app.state.uss.replica.stop()  # type: ignore[attr-defined]  # (b hears of nothing)
     first = a.post("/v1/operations", json=path(20), headers=_as(keys, "alice"))
     assert first.status_code == 201, first.text
     oid = first.json()["id"]
     assert oid not in _held(b)  # b's airspace does not know it yet
-    # planned on b's airspace, the fastest way is the one a approved: refused when it
-    # commits, naming the operation that holds the space
+    # planned on b's airspace, the fastest way is the one a approved: its commit finds
+    # a's change, b catches up and plans it again, around a's operation
     body = {"waypoint_groups": [[ROUTE[0]], [ROUTE[-1]]], "earliest_departure": 20}
     r = b.post("/v1/operations", json=body, headers=_as(keys, "alice"))
-    assert r.status_code == 409, r.text
-    assert r.json()["conflict"]["holder_operation"] == oid
-    stored = {x.id: Trajectory(x.t0, x.vertices, x.ground) for x in _stored(_db(b))}
-    assert list(stored) == [oid]
-    # the next request catches up first: planned around it
-    again = b.post("/v1/operations", json=body, headers=_as(keys, "alice"))
-    assert again.status_code == 201, again.text
+    assert r.status_code == 201, r.text
+    assert oid in _held(b)
+    assert (
+        r.json()["trajectory"]["vertices"] != ROUTE
+        or r.json()["trajectory"]["departure"]["step"] != 20
+    )
     both = {x.id: Trajectory(x.t0, x.vertices, x.ground) for x in _stored(_db(b))}
-    assert len(both) == 2
+    assert set(both) == {oid, r.json()["id"]}
     assert separation_violations(PLACED, both) == 0
 
 

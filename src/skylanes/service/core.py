@@ -519,7 +519,44 @@ class Uss:
             return row
 
     def _answer(self, actor: Actor, job: _Job) -> OperationRow | UssRejection:
-        """:meth:`_submit` within the operator's quota."""
+        """:meth:`_submit` within the operator's quota.
+
+        With several servers on one database, an approval that another server's change
+        beat at its commit is planned again on the airspace with that change (twice at
+        most), as one server would have planned around it; then it is refused, naming
+        the conflict.
+        """
+        for attempt in range(REPLANS_AFTER_LOST + 1):
+            answer = self._plan(actor, job)
+            if not answer.approved:
+                rejection = self._rejection(actor, job.kind, answer)  # type: ignore[arg-type]
+                self.metrics.rejections.labels(job.kind, rejection.reason).inc()
+                return rejection
+            try:
+                values = self._values(actor, job, answer)  # type: ignore[arg-type]
+            except BaseException:
+                self._pending.pop(job.op, None)
+                self._overlay.release(job.op)  # allocated, never to be stored
+                raise
+            try:
+                row = self._stored(values)
+            except AllocationError as lost:  # another server's change took its space first
+                self.sync()  # (planned again, and the next requests, with it)
+                if attempt < REPLANS_AFTER_LOST:
+                    continue
+                rejection = self._met(actor, job.kind, job.op, lost.conflict)  # type: ignore[arg-type]
+                self.metrics.rejections.labels(job.kind, rejection.reason).inc()
+                return rejection
+            break
+        with self._landings:
+            if self._next_landing is None or row.t_end < self._next_landing:
+                self._next_landing = row.t_end  # (still to be looked up, if not known)
+        self.metrics.approvals.labels(job.kind).inc()
+        self.metrics.in_airspace.set(self.operations_in_airspace)
+        return row
+
+    def _plan(self, actor: Actor, job: _Job) -> Plan | Rejection:
+        """Plan ``job`` (drafted beside others, else alone), allocated if approved."""
         spent = 0.0
         for _ in range(REPLANS_AFTER_LOST + 1):
             drafted, took = self._drafted(actor, job) if job.draft is not None else (None, 0.0)
@@ -532,29 +569,7 @@ class Uss:
             if answer.approved or not self._met_a_lost(answer):  # type: ignore[arg-type]
                 break
         self.metrics.planning.labels(job.kind).observe(spent)
-        if not answer.approved:
-            rejection = self._rejection(actor, job.kind, answer)  # type: ignore[arg-type]
-            self.metrics.rejections.labels(job.kind, rejection.reason).inc()
-            return rejection
-        try:
-            values = self._values(actor, job, answer)  # type: ignore[arg-type]
-        except BaseException:
-            self._pending.pop(job.op, None)
-            self._overlay.release(job.op)  # allocated, never to be stored
-            raise
-        try:
-            row = self._stored(values)
-        except AllocationError as lost:  # another server's change took its space first
-            self.sync()  # (the next request plans on the airspace with it)
-            rejection = self._met(actor, job.kind, job.op, lost.conflict)  # type: ignore[arg-type]
-            self.metrics.rejections.labels(job.kind, rejection.reason).inc()
-            return rejection
-        with self._landings:
-            if self._next_landing is None or row.t_end < self._next_landing:
-                self._next_landing = row.t_end  # (still to be looked up, if not known)
-        self.metrics.approvals.labels(job.kind).inc()
-        self.metrics.in_airspace.set(self.operations_in_airspace)
-        return row
+        return answer
 
     def _drafted(self, actor: Actor, job: _Job) -> tuple[Plan | Rejection | None, float]:
         """Draft beside other searches and decide; ``None`` if it must be planned alone."""
