@@ -449,16 +449,26 @@ class Replica:
             conn.autocommit = True
             conn.execute(f"LISTEN {CHANNEL}")
             poll = self._uss.settings.sync_poll_s
+            looked = time.monotonic()
             while not self._stop.is_set():
-                others = [n for n in conn.notifies(timeout=poll) if n.payload != self.instance]
+                # the first announcement (or none within poll), then those already here
+                heard = list(conn.notifies(timeout=poll, stop_after=1))
+                heard += list(conn.notifies(timeout=0.0))
                 if self._stop.is_set():
                     return
+                if any(n.payload != self.instance for n in heard):
+                    apply()  # (another server's change: applied at once)
+                    looked = time.monotonic()
+                    continue
+                if heard and time.monotonic() - looked < poll:
+                    continue  # (only this server's own: nothing to apply)
+                looked = time.monotonic()
                 behind = conn.execute(
                     "SELECT count(*) FROM skylanes_changes WHERE seq > %s AND instance <> %s",
                     (self.applied, self.instance),
                 ).fetchone()
                 self.behind = int(behind[0]) if behind else 0
-                if others or self.behind:
+                if self.behind:
                     apply()
                 else:
                     self._up_to_date()
