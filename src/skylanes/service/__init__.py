@@ -14,7 +14,9 @@ approved only once it is durable. The parts, each in its own module with its own
 - :mod:`~skylanes.service._commit`: the group commit of new operations.
 - :mod:`~skylanes.service._startup`: the database's fingerprint, the rebuild, the warm-up.
 - :mod:`~skylanes.service._time`: steps and instants.
-- :mod:`~skylanes.service._writer`: one server per database.
+- :mod:`~skylanes.service._writer`: one server per SQLite database.
+- :mod:`~skylanes.service._replica`: several servers on one PostgreSQL database, each
+  airspace a replica of one ordered log of changes.
 
 Allocation is serialized, so two requests can never both win the same space-time
 resource. Waypoint-group requests are planned beside each other (``planning_threads`` at
