@@ -61,22 +61,27 @@ def _pg_bin(name: str) -> str | None:
     return None
 
 
-@pytest.fixture(scope="session")
-def postgres_url() -> Iterator[str]:
-    """A PostgreSQL server's URL (maintenance database), for the whole session."""
-    given = os.environ.get("SKYLANES_TEST_POSTGRES_URL")
-    if given:
-        yield given
-        return
+@contextlib.contextmanager
+def throwaway_postgres(*, fsync: bool = False) -> Iterator[str]:
+    """A PostgreSQL server of its own in a temporary directory; yields its URL.
+
+    ``fsync=False`` (the tests): the data is thrown away and the skylanes process is what
+    the tests kill; a benchmark that measures commits keeps it on.
+
+    Raises
+    ------
+    FileNotFoundError
+        The PostgreSQL binaries (initdb, postgres) are not found.
+    """
     initdb, postgres = _pg_bin("initdb"), _pg_bin("postgres")
     if initdb is None or postgres is None:
-        reason = "PostgreSQL binaries (initdb, postgres) not found"
-        if os.environ.get("SKYLANES_REQUIRE_POSTGRES") == "1":
-            pytest.fail(reason + "; `make test` installs them (scripts/ensure-test-deps)")
-        pytest.skip(reason)
-    # in memory where the machine has it: a database per test is made and thrown away
+        msg = "PostgreSQL binaries (initdb, postgres) not found"
+        raise FileNotFoundError(msg)
+    # without fsync, in memory where the machine has it (a database per test is made and
+    # thrown away); with it, on disk, where commits cost what they cost
     shm = Path("/dev/shm")
-    where = shm if shm.is_dir() and os.access(shm, os.W_OK) else Path(tempfile.gettempdir())
+    in_memory = not fsync and shm.is_dir() and os.access(shm, os.W_OK)
+    where = shm if in_memory else Path(tempfile.gettempdir())
     data = Path(tempfile.mkdtemp(prefix="skylanes-pg-", dir=where))
     run_as: list[str] = []
     if os.geteuid() == 0:  # PostgreSQL refuses to run as root
@@ -104,7 +109,7 @@ def postgres_url() -> Iterator[str]:
             "-c",
             "max_connections=200",
             "-c",
-            "fsync=off",  # a throwaway server: the skylanes process is what the tests kill
+            f"fsync={'on' if fsync else 'off'}",
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -137,6 +142,22 @@ def postgres_url() -> Iterator[str]:
         with contextlib.suppress(subprocess.TimeoutExpired):
             server.wait(10)
         shutil.rmtree(data, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def postgres_url() -> Iterator[str]:
+    """A PostgreSQL server's URL (maintenance database), for the whole session."""
+    given = os.environ.get("SKYLANES_TEST_POSTGRES_URL")
+    if given:
+        yield given
+        return
+    if _pg_bin("initdb") is None or _pg_bin("postgres") is None:
+        reason = "PostgreSQL binaries (initdb, postgres) not found"
+        if os.environ.get("SKYLANES_REQUIRE_POSTGRES") == "1":
+            pytest.fail(reason + "; `make test` installs them (scripts/ensure-test-deps)")
+        pytest.skip(reason)
+    with throwaway_postgres() as url:
+        yield url
 
 
 def new_postgres_database(server_url: str) -> str:

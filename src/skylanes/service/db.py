@@ -52,6 +52,7 @@ __all__ = [
     "PRIVATE_MODE",
     "SCHEMA_VERSION",
     "Base",
+    "ChangeRow",
     "EventRow",
     "Meta",
     "OperationRow",
@@ -223,6 +224,28 @@ class VersionRow(Base):
     )
 
 
+class ChangeRow(Base):
+    """One committed change of the airspace, in the order of commit (rows are only added).
+
+    Written only with PostgreSQL, where several servers share one database: each
+    server's airspace is a replica that applies the changes of the others in this order
+    (:mod:`skylanes.service._replica`). ``kind`` is ``op`` (new operations), ``end``
+    (ended operations), ``replan`` (new trajectories) or ``zone`` (zones posted or
+    lifted); ``ids`` names what changed, whose stored rows say how.
+    """
+
+    __tablename__ = "skylanes_changes"
+
+    seq: Mapped[int] = mapped_column(
+        BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True
+    )
+    instance: Mapped[str] = mapped_column(String(32))
+    """The server that made the change (a new id each time a server starts)."""
+    kind: Mapped[str] = mapped_column(String(16))
+    ids: Mapped[list[str]] = mapped_column(JSON)
+    at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
+
+
 class TelemetryRow(Base):
     """One reported position of an operation's drone (rows are only ever added)."""
 
@@ -317,6 +340,9 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:  # noqa: ANN40
     cursor.close()
 
 
+_CREATE_KEY = 0x5C_71_A9_E8  # PostgreSQL: one server at a time makes the tables
+
+
 def make_engine(url: str) -> Engine:
     """An engine for ``url`` with the service's tables created.
 
@@ -352,7 +378,12 @@ def make_engine(url: str) -> Engine:
             _private_file(Path(parsed.database or ""))
         event.listen(engine, "connect", _sqlite_pragmas)
     try:
-        Base.metadata.create_all(engine)
+        if parsed.get_backend_name() == "postgresql":  # (servers starting at once on it)
+            with engine.begin() as conn:
+                conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _CREATE_KEY})
+                Base.metadata.create_all(conn)
+        else:
+            Base.metadata.create_all(engine)
         _upgrade(engine)
     except StorageError:
         engine.dispose()
