@@ -55,6 +55,7 @@ if TYPE_CHECKING:
     import datetime as dt
     from collections.abc import AsyncIterator, Callable
 
+    from sqlalchemy.engine import Engine
     from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
     from skylanes.graph import UnitGraph
@@ -129,6 +130,45 @@ class _Guard:
 _METHODS = frozenset({"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"})
 
 
+def _lifespan(
+    uss: Uss, settings: ServiceSettings, engine: Engine
+) -> Callable[[FastAPI], contextlib.AbstractAsyncContextManager[None]]:
+    """What the server does when it starts serving and when it stops."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        # few threads: planning is serialized anyway, and fewer threads contend less
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.worker_threads
+        # what exists now (the graph, the modules, the rebuilt airspace) lives as long as
+        # the server: keep it out of the collector's full passes, which otherwise stall
+        # requests for tens of milliseconds
+        gc.collect()
+        gc.freeze()
+        young, middle, _ = gc.get_threshold()
+        gc.set_threshold(young, middle, 1000)  # full passes rarely: they scan the airspace
+        listener = None
+        if settings.metrics_port is not None:  # the metrics on a listener of their own
+            listener, _ = start_http_server(
+                settings.metrics_port, addr=settings.metrics_host, registry=uss.metrics.registry
+            )
+        uss.inflight.start()  # (silent drones, holding ones retried)
+        if uss.replica is not None:  # (the changes of the other servers, applied)
+            uss.replica.start(uss.sync)
+        try:
+            yield
+        finally:
+            if uss.replica is not None:
+                uss.replica.stop()
+            uss.inflight.stop()
+            if listener is not None:
+                listener.shutdown()
+                listener.server_close()
+            uss.writer.release()
+            engine.dispose()
+
+    return lifespan
+
+
 def create_app(
     settings: ServiceSettings | None = None,
     *,
@@ -170,36 +210,7 @@ def create_app(
         raise
     uss.metrics.startup.labels("graph").set(loaded)
 
-    @contextlib.asynccontextmanager
-    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        # few threads: planning is serialized anyway, and fewer threads contend less
-        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.worker_threads
-        # what exists now (the graph, the modules, the rebuilt airspace) lives as long as
-        # the server: keep it out of the collector's full passes, which otherwise stall
-        # requests for tens of milliseconds
-        gc.collect()
-        gc.freeze()
-        young, middle, _ = gc.get_threshold()
-        gc.set_threshold(young, middle, 1000)  # full passes rarely: they scan the airspace
-        listener = None
-        if settings.metrics_port is not None:  # the metrics on a listener of their own
-            listener, _ = start_http_server(
-                settings.metrics_port, addr=settings.metrics_host, registry=uss.metrics.registry
-            )
-        uss.inflight.start()  # (silent drones, holding ones retried)
-        if uss.replica is not None:  # (the changes of the other servers, applied)
-            uss.replica.start(uss.sync)
-        try:
-            yield
-        finally:
-            if uss.replica is not None:
-                uss.replica.stop()
-            uss.inflight.stop()
-            if listener is not None:
-                listener.shutdown()
-                listener.server_close()
-            uss.writer.release()
-            engine.dispose()
+    lifespan = _lifespan(uss, settings, engine)
 
     # Swagger UI at /docs from files shipped with fastapi-offline: it works without
     # access to a CDN, as a USS on a closed network needs

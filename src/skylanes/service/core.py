@@ -220,7 +220,7 @@ class Uss:
         )
         try:
             with self._phase("storage"):
-                self.epoch = check_meta(sessions, unit, settings, self.clock)
+                self.epoch: dt.datetime = check_meta(sessions, unit, settings, self.clock)
             self.steps = StepClock(self.epoch, settings.step_seconds, self.clock)
             with self._phase("rebuild"):
                 if self.replica is not None:
