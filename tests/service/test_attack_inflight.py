@@ -254,7 +254,9 @@ def test_concurrent_replans_zone_posts_and_requests_keep_every_promise(
             with httpx.Client(base_url=url, timeout=60) as c:
                 for _ in range(8):
                     a, b = g.choice(BORDER, size=2, replace=False).tolist()
-                    body = {"waypoint_groups": [[a], [b]], "earliest_departure": now + 1}
+                    # the next step as of now (a loaded machine may take a step to get here)
+                    soon = _now(url, keys["fire"]) + 1
+                    body = {"waypoint_groups": [[a], [b]], "earliest_departure": soon}
                     r = c.post("/v1/operations", json=body, headers=_auth(keys["alice"]))
                     if r.status_code not in (201, 409):
                         errors.append(f"request {r.status_code}: {r.text}")
