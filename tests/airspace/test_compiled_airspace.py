@@ -202,6 +202,69 @@ def test_allocate_all_at_once_equals_one_by_one(seed, hover):
         assert empty.fits(refused[0][1])  # nothing is left blocked
 
 
+def _hovering_walk(rng: np.random.Generator, t0: int) -> Trajectory:
+    """A random walk with hovers of 1 to 12 steps (long ones are written as runs)."""
+    v = int(rng.integers(UNIT.n_vertices))
+    verts = [v]
+    for _ in range(int(rng.integers(1, 6))):
+        verts += [v] * int(rng.integers(1, 13))  # a hover
+        for _ in range(int(rng.integers(1, 4))):
+            out = UNIT.neighbors(v)
+            v = int(out[rng.integers(out.size)])
+            verts.append(v)
+    stays = np.array(verts[:-1]) == np.array(verts[1:])
+    return Trajectory(t0, verts, stays & (rng.random(stays.shape[0]) < 0.1))
+
+
+@pytest.mark.parametrize("seed", range(12))
+@pytest.mark.parametrize("hover", ["reserved", "free"])
+def test_allocate_all_with_long_hovers_loads_at_once(monkeypatch, seed, hover):
+    """Trajectories that hover (held as runs) are loaded at once too, as one by one.
+
+    Loaded at once, nothing goes through :meth:`CompiledAirspace.allocate`; the counts,
+    owners and order are those of allocating in turn, and the airspace goes on from there
+    (a release and an allocation). Offered with one that conflicts (a hover against a
+    hover or a step, before or after it), the error is the one allocating in order gives.
+    """
+    rng = np.random.default_rng(1000 + seed)
+    ref = Airspace(UNIT, hover=hover)
+    accepted, refused = [], []
+    for k in range(60):
+        tr = _hovering_walk(rng, int(rng.integers(0, 40)))
+        (accepted if ref.try_allocate(f"o{k}", tr) else refused).append((f"o{k}", tr))
+    assert refused
+    fast = CompiledAirspace(UNIT, hover=hover)
+
+    def one_by_one(*_args: object) -> None:
+        msg = "allocated one by one"
+        raise AssertionError(msg)
+
+    with monkeypatch.context() as m:
+        m.setattr(CompiledAirspace, "allocate", one_by_one)
+        fast.allocate_all(accepted)
+    if hover == "reserved":  # (a free hover holds nothing)
+        assert fast.store.steps.sum() > fast.store.size.sum()  # (it holds runs)
+    same_state(ref, fast, 120)
+    for op, _ in accepted:
+        assert fast.holdings(op) == ref.holdings(op)
+    for air in (ref, fast):
+        air.release(accepted[0][0])
+        air.try_allocate(*refused[0])
+    same_state(ref, fast, 120)
+    for at in (0, len(accepted) // 2, len(accepted)):
+        mixed = list(accepted)
+        mixed.insert(at, refused[-1])
+        plain = Airspace(UNIT, hover=hover)
+        with pytest.raises(SkylanesError) as expected:
+            plain.allocate_all(mixed)
+        empty = CompiledAirspace(UNIT, hover=hover)
+        with pytest.raises(type(expected.value)) as got:
+            empty.allocate_all(mixed)
+        assert str(got.value) == str(expected.value)
+        assert not empty.operations
+        assert empty.store.entries() == 0
+
+
 def test_allocate_all_into_an_airspace_in_use_goes_one_by_one():
     rng = np.random.default_rng(5)
     fast = CompiledAirspace(UNIT, hover="reserved")

@@ -14,6 +14,7 @@ import threading
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 
 from skylanes.airspace._bitmap import Bitmap
 from skylanes.airspace._blockstore import (
@@ -130,7 +131,10 @@ class CompiledAirspace(Airspace):
         in another (:meth:`BlockStore.load`), with the same counts as allocating them one
         after another; then every step is checked to be used by one trajectory only (its
         own list counts 1 there), which holds exactly when :meth:`Airspace.allocate` in
-        order would refuse none of them. If anything would be refused, nothing is kept
+        order would refuse none of them. Holds (a hover of :data:`RUN_MIN` steps or more,
+        written as runs) are left out of the load and added after it, trajectory by
+        trajectory, each checked first as an allocation checks its steps. If anything
+        would be refused, nothing is kept
         and they are allocated one by one instead, to raise what
         :meth:`Airspace.allocate` raises for the first. Otherwise (an airspace in use),
         one by one.
@@ -167,13 +171,9 @@ class CompiledAirspace(Airspace):
             ground,
             self.hover == "reserved",
         )
-        if (res < 0).any() or _has_hold(times, res):
-            return False  # (a hold is stored as runs, which the bulk load does not write)
-        try:
-            bad = self.store.load(unit.conflict_ptr, unit.conflict_idx, times, res)
-        except InvalidRequestError:  # a step out of the store's range
+        if (res < 0).any():
             return False
-        if bad >= 0:
+        if not self._fill(times, res, ptr):
             return False
         self._bitmap = None  # (made again from the lists when a planner asks)
         bounds = ptr.tolist()
@@ -185,6 +185,59 @@ class CompiledAirspace(Airspace):
             self._trajectories[op] = tr
             self._landings.append((tr.t_end, op))
         heapq.heapify(self._landings)
+        return True
+
+    def _fill(self, times: IntArray, res: IntArray, ptr: IntArray) -> bool:
+        """Fill the empty store with these uses (``ptr`` cuts them into trajectories).
+
+        Holds are written as runs, which the bulk load does not write: the other steps are
+        loaded at once, then each trajectory's holds are added as an allocation adds them,
+        each checked first against everything in the store. ``False`` (the store left
+        empty) if a use is blocked or a step out of the store's range.
+        """
+        unit = self.unit
+        holding = _in_holds(times, res, ptr)
+        steps = ~holding
+        try:
+            bad = self.store.load(unit.conflict_ptr, unit.conflict_idx, times[steps], res[steps])
+        except InvalidRequestError:  # a step out of the store's range
+            return False
+        if bad >= 0 or not holding.any():
+            return bad < 0
+        try:
+            held = self._add_holds(times, res, ptr, holding)
+        except InvalidRequestError:  # a step out of the store's range
+            held = False
+        except BaseException:
+            self.store.clear()
+            raise
+        if not held:
+            self.store.clear()
+        return held
+
+    def _add_holds(
+        self, times: IntArray, res: IntArray, ptr: IntArray, holding: npt.NDArray[np.bool_]
+    ) -> bool:
+        """Add the holds of a bulk load, trajectory by trajectory; ``False`` if one is blocked.
+
+        The store holds every other step of the trajectories already. A hold is blocked
+        if a use that the store counts conflicts with one of its steps (the conflict sets
+        are symmetric, so this finds every pair that involves a hold): a trajectory's own
+        other steps lie at other steps, so they never count.
+        """
+        st = self.store
+        conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
+        bounds = ptr.tolist()
+        owner = np.repeat(np.arange(ptr.shape[0] - 1), np.diff(ptr))
+        with_holds = np.flatnonzero(np.bincount(owner[holding], minlength=ptr.shape[0] - 1))
+        for i in with_holds.tolist():
+            a, b = bounds[i], bounds[i + 1]
+            mine = holding[a:b]
+            th = np.ascontiguousarray(times[a:b][mine])
+            rh = np.ascontiguousarray(res[a:b][mine])
+            if int(first_blocked(st.head, st.size, st.pool_t, st.pool_c, th, rh)) >= 0:
+                return False
+            st.add(conf_ptr, conf_idx, th, rh, 1)
         return True
 
     def clear(self) -> None:
@@ -470,16 +523,27 @@ class _ZoneLayout(NamedTuple):
     windows: dict[tuple[int | None, int | None], list[IntArray]]
 
 
-def _has_hold(times: IntArray, res: IntArray) -> bool:
-    """Whether one resource is used :data:`RUN_MIN` steps in a row somewhere in the uses.
+def _in_holds(times: IntArray, res: IntArray, ptr: IntArray) -> npt.NDArray[np.bool_]:
+    """Which uses lie in a hold (:func:`~skylanes.airspace._blockstore.group_end`).
 
-    >>> t = np.array([5, 6, 7, 8, 9]); r = np.array([3, 3, 3, 3, 4])
-    >>> _has_hold(t, r), _has_hold(t, np.array([3, 3, 3, 4, 4]))
-    (True, False)
+    The uses of trajectory ``i`` are ``ptr[i]:ptr[i + 1]``; a hold is a run of one
+    resource over :data:`RUN_MIN` consecutive steps or more, within one trajectory.
+
+    >>> t = np.array([5, 6, 7, 8, 9, 10, 11, 12, 13]); r = np.array([3, 3, 3, 3, 4, 4, 4, 4, 4])
+    >>> _in_holds(t, r, np.array([0, 9])).astype(int).tolist()
+    [1, 1, 1, 1, 1, 1, 1, 1, 1]
+    >>> _in_holds(t, r, np.array([0, 6, 9])).astype(int).tolist()  # the second cut in two
+    [1, 1, 1, 1, 0, 0, 0, 0, 0]
     """
-    if times.size < RUN_MIN:
-        return False
+    n = times.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.bool_)
     same = (res[1:] == res[:-1]) & (times[1:] == times[:-1] + 1)
-    # a hold of RUN_MIN steps is RUN_MIN - 1 'same' links in a row
-    window = np.lib.stride_tricks.sliding_window_view(same, RUN_MIN - 1)
-    return bool(window.all(axis=1).any())
+    cuts = ptr[1:-1]
+    cuts = cuts[(cuts > 0) & (cuts < n)]
+    same[cuts - 1] = False  # (no hold runs from one trajectory into the next)
+    starts = np.ones(n, dtype=np.bool_)
+    starts[1:] = ~same
+    group = np.cumsum(starts) - 1
+    held: npt.NDArray[np.bool_] = np.bincount(group)[group] >= RUN_MIN
+    return held
