@@ -319,3 +319,34 @@ def test_kernels_get_read_only_steps(monkeypatch, merge):
     assert "update" in names
     assert names & {"apply", "allocate_merged"}
     assert [s for s in seen if s[1] or s[2]] == []
+
+
+def test_a_bulk_load_leaves_room_on_both_sides_of_each_list():
+    """Loaded at once, each list sits with half its block's room before it (as a list
+    that grew is placed), so that the next allocations shift the fewer entries; the
+    counts are those of allocating one by one, and allocating and releasing more after
+    the load keeps them so.
+    """
+    rng = np.random.default_rng(3)
+    ref = Airspace(UNIT, hover="reserved")
+    accepted = []
+    for k in range(80):
+        tr = random_walk(UNIT, rng, int(rng.integers(0, 40)), int(rng.integers(1, 10)))
+        if ref.try_allocate(f"o{k}", tr):
+            accepted.append((f"o{k}", tr))
+    fast = CompiledAirspace(UNIT, hover="reserved")
+    fast.allocate_all(accepted)
+    st_ = fast.store
+    used = np.flatnonzero(st_.size)
+    assert used.size
+    front = st_.head[used] - st_.base[used]
+    assert (front == (st_.cap[used] - st_.size[used]) // 2).all()
+    assert (front > 0).any()
+    same_state(ref, fast, 60)
+    for k in range(40):
+        tr = random_walk(UNIT, rng, int(rng.integers(0, 40)), int(rng.integers(1, 10)))
+        assert ref.try_allocate(f"n{k}", tr) == fast.try_allocate(f"n{k}", tr)
+    for op, _ in accepted[::3]:
+        ref.release(op)
+        fast.release(op)
+    same_state(ref, fast, 60)

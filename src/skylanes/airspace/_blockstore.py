@@ -1330,10 +1330,11 @@ def load(
     The same block counts as adding the trajectories one after another (:func:`apply`):
     list ``c`` counts, at each step, the uses of the resources that block it
     (:func:`_load_plan`). Each list is made whole, in order, into the smallest block that
-    holds it, the blocks one after another (as :func:`compact` leaves them): a
-    sequential write per list instead of a scattered one per use. ``bad`` is a resource
-    whose own list counts more than one use at a step it is used (a use that another
-    blocks: the trajectories cannot all be allocated), or -1.
+    holds it, the blocks one after another, each list with half its block's room before
+    it (as :func:`_grow_to` places a list: the next allocations shift the fewer entries,
+    on either side): a sequential write per list instead of a scattered one per use.
+    ``bad`` is a resource whose own list counts more than one use at a step it is used (a
+    use that another blocks: the trajectories cannot all be allocated), or -1.
     """
     n_resources = base.shape[0]
     n = steps.shape[0]
@@ -1369,8 +1370,11 @@ def load(
         for i in range(rptr[c], rptr[c + 1]):  # nothing else may block c where c is used
             if counts[steps[i] - t_min] != 1:
                 bad = c
+        cap[c] = 4 << size_class(m)
+        start = pos + (cap[c] - m) // 2  # (half the room before it, as _grow_to places)
+        head[c] = start
         if hi - lo < 4 * m:  # dense: read the steps off the counts in order
-            w = pos
+            w = start
             for t in range(lo, hi + 1):
                 x = counts[t - t_min]
                 if x:
@@ -1383,11 +1387,10 @@ def load(
             distinct.sort()
             for i in range(m):
                 t = distinct[i]
-                pool_t[pos + i] = t
-                pool_c[pos + i] = counts[t - t_min]
+                pool_t[start + i] = t
+                pool_c[start + i] = counts[t - t_min]
                 counts[t - t_min] = 0
         size[c] = m
-        cap[c] = 4 << size_class(m)
         pos += cap[c]
     return pos, bad
 
