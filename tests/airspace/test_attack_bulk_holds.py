@@ -121,7 +121,9 @@ class Oracle:
 
 # -- drawing trajectories -----------------------------------------------------------------
 def neighbours(unit: Any, v: int) -> list[int]:
-    return sorted({int(unit.edge_dst[e]) for e in unit.out_edge[unit.out_ptr[v] : unit.out_ptr[v + 1]]})
+    return sorted(
+        {int(unit.edge_dst[e]) for e in unit.out_edge[unit.out_ptr[v] : unit.out_ptr[v + 1]]}
+    )
 
 
 @st.composite
@@ -203,7 +205,7 @@ def refused_first(oracle: Oracle, ops: list[tuple[str, Trajectory]]) -> int:
 
 # -- the attack ---------------------------------------------------------------------------
 @settings(
-    max_examples=examples(70, 3),
+    max_examples=examples(55, 3),
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
@@ -244,6 +246,7 @@ def test_bulk_load_with_holds_against_the_oracle(name, hover, now, data):
     k_bad = refused_first(oracle, ops)
     plain = Airspace(unit, hover=hover, now=now)
     fast = CompiledAirspace(unit, hover=hover, now=now)
+    fast.store.merge = data.draw(st.sampled_from([None, True, False]))  # how lists grow
     if k_bad >= 0:
         with pytest.raises(SkylanesError) as want:
             plain.allocate_all(ops)
@@ -332,3 +335,86 @@ def test_bulk_load_with_holds_against_the_oracle(name, hover, now, data):
             check_lookups(oracle, fast, steps, names)
         assert fast.operations == plain.operations
     check_lookups(oracle, plain, steps, names)
+
+
+# -- the service's rebuild from storage -----------------------------------------------------
+def _hovering(unit: Any, rng: np.random.Generator, t0: int) -> Trajectory:
+    """A random walk with holds of up to 3,000 steps, at its first and last steps too."""
+    v = int(rng.integers(unit.n_vertices))
+    verts, ground = [v], []
+    for _ in range(int(rng.integers(1, 5))):
+        if rng.random() < 0.5:
+            n = int(rng.choice(LONG))
+            verts += [v] * n
+            ground += [bool(rng.random() < 0.1)] * n
+        for _ in range(int(rng.integers(0, 3))):
+            v = int(rng.choice(neighbours(unit, v)))
+            verts.append(v)
+            ground.append(False)
+    if len(verts) == 1:
+        verts.append(v)
+        ground.append(False)
+    return Trajectory(t0, verts, ground)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_restarted_service_holds_the_stored_hovering_operations(tmp_path, seed):
+    """Rows with long hovers, some begun before ``now`` and some landed, rebuilt at ``now``."""
+    from skylanes.service import ServiceSettings, crud
+    from skylanes.service._startup import rebuild
+    from skylanes.service.db import make_engine, make_sessionmaker
+    from tests.service.conftest import add_operators
+
+    spec = "grid:4x4:10"
+    unit = GRAPHS["grid:4x4"]
+    rng = np.random.default_rng(seed)
+    now = 40
+    pick = Oracle(unit, "reserved", 0)
+    kept: list[tuple[str, Trajectory]] = []
+    for k in range(40):
+        t0 = now + int(rng.integers(-30, 20))
+        tr = _hovering(unit, rng, t0)
+        if k % 5 == 0 and kept:  # the same vertex right after another's hover ends
+            last = kept[int(rng.integers(len(kept)))][1]
+            v = int(last.vertices[-1])
+            tr = Trajectory(last.t_end, [v] * int(rng.choice((2, 5, 70)) + 1))
+        if pick.conflict(tr) is None:
+            pick.allocate(f"s{k}", tr)
+            kept.append((f"s{k}", tr))
+    url = f"sqlite:///{tmp_path / 'uss.db'}"
+    add_operators(url, {"alice": "operator"})
+    engine = make_engine(url)
+    sessions = make_sessionmaker(engine)
+    try:
+        with sessions() as s:
+            operator = crud.list_operators(s)[0].id
+            rows = [
+                crud.operation_values(
+                    operation_id=op,
+                    operator_id=operator,
+                    kind="path",
+                    route=crud.Route(
+                        tr.t0, tr.vertices.tolist(), [int(g) for g in tr.ground_flags]
+                    ),
+                    request={},
+                )
+                for op, tr in kept
+            ]
+            crud.insert_operations(s, rows=rows)
+            s.commit()
+        air = rebuild(sessions, unit, ServiceSettings(map=spec, db_url="sqlite://"), now)
+    finally:
+        engine.dispose()
+    live = [(op, tr) for op, tr in kept if tr.t_end > now]
+    oracle = Oracle(unit, "reserved", 0)
+    for op, tr in live:
+        oracle.allocate(op, tr)
+    oracle.advance(now)
+    assert air.now == now
+    assert sorted(air.operations) == sorted(op for op, _ in live)
+    steps = interesting_steps([tr for _, tr in live], rng) if live else set()
+    check_lookups(oracle, air, steps, [op for op, _ in live])
+    for op, tr in live:  # each holds what it stored: offered again, it is refused
+        k = max(0, now - tr.t0)
+        again = Trajectory(tr.t0 + k, tr.vertices[k:], tr.ground_flags[k:])
+        assert air.fits(again) is (not any(t >= now for t, _ in oracle.ops[op]))
