@@ -73,6 +73,12 @@ def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
     q.add_argument("name")
     q.add_argument("--db", default=None, metavar="URL", help="(SKYLANES_DB_URL, else the default)")
     q.add_argument("--json", action="store_true", help="print {name, role, api_key} as JSON")
+    q = osub.add_parser(
+        "priority", help="set the highest priority (0 to 100) an operator's requests may carry"
+    )
+    q.add_argument("name")
+    q.add_argument("max_priority", type=int, choices=range(101), metavar="MAX_PRIORITY")
+    q.add_argument("--db", default=None, metavar="URL", help="(SKYLANES_DB_URL, else the default)")
     for action, what in (("disable", "refuse its key"), ("enable", "accept its key again")):
         q = osub.add_parser(action, help=f"{action} an operator: {what} (its operations stay)")
         q.add_argument("name")
@@ -194,6 +200,11 @@ def _cmd_operators(args: argparse.Namespace) -> int:
                 else:
                     print(f"operator {row.name!r} (id {row.id}): its new API key, shown once:")
                     print(key)
+            elif args.operators_command == "priority":
+                found = crud.set_operator_max_priority_by_name(
+                    s, name=args.name, max_priority=args.max_priority
+                )
+                print(f"operator {found.name!r} (id {found.id}): max priority {args.max_priority}")
             elif args.operators_command in ("disable", "enable"):
                 disabled = args.operators_command == "disable"
                 row = crud.set_operator_disabled_by_name(s, name=args.name, disabled=disabled)

@@ -223,7 +223,9 @@ class F3548Desk:
         eid = entity_id(row.id, self.config.manager)
         status = intent_status(eid, key[1] - 1, row.state)
         plan = Plan(row.id, Trajectory(row.t0, row.vertices, row.ground))
-        intent = operational_intent(plan, self._uss.unit, self.config, status=status)
+        intent = operational_intent(
+            plan, self._uss.unit, self.config, status=status, priority=int(row.priority or 0)
+        )
         response = api.GetOperationalIntentDetailsResponse(operational_intent=intent)
         body = json.dumps(response, separators=(",", ":")).encode()
         with self._cache_lock:

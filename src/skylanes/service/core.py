@@ -36,6 +36,7 @@ from skylanes.service._commit import UNKNOWN, GroupCommit
 from skylanes.service._inflight import InFlight
 from skylanes.service._occupancy import Uses, uses_between
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
+from skylanes.service._preempt import allowed_priority, answer_preempting
 from skylanes.service._quota import Quotas
 from skylanes.service._slots import PlannerSlots, Ticket
 from skylanes.service._startup import check_meta, rebuild, warm_up
@@ -144,6 +145,9 @@ class _Job:
     """Plans without allocating (beside other searches), if the kind allows it."""
     ticket: Ticket | None = None
     """A planner slot awaited already (else the first draft waits for one here)."""
+    priority: int = 0
+    plan_on: Callable[[CompiledAirspace], Plan | Rejection] | None = None
+    """Plans without allocating on the airspace given (a request that may preempt)."""
 
 
 class Uss:
@@ -336,14 +340,18 @@ class Uss:
 
         ``ticket``: a planner slot awaited already, used by the first draft (and given
         back after it); without one, the first draft waits for a slot in this thread.
-        Every search of the request spends one :meth:`work_budget`.
+        Every search of the request spends one :meth:`work_budget`. A ``priority`` in
+        ``request`` above 0 (at most the operator's ``max_priority``, else
+        :class:`ForbiddenError`) may preempt (:mod:`skylanes.service._preempt`).
         """
+        priority = int(request.get("priority") or 0)
+        allowed_priority(self, actor, priority)
         op = str(uuid.uuid4())
         semantics = self.settings.semantics
         horizon = self.settings.default_horizon_steps
         budget = self.work_budget()
 
-        def plan(*, allocate: bool) -> Plan | Rejection:
+        def plan(*, allocate: bool, on: CompiledAirspace | None = None) -> Plan | Rejection:
             now = max(self.now_step(), self.airspace.now)  # (the airspace may lag a little)
             group_request = build(op, now)
             self._check_lead(group_request.earliest_departure, now, "earliest departure")
@@ -352,7 +360,7 @@ class Uss:
                 msg = f"horizon_steps {group_request.horizon} is over this USS's limit of {cap}"
                 raise InvalidRequestError(msg)
             return fast_plan(
-                self.airspace,
+                self.airspace if on is None else on,
                 group_request,
                 semantics=semantics,
                 default_horizon=horizon,
@@ -363,6 +371,9 @@ class Uss:
 
         job = _Job("groups", op, lambda: plan(allocate=True), request, ticket=ticket)
         job.draft = lambda: plan(allocate=False)
+        if priority:
+            job.priority = priority
+            job.plan_on = lambda air: plan(allocate=False, on=air)
         return self._submit(actor, job)
 
     def submit_delivery(
@@ -422,6 +433,12 @@ class Uss:
 
     def _answer(self, actor: Actor, job: _Job) -> OperationRow | UssRejection:
         """:meth:`_submit` within the operator's quota."""
+        if job.plan_on is not None:
+            with self._planner_slot(job):
+                t0 = time.perf_counter()
+                row = answer_preempting(self, actor, job, job.plan_on, job.priority)
+                self.metrics.planning.labels(job.kind).observe(time.perf_counter() - t0)
+            return row
         answer, spent = self._drafted(actor, job) if job.draft is not None else (None, 0.0)
         if answer is None:
             answer, alone = self._planned_alone(actor, job)

@@ -175,6 +175,18 @@ def set_operator_disabled(
     return row
 
 
+def set_operator_max_priority(
+    session: Session, *, operator_id: int, max_priority: int
+) -> OperatorRow | None:
+    """Set the highest priority an operator may ask for; ``None`` if there is no such one."""
+    row = session.get(OperatorRow, operator_id)
+    if row is None:
+        return None
+    row.max_priority = max_priority
+    session.commit()
+    return row
+
+
 def _operator_named(session: Session, name: str) -> OperatorRow:
     row = session.scalars(select(OperatorRow).where(OperatorRow.name == name)).first()
     if row is None:
@@ -198,6 +210,22 @@ def rotate_operator_key(session: Session, *, name: str) -> tuple[OperatorRow, st
     row.key_id, row.key_hash = key_id, digest
     session.commit()
     return row, key
+
+
+def set_operator_max_priority_by_name(
+    session: Session, *, name: str, max_priority: int
+) -> OperatorRow:
+    """Set the highest priority operator ``name`` may ask for.
+
+    Raises
+    ------
+    UnknownOperatorError
+        There is no such operator.
+    """
+    row = _operator_named(session, name)
+    row.max_priority = max_priority
+    session.commit()
+    return row
 
 
 def set_operator_disabled_by_name(session: Session, *, name: str, disabled: bool) -> OperatorRow:
@@ -272,10 +300,13 @@ def operation_values(
     return values
 
 
-def insert_operations(session: Session, *, rows: list[dict[str, Any]]) -> list[OperationRow]:
+def insert_operations(
+    session: Session, *, rows: list[dict[str, Any]], commit: bool = True
+) -> list[OperationRow]:
     """Insert accepted operations and commit them in one transaction (durable on return).
 
-    ``rows`` come from :func:`operation_values`. Returns detached rows holding them.
+    ``rows`` come from :func:`operation_values`. Returns detached rows holding them. With
+    ``commit=False`` the caller commits (other rows go into the same transaction).
     """
     # a plain Core insert on the session's connection: the ORM's bulk-insert machinery
     # costs more than the write itself here. Each approval is the first event of its
@@ -297,7 +328,8 @@ def insert_operations(session: Session, *, rows: list[dict[str, Any]]) -> list[O
         for v in rows
     ]
     connection.execute(insert(_EVENTS), events)
-    session.commit()
+    if commit:
+        session.commit()
     return [OperationRow(**values) for values in rows]
 
 

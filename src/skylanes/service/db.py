@@ -92,6 +92,8 @@ class OperatorRow(Base):
     key_hash: Mapped[str] = mapped_column(String(64))
     disabled: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=_utcnow)
+    max_priority: Mapped[int] = mapped_column(Integer, default=0)
+    """The highest priority its requests may carry (set by an admin)."""
 
 
 class ZoneRow(Base):
@@ -124,6 +126,8 @@ class OperationRow(Base):
     held_until: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
     """Once ended: it held its trajectory's resources of the steps before this one."""
     trajectory_version: Mapped[int] = mapped_column(Integer, default=1)
+    priority: Mapped[int] = mapped_column(Integer, default=0)
+    """Its priority: it may be preempted by a request of a higher one until activated."""
     t0: Mapped[int] = mapped_column(BigInteger)
     t_end: Mapped[int] = mapped_column(BigInteger)
     vertices: Mapped[list[int]] = mapped_column(JSON)
@@ -243,18 +247,20 @@ class TelemetryRow(Base):
     __table_args__ = (Index("ix_telemetry_operation", "operation_id", "id"),)
 
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """The version of the tables; a database of an earlier version is upgraded on opening,
 one of a later version is refused. Version 1 had no audit log and no end step; version
-2 no trajectory versions, telemetry, or event details."""
+2 no trajectory versions, telemetry, or event details; version 3 no priorities."""
 
 _ADDED: dict[str, dict[str, str]] = {  # table -> column -> its SQL type, added on upgrade
     "operations": {  # (in version 2)
         "ended_step": "BIGINT",
         "held_until": "BIGINT",
         "trajectory_version": "INTEGER NOT NULL DEFAULT 1",
+        "priority": "INTEGER NOT NULL DEFAULT 0",  # (in version 4)
     },
     "operation_events": {"detail": "JSON"},  # (in version 3)
+    "operators": {"max_priority": "INTEGER NOT NULL DEFAULT 0"},  # (in version 4)
 }
 
 
@@ -267,6 +273,7 @@ def _upgrade(engine: Engine) -> None:
     the upgrade (reason ``recorded_at_upgrade``). Version 2 lacked the events' details
     (added, empty) and the tables of trajectory versions and telemetry (made new by
     ``create_all``, empty: every operation then has its one trajectory, version 1).
+    Version 3 lacked priorities: every operation and operator gets priority 0.
 
     Raises
     ------
@@ -288,7 +295,7 @@ def _upgrade(engine: Engine) -> None:
             missing[table] = [c for c in added if c not in columns]
             for column in missing[table]:
                 conn.execute(text(f"ALTER TABLE {table} ADD COLUMN {column} {added[column]}"))
-        if missing["operations"]:
+        if "trajectory_version" in missing["operations"]:  # (from version 1)
             conn.execute(
                 text(
                     "INSERT INTO operation_events (operation_id, operator_id, actor_id, "

@@ -134,6 +134,15 @@ class GroupOperationIn(_In):
     horizon_steps: Annotated[int, Field(ge=1, le=86_400)] | None = Field(
         None, description="cap on the whole flight, in steps from the earliest departure"
     )
+    priority: int = Field(
+        0,
+        ge=0,
+        le=100,
+        description=(
+            "0 (the default) to 100, at most the operator's max_priority: the request may "
+            "take what operations of a lower priority hold until they are activated"
+        ),
+    )
 
 
 def _operation_kind(body: object) -> str | None:
@@ -347,12 +356,14 @@ class OperatorIn(_In):
 
     name: str = Field(min_length=1, max_length=128, pattern=OPERATOR_NAME_PATTERN)
     role: Literal["operator", "authority", "admin"] = "operator"
+    max_priority: int = Field(0, ge=0, le=100, description="the highest priority it may ask for")
 
 
 class OperatorUpdate(_In):
-    """Enable or disable an operator."""
+    """Enable or disable an operator, or set the highest priority it may ask for."""
 
-    disabled: bool
+    disabled: bool | None = None
+    max_priority: int | None = Field(None, ge=0, le=100)
 
 
 class OperatorPublic(BaseModel):
@@ -362,6 +373,7 @@ class OperatorPublic(BaseModel):
     name: str
     role: str
     disabled: bool
+    max_priority: int = 0
     created_at: dt.datetime
 
 

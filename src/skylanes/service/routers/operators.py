@@ -22,6 +22,7 @@ def _public(row: Any) -> dict[str, Any]:  # noqa: ANN401
         "name": row.name,
         "role": row.role,
         "disabled": row.disabled,
+        "max_priority": row.max_priority,
         "created_at": utc(row.created_at),
     }
 
@@ -44,6 +45,9 @@ def add_operator(body: OperatorIn, uss: UssDep, _admin: AdminDep) -> Any:  # noq
     """Create an operator and return its API key (only its hash is stored)."""
     with uss.session() as s:
         row, key = crud.create_operator(s, name=body.name, role=body.role)
+        if body.max_priority:
+            row.max_priority = body.max_priority
+            s.commit()
         return {**_public(row), "api_key": key}
 
 
@@ -58,7 +62,7 @@ def list_all(uss: UssDep, _admin: AdminDep) -> Any:  # noqa: ANN401
     "/{operator_id}",
     response_model=OperatorPublic,
     responses={404: {"description": "no such operator"}},
-    summary="Disable or enable an operator (admin)",
+    summary="Disable or enable an operator, or set its max_priority (admin)",
 )
 def update(
     operator_id: Annotated[int, Path(ge=1, le=2**31 - 1)],
@@ -66,11 +70,20 @@ def update(
     uss: UssDep,
     admin: AdminDep,
 ) -> Any:  # noqa: ANN401
-    """A disabled operator's key is refused (401); its operations stay."""
+    """A disabled operator's key is refused (401); its operations stay.
+
+    ``max_priority`` is the highest ``priority`` its requests may carry (above it: 403).
+    """
     if operator_id == admin.id and body.disabled:
         raise HTTPException(status.HTTP_409_CONFLICT, "an admin cannot disable itself")
     with uss.session() as s:
-        row = crud.set_operator_disabled(s, operator_id=operator_id, disabled=body.disabled)
+        row = s.get(OperatorRow, operator_id)
+        if row is not None and body.disabled is not None:
+            row = crud.set_operator_disabled(s, operator_id=operator_id, disabled=body.disabled)
+        if row is not None and body.max_priority is not None:
+            row = crud.set_operator_max_priority(
+                s, operator_id=operator_id, max_priority=body.max_priority
+            )
     uss.forget_keys()
     if row is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no operator {operator_id}")

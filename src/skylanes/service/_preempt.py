@@ -1,0 +1,192 @@
+"""A request of a priority above 0: planned with preemption, stored in one transaction.
+
+Held with the airspace alone, everything decided applied: the request is planned with
+:func:`skylanes.planners.preempt.plan_preempting` on a copy of the airspace, where
+what is held only by accepted (not activated) operations of a lower priority counts as
+free. The new operation, the new versions of the preempted operations planned again, the
+ends of those that could not be (``end_reason: preempted``) and a ``preempted`` event for
+each, are committed in one transaction; only then does the airspace take the answer, and
+only then does anyone hear of it. Operations approved but not yet stored are never
+preempted (they are not known to be accepted yet).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import select
+
+from skylanes.errors import DatabaseInUseError, ForbiddenError, StorageError
+from skylanes.planners.preempt import Holder, plan_preempting
+from skylanes.plans import Plan
+from skylanes.service import crud
+from skylanes.service.db import OperationRow, OperatorRow
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from skylanes.airspace import CompiledAirspace
+    from skylanes.plans import Rejection
+    from skylanes.service._actor import Actor
+    from skylanes.service.core import Uss, UssRejection
+
+__all__ = ["allowed_priority", "answer_preempting"]
+
+logger = logging.getLogger(__name__)
+
+
+def allowed_priority(uss: Uss, actor: Actor, priority: int) -> None:
+    """Refuse a ``priority`` above what an admin allowed ``actor``.
+
+    Raises
+    ------
+    ForbiddenError
+        It is above the operator's ``max_priority``.
+    """
+    if priority == 0:
+        return
+    with uss.sessions() as s:
+        row = s.get(OperatorRow, actor.id)
+        allowed = 0 if row is None else int(row.max_priority or 0)
+    if priority > allowed:
+        msg = (
+            f"priority {priority} is above what operator {actor.name!r} may ask for "
+            f"({allowed}); an admin sets it (max_priority)"
+        )
+        raise ForbiddenError(msg)
+
+
+def answer_preempting(
+    uss: Uss,
+    actor: Actor,
+    job: Any,  # noqa: ANN401 - core's _Job
+    plan_on: Callable[[CompiledAirspace], Plan | Rejection],
+    priority: int,
+) -> OperationRow | UssRejection:
+    """Plan ``job`` at ``priority``, preempting if need be, and store it all in one act."""
+    settings = uss.settings
+    with uss._alone() as now:
+        air = uss.airspace
+        held = air.trajectories()
+        with uss.sessions() as s:
+            rows = list(
+                s.scalars(
+                    select(OperationRow).where(
+                        OperationRow.state == "accepted", OperationRow.priority < priority
+                    )
+                )
+            )
+        flights = {r.id: uss.inflight.flight(r) for r in rows if r.id in held}
+        holders = {
+            op: Holder(int(f.row.priority), activated=False, request=f.request)
+            for op, f in flights.items()
+            if f.trajectory.t0 == held[op].t0  # (as stored: the one the airspace holds)
+        }
+        scratch = air.copy()
+        answer = plan_preempting(
+            scratch,  # type: ignore[arg-type]
+            plan_on,
+            priority,
+            holders,
+            earliest=now + settings.replan_lead_steps,
+            semantics=settings.semantics,
+            clocks=settings.clocks,
+            default_horizon=settings.default_horizon_steps,
+            budget=uss.work_budget(),
+        )
+        if not isinstance(answer.plan, Plan):
+            return uss._rejection(actor, job.kind, answer.plan)
+        values = uss._values(actor, job, answer.plan)
+        values["priority"] = priority
+        replans, notes = [], []
+        for op in answer.preempted:
+            f = flights[op]
+            detail: dict[str, Any] = {"by_priority": priority, "own_priority": f.row.priority}
+            if op in answer.replanned:
+                plan = answer.replanned[op]
+                tr = plan.trajectory
+                visits = [
+                    {
+                        "group": v.group,
+                        "vertex": v.vertex,
+                        "arrival": v.arrival,
+                        "departure": v.departure,
+                    }
+                    for v in plan.visits
+                ]
+                route = crud.Route(
+                    tr.t0, tr.vertices.tolist(), tr.ground_flags.astype(int).tolist(), visits
+                )
+                since = min(tr.t0, f.trajectory.t0)
+                replans.append(
+                    crud.Replan(
+                        op,
+                        f.row.trajectory_version,
+                        route,
+                        "rerouted",
+                        since,
+                        now,
+                        "preempted",
+                        None,
+                    )
+                )
+                detail |= {"outcome": "rerouted", "version": f.row.trajectory_version + 1}
+                notes.append(crud.Note(op, "preempted", now, None, detail))
+            else:
+                detail["outcome"] = "ended"
+                notes.append(crud.Note(op, "preempted", now, None, detail, to_state="ended"))
+        _store(uss, values, replans, notes, answer.ended, now)
+        answer.apply(air)
+        for op in answer.ended:
+            uss.quotas.ended(op)
+    if answer.preempted:
+        uss.forget_landing()
+    uss.inflight._notify()
+    uss.metrics.approvals.labels(job.kind).inc()
+    uss.metrics.in_airspace.set(uss.operations_in_airspace)
+    return OperationRow(**values)
+
+
+def _store(  # noqa: PLR0917 - the batch's parts
+    uss: Uss,
+    values: dict[str, Any],
+    replans: list[crud.Replan],
+    notes: list[crud.Note],
+    ended: tuple[str, ...],
+    now: int,
+) -> None:
+    """Commit the new operation and what it preempted in one transaction.
+
+    Raises
+    ------
+    StorageError
+        Nothing was stored; or it cannot be told whether it was (then the server
+        approves nothing more until restarted, as after a zone's batch).
+    """
+    try:
+        with uss._commit.locked(), uss.session() as s:
+            uss.writer.check(s)
+            crud.insert_operations(s, rows=[values], commit=False)
+            crud.store_replans(s, replans=replans, notes=notes, commit=False)
+            for row in s.scalars(select(OperationRow).where(OperationRow.id.in_(ended))):
+                row.end_reason, row.ended_step = "preempted", now
+                row.held_until = row.t0 if now < row.t0 else min(now + 1, row.t_end)
+            s.commit()
+    except DatabaseInUseError:
+        raise
+    except BaseException as exc:
+        try:
+            with uss.sessions() as s:
+                stored = s.get(OperationRow, values["id"]) is not None
+        except Exception:
+            logger.exception("cannot tell whether a preempting request was stored")
+            stored = None
+        if stored is False:
+            msg = f"the request could not be stored: {exc.__class__.__name__}"
+            raise StorageError(msg) from exc
+        if stored is None:
+            uss.inflight.stuck = "storage cannot tell whether a preempting request was stored"
+            msg = f"{uss.inflight.stuck}; the airspace keeps the old plans"
+            raise StorageError(msg) from exc
+        logger.warning("a preempting request was stored although its commit raised: %s", exc)
