@@ -374,7 +374,7 @@ def test_a_database_of_schema_version_2_is_upgraded(db_url: str):
     engine = create_engine(db_url)
     with engine.connect() as conn:
         schema = conn.execute(text("SELECT value FROM skylanes_meta WHERE key = 'schema'"))
-        assert schema.scalar() == "3"
+        assert schema.scalar() == "4"
     engine.dispose()
 
 

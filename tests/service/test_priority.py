@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pytest
 from sqlalchemy import create_engine, inspect, text
 
 from .helpers import separation_violations
@@ -189,3 +191,27 @@ def test_the_published_intent_carries_the_priority(db_url: str, grid_unit: Any):
             intent = c.get(f"/v1/operations/{r.json()['id']}/intent", headers=admin)
             assert intent.status_code == 200, intent.text
             assert intent.json()["operational_intent"]["details"]["priority"] == priority
+
+
+def test_the_cli_sets_an_operators_max_priority(tmp_path: Any, capsys: Any, grid_unit: Any):
+    from skylanes.cli import main
+
+    from .conftest import FakeClock, start_uss
+
+    url = f"sqlite:///{tmp_path / 'uss.db'}"
+    assert main(["operators", "add", "ems", "--db", url, "--json"]) == 0
+    key = json.loads(capsys.readouterr().out)["api_key"]
+    body = {"waypoint_groups": [[0], [3]], "priority": 80}
+    auth = {"Authorization": f"Bearer {key}"}
+    with start_uss(url, grid_unit, FakeClock()) as c:
+        assert c.post("/v1/operations", json=body, headers=auth).status_code == 403
+    assert main(["operators", "priority", "ems", "80", "--db", url]) == 0
+    assert "max priority 80" in capsys.readouterr().out
+    with start_uss(url, grid_unit, FakeClock()) as c:
+        r = c.post("/v1/operations", json=body, headers=auth)
+        assert r.status_code == 201, r.text
+    assert main(["operators", "priority", "nobody", "5", "--db", url]) == 2
+    assert "no operator named 'nobody'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["operators", "priority", "ems", "101", "--db", url])
+    assert exc.value.code == 2
