@@ -91,6 +91,17 @@ def test_earliest_incursion_first_then_by_id() -> None:
     fleet.check(1)
 
 
+def test_the_highest_priority_first_then_the_earliest_incursion() -> None:
+    fleet = Fleet()
+    fleet.fly("b", WEST, EAST)
+    fleet.fly("a", vertex_at(0, 10), vertex_at(40, 10))
+    fleet.fly("c", vertex_at(20, 40), vertex_at(20, 0), 3)  # the latest incursion
+    zone = square("mid", 15, 5, 25, 25)
+    out = fleet.announce([zone], 0, 1, priorities={"c": 9, "b": 2})
+    assert list(out.order) == ["c", "b", "a"]
+    fleet.check(1)
+
+
 def test_two_zones_announced_at_the_same_step() -> None:
     fleet = Fleet()
     fleet.fly("a", WEST, EAST)

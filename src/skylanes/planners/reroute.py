@@ -3,12 +3,13 @@
 When zones are announced at step ``T``, :func:`reroute` finds every approved operation
 whose remaining trajectory from ``T + lead`` on uses a resource they block while they
 are active, and replans each with :func:`~skylanes.planners.replan.replan`, one after
-the other on the airspace the previous ones left, earliest incursion first (then by
-operation id). Until ``T + lead`` every drone keeps flying its reserved trajectory (the
-safe reading of the paper's "detached hover": it reserves nothing that others hold); a
-drone inside a zone at ``T + lead`` leaves it by the fastest way out, or lands. Each new
-plan is checked against everything allocated, the batch's earlier answers included, so
-the separation promise holds, and from ``T + lead`` on no drone enters an active zone.
+the other on the airspace the previous ones left: the highest priority first, then the
+earliest incursion, then by operation id. Until ``T + lead`` every drone keeps flying
+its reserved trajectory (the safe reading of the paper's "detached hover": it reserves
+nothing that others hold); a drone inside a zone at ``T + lead`` leaves it by the
+fastest way out, or lands. Each new plan is checked against everything allocated, the
+batch's earlier answers included, so the separation promise holds, and from
+``T + lead`` on no drone enters an active zone.
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ class Rerouted:
     Attributes
     ----------
     order
-        The operations replanned, in the order they were (earliest incursion first).
+        The operations replanned, in the order they were (highest priority first, then
+        earliest incursion).
     answers
         Each one's :class:`~skylanes.planners.replan.Replanned`.
     histories
@@ -131,6 +133,7 @@ def reroute(  # noqa: PLR0913 - replan's keywords
     semantics: Semantics = "paper",
     clocks: Clocks = "certified",
     hold: int = 30,
+    priorities: Mapping[str, int] | None = None,
 ) -> Rerouted:
     """Replan every operation that zones announced at step ``announce`` cross.
 
@@ -151,6 +154,8 @@ def reroute(  # noqa: PLR0913 - replan's keywords
         operation flies up to ``T + lead`` is kept.
     semantics, clocks, hold
         As for :func:`~skylanes.planners.replan.replan`.
+    priorities
+        Each operation's priority (missing: 0): the batch replans the highest first.
 
     Returns
     -------
@@ -172,7 +177,8 @@ def reroute(  # noqa: PLR0913 - replan's keywords
     if missing:
         msg = f"zones {list(zone_ids)} cross operations not given: {missing[:5]}"
         raise InvalidRequestError(msg)
-    order = sorted(first, key=lambda op: (first[op], op))
+    rank = priorities or {}
+    order = sorted(first, key=lambda op: (-rank.get(op, 0), first[op], op))
     return _replan_each(
         airspace, flights, order, announce, lead, semantics, clocks, hold, first=first
     )

@@ -762,9 +762,10 @@ class InFlight:
             semantics=settings.semantics,
             clocks=settings.clocks,
             hold=settings.replan_hold_steps,
+            priorities={op: int(r.priority or 0) for op, r in rows.items()},
         )
         changes: list[Change] = []
-        for op in done.order:  # (earliest incursion first: the order they were planned in)
+        for op in done.order:  # (priority, then earliest incursion: as they were planned)
             change = Change(flights[op], done.answers[op], "zone")
             change.notes.append(crud.Note(op, "affected_by_zone", now, None, {"zones": zones}))
             change.notes.append(self._outcome_note(change, now, None))
