@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
-from sqlalchemy import create_engine, inspect, text
+from sqlalchemy import create_engine, inspect, text, update
 
 from .helpers import separation_violations
 
@@ -215,3 +215,45 @@ def test_the_cli_sets_an_operators_max_priority(tmp_path: Any, capsys: Any, grid
     with pytest.raises(SystemExit) as exc:
         main(["operators", "priority", "ems", "101", "--db", url])
     assert exc.value.code == 2
+
+
+def test_a_flight_activated_while_the_emergency_is_planned_is_not_preempted(
+    uss: Harness, monkeypatch: pytest.MonkeyPatch
+):
+    from skylanes.service import _preempt
+    from skylanes.service.db import OperationRow, make_engine, make_sessionmaker
+
+    delivery = _flight(uss, "bob", _street(uss))
+    _allow(uss, "alice", 90)
+    real = _preempt.plan_preempting
+
+    def activated_meanwhile(*args: Any, **kwargs: Any) -> Any:
+        answer = real(*args, **kwargs)
+        engine = make_engine(uss.db_url)  # (its operator's PATCH, as the batch is decided)
+        try:
+            with make_sessionmaker(engine)() as s:
+                s.execute(
+                    update(OperationRow)
+                    .where(OperationRow.id == delivery["id"])
+                    .values(state="activated")
+                )
+                s.commit()
+        finally:
+            engine.dispose()
+        return answer
+
+    monkeypatch.setattr(_preempt, "plan_preempting", activated_meanwhile)
+    before = _held(uss)
+    r = uss.post("alice", "/v1/operations", _street(uss, priority=90))
+    assert r.status_code == 503, r.text
+    assert "send it again" in r.text
+    after = uss.get("bob", f"/v1/operations/{delivery['id']}").json()
+    assert (after["state"], after["trajectory_version"]) == ("activated", 1)
+    assert _held(uss) == before
+    ops = uss.get("alice", "/v1/operations").json()["operations"]
+    assert ops == []
+    monkeypatch.setattr(_preempt, "plan_preempting", real)
+    r = uss.post("alice", "/v1/operations", _street(uss, priority=90))  # (around it now)
+    assert r.status_code == 201, r.text
+    assert _path(r.json()) != _path(delivery)
+    assert separation_violations(uss.unit, _held(uss)) == 0

@@ -13,18 +13,22 @@ preempted (they are not known to be accepted yet).
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import select
 
-from skylanes.errors import DatabaseInUseError, ForbiddenError, StorageError
+from skylanes.errors import BusyError, DatabaseInUseError, ForbiddenError, StorageError
 from skylanes.planners.preempt import Holder, plan_preempting
 from skylanes.plans import Plan
 from skylanes.service import crud
+from skylanes.service._inflight import _holds
 from skylanes.service.db import OperationRow, OperatorRow
 
 if TYPE_CHECKING:
     from collections.abc import Callable
+
+    from sqlalchemy.orm import Session
 
     from skylanes.airspace import CompiledAirspace
     from skylanes.plans import Rejection
@@ -81,7 +85,7 @@ def answer_preempting(
         holders = {
             op: Holder(int(f.row.priority), activated=False, request=f.request)
             for op, f in flights.items()
-            if f.trajectory.t0 == held[op].t0  # (as stored: the one the airspace holds)
+            if _holds(air, op, f.trajectory)  # (as stored: the one the airspace holds)
         }
         scratch = air.copy()
         answer = plan_preempting(
@@ -136,7 +140,8 @@ def answer_preempting(
             else:
                 detail["outcome"] = "ended"
                 notes.append(crud.Note(op, "preempted", now, None, detail, to_state="ended"))
-        _store(uss, values, replans, notes, answer.ended, now)
+        versions = {op: flights[op].row.trajectory_version for op in answer.preempted}
+        _store(uss, values, _Batch(replans, notes, versions, answer.ended, now))
         answer.apply(air)
         for op in answer.ended:
             uss.quotas.ended(op)
@@ -148,18 +153,46 @@ def answer_preempting(
     return OperationRow(**values)
 
 
-def _store(  # noqa: PLR0917 - the batch's parts
-    uss: Uss,
-    values: dict[str, Any],
-    replans: list[crud.Replan],
-    notes: list[crud.Note],
-    ended: tuple[str, ...],
-    now: int,
-) -> None:
+@dataclass(frozen=True)
+class _Batch:
+    """What a preempting request stores beside its new operation."""
+
+    replans: list[crud.Replan]
+    notes: list[crud.Note]
+    versions: dict[str, int]
+    """The version each preempted operation held when it was read."""
+    ended: tuple[str, ...]
+    now: int
+
+
+def _check_unchanged(s: Session, versions: dict[str, int]) -> None:
+    """Raise :class:`BusyError` unless each operation is accepted with its version."""
+    q = (
+        select(OperationRow.id, OperationRow.state, OperationRow.trajectory_version)
+        .where(OperationRow.id.in_(sorted(versions)))
+        .with_for_update()
+    )
+    found = {str(i): (st, int(v)) for i, st, v in s.execute(q)}
+    changed = sorted(op for op, v in versions.items() if found.get(op) != ("accepted", v))
+    if changed:
+        msg = (
+            f"operation {changed[0]}, which this request would preempt, changed while it "
+            "was planned: send it again"
+        )
+        raise BusyError(msg)
+
+
+def _store(uss: Uss, values: dict[str, Any], batch: _Batch) -> None:
     """Commit the new operation and what it preempted in one transaction.
+
+    Each preempted operation must still be accepted with the version it was read with
+    (read locked, in the same transaction: an activation, an end or a replan of it
+    meanwhile refuses the batch).
 
     Raises
     ------
+    BusyError
+        A preempted operation changed meanwhile (nothing was stored; send it again).
     StorageError
         Nothing was stored; or it cannot be told whether it was (then the server
         approves nothing more until restarted, as after a zone's batch).
@@ -167,13 +200,15 @@ def _store(  # noqa: PLR0917 - the batch's parts
     try:
         with uss._commit.locked(), uss.session() as s:
             uss.writer.check(s)
+            _check_unchanged(s, batch.versions)
             crud.insert_operations(s, rows=[values], commit=False)
-            crud.store_replans(s, replans=replans, notes=notes, commit=False)
-            for row in s.scalars(select(OperationRow).where(OperationRow.id.in_(ended))):
-                row.end_reason, row.ended_step = "preempted", now
-                row.held_until = row.t0 if now < row.t0 else min(now + 1, row.t_end)
+            crud.store_replans(s, replans=batch.replans, notes=batch.notes, commit=False)
+            ended = select(OperationRow).where(OperationRow.id.in_(batch.ended))
+            for row in s.scalars(ended):
+                row.end_reason, row.ended_step = "preempted", batch.now
+                row.held_until = row.t0 if batch.now < row.t0 else min(batch.now + 1, row.t_end)
             s.commit()
-    except DatabaseInUseError:
+    except (DatabaseInUseError, BusyError):
         raise
     except BaseException as exc:
         try:
