@@ -142,7 +142,12 @@ def answer_preempting(
                 notes.append(crud.Note(op, "preempted", now, None, detail, to_state="ended"))
         versions = {op: flights[op].row.trajectory_version for op in answer.preempted}
         _store(uss, values, _Batch(replans, notes, versions, answer.ended, now))
-        answer.apply(air)
+        try:
+            answer.apply(air)
+        except BaseException:  # (stored, and not in the airspace: it disagrees with storage)
+            uss.inflight.stuck = f"operation {values['id']}'s stored preemption did not go in"
+            logger.exception(uss.inflight.stuck)
+            raise
         for op in answer.ended:
             uss.quotas.ended(op)
     if answer.preempted:
