@@ -350,8 +350,17 @@ class F3548Desk:
                 return {}
             ovn, zones = self._zones_of(entity, intent, subject)
             tag = _tag(ovn)
-            if held is not None and held.tag == tag:  # (this version is in force)
-                return {}
+            if held is not None:
+                mine = tuple(
+                    z for z in held.zones if z.startswith(f"{ZONE_PREFIX}{entity}.{tag}.")
+                )
+                if held.tag == tag or mine:  # (this version is in force)
+                    # (with zones of an older version that could not be lifted, or were
+                    # both found after a restart: the peer's retry lifts those now)
+                    self._held[entity] = _Held(peer, tag, held.zones)
+                    self._lift(tuple(z for z in held.zones if z not in mine))
+                    self._held[entity] = _Held(peer, tag, mine)
+                    return {}
             try:
                 placed, counts = self._place(operator_id, f"{ZONE_PREFIX}{entity}.{tag}", zones)
             except BaseException:

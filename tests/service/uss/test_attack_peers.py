@@ -1,0 +1,235 @@
+"""Peers' intents attacked: replacements, restarts, faults and random volumes.
+
+The oracle is written from the model, not from the service's blocking: every stored
+trajectory's positions (sampled within steps) are measured against the peer's volumes
+with shapely, and verify's independent check runs over every stored trajectory.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from pyproj import Transformer
+from shapely.geometry import Point, Polygon
+
+from skylanes.conformance import planned_positions
+from skylanes.errors import StorageError
+from skylanes.service import create_app
+from tests.service.conftest import EPOCH, FakeClock, add_operators
+from tests.service.helpers import separation_violations, trajectories_of, unit_path
+
+from .conftest import ROUTE, UNIT, Uss, notify, peer_intent, settings_for, submit_path
+
+
+def _gone(eid: str) -> dict[str, Any]:
+    return {"operational_intent_id": eid, "subscriptions": []}
+
+
+def _fail_removals(monkeypatch: pytest.MonkeyPatch, uss: Uss) -> None:
+    book = uss.client.app.state.uss.zones  # type: ignore[attr-defined]
+
+    def fails(zone_id: str) -> None:
+        msg = f"the zone's deletion could not be stored: {zone_id}"
+        raise StorageError(msg)
+
+    monkeypatch.setattr(book, "remove", fails)
+
+
+def test_a_retried_replacement_lifts_the_old_version(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The peer retries a replacement whose lift failed (503): the old version goes."""
+    c = uss.client
+    _eid, first = peer_intent("theirs", 40, ROUTE)
+    assert notify(uss, first).status_code == 204
+    _fail_removals(monkeypatch, uss)
+    _, second = peer_intent("theirs", 200, ROUTE, version=1)
+    assert notify(uss, second).status_code == 503
+    monkeypatch.undo()
+    r = notify(uss, second)  # (the peer tries again: it was told 503)
+    assert r.status_code == 204, r.text
+    assert submit_path(c, uss.as_("alice"), 202, ROUTE).status_code == 409  # (the new one)
+    r = submit_path(c, uss.as_("alice"), 42, ROUTE)  # (the old one is replaced)
+    assert r.status_code == 201, r.text
+
+
+@pytest.mark.parametrize("order", [0, 1])
+def test_a_replacement_interrupted_before_its_lift_survives_a_restart(
+    db_url: str, pem_file: str, keys: Any, monkeypatch: pytest.MonkeyPatch, order: int
+) -> None:
+    """Both versions stored (a crash between the new zones and the old's lift), then a
+    restart and the peer's retry: 204, the new version blocks and the old is lifted.
+
+    ``order`` picks which version's zone ids sort first (the restore read them in
+    storage order), by the operation whose intent it is.
+    """
+    names = add_operators(db_url, {"alice": "operator"})
+    clock = FakeClock()
+    settings = settings_for(db_url, uss_public_key=pem_file)
+    versions = [(0, 40), (1, 200)]
+    with TestClient(create_app(settings, unit=UNIT, clock=clock)) as c:
+        uss = Uss(c, clock, names, keys[0])
+        bodies = [peer_intent("theirs", t0, ROUTE, version=v)[1] for v, t0 in versions]
+        eid = bodies[0]["operational_intent_id"]
+        ovns = [b["operational_intent"]["reference"]["ovn"] for b in bodies]
+        from skylanes.service._f3548 import _tag
+
+        sorted_first = 0 if _tag(ovns[0]) < _tag(ovns[1]) else 1
+        old, new = (0, 1) if sorted_first == order else (1, 0)
+        assert notify(uss, bodies[old]).status_code == 204
+        _fail_removals(monkeypatch, uss)
+        assert notify(uss, bodies[new]).status_code == 503
+        monkeypatch.undo()
+    with TestClient(create_app(settings, unit=UNIT, clock=clock)) as c:
+        uss = Uss(c, clock, names, keys[0])
+        r = notify(uss, bodies[new])
+        assert r.status_code == 204, r.text
+        t_old, t_new = versions[old][1], versions[new][1]
+        assert submit_path(c, uss.as_("alice"), t_new + 2, ROUTE).status_code == 409
+        r = submit_path(c, uss.as_("alice"), t_old + 2, ROUTE)
+        assert r.status_code == 201, r.text
+        assert notify(uss, _gone(eid)).status_code == 204
+        assert c.get("/v1/zones", headers=uss.as_("alice")).json()["zones"] == []
+
+
+# -- the oracle: random volumes, replacements and deletions against stored flights ------
+_TO_LOCAL = Transformer.from_crs("EPSG:4326", UNIT.crs, always_xy=True)
+_TO_LONLAT = Transformer.from_crs(UNIT.crs, "EPSG:4326", always_xy=True)
+_LEAD = 3  # (the default replan_lead_steps)
+_LIVE = ("accepted", "activated", "nonconforming", "contingent")
+
+
+def _iso(step: float) -> str:
+    import datetime as dt
+
+    return (EPOCH + dt.timedelta(seconds=step)).isoformat().replace("+00:00", "Z")
+
+
+def _volume(rng: np.random.Generator, now: float) -> tuple[dict[str, Any], Any, float, float]:
+    """A random volume (circle or polygon) and its shape in local metres and window."""
+    kind = rng.integers(3)
+    start = float(now + [0.0, rng.uniform(0, _LEAD + 1), rng.uniform(5, 60)][rng.integers(3)])
+    end = start + float(rng.uniform(0.2, 40))
+    cx, cy = rng.uniform(-10, 130, size=2)
+    if kind == 0:
+        r = float(rng.uniform(1, 25))
+        lon, lat = _TO_LONLAT.transform(cx, cy)
+        outline: dict[str, Any] = {
+            "outline_circle": {
+                "center": {"lng": lon, "lat": lat},
+                "radius": {"value": r, "units": "M"},
+            }
+        }
+        shape = Point(cx, cy).buffer(r, 256)
+    else:
+        n = int(rng.integers(3, 9))
+        angles = np.sort(rng.uniform(0, 2 * np.pi, n)) if kind == 1 else rng.uniform(0, 7, n)
+        radii = rng.uniform(2, 30, n)
+        pts = [
+            (cx + a * np.cos(b), cy + a * np.sin(b)) for a, b in zip(radii, angles, strict=True)
+        ]
+        ll = [_TO_LONLAT.transform(x, y) for x, y in pts]
+        outline = {"outline_polygon": {"vertices": [{"lng": a, "lat": b} for a, b in ll]}}
+        poly = Polygon(pts)
+        shape = poly if poly.is_valid else poly.convex_hull  # (a self-crossing one: its hull)
+    volume = {
+        "volume": {
+            **outline,
+            "altitude_lower": {"value": 30.0 - 5, "reference": "W84", "units": "M"},
+            "altitude_upper": {"value": 30.0 + 5, "reference": "W84", "units": "M"},
+        },
+        "time_start": {"value": _iso(start), "format": "RFC3339"},
+        "time_end": {"value": _iso(end), "format": "RFC3339"},
+    }
+    return volume, shape, start, end
+
+
+def _live(uss: Uss) -> list[dict[str, Any]]:
+    out = []
+    for who in ("alice", "bob"):
+        r = uss.client.get("/v1/operations?trajectory=full", headers=uss.as_(who))
+        assert r.status_code == 200, r.text
+        out += [o for o in r.json()["operations"] if o["state"] in _LIVE]
+    return out
+
+
+def _inside(shape: Any, traj: Any, lo: float, hi: float) -> list[float]:
+    """Instants of ``[lo, hi]`` at which the drone comes within ``d / 2`` of ``shape``."""
+    lo, hi = max(lo, traj.t0), min(hi, traj.t0 + traj.n_steps)
+    if hi < lo:
+        return []
+    taus = np.linspace(lo, hi, max(2, int((hi - lo) * 20) + 1))
+    xyz = planned_positions(UNIT, traj, taus)
+    grown = shape.buffer(UNIT.d / 2 - 1e-3, 64)
+    return [float(t) for t, p in zip(taus, xyz, strict=True) if grown.contains(Point(p[:2]))]
+
+
+def _check(uss: Uss, model: dict[str, Any], born: dict[str, float]) -> None:
+    """Separation, and no live flight within d / 2 of a volume in force past the lead."""
+    ops = _live(uss)
+    trajs = trajectories_of(ops)
+    assert separation_violations(UNIT, trajs) == 0
+    for eid, (volumes, announced, before) in model.items():
+        for shape, start, end in volumes:
+            for op, traj in trajs.items():
+                if op in before:  # (it was approved before: kept up to the lead)
+                    lo = max(start, np.floor(announced) + _LEAD + 1)
+                    if _inside(shape, traj, announced, np.floor(announced) + _LEAD + 1):
+                        continue  # (inside already, or about to be: the way out)
+                else:
+                    lo = start
+                hits = _inside(shape, traj, lo, end)
+                assert not hits, (eid, op, traj, start, end, hits[:3], born.get(op))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_random_peer_volumes_never_meet_a_stored_flight(uss: Uss, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    c = uss.client
+    nodes = UNIT.xyz.shape[0]
+    model: dict[str, Any] = {}  # entity -> ([(shape, start, end)], announced, ops before)
+    versions: dict[str, tuple[str, int]] = {}  # entity -> its name, next version
+    born: dict[str, float] = {}
+    for _ in range(20):
+        now = uss.clock.step
+        action = rng.integers(4)
+        if action == 0 or not model:  # an operator's request
+            a, b = (int(x) for x in rng.choice(nodes, 2, replace=False))
+            who = uss.as_(["alice", "bob"][int(rng.integers(2))])
+            r = submit_path(c, who, int(now) + int(rng.integers(1, 40)), unit_path(UNIT, a, b))
+            assert r.status_code in (201, 409, 422), r.text
+            if r.status_code == 201:
+                born[r.json()["id"]] = now
+            elif r.status_code == 409 and r.json().get("reason") == "zone":
+                zone = r.json()["zone"]
+                assert any(zone.startswith(f"f3548.{e}.") for e in model) or not zone.startswith(
+                    "f3548."
+                ), zone
+        elif action in (1, 2):  # a new intent, or a new version of one
+            if action == 1 or not model:
+                name, version = f"peer-{seed}-{int(rng.integers(1 << 30))}", 0
+            else:
+                name, version = versions[list(model)[int(rng.integers(len(model)))]]
+            eid2, body = peer_intent(name, 40, ROUTE, version=version)
+            versions[eid2] = (name, version + 1)
+            drawn = [_volume(rng, now) for _ in range(int(rng.integers(1, 5)))]
+            body["operational_intent"]["details"]["volumes"] = [v for v, *_ in drawn]
+            body["operational_intent"]["details"]["off_nominal_volumes"] = []
+            before = {o["id"] for o in _live(uss)}
+            r = notify(uss, json.loads(json.dumps(body)))
+            assert r.status_code == 204, r.text
+            model[eid2] = ([(s, a, b) for _, s, a, b in drawn], now, before)
+        else:  # a deletion
+            eid = list(model)[int(rng.integers(len(model)))]
+            assert notify(uss, _gone(eid)).status_code == 204
+            del model[eid]
+        _check(uss, model, born)
+        uss.clock.step = now + float(rng.choice([0.0, 0.3, 1.0, 4.0]))
+    # every intent deleted: every zone is lifted
+    for eid in list(model):
+        assert notify(uss, _gone(eid)).status_code == 204
+    assert c.get("/v1/zones", headers=uss.as_("alice")).json()["zones"] == []
