@@ -186,50 +186,87 @@ def _check(uss: Uss, model: dict[str, Any], born: dict[str, float]) -> None:
                 assert not hits, (eid, op, traj, start, end, hits[:3], born.get(op))
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_random_peer_volumes_never_meet_a_stored_flight(uss: Uss, seed: int) -> None:
+def _zones_and_held(uss: Uss) -> tuple[Any, Any]:
+    r = uss.client.get("/v1/zones", headers=uss.as_("alice"))
+    assert r.status_code == 200, r.text
+    # (crossing_operations left out: counted when posted, and again at a restart from
+    # the operations then held, of which those that crossed may have flown past it)
+    zones = sorted(
+        json.dumps({k: v for k, v in z.items() if k != "crossing_operations"}, sort_keys=True)
+        for z in r.json()["zones"]
+    )
+    held = uss.client.app.state.f3548.held()  # type: ignore[attr-defined]
+    return zones, {e: sorted(z) for e, z in held.items()}
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_peer_volumes_never_meet_a_stored_flight(
+    db_url: str, pem_file: str, keys: Any, seed: int
+) -> None:
+    """Circles and polygons (some self-crossing), starting now, within the lead or later;
+    new intents, new versions, deletions (and another peer's, refused), operators'
+    requests and restarts, with the clock moving; the oracle after every answer."""
+    import contextlib
+
     rng = np.random.default_rng(seed)
-    c = uss.client
+    names = add_operators(db_url, {"alice": "operator", "bob": "operator"})
+    clock = FakeClock()
+    settings = settings_for(db_url, uss_public_key=pem_file)
     nodes = UNIT.xyz.shape[0]
     model: dict[str, Any] = {}  # entity -> ([(shape, start, end)], announced, ops before)
     versions: dict[str, tuple[str, int]] = {}  # entity -> its name, next version
     born: dict[str, float] = {}
-    for _ in range(20):
-        now = uss.clock.step
-        action = rng.integers(4)
-        if action == 0 or not model:  # an operator's request
-            a, b = (int(x) for x in rng.choice(nodes, 2, replace=False))
-            who = uss.as_(["alice", "bob"][int(rng.integers(2))])
-            r = submit_path(c, who, int(now) + int(rng.integers(1, 40)), unit_path(UNIT, a, b))
-            assert r.status_code in (201, 409, 422), r.text
-            if r.status_code == 201:
-                born[r.json()["id"]] = now
-            elif r.status_code == 409 and r.json().get("reason") == "zone":
-                zone = r.json()["zone"]
-                assert any(zone.startswith(f"f3548.{e}.") for e in model) or not zone.startswith(
-                    "f3548."
-                ), zone
-        elif action in (1, 2):  # a new intent, or a new version of one
-            if action == 1 or not model:
-                name, version = f"peer-{seed}-{int(rng.integers(1 << 30))}", 0
-            else:
-                name, version = versions[list(model)[int(rng.integers(len(model)))]]
-            eid2, body = peer_intent(name, 40, ROUTE, version=version)
-            versions[eid2] = (name, version + 1)
-            drawn = [_volume(rng, now) for _ in range(int(rng.integers(1, 5)))]
-            body["operational_intent"]["details"]["volumes"] = [v for v, *_ in drawn]
-            body["operational_intent"]["details"]["off_nominal_volumes"] = []
-            before = {o["id"] for o in _live(uss)}
-            r = notify(uss, json.loads(json.dumps(body)))
-            assert r.status_code == 204, r.text
-            model[eid2] = ([(s, a, b) for _, s, a, b in drawn], now, before)
-        else:  # a deletion
-            eid = list(model)[int(rng.integers(len(model)))]
+    with contextlib.ExitStack() as stack:
+
+        def start() -> Uss:
+            c = stack.enter_context(TestClient(create_app(settings, unit=UNIT, clock=clock)))
+            return Uss(c, clock, names, keys[0])
+
+        uss = start()
+        for _ in range(24):
+            now = uss.clock.step
+            c = uss.client
+            action = rng.integers(9)
+            if action < 3:  # an operator's request
+                a, b = (int(x) for x in rng.choice(nodes, 2, replace=False))
+                who = uss.as_(["alice", "bob"][int(rng.integers(2))])
+                t0 = int(now) + int(rng.integers(1, 40))
+                r = submit_path(c, who, t0, unit_path(UNIT, a, b))
+                assert r.status_code in (201, 409, 422), r.text
+                if r.status_code == 201:
+                    born[r.json()["id"]] = now
+                elif r.status_code == 409 and r.json().get("reason") == "zone":
+                    zone = r.json()["zone"]
+                    ours = any(zone.startswith(f"f3548.{e}.") for e in model)
+                    assert ours or not zone.startswith("f3548."), zone
+            elif action < 7 or not model:  # a new intent, or a new version of one
+                if action < 5 or not model:
+                    name, version = f"peer-{seed}-{int(rng.integers(1 << 30))}", 0
+                else:
+                    name, version = versions[list(model)[int(rng.integers(len(model)))]]
+                eid2, body = peer_intent(name, 40, ROUTE, version=version)
+                versions[eid2] = (name, version + 1)
+                drawn = [_volume(rng, now) for _ in range(int(rng.integers(1, 6)))]
+                body["operational_intent"]["details"]["volumes"] = [v for v, *_ in drawn]
+                body["operational_intent"]["details"]["off_nominal_volumes"] = []
+                before = {o["id"] for o in _live(uss)}
+                r = notify(uss, json.loads(json.dumps(body)))
+                assert r.status_code == 204, r.text
+                model[eid2] = ([(s, a, b) for _, s, a, b in drawn], now, before)
+            elif action == 7:  # a deletion (another peer's first: refused)
+                eid = list(model)[int(rng.integers(len(model)))]
+                assert notify(uss, _gone(eid), sub="uss3").status_code == 403
+                assert notify(uss, _gone(eid)).status_code == 204
+                del model[eid]
+            else:  # a restart: the same zones, held by the same peers
+                seen = _zones_and_held(uss)
+                stack.close()
+                uss = start()
+                assert _zones_and_held(uss) == seen
+            assert set(_zones_and_held(uss)[1]) <= set(model)
+            _check(uss, model, born)
+            uss.clock.step = now + float(rng.choice([0.0, 0.3, 1.0, 4.0]))
+        # every intent deleted: every zone is lifted
+        for eid in list(model):
             assert notify(uss, _gone(eid)).status_code == 204
-            del model[eid]
-        _check(uss, model, born)
-        uss.clock.step = now + float(rng.choice([0.0, 0.3, 1.0, 4.0]))
-    # every intent deleted: every zone is lifted
-    for eid in list(model):
-        assert notify(uss, _gone(eid)).status_code == 204
-    assert c.get("/v1/zones", headers=uss.as_("alice")).json()["zones"] == []
+        assert _zones_and_held(uss) == ([], {})
