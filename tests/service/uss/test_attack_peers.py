@@ -19,6 +19,7 @@ from shapely.geometry import Point, Polygon
 from skylanes.conformance import planned_positions
 from skylanes.errors import StorageError
 from skylanes.service import create_app
+from skylanes.trajectory import Trajectory
 from tests.service.conftest import EPOCH, FakeClock, add_operators
 from tests.service.helpers import separation_violations, trajectories_of, unit_path
 
@@ -270,3 +271,53 @@ def test_random_peer_volumes_never_meet_a_stored_flight(
         for eid in list(model):
             assert notify(uss, _gone(eid)).status_code == 204
         assert _zones_and_held(uss) == ([], {})
+
+
+def _circle_at(x: float, y: float, start: float, end: float, r: float) -> dict[str, Any]:
+    lon, lat = _TO_LONLAT.transform(x, y)
+    return {
+        "volume": {
+            "outline_circle": {"center": {"lng": lon, "lat": lat}, "radius": {"value": r}},
+            "altitude_lower": {"value": 25.0, "reference": "W84", "units": "M"},
+            "altitude_upper": {"value": 35.0, "reference": "W84", "units": "M"},
+        },
+        "time_start": {"value": _iso(start), "format": "RFC3339"},
+        "time_end": {"value": _iso(end), "format": "RFC3339"},
+    }
+
+
+def test_a_sliver_of_a_volume_in_time_blocks_the_flight_there(uss: Uss) -> None:
+    """A small circle on a flight's path for a few hundredths of a step at an instant
+    drawn within a step (or at its ends): a request through it is refused naming the
+    peer's zone, accepted once it is deleted, and rerouted by a new version of it."""
+    rng = np.random.default_rng(7)
+    c = uss.client
+    nodes = UNIT.xyz.shape[0]
+    for k in range(12):
+        a, b = (int(x) for x in rng.choice(nodes, 2, replace=False))
+        route = unit_path(UNIT, a, b)
+        t0 = 30 + 25 * k
+        traj = Trajectory(t0, route)
+        at = float(t0 + rng.uniform(0, traj.n_steps))
+        if k % 3 == 0:
+            at = float(np.round(at))  # (at a vertex: the two steps it joins)
+        x, y, _ = planned_positions(UNIT, traj, [at])[0]
+        half = float(rng.choice([0.0, 0.01, 0.04]))
+        volume = _circle_at(float(x), float(y), at - half, at + half, 0.5)
+        eid, body = peer_intent(f"sliver-{k}", t0, route)
+        body["operational_intent"]["details"]["volumes"] = [volume]
+        assert notify(uss, body).status_code == 204
+        r = submit_path(c, uss.as_("alice"), t0, route)
+        assert r.status_code == 409, (k, at, r.text)
+        assert r.json()["reason"] == "zone" and r.json()["zone"].startswith(f"f3548.{eid}.")
+        assert notify(uss, _gone(eid)).status_code == 204
+        r = submit_path(c, uss.as_("alice"), t0, route)
+        assert r.status_code == 201, r.text
+        # a new version of it, over the flight now approved: rerouted off it
+        _, again = peer_intent(f"sliver-{k}", t0, route, version=1)
+        again["operational_intent"]["details"]["volumes"] = [volume]
+        before = {o["id"] for o in _live(uss)}
+        assert notify(uss, again).status_code == 204
+        shape = Point(float(x), float(y)).buffer(0.5, 64)
+        model = {eid: ([(shape, at - half, at + half)], uss.clock.step, before)}
+        _check(uss, model, {})
