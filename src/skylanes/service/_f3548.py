@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 
 from implicitdict import ImplicitDict, StringBasedDateTime
 from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
 from uas_standards.astm.f3548.v21 import api
 
 from skylanes.errors import (
@@ -47,6 +48,7 @@ from skylanes.errors import (
     NoTelemetryError,
     NotFoundError,
     RefusalError,
+    StorageError,
 )
 from skylanes.intents import IntentConfig, entity_id, intent_status, operational_intent
 from skylanes.plans import Plan
@@ -304,14 +306,19 @@ class F3548Desk:
         known = self._operators.get(name)
         if known is not None:
             return known, name
-        with self._uss.session() as s:
-            row = s.scalars(select(OperatorRow).where(OperatorRow.name == name)).first()
-            if row is None:
-                row, _key = crud.create_operator(s, name=name, role="operator")
-                row.disabled = True  # (the peer calls with tokens; its key is never shown)
-                s.commit()
-            self._operators[name] = int(row.id)
-            return int(row.id), name
+        try:
+            with self._uss.session() as s:
+                row = s.scalars(select(OperatorRow).where(OperatorRow.name == name)).first()
+                if row is None:
+                    row, _key = crud.create_operator(s, name=name, role="operator")
+                    row.disabled = True  # (the peer calls with tokens; its key is never shown)
+                    s.commit()
+                found = int(row.id)
+        except SQLAlchemyError as exc:  # (the peer tries again; a row that landed is found)
+            msg = f"the operator of peer {subject!r} could not be stored: {type(exc).__name__}"
+            raise StorageError(msg) from exc
+        self._operators[name] = found
+        return found, name
 
     def notify(self, subject: str, body: object) -> dict[str, int]:
         """Take a peer's notification (``PutOperationalIntentDetailsParameters``).

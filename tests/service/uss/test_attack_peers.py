@@ -321,3 +321,133 @@ def test_a_sliver_of_a_volume_in_time_blocks_the_flight_there(uss: Uss) -> None:
         shape = Point(float(x), float(y)).buffer(0.5, 64)
         model = {eid: ([(shape, at - half, at + half)], uss.clock.step, before)}
         _check(uss, model, {})
+
+
+def _crossed(uss: Uss) -> tuple[dict[str, Any], dict[str, Any], Any]:
+    """Three approved flights along y = 40 and a peer's circle on it at x = 60, later."""
+    c = uss.client
+    for who, t0, route in (("alice", 20, ROUTE), ("bob", 21, ROUTE[::-1]), ("bob", 26, ROUTE)):
+        assert submit_path(c, uss.as_(who), t0, route).status_code == 201
+    before = {o["id"]: o["trajectory"] for o in _live(uss)}
+    volume = _circle_at(60.0, 40.0, 18.0, 60.0, 3.0)
+    eid, body = peer_intent("faulty", 20, ROUTE)
+    body["operational_intent"]["details"]["volumes"] = [volume]
+    shape = Point(60.0, 40.0).buffer(3.0, 64)
+    model = {eid: ([(shape, 18.0, 60.0)], uss.clock.step, set(before))}
+    return before, body, model
+
+
+def _unchanged(uss: Uss, before: dict[str, Any]) -> None:
+    assert {o["id"]: o["trajectory"] for o in _live(uss)} == before
+    assert _zones_and_held(uss) == ([], {})
+
+
+def test_an_exception_half_way_through_a_peers_batch_changes_nothing(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import skylanes.planners.reroute as batch
+    from skylanes.errors import AirspaceFullError
+
+    before, body, model = _crossed(uss)
+    real, calls = batch.replan, []
+
+    def second_fails(*args: Any, **kwargs: Any) -> Any:
+        calls.append(1)
+        if len(calls) == 2:
+            msg = "no memory left to grow"
+            raise AirspaceFullError(msg)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(batch, "replan", second_fails)
+    r = notify(uss, body)
+    assert r.status_code == 503, r.text
+    assert len(calls) == 2
+    monkeypatch.undo()
+    _unchanged(uss, before)
+    assert notify(uss, body).status_code == 204  # (the peer's retry: all of it)
+    assert len({o["trajectory_version"] for o in _live(uss)} - {1}) > 0
+    _check(uss, model, {})
+
+
+@pytest.mark.parametrize("land", [True, False])
+def test_a_peers_batch_whose_commit_raises(
+    db_url: str, pem_file: str, keys: Any, monkeypatch: pytest.MonkeyPatch, land: bool
+) -> None:
+    """Landed: in force, held and rerouted (after a restart too); not: nothing changed."""
+    from sqlalchemy.exc import OperationalError
+
+    names = add_operators(db_url, {"alice": "operator", "bob": "operator"})
+    clock = FakeClock()
+    settings = settings_for(db_url, uss_public_key=pem_file)
+    with TestClient(create_app(settings, unit=UNIT, clock=clock)) as c:
+        uss = Uss(c, clock, names, keys[0])
+        before, body, model = _crossed(uss)
+        core = c.app.state.uss  # type: ignore[attr-defined]
+        real = core.session
+
+        def lossy() -> Any:
+            s = real()
+            commit = s.commit
+
+            def fails() -> None:
+                if land:
+                    commit()
+                statement, msg = "COMMIT", "connection lost during COMMIT"
+                raise OperationalError(statement, {}, ConnectionError(msg))
+
+            s.commit = fails
+            return s
+
+        eid = body["operational_intent_id"]
+        assert notify(uss, _gone(eid)).status_code == 204  # (the peer's operator row)
+        monkeypatch.setattr(core, "session", lossy)
+        r = notify(uss, body)
+        monkeypatch.undo()
+        if land:
+            assert r.status_code == 204, r.text
+            _check(uss, model, {})
+            assert _zones_and_held(uss)[1]
+        else:
+            assert r.status_code == 503, r.text
+            _unchanged(uss, before)
+        seen = _zones_and_held(uss)
+        trajectories = {o["id"]: o["trajectory"] for o in _live(uss)}
+    with TestClient(create_app(settings, unit=UNIT, clock=clock)) as c:
+        uss = Uss(c, clock, names, keys[0])
+        assert _zones_and_held(uss) == seen
+        assert {o["id"]: o["trajectory"] for o in _live(uss)} == trajectories
+        assert notify(uss, body).status_code == 204
+        _check(uss, model, {})
+        assert notify(uss, _gone(eid)).status_code == 204
+        assert _zones_and_held(uss) == ([], {})
+
+
+@pytest.mark.parametrize("land", [True, False])
+def test_a_peers_first_notification_whose_operator_row_cannot_be_stored(
+    uss: Uss, monkeypatch: pytest.MonkeyPatch, land: bool
+) -> None:
+    """The commit of the peer's operator row raises (landed or not): 503, not a 500, and
+    the peer's retry is taken."""
+    from sqlalchemy.exc import OperationalError
+
+    from skylanes.service import crud
+
+    real = crud.create_operator
+
+    def lost(session: Any, **kwargs: Any) -> Any:
+        if land:
+            real(session, **kwargs)
+        statement, msg = "COMMIT", "connection lost during COMMIT"
+        raise OperationalError(statement, {}, ConnectionError(msg))
+
+    monkeypatch.setattr(crud, "create_operator", lost)
+    quiet = TestClient(uss.client.app, raise_server_exceptions=False)
+    eid, body = peer_intent("first", 40, ROUTE)
+    r = quiet.post("/uss/v1/operational_intents", json=body, headers=uss.peer())
+    monkeypatch.undo()
+    assert r.status_code == 503, r.text
+    assert r.json()["message"]
+    assert notify(uss, body).status_code == 204
+    assert submit_path(uss.client, uss.as_("alice"), 42, ROUTE).status_code == 409
+    assert notify(uss, _gone(eid)).status_code == 204
+    assert submit_path(uss.client, uss.as_("alice"), 42, ROUTE).status_code == 201
