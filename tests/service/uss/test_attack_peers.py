@@ -451,3 +451,80 @@ def test_a_peers_first_notification_whose_operator_row_cannot_be_stored(
     assert submit_path(uss.client, uss.as_("alice"), 42, ROUTE).status_code == 409
     assert notify(uss, _gone(eid)).status_code == 204
     assert submit_path(uss.client, uss.as_("alice"), 42, ROUTE).status_code == 201
+
+
+def test_peers_notifying_while_operators_plan(uss: Uss) -> None:
+    """Two peers (one of them trying the other's intents) and two operators at once."""
+    import threading
+
+    c = uss.client
+    nodes = UNIT.xyz.shape[0]
+    lock = threading.Lock()
+    statuses: list[tuple[str, int, str]] = []
+    model: dict[str, Any] = {}
+    entities: list[str] = []
+
+    def record(what: str, r: Any) -> None:
+        with lock:
+            statuses.append((what, r.status_code, r.text[:300]))
+
+    def operator(who: str, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        for _ in range(12):
+            a, b = (int(x) for x in rng.choice(nodes, 2, replace=False))
+            t0 = 11 + int(rng.integers(1, 40))
+            record("request", submit_path(c, uss.as_(who), t0, unit_path(UNIT, a, b)))
+
+    def peer(sub: str, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        mine: dict[str, tuple[str, int]] = {}
+        for i in range(10):
+            with lock:
+                theirs = [e for e in entities if e not in mine]
+            if theirs and rng.random() < 0.3:  # (another peer's intent: refused)
+                e = theirs[int(rng.integers(len(theirs)))]
+                r = notify(uss, _gone(e), sub=sub)
+                record(f"{sub}-other", r)
+                continue
+            if mine and rng.random() < 0.3:
+                e = list(mine)[int(rng.integers(len(mine)))]
+                r = notify(uss, _gone(e), sub=sub)
+                record(f"{sub}-delete", r)
+                if r.status_code == 204:
+                    del mine[e]
+                    with lock:
+                        model.pop(e, None)
+                continue
+            if mine and rng.random() < 0.5:
+                name, version = mine[list(mine)[int(rng.integers(len(mine)))]]
+            else:
+                name, version = f"{sub}-{i}", 0
+            eid, body = peer_intent(name, 40, ROUTE, version=version)
+            drawn = [_volume(rng, 11.0) for _ in range(int(rng.integers(1, 4)))]
+            body["operational_intent"]["details"]["volumes"] = [v for v, *_ in drawn]
+            r = notify(uss, json.loads(json.dumps(body)), sub=sub)
+            record(f"{sub}-notify", r)
+            if r.status_code == 204:
+                mine[eid] = (name, version + 1)
+                after = {o["id"] for o in _live(uss)}  # (approved by its answer)
+                with lock:
+                    model[eid] = ([(s, a, b) for _, s, a, b in drawn], 11.0, after)
+                    if eid not in entities:
+                        entities.append(eid)
+
+    uss.clock.step = 11.0
+    threads = [
+        threading.Thread(target=operator, args=("alice", 1)),
+        threading.Thread(target=operator, args=("bob", 2)),
+        threading.Thread(target=peer, args=("uss2", 3)),
+        threading.Thread(target=peer, args=("uss3", 4)),
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(code < 500 for _, code, _ in statuses), [s for s in statuses if s[1] >= 500]
+    assert {code for what, code, _ in statuses if what.endswith("-other")} <= {403, 204}
+    assert all(code == 204 for what, code, _ in statuses if what.endswith(("notify", "delete")))
+    assert set(_zones_and_held(uss)[1]) == set(model)
+    _check(uss, model, {})
