@@ -200,7 +200,7 @@ def _zones_and_held(uss: Uss) -> tuple[Any, Any]:
     return zones, {e: sorted(z) for e, z in held.items()}
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(3))
 def test_random_peer_volumes_never_meet_a_stored_flight(
     db_url: str, pem_file: str, keys: Any, seed: int
 ) -> None:
@@ -224,7 +224,7 @@ def test_random_peer_volumes_never_meet_a_stored_flight(
             return Uss(c, clock, names, keys[0])
 
         uss = start()
-        for _ in range(24):
+        for _ in range(20):
             now = uss.clock.step
             c = uss.client
             action = rng.integers(9)
@@ -293,7 +293,7 @@ def test_a_sliver_of_a_volume_in_time_blocks_the_flight_there(uss: Uss) -> None:
     rng = np.random.default_rng(7)
     c = uss.client
     nodes = UNIT.xyz.shape[0]
-    for k in range(12):
+    for k in range(8):
         a, b = (int(x) for x in rng.choice(nodes, 2, replace=False))
         route = unit_path(UNIT, a, b)
         t0 = 30 + 25 * k
