@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 
 from implicitdict import ImplicitDict, StringBasedDateTime
 from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
 from uas_standards.astm.f3548.v21 import api
 
 from skylanes.errors import (
@@ -47,6 +48,7 @@ from skylanes.errors import (
     NoTelemetryError,
     NotFoundError,
     RefusalError,
+    StorageError,
 )
 from skylanes.intents import IntentConfig, entity_id, intent_status, operational_intent
 from skylanes.plans import Plan
@@ -306,14 +308,19 @@ class F3548Desk:
         known = self._operators.get(name)
         if known is not None:
             return known, name
-        with self._uss.session() as s:
-            row = s.scalars(select(OperatorRow).where(OperatorRow.name == name)).first()
-            if row is None:
-                row, _key = crud.create_operator(s, name=name, role="operator")
-                row.disabled = True  # (the peer calls with tokens; its key is never shown)
-                s.commit()
-            self._operators[name] = int(row.id)
-            return int(row.id), name
+        try:
+            with self._uss.session() as s:
+                row = s.scalars(select(OperatorRow).where(OperatorRow.name == name)).first()
+                if row is None:
+                    row, _key = crud.create_operator(s, name=name, role="operator")
+                    row.disabled = True  # (the peer calls with tokens; its key is never shown)
+                    s.commit()
+                found = int(row.id)
+        except SQLAlchemyError as exc:  # (the peer tries again; a row that landed is found)
+            msg = f"the operator of peer {subject!r} could not be stored: {type(exc).__name__}"
+            raise StorageError(msg) from exc
+        self._operators[name] = found
+        return found, name
 
     def notify(self, subject: str, body: object) -> dict[str, int]:
         """Take a peer's notification (``PutOperationalIntentDetailsParameters``).
@@ -352,8 +359,17 @@ class F3548Desk:
                 return {}
             ovn, zones = self._zones_of(entity, intent, subject)
             tag = _tag(ovn)
-            if held is not None and held.tag == tag:  # (this version is in force)
-                return {}
+            if held is not None:
+                mine = tuple(
+                    z for z in held.zones if z.startswith(f"{ZONE_PREFIX}{entity}.{tag}.")
+                )
+                if held.tag == tag or mine:  # (this version is in force)
+                    # (with zones of an older version that could not be lifted, or were
+                    # both found after a restart: the peer's retry lifts those now)
+                    self._held[entity] = _Held(peer, tag, held.zones)
+                    self._lift(tuple(z for z in held.zones if z not in mine))
+                    self._held[entity] = _Held(peer, tag, mine)
+                    return {}
             try:
                 placed, counts = self._place(operator_id, f"{ZONE_PREFIX}{entity}.{tag}", zones)
             except BaseException:
