@@ -30,7 +30,7 @@ from skylanes.airspace.plain import Airspace, Held, HoverPolicy, IntArray
 from skylanes.errors import InvalidRequestError
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Iterator
+    from collections.abc import Iterable, Iterator, Sequence
 
     from skylanes.airspace._zones import ZoneHold
     from skylanes.graph.unit import UnitGraph
@@ -221,14 +221,21 @@ class CompiledAirspace(Airspace):
         st = self.store
         return st.head, st.size, st.pool_t, st.pool_c
 
-    def zone_free_lists(self) -> ZoneFreeLists:
+    def zone_free_lists(self, zone_ids: Sequence[str] | None = None) -> ZoneFreeLists:
         """The block lists of every resource a zone blocks, without the zones.
 
         A copy of those lists (the rest of the store is not copied), with each zone's run
         taken out again from ``now`` on: only the operations' blocks remain. Valid until
-        the next change of the airspace; the airspace itself is not changed.
+        the next change of the airspace; the airspace itself is not changed. With
+        ``zone_ids``, only those zones are taken out (the lists of their resources keep
+        the other zones' runs).
+
+        Raises
+        ------
+        UnknownZoneError
+            A zone of ``zone_ids`` is not in the airspace.
         """
-        holds = self.zones
+        holds = self.zones if zone_ids is None else [self.zone(z) for z in zone_ids]
         n = self.unit.n_resources
         if not holds:
             empty = np.empty(0, dtype=np.int64)

@@ -412,8 +412,13 @@ class Airspace:
         return conflict, _no_holdings()
 
     # -- changes -------------------------------------------------------------------------
-    def allocate(self, operation_id: str, trajectory: Trajectory) -> None:
+    def allocate(
+        self, operation_id: str, trajectory: Trajectory, *, through: Sequence[str] = ()
+    ) -> None:
         """Mark the trajectory's resources in use, atomically.
+
+        ``through`` names zones whose own blocks the steps may use, as for
+        :meth:`replace` (a planner's scratch copy holds a way out of a zone so).
 
         Raises
         ------
@@ -421,8 +426,19 @@ class Airspace:
             A resource is not available (nothing is changed).
         InvalidRequestError
             Illegal steps, a take-off before ``now``, or an id already in use.
+        UnknownZoneError
+            A zone of ``through`` is not in the airspace.
         """
         self._check_new(operation_id)
+        if through:
+            passing = [self.zone(z) for z in through]
+            self._check_departure(trajectory)
+            pairs = list(self.resources(trajectory))
+            self._check_swap(operation_id, pairs, {}, passing)
+            steps = np.array([t for t, _ in pairs], dtype=np.int64)
+            used = np.array([r for _, r in pairs], dtype=np.int64)
+            self._commit(operation_id, trajectory, steps, used)
+            return
         conflict, (times, res) = self._scan(trajectory)
         if conflict is not None:
             raise AllocationError(conflict)

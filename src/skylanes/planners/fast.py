@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import threading
 import weakref
-from typing import TYPE_CHECKING, Literal, get_args
+from typing import TYPE_CHECKING, Literal, NamedTuple, get_args
 
 import numpy as np
 
@@ -56,7 +56,7 @@ from skylanes.requests import Dwell
 from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Sequence
 
     from skylanes.graph.unit import UnitGraph
     from skylanes.requests import GroupRequest, Semantics
@@ -311,6 +311,8 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
     allocate: bool = False,
     budget: WorkBudget | None = None,
     explain: bool = True,
+    zone_bounds: bool = False,
+    disregard: Sequence[str] = (),
 ) -> Plan | Rejection:
     """Plan a waypoint-group request with the compiled search.
 
@@ -354,6 +356,17 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
         That search is made with what is left of ``budget`` but does not spend it, and
         one that reaches its label limit explains nothing. ``False``: one search only,
         and a search's rejection keeps its search reason.
+    zone_bounds
+        Bound the search by distances in the graph without the unit edges that zones
+        block at every step the search can use (from ``t_s`` to its last possible
+        arrival): a tighter lower bound, still admissible, so the exact clocks find the
+        same earliest arrival, and a request the zones cut off from a group is refused
+        without a search (reason ``no_path``, or ``horizon`` when it is only too far
+        around them). Only with ``explain=False`` (a rejection is not explained).
+    disregard
+        Zones of the airspace whose own blocks the search disregards (the operations'
+        steps on their resources still count): a drone inside them leaves them so.
+        Only with ``explain=False``.
 
     Returns
     -------
@@ -386,12 +399,14 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
     """
     _require_compiled(airspace)
     _check_options(semantics, clocks)
+    lists = _disregarding(airspace, explain=explain, zone_bounds=zone_bounds, disregard=disregard)
     pareto = clocks == "pareto"  # Pareto labels from the start
     exact = clocks != "greedy"  # a greedy answer is proven exact, or searched again
     unit = airspace.unit
     request.check_vertices(unit)
     request.check_departure(airspace.now)
-    closed = closed_group(airspace, request)
+    # (a zone disregarded may close a group: the search itself tells)
+    closed = None if disregard else closed_group(airspace, request)
     if closed is not None:
         return closed
     op = request.operation_id
@@ -404,10 +419,9 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
             f"step range ({STEP_LIMIT} steps), got {horizon} from step {t_s}"
         )
         raise InvalidRequestError(msg)
-    t_end = t_s + horizon
     enc = _encode(request)
     last_deadline = int(enc.deadline[-1])
-    t_end = min(t_end, last_deadline)
+    t_end = min(t_s + horizon, last_deadline)
     span = t_end - t_s + 1
     # no remaining route is longer than a max_flight over the whole route: search no farther
     routes = [c.steps for c in request.max_flights() if c.start == 0 and c.end == k - 1]
@@ -417,14 +431,18 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
     width = fk.REF + max(len(enc.mf_start), 1)
     if budget is not None:  # refused before any work when it cannot fit
         _label_cap(unit, enc, t_end - t_s + 2, width, budget)
-    hlb, hnext = _bounds_pair(unit, enc, limit, min(span, max(legs) + 1) if legs else span)
+    graph = _around_zones(airspace, request, semantics, t_end, disregard) if zone_bounds else None
+    hlb, hnext = _bounds_pair(unit, enc, limit, min(span, max(legs) + 1) if legs else span, graph)
     bounds = fk.Bounds(hlb, hnext)
     opts = fk.Options(t_s, t_end, semantics == "skylanes", pareto, MAX_LABELS)
     status, goal, table = _certified(
-        lambda o: _search_within(airspace, enc, bounds, o, budget), enc, opts, exact=exact
+        lambda o: _search_within(airspace, enc, bounds, o, budget, zone_free=lists),
+        enc,
+        opts,
+        exact=exact,
     )
     if status == fk.NO_PATH and (hlb[0, enc.group_v[: enc.group_ptr[1]]] >= BIG).all():
-        unlimited = _bounds(unit, enc, BIG)
+        unlimited = _bounds(unit, enc, BIG, graph=graph)
         if (unlimited[0, enc.group_v[: enc.group_ptr[1]]] < BIG).any():
             status = fk.HORIZON  # reachable in the idle graph, but not within the horizon
     if status == fk.HORIZON and t_end == last_deadline:
@@ -442,9 +460,9 @@ def fast_plan(  # noqa: PLR0913 - the planners' shared keywords, and the work bu
         del table  # (a table grown past the kept one is given back first)
 
         def zone_free() -> Plan | None:
-            lists = airspace.zone_free_lists()
+            free = _Disregarding(airspace.zone_free_lists(), explaining=True)
             found = _certified(
-                lambda o: _search_within(airspace, enc, bounds, o, budget, zone_free=lists),
+                lambda o: _search_within(airspace, enc, bounds, o, budget, zone_free=free),
                 enc,
                 opts,
                 exact=exact,
@@ -527,6 +545,13 @@ def _certified(
     return status, goal, table
 
 
+class _Disregarding(NamedTuple):
+    """What a search that disregards zones reads for their resources, and why it does."""
+
+    lists: ZoneFreeLists
+    explaining: bool = False
+
+
 def _search_within(
     airspace: CompiledAirspace,
     enc: fk.Request,
@@ -534,17 +559,19 @@ def _search_within(
     opts: fk.Options,
     budget: WorkBudget | None,
     *,
-    zone_free: ZoneFreeLists | None = None,
+    zone_free: _Disregarding | None = None,
 ) -> tuple[int, int, np.ndarray, int]:
     """:func:`_search` within ``budget`` (spending it), or within :data:`MAX_LABELS`.
 
-    With ``zone_free`` (a search that explains a rejection): within what is left of
-    ``budget`` without spending it; ``LIMIT`` (no table) when it cannot fit it.
+    With ``zone_free``, some zones are disregarded; a search that explains a rejection
+    (``zone_free.explaining``) runs within what is left of ``budget`` without spending
+    it, and returns ``LIMIT`` (no table) when it cannot fit it.
     """
+    explaining = zone_free is not None and zone_free.explaining
     width = fk.REF + max(len(enc.mf_start), 1)
     if budget is None:
         cap, rows = MAX_LABELS, LABELS_KEPT // width
-    elif zone_free is not None:
+    elif explaining:
         try:
             cap, rows = _label_cap(airspace.unit, enc, opts.t_end - opts.t_s + 2, width, budget)
         except WorkBudgetError:
@@ -557,9 +584,9 @@ def _search_within(
         bounds,
         opts._replace(max_labels=cap),
         _labels(width, rows),
-        zone_free=zone_free,
+        zone_free=None if zone_free is None else zone_free.lists,
     )
-    if budget is not None and zone_free is None:
+    if budget is not None and not explaining:
         budget.labels_left -= found[2].shape[0]
         if found[0] == fk.LIMIT:
             msg = (
@@ -616,10 +643,81 @@ def _air(airspace: CompiledAirspace, zone_free: ZoneFreeLists | None = None) -> 
     )
 
 
+def _disregarding(
+    airspace: CompiledAirspace, *, explain: bool, zone_bounds: bool, disregard: Sequence[str]
+) -> _Disregarding | None:
+    """What a search reads for the zones ``disregard``; ``None`` without them.
+
+    Raises
+    ------
+    InvalidRequestError
+        ``zone_bounds`` or ``disregard`` with ``explain``.
+    UnknownZoneError
+        A zone of ``disregard`` is not in the airspace.
+    """
+    if (zone_bounds or disregard) and explain:
+        msg = "zone_bounds and disregard need explain=False (a rejection is not explained)"
+        raise InvalidRequestError(msg)
+    return _Disregarding(airspace.zone_free_lists(disregard)) if disregard else None
+
+
+def _around_zones(
+    airspace: CompiledAirspace,
+    request: GroupRequest,
+    semantics: Semantics,
+    t_end: int,
+    disregard: Sequence[str] = (),
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(out_ptr, out_edge)`` for bounds around the zones active over a search's window.
+
+    The window runs from ``t_s`` to the last step a label can have: ``t_end``, or under
+    paper semantics ``t_s`` plus the tightest ``max_flight`` over the whole route (its
+    clock starts at ``t_s``). The zones ``disregard`` are left out.
+
+    The unit graph's out-edge CSR for the backward searches of :func:`_bounds`: an
+    out-edge ``v -> u`` is kept when its reverse ``u -> v`` (``e ^ 1``, the step those
+    searches stand for) is not blocked by a zone active at every step of the window;
+    ``None`` when no such zone blocks an edge. A search within the window cannot use a
+    removed edge, so distances in what is left are lower bounds of its moves.
+    """
+    first = request.earliest_departure
+    k = request.n_groups
+    routes = [c.steps for c in request.max_flights() if c.start == 0 and c.end == k - 1]
+    last = min(t_end, first + min(routes)) if routes and semantics == "paper" else t_end
+    unit = airspace.unit
+    n_e = unit.n_edges
+    holds = [
+        h.resources for h in airspace.zones if h.covers(first, last) and h.zone_id not in disregard
+    ]
+    if not holds:
+        return None
+    blocked = np.zeros(n_e, dtype=np.bool_)
+    res = np.concatenate(holds)
+    blocked[res[res < n_e]] = True
+    if not blocked.any():
+        return None
+    keep = ~blocked[unit.out_edge ^ 1]
+    kept = np.zeros(keep.shape[0] + 1, dtype=np.int64)
+    np.cumsum(keep, out=kept[1:])
+    return kept[unit.out_ptr], unit.out_edge[keep]
+
+
 def _bounds_pair(
-    unit: UnitGraph, enc: fk.Request, limit_chain: int, limit_next: int
+    unit: UnitGraph,
+    enc: fk.Request,
+    limit_chain: int,
+    limit_next: int,
+    graph: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(hlb, hnext)``: the bounds to the last group and to the next one."""
+    """``(hlb, hnext)``: the bounds to the last group and to the next one.
+
+    With ``graph`` (:func:`_around_zones`), searched in that graph.
+    """
+    if graph is not None:
+        return (
+            _bounds(unit, enc, limit_chain, graph=graph),
+            _bounds(unit, enc, limit_next, chain=False, graph=graph),
+        )
     hops = _tabled(unit, enc)
     if hops is not None:
         pair: tuple[np.ndarray, np.ndarray] = fk.lower_bounds_pair_from_table(
@@ -629,15 +727,23 @@ def _bounds_pair(
     return _bounds(unit, enc, limit_chain), _bounds(unit, enc, limit_next, chain=False)
 
 
-def _bounds(unit: UnitGraph, enc: fk.Request, limit: int, *, chain: bool = True) -> np.ndarray:
-    hops = _tabled(unit, enc)
+def _bounds(
+    unit: UnitGraph,
+    enc: fk.Request,
+    limit: int,
+    *,
+    chain: bool = True,
+    graph: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    hops = None if graph is not None else _tabled(unit, enc)
     if hops is not None:
         return fk.lower_bounds_from_table(
             hops, enc.group_ptr, enc.group_v, enc.dwell_steps, limit, chain
         )
+    out_ptr, out_edge = (unit.out_ptr, unit.out_edge) if graph is None else graph
     return fk.lower_bounds(
-        unit.out_ptr,
-        unit.out_edge,
+        out_ptr,
+        out_edge,
         unit.edge_dst,
         enc.group_ptr,
         enc.group_v,

@@ -32,7 +32,6 @@ from skylanes.planners.fast import DEFAULT_HORIZON, _check_options, _require_com
 from skylanes.plans import Plan, Visit
 from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.trajectory import Trajectory
-from skylanes.zones import Blocked
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -355,6 +354,7 @@ def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int)
             clocks=clocks,
             default_horizon=horizon,
             explain=False,
+            zone_bounds=True,
         )
         if isinstance(answer, Plan):
             return job.done("rerouted", *job.join(answer, in_air=not split.grounded))
@@ -371,6 +371,7 @@ def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int)
             clocks=clocks,
             default_horizon=horizon,
             explain=False,
+            zone_bounds=True,
         )
         if isinstance(answer, Plan):
             new, _ = job.join(answer, in_air=True)
@@ -500,8 +501,8 @@ def _escape(
 ) -> Trajectory | str:
     """The fastest way from ``p`` out of the zones ``inside``, or why there is none.
 
-    Planned on ``scratch`` without those zones to the nearest vertex whose hover point
-    none of them blocks, and allocated there (the zones are put back after); the rest is
+    Planned on ``scratch`` with those zones disregarded to the nearest vertex whose hover
+    point none of them blocks, and held there (through those zones only); the rest is
     then planned on ``scratch`` from where the escape ends.
     """
     holds = [scratch.zone(z) for z in inside]
@@ -511,19 +512,19 @@ def _escape(
     exits = np.setdiff1d(np.arange(scratch.unit.n_vertices, dtype=np.int64), hovers)
     if exits.shape[0] == 0:
         return "the zones cover every vertex"
-    for h in holds:
-        scratch.remove_zone(h.zone_id)
-    try:
-        out = _diversion(split, tuple(exits.tolist()))
-        answer = fast_plan(scratch, out, semantics="paper", clocks=clocks, explain=False)
-        if isinstance(answer, Plan):
-            scratch.allocate(split.request.operation_id + _ESCAPE, answer.trajectory)
-    finally:
-        for h in holds:
-            edges = h.resources[h.resources < n_e]
-            verts = h.resources[h.resources >= n_e] - n_e
-            scratch.add_zone(Blocked(h.zone_id, edges, verts, n_e), start=h.start, end=h.end)
+    out = _diversion(split, tuple(exits.tolist()))
+    answer = fast_plan(
+        scratch,
+        out,
+        semantics="paper",
+        clocks=clocks,
+        explain=False,
+        zone_bounds=True,
+        disregard=tuple(inside),
+    )
     if isinstance(answer, Plan):
+        op = split.request.operation_id + _ESCAPE
+        scratch.allocate(op, answer.trajectory, through=tuple(inside))
         return answer.trajectory
     return f"no way out of zone {inside[0]!r}: {answer.message}"
 
