@@ -23,17 +23,48 @@ Run with ``nice .venv/bin/python benchmarks/bench_weather.py [--duration 2400]
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._zonesets import MIAMI, draw_circle_over_graph, miami_unit
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+
+@contextlib.contextmanager
+def _timed_batches(into: list[dict[str, float]]) -> Iterator[None]:
+    """Time each rerouting batch the simulator makes, wall and CPU, into ``into``."""
+    from unittest import mock
+
+    from skylanes.planners.reroute import Rerouted, reroute
+    from skylanes.sim import _inflight
+
+    def timed(*args: Any, **kwargs: Any) -> Rerouted:
+        wall, cpu, load = time.perf_counter(), time.process_time(), os.getloadavg()[0]
+        out = reroute(*args, **kwargs)
+        into.append(
+            {
+                "affected": len(out.order),
+                "wall_s": round(time.perf_counter() - wall, 4),
+                "cpu_s": round(time.process_time() - cpu, 4),
+                "replan_ms_max": round(max(out.replan_ms.values(), default=0.0), 2),
+                "load_average_1min": round(load, 2),
+            }
+        )
+        return out
+
+    with mock.patch.object(_inflight, "reroute", timed):
+        yield
 
 
 def _in_air(trajectories: dict[str, Any], at: int) -> dict[str, Any]:
@@ -54,7 +85,8 @@ def _busiest(unit: Any, flying: dict[str, Any], at: int, radius: float) -> int:
 
 def _figure(
     unit: Any, result: Any, centre_xy: Any, radius: float, path: Path, sample: int
-) -> None:
+) -> list[Path]:
+    """Two route maps of ``sample`` moved flights: before (approved) and after (flown)."""
     import matplotlib as mpl
 
     mpl.use("Agg")
@@ -68,43 +100,72 @@ def _figure(
     )
     rng = np.random.default_rng(0)
     chosen = sorted(rng.choice(moved, min(sample, len(moved)), replace=False).tolist())
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
-    x0, y0 = draw_circle_over_graph(
-        ax, unit, centre_xy, radius, label="weather cell", color="#1f77b4", text_color="#104070"
-    )
     colors = plt.get_cmap("tab10")
-    for i, op in enumerate(chosen):
-        c = colors(i % 10)
-        h = result.histories[op]
-        before = xyz[h.versions[0].trajectory.vertices, :2] - (x0, y0)
-        after = xyz[h.current.trajectory.vertices, :2] - (x0, y0)
-        ax.plot(before[:, 0], before[:, 1], "--", color=c, linewidth=1.2, zorder=3)
-        ax.plot(after[:, 0], after[:, 1], "-", color=c, linewidth=1.8, zorder=3, label=op)
-        at = h.versions[1].since - h.current.trajectory.t0
-        if 0 <= at < len(after):
-            ax.scatter([after[at, 0]], [after[at, 1]], marker="o", s=30, color=c, zorder=4)
-    ax.set_aspect("equal")
-    ax.autoscale()
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(
-        f"{len(chosen)} flights rerouted around a cell announced in flight:\n"
-        "approved route (dashed), flown route (solid), dot: first replanned step",
-        fontsize="medium",
-    )
-    if chosen:
-        ax.legend(loc="upper right", fontsize=7, title="operation")
-    ax.text(
-        0.01,
-        0.01,
-        "Map data (c) OpenStreetMap contributors, ODbL",
-        transform=ax.transAxes,
-        fontsize=7,
-        color="#444444",
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
+    out = []
+    limits = None
+    for which in ("before", "after"):
+        fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+        x0, y0 = draw_circle_over_graph(
+            ax,
+            unit,
+            centre_xy,
+            radius,
+            label="weather cell",
+            color="#1f77b4",
+            text_color="#104070",
+        )
+        for i, op in enumerate(chosen):
+            c = colors(i % 10)
+            h = result.histories[op]
+            tr = h.versions[0].trajectory if which == "before" else h.current.trajectory
+            xy = xyz[tr.vertices, :2] - (x0, y0)
+            outcome = "approved" if which == "before" else h.current.outcome
+            ax.plot(
+                xy[:, 0],
+                xy[:, 1],
+                "-",
+                color=c,
+                linewidth=1.8,
+                zorder=3,
+                label=f"{op} ({outcome})",
+            )
+            ax.scatter([xy[0, 0]], [xy[0, 1]], marker="^", s=30, color=c, zorder=4)
+            ax.scatter([xy[-1, 0]], [xy[-1, 1]], marker="s", s=30, color=c, zorder=4)
+            if which == "after":
+                at = h.versions[1].since - tr.t0
+                if 0 <= at < len(xy):
+                    ax.scatter([xy[at, 0]], [xy[at, 1]], marker="o", s=40, color=c, zorder=4)
+        ax.set_aspect("equal")
+        if limits is None:
+            ax.autoscale()
+            limits = (ax.get_xlim(), ax.get_ylim())
+        else:
+            ax.set_xlim(limits[0])
+            ax.set_ylim(limits[1])
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        title = (
+            f"Before: the approved routes of {len(chosen)} flights the cell crosses"
+            if which == "before"
+            else "After: the routes flown, replanned at the announcement (dot: since)"
+        )
+        ax.set_title(title + "\ntriangle: take-off, square: landing", fontsize="medium")
+        if chosen:
+            ax.legend(loc="upper right", fontsize=7, title="operation")
+        ax.text(
+            0.01,
+            0.01,
+            "Map data (c) OpenStreetMap contributors, ODbL",
+            transform=ax.transAxes,
+            fontsize=7,
+            color="#444444",
+        )
+        target = path.with_name(f"{path.stem}-{which}{path.suffix}")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(target, bbox_inches="tight")
+        plt.close(fig)
+        out.append(target)
+    return out
 
 
 def main() -> int:
@@ -153,7 +214,9 @@ def main() -> int:
         reason="weather",
     )
     blocked = blocked_resources(unit, cell)
-    zoned = simulate(unit, stream, options, zones=[cell], inflight=inflight)
+    batches: list[dict[str, float]] = []
+    with _timed_batches(batches):
+        zoned = simulate(unit, stream, options, zones=[cell], inflight=inflight)
     checks = verify_result(unit, zoned)
     out: dict[str, Any] = {
         "map": MIAMI.name,
@@ -171,6 +234,7 @@ def main() -> int:
         },
         "in_air_at_announce": len(flying),
         "disruption": zoned.inflight["disruption"],
+        "batches": batches,
         "checks": {
             "violations": checks["violations"],
             "kinematics_ok": checks["kinematics_ok"],
@@ -179,9 +243,11 @@ def main() -> int:
         "admitted": [int(base.records["admitted"].sum()), int(zoned.records["admitted"].sum())],
     }
     if args.figure is not None:
-        _figure(unit, zoned, centre_xy, args.radius, args.figure, args.sample)
-        out["figure"] = str(args.figure)
+        drawn = _figure(unit, zoned, centre_xy, args.radius, args.figure, args.sample)
+        out["figures"] = [str(p) for p in drawn]
     out["seconds"] = round(time.perf_counter() - t0, 1)
+    out["cpu_seconds"] = round(time.process_time(), 1)
+    out["load_average"] = [round(x, 2) for x in os.getloadavg()]
     print(json.dumps(out))
     return 0
 
