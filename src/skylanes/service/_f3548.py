@@ -160,6 +160,8 @@ class F3548Desk:
         self.tokens = TokenVerifier(settings)
         """Checks the peers' access tokens."""
         self._restore()
+        if self._held:
+            logger.info("%d intents of peer USSs back in force", len(self._held))
 
     # -- our intents -------------------------------------------------------------------
     def _operation(self, entity: str) -> OperationRow:
@@ -295,11 +297,24 @@ class F3548Desk:
             found.setdefault(entity, (peer, tag, []))[2].append(str(zone_id))
         for entity, (peer, tag, zones) in found.items():
             self._held[entity] = _Held(peer, tag, tuple(sorted(zones)))
-        logger.info("%d intents of peer USSs back in force", len(found))
+        logger.debug("%d intents of peer USSs in force", len(found))
+
+    def _refresh(self) -> None:
+        """With several servers, the peers' intents as the zones in force say now.
+
+        A peer may notify any of the servers: what another one took in is in the shared
+        log (its zones), not in this server's memory.
+        """
+        if self._uss.replica is None:
+            return
+        self._uss.sync()
+        self._held.clear()
+        self._restore()
 
     def held(self) -> dict[str, tuple[str, ...]]:
         """The peers' intents in force: entity id -> the ids of the zones holding it."""
         with self._peers_lock:
+            self._refresh()
             return {e: h.zones for e, h in self._held.items()}
 
     def _peer_operator(self, subject: str) -> tuple[int, str]:
@@ -346,6 +361,7 @@ class F3548Desk:
             msg = f"not a PutOperationalIntentDetailsParameters: {exc}"
             raise InvalidRequestError(msg) from exc
         with self._peers_lock:
+            self._refresh()
             operator_id, peer = self._peer_operator(subject)
             held = self._held.get(entity)
             if held is not None and held.peer != peer:

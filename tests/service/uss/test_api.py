@@ -481,3 +481,31 @@ def test_a_replacement_whose_lift_fails_keeps_both_versions_held(
     assert submit_path(c, uss.as_("alice"), 202, ROUTE).status_code == 409  # (the new one)
     assert notify(uss, {"operational_intent_id": eid, "subscriptions": []}).status_code == 204
     assert c.get("/v1/zones", headers=uss.as_("alice")).json()["zones"] == []
+
+
+def test_a_peer_intent_notified_to_one_server_is_replaced_and_lifted_through_another(
+    postgres_url: str, pem_file: str, keys: Any
+) -> None:
+    from tests.service.conftest import new_postgres_database
+
+    url = new_postgres_database(postgres_url)
+    names = add_operators(url, {"alice": "operator"})
+    clock = FakeClock()
+    settings = settings_for(url, uss_public_key=pem_file)
+    with (
+        TestClient(create_app(settings, unit=UNIT, clock=clock)) as a,
+        TestClient(create_app(settings, unit=UNIT, clock=clock)) as b,
+    ):
+        first, second = Uss(a, clock, names, keys[0]), Uss(b, clock, names, keys[0])
+        eid, body = peer_intent("theirs", 40, ROUTE)
+        assert notify(first, body).status_code == 204
+        assert submit_path(b, second.as_("alice"), 42, ROUTE).status_code == 409
+        gone = {"operational_intent_id": eid, "subscriptions": []}
+        assert notify(second, gone, sub="uss3").status_code == 403  # (held by uss2 there too)
+        _, later = peer_intent("theirs", 200, ROUTE, version=1)
+        assert notify(second, later).status_code == 204  # (replaced through the other)
+        assert submit_path(a, first.as_("alice"), 42, ROUTE).status_code == 201
+        assert submit_path(a, first.as_("alice"), 202, ROUTE).status_code == 409
+        assert notify(second, gone).status_code == 204
+        assert submit_path(a, first.as_("alice"), 203, ROUTE).status_code == 201
+        assert eid not in a.app.state.f3548.held() and eid not in b.app.state.f3548.held()  # type: ignore[attr-defined]
