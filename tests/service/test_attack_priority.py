@@ -156,23 +156,7 @@ def _stored_equals_live(uss: Server) -> dict[str, Trajectory]:
     return rebuilt
 
 
-@pytest.mark.parametrize(
-    "land",
-    [
-        pytest.param(
-            True,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason=(
-                    "a preemption whose commit lands and then raises is answered 503 "
-                    "'could not be stored' although storage holds it, and the live airspace "
-                    "keeps the old plans: it disagrees with storage until a restart"
-                ),
-            ),
-        ),
-        False,
-    ],
-)
+@pytest.mark.parametrize("land", [True, False])
 def test_a_preemption_whose_commit_raises_is_all_or_nothing(
     server: Server, monkeypatch: pytest.MonkeyPatch, land: bool
 ):

@@ -227,7 +227,9 @@ def _store(uss: Uss, values: dict[str, Any], batch: _Batch) -> None:
     except BaseException as exc:
         try:
             with uss.sessions() as s:
-                stored = s.get(OperationRow, values["id"]) is not None
+                # (by its id, a unique column: the row's primary key is another)
+                found = select(OperationRow.id).where(OperationRow.id == values["id"])
+                stored = s.scalar(found) is not None
         except Exception:
             logger.exception("cannot tell whether a preempting request was stored")
             stored = None
