@@ -147,13 +147,14 @@ def test_preemption_against_an_oracle_of_conflict_sets(inst):
     }
 
 
-def test_a_chain_is_never_followed():
-    """The preempted flight's only way is held by a flight of a priority between: it ends."""
+@pytest.mark.parametrize("low_t0", [3, 4, 5, 6])
+def test_a_chain_is_never_followed(low_t0):
+    """The preempted flight's replan would need what a lower priority holds: not taken."""
     unit = GRIDS["2x4"]
     air = CompiledAirspace(unit)
-    low = GroupRequest(((0,), (3,)), 2, (Deadline(1, 5),), operation_id="low")
-    mid = GroupRequest(((0,), (3,)), 5, (Deadline(1, 8),), operation_id="mid")
-    for req in (low, mid):
+    mid = GroupRequest(((0,), (3,)), 2, (Deadline(1, 9),), operation_id="mid")
+    low = GroupRequest(((0,), (3,)), low_t0, operation_id="low")
+    for req in (mid, low):
         assert isinstance(fast_plan(air, req, allocate=True), Plan)
     before = air.trajectories()
     holders = {"low": Holder(0, False, low), "mid": Holder(1, False, mid)}
@@ -162,10 +163,12 @@ def test_a_chain_is_never_followed():
         air, lambda v: fast_plan(v, high, allocate=False), 2, holders, earliest=2
     )
     assert answer.plan.approved
+    assert "mid" in answer.preempted
     held = air.trajectories()
-    if "mid" not in answer.preempted:
-        assert held["mid"] is before["mid"]
-    assert all(not conflict(unit, a, b) for a, b in itertools.combinations(held.values(), 2))
+    if "low" not in answer.preempted:  # (only what the new plan meets)
+        assert held["low"] is before["low"]
+    for (p, a), (q, b) in itertools.combinations(sorted(held.items()), 2):
+        assert not conflict(unit, a, b), (p, q)
 
 
 @pytest.mark.parametrize("earliest", [1, 40])
