@@ -238,3 +238,29 @@ def test_two_preempting_requests_at_once_keep_separation(server: Server):
     held = _stored_equals_live(uss)
     assert separation_violations(uss.unit, held) == 0
     assert sum(r.status_code == 201 for r in answers) >= 1
+
+
+@pytest.mark.parametrize("bad", [101, -1, 2.5, "high", [5]])
+def test_a_max_priority_outside_0_to_100_is_refused_and_changes_nothing(server: Server, bad: Any):
+    uss = server
+    uss.allow("alice", 40)
+    ops = {o["name"]: o["id"] for o in uss.call("GET", "admin", "/v1/operators").json()}
+    r = uss.call("PATCH", "admin", f"/v1/operators/{ops['alice']}", {"max_priority": bad})
+    assert 400 <= r.status_code < 500, r.text
+    r = uss.call("POST", "alice", "/v1/operations", _street(uss, 40, 30, priority=41))
+    assert r.status_code == 403, r.text
+    r = uss.call("POST", "alice", "/v1/operations", _street(uss, 40, 30, priority=40))
+    assert r.status_code == 201, r.text
+
+
+def test_an_operator_cannot_raise_its_own_allowance(server: Server):
+    uss = server
+    ops = {o["name"]: o["id"] for o in uss.call("GET", "admin", "/v1/operators").json()}
+    r = uss.call("PATCH", "alice", f"/v1/operators/{ops['alice']}", {"max_priority": 100})
+    assert r.status_code in (403, 404), r.text
+    r = uss.call("POST", "alice", "/v1/operations", _street(uss, 40, 30, priority=1))
+    assert r.status_code == 403, r.text
+    uss.allow("alice", 90)
+    uss.allow("alice", 0)  # (an allowance taken back)
+    r = uss.call("POST", "alice", "/v1/operations", _street(uss, 40, 30, priority=1))
+    assert r.status_code == 403, r.text
