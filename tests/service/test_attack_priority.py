@@ -206,7 +206,9 @@ def test_an_exception_half_way_through_a_preemption_stores_nothing(
     _stored_equals_live(uss)
 
 
-def test_two_preempting_requests_at_once_keep_separation(server: Server):
+@pytest.mark.parametrize("plain", [False, True])
+def test_preempting_requests_at_once_keep_separation(server: Server, plain: bool):
+    """Emergencies of 99 and 100 at once (with plain requests among them if ``plain``)."""
     from concurrent.futures import ThreadPoolExecutor
 
     uss = server
