@@ -266,3 +266,56 @@ def test_an_operator_cannot_raise_its_own_allowance(server: Server):
     uss.allow("alice", 0)  # (an allowance taken back)
     r = uss.call("POST", "alice", "/v1/operations", _street(uss, 40, 30, priority=1))
     assert r.status_code == 403, r.text
+
+
+@pytest.mark.parametrize("land", [True, False])
+def test_a_preemption_storage_cannot_settle_stops_approvals_until_a_restart(
+    server: Server, monkeypatch: pytest.MonkeyPatch, land: bool
+):
+    from sqlalchemy.exc import OperationalError
+
+    uss = server
+    ops = _traffic(uss)
+    core = uss.client.app.state.uss
+    before = _held(uss.client)
+    real_session, real_sessions = core.session, core.sessions
+    lost = []
+
+    def lossy() -> Any:
+        s = real_session()
+        commit = s.commit
+
+        def fails() -> None:
+            if land:
+                commit()
+            lost.append(True)
+            statement, msg = "COMMIT", "connection lost during COMMIT"
+            raise OperationalError(statement, {}, ConnectionError(msg))
+
+        s.commit = fails
+        return s
+
+    def unreadable() -> Any:
+        if lost:
+            statement, msg = "SELECT", "the database is gone"
+            raise OperationalError(statement, {}, ConnectionError(msg))
+        return real_sessions()
+
+    monkeypatch.setattr(core, "session", lossy)
+    monkeypatch.setattr(core, "sessions", unreadable)
+    r = uss.call("POST", "alice", "/v1/operations", _street(uss, 40, 30, priority=90))
+    monkeypatch.undo()
+    assert r.status_code == 503, r.text
+    assert r.json()["detail"]
+    assert _held(uss.client) == before  # (the old plans kept until storage says)
+    r = uss.call("POST", "bob", "/v1/operations", _street(uss, 80, 30))
+    assert r.status_code == 503, r.text  # (nothing more approved until a restart)
+    uss.stop()
+    rebuilt = _held(uss.start())
+    assert separation_violations(uss.unit, rebuilt) == 0
+    stored = uss.call("GET", "alice", "/v1/operations").json()["operations"]
+    assert len(stored) == (1 if land else 0)
+    states = [_op(uss, "bob", o["id"])["state"] for o in ops]
+    if not land:
+        assert states == ["accepted", "accepted"]
+        assert _paths(rebuilt, 20) == _paths(before, 20)
