@@ -319,3 +319,37 @@ def test_a_preemption_storage_cannot_settle_stops_approvals_until_a_restart(
     if not land:
         assert states == ["accepted", "accepted"]
         assert _paths(rebuilt, 20) == _paths(before, 20)
+
+
+@pytest.mark.parametrize("round_", range(3))
+def test_an_activation_racing_a_preemption_never_leaves_an_activated_flight_preempted(
+    server: Server, round_: int
+):
+    from concurrent.futures import ThreadPoolExecutor
+
+    uss = server
+    uss.clock.step = 28
+    r = uss.call("POST", "bob", "/v1/operations", _street(uss, 40, 30))
+    assert r.status_code == 201, r.text
+    delivery = r.json()
+    uss.allow("alice", 90)
+    path = f"/v1/operations/{delivery['id']}"
+
+    def activate() -> Any:
+        return uss.call("PATCH", "bob", path, {"state": "activated"})
+
+    def emergency() -> Any:
+        return uss.call("POST", "alice", "/v1/operations", _street(uss, 40, 30, priority=90))
+
+    with ThreadPoolExecutor(2) as pool:
+        first, second = (activate, emergency) if round_ % 2 else (emergency, activate)
+        a, b = pool.submit(first), pool.submit(second)
+        answers = [a.result(), b.result()]
+    for r in answers:
+        assert r.status_code < 500 or (r.status_code == 503 and r.json()["detail"]), r.text
+    after = _op(uss, "bob", delivery["id"])
+    held = _held(uss.client)
+    assert separation_violations(uss.unit, held) == 0
+    if after["state"] == "activated":  # (then it flies what the airspace holds for it)
+        assert delivery["id"] in held
+    _stored_equals_live(uss)
