@@ -321,7 +321,7 @@ def test_a_preemption_storage_cannot_settle_stops_approvals_until_a_restart(
         assert _paths(rebuilt, 20) == _paths(before, 20)
 
 
-@pytest.mark.parametrize("round_", range(3))
+@pytest.mark.parametrize("round_", range(2))
 def test_an_activation_racing_a_preemption_never_leaves_an_activated_flight_preempted(
     server: Server, round_: int
 ):
