@@ -61,6 +61,7 @@ __all__ = [
     "ParameterError",
     "QuotaError",
     "RefusalError",
+    "ReplicaDoubtError",
     "ScheduleError",
     "ServiceError",
     "ServiceStateError",
@@ -322,6 +323,14 @@ class StaleAirspaceError(BusyError):
     """Another server changed the shared airspace meanwhile: the change may be tried again."""
 
     reason = "stale"
+
+
+class ReplicaDoubtError(ServiceStateError):
+    """A change of another server that this server's airspace cannot take in place.
+
+    Raised and caught inside the service (the airspace is rebuilt from storage instead);
+    it never reaches a client.
+    """
 
 
 class LaggingError(BusyError):

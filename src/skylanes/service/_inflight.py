@@ -71,7 +71,6 @@ if TYPE_CHECKING:
     from skylanes.service._actor import Actor
     from skylanes.service._commit import GroupCommit
     from skylanes.service._quota import Quotas
-    from skylanes.service._replica import Replica
     from skylanes.service._time import StepClock
     from skylanes.service._writer import WriterLock
     from skylanes.service.settings import ServiceSettings
@@ -79,6 +78,12 @@ if TYPE_CHECKING:
 __all__ = ["NOTE_OF_OUTCOME", "Change", "InFlight", "constraints_of", "state_after"]
 
 logger = logging.getLogger(__name__)
+
+
+class _Leader(Protocol):
+    """Which of several servers on one database runs the monitor (``service._replica``)."""
+
+    def leads_monitor(self) -> bool: ...
 
 
 class _Uss(Protocol):
@@ -92,7 +97,9 @@ class _Uss(Protocol):
     writer: WriterLock
     _commit: GroupCommit
     quotas: Quotas
-    replica: Replica | None
+
+    @property
+    def replica(self) -> _Leader | None: ...
 
     @property
     def airspace(self) -> CompiledAirspace: ...

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from sqlalchemy import select
 
@@ -26,19 +26,67 @@ from skylanes.service._inflight import _holds
 from skylanes.service.db import OperationRow, OperatorRow
 
 if TYPE_CHECKING:
+    import contextlib
     from collections.abc import Callable
 
-    from sqlalchemy.orm import Session
+    from sqlalchemy.orm import Session, sessionmaker
 
     from skylanes.airspace import CompiledAirspace
+    from skylanes.planners.fast import WorkBudget
     from skylanes.plans import Rejection
     from skylanes.service._actor import Actor
-    from skylanes.service.core import Uss, UssRejection
+    from skylanes.service._commit import GroupCommit
+    from skylanes.service._inflight import InFlight
+    from skylanes.service._quota import Quotas
+    from skylanes.service._rejection import UssRejection
+    from skylanes.service._writer import WriterLock
+    from skylanes.service.metrics import ServiceMetrics
+    from skylanes.service.settings import ServiceSettings
     from skylanes.trajectory import Trajectory
 
 __all__ = ["allowed_priority", "answer_preempting"]
 
 logger = logging.getLogger(__name__)
+
+
+class Uss(Protocol):
+    """What preempting needs of the server (:class:`skylanes.service.core.Uss`)."""
+
+    settings: ServiceSettings
+    sessions: sessionmaker[Any]
+    inflight: InFlight
+    quotas: Quotas
+    writer: WriterLock
+    metrics: ServiceMetrics
+    _commit: GroupCommit
+
+    @property
+    def airspace(self) -> CompiledAirspace: ...
+
+    @property
+    def operations_in_airspace(self) -> int: ...
+
+    def session(self) -> Session: ...
+
+    def _alone(self) -> contextlib.AbstractContextManager[int]: ...
+
+    def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection: ...
+
+    def _values(self, actor: Actor, job: Any, plan: Plan) -> dict[str, Any]: ...  # noqa: ANN401
+
+    def work_budget(self) -> WorkBudget: ...
+
+    def forget_landing(self) -> None: ...
+
+    def log_guard(
+        self,
+        session: Session,
+        kind: str,
+        ids: list[str],
+        claims: list[tuple[str, Trajectory]] | None = None,
+        *,
+        strict: bool = False,
+    ) -> None: ...
 
 
 def allowed_priority(uss: Uss, actor: Actor, priority: int) -> None:

@@ -42,6 +42,7 @@ from sqlalchemy import Table, func, insert, select, text
 from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.errors import (
     InvalidRequestError,
+    ReplicaDoubtError,
     SkylanesError,
     StaleAirspaceError,
     UnknownOperationError,
@@ -139,10 +140,6 @@ def blocked_claims(
         if np.isin(t.astype(np.int64) * n + r, keys, assume_unique=False).any():
             out.append((op, tr))
     return out
-
-
-class _DoubtError(Exception):
-    """The airspace cannot take a change in place: it is rebuilt from storage."""
 
 
 def _live(row: Any, now: int) -> bool:  # noqa: ANN401
@@ -329,7 +326,7 @@ class Replica:
                 for r in foreign:
                     for op in r.ids:
                         self._apply(r.kind, stored.get(op))
-            except (_DoubtError, SkylanesError, ValueError) as exc:
+            except (ReplicaDoubtError, SkylanesError, ValueError) as exc:
                 logger.warning("a change of another server rebuilds the airspace: %s", exc)
                 doubt = True
             else:
@@ -359,17 +356,17 @@ class Replica:
             return  # (applied already: a rebuild read it)
         if row.trajectory_version != 1:
             msg = f"operation {row.id} was replanned"
-            raise _DoubtError(msg)
+            raise ReplicaDoubtError(msg)
         trajectory = Trajectory(row.t0, row.vertices, row.ground)
         if trajectory.t0 < air.now:
             msg = f"operation {row.id} departed before this airspace's present"
-            raise _DoubtError(msg)
+            raise ReplicaDoubtError(msg)
         dropped: list[tuple[str, Trajectory]] = []
         while (conflict := air.first_conflict(trajectory)) is not None:
             holder = conflict.holder
             if conflict.zone is not None or holder not in self._uss._pending:
                 msg = f"operation {row.id} meets {conflict.describe()}"
-                raise _DoubtError(msg)
+                raise ReplicaDoubtError(msg)
             dropped.append((holder, held[holder]))
             air.release(holder)  # decided here, not committed: refused when it commits
         air.allocate(row.id, trajectory)

@@ -41,6 +41,7 @@ from skylanes.service._occupancy import Uses, uses_between
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
 from skylanes.service._preempt import allowed_priority, answer_preempting
 from skylanes.service._quota import Quotas
+from skylanes.service._rejection import UssRejection
 from skylanes.service._replica import Replica
 from skylanes.service._slots import PlannerSlots, Ticket
 from skylanes.service._startup import check_meta, rebuild, warm_up
@@ -124,18 +125,6 @@ LOST_WAIT_S = 2.0
 """How long a refusal waits for the outcome of the approval it met (see ``_met_a_lost``)."""
 REDRAFTS = 2
 """Drafts made again, each once the allocations it met are applied, before planning alone."""
-
-
-@dataclass(frozen=True)
-class UssRejection:
-    """A rejected request, ready to be told to its operator."""
-
-    kind: str
-    reason: str
-    message: str
-    conflict: dict[str, Any] | None = None
-    zone: str | None = None
-    zones: tuple[str, ...] = ()
 
 
 @dataclass
