@@ -60,7 +60,7 @@ def start_server(
     # stderr goes to a file, not a pipe nobody reads while it runs (a full pipe would block
     # the server); SKYLANES_TEST_SERVER_LOG names it, else a temporary file
     log_path = os.environ.get("SKYLANES_TEST_SERVER_LOG")
-    log = Path(log_path).open("ab") if log_path else tempfile.TemporaryFile()  # noqa: SIM115
+    log = Path(log_path).open("a+b") if log_path else tempfile.TemporaryFile()  # noqa: SIM115
     proc = subprocess.Popen(
         args, stdout=subprocess.DEVNULL, stderr=log, env={**os.environ, **(env or {})}
     )
