@@ -30,7 +30,13 @@ from sqlalchemy.engine import make_url
 
 from skylanes.graph.io import save_graph
 from skylanes.schedule import schedule_table
-from skylanes.service.db import OperationRow, ZoneRow, make_engine, make_sessionmaker
+from skylanes.service.db import (
+    OperationRow,
+    VersionRow,
+    ZoneRow,
+    make_engine,
+    make_sessionmaker,
+)
 from skylanes.trajectory import Trajectory
 from skylanes.verify import zone_incursions
 from skylanes.zones import parse_zones
@@ -52,8 +58,24 @@ LIVE = ("accepted", "activated", "nonconforming", "contingent")
 CROSS = [(1, 13), (13, 1), (4, 7), (7, 4), (5, 10), (10, 5), (6, 9), (9, 6), (2, 14), (8, 11)]
 
 
+def _versions(db_url: str) -> dict[str, list[Trajectory]]:
+    """Every stored trajectory each operation ever had (the replaced ones too)."""
+    engine = make_engine(f"{db_url}?application_name=oracle")
+    out: dict[str, list[Trajectory]] = defaultdict(list)
+    try:
+        with make_sessionmaker(engine)() as s:
+            for v in s.scalars(select(VersionRow)):
+                out[v.operation_id].append(Trajectory(v.t0, v.vertices, v.ground))
+            for r in s.scalars(select(OperationRow)):
+                out[r.id].append(Trajectory(r.t0, r.vertices, r.ground))
+        return out
+    finally:
+        engine.dispose()
+
+
 def _stored(db_url: str) -> tuple[dict[str, Any], set[str]]:
-    engine = make_engine(db_url)
+    # (named, so that the connection cutter spares the oracle's reads)
+    engine = make_engine(f"{db_url}?application_name=oracle")
     try:
         with make_sessionmaker(engine)() as s:
             rows = {r.id: r for r in s.scalars(select(OperationRow))}
@@ -259,7 +281,8 @@ def _cutter(
                 int(p)
                 for (p,) in conn.execute(
                     "SELECT pid FROM pg_stat_activity WHERE datname = %s AND pid <> "
-                    "pg_backend_pid() AND state IN ('active', 'idle in transaction')",
+                    "pg_backend_pid() AND state IN ('active', 'idle in transaction') "
+                    "AND application_name <> 'oracle'",
                     (u.database,),
                 ).fetchall()
             ]
@@ -268,7 +291,7 @@ def _cutter(
                 cut.append(1)
 
 
-def _check_answers(log: Log, rows: dict[str, Any]) -> None:
+def _check_answers(log: Log, rows: dict[str, Any], versions: dict[str, list]) -> None:
     """Every answer against storage: 201 stored, 409 a real conflict, 5xx only 503."""
     for e in log.answers:
         status, answer = e["status"], e["answer"]
@@ -297,8 +320,10 @@ def _check_answers(log: Log, rows: dict[str, Any]) -> None:
         # ended only if a client cancelled it)
         holders = [
             op
-            for op, r in rows.items()
-            if (step, blocking) in set(uses(MODEL, r.t0, list(r.vertices), list(r.ground)))
+            for op, trs in versions.items()
+            for tr in trs
+            if (step, blocking)
+            in set(uses(MODEL, tr.t0, tr.vertices.tolist(), tr.ground.tolist()))
         ]
         assert holders, f"no stored operation holds {blocking} at {step}: {e}"
         if c.get("holder_operation") is not None:
@@ -353,7 +378,7 @@ def test_three_servers_under_a_burst_with_a_kill_cut_connections_and_a_restart(
         stop.set()
         cutter.join(10)
         rows = _check_separation(pg_db)
-        _check_answers(log, rows)
+        _check_answers(log, rows, _versions(pg_db))
         n = {s: sum(e["status"] == s for e in log.answers) for s in (200, 201, 409, 503)}
         logger.info("answers %s, unanswered %d, cuts %d", n, log.unanswered, len(cut))
         assert n[201] > 0 and n[409] > 0, n
@@ -417,7 +442,7 @@ def test_a_zone_posted_on_one_server_while_the_others_approve_through_it(
     live = _live(rows)
     assert separation_violations(UNIT, live) == 0
     assert _brute_force_conflicts(live) == []
-    _check_answers(log, rows)
+    _check_answers(log, rows, _versions(pg_db))
     if "fire" in posted:
         assert "fire" in zones
         table = schedule_table(UNIT, live)
@@ -425,3 +450,31 @@ def test_a_zone_posted_on_one_server_while_the_others_approve_through_it(
         assert report.zone_incursions == 0, report.examples
     else:
         pytest.fail("the zone was never posted")
+
+
+def test_a_server_starting_while_connections_are_cut_fails_with_a_reason_or_starts(
+    pg_db: str, tmp_path: Path
+):
+    graph = str(save_graph(UNIT, tmp_path / "grid.npz"))
+    add_operators(pg_db, {"me": "admin"})
+    first = start_server(pg_db, map_=graph, step_seconds=60)
+    stop, pause = threading.Event(), threading.Event()
+    cut: list[int] = []
+    cutter = threading.Thread(target=_cutter, args=(pg_db, stop, pause, cut, 3), daemon=True)
+    cutter.start()
+    second = None
+    try:
+        for _ in range(3):
+            try:
+                second = start_server(pg_db, map_=graph, step_seconds=60)
+            except RuntimeError as exc:  # it may give up: with a reason, not a crash
+                assert "internal error" not in str(exc), str(exc)[-600:]
+            else:
+                break
+    finally:
+        stop.set()
+        cutter.join(10)
+        for s in (first, second):
+            if s is not None:
+                s.stop()
+    assert cut
