@@ -265,7 +265,12 @@ def _client(urls: list[str], key: str, seed: int, now: int, n: int, log: Log) ->
 
 
 def _cutter(
-    db_url: str, stop: threading.Event, pause: threading.Event, cut: list[int], seed: int
+    db_url: str,
+    stop: threading.Event,
+    pause: threading.Event,
+    cut: list[int],
+    seed: int,
+    every: float = 0.15,
 ) -> None:
     """Terminate the servers' busy database connections now and then."""
     import psycopg
@@ -274,7 +279,7 @@ def _cutter(
     rnd = random.Random(seed)
     conninfo = f"host={u.host} port={u.port} user={u.username} dbname={u.database}"
     with psycopg.connect(conninfo, autocommit=True) as conn:
-        while not stop.wait(0.15 + 0.2 * rnd.random()):
+        while not stop.wait(every * (1 + 1.3 * rnd.random())):
             if pause.is_set():
                 continue
             pids = [
@@ -460,15 +465,16 @@ def test_a_server_starting_while_connections_are_cut_fails_with_a_reason_or_star
     first = start_server(pg_db, map_=graph, step_seconds=60)
     stop, pause = threading.Event(), threading.Event()
     cut: list[int] = []
-    cutter = threading.Thread(target=_cutter, args=(pg_db, stop, pause, cut, 3), daemon=True)
+    cutter = threading.Thread(target=_cutter, args=(pg_db, stop, pause, cut, 3, 0.02), daemon=True)
     cutter.start()
     second = None
+    failures: list[str] = []
     try:
         for _ in range(3):
             try:
                 second = start_server(pg_db, map_=graph, step_seconds=60)
             except RuntimeError as exc:  # it may give up: with a reason, not a crash
-                assert "internal error" not in str(exc), str(exc)[-600:]
+                failures.append(str(exc)[-600:])
             else:
                 break
     finally:
@@ -478,3 +484,23 @@ def test_a_server_starting_while_connections_are_cut_fails_with_a_reason_or_star
             if s is not None:
                 s.stop()
     assert cut
+    assert [f for f in failures if "internal error" in f] == []
+
+
+def test_a_connection_lost_while_the_airspace_is_rebuilt_at_start_up_is_a_storage_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    # what the cutter above hits now and then, made certain: the rebuild's read is cut
+    import sqlalchemy.exc
+
+    from skylanes.errors import StorageError
+    from skylanes.service import ServiceSettings, core, create_app
+
+    def cut(*args: Any, **kwargs: Any) -> Any:
+        msg = "SELECT trajectory_versions.id FROM trajectory_versions"
+        raise sqlalchemy.exc.OperationalError(msg, {}, Exception("terminating connection"))
+
+    monkeypatch.setattr(core, "rebuild", cut)
+    settings = ServiceSettings(map="grid:4x4:40", db_url=f"sqlite:///{tmp_path / 'uss.db'}")
+    with pytest.raises(StorageError, match="terminating connection"):
+        create_app(settings, unit=UNIT)

@@ -18,6 +18,8 @@ import uuid
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from sqlalchemy.exc import OperationalError
+
 from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import (
     AllocationError,
@@ -125,6 +127,17 @@ REDRAFTS = 2
 """Drafts made again, each once the allocations it met are applied, before planning alone."""
 
 
+@contextlib.contextmanager
+def _start_failures() -> Iterator[None]:
+    """A connection to the database lost while the server starts: a storage error."""
+    try:
+        yield
+    except OperationalError as exc:
+        one_line = " ".join(str(exc.orig).split())
+        msg = f"the database failed while the server started ({one_line}); start it again"
+        raise StorageError(msg) from exc
+
+
 @dataclass(frozen=True)
 class UssRejection:
     """A rejected request, ready to be told to its operator."""
@@ -219,23 +232,24 @@ class Uss:
             record=None if self.replica is None else self._record_new,
         )
         try:
-            with self._phase("storage"):
-                self.epoch: dt.datetime = check_meta(sessions, unit, settings, self.clock)
-            self.steps = StepClock(self.epoch, settings.step_seconds, self.clock)
-            with self._phase("rebuild"):
-                if self.replica is not None:
-                    self.replica.position()
-                air = rebuild(sessions, unit, settings, self.now_step())
-                with sessions() as s:
-                    self.quotas.load(crud.live_owners(s, now=air.now))
-            self._overlay = Overlay(air, self.now_step, self.metrics)
-            self.inflight = InFlight(self)
-            """Replans, their versions and their events."""
-            self.zones = ZoneBook(self)
-            """The zones in force (stored, in the airspace after the operations)."""
-            self.zones.restore()
-            with self._phase("warm_up"):
-                self.warm_up()
+            with _start_failures():
+                with self._phase("storage"):
+                    self.epoch: dt.datetime = check_meta(sessions, unit, settings, self.clock)
+                self.steps = StepClock(self.epoch, settings.step_seconds, self.clock)
+                with self._phase("rebuild"):
+                    if self.replica is not None:
+                        self.replica.position()
+                    air = rebuild(sessions, unit, settings, self.now_step())
+                    with sessions() as s:
+                        self.quotas.load(crud.live_owners(s, now=air.now))
+                self._overlay = Overlay(air, self.now_step, self.metrics)
+                self.inflight = InFlight(self)
+                """Replans, their versions and their events."""
+                self.zones = ZoneBook(self)
+                """The zones in force (stored, in the airspace after the operations)."""
+                self.zones.restore()
+                with self._phase("warm_up"):
+                    self.warm_up()
         except BaseException:
             self.writer.release()
             raise
