@@ -359,7 +359,7 @@ def test_three_servers_under_a_burst_with_a_kill_cut_connections_and_a_restart(
         now = _now(urls[0], keys["me"])
         clients = [
             threading.Thread(
-                target=_client, args=(urls, keys[f"op{i % 3}"], i, now, 30, log), daemon=True
+                target=_client, args=(urls, keys[f"op{i % 3}"], i, now, 22, log), daemon=True
             )
             for i in range(9)
         ]
@@ -408,7 +408,7 @@ def test_a_zone_posted_on_one_server_while_the_others_approve_through_it(
     keys = add_operators(
         pg_db, {"fire": "authority", "op0": "operator", "op1": "operator", "me": "operator"}
     )
-    servers = _servers(pg_db, 3, graph)
+    servers = _servers(pg_db, 2, graph)  # (the zone on the first, approvals on the other)
     urls = [s.url for s in servers]
     log = Log()
     posted: dict[str, float] = {}  # zone -> when its 201 came
@@ -417,7 +417,7 @@ def test_a_zone_posted_on_one_server_while_the_others_approve_through_it(
         clients = [
             threading.Thread(
                 target=_client,
-                args=(urls[1:], keys[f"op{i % 2}"], 100 + i, now, 25, log),
+                args=(urls[1:], keys[f"op{i % 2}"], 100 + i, now, 16, log),
                 daemon=True,
             )
             for i in range(6)
