@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import shapely
-from hypothesis import event, given, settings
+from hypothesis import event, example, given, settings
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Point, Polygon
 
@@ -38,6 +38,7 @@ from skylanes.sim.outputs import verify_result
 from skylanes.trajectory import Trajectory
 from skylanes.verify import check_separation, zone_incursions
 from skylanes.zones import Zone, blocked_resources
+from skylanes.zones._blocking import TOLERANCE_M
 from tests.nojit import examples
 from tests.zones.helpers import LOCAL, grid, lonlat, two_layers
 
@@ -160,13 +161,21 @@ def drawn_zones(draw, zone_id: str, *, windows: bool = True, now: int = 0):
 
 @settings(max_examples=examples(200, 20), deadline=None)
 @given(st.sampled_from(sorted(GRAPHS)), drawn_zones("z", windows=False))
+@example(
+    "grid",
+    _drawn("edge", ("box", -5.0, 1e-6, 0.0, 2.0), margin_m=0.0, lower_m=-10.0, upper_m=10.0),
+)
 def test_blocked_resources_are_the_models_own(graph, drawn):
     """Grid lines touched exactly, margins that just reach a piece, bands that end at a
     layer's height or a vertical piece's cut point: what skylanes blocks is what the
-    model's words block, computed here piece by piece with shapely."""
+    model's words block, computed here piece by piece with shapely. Within the blocking's
+    documented tolerance beyond the margin (``TOLERANCE_M``) a resource may be blocked
+    too: conservative, never less."""
     unit = GRAPHS[graph]
     got = set(blocked_resources(unit, drawn.zone).resources.tolist())
-    assert got == oracle_blocked(unit, drawn)
+    must = oracle_blocked(unit, drawn)
+    may = oracle_blocked(unit, drawn, slack=TOLERANCE_M + SLACK)
+    assert must <= got <= may, (sorted(got - must), sorted(must - got), sorted(got - may))
 
 
 def test_a_margin_that_just_touches_and_a_band_that_just_touches_block():
