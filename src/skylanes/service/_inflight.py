@@ -56,13 +56,13 @@ from skylanes.plans import Visit
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.service import crud
 from skylanes.service._quota import RateLimit
+from skylanes.service._server import Server
 from skylanes.service.db import OperationRow
 from skylanes.service.schemas import DeadlineIn, DeliveryIn, DwellIn, GroupOperationIn, MaxFlightIn
 from skylanes.trajectory import Trajectory
 from skylanes.versions import History, Version
 
 if TYPE_CHECKING:
-    import contextlib
     from collections.abc import Callable, Iterable
 
     from sqlalchemy.orm import Session, sessionmaker
@@ -86,7 +86,7 @@ class _Leader(Protocol):
     def leads_monitor(self) -> bool: ...
 
 
-class _Uss(Protocol):
+class _Uss(Server, Protocol):
     """What in-flight replanning needs of :class:`skylanes.service.core.Uss`."""
 
     unit: UnitGraph
@@ -100,23 +100,6 @@ class _Uss(Protocol):
 
     @property
     def replica(self) -> _Leader | None: ...
-
-    @property
-    def airspace(self) -> CompiledAirspace: ...
-
-    def session(self) -> Session: ...
-
-    def _alone(self) -> contextlib.AbstractContextManager[int]: ...
-
-    def log_guard(
-        self,
-        session: Session,
-        kind: str,
-        ids: list[str],
-        claims: list[tuple[str, Trajectory]] | None = None,
-        *,
-        strict: bool = False,
-    ) -> None: ...
 
     def now_step(self) -> int: ...
 

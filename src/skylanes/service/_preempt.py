@@ -23,10 +23,10 @@ from skylanes.planners.preempt import Holder, plan_preempting
 from skylanes.plans import Plan
 from skylanes.service import crud
 from skylanes.service._inflight import _holds
+from skylanes.service._server import Server
 from skylanes.service.db import OperationRow, OperatorRow
 
 if TYPE_CHECKING:
-    import contextlib
     from collections.abc import Callable
 
     from sqlalchemy.orm import Session, sessionmaker
@@ -49,7 +49,7 @@ __all__ = ["allowed_priority", "answer_preempting"]
 logger = logging.getLogger(__name__)
 
 
-class Uss(Protocol):
+class Uss(Server, Protocol):
     """What preempting needs of the server (:class:`skylanes.service.core.Uss`)."""
 
     settings: ServiceSettings
@@ -61,14 +61,7 @@ class Uss(Protocol):
     _commit: GroupCommit
 
     @property
-    def airspace(self) -> CompiledAirspace: ...
-
-    @property
     def operations_in_airspace(self) -> int: ...
-
-    def session(self) -> Session: ...
-
-    def _alone(self) -> contextlib.AbstractContextManager[int]: ...
 
     def _rejection(self, actor: Actor, kind: str, answer: Rejection) -> UssRejection: ...
 
@@ -77,16 +70,6 @@ class Uss(Protocol):
     def work_budget(self) -> WorkBudget: ...
 
     def forget_landing(self) -> None: ...
-
-    def log_guard(
-        self,
-        session: Session,
-        kind: str,
-        ids: list[str],
-        claims: list[tuple[str, Trajectory]] | None = None,
-        *,
-        strict: bool = False,
-    ) -> None: ...
 
 
 def allowed_priority(uss: Uss, actor: Actor, priority: int) -> None:

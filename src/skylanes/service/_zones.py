@@ -23,11 +23,11 @@ from skylanes.errors import (
     StorageError,
     UnknownZoneError,
 )
+from skylanes.service._server import Server
 from skylanes.service.db import ZoneRow
 from skylanes.zones import blocked_resources, parse_zones
 
 if TYPE_CHECKING:
-    import contextlib
     import datetime as dt
 
     from sqlalchemy.orm import Session
@@ -36,7 +36,6 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.service._inflight import InFlight
     from skylanes.service.settings import ServiceSettings
-    from skylanes.trajectory import Trajectory
     from skylanes.zones import Blocked, Zone
 
 __all__ = ["ZoneBook"]
@@ -58,7 +57,7 @@ def _operations_in(air: CompiledAirspace, zone_id: str) -> set[str]:
     return {op for op in air.operations_in_zone(zone_id) if "@" not in op}
 
 
-class _Uss(Protocol):
+class _Uss(Server, Protocol):
     """What the zone book needs of :class:`skylanes.service.core.Uss`."""
 
     unit: UnitGraph
@@ -66,24 +65,7 @@ class _Uss(Protocol):
     settings: ServiceSettings
     inflight: InFlight
 
-    @property
-    def airspace(self) -> CompiledAirspace: ...
-
-    def session(self) -> Session: ...
-
     def stamp(self, step: int) -> dict[str, Any]: ...
-
-    def _alone(self) -> contextlib.AbstractContextManager[int]: ...
-
-    def log_guard(
-        self,
-        session: Session,
-        kind: str,
-        ids: list[str],
-        claims: list[tuple[str, Trajectory]] | None = None,
-        *,
-        strict: bool = False,
-    ) -> None: ...
 
 
 class ZoneBook:
