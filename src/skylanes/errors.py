@@ -41,6 +41,8 @@ __all__ = [
     "AllocationError",
     "BusyError",
     "DatabaseInUseError",
+    "DssConflictError",
+    "DssUnavailableError",
     "EndedIntentError",
     "ForbiddenError",
     "GraphFileError",
@@ -331,6 +333,21 @@ class ReplicaDoubtError(ServiceStateError):
     Raised and caught inside the service (the airspace is rebuilt from storage instead);
     it never reaches a client.
     """
+
+
+class DssUnavailableError(ServiceError):
+    """The DSS or a peer USS did not answer as ASTM F3548 says (down, 5xx, garbled).
+
+    An approval that needs it is refused: it could not be coordinated.
+    """
+
+    reason = "dss_unavailable"
+
+
+class DssConflictError(RefusalError):
+    """The DSS kept refusing a reference (other intents it holds were not yet known here)."""
+
+    reason = "dss_conflict"
 
 
 class LaggingError(BusyError):

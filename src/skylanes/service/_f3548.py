@@ -59,6 +59,8 @@ from skylanes.trajectory import Trajectory
 from skylanes.zones import MAX_VERTICES, Zone
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from skylanes.service.core import Uss
 
 __all__ = ["DETAILS_CACHE", "ZONE_PREFIX", "F3548Desk", "peer_operator_name", "zone_window"]
@@ -152,13 +154,15 @@ class F3548Desk:
         self._ids: dict[str, str] = {}  # entity id -> operation id
         self._known: set[str] = set()  # operation ids in _ids
         self._ids_lock = threading.Lock()
-        self._cache: OrderedDict[tuple[str, int, str], bytes] = OrderedDict()
+        self._cache: OrderedDict[tuple[str, int, str, str], bytes] = OrderedDict()
         self._cache_lock = threading.Lock()
         self._peers_lock = threading.Lock()  # (one peer notification at a time)
         self._held: dict[str, _Held] = {}
         self._operators: dict[str, int] = {}  # peer operator name -> operator id
         self.tokens = TokenVerifier(settings)
         """Checks the peers' access tokens."""
+        self.ovn_of: Callable[[str], str | None] = _no_ovn
+        """The OVN a DSS gave an intent of ours (by entity id), if one did."""
         self._restore()
         if self._held:
             logger.info("%d intents of peer USSs back in force", len(self._held))
@@ -215,7 +219,9 @@ class F3548Desk:
         if row.state not in crud.ACTIVE_STATES:
             msg = f"operation {row.id} has ended: F3548 keeps no intent of it"
             raise NotFoundError(msg)
-        key = (row.id, int(row.trajectory_version or 1), row.state)
+        eid = entity_id(row.id, self.config.manager)
+        ovn = self.ovn_of(eid)
+        key = (row.id, int(row.trajectory_version or 1), row.state, ovn or "")
         with self._cache_lock:
             body = self._cache.get(key)
             if body is not None:
@@ -224,8 +230,7 @@ class F3548Desk:
         if self._uss.unit.crs is None:
             msg = f"{self._uss.unit.source} has no CRS: this USS places no intents on the globe"
             raise NotFoundError(msg)
-        eid = entity_id(row.id, self.config.manager)
-        status = intent_status(eid, key[1] - 1, row.state)
+        status = intent_status(eid, key[1] - 1, row.state, ovn=ovn)
         plan = Plan(row.id, Trajectory(row.t0, row.vertices, row.ground))
         intent = operational_intent(
             plan, self._uss.unit, self.config, status=status, priority=int(row.priority or 0)
@@ -518,6 +523,10 @@ def _outline(space: Any, fields: dict[str, Any]) -> Zone:  # noqa: ANN401
         return Zone.circle("_", center, float(radius.value), **fields)
     msg = "a volume has neither an outline polygon nor an outline circle"
     raise InvalidRequestError(msg)
+
+
+def _no_ovn(_entity: str) -> str | None:
+    return None
 
 
 def _entity(value: object) -> str:

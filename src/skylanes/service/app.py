@@ -30,6 +30,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from skylanes import __version__
 from skylanes.errors import SkylanesError, StorageError
 from skylanes.graph import open_flight_graph
+from skylanes.service._dss import Coordinator
 from skylanes.service._f3548 import F3548Desk
 from skylanes.service._http import BodyGate, error_response, json_safe
 from skylanes.service.core import Uss
@@ -55,6 +56,7 @@ if TYPE_CHECKING:
     import datetime as dt
     from collections.abc import AsyncIterator, Callable
 
+    import httpx
     from sqlalchemy.engine import Engine
     from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -151,6 +153,11 @@ def _lifespan(
             listener, _ = start_http_server(
                 settings.metrics_port, addr=settings.metrics_host, registry=uss.metrics.registry
             )
+        if uss.dss is not None:  # (references left by a crash deleted, ours brought up)
+            try:
+                await anyio.to_thread.run_sync(uss.dss.reconcile)
+            except SkylanesError as exc:
+                logger.warning("the DSS could not be reconciled at start-up: %s", exc)
         uss.inflight.start()  # (silent drones, holding ones retried)
         if uss.replica is not None:  # (the changes of the other servers, applied)
             uss.replica.start(uss.sync)
@@ -174,6 +181,7 @@ def create_app(
     *,
     unit: UnitGraph | None = None,
     clock: Callable[[], dt.datetime] | None = None,
+    dss_http: httpx.Client | None = None,
 ) -> FastAPI:
     """The USS app for ``settings``: loads the map, opens storage, rebuilds the airspace.
 
@@ -185,6 +193,9 @@ def create_app(
         A unit graph already built (else built from ``settings.map``).
     clock
         The present time (aware UTC); tests pass a fake one.
+    dss_http
+        The HTTP client that reaches the DSS and the peers (with ``dss_base_url``; by
+        default one with ``dss_timeout_seconds``).
 
     Raises
     ------
@@ -204,6 +215,8 @@ def create_app(
         raise
     try:
         desk = F3548Desk(uss)
+        if settings.dss_base_url is not None:
+            uss.dss = Coordinator(uss, desk, dss_http)
     except BaseException:
         uss.writer.release()
         engine.dispose()
@@ -225,6 +238,7 @@ def create_app(
     )
     app.state.uss = uss
     app.state.f3548 = desk  # (the /uss/v1 API: docs/f3548.md)
+    app.state.dss = uss.dss
     for r in (
         operations,
         intents,

@@ -24,6 +24,7 @@ from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import (
     AllocationError,
     DatabaseInUseError,
+    DssUnavailableError,
     ForbiddenError,
     InvalidRequestError,
     LaggingError,
@@ -38,6 +39,7 @@ from skylanes.plans import Rejection, RejectionReason
 from skylanes.service import crud
 from skylanes.service._actor import Actor
 from skylanes.service._commit import UNKNOWN, GroupCommit
+from skylanes.service._dss import REGISTER_ATTEMPTS, Coordinator, MissingIntents, refused
 from skylanes.service._inflight import InFlight
 from skylanes.service._occupancy import Uses, uses_between
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
@@ -204,6 +206,8 @@ class Uss:
         self._landings = threading.Lock()
         self._next_landing: int | None = None  # the next arrival to record (None: none)
         self._landings_known = False  # whether _next_landing was looked up
+        self.dss: Coordinator | None = None
+        """Coordination through a DSS (``dss_base_url``; set by the app), or none."""
         self.quotas = Quotas(
             max_live=settings.max_live_operations_per_operator,
             rate=settings.operator_requests_per_second,
@@ -541,39 +545,119 @@ class Uss:
         the conflict. A request above priority 0 may preempt (:mod:`._preempt`).
         """
         if job.plan_on is not None:
-            with self._planner_slot(job):
-                t0 = time.perf_counter()
-                preempting = answer_preempting(self, actor, job, job.plan_on, job.priority)
-                self.metrics.planning.labels(job.kind).observe(time.perf_counter() - t0)
-            return preempting
-        for attempt in range(REPLANS_AFTER_LOST + 1):
+            return self._answer_preempting(actor, job)
+        attempt, missing = 0, 0
+        while True:
+            if self.dss is not None:
+                self._learn()  # (the peers' intents in force before planning)
             answer = self._plan(actor, job)
             if not answer.approved:
                 rejection = self._rejection(actor, job.kind, answer)  # type: ignore[arg-type]
                 self.metrics.rejections.labels(job.kind, rejection.reason).inc()
                 return rejection
             try:
-                values = self._values(actor, job, answer)  # type: ignore[arg-type]
-            except BaseException:
-                self._pending.pop(job.op, None)
-                self._overlay.release(job.op)  # allocated, never to be stored
-                raise
+                values, registered = self._registered(actor, job, answer)  # type: ignore[arg-type]
+            except MissingIntents as exc:  # (in force now: planned again around them)
+                missing += 1
+                if missing >= REGISTER_ATTEMPTS:
+                    raise refused(exc) from exc
+                continue
             try:
-                row = self._stored(values)
+                row = self._stored_registered(values, registered=registered)
             except AllocationError as lost:  # another server's change took its space first
                 self.sync()  # (planned again, and the next requests, with it)
                 if attempt < REPLANS_AFTER_LOST:
+                    attempt += 1
                     continue
                 rejection = self._met(actor, job.kind, job.op, lost.conflict)  # type: ignore[arg-type]
                 self.metrics.rejections.labels(job.kind, rejection.reason).inc()
                 return rejection
             break
+        if registered and self.dss is not None:
+            self.dss.stored(row.id)  # (its subscribers hear of it)
         with self._landings:
             if self._next_landing is None or row.t_end < self._next_landing:
                 self._next_landing = row.t_end  # (still to be looked up, if not known)
         self.metrics.approvals.labels(job.kind).inc()
         self.metrics.in_airspace.set(self.operations_in_airspace)
         return row
+
+    def _learn(self) -> None:
+        """With a DSS: the peers' intents over the map in force, ours in agreement.
+
+        Raises
+        ------
+        DssUnavailableError
+            The DSS or a peer could not be reached (unless ``dss_local_only``).
+        """
+        assert self.dss is not None
+        try:
+            self.dss.learn()
+        except DssUnavailableError:
+            if not self.dss.local_only:
+                raise
+            logger.warning("the DSS cannot be reached: planning on what is known here")
+        self.dss.sync_quietly()  # (our operations that the peers' intents rerouted)
+
+    def _answer_preempting(self, actor: Actor, job: _Job) -> OperationRow | UssRejection:
+        """A request that may preempt (:mod:`._preempt`), registered once stored."""
+        assert job.plan_on is not None
+        if self.dss is not None:
+            self._learn()
+        with self._planner_slot(job):
+            t0 = time.perf_counter()
+            preempting = answer_preempting(self, actor, job, job.plan_on, job.priority)
+            self.metrics.planning.labels(job.kind).observe(time.perf_counter() - t0)
+        if self.dss is not None and not isinstance(preempting, UssRejection):
+            self._registered_after(actor, preempting)
+        return preempting
+
+    def _registered(self, actor: Actor, job: _Job, plan: Plan) -> tuple[dict[str, Any], bool]:
+        """The row of an approved plan, and whether the DSS took its reference.
+
+        Whatever is raised (:class:`MissingIntents` too), the plan's allocation is given
+        back: it will never be stored.
+        """
+        try:
+            values = self._values(actor, job, plan)
+            return values, self._register(values)
+        except BaseException:
+            self._pending.pop(job.op, None)
+            self._overlay.release(job.op)  # allocated, never to be stored
+            raise
+
+    def _stored_registered(self, values: dict[str, Any], *, registered: bool) -> OperationRow:
+        """:meth:`_stored`; a registered reference whose commit failed is deleted again."""
+        try:
+            return self._stored(values)
+        except BaseException:
+            if registered and self.dss is not None:  # (no reference without operation)
+                self.dss.unstored(values["id"])
+            raise
+
+    def _registered_after(self, actor: Actor, row: OperationRow) -> None:
+        """A preempting approval, stored in one act with what it preempted: registered now.
+
+        Raises
+        ------
+        DssUnavailableError
+            The DSS could not take it (unless ``dss_local_only``): the new operation is
+            ended again, so that nothing unregistered stays approved.
+        """
+        assert self.dss is not None
+        try:
+            self.dss.sync()
+        except DssUnavailableError:
+            if self.dss.local_only:
+                logger.warning("the DSS cannot be reached: %s approved locally only", row.id)
+                return
+            with contextlib.suppress(TransitionError):
+                self.transition(actor, row.id, "ended")
+            raise
+
+    def _register(self, values: dict[str, Any]) -> bool:
+        """With a DSS: the reference of an approved operation, created before it is stored."""
+        return self.dss is not None and self.dss.register(values)
 
     def _plan(self, actor: Actor, job: _Job) -> Plan | Rejection:
         """Plan ``job`` (drafted beside others, else alone), allocated if approved."""
@@ -847,6 +931,8 @@ class Uss:
             with self._alone() as present, contextlib.suppress(UnknownOperationError):
                 self.airspace.release(operation_id, since=present + 1)  # (landed: no-op)
             self.metrics.in_airspace.set(self.operations_in_airspace)
+        if self.dss is not None:  # (its reference deleted, or its new state told)
+            self.dss.sync_quietly()
         return row
 
     def list_operations(self, actor: Actor, where: crud.OperationFilter) -> list[OperationRow]:

@@ -247,3 +247,49 @@ class ServiceSettings(BaseSettings):
     uss_issuer: str | None = Field(
         None, description="the issuer peers' tokens must name (default: any)"
     )
+    # -- a DSS (docs/f3548.md#pointing-skylanes-at-a-dss) ---------------------------------
+    dss_base_url: str | None = Field(
+        None,
+        pattern=r"^https?://[^/\s]+(/[^\s]*[^/\s])?$",
+        description="the DSS's base URL (its /dss/v1 API below it); none: no DSS",
+    )
+    dss_auth: Literal["oauth", "dummy_oauth", "private_key", "static"] = Field(
+        "oauth",
+        description=(
+            "how this USS gets access tokens for the DSS and its peers: oauth (client "
+            "credentials from dss_token_url), dummy_oauth (InterUSS's dummy OAuth at "
+            "dss_token_url), private_key (signed here with dss_private_key) or static "
+            "(dss_token)"
+        ),
+    )
+    dss_token_url: str | None = Field(
+        None, description="the token endpoint of the authorization server (oauth, dummy_oauth)"
+    )
+    dss_client_id: str | None = Field(None, description="this USS's OAuth client id (oauth)")
+    dss_client_secret: str | None = Field(
+        None, description="this USS's OAuth client secret (oauth)"
+    )
+    dss_private_key: str | None = Field(
+        None, description="PEM file of the RSA private key that signs our tokens (private_key)"
+    )
+    dss_token: str | None = Field(
+        None, description="one bearer token for every call (static; for tests and trials)"
+    )
+    dss_subject: str | None = Field(
+        None,
+        min_length=1,
+        description=(
+            "this USS's identity at the DSS (the `sub` of its tokens, the DSS's `manager` "
+            "of its references); by default uss_manager"
+        ),
+    )
+    dss_timeout_seconds: float = Field(
+        5.0, gt=0, le=120, description="a call to the DSS or a peer fails after this"
+    )
+    dss_local_only: bool = Field(
+        default=False,
+        description=(
+            "when the DSS cannot be reached at approval, approve locally (registered once "
+            "it answers) instead of refusing with 503"
+        ),
+    )

@@ -25,6 +25,7 @@ from skylanes.service._tokens import Peer
 if TYPE_CHECKING:
     from collections.abc import Callable, Coroutine
 
+    from skylanes.service._dss import Coordinator
     from skylanes.service._f3548 import F3548Desk
 
 __all__ = ["router"]
@@ -176,5 +177,10 @@ def notify_operational_intent_details_changed(
     notification without ``operational_intent`` lifts the peer's intent. Needs
     ``utm.strategic_coordination``.
     """
-    _desk(request).notify(peer.subject, body)
+    dss: Coordinator | None = request.app.state.dss
+    if dss is None:
+        _desk(request).notify(peer.subject, body)
+    else:  # (its OVN kept for our references' keys; ours that it rerouted updated)
+        dss.took(peer.subject, body)
+        dss.sync_quietly()
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,539 @@
+"""Strategic coordination through a DSS (ASTM F3548-21), when ``dss_base_url`` is set.
+
+Before a request is planned, :meth:`Coordinator.learn` asks the DSS for the operational
+intent references over the map (``POST /dss/v1/operational_intent_references/query``),
+fetches the details of every peer intent not known at its version from the USS that
+manages it (``GET {uss_base_url}/uss/v1/operational_intents/{id}``) and puts them in
+force as the peer's zones (:meth:`~skylanes.service._f3548.F3548Desk.notify`), so the
+plan avoids them. Once planned and decided, and before it is stored,
+:meth:`Coordinator.register` creates the reference (``PUT
+/dss/v1/operational_intent_references/{id}``) with the OVNs of the peers' intents as its
+key. A 409 names the intents not yet known: they are fetched and put in force, and the
+request is planned again (:class:`MissingIntents`). A DSS that cannot be reached refuses
+the approval (503, :class:`~skylanes.errors.DssUnavailableError`) unless
+``dss_local_only``. Once stored, the subscribers the DSS named are notified
+(``POST /uss/v1/operational_intents``); a commit that fails deletes the reference again.
+
+:meth:`Coordinator.sync` makes the DSS agree with storage: a reference for every live
+operation at its trajectory version and state (created or updated), none for an operation
+that has ended. It runs at start-up (after the references this USS manages are read from
+the DSS: those of operations that were never stored, a crash between the DSS and the
+commit, are deleted), when an operation ends, after a peer's notification (our
+operations it rerouted) and before every approval. No call to the DSS or a peer is made
+with the airspace held.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Protocol
+
+import httpx
+from implicitdict import ImplicitDict, StringBasedDateTime
+from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
+from uas_standards.astm.f3548.v21 import api
+from uas_standards.astm.f3548.v21.constants import Scope
+
+from skylanes.errors import DssConflictError, DssUnavailableError, SkylanesError
+from skylanes.intents import entity_id
+from skylanes.service import crud
+from skylanes.service._oauth import TokenSource
+from skylanes.service.db import OperationRow
+
+if TYPE_CHECKING:
+    import datetime as dt
+    from collections.abc import Callable, Iterator
+
+    from sqlalchemy.orm import Session
+
+    from skylanes.graph.unit import UnitGraph
+    from skylanes.intents import IntentConfig
+    from skylanes.service.settings import ServiceSettings
+
+__all__ = ["REGISTER_ATTEMPTS", "Coordinator", "MissingIntents"]
+
+logger = logging.getLogger(__name__)
+
+REGISTER_ATTEMPTS = 3
+"""How many times a request is planned again after the DSS named intents it lacked."""
+
+_SC = Scope.StrategicCoordination.value
+_STATE = {
+    "accepted": api.OperationalIntentState.Accepted,
+    "activated": api.OperationalIntentState.Activated,
+    "nonconforming": api.OperationalIntentState.Nonconforming,
+    "contingent": api.OperationalIntentState.Contingent,
+}
+
+
+class MissingIntents(Exception):  # noqa: N818 - a signal between this module and core
+    """The DSS refused a reference: these peer intents were not known (now they are)."""
+
+    def __init__(self, missing: list[str]) -> None:
+        super().__init__(", ".join(missing))
+        self.missing = missing
+
+
+class _Uss(Protocol):
+    """What coordination reads of the server (:class:`skylanes.service.core.Uss`)."""
+
+    settings: ServiceSettings
+    unit: UnitGraph
+    epoch: dt.datetime
+
+    def session(self) -> Session: ...
+
+    def now_step(self) -> int: ...
+
+
+class _Desk(Protocol):
+    """What coordination uses of the F3548 desk (:class:`~._f3548.F3548Desk`)."""
+
+    config: IntentConfig
+    ovn_of: Callable[[str], str | None]
+
+    def notify(self, subject: str, body: object) -> dict[str, int]: ...
+
+    def details_of(self, row: OperationRow) -> bytes: ...
+
+
+@dataclass
+class _Mine:
+    """A reference of ours in the DSS: its OVN, and what of the operation it shows."""
+
+    operation: str
+    ovn: str
+    version: int  # (the operation's trajectory_version; -1: not known, update it)
+    state: str
+
+
+@dataclass
+class _Peer:
+    """A peer's intent in force here: its manager, DSS version, OVN and priority."""
+
+    manager: str
+    version: int
+    ovn: str
+    priority: int
+    base_url: str
+
+
+@dataclass
+class _Outbox:
+    """Subscribers to notify of a change of ours, once it is stored."""
+
+    subscribers: list[Any] = field(default_factory=list)
+
+
+class Coordinator:
+    """The side of this USS in F3548 strategic coordination with one DSS.
+
+    Parameters
+    ----------
+    uss
+        The server.
+    desk
+        Its F3548 desk (our intents' details, peers' intents as zones).
+    http
+        The HTTP client (one is made with ``dss_timeout_seconds``; tests pass one that
+        reaches their own DSS and peers).
+    """
+
+    def __init__(self, uss: _Uss, desk: _Desk, http: httpx.Client | None = None) -> None:
+        settings = uss.settings
+        assert settings.dss_base_url is not None
+        self._uss, self._desk = uss, desk
+        self.base = settings.dss_base_url.rstrip("/")
+        self._http = http or httpx.Client(timeout=settings.dss_timeout_seconds)
+        self.tokens = TokenSource(settings, self._http)
+        self.manager = self.tokens.subject
+        self.local_only = settings.dss_local_only
+        self._lock = threading.Lock()  # (the maps below; never held during a call)
+        self._sync_lock = threading.Lock()
+        self._mine: dict[str, _Mine] = {}
+        self._peers: dict[str, _Peer] = {}
+        self._outbox: dict[str, _Outbox] = {}
+        desk.ovn_of = self.ovn_of
+
+    # -- reading -----------------------------------------------------------------------
+    def ovn_of(self, entity: str) -> str | None:
+        """The OVN the DSS gave our intent ``entity`` (``None``: not registered)."""
+        with self._lock:
+            mine = self._mine.get(entity)
+        return None if mine is None else mine.ovn
+
+    def peer_priority(self, entity: str) -> int | None:
+        """The priority of a peer's intent in force, from its details."""
+        with self._lock:
+            peer = self._peers.get(entity)
+        return None if peer is None else peer.priority
+
+    def key(self) -> list[str]:
+        """The OVNs of every peer intent in force: the key of our references."""
+        with self._lock:
+            return sorted({p.ovn for p in self._peers.values()})
+
+    # -- HTTP ----------------------------------------------------------------------------
+    def _call(self, method: str, url: str, body: object = None) -> httpx.Response:
+        """One call; a transport failure or a 5xx is :class:`DssUnavailableError`."""
+        try:
+            headers = self.tokens.header(url, _SC)
+            content = None if body is None else json.dumps(body).encode()
+            if content is not None:
+                headers["Content-Type"] = "application/json"
+            answer = self._http.request(method, url, content=content, headers=headers)
+        except httpx.HTTPError as exc:
+            msg = f"{method} {url} failed: {type(exc).__name__}: {str(exc)[:200]}"
+            raise DssUnavailableError(msg) from exc
+        if answer.status_code >= 500 or answer.status_code in (401, 403):
+            msg = f"{method} {url} answered {answer.status_code}: {answer.text[:200]}"
+            raise DssUnavailableError(msg)
+        return answer
+
+    def _parse(self, answer: httpx.Response, kind: type) -> Any:  # noqa: ANN401
+        try:
+            return ImplicitDict.parse(answer.json(), kind)
+        except (ValueError, KeyError, TypeError) as exc:
+            msg = f"{answer.request.url} answered a body that is no {kind.__name__}: {exc}"
+            raise DssUnavailableError(msg) from exc
+
+    def _references(self, path: str) -> str:
+        return f"{self.base}/dss/v1/operational_intent_references{path}"
+
+    # -- the area ------------------------------------------------------------------------
+    def area(self) -> dict[str, Any]:
+        """The ``Volume4D`` of everything a request may reach: the map, now to far."""
+        from pyproj import Transformer
+
+        uss = self._uss
+        unit, settings, config = uss.unit, uss.settings, self._desk.config
+        xyz = unit.xyz
+        pad = 2 * unit.d
+        x0, y0 = float(xyz[:, 0].min()) - pad, float(xyz[:, 1].min()) - pad
+        x1, y1 = float(xyz[:, 0].max()) + pad, float(xyz[:, 1].max()) + pad
+        crs = config.crs if config.crs is not None else unit.crs
+        to = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
+        ring = [to.transform(x, y) for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))]
+        z0 = float(xyz[:, 2].min()) - pad + config.altitude_offset_m
+        z1 = float(xyz[:, 2].max()) + pad + config.altitude_offset_m
+        now = uss.now_step()
+        far = now + settings.max_lead_steps + settings.max_horizon_steps
+        return {
+            "volume": {
+                "outline_polygon": {
+                    "vertices": [{"lng": float(lon), "lat": float(lat)} for lon, lat in ring]
+                },
+                "altitude_lower": {"value": z0, "reference": "W84", "units": "M"},
+                "altitude_upper": {"value": z1, "reference": "W84", "units": "M"},
+            },
+            "time_start": _time(config.instant(now, round_up=False)),
+            "time_end": _time(config.instant(far, round_up=True)),
+        }
+
+    def query(self) -> list[Any]:
+        """The references the DSS holds over the map (:meth:`area`)."""
+        body = api.QueryOperationalIntentReferenceParameters(area_of_interest=self.area())
+        answer = self._call("POST", self._references("/query"), body)
+        if answer.status_code != 200:
+            msg = f"the DSS refused the query: {answer.status_code} {answer.text[:200]}"
+            raise DssUnavailableError(msg)
+        found = self._parse(answer, api.QueryOperationalIntentReferenceResponse)
+        return list(found.operational_intent_references or [])
+
+    # -- peers ---------------------------------------------------------------------------
+    def learn(self) -> None:
+        """Put in force every peer intent over the map not known at its DSS version.
+
+        Peer intents learned from the DSS that it no longer holds are lifted.
+
+        Raises
+        ------
+        DssUnavailableError
+            The DSS or a peer could not be reached (nothing is approved on half a view).
+        """
+        references = self.query()
+        seen = set()
+        for ref in references:
+            if ref.manager == self.manager:
+                continue
+            seen.add(str(ref.id))
+            with self._lock:
+                known = self._peers.get(str(ref.id))
+            if known is None or known.version != int(ref.version):
+                self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager))
+        with self._lock:
+            gone = [(e, p.manager) for e, p in self._peers.items() if e not in seen]
+        for entity, manager in gone:
+            self._desk.notify(manager, {"operational_intent_id": entity, "subscriptions": []})
+            with self._lock:
+                self._peers.pop(entity, None)
+
+    def fetch(self, entity: str, base_url: str, manager: str) -> None:
+        """Fetch a peer's intent from the USS that manages it and put it in force."""
+        url = f"{base_url.rstrip('/')}/uss/v1/operational_intents/{entity}"
+        answer = self._call("GET", url)
+        if answer.status_code == 404:  # (ended meanwhile: the DSS will say so too)
+            return
+        if answer.status_code != 200:
+            msg = f"peer {manager} answered {answer.status_code} for intent {entity}"
+            raise DssUnavailableError(msg)
+        details = self._parse(answer, api.GetOperationalIntentDetailsResponse)
+        self.took(manager, {"operational_intent_id": entity, **details, "subscriptions": []})
+
+    def took(self, manager: str, body: dict[str, Any]) -> None:
+        """Put a peer's intent (a notification's body) in force and keep its OVN."""
+        intent = body.get("operational_intent")
+        self._desk.notify(manager, body)
+        entity = str(body["operational_intent_id"])
+        with self._lock:
+            if intent is None:
+                self._peers.pop(entity, None)
+                return
+            ref, details = intent["reference"], intent.get("details") or {}
+            self._peers[entity] = _Peer(
+                manager,
+                int(ref.get("version", 0)),
+                str(ref["ovn"]),
+                int(details.get("priority") or 0),
+                str(ref.get("uss_base_url", "")),
+            )
+
+    def take_missing(self, missing: list[Any]) -> list[str]:
+        """Fetch and put in force the intents a 409 of the DSS named; their ids."""
+        ids = []
+        for ref in missing:
+            self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager))
+            ids.append(str(ref.id))
+        return ids
+
+    # -- ours ----------------------------------------------------------------------------
+    def _put(self, row: OperationRow) -> api.ChangeOperationalIntentReferenceResponse:
+        """Create or update the reference of live operation ``row`` at its version.
+
+        Raises
+        ------
+        MissingIntents
+            409: the DSS named intents not known here (they are in force now).
+        DssUnavailableError
+            The DSS could not be reached, or refused for another reason.
+        """
+        config = self._desk.config
+        eid = entity_id(row.id, config.manager)
+        intent = json.loads(self._desk.details_of(row))["operational_intent"]
+        details = intent["details"]
+        extents = [*(details.get("volumes") or []), *(details.get("off_nominal_volumes") or [])]
+        params: dict[str, Any] = {
+            "extents": extents,
+            "key": self.key(),
+            "state": _STATE[row.state].value,
+            "uss_base_url": config.uss_base_url,
+            "new_subscription": {"uss_base_url": config.uss_base_url},
+        }
+        with self._lock:
+            mine = self._mine.get(eid)
+        path = f"/{eid}" if mine is None else f"/{eid}/{mine.ovn}"
+        answer = self._call("PUT", self._references(path), params)
+        if answer.status_code == 409:
+            conflict = _conflict(answer)
+            if conflict is None:  # (an OVN of ours that the DSS no longer has)
+                self._forget_own(eid)
+                msg = f"the DSS refused reference {eid}: {answer.text[:200]}"
+                raise DssUnavailableError(msg)
+            raise MissingIntents(self.take_missing(conflict))
+        if answer.status_code not in (200, 201):
+            msg = f"the DSS refused reference {eid}: {answer.status_code} {answer.text[:200]}"
+            raise DssUnavailableError(msg)
+        change = self._parse(answer, api.ChangeOperationalIntentReferenceResponse)
+        ref = change.operational_intent_reference
+        with self._lock:
+            self._mine[eid] = _Mine(row.id, str(ref.ovn), int(row.trajectory_version), row.state)
+            self._outbox.setdefault(eid, _Outbox()).subscribers = list(change.subscribers)
+        return change
+
+    def register(self, values: dict[str, Any]) -> bool:
+        """Create the reference of an approved operation, before it is stored.
+
+        Returns whether it was registered (``False``: the DSS is down and
+        ``dss_local_only`` approves without it, to be registered by :meth:`sync`).
+
+        Raises
+        ------
+        MissingIntents
+            Plan again: the DSS named intents that are in force now.
+        DssUnavailableError
+            The DSS could not be reached (and ``dss_local_only`` is off).
+        """
+        row = OperationRow(**{**values, "state": "accepted", "trajectory_version": 1})
+        try:
+            self._put(row)
+        except DssUnavailableError:
+            if not self.local_only:
+                raise
+            logger.warning("DSS unreachable: operation %s approved locally only", row.id)
+            return False
+        return True
+
+    def stored(self, operation: str) -> None:
+        """Notify the subscribers of a change of ours, now that it is stored."""
+        eid = entity_id(operation, self._desk.config.manager)
+        with self._lock:
+            outbox = self._outbox.pop(eid, None)
+            mine = self._mine.get(eid)
+        if outbox is None:
+            return
+        body: dict[str, Any] = {"operational_intent_id": eid}
+        if mine is not None:
+            with self._uss.session() as s:
+                row = crud.get_operation(s, operation_id=operation)
+            if row is not None and row.state in crud.ACTIVE_STATES:
+                body["operational_intent"] = json.loads(self._desk.details_of(row))[
+                    "operational_intent"
+                ]
+        self._notify(outbox.subscribers, body)
+
+    def _notify(self, subscribers: list[Any], body: dict[str, Any]) -> None:
+        """``POST /uss/v1/operational_intents`` to each subscriber but this USS."""
+        own = self._desk.config.uss_base_url.rstrip("/")
+        for sub in subscribers:
+            base = str(sub.get("uss_base_url", "")).rstrip("/")
+            if not base or base == own:
+                continue
+            states = [dict(s) for s in sub.get("subscriptions") or []]
+            try:
+                answer = self._call(
+                    "POST", f"{base}/uss/v1/operational_intents", {**body, "subscriptions": states}
+                )
+                if answer.status_code >= 400:
+                    logger.warning("subscriber %s answered %d", base, answer.status_code)
+            except DssUnavailableError as exc:  # (F3548: the subscriber reads it later)
+                logger.warning("subscriber %s not notified: %s", base, exc)
+
+    def withdraw(self, entity: str) -> bool:
+        """Delete our reference ``entity`` and notify its subscribers; whether it went."""
+        with self._lock:
+            mine = self._mine.get(entity)
+        if mine is None:
+            return True
+        try:
+            answer = self._call("DELETE", self._references(f"/{entity}/{mine.ovn}"))
+        except DssUnavailableError as exc:
+            logger.warning("reference %s not deleted yet: %s", entity, exc)
+            return False
+        with self._lock:
+            self._mine.pop(entity, None)
+            self._outbox.pop(entity, None)
+        if answer.status_code in (200, 201):
+            change = self._parse(answer, api.ChangeOperationalIntentReferenceResponse)
+            self._notify(list(change.subscribers), {"operational_intent_id": entity})
+        elif answer.status_code != 404:
+            logger.warning("the DSS refused to delete %s: %d", entity, answer.status_code)
+        return True
+
+    def unstored(self, operation: str) -> None:
+        """An operation registered whose commit failed: delete its reference again.
+
+        What cannot be deleted now is deleted by the next :meth:`sync` (and at the next
+        start-up), which finds no live operation behind it.
+        """
+        try:
+            with self._uss.session() as s:
+                stored = crud.get_operation(s, operation_id=operation) is not None
+        except SQLAlchemyError:
+            return  # (storage cannot tell: sync decides once it can)
+        if not stored:
+            self.withdraw(entity_id(operation, self._desk.config.manager))
+
+    def _forget_own(self, entity: str) -> None:
+        with self._lock:
+            self._mine.pop(entity, None)
+
+    # -- agreement -----------------------------------------------------------------------
+    def reconcile(self) -> None:
+        """At start-up: read our references from the DSS, then :meth:`sync`.
+
+        A reference without a live operation behind it (a crash between the DSS and the
+        commit, or an end not yet told) is deleted; a live operation's is updated.
+        """
+        for ref in self.query():
+            if ref.manager != self.manager or not ref.get("ovn"):
+                continue
+            with self._lock:
+                self._mine.setdefault(str(ref.id), _Mine("", str(ref.ovn), -1, ""))
+        self.learn()
+        self.sync()
+
+    def sync(self) -> None:
+        """Make the DSS's references of ours agree with storage (see the module).
+
+        Raises
+        ------
+        DssUnavailableError
+            The DSS could not be reached (what is done stays done; the rest next time).
+        """
+        with self._sync_lock:
+            manager = self._desk.config.manager
+            with self._uss.session() as s:
+                q = select(OperationRow).where(OperationRow.state.in_(crud.ACTIVE_STATES))
+                live = {entity_id(r.id, manager): r for r in s.scalars(q)}
+                for r in live.values():
+                    s.expunge(r)
+            with self._lock:
+                mine = dict(self._mine)
+            for eid in sorted(set(mine) - set(live)):
+                self.withdraw(eid)
+            for eid, row in sorted(live.items()):
+                held = mine.get(eid)
+                if held is not None and (held.version, held.state) == (
+                    int(row.trajectory_version),
+                    row.state,
+                ):
+                    continue
+                for _ in range(REGISTER_ATTEMPTS):
+                    try:
+                        self._put(row)
+                    except MissingIntents:
+                        continue
+                    self.stored(row.id)
+                    break
+                else:
+                    logger.warning("reference %s: the DSS kept naming intents unknown", eid)
+
+    def sync_quietly(self) -> None:
+        """:meth:`sync`, logging what fails (for calls whose caller cannot act on it)."""
+        try:
+            self.sync()
+        except SkylanesError as exc:
+            logger.warning("the DSS is not in agreement yet: %s", exc)
+
+    def iter_peers(self) -> Iterator[tuple[str, int]]:
+        """The peers' intents in force, with their priorities."""
+        with self._lock:
+            items = [(e, p.priority) for e, p in self._peers.items()]
+        yield from items
+
+
+def _conflict(answer: httpx.Response) -> list[Any] | None:
+    """The intents a 409 names as missing from the key (``None``: not such a 409)."""
+    try:
+        body = ImplicitDict.parse(answer.json(), api.AirspaceConflictResponse)
+    except (ValueError, KeyError, TypeError):
+        return None
+    missing = list(body.get("missing_operational_intents") or [])
+    return missing or None
+
+
+def _time(when: dt.datetime) -> dict[str, Any]:
+    return {"value": str(StringBasedDateTime(when)), "format": "RFC3339"}
+
+
+def refused(exc: MissingIntents) -> DssConflictError:
+    """The refusal of a request whose reference the DSS kept refusing."""
+    msg = (
+        "the DSS kept naming operational intents unknown here "
+        f"({exc}); they are in force now: send the request again"
+    )
+    return DssConflictError(msg)
