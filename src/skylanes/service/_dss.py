@@ -71,11 +71,12 @@ _STATE = {
 
 
 class MissingIntents(Exception):  # noqa: N818 - a signal between this module and core
-    """The DSS refused a reference: these peer intents were not known (now they are)."""
+    """The DSS refused a reference: these peer intents are not known here yet."""
 
-    def __init__(self, missing: list[str]) -> None:
-        super().__init__(", ".join(missing))
+    def __init__(self, missing: list[Any]) -> None:
+        super().__init__(", ".join(str(r.id) for r in missing))
         self.missing = missing
+        """The references the DSS named (to be fetched once nothing of ours is held)."""
 
 
 class _Uss(Protocol):
@@ -317,7 +318,8 @@ class Coordinator:
         Raises
         ------
         MissingIntents
-            409: the DSS named intents not known here (they are in force now).
+            409: the DSS named intents not known here (fetch them with
+            :meth:`take_missing` once the plan's allocation is given back).
         DssUnavailableError
             The DSS could not be reached, or refused for another reason.
         """
@@ -343,7 +345,7 @@ class Coordinator:
                 self._forget_own(eid)
                 msg = f"the DSS refused reference {eid}: {answer.text[:200]}"
                 raise DssUnavailableError(msg)
-            raise MissingIntents(self.take_missing(conflict))
+            raise MissingIntents(conflict)
         if answer.status_code not in (200, 201):
             msg = f"the DSS refused reference {eid}: {answer.status_code} {answer.text[:200]}"
             raise DssUnavailableError(msg)
@@ -363,7 +365,7 @@ class Coordinator:
         Raises
         ------
         MissingIntents
-            Plan again: the DSS named intents that are in force now.
+            Plan again, once :meth:`take_missing` put the intents it names in force.
         DssUnavailableError
             The DSS could not be reached (and ``dss_local_only`` is off).
         """
@@ -495,7 +497,8 @@ class Coordinator:
                 for _ in range(REGISTER_ATTEMPTS):
                     try:
                         self._put(row)
-                    except MissingIntents:
+                    except MissingIntents as exc:  # (stored already: rerouted if need be)
+                        self.take_missing(exc.missing)
                         continue
                     self.stored(row.id)
                     break

@@ -557,7 +557,9 @@ class Uss:
                 return rejection
             try:
                 values, registered = self._registered(actor, job, answer)  # type: ignore[arg-type]
-            except MissingIntents as exc:  # (in force now: planned again around them)
+            except MissingIntents as exc:  # (put in force, then planned again around them)
+                assert self.dss is not None
+                self.dss.take_missing(exc.missing)
                 missing += 1
                 if missing >= REGISTER_ATTEMPTS:
                     raise refused(exc) from exc
