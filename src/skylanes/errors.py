@@ -29,7 +29,7 @@ Examples
 
 from __future__ import annotations
 
-from typing import ClassVar, Protocol
+from typing import Any, ClassVar, Protocol
 
 
 class _Described(Protocol):
@@ -54,6 +54,7 @@ __all__ = [
     "MapFormatError",
     "MapNotFoundError",
     "MissingExtraError",
+    "MissingIntentsError",
     "NameTakenError",
     "NoDrivableRoadsError",
     "NoTelemetryError",
@@ -348,6 +349,18 @@ class DssConflictError(RefusalError):
     """The DSS kept refusing a reference (other intents it holds were not yet known here)."""
 
     reason = "dss_conflict"
+
+
+class MissingIntentsError(DssConflictError):
+    """The DSS refused a reference: the intents it names (``missing``) are not known here.
+
+    Raised and caught inside the service (they are fetched, and the request planned
+    again around them); a client sees :class:`DssConflictError` only if it keeps happening.
+    """
+
+    def __init__(self, message: str, missing: list[Any]) -> None:
+        super().__init__(message)
+        self.missing = missing
 
 
 class LaggingError(BusyError):

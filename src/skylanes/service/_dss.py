@@ -9,8 +9,8 @@ plan avoids them. Once planned and decided, and before it is stored,
 :meth:`Coordinator.register` creates the reference (``PUT
 /dss/v1/operational_intent_references/{id}``) with the OVNs of the peers' intents as its
 key. A 409 names the intents not yet known: they are fetched and put in force, and the
-request is planned again (:class:`MissingIntents`). A DSS that cannot be reached refuses
-the approval (503, :class:`~skylanes.errors.DssUnavailableError`) unless
+request is planned again (:class:`~skylanes.errors.MissingIntentsError`). A DSS that
+cannot be reached refuses the approval (503, :class:`~skylanes.errors.DssUnavailableError`) unless
 ``dss_local_only``. Once stored, the subscribers the DSS named are notified
 (``POST /uss/v1/operational_intents``); a commit that fails deletes the reference again.
 
@@ -38,7 +38,12 @@ from sqlalchemy.exc import SQLAlchemyError
 from uas_standards.astm.f3548.v21 import api
 from uas_standards.astm.f3548.v21.constants import Scope
 
-from skylanes.errors import DssConflictError, DssUnavailableError, SkylanesError
+from skylanes.errors import (
+    DssConflictError,
+    DssUnavailableError,
+    MissingIntentsError,
+    SkylanesError,
+)
 from skylanes.intents import entity_id
 from skylanes.service import crud
 from skylanes.service._oauth import TokenSource
@@ -54,7 +59,7 @@ if TYPE_CHECKING:
     from skylanes.intents import IntentConfig
     from skylanes.service.settings import ServiceSettings
 
-__all__ = ["REGISTER_ATTEMPTS", "Coordinator", "MissingIntents"]
+__all__ = ["REGISTER_ATTEMPTS", "Coordinator", "refused"]
 
 logger = logging.getLogger(__name__)
 
@@ -68,15 +73,6 @@ _STATE = {
     "nonconforming": api.OperationalIntentState.Nonconforming,
     "contingent": api.OperationalIntentState.Contingent,
 }
-
-
-class MissingIntents(Exception):  # noqa: N818 - a signal between this module and core
-    """The DSS refused a reference: these peer intents are not known here yet."""
-
-    def __init__(self, missing: list[Any]) -> None:
-        super().__init__(", ".join(str(r.id) for r in missing))
-        self.missing = missing
-        """The references the DSS named (to be fetched once nothing of ours is held)."""
 
 
 class _Uss(Protocol):
@@ -317,7 +313,7 @@ class Coordinator:
 
         Raises
         ------
-        MissingIntents
+        MissingIntentsError
             409: the DSS named intents not known here (fetch them with
             :meth:`take_missing` once the plan's allocation is given back).
         DssUnavailableError
@@ -345,7 +341,8 @@ class Coordinator:
                 self._forget_own(eid)
                 msg = f"the DSS refused reference {eid}: {answer.text[:200]}"
                 raise DssUnavailableError(msg)
-            raise MissingIntents(conflict)
+            msg = f"the DSS refused reference {eid}: intents unknown here"
+            raise MissingIntentsError(msg, conflict)
         if answer.status_code not in (200, 201):
             msg = f"the DSS refused reference {eid}: {answer.status_code} {answer.text[:200]}"
             raise DssUnavailableError(msg)
@@ -364,7 +361,7 @@ class Coordinator:
 
         Raises
         ------
-        MissingIntents
+        MissingIntentsError
             Plan again, once :meth:`take_missing` put the intents it names in force.
         DssUnavailableError
             The DSS could not be reached (and ``dss_local_only`` is off).
@@ -497,7 +494,7 @@ class Coordinator:
                 for _ in range(REGISTER_ATTEMPTS):
                     try:
                         self._put(row)
-                    except MissingIntents as exc:  # (stored already: rerouted if need be)
+                    except MissingIntentsError as exc:  # (stored already: rerouted if need be)
                         self.take_missing(exc.missing)
                         continue
                     self.stored(row.id)
@@ -533,10 +530,11 @@ def _time(when: dt.datetime) -> dict[str, Any]:
     return {"value": str(StringBasedDateTime(when)), "format": "RFC3339"}
 
 
-def refused(exc: MissingIntents) -> DssConflictError:
+def refused(exc: MissingIntentsError) -> DssConflictError:
     """The refusal of a request whose reference the DSS kept refusing."""
     msg = (
         "the DSS kept naming operational intents unknown here "
-        f"({exc}); they are in force now: send the request again"
+        f"({', '.join(str(r.id) for r in exc.missing)}); they are in force now: "
+        "send the request again"
     )
     return DssConflictError(msg)

@@ -28,6 +28,7 @@ from skylanes.errors import (
     ForbiddenError,
     InvalidRequestError,
     LaggingError,
+    MissingIntentsError,
     ServiceStateError,
     StorageError,
     TransitionError,
@@ -39,7 +40,7 @@ from skylanes.plans import Rejection, RejectionReason
 from skylanes.service import crud
 from skylanes.service._actor import Actor
 from skylanes.service._commit import UNKNOWN, GroupCommit
-from skylanes.service._dss import REGISTER_ATTEMPTS, Coordinator, MissingIntents, refused
+from skylanes.service._dss import REGISTER_ATTEMPTS, Coordinator, refused
 from skylanes.service._inflight import InFlight
 from skylanes.service._occupancy import Uses, uses_between
 from skylanes.service._overlay import FITS, MAX_UNAPPLIED, MEETS_AIRSPACE, MEETS_OVERLAY, Overlay
@@ -557,7 +558,7 @@ class Uss:
                 return rejection
             try:
                 values, registered = self._registered(actor, job, answer)  # type: ignore[arg-type]
-            except MissingIntents as exc:  # (put in force, then planned again around them)
+            except MissingIntentsError as exc:  # (put in force, then planned again around them)
                 assert self.dss is not None
                 self.dss.take_missing(exc.missing)
                 missing += 1
@@ -617,8 +618,8 @@ class Uss:
     def _registered(self, actor: Actor, job: _Job, plan: Plan) -> tuple[dict[str, Any], bool]:
         """The row of an approved plan, and whether the DSS took its reference.
 
-        Whatever is raised (:class:`MissingIntents` too), the plan's allocation is given
-        back: it will never be stored.
+        Whatever is raised (:class:`~skylanes.errors.MissingIntentsError` too), the plan's
+        allocation is given back: it will never be stored.
         """
         try:
             values = self._values(actor, job, plan)
