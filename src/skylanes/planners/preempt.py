@@ -115,6 +115,8 @@ class Preemption:
     preempted: tuple[str, ...] = ()
     replanned: dict[str, Plan] = field(default_factory=dict)
     ended: tuple[str, ...] = ()
+    through: tuple[str, ...] = ()
+    """The zones the new plan may pass through (see :func:`plan_preempting`)."""
 
     def apply(self, airspace: CompiledAirspace) -> None:
         """Replay the answer on ``airspace`` (as it was when it was made), all or nothing.
@@ -138,7 +140,15 @@ class Preemption:
         for op, _ in old:
             airspace.release(op)
         try:
-            airspace.allocate_all(new)
+            if self.through:  # (the new plan through those zones, the others as usual)
+                airspace.allocate(*new[0], through=self.through)
+                try:
+                    airspace.allocate_all(new[1:])
+                except BaseException:
+                    airspace.release(new[0][0])
+                    raise
+            else:
+                airspace.allocate_all(new)
         except BaseException:
             airspace.allocate_all(old)
             raise
@@ -186,6 +196,7 @@ def plan_preempting(  # noqa: PLR0913 - the planners' shared keywords
     clocks: Clocks = "certified",
     default_horizon: int = DEFAULT_HORIZON,
     budget: WorkBudget | None = None,
+    through: tuple[str, ...] = (),
 ) -> Preemption:
     """Plan a request of ``priority``, taking what preemptible operations hold if need be.
 
@@ -206,6 +217,10 @@ def plan_preempting(  # noqa: PLR0913 - the planners' shared keywords
         plus the time the news needs to reach its operator).
     semantics, clocks, default_horizon, budget
         As for :func:`~skylanes.planners.fast_plan`, for planning the preempted ones.
+    through
+        Zones of the airspace that the request (and only the request) may be planned
+        through: the view it is planned on lacks them. The preempted operations planned
+        again avoid them as usual.
 
     Returns
     -------
@@ -213,6 +228,8 @@ def plan_preempting(  # noqa: PLR0913 - the planners' shared keywords
     """
     check_priority(priority)
     view = preemption_view(airspace, holders, priority)
+    for zone_id in through:
+        view.remove_zone(zone_id)
     answer = plan(view)
     if not isinstance(answer, Plan):
         return Preemption(answer)
@@ -227,7 +244,7 @@ def plan_preempting(  # noqa: PLR0913 - the planners' shared keywords
     taken.sort(key=lambda op: (-holders[op].priority, held[op].t0, op))
     for op in taken:
         airspace.release(op)
-    airspace.allocate(answer.operation_id, answer.trajectory)
+    airspace.allocate(answer.operation_id, answer.trajectory, through=through)
     replanned: dict[str, Plan] = {}
     ended: list[str] = []
     for op in taken:
@@ -251,4 +268,4 @@ def plan_preempting(  # noqa: PLR0913 - the planners' shared keywords
             replanned[op] = again
         else:
             ended.append(op)
-    return Preemption(answer, tuple(taken), replanned, tuple(ended))
+    return Preemption(answer, tuple(taken), replanned, tuple(ended), tuple(through))

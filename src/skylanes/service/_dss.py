@@ -154,6 +154,7 @@ class Coordinator:
         self._mine: dict[str, _Mine] = {}
         self._peers: dict[str, _Peer] = {}
         self._outbox: dict[str, _Outbox] = {}
+        self._letters: list[tuple[list[Any], dict[str, Any]]] = []  # (to send, unlocked)
         desk.ovn_of = self.ovn_of
 
     # -- reading -----------------------------------------------------------------------
@@ -378,6 +379,11 @@ class Coordinator:
 
     def stored(self, operation: str) -> None:
         """Notify the subscribers of a change of ours, now that it is stored."""
+        self._tell(operation)
+        self.flush()
+
+    def _tell(self, operation: str) -> None:
+        """Queue the notification of a change of ours to the subscribers the DSS named."""
         eid = entity_id(operation, self._desk.config.manager)
         with self._lock:
             outbox = self._outbox.pop(eid, None)
@@ -392,7 +398,23 @@ class Coordinator:
                 body["operational_intent"] = json.loads(self._desk.details_of(row))[
                     "operational_intent"
                 ]
-        self._notify(outbox.subscribers, body)
+        self._post(outbox.subscribers, body)
+
+    def _post(self, subscribers: list[Any], body: dict[str, Any]) -> None:
+        """Queue a notification; :meth:`flush` sends it."""
+        with self._lock:
+            self._letters.append((subscribers, body))
+
+    def flush(self) -> None:
+        """Send the notifications queued.
+
+        Never with a lock held: a subscriber that is told may sync its own references,
+        which notifies this USS in turn.
+        """
+        with self._lock:
+            letters, self._letters = self._letters, []
+        for subscribers, body in letters:
+            self._notify(subscribers, body)
 
     def _notify(self, subscribers: list[Any], body: dict[str, Any]) -> None:
         """``POST /uss/v1/operational_intents`` to each subscriber but this USS."""
@@ -427,7 +449,7 @@ class Coordinator:
             self._outbox.pop(entity, None)
         if answer.status_code in (200, 201):
             change = self._parse(answer, api.ChangeOperationalIntentReferenceResponse)
-            self._notify(list(change.subscribers), {"operational_intent_id": entity})
+            self._post(list(change.subscribers), {"operational_intent_id": entity})
         elif answer.status_code != 404:
             logger.warning("the DSS refused to delete %s: %d", entity, answer.status_code)
         return True
@@ -445,6 +467,7 @@ class Coordinator:
             return  # (storage cannot tell: sync decides once it can)
         if not stored:
             self.withdraw(entity_id(operation, self._desk.config.manager))
+            self.flush()
 
     def _forget_own(self, entity: str) -> None:
         with self._lock:
@@ -473,6 +496,12 @@ class Coordinator:
         DssUnavailableError
             The DSS could not be reached (what is done stays done; the rest next time).
         """
+        try:
+            self._sync()
+        finally:
+            self.flush()
+
+    def _sync(self) -> None:
         with self._sync_lock:
             manager = self._desk.config.manager
             with self._uss.session() as s:
@@ -497,7 +526,7 @@ class Coordinator:
                     except MissingIntentsError as exc:  # (stored already: rerouted if need be)
                         self.take_missing(exc.missing)
                         continue
-                    self.stored(row.id)
+                    self._tell(row.id)
                     break
                 else:
                     logger.warning("reference %s: the DSS kept naming intents unknown", eid)

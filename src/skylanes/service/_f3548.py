@@ -158,6 +158,7 @@ class F3548Desk:
         self._cache_lock = threading.Lock()
         self._peers_lock = threading.Lock()  # (one peer notification at a time)
         self._held: dict[str, _Held] = {}
+        self._ranks: dict[str, tuple[int, bool]] = {}  # entity -> (priority, accepted)
         self._operators: dict[str, int] = {}  # peer operator name -> operator id
         self.tokens = TokenVerifier(settings)
         """Checks the peers' access tokens."""
@@ -322,6 +323,24 @@ class F3548Desk:
             self._refresh()
             return {e: h.zones for e, h in self._held.items()}
 
+    def passable(self, priority: int) -> tuple[str, ...]:
+        """The zones of peers' intents that a request of ``priority`` may plan through.
+
+        Those of intents of a strictly lower priority (their details' ``priority``) that
+        are Accepted, not yet Activated (no drone of theirs is flying in them), as this
+        USS's own operations of a lower priority are preempted
+        (:mod:`skylanes.planners.preempt`). An intent whose priority is not known here
+        (found again after a restart, or taken in by another server) blocks every
+        request, as every intent of an equal or higher priority does.
+        """
+        with self._peers_lock:
+            return tuple(
+                z
+                for entity, held in self._held.items()
+                if (rank := self._ranks.get(entity)) is not None and rank[1] and rank[0] < priority
+                for z in held.zones
+            )
+
     def _peer_operator(self, subject: str) -> tuple[int, str]:
         """The id and name of the operator row of peer ``subject`` (made on first use)."""
         name = peer_operator_name(subject)
@@ -373,12 +392,15 @@ class F3548Desk:
                 msg = f"operational intent {entity} is held by another USS"
                 raise ForbiddenError(msg)
             if intent is None:  # deleted
+                self._ranks.pop(entity, None)
                 if held is not None:
                     self._lift(held.zones)
                     del self._held[entity]
                     logger.info("peer %s deleted intent %s", subject, entity)
                 return {}
             ovn, zones = self._zones_of(entity, intent, subject)
+            rank = _rank(intent)
+            self._ranks.pop(entity, None)  # (blocking every request until it is in force)
             tag = _tag(ovn)
             if held is not None:
                 mine = tuple(
@@ -390,6 +412,7 @@ class F3548Desk:
                     self._held[entity] = _Held(peer, tag, held.zones)
                     self._lift(tuple(z for z in held.zones if z not in mine))
                     self._held[entity] = _Held(peer, tag, mine)
+                    self._ranks[entity] = rank
                     return {}
             try:
                 placed, counts = self._place(operator_id, f"{ZONE_PREFIX}{entity}.{tag}", zones)
@@ -406,6 +429,7 @@ class F3548Desk:
             self._held[entity] = _Held(peer, tag, (*placed, *old))  # (until the old are lifted)
             self._lift(old)
             self._held[entity] = _Held(peer, tag, placed)
+            self._ranks[entity] = rank
         logger.info("peer %s: intent %s in force as %d zones", subject, entity, len(placed))
         return counts
 
@@ -523,6 +547,18 @@ def _outline(space: Any, fields: dict[str, Any]) -> Zone:  # noqa: ANN401
         return Zone.circle("_", center, float(radius.value), **fields)
     msg = "a volume has neither an outline polygon nor an outline circle"
     raise InvalidRequestError(msg)
+
+
+def _rank(intent: Any) -> tuple[int, bool]:  # noqa: ANN401
+    """A peer intent's priority (0 when not given) and whether it is Accepted."""
+    details = intent.get("details") or {}
+    priority = details.get("priority")
+    try:
+        value = int(priority) if priority is not None else 0
+    except (TypeError, ValueError) as exc:
+        msg = f"an intent's priority is not a whole number: {priority!r}"
+        raise InvalidRequestError(msg) from exc
+    return value, intent.reference.get("state") == api.OperationalIntentState.Accepted.value
 
 
 def _no_ovn(_entity: str) -> str | None:

@@ -71,6 +71,8 @@ class Uss(Server, Protocol):
 
     def forget_landing(self) -> None: ...
 
+    def peer_zones_below(self, priority: int) -> tuple[str, ...]: ...
+
 
 def allowed_priority(uss: Uss, actor: Actor, priority: int) -> None:
     """Refuse a ``priority`` above what an admin allowed ``actor``.
@@ -120,6 +122,8 @@ def answer_preempting(
             if _holds(air, op, f.trajectory)  # (as stored: the one the airspace holds)
         }
         scratch = air.copy()
+        placed = {z.zone_id for z in air.zones}
+        through = tuple(z for z in uss.peer_zones_below(priority) if z in placed)
         answer = plan_preempting(
             scratch,  # type: ignore[arg-type]
             plan_on,
@@ -130,6 +134,7 @@ def answer_preempting(
             clocks=settings.clocks,
             default_horizon=settings.default_horizon_steps,
             budget=uss.work_budget(),
+            through=through,
         )
         if not isinstance(answer.plan, Plan):
             return uss._rejection(actor, job.kind, answer.plan)

@@ -215,6 +215,7 @@ def create_app(
         raise
     try:
         desk = F3548Desk(uss)
+        uss.passable = desk.passable  # (peers' intents of lower priorities: docs/f3548.md)
         if settings.dss_base_url is not None:
             uss.dss = Coordinator(uss, desk, dss_http)
     except BaseException:

@@ -97,6 +97,10 @@ TRANSITIONS: dict[str, tuple[str, ...]] = {
 }
 
 
+def _nothing_passable(_priority: int) -> tuple[str, ...]:
+    return ()
+
+
 def _ending(t0: int, t_end: int, now: int, actor_id: int) -> crud.Change:
     """Ending an operation that departs at ``t0`` and arrives at ``t_end`` in step ``now``.
 
@@ -207,8 +211,10 @@ class Uss:
         self._landings = threading.Lock()
         self._next_landing: int | None = None  # the next arrival to record (None: none)
         self._landings_known = False  # whether _next_landing was looked up
+        # coordination through a DSS (dss_base_url), and the zones of peers' intents a
+        # priority may plan through: both set by the app
         self.dss: Coordinator | None = None
-        """Coordination through a DSS (``dss_base_url``; set by the app), or none."""
+        self.passable: Callable[[int], tuple[str, ...]] = _nothing_passable
         self.quotas = Quotas(
             max_live=settings.max_live_operations_per_operator,
             rate=settings.operator_requests_per_second,
@@ -657,6 +663,13 @@ class Uss:
             with contextlib.suppress(TransitionError):
                 self.transition(actor, row.id, "ended")
             raise
+
+    def peer_zones_below(self, priority: int) -> tuple[str, ...]:
+        """The zones of peers' intents a request of ``priority`` may be planned through.
+
+        Those of Accepted intents of a lower priority (``F3548Desk.passable``).
+        """
+        return self.passable(priority)
 
     def _register(self, values: dict[str, Any]) -> bool:
         """With a DSS: the reference of an approved operation, created before it is stored."""

@@ -133,7 +133,14 @@ def lonlat(x: float, y: float) -> tuple[float, float]:
 
 
 def peer_intent(
-    operation: str, t0: int, route: list[int], *, version: int = 0, manager: str = "uss2"
+    operation: str,
+    t0: int,
+    route: list[int],
+    *,
+    version: int = 0,
+    manager: str = "uss2",
+    priority: int = 0,
+    state: str = "accepted",
 ) -> tuple[str, dict[str, Any]]:
     """A peer's intent for a flight on our graph, and its notification."""
     config = IntentConfig(
@@ -144,7 +151,8 @@ def peer_intent(
         Plan(operation, Trajectory(t0, route)),
         UNIT,
         replace(config, crs=LOCAL),
-        status=intent_status(eid, version, "accepted"),
+        status=intent_status(eid, version, state),
+        priority=priority,
     )
     body = {
         "operational_intent_id": eid,

@@ -330,3 +330,30 @@ def test_ending_an_operation_deletes_its_reference_and_the_peer_lifts_it(pair, d
     assert b.submit(60, ACROSS).status_code == 201
     zones = b.client.get("/v1/zones", headers={"Authorization": f"Bearer {b.keys['alice']}"})
     assert not any(z["id"].startswith(f"f3548.{eid}.") for z in _items(zones.json()))
+
+
+def test_a_higher_priority_plans_through_a_peer_which_reroutes_its_flight(pair, dss, db_url):
+    from .conftest import node as vertex
+    from .test_peer_priority import _allow
+
+    a, b = pair
+    street = {"waypoint_groups": [[vertex(0, 40)], [vertex(120, 40)]], "earliest_departure": 30}
+    low = b.client.post(
+        "/v1/operations", json=street, headers={"Authorization": f"Bearer {b.keys['alice']}"}
+    )
+    assert low.status_code == 201, low.text
+    _allow(db_url, "alice", 90)
+    high = a.client.post(
+        "/v1/operations",
+        json={**street, "priority": 90},
+        headers={"Authorization": f"Bearer {a.keys['alice']}"},
+    )
+    assert high.status_code == 201, high.text
+    mine = _trajectories(a)[f"uss1:{high.json()['id']}"]
+    before = _trajectories(b)  # (uss2 was notified: its flight rerouted around uss1's)
+    assert (mine.t0, mine.vertices.tolist()) == (30, low.json()["trajectory"]["vertices"])
+    assert separation_violations(UNIT, _trajectories(a, b)) == 0
+    assert len(before) == 1
+    # and the DSS holds both references, uss2's at its new version
+    assert len(dss.refs) == 2
+    assert dss.refs[entity_id(low.json()["id"], "uss2")].version == 2
