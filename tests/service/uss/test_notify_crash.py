@@ -55,9 +55,11 @@ def _node(x: float, y: float) -> int:
     return int(np.argmin(np.linalg.norm(UNIT.xyz[:, :2] - np.array([x, y]), axis=1)))
 
 
-def _notification(name: str, epoch: dt.datetime, t0: int) -> tuple[str, dict[str, Any]]:
-    """A peer's intent flying back and forth across the grid's middle row from ``t0``."""
-    there = unit_path(UNIT, _node(0, 100), _node(200, 100))
+def _notification(
+    name: str, epoch: dt.datetime, t0: int, y: float = 100
+) -> tuple[str, dict[str, Any]]:
+    """A peer's intent flying back and forth along the grid's row ``y`` from ``t0``."""
+    there = unit_path(UNIT, _node(0, y), _node(200, y))
     route = there + there[::-1][1:] + there[1:] + there[::-1][1:]
     config = IntentConfig(epoch, step_s=STEP_S, manager="uss2", crs=LOCAL)
     eid = entity_id(name, "uss2")
@@ -159,12 +161,11 @@ def test_sigkill_mid_notification_applies_the_peer_intent_whole_or_not_at_all(
         server.stop()
     assert rerouted > 0  # (the notification rerouted some of ours: the kills land in that)
     outcomes = []
-    for k, fraction in enumerate((0.1, 0.6)):
+    for k, (fraction, row) in enumerate(((0.1, 40), (0.6, 160))):
         server = start()
-        try:
-            _fill(server.url, who, k + 1)
+        try:  # (another row each time: operations the earlier intents did not reroute)
             now = _now(server.url, ops["fire"])
-            eid, body = _notification(f"p{k + 1}", epoch, now + LEAD + 2)
+            eid, body = _notification(f"p{k + 1}", epoch, now + LEAD + 2, row)
             volumes[eid] = len(body["operational_intent"]["details"]["volumes"])
             answered: list[int] = []
 
