@@ -111,6 +111,8 @@ class _Uss(Server, Protocol):
 
     def may_read(self, actor: Actor, operator_id: int) -> bool: ...
 
+    def announce(self) -> None: ...
+
 
 NOTE_OF_OUTCOME = {
     "rerouted": "replanned",
@@ -497,6 +499,7 @@ class InFlight:
                     silent.append((row.id, max(state.last_report_s or take_off, take_off)))
         held = self._hold_silent(silent) if silent else 0
         retried = self._retry_holding()
+        uss.announce()  # (and a DSS update that failed before is tried again)
         return {"silent": held, "retried": retried}
 
     def _hold_silent(self, silent: list[tuple[str, float]]) -> int:
@@ -550,6 +553,7 @@ class InFlight:
                 self._commit(changes, now)
         if changes:
             uss.forget_landing()
+            uss.announce()
         return len(changes)
 
     def _retry_holding(self) -> int:
@@ -608,6 +612,7 @@ class InFlight:
                 self._commit(changes, now)
         if changes:
             uss.forget_landing()
+            uss.announce()
         return len(changes)
 
     def positions(
@@ -727,6 +732,7 @@ class InFlight:
             change.notes.append(self._outcome_note(change, now, actor.id))
             self._commit([change], now)
         uss.forget_landing()
+        uss.announce()  # (the DSS shows the new version before it is answered)
         with uss.sessions() as s:
             stored = crud.get_operation(s, operation_id=operation_id)
         assert stored is not None

@@ -664,6 +664,18 @@ class Uss:
                 self.transition(actor, row.id, "ended")
             raise
 
+    def announce(self) -> None:
+        """With a DSS: our references brought up to what storage holds, subscribers told.
+
+        Every change of one of our operations' trajectory or state calls it once stored,
+        with no lock held and before the change is answered, so that a peer plans
+        against the extents we fly (docs/f3548.md). A DSS that cannot be reached is
+        logged; the references are brought up again by the next call (the monitor's
+        each step, every approval, every peer notification).
+        """
+        if self.dss is not None:
+            self.dss.sync_quietly()
+
     def peer_zones_below(self, priority: int) -> tuple[str, ...]:
         """The zones of peers' intents a request of ``priority`` may be planned through.
 
@@ -947,8 +959,7 @@ class Uss:
             with self._alone() as present, contextlib.suppress(UnknownOperationError):
                 self.airspace.release(operation_id, since=present + 1)  # (landed: no-op)
             self.metrics.in_airspace.set(self.operations_in_airspace)
-        if self.dss is not None:  # (its reference deleted, or its new state told)
-            self.dss.sync_quietly()
+        self.announce()  # (its reference deleted, or its new state told)
         return row
 
     def list_operations(self, actor: Actor, where: crud.OperationFilter) -> list[OperationRow]:

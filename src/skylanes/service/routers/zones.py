@@ -86,9 +86,11 @@ def post_zones(uss: UssDep, actor: AuthorityDep, doc: Annotated[dict[str, Any], 
 
     Every approved operation that crosses them after the next ``replan_lead_steps``
     steps is replanned before the answer is sent, in one batch stored with the zones;
-    each operator hears of its own in ``GET /v1/events``.
+    each operator hears of its own in ``GET /v1/events``. With a DSS, their references
+    are updated (and the subscribers told) before the answer too.
     """
     zones, outcomes = uss.zones.add(actor.id, doc)
+    uss.announce()  # (with a DSS: the rerouted ones' references updated before the 201)
     return {"zones": zones, "outcomes": outcomes}
 
 

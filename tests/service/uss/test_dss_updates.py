@@ -1,0 +1,152 @@
+"""Our references follow every change of our operations, before the change is answered.
+
+A peer plans against the extents our reference shows in the DSS: after a reroute (a
+zone), a replan (the drone off its plan) or an end on one USS, the other USS, sharing
+the DSS, must plan against the new extents at once, not at the next approval of the
+first USS.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import pytest
+
+from skylanes.intents import entity_id
+from skylanes.trajectory import Trajectory
+from tests.service.conftest import add_operators
+from tests.service.helpers import separation_violations, unit_path
+from tests.zones.helpers import lonlat, square
+
+from .conftest import ACROSS, ROUTE, UNIT, node
+from .fake_dss import FakeDss
+from .test_dss import Net, Node, _trajectories
+from .test_dss import node as uss_node
+from .test_dss import private_pem as private_pem_fixture
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+    from pathlib import Path
+
+
+LEAD = 3  # the service's default replan_lead_steps
+NOW = 10  # (the fake clock's step)
+
+# candidate fixed paths for the second USS: every straight line of the grid, both ways
+_LINES = [
+    unit_path(UNIT, node(a, b), node(c, e))
+    for a, b, c, e in [
+        *((x, 0, x, 120) for x in (0, 40, 80, 120)),
+        *((0, y, 120, y) for y in (0, 40, 80, 120)),
+    ]
+]
+_LINES += [line[::-1] for line in _LINES]
+
+
+private_pem = private_pem_fixture
+
+
+@pytest.fixture
+def dss(keys: Any) -> FakeDss:
+    return FakeDss(keys[0].public_key())
+
+
+@pytest.fixture
+def net(dss: FakeDss) -> Net:
+    return Net(dss)
+
+
+@pytest.fixture
+def two(
+    db_url: str, tmp_path: Path, net: Net, pem_file: str, private_pem: str
+) -> Iterator[tuple[Node, Node]]:
+    if not db_url.startswith("sqlite"):
+        pytest.skip("two USSs of their own: each on a SQLite file")
+    second = f"sqlite:///{tmp_path / 'uss2.db'}"
+    fire = add_operators(db_url, {"fire": "authority"})
+    with (
+        uss_node("uss1", db_url, net, pem_file, private_pem) as a,
+        uss_node("uss2", second, net, pem_file, private_pem) as b,
+    ):
+        a.keys.update(fire)
+        yield a, b
+
+
+def _crosses(a: Trajectory, b: Trajectory) -> bool:
+    return separation_violations(UNIT, {"a": a, "b": b}) > 0
+
+
+def _through_new_only(new: Trajectory, old: Trajectory) -> tuple[int, list[int]]:
+    """A fixed path and departure that meet ``new`` and not ``old``."""
+    for t in range(NOW + 1, 80):
+        for line in _LINES:
+            tr = Trajectory(t, line)
+            if _crosses(tr, new) and not _crosses(tr, old):
+                return t, line
+    msg = "no path meets the new trajectory only"
+    raise AssertionError(msg)
+
+
+def _one(n: Node) -> tuple[str, Trajectory]:
+    (key, tr), *rest = _trajectories(n).items()
+    assert not rest
+    return key.split(":", 1)[1], tr
+
+
+def _as(n: Node, who: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {n.keys[who]}"}
+
+
+def test_a_zone_reroute_reaches_the_dss_before_the_zone_is_answered(two, dss: FakeDss):
+    a, b = two
+    first = a.submit(20, ROUTE)
+    assert first.status_code == 201, first.text
+    op, old = _one(a)
+    eid = entity_id(op, "uss1")
+    assert b.submit(60, ACROSS).status_code == 201  # (uss2 learns uss1's intent at v1)
+    version = dss.refs[eid].version
+    zone = square("z", 30, 30, 50, 50, start=NOW + LEAD + 2).to_geojson()
+    r = a.client.post("/v1/zones", json=zone, headers=_as(a, "fire"))
+    assert r.status_code == 201, r.text
+    assert r.json()["outcomes"]["rerouted"] == 1
+    _, new = _one(a)
+    assert dss.refs[eid].version > version  # (updated before the 201)
+    dep, line = _through_new_only(new, old)
+    second = b.submit(dep, line)  # (a fixed path through uss1's new route: refused)
+    assert second.status_code == 409, second.text
+    assert separation_violations(UNIT, _trajectories(a, b)) == 0
+
+
+def test_a_replan_reaches_the_dss_before_it_is_answered(two, dss: FakeDss):
+    a, b = two
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    op, old = _one(a)
+    eid = entity_id(op, "uss1")
+    assert b.submit(60, ACROSS).status_code == 201  # (uss2 learns uss1's intent at v1)
+    version = dss.refs[eid].version
+    ((lon, lat),) = lonlat([0.0], [80.0])  # (the drone is far off its plan)
+    body = {"position": {"lon": float(lon), "lat": float(lat), "altitude_m": 0.0}}
+    r = a.client.post(f"/v1/operations/{op}/replan", json=body, headers=_as(a, "alice"))
+    assert r.status_code == 200, r.text
+    assert r.json()["outcome"] != "unchanged"
+    _, new = _one(a)
+    assert dss.refs[eid].version > version
+    dep, line = _through_new_only(new, old)
+    second = b.submit(dep, line)
+    assert second.status_code == 409, second.text
+    assert separation_violations(UNIT, _trajectories(a, b)) == 0
+
+
+def test_after_an_end_the_peer_may_use_the_space(two, dss: FakeDss):
+    a, b = two
+    first = a.submit(20, ROUTE)
+    assert first.status_code == 201, first.text
+    op, held = _one(a)
+    dep = next(t for t in range(10, 40) if _crosses(Trajectory(t, ACROSS), held))
+    assert b.submit(dep, ACROSS).status_code == 409  # (blocked by uss1's intent)
+    r = a.client.patch(f"/v1/operations/{op}", json={"state": "ended"}, headers=_as(a, "alice"))
+    assert r.status_code == 200, r.text
+    assert entity_id(op, "uss1") not in dss.refs
+    assert b.submit(dep, ACROSS).status_code == 201  # (uss2 may use the space now)
+    assert separation_violations(UNIT, _trajectories(a, b)) == 0
