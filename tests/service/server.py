@@ -46,14 +46,16 @@ def start_server(
     map_: str = "grid:4x4:40",
     env: dict[str, str] | None = None,
     ca: Path | None = None,
+    module: str = "skylanes.cli",
     **options: Any,
 ) -> Server:
     """Start ``skylanes serve`` and wait until ``/healthz`` answers.
 
     ``env`` is added to the environment; with ``ca`` (a certificate) it serves HTTPS.
+    ``module``: the one run with ``python -m`` (a test's wrapper of the CLI).
     """
     port = _free_port()
-    args = [sys.executable, "-m", "skylanes.cli", "serve", map_, "--db", db_url]
+    args = [sys.executable, "-m", module, "serve", map_, "--db", db_url]
     args += ["--port", str(port)]
     for k, v in options.items():
         args += [f"--{k.replace('_', '-')}", str(v)]

@@ -1,11 +1,12 @@
 """SIGKILL while a real ``skylanes serve`` takes a peer's notification and reroutes for it.
 
 A peer's intent (``POST /uss/v1/operational_intents``) becomes zones and a rerouting batch
-of our operations that cross it, stored in one transaction. The server is killed at
-fractions of the time one such notification took; after each restart the peer's intent
-is in force whole (every volume a stored zone, the crossing operations rerouted) or not
-at all, the rebuilt airspace equals storage, and ``skylanes.verify`` finds no separation
-violation and no entry into a stored zone.
+of our operations that cross it, stored in one transaction. The server is killed inside
+that transaction, its rows written but not committed (``paused_serve`` stops there);
+after the restart the peer's intent is not in force at all, the rebuilt airspace equals
+storage, and the same notification again puts it in force whole (every volume a stored
+zone, the crossing operations rerouted), with no separation violation and no entry into
+a stored zone (``skylanes.verify``).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from skylanes.zones import parse_zones
 from tests.service.conftest import add_operators
 from tests.service.helpers import unit_path
 from tests.service.server import start_server
-from tests.service.test_reroute_crash import LEAD, UNIT, _check, _fill, _now
+from tests.service.test_reroute_crash import LEAD, UNIT, _check, _now
 from tests.zones.helpers import LOCAL
 
 from .conftest import token
@@ -113,6 +114,24 @@ def _check_peers(db_url: str, volumes: dict[str, int]) -> None:
         assert report.zone_incursions == 0, report.examples
 
 
+def _fill(url: str, keys: list[str], now: int) -> int:
+    """Operations up the grid's columns, across its row y = 100; how many approved."""
+    approved = 0
+    for k, x in enumerate((0, 40, 80, 120, 160, 200)):
+        body = {
+            "waypoint_groups": [[_node(x, 0)], [_node(x, 200)]],
+            "earliest_departure": now + LEAD + 3 + 2 * k,
+        }
+        r = httpx.post(
+            f"{url}/v1/operations",
+            json=body,
+            headers={"Authorization": f"Bearer {keys[k % len(keys)]}"},
+            timeout=30,
+        )
+        approved += r.status_code == 201
+    return approved
+
+
 def test_sigkill_mid_notification_applies_the_peer_intent_whole_or_not_at_all(
     db_url: str, tmp_path: Path, keys: Any
 ):
@@ -123,84 +142,59 @@ def test_sigkill_mid_notification_applies_the_peer_intent_whole_or_not_at_all(
         .public_key()
         .public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
     )
+    mark = tmp_path / "paused"
     env = {
         "SKYLANES_USS_PUBLIC_KEY": str(pem),
         "SKYLANES_USS_BASE_URL": "https://uss1.example/skylanes",
+        "SKYLANES_TEST_MARK": str(mark),
     }
     ops = add_operators(db_url, {"alice": "operator", "bob": "operator", "fire": "authority"})
-    who = [ops["alice"], ops["bob"]]
+    peer = {"Authorization": f"Bearer {token(keys[0])}"}
 
-    def peer() -> dict[str, str]:  # (a fresh token each time: the test runs for minutes)
-        return {"Authorization": f"Bearer {token(keys[0])}"}
+    def start(module: str = "skylanes.cli") -> Any:
+        return start_server(db_url, map_=str(graph), step_seconds=STEP_S, env=env, module=module)
 
-    volumes: dict[str, int] = {}
-
-    def start() -> Any:
-        return start_server(db_url, map_=str(graph), step_seconds=STEP_S, env=env)
-
-    server = start()
+    server = start("tests.service.uss.paused_serve")
     try:
-        assert _fill(server.url, who, 0) > 40
-        epoch, now = _epoch(server.url, ops["fire"]), _now(server.url, ops["fire"])
+        fire = ops["fire"]
+        epoch, now = _epoch(server.url, fire), _now(server.url, fire)
+        assert _fill(server.url, [ops["alice"], ops["bob"]], now) >= 4
         eid, body = _notification("p0", epoch, now + LEAD + 2)
-        volumes[eid] = len(body["operational_intent"]["details"]["volumes"])
-        t0 = time.perf_counter()
-        r = httpx.post(
-            f"{server.url}/uss/v1/operational_intents", json=body, headers=peer(), timeout=120
-        )
-        took = time.perf_counter() - t0
-        assert r.status_code == 204, r.text
+        volumes = {eid: len(body["operational_intent"]["details"]["volumes"])}
+        answered: list[int] = []
+
+        def post() -> None:
+            try:
+                r = httpx.post(
+                    f"{server.url}/uss/v1/operational_intents", json=body, headers=peer, timeout=60
+                )
+                answered.append(r.status_code)
+            except httpx.TransportError:
+                pass  # killed before it answered
+
+        poster = threading.Thread(target=post)
+        poster.start()
+        deadline = time.monotonic() + 60
+        while not mark.exists():  # (the batch's rows written, not committed)
+            assert time.monotonic() < deadline, "the notification's batch was never stored"
+            time.sleep(0.02)
+        server.kill()  # SIGKILL: no shutdown code runs
+        poster.join(30)
     finally:
-        server.kill()
-    assert len(_peer_zones(db_url)[eid]) == volumes[eid]
+        server.stop()
+    assert answered == []
+    assert eid not in _peer_zones(db_url)  # (not in force at all)
     _check_peers(db_url, volumes)
     server = start()
     try:
-        rerouted = _check(db_url, server.url, ops["fire"], {})
+        assert _check(db_url, server.url, ops["fire"], {}) == 0  # (nothing rerouted)
+        r = httpx.post(
+            f"{server.url}/uss/v1/operational_intents", json=body, headers=peer, timeout=60
+        )
+        assert r.status_code == 204, r.text
+        _check_peers(db_url, volumes)
+        assert eid in _peer_zones(db_url)  # (in force now, whole)
+        assert _check(db_url, server.url, ops["fire"], {}) > 0  # (ours rerouted around it)
     finally:
-        server.stop()
-    assert rerouted > 0  # (the notification rerouted some of ours: the kills land in that)
-    outcomes = []
-    for k, (fraction, row) in enumerate(((0.1, 40), (0.6, 160))):
-        server = start()
-        try:  # (another row each time: operations the earlier intents did not reroute)
-            now = _now(server.url, ops["fire"])
-            eid, body = _notification(f"p{k + 1}", epoch, now + LEAD + 2, row)
-            volumes[eid] = len(body["operational_intent"]["details"]["volumes"])
-            answered: list[int] = []
-
-            def post(
-                doc: dict[str, Any] = body, url: str = server.url, out: list[int] = answered
-            ) -> None:
-                try:
-                    r = httpx.post(
-                        f"{url}/uss/v1/operational_intents", json=doc, headers=peer(), timeout=120
-                    )
-                    out.append(r.status_code)
-                except httpx.TransportError:
-                    pass  # killed before it answered
-
-            poster = threading.Thread(target=post)
-            poster.start()
-            time.sleep(took * fraction)
-            server.kill()  # SIGKILL: no shutdown code runs
-            poster.join(30)
-        finally:
-            server.stop()
-        _check_peers(db_url, volumes)
-        outcomes.append((bool(answered), eid in _peer_zones(db_url)))
-        server = start()
-        try:
-            _check(db_url, server.url, ops["fire"], {})
-            # after the restart the intent is in force as stored: the same again is a no-op
-            # or puts it in force now, whole
-            r = httpx.post(
-                f"{server.url}/uss/v1/operational_intents", json=body, headers=peer(), timeout=120
-            )
-            assert r.status_code == 204, r.text
-        finally:
-            server.kill()
-        _check_peers(db_url, volumes)
-        assert eid in _peer_zones(db_url)
-    # at least one kill landed before the notification's commit (nothing of it stored)
-    assert (False, False) in outcomes, outcomes
+        server.kill()
+    _check_peers(db_url, volumes)
