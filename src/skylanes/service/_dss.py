@@ -18,8 +18,10 @@ cannot be reached refuses the approval (503, :class:`~skylanes.errors.DssUnavail
 operation at its trajectory version and state (created or updated), none for an operation
 that has ended. It runs at start-up (after the references this USS manages are read from
 the DSS: those of operations that were never stored, a crash between the DSS and the
-commit, are deleted), when an operation ends, after a peer's notification (our
-operations it rerouted) and before every approval. No call to the DSS or a peer is made
+commit, are deleted), after every change of one of our operations (a replan, a reroute,
+a state change, an end: :meth:`skylanes.service.core.Uss.announce`, before the change is
+answered), after a peer's notification (our operations it rerouted), at each pass of the
+monitor and before every approval. No call to the DSS or a peer is made
 with the airspace held.
 """
 
