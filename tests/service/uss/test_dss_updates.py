@@ -150,3 +150,27 @@ def test_after_an_end_the_peer_may_use_the_space(two, dss: FakeDss):
     assert entity_id(op, "uss1") not in dss.refs
     assert b.submit(dep, ACROSS).status_code == 201  # (uss2 may use the space now)
     assert separation_violations(UNIT, _trajectories(a, b)) == 0
+
+
+def test_a_reroute_whose_update_fails_keeps_its_new_version_until_the_dss_takes_it(
+    two, dss: FakeDss
+):
+    a, b = two
+    first = a.submit(20, ROUTE)
+    assert first.status_code == 201, first.text
+    op, old = _one(a)
+    eid = entity_id(op, "uss1")
+    version = dss.refs[eid].version
+    dss.up = False
+    zone = square("z", 30, 30, 50, 50, start=NOW + LEAD + 2).to_geojson()
+    r = a.client.post("/v1/zones", json=zone, headers=_as(a, "fire"))
+    assert r.status_code == 201, r.text  # (the zone and the reroute stand)
+    _, new = _one(a)
+    assert new.vertices.tolist() != old.vertices.tolist()
+    assert dss.refs[eid].version == version  # (the DSS still shows the old one)
+    dss.up = True
+    a.client.app.state.uss.inflight.tick()  # (the monitor's pass tries it again)
+    assert dss.refs[eid].version > version
+    dep, line = _through_new_only(new, old)
+    assert b.submit(dep, line).status_code == 409
+    assert separation_violations(UNIT, _trajectories(a, b)) == 0
