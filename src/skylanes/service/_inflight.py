@@ -423,6 +423,7 @@ class InFlight:
         except (InvalidRequestError, TransitionError) as exc:  # (it stays nonconforming)
             logger.warning("operation %s cannot be replanned from its position: %s", row.id, exc)
             done = None
+            uss.announce()  # (its reference Nonconforming before the report is answered)
         with uss.sessions() as s:
             stored = crud.get_operation(s, operation_id=row.id)
         assert stored is not None

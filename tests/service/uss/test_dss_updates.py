@@ -174,3 +174,26 @@ def test_a_reroute_whose_update_fails_keeps_its_new_version_until_the_dss_takes_
     dep, line = _through_new_only(new, old)
     assert b.submit(dep, line).status_code == 409
     assert separation_violations(UNIT, _trajectories(a, b)) == 0
+
+
+def test_a_drone_off_its_plan_that_cannot_be_replanned_is_nonconforming_in_the_dss(
+    two, dss: FakeDss
+):
+    a, _ = two
+    first = a.submit(12, ROUTE)
+    assert first.status_code == 201, first.text
+    op = first.json()["id"]
+    eid = entity_id(op, "uss1")
+    a.client.app.state.uss.clock.step = 13
+    r = a.client.patch(
+        f"/v1/operations/{op}", json={"state": "activated"}, headers=_as(a, "alice")
+    )
+    assert r.status_code == 200, r.text
+    assert dss.refs[eid].state == "Activated"
+    ((lon, lat),) = lonlat([50_000.0], [50_000.0])  # (50 km away: no way back to the map)
+    at = a.client.app.state.uss.clock().isoformat()
+    body = {"positions": [{"time": at, "lon": float(lon), "lat": float(lat), "altitude_m": 0.0}]}
+    r = a.client.post(f"/v1/operations/{op}/telemetry", json=body, headers=_as(a, "alice"))
+    assert r.status_code < 300, r.text
+    assert r.json()["state"] == "nonconforming", r.text
+    assert dss.refs[eid].state == "Nonconforming"
