@@ -1,0 +1,459 @@
+"""Attacks on strategic coordination through a DSS, judged by an oracle of the tests' own.
+
+The oracle reads only the DSS's stored references (their extents as the USSs sent them,
+parsed here with the ``uas-standards`` types and placed in the map's projection with
+pyproj) and the USSs' stored trajectories. It checks that:
+
+* every live operation of a USS has its reference in the DSS, whose extents hold the
+  drone's position at every sampled instant with the margin ``d / 2``, and that the DSS
+  holds no reference of the USS without a live operation behind it;
+* no flight comes within ``d / 2`` of a volume in force of a peer's reference that it must
+  respect (every one but those of an Accepted intent of a strictly lower priority);
+* ``skylanes.verify`` finds no conflict between the trajectories of both USSs.
+
+Faults are injected into the HTTP calls between the USSs, the DSS and the peers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import threading
+import uuid
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import httpx
+import numpy as np
+import pytest
+from fastapi import FastAPI, Response
+from fastapi.testclient import TestClient
+from implicitdict import ImplicitDict, StringBasedDateTime
+from pyproj import Transformer
+from shapely.geometry import Point, Polygon
+from uas_standards.astm.f3548.v21 import api
+
+from skylanes.intents import entity_id
+from skylanes.service import create_app
+from skylanes.trajectory import Trajectory
+from tests.service.conftest import EPOCH, FakeClock, add_operators
+from tests.service.helpers import separation_violations
+from tests.zones.helpers import LOCAL, square
+
+from .conftest import ACROSS, OFFSET, ROUTE, UNIT, peer_intent, settings_for
+from .conftest import node as vertex
+from .fake_dss import FakeDss, _Ref, _volume
+from .test_dss import Net, _meeting, private_pem  # noqa: F401 - a fixture
+from .test_peer_priority import _allow
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterator
+    from pathlib import Path
+
+TOL = 0.005  # metres: the oracle's tolerance on a margin of d / 2 = 5 m
+SUB = 8  # instants sampled per step
+_TO_LOCAL = Transformer.from_crs("EPSG:4326", LOCAL, always_xy=True)
+
+
+# -- the USSs ----------------------------------------------------------------------------
+@dataclass
+class Node:
+    """One skylanes USS under attack."""
+
+    name: str
+    client: TestClient
+    keys: dict[str, str]
+
+    def auth(self, who: str = "alice") -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.keys[who]}"}
+
+    def submit(self, departure: int, route: list[int], who: str = "alice") -> Any:
+        return self.client.post(
+            "/v1/operations",
+            json={"path": {"departure": departure, "vertices": route}},
+            headers=self.auth(who),
+        )
+
+    def request(self, body: dict[str, Any], who: str = "alice") -> Any:
+        return self.client.post("/v1/operations", json=body, headers=self.auth(who))
+
+    def end(self, op: str) -> Any:
+        return self.client.patch(
+            f"/v1/operations/{op}", json={"state": "ended"}, headers=self.auth()
+        )
+
+    def operations(self) -> list[dict[str, Any]]:
+        r = self.client.get(
+            "/v1/operations", params={"trajectory": "full"}, headers=self.auth("admin")
+        )
+        assert r.status_code == 200, r.text
+        return list(r.json()["operations"])
+
+    def live(self) -> dict[str, dict[str, Any]]:
+        return {o["id"]: o for o in self.operations() if o["state"] != "ended"}
+
+
+@contextlib.contextmanager
+def uss_node(
+    name: str, url: str, net: Net, pem: str, private: str, *, fresh: bool = True, **over: Any
+) -> Iterator[Node]:
+    """A skylanes USS ``name`` on database ``url``, reached at ``https://NAME.example``."""
+    keys = {}
+    if fresh:
+        keys = add_operators(
+            url, {"admin": "admin", "alice": "operator", "bob": "operator", "fire": "authority"}
+        )
+    settings = settings_for(
+        url,
+        uss_public_key=pem,
+        uss_base_url=f"https://{name}.example/skylanes",
+        uss_audience=f"{name}.example",
+        uss_manager=name,
+        dss_base_url="https://dss.example",
+        dss_auth="private_key",
+        dss_private_key=private,
+        **over,
+    )
+    app = create_app(settings, unit=UNIT, clock=FakeClock(), dss_http=net.http())
+    with TestClient(app) as client:
+        net.hosts[f"{name}.example"] = (client, "/skylanes")
+        try:
+            yield Node(name, client, keys)
+        finally:
+            net.hosts.pop(f"{name}.example", None)
+
+
+# -- faults ------------------------------------------------------------------------------
+@dataclass
+class Fault:
+    """Break the ``times`` next calls matching ``method`` and ``where`` (a URL part).
+
+    ``how``: ``"503"`` (answered 503), ``"timeout"`` (no answer, nothing done), ``"lost"``
+    (done, then the answer is lost: a read timeout), ``"409"`` (the DSS's refusal, naming
+    the references the callable ``names`` gives).
+    """
+
+    method: str
+    where: str
+    how: str
+    times: int = 1
+    hits: int = 0
+    names: Callable[[], list[dict[str, Any]]] | None = None
+
+
+class FaultyNet(Net):
+    """The tests' network, with faults."""
+
+    def __init__(self, dss: FakeDss) -> None:
+        super().__init__(dss)
+        self.faults: list[Fault] = []
+        self.calls: list[tuple[str, str, int | str]] = []
+        self._lock = threading.Lock()
+
+    def handle(self, request: httpx.Request) -> httpx.Response:
+        url = str(request.url)
+        fault = None
+        with self._lock:
+            for f in self.faults:
+                if f.hits < f.times and request.method == f.method and f.where in url:
+                    f.hits += 1
+                    fault = f
+                    break
+        if fault is None:
+            answer = super().handle(request)
+            self.calls.append((request.method, url, answer.status_code))
+            return answer
+        self.calls.append((request.method, url, f"fault:{fault.how}"))
+        if fault.how == "503":
+            return httpx.Response(503, json={"message": "injected"})
+        if fault.how == "409":
+            assert fault.names is not None
+            body = {"message": "injected", "missing_operational_intents": fault.names()}
+            return httpx.Response(409, json=body)
+        if fault.how == "timeout":
+            msg = "injected: no answer"
+            raise httpx.ReadTimeout(msg, request=request)
+        assert fault.how == "lost"
+        super().handle(request)  # (done by the DSS or the peer)
+        msg = "injected: answer lost"
+        raise httpx.ReadTimeout(msg, request=request)
+
+
+@pytest.fixture
+def dss(keys: Any) -> FakeDss:
+    return FakeDss(keys[0].public_key())
+
+
+@pytest.fixture
+def net(dss: FakeDss) -> FaultyNet:
+    return FaultyNet(dss)
+
+
+@pytest.fixture
+def urls(db_url: str, tmp_path: Path) -> tuple[str, str]:
+    if not db_url.startswith("sqlite"):
+        pytest.skip("two USSs of their own: each on a SQLite file")
+    return db_url, f"sqlite:///{tmp_path / 'uss2.db'}"
+
+
+@pytest.fixture
+def pair(
+    urls: tuple[str, str], net: FaultyNet, pem_file: str, private_pem: str
+) -> Iterator[tuple[Node, Node]]:
+    with (
+        uss_node("uss1", urls[0], net, pem_file, private_pem) as a,
+        uss_node("uss2", urls[1], net, pem_file, private_pem) as b,
+    ):
+        yield a, b
+
+
+# -- the oracle --------------------------------------------------------------------------
+@dataclass
+class _Vol:
+    shape: Polygon
+    lower: float
+    upper: float
+    start: float  # seconds after EPOCH
+    end: float
+
+
+def _seconds(t: Any) -> float:
+    return (StringBasedDateTime(t["value"]).datetime - EPOCH).total_seconds()
+
+
+def _vols(extents: list[Any]) -> list[_Vol]:
+    """Volume4Ds (as sent) in the map's projection, in seconds after EPOCH."""
+    out = []
+    for raw in extents:
+        v = ImplicitDict.parse(json.loads(json.dumps(raw)), api.Volume4D)
+        space = v.volume
+        if space.get("outline_polygon") is not None:
+            ring = [_TO_LOCAL.transform(p.lng, p.lat) for p in space.outline_polygon.vertices]
+            shape = Polygon(ring)
+        else:
+            c = space.outline_circle
+            x, y = _TO_LOCAL.transform(c.center.lng, c.center.lat)
+            shape = Point(x, y).buffer(float(c.radius.value), 256)
+        lower = float(space.altitude_lower.value) if space.get("altitude_lower") else -1e9
+        upper = float(space.altitude_upper.value) if space.get("altitude_upper") else 1e9
+        start = _seconds(v.time_start) if v.get("time_start") else -1e18
+        end = _seconds(v.time_end) if v.get("time_end") else 1e18
+        out.append(_Vol(shape, lower, upper, start, end))
+    return out
+
+
+def _samples(op: dict[str, Any]) -> list[tuple[float, float, float, float]]:
+    """(seconds after EPOCH, x, y, WGS84 altitude) of the drone, SUB per step."""
+    tr = op["trajectory"]
+    t0, vs = tr["departure"]["step"], np.asarray(tr["vertices"])
+    xyz = UNIT.xyz[vs]
+    out = []
+    for i in range(len(vs)):
+        a = xyz[i]
+        b = xyz[i + 1] if i + 1 < len(vs) else a
+        for k in range(SUB if i + 1 < len(vs) else 1):
+            f = k / SUB
+            p = a + f * (b - a)
+            out.append((t0 + i + f, float(p[0]), float(p[1]), float(p[2]) + OFFSET))
+    return out
+
+
+def _inside(s: tuple[float, float, float, float], vols: list[_Vol], margin: float) -> bool:
+    t, x, y, z = s
+    disk = Point(x, y).buffer(margin - TOL, 64)
+    return any(
+        v.start <= t <= v.end
+        and v.lower <= z - margin + TOL
+        and z + margin - TOL <= v.upper
+        and v.shape.contains(disk)
+        for v in vols
+    )
+
+
+def _near(s: tuple[float, float, float, float], vols: list[_Vol], margin: float) -> bool:
+    t, x, y, z = s
+    return any(
+        v.start <= t <= v.end
+        and v.lower < z + margin - TOL
+        and z - margin + TOL < v.upper
+        and v.shape.distance(Point(x, y)) < margin - TOL
+        for v in vols
+    )
+
+
+@dataclass
+class Peer:
+    """What the oracle knows of a reference's intent: its priority and state."""
+
+    priority: int
+    state: str
+
+
+@dataclass
+class Oracle:
+    dss: FakeDss
+    nodes: list[Node]
+    local_only: set[str] = field(default_factory=set)
+    peers: dict[str, Peer] = field(default_factory=dict)  # (references of foreign USSs)
+
+    def _peer_of(self, ref: _Ref) -> Peer:
+        if ref.id in self.peers:
+            return self.peers[ref.id]
+        for n in self.nodes:
+            if n.name == ref.manager:
+                for op_id, o in n.live().items():
+                    if entity_id(op_id, n.name) == ref.id:
+                        return Peer(int(o.get("priority") or 0), ref.state)
+        return Peer(101, ref.state)  # (unknown: respected by everyone)
+
+    def references(self) -> list[str]:
+        """Live operations without a reference holding them, and orphan references."""
+        bad = []
+        for n in self.nodes:
+            live = n.live()
+            mine = {r.id for r in self.dss.refs.values() if r.manager == n.name}
+            eids = {entity_id(op, n.name): op for op in live}
+            for eid, op in eids.items():
+                ref = self.dss.refs.get(eid)
+                if ref is None:
+                    if n.name not in self.local_only:
+                        bad.append(f"{n.name}:{op} has no reference")
+                    continue
+                vols = _vols(ref.body.get("extents") or [])
+                out = [s for s in _samples(live[op]) if not _inside(s, vols, UNIT.d / 2)]
+                if out:
+                    bad.append(f"{n.name}:{op}: reference misses it at {out[:3]}")
+            bad += [f"{n.name}: orphan reference {e}" for e in sorted(mine - set(eids))]
+        return bad
+
+    def trespasses(self) -> list[str]:
+        """Flights within d / 2 of a peer's volume they must respect."""
+        bad = []
+        for n in self.nodes:
+            for op, o in n.live().items():
+                ours = int(o.get("priority") or 0)
+                samples = _samples(o)
+                for ref in list(self.dss.refs.values()):
+                    if ref.manager == n.name:
+                        continue
+                    peer = self._peer_of(ref)
+                    if peer.priority < ours and peer.state == "Accepted":
+                        continue  # (F3548 lets a higher priority through a lower)
+                    vols = _vols(ref.body.get("extents") or [])
+                    hits = [s for s in samples if _near(s, vols, UNIT.d / 2)]
+                    if hits:
+                        bad.append(f"{n.name}:{op} enters {ref.manager}'s {ref.id} at {hits[:2]}")
+        return bad
+
+    def conflicts(self) -> int:
+        trajectories = {}
+        for n in self.nodes:
+            for op, o in n.live().items():
+                tr = o["trajectory"]
+                trajectories[f"{n.name}:{op}"] = Trajectory(
+                    tr["departure"]["step"], tr["vertices"], tr["ground"]
+                )
+        return separation_violations(UNIT, trajectories)
+
+    def check(self) -> None:
+        problems = [*self.references(), *self.trespasses()]
+        assert problems == [], problems
+        assert self.conflicts() == 0
+
+
+def _held(node: Node) -> Trajectory:
+    (o,) = node.live().values()
+    tr = o["trajectory"]
+    return Trajectory(tr["departure"]["step"], tr["vertices"], tr["ground"])
+
+
+# -- attacks -----------------------------------------------------------------------------
+def test_the_oracle_sees_a_missing_reference_and_a_trespass(pair, dss):
+    """The oracle is not blind: it finds a deleted reference and a flight in a volume."""
+    a, b = pair
+    first = a.submit(12, ROUTE)
+    assert first.status_code == 201, first.text
+    oracle = Oracle(dss, [a, b])
+    oracle.check()
+    eid = entity_id(first.json()["id"], "uss1")
+    ref = dss.refs.pop(eid)
+    assert oracle.references() == [f"uss1:{first.json()['id']} has no reference"]
+    # uss1's reference, as if uss2 held it: uss1's own flight is inside it
+    dss.refs[eid] = _Ref(eid, "uss2", 1, "x" * 20, "Accepted", "", ref.extents, ref.body)
+    assert oracle.trespasses()
+    assert oracle.references()  # (and uss1's operation has no reference of its own)
+
+
+def test_concurrent_requests_on_two_usss_into_one_crossing(pair, dss):
+    a, b = pair
+    answers: list[Any] = []
+    lock = threading.Lock()
+
+    def go(n: Node, departure: int, route: list[int]) -> None:
+        r = n.submit(departure, route)
+        with lock:
+            answers.append(r)
+
+    jobs = [
+        (a, 20, ROUTE),
+        (b, 20, ACROSS),
+        (a, 21, ACROSS),
+        (b, 21, ROUTE),
+        (a, 22, ROUTE[::-1]),
+        (b, 22, ACROSS[::-1]),
+    ]
+    threads = [threading.Thread(target=go, args=job) for job in jobs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert len(answers) == len(jobs)
+    assert all(r.status_code in (201, 409, 503) for r in answers), [r.text for r in answers]
+    assert any(r.status_code == 201 for r in answers)
+    Oracle(dss, [a, b]).check()
+
+
+# Every call a USS makes, and a fault at each: the promise holds whatever fails.
+CALLS = {
+    "query": ("POST", "/operational_intent_references/query"),
+    "put": ("PUT", "/operational_intent_references/"),
+    "delete": ("DELETE", "/operational_intent_references/"),
+    "details": ("GET", "/uss/v1/operational_intents/"),
+    "notify": ("POST", "/uss/v1/operational_intents"),
+}
+
+
+@pytest.mark.parametrize("how", ["503", "timeout", "lost"])
+@pytest.mark.parametrize("call", sorted(CALLS))
+def test_a_fault_at_each_call_keeps_the_promise_and_restart_agrees(
+    call, how, urls, net, dss, pem_file, private_pem
+):
+    method, where = CALLS[call]
+    with (
+        uss_node("uss1", urls[0], net, pem_file, private_pem) as a,
+        uss_node("uss2", urls[1], net, pem_file, private_pem) as b,
+    ):
+        first = a.submit(12, ROUTE)
+        assert first.status_code == 201, first.text
+        dep = _meeting(_held(a))
+        net.faults.append(Fault(method, where, how))
+        answers = [b.submit(dep, ACROSS), b.submit(dep + 1, ACROSS[::-1])]
+        answers.append(a.end(first.json()["id"]))
+        answers.append(b.submit(dep, ACROSS))
+        for r in answers:
+            assert r.status_code in (200, 201, 409, 503), r.text
+        oracle = Oracle(dss, [a, b])
+        assert oracle.trespasses() == []
+        assert oracle.conflicts() == 0
+        # every acknowledged approval has its reference (a lost DELETE may leave one
+        # behind for the next sync: judged after the restart)
+        for r in answers:
+            if r.status_code == 201:
+                assert entity_id(r.json()["id"], "uss2") in dss.refs, (call, how, r.text)
+    # a restart of each in turn (the other one up) on the same database: the DSS agrees
+    # with storage
+    with uss_node("uss2", urls[1], net, pem_file, private_pem, fresh=False) as b2:
+        b2.keys = b.keys
+        with uss_node("uss1", urls[0], net, pem_file, private_pem, fresh=False) as a2:
+            a2.keys = a.keys
+            Oracle(dss, [a2, b2]).check()
