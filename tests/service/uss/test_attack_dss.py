@@ -26,15 +26,18 @@ from typing import TYPE_CHECKING, Any
 import httpx
 import numpy as np
 import pytest
+from cryptography.hazmat.primitives import serialization
 from fastapi import FastAPI, Response
 from fastapi.testclient import TestClient
 from implicitdict import ImplicitDict, StringBasedDateTime
 from pyproj import Transformer
 from shapely.geometry import Point, Polygon
+from sqlalchemy import select
 from uas_standards.astm.f3548.v21 import api
 
 from skylanes.intents import entity_id
 from skylanes.service import create_app
+from skylanes.service.db import OperationRow, make_engine, make_sessionmaker
 from skylanes.trajectory import Trajectory
 from tests.service.conftest import EPOCH, FakeClock, add_operators
 from tests.service.helpers import separation_violations
@@ -43,7 +46,7 @@ from tests.zones.helpers import LOCAL, square
 from .conftest import ACROSS, OFFSET, ROUTE, UNIT, peer_intent, settings_for
 from .conftest import node as vertex
 from .fake_dss import FakeDss, _Ref, _volume
-from .test_dss import Net, _meeting, private_pem  # noqa: F401 - a fixture
+from .test_dss import Net, _meeting
 from .test_peer_priority import _allow
 
 if TYPE_CHECKING:
@@ -63,6 +66,7 @@ class Node:
     name: str
     client: TestClient
     keys: dict[str, str]
+    url: str
 
     def auth(self, who: str = "alice") -> dict[str, str]:
         return {"Authorization": f"Bearer {self.keys[who]}"}
@@ -90,7 +94,18 @@ class Node:
         return list(r.json()["operations"])
 
     def live(self) -> dict[str, dict[str, Any]]:
-        return {o["id"]: o for o in self.operations() if o["state"] != "ended"}
+        """The live operations, with their priorities (read from storage)."""
+        engine = make_engine(self.url)
+        try:
+            with make_sessionmaker(engine)() as s:
+                priority = {r.id: int(r.priority or 0) for r in s.scalars(select(OperationRow))}
+        finally:
+            engine.dispose()
+        return {
+            o["id"]: {**o, "priority": priority[o["id"]]}
+            for o in self.operations()
+            if o["state"] != "ended"
+        }
 
 
 @contextlib.contextmanager
@@ -118,7 +133,7 @@ def uss_node(
     with TestClient(app) as client:
         net.hosts[f"{name}.example"] = (client, "/skylanes")
         try:
-            yield Node(name, client, keys)
+            yield Node(name, client, keys, url)
         finally:
             net.hosts.pop(f"{name}.example", None)
 
@@ -177,6 +192,19 @@ class FaultyNet(Net):
         super().handle(request)  # (done by the DSS or the peer)
         msg = "injected: answer lost"
         raise httpx.ReadTimeout(msg, request=request)
+
+
+@pytest.fixture
+def private_pem(tmp_path: Path, keys: Any) -> str:
+    path = tmp_path / "uss.key"
+    path.write_bytes(
+        keys[0].private_bytes(
+            serialization.Encoding.PEM,
+            serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption(),
+        )
+    )
+    return str(path)
 
 
 @pytest.fixture
@@ -322,7 +350,10 @@ class Oracle:
                 vols = _vols(ref.body.get("extents") or [])
                 out = [s for s in _samples(live[op]) if not _inside(s, vols, UNIT.d / 2)]
                 if out:
-                    bad.append(f"{n.name}:{op}: reference misses it at {out[:3]}")
+                    span = (min(v.start for v in vols), max(v.end for v in vols)) if vols else ()
+                    bad.append(
+                        f"{n.name}:{op}: reference (v{ref.version}, {span}) misses it at {out[:3]}"
+                    )
             bad += [f"{n.name}: orphan reference {e}" for e in sorted(mine - set(eids))]
         return bad
 
@@ -457,3 +488,210 @@ def test_a_fault_at_each_call_keeps_the_promise_and_restart_agrees(
         with uss_node("uss1", urls[0], net, pem_file, private_pem, fresh=False) as a2:
             a2.keys = a.keys
             Oracle(dss, [a2, b2]).check()
+
+
+def test_a_dss_that_answers_409_again_and_again_approves_nothing(pair, dss, net):
+    a, b = pair
+    first = a.submit(12, ROUTE)
+    assert first.status_code == 201, first.text
+    eid = entity_id(first.json()["id"], "uss1")
+
+    def names() -> list[dict[str, Any]]:
+        return [dss._reference(dss.refs[eid], "uss2")]
+
+    net.faults.append(Fault("PUT", "/operational_intent_references/", "409", 50, names=names))
+    r = b.submit(40, ACROSS)  # (after uss1's flight: nothing of it in the way)
+    assert r.status_code in (409, 503), r.text
+    assert b.live() == {}
+    assert [x for x in dss.refs.values() if x.manager == "uss2"] == []
+    Oracle(dss, [a, b]).check()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "Coordinator.key() holds only peers' OVNs, never ours: the DSS answers 409 naming"
+        " our own intent, take_missing fetches it from ourselves and puts it in force as "
+        "a peer's, and the second flight is refused (dss_conflict)"
+    ),
+)
+def test_two_operations_of_one_uss_whose_intents_meet_are_both_approved(pair, dss):
+    """F3548's key holds every intersecting intent's OVN, ours too (InterUSS's DSS names
+    ours when missing); two flights of one USS along one street, one step (d) apart, do not
+    conflict but their envelopes meet."""
+    a, b = pair
+    first = a.submit(12, ROUTE)
+    assert first.status_code == 201, first.text
+    second = a.submit(13, ROUTE)
+    assert second.status_code == 201, second.text
+    Oracle(dss, [a, b]).check()
+    # and uss1 never holds one of its own intents as a peer's
+    zones = a.client.get("/v1/zones", headers=a.auth("fire")).json()["zones"]
+    own = {entity_id(r.json()["id"], "uss1") for r in (first, second)}
+    assert not [z["id"] for z in zones if any(e in z["id"] for e in own)]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "a PUT whose answer is lost leaves a reference of ours that _mine does not know: "
+        "sync never deletes it, key() lacks its OVN, and every request whose envelope "
+        "meets it is refused (dss_conflict) until a restart"
+    ),
+)
+def test_a_lost_answer_to_a_put_does_not_block_the_same_flight_again(pair, dss, net):
+    a, b = pair
+    net.faults.append(Fault("PUT", "/operational_intent_references/", "lost"))
+    r = a.submit(12, ROUTE)
+    assert r.status_code == 503, r.text
+    assert a.live() == {}
+    assert len(dss.refs) == 1  # (the DSS took it; uss1 never heard)
+    again = a.submit(12, ROUTE)
+    assert again.status_code == 201, again.text
+    Oracle(dss, [a, b]).check()  # (and the orphan is gone before any restart)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "Coordinator.reconcile runs learn() before sync(): a peer that cannot be reached "
+        "at start-up aborts it and the orphan reference of ours is never deleted (two "
+        "USSs restarting together: the first always fails)"
+    ),
+)
+def test_an_orphan_reference_is_deleted_at_start_up_while_a_peer_is_down(
+    urls, net, dss, pem_file, private_pem
+):
+    with uss_node("uss2", urls[1], net, pem_file, private_pem) as b:
+        assert b.submit(40, ACROSS).status_code == 201
+        with uss_node("uss1", urls[0], net, pem_file, private_pem) as a:
+            net.faults.append(Fault("PUT", "/operational_intent_references/", "lost"))
+            r = a.submit(12, ROUTE)
+            assert r.status_code == 503, r.text
+        keys = a.keys
+    assert len(dss.refs) == 2  # (uss1's orphan, uss2's flight)
+    # uss1 starts again while uss2 cannot be reached: its orphan must still go
+    with uss_node("uss1", urls[0], net, pem_file, private_pem, fresh=False) as a2:
+        a2.keys = keys
+        assert Oracle(dss, [a2]).references() == []
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "a zone post reroutes our flight but the DSS reference keeps the old trajectory's"
+        " extents: nothing syncs the DSS after a zone reroute before the 201"
+    ),
+)
+def test_a_zone_that_reroutes_our_flight_updates_its_reference_before_it_answers(pair, dss):
+    a, b = pair
+    first = a.submit(12, ROUTE)
+    assert first.status_code == 201, first.text
+    # a fire on the street at (80, 40), after take-off: the flight is rerouted
+    fire = square("fire", 70, 30, 90, 50, start=14, end=400, reason="fire").to_geojson()
+    r = a.client.post("/v1/zones", json=fire, headers=a.auth("fire"))
+    assert r.status_code == 201, r.text
+    (o,) = a.live().values()
+    assert o["trajectory"]["vertices"] != first.json()["trajectory"]["vertices"]
+    Oracle(dss, [a, b]).check()  # (the reference holds the new trajectory already)
+
+
+def test_a_peer_notification_that_reroutes_our_flight_updates_its_reference(pair, dss, db_url):
+    a, b = pair
+    street = {"waypoint_groups": [[vertex(0, 40)], [vertex(120, 40)]], "earliest_departure": 30}
+    low = b.request(street)
+    assert low.status_code == 201, low.text
+    _allow(db_url, "alice", 90)
+    high = a.request({**street, "priority": 90})
+    assert high.status_code == 201, high.text
+    Oracle(dss, [a, b]).check()
+
+
+class FakePeer:
+    """A third USS of the tests' own (``uss3``): its intents in the DSS, its details served."""
+
+    def __init__(self, dss: FakeDss, net: FaultyNet, oracle: Oracle) -> None:
+        self.dss, self.oracle = dss, oracle
+        self.details: dict[str, dict[str, Any]] = {}
+        app = FastAPI()
+
+        @app.get("/uss/v1/operational_intents/{entityid}")
+        def details(entityid: str) -> Response:
+            body = self.details.get(entityid)
+            if body is None:
+                return Response(b'{"message": "none"}', 404, media_type="application/json")
+            return Response(json.dumps(body).encode(), media_type="application/json")
+
+        @app.post("/uss/v1/operational_intents")
+        def notified() -> Response:
+            return Response(status_code=204)
+
+        self.client = TestClient(app)
+        net.hosts["uss3.example"] = (self.client, "")
+
+    def publish(
+        self, op: str, t0: int, route: list[int], version: int, priority: int, state: str
+    ) -> str:
+        eid, body = peer_intent(
+            op, t0, route, version=version, manager="uss3", priority=priority, state=state
+        )
+        intent = body["operational_intent"]
+        ref = intent["reference"]
+        ref["ovn"] = f"{eid}_{uuid.uuid4().hex}"
+        ref["uss_base_url"] = "https://uss3.example"
+        self.details[eid] = {"operational_intent": intent}
+        volumes = intent["details"].get("volumes") or []
+        extents = [_volume(ImplicitDict.parse(v, api.Volume4D)) for v in volumes]
+        self.dss.refs[eid] = _Ref(
+            eid,
+            "uss3",
+            int(ref["version"]),
+            ref["ovn"],
+            ref["state"],
+            "https://uss3.example",
+            extents,
+            {"extents": volumes},
+        )
+        self.oracle.peers[eid] = Peer(priority, ref["state"])
+        return eid
+
+
+_STALE = pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "our flights are moved 3 steps later once the peer's new version is put in force "
+        "(learn, then the second request), and their DSS references keep the old windows: "
+        "the 201 is answered before the reference holds the stored trajectory"
+    ),
+)
+
+
+@pytest.mark.parametrize(
+    ("first", "then"),
+    [
+        pytest.param((10, "accepted"), (60, "accepted"), marks=_STALE, id="raised"),
+        pytest.param((10, "accepted"), (10, "activated"), marks=_STALE, id="activated"),
+        pytest.param((50, "accepted"), (50, "accepted"), marks=_STALE, id="equal"),
+        pytest.param((60, "accepted"), (10, "accepted"), id="lowered"),
+    ],
+)
+def test_a_peer_that_changes_its_priority_or_state_between_versions(
+    first, then, urls, net, dss, pem_file, private_pem
+):
+    with uss_node("uss1", urls[0], net, pem_file, private_pem) as a:
+        _allow(urls[0], "alice", 90)
+        oracle = Oracle(dss, [a])
+        peer = FakePeer(dss, net, oracle)
+        peer.publish("p1", 30, ROUTE, 0, *first)
+        street = {
+            "waypoint_groups": [[vertex(0, 40)], [vertex(120, 40)]],
+            "earliest_departure": 30,
+            "priority": 50,
+        }
+        r = a.request(street)
+        assert r.status_code in (201, 409), r.text
+        oracle.check()
+        peer.publish("p1", 30, ROUTE, 1, *then)
+        again = a.request({**street, "earliest_departure": 31})
+        assert again.status_code in (201, 409), again.text
+        oracle.check()
