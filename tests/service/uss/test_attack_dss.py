@@ -695,3 +695,96 @@ def test_a_peer_that_changes_its_priority_or_state_between_versions(
         again = a.request({**street, "earliest_departure": 31})
         assert again.status_code in (201, 409), again.text
         oracle.check()
+
+
+def _street(priority: int, departure: int = 30) -> dict[str, Any]:
+    return {
+        "waypoint_groups": [[vertex(0, 40)], [vertex(120, 40)]],
+        "earliest_departure": departure,
+        "priority": priority,
+    }
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "a failed notification is only logged (_notify): it is never sent again and uss2 "
+        "does not read the DSS until its next request, so until then uss1's priority-90 "
+        "flight and uss2's flight, both approved and stored, conflict (12 violations in "
+        "skylanes.verify)"
+    ),
+)
+def test_preemption_across_usss_when_the_notification_is_lost(pair, dss, net, urls):
+    """uss1 plans through uss2's lower intent; uss2 never hears of it (its notification
+    fails): F3548 lets the subscriber read it later, but until then two approved flights
+    conflict, unless uss2 learns before its flight is at stake."""
+    a, b = pair
+    low = b.request(_street(0))
+    assert low.status_code == 201, low.text
+    _allow(urls[0], "alice", 90)
+    net.faults.append(Fault("POST", "uss2.example/skylanes/uss/v1/operational_intents", "503"))
+    high = a.request(_street(90))
+    assert high.status_code == 201, high.text
+    assert any(c[2] == "fault:503" for c in net.calls)
+    interim = Oracle(dss, [a, b])
+    assert interim.references() == []
+    assert interim.conflicts() == 0, "uss2's flight, not told, conflicts with uss1's"
+    # uss2 learns at its next request (the DSS holds uss1's reference)
+    assert b.request(_street(0, 80)).status_code in (201, 409)
+    Oracle(dss, [a, b]).check()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "a preempting approval is stored before its PUT (_registered_after); the 409 puts"
+        " uss2's priority-90 intent in force, which moves our flight from step 30 to 33, "
+        "but _sync's retry PUTs the row it read before (extents from step 30) and the 201"
+        " answers the departure at 30, through uss2's higher-priority intent"
+    ),
+)
+def test_preemption_through_a_peer_intent_the_query_missed(pair, dss, urls):
+    """uss2's intent, of a higher priority, is hidden from uss1's query (made just after
+    it): uss1's preempting request is planned without it, stored, and only the DSS's 409
+    tells of it. The flight acknowledged must not be inside uss2's volumes."""
+    a, b = pair
+    _allow(urls[1], "alice", 90)
+    held = b.request(_street(90))
+    assert held.status_code == 201, held.text
+    dss.hide.add(entity_id(held.json()["id"], "uss2"))
+    _allow(urls[0], "alice", 50)
+    r = a.request(_street(50))
+    assert r.status_code in (201, 409, 503), r.text
+    oracle = Oracle(dss, [a, b])
+    assert oracle.trespasses() == []
+    assert oracle.conflicts() == 0
+    if r.status_code == 201:  # (what was acknowledged is what is stored)
+        (o,) = a.live().values()
+        assert o["trajectory"]["departure"] == r.json()["trajectory"]["departure"]
+        assert o["trajectory"]["vertices"] == r.json()["trajectory"]["vertices"]
+    assert oracle.references() == []
+
+
+def test_a_zone_posted_on_one_uss_while_the_other_approves(pair, dss):
+    a, b = pair
+    assert a.submit(12, ROUTE).status_code == 201
+    fire = square("fire", 70, 30, 90, 50, start=14, end=400, reason="fire").to_geojson()
+    answers: list[Any] = []
+
+    def post() -> None:
+        answers.append(a.client.post("/v1/zones", json=fire, headers=a.auth("fire")))
+
+    def ask(dep: int) -> None:
+        answers.append(b.submit(dep, ACROSS))
+
+    threads = [threading.Thread(target=post)] + [
+        threading.Thread(target=ask, args=(d,)) for d in (13, 15, 17)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert len(answers) == 4
+    oracle = Oracle(dss, [a, b])
+    assert oracle.trespasses() == []
+    assert oracle.conflicts() == 0
