@@ -788,3 +788,99 @@ def test_a_zone_posted_on_one_uss_while_the_other_approves(pair, dss):
     oracle = Oracle(dss, [a, b])
     assert oracle.trespasses() == []
     assert oracle.conflicts() == 0
+
+
+def test_a_failed_commit_whose_delete_fails_too_is_cleaned_up_by_the_next_sync(
+    pair, dss, net, monkeypatch
+):
+    from sqlalchemy.exc import OperationalError
+
+    a, b = pair
+    uss = a.client.app.state.uss
+
+    def fail(values: Any) -> Any:
+        msg = "INSERT"
+        raise OperationalError(msg, {}, Exception("disk gone"))
+
+    monkeypatch.setattr(uss._commit, "store", fail)
+    net.faults.append(Fault("DELETE", "/operational_intent_references/", "timeout"))
+    r = a.submit(12, ROUTE)
+    assert r.status_code >= 500, r.text
+    monkeypatch.undo()
+    assert len(dss.refs) == 1  # (registered, and its deletion failed)
+    # the next approval over the same street syncs first: the orphan goes, the flight fits
+    again = a.submit(12, ROUTE)
+    assert again.status_code == 201, again.text
+    Oracle(dss, [a, b]).check()
+
+
+class _Order:
+    """Which of two locks each thread holds when it takes the other: their orders seen."""
+
+    def __init__(self) -> None:
+        self.held = threading.local()
+        self.seen: set[str] = set()
+
+    def _names(self) -> set[str]:
+        names: set[str] = getattr(self.held, "names", set())
+        self.held.names = names
+        return names
+
+    @contextlib.contextmanager
+    def taking(self, name: str, inner: Any) -> Iterator[Any]:
+        names = self._names()
+        self.seen |= {f"{other} -> {name}" for other in names}
+        with inner as got:
+            names.add(name)
+            try:
+                yield got
+            finally:
+                names.discard(name)
+
+
+class _Lock:
+    def __init__(self, order: _Order, name: str, lock: Any) -> None:
+        self.order, self.name, self.lock = order, name, lock
+        self._cm: list[Any] = []
+
+    def __enter__(self) -> Any:
+        cm = self.order.taking(self.name, self.lock)
+        self._cm.append(cm)
+        return cm.__enter__()
+
+    def __exit__(self, *exc: object) -> None:
+        self._cm.pop().__exit__(*exc)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "lock-order inversion: answer_preempting holds the airspace (Uss._alone) and asks "
+        "F3548Desk.passable for the peers' lock; F3548Desk.notify holds the peers' lock "
+        "and places zones, which takes the airspace. A peer's notification arriving "
+        "while a request of priority > 0 is planned deadlocks the USS (seen: two USSs "
+        "each sending preempting requests hang forever)"
+    ),
+)
+def test_the_airspace_and_the_peers_lock_are_always_taken_in_one_order(pair, dss, urls):
+    a, b = pair
+    core = a.client.app.state.uss
+    desk = a.client.app.state.f3548
+    order = _Order()
+    real_alone = core._alone
+
+    @contextlib.contextmanager
+    def alone() -> Iterator[int]:
+        with order.taking("airspace", real_alone()) as now:
+            yield now
+
+    core._alone = alone
+    desk._peers_lock = _Lock(order, "peers", desk._peers_lock)
+    low = b.request(_street(0))  # (uss1 is told of it: a notification)
+    assert low.status_code == 201, low.text
+    assert b.request(_street(0, 60)).status_code == 201
+    _allow(urls[0], "alice", 90)
+    high = a.request(_street(90))  # (a preempting request, planned through uss2's)
+    assert high.status_code == 201, high.text
+    assert order.seen, "the locks were never nested: the attack saw nothing"
+    assert not {"airspace -> peers", "peers -> airspace"} <= order.seen, order.seen
