@@ -884,3 +884,30 @@ def test_the_airspace_and_the_peers_lock_are_always_taken_in_one_order(pair, dss
     assert high.status_code == 201, high.text
     assert order.seen, "the locks were never nested: the attack saw nothing"
     assert not {"airspace -> peers", "peers -> airspace"} <= order.seen, order.seen
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "a preempting approval is stored with what it preempted in one act before the DSS "
+        "is asked (_registered_after); when the DSS refuses, only the new operation is "
+        "ended again: the lower flight stays rerouted (departure 30 -> 31) for a request "
+        "that was answered 503"
+    ),
+)
+def test_a_preempting_request_the_dss_refuses_leaves_what_it_preempted(pair, dss, net, urls):
+    a, b = pair
+    low = a.request(_street(0))
+    assert low.status_code == 201, low.text
+    _allow(urls[0], "alice", 90)
+    net.faults.append(Fault("PUT", "/operational_intent_references/", "503", 10))
+    high = a.request(_street(90))
+    assert high.status_code == 503, high.text
+    net.faults.clear()
+    live = a.live()
+    assert list(live) == [low.json()["id"]]  # (the preempting one ended again)
+    assert a.request(_street(0, 70)).status_code == 201  # (the DSS back: in agreement)
+    Oracle(dss, [a, b]).check()
+    kept = live[low.json()["id"]]  # (not moved for a request that was refused)
+    assert kept["trajectory"]["departure"] == low.json()["trajectory"]["departure"]
+    assert kept["trajectory"]["vertices"] == low.json()["trajectory"]["vertices"]
