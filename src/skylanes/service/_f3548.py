@@ -23,6 +23,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as dt
 import hashlib
@@ -59,7 +60,7 @@ from skylanes.trajectory import Trajectory
 from skylanes.zones import MAX_VERTICES, Zone
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Iterator
 
     from skylanes.service.core import Uss
 
@@ -156,7 +157,9 @@ class F3548Desk:
         self._ids_lock = threading.Lock()
         self._cache: OrderedDict[tuple[str, int, str, str], bytes] = OrderedDict()
         self._cache_lock = threading.Lock()
-        self._peers_lock = threading.Lock()  # (one peer notification at a time)
+        # one peer notification at a time; taken before the airspace's lock, never while
+        # it is held (a notification places zones, which takes the airspace): _peers()
+        self._peers_lock = threading.Lock()
         self._held: dict[str, _Held] = {}
         self._ranks: dict[str, tuple[int, bool]] = {}  # entity -> (priority, accepted)
         self._operators: dict[str, int] = {}  # peer operator name -> operator id
@@ -317,9 +320,23 @@ class F3548Desk:
         self._held.clear()
         self._restore()
 
+    @contextlib.contextmanager
+    def _peers(self) -> Iterator[None]:
+        """Hold the peers' lock, which is taken before the airspace's, never inside it.
+
+        A notification holds it while its zones are placed (which takes the airspace
+        alone); a thread holding the airspace alone that then waited for it could wait
+        for ever. That order is checked here, so that an inversion fails at once.
+        """
+        if self._uss.lock.held_alone_here:
+            msg = "the peers' lock is taken before the airspace's, never while it is held"
+            raise AssertionError(msg)
+        with self._peers_lock:
+            yield
+
     def held(self) -> dict[str, tuple[str, ...]]:
         """The peers' intents in force: entity id -> the ids of the zones holding it."""
-        with self._peers_lock:
+        with self._peers():
             self._refresh()
             return {e: h.zones for e, h in self._held.items()}
 
@@ -332,8 +349,12 @@ class F3548Desk:
         (:mod:`skylanes.planners.preempt`). An intent whose priority is not known here
         (found again after a restart, or taken in by another server) blocks every
         request, as every intent of an equal or higher priority does.
+
+        Asked before the airspace is held (:meth:`_peers`). A version that replaces one
+        of these intents meanwhile comes with zones of other ids, placed before the old
+        ones are lifted: what it holds blocks whatever was answered here.
         """
-        with self._peers_lock:
+        with self._peers():
             return tuple(
                 z
                 for entity, held in self._held.items()
@@ -384,7 +405,7 @@ class F3548Desk:
         except (ValueError, TypeError, KeyError, AttributeError) as exc:
             msg = f"not a PutOperationalIntentDetailsParameters: {exc}"
             raise InvalidRequestError(msg) from exc
-        with self._peers_lock:
+        with self._peers():
             self._refresh()
             operator_id, peer = self._peer_operator(subject)
             held = self._held.get(entity)

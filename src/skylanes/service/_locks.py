@@ -38,6 +38,16 @@ class SharedLock:
         self._readers = 0
         self._writer = False
         self._writers_waiting = 0
+        self._owner: int | None = None  # (the thread holding it alone)
+
+    @property
+    def held_alone_here(self) -> bool:
+        """Whether the calling thread holds the lock alone now.
+
+        Lets a lock that must be taken before this one (never while it is held) check
+        that order, as :class:`skylanes.service._f3548.F3548Desk`'s peers' lock does.
+        """
+        return self._owner == threading.get_ident()
 
     @property
     def readers(self) -> int:
@@ -78,12 +88,13 @@ class SharedLock:
             got = not (self._writer or self._readers or self._writers_waiting)
             if got:
                 self._writer = True
+                self._owner = threading.get_ident()
         try:
             yield got
         finally:
             if got:
                 with self._cond:
-                    self._writer = False
+                    self._writer, self._owner = False, None
                     self._cond.notify_all()
 
     def __enter__(self) -> SharedLock:
@@ -95,6 +106,7 @@ class SharedLock:
             finally:
                 self._writers_waiting -= 1
             self._writer = True
+            self._owner = threading.get_ident()
         return self
 
     def __exit__(
@@ -104,5 +116,5 @@ class SharedLock:
         tb: TracebackType | None,
     ) -> None:
         with self._cond:
-            self._writer = False
+            self._writer, self._owner = False, None
             self._cond.notify_all()

@@ -104,6 +104,9 @@ def answer_preempting(
 ) -> OperationRow | UssRejection:
     """Plan ``job`` at ``priority``, preempting if need be, and store it all in one act."""
     settings = uss.settings
+    # asked before the airspace is held: the peers' lock is never taken inside it (a
+    # peer's notification holds that lock while it places zones, taking the airspace)
+    passable = uss.peer_zones_below(priority)
     with uss._alone() as now:
         air = uss.airspace
         held = air.trajectories()
@@ -123,7 +126,7 @@ def answer_preempting(
         }
         scratch = air.copy()
         placed = {z.zone_id for z in air.zones}
-        through = tuple(z for z in uss.peer_zones_below(priority) if z in placed)
+        through = tuple(z for z in passable if z in placed)
         answer = plan_preempting(
             scratch,  # type: ignore[arg-type]
             plan_on,

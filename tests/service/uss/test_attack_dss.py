@@ -852,16 +852,6 @@ class _Lock:
         self._cm.pop().__exit__(*exc)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "lock-order inversion: answer_preempting holds the airspace (Uss._alone) and asks "
-        "F3548Desk.passable for the peers' lock; F3548Desk.notify holds the peers' lock "
-        "and places zones, which takes the airspace. A peer's notification arriving "
-        "while a request of priority > 0 is planned deadlocks the USS (seen: two USSs "
-        "each sending preempting requests hang forever)"
-    ),
-)
 def test_the_airspace_and_the_peers_lock_are_always_taken_in_one_order(pair, dss, urls):
     a, b = pair
     core = a.client.app.state.uss
@@ -911,3 +901,15 @@ def test_a_preempting_request_the_dss_refuses_leaves_what_it_preempted(pair, dss
     kept = live[low.json()["id"]]  # (not moved for a request that was refused)
     assert kept["trajectory"]["departure"] == low.json()["trajectory"]["departure"]
     assert kept["trajectory"]["vertices"] == low.json()["trajectory"]["vertices"]
+
+
+def test_the_peers_lock_refuses_to_be_taken_inside_the_airspace(pair):
+    """The order is checked where the peers' lock is taken: an inversion fails at once."""
+    a, _b = pair
+    core = a.client.app.state.uss
+    desk = a.client.app.state.f3548
+    assert desk.passable(90) == ()  # (outside the airspace's lock: taken)
+    with core.lock, pytest.raises(AssertionError, match="peers' lock"):
+        desk.passable(90)
+    with core._alone(), pytest.raises(AssertionError, match="peers' lock"):
+        desk.held()
