@@ -576,13 +576,6 @@ def test_an_orphan_reference_is_deleted_at_start_up_while_a_peer_is_down(
         assert Oracle(dss, [a2]).references() == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "a zone post reroutes our flight but the DSS reference keeps the old trajectory's"
-        " extents: nothing syncs the DSS after a zone reroute before the 201"
-    ),
-)
 def test_a_zone_that_reroutes_our_flight_updates_its_reference_before_it_answers(pair, dss):
     a, b = pair
     first = a.submit(12, ROUTE)
