@@ -155,7 +155,7 @@ class F3548Desk:
         self._ids: dict[str, str] = {}  # entity id -> operation id
         self._known: set[str] = set()  # operation ids in _ids
         self._ids_lock = threading.Lock()
-        self._cache: OrderedDict[tuple[str, int, str, str], bytes] = OrderedDict()
+        self._cache: OrderedDict[tuple[str, int, str, str, str], bytes] = OrderedDict()
         self._cache_lock = threading.Lock()
         # one peer notification at a time; taken before the airspace's lock, never while
         # it is held (a notification places zones, which takes the airspace): _peers()
@@ -225,7 +225,12 @@ class F3548Desk:
             raise NotFoundError(msg)
         eid = entity_id(row.id, self.config.manager)
         ovn = self.ovn_of(eid)
-        key = (row.id, int(row.trajectory_version or 1), row.state, ovn or "")
+        # (the trajectory's own digest too: a request decided again before it is stored
+        # keeps its id and version 1 with another trajectory)
+        shape = hashlib.blake2b(
+            json.dumps([row.t0, row.vertices, row.ground]).encode(), digest_size=16
+        ).hexdigest()
+        key = (row.id, int(row.trajectory_version or 1), row.state, ovn or "", shape)
         with self._cache_lock:
             body = self._cache.get(key)
             if body is not None:

@@ -8,6 +8,10 @@ ends of those that could not be (``end_reason: preempted``) and a ``preempted`` 
 each, are committed in one transaction; only then does the airspace take the answer, and
 only then does anyone hear of it. Operations approved but not yet stored are never
 preempted (they are not known to be accepted yet).
+
+With a DSS, the decision is registered (its reference created) between two holds of the
+airspace, with no lock held: the first decides, the second stores and applies it if the
+airspace still takes it. A DSS that refuses leaves everything as it was.
 """
 
 from __future__ import annotations
@@ -18,7 +22,14 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from sqlalchemy import select
 
-from skylanes.errors import BusyError, DatabaseInUseError, ForbiddenError, StorageError
+from skylanes.errors import (
+    AllocationError,
+    BusyError,
+    DatabaseInUseError,
+    ForbiddenError,
+    StorageError,
+    UnknownOperationError,
+)
 from skylanes.planners.preempt import Holder, plan_preempting
 from skylanes.plans import Plan
 from skylanes.service import crud
@@ -36,6 +47,7 @@ if TYPE_CHECKING:
     from skylanes.plans import Rejection
     from skylanes.service._actor import Actor
     from skylanes.service._commit import GroupCommit
+    from skylanes.service._dss import Coordinator
     from skylanes.service._inflight import InFlight
     from skylanes.service._quota import Quotas
     from skylanes.service._rejection import UssRejection
@@ -59,6 +71,7 @@ class Uss(Server, Protocol):
     writer: WriterLock
     metrics: ServiceMetrics
     _commit: GroupCommit
+    dss: Coordinator | None
 
     @property
     def operations_in_airspace(self) -> int: ...
@@ -72,6 +85,8 @@ class Uss(Server, Protocol):
     def forget_landing(self) -> None: ...
 
     def peer_zones_below(self, priority: int) -> tuple[str, ...]: ...
+
+    def _register(self, values: dict[str, Any]) -> bool: ...
 
 
 def allowed_priority(uss: Uss, actor: Actor, priority: int) -> None:
@@ -95,6 +110,21 @@ def allowed_priority(uss: Uss, actor: Actor, priority: int) -> None:
         raise ForbiddenError(msg)
 
 
+PREEMPT_ATTEMPTS = 3
+"""How many times a preempting request registered with a DSS is decided again when the
+airspace changed while the DSS was asked."""
+
+
+@dataclass(frozen=True)
+class _Decision:
+    """A preempting request planned on a copy of the airspace, not yet stored."""
+
+    answer: Any  # (plan_preempting's answer)
+    values: dict[str, Any]
+    batch: _Batch
+    now: int
+
+
 def answer_preempting(
     uss: Uss,
     actor: Actor,
@@ -102,104 +132,184 @@ def answer_preempting(
     plan_on: Callable[[CompiledAirspace], Plan | Rejection],
     priority: int,
 ) -> OperationRow | UssRejection:
-    """Plan ``job`` at ``priority``, preempting if need be, and store it all in one act."""
-    settings = uss.settings
-    # asked before the airspace is held: the peers' lock is never taken inside it (a
-    # peer's notification holds that lock while it places zones, taking the airspace)
-    passable = uss.peer_zones_below(priority)
-    with uss._alone() as now:
-        air = uss.airspace
-        held = air.trajectories()
-        with uss.sessions() as s:
-            rows = list(
-                s.scalars(
-                    select(OperationRow).where(
-                        OperationRow.state == "accepted", OperationRow.priority < priority
-                    )
-                )
-            )
-        flights = {r.id: uss.inflight.flight(r) for r in rows if r.id in held}
-        holders = {
-            op: Holder(int(f.row.priority), activated=False, request=f.request)
-            for op, f in flights.items()
-            if _holds(air, op, f.trajectory)  # (as stored: the one the airspace holds)
-        }
-        scratch = air.copy()
-        placed = {z.zone_id for z in air.zones}
-        through = tuple(z for z in passable if z in placed)
-        answer = plan_preempting(
-            scratch,  # type: ignore[arg-type]
-            plan_on,
-            priority,
-            holders,
-            earliest=now + settings.replan_lead_steps,
-            semantics=settings.semantics,
-            clocks=settings.clocks,
-            default_horizon=settings.default_horizon_steps,
-            budget=uss.work_budget(),
-            through=through,
-        )
-        if not isinstance(answer.plan, Plan):
-            return uss._rejection(actor, job.kind, answer.plan)
-        values = uss._values(actor, job, answer.plan)
-        values["priority"] = priority
-        replans, notes = [], []
-        for op in answer.preempted:
-            f = flights[op]
-            detail: dict[str, Any] = {"by_priority": priority, "own_priority": f.row.priority}
-            if op in answer.replanned:
-                plan = answer.replanned[op]
-                tr = plan.trajectory
-                visits = [
-                    {
-                        "group": v.group,
-                        "vertex": v.vertex,
-                        "arrival": v.arrival,
-                        "departure": v.departure,
-                    }
-                    for v in plan.visits
-                ]
-                route = crud.Route(
-                    tr.t0, tr.vertices.tolist(), tr.ground_flags.astype(int).tolist(), visits
-                )
-                since = min(tr.t0, f.trajectory.t0)
-                replans.append(
-                    crud.Replan(
-                        op,
-                        f.row.trajectory_version,
-                        route,
-                        "rerouted",
-                        since,
-                        now,
-                        "preempted",
-                        None,
-                    )
-                )
-                detail |= {"outcome": "rerouted", "version": f.row.trajectory_version + 1}
-                notes.append(crud.Note(op, "preempted", now, None, detail))
-            else:
-                detail["outcome"] = "ended"
-                notes.append(crud.Note(op, "preempted", now, None, detail, to_state="ended"))
-        versions = {op: flights[op].row.trajectory_version for op in answer.preempted}
-        claims = [(values["id"], answer.plan.trajectory)]
-        claims += [(op, p.trajectory) for op, p in answer.replanned.items()]
-        _store(uss, values, _Batch(replans, notes, versions, answer.ended, now, claims))
+    """Plan ``job`` at ``priority``, preempting if need be, and store it all in one act.
+
+    With a DSS (``uss.dss``), the decision is made holding the airspace, the new
+    operation's reference is created with no lock held, and then, holding the airspace
+    again, the decision is stored and applied if the airspace still takes it (else its
+    reference is deleted again and it is decided anew). Whatever registering raises
+    (the DSS refusing, or naming intents not known here:
+    :class:`~skylanes.errors.MissingIntentsError`) leaves everything as it was: nothing
+    is preempted for a request that is not answered with its operation.
+
+    Raises
+    ------
+    BusyError
+        The airspace kept changing while the DSS was asked, or an operation it would
+        preempt changed while it was planned: nothing was stored.
+    """
+    for _ in range(PREEMPT_ATTEMPTS):
+        # asked before the airspace is held: the peers' lock is never taken inside it (a
+        # peer's notification holds that lock while it places zones, taking the airspace)
+        passable = uss.peer_zones_below(priority)
+        with uss._alone() as now:
+            decided = _decide(uss, actor, job, (plan_on, priority, passable), now)
+            if not isinstance(decided, _Decision):
+                return decided
+            if uss.dss is None:
+                _commit(uss, decided)
+                break
+        values = decided.values
+        registered = uss._register(values)  # (no lock held: a call to the DSS)
         try:
-            answer.apply(air)
-        except BaseException:  # (stored, and not in the airspace: it disagrees with storage)
-            uss.inflight.stuck = f"operation {values['id']}'s stored preemption did not go in"
-            logger.exception(uss.inflight.stuck)
+            with uss._alone() as now:
+                if _still_fits(uss, decided, now):
+                    _commit(uss, decided)
+                    break
+        except BaseException:
+            if registered:
+                uss.dss.unstored(values["id"])  # (no reference without its operation)
             raise
-        for op in answer.ended:
-            uss.quotas.ended(op)
-        for op, p in answer.replanned.items():  # (live until its new landing)
-            uss.quotas.moved(op, p.trajectory.t_end)
-    if answer.preempted:
+        if registered:
+            uss.dss.unstored(values["id"])
+        logger.info("the airspace changed while %s was registered: decided again", values["id"])
+    else:
+        msg = "the airspace kept changing while the request was registered: send it again"
+        raise BusyError(msg)
+    if decided.answer.preempted:
         uss.forget_landing()
     uss.inflight._notify()
     uss.metrics.approvals.labels(job.kind).inc()
     uss.metrics.in_airspace.set(uss.operations_in_airspace)
-    return OperationRow(**values)
+    return OperationRow(**decided.values)
+
+
+def _decide(
+    uss: Uss,
+    actor: Actor,
+    job: Any,  # noqa: ANN401 - core's _Job
+    how: tuple[Callable[[CompiledAirspace], Plan | Rejection], int, tuple[str, ...]],
+    now: int,
+) -> _Decision | UssRejection:
+    """Plan the request on a copy of the airspace (held alone); nothing is changed.
+
+    ``how`` is the planner, the request's priority and the peers' zones it may plan
+    through.
+    """
+    plan_on, priority, passable = how
+    settings = uss.settings
+    air = uss.airspace
+    held = air.trajectories()
+    with uss.sessions() as s:
+        rows = list(
+            s.scalars(
+                select(OperationRow).where(
+                    OperationRow.state == "accepted", OperationRow.priority < priority
+                )
+            )
+        )
+    flights = {r.id: uss.inflight.flight(r) for r in rows if r.id in held}
+    holders = {
+        op: Holder(int(f.row.priority), activated=False, request=f.request)
+        for op, f in flights.items()
+        if _holds(air, op, f.trajectory)  # (as stored: the one the airspace holds)
+    }
+    scratch = air.copy()
+    placed = {z.zone_id for z in air.zones}
+    through = tuple(z for z in passable if z in placed)
+    answer = plan_preempting(
+        scratch,  # type: ignore[arg-type]
+        plan_on,
+        priority,
+        holders,
+        earliest=now + settings.replan_lead_steps,
+        semantics=settings.semantics,
+        clocks=settings.clocks,
+        default_horizon=settings.default_horizon_steps,
+        budget=uss.work_budget(),
+        through=through,
+    )
+    if not isinstance(answer.plan, Plan):
+        return uss._rejection(actor, job.kind, answer.plan)
+    values = uss._values(actor, job, answer.plan)
+    values["priority"] = priority
+    replans, notes = [], []
+    for op in answer.preempted:
+        f = flights[op]
+        detail: dict[str, Any] = {"by_priority": priority, "own_priority": f.row.priority}
+        if op in answer.replanned:
+            plan = answer.replanned[op]
+            tr = plan.trajectory
+            visits = [
+                {
+                    "group": v.group,
+                    "vertex": v.vertex,
+                    "arrival": v.arrival,
+                    "departure": v.departure,
+                }
+                for v in plan.visits
+            ]
+            route = crud.Route(
+                tr.t0, tr.vertices.tolist(), tr.ground_flags.astype(int).tolist(), visits
+            )
+            since = min(tr.t0, f.trajectory.t0)
+            replans.append(
+                crud.Replan(
+                    op,
+                    f.row.trajectory_version,
+                    route,
+                    "rerouted",
+                    since,
+                    now,
+                    "preempted",
+                    None,
+                )
+            )
+            detail |= {"outcome": "rerouted", "version": f.row.trajectory_version + 1}
+            notes.append(crud.Note(op, "preempted", now, None, detail))
+        else:
+            detail["outcome"] = "ended"
+            notes.append(crud.Note(op, "preempted", now, None, detail, to_state="ended"))
+    versions = {op: flights[op].row.trajectory_version for op in answer.preempted}
+    claims = [(values["id"], answer.plan.trajectory)]
+    claims += [(op, p.trajectory) for op, p in answer.replanned.items()]
+    return _Decision(
+        answer, values, _Batch(replans, notes, versions, answer.ended, now, claims), now
+    )
+
+
+def _still_fits(uss: Uss, decided: _Decision, now: int) -> bool:
+    """Whether the airspace (held alone) still takes ``decided`` as it was made.
+
+    Its new trajectories must still start where a request may (``replan_lead_steps``
+    from now), and the answer must replay on a copy of the airspace as it is now: what
+    was approved or placed since it was decided may have taken its resources.
+    """
+    if now != decided.now:
+        earliest = now + uss.settings.replan_lead_steps
+        if any(tr.t0 < earliest for _, tr in decided.batch.claims):
+            return False
+    try:
+        decided.answer.apply(uss.airspace.copy())
+    except (AllocationError, UnknownOperationError):
+        return False
+    return True
+
+
+def _commit(uss: Uss, decided: _Decision) -> None:
+    """Store ``decided`` in one transaction, then apply it (the airspace held alone)."""
+    answer, values = decided.answer, decided.values
+    _store(uss, values, decided.batch)
+    try:
+        answer.apply(uss.airspace)
+    except BaseException:  # (stored, and not in the airspace: it disagrees with storage)
+        uss.inflight.stuck = f"operation {values['id']}'s stored preemption did not go in"
+        logger.exception(uss.inflight.stuck)
+        raise
+    for op in answer.ended:
+        uss.quotas.ended(op)
+    for op, p in answer.replanned.items():  # (live until its new landing)
+        uss.quotas.moved(op, p.trajectory.t_end)
 
 
 @dataclass(frozen=True)

@@ -609,16 +609,36 @@ class Uss:
         self.dss.sync_quietly()  # (our operations that the peers' intents rerouted)
 
     def _answer_preempting(self, actor: Actor, job: _Job) -> OperationRow | UssRejection:
-        """A request that may preempt (:mod:`._preempt`), registered once stored."""
+        """A request that may preempt (:mod:`._preempt`), registered before it is stored.
+
+        With a DSS, the new operation's reference is created once it is decided and
+        before anything is stored: a 409 naming intents not known here puts them in
+        force and the request is decided again around them (what is answered is what is
+        stored and registered); a DSS that refuses leaves what it would have preempted
+        as it was. The preempted operations' references follow once stored
+        (:meth:`announce`).
+        """
         assert job.plan_on is not None
-        if self.dss is not None:
-            self._learn()
-        with self._planner_slot(job):
-            t0 = time.perf_counter()
-            preempting = answer_preempting(self, actor, job, job.plan_on, job.priority)
-            self.metrics.planning.labels(job.kind).observe(time.perf_counter() - t0)
+        missing = 0
+        while True:
+            if self.dss is not None:
+                self._learn()
+            try:
+                with self._planner_slot(job):
+                    t0 = time.perf_counter()
+                    preempting = answer_preempting(self, actor, job, job.plan_on, job.priority)
+                    self.metrics.planning.labels(job.kind).observe(time.perf_counter() - t0)
+            except MissingIntentsError as exc:  # (put in force, then decided again)
+                assert self.dss is not None
+                self.dss.take_missing(exc.missing)
+                missing += 1
+                if missing >= REGISTER_ATTEMPTS:
+                    raise refused(exc) from exc
+                continue
+            break
         if self.dss is not None and not isinstance(preempting, UssRejection):
-            self._registered_after(actor, preempting)
+            self.dss.stored(preempting.id)  # (its subscribers hear of it)
+            self.announce()  # (the references of those it preempted)
         return preempting
 
     def _registered(self, actor: Actor, job: _Job, plan: Plan) -> tuple[dict[str, Any], bool]:
@@ -642,26 +662,6 @@ class Uss:
         except BaseException:
             if registered and self.dss is not None:  # (no reference without operation)
                 self.dss.unstored(values["id"])
-            raise
-
-    def _registered_after(self, actor: Actor, row: OperationRow) -> None:
-        """A preempting approval, stored in one act with what it preempted: registered now.
-
-        Raises
-        ------
-        DssUnavailableError
-            The DSS could not take it (unless ``dss_local_only``): the new operation is
-            ended again, so that nothing unregistered stays approved.
-        """
-        assert self.dss is not None
-        try:
-            self.dss.sync()
-        except DssUnavailableError:
-            if self.dss.local_only:
-                logger.warning("the DSS cannot be reached: %s approved locally only", row.id)
-                return
-            with contextlib.suppress(TransitionError):
-                self.transition(actor, row.id, "ended")
             raise
 
     def announce(self) -> None:

@@ -649,22 +649,12 @@ class FakePeer:
         return eid
 
 
-_STALE = pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "our flights are moved 3 steps later once the peer's new version is put in force "
-        "(learn, then the second request), and their DSS references keep the old windows: "
-        "the 201 is answered before the reference holds the stored trajectory"
-    ),
-)
-
-
 @pytest.mark.parametrize(
     ("first", "then"),
     [
-        pytest.param((10, "accepted"), (60, "accepted"), marks=_STALE, id="raised"),
-        pytest.param((10, "accepted"), (10, "activated"), marks=_STALE, id="activated"),
-        pytest.param((50, "accepted"), (50, "accepted"), marks=_STALE, id="equal"),
+        pytest.param((10, "accepted"), (60, "accepted"), id="raised"),
+        pytest.param((10, "accepted"), (10, "activated"), id="activated"),
+        pytest.param((50, "accepted"), (50, "accepted"), id="equal"),
         pytest.param((60, "accepted"), (10, "accepted"), id="lowered"),
     ],
 )
@@ -727,15 +717,6 @@ def test_preemption_across_usss_when_the_notification_is_lost(pair, dss, net, ur
     Oracle(dss, [a, b]).check()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "a preempting approval is stored before its PUT (_registered_after); the 409 puts"
-        " uss2's priority-90 intent in force, which moves our flight from step 30 to 33, "
-        "but _sync's retry PUTs the row it read before (extents from step 30) and the 201"
-        " answers the departure at 30, through uss2's higher-priority intent"
-    ),
-)
 def test_preemption_through_a_peer_intent_the_query_missed(pair, dss, urls):
     """uss2's intent, of a higher priority, is hidden from uss1's query (made just after
     it): uss1's preempting request is planned without it, stored, and only the DSS's 409
@@ -869,15 +850,6 @@ def test_the_airspace_and_the_peers_lock_are_always_taken_in_one_order(pair, dss
     assert not {"airspace -> peers", "peers -> airspace"} <= order.seen, order.seen
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "a preempting approval is stored with what it preempted in one act before the DSS "
-        "is asked (_registered_after); when the DSS refuses, only the new operation is "
-        "ended again: the lower flight stays rerouted (departure 30 -> 31) for a request "
-        "that was answered 503"
-    ),
-)
 def test_a_preempting_request_the_dss_refuses_leaves_what_it_preempted(pair, dss, net, urls):
     a, b = pair
     low = a.request(_street(0))
