@@ -53,7 +53,7 @@ from skylanes.service.db import OperationRow
 
 if TYPE_CHECKING:
     import datetime as dt
-    from collections.abc import Callable, Iterator
+    from collections.abc import Callable, Iterator, Mapping
 
     from sqlalchemy.orm import Session
 
@@ -157,6 +157,8 @@ class Coordinator:
         self._peers: dict[str, _Peer] = {}
         self._outbox: dict[str, _Outbox] = {}
         self._letters: list[tuple[list[Any], dict[str, Any]]] = []  # (to send, unlocked)
+        # (subscriber's base URL, intent) -> (subscriber, body): not taken yet, sent again
+        self._undelivered: dict[tuple[str, str], tuple[Mapping[str, Any], dict[str, Any]]] = {}
         desk.ovn_of = self.ovn_of
 
     # -- reading -----------------------------------------------------------------------
@@ -408,32 +410,55 @@ class Coordinator:
             self._letters.append((subscribers, body))
 
     def flush(self) -> None:
-        """Send the notifications queued.
+        """Send the notifications queued, and those a subscriber has not taken yet.
 
         Never with a lock held: a subscriber that is told may sync its own references,
-        which notifies this USS in turn.
+        which notifies this USS in turn. A notification that does not reach its
+        subscriber (a transport failure or a 5xx) is kept, the newest one per
+        subscriber and intent, and sent again by each flush (every :meth:`sync`: each
+        pass of the monitor, every approval, every peer's notification) until the
+        subscriber answers.
         """
         with self._lock:
             letters, self._letters = self._letters, []
+            again, self._undelivered = self._undelivered, {}
+        # (a newer letter of one intent to one subscriber replaces the one kept)
+        pending = dict(again)
         for subscribers, body in letters:
-            self._notify(subscribers, body)
+            for sub in subscribers:
+                base = str(sub.get("uss_base_url", "")).rstrip("/")
+                pending[base, str(body["operational_intent_id"])] = (sub, body)
+        for (base, entity), (sub, body) in pending.items():
+            if not self._notify(sub, body):
+                with self._lock:  # (unless a newer one was queued meanwhile)
+                    self._undelivered.setdefault((base, entity), (sub, body))
 
-    def _notify(self, subscribers: list[Any], body: dict[str, Any]) -> None:
-        """``POST /uss/v1/operational_intents`` to each subscriber but this USS."""
+    def undelivered(self) -> int:
+        """How many notifications a subscriber has not taken yet (sent again by flush)."""
+        with self._lock:
+            return len(self._undelivered)
+
+    def _notify(self, sub: Mapping[str, Any], body: dict[str, Any]) -> bool:
+        """``POST /uss/v1/operational_intents`` to subscriber ``sub`` (not this USS).
+
+        Returns whether it was taken (or needs no sending): ``False`` when the
+        subscriber could not be reached or answered a 5xx.
+        """
         own = self._desk.config.uss_base_url.rstrip("/")
-        for sub in subscribers:
-            base = str(sub.get("uss_base_url", "")).rstrip("/")
-            if not base or base == own:
-                continue
-            states = [dict(s) for s in sub.get("subscriptions") or []]
-            try:
-                answer = self._call(
-                    "POST", f"{base}/uss/v1/operational_intents", {**body, "subscriptions": states}
-                )
-                if answer.status_code >= 400:
-                    logger.warning("subscriber %s answered %d", base, answer.status_code)
-            except DssUnavailableError as exc:  # (F3548: the subscriber reads it later)
-                logger.warning("subscriber %s not notified: %s", base, exc)
+        base = str(sub.get("uss_base_url", "")).rstrip("/")
+        if not base or base == own:
+            return True
+        states = [dict(s) for s in sub.get("subscriptions") or []]
+        try:
+            answer = self._call(
+                "POST", f"{base}/uss/v1/operational_intents", {**body, "subscriptions": states}
+            )
+        except DssUnavailableError as exc:  # (kept: sent again by the next flush)
+            logger.warning("subscriber %s not notified yet: %s", base, exc)
+            return False
+        if answer.status_code >= 400:  # (a refusal: sending it again would not help)
+            logger.warning("subscriber %s answered %d", base, answer.status_code)
+        return True
 
     def withdraw(self, entity: str) -> bool:
         """Delete our reference ``entity`` and notify its subscribers; whether it went."""

@@ -688,15 +688,6 @@ def _street(priority: int, departure: int = 30) -> dict[str, Any]:
     }
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "a failed notification is only logged (_notify): it is never sent again and uss2 "
-        "does not read the DSS until its next request, so until then uss1's priority-90 "
-        "flight and uss2's flight, both approved and stored, conflict (12 violations in "
-        "skylanes.verify)"
-    ),
-)
 def test_preemption_across_usss_when_the_notification_is_lost(pair, dss, net, urls):
     """uss1 plans through uss2's lower intent; uss2 never hears of it (its notification
     fails): F3548 lets the subscriber read it later, but until then two approved flights
@@ -714,6 +705,29 @@ def test_preemption_across_usss_when_the_notification_is_lost(pair, dss, net, ur
     assert interim.conflicts() == 0, "uss2's flight, not told, conflicts with uss1's"
     # uss2 learns at its next request (the DSS holds uss1's reference)
     assert b.request(_street(0, 80)).status_code in (201, 409)
+    Oracle(dss, [a, b]).check()
+
+
+def test_a_notification_a_peer_misses_for_a_while_is_sent_again_until_it_answers(
+    pair, dss, net, urls
+):
+    """The peer down for several agreements: told by the first one after it is back."""
+    a, b = pair
+    low = b.request(_street(0))
+    assert low.status_code == 201, low.text
+    _allow(urls[0], "alice", 90)
+    where = "uss2.example/skylanes/uss/v1/operational_intents"
+    fault = Fault("POST", where, "timeout", 4)
+    net.faults.append(fault)
+    high = a.request(_street(90))
+    assert high.status_code == 201, high.text
+    coordinator = a.client.app.state.uss.dss
+    assert coordinator.undelivered() == 1  # (kept, not dropped)
+    while fault.hits < fault.times:  # (the monitor's passes while uss2 cannot be reached)
+        coordinator.sync()
+        assert coordinator.undelivered() == 1
+    coordinator.sync()  # (uss2 back: the kept notification lands)
+    assert coordinator.undelivered() == 0
     Oracle(dss, [a, b]).check()
 
 
