@@ -7,8 +7,9 @@ manages it (``GET {uss_base_url}/uss/v1/operational_intents/{id}``) and puts the
 force as the peer's zones (:meth:`~skylanes.service._f3548.F3548Desk.notify`), so the
 plan avoids them. Once planned and decided, and before it is stored,
 :meth:`Coordinator.register` creates the reference (``PUT
-/dss/v1/operational_intent_references/{id}``) with the OVNs of the peers' intents as its
-key. A 409 names the intents not yet known: they are fetched and put in force, and the
+/dss/v1/operational_intent_references/{id}``) with the OVNs of the peers' intents and of
+our other references as its key. A 409 names the intents not yet known: the peers' are
+fetched and put in force (ours are never taken as a peer's), and the
 request is planned again (:class:`~skylanes.errors.MissingIntentsError`). A DSS that
 cannot be reached refuses the approval (503, :class:`~skylanes.errors.DssUnavailableError`) unless
 ``dss_local_only``. Once stored, the subscribers the DSS named are notified
@@ -174,10 +175,16 @@ class Coordinator:
             peer = self._peers.get(entity)
         return None if peer is None else peer.priority
 
-    def key(self) -> list[str]:
-        """The OVNs of every peer intent in force: the key of our references."""
+    def key(self, entity: str | None = None) -> list[str]:
+        """The key of our reference ``entity``: the OVNs of every intent known here.
+
+        Those of the peers' intents in force and of our own other references (F3548's
+        key holds every intent whose extents meet, whoever manages it).
+        """
         with self._lock:
-            return sorted({p.ovn for p in self._peers.values()})
+            peers = {p.ovn for p in self._peers.values()}
+            ours = {m.ovn for e, m in self._mine.items() if e != entity}
+        return sorted(peers | ours)
 
     # -- HTTP ----------------------------------------------------------------------------
     def _call(self, method: str, url: str, body: object = None) -> httpx.Response:
@@ -308,6 +315,9 @@ class Coordinator:
         """Fetch and put in force the intents a 409 of the DSS named; their ids."""
         ids = []
         for ref in missing:
+            if ref.manager == self.manager:  # (ours: never fetched and held as a peer's)
+                logger.warning("the DSS named our own reference %s as missing", ref.id)
+                continue
             self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager))
             ids.append(str(ref.id))
         return ids
@@ -331,7 +341,7 @@ class Coordinator:
         extents = [*(details.get("volumes") or []), *(details.get("off_nominal_volumes") or [])]
         params: dict[str, Any] = {
             "extents": extents,
-            "key": self.key(),
+            "key": self.key(eid),
             "state": _STATE[row.state].value,
             "uss_base_url": config.uss_base_url,
             "new_subscription": {"uss_base_url": config.uss_base_url},

@@ -507,14 +507,6 @@ def test_a_dss_that_answers_409_again_and_again_approves_nothing(pair, dss, net)
     Oracle(dss, [a, b]).check()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "Coordinator.key() holds only peers' OVNs, never ours: the DSS answers 409 naming"
-        " our own intent, take_missing fetches it from ourselves and puts it in force as "
-        "a peer's, and the second flight is refused (dss_conflict)"
-    ),
-)
 def test_two_operations_of_one_uss_whose_intents_meet_are_both_approved(pair, dss):
     """F3548's key holds every intersecting intent's OVN, ours too (InterUSS's DSS names
     ours when missing); two flights of one USS along one street, one step (d) apart, do not
