@@ -155,6 +155,9 @@ class Coordinator:
         self._lock = threading.Lock()  # (the maps below; never held during a call)
         self._sync_lock = threading.Lock()
         self._mine: dict[str, _Mine] = {}
+        # (ours being registered: created, or being created, and not yet stored; never
+        # deleted by sync as an orphan, nor adopted from the DSS)
+        self._registering: set[str] = set()
         self._peers: dict[str, _Peer] = {}
         self._outbox: dict[str, _Outbox] = {}
         self._letters: list[tuple[list[Any], dict[str, Any]]] = []  # (to send, unlocked)
@@ -265,6 +268,7 @@ class Coordinator:
             The DSS or a peer could not be reached (nothing is approved on half a view).
         """
         references = self.query()
+        self._adopt([r for r in references if r.manager == self.manager])
         seen = set()
         for ref in references:
             if ref.manager == self.manager:
@@ -313,16 +317,35 @@ class Coordinator:
 
     def take_missing(self, missing: list[Any]) -> list[str]:
         """Fetch and put in force the intents a 409 of the DSS named; their ids."""
+        self._adopt([r for r in missing if r.manager == self.manager])
         ids = []
         for ref in missing:
-            if ref.manager == self.manager:  # (ours: never fetched and held as a peer's)
-                logger.warning("the DSS named our own reference %s as missing", ref.id)
+            if ref.manager == self.manager:  # (ours: adopted, never held as a peer's)
                 continue
             self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager))
             ids.append(str(ref.id))
         return ids
 
     # -- ours ----------------------------------------------------------------------------
+    def _adopt(self, references: list[Any]) -> None:
+        """Take the OVNs of references of ours the DSS holds and we did not know.
+
+        A PUT whose answer was lost leaves one in the DSS that this USS never heard of:
+        adopted here (its version unknown), :meth:`sync` then deletes it if no live
+        operation is behind it, or updates it to the stored one. The references being
+        registered now are left alone.
+        """
+        with self._lock:
+            for ref in references:
+                entity, ovn = str(ref.id), str(ref.get("ovn") or "")
+                if not ovn or entity in self._registering:
+                    continue
+                # (one known here keeps its OVN: the query may predate our last update; an
+                # OVN the DSS no longer has is forgotten by its next PUT, then adopted)
+                if entity not in self._mine:
+                    self._mine[entity] = _Mine("", ovn, -1, "")
+                    logger.info("reference %s of ours found in the DSS: adopted", entity)
+
     def _put(self, row: OperationRow) -> api.ChangeOperationalIntentReferenceResponse:
         """Create or update the reference of live operation ``row`` at its version.
 
@@ -382,17 +405,28 @@ class Coordinator:
             The DSS could not be reached (and ``dss_local_only`` is off).
         """
         row = OperationRow(**{**values, "state": "accepted", "trajectory_version": 1})
+        entity = entity_id(row.id, self._desk.config.manager)
+        with self._lock:
+            self._registering.add(entity)
         try:
             self._put(row)
-        except DssUnavailableError:
-            if not self.local_only:
+        except BaseException as exc:
+            with self._lock:
+                self._registering.discard(entity)
+            if not isinstance(exc, DssUnavailableError) or not self.local_only:
                 raise
             logger.warning("DSS unreachable: operation %s approved locally only", row.id)
             return False
         return True
 
+    def _registered(self, operation: str) -> None:
+        """The registration of ``operation`` is over (stored, or not to be)."""
+        with self._lock:
+            self._registering.discard(entity_id(operation, self._desk.config.manager))
+
     def stored(self, operation: str) -> None:
         """Notify the subscribers of a change of ours, now that it is stored."""
+        self._registered(operation)
         self._tell(operation)
         self.flush()
 
@@ -497,6 +531,7 @@ class Coordinator:
         What cannot be deleted now is deleted by the next :meth:`sync` (and at the next
         start-up), which finds no live operation behind it.
         """
+        self._registered(operation)
         try:
             with self._uss.session() as s:
                 stored = crud.get_operation(s, operation_id=operation) is not None
@@ -517,11 +552,7 @@ class Coordinator:
         A reference without a live operation behind it (a crash between the DSS and the
         commit, or an end not yet told) is deleted; a live operation's is updated.
         """
-        for ref in self.query():
-            if ref.manager != self.manager or not ref.get("ovn"):
-                continue
-            with self._lock:
-                self._mine.setdefault(str(ref.id), _Mine("", str(ref.ovn), -1, ""))
+        self._adopt([r for r in self.query() if r.manager == self.manager])
         self.learn()
         self.sync()
 
@@ -548,7 +579,8 @@ class Coordinator:
                     s.expunge(r)
             with self._lock:
                 mine = dict(self._mine)
-            for eid in sorted(set(mine) - set(live)):
+                registering = set(self._registering)
+            for eid in sorted(set(mine) - set(live) - registering):
                 self.withdraw(eid)
             for eid, row in sorted(live.items()):
                 held = mine.get(eid)

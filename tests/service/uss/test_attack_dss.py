@@ -523,14 +523,6 @@ def test_two_operations_of_one_uss_whose_intents_meet_are_both_approved(pair, ds
     assert not [z["id"] for z in zones if any(e in z["id"] for e in own)]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "a PUT whose answer is lost leaves a reference of ours that _mine does not know: "
-        "sync never deletes it, key() lacks its OVN, and every request whose envelope "
-        "meets it is refused (dss_conflict) until a restart"
-    ),
-)
 def test_a_lost_answer_to_a_put_does_not_block_the_same_flight_again(pair, dss, net):
     a, b = pair
     net.faults.append(Fault("PUT", "/operational_intent_references/", "lost"))
@@ -541,6 +533,24 @@ def test_a_lost_answer_to_a_put_does_not_block_the_same_flight_again(pair, dss, 
     again = a.submit(12, ROUTE)
     assert again.status_code == 201, again.text
     Oracle(dss, [a, b]).check()  # (and the orphan is gone before any restart)
+
+
+def test_an_agreement_between_the_put_and_the_commit_keeps_the_reference(pair, dss, monkeypatch):
+    """Another request's sync while an approval is between its PUT and its commit: the
+    reference of the operation about to be stored is not an orphan to delete."""
+    a, b = pair
+    uss = a.client.app.state.uss
+    real = uss._stored
+
+    def stored(values: Any) -> Any:
+        uss.dss.sync()  # (another request's agreement, meanwhile)
+        return real(values)
+
+    monkeypatch.setattr(uss, "_stored", stored)
+    r = a.submit(12, ROUTE)
+    assert r.status_code == 201, r.text
+    assert entity_id(r.json()["id"], "uss1") in dss.refs
+    Oracle(dss, [a, b]).check()
 
 
 @pytest.mark.xfail(
