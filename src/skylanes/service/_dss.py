@@ -265,11 +265,13 @@ class Coordinator:
         Raises
         ------
         DssUnavailableError
-            The DSS or a peer could not be reached (nothing is approved on half a view).
+            The DSS or a peer could not be reached (nothing is approved on half a view;
+            the intents of the peers that could be reached are in force all the same).
         """
         references = self.query()
         self._adopt([r for r in references if r.manager == self.manager])
         seen = set()
+        failure: DssUnavailableError | None = None
         for ref in references:
             if ref.manager == self.manager:
                 continue
@@ -277,13 +279,18 @@ class Coordinator:
             with self._lock:
                 known = self._peers.get(str(ref.id))
             if known is None or known.version != int(ref.version):
-                self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager))
+                try:  # (a peer that cannot be reached does not keep the others out)
+                    self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager))
+                except DssUnavailableError as exc:
+                    failure = failure or exc
         with self._lock:
             gone = [(e, p.manager) for e, p in self._peers.items() if e not in seen]
         for entity, manager in gone:
             self._desk.notify(manager, {"operational_intent_id": entity, "subscriptions": []})
             with self._lock:
                 self._peers.pop(entity, None)
+        if failure is not None:
+            raise failure
 
     def fetch(self, entity: str, base_url: str, manager: str) -> None:
         """Fetch a peer's intent from the USS that manages it and put it in force."""
@@ -547,14 +554,31 @@ class Coordinator:
 
     # -- agreement -----------------------------------------------------------------------
     def reconcile(self) -> None:
-        """At start-up: read our references from the DSS, then :meth:`sync`.
+        """At start-up: read our references from the DSS, :meth:`sync`, then :meth:`learn`.
 
         A reference without a live operation behind it (a crash between the DSS and the
-        commit, or an end not yet told) is deleted; a live operation's is updated.
+        commit, or an end not yet told) is deleted; a live operation's is updated. Each
+        step is tried whatever the one before raised (a peer that cannot be reached
+        keeps no orphan of ours alive), and the first failure is raised at the end.
+
+        Raises
+        ------
+        DssUnavailableError
+            The DSS or a peer could not be reached (what could be done is done).
         """
-        self._adopt([r for r in self.query() if r.manager == self.manager])
-        self.learn()
-        self.sync()
+        failure: DssUnavailableError | None = None
+        steps: list[Callable[[], None]] = [
+            lambda: self._adopt([r for r in self.query() if r.manager == self.manager]),
+            self.sync,
+            self.learn,
+        ]
+        for step in steps:
+            try:
+                step()
+            except DssUnavailableError as exc:
+                failure = failure or exc
+        if failure is not None:
+            raise failure
 
     def sync(self) -> None:
         """Make the DSS's references of ours agree with storage (see the module).

@@ -553,14 +553,6 @@ def test_an_agreement_between_the_put_and_the_commit_keeps_the_reference(pair, d
     Oracle(dss, [a, b]).check()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "Coordinator.reconcile runs learn() before sync(): a peer that cannot be reached "
-        "at start-up aborts it and the orphan reference of ours is never deleted (two "
-        "USSs restarting together: the first always fails)"
-    ),
-)
 def test_an_orphan_reference_is_deleted_at_start_up_while_a_peer_is_down(
     urls, net, dss, pem_file, private_pem
 ):
