@@ -747,6 +747,21 @@ def test_preemption_through_a_peer_intent_the_query_missed(pair, dss, urls):
     assert oracle.references() == []
 
 
+def test_a_request_planned_again_after_a_409_registers_the_trajectory_it_stores(pair, dss):
+    """Priority 0: the 409 names a peer's intent the query missed; the request planned
+    again around it keeps its id and version 1, and its reference must show the new
+    trajectory, not the first plan's."""
+    a, b = pair
+    held = b.request(_street(0))
+    assert held.status_code == 201, held.text
+    dss.hide.add(entity_id(held.json()["id"], "uss2"))
+    r = a.request(_street(0))
+    assert r.status_code == 201, r.text
+    (o,) = a.live().values()
+    assert o["trajectory"]["departure"] == r.json()["trajectory"]["departure"]
+    Oracle(dss, [a, b]).check()
+
+
 def test_a_zone_posted_on_one_uss_while_the_other_approves(pair, dss):
     a, b = pair
     assert a.submit(12, ROUTE).status_code == 201
