@@ -468,7 +468,9 @@ class Coordinator:
         subscriber (a transport failure or a 5xx) is kept, the newest one per
         subscriber and intent, and sent again by each flush (every :meth:`sync`: each
         pass of the monitor, every approval, every peer's notification) until the
-        subscriber answers.
+        subscriber answers. A subscriber that fails one call is not called again in the
+        same flush: one that cannot be reached costs each flush one timeout, not one per
+        notification kept for it.
         """
         with self._lock:
             letters, self._letters = self._letters, []
@@ -479,8 +481,10 @@ class Coordinator:
             for sub in subscribers:
                 base = str(sub.get("uss_base_url", "")).rstrip("/")
                 pending[base, str(body["operational_intent_id"])] = (sub, body)
+        down: set[str] = set()  # (one failed call per subscriber and flush, not one each)
         for (base, entity), (sub, body) in pending.items():
-            if not self._notify(sub, body):
+            if base in down or not self._notify(sub, body):
+                down.add(base)
                 with self._lock:  # (unless a newer one was queued meanwhile)
                     self._undelivered.setdefault((base, entity), (sub, body))
 

@@ -901,3 +901,23 @@ def test_the_peers_lock_refuses_to_be_taken_inside_the_airspace(pair):
         desk.passable(90)
     with core._alone(), pytest.raises(AssertionError, match="peers' lock"):
         desk.held()
+
+
+def test_a_subscriber_that_cannot_be_reached_costs_a_flush_one_call(pair, net):
+    """Notifications kept for a subscriber that is down: one timeout per flush, not one
+    per notification; all of them land once it answers again."""
+    a, _b = pair
+    coordinator = a.client.app.state.uss.dss
+    sub = {"uss_base_url": "https://uss2.example/skylanes", "subscriptions": []}
+    for _ in range(3):  # (deletions of intents uss2 never held: it takes them)
+        coordinator._post([sub], {"operational_intent_id": str(uuid.uuid4())})
+    net.faults.append(
+        Fault("POST", "uss2.example/skylanes/uss/v1/operational_intents", "timeout", 9)
+    )
+    coordinator.flush()
+    assert coordinator.undelivered() == 3
+    coordinator.flush()
+    assert net.faults[0].hits == 2  # (one call per flush)
+    net.faults.clear()
+    coordinator.flush()
+    assert coordinator.undelivered() == 0
