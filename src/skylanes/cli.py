@@ -127,6 +127,7 @@ def _parser() -> _Parser:
     _add_plot(sub)
     _add_view(sub)
     _add_demo(sub)
+    _add_compile(sub)
     _add_service_commands(sub)
     return parser
 
@@ -527,6 +528,16 @@ def _add_demo(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers
     p.add_argument("--rate", type=float, default=1.0, help="requests per second")
     _add_policy_args(p)
     p.add_argument("--seed", type=int, default=0, help="seed of the request stream")
+
+
+def _add_compile(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparsers action
+    sub.add_parser(
+        "compile",
+        help="compile the numba kernels into the cache now (else the first run does)",
+        description="Compiles (or loads) every kernel a first run of demo, simulate or "
+        "serve calls, on a small built-in map, into numba's cache; `make demo` and `make "
+        "test` run it after installing. Nothing is written but the cache.",
+    )
 
 
 _SERVICE_COMMANDS = {
@@ -1099,6 +1110,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0 if verdict == "PASSED" else 1
 
 
+def _cmd_compile(_args: argparse.Namespace) -> int:
+    from skylanes.planners.warmup import compile_kernels, kernels_cached
+
+    if not kernels_cached():
+        print("skylanes compile: compiling the numba kernels...", file=sys.stderr, flush=True)
+    seconds = compile_kernels()
+    print(f"skylanes compile: the kernels are in numba's cache ({seconds:.1f} s)")
+    return 0
+
+
 def _setting(config: ExperimentConfig, key: str) -> str:
     """``reserved``, or ``free, reserved`` when swept: the value of ``key`` in every run."""
     from skylanes.experiments.config import DEFAULTS
@@ -1198,6 +1219,7 @@ _COMMANDS = {
     "plot": _cmd_plot,
     "view": _cmd_view,
     "demo": _cmd_demo,
+    "compile": _cmd_compile,
 }
 
 

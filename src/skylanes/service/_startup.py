@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from sqlalchemy.exc import IntegrityError
 
+from skylanes._blas import skip_blas_probe
 from skylanes.airspace import CompiledAirspace
 from skylanes.errors import ServiceStateError, SkylanesError
 from skylanes.planners.fast import fast_plan
@@ -109,6 +110,7 @@ def rebuild(
     ServiceStateError
         A stored operation cannot be allocated again (storage is inconsistent).
     """
+    skip_blas_probe()  # (before the first compiled call of the server: numba's set-up)
     with sessions() as s:
         rows = crud.live_routes(s, now=now)
         rejoined = crud.rejoined_versions(s, now=now)
@@ -223,6 +225,7 @@ def warm_up(unit: UnitGraph, settings: ServiceSettings) -> None:
     in a second process while this one compiles the airspace's kernels
     (:func:`skylanes.planners.warmup.search_aside`).
     """
+    skip_blas_probe()
     if unit.n_edges == 0:
         return
     request = warm_up_request(unit)

@@ -7,6 +7,9 @@ peer), and grant the scope the route asks for (its ``scope`` claim: scopes separ
 spaces, as OAuth 2.0 writes them). A token that fails any check but the scope is
 refused with 401; one without the scope with 403.
 
+PyJWT and ``cryptography`` are imported when a key is configured (a USS without one
+refuses every token before reading it, and starts without them).
+
 Examples
 --------
 >>> from skylanes.service._tokens import scopes_of
@@ -16,6 +19,7 @@ Examples
 
 from __future__ import annotations
 
+import importlib
 import json
 import logging
 from dataclasses import dataclass
@@ -23,14 +27,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
-import jwt
-from cryptography.hazmat.primitives.asymmetric.rsa import RSAPublicKey
-from cryptography.hazmat.primitives.serialization import load_pem_public_key
-
 from skylanes.errors import ForbiddenError, ParameterError, UnauthorizedError
 
 if TYPE_CHECKING:
     from collections.abc import Collection
+
+    from cryptography.hazmat.primitives.asymmetric.rsa import RSAPublicKey
 
     from skylanes.service.settings import ServiceSettings
 
@@ -69,6 +71,9 @@ def _read(path: Path, what: str) -> str:
 
 
 def _pem_key(path: Path) -> RSAPublicKey:
+    from cryptography.hazmat.primitives.asymmetric.rsa import RSAPublicKey
+    from cryptography.hazmat.primitives.serialization import load_pem_public_key
+
     try:
         key = load_pem_public_key(_read(path, "public key file").encode())
     except ValueError as exc:
@@ -81,6 +86,8 @@ def _pem_key(path: Path) -> RSAPublicKey:
 
 
 def _jwks(path: Path) -> dict[str | None, Any]:
+    import jwt
+
     text = _read(path, "JWKS file")
     try:
         keys = jwt.PyJWKSet.from_json(text).keys
@@ -116,6 +123,8 @@ class TokenVerifier:
             self._keys[None] = _pem_key(Path(settings.uss_public_key))
         if settings.uss_jwks is not None:
             self._keys.update(_jwks(Path(settings.uss_jwks)))
+        if self._keys:  # (now rather than on the first token: see the module's docstring)
+            importlib.import_module("jwt")
         self.audience = settings.uss_audience or urlsplit(settings.uss_base_url).hostname or ""
         self.issuer = settings.uss_issuer
 
@@ -125,6 +134,8 @@ class TokenVerifier:
         return bool(self._keys)
 
     def _key_for(self, token: str) -> Any:  # noqa: ANN401 - a key of cryptography's
+        import jwt  # (imported with the configured key: see the module's docstring)
+
         try:
             header = jwt.get_unverified_header(token)
         except jwt.DecodeError as exc:
@@ -167,6 +178,8 @@ class TokenVerifier:
             )
             raise UnauthorizedError(msg)
         key = self._key_for(token)
+        import jwt
+
         try:
             claims = jwt.decode(
                 token,
