@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import sys
 from typing import TYPE_CHECKING, Any
@@ -88,6 +89,16 @@ def add_parsers(sub: Any) -> None:  # noqa: ANN401 - argparse's private subparse
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
+    # no collection passes while the server starts: importing and rebuilding make many
+    # objects that all live on (the app's start collects once, then freezes them)
+    gc.disable()
+    try:
+        return _serve(args)
+    finally:
+        gc.enable()
+
+
+def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from skylanes.service import create_app
@@ -123,6 +134,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
+    gc.enable()
     uvicorn.run(
         app,
         host=args.host,
