@@ -1,6 +1,7 @@
 # skylanes: two commands do all the set-up on a fresh clone (Python >= 3.11 and make).
 #   make demo   - create .venv/ if missing, install skylanes with every extra (.[all]: the
-#                 service and the Dask sweeps), run the main job
+#                 service and the Dask sweeps) and compile its numba kernels, run the main
+#                 job
 #   make test   - same set-up plus the test tools (.[test], which includes .[all]; and
 #                 PostgreSQL and Chromium for the service tests, via
 #                 scripts/ensure-test-deps), then lint, type check, the docs (mkdocs,
@@ -21,12 +22,16 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
+# after installing, `skylanes compile` compiles the numba kernels into their cache, once,
+# so that the first run after an install compiles nothing
 $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e ".[all]"
+	$(BIN)/skylanes compile
 	touch $@
 
 $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e ".[test]"
+	$(BIN)/skylanes compile
 	touch $(VENV)/.installed $@
 
 demo: $(VENV)/.installed
