@@ -1111,7 +1111,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_compile(_args: argparse.Namespace) -> int:
-    from skylanes.planners.warmup import compile_kernels, kernels_cached
+    from skylanes._compile import compile_kernels
+    from skylanes.planners.warmup import kernels_cached
 
     if not kernels_cached():
         print("skylanes compile: compiling the numba kernels...", file=sys.stderr, flush=True)

@@ -7,9 +7,7 @@ nor the load from the cache falls inside the first request's planning time: the
 simulator (:func:`skylanes.sim.simulate`) calls it before it plans (the service's
 start-up makes a warm-up of its own, which also decides and releases).
 :func:`kernels_cached` tells beforehand whether the compile is still to come, for a
-line that says so. :func:`compile_kernels` (``skylanes compile``, which the Makefile's
-set-up runs after installing) fills the cache with every kernel a first run of the demo,
-the simulator or the service would compile, so that none of them compiles.
+line that says so.
 """
 
 from __future__ import annotations
@@ -35,7 +33,6 @@ from skylanes.planners.fast import (
     fast_plan,
     hop_table_of,
 )
-from skylanes.plans import Plan
 from skylanes.requests import GroupRequest, MaxFlight
 from skylanes.trajectory import Trajectory
 
@@ -47,7 +44,6 @@ if TYPE_CHECKING:
 
 __all__ = [
     "COMPILING",
-    "compile_kernels",
     "exercise_airspace",
     "kernels_cached",
     "search_arguments",
@@ -198,58 +194,3 @@ def exercise_airspace(scratch: CompiledAirspace, request: GroupRequest) -> None:
     scratch.fits(trajectory)
     scratch.allocate("warm-up exercise", trajectory)
     scratch.release("warm-up exercise")
-
-
-COMPILE_MAP = "grid:4x4:20"
-"""The small built-in map :func:`compile_kernels` plans on (the kernels' types do not
-depend on the map's size)."""
-
-
-def compile_kernels(map_source: str = COMPILE_MAP) -> float:
-    """Compile (or load) into numba's cache the kernels a first run calls, on a small map.
-
-    What ``skylanes demo`` and :func:`skylanes.sim.simulate` call (the flight graph's
-    construction, the warm-up, planning a short stream and checking it with
-    :mod:`skylanes.verify`), and what the service adds at its start: allocating on an
-    airspace that merges its block lists, and the rebuild's bulk load of operations that
-    hover (:meth:`~skylanes.airspace.CompiledAirspace.allocate_all`). Run after an
-    install, it leaves nothing for those first runs to compile. Nothing is written but
-    numba's cache.
-
-    Parameters
-    ----------
-    map_source
-        The map to plan on (any map :func:`skylanes.graph.load_map` reads).
-
-    Returns
-    -------
-    float
-        The seconds it took.
-    """
-    import tempfile
-
-    from skylanes.graph import build_unit_graph, load_map
-    from skylanes.sim import PlannerOptions, WorkloadConfig, generate_requests, simulate
-    from skylanes.sim.outputs import write_run
-
-    t0 = time.perf_counter()
-    unit = build_unit_graph(load_map(map_source), d=10.0)
-    stream = generate_requests(unit, WorkloadConfig(rate=1, duration=5, groups=2, group_size=2))
-    result = simulate(unit, stream, PlannerOptions(planner="fast"))  # (its warm_up first)
-    with tempfile.TemporaryDirectory(prefix="skylanes-compile-") as out:
-        write_run(unit, stream, result, out)
-    request = warm_up_request(unit)
-    merged = CompiledAirspace(unit, merge=True)
-    plan = fast_plan(merged, request, allocate=True)
-    assert isinstance(plan, Plan)  # (the airspace is empty)
-    merged.fits(plan.trajectory)
-    merged.release(request.operation_id)
-    (a,), (b,) = request.groups[0][:1], request.groups[1][:1]
-    hovers = Trajectory(0, np.array([a, a, a, a, a, b]), np.zeros(5, dtype=bool))
-    for merge in (False, True):
-        loaded = CompiledAirspace(unit, merge=merge)
-        loaded.allocate_all([("hovers", hovers)])
-        loaded.advance(1)
-    seconds = time.perf_counter() - t0
-    logger.debug("kernels compiled or loaded in %.1f s", seconds)
-    return seconds
