@@ -298,15 +298,33 @@ class Uss:
         With several servers on one database, the changes the others committed are
         applied first.
         """
-        with self._overlay.alone() as now:
-            if self.replica is not None:
-                self.replica.catch_up()
-            yield now
+        if self.replica is None:
+            with self._overlay.alone() as now:
+                yield now
+            return
+        with self.replica.catching_up():
+            changes = self.replica.read()  # (the database is asked before, not alone)
+            with self._overlay.alone() as now:
+                self.replica.catch_up(changes)
+                yield now
 
     def sync(self) -> None:
-        """Apply the changes other servers committed (several servers on one database)."""
-        with self._alone():
-            pass
+        """Apply the changes other servers committed (several servers on one database).
+
+        The airspace is taken alone only if another server changed it: the log is read
+        first, the searches in progress going on meanwhile.
+        """
+        if self.replica is None:
+            with self._alone():
+                pass
+            return
+        with self.replica.catching_up():
+            changes = self.replica.read()
+            if changes is None or not changes.need_airspace:
+                self.replica.catch_up(changes)  # (this server's own changes: nothing to apply)
+                return
+            with self._overlay.alone():
+                self.replica.catch_up(changes)
 
     def _guard(self, session: Session, rows: list[dict[str, Any]]) -> dict[str, Conflict]:
         """The group commit's guard: the writer lock held, and the rows that still fit."""
@@ -900,9 +918,9 @@ class Uss:
         Found keys are cached for :data:`KEY_CACHE_SECONDS`; changes made through the API
         drop the cache at once, changes made by another process count within that time.
         """
-        hit = self._keys.get(key_id)
-        if hit is not None and time.monotonic() - hit[0] < KEY_CACHE_SECONDS:
-            return hit[1]
+        found, record = self.cached_operator_for_key(key_id)
+        if found:
+            return record
         generation = self._key_generation
         with self.sessions() as s:
             row = crud.get_operator_by_key_id(s, key_id=key_id)
@@ -915,6 +933,16 @@ class Uss:
             if generation == self._key_generation:  # no change of operators since the read
                 self._keys[key_id] = (time.monotonic(), record)
         return record
+
+    def cached_operator_for_key(self, key_id: str) -> tuple[bool, KeyRecord | None]:
+        """``(True, record)`` if key ``key_id`` is in the cache and fresh, else ``(False, None)``.
+
+        Reads no storage (the event loop calls it).
+        """
+        hit = self._keys.get(key_id)
+        if hit is not None and time.monotonic() - hit[0] < KEY_CACHE_SECONDS:
+            return True, hit[1]
+        return False, None
 
     def forget_keys(self) -> None:
         """Drop the key cache (after a change of operators)."""
