@@ -81,6 +81,8 @@ def compile_kernels(map_source: str = COMPILE_MAP) -> float:
     plan = fast_plan(merged, request, allocate=True)
     assert isinstance(plan, Plan)  # (the airspace is empty)
     merged.fits(plan.trajectory)
+    lists = merged.lists_of(plan.trajectory)  # (what the service's decision reads)
+    merged.growth_bound(lists, merged.list_lengths(lists))
     merged.release(request.operation_id)
     seconds = time.perf_counter() - t0
     logger.debug("kernels compiled or loaded in %.1f s", seconds)
