@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from skylanes.airspace import CompiledAirspace
 from skylanes.errors import InvalidRequestError
 from skylanes.planners import fast_plan
+from skylanes.planners.replan import replan
 from skylanes.planners.reroute import Flight, affected_operations, reroute, retry_holding
 from skylanes.plans import Plan
 from skylanes.requests import GroupRequest
@@ -216,4 +217,76 @@ def test_random_zones_at_random_steps_over_random_traffic(pairs, zones, lead, se
         for op in list(fleet.flights):
             if fleet.flights[op].history.status == "cancelled":
                 del fleet.flights[op]
+    fleet.check(lead)
+
+
+def _answer_key(a) -> tuple:
+    tr = a.trajectory
+    return (
+        a.outcome,
+        tr.t0,
+        tr.vertices.tolist(),
+        tr.ground_flags.tolist(),
+        a.version,
+        a.visits,
+        a.since,
+        a.landing,
+        a.reason,
+        a.left_zones,
+    )
+
+
+@settings(
+    max_examples=examples(40, 4),
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+@given(
+    pairs=st.lists(
+        st.tuples(st.integers(0, 24), st.integers(0, 24), st.integers(0, 4)),
+        min_size=12,
+        max_size=30,
+    ),
+    box=st.tuples(st.integers(0, 2), st.integers(0, 2), st.integers(1, 3), st.integers(1, 3)),
+    at=st.integers(0, 5),
+    lead=st.integers(1, 3),
+    semantics=st.sampled_from(["paper", "skylanes"]),
+)
+def test_the_batch_answers_as_replans_one_by_one_on_copies(pairs, box, at, lead, semantics):
+    """The batch plans on one copy kept in step; each replan alone plans on its own copy.
+
+    Same order, same answers (outcomes, trajectories, visits), the same airspace after.
+    """
+    fleet = Fleet()
+    for i, (a, b, t) in enumerate(pairs):
+        if a != b:
+            fleet.fly(f"op{i}", a, b, t, semantics=semantics)
+    x, y, w, h = box
+    zone = square("z", 10 * x + 2, 10 * y + 2, 10 * (x + w) - 2, 10 * (y + h) - 2)
+    alone, approved = fleet.air.copy(), dict(fleet.flights)
+    assert isinstance(alone, CompiledAirspace)
+    alone.advance(at)
+    alone.add_zone(dataclasses.replace(zone, start=at, announce=at))
+    out = fleet.announce([zone], at, lead, semantics=semantics)
+    first = affected_operations(alone, ["z"], at + lead)
+    assert out.order == tuple(sorted(first, key=lambda op: (first[op], op)))
+    held = alone.trajectories()
+    for op in out.order:
+        f = approved[op]
+        answer = replan(
+            alone,
+            f.request,
+            held[op],
+            at,
+            lead=lead,
+            semantics=semantics,
+            **f.history.replan_args(),
+        )
+        assert _answer_key(answer) == _answer_key(out.answers[op]), op
+    paths = {op: tr.path() for op, tr in fleet.air.trajectories().items()}
+    assert {op: tr.path() for op, tr in alone.trajectories().items()} == paths
+    horizon = max([at + 2, *(tr.t_end + 1 for tr in alone.trajectories().values())])
+    for t in range(at, horizon):
+        for r in range(GRID.n_resources):
+            assert fleet.air.block_count(r, t) == alone.block_count(r, t), (r, t)
     fleet.check(lead)

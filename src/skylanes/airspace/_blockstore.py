@@ -42,7 +42,7 @@ from __future__ import annotations
 import logging
 import mmap
 import sys
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -1249,6 +1249,85 @@ def gather(
 
 
 @jit
+def journal_take(
+    rows: IntArray,
+    head: IntArray,
+    size: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    free_head: IntArray,
+    depth: int,
+) -> tuple[Pool, Pool, IntArray, IntArray]:  # pragma: no cover - compiled
+    """What a change of the lists ``rows`` may overwrite: ``(entries_t, entries_c, at, link)``.
+
+    The entries of each list, one list after the other, and the links of the first
+    ``depth`` blocks of each free list (block ``at[i]`` links to ``link[i]``): a change
+    takes at most one block of a class per list it moves (its blocks only grow), and a
+    block it takes from a free list loses its link. :func:`journal_put_back` writes them
+    back.
+    """
+    total = 0
+    for k in range(rows.shape[0]):
+        total += size[rows[k]]
+    out_t = np.empty(total, dtype=np.int32)
+    out_c = np.empty(total, dtype=np.int32)
+    pos = 0
+    for k in range(rows.shape[0]):
+        r = rows[k]
+        h = head[r]
+        for m in range(size[r]):
+            out_t[pos + m] = pool_t[h + m]
+            out_c[pos + m] = pool_c[h + m]
+        pos += size[r]
+    n_links = 0
+    for cls in range(free_head.shape[0]):
+        b = free_head[cls]
+        seen = 0
+        while b >= 0 and seen < depth:
+            n_links += 1
+            seen += 1
+            b = pool_t[b]
+    at = np.empty(n_links, dtype=np.int64)
+    link = np.empty(n_links, dtype=np.int64)
+    i = 0
+    for cls in range(free_head.shape[0]):
+        b = free_head[cls]
+        seen = 0
+        while b >= 0 and seen < depth:
+            at[i] = b
+            link[i] = pool_t[b]
+            i += 1
+            seen += 1
+            b = pool_t[b]
+    return out_t, out_c, at, link
+
+
+@jit
+def journal_put_back(
+    rows: IntArray,
+    head: IntArray,
+    size: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    entries_t: Pool,
+    entries_c: Pool,
+    at: IntArray,
+    link: IntArray,
+) -> None:  # pragma: no cover - compiled
+    """Write back what :func:`journal_take` kept (``head`` and ``size`` put back first)."""
+    pos = 0
+    for k in range(rows.shape[0]):
+        r = rows[k]
+        h = head[r]
+        for m in range(size[r]):
+            pool_t[h + m] = entries_t[pos + m]
+            pool_c[h + m] = entries_c[pos + m]
+        pos += size[r]
+    for i in range(at.shape[0]):
+        pool_t[at[i]] = link[i]
+
+
+@jit
 def _load_plan(
     n_resources: int,
     conf_ptr: IntArray,
@@ -1395,6 +1474,23 @@ def load(
     return pos, bad
 
 
+class Journal(NamedTuple):
+    """Some lists of a :class:`BlockStore` as they were (:meth:`BlockStore.journal`)."""
+
+    rows: IntArray
+    meta: IntArray
+    """``(5, len(rows))``: each list's ``base``, ``head``, ``size``, ``cap`` and ``steps``."""
+    zoned: IntArray
+    entries_t: Pool
+    entries_c: Pool
+    at: IntArray
+    """Free blocks a change may take, in the free lists' order ..."""
+    link: IntArray
+    """... and the link each holds."""
+    free_head: IntArray
+    top: int
+
+
 class BlockStore:
     """Block counts per (resource, step), in compiled-friendly arrays.
 
@@ -1440,10 +1536,68 @@ class BlockStore:
         return new_t, new_c
 
     def copy(self) -> BlockStore:
-        """An independent copy."""
+        """An independent copy (the used part of the pool copied once, into a reservation)."""
         other = BlockStore.__new__(BlockStore)
-        other.__setstate__(self.__getstate__())
+        top = int(self.top[0])
+        state = dict(self.__dict__)
+        for name in ("base", "head", "size", "cap", "steps", "free_head", "top", "zoned"):
+            state[name] = state[name].copy()
+        length = int(self.pool_t.shape[0])
+        state["pool_t"], state["pool_c"] = _reserve(length, top), _reserve(length, top)
+        state["pool_t"][:top] = self.pool_t[:top]
+        state["pool_c"][:top] = self.pool_c[:top]
+        other.__dict__.update(state)
         return other
+
+    def journal(self, rows: IntArray) -> Journal:
+        """What a change of the lists ``rows`` (distinct) may write, to put it back.
+
+        Their places and lengths, their entries, the free lists' heads and the links of
+        the blocks a change may take from them, and the top of the pool: it costs what
+        those lists hold, not the pool. :meth:`roll_back` undoes, exactly, any change
+        made since to those lists only (:meth:`add` of resources whose conflict sets they
+        are, or :meth:`add_ranges` of ``rows``), finished or stopped part-way.
+        """
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+        entries_t, entries_c, at, link = journal_take(
+            rows, self.head, self.size, self.pool_t, self.pool_c, self.free_head, rows.shape[0]
+        )
+        return Journal(
+            rows,
+            np.stack([a[rows] for a in (self.base, self.head, self.size, self.cap, self.steps)]),
+            self.zoned[rows].copy(),
+            entries_t,
+            entries_c,
+            at,
+            link,
+            self.free_head.copy(),
+            int(self.top[0]),
+        )
+
+    def roll_back(self, journal: Journal) -> None:
+        """Put back what :meth:`journal` kept: its lists as they were, and the free lists.
+
+        Blocks taken from the top of the pool since are handed out again; a pool copied
+        into a larger reservation since stays the larger one.
+        """
+        rows = journal.rows
+        names = ("base", "head", "size", "cap", "steps")
+        for name, saved in zip(names, journal.meta, strict=True):
+            getattr(self, name)[rows] = saved
+        self.zoned[rows] = journal.zoned
+        journal_put_back(
+            rows,
+            self.head,
+            self.size,
+            self.pool_t,
+            self.pool_c,
+            journal.entries_t,
+            journal.entries_c,
+            journal.at,
+            journal.link,
+        )
+        self.free_head[:] = journal.free_head
+        self.top[0] = journal.top
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle only the used part of the pool."""

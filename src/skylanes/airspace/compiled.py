@@ -21,6 +21,7 @@ from skylanes.airspace._blockstore import (
     RUN_MIN,
     STEP_LIMIT,
     BlockStore,
+    Journal,
     Pool,
     first_blocked,
     step_resources,
@@ -484,13 +485,15 @@ class CompiledAirspace(Airspace):
                 self._bitmap = None
                 raise
 
-    def _save_blocks(self, times: IntArray) -> object:
-        del times  # (the lists share one pool: the store is copied whole)
-        return self.store.copy()
+    def _save_blocks(self, times: IntArray, resources: IntArray) -> object:
+        """A journal of the block lists that ``resources`` block (their conflict sets)."""
+        del times  # (a list holds every step of its resource)
+        lists, _ = touched_lists(self.unit.conflict_ptr, self.unit.conflict_idx, resources)
+        return self.store.journal(lists)
 
     def _restore_blocks(self, saved: object) -> None:
-        assert isinstance(saved, BlockStore)
-        self.store = saved
+        assert isinstance(saved, Journal)
+        self.store.roll_back(saved)
         self._bitmap = None  # (made again from the lists when a planner asks)
 
     def _add_zone_blocks(self, hold: ZoneHold, delta: int) -> None:

@@ -541,9 +541,10 @@ class Airspace:
         the operation held nothing from there (its own old steps block nothing), then the
         old steps from ``since`` on are released and the new ones allocated in one act;
         the steps before ``since`` stay as they are. If a new step is not available, or
-        the swap fails part-way (no memory, a full block pool), nothing is changed: the
-        block counts it touches are copied first and put back (the compiled twin copies
-        its block store).
+        the swap fails part-way (no memory, a full block pool, an interrupt), nothing is
+        changed: the block counts it may write are copied first and put back (the
+        compiled twin keeps the block lists the old and new steps touch, and puts them
+        back: it costs what those lists hold, not the whole store).
 
         With ``rejoin``, ``trajectory`` starts at ``since`` or later, anywhere: a drone off
         its plan that comes back to the graph there (later only on the ground). The old
@@ -598,7 +599,7 @@ class Airspace:
         old_t, old_r = times[tail], res[tail]
         # a change that fails part-way (or whose undo would not fit) is rolled back from a
         # copy of the counts it touches, not by applying the opposite change
-        saved = self._save_blocks(np.concatenate([old_t, new_t]))
+        saved = self._save_blocks(np.concatenate([old_t, new_t]), np.concatenate([old_r, new_r]))
         try:
             self._add_blocks(old_t, old_r, -1)
             self._add_blocks(new_t, new_r, +1)
@@ -706,8 +707,12 @@ class Airspace:
         for t in _past_keys(self._block, self._now, now):
             del self._block[t]
 
-    def _save_blocks(self, times: IntArray) -> object:
-        """A copy of the block counts at ``times``, for :meth:`_restore_blocks`."""
+    def _save_blocks(self, times: IntArray, resources: IntArray) -> object:
+        """A copy of the block counts a change of ``(times, resources)`` may write.
+
+        For :meth:`_restore_blocks`: here the counts at ``times``.
+        """
+        del resources  # (a step's counts are one dict here)
         return {t: dict(self._block[t]) if t in self._block else None for t in set(times.tolist())}
 
     def _restore_blocks(self, saved: object) -> None:

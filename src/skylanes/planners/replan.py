@@ -216,6 +216,50 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
     >>> air.trajectories()["a"] is answer.trajectory, air.operations_in_zone("x")
     (True, [])
     """
+    return _replan(
+        airspace,
+        request,
+        trajectory,
+        now,
+        lead=lead,
+        visits=visits,
+        landing_sites=landing_sites,
+        semantics=semantics,
+        clocks=clocks,
+        hold=hold,
+        version=version,
+        default_horizon=default_horizon,
+        diverted_to=diverted_to,
+        position=position,
+    )
+
+
+def _replan(  # noqa: PLR0913 - replan's keywords, and the batch's copy
+    airspace: CompiledAirspace,
+    request: GroupRequest,
+    trajectory: Trajectory,
+    now: int,
+    *,
+    lead: int = 3,
+    visits: Sequence[Visit] | None = None,
+    landing_sites: Sequence[int] | None = None,
+    semantics: Semantics = "paper",
+    clocks: Clocks = "certified",
+    hold: int = 30,
+    version: int = 0,
+    default_horizon: int = DEFAULT_HORIZON,
+    diverted_to: int | None = None,
+    position: npt.ArrayLike | None = None,
+    in_step: CompiledAirspace | None = None,
+) -> Replanned:
+    """:func:`replan`; with ``in_step``, planned on that copy of ``airspace``.
+
+    ``in_step`` holds what ``airspace`` holds (a batch's copy, made once): the old steps
+    are released there instead of in a fresh copy, and every change made to
+    ``airspace`` is made to it too, so that it still holds what ``airspace`` holds after
+    the answer. If this raises, ``in_step`` may no longer do so (``airspace`` is changed
+    only as an answer says, in one act, as without it).
+    """
     _check_options(semantics, clocks)
     seen, sites = _checked(airspace, request, trajectory, now, lead, hold, visits, landing_sites)
     target = None if diverted_to is None else _checked_site(airspace, diverted_to)
@@ -245,18 +289,24 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
     i = since - trajectory.t0
     grounded = j == 0 and not _took_off(trajectory, seen, i)
     p = int(trajectory.vertices[i]) if rejoin_at is None else rejoin_at
-    scratch = airspace.copy()  # the old steps from `since` on released, to plan on
-    assert isinstance(scratch, CompiledAirspace)
-    scratch.release(op, since=since)
+    prefix = _prefix(trajectory, since) if rejoin_at is None else Trajectory(since, [rejoin_at])
+    if in_step is None:  # a copy with the old steps from `since` on released, to plan on
+        scratch = airspace.copy()
+        assert isinstance(scratch, CompiledAirspace)
+        scratch.release(op, since=since)
+    else:  # the batch's copy, the same steps released there (it holds the prefix)
+        scratch = in_step
+        scratch.replace(op, prefix, since=since, rejoin=rejoin_at is not None)
     job = _Job(
         airspace,
         scratch,
         _Split(request, seen, j, since, p, grounded=grounded, semantics=semantics),
-        _prefix(trajectory, since) if rejoin_at is None else Trajectory(since, [rejoin_at]),
+        prefix,
         since,
         version,
         rejoin=rejoin_at is not None,
         options=(clocks, default_horizon),
+        in_step=in_step is not None,
     )
     inside = [] if grounded else scratch.zones_at(scratch.unit.n_edges + p, since)
     if inside and rejoin_at is None and i > 0 and trajectory.ground_flags[i - 1]:
@@ -362,6 +412,8 @@ def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int)
         reason = f"remaining groups: {answer.message}"
     if split.grounded:  # not in the air yet: it does not take off
         job.airspace.release(split.request.operation_id)
+        if job.in_step:
+            job.scratch.release(split.request.operation_id)
         kept, since = job.kept, job.since
         return Replanned("cancelled", job.prefix, job.version + 1, kept, since, None, reason)
     for goal in (sites,) if target is None else ((target,), sites):
@@ -398,6 +450,8 @@ class _Job:
     rejoin: bool
     options: tuple[Clocks, int]
     through: tuple[str, ...] = ()
+    in_step: bool = False
+    """Whether ``scratch`` is a batch's copy, to keep holding what ``airspace`` holds."""
 
     @property
     def kept(self) -> tuple[Visit, ...]:
@@ -430,6 +484,12 @@ class _Job:
         """Swap the old steps from ``since`` on for ``new``'s, in one act, and answer."""
         op = self.split.request.operation_id
         self.airspace.replace(op, new, since=self.since, rejoin=self.rejoin, through=self.through)
+        if self.in_step:  # the batch's copy: the way out planned on it gives way to the swap
+            if self.through:
+                self.scratch.release(op + _ESCAPE)
+            self.scratch.replace(
+                op, new, since=self.since, rejoin=self.rejoin, through=self.through
+            )
         kept = visits or self.kept
         return Replanned(
             outcome,

@@ -20,13 +20,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from skylanes.airspace import CompiledAirspace
 from skylanes.errors import InvalidRequestError
-from skylanes.planners.replan import MAX_LEAD, Replanned, replan
+from skylanes.planners.replan import MAX_LEAD, Replanned, _replan
 
 if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
 
-    from skylanes.airspace import CompiledAirspace
     from skylanes.planners.fast import Clocks
     from skylanes.requests import GroupRequest, Semantics
     from skylanes.versions import History
@@ -225,6 +225,9 @@ def _replan_each(  # noqa: PLR0913, PLR0917 - the batch's arguments
     ms: dict[str, float] = {}
     held = airspace.trajectories()
     n_edges = airspace.unit.n_edges
+    # one copy to plan on for the whole batch, kept holding what the airspace holds
+    scratch = airspace.copy() if order else None
+    assert scratch is None or isinstance(scratch, CompiledAirspace)
     for op in order:
         flight = flights[op]
         tr = held[op]
@@ -234,7 +237,7 @@ def _replan_each(  # noqa: PLR0913, PLR0917 - the batch's arguments
         ):
             inside.append(op)
         t0 = time.perf_counter()
-        answer = replan(
+        answer = _replan(
             airspace,
             flight.request,
             tr,
@@ -244,6 +247,7 @@ def _replan_each(  # noqa: PLR0913, PLR0917 - the batch's arguments
             semantics=semantics,
             clocks=clocks,
             hold=hold,
+            in_step=scratch,
             **flight.history.replan_args(),
         )
         ms[op] = (time.perf_counter() - t0) * 1000.0
