@@ -432,6 +432,32 @@ def test_hop_rows_made_on_demand_equal_the_table_and_the_planner_makes_only_its_
     assert fast_module._hop_rows(fresh).made == 3
 
 
+def test_a_group_of_many_vertices_is_bounded_breadth_first_with_the_same_plan(monkeypatch):
+    from skylanes.planners import fast as fast_module
+
+    unit = build_unit_graph(load_map("grid:12x12:30"), D)
+    air = CompiledAirspace(unit, hover="reserved")
+    rng = np.random.default_rng(5)
+    for k in range(30):  # traffic to plan around
+        a, b = (int(x) for x in rng.choice(unit.n_vertices, 2, replace=False))
+        fast_plan(
+            air,
+            GroupRequest(((a,), (b,)), int(rng.integers(0, 20)), operation_id=f"o{k}"),
+            allocate=True,
+        )
+    far = tuple(range(100, unit.n_vertices))  # a way out to every vertex of a large part
+    request = GroupRequest(((0,), far), 3, operation_id="x")
+    assert len(far) > fast_module.TABLE_ROWS_MAX
+    made = fast_module._hop_rows(unit).made  # (the traffic's destinations)
+    searched = fast_plan(air, request)
+    assert fast_module._hop_rows(unit).made == made  # no rows made for it
+    monkeypatch.setattr(fast_module, "TABLE_ROWS_MAX", 10**6)
+    tabled = fast_plan(air, request)
+    assert fast_module._hop_rows(unit).made > made
+    assert searched.trajectory.path() == tabled.trajectory.path()
+    assert searched.visits == tabled.visits
+
+
 @pytest.mark.nojit
 @settings(max_examples=examples(40, 5), deadline=None)
 @given(wide.instances())

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.airspace._blockstore import count_at
 from skylanes.delivery import DeliveryRequest, plan_delivery
+from skylanes.errors import AllocationError
 from skylanes.planners import brute_force_plan, fast_plan, utm_compute_path, validate_path
 from skylanes.plans import Plan, RejectionReason
 from skylanes.requests import Deadline, GroupRequest
@@ -228,6 +229,68 @@ def test_the_zone_free_lists_are_the_flights_counts(hover):
             want = plain.block_count(r, t) - len(plain.zones_at(r, t))
             assert count_at(lists.head, lists.size, lists.pool_t, lists.pool_c, z, t) == want
     assert all(lists.zmap[r] == -1 for r in range(GRID.n_resources) if r not in set(rows))
+
+
+@settings(max_examples=examples(40, 4), deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["reserved", "free"]))
+@pytest.mark.nojit
+def test_the_zone_free_lists_kept_follow_every_change(seed, hover):
+    """Asked again after allocations, releases and swaps: the counts of a fresh copy."""
+    rng = np.random.default_rng(seed)
+    plain, fast = Airspace(GRID, hover=hover), CompiledAirspace(GRID, hover=hover)
+    for z in (WALL_30, CORNER):
+        plain.add_zone(z)
+        fast.add_zone(z)
+
+    def walk(i: int, n: int) -> Trajectory:
+        return wide._walk(GRID, lambda lo, hi: int(rng.integers(lo, hi + 1)), i, n)
+
+    for i in range(20):
+        tr = walk(i, 12)
+        a = validate_path(plain, f"o{i}", tr, allocate=True).approved
+        assert a == validate_path(fast, f"o{i}", tr, allocate=True).approved
+    ids = [[WALL_30.id], [CORNER.id], None][int(rng.integers(3))]
+    first = fast.zone_free_lists(ids)
+    for i in range(20, 50):
+        action = rng.random()
+        if action < 0.5:
+            tr = walk(i, 12)
+            a = validate_path(plain, f"o{i}", tr, allocate=True).approved
+            assert a == validate_path(fast, f"o{i}", tr, allocate=True).approved
+        elif action < 0.75 and plain.operations:
+            op = plain.operations[int(rng.integers(len(plain.operations)))]
+            plain.release(op)
+            fast.release(op)
+        elif plain.operations:  # a swap: the steps from some step on, for a hover there
+            op = plain.operations[int(rng.integers(len(plain.operations)))]
+            old = plain.trajectories()[op]
+            since = int(rng.integers(old.t0, old.t_end + 1))
+            n = since - old.t0
+            verts = [*old.vertices[: n + 1].tolist(), *[int(old.vertices[n])] * 5]
+            new = Trajectory(old.t0, verts)
+            done = []
+            for air in (plain, fast):
+                try:
+                    air.replace(op, new, since=since)
+                except AllocationError:
+                    done.append(False)
+                else:
+                    done.append(True)
+            assert done[0] == done[1]
+    assert fast.zone_free_lists(ids).zmap is first.zmap  # (kept, not made again)
+    kept = fast.zone_free_lists(ids)
+    fresh = fast.copy().zone_free_lists(ids)
+    assert fresh.zmap is not kept.zmap
+    np.testing.assert_array_equal(fresh.zmap, kept.zmap)
+    for r in np.flatnonzero(kept.zmap >= 0).tolist():
+        z = int(kept.zmap[r])
+        for t in range(60):
+            got = count_at(kept.head, kept.size, kept.pool_t, kept.pool_c, z, t)
+            assert got == count_at(fresh.head, fresh.size, fresh.pool_t, fresh.pool_c, z, t)
+            want = plain.block_count(r, t) - len(
+                [zid for zid in plain.zones_at(r, t) if ids is None or zid in ids]
+            )
+            assert got == want, (r, t)
 
 
 def _zones_for(inst: wide.Instance, draw: st.DrawFn) -> list[tuple[Blocked, int, int | None]]:

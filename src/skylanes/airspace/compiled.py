@@ -94,11 +94,13 @@ class CompiledAirspace(Airspace):
         self._bitmap: Bitmap | None = None
         self._bitmap_lock = threading.Lock()
         self._zone_layout_of: tuple[list[ZoneHold], _ZoneLayout] | None = None
+        self._zone_free: _ZoneFree | None = None  # the last zone-free lists, kept in step
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle without the bitmap (made again from the lists when asked)."""
         state = dict(self.__dict__)
         state["_bitmap"] = None
+        state["_zone_free"] = None
         del state["_bitmap_lock"]
         return state
 
@@ -106,6 +108,7 @@ class CompiledAirspace(Airspace):
         self.__dict__.update(state)
         self.__dict__.setdefault("_bitmap", None)
         self.__dict__.setdefault("_zone_layout_of", None)
+        self.__dict__.setdefault("_zone_free", None)
         self._bitmap_lock = threading.Lock()
 
     def bitmap(self) -> Bitmap:
@@ -177,6 +180,7 @@ class CompiledAirspace(Airspace):
         if not self._fill(times, res, ptr):
             return False
         self._bitmap = None  # (made again from the lists when a planner asks)
+        self._zone_free = None
         bounds = ptr.tolist()
         for i, (op, tr) in enumerate(ops):  # what Airspace._commit records, in order
             held = times[bounds[i] : bounds[i + 1]].copy(), res[bounds[i] : bounds[i + 1]].copy()
@@ -251,6 +255,7 @@ class CompiledAirspace(Airspace):
         self._residual.clear()
         self.store.clear()
         self._bitmap = None  # (made again if a planner asks)
+        self._zone_free = None
 
     def compact(self) -> None:
         """Pack the block lists again, without the steps before ``now`` and free blocks.
@@ -262,6 +267,7 @@ class CompiledAirspace(Airspace):
         few minutes of simulated time).
         """
         self.store.shrink()
+        self._zone_free = None
 
     def block_lists(self) -> tuple[IntArray, IntArray, Pool, Pool]:
         """``(head, size, pool_t, pool_c)``: the block lists, for compiled readers.
@@ -279,10 +285,16 @@ class CompiledAirspace(Airspace):
         """The block lists of every resource a zone blocks, without the zones.
 
         A copy of those lists (the rest of the store is not copied), with each zone's run
-        taken out again from ``now`` on: only the operations' blocks remain. Valid until
-        the next change of the airspace; the airspace itself is not changed. With
+        taken out again from ``now`` on: only the operations' blocks remain. With
         ``zone_ids``, only those zones are taken out (the lists of their resources keep
-        the other zones' runs).
+        the other zones' runs). The airspace itself is not changed.
+
+        The copy is kept and kept in step with every allocation and release that follows
+        (they change it as they change the airspace, in the lists of those resources
+        only), so that asking again for the same zones costs nothing until the zones,
+        ``now`` or the store otherwise change: a rerouting batch asks for it once per
+        drone inside a zone. The arrays returned are read-only for the caller, and hold
+        the counts of the airspace as it is until the next change.
 
         Raises
         ------
@@ -294,15 +306,20 @@ class CompiledAirspace(Airspace):
         if not holds:
             empty = np.empty(0, dtype=np.int64)
             return ZoneFreeLists(np.full(n, -1, dtype=np.int64), empty, empty, *_EMPTY_POOLS)
-        layout = self._zone_layout(holds)
-        sub = self.store.subset(layout.rows)
-        for (start, end), runs in layout.windows.items():
-            first = self._now if start is None else max(start, self._now)
-            last = STEP_LIMIT - 2 if end is None else min(end, STEP_LIMIT - 1) - 1
-            if first <= last:
-                for local in runs:
-                    sub.add_ranges(local, first, last, -1)
-        return ZoneFreeLists(layout.zmap, sub.head, sub.size, sub.pool_t, sub.pool_c)
+        kept = self._zone_free
+        if kept is None or not kept.serves(holds, self._now):
+            layout = self._zone_layout(holds)
+            sub = self.store.subset(layout.rows)
+            for (start, end), runs in layout.windows.items():
+                first = self._now if start is None else max(start, self._now)
+                last = STEP_LIMIT - 2 if end is None else min(end, STEP_LIMIT - 1) - 1
+                if first <= last:
+                    for local in runs:
+                        sub.add_ranges(local, first, last, -1)
+            ptr, idx = _restricted(self.unit.conflict_ptr, self.unit.conflict_idx, layout.zmap)
+            kept = self._zone_free = _ZoneFree(list(holds), self._now, sub, layout.zmap, ptr, idx)
+        sub = kept.store
+        return ZoneFreeLists(kept.zmap, sub.head, sub.size, sub.pool_t, sub.pool_c)
 
     def _zone_layout(self, holds: list[ZoneHold]) -> _ZoneLayout:
         """Where the zones' resources lie in :meth:`zone_free_lists` (kept per zone set)."""
@@ -476,6 +493,13 @@ class CompiledAirspace(Airspace):
             return
         conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
         self.store.add(conf_ptr, conf_idx, times, res, delta)
+        kept = self._zone_free
+        if kept is not None:  # the zone-free lists follow, in their resources' lists
+            try:
+                kept.store.add(kept.conf_ptr, kept.conf_idx, times, res, delta)
+            except BaseException:
+                self._zone_free = None
+                raise
         if self._bitmap is not None:
             try:
                 self._bitmap = self._bitmap.add(self.store, conf_ptr, conf_idx, times, res, delta)
@@ -495,9 +519,11 @@ class CompiledAirspace(Airspace):
         assert isinstance(saved, Journal)
         self.store.roll_back(saved)
         self._bitmap = None  # (made again from the lists when a planner asks)
+        self._zone_free = None
 
     def _add_zone_blocks(self, hold: ZoneHold, delta: int) -> None:
         """A zone is one run in each of its resources' own lists (no conflict set)."""
+        self._zone_free = None
         first, end = hold.window_from(self._now)
         last = STEP_LIMIT - 2 if end is None else min(end, STEP_LIMIT - 1) - 1
         rows = hold.resources
@@ -506,6 +532,7 @@ class CompiledAirspace(Airspace):
             self._bitmap.add_ranges(self.store, rows, max(first, self._now), last, delta)
 
     def _drop_blocks_before(self, now: int) -> None:
+        self._zone_free = None
         self.store.advance(now)
         if self._bitmap is not None:
             self._bitmap.advance(self.store, now)
@@ -514,11 +541,53 @@ class CompiledAirspace(Airspace):
         assert isinstance(other, CompiledAirspace)
         other.store = self.store.copy()
         other._residual = dict(self._residual)
+        other._zone_free = None
         # the planners' bitmap goes along (built again from the store it costs far more)
         other._bitmap = None if self._bitmap is None else self._bitmap.copy()
 
 
 _EMPTY_POOLS = (np.empty(0, dtype=np.int32), np.empty(0, dtype=np.int32))
+
+
+class _ZoneFree(NamedTuple):
+    """The zone-free lists kept (:meth:`CompiledAirspace.zone_free_lists`).
+
+    For the zones ``holds`` taken out at ``now``: the copy of their resources' lists
+    (``store``, list ``zmap[r]`` for resource ``r``), and the conflict sets restricted to
+    those lists, in their rows (``conf_ptr``, ``conf_idx``), through which every change
+    of the airspace changes the copy too.
+    """
+
+    holds: list[ZoneHold]
+    now: int
+    store: BlockStore
+    zmap: IntArray
+    conf_ptr: IntArray
+    conf_idx: npt.NDArray[np.int32]
+
+    def serves(self, holds: list[ZoneHold], now: int) -> bool:
+        """Whether these are the lists of the zones ``holds`` at ``now``."""
+        return (
+            now == self.now
+            and len(holds) == len(self.holds)
+            and all(a is b for a, b in zip(holds, self.holds, strict=True))
+        )
+
+
+def _restricted(
+    conf_ptr: IntArray, conf_idx: npt.NDArray[np.int32], zmap: IntArray
+) -> tuple[IntArray, npt.NDArray[np.int32]]:
+    """The conflict sets restricted to the resources ``zmap`` maps, in their rows.
+
+    >>> ptr, idx = np.array([0, 2, 4, 5]), np.array([0, 1, 0, 2, 2], dtype=np.int32)
+    >>> out = _restricted(ptr, idx, np.array([-1, 1, 0]))  # resources 2 and 1, as 0 and 1
+    >>> out[0].tolist(), out[1].tolist()
+    ([0, 1, 2, 3], [1, 0, 0])
+    """
+    keep = zmap[conf_idx] >= 0
+    kept = np.zeros(conf_idx.shape[0] + 1, dtype=np.int64)
+    np.cumsum(keep, out=kept[1:])
+    return kept[conf_ptr], zmap[conf_idx[keep]].astype(np.int32)
 
 
 class _ZoneLayout(NamedTuple):

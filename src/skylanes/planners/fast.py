@@ -118,12 +118,26 @@ def hop_table_of(unit: UnitGraph) -> np.ndarray | None:
     return None if rows is None else rows.full()
 
 
+TABLE_ROWS_MAX = 256
+"""Vertices in a request's groups (but the first) up to which its bounds read table rows.
+
+Beyond, a multi-source breadth-first search per group makes the same bounds for a cost
+that does not grow with the group (a table reads every vertex's distance to each member:
+a way out of a zone, to every vertex outside it, would read thousands of rows).
+"""
+
+
 def _tabled(unit: UnitGraph, enc: fk.Request) -> np.ndarray | None:
-    """The hop table with the rows a request's bounds read (its groups but the first)."""
+    """The hop table with the rows a request's bounds read (its groups but the first).
+
+    ``None`` for big graphs, and for requests whose groups hold more than
+    :data:`TABLE_ROWS_MAX` vertices (searched breadth-first instead).
+    """
     rows = _hop_rows(unit)
-    if rows is None:
+    asked = enc.group_v[enc.group_ptr[1] :]
+    if rows is None or asked.shape[0] > TABLE_ROWS_MAX:
         return None
-    return rows.with_rows(enc.group_v[enc.group_ptr[1] :])
+    return rows.with_rows(asked)
 
 
 def _scratch(unit: UnitGraph, k: int) -> np.ndarray:
