@@ -2005,6 +2005,24 @@ def first_blocked(
 
 
 @jit
+def counts_at(
+    head: IntArray,
+    size: IntArray,
+    pool_t: Pool,
+    pool_c: Pool,
+    times: IntArray,
+    resources: IntArray,
+    now: int,
+) -> IntArray:  # pragma: no cover - compiled
+    """The block count of each ``resources[k]`` at ``times[k]`` (0 before ``now``)."""
+    out = np.zeros(times.shape[0], dtype=np.int64)
+    for k in range(times.shape[0]):
+        if times[k] >= now:
+            out[k] = count_at(head, size, pool_t, pool_c, resources[k], times[k])
+    return out
+
+
+@jit
 def step_resources(
     out_ptr: IntArray,
     out_edge: IntArray,

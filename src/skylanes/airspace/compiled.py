@@ -23,6 +23,7 @@ from skylanes.airspace._blockstore import (
     BlockStore,
     Journal,
     Pool,
+    counts_at,
     first_blocked,
     step_resources,
     step_resources_all,
@@ -419,6 +420,27 @@ class CompiledAirspace(Airspace):
             msg = f"step {t}: {u} -> {v} is not a unit edge (nor a hover)"
             raise InvalidRequestError(msg)
         return times, res
+
+    def _steps_from(self, trajectory: Trajectory, since: int) -> Held:
+        times, res = self.step_resources(trajectory)
+        keep = times >= since
+        return np.ascontiguousarray(times[keep]), np.ascontiguousarray(res[keep])
+
+    def _check_swap(
+        self, operation_id: str, new: Held, old: Held, passing: list[ZoneHold]
+    ) -> None:
+        """:meth:`Airspace._check_swap`, the steps blocked found by a compiled scan first.
+
+        Only the new steps blocked at all (often few) are looked at one by one.
+        """
+        times, res = new
+        st = self.store
+        blocked = counts_at(st.head, st.size, st.pool_t, st.pool_c, times, res, self._now) > 0
+        if not blocked.any():
+            return
+        own = dict(zip(old[0].tolist(), old[1].tolist(), strict=True))
+        pairs = list(zip(times[blocked].tolist(), res[blocked].tolist(), strict=True))
+        self._check_pairs(operation_id, pairs, own, passing)
 
     def _first_blocked(self, trajectory: Trajectory) -> tuple[int, IntArray, IntArray]:
         self._check_departure(trajectory)

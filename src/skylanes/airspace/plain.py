@@ -90,6 +90,13 @@ class Airspace:
         The first step kept; departures before it are refused.
     """
 
+    undo_swaps: bool = True
+    """Whether :meth:`replace` keeps what it writes to put it back if it fails part-way.
+
+    ``False`` only for a scratch copy that is thrown away when a change of it fails (a
+    rerouting batch's: the swap then costs no journal).
+    """
+
     def __init__(self, unit: UnitGraph, *, hover: HoverPolicy = "reserved", now: int = 0) -> None:
         if hover not in ("free", "reserved"):
             msg = f"hover policy must be 'free' or 'reserved', got {hover!r}"
@@ -434,7 +441,7 @@ class Airspace:
             passing = [self.zone(z) for z in through]
             self._check_departure(trajectory)
             pairs = list(self.resources(trajectory))
-            self._check_swap(operation_id, pairs, {}, passing)
+            self._check_pairs(operation_id, pairs, {}, passing)
             steps = np.array([t for t, _ in pairs], dtype=np.int64)
             used = np.array([r for _, r in pairs], dtype=np.int64)
             self._commit(operation_id, trajectory, steps, used)
@@ -589,22 +596,24 @@ class Airspace:
             _check_same_until(self._trajectories[operation_id], trajectory, since)
         self._check_vertices(trajectory)
         passing = [self.zone(z) for z in through]
-        pairs = [(t, r) for t, r in self.resources(trajectory) if t >= since]
-        new_t = np.array([t for t, _ in pairs], dtype=np.int64)
-        new_r = np.array([r for _, r in pairs], dtype=np.int64)
+        new_t, new_r = self._steps_from(trajectory, since)
         times, res = self._ops[operation_id]
         tail = times >= since
-        own = dict(zip(times[tail].tolist(), res[tail].tolist(), strict=True))
-        self._check_swap(operation_id, pairs, own, passing)
         old_t, old_r = times[tail], res[tail]
+        self._check_swap(operation_id, (new_t, new_r), (old_t, old_r), passing)
         # a change that fails part-way (or whose undo would not fit) is rolled back from a
         # copy of the counts it touches, not by applying the opposite change
-        saved = self._save_blocks(np.concatenate([old_t, new_t]), np.concatenate([old_r, new_r]))
+        saved = None
+        if self.undo_swaps:
+            saved = self._save_blocks(
+                np.concatenate([old_t, new_t]), np.concatenate([old_r, new_r])
+            )
         try:
             self._add_blocks(old_t, old_r, -1)
             self._add_blocks(new_t, new_r, +1)
         except BaseException:
-            self._restore_blocks(saved)
+            if saved is not None:
+                self._restore_blocks(saved)
             raise
         self._forget_use(operation_id, old_t, old_r, since)
         self._record_use(operation_id, new_t, new_r)
@@ -616,17 +625,37 @@ class Airspace:
         self._trajectories[operation_id] = trajectory
         heapq.heappush(self._landings, (trajectory.t_end, operation_id))
 
+    def _steps_from(self, trajectory: Trajectory, since: int) -> Held:
+        """``(times, resources)`` of ``trajectory``'s steps from ``since`` on."""
+        pairs = [(t, r) for t, r in self.resources(trajectory) if t >= since]
+        return (
+            np.array([t for t, _ in pairs], dtype=np.int64),
+            np.array([r for _, r in pairs], dtype=np.int64),
+        )
+
     def _check_swap(
+        self,
+        operation_id: str,
+        new: Held,
+        old: Held,
+        passing: list[ZoneHold],
+    ) -> None:
+        """Refuse a new step of :meth:`replace` blocked by anything else.
+
+        Anything else than the operation's own ``old`` step then and the zones ``passing``.
+        """
+        own = dict(zip(old[0].tolist(), old[1].tolist(), strict=True))
+        pairs = list(zip(new[0].tolist(), new[1].tolist(), strict=True))
+        self._check_pairs(operation_id, pairs, own, passing)
+
+    def _check_pairs(
         self,
         operation_id: str,
         pairs: list[tuple[int, int]],
         own: dict[int, int],
         passing: list[ZoneHold],
     ) -> None:
-        """Refuse a new step of :meth:`replace` blocked by anything else.
-
-        Anything else than the operation's own step then and the zones ``passing``.
-        """
+        """:meth:`_check_swap` of the ``(step, resource)`` pairs, ``own`` by step."""
         conf_ptr, conf_idx = self.unit.conflict_ptr, self.unit.conflict_idx
         for t, r in pairs:
             count = self.block_count(r, t)

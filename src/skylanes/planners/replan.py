@@ -34,7 +34,7 @@ from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlig
 from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Callable, Sequence
 
     from skylanes.planners.fast import Clocks
     from skylanes.requests import Semantics
@@ -250,16 +250,79 @@ def _replan(  # noqa: PLR0913 - replan's keywords, and the batch's copy
     default_horizon: int = DEFAULT_HORIZON,
     diverted_to: int | None = None,
     position: npt.ArrayLike | None = None,
-    in_step: CompiledAirspace | None = None,
+    in_step: InStep | None = None,
 ) -> Replanned:
-    """:func:`replan`; with ``in_step``, planned on that copy of ``airspace``.
+    """:func:`replan`; with ``in_step``, planned on the copy of ``airspace`` it keeps.
 
-    ``in_step`` holds what ``airspace`` holds (a batch's copy, made once): the old steps
-    are released there instead of in a fresh copy, and every change made to
-    ``airspace`` is made to it too, so that it still holds what ``airspace`` holds after
-    the answer. If this raises, ``in_step`` may no longer do so (``airspace`` is changed
-    only as an answer says, in one act, as without it).
+    :class:`InStep` keeps a copy that holds what ``airspace`` holds (made on its first
+    use): the old steps are released there instead of in a fresh copy, and every change
+    made to ``airspace`` is made to it too, so that it still holds what ``airspace``
+    holds after the answer. If that fails, or this raises, the copy is dropped (the next
+    replan makes another); ``airspace`` is changed only as an answer says, in one act.
     """
+    try:
+        return _replan_on(
+            airspace,
+            request,
+            trajectory,
+            now,
+            lead=lead,
+            visits=visits,
+            landing_sites=landing_sites,
+            semantics=semantics,
+            clocks=clocks,
+            hold=hold,
+            version=version,
+            default_horizon=default_horizon,
+            diverted_to=diverted_to,
+            position=position,
+            in_step=in_step,
+        )
+    except BaseException:
+        if in_step is not None:
+            in_step.air = None
+        raise
+
+
+@dataclass
+class InStep:
+    """A copy of an airspace that a batch of replans keeps holding what it holds.
+
+    ``air`` is made by the first replan that plans on it (:func:`_replan`), and dropped
+    (``None``) when a change of it fails; its swaps keep no journal
+    (:attr:`~skylanes.airspace.Airspace.undo_swaps`), since it is thrown away then.
+    """
+
+    air: CompiledAirspace | None = None
+
+    def of(self, airspace: CompiledAirspace) -> CompiledAirspace:
+        """The copy, made from ``airspace`` if there is none."""
+        if self.air is None:
+            copy = airspace.copy()
+            assert isinstance(copy, CompiledAirspace)
+            copy.undo_swaps = False
+            self.air = copy
+        return self.air
+
+
+def _replan_on(  # noqa: PLR0913 - _replan's keywords
+    airspace: CompiledAirspace,
+    request: GroupRequest,
+    trajectory: Trajectory,
+    now: int,
+    *,
+    lead: int,
+    visits: Sequence[Visit] | None,
+    landing_sites: Sequence[int] | None,
+    semantics: Semantics,
+    clocks: Clocks,
+    hold: int,
+    version: int,
+    default_horizon: int,
+    diverted_to: int | None,
+    position: npt.ArrayLike | None,
+    in_step: InStep | None,
+) -> Replanned:
     _check_options(semantics, clocks)
     seen, sites = _checked(airspace, request, trajectory, now, lead, hold, visits, landing_sites)
     target = None if diverted_to is None else _checked_site(airspace, diverted_to)
@@ -295,7 +358,7 @@ def _replan(  # noqa: PLR0913 - replan's keywords, and the batch's copy
         assert isinstance(scratch, CompiledAirspace)
         scratch.release(op, since=since)
     else:  # the batch's copy, the same steps released there (it holds the prefix)
-        scratch = in_step
+        scratch = in_step.of(airspace)
         scratch.replace(op, prefix, since=since, rejoin=rejoin_at is not None)
     job = _Job(
         airspace,
@@ -306,7 +369,7 @@ def _replan(  # noqa: PLR0913 - replan's keywords, and the batch's copy
         version,
         rejoin=rejoin_at is not None,
         options=(clocks, default_horizon),
-        in_step=in_step is not None,
+        in_step=in_step,
     )
     inside = [] if grounded else scratch.zones_at(scratch.unit.n_edges + p, since)
     if inside and rejoin_at is None and i > 0 and trajectory.ground_flags[i - 1]:
@@ -412,8 +475,7 @@ def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int)
         reason = f"remaining groups: {answer.message}"
     if split.grounded:  # not in the air yet: it does not take off
         job.airspace.release(split.request.operation_id)
-        if job.in_step:
-            job.scratch.release(split.request.operation_id)
+        job.follow(lambda s: s.release(split.request.operation_id))
         kept, since = job.kept, job.since
         return Replanned("cancelled", job.prefix, job.version + 1, kept, since, None, reason)
     for goal in (sites,) if target is None else ((target,), sites):
@@ -450,8 +512,17 @@ class _Job:
     rejoin: bool
     options: tuple[Clocks, int]
     through: tuple[str, ...] = ()
-    in_step: bool = False
-    """Whether ``scratch`` is a batch's copy, to keep holding what ``airspace`` holds."""
+    in_step: InStep | None = None
+    """The batch's copy ``scratch`` is, to keep holding what ``airspace`` holds."""
+
+    def follow(self, change: Callable[[CompiledAirspace], None]) -> None:
+        """Make ``change`` to the batch's copy too (dropped if that fails)."""
+        if self.in_step is not None and self.in_step.air is not None:
+            try:
+                change(self.in_step.air)
+            except Exception:
+                self.in_step.air = None  # (made again by the next replan)
+                raise
 
     @property
     def kept(self) -> tuple[Visit, ...]:
@@ -484,12 +555,13 @@ class _Job:
         """Swap the old steps from ``since`` on for ``new``'s, in one act, and answer."""
         op = self.split.request.operation_id
         self.airspace.replace(op, new, since=self.since, rejoin=self.rejoin, through=self.through)
-        if self.in_step:  # the batch's copy: the way out planned on it gives way to the swap
+
+        def swap(scratch: CompiledAirspace) -> None:  # the way out planned gives way
             if self.through:
-                self.scratch.release(op + _ESCAPE)
-            self.scratch.replace(
-                op, new, since=self.since, rejoin=self.rejoin, through=self.through
-            )
+                scratch.release(op + _ESCAPE)
+            scratch.replace(op, new, since=self.since, rejoin=self.rejoin, through=self.through)
+
+        self.follow(swap)
         kept = visits or self.kept
         return Replanned(
             outcome,

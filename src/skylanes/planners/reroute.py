@@ -20,13 +20,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from skylanes.airspace import CompiledAirspace
 from skylanes.errors import InvalidRequestError
-from skylanes.planners.replan import MAX_LEAD, Replanned, _replan
+from skylanes.planners.replan import MAX_LEAD, InStep, Replanned, _replan
 
 if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
 
+    from skylanes.airspace import CompiledAirspace
     from skylanes.planners.fast import Clocks
     from skylanes.requests import GroupRequest, Semantics
     from skylanes.versions import History
@@ -225,9 +225,7 @@ def _replan_each(  # noqa: PLR0913, PLR0917 - the batch's arguments
     ms: dict[str, float] = {}
     held = airspace.trajectories()
     n_edges = airspace.unit.n_edges
-    # one copy to plan on for the whole batch, kept holding what the airspace holds
-    scratch = airspace.copy() if order else None
-    assert scratch is None or isinstance(scratch, CompiledAirspace)
+    scratch = InStep()  # one copy to plan on for the whole batch, kept in step
     for op in order:
         flight = flights[op]
         tr = held[op]
