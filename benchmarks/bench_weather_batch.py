@@ -89,6 +89,41 @@ def _capture(path: Path, at: int, radius: float, length: int, lead: int) -> None
         pickle.dump(kept, f)
 
 
+def _checks(kept: dict[str, Any], out: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """``skylanes.verify`` on every operation held at the announcement, as flown after it.
+
+    The batch's operations fly each version up to the next one's ``since``; the others
+    their approved trajectory. Separation, kinematics and the entries into the cell from
+    ``T + lead`` on.
+    """
+    from skylanes.schedule import schedule_table
+    from skylanes.verify import check_kinematics, check_separation, zone_incursions
+    from skylanes.zones import Zone
+
+    unit = miami_unit()
+    flown: dict[str, Any] = {}
+    for op, flight in kept["flights"].items():
+        history = out.histories.get(op, flight.history)
+        flown.update(history.flown_trajectories())
+    table = schedule_table(unit, flown)
+    cell = Zone.circle(
+        "weather",
+        tuple(kept["centre_lon_lat"]),
+        args.radius,
+        start=args.at,
+        end=args.at + args.length,
+        announce=args.at,
+        reason="weather",
+    )
+    report = zone_incursions(table, [cell], crs=unit.crs, lead=args.lead)
+    return {
+        "operations": len(flown),
+        "violations": check_separation(table).violations,
+        "kinematics_ok": check_kinematics(table, unit=unit, d=unit.d).ok,
+        "zone_incursions": report.zone_incursions,
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--state", type=Path, required=True)
@@ -148,6 +183,12 @@ def main() -> int:
     # the replans in order until the last drone in the air at the announcement is answered
     last = max((i for i, op in enumerate(out.order) if op in airborne), default=-1)
     airborne_s = sum(out.replan_ms[op] for op in out.order[: last + 1]) / 1000.0
+    # the extra delay as the simulator's summary counts it: the later landing, in steps
+    delays = [
+        h.current.trajectory.t_end - h.versions[0].trajectory.t_end
+        for h in out.histories.values()
+        if h.current.outcome != "cancelled"
+    ]
     text = io.StringIO()
     if not args.no_profile:
         pstats.Stats(profile, stream=text).sort_stats("cumulative").print_stats(30)
@@ -162,6 +203,7 @@ def main() -> int:
                 "replanned": len(out.order),
                 "inside": len(out.inside),
                 "outcomes": out.counts(),
+                "extra_delay_s_mean": round(float(np.mean(delays)), 2) if delays else None,
                 "affected_in_air": len(airborne),
                 "replans_until_the_last_in_the_air": last + 1,
                 "cpu_s_until_the_last_in_the_air": round(airborne_s, 2),
@@ -176,6 +218,8 @@ def main() -> int:
         )
     )
     print(text.getvalue(), file=sys.stderr)
+    if args.replans >= len(order):  # the whole batch: its schedule checked independently
+        print(json.dumps({"checks": _checks(kept, out, args)}))
     if args.figure is not None and kept.get("centre_lon_lat"):
         from pyproj import Transformer
 
