@@ -330,7 +330,7 @@ def test_a_fault_half_way_through_a_zone_batch_changes_nothing_then_the_batch_go
         rows0, versions0 = _stored(db_url)
         zone = square("storm", 30, 30, 90, 90, start=int(uss.clock.step)).to_geojson()
         calls: list[int] = []
-        real_replan, real_store = reroute_lib.replan, crud.store_replans
+        real_replan, real_store = reroute_lib._replan, crud.store_replans
 
         def failing_replan(*args: Any, **kwargs: Any) -> Any:
             calls.append(1)
@@ -347,7 +347,7 @@ def test_a_fault_half_way_through_a_zone_batch_changes_nothing_then_the_batch_go
             raise OSError(msg)
 
         if where == "planning":
-            monkeypatch.setattr(reroute_lib, "replan", failing_replan)
+            monkeypatch.setattr(reroute_lib, "_replan", failing_replan)
         else:
             monkeypatch.setattr(crud, "store_replans", failing_store)
         with contextlib.suppress(MemoryError, OSError):

@@ -466,7 +466,7 @@ def test_an_exception_half_way_through_a_zone_batch_changes_nothing(
     with uss.client() as c:
         ops = _crossing_traffic(c, uss)
         before = dict(_held(c))
-        real = batch.replan
+        real = batch._replan
         calls: list[int] = []
 
         def second_fails(*args: Any, **kwargs: Any) -> Any:
@@ -476,7 +476,7 @@ def test_an_exception_half_way_through_a_zone_batch_changes_nothing(
                 raise AirspaceFullError(msg)
             return real(*args, **kwargs)
 
-        monkeypatch.setattr(batch, "replan", second_fails)
+        monkeypatch.setattr(batch, "_replan", second_fails)
         r = c.post("/v1/zones", json=FIRE, headers=uss.as_("fire"))
         assert r.status_code == 503, r.text
         assert len(calls) == 2  # (the first operation was replanned, on the copy)

@@ -349,7 +349,7 @@ def test_an_exception_half_way_through_a_peers_batch_changes_nothing(
     from skylanes.errors import AirspaceFullError
 
     before, body, model = _crossed(uss)
-    real, calls = batch.replan, []
+    real, calls = batch._replan, []
 
     def second_fails(*args: Any, **kwargs: Any) -> Any:
         calls.append(1)
@@ -358,7 +358,7 @@ def test_an_exception_half_way_through_a_peers_batch_changes_nothing(
             raise AirspaceFullError(msg)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(batch, "replan", second_fails)
+    monkeypatch.setattr(batch, "_replan", second_fails)
     r = notify(uss, body)
     assert r.status_code == 503, r.text
     assert len(calls) == 2
