@@ -230,6 +230,13 @@ def test_the_live_page_shows_a_replan_from_the_event_stream_without_a_reload(tmp
                 arg=op,
                 timeout=10_000,
             )
+            # (version 2 may come first with a refresh the zone's own event asks for;
+            # the operation's event follows on the same stream)
+            page.wait_for_function(
+                "id => (window.skylanesViewer.operation(id) || {}).event != null",
+                arg=op,
+                timeout=10_000,
+            )
             got = page.evaluate("id => window.skylanesViewer.operation(id)", op)
             stored = alice.get(f"/v1/operations/{op}/versions").json()["versions"]
             assert got["versions"] == [[1, "approved"], [2, "rerouted"]]
