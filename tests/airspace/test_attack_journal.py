@@ -8,8 +8,10 @@ sets gives every block count the airspace must read.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections import Counter
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -21,11 +23,13 @@ from skylanes.airspace import _blockstore as bs
 from skylanes.airspace._blockstore import BlockStore, count_at
 from skylanes.errors import AllocationError, SkylanesError
 from skylanes.trajectory import Trajectory
-from skylanes.zones import Zone
 from tests.airspace.test_airspace import random_walk
 from tests.airspace.test_journal import UNIT, hovering_walk, new_tail, snapshot, traffic
 from tests.nojit import examples
 from tests.zones.helpers import grid, square
+
+if TYPE_CHECKING:
+    from skylanes.zones import Zone
 
 ZUNIT = grid("grid:3x4:15", d=10.0)  # the same grid, in the zones' local frame
 
@@ -36,7 +40,7 @@ CONF = [
 ]
 
 
-class Boom(Exception):
+class InjectedFaultError(Exception):
     """An injected failure."""
 
 
@@ -112,7 +116,7 @@ def swap_case(seed: int, hover: str):
     st.sampled_from(["free", "reserved"]),
     st.sampled_from(["_reserve", "apply", "allocate_merged", "_grow_to", "journal_take"]),
     st.integers(1, 4),
-    st.sampled_from([MemoryError, Boom, KeyboardInterrupt]),
+    st.sampled_from([MemoryError, InjectedFaultError, KeyboardInterrupt]),
 )
 def test_a_fault_in_a_kernel_or_the_pool_growth_leaves_the_store_exactly(
     seed, hover, where, k, exc
@@ -134,7 +138,7 @@ def test_a_fault_in_a_kernel_or_the_pool_growth_leaves_the_store_exactly(
         raised = None
         try:
             fast.replace(op, new, since=since)
-        except (AllocationError, Boom, MemoryError, KeyboardInterrupt) as e:
+        except (AllocationError, InjectedFaultError, MemoryError, KeyboardInterrupt) as e:
             raised = e
     finally:
         mp.undo()
@@ -147,10 +151,8 @@ def test_a_fault_in_a_kernel_or_the_pool_growth_leaves_the_store_exactly(
     rng = np.random.default_rng(seed)
     for j in range(15):
         tr = hovering_walk(rng, now + int(rng.integers(0, 5)))
-        try:
+        with contextlib.suppress(SkylanesError):
             fast.allocate(f"x{j}", tr)
-        except SkylanesError:
-            pass
         if j % 4 == 3 and fast.operations:
             fast.release(fast.operations[int(rng.integers(len(fast.operations)))])
     end = horizon_of(fast, now)
@@ -172,10 +174,8 @@ def zone_traffic(rng: np.random.Generator, hover: str) -> tuple[CompiledAirspace
     for k in range(int(rng.integers(10, 40))):
         t0 = now + int(rng.integers(0, 6))
         tr = hovering_walk(rng, t0) if rng.random() < 0.3 else random_walk(ZUNIT, rng, t0, 9)
-        try:
+        with contextlib.suppress(SkylanesError):
             fast.allocate(f"o{k}", tr)
-        except SkylanesError:
-            pass
     return fast, now
 
 
@@ -218,17 +218,15 @@ def test_the_zone_free_lists_kept_follow_failed_swaps_and_zone_changes(seed, hov
             mp = pytest.MonkeyPatch()
             try:
                 if step % 2:
-                    fail_at(mp, BlockStore, "add", k, Boom())
+                    fail_at(mp, BlockStore, "add", k, InjectedFaultError())
                 fast.replace(op, new, since=since, through=("z1", "z2"))
-            except (AllocationError, Boom):
+            except (AllocationError, InjectedFaultError):
                 pass
             finally:
                 mp.undo()
         elif action == 1:
-            try:
+            with contextlib.suppress(SkylanesError):
                 fast.allocate(f"n{step}", hovering_walk(rng, now + 1), through=("z1",))
-            except SkylanesError:
-                pass
         elif action == 2 and live:
             fast.release(live[int(rng.integers(len(live)))])
         else:

@@ -1,0 +1,250 @@
+"""Attacks on the rerouting batch that plans on one copy kept in step.
+
+The reference is the slow path written from the public API: each affected operation
+replanned alone, in the batch's order, by :func:`replan` (which plans on a fresh copy of
+the airspace). Separation and zones are checked by ``skylanes.verify``; what the airspace
+holds by an occupancy book rebuilt from the trajectories through the conflict sets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import Counter
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from skylanes.airspace import CompiledAirspace
+from skylanes.planners import fast as fast_module
+from skylanes.planners import fast_plan
+from skylanes.planners.replan import replan
+from skylanes.planners.reroute import affected_operations
+from skylanes.plans import Plan
+from skylanes.requests import GroupRequest
+from tests.nojit import examples
+from tests.planners.test_reroute import GRID, Fleet, _answer_key
+from tests.zones.helpers import grid, square
+
+CONF = [
+    GRID.conflict_idx[GRID.conflict_ptr[r] : GRID.conflict_ptr[r + 1]].tolist()
+    for r in range(GRID.n_resources)
+]
+
+
+class InjectedFaultError(Exception):
+    """An injected failure."""
+
+
+def book(air: CompiledAirspace) -> Counter:
+    """``(resource, step) -> count`` of the operations held, from their steps alone."""
+    out: Counter = Counter()
+    now = air.now
+    for times, res in air._ops.values():
+        for t, r in zip(times.tolist(), res.tolist(), strict=True):
+            if t >= now:
+                for c in CONF[r]:
+                    out[c, t] += 1
+    return out
+
+
+def state(air: CompiledAirspace) -> tuple:
+    """What the airspace holds, as plain values (trajectories, counts, zones)."""
+    end = max([air.now + 2, *(tr.t_end + 2 for tr in air.trajectories().values())])
+    counts = [
+        [air.block_count(r, t) for r in range(GRID.n_resources)] for t in range(air.now, end)
+    ]
+    paths = {op: tr.path() for op, tr in air.trajectories().items()}
+    return paths, counts, sorted(air._zones)
+
+
+def traffic(pairs, semantics: str) -> Fleet:
+    fleet = Fleet()
+    for i, (a, b, t) in enumerate(pairs):
+        if a != b:
+            fleet.fly(f"op{i}", a, b, t, semantics=semantics)
+    return fleet
+
+
+PAIRS = st.lists(
+    st.tuples(st.integers(0, 24), st.integers(0, 24), st.integers(0, 4)), min_size=10, max_size=24
+)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "_Job.follow re-raises when the batch's copy fails to follow a swap already made "
+        "on the airspace: the replan raises, its answer (and history) is lost, yet the "
+        "airspace holds the new trajectory"
+    ),
+)
+def test_a_copy_that_fails_after_the_real_swap_does_not_lose_the_answer(monkeypatch):
+    """One affected operation; the batch's copy fails to follow the swap just made.
+
+    The airspace was changed (the new trajectory is held), so either the answer comes
+    back or the airspace is as it was: never a new trajectory held that no answer (and no
+    history) records.
+    """
+    fleet = traffic([(5, 9, 0)], "paper")  # along y = 10, west to east
+    zone = square("z", 12, 2, 28, 18)
+    real = CompiledAirspace.replace
+    calls = {"n": 0}
+
+    def replace(self, *args, **kw):
+        if self.undo_swaps is False:  # the batch's copy only
+            calls["n"] += 1
+            if calls["n"] == 2:  # its second change: the swap that follows the answer
+                msg = "injected"
+                raise MemoryError(msg)
+        return real(self, *args, **kw)
+
+    monkeypatch.setattr(CompiledAirspace, "replace", replace)
+    old = fleet.air.trajectories()["op0"].path()
+    try:
+        fleet.announce([zone], 0, 1)
+    except MemoryError:
+        after = fleet.air.trajectories()["op0"].path()
+        # the history still says version 1 (the old trajectory): so must the airspace
+        assert after == old, "the airspace holds a new trajectory that no answer records"
+    else:
+        assert fleet.flights["op0"].history.version >= 1
+
+
+@pytest.mark.xfail(
+    strict=False,
+    reason=(
+        "one drawn case reported zone entries after T + lead (op7, zone z0, steps 4-7) "
+        "from skylanes.verify.zone_incursions; not yet reproduced outside hypothesis"
+    ),
+)
+@settings(
+    max_examples=examples(10, 3), deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+@given(
+    pairs=PAIRS,
+    boxes=st.lists(
+        st.tuples(st.integers(0, 3), st.integers(0, 3), st.integers(1, 2), st.integers(1, 2)),
+        min_size=1,
+        max_size=3,
+    ),
+    at=st.integers(0, 4),
+    lead=st.integers(1, 3),
+    semantics=st.sampled_from(["paper", "skylanes"]),
+    bfs=st.booleans(),
+    sites=st.booleans(),
+)
+def test_a_batch_with_several_zones_answers_as_replans_alone(
+    pairs, boxes, at, lead, semantics, bfs, sites
+):
+    """Several zones at one step (some over the landing sites), bounds by BFS or table.
+
+    The same answers as :func:`replan` alone on a fresh copy, in the batch's order; the
+    airspace after holds what the book of its trajectories says, and the flown schedule
+    passes the independent separation and zone checks.
+    """
+    mp = pytest.MonkeyPatch()
+    try:
+        if bfs:  # every group searched breadth-first
+            mp.setattr(fast_module, "TABLE_ROWS_MAX", 0)
+        fleet = traffic(pairs, semantics)
+        if sites:  # landing sites under the zones too
+            land = tuple(sorted({0, 4, 12, 20, 24}))
+            for op, f in list(fleet.flights.items()):
+                fleet.flights[op] = dataclasses.replace(f, landing_sites=land)
+        zones = [
+            square(f"z{i}", 10 * x - 2, 10 * y - 2, 10 * (x + w) + 2, 10 * (y + h) + 2)
+            for i, (x, y, w, h) in enumerate(boxes)
+        ]
+        alone, approved = fleet.air.copy(), dict(fleet.flights)
+        assert isinstance(alone, CompiledAirspace)
+        alone.advance(at)
+        for z in zones:
+            alone.add_zone(dataclasses.replace(z, start=at, announce=at))
+        out = fleet.announce(zones, at, lead, semantics=semantics)
+        first = affected_operations(alone, [z.id for z in zones], at + lead)
+        assert set(out.order) == set(first)
+        held = alone.trajectories()
+        for op in out.order:
+            f = approved[op]
+            answer = replan(
+                alone,
+                f.request,
+                held[op],
+                at,
+                lead=lead,
+                landing_sites=f.landing_sites,
+                semantics=semantics,
+                **f.history.replan_args(),
+            )
+            assert _answer_key(answer) == _answer_key(out.answers[op]), op
+        assert state(fleet.air) == state(alone)
+        zone_steps = Counter()
+        for z in fleet.air._zones:
+            hold = fleet.air.zone(z)
+            for t in range(at, at + 40):
+                if hold.active(t):
+                    for r in hold.resources.tolist():
+                        zone_steps[r, t] += 1
+        ops = book(fleet.air)
+        for t in range(at, at + 40):
+            for r in range(GRID.n_resources):
+                # what the operations hold is what their steps say (zones aside)
+                if zone_steps[r, t] == 0:
+                    assert fleet.air.block_count(r, t) == ops[r, t], (r, t)
+        fleet.check(lead)
+    finally:
+        mp.undo()
+
+
+BIG = grid("grid:7x7:10")
+
+
+@settings(max_examples=examples(15, 4), deadline=None)
+@given(
+    groups=st.lists(
+        st.lists(st.integers(0, 48), min_size=1, max_size=30, unique=True),
+        min_size=2,
+        max_size=4,
+    ),
+    t0=st.integers(0, 3),
+    traffic_seed=st.integers(0, 2**16),
+    box=st.tuples(st.integers(0, 5), st.integers(0, 5), st.integers(1, 3), st.integers(1, 3)),
+    semantics=st.sampled_from(["paper", "skylanes"]),
+)
+def test_bounds_by_bfs_plan_as_bounds_by_table(groups, t0, traffic_seed, box, semantics):
+    """A request planned with every group's bounds by BFS equals the one by table rows.
+
+    (Big groups cross the limit for real; the limit forced to 0 and to a million covers
+    both ways for small ones.) Planned with and without zone bounds, over traffic and a
+    zone.
+    """
+    air = CompiledAirspace(BIG)
+    rng = np.random.default_rng(traffic_seed)
+    for k in range(12):
+        a, b = (int(v) for v in rng.integers(0, 49, size=2))
+        if a != b:
+            fast_plan(
+                air,
+                GroupRequest(((a,), (b,)), int(rng.integers(0, 4)), operation_id=f"t{k}"),
+                allocate=True,
+            )
+    x, y, w, h = box
+    air.add_zone(square("z", 10 * x + 2, 10 * y + 2, 10 * (x + w) - 2, 10 * (y + h) - 2))
+    req = GroupRequest(tuple(tuple(g) for g in groups), t0, operation_id="q")
+    answers = []
+    for limit in (0, 10**6):
+        mp = pytest.MonkeyPatch()
+        try:
+            mp.setattr(fast_module, "TABLE_ROWS_MAX", limit)
+            for zb in (False, True):
+                got = fast_plan(air, req, semantics=semantics, explain=False, zone_bounds=zb)
+                answers.append(
+                    (got.trajectory.path(), got.visits) if isinstance(got, Plan) else None
+                )
+        finally:
+            mp.undo()
+    assert answers[0] == answers[2]
+    assert answers[1] == answers[3]
+    assert (answers[0] is None) == (answers[1] is None)
