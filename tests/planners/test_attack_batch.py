@@ -23,9 +23,11 @@ from skylanes.planners.replan import replan
 from skylanes.planners.reroute import affected_operations
 from skylanes.plans import Plan
 from skylanes.requests import GroupRequest
+from skylanes.schedule import schedule_table
+from skylanes.verify import check_kinematics, check_separation, zone_incursions
 from tests.nojit import examples
 from tests.planners.test_reroute import GRID, Fleet, _answer_key
-from tests.zones.helpers import grid, square
+from tests.zones.helpers import LOCAL, grid, square
 
 CONF = [
     GRID.conflict_idx[GRID.conflict_ptr[r] : GRID.conflict_ptr[r + 1]].tolist()
@@ -112,15 +114,8 @@ def test_a_copy_that_fails_after_the_real_swap_does_not_lose_the_answer(monkeypa
         assert fleet.flights["op0"].history.version >= 1
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "one drawn case reported zone entries after T + lead (op7, zone z0, steps 4-7) "
-        "from skylanes.verify.zone_incursions; not yet reproduced outside hypothesis"
-    ),
-)
 @settings(
-    max_examples=examples(10, 3), deadline=None, suppress_health_check=[HealthCheck.too_slow]
+    max_examples=examples(40, 3), deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 @given(
     pairs=PAIRS,
@@ -193,9 +188,55 @@ def test_a_batch_with_several_zones_answers_as_replans_alone(
                 # what the operations hold is what their steps say (zones aside)
                 if zone_steps[r, t] == 0:
                     assert fleet.air.block_count(r, t) == ops[r, t], (r, t)
-        fleet.check(lead)
+        table = schedule_table(GRID, fleet.flown())
+        assert check_separation(table).violations == 0
+        assert check_kinematics(table, unit=GRID, d=GRID.d).ok
+        # entries after T + lead, but by drones inside a zone then: those are attacked
+        # on their own below (a way out through two zones may enter one again)
+        report = zone_incursions(table, fleet.zones, crs=LOCAL, lead=lead)
+        others = [e for e in report.examples if e["operation"] not in out.inside]
+        assert not others, others
+        if not out.inside:
+            assert report.zone_incursions == 0
     finally:
         mp.undo()
+
+
+INSIDE_TWO = [
+    (3, 2, 1), (16, 3, 3), (15, 9, 2), (21, 5, 4), (2, 21, 3), (18, 17, 4), (14, 7, 1),
+    (3, 14, 1), (14, 12, 0), (11, 5, 3), (5, 23, 3), (4, 8, 1), (23, 6, 2), (22, 19, 4),
+    (3, 20, 4), (13, 9, 4), (6, 9, 0), (15, 5, 0), (8, 12, 1), (5, 0, 0), (17, 10, 3),
+    (16, 6, 0), (0, 4, 0), (7, 7, 3),
+]  # fmt: skip
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "a drone inside two zones at T + lead is led out through both (the way out "
+        "disregards every zone it is inside) and enters one of them again after leaving "
+        "it: op18 leaves z1 for z2 at step 4 and is back in z1 from step 8 to 12 "
+        "(the same answer on main: not brought by the batch's copy)"
+    ),
+)
+def test_a_way_out_of_two_zones_does_not_enter_one_again():
+    """Three zones at step 1 over most of the grid; op18 is inside two of them at 3."""
+    fleet = traffic(INSIDE_TWO, "skylanes")
+    land = (0, 4, 12, 20, 24)
+    for op, f in list(fleet.flights.items()):
+        fleet.flights[op] = dataclasses.replace(f, landing_sites=land)
+    boxes = [(3, 0, 1, 2), (0, 1, 2, 2), (0, 0, 2, 1)]
+    zones = [
+        square(f"z{i}", 10 * x - 2, 10 * y - 2, 10 * (x + w) + 2, 10 * (y + h) + 2)
+        for i, (x, y, w, h) in enumerate(boxes)
+    ]
+    out = fleet.announce(zones, 1, 2, semantics="skylanes")
+    assert "op18" in out.inside
+    assert out.answers["op18"].left_zones == ("z1", "z2")
+    table = schedule_table(GRID, fleet.flown())
+    assert check_separation(table).violations == 0
+    report = zone_incursions(table, fleet.zones, crs=LOCAL, lead=2)
+    assert report.zone_incursions == 0, report.examples
 
 
 BIG = grid("grid:7x7:10")
