@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from skylanes.airspace import CompiledAirspace
 from skylanes.planners import fast as fast_module
 from skylanes.planners import fast_plan
-from skylanes.planners.replan import replan
+from skylanes.planners.replan import InStep, _replan, replan
 from skylanes.planners.reroute import affected_operations
 from skylanes.plans import Plan
 from skylanes.requests import GroupRequest
@@ -289,3 +289,161 @@ def test_bounds_by_bfs_plan_as_bounds_by_table(groups, t0, traffic_seed, box, se
     assert answers[0] == answers[2]
     assert answers[1] == answers[3]
     assert (answers[0] is None) == (answers[1] is None)
+
+
+def _ops_state(air: CompiledAirspace) -> tuple:
+    """Every operation's steps held, and its trajectory, as plain values."""
+    ops = {op: (t.tolist(), r.tolist()) for op, (t, r) in air._ops.items()}
+    return ops, {op: tr.path() for op, tr in air.trajectories().items()}
+
+
+@settings(
+    max_examples=examples(30, 3), deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+@given(
+    pairs=PAIRS,
+    box=st.tuples(st.integers(0, 3), st.integers(0, 3), st.integers(1, 2), st.integers(1, 2)),
+    at=st.integers(0, 3),
+    lead=st.integers(1, 3),
+    faults=st.lists(
+        st.one_of(
+            # the copy's first write: the old steps released there, before the real swap
+            # (a later one may follow the real swap: see the xfail above)
+            st.tuples(
+                st.just("copy"), st.just(1), st.sampled_from([MemoryError, InjectedFaultError])
+            ),
+            st.tuples(
+                st.just("airspace"),
+                st.integers(1, 3),
+                st.sampled_from([MemoryError, InjectedFaultError]),
+            ),
+        ),
+        max_size=4,
+    ),
+    semantics=st.sampled_from(["paper", "skylanes"]),
+)
+def test_the_copy_stays_in_step_after_every_answer_and_failure(
+    pairs, box, at, lead, faults, semantics
+):
+    """Drive the batch's replans one by one with faults injected before the real swap.
+
+    A fault in the copy's first change (the release of the old steps there), or in the
+    airspace's block writes (the real swap, rolled back from its journal): the replan
+    raises, the airspace holds exactly what it held, and the copy is dropped. After every
+    answer, the copy holds exactly what the airspace holds.
+    """
+    fleet = traffic(pairs, semantics)
+    x, y, w, h = box
+    zone = square("z", 10 * x - 2, 10 * y - 2, 10 * (x + w) + 2, 10 * (y + h) + 2)
+    air = fleet.air
+    air.advance(at)
+    air.add_zone(dataclasses.replace(zone, start=at, announce=at))
+    first = affected_operations(air, ["z"], at + lead)
+    order = sorted(first, key=lambda op: (first[op], op))
+    in_step = InStep()
+    pending = list(faults)
+    for op in order:
+        f = fleet.flights[op]
+        tr = air.trajectories()[op]
+        while True:
+            before = (_ops_state(air), state(air))
+            mp = pytest.MonkeyPatch()
+            fault = pending.pop(0) if pending else None
+            try:
+                if fault is not None:
+                    where, k, exc = fault
+                    _fail_nth(mp, where, k, exc)
+                try:
+                    answer = _replan(
+                        air,
+                        f.request,
+                        tr,
+                        at,
+                        lead=lead,
+                        landing_sites=f.landing_sites,
+                        semantics=semantics,
+                        in_step=in_step,
+                        **f.history.replan_args(),
+                    )
+                except (MemoryError, InjectedFaultError):
+                    assert (_ops_state(air), state(air)) == before, (fault, op)
+                    assert in_step.air is None or fault[0] == "airspace"
+                    if in_step.air is not None:
+                        assert _ops_state(in_step.air) == _ops_state(air)
+                        assert state(in_step.air) == state(air)
+                    continue  # the same replan again, without that fault
+            finally:
+                mp.undo()
+            break
+        fleet.flights[op] = dataclasses.replace(f, history=f.history.record(answer))
+        if answer.outcome == "cancelled":
+            assert op not in air.trajectories()
+        elif answer.outcome != "unchanged":
+            assert air.trajectories()[op].path() == answer.trajectory.path()
+        if in_step.air is not None:
+            assert _ops_state(in_step.air) == _ops_state(air)
+            assert state(in_step.air) == state(air)
+        assert {(r, t): k for (r, t), k in book(air).items()} == {
+            (r, t): k for (r, t), k in book(in_step.air or air).items()
+        }
+    table = schedule_table(GRID, fleet.flown())
+    assert check_separation(table).violations == 0
+
+
+def _fail_nth(mp: pytest.MonkeyPatch, where: str, k: int, exc: type[BaseException]) -> None:
+    """The ``k``-th block write of the batch's copy (or of a swap of the airspace) raises.
+
+    On the airspace only the writes of :meth:`replace` count: a release is not rolled
+    back (see the xfail below).
+    """
+    real = CompiledAirspace._add_blocks
+    real_replace = CompiledAirspace.replace
+    calls = {"n": 0, "swap": 0}
+
+    def replace(self, *args, **kw):
+        calls["swap"] += 1
+        try:
+            return real_replace(self, *args, **kw)
+        finally:
+            calls["swap"] -= 1
+
+    def add_blocks(self, times, res, delta):
+        is_copy = self.undo_swaps is False
+        counted = is_copy or calls["swap"] > 0
+        if (where == "copy") == is_copy and counted and times.shape[0]:
+            calls["n"] += 1
+            if calls["n"] == k:
+                msg = "injected"
+                raise exc(msg)
+        return real(self, times, res, delta)
+
+    mp.setattr(CompiledAirspace, "_add_blocks", add_blocks)
+    mp.setattr(CompiledAirspace, "replace", replace)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "Airspace.release forgets the operation before it writes the block counts: a "
+        "write that raises (no room for a run cut in two, MemoryError) leaves its blocks "
+        "held by no operation (the same on main)"
+    ),
+)
+def test_a_release_that_raises_part_way_changes_nothing(monkeypatch):
+    """A release of an operation whose write raises leaves the airspace as it was."""
+    fleet = traffic([(5, 9, 0), (0, 24, 0)], "paper")
+    air = fleet.air
+    before = (_ops_state(air), state(air))
+    real = CompiledAirspace._add_blocks
+
+    def add_blocks(self, times, res, delta):
+        if delta < 0:
+            msg = "injected"
+            raise MemoryError(msg)
+        return real(self, times, res, delta)
+
+    monkeypatch.setattr(CompiledAirspace, "_add_blocks", add_blocks)
+    with pytest.raises(MemoryError):
+        air.release("op0")
+    monkeypatch.undo()
+    assert (_ops_state(air), state(air)) == before
