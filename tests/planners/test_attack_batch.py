@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from skylanes.airspace import CompiledAirspace
 from skylanes.planners import fast as fast_module
 from skylanes.planners import fast_plan
+from skylanes.planners.bruteforce import brute_force_plan
 from skylanes.planners.replan import InStep, _replan, replan
 from skylanes.planners.reroute import affected_operations
 from skylanes.plans import Plan
@@ -447,3 +448,76 @@ def test_a_release_that_raises_part_way_changes_nothing(monkeypatch):
         air.release("op0")
     monkeypatch.undo()
     assert (_ops_state(air), state(air)) == before
+
+
+TINY = grid("grid:3x3:20")
+
+
+@settings(max_examples=examples(40, 4), deadline=None)
+@given(
+    groups=st.lists(
+        st.lists(st.integers(0, 8), min_size=1, max_size=4, unique=True),
+        min_size=2,
+        max_size=3,
+    ),
+    traffic_seed=st.integers(0, 2**16),
+    box=st.one_of(st.none(), st.tuples(st.integers(0, 2), st.integers(0, 2), st.integers(1, 2))),
+    semantics=st.sampled_from(["paper", "skylanes"]),
+)
+def test_bounds_by_bfs_never_exclude_a_plan_brute_force_finds(
+    groups, traffic_seed, box, semantics
+):
+    """Every group's bounds by BFS (the limit forced to 0): planned iff brute force plans.
+
+    On a 3x3 grid with traffic and maybe a zone; the arrival is brute force's.
+    """
+    air = CompiledAirspace(TINY)
+    rng = np.random.default_rng(traffic_seed)
+    for k in range(5):
+        a, b = (int(v) for v in rng.integers(0, 9, size=2))
+        if a != b:
+            req = GroupRequest(((a,), (b,)), int(rng.integers(0, 3)), operation_id=f"t{k}")
+            fast_plan(air, req, allocate=True)
+    if box is not None:
+        x, y, w = box
+        air.add_zone(square("z", 20 * x - 2, 20 * y - 2, 20 * (x + w) - 18, 20 * (y + w) - 18))
+    req = GroupRequest(tuple(tuple(g) for g in groups), 0, operation_id="q", horizon=40)
+    oracle = brute_force_plan(air, req, semantics=semantics, max_steps=40)
+    mp = pytest.MonkeyPatch()
+    try:
+        mp.setattr(fast_module, "TABLE_ROWS_MAX", 0)
+        for zb in (False, True):
+            got = fast_plan(air, req, semantics=semantics, explain=False, zone_bounds=zb)
+            assert isinstance(got, Plan) == (oracle.arrival is not None), (zb, oracle)
+            if isinstance(got, Plan):
+                assert got.trajectory.t_end == oracle.arrival
+    finally:
+        mp.undo()
+
+
+def test_a_group_over_the_limit_plans_as_by_table_rows():
+    """A group of more than 256 vertices for real (17x17 grid), by BFS and by table."""
+    unit = grid("grid:17x17:10")
+    air = CompiledAirspace(unit)
+    rng = np.random.default_rng(7)
+    for k in range(40):
+        a, b = (int(v) for v in rng.integers(0, unit.n_vertices, size=2))
+        if a != b:
+            req = GroupRequest(((a,), (b,)), int(rng.integers(0, 6)), operation_id=f"t{k}")
+            fast_plan(air, req, allocate=True)
+    air.add_zone(square("z", 48, 48, 112, 112))
+    big = tuple(range(unit.n_vertices - 280, unit.n_vertices))
+    assert len(big) > fast_module.TABLE_ROWS_MAX
+    for first, last in ((0, 16), (16, 272), (272, 0)):
+        req = GroupRequest(((first,), big, (last,)), 0, operation_id="q")
+        answers = []
+        for limit in (fast_module.TABLE_ROWS_MAX, 10**6):
+            mp = pytest.MonkeyPatch()
+            try:
+                mp.setattr(fast_module, "TABLE_ROWS_MAX", limit)
+                got = fast_plan(air, req, explain=False, zone_bounds=True)
+            finally:
+                mp.undo()
+            answers.append((got.trajectory.path(), got.visits) if isinstance(got, Plan) else None)
+        assert answers[0] is not None
+        assert answers[0] == answers[1]
