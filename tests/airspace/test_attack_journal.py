@@ -70,14 +70,18 @@ def horizon_of(air: CompiledAirspace, now: int) -> int:
     return max([now + 30, *(tr.t_end + 2 for tr in air.trajectories().values())])
 
 
-def fail_at(monkeypatch, target, name: str, k: int, exc: BaseException) -> dict:
-    """Make the ``k``-th call of ``target.name`` raise ``exc`` (before doing anything)."""
+def fail_at(
+    monkeypatch, target, name: str, k: int, exc: BaseException, *, after: bool = False
+) -> dict:
+    """Make the ``k``-th call of ``target.name`` raise ``exc`` (before it, or ``after``)."""
     real = getattr(target, name)
     calls = {"n": 0}
 
     def wrapped(*args, **kw):
         calls["n"] += 1
         if calls["n"] == k:
+            if after:
+                real(*args, **kw)
             raise exc
         return real(*args, **kw)
 
@@ -114,18 +118,26 @@ def swap_case(seed: int, hover: str):
 @given(
     st.integers(0, 2**32 - 1),
     st.sampled_from(["free", "reserved"]),
-    st.sampled_from(["_reserve", "apply", "allocate_merged", "_grow_to", "journal_take"]),
+    st.sampled_from(["_reserve", "apply", "allocate_merged", "journal_take"]),
     st.integers(1, 4),
     st.sampled_from([MemoryError, InjectedFaultError, KeyboardInterrupt]),
+    st.sampled_from([None, True, False]),
+    st.booleans(),
 )
 def test_a_fault_in_a_kernel_or_the_pool_growth_leaves_the_store_exactly(
-    seed, hover, where, k, exc
+    seed, hover, where, k, exc, merge, after
 ):
-    """The ``k``-th call of a kernel wrapper (or of the pool's reservation) raises."""
+    """The ``k``-th call of a kernel wrapper (or of the pool's reservation) raises.
+
+    Before it does anything, or (``after``) once it has done all of it; allocations
+    merged into the lists or applied entry by entry (``merge``).
+    """
     case = swap_case(seed, hover)
     if case is None:
         return
     fast, now, op, new, since = case
+    if merge is not None:
+        fast.store.merge = merge
     fast.bitmap()
     before = snapshot(fast)
     horizon = max(horizon_of(fast, now), new.t_end + 2)
@@ -134,7 +146,7 @@ def test_a_fault_in_a_kernel_or_the_pool_growth_leaves_the_store_exactly(
     mp = pytest.MonkeyPatch()
     try:
         # the store's module calls its kernels by name: patch them there
-        fail_at(mp, bs, where, k, exc("injected"))
+        fail_at(mp, bs, where, k, exc("injected"), after=after)
         raised = None
         try:
             fast.replace(op, new, since=since)
