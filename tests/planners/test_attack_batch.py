@@ -111,8 +111,10 @@ def test_a_copy_that_fails_after_the_real_swap_does_not_lose_the_answer(monkeypa
         after = fleet.air.trajectories()["op0"].path()
         # the history still says version 1 (the old trajectory): so must the airspace
         assert after == old, "the airspace holds a new trajectory that no answer records"
-    else:
-        assert fleet.flights["op0"].history.version >= 1
+    else:  # answered: the history's last version is what the airspace holds
+        last = fleet.flights["op0"].history.versions[-1]
+        assert len(fleet.flights["op0"].history.versions) == 2
+        assert last.trajectory.path() == fleet.air.trajectories()["op0"].path() != old
 
 
 @settings(
