@@ -212,7 +212,7 @@ def test_a_reroute_made_by_one_server_is_held_on_the_other(two):
     body = {"path": {"departure": tr["departure"]["step"], "vertices": tr["vertices"]}}
     taken = a.post("/v1/operations", json=body, headers=_as(keys, "alice"))
     assert taken.status_code == 409, taken.text
-    assert taken.json()["conflict"]["holder_operation"] == op["id"]
+    assert taken.json()["conflict"]["holder_operation"] == op["id"], taken.text
 
 
 def test_an_approval_planned_on_a_stale_airspace_is_planned_again_at_its_commit(two):
@@ -235,6 +235,78 @@ def test_an_approval_planned_on_a_stale_airspace_is_planned_again_at_its_commit(
     both = {x.id: Trajectory(x.t0, x.vertices, x.ground) for x in _stored(_db(b))}
     assert set(both) == {oid, r.json()["id"]}
     assert separation_violations(PLACED, both) == 0
+
+
+def _unseen_part(stale: TestClient, tr: dict[str, Any]) -> Trajectory:
+    """The end of ``tr`` that ``stale``'s airspace, not knowing ``tr``, admits."""
+    air = stale.app.state.uss.airspace  # type: ignore[attr-defined]
+    dep, vertices = tr["departure"]["step"], tr["vertices"]
+    for k in range(len(vertices) - 1):
+        part = Trajectory(dep + k, vertices[k:])
+        if air.first_conflict(part) is None:
+            return part
+    msg = "every part of the trajectory meets what the stale server holds"
+    raise AssertionError(msg)
+
+
+def _commit_check(stale: TestClient, claim: Trajectory) -> dict[str, Any]:
+    """What the stale server's commit-time check says of a new trajectory ``claim``."""
+    uss = stale.app.state.uss  # type: ignore[attr-defined]
+    with uss.session() as s:
+        lost = uss.replica.guard(s, [("probe", claim)])
+        s.rollback()
+    return lost  # type: ignore[no-any-return]
+
+
+def test_a_commit_on_a_stale_server_meets_the_reroutes_of_a_zone_posted_on_another(two):
+    a, b, keys = two
+    op = a.post("/v1/operations", json=path(20), headers=_as(keys, "alice")).json()
+    assert _soon(lambda: op["id"] in _held(b))
+    a.app.state.uss.replica.stop()  # type: ignore[attr-defined]  # (a hears of nothing)
+    r = b.post("/v1/zones", json=FIRE, headers=_as(keys, "fire"))
+    assert r.status_code == 201, r.text
+    tr = b.get(f"/v1/operations/{op['id']}", headers=_as(keys, "alice")).json()["trajectory"]
+    assert tr["vertices"] != ROUTE  # (rerouted around the fire, in the zone's change)
+    # a still holds the old route: the end of the new one looks free to it, but is not
+    part = _unseen_part(a, tr)
+    lost = _commit_check(a, part)
+    assert set(lost) == {"probe"}
+    assert lost["probe"].holder == op["id"]
+    # and a request for it, planned once a has caught up, is refused naming the holder
+    again = {"path": {"departure": part.t0, "vertices": part.vertices.tolist()}}
+    taken = a.post("/v1/operations", json=again, headers=_as(keys, "alice"))
+    assert taken.status_code == 409, taken.text
+    assert taken.json()["conflict"]["holder_operation"] == op["id"], taken.text
+
+
+def test_a_commit_on_a_stale_server_meets_a_preemption_made_on_another(two):
+    a, b, keys = two
+    admin = {"admin": add_operators(_db(a), {"admin": "admin"})["admin"]}
+    ops = {o["name"]: o["id"] for o in a.get("/v1/operators", headers=_as(admin, "admin")).json()}
+    r = a.patch(
+        f"/v1/operators/{ops['alice']}", json={"max_priority": 90}, headers=_as(admin, "admin")
+    )
+    assert r.status_code == 200, r.text
+    bob = a.post("/v1/operations", json=path(20), headers=_as(keys, "bob")).json()
+    assert _soon(lambda: bob["id"] in _held(b))
+    a.app.state.uss.replica.stop()  # type: ignore[attr-defined]  # (a hears of nothing)
+    street = {"waypoint_groups": [[ROUTE[0]], [ROUTE[-1]]], "earliest_departure": 20}
+    ems = b.post("/v1/operations", json={**street, "priority": 90}, headers=_as(keys, "alice"))
+    assert ems.status_code == 201, ems.text
+    after = b.get(f"/v1/operations/{bob['id']}", headers=_as(keys, "bob")).json()
+    assert after["trajectory_version"] == 2  # (preempted and rerouted)
+    # both new trajectories of the preemption's change are met by a's commits
+    new = [(ems.json()["id"], ems.json()["trajectory"]), (bob["id"], after["trajectory"])]
+    for holder, tr in new:
+        if tr["vertices"] == ROUTE:  # (the emergency takes bob's old route: a holds it)
+            lost = _commit_check(a, Trajectory(tr["departure"]["step"], tr["vertices"]))
+            assert set(lost) == {"probe"}
+            continue
+        lost = _commit_check(a, _unseen_part(a, tr))
+        assert set(lost) == {"probe"}
+        assert lost["probe"].holder == holder
+    stored = {x.id: Trajectory(x.t0, x.vertices, x.ground) for x in _stored(_db(a))}
+    assert separation_violations(PLACED, stored) == 0
 
 
 def _db(client: TestClient) -> str:

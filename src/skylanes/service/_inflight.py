@@ -912,7 +912,14 @@ class InFlight:
             with uss._commit.locked(), uss.session() as s:
                 uss.writer.check(s)
                 if zones:
-                    uss.log_guard(s, "zone", zones, claims, strict=True)
+                    uss.log_guard(
+                        s,
+                        "zone",
+                        zones,
+                        claims,
+                        strict=True,
+                        replanned=[r.operation_id for r in replans],
+                    )
                 elif replans:
                     uss.log_guard(s, "replan", [r.operation_id for r in replans], claims)
                 if extra is not None:

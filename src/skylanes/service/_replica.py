@@ -247,7 +247,8 @@ class Replica:
         self, session: Session, changes: Sequence[Any], claims: Sequence[tuple[str, Trajectory]]
     ) -> dict[str, Conflict]:
         """The claims that meet what ``changes`` (of other servers) hold, with the conflict."""
-        ops = sorted({i for c in changes if c.kind in ("op", "replan") for i in c.ids})
+        # (every kind but a zone's names operations: new, replanned, preempted or ended)
+        ops = sorted({i for c in changes if c.kind != "zone" for i in c.ids})
         zones = sorted({i for c in changes if c.kind == "zone" for i in c.ids})
         routes = []
         if ops:

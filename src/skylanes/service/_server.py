@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
     import contextlib
+    from collections.abc import Sequence
 
     from sqlalchemy.orm import Session
 
@@ -37,4 +38,5 @@ class Server(Protocol):
         claims: list[tuple[str, Trajectory]] | None = None,
         *,
         strict: bool = False,
+        replanned: Sequence[str] = (),
     ) -> None: ...

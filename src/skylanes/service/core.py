@@ -55,7 +55,7 @@ from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
     import datetime as dt
-    from collections.abc import Callable, Iterator
+    from collections.abc import Callable, Iterator, Sequence
 
     from sqlalchemy.engine import Engine
     from sqlalchemy.orm import Session, sessionmaker
@@ -328,10 +328,14 @@ class Uss:
         claims: list[tuple[str, Trajectory]] | None = None,
         *,
         strict: bool = False,
+        replanned: Sequence[str] = (),
     ) -> None:
         """Order a change of the airspace after the others' and log it (several servers).
 
         Called in the change's transaction before it writes. Does nothing with SQLite.
+        ``replanned``: operations given new trajectories in the same transaction as a
+        change of another ``kind`` (a zone's reroutes), logged as a ``replan`` change
+        beside it, so that the other servers check their commits against them too.
 
         Raises
         ------
@@ -352,6 +356,8 @@ class Uss:
             )
             raise StaleAirspaceError(msg)
         self.replica.record(session, kind, ids)
+        if replanned:
+            self.replica.record(session, "replan", list(replanned))
 
     def lag(self) -> tuple[int, float]:
         """How far behind the shared log this server is: ``(changes, seconds)``."""

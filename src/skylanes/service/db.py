@@ -234,8 +234,10 @@ class ChangeRow(Base):
     Written only with PostgreSQL, where several servers share one database: each
     server's airspace is a replica that applies the changes of the others in this order
     (:mod:`skylanes.service._replica`). ``kind`` is ``op`` (new operations), ``end``
-    (ended operations), ``replan`` (new trajectories) or ``zone`` (zones posted or
-    lifted); ``ids`` names what changed, whose stored rows say how.
+    (ended operations), ``replan`` (new trajectories), ``preempt`` (a new operation and
+    those it preempted) or ``zone`` (zones posted or lifted; the operations a posted zone
+    rerouted are a ``replan`` change of the same transaction); ``ids`` names what
+    changed, whose stored rows say how.
     """
 
     __tablename__ = "skylanes_changes"
