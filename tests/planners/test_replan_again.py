@@ -193,6 +193,22 @@ def test_cancelled_before_departure_releases_everything() -> None:
     assert history.flown_trajectories() == {}
 
 
+def test_a_flight_whose_first_groups_share_its_take_off_is_cancelled_not_diverted() -> None:
+    # groups 0 and 1 both at the take-off vertex: both are visited at the departure step
+    # while the drone is still on the ground, so a failed reroute cancels it (it never
+    # takes off) rather than "diverting" it to where it stands
+    air = CompiledAirspace(GRID)
+    request = GroupRequest(((WEST,), (WEST,), (EAST,)), 6, operation_id="a")
+    plan = approve(air, request)
+    assert [v.group for v in plan.visits if v.arrival == plan.trajectory.t0] == [0, 1]
+    air.add_zone(square("east", 35, -5, 45, 45))
+    answer = replan(air, request, plan.trajectory, 0, lead=2, visits=plan.visits)
+    assert answer.outcome == "cancelled", answer
+    assert "a" not in air.trajectories()
+    history = History.approved("a", plan.trajectory, plan.visits).record(answer)
+    assert history.flown_trajectories() == {}
+
+
 def test_a_replan_of_another_version_is_refused_by_the_history() -> None:
     air = CompiledAirspace(GRID)
     request = GroupRequest(((WEST,), (EAST,)), 0, operation_id="a")

@@ -473,7 +473,7 @@ def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int)
         if isinstance(answer, Plan):
             return job.done("rerouted", *job.join(answer, in_air=not split.grounded))
         reason = f"remaining groups: {answer.message}"
-    if split.grounded:  # not in the air yet: it does not take off
+    if split.grounded or job.on_ground():  # not in the air yet: it does not take off
         job.airspace.release(split.request.operation_id)
         job.follow(lambda s: s.release(split.request.operation_id))
         kept, since = job.kept, job.since
@@ -523,6 +523,19 @@ class _Job:
             except Exception:
                 self.in_step.air = None  # (made again by the next replan)
                 raise
+
+    def on_ground(self) -> bool:
+        """Whether the drone is still on the ground at its take-off at ``since``.
+
+        True also when groups after the first were visited there (they share the
+        take-off vertex), which leaves :attr:`_Split.grounded` false.
+        """
+        s = self.split
+        return (
+            not self.rejoin
+            and not self.through
+            and not _took_off(self.prefix, s.seen, s.since - self.prefix.t0)
+        )
 
     @property
     def kept(self) -> tuple[Visit, ...]:
