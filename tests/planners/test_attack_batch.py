@@ -75,14 +75,6 @@ PAIRS = st.lists(
 )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "_Job.follow re-raises when the batch's copy fails to follow a swap already made "
-        "on the airspace: the replan raises, its answer (and history) is lost, yet the "
-        "airspace holds the new trajectory"
-    ),
-)
 def test_a_copy_that_fails_after_the_real_swap_does_not_lose_the_answer(monkeypatch):
     """One affected operation; the batch's copy fails to follow the swap just made.
 
@@ -311,7 +303,7 @@ def _ops_state(air: CompiledAirspace) -> tuple:
     faults=st.lists(
         st.one_of(
             # the copy's first write: the old steps released there, before the real swap
-            # (a later one may follow the real swap: see the xfail above)
+            # (a later one may follow the real swap: see the test of that above)
             st.tuples(
                 st.just("copy"), st.just(1), st.sampled_from([MemoryError, InjectedFaultError])
             ),

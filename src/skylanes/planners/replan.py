@@ -20,6 +20,7 @@ found changes nothing. docs/inflight.md describes the contract.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
@@ -40,6 +41,8 @@ if TYPE_CHECKING:
     from skylanes.requests import Semantics
 
 __all__ = ["MAX_LEAD", "REACH_TOLERANCE_M", "Outcome", "Replanned", "hold_at", "replan"]
+
+logger = logging.getLogger(__name__)
 
 Outcome = Literal["unchanged", "rerouted", "diverted", "holding", "landed", "cancelled"]
 """What :func:`replan` did."""
@@ -516,12 +519,19 @@ class _Job:
     """The batch's copy ``scratch`` is, to keep holding what ``airspace`` holds."""
 
     def follow(self, change: Callable[[CompiledAirspace], None]) -> None:
-        """Make ``change`` to the batch's copy too (dropped if that fails)."""
+        """Make ``change`` to the batch's copy too (dropped if that fails).
+
+        It follows a change the airspace has made already, so the answer stands: a copy
+        that fails is dropped, and the next replan makes another.
+        """
         if self.in_step is not None and self.in_step.air is not None:
             try:
                 change(self.in_step.air)
             except Exception:
-                self.in_step.air = None  # (made again by the next replan)
+                logger.warning("the batch's copy failed; it is made again", exc_info=True)
+                self.in_step.air = None
+            except BaseException:
+                self.in_step.air = None
                 raise
 
     def on_ground(self) -> bool:
