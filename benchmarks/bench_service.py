@@ -34,7 +34,9 @@ import contextlib
 import gc
 import json
 import os
+import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -223,12 +225,33 @@ def main() -> None:
         help="with --instances: a PostgreSQL server to make the databases on (else one "
         "of its own)",
     )
+    ap.add_argument(
+        "--profile",
+        default=None,
+        metavar="PREFIX",
+        help="sample each server with py-spy (when installed) during the measured load: "
+        "PREFIX.N.gil.txt (the thread holding Python's lock) and PREFIX.N.all.txt (every "
+        "thread on a CPU), collapsed stacks",
+    )
     args = ap.parse_args()
     with contextlib.ExitStack() as stack:
         pg = None
         if args.instances > 1:
             pg = args.db_url or stack.enter_context(throwaway_postgres(fsync=True))
         _run(args, pg)
+
+
+def _profile(prefix: str, servers: list[Server], duration: float) -> list[subprocess.Popen[bytes]]:
+    """Start py-spy on each server for the load's ``duration`` (without pausing them)."""
+    spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
+    samplers = []
+    for i, srv in enumerate(servers):
+        for kind, extra in (("gil", ["--gil"]), ("all", [])):
+            out = f"{prefix}.{i}.{kind}.txt"
+            cmd = [spy, "record", "--nonblocking", "-f", "raw", "-r", "100", "-o", out]
+            cmd += ["-d", str(int(duration)), "-p", str(srv.proc.pid), *extra]
+            samplers.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL))
+    return samplers
 
 
 def _run(args: argparse.Namespace, pg: str | None) -> None:
@@ -275,6 +298,7 @@ def _run(args: argparse.Namespace, pg: str | None) -> None:
                 json.dumps(b).encode()
                 for b in request_bodies(unit, n, args.groups, args.seed, now, lead)
             ]
+            samplers = _profile(args.profile, servers, args.duration) if args.profile else []
             cpu0 = sum(_cpu_seconds(srv.proc.pid) for srv in servers)
             client0 = time.process_time()
             if mode == "open_loop":
@@ -284,6 +308,8 @@ def _run(args: argparse.Namespace, pg: str | None) -> None:
                 res = asyncio.run(_closed_loop(urls, key, bodies, args.clients))
                 res["clients"] = args.clients
             cpu = sum(_cpu_seconds(srv.proc.pid) for srv in servers) - cpu0
+            for sampler in samplers:
+                sampler.wait()
             res["server_cpu_ms_per_request"] = round(1000 * cpu / res["requests"], 2)
             client = time.process_time() - client0
             res["client_cpu_ms_per_request"] = round(1000 * client / res["requests"], 2)

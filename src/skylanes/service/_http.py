@@ -163,6 +163,10 @@ class BodyGate:
         :class:`skylanes.errors.SkylanesError` (429 past the request quota, answered by
         :func:`error_response`). It runs in a worker thread (it may read storage); the
         caller is put in the request's state as ``actor``.
+    authenticate_now
+        The same from what needs no storage (a key in the cache), called on the event
+        loop: the caller, or ``None`` to leave it to ``authenticate`` (raises as it does).
+        Without it, every request goes to ``authenticate``.
     max_body
         The largest body accepted, in bytes (413 beyond).
     body_timeout
@@ -176,9 +180,11 @@ class BodyGate:
         authenticate: Callable[[str | None], object],
         max_body: int,
         body_timeout: float,
+        authenticate_now: Callable[[str | None], object | None] | None = None,
     ) -> None:
         self.app = app
         self.authenticate = authenticate
+        self.authenticate_now = authenticate_now
         self.max_body = max_body
         self.body_timeout = body_timeout
 
@@ -188,10 +194,11 @@ class BodyGate:
             return
         headers = Headers(scope=scope)
         if scope["path"].startswith("/v1/"):  # every route with a body needs a key
+            header = headers.get("authorization")
             try:
-                actor = await anyio.to_thread.run_sync(
-                    self.authenticate, headers.get("authorization")
-                )
+                actor = None if self.authenticate_now is None else self.authenticate_now(header)
+                if actor is None:
+                    actor = await anyio.to_thread.run_sync(self.authenticate, header)
             except HTTPException as exc:
                 await _answer(scope, send, exc.status_code, exc.detail, exc.headers)
                 return

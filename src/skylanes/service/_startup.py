@@ -250,5 +250,7 @@ def warm_up(unit: UnitGraph, settings: ServiceSettings) -> None:
         )
         if isinstance(plan, Plan):
             scratch.fits(plan.trajectory)
+            lists = scratch.lists_of(plan.trajectory)  # (what a decision reads: the overlay)
+            scratch.growth_bound(lists, scratch.list_lengths(lists))
             scratch.release(request.operation_id)
     logger.debug("compiled kernels loaded")

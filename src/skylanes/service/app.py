@@ -34,7 +34,7 @@ from skylanes.service._f3548 import F3548Desk
 from skylanes.service._http import BodyGate, error_response, json_safe
 from skylanes.service.core import Uss
 from skylanes.service.db import make_engine, make_sessionmaker
-from skylanes.service.deps import authenticate
+from skylanes.service.deps import authenticate, authenticate_cached
 from skylanes.service.routers import (
     airspace,
     audit,
@@ -243,6 +243,7 @@ def create_app(
     app.add_middleware(
         BodyGate,
         authenticate=lambda header: authenticate(uss, header),
+        authenticate_now=lambda header: authenticate_cached(uss, header),
         max_body=settings.max_body_bytes,
         body_timeout=settings.body_timeout_seconds,
     )

@@ -906,9 +906,9 @@ class Uss:
         Found keys are cached for :data:`KEY_CACHE_SECONDS`; changes made through the API
         drop the cache at once, changes made by another process count within that time.
         """
-        hit = self._keys.get(key_id)
-        if hit is not None and time.monotonic() - hit[0] < KEY_CACHE_SECONDS:
-            return hit[1]
+        found, record = self.cached_operator_for_key(key_id)
+        if found:
+            return record
         generation = self._key_generation
         with self.sessions() as s:
             row = crud.get_operator_by_key_id(s, key_id=key_id)
@@ -921,6 +921,16 @@ class Uss:
             if generation == self._key_generation:  # no change of operators since the read
                 self._keys[key_id] = (time.monotonic(), record)
         return record
+
+    def cached_operator_for_key(self, key_id: str) -> tuple[bool, KeyRecord | None]:
+        """``(True, record)`` if key ``key_id`` is in the cache and fresh, else ``(False, None)``.
+
+        Reads no storage (the event loop calls it).
+        """
+        hit = self._keys.get(key_id)
+        if hit is not None and time.monotonic() - hit[0] < KEY_CACHE_SECONDS:
+            return True, hit[1]
+        return False, None
 
     def forget_keys(self) -> None:
         """Drop the key cache (after a change of operators)."""

@@ -1,14 +1,20 @@
-"""Dependencies of the routes: the USS of the app and the authenticated caller."""
+"""Dependencies of the routes: the USS of the app and the authenticated caller.
+
+They are coroutines: FastAPI runs a plain function dependency in a worker thread, a
+hand-off per dependency and request. A key found in the cache is checked on the event
+loop; only one that must be read from storage goes to a worker thread.
+"""
 
 from __future__ import annotations
 
 import datetime as dt
 from typing import Annotated, Any
 
+import anyio.to_thread
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from skylanes.service.core import Actor, Uss
+from skylanes.service.core import Actor, KeyRecord, Uss
 from skylanes.service.security import parse_key, verify_secret
 
 __all__ = [
@@ -18,6 +24,8 @@ __all__ = [
     "OptionalCallerDep",
     "UssDep",
     "authenticate",
+    "authenticate_cached",
+    "authenticated",
     "get_uss",
     "public_event",
     "public_operation",
@@ -28,7 +36,7 @@ __all__ = [
 _bearer = HTTPBearer(auto_error=False, description="an operator's API key")
 
 
-def get_uss(request: Request) -> Uss:
+async def get_uss(request: Request) -> Uss:
     """The USS this app serves."""
     uss: Uss = request.app.state.uss
     return uss
@@ -45,15 +53,8 @@ def _unauthorized(detail: str) -> HTTPException:
     )
 
 
-def authenticate(uss: Uss, authorization: str | None) -> Actor:
-    """The operator whose key is in the ``Authorization`` header value (401 otherwise).
-
-    Raises
-    ------
-    fastapi.HTTPException
-        401, saying what is wrong: no header, another scheme than ``Bearer``, a malformed
-        key, or a key that is unknown, wrong or disabled.
-    """
+def _credentials(authorization: str | None) -> tuple[str, str]:
+    """``(key id, secret)`` of the ``Authorization`` header value (401 otherwise)."""
     scheme, _, key = (authorization or "").strip().partition(" ")
     if not scheme:
         msg = "missing API key: send 'Authorization: Bearer KEY'"
@@ -69,8 +70,10 @@ def authenticate(uss: Uss, authorization: str | None) -> Actor:
     if parsed is None:
         msg = "malformed API key"
         raise _unauthorized(msg)
-    key_id, secret = parsed
-    row = uss.operator_for_key(key_id)
+    return parsed
+
+
+def _actor(uss: Uss, row: KeyRecord | None, secret: str) -> Actor:
     if row is None or not verify_secret(secret, row.key_hash) or row.disabled:
         msg = "invalid or disabled API key"
         raise _unauthorized(msg)
@@ -78,7 +81,41 @@ def authenticate(uss: Uss, authorization: str | None) -> Actor:
     return Actor(id=row.id, name=row.name, role=row.role)
 
 
-def caller(
+def authenticate(uss: Uss, authorization: str | None) -> Actor:
+    """The operator whose key is in the ``Authorization`` header value (401 otherwise).
+
+    May read storage (a key not in the cache): call it from a worker thread.
+
+    Raises
+    ------
+    fastapi.HTTPException
+        401, saying what is wrong: no header, another scheme than ``Bearer``, a malformed
+        key, or a key that is unknown, wrong or disabled.
+    """
+    key_id, secret = _credentials(authorization)
+    return _actor(uss, uss.operator_for_key(key_id), secret)
+
+
+def authenticate_cached(uss: Uss, authorization: str | None) -> Actor | None:
+    """:func:`authenticate` from the key cache alone: ``None`` if storage must be read.
+
+    It never waits, so the event loop calls it; a ``None`` leaves it to
+    :func:`authenticate` in a worker thread. Raises as :func:`authenticate`.
+    """
+    key_id, secret = _credentials(authorization)
+    found, row = uss.cached_operator_for_key(key_id)
+    return _actor(uss, row, secret) if found else None
+
+
+async def authenticated(uss: Uss, authorization: str | None) -> Actor:
+    """:func:`authenticate`, in a worker thread only when the key is not in the cache."""
+    actor = authenticate_cached(uss, authorization)
+    if actor is None:
+        actor = await anyio.to_thread.run_sync(authenticate, uss, authorization)
+    return actor
+
+
+async def caller(
     request: Request,
     uss: UssDep,
     _credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
@@ -91,19 +128,19 @@ def caller(
     known = request.scope.get("state", {}).get("actor")
     if isinstance(known, Actor):
         return known
-    return authenticate(uss, request.headers.get("authorization"))
+    return await authenticated(uss, request.headers.get("authorization"))
 
 
 CallerDep = Annotated[Actor, Depends(caller)]
 
 
-def optional_caller(request: Request, uss: UssDep) -> Actor | None:
+async def optional_caller(request: Request, uss: UssDep) -> Actor | None:
     """The operator whose valid key is in ``Authorization``, if any (``None`` otherwise)."""
     known = request.scope.get("state", {}).get("actor")
     if isinstance(known, Actor):
         return known
     try:
-        return authenticate(uss, request.headers.get("authorization"))
+        return await authenticated(uss, request.headers.get("authorization"))
     except HTTPException:
         return None
 
@@ -111,7 +148,7 @@ def optional_caller(request: Request, uss: UssDep) -> Actor | None:
 OptionalCallerDep = Annotated[Actor | None, Depends(optional_caller)]
 
 
-def admin(actor: CallerDep) -> Actor:
+async def admin(actor: CallerDep) -> Actor:
     """The caller, who must be an admin (403 otherwise)."""
     if not actor.is_admin:
         raise HTTPException(status.HTTP_403_FORBIDDEN, "this needs the admin role")
@@ -121,7 +158,7 @@ def admin(actor: CallerDep) -> Actor:
 AdminDep = Annotated[Actor, Depends(admin)]
 
 
-def authority(actor: CallerDep) -> Actor:
+async def authority(actor: CallerDep) -> Actor:
     """The caller, who must be an authority or an admin (403 otherwise)."""
     if actor.role not in ("authority", "admin"):
         raise HTTPException(status.HTTP_403_FORBIDDEN, "this needs the authority or admin role")
