@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
@@ -77,3 +77,32 @@ def test_only_admins_manage_operators(uss: Harness):
         uss.client.patch("/v1/operators/999", json={"disabled": True}, headers=h).status_code
         == 404
     )
+
+
+@pytest.mark.parametrize("method", ["GET", "POST"])
+def test_a_key_looked_up_while_storage_fails_is_503(uss: Harness, method: str):
+    # a key not in the cache is read from storage, before the body (POST) or in the route
+    # (GET): a storage failure then is a 503 with a reason, not an internal error
+    from sqlalchemy.exc import OperationalError
+
+    server = uss.client.app.state.uss  # type: ignore[attr-defined]
+    sessions = server.sessions
+
+    def failing() -> Any:
+        statement = "SELECT"
+        raise OperationalError(statement, {}, Exception("connection lost"))
+
+    server.sessions = failing
+    try:
+        body = {"path": {"departure": 20, "vertices": unit_path(uss.unit, 0, 1)}}
+        r = uss.client.request(
+            method,
+            "/v1/operations",
+            json=body if method == "POST" else None,
+            headers=uss.as_("alice"),
+        )
+    finally:
+        server.sessions = sessions
+    assert r.status_code == 503
+    assert r.json()["reason"]
+    assert uss.get("alice", "/v1/operations").status_code == 200  # (and once it is back)

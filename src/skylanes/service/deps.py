@@ -13,7 +13,9 @@ from typing import Annotated, Any
 import anyio.to_thread
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.exc import SQLAlchemyError
 
+from skylanes.errors import StorageError
 from skylanes.service.core import Actor, KeyRecord, Uss
 from skylanes.service.security import parse_key, verify_secret
 
@@ -91,9 +93,16 @@ def authenticate(uss: Uss, authorization: str | None) -> Actor:
     fastapi.HTTPException
         401, saying what is wrong: no header, another scheme than ``Bearer``, a malformed
         key, or a key that is unknown, wrong or disabled.
+    StorageError
+        The key had to be read from storage, which failed (503).
     """
     key_id, secret = _credentials(authorization)
-    return _actor(uss, uss.operator_for_key(key_id), secret)
+    try:
+        row = uss.operator_for_key(key_id)
+    except SQLAlchemyError as exc:  # (before a body is read too: no route's handler yet)
+        msg = f"storage failed ({exc.__class__.__name__}) while checking the key; try again"
+        raise StorageError(msg) from exc
+    return _actor(uss, row, secret)
 
 
 def authenticate_cached(uss: Uss, authorization: str | None) -> Actor | None:
