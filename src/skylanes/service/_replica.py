@@ -34,6 +34,7 @@ import logging
 import threading
 import time
 import uuid
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -54,7 +55,7 @@ from skylanes.trajectory import Trajectory
 from skylanes.zones import blocked_resources, parse_zones
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Sequence
+    from collections.abc import Iterable, Iterator, Sequence
 
     from sqlalchemy.engine import Engine
     from sqlalchemy.orm import Session, sessionmaker
@@ -66,7 +67,7 @@ if TYPE_CHECKING:
     from skylanes.service._zones import ZoneBook
     from skylanes.service.settings import ServiceSettings
 
-__all__ = ["CHANNEL", "Replica", "blocked_claims"]
+__all__ = ["CHANNEL", "Changes", "Replica", "blocked_claims"]
 
 logger = logging.getLogger(__name__)
 
@@ -134,12 +135,34 @@ def blocked_claims(
     blocked = conf_idx[np.repeat(conf_ptr[res], counts) + np.arange(total) - first]
     n = np.int64(unit.n_resources)
     keys = np.unique(np.repeat(times, counts).astype(np.int64) * n + blocked)
+    if not keys.size:
+        return []
     out = []
-    for op, tr in claims:
+    for op, tr in claims:  # (keys is sorted: a binary search per step, not a sort per claim)
         t, r = air.step_resources(tr)
-        if np.isin(t.astype(np.int64) * n + r, keys, assume_unique=False).any():
+        wanted = t.astype(np.int64) * n + r
+        at = np.minimum(np.searchsorted(keys, wanted), keys.shape[0] - 1)
+        if (keys[at] == wanted).any():
             out.append((op, tr))
     return out
+
+
+@dataclass(frozen=True)
+class Changes:
+    """What :meth:`Replica.read` found in the log.
+
+    Every row since the last one applied, the other servers' among them, and their
+    operations as stored (when all are new operations or endings).
+    """
+
+    rows: Sequence[Any]
+    foreign: Sequence[Any]
+    stored: dict[str, OperationRow]
+
+    @property
+    def need_airspace(self) -> bool:
+        """Whether applying them changes the airspace (changes of another server)."""
+        return bool(self.foreign)
 
 
 def _live(row: Any, now: int) -> bool:  # noqa: ANN401
@@ -165,6 +188,7 @@ class Replica:
         """Changes of other servers committed and not yet applied, at the last look."""
         self._synced = time.monotonic()  # when the airspace was last known up to date
         self._sync = threading.Lock()  # (applied, doomed and the replica's changes)
+        self._catching = threading.Lock()  # (one read and application of the log at a time)
         self._doomed: dict[str, Conflict] = {}  # decided here, met by another's change
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -288,34 +312,66 @@ class Replica:
         session.execute(text("SELECT pg_notify(:c, :p)"), {"c": CHANNEL, "p": self.instance})
 
     # -- applying the others' changes ------------------------------------------------------
-    def catch_up(self) -> None:
+    @contextlib.contextmanager
+    def catching_up(self) -> Iterator[None]:
+        """Hold this around :meth:`read` and the :meth:`catch_up` of what it read.
+
+        One catch-up at a time, so that what one read is never applied after a later
+        read was (an ending applied, then the operation allocated again from the older
+        read).
+        """
+        with self._catching:
+            yield
+
+    def read(self) -> Changes | None:
+        """The changes committed since the last one applied here, read from storage.
+
+        Made before the airspace is taken alone (hold :meth:`catching_up`), so that the
+        searches wait only for the changes' application, not for the database's answer.
+        ``None`` if storage could not be read (logged: what is not applied yet is still
+        checked by every commit, :meth:`guard`).
+        """
+        uss = self._uss
+        try:
+            with uss.sessions() as s:
+                s.connection(execution_options={"isolation_level": "REPEATABLE READ"})
+                rows = s.execute(
+                    select(_LOG.c.seq, _LOG.c.instance, _LOG.c.kind, _LOG.c.ids)
+                    .where(_LOG.c.seq > self.applied)
+                    .order_by(_LOG.c.seq)
+                ).all()
+                foreign = [r for r in rows if r.instance != self.instance]
+                ids = sorted({i for r in foreign for i in r.ids})
+                stored = {}
+                if foreign and all(r.kind in INCREMENTAL for r in foreign):
+                    q = select(OperationRow).where(OperationRow.id.in_(ids))
+                    stored = {r.id: r for r in s.scalars(q)}
+        except Exception:
+            logger.exception("the log could not be read yet (every commit still checks it)")
+            return None
+        return Changes(rows, foreign, stored)
+
+    def catch_up(self, changes: Changes | None = None) -> None:
         """Apply the changes other servers committed since the last one applied here.
 
-        Held with the airspace alone (everything decided applied). New operations are
+        ``changes``: what :meth:`read` gave (read now if not given); only changes of
+        other servers need the airspace alone (everything decided applied), the others
+        are taken without it (:meth:`Changes.need_airspace`). New operations are
         allocated and ended ones released in place; any other change, or a doubt,
-        rebuilds the airspace from storage. A failure to read the log is logged, not
-        raised: what is not applied yet is still checked by every commit (:meth:`guard`).
+        rebuilds the airspace from storage. A failure is logged, not raised: what is not
+        applied yet is still checked by every commit (:meth:`guard`).
         """
+        if changes is None:
+            changes = self.read()
+        if changes is None:
+            return
         try:
-            self._catch_up()
+            self._catch_up(changes)
         except Exception:
             logger.exception("the log could not be applied yet (every commit still checks it)")
 
-    def _catch_up(self) -> None:
-        uss = self._uss
-        with uss.sessions() as s:
-            s.connection(execution_options={"isolation_level": "REPEATABLE READ"})
-            rows = s.execute(
-                select(_LOG.c.seq, _LOG.c.instance, _LOG.c.kind, _LOG.c.ids)
-                .where(_LOG.c.seq > self.applied)
-                .order_by(_LOG.c.seq)
-            ).all()
-            foreign = [r for r in rows if r.instance != self.instance]
-            ids = sorted({i for r in foreign for i in r.ids})
-            stored = {}
-            if foreign and all(r.kind in INCREMENTAL for r in foreign):
-                q = select(OperationRow).where(OperationRow.id.in_(ids))
-                stored = {r.id: r for r in s.scalars(q)}
+    def _catch_up(self, changes: Changes) -> None:
+        rows, foreign, stored = changes.rows, changes.foreign, changes.stored
         if not rows:
             self._up_to_date()
             return

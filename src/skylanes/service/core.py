@@ -298,15 +298,33 @@ class Uss:
         With several servers on one database, the changes the others committed are
         applied first.
         """
-        with self._overlay.alone() as now:
-            if self.replica is not None:
-                self.replica.catch_up()
-            yield now
+        if self.replica is None:
+            with self._overlay.alone() as now:
+                yield now
+            return
+        with self.replica.catching_up():
+            changes = self.replica.read()  # (the database is asked before, not alone)
+            with self._overlay.alone() as now:
+                self.replica.catch_up(changes)
+                yield now
 
     def sync(self) -> None:
-        """Apply the changes other servers committed (several servers on one database)."""
-        with self._alone():
-            pass
+        """Apply the changes other servers committed (several servers on one database).
+
+        The airspace is taken alone only if another server changed it: the log is read
+        first, the searches in progress going on meanwhile.
+        """
+        if self.replica is None:
+            with self._alone():
+                pass
+            return
+        with self.replica.catching_up():
+            changes = self.replica.read()
+            if changes is None or not changes.need_airspace:
+                self.replica.catch_up(changes)  # (this server's own changes: nothing to apply)
+                return
+            with self._overlay.alone():
+                self.replica.catch_up(changes)
 
     def _guard(self, session: Session, rows: list[dict[str, Any]]) -> dict[str, Conflict]:
         """The group commit's guard: the writer lock held, and the rows that still fit."""
