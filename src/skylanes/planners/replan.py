@@ -20,6 +20,7 @@ found changes nothing. docs/inflight.md describes the contract.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
@@ -34,12 +35,14 @@ from skylanes.requests import Constraint, Deadline, Dwell, GroupRequest, MaxFlig
 from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Callable, Sequence
 
     from skylanes.planners.fast import Clocks
     from skylanes.requests import Semantics
 
 __all__ = ["MAX_LEAD", "REACH_TOLERANCE_M", "Outcome", "Replanned", "hold_at", "replan"]
+
+logger = logging.getLogger(__name__)
 
 Outcome = Literal["unchanged", "rerouted", "diverted", "holding", "landed", "cancelled"]
 """What :func:`replan` did."""
@@ -216,6 +219,113 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
     >>> air.trajectories()["a"] is answer.trajectory, air.operations_in_zone("x")
     (True, [])
     """
+    return _replan(
+        airspace,
+        request,
+        trajectory,
+        now,
+        lead=lead,
+        visits=visits,
+        landing_sites=landing_sites,
+        semantics=semantics,
+        clocks=clocks,
+        hold=hold,
+        version=version,
+        default_horizon=default_horizon,
+        diverted_to=diverted_to,
+        position=position,
+    )
+
+
+def _replan(  # noqa: PLR0913 - replan's keywords, and the batch's copy
+    airspace: CompiledAirspace,
+    request: GroupRequest,
+    trajectory: Trajectory,
+    now: int,
+    *,
+    lead: int = 3,
+    visits: Sequence[Visit] | None = None,
+    landing_sites: Sequence[int] | None = None,
+    semantics: Semantics = "paper",
+    clocks: Clocks = "certified",
+    hold: int = 30,
+    version: int = 0,
+    default_horizon: int = DEFAULT_HORIZON,
+    diverted_to: int | None = None,
+    position: npt.ArrayLike | None = None,
+    in_step: InStep | None = None,
+) -> Replanned:
+    """:func:`replan`; with ``in_step``, planned on the copy of ``airspace`` it keeps.
+
+    :class:`InStep` keeps a copy that holds what ``airspace`` holds (made on its first
+    use): the old steps are released there instead of in a fresh copy, and every change
+    made to ``airspace`` is made to it too, so that it still holds what ``airspace``
+    holds after the answer. If that fails, or this raises, the copy is dropped (the next
+    replan makes another); ``airspace`` is changed only as an answer says, in one act.
+    """
+    try:
+        return _replan_on(
+            airspace,
+            request,
+            trajectory,
+            now,
+            lead=lead,
+            visits=visits,
+            landing_sites=landing_sites,
+            semantics=semantics,
+            clocks=clocks,
+            hold=hold,
+            version=version,
+            default_horizon=default_horizon,
+            diverted_to=diverted_to,
+            position=position,
+            in_step=in_step,
+        )
+    except BaseException:
+        if in_step is not None:
+            in_step.air = None
+        raise
+
+
+@dataclass
+class InStep:
+    """A copy of an airspace that a batch of replans keeps holding what it holds.
+
+    ``air`` is made by the first replan that plans on it (:func:`_replan`), and dropped
+    (``None``) when a change of it fails; its swaps keep no journal
+    (:attr:`~skylanes.airspace.Airspace.undo_swaps`), since it is thrown away then.
+    """
+
+    air: CompiledAirspace | None = None
+
+    def of(self, airspace: CompiledAirspace) -> CompiledAirspace:
+        """The copy, made from ``airspace`` if there is none."""
+        if self.air is None:
+            copy = airspace.copy()
+            assert isinstance(copy, CompiledAirspace)
+            copy.undo_swaps = False
+            self.air = copy
+        return self.air
+
+
+def _replan_on(  # noqa: PLR0913 - _replan's keywords
+    airspace: CompiledAirspace,
+    request: GroupRequest,
+    trajectory: Trajectory,
+    now: int,
+    *,
+    lead: int,
+    visits: Sequence[Visit] | None,
+    landing_sites: Sequence[int] | None,
+    semantics: Semantics,
+    clocks: Clocks,
+    hold: int,
+    version: int,
+    default_horizon: int,
+    diverted_to: int | None,
+    position: npt.ArrayLike | None,
+    in_step: InStep | None,
+) -> Replanned:
     _check_options(semantics, clocks)
     seen, sites = _checked(airspace, request, trajectory, now, lead, hold, visits, landing_sites)
     target = None if diverted_to is None else _checked_site(airspace, diverted_to)
@@ -245,18 +355,24 @@ def replan(  # noqa: PLR0913 - the planners' shared keywords and the fallbacks'
     i = since - trajectory.t0
     grounded = j == 0 and not _took_off(trajectory, seen, i)
     p = int(trajectory.vertices[i]) if rejoin_at is None else rejoin_at
-    scratch = airspace.copy()  # the old steps from `since` on released, to plan on
-    assert isinstance(scratch, CompiledAirspace)
-    scratch.release(op, since=since)
+    prefix = _prefix(trajectory, since) if rejoin_at is None else Trajectory(since, [rejoin_at])
+    if in_step is None:  # a copy with the old steps from `since` on released, to plan on
+        scratch = airspace.copy()
+        assert isinstance(scratch, CompiledAirspace)
+        scratch.release(op, since=since)
+    else:  # the batch's copy, the same steps released there (it holds the prefix)
+        scratch = in_step.of(airspace)
+        scratch.replace(op, prefix, since=since, rejoin=rejoin_at is not None)
     job = _Job(
         airspace,
         scratch,
         _Split(request, seen, j, since, p, grounded=grounded, semantics=semantics),
-        _prefix(trajectory, since) if rejoin_at is None else Trajectory(since, [rejoin_at]),
+        prefix,
         since,
         version,
         rejoin=rejoin_at is not None,
         options=(clocks, default_horizon),
+        in_step=in_step,
     )
     inside = [] if grounded else scratch.zones_at(scratch.unit.n_edges + p, since)
     if inside and rejoin_at is None and i > 0 and trajectory.ground_flags[i - 1]:
@@ -360,8 +476,9 @@ def _fall_back(job: _Job, sites: tuple[int, ...], target: int | None, hold: int)
         if isinstance(answer, Plan):
             return job.done("rerouted", *job.join(answer, in_air=not split.grounded))
         reason = f"remaining groups: {answer.message}"
-    if split.grounded:  # not in the air yet: it does not take off
+    if split.grounded or job.on_ground():  # not in the air yet: it does not take off
         job.airspace.release(split.request.operation_id)
+        job.follow(lambda s: s.release(split.request.operation_id))
         kept, since = job.kept, job.since
         return Replanned("cancelled", job.prefix, job.version + 1, kept, since, None, reason)
     for goal in (sites,) if target is None else ((target,), sites):
@@ -398,6 +515,37 @@ class _Job:
     rejoin: bool
     options: tuple[Clocks, int]
     through: tuple[str, ...] = ()
+    in_step: InStep | None = None
+    """The batch's copy ``scratch`` is, to keep holding what ``airspace`` holds."""
+
+    def follow(self, change: Callable[[CompiledAirspace], None]) -> None:
+        """Make ``change`` to the batch's copy too (dropped if that fails).
+
+        It follows a change the airspace has made already, so the answer stands: a copy
+        that fails is dropped, and the next replan makes another.
+        """
+        if self.in_step is not None and self.in_step.air is not None:
+            try:
+                change(self.in_step.air)
+            except Exception:
+                logger.warning("the batch's copy failed; it is made again", exc_info=True)
+                self.in_step.air = None
+            except BaseException:
+                self.in_step.air = None
+                raise
+
+    def on_ground(self) -> bool:
+        """Whether the drone is still on the ground at its take-off at ``since``.
+
+        True also when groups after the first were visited there (they share the
+        take-off vertex), which leaves :attr:`_Split.grounded` false.
+        """
+        s = self.split
+        return (
+            not self.rejoin
+            and not self.through
+            and not _took_off(self.prefix, s.seen, s.since - self.prefix.t0)
+        )
 
     @property
     def kept(self) -> tuple[Visit, ...]:
@@ -430,6 +578,13 @@ class _Job:
         """Swap the old steps from ``since`` on for ``new``'s, in one act, and answer."""
         op = self.split.request.operation_id
         self.airspace.replace(op, new, since=self.since, rejoin=self.rejoin, through=self.through)
+
+        def swap(scratch: CompiledAirspace) -> None:  # the way out planned gives way
+            if self.through:
+                scratch.release(op + _ESCAPE)
+            scratch.replace(op, new, since=self.since, rejoin=self.rejoin, through=self.through)
+
+        self.follow(swap)
         kept = visits or self.kept
         return Replanned(
             outcome,

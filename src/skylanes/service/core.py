@@ -58,7 +58,7 @@ from skylanes.trajectory import Trajectory
 
 if TYPE_CHECKING:
     import datetime as dt
-    from collections.abc import Callable, Iterator
+    from collections.abc import Callable, Iterator, Sequence
 
     from sqlalchemy.engine import Engine
     from sqlalchemy.orm import Session, sessionmaker
@@ -309,15 +309,33 @@ class Uss:
         With several servers on one database, the changes the others committed are
         applied first.
         """
-        with self._overlay.alone() as now:
-            if self.replica is not None:
-                self.replica.catch_up()
-            yield now
+        if self.replica is None:
+            with self._overlay.alone() as now:
+                yield now
+            return
+        with self.replica.catching_up():
+            changes = self.replica.read()  # (the database is asked before, not alone)
+            with self._overlay.alone() as now:
+                self.replica.catch_up(changes)
+                yield now
 
     def sync(self) -> None:
-        """Apply the changes other servers committed (several servers on one database)."""
-        with self._alone():
-            pass
+        """Apply the changes other servers committed (several servers on one database).
+
+        The airspace is taken alone only if another server changed it: the log is read
+        first, the searches in progress going on meanwhile.
+        """
+        if self.replica is None:
+            with self._alone():
+                pass
+            return
+        with self.replica.catching_up():
+            changes = self.replica.read()
+            if changes is None or not changes.need_airspace:
+                self.replica.catch_up(changes)  # (this server's own changes: nothing to apply)
+                return
+            with self._overlay.alone():
+                self.replica.catch_up(changes)
 
     def _guard(self, session: Session, rows: list[dict[str, Any]]) -> dict[str, Conflict]:
         """The group commit's guard: the writer lock held, and the rows that still fit."""
@@ -339,10 +357,14 @@ class Uss:
         claims: list[tuple[str, Trajectory]] | None = None,
         *,
         strict: bool = False,
+        replanned: Sequence[str] = (),
     ) -> None:
         """Order a change of the airspace after the others' and log it (several servers).
 
         Called in the change's transaction before it writes. Does nothing with SQLite.
+        ``replanned``: operations given new trajectories in the same transaction as a
+        change of another ``kind`` (a zone's reroutes), logged as a ``replan`` change
+        beside it, so that the other servers check their commits against them too.
 
         Raises
         ------
@@ -363,6 +385,8 @@ class Uss:
             )
             raise StaleAirspaceError(msg)
         self.replica.record(session, kind, ids)
+        if replanned:
+            self.replica.record(session, "replan", list(replanned))
 
     def lag(self) -> tuple[int, float]:
         """How far behind the shared log this server is: ``(changes, seconds)``."""
@@ -1013,9 +1037,9 @@ class Uss:
         Found keys are cached for :data:`KEY_CACHE_SECONDS`; changes made through the API
         drop the cache at once, changes made by another process count within that time.
         """
-        hit = self._keys.get(key_id)
-        if hit is not None and time.monotonic() - hit[0] < KEY_CACHE_SECONDS:
-            return hit[1]
+        found, record = self.cached_operator_for_key(key_id)
+        if found:
+            return record
         generation = self._key_generation
         with self.sessions() as s:
             row = crud.get_operator_by_key_id(s, key_id=key_id)
@@ -1028,6 +1052,16 @@ class Uss:
             if generation == self._key_generation:  # no change of operators since the read
                 self._keys[key_id] = (time.monotonic(), record)
         return record
+
+    def cached_operator_for_key(self, key_id: str) -> tuple[bool, KeyRecord | None]:
+        """``(True, record)`` if key ``key_id`` is in the cache and fresh, else ``(False, None)``.
+
+        Reads no storage (the event loop calls it).
+        """
+        hit = self._keys.get(key_id)
+        if hit is not None and time.monotonic() - hit[0] < KEY_CACHE_SECONDS:
+            return True, hit[1]
+        return False, None
 
     def forget_keys(self) -> None:
         """Drop the key cache (after a change of operators)."""
