@@ -15,6 +15,9 @@ everything here). :class:`TokenSource` gets them in one of four ways (``dss_auth
 - ``static``: ``dss_token`` as it is, for every call.
 
 A token is kept until 30 s before its expiry (``expires_in``, else its ``exp`` claim).
+
+PyJWT and ``cryptography`` are imported when a token is signed or read here, not when
+the service starts (as in :mod:`skylanes.service._tokens`).
 """
 
 from __future__ import annotations
@@ -27,13 +30,12 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
 import httpx
-import jwt
-from cryptography.hazmat.primitives.asymmetric.rsa import RSAPrivateKey
-from cryptography.hazmat.primitives.serialization import load_pem_private_key
 
 from skylanes.errors import DssUnavailableError, ParameterError
 
 if TYPE_CHECKING:
+    from cryptography.hazmat.primitives.asymmetric.rsa import RSAPrivateKey
+
     from skylanes.service.settings import ServiceSettings
 
 __all__ = ["TOKEN_LIFETIME_S", "TokenSource", "audience_of"]
@@ -118,6 +120,8 @@ class TokenSource:
 
     def _new(self, audience: str, scope: str, now: float) -> tuple[float, str]:
         if self._key is not None:
+            import jwt
+
             claims = {
                 "iss": self._settings.dss_subject or self._settings.uss_manager,
                 "sub": self.subject,
@@ -161,6 +165,8 @@ def _lifetime(body: dict[str, Any], token: str) -> float:
     expires_in = body.get("expires_in")
     if isinstance(expires_in, int | float) and expires_in > 0:
         return float(expires_in)
+    import jwt
+
     try:
         claims = jwt.decode(token, options={"verify_signature": False})
         return max(0.0, float(claims["exp"]) - time.time())
@@ -169,6 +175,9 @@ def _lifetime(body: dict[str, Any], token: str) -> float:
 
 
 def _private_key(path: str) -> RSAPrivateKey:
+    from cryptography.hazmat.primitives.asymmetric.rsa import RSAPrivateKey
+    from cryptography.hazmat.primitives.serialization import load_pem_private_key
+
     try:
         key = load_pem_private_key(Path(path).read_bytes(), password=None)
     except (OSError, ValueError, TypeError) as exc:
