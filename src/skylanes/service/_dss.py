@@ -426,6 +426,50 @@ class Coordinator:
             return False
         return True
 
+    def update(self, row: OperationRow) -> None:
+        """Update our reference to a new version of an operation, before it is stored.
+
+        ``row`` is what storage will hold (its new trajectory, version and state). Until
+        :meth:`updated`, :meth:`sync` leaves the reference alone (it would put the stored
+        version back).
+
+        Raises
+        ------
+        MissingIntentsError
+            Decide again, once :meth:`take_missing` put the intents it names in force.
+        DssUnavailableError
+            The DSS could not be reached, or refused for another reason.
+        """
+        entity = entity_id(row.id, self._desk.config.manager)
+        with self._lock:
+            self._registering.add(entity)
+        try:
+            self._put(row)
+        except BaseException:
+            with self._lock:
+                self._registering.discard(entity)
+            raise
+
+    def updated(self, operation: str, *, stored: bool) -> None:
+        """The new version :meth:`update` showed is ``stored``, or is not to be.
+
+        Stored: its subscribers are told. Not stored: the stored version's reference is
+        put back (a failure is logged; the next agreement does it).
+        """
+        if stored:
+            self.stored(operation)
+            return
+        entity = entity_id(operation, self._desk.config.manager)
+        with self._lock:
+            mine = self._mine.get(entity)
+            if mine is not None:  # (what it shows is not stored: another change may hold
+                mine.version = -1  # the same version number with another trajectory)
+        self._registered(operation)
+        try:
+            self.sync()
+        except (SkylanesError, SQLAlchemyError) as exc:
+            logger.warning("reference of %s not put back yet: %s", operation, exc)
+
     def _registered(self, operation: str) -> None:
         """The registration of ``operation`` is over (stored, or not to be)."""
         with self._lock:
@@ -611,6 +655,8 @@ class Coordinator:
             for eid in sorted(set(mine) - set(live) - registering):
                 self.withdraw(eid)
             for eid, row in sorted(live.items()):
+                if eid in registering:  # (a new version in the DSS, being stored)
+                    continue
                 held = mine.get(eid)
                 if held is not None and (held.version, held.state) == (
                     int(row.trajectory_version),

@@ -13,6 +13,10 @@ holding the airspace alone throughout:
 3. **applied** to the airspace: the same swaps (``Airspace.replace``), in the same order,
    on an airspace equal to the copy before them, so each fits as it did there.
 
+With a DSS, the replan of one operation (:meth:`InFlight.replan_one`) is shown to the DSS
+between 1 and 2, with no lock held: 1 and 2 are then two holds of the airspace, and the
+second stores and applies the answer only if the airspace still takes it.
+
 A commit that raises is settled as for new operations: the rows are read again (with
 their locks taken, so a transaction still in flight ends first); if the new versions are
 there, the swaps are applied; if the old ones are, nothing changed. If storage cannot
@@ -41,20 +45,26 @@ from skylanes.airspace import CompiledAirspace
 from skylanes.conformance import ConformanceSettings, ConformanceState, FlightState, graph_position
 from skylanes.delivery import DeliveryRequest, delivery_cases
 from skylanes.errors import (
+    AllocationError,
     BusyError,
     DatabaseInUseError,
+    DssConflictError,
+    DssUnavailableError,
     ForbiddenError,
     InvalidRequestError,
+    MissingIntentsError,
     ServiceStateError,
     StaleAirspaceError,
     StorageError,
     TransitionError,
+    UnknownOperationError,
 )
 from skylanes.planners import reroute as reroute_lib
 from skylanes.planners.replan import Replanned, hold_at, replan
 from skylanes.plans import Visit
 from skylanes.requests import Deadline, Dwell, GroupRequest, MaxFlight
 from skylanes.service import crud
+from skylanes.service._dss import REGISTER_ATTEMPTS, refused
 from skylanes.service._quota import RateLimit
 from skylanes.service._server import Server
 from skylanes.service.db import OperationRow
@@ -70,6 +80,7 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.service._actor import Actor
     from skylanes.service._commit import GroupCommit
+    from skylanes.service._dss import Coordinator
     from skylanes.service._quota import Quotas
     from skylanes.service._time import StepClock
     from skylanes.service._writer import WriterLock
@@ -97,6 +108,7 @@ class _Uss(Server, Protocol):
     writer: WriterLock
     _commit: GroupCommit
     quotas: Quotas
+    dss: Coordinator | None
 
     @property
     def replica(self) -> _Leader | None: ...
@@ -420,7 +432,13 @@ class InFlight:
             self.note([note])
         try:
             done = self.replan_one(actor, row.id, cause="telemetry", position=state.position)
-        except (InvalidRequestError, TransitionError) as exc:  # (it stays nonconforming)
+        except (  # (it stays nonconforming, on its old plan: tried again at its next report)
+            InvalidRequestError,
+            TransitionError,
+            DssConflictError,
+            DssUnavailableError,
+            BusyError,
+        ) as exc:
             logger.warning("operation %s cannot be replanned from its position: %s", row.id, exc)
             done = None
             uss.announce()  # (its reference Nonconforming before the report is answered)
@@ -703,6 +721,18 @@ class InFlight:
         ``actor``'s). The outcome is recorded in the audit log; a changed trajectory is
         a new version, stored before this returns.
 
+        With a DSS (``dss_base_url``), a new trajectory is in the DSS before it is
+        stored: decided holding the airspace (on a copy), its reference updated with the
+        new extents and state with no lock held, then stored and applied, holding the
+        airspace again, if the airspace still takes it (else the stored version's
+        reference is put back and it is decided again). A 409 naming intents not known
+        here puts them in force and it is decided again around them. A DSS that refuses
+        or cannot be reached leaves the old plan in force, unless ``dss_local_only`` or
+        the replan follows a report of a drone off its plan (``cause="telemetry"``: then
+        the new version is stored and its reference follows at the next agreement). A
+        cancellation (a flight that does not take off) gives space back: it is stored
+        first, its reference deleted after.
+
         Raises
         ------
         ForbiddenError
@@ -712,32 +742,111 @@ class InFlight:
         StorageError, ServiceStateError
             The change could not be stored (nothing changed), or it is not known whether
             it was (then nothing more is approved until a restart).
+        DssUnavailableError
+            The DSS could not be reached, or refused the new extents (the old plan stays).
+        DssConflictError
+            The DSS kept naming intents not known here (they are in force now).
+        BusyError
+            The airspace kept changing while the DSS was asked (the old plan stays).
         """
         uss = self._uss
         self.check_not_stuck()
         uss.complete_landed()
-        with uss._alone() as now:
-            with uss.sessions() as s:
-                row = self._own_live(s, actor, operation_id)
-            if row is None:
-                return None
-            flight = self.flight(row)
-            air = uss.airspace
-            if row.t_end <= now or not _holds(air, row.id, flight.trajectory):
-                msg = f"operation {operation_id} landed at step {row.t_end} (now is step {now})"
-                raise TransitionError(msg)
-            scratch = air.copy()
-            assert isinstance(scratch, CompiledAirspace)
-            answer = self._replan(scratch, flight, now, position)
-            change = Change(flight, answer, cause)
-            change.notes.append(self._outcome_note(change, now, actor.id))
-            self._commit([change], now)
+        for attempt in itertools.count(1):
+            with uss._alone() as decided:
+                change = self._decide_one(actor, operation_id, decided, cause, position)
+                if change is None:
+                    return None
+                answer = change.answer
+                if uss.dss is None or not answer.changed or answer.outcome == "cancelled":
+                    self._commit([change], decided)
+                    break
+            try:  # (no lock held: a call to the DSS)
+                uss.dss.update(_proposed(change))
+                registered = True
+            except MissingIntentsError as exc:  # (put in force, then decided again)
+                if attempt >= REGISTER_ATTEMPTS:
+                    raise refused(exc) from exc
+                uss.dss.take_missing(exc.missing)
+                continue
+            except DssUnavailableError:
+                if not (uss.dss.local_only or cause == "telemetry"):
+                    raise
+                logger.warning(
+                    "DSS unreachable: operation %s replanned locally only", operation_id
+                )
+                registered = False
+            stored = False
+            try:
+                with uss._alone() as now:
+                    if self._still_takes(change, decided, now):
+                        self._commit([change], now)
+                        stored = True
+            finally:
+                if registered:
+                    uss.dss.updated(change.flight.row.id, stored=stored)
+            if stored:
+                break
+            if attempt >= REGISTER_ATTEMPTS:
+                msg = "the airspace kept changing while the replan was registered: send it again"
+                raise BusyError(msg)
+            logger.info(
+                "the airspace changed while %s was registered: decided again", operation_id
+            )
         uss.forget_landing()
         uss.announce()  # (the DSS shows the new version before it is answered)
         with uss.sessions() as s:
-            stored = crud.get_operation(s, operation_id=operation_id)
-        assert stored is not None
-        return stored, answer
+            stored_row = crud.get_operation(s, operation_id=operation_id)
+        assert stored_row is not None
+        return stored_row, answer
+
+    def _decide_one(
+        self,
+        actor: Actor,
+        operation_id: str,
+        now: int,
+        cause: str,
+        position: tuple[float, float, float] | None,
+    ) -> Change | None:
+        """The replan of one operation, made on a copy of the airspace (held alone)."""
+        with self._uss.sessions() as s:
+            row = self._own_live(s, actor, operation_id)
+        if row is None:
+            return None
+        flight = self.flight(row)
+        air = self._uss.airspace
+        if row.t_end <= now or not _holds(air, row.id, flight.trajectory):
+            msg = f"operation {operation_id} landed at step {row.t_end} (now is step {now})"
+            raise TransitionError(msg)
+        scratch = air.copy()
+        assert isinstance(scratch, CompiledAirspace)
+        answer = self._replan(scratch, flight, now, position)
+        change = Change(flight, answer, cause)
+        change.notes.append(self._outcome_note(change, now, actor.id))
+        return change
+
+    def _still_takes(self, change: Change, decided: int, now: int) -> bool:
+        """Whether the airspace (held alone) still takes ``change``, decided at ``decided``.
+
+        The operation must still hold the trajectory it was replanned from, the new steps
+        must still start where a replan may (``replan_lead_steps`` from now), and the
+        swap must fit an airspace as it is now (what was approved or placed meanwhile
+        may have taken its resources): tried on a copy.
+        """
+        uss, a = self._uss, change.answer
+        op = change.flight.row.id
+        if now != decided and a.since < now + uss.settings.replan_lead_steps:
+            return False
+        if not _holds(uss.airspace, op, change.flight.trajectory):
+            return False
+        scratch = uss.airspace.copy()
+        try:
+            scratch.replace(
+                op, a.trajectory, since=a.since, rejoin=a.rejoined, through=a.left_zones
+            )
+        except (AllocationError, InvalidRequestError, UnknownOperationError):
+            return False
+        return True
 
     # -- a batch: the operations a new zone crosses -------------------------------------
     def reroute(
@@ -1030,6 +1139,23 @@ def _holds(air: CompiledAirspace, op: str, trajectory: Trajectory) -> bool:
         and held.t0 == trajectory.t0
         and np.array_equal(held.vertices, trajectory.vertices)
         and np.array_equal(held.ground_flags, trajectory.ground_flags)
+    )
+
+
+def _proposed(change: Change) -> OperationRow:
+    """The row ``change`` would store (not stored): what the DSS is shown before it is."""
+    row, tr = change.flight.row, change.answer.trajectory
+    to_state = change.notes[-1].to_state if change.notes else None
+    return OperationRow(
+        id=row.id,
+        operator_id=row.operator_id,
+        priority=row.priority,
+        state=to_state or row.state,
+        trajectory_version=row.trajectory_version + 1,
+        t0=tr.t0,
+        t_end=tr.t_end,
+        vertices=tr.vertices.tolist(),
+        ground=tr.ground_flags.astype(int).tolist(),
     )
 
 

@@ -8,11 +8,13 @@ first USS.
 
 from __future__ import annotations
 
+import copy
 from typing import TYPE_CHECKING, Any
 
 import pytest
 
 from skylanes.intents import entity_id
+from skylanes.service import crud
 from skylanes.trajectory import Trajectory
 from tests.service.conftest import add_operators
 from tests.service.helpers import separation_violations, unit_path
@@ -197,3 +199,59 @@ def test_a_drone_off_its_plan_that_cannot_be_replanned_is_nonconforming_in_the_d
     assert r.status_code < 300, r.text
     assert r.json()["state"] == "nonconforming", r.text
     assert dss.refs[eid].state == "Nonconforming"
+
+
+def _replan_far_off(n: Node, op: str) -> Any:
+    ((lon, lat),) = lonlat([0.0], [80.0])  # (the drone is far off its plan)
+    body = {"position": {"lon": float(lon), "lat": float(lat), "altitude_m": 0.0}}
+    return n.client.post(f"/v1/operations/{op}/replan", json=body, headers=_as(n, "alice"))
+
+
+def test_a_replan_is_in_the_dss_before_it_is_stored(two, dss: FakeDss, monkeypatch):
+    a, _ = two
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    op, old = _one(a)
+    eid = entity_id(op, "uss1")
+    version = dss.refs[eid].version
+    shown: list[tuple[int, Any]] = []  # (what the DSS holds as the new version is stored)
+    store = crud.store_replans
+
+    def spy(session: Any, *, replans: Any, notes: Any, commit: bool = True) -> None:
+        if any(r.operation_id == op for r in replans):
+            ref = dss.refs[eid]
+            shown.append((ref.version, copy.deepcopy(ref.body["extents"])))
+        store(session, replans=replans, notes=notes, commit=commit)
+
+    monkeypatch.setattr(crud, "store_replans", spy)
+    r = _replan_far_off(a, op)
+    assert r.status_code == 200, r.text
+    assert r.json()["outcome"] != "unchanged"
+    _, new = _one(a)
+    assert new.vertices.tolist() != old.vertices.tolist()
+    ((held, extents),) = shown
+    assert held > version  # (before: the DSS held the old extents while they were stored)
+    assert extents == dss.refs[eid].body["extents"]  # (the new ones, as published after)
+
+
+def test_a_replan_the_dss_does_not_take_leaves_the_old_plan(two, dss: FakeDss):
+    a, b = two
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    op, old = _one(a)
+    eid = entity_id(op, "uss1")
+    version = dss.refs[eid].version
+    dss.up = False
+    r = _replan_far_off(a, op)
+    assert r.status_code == 503, r.text  # (before: 200, the new version stored, not shown)
+    assert r.json()["reason"] == "dss_unavailable"
+    _, held = _one(a)
+    assert (held.t0, held.vertices.tolist()) == (old.t0, old.vertices.tolist())
+    dss.up = True
+    assert dss.refs[eid].version == version
+    dep = next(t for t in range(NOW + 1, 60) if _crosses(Trajectory(t, ACROSS), old))
+    assert b.submit(dep, ACROSS).status_code == 409  # (the old plan still blocks it)
+    assert separation_violations(UNIT, _trajectories(a, b)) == 0
+    r = _replan_far_off(a, op)  # (once the DSS answers, the replan goes through)
+    assert r.status_code == 200, r.text
+    assert dss.refs[eid].version > version
