@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import pytest
 
+from skylanes.conformance import graph_position
 from skylanes.intents import entity_id
 from skylanes.service import crud
 from skylanes.trajectory import Trajectory
@@ -255,3 +256,47 @@ def test_a_replan_the_dss_does_not_take_leaves_the_old_plan(two, dss: FakeDss):
     r = _replan_far_off(a, op)  # (once the DSS answers, the replan goes through)
     assert r.status_code == 200, r.text
     assert dss.refs[eid].version > version
+
+
+def test_a_replan_through_a_peer_intent_it_missed_is_decided_again_around_it(
+    two, dss: FakeDss, monkeypatch
+):
+    a, b = two
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    op, old = _one(a)
+    assert b.submit(60, ACROSS).status_code == 201  # (uss2 learns uss1's intent at v1)
+    uss = a.client.app.state.uss
+    ((lon, lat),) = lonlat([0.0], [80.0])
+    position = tuple(graph_position(uss.unit, lon, lat, 0.0)[0].tolist())
+    with uss.sessions() as s:
+        row = crud.get_operation(s, operation_id=op)
+    flight = uss.inflight.flight(row)  # (the replan it will make: the same airspace and step)
+    new = uss.inflight._replan(uss.airspace.copy(), flight, NOW, position).trajectory
+    dep, line = _through_new_only(new, old)
+    peer: list[Any] = []
+    put = uss.dss._put
+
+    def put_after_the_peer(row: Any) -> Any:
+        if row.id == op and row.trajectory_version == 2 and not peer:
+            peer.append(b.submit(dep, line))  # (the peer plans through it meanwhile)
+            # what both hold once the peer's flight is approved (before: uss1 had stored
+            # the new route already, through the peer's flight)
+            peer.append(separation_violations(UNIT, _trajectories(a, b)))
+        return put(row)
+
+    monkeypatch.setattr(uss.dss, "_put", put_after_the_peer)
+    r = _replan_far_off(a, op)
+    assert peer, "the replan was never shown to the DSS"
+    assert peer[0].status_code == 201, peer[0].text  # (the DSS still showed the old plan)
+    assert peer[1] == 0
+    assert r.status_code == 200, r.text
+    answered = r.json()["operation"]
+    # the answer is what is stored and registered, around the peer's flight
+    assert r.json()["version"] == answered["trajectory_version"] == 2
+    tr = answered["trajectory"]
+    flown = Trajectory(tr["departure"]["step"], tr["vertices"], tr["ground"])
+    assert not _crosses(flown, Trajectory(dep, line))
+    assert separation_violations(UNIT, _trajectories(a, b)) == 0
+    ref = dss.refs[entity_id(op, "uss1")]
+    assert ref.version >= 2
