@@ -9,6 +9,7 @@ first USS.
 from __future__ import annotations
 
 import copy
+import json
 from typing import TYPE_CHECKING, Any
 
 import pytest
@@ -300,3 +301,57 @@ def test_a_replan_through_a_peer_intent_it_missed_is_decided_again_around_it(
     assert separation_violations(UNIT, _trajectories(a, b)) == 0
     ref = dss.refs[entity_id(op, "uss1")]
     assert ref.version >= 2
+
+
+def _shown(n: Node, op: str, dss: FakeDss) -> list[Any]:
+    """The extents the DSS holds for ``op``, as JSON."""
+    return list(json.loads(json.dumps(dss.refs[entity_id(op, n.name)].body["extents"])))
+
+
+def _stored_extents(n: Node, op: str) -> list[Any]:
+    """The extents of ``op``'s stored version, as its intent's details give them."""
+    uss = n.client.app.state.uss
+    with uss.sessions() as s:
+        row = crud.get_operation(s, operation_id=op)
+    details = json.loads(n.client.app.state.f3548.details_of(row))["operational_intent"]
+    return [*details["details"]["volumes"], *(details["details"].get("off_nominal_volumes") or [])]
+
+
+def test_a_replan_whose_space_is_taken_while_the_dss_is_asked_is_decided_again(
+    two, dss: FakeDss, monkeypatch
+):
+    a, _ = two
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    op, old = _one(a)
+    uss = a.client.app.state.uss
+    ((lon, lat),) = lonlat([0.0], [80.0])
+    position = tuple(graph_position(uss.unit, lon, lat, 0.0)[0].tolist())
+    with uss.sessions() as s:
+        row = crud.get_operation(s, operation_id=op)
+    flight = uss.inflight.flight(row)  # (the replan it will make: the same airspace and step)
+    new = uss.inflight._replan(uss.airspace.copy(), flight, NOW, position).trajectory
+    dep, line = _through_new_only(new, old)
+    other: list[Any] = []
+    put = uss.dss._put
+
+    def put_after_another(row: Any) -> Any:
+        if row.id == op and row.trajectory_version == 2 and not other:
+            other.append(a.submit(dep, line))  # (approved here meanwhile, in its space)
+        return put(row)
+
+    monkeypatch.setattr(uss.dss, "_put", put_after_another)
+    r = _replan_far_off(a, op)
+    assert other, "the replan was never shown to the DSS"
+    assert other[0].status_code == 201, other[0].text  # (the old plan leaves it room)
+    assert r.status_code == 200, r.text
+    assert r.json()["version"] == r.json()["operation"]["trajectory_version"] == 2
+    tr = r.json()["operation"]["trajectory"]
+    flown = Trajectory(tr["departure"]["step"], tr["vertices"], tr["ground"])
+    assert flown.vertices.tolist() != new.vertices.tolist()  # (decided again, around it)
+    assert not _crosses(flown, Trajectory(dep, line))
+    assert separation_violations(UNIT, _trajectories(a)) == 0
+    assert _shown(a, op, dss) == _stored_extents(a, op)  # (the DSS shows what is stored)
+    eid = entity_id(op, "uss1")
+    puts = [status for method, path, status in dss.log if method == "PUT" and eid in path]
+    assert puts == [201, 200, 200, 200]  # (created; the first replan, put back; the second)
