@@ -9,11 +9,12 @@ holds by an occupancy book rebuilt from the trajectories through the conflict se
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from collections import Counter
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from skylanes.airspace import CompiledAirspace
@@ -29,6 +30,8 @@ from skylanes.verify import check_kinematics, check_separation, zone_incursions
 from tests.nojit import examples
 from tests.planners.test_reroute import GRID, Fleet, _answer_key
 from tests.zones.helpers import LOCAL, grid, square
+
+replan_module = importlib.import_module("skylanes.planners.replan")
 
 CONF = [
     GRID.conflict_idx[GRID.conflict_ptr[r] : GRID.conflict_ptr[r + 1]].tolist()
@@ -208,10 +211,9 @@ INSIDE_TWO = [
 @pytest.mark.xfail(
     strict=True,
     reason=(
-        "a drone inside two zones at T + lead is led out through both (the way out "
-        "disregards every zone it is inside) and enters one of them again after leaving "
-        "it: op18 leaves z1 for z2 at step 4 and is back in z1 from step 8 to 12 "
-        "(the same answer on main: not brought by the batch's copy)"
+        "op18, inside z1 and z2 at T + lead = 3, now lands: the ways out tried (the "
+        "fastest one, and those made of fastest pieces) all leave z1 for z2 at step 4 "
+        "where no way out of z2 is found; a way that stays in z1 longer is not searched"
     ),
 )
 def test_a_way_out_of_two_zones_does_not_enter_one_again():
@@ -227,7 +229,7 @@ def test_a_way_out_of_two_zones_does_not_enter_one_again():
     ]
     out = fleet.announce(zones, 1, 2, semantics="skylanes")
     assert "op18" in out.inside
-    assert out.answers["op18"].left_zones == ("z1", "z2")
+    assert out.answers["op18"].left_zones == ("z1", "z2"), out.answers["op18"].reason
     table = schedule_table(GRID, fleet.flown())
     assert check_separation(table).violations == 0
     report = zone_incursions(table, fleet.zones, crs=LOCAL, lead=2)
@@ -535,3 +537,111 @@ def test_a_group_over_the_limit_plans_as_by_table_rows():
             answers.append((got.trajectory.path(), got.visits) if isinstance(got, Plan) else None)
         assert answers[0] is not None
         assert answers[0] == answers[1]
+
+
+def _old_escape(scratch, split, inside, clocks):
+    """The way out before it was kept from entering a zone again (all zones at once)."""
+    n_e = scratch.unit.n_edges
+    blocked = np.unique(np.concatenate([scratch.zone(z).resources for z in inside]))
+    hovers = blocked[blocked >= n_e] - n_e
+    exits = np.setdiff1d(np.arange(scratch.unit.n_vertices, dtype=np.int64), hovers)
+    if exits.shape[0] == 0:
+        return "the zones cover every vertex"
+    answer = fast_plan(
+        scratch,
+        replan_module._diversion(split, tuple(exits.tolist())),
+        semantics="paper",
+        clocks=clocks,
+        explain=False,
+        zone_bounds=True,
+        disregard=tuple(inside),
+    )
+    if isinstance(answer, Plan):
+        op = split.request.operation_id + replan_module._ESCAPE
+        scratch.allocate(op, answer.trajectory, through=tuple(inside))
+        return answer.trajectory
+    return f"no way out of zone {inside[0]!r}: {answer.message}"
+
+
+BOX = st.tuples(st.integers(0, 3), st.integers(0, 3), st.integers(1, 3), st.integers(1, 3))
+
+
+@settings(
+    max_examples=examples(100, 3), deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+@given(
+    pairs=PAIRS,
+    boxes=st.lists(BOX, min_size=2, max_size=3),
+    semantics=st.sampled_from(["paper", "skylanes"]),
+    at=st.integers(0, 3),
+)
+@example(
+    pairs=[
+        (21, 22, 0),
+        (15, 8, 4),
+        (16, 18, 3),
+        (20, 5, 4),
+        (9, 6, 1),
+        (24, 3, 1),
+        (21, 12, 0),
+        (4, 23, 4),
+        (18, 8, 0),
+        (17, 21, 1),
+        (2, 8, 1),
+        (9, 10, 1),
+        (24, 0, 3),
+        (19, 10, 4),
+        (24, 5, 0),
+        (4, 2, 1),
+        (5, 2, 2),
+        (16, 20, 1),
+        (6, 14, 2),
+        (22, 12, 4),
+        (2, 23, 2),
+        (23, 2, 2),
+    ],
+    boxes=[(1, 0, 1, 1), (0, 1, 2, 2), (2, 1, 2, 1)],
+    semantics="paper",
+    at=0,
+)
+@example(
+    pairs=[
+        (21, 19, 4), (6, 20, 1), (1, 23, 2), (9, 9, 1), (18, 18, 1), (3, 8, 2), (20, 8, 2),
+        (13, 3, 3), (10, 16, 3), (10, 9, 4), (18, 20, 3), (23, 21, 2), (23, 18, 3), (10, 9, 1),
+        (1, 16, 4), (23, 10, 4), (17, 7, 3), (5, 22, 3), (16, 17, 4), (21, 11, 0), (22, 21, 2),
+        (10, 5, 1),
+    ],
+    boxes=[(1, 0, 3, 3), (2, 1, 1, 3), (0, 2, 3, 3)],
+    semantics="paper",
+    at=0,
+)  # fmt: skip
+def test_overlapping_zones_are_left_without_entering_one_again(pairs, boxes, semantics, at):
+    """Zones overlapping at one step, drones inside several: 0 entries, 0 violations.
+
+    A drone inside a single zone gets the way out it got when every zone it was inside
+    was left at once.
+    """
+    zones = [
+        square(f"z{i}", 10 * x - 2, 10 * y - 2, 10 * (x + w) + 2, 10 * (y + h) + 2)
+        for i, (x, y, w, h) in enumerate(boxes)
+    ]
+    new_escape = replan_module._escape
+
+    def escape(scratch, split, inside, clocks):
+        twin = scratch.copy() if len(inside) == 1 else None
+        got = new_escape(scratch, split, inside, clocks)
+        if twin is not None:  # the same airspace and drone: the way out of before
+            old = _old_escape(twin, split, inside, clocks)
+            assert (old if isinstance(old, str) else old.path()) == (
+                got if isinstance(got, str) else got.path()
+            )
+        return got
+
+    mp = pytest.MonkeyPatch()
+    try:
+        mp.setattr(replan_module, "_escape", escape)
+        fleet = traffic(pairs, semantics)
+        fleet.announce(zones, at, 2, semantics=semantics)
+    finally:
+        mp.undo()
+    fleet.check(2)

@@ -20,6 +20,7 @@ found changes nothing. docs/inflight.md describes the contract.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
@@ -37,6 +38,7 @@ from skylanes.trajectory import Trajectory
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
+    from skylanes.graph.unit import UnitGraph
     from skylanes.planners.fast import Clocks
     from skylanes.requests import Semantics
 
@@ -655,34 +657,121 @@ def _zones_holding(airspace: CompiledAirspace, p: int, since: int) -> list[str]:
 def _escape(
     scratch: CompiledAirspace, split: _Split, inside: list[str], clocks: Clocks
 ) -> Trajectory | str:
-    """The fastest way from ``p`` out of the zones ``inside``, or why there is none.
+    """The way from ``p`` out of the zones ``inside`` that enters none again, or why not.
 
-    Planned on ``scratch`` with those zones disregarded to the nearest vertex whose hover
-    point none of them blocks, and held there (through those zones only); the rest is
-    then planned on ``scratch`` from where the escape ends.
+    Along it the zones the drone is inside may only fall away. First the fastest way
+    (the earliest arrival) to the nearest vertex whose hover point none of the zones
+    blocks, with them all disregarded: when it enters none again it is the answer, and
+    no way out is faster. Otherwise the way is made of pieces (:func:`_pieces`), and the
+    earliest to end of those found is the answer. It is held on ``scratch`` (through the
+    zones ``inside`` only); the rest is then planned there from where it ends.
     """
-    holds = [scratch.zone(z) for z in inside]
+    way = _pieces(scratch, split, inside, clocks)
+    if isinstance(way, str):
+        return way
+    scratch.allocate(split.request.operation_id + _ESCAPE, way, through=tuple(inside))
+    return way
+
+
+def _pieces(
+    scratch: CompiledAirspace, split: _Split, zones: list[str], clocks: Clocks
+) -> Trajectory | str:
+    """A way from ``p`` at ``since`` out of ``zones`` that enters none again, or why not.
+
+    A piece is the fastest way, with ``zones`` disregarded, to a vertex outside all of
+    them (tried first) or outside one of them, flown up to the first step at which it
+    leaves one of them (or to its end); from there the zones still around the drone are
+    left the same way (each piece leaves at least one). The earliest way to end is
+    returned, the first found among equals; the all-at-once way when it leaves none
+    before its end.
+    """
+    targets = [zones] if len(zones) == 1 else [zones, *([z] for z in zones)]
+    best: Trajectory | str = f"no way out of zone {zones[0]!r}"
+    for k, target in enumerate(targets):
+        piece = _way_out(scratch, split, zones, target, clocks)
+        if isinstance(piece, str):
+            if k == 0:
+                best = piece
+            continue
+        left_at, still = _first_exit(scratch, piece, split.since, zones)
+        if left_at is None:
+            end = piece.t_end
+            still = _around(scratch, int(piece.vertices[-1]), end, still)
+        else:
+            piece, end = _prefix(piece, left_at), left_at
+        if still:
+            at = dataclasses.replace(split, since=end, p=int(piece.vertices[-1]))
+            rest = _pieces(scratch, at, still, clocks)
+            if isinstance(rest, str):
+                continue
+            piece = _joined(piece, rest, end)
+        if k == 0 and left_at is None and not still:
+            return piece  # the fastest of all ways out
+        if isinstance(best, str) or piece.t_end < best.t_end:
+            best = piece
+    return best
+
+
+def _around(scratch: CompiledAirspace, v: int, t: int, zones: list[str]) -> list[str]:
+    """The zones of ``zones`` that block the hover point of ``v`` at step ``t``."""
+    on = set(scratch.zones_at(scratch.unit.n_edges + v, t))
+    return [z for z in zones if z in on]
+
+
+def _way_out(
+    scratch: CompiledAirspace, split: _Split, zones: list[str], target: list[str], clocks: Clocks
+) -> Trajectory | str:
+    """The fastest way from ``p`` at ``since`` out of ``target``, ``zones`` disregarded."""
     n_e = scratch.unit.n_edges
-    blocked = np.unique(np.concatenate([h.resources for h in holds]))
+    blocked = np.unique(np.concatenate([scratch.zone(z).resources for z in target]))
     hovers = blocked[blocked >= n_e] - n_e
     exits = np.setdiff1d(np.arange(scratch.unit.n_vertices, dtype=np.int64), hovers)
     if exits.shape[0] == 0:
         return "the zones cover every vertex"
-    out = _diversion(split, tuple(exits.tolist()))
     answer = fast_plan(
         scratch,
-        out,
+        _diversion(split, tuple(exits.tolist())),
         semantics="paper",
         clocks=clocks,
         explain=False,
         zone_bounds=True,
-        disregard=tuple(inside),
+        disregard=tuple(zones),
     )
     if isinstance(answer, Plan):
-        op = split.request.operation_id + _ESCAPE
-        scratch.allocate(op, answer.trajectory, through=tuple(inside))
         return answer.trajectory
-    return f"no way out of zone {inside[0]!r}: {answer.message}"
+    return f"no way out of zone {zones[0]!r}: {answer.message}"
+
+
+def _first_exit(
+    scratch: CompiledAirspace, way: Trajectory, since: int, zones: list[str]
+) -> tuple[int | None, list[str]]:
+    """The first step from ``since`` on at which ``way`` leaves one of ``zones``.
+
+    A drone leaves a zone at step ``t`` when the zone is active then and does not block
+    what the drone flies during ``t`` (its edge, or its hover point when it stays; a
+    step on the ground is inside no zone). Returns that step (``None``: it leaves none
+    while they are active) and the zones it is still inside from there on (the zones
+    whose windows ended before it dropped).
+    """
+    unit = scratch.unit
+    verts, ground = way.vertices, way.ground_flags
+    still = list(zones)
+    for t in range(since, way.t_end):
+        i = t - way.t0
+        still = [z for z in still if scratch.zone(z).active(t)]
+        if not still:
+            return None, still
+        u, v = int(verts[i]), int(verts[i + 1])
+        on = set() if ground[i] else set(scratch.zones_at(_step_resource(unit, u, v), t))
+        kept = [z for z in still if z in on]
+        if len(kept) < len(still):
+            return t, kept
+    return None, still
+
+
+def _step_resource(unit: UnitGraph, u: int, v: int) -> int:
+    """The resource a drone flies in a step from ``u`` to ``v`` (a hover point if equal)."""
+    return unit.n_edges + u if u == v else int(unit.find_edge(u, v))
 
 
 _ESCAPE = "\x00escape"
