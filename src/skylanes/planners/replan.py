@@ -82,6 +82,7 @@ class Replanned:
         reached, else ``None``.
     left_zones
         The zones the drone was inside at ``since`` and leaves by the fastest way out
+        (out of several, by a way that enters none of them again: docs/inflight.md)
         (its new steps may use their resources: pass them on as ``through`` to replay
         the swap with :meth:`~skylanes.airspace.Airspace.replace`).
     rejoined
