@@ -208,16 +208,64 @@ INSIDE_TWO = [
 ]  # fmt: skip
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "op18, inside z1 and z2 at T + lead = 3, now lands: the ways out tried (the "
-        "fastest one, and those made of fastest pieces) all leave z1 for z2 at step 4 "
-        "where no way out of z2 is found; a way that stays in z1 longer is not searched"
-    ),
-)
-def test_a_way_out_of_two_zones_does_not_enter_one_again():
-    """Three zones at step 1 over most of the grid; op18 is inside two of them at 3."""
+def _moves(air: CompiledAirspace, v: int) -> list[tuple[int, int]]:
+    """``(next vertex, resource flown)`` of every step from ``v``: the hover, then edges."""
+    unit = air.unit
+    return [(v, unit.n_edges + v)] + [(int(unit.edge_dst[e]), int(e)) for e in unit.out_edges(v)]
+
+
+def _earliest_way_out(air: CompiledAirspace, p: int, since: int, inside, steps: int):
+    """Breadth-first over (vertex, zones still inside) from ``p`` at ``since``.
+
+    A step may use a resource that no operation blocks and that only zones the drone is
+    still inside block; the zones still inside are then those that block it. The way is
+    out at a vertex whose hover point none of them blocks. Returns the earliest step a
+    way out ends, or ``None`` within ``steps``.
+    """
+    frontier = {(p, frozenset(inside))}
+    for t in range(since, since + steps):
+        nxt = set()
+        for v, still in frontier:
+            for w, r in _moves(air, v):
+                on = frozenset(air.zones_at(r, t))
+                if air.block_count(r, t) != len(on) or not on <= still:
+                    continue
+                if not on & set(air.zones_at(air.unit.n_edges + w, t + 1)):
+                    return t + 1
+                nxt.add((w, on))
+        frontier = nxt
+    return None
+
+
+def _check_way_out(air: CompiledAirspace, way, inside) -> None:
+    """``way`` enters no zone it is not still inside, step by step, and ends out of them."""
+    unit, still = air.unit, set(inside)
+    verts = way.vertices.tolist()
+    for i in range(way.n_steps):
+        u, v = verts[i], verts[i + 1]
+        r = unit.n_edges + u if u == v else unit.find_edge(u, v)
+        on = set(air.zones_at(r, way.t0 + i))
+        assert not way.ground_flags[i]
+        assert on <= still, (way.t0 + i, on, still)
+        still = on
+    assert not still & set(air.zones_at(unit.n_edges + verts[-1], way.t_end))
+
+
+def test_a_way_out_of_two_zones_does_not_enter_one_again(monkeypatch):
+    """Three zones at step 1 over most of the grid; op18 is inside two of them at 3.
+
+    Its fastest way out of both leaves z1 for z2 and comes back into z1; no way out of
+    both enters neither again (a search over every way tells), so it lands.
+    """
+    seen = {}
+    real = replan_module._escape
+
+    def escape(scratch, split, inside, clocks):
+        if split.request.operation_id == "op18":
+            seen["op18"] = (scratch.copy(), split.p, split.since, list(inside))
+        return real(scratch, split, inside, clocks)
+
+    monkeypatch.setattr(replan_module, "_escape", escape)
     fleet = traffic(INSIDE_TWO, "skylanes")
     land = (0, 4, 12, 20, 24)
     for op, f in list(fleet.flights.items()):
@@ -229,7 +277,10 @@ def test_a_way_out_of_two_zones_does_not_enter_one_again():
     ]
     out = fleet.announce(zones, 1, 2, semantics="skylanes")
     assert "op18" in out.inside
-    assert out.answers["op18"].left_zones == ("z1", "z2"), out.answers["op18"].reason
+    air, p, since, inside = seen["op18"]
+    assert (p, since, inside) == (7, 3, ["z1", "z2"])
+    assert _earliest_way_out(air, p, since, inside, 40) is None
+    assert out.answers["op18"].outcome == "landed"
     table = schedule_table(GRID, fleet.flown())
     assert check_separation(table).violations == 0
     report = zone_incursions(table, fleet.zones, crs=LOCAL, lead=2)
@@ -630,6 +681,8 @@ def test_overlapping_zones_are_left_without_entering_one_again(pairs, boxes, sem
     def escape(scratch, split, inside, clocks):
         twin = scratch.copy() if len(inside) == 1 else None
         got = new_escape(scratch, split, inside, clocks)
+        if not isinstance(got, str):
+            _check_way_out(scratch, got, inside)
         if twin is not None:  # the same airspace and drone: the way out of before
             old = _old_escape(twin, split, inside, clocks)
             assert (old if isinstance(old, str) else old.path()) == (
