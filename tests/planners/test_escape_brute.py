@@ -17,7 +17,9 @@ when none does; every answer is checked by ``skylanes.verify`` too. The one way 
 does not look for waits inside a zone for the zone's window to end (docs/inflight.md:
 the way out ends at a vertex the zones do not block): the property lets a landing
 through when the search finds no way out with the zones the drone is inside lasting for
-ever, and the strict xfail at the end keeps such a case.
+ever. Two strict xfails at the end keep the disagreements found: such a case, and one in
+which every piece the replan tries (fastest ways, docs/inflight.md) is a dead end while
+a slower way out enters no zone again.
 """
 
 from __future__ import annotations
@@ -31,9 +33,10 @@ from hypothesis import strategies as st
 from skylanes.airspace import CompiledAirspace
 from skylanes.planners import fast_plan
 from skylanes.planners.replan import replan
-from skylanes.plans import Plan
+from skylanes.plans import Plan, Visit
 from skylanes.requests import GroupRequest
 from skylanes.schedule import schedule_table
+from skylanes.trajectory import Trajectory
 from skylanes.verify import check_kinematics, check_separation, zone_incursions
 from tests.nojit import examples
 from tests.zones.helpers import LOCAL, grid, square
@@ -129,7 +132,8 @@ class Case:
 
     air: CompiledAirspace
     request: GroupRequest
-    plan: Plan
+    trajectory: Trajectory
+    visits: tuple[Visit, ...] | None
     since: int
     lead: int
     zones: list
@@ -177,19 +181,18 @@ def make_case(
     zones = [dataclasses.replace(z, announce=at) for z in zones]
     for z in zones:
         air.add_zone(z)
-    return Case(air, req, plan, since, lead, zones)
+    return Case(air, req, tr, plan.visits, since, lead, zones)
 
 
 def check_case(case: Case) -> tuple[int | None, int | None]:
     """Replan the drone and check its answer; ``(the search's earliest, the answer's)``."""
-    air, since, plan = case.air, case.since, case.plan
-    tr = plan.trajectory
+    air, since, tr = case.air, case.since, case.trajectory
     p = int(tr.vertices[since - tr.t0])
     inside = air.zones_at(N_E + p, since)
     scratch = air.copy()
     scratch.release("s", since=since)
     best = earliest_way_out(scratch, p, since, inside)
-    answer = replan(air, case.request, tr, since - case.lead, lead=case.lead, visits=plan.visits)
+    answer = replan(air, case.request, tr, since - case.lead, lead=case.lead, visits=case.visits)
     assert answer.since == since
     new = answer.trajectory
     assert new.path()[: since - tr.t0 + 1] == tr.path()[: since - tr.t0 + 1]
@@ -344,3 +347,35 @@ def test_a_way_out_that_waits_for_a_zone_to_end_is_found():
     best, got = check_case(case)  # (it lands at 12: the check lets that through)
     assert best == 4
     assert got is not None
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "every piece tried leaves z1 first, into the part of z2 that z1 and z3 close: "
+        "the fastest ways out of both, out of z1 and out of z2 all go round a drone "
+        "hovering at vertex 9 until step 6 through vertex 3, and none goes on from there; "
+        "hovering at vertex 4 until step 6, then up inside z1 and out at vertex 23 is "
+        "out at step 11 and enters no zone again: the drone lands instead"
+    ),
+)
+def test_a_way_out_that_no_fastest_piece_begins_is_found():
+    """z1 over the column x = 40, z2 over the rows y <= 20, z3 a wall at y = 30, x <= 30.
+
+    The drone is at vertex 4 (40, 0) at step 2, inside z1 and z2; another hovers at
+    vertex 9 (40, 10) until step 6. Out of z1 first is a dead end: z3 walls the rest of
+    z2 in (a zone the drone is not inside), and z1 may not be entered again.
+    """
+    air = CompiledAirspace(UNIT)
+    air.allocate("hover", Trajectory(0, [9] * 7))
+    mine = Trajectory(0, [3, 4, 4, 4, 3, 2])
+    air.allocate("s", mine)
+    air.advance(1)
+    boxes = {"z1": (38, -2, 42, 42), "z2": (-2, -2, 42, 22), "z3": (-2, 28, 32, 32)}
+    zones = [square(z, *box, start=1, announce=1) for z, box in boxes.items()]
+    for z in zones:
+        air.add_zone(z)
+    request = GroupRequest(((3,), (2,)), 0, operation_id="s")
+    case = Case(air, request, mine, None, 2, 1, zones)
+    assert air.zones_at(N_E + 4, 2) == ["z1", "z2"]
+    check_case(case)
