@@ -416,16 +416,10 @@ def _fail_nth(mp: pytest.MonkeyPatch, where: str, k: int, exc: type[BaseExceptio
     mp.setattr(CompiledAirspace, "replace", replace)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "Airspace.release forgets the operation before it writes the block counts: a "
-        "write that raises (no room for a run cut in two, MemoryError) leaves its blocks "
-        "held by no operation (the same on main)"
-    ),
-)
-def test_a_release_that_raises_part_way_changes_nothing(monkeypatch):
-    """A release of an operation whose write raises leaves the airspace as it was."""
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_a_release_that_raises_part_way_changes_nothing(monkeypatch, when):
+    """A release whose write raises (before it, or after the counts are written) leaves
+    the airspace as it was: the operation holds what it held."""
     fleet = traffic([(5, 9, 0), (0, 24, 0)], "paper")
     air = fleet.air
     before = (_ops_state(air), state(air))
@@ -433,6 +427,8 @@ def test_a_release_that_raises_part_way_changes_nothing(monkeypatch):
 
     def add_blocks(self, times, res, delta):
         if delta < 0:
+            if when == "after":
+                real(self, times, res, delta)
             msg = "injected"
             raise MemoryError(msg)
         return real(self, times, res, delta)
@@ -442,6 +438,8 @@ def test_a_release_that_raises_part_way_changes_nothing(monkeypatch):
         air.release("op0")
     monkeypatch.undo()
     assert (_ops_state(air), state(air)) == before
+    air.release("op0")  # (and it can be released after)
+    assert "op0" not in air.trajectories()
 
 
 TINY = grid("grid:3x3:20")

@@ -515,6 +515,9 @@ class Airspace:
         With ``since``, steps before it stay in use until they pass (a drone in the air
         still occupies the step it is flying); the operation is forgotten all the same.
 
+        A release that fails part-way (no memory, an interrupt) changes nothing: the
+        operation still holds what it held (rolled back as :meth:`replace` is).
+
         Raises
         ------
         UnknownOperationError
@@ -524,12 +527,19 @@ class Airspace:
         if operation_id not in self._ops:
             msg = f"no operation {operation_id!r} in the airspace"
             raise UnknownOperationError(msg)
-        self._trajectories.pop(operation_id, None)
         cut = self._now if since is None else max(self._now, since)
-        times, res = self._ops.pop(operation_id)
+        times, res = self._ops[operation_id]
         keep = times >= cut
+        saved = self._save_blocks(times[keep], res[keep]) if self.undo_swaps else None
+        try:
+            self._add_blocks(times[keep], res[keep], -1)
+        except BaseException:
+            if saved is not None:
+                self._restore_blocks(saved)
+            raise
+        del self._ops[operation_id]
+        self._trajectories.pop(operation_id, None)
         self._forget_use(operation_id, times, res, cut)
-        self._add_blocks(times[keep], res[keep], -1)
 
     def replace(
         self,
