@@ -12,21 +12,18 @@ inside blocks. Past the last step anything changes (the last operation's landing
 last zone's end) the search is the same at every step, so it stops when a set of states
 comes back: no way out then means none at all.
 
-The replan's answer must be such a way when one exists, and land where the drone is
-when none does; every answer is checked by ``skylanes.verify`` too. The one way out it
-does not look for waits inside a zone for the zone's window to end (docs/inflight.md:
-the way out ends at a vertex the zones do not block): the property lets a landing
-through when the search finds no way out with the zones the drone is inside lasting for
-ever. Two strict xfails at the end keep the disagreements found: such a case, and one in
-which every piece the replan tries (fastest ways, docs/inflight.md) is a dead end while
-a slower way out enters no zone again.
+The replan's answer must be such a way when one exists (never a landing where the drone
+is), and land where the drone is when none does; every answer is checked by
+``skylanes.verify`` too. Two cases drawn once are kept as examples: a way out that waits
+inside a zone for the zone's window to end, and one in which every piece of fastest ways
+the replan tries first (docs/inflight.md) is a dead end while a slower way out enters no
+zone again.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-import pytest
 from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
@@ -65,22 +62,16 @@ def _last_change(air: CompiledAirspace) -> int:
     return max([air.now, *ends])
 
 
-def earliest_way_out(
-    air: CompiledAirspace, p: int, since: int, inside: list[str], *, lasting: bool = False
-) -> int | None:
+def earliest_way_out(air: CompiledAirspace, p: int, since: int, inside: list[str]) -> int | None:
     """The earliest step at which a way out of ``inside`` from ``p`` at ``since`` is out.
 
-    ``None`` when there is no such way at all. With ``lasting``, the zones ``inside`` are
-    taken to last for ever (a way out then leaves them in space: none waits for one to
-    end).
+    ``None`` when there is no such way at all.
     """
     frontier = {(p, frozenset(inside))}
     static, seen = _last_change(air), set()
 
     def zones(r: int, t: int) -> frozenset[str]:
-        if not lasting:
-            return frozenset(air.zones_at(r, t))
-        return frozenset(z for z in air.zones_on(r) if z in inside or air.zone(z).active(t))
+        return frozenset(air.zones_at(r, t))
 
     for t in range(since, since + MAX_STEPS):
         if t >= static:
@@ -200,13 +191,10 @@ def check_case(case: Case) -> tuple[int | None, int | None]:
     if best is None:  # no way out at all: it lands where it is
         assert answer.outcome == "landed", answer
         assert (new.t_end, answer.landing) == (since, p)
-    elif answer.outcome == "landed" and new.t_end == since:  # a way out it did not find
-        # (only one that waits inside a zone for its window to end is not looked for)
-        assert earliest_way_out(scratch, p, since, inside, lasting=True) is None, (
+    else:
+        assert not (answer.outcome == "landed" and new.t_end == since), (
             f"a way out is out at step {best}; the replan lands at {p}: {answer.reason}"
         )
-        got = None
-    else:
         assert got is not None, "the answer never gets out"
         assert set(answer.left_zones) == set(inside)
         assert got >= best  # the search sees every way: none is out before its earliest
@@ -328,15 +316,6 @@ def test_the_way_out_of_overlapping_zones_is_one_the_search_finds(
     check_case(case)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "the way out is looked for among the vertices the zones never block: z0 covers "
-        "every vertex until its window ends at step 4, so the drone lands ('the zones "
-        "cover every vertex'), while hovering inside both until z0 ends and then leaving "
-        "z1 enters neither again (the search is out at step 4)"
-    ),
-)
 def test_a_way_out_that_waits_for_a_zone_to_end_is_found():
     """z0 over the whole grid until step 4, z1 around the drone only; no traffic."""
     case = make_case(
@@ -344,21 +323,11 @@ def test_a_way_out_that_waits_for_a_zone_to_end_is_found():
     )
     assert case is not None
     assert (case.since, case.air.zones_at(N_E + 12, 2)) == (2, ["z0", "z1"])
-    best, got = check_case(case)  # (it lands at 12: the check lets that through)
+    best, got = check_case(case)  # (it hovers inside both until z0 ends)
     assert best == 4
     assert got is not None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "every piece tried leaves z1 first, into the part of z2 that z1 and z3 close: "
-        "the fastest ways out of both, out of z1 and out of z2 all go round a drone "
-        "hovering at vertex 9 until step 6 through vertex 3, and none goes on from there; "
-        "hovering at vertex 4 until step 6, then up inside z1 and out at vertex 23 is "
-        "out at step 11 and enters no zone again: the drone lands instead"
-    ),
-)
 def test_a_way_out_that_no_fastest_piece_begins_is_found():
     """z1 over the column x = 40, z2 over the rows y <= 20, z3 a wall at y = 30, x <= 30.
 

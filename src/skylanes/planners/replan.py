@@ -669,9 +669,75 @@ def _escape(
     """
     way = _pieces(scratch, split, inside, clocks)
     if isinstance(way, str):
-        return way
+        found = _search_out(scratch, split, inside)
+        if found is None:
+            return way
+        way = found
     scratch.allocate(split.request.operation_id + _ESCAPE, way, through=tuple(inside))
     return way
+
+
+ESCAPE_SEARCH_STEPS = 200
+"""The most steps :func:`_search_out` looks ahead (within the flight time left)."""
+
+
+def _search_out(scratch: CompiledAirspace, split: _Split, zones: list[str]) -> Trajectory | None:
+    """The earliest way from ``p`` at ``since`` out of ``zones`` entering none again.
+
+    What :func:`_escape` asks when no way made of fastest pieces is found: a search step
+    by step over ``(vertex, zones still inside)``. A step is allowed when its resource
+    (an edge, or the hover point when the drone stays) is free of the other operations
+    (under the airspace's hover policy) and every zone blocking it then is one the drone
+    is still inside; the zones it is inside are then those of them that block it. The
+    drone is out at a vertex whose hover point none of ``zones`` blocks, after a step
+    inside none; waiting inside a zone for its window to end is one such way. It looks
+    ahead at most :data:`ESCAPE_SEARCH_STEPS` steps, within the flight time the clocks
+    leave; ``None`` when no way is found.
+    """
+    unit, n_e = scratch.unit, scratch.unit.n_edges
+    left = [c.steps for c in _diversion(split, (split.p,)).max_flights()]
+    steps = min([ESCAPE_SEARCH_STEPS, *left])
+    free_hovers = scratch.hover == "free"
+    start = (split.p, frozenset(zones))
+    layers: list[dict[tuple[int, frozenset[str]], tuple[int, frozenset[str]]]] = []
+    frontier = [start]
+    for k in range(steps):
+        t = split.since + k
+        reached: dict[tuple[int, frozenset[str]], tuple[int, frozenset[str]]] = {}
+        for v, still in frontier:
+            edges = unit.out_edges(v).tolist()
+            for r, w in [(n_e + v, v), *((e, int(unit.edge_dst[e])) for e in edges)]:
+                on = scratch.zones_at(r, t)
+                if any(z not in still for z in on):
+                    continue  # (a zone it is not inside, or has left)
+                if not (free_hovers and r >= n_e) and scratch.block_count(r, t) > len(on):
+                    continue  # (another operation's resource)
+                key = (w, frozenset(on))
+                if key in reached:
+                    continue
+                reached[key] = (v, still)
+                if not on and not _around(scratch, w, t + 1, zones):
+                    layers.append(reached)
+                    return _way_back(layers, key, split.since)
+        if not reached:
+            return None
+        layers.append(reached)
+        frontier = list(reached)
+    return None
+
+
+def _way_back(
+    layers: list[dict[tuple[int, frozenset[str]], tuple[int, frozenset[str]]]],
+    end: tuple[int, frozenset[str]],
+    since: int,
+) -> Trajectory:
+    """The trajectory from ``since`` to the state ``end`` of the last of ``layers``."""
+    verts = [end[0]]
+    state = end
+    for layer in reversed(layers):
+        state = layer[state]
+        verts.append(state[0])
+    return Trajectory(since, verts[::-1])
 
 
 def _pieces(
