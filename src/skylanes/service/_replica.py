@@ -422,6 +422,10 @@ class Replica:
         while (conflict := air.first_conflict(trajectory)) is not None:
             holder = conflict.holder
             if conflict.zone is not None or holder not in self._uss._pending:
+                # (those dropped go back: the rebuild that follows checks every decided
+                # allocation the airspace holds against storage, and dooms those it meets)
+                for op, tr in dropped:
+                    air.allocate(op, tr)
                 msg = f"operation {row.id} meets {conflict.describe()}"
                 raise ReplicaDoubtError(msg)
             dropped.append((holder, held[holder]))

@@ -1,0 +1,244 @@
+"""Attacks on several servers sharing one PostgreSQL database, with an oracle of their own.
+
+Two servers run in this process on one database and one clock; hooks pause a request
+between its decision and its commit (or a change between its commit and its
+application), so that another server's change falls in between, in a chosen order. The
+oracle reads the stored rows straight from the database and checks them twice: with the
+brute-force conflict relation of :mod:`.attack_oracle` (written from docs/model.md) and
+with the independent separation check of :mod:`skylanes.verify`; and it compares each
+server's ``/v1/airspace/occupancy`` (``view=resources``) with what storage says is held.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TYPE_CHECKING, Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from skylanes.service import ServiceSettings, create_app
+from skylanes.service.db import OperationRow, make_engine, make_sessionmaker
+from skylanes.trajectory import Trajectory
+
+from . import attack_oracle as oracle
+from .conftest import FakeClock, add_operators, new_postgres_database
+from .helpers import separation_violations
+from .test_zones import ROUTE
+from .test_zones import UNIT as PLACED
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterator
+
+MODEL = oracle.build_model(PLACED)
+ACTIVE = ("accepted", "activated", "nonconforming", "contingent")
+WAIT_S = 10.0
+
+
+# -- the oracle ------------------------------------------------------------------------------
+def stored_rows(db_url: str) -> list[OperationRow]:
+    """Every operation row, straight from the database (the rows of no commit left out)."""
+    engine = make_engine(db_url)
+    try:
+        with make_sessionmaker(engine)() as s:
+            rows = s.query(OperationRow).order_by(OperationRow.seq).all()
+            return [r for r in rows if r.end_reason != "not_stored"]
+    finally:
+        engine.dispose()
+
+
+def held_pairs(row: OperationRow) -> list[tuple[int, int]]:
+    """The ``(step, resource)`` pairs a stored row holds (model section 4).
+
+    A live operation holds its whole trajectory; an ended one the steps before its
+    ``held_until``.
+    """
+    pairs = oracle.uses(MODEL, row.t0, list(row.vertices), list(row.ground))
+    if row.state in ACTIVE:
+        return pairs
+    until = row.t0 if row.held_until is None else row.held_until
+    return [(t, r) for t, r in pairs if t < until]
+
+
+def storage_conflicts(db_url: str) -> list[tuple[str, str, int, int, int]]:
+    """Conflicts between stored holdings, by brute force and by skylanes.verify.
+
+    Returns the brute-force conflicts; asserts that the independent check agrees on
+    whether there are any among the live operations.
+    """
+    rows = stored_rows(db_url)
+    found = oracle.pairwise_conflicts(MODEL, {r.id: held_pairs(r) for r in rows})
+    live = {r.id: Trajectory(r.t0, r.vertices, r.ground) for r in rows if r.state in ACTIVE}
+    live_found = [c for c in found if c[0] in live and c[1] in live]
+    assert (separation_violations(PLACED, live) > 0) == bool(live_found), live_found
+    return found
+
+
+def occupancy(client: TestClient, key: str, start: int, stop: int) -> dict[int, set[int]]:
+    """What a server's ``/v1/airspace/occupancy`` says is in use, by step."""
+    out: dict[int, set[int]] = {}
+    frm: int | None = start
+    while frm is not None:
+        r = client.get(
+            "/v1/airspace/occupancy",
+            params={"from": frm, "to": stop, "view": "resources"},
+            headers={"Authorization": f"Bearer {key}"},
+        )
+        assert r.status_code == 200, r.text
+        body = r.json()
+        for s in body["steps"]:
+            out[s["step"]] = set(s["resources"])
+        frm = body["next"]
+    return out
+
+
+def missing_in_memory(client: TestClient, key: str, db_url: str) -> list[tuple[str, int, int]]:
+    """``(operation, step, resource)`` stored as held from now on but not in use on a server.
+
+    A server may hold more than storage says (that is only conservative), never less.
+    """
+    rows = stored_rows(db_url)
+    now = client.app.state.uss.now_step()  # type: ignore[attr-defined]
+    pairs = {r.id: [(t, x) for t, x in held_pairs(r) if t > now] for r in rows}
+    stop = max([now + 1] + [t for p in pairs.values() for t, _ in p])
+    used = occupancy(client, key, now + 1, stop)
+    return [(op, t, x) for op, p in pairs.items() for t, x in p if x not in used.get(t, set())]
+
+
+def names_a_real_conflict(db_url: str, answer: dict[str, Any]) -> bool:
+    """Whether a 409's conflict is with something stored as held."""
+    c = answer.get("conflict")
+    if c is None:
+        return answer.get("zone") is not None
+    step, resource, blocking = c["step"], c["resource"], c["blocking_resource"]
+    if not MODEL.conflict(resource, blocking):
+        return False
+    return any((step, blocking) in set(held_pairs(r)) for r in stored_rows(db_url))
+
+
+# -- two servers, and hooks ----------------------------------------------------------------------
+@pytest.fixture
+def two(postgres_url: str) -> Iterator[tuple[TestClient, TestClient, dict[str, str], str]]:
+    """Two servers on one fresh database and one fake clock; with the operators' keys."""
+    db = new_postgres_database(postgres_url)
+    keys = add_operators(db, {"fire": "authority", "alice": "operator", "bob": "operator"})
+    clock = FakeClock()
+    settings = ServiceSettings(map="grid:4x4:40", db_url=db, sync_poll_s=0.2)
+    with (
+        TestClient(create_app(settings, unit=PLACED, clock=clock)) as a,
+        TestClient(create_app(settings, unit=PLACED, clock=clock)) as b,
+    ):
+        yield a, b, keys, db
+
+
+def _as(keys: dict[str, str], who: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {keys[who]}"}
+
+
+def _uss(client: TestClient) -> Any:
+    return client.app.state.uss  # type: ignore[attr-defined]
+
+
+def _held(client: TestClient) -> set[str]:
+    return set(_uss(client).airspace.operations)
+
+
+def _soon(check: Callable[[], bool], within: float = WAIT_S) -> bool:
+    done = threading.Event()
+    deadline = within
+    step = 0.02
+    while deadline > 0:
+        if check():
+            return True
+        done.wait(step)
+        deadline -= step
+    return check()
+
+
+class Pause:
+    """Wraps a callable so that its calls wait at the gate (before or after it runs)."""
+
+    def __init__(self, fn: Callable[..., Any], *, after: bool = False) -> None:
+        self.fn = fn
+        self.after = after
+        self.reached = threading.Event()
+        self.go = threading.Event()
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if not self.after:
+            self.reached.set()
+            assert self.go.wait(WAIT_S), "the gate was never opened"
+            return self.fn(*args, **kwargs)
+        out = self.fn(*args, **kwargs)
+        self.reached.set()
+        assert self.go.wait(WAIT_S), "the gate was never opened"
+        return out
+
+
+def in_thread(fn: Callable[[], Any]) -> Future[Any]:
+    """Run ``fn`` in a thread of its own; its future."""
+    pool = ThreadPoolExecutor(1)
+    try:
+        return pool.submit(fn)
+    finally:
+        pool.shutdown(wait=False)
+
+
+def _path(departure: int, vertices: list[int]) -> dict[str, Any]:
+    return {"path": {"departure": departure, "vertices": vertices}}
+
+
+def _check(db: str, *clients: TestClient, key: str) -> None:
+    """The oracle over storage and every server's memory."""
+    assert storage_conflicts(db) == []
+    for c in clients:
+        assert missing_in_memory(c, key, db) == []
+
+
+# -- the attacks -------------------------------------------------------------------------------
+def test_a_change_met_by_a_pending_approval_and_then_by_a_stale_holding_dooms_the_approval(
+    two, monkeypatch
+):
+    """Another server's new operation meets, on this server, first an approval decided
+    here and not yet committed, then a holding of this server's own that storage no
+    longer has (an ending committed, not yet released in memory). The approval must
+    still be refused at its commit: it conflicts with a stored operation.
+    """
+    a, b, keys, db = two
+    ua = _uss(a)
+    # E: the end of the street, held on both servers
+    e = a.post("/v1/operations", json=_path(22, ROUTE[2:]), headers=_as(keys, "alice"))
+    assert e.status_code == 201, e.text
+    eid = e.json()["id"]
+    assert _soon(lambda: eid in _held(b))
+    # E is ended on a: committed, its resources not given back in a's memory yet
+    ended = Pause(ua.quotas.ended)
+    monkeypatch.setattr(ua.quotas, "ended", ended)
+    ending = in_thread(
+        lambda: a.patch(
+            f"/v1/operations/{eid}", json={"state": "ended"}, headers=_as(keys, "alice")
+        )
+    )
+    assert ended.reached.wait(WAIT_S)
+    # P: the start of the street, decided on a, its commit held
+    store = Pause(ua._commit.store)
+    monkeypatch.setattr(ua._commit, "store", store)
+    pending = in_thread(
+        lambda: a.post("/v1/operations", json=_path(20, ROUTE[:2]), headers=_as(keys, "bob"))
+    )
+    assert store.reached.wait(WAIT_S)
+    # X: the whole street, approved on b (which took the ending in, and knows nothing of P)
+    assert _soon(lambda: eid not in _held(b))
+    x = b.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "alice"))
+    assert x.status_code == 201, x.text
+    xid = x.json()["id"]
+    assert _soon(lambda: xid in _held(a))  # (a applied it: P dropped, then a rebuild)
+    store.go.set()
+    p = pending.result(WAIT_S)
+    ended.go.set()
+    assert ending.result(WAIT_S).status_code == 200
+    # P meets X: refused (naming a real conflict), never stored beside it
+    assert p.status_code == 409, p.text
+    assert names_a_real_conflict(db, p.json()), p.text
+    _check(db, a, b, key=keys["fire"])
