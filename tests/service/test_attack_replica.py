@@ -21,6 +21,7 @@ from fastapi.testclient import TestClient
 from skylanes.service import ServiceSettings, create_app
 from skylanes.service.db import OperationRow, make_engine, make_sessionmaker
 from skylanes.trajectory import Trajectory
+from tests.zones.helpers import square
 
 from . import attack_oracle as oracle
 from .conftest import FakeClock, add_operators, new_postgres_database
@@ -239,6 +240,43 @@ def test_a_change_met_by_a_pending_approval_and_then_by_a_stale_holding_dooms_th
     ended.go.set()
     assert ending.result(WAIT_S).status_code == 200
     # P meets X: refused (naming a real conflict), never stored beside it
+    assert p.status_code == 409, p.text
+    assert names_a_real_conflict(db, p.json()), p.text
+    _check(db, a, b, key=keys["fire"])
+
+
+def _corner_zone(zone_id: str) -> dict[str, Any]:
+    """A zone in a corner of the grid, away from the street (it reroutes nothing)."""
+    return square(zone_id, 100, 100, 120, 120, start=15, end=500, reason="test").to_geojson()
+
+
+def test_an_approval_whose_departure_passed_before_its_commit_is_checked_by_a_rebuild(
+    two, monkeypatch
+):
+    """An approval decided here, slow to commit, departs before a rebuild (made for
+    another server's changes) puts the decided allocations back. It must still be
+    checked against those changes: one of them is a new operation it conflicts with.
+    """
+    a, b, keys, db = two
+    ua = _uss(a)
+    ua.replica.stop()  # (a applies the others' changes only when asked: at the rebuild)
+    store = Pause(ua._commit.store)
+    monkeypatch.setattr(ua._commit, "store", store)
+    pending = in_thread(
+        lambda: a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "bob"))
+    )
+    assert store.reached.wait(WAIT_S)
+    ua.clock.step = 21  # (the approval has taken off: its commit is slow)
+    # b, which knows nothing of it, approves the rest of the street, then posts a zone
+    x = b.post("/v1/operations", json=_path(23, ROUTE[3:]), headers=_as(keys, "alice"))
+    assert x.status_code == 201, x.text
+    z = b.post("/v1/zones", json=_corner_zone("corner"), headers=_as(keys, "fire"))
+    assert z.status_code == 201, z.text
+    rebuilds = ua.replica.rebuilds
+    ua.sync()  # (a zone among the changes: a rebuilds its airspace)
+    assert ua.replica.rebuilds == rebuilds + 1
+    store.go.set()
+    p = pending.result(WAIT_S)
     assert p.status_code == 409, p.text
     assert names_a_real_conflict(db, p.json()), p.text
     _check(db, a, b, key=keys["fire"])

@@ -42,7 +42,6 @@ from sqlalchemy import Table, func, insert, select, text
 
 from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.errors import (
-    InvalidRequestError,
     ReplicaDoubtError,
     SkylanesError,
     StaleAirspaceError,
@@ -441,7 +440,9 @@ class Replica:
         """Rebuild the airspace from storage (no commit of this server meanwhile).
 
         The allocations decided here but not committed yet are put back if they still
-        fit, else dropped (refused when they commit).
+        fit, else dropped (refused when they commit). One may have taken off already (its
+        commit slow): the airspace is rebuilt as of the earliest take-off among them, so
+        that each is checked and put back whole, then advanced to the present.
         """
         uss = self._uss
         with uss._commit.locked(), self._sync:
@@ -449,7 +450,9 @@ class Replica:
                 head = int(s.execute(select(func.max(_LOG.c.seq))).scalar() or 0)
             old = uss.airspace
             mine = {op: tr for op, tr in old.trajectories().items() if op in uss._pending}
-            air = rebuild(uss.sessions, uss.unit, uss.settings, max(uss.now_step(), old.now))
+            present = max(uss.now_step(), old.now)
+            since = min([present, *(tr.t0 for tr in mine.values())])
+            air = rebuild(uss.sessions, uss.unit, uss.settings, since)
             uss._overlay.airspace = air
             try:
                 uss.zones.reload()
@@ -457,15 +460,12 @@ class Replica:
                 uss._overlay.airspace = old
                 raise
             for op, tr in mine.items():
-                try:
-                    met = air.first_conflict(tr)
-                except InvalidRequestError:  # (it departs before the present now)
-                    met = None
-                    continue
+                met = air.first_conflict(tr)
                 if met is None:
                     air.allocate(op, tr)
                 else:
                     self._doomed[op] = met
+            air.advance(present)
             self.applied = max(self.applied, head)
             self.rebuilds += 1
         air.bitmap()

@@ -570,8 +570,18 @@ class Uss:
                 preempting = answer_preempting(self, actor, job, job.plan_on, job.priority)
                 self.metrics.planning.labels(job.kind).observe(time.perf_counter() - t0)
             return preempting
+        beaten: AllocationError | None = None  # (the change that beat the last commit)
         for attempt in range(REPLANS_AFTER_LOST + 1):
-            answer = self._plan(actor, job)
+            try:
+                answer = self._plan(actor, job)
+            except InvalidRequestError:
+                if beaten is None:
+                    raise
+                # valid when asked, its departure passed while it was stored: the answer
+                # is the conflict its commit met
+                rejection = self._met(actor, job.kind, job.op, beaten.conflict)  # type: ignore[arg-type]
+                self.metrics.rejections.labels(job.kind, rejection.reason).inc()
+                return rejection
             if not answer.approved:
                 rejection = self._rejection(actor, job.kind, answer)  # type: ignore[arg-type]
                 self.metrics.rejections.labels(job.kind, rejection.reason).inc()
@@ -586,6 +596,7 @@ class Uss:
                 row = self._stored(values)
             except AllocationError as lost:  # another server's change took its space first
                 self.sync()  # (planned again, and the next requests, with it)
+                beaten = lost
                 if attempt < REPLANS_AFTER_LOST:
                     continue
                 rejection = self._met(actor, job.kind, job.op, lost.conflict)  # type: ignore[arg-type]
