@@ -17,8 +17,9 @@ from typing import TYPE_CHECKING, Any
 
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy.exc import OperationalError
 
-from skylanes.service import ServiceSettings, create_app
+from skylanes.service import ServiceSettings, create_app, crud
 from skylanes.service.db import OperationRow, make_engine, make_sessionmaker
 from skylanes.trajectory import Trajectory
 from tests.zones.helpers import square
@@ -279,4 +280,34 @@ def test_an_approval_whose_departure_passed_before_its_commit_is_checked_by_a_re
     p = pending.result(WAIT_S)
     assert p.status_code == 409, p.text
     assert names_a_real_conflict(db, p.json()), p.text
+    _check(db, a, b, key=keys["fire"])
+
+
+def test_an_ending_whose_commit_raised_after_it_landed_frees_the_space(two, monkeypatch):
+    """An ending is stored, and its commit raises all the same (the answer lost on the
+    way back). The other server takes the ending from the log; the server that made it
+    must not keep holding the operation, refusing requests for a conflict storage does
+    not have.
+    """
+    a, b, keys, db = two
+    e = a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "alice"))
+    assert e.status_code == 201, e.text
+    eid = e.json()["id"]
+    real = crud.update_operation_state
+
+    def lands_then_raises(*args: Any, **kwargs: Any) -> Any:
+        real(*args, **kwargs)
+        msg, statement = "the server closed the connection unexpectedly", "COMMIT"
+        raise OperationalError(statement, {}, Exception(msg))
+
+    monkeypatch.setattr(crud, "update_operation_state", lands_then_raises)
+    r = a.patch(f"/v1/operations/{eid}", json={"state": "ended"}, headers=_as(keys, "alice"))
+    monkeypatch.setattr(crud, "update_operation_state", real)
+    assert {x.id: x.state for x in stored_rows(db)} == {eid: "ended"}
+    assert r.status_code == 200, r.text  # (it was ended)
+    assert _soon(lambda: eid not in _held(b))
+    # the space is free: asked of either server, the same path is approved
+    again = a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "bob"))
+    assert again.status_code == 201 or names_a_real_conflict(db, again.json()), again.text
+    assert again.status_code == 201, again.text
     _check(db, a, b, key=keys["fire"])

@@ -18,7 +18,8 @@ import uuid
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy.exc import OperationalError
+from sqlalchemy import select
+from sqlalchemy.exc import OperationalError, SQLAlchemyError
 
 from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import (
@@ -50,6 +51,7 @@ from skylanes.service._startup import check_meta, rebuild, warm_up
 from skylanes.service._time import StepClock, utcnow
 from skylanes.service._writer import WriterLock
 from skylanes.service._zones import ZoneBook
+from skylanes.service.db import OperationRow
 from skylanes.service.metrics import ServiceMetrics
 from skylanes.trajectory import Trajectory
 
@@ -65,7 +67,6 @@ if TYPE_CHECKING:
     from skylanes.plans import Conflict, Plan
     from skylanes.requests import GroupRequest
     from skylanes.service._locks import SharedLock
-    from skylanes.service.db import OperationRow
     from skylanes.service.settings import ServiceSettings
 
 __all__ = [
@@ -873,7 +874,14 @@ class Uss:
             if state == "ended":
                 change = _ending(row.t0, row.t_end, now, actor.id)
                 self.log_guard(s, "end", [operation_id])
-            row = crud.update_operation_state(s, row=row, change=change)
+            try:
+                row = crud.update_operation_state(s, row=row, change=change)
+            except SQLAlchemyError:
+                s.rollback()
+                if state != "ended" or (stored := self._ended(operation_id)) is None:
+                    raise
+                logger.warning("operation %s was ended although its commit raised", operation_id)
+                row = stored
         if state == "ended":
             self.quotas.ended(operation_id)
             # stored as ended: only now are its resources given back (until then others
@@ -882,6 +890,26 @@ class Uss:
             with self._alone() as present, contextlib.suppress(UnknownOperationError):
                 self.airspace.release(operation_id, since=present + 1)  # (landed: no-op)
             self.metrics.in_airspace.set(self.operations_in_airspace)
+        return row
+
+    def _ended(self, operation_id: str) -> OperationRow | None:
+        """The row of ``operation_id`` if storage holds it ended, after its commit raised.
+
+        Read with its lock taken, so that a transaction still holding it (a commit whose
+        client is gone) ends first; ``None`` when it is not ended or storage cannot tell
+        (its airspace then stays held: the safe side).
+        """
+        try:
+            with self.sessions() as s:
+                q = select(OperationRow).where(OperationRow.id == operation_id)
+                row: OperationRow | None = s.scalars(q.with_for_update()).first()
+                if row is None or row.state != "ended":
+                    return None
+                s.expunge(row)  # (read: kept as it is when the lock is given back)
+                s.rollback()
+        except SQLAlchemyError:
+            logger.exception("cannot tell whether operation %s was ended", operation_id)
+            return None
         return row
 
     def list_operations(self, actor: Actor, where: crud.OperationFilter) -> list[OperationRow]:
