@@ -11,23 +11,28 @@ server's ``/v1/airspace/occupancy`` (``view=resources``) with what storage says 
 
 from __future__ import annotations
 
+import os
+import socket
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
+import psycopg
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import select
 from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session
 
 from skylanes.service import ServiceSettings, create_app, crud
-from skylanes.service.db import OperationRow, make_engine, make_sessionmaker
+from skylanes.service.db import OperationRow, ZoneRow, make_engine, make_sessionmaker
 from skylanes.trajectory import Trajectory
 from tests.zones.helpers import square
 
 from . import attack_oracle as oracle
 from .conftest import FakeClock, add_operators, new_postgres_database
-from .helpers import separation_violations
-from .test_zones import ROUTE
+from .helpers import separation_violations, unit_path
+from .test_zones import ROUTE, node
 from .test_zones import UNIT as PLACED
 
 if TYPE_CHECKING:
@@ -46,6 +51,16 @@ def stored_rows(db_url: str) -> list[OperationRow]:
         with make_sessionmaker(engine)() as s:
             rows = s.query(OperationRow).order_by(OperationRow.seq).all()
             return [r for r in rows if r.end_reason != "not_stored"]
+    finally:
+        engine.dispose()
+
+
+def stored_zones(db_url: str) -> set[str]:
+    """The ids of the zones stored (in force)."""
+    engine = make_engine(db_url)
+    try:
+        with make_sessionmaker(engine)() as s:
+            return set(s.scalars(select(ZoneRow.id)))
     finally:
         engine.dispose()
 
@@ -112,7 +127,7 @@ def names_a_real_conflict(db_url: str, answer: dict[str, Any]) -> bool:
     """Whether a 409's conflict is with something stored as held."""
     c = answer.get("conflict")
     if c is None:
-        return answer.get("zone") is not None
+        return answer.get("zone") in stored_zones(db_url)
     step, resource, blocking = c["step"], c["resource"], c["blocking_resource"]
     if not MODEL.conflict(resource, blocking):
         return False
@@ -310,4 +325,137 @@ def test_an_ending_whose_commit_raised_after_it_landed_frees_the_space(two, monk
     again = a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "bob"))
     assert again.status_code == 201 or names_a_real_conflict(db, again.json()), again.text
     assert again.status_code == 201, again.text
+    _check(db, a, b, key=keys["fire"])
+
+
+# -- a commit still in flight when its client is cut ----------------------------------------------
+GATE = 0x7E57_0001
+"""The advisory lock a gated commit waits for, on the database server, once it is sent."""
+
+
+def _psycopg_url(db_url: str) -> str:
+    return db_url.replace("postgresql+psycopg://", "postgresql://")
+
+
+class CutCommit:
+    """Hold the COMMIT of the transaction that logs a change of ``kind`` on the database
+    server, cut its client meanwhile, and let the server commit it afterwards.
+
+    A deferred constraint trigger on the log waits, at commit, for an advisory lock the
+    test holds: the client has sent COMMIT and waits for the answer when its socket is
+    shut. The database server does not notice (it is waiting for the lock) and commits
+    once the lock is given: a transaction committed after its client was told it failed.
+    """
+
+    def __init__(self, db_url: str, kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.holder = psycopg.connect(_psycopg_url(db_url), autocommit=True)
+        self.holder.execute(
+            "CREATE FUNCTION skylanes_test_gate() RETURNS trigger AS $$ BEGIN "
+            f"IF NEW.kind = '{kind}' THEN PERFORM pg_advisory_lock({GATE}); "
+            f"PERFORM pg_advisory_unlock({GATE}); END IF; RETURN NULL; END $$ LANGUAGE plpgsql"
+        )
+        self.holder.execute(
+            "CREATE CONSTRAINT TRIGGER skylanes_test_gate AFTER INSERT ON skylanes_changes "
+            "DEFERRABLE INITIALLY DEFERRED FOR EACH ROW EXECUTE FUNCTION skylanes_test_gate()"
+        )
+        self.holder.execute("SELECT pg_advisory_lock(%s)", (GATE,))
+        self.clients: list[Any] = []  # the DBAPI connections that committed
+        real = Session.commit
+
+        def commit(session: Session) -> None:
+            self.clients.append(session.connection().connection.dbapi_connection)
+            real(session)
+
+        monkeypatch.setattr(Session, "commit", commit)
+
+    def _gated(self) -> int | None:
+        row = self.holder.execute(
+            "SELECT pid FROM pg_stat_activity WHERE wait_event_type = 'Lock' "
+            "AND wait_event = 'advisory' AND datname = current_database() AND pid <> %s",
+            (self.holder.info.backend_pid,),
+        ).fetchone()
+        return None if row is None else int(row[0])
+
+    def cut(self) -> None:
+        """Once the commit waits at the gate, shut its client's socket."""
+        assert _soon(lambda: self._gated() is not None), "no commit reached the gate"
+        pid = self._gated()
+        (client,) = [c for c in self.clients if c.info.backend_pid == pid]
+        with socket.socket(fileno=os.dup(client.pgconn.socket)) as sock:
+            sock.shutdown(socket.SHUT_RDWR)
+
+    def land(self) -> None:
+        """Let the database server commit it (it then finds its client gone)."""
+        self.holder.execute("SELECT pg_advisory_unlock(%s)", (GATE,))
+        assert _soon(lambda: self._gated() is None)
+
+    def close(self) -> None:
+        self.holder.execute("DROP TRIGGER skylanes_test_gate ON skylanes_changes")
+        self.holder.execute("DROP FUNCTION skylanes_test_gate()")
+        self.holder.close()
+
+
+def _may_preempt(client: TestClient, db: str, who: str, priority: int) -> None:
+    admin = add_operators(db, {"admin": "admin"})
+    auth = {"Authorization": f"Bearer {admin['admin']}"}
+    ops = {o["name"]: o["id"] for o in client.get("/v1/operators", headers=auth).json()}
+    r = client.patch(f"/v1/operators/{ops[who]}", json={"max_priority": priority}, headers=auth)
+    assert r.status_code == 200, r.text
+
+
+def test_a_preemption_whose_commit_lands_after_its_client_was_cut_is_held(two, monkeypatch):
+    """A preempting request's commit is cut from its client and lands afterwards. The
+    server must not answer that nothing was stored and leave it out of its airspace
+    (its own change, in the log, is never applied there again): it would approve into
+    the space of what storage holds.
+    """
+    a, b, keys, db = two
+    _may_preempt(a, db, "alice", 90)
+    bob = a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "bob"))
+    assert bob.status_code == 201, bob.text
+    street = {"waypoint_groups": [[ROUTE[0]], [ROUTE[-1]]], "earliest_departure": 20}
+    gate = CutCommit(db, "preempt", monkeypatch)
+    try:
+        ems = in_thread(
+            lambda: a.post(
+                "/v1/operations", json={**street, "priority": 90}, headers=_as(keys, "alice")
+            )
+        )
+        gate.cut()
+        _soon(ems.done, within=1.0)  # (answered at once, or waiting for the commit's end)
+        gate.land()
+        answer = ems.result(WAIT_S)
+    finally:
+        gate.close()
+    rows = {r.id: r for r in stored_rows(db)}
+    assert len(rows) == 2  # (the preempting operation landed)
+    assert answer.status_code == 201, answer.text
+    assert answer.json()["id"] in rows
+    assert _soon(lambda: not missing_in_memory(b, keys["fire"], db))
+    _check(db, a, b, key=keys["fire"])
+
+
+def test_a_zone_lifted_by_a_commit_that_lands_after_its_client_was_cut_is_lifted(two, monkeypatch):
+    """A zone's deletion is cut from its client and lands afterwards. The server must not
+    keep the zone in force (the other servers, and storage, have lifted it): it would
+    refuse requests for a zone that is not there.
+    """
+    a, b, keys, db = two
+    z = a.post("/v1/zones", json=_corner_zone("corner"), headers=_as(keys, "fire"))
+    assert z.status_code == 201, z.text
+    inside = _path(20, unit_path(PLACED, node(100, 100), node(120, 120)))
+    gate = CutCommit(db, "zone", monkeypatch)
+    try:
+        lift = in_thread(lambda: a.delete("/v1/zones/corner", headers=_as(keys, "fire")))
+        gate.cut()
+        _soon(lift.done, within=1.0)  # (answered at once, or waiting for the commit's end)
+        gate.land()
+        lifted = lift.result(WAIT_S)
+    finally:
+        gate.close()
+    assert stored_zones(db) == set()
+    assert lifted.status_code == 204, lifted.text
+    for client in (a, b):  # (the first is approved; the second names it)
+        r = client.post("/v1/operations", json=inside, headers=_as(keys, "alice"))
+        assert r.status_code == 201 or names_a_real_conflict(db, r.json()), r.text
     _check(db, a, b, key=keys["fire"])

@@ -258,6 +258,7 @@ def _store(uss: Uss, values: dict[str, Any], batch: _Batch) -> None:
     except BaseException as exc:
         try:
             with uss.sessions() as s:
+                uss.log_settled(s)  # (a commit still in flight, its client gone, ends first)
                 # (by its id, a unique column: the row's primary key is another)
                 found = select(OperationRow.id).where(OperationRow.id == values["id"])
                 stored = s.scalar(found) is not None

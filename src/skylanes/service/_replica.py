@@ -302,6 +302,10 @@ class Replica:
             logger.info("%d approvals met changes of another server: refused", len(lost))
         return lost
 
+    def wait_for_writers(self, session: Session) -> None:
+        """Take the log's lock in ``session``'s transaction: every writer before has ended."""
+        session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": LOG_KEY})
+
     def record(self, session: Session, kind: str, ids: Iterable[str]) -> None:
         """Write one change to the log and announce it (in ``session``'s transaction).
 

@@ -322,9 +322,14 @@ class ZoneBook:
         logger.info("zone %s lifted", zone_id)
 
     def _gone(self, zone_id: str) -> bool:
-        """Whether zone ``zone_id`` is absent from storage (``False`` when it cannot tell)."""
+        """Whether zone ``zone_id`` is absent from storage (``False`` when it cannot tell).
+
+        Read once a deletion still in flight, its client gone, has ended (several
+        servers: it holds the log's lock until it does).
+        """
         try:
             with self._uss.session() as s:
+                self._uss.log_settled(s)
                 return s.get(ZoneRow, zone_id) is None
         except Exception:
             logger.exception("cannot tell whether zone %s is deleted", zone_id)

@@ -378,6 +378,18 @@ class Uss:
         if replanned:
             self.replica.record(session, "replan", list(replanned))
 
+    def log_settled(self, session: Session) -> None:
+        """Wait in ``session`` until no transaction holds the log's lock (several servers).
+
+        Called before storage is read to tell whether a change whose commit raised was
+        stored: such a commit may still be in flight on the database server, its client
+        gone, and it holds the lock until it ends. Once the lock is taken here it has
+        ended, committed or not, so the read that follows tells. Does nothing with
+        SQLite (this process is its only writer).
+        """
+        if self.replica is not None:
+            self.replica.wait_for_writers(session)
+
     def lag(self) -> tuple[int, float]:
         """How far behind the shared log this server is: ``(changes, seconds)``."""
         if self.replica is None:
