@@ -459,3 +459,66 @@ def test_a_zone_lifted_by_a_commit_that_lands_after_its_client_was_cut_is_lifted
         r = client.post("/v1/operations", json=inside, headers=_as(keys, "alice"))
         assert r.status_code == 201 or names_a_real_conflict(db, r.json()), r.text
     _check(db, a, b, key=keys["fire"])
+
+
+def _cut_and_land(
+    db: str, kind: str, monkeypatch: pytest.MonkeyPatch, ask: Callable[[], Any]
+) -> Any:
+    """``ask()`` in a thread, its commit (logging ``kind``) cut, then landed; the answer."""
+    gate = CutCommit(db, kind, monkeypatch)
+    try:
+        asked = in_thread(ask)
+        gate.cut()
+        _soon(asked.done, within=1.0)  # (answered at once, or waiting for the commit's end)
+        gate.land()
+        return asked.result(WAIT_S)
+    finally:
+        gate.close()
+        monkeypatch.undo()
+
+
+def test_new_operations_endings_and_zones_whose_commits_land_after_a_cut_are_told_true(
+    two, monkeypatch
+):
+    """The group commit of new operations, an ending and a zone's post, each cut from its
+    client and landing afterwards: the answer says what storage holds, and the server's
+    airspace holds at least what storage does.
+    """
+    a, b, keys, db = two
+    op = _cut_and_land(
+        db,
+        "op",
+        monkeypatch,
+        lambda: a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "alice")),
+    )
+    stored = {r.id: r for r in stored_rows(db)}
+    assert len(stored) == 1
+    assert op.status_code == 201, op.text
+    oid = op.json()["id"]
+    assert oid in stored
+    _check(db, a, b, key=keys["fire"])
+    ended = _cut_and_land(
+        db,
+        "end",
+        monkeypatch,
+        lambda: a.patch(
+            f"/v1/operations/{oid}", json={"state": "ended"}, headers=_as(keys, "alice")
+        ),
+    )
+    assert stored_rows(db)[0].state == "ended"
+    assert ended.status_code == 200, ended.text
+    assert oid not in _held(a)
+    z = _cut_and_land(
+        db,
+        "zone",
+        monkeypatch,
+        lambda: a.post("/v1/zones", json=_corner_zone("corner"), headers=_as(keys, "fire")),
+    )
+    assert stored_zones(db) == {"corner"}
+    assert z.status_code == 201, z.text
+    inside = _path(20, unit_path(PLACED, node(100, 100), node(120, 120)))
+    for client in (a, b):
+        r = client.post("/v1/operations", json=inside, headers=_as(keys, "alice"))
+        assert r.status_code == 409, r.text
+        assert names_a_real_conflict(db, r.json()), r.text
+    _check(db, a, b, key=keys["fire"])
