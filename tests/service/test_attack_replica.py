@@ -522,3 +522,46 @@ def test_new_operations_endings_and_zones_whose_commits_land_after_a_cut_are_tol
         assert r.status_code == 409, r.text
         assert names_a_real_conflict(db, r.json()), r.text
     _check(db, a, b, key=keys["fire"])
+
+
+def test_a_rebuild_keeps_an_approval_whose_commit_storage_cannot_tell_yet(two, monkeypatch):
+    """A new operation's commit is cut from its client and storage cannot tell yet
+    whether it landed (its airspace stays held until it can). A rebuild for another
+    server's change meanwhile must keep holding it: the commit lands afterwards, and
+    this server never applies its own changes from the log.
+    """
+    a, b, keys, db = two
+    ua = _uss(a)
+    ua.replica.stop()  # (a applies the others' changes only when asked: at the rebuild)
+
+    def cannot_tell(*args: Any, **kwargs: Any) -> None:
+        msg, statement = "could not connect to server", "INSERT"
+        raise OperationalError(statement, {}, Exception(msg))
+
+    gate = CutCommit(db, "op", monkeypatch)
+    try:
+        monkeypatch.setattr(crud, "insert_unstored", cannot_tell)
+        store = Pause(ua._commit.store)
+        monkeypatch.setattr(ua._commit, "store", store)
+        u = in_thread(
+            lambda: a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "alice"))
+        )
+        assert store.reached.wait(WAIT_S)  # (decided; b's zone is committed before it)
+        z = b.post("/v1/zones", json=_corner_zone("corner"), headers=_as(keys, "fire"))
+        assert z.status_code == 201, z.text
+        store.go.set()
+        gate.cut()
+        assert u.result(WAIT_S).status_code == 503  # (storage cannot tell)
+        assert list(ua._commit.unsettled)
+        rebuilds = ua.replica.rebuilds
+        ua.sync()  # (the zone: a rebuilds its airspace while the commit is in flight)
+        assert ua.replica.rebuilds == rebuilds + 1
+        gate.land()
+    finally:
+        gate.close()
+        monkeypatch.undo()
+    assert len(stored_rows(db)) == 1  # (it landed)
+    again = a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "bob"))
+    assert again.status_code == 409, again.text
+    assert names_a_real_conflict(db, again.json()), again.text
+    _check(db, a, b, key=keys["fire"])

@@ -444,7 +444,8 @@ class Replica:
         """Rebuild the airspace from storage (no commit of this server meanwhile).
 
         The allocations decided here but not committed yet are put back if they still
-        fit, else dropped (refused when they commit). One may have taken off already (its
+        fit, else dropped (refused when they commit); so are those whose commit storage
+        could not tell yet (held until it can). One may have taken off already (its
         commit slow): the airspace is rebuilt as of the earliest take-off among them, so
         that each is checked and put back whole, then advanced to the present.
         """
@@ -453,7 +454,10 @@ class Replica:
             with uss.sessions() as s:
                 head = int(s.execute(select(func.max(_LOG.c.seq))).scalar() or 0)
             old = uss.airspace
-            mine = {op: tr for op, tr in old.trajectories().items() if op in uss._pending}
+            # (held beside storage: decided and not committed yet, or committed and not
+            # known to be stored yet, which a commit in flight may still store)
+            keep = set(uss._pending) | set(uss._commit.unsettled)
+            mine = {op: tr for op, tr in old.trajectories().items() if op in keep}
             present = max(uss.now_step(), old.now)
             since = min([present, *(tr.t0 for tr in mine.values())])
             air = rebuild(uss.sessions, uss.unit, uss.settings, since)
@@ -467,8 +471,10 @@ class Replica:
                 met = air.first_conflict(tr)
                 if met is None:
                     air.allocate(op, tr)
-                else:
+                elif op in uss._pending:
                     self._doomed[op] = met
+                # (one not known to be stored that meets what is stored was not: the
+                # commit it met was ordered after its own, and would have met it)
             air.advance(present)
             self.applied = max(self.applied, head)
             self.rebuilds += 1
