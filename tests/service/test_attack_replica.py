@@ -565,3 +565,65 @@ def test_a_rebuild_keeps_an_approval_whose_commit_storage_cannot_tell_yet(two, m
     assert again.status_code == 409, again.text
     assert names_a_real_conflict(db, again.json()), again.text
     _check(db, a, b, key=keys["fire"])
+
+
+def test_an_ending_on_one_server_reads_the_operation_after_the_others_changes(two, monkeypatch):
+    """An operation is ended on two servers at once. The second ending, read before the
+    first was committed, must find it ended (409), not end it again over the first.
+    """
+    a, b, keys, db = two
+    ub = _uss(b)
+    e = a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "alice"))
+    assert e.status_code == 201, e.text
+    eid = e.json()["id"]
+    ordered = Pause(ub.log_guard)
+    monkeypatch.setattr(ub, "log_guard", ordered)
+    late = in_thread(
+        lambda: b.patch(
+            f"/v1/operations/{eid}", json={"state": "ended"}, headers=_as(keys, "alice")
+        )
+    )
+    assert ordered.reached.wait(WAIT_S)
+    _uss(a).clock.step = 15
+    first = a.patch(f"/v1/operations/{eid}", json={"state": "ended"}, headers=_as(keys, "alice"))
+    assert first.status_code == 200, first.text
+    ordered.go.set()
+    second = late.result(WAIT_S)
+    assert second.status_code == 409, second.text
+    (row,) = stored_rows(db)
+    assert (row.state, row.ended_step) == ("ended", 15)  # (the first ending's)
+    _check(db, a, b, key=keys["fire"])
+
+
+def test_a_preemption_and_an_ending_of_the_operation_it_preempts_do_not_deadlock(two, monkeypatch):
+    """A preempting request on one server and an ending of the operation it preempts on
+    the other, at once: each waits for the other's lock if the preemption locks the
+    operation's row before the log's. Both must be answered for what they did, with no
+    storage failure.
+    """
+    from skylanes.service import _preempt
+
+    a, b, keys, db = two
+    _may_preempt(a, db, "alice", 90)
+    bob = a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "bob"))
+    assert bob.status_code == 201, bob.text
+    bid = bob.json()["id"]
+    assert _soon(lambda: bid in _held(b))
+    checked = Pause(_preempt._check_unchanged, after=True)
+    monkeypatch.setattr(_preempt, "_check_unchanged", checked)
+    street = {"waypoint_groups": [[ROUTE[0]], [ROUTE[-1]]], "earliest_departure": 20}
+    ems = in_thread(
+        lambda: a.post(
+            "/v1/operations", json={**street, "priority": 90}, headers=_as(keys, "alice")
+        )
+    )
+    assert checked.reached.wait(WAIT_S)
+    end = in_thread(
+        lambda: b.patch(f"/v1/operations/{bid}", json={"state": "ended"}, headers=_as(keys, "bob"))
+    )
+    _soon(end.done, within=0.5)  # (it waits for a lock the preemption holds)
+    checked.go.set()
+    preempting, ended = ems.result(WAIT_S), end.result(WAIT_S)
+    assert preempting.status_code == 201, preempting.text
+    assert ended.status_code in (200, 409), ended.text  # (ended, or rerouted and then ended)
+    _check(db, a, b, key=keys["fire"])

@@ -243,9 +243,10 @@ def _store(uss: Uss, values: dict[str, Any], batch: _Batch) -> None:
     try:
         with uss._commit.locked(), uss.session() as s:
             uss.writer.check(s)
-            _check_unchanged(s, batch.versions)
-            # ordered after the other servers' changes, and logged (several servers)
+            # ordered after the other servers' changes, and logged (several servers); the
+            # log's lock first, the rows' then, as every writer of the log takes them
             uss.log_guard(s, "preempt", [values["id"], *batch.versions], batch.claims)
+            _check_unchanged(s, batch.versions)
             crud.insert_operations(s, rows=[values], commit=False)
             crud.store_replans(s, replans=batch.replans, notes=batch.notes, commit=False)
             ended = select(OperationRow).where(OperationRow.id.in_(batch.ended))

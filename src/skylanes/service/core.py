@@ -869,6 +869,8 @@ class Uss:
         """
         self.complete_landed()
         with self._commit.writing() as s:  # (the airspace stays free meanwhile)
+            if state == "ended":  # (ordered first: the row is read after the others' changes)
+                self.log_guard(s, "end", [operation_id])
             now = max(self.now_step(), self.airspace.now)
             row = crud.get_operation(s, operation_id=operation_id)
             if row is None or not self.may_read(actor, row.operator_id):
@@ -885,7 +887,6 @@ class Uss:
             change = crud.Change(state, now, actor.id)
             if state == "ended":
                 change = _ending(row.t0, row.t_end, now, actor.id)
-                self.log_guard(s, "end", [operation_id])
             try:
                 row = crud.update_operation_state(s, row=row, change=change)
             except SQLAlchemyError:
