@@ -17,6 +17,7 @@ import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import psycopg
 import pytest
 from fastapi.testclient import TestClient
@@ -627,3 +628,89 @@ def test_a_preemption_and_an_ending_of_the_operation_it_preempts_do_not_deadlock
     assert preempting.status_code == 201, preempting.text
     assert ended.status_code in (200, 409), ended.text  # (ended, or rerouted and then ended)
     _check(db, a, b, key=keys["fire"])
+
+
+# -- a seeded walk over both servers, neither hearing of the other but when asked -----------------
+CORNERS = [(x, y) for x in (0, 40, 80, 120) for y in (0, 40, 80, 120)]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_seeded_walk_over_two_servers_that_catch_up_only_when_asked(two, seed):
+    """New operations (paths and groups, some preempting), endings, zones posted and
+    lifted, replans and the clock moving, each on one server or the other at random;
+    neither listens to the log, and each catches up only when asked (or at a change made
+    alone). After every step storage holds no conflict; after a catch-up the server
+    holds all storage does; a refusal made just after one names a real conflict.
+    """
+    a, b, keys, db = two
+    rng = np.random.default_rng(seed)
+    servers = [a, b]
+    for c in servers:
+        _uss(c).replica.stop()
+    _may_preempt(a, db, "alice", 90)
+    clock = _uss(a).clock
+    who = ["alice", "bob"]
+    zones: list[str] = []
+    for step in range(36):
+        i = int(rng.integers(2))
+        c = servers[i]
+        now = int(clock.step)
+        caught_up = bool(rng.random() < 0.5)
+        if caught_up:
+            _uss(c).sync()
+            assert missing_in_memory(c, keys["fire"], db) == [], (seed, step)
+        act = rng.choice(["path", "groups", "preempt", "end", "zone", "lift", "replan", "tick"])
+        r = None
+        if act in ("path", "groups", "preempt"):
+            (x1, y1), (x2, y2) = (CORNERS[k] for k in rng.choice(len(CORNERS), 2, replace=False))
+            vertices = unit_path(PLACED, node(x1, y1), node(x2, y2))
+            dep = now + 1 + int(rng.integers(8))
+            body: dict[str, Any] = _path(dep, vertices)
+            if act != "path":
+                body = {
+                    "waypoint_groups": [[vertices[0]], [vertices[-1]]],
+                    "earliest_departure": dep,
+                }
+            if act == "preempt":
+                body["priority"] = 50
+            user = "alice" if act == "preempt" else who[int(rng.integers(2))]
+            r = c.post("/v1/operations", json=body, headers=_as(keys, user))
+            assert r.status_code in (201, 409, 422), r.text
+        elif act in ("end", "replan"):
+            live = [x for x in stored_rows(db) if x.state in ACTIVE and x.t_end > now]
+            if live:
+                x = live[int(rng.integers(len(live)))]
+                user = "alice" if x.operator_id == _operator_id(c, keys, "alice") else "bob"
+                if act == "end":
+                    r = c.patch(
+                        f"/v1/operations/{x.id}", json={"state": "ended"}, headers=_as(keys, user)
+                    )
+                else:
+                    r = c.post(f"/v1/operations/{x.id}/replan", headers=_as(keys, user))
+                assert r.status_code in (200, 409), r.text
+        elif act == "zone":
+            x0, y0 = CORNERS[int(rng.integers(len(CORNERS)))]
+            zid = f"z{step}"
+            start = now + 1 + int(rng.integers(6))
+            doc = square(zid, x0 - 10, y0 - 10, x0 + 10, y0 + 10, start=start, end=start + 20)
+            r = c.post("/v1/zones", json=doc.to_geojson(), headers=_as(keys, "fire"))
+            assert r.status_code == 201, r.text
+            zones.append(zid)
+        elif act == "lift" and zones:
+            zid = zones.pop(int(rng.integers(len(zones))))
+            r = c.delete(f"/v1/zones/{zid}", headers=_as(keys, "fire"))
+            assert r.status_code == 204, r.text
+        elif act == "tick":
+            clock.step += int(rng.integers(1, 3))
+        assert storage_conflicts(db) == [], (seed, step, act)
+        if r is not None and r.status_code == 409 and caught_up and act != "end":
+            assert names_a_real_conflict(db, r.json()), (seed, step, act, r.text)
+    for c in servers:
+        _uss(c).sync()
+        assert missing_in_memory(c, keys["fire"], db) == [], seed
+
+
+def _operator_id(client: TestClient, keys: dict[str, str], who: str) -> int:
+    me = client.get("/v1/operators/me", headers=_as(keys, who))
+    assert me.status_code == 200, me.text
+    return int(me.json()["id"])
