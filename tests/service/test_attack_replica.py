@@ -714,3 +714,48 @@ def _operator_id(client: TestClient, keys: dict[str, str], who: str) -> int:
     me = client.get("/v1/operators/me", headers=_as(keys, who))
     assert me.status_code == 200, me.text
     return int(me.json()["id"])
+
+
+def test_a_catch_up_after_a_failed_read_waits_for_the_airspace_alone(two, monkeypatch):
+    """A catch-up whose first read of the log fails must not read again and apply what
+    it finds while searches hold the airspace shared: an approval decided meanwhile,
+    not yet applied to the airspace, is then never met by the change, and is stored
+    beside the new operation it conflicts with.
+    """
+    a, b, keys, db = two
+    ua = _uss(a)
+    ua.replica.stop()  # (a catches up only when asked)
+    reading, done_reading = threading.Event(), threading.Event()
+
+    def long_search() -> None:
+        with ua.lock.shared():
+            reading.set()
+            assert done_reading.wait(WAIT_S)
+
+    search = in_thread(long_search)
+    assert reading.wait(WAIT_S)
+    store = Pause(ua._commit.store)
+    monkeypatch.setattr(ua._commit, "store", store)
+    street = {"waypoint_groups": [[ROUTE[0]], [ROUTE[-1]]], "earliest_departure": 20}
+    pending = in_thread(lambda: a.post("/v1/operations", json=street, headers=_as(keys, "bob")))
+    assert store.reached.wait(WAIT_S)  # (decided beside the search: not applied yet)
+    x = b.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "alice"))
+    assert x.status_code == 201, x.text
+    real, calls = ua.replica.read, []
+
+    def fails_once() -> Any:
+        calls.append(1)
+        return None if len(calls) == 1 else real()
+
+    monkeypatch.setattr(ua.replica, "read", fails_once)
+    catching = in_thread(ua.sync)
+    _soon(catching.done, within=0.5)
+    done_reading.set()
+    search.result(WAIT_S)
+    catching.result(WAIT_S)
+    monkeypatch.setattr(ua.replica, "read", real)
+    store.go.set()
+    p = pending.result(WAIT_S)
+    assert p.status_code in (201, 409), p.text
+    ua.sync()
+    _check(db, a, b, key=keys["fire"])

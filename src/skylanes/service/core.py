@@ -321,7 +321,9 @@ class Uss:
             return
         with self.replica.catching_up():
             changes = self.replica.read()
-            if changes is None or not changes.need_airspace:
+            if changes is None:  # (not read, logged: not read again outside the airspace)
+                return
+            if not changes.need_airspace:
                 self.replica.catch_up(changes)  # (this server's own changes: nothing to apply)
                 return
             with self._overlay.alone():
