@@ -11,6 +11,7 @@ server's ``/v1/airspace/occupancy`` (``view=resources``) with what storage says 
 
 from __future__ import annotations
 
+import itertools
 import os
 import socket
 import threading
@@ -26,9 +27,15 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
 from skylanes.service import ServiceSettings, create_app, crud
-from skylanes.service.db import OperationRow, ZoneRow, make_engine, make_sessionmaker
+from skylanes.service.db import (
+    OperationRow,
+    VersionRow,
+    ZoneRow,
+    make_engine,
+    make_sessionmaker,
+)
 from skylanes.trajectory import Trajectory
-from tests.zones.helpers import square
+from tests.zones.helpers import LOCAL, square
 
 from . import attack_oracle as oracle
 from .conftest import FakeClock, add_operators, new_postgres_database
@@ -79,14 +86,45 @@ def held_pairs(row: OperationRow) -> list[tuple[int, int]]:
     return [(t, r) for t, r in pairs if t < until]
 
 
+def kept_pairs(db_url: str) -> dict[str, list[tuple[int, int]]]:
+    """What live operations that rejoined their plan hold of their versions before.
+
+    A drone that rejoins the graph at step ``since`` keeps the steps of its version
+    before that come before ``since`` (docs: replans); by ``"<id>@<version>"``.
+    """
+    engine = make_engine(db_url)
+    try:
+        with make_sessionmaker(engine)() as s:
+            live = {r.id for r in s.query(OperationRow) if r.state in ACTIVE}
+            versions = s.query(VersionRow).order_by(VersionRow.operation_id, VersionRow.version)
+            by_op: dict[str, list[VersionRow]] = {}
+            for v in versions:
+                by_op.setdefault(v.operation_id, []).append(v)
+    finally:
+        engine.dispose()
+    out = {}
+    for op, vs in by_op.items():
+        for before, v in itertools.pairwise(vs):
+            if op in live and v.rejoined and v.since is not None:
+                pairs = oracle.uses(MODEL, before.t0, list(before.vertices), list(before.ground))
+                out[f"{op}@{before.version}"] = [(t, r) for t, r in pairs if t < v.since]
+    return out
+
+
 def storage_conflicts(db_url: str) -> list[tuple[str, str, int, int, int]]:
     """Conflicts between stored holdings, by brute force and by skylanes.verify.
 
-    Returns the brute-force conflicts; asserts that the independent check agrees on
-    whether there are any among the live operations.
+    Returns the brute-force conflicts (the stretches a rejoined operation keeps are its
+    own: they never conflict with it); asserts that the independent check agrees on
+    whether there are any among the live operations' trajectories.
     """
     rows = stored_rows(db_url)
-    found = oracle.pairwise_conflicts(MODEL, {r.id: held_pairs(r) for r in rows})
+    holdings = {r.id: held_pairs(r) for r in rows} | kept_pairs(db_url)
+    found = [
+        c
+        for c in oracle.pairwise_conflicts(MODEL, holdings)
+        if c[0].split("@")[0] != c[1].split("@")[0]
+    ]
     live = {r.id: Trajectory(r.t0, r.vertices, r.ground) for r in rows if r.state in ACTIVE}
     live_found = [c for c in found if c[0] in live and c[1] in live]
     assert (separation_violations(PLACED, live) > 0) == bool(live_found), live_found
@@ -132,7 +170,8 @@ def names_a_real_conflict(db_url: str, answer: dict[str, Any]) -> bool:
     step, resource, blocking = c["step"], c["resource"], c["blocking_resource"]
     if not MODEL.conflict(resource, blocking):
         return False
-    return any((step, blocking) in set(held_pairs(r)) for r in stored_rows(db_url))
+    held = [held_pairs(r) for r in stored_rows(db_url)] + list(kept_pairs(db_url).values())
+    return any((step, blocking) in set(pairs) for pairs in held)
 
 
 # -- two servers, and hooks ----------------------------------------------------------------------
@@ -757,5 +796,51 @@ def test_a_catch_up_after_a_failed_read_waits_for_the_airspace_alone(two, monkey
     store.go.set()
     p = pending.result(WAIT_S)
     assert p.status_code in (201, 409), p.text
+    ua.sync()
+    _check(db, a, b, key=keys["fire"])
+
+
+def _lonlat(x: float, y: float) -> tuple[float, float]:
+    from pyproj import Transformer
+
+    lon, lat = Transformer.from_crs(LOCAL, "EPSG:4326", always_xy=True).transform(x, y)
+    return float(lon), float(lat)
+
+
+def test_a_commit_on_a_stale_server_meets_what_a_rejoined_operation_keeps(two, monkeypatch):
+    """Another server approves an operation and replans it from its drone's position off
+    its plan: it rejoins the graph a few steps on, keeping its plan's steps until then.
+    An approval decided here, committed after, must meet those kept steps too, not only
+    the operation's new trajectory.
+    """
+    from skylanes.conformance import planned_positions
+
+    a, b, keys, db = two
+    ua = _uss(a)
+    ua.replica.stop()  # (a hears of nothing)
+    store = Pause(ua._commit.store)
+    monkeypatch.setattr(ua._commit, "store", store)
+    # P: where O will fly at steps 12 to 16, decided on a, its commit held
+    pending = in_thread(
+        lambda: a.post("/v1/operations", json=_path(12, ROUTE[1:6]), headers=_as(keys, "alice"))
+    )
+    assert store.reached.wait(WAIT_S)
+    o = b.post("/v1/operations", json=_path(11, ROUTE), headers=_as(keys, "bob"))
+    assert o.status_code == 201, o.text
+    oid = o.json()["id"]
+    r = b.patch(f"/v1/operations/{oid}", json={"state": "activated"}, headers=_as(keys, "bob"))
+    assert r.status_code == 200, r.text
+    ua.clock.step = 14
+    x, y, _ = planned_positions(PLACED, Trajectory(11, ROUTE), [14.5])[0]
+    lon, lat = _lonlat(float(x), float(y) + 12.0)
+    body = {"position": {"lon": lon, "lat": lat, "altitude_m": 0.0}}
+    r = b.post(f"/v1/operations/{oid}/replan", json=body, headers=_as(keys, "bob"))
+    assert r.status_code == 200, r.text
+    assert r.json()["since"]["step"] > 14  # (it keeps its plan's steps until it rejoins)
+    assert kept_pairs(db)
+    store.go.set()
+    p = pending.result(WAIT_S)
+    assert p.status_code == 409, p.text
+    assert names_a_real_conflict(db, p.json()), p.text
     ua.sync()
     _check(db, a, b, key=keys["fire"])

@@ -48,7 +48,7 @@ from skylanes.errors import (
     UnknownOperationError,
 )
 from skylanes.service import crud
-from skylanes.service._startup import rebuild
+from skylanes.service._startup import before_rejoins, rebuild
 from skylanes.service.db import ChangeRow, OperationRow, ZoneRow
 from skylanes.trajectory import Trajectory
 from skylanes.zones import blocked_resources, parse_zones
@@ -278,6 +278,12 @@ class Replica:
             q = select(OperationRow).where(OperationRow.id.in_(ops)).order_by(OperationRow.seq)
             routes = [r for r in session.scalars(q) if r.state in crud.ACTIVE_STATES]
         held = [(r.id, Trajectory(r.t0, r.vertices, r.ground)) for r in routes]
+        if routes:  # (and what those that rejoined their plan keep of their versions before)
+            now = self._uss.airspace.now
+            ids = [r.id for r in routes]
+            held += before_rejoins(
+                crud.rejoined_versions(session, now=now, operation_ids=ids), now
+            )
         suspects = list(claims)
         if not zones:  # (the common case, screened at once: only those it flags are named)
             suspects = blocked_claims(self._uss.airspace, held, claims)

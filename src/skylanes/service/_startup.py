@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from skylanes.graph.unit import UnitGraph
     from skylanes.service.settings import ServiceSettings
 
-__all__ = ["check_meta", "fingerprint", "rebuild", "warm_up"]
+__all__ = ["before_rejoins", "check_meta", "fingerprint", "rebuild", "warm_up"]
 
 logger = logging.getLogger(__name__)
 
@@ -114,7 +114,7 @@ def rebuild(
     with sessions() as s:
         rows = crud.live_routes(s, now=now)
         rejoined = crud.rejoined_versions(s, now=now)
-    held = _trajectories(rows) + _before_rejoins(rejoined, now)
+    held = _trajectories(rows) + before_rejoins(rejoined, now)
     start = min([now, *(tr.t0 for _, tr in held)])
     air = CompiledAirspace(unit, hover=settings.hover, now=start)
     try:
@@ -127,7 +127,7 @@ def rebuild(
     return air
 
 
-def _before_rejoins(rejoined: dict[str, list[Any]], now: int) -> list[tuple[str, Trajectory]]:
+def before_rejoins(rejoined: dict[str, list[Any]], now: int) -> list[tuple[str, Trajectory]]:
     """The steps operations that rejoined the graph hold of their versions before.
 
     A drone off its plan that rejoins the graph at ``since`` keeps the steps of its

@@ -503,15 +503,20 @@ def live_routes(session: Session, *, now: int) -> list[tuple[str, int, int, str,
     return [tuple(row) for row in session.connection().execute(q)]
 
 
-def rejoined_versions(session: Session, *, now: int) -> dict[str, list[VersionRow]]:
+def rejoined_versions(
+    session: Session, *, now: int, operation_ids: Sequence[str] | None = None
+) -> dict[str, list[VersionRow]]:
     """Every version of each live operation that rejoined the graph off its plan once.
 
     Such an operation holds, beside its trajectory, the steps before each rejoin of the
     versions before it (see :attr:`VersionRow.rejoined`). Oldest first, by operation.
+    ``operation_ids``: only these operations (default: every one).
     """
     live = select(OperationRow.id).where(
         OperationRow.state.in_(ACTIVE_STATES), OperationRow.t_end > now
     )
+    if operation_ids is not None:
+        live = live.where(OperationRow.id.in_(list(operation_ids)))
     rejoined = select(VersionRow.operation_id).where(VersionRow.rejoined.is_(True))
     q = (
         select(VersionRow)
