@@ -156,7 +156,8 @@ def missing_in_memory(client: TestClient, key: str, db_url: str) -> list[tuple[s
     """
     rows = stored_rows(db_url)
     now = client.app.state.uss.now_step()  # type: ignore[attr-defined]
-    pairs = {r.id: [(t, x) for t, x in held_pairs(r) if t > now] for r in rows}
+    holdings = {r.id: held_pairs(r) for r in rows} | kept_pairs(db_url)
+    pairs = {op: [(t, x) for t, x in p if t > now] for op, p in holdings.items()}
     stop = max([now + 1] + [t for p in pairs.values() for t, _ in p])
     used = occupancy(client, key, now + 1, stop)
     return [(op, t, x) for op, p in pairs.items() for t, x in p if x not in used.get(t, set())]
