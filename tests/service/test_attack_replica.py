@@ -845,3 +845,74 @@ def test_a_commit_on_a_stale_server_meets_what_a_rejoined_operation_keeps(two, m
     assert names_a_real_conflict(db, p.json()), p.text
     ua.sync()
     _check(db, a, b, key=keys["fire"])
+
+
+def test_an_ending_gives_back_what_a_rejoined_operation_keeps(two):
+    """An operation replanned from its drone's position off its plan keeps its plan's
+    steps until it rejoins the graph; ended, it holds nothing more after the present
+    step, on the server that ended it as on the other.
+    """
+    from skylanes.conformance import planned_positions
+
+    a, b, keys, db = two
+    o = a.post("/v1/operations", json=_path(11, ROUTE), headers=_as(keys, "bob"))
+    assert o.status_code == 201, o.text
+    oid = o.json()["id"]
+    r = a.patch(f"/v1/operations/{oid}", json={"state": "activated"}, headers=_as(keys, "bob"))
+    assert r.status_code == 200, r.text
+    _uss(a).clock.step = 14
+    x, y, _ = planned_positions(PLACED, Trajectory(11, ROUTE), [14.5])[0]
+    lon, lat = _lonlat(float(x), float(y) + 12.0)
+    body = {"position": {"lon": lon, "lat": lat, "altitude_m": 0.0}}
+    r = a.post(f"/v1/operations/{oid}/replan", json=body, headers=_as(keys, "bob"))
+    assert r.status_code == 200, r.text
+    assert r.json()["since"]["step"] == 17  # (it keeps its plan's steps 14 to 16)
+    r = a.patch(f"/v1/operations/{oid}", json={"state": "ended"}, headers=_as(keys, "bob"))
+    assert r.status_code == 200, r.text
+    assert _soon(lambda: not any(k.startswith(oid) for k in _uss(b).airspace.trajectories()))
+    # where its plan was at steps 15 and 16: free on both servers
+    for c in (a, b):
+        free = c.post("/v1/operations", json=_path(15, ROUTE[4:6]), headers=_as(keys, "alice"))
+        assert free.status_code == 201 or names_a_real_conflict(db, free.json()), free.text
+    _check(db, a, b, key=keys["fire"])
+
+
+def test_a_change_met_by_an_approval_that_took_off_and_then_by_a_stale_holding_dooms_it(
+    two, monkeypatch
+):
+    """As the test above, the approval's take-off passed meanwhile (its commit slow): it
+    cannot be put back in the airspace as it was, and must still be refused.
+    """
+    a, b, keys, db = two
+    ua = _uss(a)
+    e = a.post("/v1/operations", json=_path(26, ROUTE[6:]), headers=_as(keys, "alice"))
+    assert e.status_code == 201, e.text
+    eid = e.json()["id"]
+    assert _soon(lambda: eid in _held(b))
+    ended = Pause(ua.quotas.ended)
+    monkeypatch.setattr(ua.quotas, "ended", ended)
+    ending = in_thread(
+        lambda: a.patch(
+            f"/v1/operations/{eid}", json={"state": "ended"}, headers=_as(keys, "alice")
+        )
+    )
+    assert ended.reached.wait(WAIT_S)
+    store = Pause(ua._commit.store)
+    monkeypatch.setattr(ua._commit, "store", store)
+    pending = in_thread(
+        lambda: a.post("/v1/operations", json=_path(20, ROUTE[:5]), headers=_as(keys, "bob"))
+    )
+    assert store.reached.wait(WAIT_S)
+    ua.clock.step = 21  # (it has taken off: its commit is slow)
+    assert _soon(lambda: eid not in _held(b))
+    x = b.post("/v1/operations", json=_path(22, ROUTE[2:]), headers=_as(keys, "alice"))
+    assert x.status_code == 201, x.text
+    xid = x.json()["id"]
+    assert _soon(lambda: xid in _held(a))
+    store.go.set()
+    p = pending.result(WAIT_S)
+    ended.go.set()
+    assert ending.result(WAIT_S).status_code == 200
+    assert p.status_code == 409, p.text
+    assert names_a_real_conflict(db, p.json()), p.text
+    _check(db, a, b, key=keys["fire"])

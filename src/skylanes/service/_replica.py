@@ -47,6 +47,7 @@ from skylanes.errors import (
     StaleAirspaceError,
     UnknownOperationError,
 )
+from skylanes.plans import Conflict
 from skylanes.service import crud
 from skylanes.service._startup import before_rejoins, rebuild
 from skylanes.service.db import ChangeRow, OperationRow, ZoneRow
@@ -60,7 +61,6 @@ if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
 
     from skylanes.graph.unit import UnitGraph
-    from skylanes.plans import Conflict
     from skylanes.service._commit import GroupCommit
     from skylanes.service._overlay import Overlay
     from skylanes.service._zones import ZoneBook
@@ -427,24 +427,23 @@ class Replica:
         if trajectory.t0 < air.now:
             msg = f"operation {row.id} departed before this airspace's present"
             raise ReplicaDoubtError(msg)
-        dropped: list[tuple[str, Trajectory]] = []
         while (conflict := air.first_conflict(trajectory)) is not None:
             holder = conflict.holder
             if conflict.zone is not None or holder not in self._uss._pending:
-                # (those dropped go back: the rebuild that follows checks every decided
-                # allocation the airspace holds against storage, and dooms those it meets)
-                for op, tr in dropped:
-                    air.allocate(op, tr)
                 msg = f"operation {row.id} meets {conflict.describe()}"
                 raise ReplicaDoubtError(msg)
-            dropped.append((holder, held[holder]))
-            air.release(holder)  # decided here, not committed: refused when it commits
+            # decided here, not committed: refused when it commits, even if a doubt
+            # rebuilds the airspace next (the conflict relation is symmetric: it meets
+            # the stored operation where that one meets it)
+            self._doomed[holder] = Conflict(
+                step=conflict.step,
+                resource=conflict.blocking_resource,
+                blocking_resource=conflict.resource,
+                holder=row.id,
+            )
+            air.release(holder)
+            logger.info("approval %s dropped: another server's %s holds its space", holder, row.id)
         air.allocate(row.id, trajectory)
-        for op, tr in dropped:
-            met = air.first_conflict(tr)
-            assert met is not None
-            self._doomed[op] = met
-            logger.info("approval %s dropped: another server's %s holds its space", op, row.id)
 
     def _rebuild(self) -> None:
         """Rebuild the airspace from storage (no commit of this server meanwhile).
