@@ -916,3 +916,81 @@ def test_a_change_met_by_an_approval_that_took_off_and_then_by_a_stale_holding_d
     assert p.status_code == 409, p.text
     assert names_a_real_conflict(db, p.json()), p.text
     _check(db, a, b, key=keys["fire"])
+
+
+def test_two_listening_servers_under_concurrent_requests_hold_the_promise(two):
+    """Six clients at once over both servers (which listen to each other): paths and
+    groups into a few crossings, some preempting, some ended again; then every stored
+    holding is free of conflict, each server holds all storage does, and every refusal
+    names a real conflict.
+    """
+    a, b, keys, db = two
+    _may_preempt(a, db, "alice", 90)
+    clock = _uss(a).clock
+    streets = [
+        unit_path(PLACED, node(0, 40), node(120, 40)),
+        unit_path(PLACED, node(40, 0), node(40, 120)),
+        unit_path(PLACED, node(80, 0), node(80, 120)),
+        unit_path(PLACED, node(0, 80), node(120, 80)),
+    ]
+    refusals: list[dict[str, Any]] = []
+
+    def client(k: int) -> None:
+        rng = np.random.default_rng(k)
+        c, user = (a, b)[k % 2], ("alice", "bob")[(k // 2) % 2]
+        mine: list[str] = []
+        for _ in range(14):
+            street = streets[int(rng.integers(len(streets)))]
+            dep = int(clock.step) + 2 + int(rng.integers(6))
+            roll = rng.random()
+            if roll < 0.15 and mine:
+                oid = mine.pop(int(rng.integers(len(mine))))
+                r = c.patch(
+                    f"/v1/operations/{oid}", json={"state": "ended"}, headers=_as(keys, user)
+                )
+                assert r.status_code in (200, 409), r.text
+                continue
+            if roll < 0.55:
+                body: dict[str, Any] = _path(dep, street)
+            else:
+                body = {"waypoint_groups": [[street[0]], [street[-1]]], "earliest_departure": dep}
+                if user == "alice" and roll > 0.85:
+                    body["priority"] = 60
+            r = c.post("/v1/operations", json=body, headers=_as(keys, user))
+            assert r.status_code in (201, 409, 503), r.text
+            if r.status_code == 201:
+                mine.append(r.json()["id"])
+            elif r.status_code == 409:
+                refusals.append(r.json())
+
+    workers = [in_thread(lambda k=k: client(k)) for k in range(6)]
+    for w in workers:
+        w.result(3 * WAIT_S)
+    assert storage_conflicts(db) == []
+    for c in (a, b):
+        assert _soon(lambda c=c: not missing_in_memory(c, keys["fire"], db))
+    # (checked against everything held at some time: a holder may have ended, or been
+    # preempted and planned again, since)
+    lies = [r for r in refusals if not names_a_conflict_held_once(db, r)]
+    assert not lies, lies[:3]
+
+
+def names_a_conflict_held_once(db_url: str, answer: dict[str, Any]) -> bool:
+    """Whether a 409's conflict is with something stored as held at some time."""
+    c = answer.get("conflict")
+    if c is None:
+        return answer.get("zone") is not None
+    step, resource, blocking = c["step"], c["resource"], c["blocking_resource"]
+    if not MODEL.conflict(resource, blocking):
+        return False
+    engine = make_engine(db_url)
+    try:
+        with make_sessionmaker(engine)() as s:
+            rows = [r for r in s.query(OperationRow) if r.end_reason != "not_stored"]
+            routes = [(r.t0, r.vertices, r.ground) for r in rows]
+            routes += [(v.t0, v.vertices, v.ground) for v in s.query(VersionRow)]
+    finally:
+        engine.dispose()
+    return any(
+        (step, blocking) in set(oracle.uses(MODEL, t0, list(vs), list(g))) for t0, vs, g in routes
+    )
