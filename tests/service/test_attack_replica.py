@@ -918,13 +918,16 @@ def test_a_change_met_by_an_approval_that_took_off_and_then_by_a_stale_holding_d
     _check(db, a, b, key=keys["fire"])
 
 
-def test_two_listening_servers_under_concurrent_requests_hold_the_promise(two):
+@pytest.mark.parametrize("cuts", [0, 3])
+def test_two_listening_servers_under_concurrent_requests_hold_the_promise(two, cuts):
     """Six clients at once over both servers (which listen to each other): paths and
-    groups into a few crossings, some preempting, some ended again; then every stored
-    holding is free of conflict, each server holds all storage does, and every refusal
-    names a real conflict.
+    groups into a few crossings, some preempting, some ended again; with ``cuts``, every
+    connection to the database is killed now and then meanwhile. Then every stored
+    holding is free of conflict, every approval is stored, each server holds all
+    storage does, and every refusal names a real conflict.
     """
     a, b, keys, db = two
+    approved: list[str] = []
     _may_preempt(a, db, "alice", 90)
     clock = _uss(a).clock
     streets = [
@@ -948,7 +951,7 @@ def test_two_listening_servers_under_concurrent_requests_hold_the_promise(two):
                 r = c.patch(
                     f"/v1/operations/{oid}", json={"state": "ended"}, headers=_as(keys, user)
                 )
-                assert r.status_code in (200, 409), r.text
+                assert r.status_code in (200, 409, 503), r.text
                 continue
             if roll < 0.55:
                 body: dict[str, Any] = _path(dep, street)
@@ -960,14 +963,25 @@ def test_two_listening_servers_under_concurrent_requests_hold_the_promise(two):
             assert r.status_code in (201, 409, 503), r.text
             if r.status_code == 201:
                 mine.append(r.json()["id"])
+                approved.append(r.json()["id"])
             elif r.status_code == 409:
                 refusals.append(r.json())
 
     workers = [in_thread(lambda k=k: client(k)) for k in range(6)]
+    with psycopg.connect(_psycopg_url(db), autocommit=True) as killer:
+        for _ in range(cuts):
+            threading.Event().wait(0.4)
+            killer.execute(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                "WHERE datname = current_database() AND pid <> pg_backend_pid()"
+            )
     for w in workers:
         w.result(3 * WAIT_S)
     assert storage_conflicts(db) == []
+    stored = {r.id for r in stored_rows(db)}
+    assert set(approved) <= stored
     for c in (a, b):
+        _uss(c).sync()
         assert _soon(lambda c=c: not missing_in_memory(c, keys["fire"], db))
     # (checked against everything held at some time: a holder may have ended, or been
     # preempted and planned again, since)
