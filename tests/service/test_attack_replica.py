@@ -1008,3 +1008,30 @@ def names_a_conflict_held_once(db_url: str, answer: dict[str, Any]) -> bool:
     return any(
         (step, blocking) in set(oracle.uses(MODEL, t0, list(vs), list(g))) for t0, vs, g in routes
     )
+
+
+def test_a_server_started_while_a_commit_is_in_flight_takes_it_in(two, monkeypatch):
+    """A server starts (reads the log's position, rebuilds from storage) while another
+    server's commit of a new operation waits on the database server: once it lands, the
+    new server holds it and refuses its space, naming it.
+    """
+    a, _b, keys, db = two
+    ua = _uss(a)
+    gate = CutCommit(db, "op", monkeypatch)
+    try:
+        op = in_thread(
+            lambda: a.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "alice"))
+        )
+        assert _soon(lambda: gate._gated() is not None)
+        monkeypatch.undo()  # (the new server's commits are its own)
+        with TestClient(create_app(ua.settings, unit=PLACED, clock=ua.clock)) as c:
+            gate.land()
+            assert op.result(WAIT_S).status_code == 201
+            oid = op.result(WAIT_S).json()["id"]
+            assert _soon(lambda: oid in _held(c))
+            r = c.post("/v1/operations", json=_path(20, ROUTE), headers=_as(keys, "bob"))
+            assert r.status_code == 409, r.text
+            assert names_a_real_conflict(db, r.json()), r.text
+            _check(db, a, c, key=keys["fire"])
+    finally:
+        gate.close()
