@@ -40,7 +40,7 @@ from tests.zones.helpers import LOCAL, square
 from . import attack_oracle as oracle
 from .conftest import FakeClock, add_operators, new_postgres_database
 from .helpers import separation_violations, unit_path
-from .test_zones import ROUTE, node
+from .test_zones import FIRE, ROUTE, node
 from .test_zones import UNIT as PLACED
 
 if TYPE_CHECKING:
@@ -1035,3 +1035,36 @@ def test_a_server_started_while_a_commit_is_in_flight_takes_it_in(two, monkeypat
             _check(db, a, c, key=keys["fire"])
     finally:
         gate.close()
+
+
+def test_a_rebuild_that_fails_to_read_the_zones_keeps_them_in_force(two, monkeypatch):
+    """A rebuild (for another server's change) fails while reading the zones back: the
+    server keeps its airspace as it was, and its zones with it, listed and liftable.
+    """
+    from skylanes.service._zones import ZoneBook
+
+    a, b, keys, db = two
+    ua = _uss(a)
+    ua.replica.stop()  # (a catches up only when asked)
+    z = a.post("/v1/zones", json=_corner_zone("corner"), headers=_as(keys, "fire"))
+    assert z.status_code == 201, z.text
+    other = b.post("/v1/zones", json=FIRE, headers=_as(keys, "fire"))
+    assert other.status_code == 201, other.text
+    real = ZoneBook.restore
+
+    def fails(self: ZoneBook) -> None:
+        msg, statement = "the server closed the connection unexpectedly", "SELECT"
+        raise OperationalError(statement, {}, Exception(msg))
+
+    monkeypatch.setattr(ZoneBook, "restore", fails)
+    ua.sync()  # (logged: the airspace is kept as it was)
+    monkeypatch.setattr(ZoneBook, "restore", real)
+    listed = a.get("/v1/zones", headers=_as(keys, "alice")).json()["zones"]
+    assert [x["id"] for x in listed] == ["corner"]
+    inside = _path(20, unit_path(PLACED, node(100, 100), node(120, 120)))
+    r = a.post("/v1/operations", json=inside, headers=_as(keys, "alice"))
+    assert r.status_code == 409, r.text
+    assert r.json()["zone"] == "corner"
+    assert a.delete("/v1/zones/corner", headers=_as(keys, "fire")).status_code == 204
+    assert stored_zones(db) == {"fire"}
+    _check(db, a, b, key=keys["fire"])

@@ -112,11 +112,16 @@ class ZoneBook:
     def reload(self) -> None:
         """Forget the zones and put the stored ones into the airspace again (a rebuild).
 
-        Held with the airspace alone (as every change of the zones is).
+        Held with the airspace alone (as every change of the zones is). If it fails, the
+        zones are as they were (the caller keeps the airspace they are in).
         """
-        self._zones.clear()
-        self._crossing.clear()
-        self.restore()
+        zones, crossing = self._zones, self._crossing
+        self._zones, self._crossing = {}, {}
+        try:
+            self.restore()
+        except BaseException:
+            self._zones, self._crossing = zones, crossing
+            raise
 
     # -- reads ---------------------------------------------------------------------------
     def affecting(self, operation_id: str) -> list[str]:
