@@ -243,9 +243,10 @@ def _store(uss: Uss, values: dict[str, Any], batch: _Batch) -> None:
     try:
         with uss._commit.locked(), uss.session() as s:
             uss.writer.check(s)
-            _check_unchanged(s, batch.versions)
-            # ordered after the other servers' changes, and logged (several servers)
+            # ordered after the other servers' changes, and logged (several servers); the
+            # log's lock first, the rows' then, as every writer of the log takes them
             uss.log_guard(s, "preempt", [values["id"], *batch.versions], batch.claims)
+            _check_unchanged(s, batch.versions)
             crud.insert_operations(s, rows=[values], commit=False)
             crud.store_replans(s, replans=batch.replans, notes=batch.notes, commit=False)
             ended = select(OperationRow).where(OperationRow.id.in_(batch.ended))
@@ -258,6 +259,7 @@ def _store(uss: Uss, values: dict[str, Any], batch: _Batch) -> None:
     except BaseException as exc:
         try:
             with uss.sessions() as s:
+                uss.log_settled(s)  # (a commit still in flight, its client gone, ends first)
                 # (by its id, a unique column: the row's primary key is another)
                 found = select(OperationRow.id).where(OperationRow.id == values["id"])
                 stored = s.scalar(found) is not None

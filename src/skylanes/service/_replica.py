@@ -42,14 +42,14 @@ from sqlalchemy import Table, func, insert, select, text
 
 from skylanes.airspace import Airspace, CompiledAirspace
 from skylanes.errors import (
-    InvalidRequestError,
     ReplicaDoubtError,
     SkylanesError,
     StaleAirspaceError,
     UnknownOperationError,
 )
+from skylanes.plans import Conflict
 from skylanes.service import crud
-from skylanes.service._startup import rebuild
+from skylanes.service._startup import before_rejoins, rebuild
 from skylanes.service.db import ChangeRow, OperationRow, ZoneRow
 from skylanes.trajectory import Trajectory
 from skylanes.zones import blocked_resources, parse_zones
@@ -61,7 +61,6 @@ if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
 
     from skylanes.graph.unit import UnitGraph
-    from skylanes.plans import Conflict
     from skylanes.service._commit import GroupCommit
     from skylanes.service._overlay import Overlay
     from skylanes.service._zones import ZoneBook
@@ -279,6 +278,12 @@ class Replica:
             q = select(OperationRow).where(OperationRow.id.in_(ops)).order_by(OperationRow.seq)
             routes = [r for r in session.scalars(q) if r.state in crud.ACTIVE_STATES]
         held = [(r.id, Trajectory(r.t0, r.vertices, r.ground)) for r in routes]
+        if routes:  # (and what those that rejoined their plan keep of their versions before)
+            now = self._uss.airspace.now
+            ids = [r.id for r in routes]
+            held += before_rejoins(
+                crud.rejoined_versions(session, now=now, operation_ids=ids), now
+            )
         suspects = list(claims)
         if not zones:  # (the common case, screened at once: only those it flags are named)
             suspects = blocked_claims(self._uss.airspace, held, claims)
@@ -302,6 +307,10 @@ class Replica:
         if lost:
             logger.info("%d approvals met changes of another server: refused", len(lost))
         return lost
+
+    def wait_for_writers(self, session: Session) -> None:
+        """Take the log's lock in ``session``'s transaction: every writer before has ended."""
+        session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": LOG_KEY})
 
     def record(self, session: Session, kind: str, ids: Iterable[str]) -> None:
         """Write one change to the log and announce it (in ``session``'s transaction).
@@ -418,34 +427,45 @@ class Replica:
         if trajectory.t0 < air.now:
             msg = f"operation {row.id} departed before this airspace's present"
             raise ReplicaDoubtError(msg)
-        dropped: list[tuple[str, Trajectory]] = []
         while (conflict := air.first_conflict(trajectory)) is not None:
             holder = conflict.holder
             if conflict.zone is not None or holder not in self._uss._pending:
                 msg = f"operation {row.id} meets {conflict.describe()}"
                 raise ReplicaDoubtError(msg)
-            dropped.append((holder, held[holder]))
-            air.release(holder)  # decided here, not committed: refused when it commits
+            # decided here, not committed: refused when it commits, even if a doubt
+            # rebuilds the airspace next (the conflict relation is symmetric: it meets
+            # the stored operation where that one meets it)
+            self._doomed[holder] = Conflict(
+                step=conflict.step,
+                resource=conflict.blocking_resource,
+                blocking_resource=conflict.resource,
+                holder=row.id,
+            )
+            air.release(holder)
+            logger.info("approval %s dropped: another server's %s holds its space", holder, row.id)
         air.allocate(row.id, trajectory)
-        for op, tr in dropped:
-            met = air.first_conflict(tr)
-            assert met is not None
-            self._doomed[op] = met
-            logger.info("approval %s dropped: another server's %s holds its space", op, row.id)
 
     def _rebuild(self) -> None:
         """Rebuild the airspace from storage (no commit of this server meanwhile).
 
         The allocations decided here but not committed yet are put back if they still
-        fit, else dropped (refused when they commit).
+        fit, else dropped (refused when they commit); so are those whose commit storage
+        could not tell yet (held until it can). One may have taken off already (its
+        commit slow): the airspace is rebuilt as of the earliest take-off among them, so
+        that each is checked and put back whole, then advanced to the present.
         """
         uss = self._uss
         with uss._commit.locked(), self._sync:
             with uss.sessions() as s:
                 head = int(s.execute(select(func.max(_LOG.c.seq))).scalar() or 0)
             old = uss.airspace
-            mine = {op: tr for op, tr in old.trajectories().items() if op in uss._pending}
-            air = rebuild(uss.sessions, uss.unit, uss.settings, max(uss.now_step(), old.now))
+            # (held beside storage: decided and not committed yet, or committed and not
+            # known to be stored yet, which a commit in flight may still store)
+            keep = set(uss._pending) | set(uss._commit.unsettled)
+            mine = {op: tr for op, tr in old.trajectories().items() if op in keep}
+            present = max(uss.now_step(), old.now)
+            since = min([present, *(tr.t0 for tr in mine.values())])
+            air = rebuild(uss.sessions, uss.unit, uss.settings, since)
             uss._overlay.airspace = air
             try:
                 uss.zones.reload()
@@ -453,15 +473,14 @@ class Replica:
                 uss._overlay.airspace = old
                 raise
             for op, tr in mine.items():
-                try:
-                    met = air.first_conflict(tr)
-                except InvalidRequestError:  # (it departs before the present now)
-                    met = None
-                    continue
+                met = air.first_conflict(tr)
                 if met is None:
                     air.allocate(op, tr)
-                else:
+                elif op in uss._pending:
                     self._doomed[op] = met
+                # (one not known to be stored that meets what is stored was not: the
+                # commit it met was ordered after its own, and would have met it)
+            air.advance(present)
             self.applied = max(self.applied, head)
             self.rebuilds += 1
         air.bitmap()

@@ -112,11 +112,16 @@ class ZoneBook:
     def reload(self) -> None:
         """Forget the zones and put the stored ones into the airspace again (a rebuild).
 
-        Held with the airspace alone (as every change of the zones is).
+        Held with the airspace alone (as every change of the zones is). If it fails, the
+        zones are as they were (the caller keeps the airspace they are in).
         """
-        self._zones.clear()
-        self._crossing.clear()
-        self.restore()
+        zones, crossing = self._zones, self._crossing
+        self._zones, self._crossing = {}, {}
+        try:
+            self.restore()
+        except BaseException:
+            self._zones, self._crossing = zones, crossing
+            raise
 
     # -- reads ---------------------------------------------------------------------------
     def affecting(self, operation_id: str) -> list[str]:
@@ -322,9 +327,14 @@ class ZoneBook:
         logger.info("zone %s lifted", zone_id)
 
     def _gone(self, zone_id: str) -> bool:
-        """Whether zone ``zone_id`` is absent from storage (``False`` when it cannot tell)."""
+        """Whether zone ``zone_id`` is absent from storage (``False`` when it cannot tell).
+
+        Read once a deletion still in flight, its client gone, has ended (several
+        servers: it holds the log's lock until it does).
+        """
         try:
             with self._uss.session() as s:
+                self._uss.log_settled(s)
                 return s.get(ZoneRow, zone_id) is None
         except Exception:
             logger.exception("cannot tell whether zone %s is deleted", zone_id)

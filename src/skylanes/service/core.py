@@ -18,7 +18,8 @@ import uuid
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy.exc import OperationalError
+from sqlalchemy import select
+from sqlalchemy.exc import OperationalError, SQLAlchemyError
 
 from skylanes.delivery import DeliveryRequest, plan_delivery
 from skylanes.errors import (
@@ -50,6 +51,7 @@ from skylanes.service._startup import check_meta, rebuild, warm_up
 from skylanes.service._time import StepClock, utcnow
 from skylanes.service._writer import WriterLock
 from skylanes.service._zones import ZoneBook
+from skylanes.service.db import OperationRow
 from skylanes.service.metrics import ServiceMetrics
 from skylanes.trajectory import Trajectory
 
@@ -65,7 +67,6 @@ if TYPE_CHECKING:
     from skylanes.plans import Conflict, Plan
     from skylanes.requests import GroupRequest
     from skylanes.service._locks import SharedLock
-    from skylanes.service.db import OperationRow
     from skylanes.service.settings import ServiceSettings
 
 __all__ = [
@@ -320,7 +321,9 @@ class Uss:
             return
         with self.replica.catching_up():
             changes = self.replica.read()
-            if changes is None or not changes.need_airspace:
+            if changes is None:  # (not read, logged: not read again outside the airspace)
+                return
+            if not changes.need_airspace:
                 self.replica.catch_up(changes)  # (this server's own changes: nothing to apply)
                 return
             with self._overlay.alone():
@@ -376,6 +379,18 @@ class Uss:
         self.replica.record(session, kind, ids)
         if replanned:
             self.replica.record(session, "replan", list(replanned))
+
+    def log_settled(self, session: Session) -> None:
+        """Wait in ``session`` until no transaction holds the log's lock (several servers).
+
+        Called before storage is read to tell whether a change whose commit raised was
+        stored: such a commit may still be in flight on the database server, its client
+        gone, and it holds the lock until it ends. Once the lock is taken here it has
+        ended, committed or not, so the read that follows tells. Does nothing with
+        SQLite (this process is its only writer).
+        """
+        if self.replica is not None:
+            self.replica.wait_for_writers(session)
 
     def lag(self) -> tuple[int, float]:
         """How far behind the shared log this server is: ``(changes, seconds)``."""
@@ -570,8 +585,18 @@ class Uss:
                 preempting = answer_preempting(self, actor, job, job.plan_on, job.priority)
                 self.metrics.planning.labels(job.kind).observe(time.perf_counter() - t0)
             return preempting
+        beaten: AllocationError | None = None  # (the change that beat the last commit)
         for attempt in range(REPLANS_AFTER_LOST + 1):
-            answer = self._plan(actor, job)
+            try:
+                answer = self._plan(actor, job)
+            except InvalidRequestError:
+                if beaten is None:
+                    raise
+                # valid when asked, its departure passed while it was stored: the answer
+                # is the conflict its commit met
+                rejection = self._met(actor, job.kind, job.op, beaten.conflict)  # type: ignore[arg-type]
+                self.metrics.rejections.labels(job.kind, rejection.reason).inc()
+                return rejection
             if not answer.approved:
                 rejection = self._rejection(actor, job.kind, answer)  # type: ignore[arg-type]
                 self.metrics.rejections.labels(job.kind, rejection.reason).inc()
@@ -586,6 +611,7 @@ class Uss:
                 row = self._stored(values)
             except AllocationError as lost:  # another server's change took its space first
                 self.sync()  # (planned again, and the next requests, with it)
+                beaten = lost
                 if attempt < REPLANS_AFTER_LOST:
                     continue
                 rejection = self._met(actor, job.kind, job.op, lost.conflict)  # type: ignore[arg-type]
@@ -845,6 +871,8 @@ class Uss:
         """
         self.complete_landed()
         with self._commit.writing() as s:  # (the airspace stays free meanwhile)
+            if state == "ended":  # (ordered first: the row is read after the others' changes)
+                self.log_guard(s, "end", [operation_id])
             now = max(self.now_step(), self.airspace.now)
             row = crud.get_operation(s, operation_id=operation_id)
             if row is None or not self.may_read(actor, row.operator_id):
@@ -861,8 +889,14 @@ class Uss:
             change = crud.Change(state, now, actor.id)
             if state == "ended":
                 change = _ending(row.t0, row.t_end, now, actor.id)
-                self.log_guard(s, "end", [operation_id])
-            row = crud.update_operation_state(s, row=row, change=change)
+            try:
+                row = crud.update_operation_state(s, row=row, change=change)
+            except SQLAlchemyError:
+                s.rollback()
+                if state != "ended" or (stored := self._ended(operation_id)) is None:
+                    raise
+                logger.warning("operation %s was ended although its commit raised", operation_id)
+                row = stored
         if state == "ended":
             self.quotas.ended(operation_id)
             # stored as ended: only now are its resources given back (until then others
@@ -871,6 +905,26 @@ class Uss:
             with self._alone() as present, contextlib.suppress(UnknownOperationError):
                 self.airspace.release(operation_id, since=present + 1)  # (landed: no-op)
             self.metrics.in_airspace.set(self.operations_in_airspace)
+        return row
+
+    def _ended(self, operation_id: str) -> OperationRow | None:
+        """The row of ``operation_id`` if storage holds it ended, after its commit raised.
+
+        Read with its lock taken, so that a transaction still holding it (a commit whose
+        client is gone) ends first; ``None`` when it is not ended or storage cannot tell
+        (its airspace then stays held: the safe side).
+        """
+        try:
+            with self.sessions() as s:
+                q = select(OperationRow).where(OperationRow.id == operation_id)
+                row: OperationRow | None = s.scalars(q.with_for_update()).first()
+                if row is None or row.state != "ended":
+                    return None
+                s.expunge(row)  # (read: kept as it is when the lock is given back)
+                s.rollback()
+        except SQLAlchemyError:
+            logger.exception("cannot tell whether operation %s was ended", operation_id)
+            return None
         return row
 
     def list_operations(self, actor: Actor, where: crud.OperationFilter) -> list[OperationRow]:
