@@ -9,11 +9,12 @@ holds by an occupancy book rebuilt from the trajectories through the conflict se
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from collections import Counter
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from skylanes.airspace import CompiledAirspace
@@ -29,6 +30,8 @@ from skylanes.verify import check_kinematics, check_separation, zone_incursions
 from tests.nojit import examples
 from tests.planners.test_reroute import GRID, Fleet, _answer_key
 from tests.zones.helpers import LOCAL, grid, square
+
+replan_module = importlib.import_module("skylanes.planners.replan")
 
 CONF = [
     GRID.conflict_idx[GRID.conflict_ptr[r] : GRID.conflict_ptr[r + 1]].tolist()
@@ -205,17 +208,64 @@ INSIDE_TWO = [
 ]  # fmt: skip
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "a drone inside two zones at T + lead is led out through both (the way out "
-        "disregards every zone it is inside) and enters one of them again after leaving "
-        "it: op18 leaves z1 for z2 at step 4 and is back in z1 from step 8 to 12 "
-        "(the same answer on main: not brought by the batch's copy)"
-    ),
-)
-def test_a_way_out_of_two_zones_does_not_enter_one_again():
-    """Three zones at step 1 over most of the grid; op18 is inside two of them at 3."""
+def _moves(air: CompiledAirspace, v: int) -> list[tuple[int, int]]:
+    """``(next vertex, resource flown)`` of every step from ``v``: the hover, then edges."""
+    unit = air.unit
+    return [(v, unit.n_edges + v)] + [(int(unit.edge_dst[e]), int(e)) for e in unit.out_edges(v)]
+
+
+def _earliest_way_out(air: CompiledAirspace, p: int, since: int, inside, steps: int):
+    """Breadth-first over (vertex, zones still inside) from ``p`` at ``since``.
+
+    A step may use a resource that no operation blocks and that only zones the drone is
+    still inside block; the zones still inside are then those that block it. The way is
+    out at a vertex whose hover point none of them blocks. Returns the earliest step a
+    way out ends, or ``None`` within ``steps``.
+    """
+    frontier = {(p, frozenset(inside))}
+    for t in range(since, since + steps):
+        nxt = set()
+        for v, still in frontier:
+            for w, r in _moves(air, v):
+                on = frozenset(air.zones_at(r, t))
+                if air.block_count(r, t) != len(on) or not on <= still:
+                    continue
+                if not on & set(air.zones_at(air.unit.n_edges + w, t + 1)):
+                    return t + 1
+                nxt.add((w, on))
+        frontier = nxt
+    return None
+
+
+def _check_way_out(air: CompiledAirspace, way, inside) -> None:
+    """``way`` enters no zone it is not still inside, step by step, and ends out of them."""
+    unit, still = air.unit, set(inside)
+    verts = way.vertices.tolist()
+    for i in range(way.n_steps):
+        u, v = verts[i], verts[i + 1]
+        r = unit.n_edges + u if u == v else unit.find_edge(u, v)
+        on = set(air.zones_at(r, way.t0 + i))
+        assert not way.ground_flags[i]
+        assert on <= still, (way.t0 + i, on, still)
+        still = on
+    assert not still & set(air.zones_at(unit.n_edges + verts[-1], way.t_end))
+
+
+def test_a_way_out_of_two_zones_does_not_enter_one_again(monkeypatch):
+    """Three zones at step 1 over most of the grid; op18 is inside two of them at 3.
+
+    Its fastest way out of both leaves z1 for z2 and comes back into z1; no way out of
+    both enters neither again (a search over every way tells), so it lands.
+    """
+    seen = {}
+    real = replan_module._escape
+
+    def escape(scratch, split, inside, clocks):
+        if split.request.operation_id == "op18":
+            seen["op18"] = (scratch.copy(), split.p, split.since, list(inside))
+        return real(scratch, split, inside, clocks)
+
+    monkeypatch.setattr(replan_module, "_escape", escape)
     fleet = traffic(INSIDE_TWO, "skylanes")
     land = (0, 4, 12, 20, 24)
     for op, f in list(fleet.flights.items()):
@@ -227,7 +277,10 @@ def test_a_way_out_of_two_zones_does_not_enter_one_again():
     ]
     out = fleet.announce(zones, 1, 2, semantics="skylanes")
     assert "op18" in out.inside
-    assert out.answers["op18"].left_zones == ("z1", "z2")
+    air, p, since, inside = seen["op18"]
+    assert (p, since, inside) == (7, 3, ["z1", "z2"])
+    assert _earliest_way_out(air, p, since, inside, 40) is None
+    assert out.answers["op18"].outcome == "landed"
     table = schedule_table(GRID, fleet.flown())
     assert check_separation(table).violations == 0
     report = zone_incursions(table, fleet.zones, crs=LOCAL, lead=2)
@@ -416,16 +469,10 @@ def _fail_nth(mp: pytest.MonkeyPatch, where: str, k: int, exc: type[BaseExceptio
     mp.setattr(CompiledAirspace, "replace", replace)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "Airspace.release forgets the operation before it writes the block counts: a "
-        "write that raises (no room for a run cut in two, MemoryError) leaves its blocks "
-        "held by no operation (the same on main)"
-    ),
-)
-def test_a_release_that_raises_part_way_changes_nothing(monkeypatch):
-    """A release of an operation whose write raises leaves the airspace as it was."""
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_a_release_that_raises_part_way_changes_nothing(monkeypatch, when):
+    """A release whose write raises (before it, or after the counts are written) leaves
+    the airspace as it was: the operation holds what it held."""
     fleet = traffic([(5, 9, 0), (0, 24, 0)], "paper")
     air = fleet.air
     before = (_ops_state(air), state(air))
@@ -433,6 +480,8 @@ def test_a_release_that_raises_part_way_changes_nothing(monkeypatch):
 
     def add_blocks(self, times, res, delta):
         if delta < 0:
+            if when == "after":
+                real(self, times, res, delta)
             msg = "injected"
             raise MemoryError(msg)
         return real(self, times, res, delta)
@@ -442,6 +491,8 @@ def test_a_release_that_raises_part_way_changes_nothing(monkeypatch):
         air.release("op0")
     monkeypatch.undo()
     assert (_ops_state(air), state(air)) == before
+    air.release("op0")  # (and it can be released after)
+    assert "op0" not in air.trajectories()
 
 
 TINY = grid("grid:3x3:20")
@@ -535,3 +586,113 @@ def test_a_group_over_the_limit_plans_as_by_table_rows():
             answers.append((got.trajectory.path(), got.visits) if isinstance(got, Plan) else None)
         assert answers[0] is not None
         assert answers[0] == answers[1]
+
+
+def _old_escape(scratch, split, inside, clocks):
+    """The way out before it was kept from entering a zone again (all zones at once)."""
+    n_e = scratch.unit.n_edges
+    blocked = np.unique(np.concatenate([scratch.zone(z).resources for z in inside]))
+    hovers = blocked[blocked >= n_e] - n_e
+    exits = np.setdiff1d(np.arange(scratch.unit.n_vertices, dtype=np.int64), hovers)
+    if exits.shape[0] == 0:
+        return "the zones cover every vertex"
+    answer = fast_plan(
+        scratch,
+        replan_module._diversion(split, tuple(exits.tolist())),
+        semantics="paper",
+        clocks=clocks,
+        explain=False,
+        zone_bounds=True,
+        disregard=tuple(inside),
+    )
+    if isinstance(answer, Plan):
+        op = split.request.operation_id + replan_module._ESCAPE
+        scratch.allocate(op, answer.trajectory, through=tuple(inside))
+        return answer.trajectory
+    return f"no way out of zone {inside[0]!r}: {answer.message}"
+
+
+BOX = st.tuples(st.integers(0, 3), st.integers(0, 3), st.integers(1, 3), st.integers(1, 3))
+
+
+@settings(
+    max_examples=examples(100, 3), deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+@given(
+    pairs=PAIRS,
+    boxes=st.lists(BOX, min_size=2, max_size=3),
+    semantics=st.sampled_from(["paper", "skylanes"]),
+    at=st.integers(0, 3),
+)
+@example(
+    pairs=[
+        (21, 22, 0),
+        (15, 8, 4),
+        (16, 18, 3),
+        (20, 5, 4),
+        (9, 6, 1),
+        (24, 3, 1),
+        (21, 12, 0),
+        (4, 23, 4),
+        (18, 8, 0),
+        (17, 21, 1),
+        (2, 8, 1),
+        (9, 10, 1),
+        (24, 0, 3),
+        (19, 10, 4),
+        (24, 5, 0),
+        (4, 2, 1),
+        (5, 2, 2),
+        (16, 20, 1),
+        (6, 14, 2),
+        (22, 12, 4),
+        (2, 23, 2),
+        (23, 2, 2),
+    ],
+    boxes=[(1, 0, 1, 1), (0, 1, 2, 2), (2, 1, 2, 1)],
+    semantics="paper",
+    at=0,
+)
+@example(
+    pairs=[
+        (21, 19, 4), (6, 20, 1), (1, 23, 2), (9, 9, 1), (18, 18, 1), (3, 8, 2), (20, 8, 2),
+        (13, 3, 3), (10, 16, 3), (10, 9, 4), (18, 20, 3), (23, 21, 2), (23, 18, 3), (10, 9, 1),
+        (1, 16, 4), (23, 10, 4), (17, 7, 3), (5, 22, 3), (16, 17, 4), (21, 11, 0), (22, 21, 2),
+        (10, 5, 1),
+    ],
+    boxes=[(1, 0, 3, 3), (2, 1, 1, 3), (0, 2, 3, 3)],
+    semantics="paper",
+    at=0,
+)  # fmt: skip
+def test_overlapping_zones_are_left_without_entering_one_again(pairs, boxes, semantics, at):
+    """Zones overlapping at one step, drones inside several: 0 entries, 0 violations.
+
+    A drone inside a single zone gets the way out it got when every zone it was inside
+    was left at once.
+    """
+    zones = [
+        square(f"z{i}", 10 * x - 2, 10 * y - 2, 10 * (x + w) + 2, 10 * (y + h) + 2)
+        for i, (x, y, w, h) in enumerate(boxes)
+    ]
+    new_escape = replan_module._escape
+
+    def escape(scratch, split, inside, clocks):
+        twin = scratch.copy() if len(inside) == 1 else None
+        got = new_escape(scratch, split, inside, clocks)
+        if not isinstance(got, str):
+            _check_way_out(scratch, got, inside)
+        if twin is not None:  # the same airspace and drone: the way out of before
+            old = _old_escape(twin, split, inside, clocks)
+            assert (old if isinstance(old, str) else old.path()) == (
+                got if isinstance(got, str) else got.path()
+            )
+        return got
+
+    mp = pytest.MonkeyPatch()
+    try:
+        mp.setattr(replan_module, "_escape", escape)
+        fleet = traffic(pairs, semantics)
+        fleet.announce(zones, at, 2, semantics=semantics)
+    finally:
+        mp.undo()
+    fleet.check(2)
