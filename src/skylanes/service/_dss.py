@@ -95,6 +95,7 @@ class _Desk(Protocol):
 
     config: IntentConfig
     ovn_of: Callable[[str], str | None]
+    shown_of: Callable[[str], OperationRow | None]
 
     def notify(self, subject: str, body: object) -> dict[str, int]: ...
 
@@ -158,12 +159,16 @@ class Coordinator:
         # (ours being registered: created, or being created, and not yet stored; never
         # deleted by sync as an orphan, nor adopted from the DSS)
         self._registering: set[str] = set()
+        # (the rows the DSS shows of those, not stored yet: their details are served from
+        # these, so that a peer never reads another trajectory under the OVN it is told)
+        self._shown: dict[str, OperationRow] = {}
         self._peers: dict[str, _Peer] = {}
         self._outbox: dict[str, _Outbox] = {}
         self._letters: list[tuple[list[Any], dict[str, Any]]] = []  # (to send, unlocked)
         # (subscriber's base URL, intent) -> (subscriber, body): not taken yet, sent again
         self._undelivered: dict[tuple[str, str], tuple[Mapping[str, Any], dict[str, Any]]] = {}
         desk.ovn_of = self.ovn_of
+        desk.shown_of = self.shown_of
 
     # -- reading -----------------------------------------------------------------------
     def ovn_of(self, entity: str) -> str | None:
@@ -171,6 +176,16 @@ class Coordinator:
         with self._lock:
             mine = self._mine.get(entity)
         return None if mine is None else mine.ovn
+
+    def shown_of(self, entity: str) -> OperationRow | None:
+        """The version of our intent ``entity`` the DSS shows and storage not yet.
+
+        Between :meth:`register` (or :meth:`update`) and the commit, the DSS holds the
+        new extents under a new OVN while storage holds the old version (or nothing):
+        the details a peer reads then are those of this row (``None``: those stored).
+        """
+        with self._lock:
+            return self._shown.get(entity)
 
     def peer_priority(self, entity: str) -> int | None:
         """The priority of a peer's intent in force, from its details."""
@@ -353,7 +368,9 @@ class Coordinator:
                     self._mine[entity] = _Mine("", ovn, -1, "")
                     logger.info("reference %s of ours found in the DSS: adopted", entity)
 
-    def _put(self, row: OperationRow) -> api.ChangeOperationalIntentReferenceResponse:
+    def _put(
+        self, row: OperationRow, *, shown: bool = False
+    ) -> api.ChangeOperationalIntentReferenceResponse:
         """Create or update the reference of live operation ``row`` at its version.
 
         Raises
@@ -363,6 +380,9 @@ class Coordinator:
             :meth:`take_missing` once the plan's allocation is given back).
         DssUnavailableError
             The DSS could not be reached, or refused for another reason.
+
+        With ``shown``, ``row`` is not stored yet: its details are served under the new
+        OVN (:meth:`shown_of`) from the moment the OVN is known here.
         """
         config = self._desk.config
         eid = entity_id(row.id, config.manager)
@@ -395,6 +415,8 @@ class Coordinator:
         ref = change.operational_intent_reference
         with self._lock:
             self._mine[eid] = _Mine(row.id, str(ref.ovn), int(row.trajectory_version), row.state)
+            if shown:
+                self._shown[eid] = row
             self._outbox.setdefault(eid, _Outbox()).subscribers = list(change.subscribers)
         return change
 
@@ -416,7 +438,7 @@ class Coordinator:
         with self._lock:
             self._registering.add(entity)
         try:
-            self._put(row)
+            self._put(row, shown=True)
         except BaseException as exc:
             with self._lock:
                 self._registering.discard(entity)
@@ -444,7 +466,7 @@ class Coordinator:
         with self._lock:
             self._registering.add(entity)
         try:
-            self._put(row)
+            self._put(row, shown=True)
         except BaseException:
             with self._lock:
                 self._registering.discard(entity)
@@ -472,8 +494,10 @@ class Coordinator:
 
     def _registered(self, operation: str) -> None:
         """The registration of ``operation`` is over (stored, or not to be)."""
+        entity = entity_id(operation, self._desk.config.manager)
         with self._lock:
-            self._registering.discard(entity_id(operation, self._desk.config.manager))
+            self._registering.discard(entity)
+            self._shown.pop(entity, None)
 
     def stored(self, operation: str) -> None:
         """Notify the subscribers of a change of ours, now that it is stored."""

@@ -167,6 +167,8 @@ class F3548Desk:
         """Checks the peers' access tokens."""
         self.ovn_of: Callable[[str], str | None] = _no_ovn
         """The OVN a DSS gave an intent of ours (by entity id), if one did."""
+        self.shown_of: Callable[[str], OperationRow | None] = _not_shown
+        """The version of an intent of ours a DSS shows and storage not yet, if any."""
         self._restore()
         if self._held:
             logger.info("%d intents of peer USSs back in force", len(self._held))
@@ -209,7 +211,8 @@ class F3548Desk:
             No live operation of this USS has this intent, or the map has no geographic
             reference (no intent can be placed on the globe).
         """
-        return self.details_of(self._operation(entity))
+        shown = self.shown_of(_entity(entity))  # (in the DSS, about to be stored)
+        return self.details_of(shown if shown is not None else self._operation(entity))
 
     def details_of(self, row: OperationRow) -> bytes:
         """The ``GetOperationalIntentDetailsResponse`` of a live operation, as JSON.
@@ -585,6 +588,10 @@ def _rank(intent: Any) -> tuple[int, bool]:  # noqa: ANN401
         msg = f"an intent's priority is not a whole number: {priority!r}"
         raise InvalidRequestError(msg) from exc
     return value, intent.reference.get("state") == api.OperationalIntentState.Accepted.value
+
+
+def _not_shown(_entity: str) -> OperationRow | None:
+    return None
 
 
 def _no_ovn(_entity: str) -> str | None:

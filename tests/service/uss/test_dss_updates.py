@@ -278,13 +278,13 @@ def test_a_replan_through_a_peer_intent_it_missed_is_decided_again_around_it(
     peer: list[Any] = []
     put = uss.dss._put
 
-    def put_after_the_peer(row: Any) -> Any:
+    def put_after_the_peer(row: Any, **how: Any) -> Any:
         if row.id == op and row.trajectory_version == 2 and not peer:
             peer.append(b.submit(dep, line))  # (the peer plans through it meanwhile)
             # what both hold once the peer's flight is approved (before: uss1 had stored
             # the new route already, through the peer's flight)
             peer.append(separation_violations(UNIT, _trajectories(a, b)))
-        return put(row)
+        return put(row, **how)
 
     monkeypatch.setattr(uss.dss, "_put", put_after_the_peer)
     r = _replan_far_off(a, op)
@@ -335,10 +335,10 @@ def test_a_replan_whose_space_is_taken_while_the_dss_is_asked_is_decided_again(
     other: list[Any] = []
     put = uss.dss._put
 
-    def put_after_another(row: Any) -> Any:
+    def put_after_another(row: Any, **how: Any) -> Any:
         if row.id == op and row.trajectory_version == 2 and not other:
             other.append(a.submit(dep, line))  # (approved here meanwhile, in its space)
-        return put(row)
+        return put(row, **how)
 
     monkeypatch.setattr(uss.dss, "_put", put_after_another)
     r = _replan_far_off(a, op)

@@ -1,0 +1,177 @@
+"""Third attack on the DSS coordination: what a peer reads between our DSS call and our
+commit, notifications sent again, a DSS that keeps answering 409 while a peer keeps
+changing, two USSs preempting each other, and faults at a decision's edge.
+
+The oracle is the first attack's (:class:`~.test_attack_dss.Oracle`: references hold the
+live flights with ``d / 2``, no orphan, no flight near a peer volume it must respect,
+:mod:`skylanes.verify` over both USSs), with a brute force over the stored rows
+(:func:`_brute`) beside it.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+from skylanes.conformance import graph_position
+from skylanes.intents import entity_id
+from skylanes.service import crud
+from skylanes.trajectory import Trajectory
+from tests.zones.helpers import lonlat
+
+from . import test_attack_dss as _attack
+from .conftest import ACROSS, ROUTE, UNIT
+from .fake_dss import FakeDss
+from .test_attack_dss import Fault, FaultyNet, Node, Oracle
+from .test_dss_updates import NOW, _one, _through_new_only
+
+pair = _attack.pair
+private_pem = _attack.private_pem
+urls = _attack.urls
+
+
+@pytest.fixture
+def dss(keys: Any) -> FakeDss:
+    return FakeDss(keys[0].public_key())
+
+
+@pytest.fixture
+def net(dss: FakeDss) -> FaultyNet:
+    return FaultyNet(dss)
+
+
+def _trajectories(nodes: list[Node]) -> dict[str, Trajectory]:
+    out = {}
+    for n in nodes:
+        for op, o in n.live().items():
+            tr = o["trajectory"]
+            out[f"{n.name}:{op}"] = Trajectory(
+                tr["departure"]["step"], tr["vertices"], tr["ground"]
+            )
+    return out
+
+
+def _brute(nodes: list[Node]) -> list[tuple[str, str, float]]:
+    """Every pair of stored flights closer than ``d`` at some of 8 instants per step."""
+    sub = 8
+    tracks = {}
+    for name, tr in _trajectories(nodes).items():
+        xyz = UNIT.xyz[np.asarray(tr.vertices)]
+        t = tr.t0 + np.arange(len(xyz) - 1)[:, None] + np.arange(sub)[None, :] / sub
+        f = (np.arange(sub) / sub)[None, :, None]
+        pts = xyz[:-1, None, :] + f * (xyz[1:, None, :] - xyz[:-1, None, :])
+        times = np.append(t.ravel(), tr.t0 + len(xyz) - 1)
+        tracks[name] = (
+            np.round(times * sub).astype(int),
+            np.vstack([pts.reshape(-1, 3), xyz[-1:]]),
+        )
+    bad = []
+    names = sorted(tracks)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            ta, pa = tracks[a]
+            tb, pb = tracks[b]
+            common, ia, ib = np.intersect1d(ta, tb, return_indices=True)
+            if len(common):
+                gap = np.linalg.norm(pa[ia] - pb[ib], axis=1).min()
+                if gap < UNIT.d - 1e-6:
+                    bad.append((a, b, float(gap)))
+    return bad
+
+
+def _check(dss: FakeDss, nodes: list[Node]) -> None:
+    Oracle(dss, nodes).check()
+    assert _brute(nodes) == []
+
+
+def _replan_far_off(n: Node, op: str) -> Any:
+    ((lon, lat),) = lonlat([0.0], [80.0])  # (the drone is far off its plan)
+    body = {"position": {"lon": float(lon), "lat": float(lat), "altitude_m": 0.0}}
+    return n.client.post(f"/v1/operations/{op}/replan", json=body, headers=n.auth("alice"))
+
+
+def _details(n: Node, eid: str, caller: Node) -> Any:
+    """GET our intent's details as the peer ``caller`` would."""
+    coordinator = caller.client.app.state.uss.dss
+    url = f"https://{n.name}.example/skylanes/uss/v1/operational_intents/{eid}"
+    return coordinator._call("GET", url)
+
+
+# -- 4. the details between our DSS update and our commit ---------------------------------
+def test_the_details_between_a_replans_put_and_its_commit_match_the_new_ovn(pair, dss, net):
+    """A peer that fetches our details after the DSS took a replan's new extents and OVN,
+    and before it is stored, must not read the old trajectory under the new OVN: it would
+    hold the new OVN in its key with the old volumes in force, and the DSS would let it
+    plan through the new route."""
+    a, b = pair
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    op, old = _one(a)
+    eid = entity_id(op, "uss1")
+    assert b.submit(60, ACROSS).status_code == 201  # (uss2 knows uss1's intent)
+    uss = a.client.app.state.uss
+    ((lon, lat),) = lonlat([0.0], [80.0])
+    position = tuple(graph_position(uss.unit, lon, lat, 0.0)[0].tolist())
+    with uss.sessions() as s:
+        row = crud.get_operation(s, operation_id=op)
+    flight = uss.inflight.flight(row)
+    new = uss.inflight._replan(uss.airspace.copy(), flight, NOW, position).trajectory
+    dep, line = _through_new_only(new, old)
+    seen: list[Any] = []
+    put = uss.dss._put
+
+    def put_then_the_peer(row: Any, **how: Any) -> Any:
+        answer = put(row, **how)
+        if row.id == op and row.trajectory_version == 2 and not seen:
+            seen.append(_details(a, eid, b))  # (what a peer reads now)
+            seen.append(json.loads(json.dumps(dss.refs[eid].body)))  # (what the DSS shows)
+            # (uss2's notification to uss1 is lost: uss1 stores what it decided)
+            net.faults.append(Fault("POST", "uss1.example/skylanes/uss/v1/operational", "503"))
+            seen.append(b.submit(dep, line))  # (and a peer's flight through the new route)
+        return answer
+
+    uss.dss._put = put_then_the_peer
+    try:
+        r = _replan_far_off(a, op)
+    finally:
+        del uss.dss._put
+    assert seen, "the replan was never shown to the DSS"
+    assert r.status_code == 200, r.text
+    assert _brute([a, b]) == []
+    details = json.loads(seen[0].content)["operational_intent"]
+    # (under the OVN the DSS holds now, the volumes it shows: the new route's)
+    assert details["details"]["volumes"] == seen[1]["extents"]
+    _check(dss, [a, b])
+    assert seen[2].status_code == 409, "the peer was approved through the new route"
+
+
+# -- 5. the details between our DSS create and our commit ---------------------------------
+def test_a_peer_that_fetches_a_new_intent_before_it_is_stored_is_not_refused(pair, dss):
+    """A peer's request whose learn meets our reference just created, before our commit:
+    its GET of the details answered 404, its key lacked our OVN, the DSS answered 409 and
+    the peer's request ended in 409 dss_conflict (a refusal while the airspace it asked
+    for is free: ours is at another time)."""
+    a, b = pair
+    uss = a.client.app.state.uss
+    put = uss.dss._put
+    seen: list[Any] = []
+
+    def put_then_the_peer(row: Any, **how: Any) -> Any:
+        answer = put(row, **how)
+        if not seen:
+            seen.append(_details(a, entity_id(row.id, "uss1"), b))
+            seen.append(b.submit(60, ACROSS))  # (far from ours in time)
+        return answer
+
+    uss.dss._put = put_then_the_peer
+    try:
+        first = a.submit(11, ROUTE)
+    finally:
+        del uss.dss._put
+    assert first.status_code == 201, first.text
+    assert seen[0].status_code == 200, seen[0].text
+    assert seen[1].status_code == 201, seen[1].text
+    _check(dss, [a, b])
