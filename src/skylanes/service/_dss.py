@@ -123,6 +123,9 @@ class _Peer:
     base_url: str
 
 
+_Letter = tuple[int, "Mapping[str, Any]", dict[str, Any]]
+
+
 @dataclass
 class _Outbox:
     """Subscribers to notify of a change of ours, once it is stored."""
@@ -164,9 +167,13 @@ class Coordinator:
         self._shown: dict[str, OperationRow] = {}
         self._peers: dict[str, _Peer] = {}
         self._outbox: dict[str, _Outbox] = {}
-        self._letters: list[tuple[list[Any], dict[str, Any]]] = []  # (to send, unlocked)
-        # (subscriber's base URL, intent) -> (subscriber, body): not taken yet, sent again
-        self._undelivered: dict[tuple[str, str], tuple[Mapping[str, Any], dict[str, Any]]] = {}
+        # (to send, unlocked; each numbered in the order queued)
+        self._letters: list[tuple[int, list[Any], dict[str, Any]]] = []
+        self._queued = 0
+        # (subscriber's base URL, intent) -> (number, subscriber, body): not taken yet,
+        # sent again; and the number of the newest letter being sent or kept for each
+        self._undelivered: dict[tuple[str, str], _Letter] = {}
+        self._newest: dict[tuple[str, str], int] = {}
         desk.ovn_of = self.ovn_of
         desk.shown_of = self.shown_of
 
@@ -526,7 +533,8 @@ class Coordinator:
     def _post(self, subscribers: list[Any], body: dict[str, Any]) -> None:
         """Queue a notification; :meth:`flush` sends it."""
         with self._lock:
-            self._letters.append((subscribers, body))
+            self._queued += 1
+            self._letters.append((self._queued, subscribers, body))
 
     def flush(self) -> None:
         """Send the notifications queued, and those a subscriber has not taken yet.
@@ -536,25 +544,35 @@ class Coordinator:
         subscriber (a transport failure or a 5xx) is kept, the newest one per
         subscriber and intent, and sent again by each flush (every :meth:`sync`: each
         pass of the monitor, every approval, every peer's notification) until the
-        subscriber answers. A subscriber that fails one call is not called again in the
-        same flush: one that cannot be reached costs each flush one timeout, not one per
-        notification kept for it.
+        subscriber answers, unless a newer one of the same intent to the same subscriber
+        was taken to be sent meanwhile (by another flush: a change, or the intent's
+        deletion, sent since is never overtaken by the older one sent again). A
+        subscriber that fails one call is not called again in the same flush: one that
+        cannot be reached costs each flush one timeout, not one per notification kept
+        for it.
         """
         with self._lock:
             letters, self._letters = self._letters, []
             again, self._undelivered = self._undelivered, {}
-        # (a newer letter of one intent to one subscriber replaces the one kept)
-        pending = dict(again)
-        for subscribers, body in letters:
-            for sub in subscribers:
-                base = str(sub.get("uss_base_url", "")).rstrip("/")
-                pending[base, str(body["operational_intent_id"])] = (sub, body)
+            # (a newer letter of one intent to one subscriber replaces the one kept)
+            pending = dict(again)
+            for number, subscribers, body in letters:
+                for sub in subscribers:
+                    base = str(sub.get("uss_base_url", "")).rstrip("/")
+                    key = (base, str(body["operational_intent_id"]))
+                    pending[key] = (number, sub, body)
+                    self._newest[key] = number
         down: set[str] = set()  # (one failed call per subscriber and flush, not one each)
-        for (base, entity), (sub, body) in pending.items():
-            if base in down or not self._notify(sub, body):
-                down.add(base)
-                with self._lock:  # (unless a newer one was queued meanwhile)
-                    self._undelivered.setdefault((base, entity), (sub, body))
+        for key, (number, sub, body) in pending.items():
+            if key[0] not in down and self._notify(sub, body):
+                with self._lock:
+                    if self._newest.get(key) == number:
+                        del self._newest[key]
+                continue
+            down.add(key[0])
+            with self._lock:  # (kept unless a newer one was taken meanwhile: sent by
+                if self._newest.get(key) == number:  # another flush, or queued)
+                    self._undelivered[key] = (number, sub, body)
 
     def undelivered(self) -> int:
         """How many notifications a subscriber has not taken yet (sent again by flush)."""

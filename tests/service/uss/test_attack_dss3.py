@@ -11,7 +11,8 @@ live flights with ``d / 2``, no orphan, no flight near a peer volume it must res
 from __future__ import annotations
 
 import json
-from typing import Any
+import threading
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
@@ -19,14 +20,20 @@ import pytest
 from skylanes.conformance import graph_position
 from skylanes.intents import entity_id
 from skylanes.service import crud
+from skylanes.service._f3548 import _tag
 from skylanes.trajectory import Trajectory
-from tests.zones.helpers import lonlat
+from tests.zones.helpers import lonlat, square
 
 from . import test_attack_dss as _attack
 from .conftest import ACROSS, ROUTE, UNIT
 from .fake_dss import FakeDss
-from .test_attack_dss import Fault, FaultyNet, Node, Oracle
+from .test_attack_dss import Fault, FaultyNet, Node, Oracle, uss_node
 from .test_dss_updates import NOW, _one, _through_new_only
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    import httpx
 
 pair = _attack.pair
 private_pem = _attack.private_pem
@@ -174,4 +181,98 @@ def test_a_peer_that_fetches_a_new_intent_before_it_is_stored_is_not_refused(pai
     assert first.status_code == 201, first.text
     assert seen[0].status_code == 200, seen[0].text
     assert seen[1].status_code == 201, seen[1].text
+    _check(dss, [a, b])
+
+
+# -- 3. notifications sent again ------------------------------------------------------------
+class HookNet(FaultyNet):
+    """The faulty network, running a callable (in a thread, joined) before the first
+    call matching ``hook``; faults the callable arms apply to the call it preceded."""
+
+    def __init__(self, dss: FakeDss) -> None:
+        super().__init__(dss)
+        self.hook: tuple[str, str, Callable[[], None]] | None = None
+
+    def handle(self, request: httpx.Request) -> httpx.Response:
+        hook = self.hook
+        if hook is not None and request.method == hook[0] and hook[1] in str(request.url):
+            self.hook = None
+            t = threading.Thread(target=hook[2])
+            t.start()
+            t.join(60)
+            assert not t.is_alive(), "the hook hung"
+        return super().handle(request)
+
+
+@pytest.fixture
+def hooknet(dss: FakeDss) -> HookNet:
+    return HookNet(dss)
+
+
+@pytest.fixture
+def hooked(urls, hooknet, pem_file, private_pem):
+    with (
+        uss_node("uss1", urls[0], hooknet, pem_file, private_pem) as a,
+        uss_node("uss2", urls[1], hooknet, pem_file, private_pem) as b,
+    ):
+        yield a, b
+
+
+TO_USS2 = "uss2.example/skylanes/uss/v1/operational_intents"
+
+
+def _subscribed_pair(dss: FakeDss, a: Node, b: Node) -> tuple[str, str]:
+    """uss1's flight along the street, uss2's across later; uss2 subscribed to the whole
+    map (an explicit subscription: every change is told to it)."""
+    everyone = dss._subscribers
+
+    def all_of_them(extents: list[Any], caller: str) -> list[dict[str, Any]]:
+        every = [r.extents for r in dss.refs.values()]
+        return everyone([v for e in every for v in e] + extents, caller)
+
+    dss._subscribers = all_of_them  # type: ignore[method-assign]
+    first = a.submit(12, ROUTE)
+    assert first.status_code == 201, first.text
+    second = b.submit(60, ACROSS)
+    assert second.status_code == 201, second.text
+    return first.json()["id"], entity_id(first.json()["id"], "uss1")
+
+
+@pytest.mark.parametrize("meanwhile", ["ended", "replanned"])
+def test_a_notification_kept_for_a_retry_is_not_sent_after_a_newer_one(
+    hooked, dss, hooknet, meanwhile
+):
+    """uss1's notification of a reroute to uss2 times out; meanwhile (another request's
+    agreement) the flight ends, or is replanned, and that reaches uss2. The reroute's
+    notification, kept to be sent again, must not be: sent, it put a deleted intent back
+    in force at uss2 (zones of a flight no one flies, until uss2's next look at the DSS),
+    or an old version's volumes in place of the current ones (failed before, both)."""
+    a, b = hooked
+    op, eid = _subscribed_pair(dss, a, b)
+    coordinator = a.client.app.state.uss.dss
+
+    def change_meanwhile() -> None:
+        if meanwhile == "ended":
+            assert a.end(op).status_code == 200  # (its deletion is delivered to uss2)
+        else:
+            r = _replan_far_off(a, op)
+            assert r.status_code == 200, r.text
+            assert r.json()["outcome"] != "unchanged"
+        hooknet.faults.append(Fault("POST", TO_USS2, "timeout"))  # (the reroute's, lost)
+
+    hooknet.hook = ("POST", TO_USS2, change_meanwhile)
+    fire = square("fire", 70, 30, 90, 50, start=14, end=400, reason="fire").to_geojson()
+    r = a.client.post("/v1/zones", json=fire, headers=a.auth("fire"))
+    assert r.status_code == 201, r.text
+    assert hooknet.hook is None, "uss2 was never notified"
+    coordinator.flush()  # (the next agreement sends what was kept)
+    held = b.client.app.state.f3548.held()
+    if meanwhile == "ended":
+        assert eid not in dss.refs
+        assert eid not in held, "a deleted intent is in force again at uss2"
+    else:
+        tag = _tag(dss.refs[eid].ovn)
+        assert held[eid], held
+        assert all(f".{tag}." in z for z in held[eid]), "an old version is in force at uss2"
+    assert coordinator.undelivered() == 0
     _check(dss, [a, b])
