@@ -27,7 +27,7 @@ from tests.zones.helpers import lonlat, square
 from . import test_attack_dss as _attack
 from .conftest import ACROSS, ROUTE, UNIT
 from .fake_dss import FakeDss
-from .test_attack_dss import Fault, FaultyNet, Node, Oracle, uss_node
+from .test_attack_dss import Fault, FaultyNet, Node, Oracle, _street, uss_node
 from .test_dss_updates import NOW, _one, _through_new_only
 
 if TYPE_CHECKING:
@@ -276,3 +276,79 @@ def test_a_notification_kept_for_a_retry_is_not_sent_after_a_newer_one(
         assert all(f".{tag}." in z for z in held[eid]), "an old version is in force at uss2"
     assert coordinator.undelivered() == 0
     _check(dss, [a, b])
+
+
+# -- 1. a DSS that answers 409 while a peer keeps changing --------------------------------
+class RepeatNet(FaultyNet):
+    """Runs ``hook`` (in a thread, joined) before each of the next ``times`` calls
+    matching ``method`` and ``where``; calls the hook makes run no hook."""
+
+    def __init__(self, dss: FakeDss) -> None:
+        super().__init__(dss)
+        self.hook: tuple[str, str, Callable[[httpx.Request], None]] | None = None
+        self.times = 0
+        self.ran = 0
+        self._busy = threading.Lock()
+
+    def handle(self, request: httpx.Request) -> httpx.Response:
+        hook = self.hook
+        if (
+            hook is not None
+            and self.ran < self.times
+            and request.method == hook[0]
+            and hook[1] in str(request.url)
+            and self._busy.acquire(blocking=False)
+        ):
+            try:
+                self.ran += 1
+                t = threading.Thread(target=hook[2], args=(request,))
+                t.start()
+                t.join(60)
+                assert not t.is_alive(), "the hook hung"
+            finally:
+                self._busy.release()
+        return super().handle(request)
+
+
+@pytest.fixture
+def repeat(dss: FakeDss) -> RepeatNet:
+    return RepeatNet(dss)
+
+
+@pytest.mark.parametrize("changes", [2, 3])
+def test_a_peer_that_changes_before_each_of_our_puts(
+    urls, repeat, dss, pem_file, private_pem, changes
+):
+    """Before each of uss1's PUTs, uss2 approves one more flight on the street: the DSS
+    answers 409 naming it each time. Twice: the third PUT goes through, and the 201 is
+    what is stored, in its reference. Three times: 409 dss_conflict, nothing stored, no
+    reference left, and what uss2 approved stands beside nothing of uss1's."""
+    with (
+        uss_node("uss1", urls[0], repeat, pem_file, private_pem) as a,
+        uss_node("uss2", urls[1], repeat, pem_file, private_pem) as b,
+    ):
+        approved: list[Any] = []
+
+        def peer_changes(request: httpx.Request) -> None:
+            # (uss2 approves a flight along the street one step before the one uss1 is
+            # about to put in the DSS: their extents meet)
+            extents = json.loads(request.content)["extents"]
+            start = min(_attack._seconds(v["time_start"]) for v in extents)
+            approved.append(b.submit(round(start) - 1, ROUTE))
+
+        repeat.hook = ("PUT", "dss.example/dss/v1/operational_intent_references/", peer_changes)
+        repeat.times = changes
+        r = a.request(_street(0))
+        assert [x.status_code for x in approved] == [201] * changes, [x.text for x in approved]
+        if changes < 3:
+            assert r.status_code == 201, r.text
+            stored = a.live()[r.json()["id"]]["trajectory"]
+            for k in ("departure", "vertices", "ground"):
+                assert stored[k] == r.json()["trajectory"][k]
+        else:
+            assert r.status_code == 409, r.text
+            assert r.json()["reason"] == "dss_conflict"
+            assert a.live() == {}
+            assert not [x for x in dss.refs.values() if x.manager == "uss1"]
+        a.client.app.state.uss.dss.sync()
+        _check(dss, [a, b])
