@@ -403,18 +403,24 @@ class Coordinator:
             "uss_base_url": config.uss_base_url,
             "new_subscription": {"uss_base_url": config.uss_base_url},
         }
-        with self._lock:
-            mine = self._mine.get(eid)
-        path = f"/{eid}" if mine is None else f"/{eid}/{mine.ovn}"
-        answer = self._call("PUT", self._references(path), params)
-        if answer.status_code == 409:
+        for attempt in range(2):
+            with self._lock:
+                mine = self._mine.get(eid)
+            path = f"/{eid}" if mine is None else f"/{eid}/{mine.ovn}"
+            answer = self._call("PUT", self._references(path), params)
+            if answer.status_code != 409:
+                break
             conflict = _conflict(answer)
-            if conflict is None:  # (an OVN of ours that the DSS no longer has)
-                self._forget_own(eid)
-                msg = f"the DSS refused reference {eid}: {answer.text[:200]}"
-                raise DssUnavailableError(msg)
-            msg = f"the DSS refused reference {eid}: intents unknown here"
-            raise MissingIntentsError(msg, conflict)
+            if conflict is not None:
+                msg = f"the DSS refused reference {eid}: intents unknown here"
+                raise MissingIntentsError(msg, conflict)
+            # (an OVN of ours that the DSS no longer has, or none where it holds one: a
+            # change whose answer was lost; read what it holds, and put it again)
+            if attempt == 0 and self._reread_own(eid):
+                continue
+            self._forget_own(eid)
+            msg = f"the DSS refused reference {eid}: {answer.text[:200]}"
+            raise DssUnavailableError(msg)
         if answer.status_code not in (200, 201):
             msg = f"the DSS refused reference {eid}: {answer.status_code} {answer.text[:200]}"
             raise DssUnavailableError(msg)
@@ -477,6 +483,9 @@ class Coordinator:
         except BaseException:
             with self._lock:
                 self._registering.discard(entity)
+                mine = self._mine.get(entity)
+                if mine is not None:  # (the DSS may hold the new version: an answer lost;
+                    mine.version = -1  # the next agreement puts the stored one back)
             raise
 
     def updated(self, operation: str, *, stored: bool) -> None:
@@ -637,6 +646,30 @@ class Coordinator:
         if not stored:
             self.withdraw(entity_id(operation, self._desk.config.manager))
             self.flush()
+
+    def _reread_own(self, entity: str) -> bool:
+        """Read our reference ``entity`` from the DSS, its OVN kept; whether it could be.
+
+        One the DSS does not hold is forgotten here (created again by the next PUT).
+        """
+        answer = self._call("GET", self._references(f"/{entity}"))
+        if answer.status_code == 404:
+            self._forget_own(entity)
+            return True
+        if answer.status_code != 200:
+            return False
+        found = self._parse(answer, api.GetOperationalIntentReferenceResponse)
+        ref = found.operational_intent_reference
+        ovn = str(ref.get("ovn") or "")
+        if ref.manager != self.manager or not ovn:
+            return False
+        with self._lock:
+            mine = self._mine.get(entity)
+            if mine is None:
+                self._mine[entity] = _Mine("", ovn, -1, "")
+            else:
+                mine.ovn, mine.version = ovn, -1
+        return True
 
     def _forget_own(self, entity: str) -> None:
         with self._lock:

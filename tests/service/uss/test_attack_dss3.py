@@ -26,9 +26,11 @@ from tests.zones.helpers import lonlat, square
 
 from . import test_attack_dss as _attack
 from .conftest import ACROSS, ROUTE, UNIT
+from .conftest import node as vertex
 from .fake_dss import FakeDss
 from .test_attack_dss import Fault, FaultyNet, Node, Oracle, _street, uss_node
-from .test_dss_updates import NOW, _one, _through_new_only
+from .test_dss_updates import NOW, _crosses, _one, _through_new_only
+from .test_peer_priority import _allow
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -221,9 +223,8 @@ def hooked(urls, hooknet, pem_file, private_pem):
 TO_USS2 = "uss2.example/skylanes/uss/v1/operational_intents"
 
 
-def _subscribed_pair(dss: FakeDss, a: Node, b: Node) -> tuple[str, str]:
-    """uss1's flight along the street, uss2's across later; uss2 subscribed to the whole
-    map (an explicit subscription: every change is told to it)."""
+def _subscribe_everyone(dss: FakeDss) -> None:
+    """Every USS with a reference subscribed to the whole map (explicitly)."""
     everyone = dss._subscribers
 
     def all_of_them(extents: list[Any], caller: str) -> list[dict[str, Any]]:
@@ -231,6 +232,12 @@ def _subscribed_pair(dss: FakeDss, a: Node, b: Node) -> tuple[str, str]:
         return everyone([v for e in every for v in e] + extents, caller)
 
     dss._subscribers = all_of_them  # type: ignore[method-assign]
+
+
+def _subscribed_pair(dss: FakeDss, a: Node, b: Node) -> tuple[str, str]:
+    """uss1's flight along the street, uss2's across later; uss2 subscribed to the whole
+    map (an explicit subscription: every change is told to it)."""
+    _subscribe_everyone(dss)
     first = a.submit(12, ROUTE)
     assert first.status_code == 201, first.text
     second = b.submit(60, ACROSS)
@@ -351,4 +358,135 @@ def test_a_peer_that_changes_before_each_of_our_puts(
             assert a.live() == {}
             assert not [x for x in dss.refs.values() if x.manager == "uss1"]
         a.client.app.state.uss.dss.sync()
+        _check(dss, [a, b])
+
+
+# -- 6. faults at a decision's edge with the DSS ----------------------------------------------
+def test_a_commit_that_raises_after_it_succeeded_is_answered_as_stored(pair, dss, net):
+    """The DSS took the reference, the commit stored the row and then raised (a
+    connection lost during COMMIT): the answer is the 201 of what is stored, its
+    reference in the DSS, and uss2, subscribed, is told of it."""
+    from sqlalchemy.exc import OperationalError
+
+    a, b = pair
+    _subscribe_everyone(dss)
+    assert b.submit(40, ACROSS).status_code == 201  # (uss2's flight: a subscriber)
+    uss = a.client.app.state.uss
+    store = uss._commit.store
+
+    def store_then_raise(values: Any) -> Any:
+        store(values)
+        msg = "COMMIT"
+        raise OperationalError(msg, None, Exception("connection lost"))
+
+    uss._commit.store = store_then_raise
+    try:
+        r = a.submit(12, ROUTE)
+    finally:
+        del uss._commit.store
+    assert r.status_code == 201, r.text
+    assert r.json()["id"] in a.live()
+    eid = entity_id(r.json()["id"], "uss1")
+    assert eid in dss.refs
+    assert eid in b.client.app.state.f3548.held()  # (told: in force at uss2)
+    _check(dss, [a, b])
+
+
+def test_a_kill_between_the_dss_put_and_the_commit_then_a_restart(
+    urls, net, dss, pem_file, private_pem
+):
+    """uss1 dies after the DSS took the reference and before its commit (nothing after
+    the PUT runs: no delete). At its restart, the reference without an operation behind
+    it is deleted, and the same flight is approved again."""
+    with uss_node("uss2", urls[1], net, pem_file, private_pem) as b:
+        assert b.submit(40, ACROSS).status_code == 201
+        with uss_node("uss1", urls[0], net, pem_file, private_pem) as a:
+            uss = a.client.app.state.uss
+
+            def killed(values: Any) -> Any:
+                msg = "killed"  # (the process ends here: nothing more runs)
+                raise RuntimeError(msg)
+
+            uss._stored = killed
+            uss.dss.unstored = lambda operation: None  # (never run)
+            with pytest.raises(RuntimeError, match="killed"):
+                a.submit(12, ROUTE)
+            assert len([r for r in dss.refs.values() if r.manager == "uss1"]) == 1
+            keys = a.keys
+        with uss_node("uss1", urls[0], net, pem_file, private_pem, fresh=False) as a2:
+            a2.keys = keys
+            assert a2.live() == {}
+            assert not [r for r in dss.refs.values() if r.manager == "uss1"]
+            again = a2.submit(12, ROUTE)
+            assert again.status_code == 201, again.text
+            _check(dss, [a2, b])
+
+
+def test_a_replans_put_whose_answer_is_lost(pair, dss, net):
+    """The DSS took the replan's new extents under an OVN uss1 never heard of: 503, the
+    old plan stays. Until uss1's reference agrees again, a peer is never approved
+    through the old plan (which is what is flown); the next agreement (the monitor's
+    pass) brings the reference back to what is stored: before, it was never put back
+    (storage and what uss1 knew agreed, at version 1), and the DSS showed the route not
+    flown, missing the one flown (a peer querying only where uss1 flies would not even
+    see it)."""
+    a, b = pair
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    op, old = _one(a)
+    net.faults.append(Fault("PUT", "dss.example/dss/v1/operational_intent_references/", "lost"))
+    r = _replan_far_off(a, op)
+    assert r.status_code == 503, r.text
+    now = _one(a)[1]
+    assert (now.t0, now.vertices.tolist()) == (old.t0, old.vertices.tolist())
+    # a peer asking for the old plan's space, where the drone is still flying
+    dep = next(t for t in range(11, 40) if _crosses(Trajectory(t, ACROSS), old))
+    peer = b.submit(dep, ACROSS)
+    assert peer.status_code == 409, peer.text
+    a.client.app.state.uss.dss.sync()  # (the monitor's next pass)
+    _check(dss, [a, b])
+
+
+# -- 2. two USSs preempting each other at once ------------------------------------------------
+def _cross(priority: int, departure: int = 30) -> dict[str, Any]:
+    return {
+        "waypoint_groups": [[vertex(80, 0)], [vertex(80, 120)]],
+        "earliest_departure": departure,
+        "priority": priority,
+    }
+
+
+def _ask(answers: dict[str, Any], n: Node, body: dict[str, Any]) -> None:
+    answers[n.name] = n.request(body)
+
+
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_two_usss_preempting_each_other_at_once(pair, dss, urls, rounds):
+    """Each USS holds a priority-0 flight; at once, each asks for a priority-90 flight
+    through the other's (uss1 across, uss2 along the street), each notifying the other
+    while the other decides. Neither hangs (every request answers within the join's
+    timeout), equal priorities never conflict, and the oracle holds over both."""
+    a, b = pair
+    _allow(urls[0], "alice", 90)
+    _allow(urls[1], "alice", 90)
+    for k in range(rounds):
+        dep = 30 + 20 * k
+        assert a.request(_street(0, dep), who="bob").status_code == 201
+        low = b.request(_cross(0, dep), who="bob")
+        assert low.status_code == 201, low.text
+        answers: dict[str, Any] = {}
+
+        threads = [
+            threading.Thread(target=_ask, args=(answers, a, _cross(90, dep)), daemon=True),
+            threading.Thread(target=_ask, args=(answers, b, _street(90, dep)), daemon=True),
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        assert not any(t.is_alive() for t in threads), "a USS hangs (deadlock)"
+        for name, r in answers.items():
+            assert r.status_code in (201, 409, 503), (name, r.text)
+        for n in (a, b):
+            n.client.app.state.uss.dss.sync()
         _check(dss, [a, b])
