@@ -302,7 +302,9 @@ class Coordinator:
                 known = self._peers.get(str(ref.id))
             if known is None or known.version != int(ref.version):
                 try:  # (a peer that cannot be reached does not keep the others out)
-                    self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager))
+                    self.fetch(
+                        str(ref.id), str(ref.uss_base_url), str(ref.manager), int(ref.version)
+                    )
                 except DssUnavailableError as exc:
                     failure = failure or exc
         with self._lock:
@@ -314,8 +316,13 @@ class Coordinator:
         if failure is not None:
             raise failure
 
-    def fetch(self, entity: str, base_url: str, manager: str) -> None:
-        """Fetch a peer's intent from the USS that manages it and put it in force."""
+    def fetch(self, entity: str, base_url: str, manager: str, version: int | None = None) -> None:
+        """Fetch a peer's intent from the USS that manages it and put it in force.
+
+        ``version``: that of the DSS's reference read, kept as the one known here (the
+        details may number their versions otherwise: one known at the DSS's version is
+        not fetched again by :meth:`learn`).
+        """
         url = f"{base_url.rstrip('/')}/uss/v1/operational_intents/{entity}"
         answer = self._call("GET", url)
         if answer.status_code == 404:  # (ended meanwhile: the DSS will say so too)
@@ -324,10 +331,15 @@ class Coordinator:
             msg = f"peer {manager} answered {answer.status_code} for intent {entity}"
             raise DssUnavailableError(msg)
         details = self._parse(answer, api.GetOperationalIntentDetailsResponse)
-        self.took(manager, {"operational_intent_id": entity, **details, "subscriptions": []})
+        body = {"operational_intent_id": entity, **details, "subscriptions": []}
+        self.took(manager, body, version)
 
-    def took(self, manager: str, body: dict[str, Any]) -> None:
-        """Put a peer's intent (a notification's body) in force and keep its OVN."""
+    def took(self, manager: str, body: dict[str, Any], version: int | None = None) -> None:
+        """Put a peer's intent (a notification's body) in force and keep its OVN.
+
+        ``version``: the DSS's version of its reference, when read from the DSS (else
+        that of the details' reference).
+        """
         intent = body.get("operational_intent")
         self._desk.notify(manager, body)
         entity = str(body["operational_intent_id"])
@@ -338,7 +350,7 @@ class Coordinator:
             ref, details = intent["reference"], intent.get("details") or {}
             self._peers[entity] = _Peer(
                 manager,
-                int(ref.get("version", 0)),
+                int(ref.get("version", 0)) if version is None else version,
                 str(ref["ovn"]),
                 int(details.get("priority") or 0),
                 str(ref.get("uss_base_url", "")),
@@ -351,7 +363,7 @@ class Coordinator:
         for ref in missing:
             if ref.manager == self.manager:  # (ours: adopted, never held as a peer's)
                 continue
-            self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager))
+            self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager), int(ref.version))
             ids.append(str(ref.id))
         return ids
 

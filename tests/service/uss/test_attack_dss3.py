@@ -490,3 +490,27 @@ def test_two_usss_preempting_each_other_at_once(pair, dss, urls, rounds):
         for n in (a, b):
             n.client.app.state.uss.dss.sync()
         _check(dss, [a, b])
+
+
+# -- the details fetched again -----------------------------------------------------------------
+def test_a_peer_intent_known_at_its_dss_version_is_not_fetched_again(pair, dss, net):
+    """uss2's requests, one after another, while uss1's intent does not change: its
+    details are fetched once. (The version uss2 kept was that of the details, the
+    trajectory's version less one, never the DSS's: every look at the DSS fetched every
+    peer's intent again, one GET per peer intent and request.)"""
+    a, b = pair
+    first = a.submit(12, ROUTE)
+    assert first.status_code == 201, first.text
+    eid = entity_id(first.json()["id"], "uss1")
+    for dep in (60, 70, 80):
+        assert b.submit(dep, ACROSS).status_code == 201
+    r = a.client.patch(
+        f"/v1/operations/{first.json()['id']}", json={"state": "activated"}, headers=a.auth()
+    )  # (a new state: the DSS's version is one more, the trajectory's is not)
+    assert r.status_code == 200, r.text
+    assert dss.refs[eid].state == "Activated"
+    for dep in (90, 100, 110):
+        assert b.submit(dep, ACROSS).status_code == 201
+    gets = [c for c in net.calls if c[0] == "GET" and c[1].endswith(f"/operational_intents/{eid}")]
+    assert len(gets) <= 2, (len(gets), dss.refs[eid].version)
+    _check(dss, [a, b])
