@@ -174,6 +174,7 @@ class Coordinator:
         # sent again; and the number of the newest letter being sent or kept for each
         self._undelivered: dict[tuple[str, str], _Letter] = {}
         self._newest: dict[tuple[str, str], int] = {}
+        self._sending = threading.Lock()  # (held by the one flush that sends)
         desk.ovn_of = self.ovn_of
         desk.shown_of = self.shown_of
 
@@ -571,7 +572,26 @@ class Coordinator:
         subscriber that fails one call is not called again in the same flush: one that
         cannot be reached costs each flush one timeout, not one per notification kept
         for it.
+
+        One flush sends at a time, in the order the letters were queued: a flush called
+        while another one sends leaves its letters to that one, which sends them once
+        its own are sent (two flushes sending at once could deliver an older version of
+        an intent after a newer one). It does not wait for it: the flush sending may be
+        waiting on a subscriber that is notifying this USS.
         """
+        while True:
+            if not self._sending.acquire(blocking=False):
+                return  # (the flush sending now sends these too)
+            try:
+                self._send()
+            finally:
+                self._sending.release()
+            with self._lock:
+                if not self._letters:
+                    return
+
+    def _send(self) -> None:
+        """One round of :meth:`flush` (with ``_sending`` held)."""
         with self._lock:
             letters, self._letters = self._letters, []
             again, self._undelivered = self._undelivered, {}

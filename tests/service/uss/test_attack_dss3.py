@@ -460,12 +460,13 @@ def _ask(answers: dict[str, Any], n: Node, body: dict[str, Any]) -> None:
     answers[n.name] = n.request(body)
 
 
-@pytest.mark.parametrize("rounds", [1, 2])
-def test_two_usss_preempting_each_other_at_once(pair, dss, urls, rounds):
+@pytest.mark.parametrize(("rounds", "lost"), [(1, False), (2, False), (1, True)])
+def test_two_usss_preempting_each_other_at_once(pair, dss, net, urls, rounds, lost):
     """Each USS holds a priority-0 flight; at once, each asks for a priority-90 flight
     through the other's (uss1 across, uss2 along the street), each notifying the other
     while the other decides. Neither hangs (every request answers within the join's
-    timeout), equal priorities never conflict, and the oracle holds over both."""
+    timeout), equal priorities never conflict, and the oracle holds over both (with
+    ``lost``, the first notification each way is lost: sent again by the agreements)."""
     a, b = pair
     _allow(urls[0], "alice", 90)
     _allow(urls[1], "alice", 90)
@@ -487,8 +488,10 @@ def test_two_usss_preempting_each_other_at_once(pair, dss, urls, rounds):
         assert not any(t.is_alive() for t in threads), "a USS hangs (deadlock)"
         for name, r in answers.items():
             assert r.status_code in (201, 409, 503), (name, r.text)
+        assert all(f.hits == f.times for f in net.faults), net.faults  # (both lost)
         for n in (a, b):
             n.client.app.state.uss.dss.sync()
+        assert all(n.client.app.state.uss.dss.undelivered() == 0 for n in (a, b))
         _check(dss, [a, b])
 
 
@@ -514,3 +517,27 @@ def test_a_peer_intent_known_at_its_dss_version_is_not_fetched_again(pair, dss, 
     gets = [c for c in net.calls if c[0] == "GET" and c[1].endswith(f"/operational_intents/{eid}")]
     assert len(gets) <= 2, (len(gets), dss.refs[eid].version)
     _check(dss, [a, b])
+
+
+def test_a_notification_in_flight_is_not_overtaken_by_the_next_one(hooked, dss, hooknet):
+    """A reroute's notification to uss2 is in flight when the flight is replanned and
+    that is notified (another request's flush): the replan's must be taken after it.
+    Before, two flushes sent with no order between them, the reroute's arrived last, and
+    uss2 put the older version's volumes in force as current (until its next look at
+    the DSS)."""
+    a, b = hooked
+    op, eid = _subscribed_pair(dss, a, b)
+
+    def replan_meanwhile() -> None:  # (another request's agreement, sent and taken first)
+        r = _replan_far_off(a, op)
+        assert r.status_code == 200, r.text
+        assert r.json()["outcome"] != "unchanged"
+
+    hooknet.hook = ("POST", TO_USS2, replan_meanwhile)
+    fire = square("fire", 70, 30, 90, 50, start=14, end=400, reason="fire").to_geojson()
+    r = a.client.post("/v1/zones", json=fire, headers=a.auth("fire"))
+    assert r.status_code == 201, r.text
+    assert hooknet.hook is None, "uss2 was never notified"
+    held = b.client.app.state.f3548.held()
+    tag = _tag(dss.refs[eid].ovn)
+    assert all(f".{tag}." in z for z in held[eid]), "an old version is in force at uss2"
