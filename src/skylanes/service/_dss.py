@@ -95,6 +95,7 @@ class _Desk(Protocol):
 
     config: IntentConfig
     ovn_of: Callable[[str], str | None]
+    shown_of: Callable[[str], OperationRow | None]
 
     def notify(self, subject: str, body: object) -> dict[str, int]: ...
 
@@ -120,6 +121,9 @@ class _Peer:
     ovn: str
     priority: int
     base_url: str
+
+
+_Letter = tuple[int, "Mapping[str, Any]", dict[str, Any]]
 
 
 @dataclass
@@ -158,12 +162,21 @@ class Coordinator:
         # (ours being registered: created, or being created, and not yet stored; never
         # deleted by sync as an orphan, nor adopted from the DSS)
         self._registering: set[str] = set()
+        # (the rows the DSS shows of those, not stored yet: their details are served from
+        # these, so that a peer never reads another trajectory under the OVN it is told)
+        self._shown: dict[str, OperationRow] = {}
         self._peers: dict[str, _Peer] = {}
         self._outbox: dict[str, _Outbox] = {}
-        self._letters: list[tuple[list[Any], dict[str, Any]]] = []  # (to send, unlocked)
-        # (subscriber's base URL, intent) -> (subscriber, body): not taken yet, sent again
-        self._undelivered: dict[tuple[str, str], tuple[Mapping[str, Any], dict[str, Any]]] = {}
+        # (to send, unlocked; each numbered in the order queued)
+        self._letters: list[tuple[int, list[Any], dict[str, Any]]] = []
+        self._queued = 0
+        # (subscriber's base URL, intent) -> (number, subscriber, body): not taken yet,
+        # sent again; and the number of the newest letter being sent or kept for each
+        self._undelivered: dict[tuple[str, str], _Letter] = {}
+        self._newest: dict[tuple[str, str], int] = {}
+        self._sending = threading.Lock()  # (held by the one flush that sends)
         desk.ovn_of = self.ovn_of
+        desk.shown_of = self.shown_of
 
     # -- reading -----------------------------------------------------------------------
     def ovn_of(self, entity: str) -> str | None:
@@ -171,6 +184,16 @@ class Coordinator:
         with self._lock:
             mine = self._mine.get(entity)
         return None if mine is None else mine.ovn
+
+    def shown_of(self, entity: str) -> OperationRow | None:
+        """The version of our intent ``entity`` the DSS shows and storage not yet.
+
+        Between :meth:`register` (or :meth:`update`) and the commit, the DSS holds the
+        new extents under a new OVN while storage holds the old version (or nothing):
+        the details a peer reads then are those of this row (``None``: those stored).
+        """
+        with self._lock:
+            return self._shown.get(entity)
 
     def peer_priority(self, entity: str) -> int | None:
         """The priority of a peer's intent in force, from its details."""
@@ -280,7 +303,9 @@ class Coordinator:
                 known = self._peers.get(str(ref.id))
             if known is None or known.version != int(ref.version):
                 try:  # (a peer that cannot be reached does not keep the others out)
-                    self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager))
+                    self.fetch(
+                        str(ref.id), str(ref.uss_base_url), str(ref.manager), int(ref.version)
+                    )
                 except DssUnavailableError as exc:
                     failure = failure or exc
         with self._lock:
@@ -292,8 +317,13 @@ class Coordinator:
         if failure is not None:
             raise failure
 
-    def fetch(self, entity: str, base_url: str, manager: str) -> None:
-        """Fetch a peer's intent from the USS that manages it and put it in force."""
+    def fetch(self, entity: str, base_url: str, manager: str, version: int | None = None) -> None:
+        """Fetch a peer's intent from the USS that manages it and put it in force.
+
+        ``version``: that of the DSS's reference read, kept as the one known here (the
+        details may number their versions otherwise: one known at the DSS's version is
+        not fetched again by :meth:`learn`).
+        """
         url = f"{base_url.rstrip('/')}/uss/v1/operational_intents/{entity}"
         answer = self._call("GET", url)
         if answer.status_code == 404:  # (ended meanwhile: the DSS will say so too)
@@ -302,10 +332,15 @@ class Coordinator:
             msg = f"peer {manager} answered {answer.status_code} for intent {entity}"
             raise DssUnavailableError(msg)
         details = self._parse(answer, api.GetOperationalIntentDetailsResponse)
-        self.took(manager, {"operational_intent_id": entity, **details, "subscriptions": []})
+        body = {"operational_intent_id": entity, **details, "subscriptions": []}
+        self.took(manager, body, version)
 
-    def took(self, manager: str, body: dict[str, Any]) -> None:
-        """Put a peer's intent (a notification's body) in force and keep its OVN."""
+    def took(self, manager: str, body: dict[str, Any], version: int | None = None) -> None:
+        """Put a peer's intent (a notification's body) in force and keep its OVN.
+
+        ``version``: the DSS's version of its reference, when read from the DSS (else
+        that of the details' reference).
+        """
         intent = body.get("operational_intent")
         self._desk.notify(manager, body)
         entity = str(body["operational_intent_id"])
@@ -316,7 +351,7 @@ class Coordinator:
             ref, details = intent["reference"], intent.get("details") or {}
             self._peers[entity] = _Peer(
                 manager,
-                int(ref.get("version", 0)),
+                int(ref.get("version", 0)) if version is None else version,
                 str(ref["ovn"]),
                 int(details.get("priority") or 0),
                 str(ref.get("uss_base_url", "")),
@@ -329,7 +364,7 @@ class Coordinator:
         for ref in missing:
             if ref.manager == self.manager:  # (ours: adopted, never held as a peer's)
                 continue
-            self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager))
+            self.fetch(str(ref.id), str(ref.uss_base_url), str(ref.manager), int(ref.version))
             ids.append(str(ref.id))
         return ids
 
@@ -353,7 +388,9 @@ class Coordinator:
                     self._mine[entity] = _Mine("", ovn, -1, "")
                     logger.info("reference %s of ours found in the DSS: adopted", entity)
 
-    def _put(self, row: OperationRow) -> api.ChangeOperationalIntentReferenceResponse:
+    def _put(
+        self, row: OperationRow, *, shown: bool = False
+    ) -> api.ChangeOperationalIntentReferenceResponse:
         """Create or update the reference of live operation ``row`` at its version.
 
         Raises
@@ -363,6 +400,9 @@ class Coordinator:
             :meth:`take_missing` once the plan's allocation is given back).
         DssUnavailableError
             The DSS could not be reached, or refused for another reason.
+
+        With ``shown``, ``row`` is not stored yet: its details are served under the new
+        OVN (:meth:`shown_of`) from the moment the OVN is known here.
         """
         config = self._desk.config
         eid = entity_id(row.id, config.manager)
@@ -376,18 +416,24 @@ class Coordinator:
             "uss_base_url": config.uss_base_url,
             "new_subscription": {"uss_base_url": config.uss_base_url},
         }
-        with self._lock:
-            mine = self._mine.get(eid)
-        path = f"/{eid}" if mine is None else f"/{eid}/{mine.ovn}"
-        answer = self._call("PUT", self._references(path), params)
-        if answer.status_code == 409:
+        for attempt in range(2):
+            with self._lock:
+                mine = self._mine.get(eid)
+            path = f"/{eid}" if mine is None else f"/{eid}/{mine.ovn}"
+            answer = self._call("PUT", self._references(path), params)
+            if answer.status_code != 409:
+                break
             conflict = _conflict(answer)
-            if conflict is None:  # (an OVN of ours that the DSS no longer has)
-                self._forget_own(eid)
-                msg = f"the DSS refused reference {eid}: {answer.text[:200]}"
-                raise DssUnavailableError(msg)
-            msg = f"the DSS refused reference {eid}: intents unknown here"
-            raise MissingIntentsError(msg, conflict)
+            if conflict is not None:
+                msg = f"the DSS refused reference {eid}: intents unknown here"
+                raise MissingIntentsError(msg, conflict)
+            # (an OVN of ours that the DSS no longer has, or none where it holds one: a
+            # change whose answer was lost; read what it holds, and put it again)
+            if attempt == 0 and self._reread_own(eid):
+                continue
+            self._forget_own(eid)
+            msg = f"the DSS refused reference {eid}: {answer.text[:200]}"
+            raise DssUnavailableError(msg)
         if answer.status_code not in (200, 201):
             msg = f"the DSS refused reference {eid}: {answer.status_code} {answer.text[:200]}"
             raise DssUnavailableError(msg)
@@ -395,6 +441,8 @@ class Coordinator:
         ref = change.operational_intent_reference
         with self._lock:
             self._mine[eid] = _Mine(row.id, str(ref.ovn), int(row.trajectory_version), row.state)
+            if shown:
+                self._shown[eid] = row
             self._outbox.setdefault(eid, _Outbox()).subscribers = list(change.subscribers)
         return change
 
@@ -416,7 +464,7 @@ class Coordinator:
         with self._lock:
             self._registering.add(entity)
         try:
-            self._put(row)
+            self._put(row, shown=True)
         except BaseException as exc:
             with self._lock:
                 self._registering.discard(entity)
@@ -444,10 +492,13 @@ class Coordinator:
         with self._lock:
             self._registering.add(entity)
         try:
-            self._put(row)
+            self._put(row, shown=True)
         except BaseException:
             with self._lock:
                 self._registering.discard(entity)
+                mine = self._mine.get(entity)
+                if mine is not None:  # (the DSS may hold the new version: an answer lost;
+                    mine.version = -1  # the next agreement puts the stored one back)
             raise
 
     def updated(self, operation: str, *, stored: bool) -> None:
@@ -472,8 +523,10 @@ class Coordinator:
 
     def _registered(self, operation: str) -> None:
         """The registration of ``operation`` is over (stored, or not to be)."""
+        entity = entity_id(operation, self._desk.config.manager)
         with self._lock:
-            self._registering.discard(entity_id(operation, self._desk.config.manager))
+            self._registering.discard(entity)
+            self._shown.pop(entity, None)
 
     def stored(self, operation: str) -> None:
         """Notify the subscribers of a change of ours, now that it is stored."""
@@ -502,7 +555,8 @@ class Coordinator:
     def _post(self, subscribers: list[Any], body: dict[str, Any]) -> None:
         """Queue a notification; :meth:`flush` sends it."""
         with self._lock:
-            self._letters.append((subscribers, body))
+            self._queued += 1
+            self._letters.append((self._queued, subscribers, body))
 
     def flush(self) -> None:
         """Send the notifications queued, and those a subscriber has not taken yet.
@@ -512,25 +566,54 @@ class Coordinator:
         subscriber (a transport failure or a 5xx) is kept, the newest one per
         subscriber and intent, and sent again by each flush (every :meth:`sync`: each
         pass of the monitor, every approval, every peer's notification) until the
-        subscriber answers. A subscriber that fails one call is not called again in the
-        same flush: one that cannot be reached costs each flush one timeout, not one per
-        notification kept for it.
+        subscriber answers, unless a newer one of the same intent to the same subscriber
+        was taken to be sent meanwhile (by another flush: a change, or the intent's
+        deletion, sent since is never overtaken by the older one sent again). A
+        subscriber that fails one call is not called again in the same flush: one that
+        cannot be reached costs each flush one timeout, not one per notification kept
+        for it.
+
+        One flush sends at a time, in the order the letters were queued: a flush called
+        while another one sends leaves its letters to that one, which sends them once
+        its own are sent (two flushes sending at once could deliver an older version of
+        an intent after a newer one). It does not wait for it: the flush sending may be
+        waiting on a subscriber that is notifying this USS.
         """
+        while True:
+            if not self._sending.acquire(blocking=False):
+                return  # (the flush sending now sends these too)
+            try:
+                self._send()
+            finally:
+                self._sending.release()
+            with self._lock:
+                if not self._letters:
+                    return
+
+    def _send(self) -> None:
+        """One round of :meth:`flush` (with ``_sending`` held)."""
         with self._lock:
             letters, self._letters = self._letters, []
             again, self._undelivered = self._undelivered, {}
-        # (a newer letter of one intent to one subscriber replaces the one kept)
-        pending = dict(again)
-        for subscribers, body in letters:
-            for sub in subscribers:
-                base = str(sub.get("uss_base_url", "")).rstrip("/")
-                pending[base, str(body["operational_intent_id"])] = (sub, body)
+            # (a newer letter of one intent to one subscriber replaces the one kept)
+            pending = dict(again)
+            for number, subscribers, body in letters:
+                for sub in subscribers:
+                    base = str(sub.get("uss_base_url", "")).rstrip("/")
+                    key = (base, str(body["operational_intent_id"]))
+                    pending[key] = (number, sub, body)
+                    self._newest[key] = number
         down: set[str] = set()  # (one failed call per subscriber and flush, not one each)
-        for (base, entity), (sub, body) in pending.items():
-            if base in down or not self._notify(sub, body):
-                down.add(base)
-                with self._lock:  # (unless a newer one was queued meanwhile)
-                    self._undelivered.setdefault((base, entity), (sub, body))
+        for key, (number, sub, body) in pending.items():
+            if key[0] not in down and self._notify(sub, body):
+                with self._lock:
+                    if self._newest.get(key) == number:
+                        del self._newest[key]
+                continue
+            down.add(key[0])
+            with self._lock:  # (kept unless a newer one was taken meanwhile: sent by
+                if self._newest.get(key) == number:  # another flush, or queued)
+                    self._undelivered[key] = (number, sub, body)
 
     def undelivered(self) -> int:
         """How many notifications a subscriber has not taken yet (sent again by flush)."""
@@ -595,6 +678,30 @@ class Coordinator:
         if not stored:
             self.withdraw(entity_id(operation, self._desk.config.manager))
             self.flush()
+
+    def _reread_own(self, entity: str) -> bool:
+        """Read our reference ``entity`` from the DSS, its OVN kept; whether it could be.
+
+        One the DSS does not hold is forgotten here (created again by the next PUT).
+        """
+        answer = self._call("GET", self._references(f"/{entity}"))
+        if answer.status_code == 404:
+            self._forget_own(entity)
+            return True
+        if answer.status_code != 200:
+            return False
+        found = self._parse(answer, api.GetOperationalIntentReferenceResponse)
+        ref = found.operational_intent_reference
+        ovn = str(ref.get("ovn") or "")
+        if ref.manager != self.manager or not ovn:
+            return False
+        with self._lock:
+            mine = self._mine.get(entity)
+            if mine is None:
+                self._mine[entity] = _Mine("", ovn, -1, "")
+            else:
+                mine.ovn, mine.version = ovn, -1
+        return True
 
     def _forget_own(self, entity: str) -> None:
         with self._lock:
