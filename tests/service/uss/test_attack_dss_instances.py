@@ -1,0 +1,106 @@
+"""Two servers of one USS on one PostgreSQL database, both coordinating through one DSS,
+with a peer USS beside them.
+
+The oracle is the first DSS attack's (:class:`~.test_attack_dss.Oracle`: every live flight
+held by its reference, no orphan reference, no trespass, :mod:`skylanes.verify` over both
+USSs) with the third attack's brute force over the stored rows (:func:`_check`); the
+stored rows are read from the database, whichever server stored them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from typing import TYPE_CHECKING, Any
+
+import pytest
+
+from skylanes.intents import entity_id
+
+from .conftest import ROUTE
+from .fake_dss import FakeDss
+from .test_attack_dss import FaultyNet, Node, private_pem, uss_node
+from .test_attack_dss3 import _check, _details
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+    from pathlib import Path
+
+__all__ = ["private_pem"]  # (a fixture)
+
+
+@pytest.fixture
+def dss(keys: Any) -> FakeDss:
+    return FakeDss(keys[0].public_key())
+
+
+@pytest.fixture
+def net(dss: FakeDss) -> FaultyNet:
+    return FaultyNet(dss)
+
+
+@pytest.fixture
+def shared_db(postgres_url: str) -> str:
+    from tests.service.conftest import new_postgres_database
+
+    return new_postgres_database(postgres_url)
+
+
+@contextlib.contextmanager
+def _second(name: str, url: str, net: FaultyNet, pem: str, private: str, keys: Any) -> Any:
+    """Another server of USS ``name`` on ``url``; the peers keep reaching the first."""
+    first = net.hosts[f"{name}.example"]
+    with uss_node(name, url, net, pem, private, fresh=False) as n:
+        net.hosts[f"{name}.example"] = first
+        yield Node(name, n.client, keys, url)
+    net.hosts[f"{name}.example"] = first
+
+
+@pytest.fixture
+def trio(
+    shared_db: str, tmp_path: Path, net: FaultyNet, pem_file: str, private_pem: str
+) -> Iterator[tuple[Node, Node, Node]]:
+    """Servers ``a`` and ``b`` of uss1 (one database), and the peer uss2 (its own)."""
+    peer_url = f"sqlite:///{tmp_path / 'uss2.db'}"
+    with (
+        uss_node("uss1", shared_db, net, pem_file, private_pem, sync_poll_s=0.1) as a,
+        _second("uss1", shared_db, net, pem_file, private_pem, a.keys) as b,
+        uss_node("uss2", peer_url, net, pem_file, private_pem) as p,
+    ):
+        yield a, b, p
+
+
+def _reach(net: FaultyNet, n: Node) -> None:
+    """Let the peers reach server ``n`` of its USS."""
+    net.hosts[f"{n.name}.example"] = (n.client, "/skylanes")
+
+
+def _uss(n: Node) -> Any:
+    return n.client.app.state.uss  # type: ignore[attr-defined]
+
+
+# -- 1. a peer asks the server that did not approve ---------------------------------------
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "a server knows only the OVNs of the references it put itself (Coordinator._mine):"
+        " the details of another server's intent carry an OVN made up from the stored row,"
+        " not the one the DSS holds"
+    ),
+)
+def test_the_details_read_from_the_other_server_carry_the_ovn_the_dss_holds(trio, dss, net):
+    """A peer may reach any server of ours: B, which did not approve A's flight (nor
+    caught up), must answer its details with the OVN the DSS gave it, or the peer holds
+    an intent it cannot name in its key."""
+    a, b, p = trio
+    _uss(b).replica.stop()  # (b hears nothing of a)
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    eid = entity_id(first.json()["id"], "uss1")
+    _reach(net, b)
+    answer = _details(b, eid, p)
+    assert answer.status_code == 200, answer.text
+    intent = json.loads(answer.content)["operational_intent"]
+    assert intent["details"]["volumes"]
+    assert intent["reference"].get("ovn") == dss.refs[eid].ovn
+    _check(dss, [a, p])
