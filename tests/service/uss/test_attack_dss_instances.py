@@ -104,3 +104,37 @@ def test_the_details_read_from_the_other_server_carry_the_ovn_the_dss_holds(trio
     assert intent["details"]["volumes"]
     assert intent["reference"].get("ovn") == dss.refs[eid].ovn
     _check(dss, [a, p])
+
+
+# -- 4. start-up agreement on one server while the other registers ------------------------
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "Coordinator.reconcile adopts every reference of our manager in the DSS and its"
+        " sync withdraws those with no live stored row; what another server registered"
+        " and is storing is in no server's _registering but its own, so B deletes it and"
+        " A stores a flight the DSS holds no reference of"
+    ),
+)
+def test_a_reconcile_on_b_keeps_the_reference_a_registered_and_is_storing(
+    trio, dss, monkeypatch
+):
+    """B (re)starting reconciles our references against the DSS and storage while A has
+    just registered a flight and not yet stored it: B must not delete that reference as
+    an orphan (A's flight would be stored and flown with no reference in the DSS)."""
+    a, b, p = trio
+    coordinator = _uss(a).dss
+    register = coordinator.register
+    seen: list[bool] = []
+
+    def register_then_b_starts(values: dict[str, Any]) -> bool:
+        out = register(values)
+        seen.append(entity_id(values["id"], "uss1") in dss.refs)
+        _uss(b).dss.reconcile()  # (what b's start-up runs)
+        return bool(out)
+
+    monkeypatch.setattr(coordinator, "register", register_then_b_starts)
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    assert seen == [True]
+    _check(dss, [a, p])
