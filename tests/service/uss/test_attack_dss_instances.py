@@ -20,7 +20,7 @@ from skylanes.intents import entity_id
 from .conftest import ROUTE
 from .fake_dss import FakeDss
 from .test_attack_dss import FaultyNet, Node, private_pem, uss_node
-from .test_attack_dss3 import _check, _details
+from .test_attack_dss3 import _check, _details, _replan_far_off
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -137,4 +137,39 @@ def test_a_reconcile_on_b_keeps_the_reference_a_registered_and_is_storing(
     first = a.submit(11, ROUTE)
     assert first.status_code == 201, first.text
     assert seen == [True]
+    _check(dss, [a, p])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "Coordinator._sync puts every live stored row whose version it does not know;"
+        " B knows nothing of A's reference, so it puts the stored old version over the"
+        " replan A put and is storing (the DSS's v3 holds the old route, A flies the new)"
+    ),
+)
+def test_an_agreement_on_b_during_a_replan_on_a_keeps_the_new_version_in_the_dss(
+    trio, dss, monkeypatch
+):
+    """A replan on A is put in the DSS before it is stored; B agreeing with the DSS then
+    (its start-up, its monitor's pass) sees the stored old version, which it never put:
+    it must not put it back over A's new one (A then stores a route the DSS does not
+    hold)."""
+    a, b, p = trio
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    op = first.json()["id"]
+    coordinator = _uss(a).dss
+    update = coordinator.update
+    calls: list[int] = []
+
+    def update_then_b_agrees(row: Any) -> None:
+        update(row)
+        calls.append(int(row.trajectory_version))
+        _uss(b).dss.sync()
+
+    monkeypatch.setattr(coordinator, "update", update_then_b_agrees)
+    r = _replan_far_off(a, op)
+    assert r.status_code == 200, r.text
+    assert calls
     _check(dss, [a, p])
