@@ -16,11 +16,14 @@ from typing import TYPE_CHECKING, Any
 import pytest
 
 from skylanes.intents import entity_id
+from skylanes.trajectory import Trajectory
+from tests.service.helpers import separation_violations
 
-from .conftest import ROUTE
+from .conftest import ACROSS, ROUTE, UNIT, peer_intent, token
 from .fake_dss import FakeDss
 from .test_attack_dss import FaultyNet, Node, private_pem, uss_node
 from .test_attack_dss3 import _check, _details, _replan_far_off
+from .test_dss_updates import _crosses
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -79,6 +82,10 @@ def _uss(n: Node) -> Any:
     return n.client.app.state.uss  # type: ignore[attr-defined]
 
 
+def _desk(n: Node) -> Any:
+    return _uss(n).dss._desk
+
+
 # -- 1. a peer asks the server that did not approve ---------------------------------------
 @pytest.mark.xfail(
     strict=True,
@@ -116,9 +123,7 @@ def test_the_details_read_from_the_other_server_carry_the_ovn_the_dss_holds(trio
         " A stores a flight the DSS holds no reference of"
     ),
 )
-def test_a_reconcile_on_b_keeps_the_reference_a_registered_and_is_storing(
-    trio, dss, monkeypatch
-):
+def test_a_reconcile_on_b_keeps_the_reference_a_registered_and_is_storing(trio, dss, monkeypatch):
     """B (re)starting reconciles our references against the DSS and storage while A has
     just registered a flight and not yet stored it: B must not delete that reference as
     an orphan (A's flight would be stored and flown with no reference in the DSS)."""
@@ -173,3 +178,39 @@ def test_an_agreement_on_b_during_a_replan_on_a_keeps_the_new_version_in_the_dss
     assert r.status_code == 200, r.text
     assert calls
     _check(dss, [a, p])
+
+
+# -- 3. peers' intents taken in by one server ---------------------------------------------
+def _notify(n: Node, body: dict[str, Any], signer: Any) -> Any:
+    headers = {"Authorization": f"Bearer {token(signer)}"}
+    return n.client.post("/uss/v1/operational_intents", json=body, headers=headers)
+
+
+def test_a_peer_intent_taken_in_by_b_is_in_force_on_a_and_its_deletion_frees_both(trio, dss, keys):
+    """A peer notifies B of an intent across our route: A, asked next, must plan around
+    it; the peer then deletes it through B: A plans through again."""
+    a, b, p = trio
+    planned = Trajectory(11, ROUTE)
+    dep = next(t for t in range(11, 40) if _crosses(Trajectory(t, ACROSS), planned))
+    eid, body = peer_intent("peer-op", dep, ACROSS)
+    r = _notify(b, body, keys[0])
+    assert r.status_code in (200, 204), r.text
+    assert eid in _desk(b).held()
+    assert eid in _desk(a).held()
+    peer = Trajectory(dep, ACROSS)
+    assert separation_violations(UNIT, {"peer": peer, "ours": planned}) > 0
+    ours = a.submit(11, ROUTE)
+    if ours.status_code == 201:
+        held = {o["id"]: o for o in a.operations()}[ours.json()["id"]]["trajectory"]
+        mine = Trajectory(held["departure"]["step"], held["vertices"], held["ground"])
+        assert separation_violations(UNIT, {"peer": peer, "ours": mine}) == 0
+    else:
+        assert ours.status_code == 409, ours.text
+    # deleted through b
+    gone = {"operational_intent_id": eid, "subscriptions": body["subscriptions"]}
+    r = _notify(b, gone, keys[0])
+    assert r.status_code in (200, 204), r.text
+    assert eid not in _desk(b).held()
+    assert eid not in _desk(a).held()
+    again = a.submit(11, ROUTE)
+    assert again.status_code == 201, again.text
