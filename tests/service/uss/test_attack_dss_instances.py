@@ -20,10 +20,12 @@ from skylanes.trajectory import Trajectory
 from tests.service.helpers import separation_violations
 
 from .conftest import ACROSS, ROUTE, UNIT, peer_intent, token
+from .conftest import node as vertex
 from .fake_dss import FakeDss
 from .test_attack_dss import FaultyNet, Node, private_pem, uss_node
 from .test_attack_dss3 import _check, _details, _replan_far_off
 from .test_dss_updates import _crosses
+from .test_peer_priority import _allow
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -189,7 +191,7 @@ def _notify(n: Node, body: dict[str, Any], signer: Any) -> Any:
 def test_a_peer_intent_taken_in_by_b_is_in_force_on_a_and_its_deletion_frees_both(trio, dss, keys):
     """A peer notifies B of an intent across our route: A, asked next, must plan around
     it; the peer then deletes it through B: A plans through again."""
-    a, b, p = trio
+    a, b, _p = trio
     planned = Trajectory(11, ROUTE)
     dep = next(t for t in range(11, 40) if _crosses(Trajectory(t, ACROSS), planned))
     eid, body = peer_intent("peer-op", dep, ACROSS)
@@ -214,3 +216,59 @@ def test_a_peer_intent_taken_in_by_b_is_in_force_on_a_and_its_deletion_frees_bot
     assert eid not in _desk(a).held()
     again = a.submit(11, ROUTE)
     assert again.status_code == 201, again.text
+
+
+# -- 1b. a peer's notification that reroutes A's flight reaches B -------------------------
+class _ByMethod:
+    """The peers' calls to our USS: reads to server ``get``, notifications to ``post``."""
+
+    def __init__(self, get: Node, post: Node) -> None:
+        self.get, self.post = get, post
+
+    def request(self, method: str, path: str, **kw: Any) -> Any:
+        n = self.get if method == "GET" else self.post
+        return n.client.request(method, path, **kw)
+
+
+@pytest.mark.parametrize(
+    "reads",
+    [
+        pytest.param(
+            "b",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason=(
+                    "the peer reads A's details from B, whose made-up OVN it puts in its"
+                    " key: the DSS keeps naming A's intent missing and the peer's request"
+                    " is refused (409 dss_conflict) however often it is sent"
+                ),
+            ),
+        ),
+        "a",
+    ],
+)
+def test_a_peers_preemption_notified_to_b_reroutes_as_flight_once(trio, dss, net, reads):
+    """The peer preempts A's flight (a higher priority through it) and its notification
+    reaches B, which has not caught up (its details read from B, or from A): A's flight
+    is rerouted once, its reference holds the new route, and both servers' airspaces
+    hold it after catch-up."""
+    a, b, p = trio
+    street = {"waypoint_groups": [[vertex(0, 40)], [vertex(120, 40)]], "earliest_departure": 30}
+    low = a.request(street)
+    assert low.status_code == 201, low.text
+    _uss(b).replica.stop()  # (b hears nothing of a until a notification)
+    net.hosts["uss1.example"] = (_ByMethod(b if reads == "b" else a, b), "/skylanes")  # type: ignore[assignment]
+    _allow(p.url, "alice", 90)
+    high = p.request({**street, "priority": 90})
+    if high.status_code == 409:  # (as the refusal asks: sent again)
+        high = p.request({**street, "priority": 90})
+    assert high.status_code == 201, high.text
+    _uss(a).sync()
+    _uss(b).sync()
+    op = low.json()["id"]
+    (row,) = [o for o in a.operations() if o["id"] == op]
+    held_a = set(_uss(a).airspace.operations)
+    held_b = set(_uss(b).airspace.operations)
+    assert (op in held_a) == (op in held_b) == (row["state"] != "ended")
+    assert row["state"] == "ended" or row["trajectory_version"] == 2, row  # (changed once)
+    _check(dss, [a, p])
