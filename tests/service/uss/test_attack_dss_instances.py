@@ -272,3 +272,31 @@ def test_a_peers_preemption_notified_to_b_reroutes_as_flight_once(trio, dss, net
     assert (op in held_a) == (op in held_b) == (row["state"] != "ended")
     assert row["state"] == "ended" or row["trajectory_version"] == 2, row  # (changed once)
     _check(dss, [a, p])
+
+
+# -- 2. one operation changed on both servers at once -------------------------------------
+def test_a_replan_on_a_while_b_ends_the_same_operation(trio, dss, monkeypatch):
+    """B ends the flight while A's replan of it is in the DSS and not stored: the end
+    stands (the replan is not stored over it), no reference of it is left in the DSS."""
+    a, b, p = trio
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    op = first.json()["id"]
+    coordinator = _uss(a).dss
+    update = coordinator.update
+    ended: list[int] = []
+
+    def update_then_b_ends(row: Any) -> None:
+        update(row)
+        ended.append(b.end(op).status_code)
+
+    monkeypatch.setattr(coordinator, "update", update_then_b_ends)
+    r = _replan_far_off(a, op)
+    assert ended == [200]
+    assert r.status_code != 200 or r.json().get("state") == "ended", r.text
+    _uss(a).sync()
+    (row,) = [o for o in a.operations() if o["id"] == op]
+    assert row["state"] == "ended", row
+    assert op not in _uss(a).airspace.operations
+    assert op not in _uss(b).airspace.operations
+    _check(dss, [a, p])
