@@ -300,3 +300,22 @@ def test_a_replan_on_a_while_b_ends_the_same_operation(trio, dss, monkeypatch):
     assert op not in _uss(a).airspace.operations
     assert op not in _uss(b).airspace.operations
     _check(dss, [a, p])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "B's end runs B's Coordinator.sync, which withdraws only the references in B's"
+        " _mine; A's is not there, so it stays in the DSS (an orphan holding the ended"
+        " flight's space) until A's own next agreement"
+    ),
+)
+def test_an_operation_approved_on_a_and_ended_on_b_leaves_no_reference(trio, dss):
+    """B ends a flight A approved: its reference must leave the DSS (B never put it)."""
+    a, b, p = trio
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    op = first.json()["id"]
+    assert b.end(op).status_code == 200
+    assert entity_id(op, "uss1") not in dss.refs
+    _check(dss, [a, p])
