@@ -319,3 +319,34 @@ def test_an_operation_approved_on_a_and_ended_on_b_leaves_no_reference(trio, dss
     assert b.end(op).status_code == 200
     assert entity_id(op, "uss1") not in dss.refs
     _check(dss, [a, p])
+
+
+def test_a_preemption_on_a_while_b_replans_the_preempted_flight(trio, dss, monkeypatch):
+    """A preempts a flight of a lower priority (the preempting flight's reference put in
+    the DSS, the decision not yet stored) while B replans the preempted flight: one of the two changes is stored, the
+    DSS's reference holds what is stored, the flights are apart."""
+    a, b, p = trio
+    street = {"waypoint_groups": [[vertex(0, 40)], [vertex(120, 40)]], "earliest_departure": 11}
+    low = a.request(street)
+    assert low.status_code == 201, low.text
+    op = low.json()["id"]
+    _allow(a.url, "bob", 90)
+    coordinator = _uss(a).dss
+    register = coordinator.register
+    replans: list[int] = []
+
+    def register_then_b_replans(values: dict[str, Any]) -> bool:
+        out = register(values)
+        if not replans:
+            replans.append(_replan_far_off(b, op).status_code)
+        return bool(out)
+
+    monkeypatch.setattr(coordinator, "register", register_then_b_replans)
+    high = a.request({**street, "priority": 90}, who="bob")
+    assert high.status_code in (201, 409, 503), high.text
+    _uss(a).sync()
+    _uss(b).sync()
+    _uss(a).dss.sync()
+    _check(dss, [a, p])
+    assert set(_uss(a).airspace.operations) == set(_uss(b).airspace.operations)
+    assert replans == [200], replans
