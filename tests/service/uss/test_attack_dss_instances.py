@@ -323,8 +323,9 @@ def test_an_operation_approved_on_a_and_ended_on_b_leaves_no_reference(trio, dss
 
 def test_a_preemption_on_a_while_b_replans_the_preempted_flight(trio, dss, monkeypatch):
     """A preempts a flight of a lower priority (the preempting flight's reference put in
-    the DSS, the decision not yet stored) while B replans the preempted flight: one of the two changes is stored, the
-    DSS's reference holds what is stored, the flights are apart."""
+    the DSS, the decision not yet stored) while B replans the preempted flight: one of
+    the two changes is stored, the DSS's reference holds what is stored, the flights
+    are apart."""
     a, b, p = trio
     street = {"waypoint_groups": [[vertex(0, 40)], [vertex(120, 40)]], "earliest_departure": 11}
     low = a.request(street)
