@@ -351,3 +351,19 @@ def test_a_preemption_on_a_while_b_replans_the_preempted_flight(trio, dss, monke
     _check(dss, [a, p])
     assert set(_uss(a).airspace.operations) == set(_uss(b).airspace.operations)
     assert replans == [200], replans
+
+
+def test_after_b_restarts_a_still_approves_next_to_its_own_flights(trio, dss):
+    """B's start-up agreement puts A's stored flights again (new OVNs A never heard):
+    A's next flight whose intent meets one of them is still approved, and the DSS holds
+    every flight."""
+    a, b, p = trio
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    eid = entity_id(first.json()["id"], "uss1")
+    before = dss.refs[eid].ovn
+    _uss(b).dss.reconcile()  # (what b's start-up runs)
+    assert dss.refs[eid].ovn != before  # (b put it again: a's OVN is stale)
+    behind = a.submit(14, ROUTE)  # (the same street, 3 steps behind: its intent meets)
+    assert behind.status_code == 201, behind.text
+    _check(dss, [a, p])
