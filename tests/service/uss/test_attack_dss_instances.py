@@ -367,3 +367,35 @@ def test_after_b_restarts_a_still_approves_next_to_its_own_flights(trio, dss):
     behind = a.submit(14, ROUTE)  # (the same street, 3 steps behind: its intent meets)
     assert behind.status_code == 201, behind.text
     _check(dss, [a, p])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "the row a server registered and has not stored is known to it alone"
+        " (Coordinator._shown): B, asked for the details of an intent the DSS shows,"
+        " answers 404 until A's commit"
+    ),
+)
+def test_the_details_read_from_b_between_as_registration_and_its_commit(
+    trio, dss, net, monkeypatch
+):
+    """Between A's registration (the DSS shows the reference) and its commit, a peer
+    told of the reference by the DSS reads its details from B: it must get them (A
+    serves them from the row it registered), not a 404 for an intent the DSS holds."""
+    a, b, p = trio
+    coordinator = _uss(a).dss
+    register = coordinator.register
+    seen: list[int] = []
+
+    def register_then_peer_reads_b(values: dict[str, Any]) -> bool:
+        out = register(values)
+        _reach(net, b)
+        seen.append(_details(b, entity_id(values["id"], "uss1"), p).status_code)
+        _reach(net, a)
+        return bool(out)
+
+    monkeypatch.setattr(coordinator, "register", register_then_peer_reads_b)
+    first = a.submit(11, ROUTE)
+    assert first.status_code == 201, first.text
+    assert seen == [200]
