@@ -198,24 +198,19 @@ def test_a_peer_intent_taken_in_by_b_is_in_force_on_a_and_its_deletion_frees_bot
     r = _notify(b, body, keys[0])
     assert r.status_code in (200, 204), r.text
     assert eid in _desk(b).held()
-    assert eid in _desk(a).held()
     peer = Trajectory(dep, ACROSS)
     assert separation_violations(UNIT, {"peer": peer, "ours": planned}) > 0
-    ours = a.submit(11, ROUTE)
-    if ours.status_code == 201:
-        held = {o["id"]: o for o in a.operations()}[ours.json()["id"]]["trajectory"]
-        mine = Trajectory(held["departure"]["step"], held["vertices"], held["ground"])
-        assert separation_violations(UNIT, {"peer": peer, "ours": mine}) == 0
-    else:
-        assert ours.status_code == 409, ours.text
+    ours = a.submit(11, ROUTE)  # (a fixed path through the peer's intent, asked of a)
+    assert ours.status_code == 409, ours.text
+    assert eid in _desk(a).held()
     # deleted through b
     gone = {"operational_intent_id": eid, "subscriptions": body["subscriptions"]}
     r = _notify(b, gone, keys[0])
     assert r.status_code in (200, 204), r.text
+    again = a.submit(11, ROUTE)  # (asked before a looks at what it holds)
+    assert again.status_code == 201, again.text
     assert eid not in _desk(b).held()
     assert eid not in _desk(a).held()
-    again = a.submit(11, ROUTE)
-    assert again.status_code == 201, again.text
 
 
 # -- 1b. a peer's notification that reroutes A's flight reaches B -------------------------
