@@ -394,3 +394,20 @@ def test_the_details_read_from_b_between_as_registration_and_its_commit(
     first = a.submit(11, ROUTE)
     assert first.status_code == 201, first.text
     assert seen == [200]
+
+
+def test_a_peer_intent_taken_in_by_a_blocks_b_which_has_not_caught_up(trio, dss, keys):
+    """B hears nothing of A (its log reader stopped) when the peer's intent goes in force
+    through A: a fixed path through it asked of B is still refused, and nothing stored
+    comes near it."""
+    a, b, _p = trio
+    planned = Trajectory(11, ROUTE)
+    dep = next(t for t in range(11, 40) if _crosses(Trajectory(t, ACROSS), planned))
+    _eid, body = peer_intent("peer-op", dep, ACROSS)
+    _uss(b).replica.stop()
+    r = _notify(a, body, keys[0])
+    assert r.status_code in (200, 204), r.text
+    ours = b.submit(11, ROUTE)
+    assert ours.status_code in (409, 503), ours.text
+    stored = {o["id"]: o for o in a.operations() if o["state"] != "ended"}
+    assert stored == {}, stored
