@@ -410,10 +410,12 @@ class CutCommit:
         monkeypatch.setattr(Session, "commit", commit)
 
     def _gated(self) -> int | None:
+        # (the one waiting for the gate's own lock, not a writer waiting for the log's)
         row = self.holder.execute(
-            "SELECT pid FROM pg_stat_activity WHERE wait_event_type = 'Lock' "
-            "AND wait_event = 'advisory' AND datname = current_database() AND pid <> %s",
-            (self.holder.info.backend_pid,),
+            "SELECT l.pid FROM pg_locks l JOIN pg_database d ON d.oid = l.database "
+            "WHERE l.locktype = 'advisory' AND NOT l.granted AND l.classid = 0 "
+            "AND l.objid = %s AND d.datname = current_database() AND l.pid <> %s",
+            (GATE, self.holder.info.backend_pid),
         ).fetchone()
         return None if row is None else int(row[0])
 
@@ -421,7 +423,8 @@ class CutCommit:
         """Once the commit waits at the gate, shut its client's socket."""
         assert _soon(lambda: self._gated() is not None), "no commit reached the gate"
         pid = self._gated()
-        (client,) = [c for c in self.clients if c.info.backend_pid == pid]
+        # (a pooled connection commits more than once: each one counted once)
+        (client,) = {id(c): c for c in self.clients if c.info.backend_pid == pid}.values()
         with socket.socket(fileno=os.dup(client.pgconn.socket)) as sock:
             sock.shutdown(socket.SHUT_RDWR)
 
