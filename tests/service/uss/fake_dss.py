@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import threading
 import uuid
 from dataclasses import dataclass, field
 from typing import Any
@@ -91,6 +92,9 @@ class FakeDss:
     hide: set[str] = field(default_factory=set)
     refs: dict[str, _Ref] = field(default_factory=dict)
     log: list[tuple[str, str, int]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    """Held through each change of :attr:`refs` and each read of them all (the servers'
+    calls come from several threads: a real DSS changes its references atomically)."""
 
     def __post_init__(self) -> None:
         self.app = self._make()
@@ -131,7 +135,7 @@ class FakeDss:
 
     def _subscribers(self, extents: list[_Volume], caller: str) -> list[dict[str, Any]]:
         bases: dict[str, int] = {}
-        for ref in self.refs.values():
+        for ref in list(self.refs.values()):
             if _meet(ref.extents, extents):
                 bases.setdefault(ref.uss_base_url, 0)
                 bases[ref.uss_base_url] += 1
@@ -172,11 +176,12 @@ class FakeDss:
                 await request.json(), api.QueryOperationalIntentReferenceParameters
             )
             area = [_volume(params.area_of_interest)]
-            found = [
-                self._reference(r, caller)
-                for r in self.refs.values()
-                if r.id not in self.hide and _meet(r.extents, area)
-            ]
+            with self.lock:
+                found = [
+                    self._reference(r, caller)
+                    for r in self.refs.values()
+                    if r.id not in self.hide and _meet(r.extents, area)
+                ]
             self.hide.clear()  # (hidden from one query: as if made just after it)
             return answer(request, 200, {"operational_intent_references": found})
 
@@ -203,41 +208,43 @@ class FakeDss:
             params = ImplicitDict.parse(
                 await request.json(), api.PutOperationalIntentReferenceParameters
             )
-            old = self.refs.get(entityid)
-            if (old is None) != (ovn is None):
-                return answer(request, 409, {"message": "exists, or no such OVN"})
-            if old is not None and (old.ovn != ovn or old.manager != caller):
-                return answer(request, 409, {"message": "stale OVN"})
-            extents = [_volume(v) for v in params.extents]
-            key = set(params.get("key") or [])
-            missing = [
-                r
-                for r in self.refs.values()
-                if r.id != entityid and r.ovn not in key and _meet(r.extents, extents)
-            ]
-            if missing:
-                body = api.AirspaceConflictResponse(
-                    message="missing OVNs",
-                    missing_operational_intents=[self._reference(r, caller) for r in missing],
+            with self.lock:
+                old = self.refs.get(entityid)
+                if (old is None) != (ovn is None):
+                    return answer(request, 409, {"message": "exists, or no such OVN"})
+                if old is not None and (old.ovn != ovn or old.manager != caller):
+                    return answer(request, 409, {"message": "stale OVN"})
+                extents = [_volume(v) for v in params.extents]
+                key = set(params.get("key") or [])
+                missing = [
+                    r
+                    for r in self.refs.values()
+                    if r.id != entityid and r.ovn not in key and _meet(r.extents, extents)
+                ]
+                if missing:
+                    body = api.AirspaceConflictResponse(
+                        message="missing OVNs",
+                        missing_operational_intents=[self._reference(r, caller) for r in missing],
+                    )
+                    return answer(request, 409, json.loads(json.dumps(body)))
+                before = [] if old is None else old.extents
+                subscribers = self._subscribers(extents + before, caller)
+                ref = _Ref(
+                    entityid,
+                    caller,
+                    1 if old is None else old.version + 1,
+                    f"{entityid}_{uuid.uuid4()}",
+                    api.OperationalIntentState(params.state).value,
+                    str(params.uss_base_url),
+                    extents,
+                    dict(params),
                 )
-                return answer(request, 409, json.loads(json.dumps(body)))
-            subscribers = self._subscribers(extents + ([] if old is None else old.extents), caller)
-            ref = _Ref(
-                entityid,
-                caller,
-                1 if old is None else old.version + 1,
-                f"{entityid}_{uuid.uuid4()}",
-                api.OperationalIntentState(params.state).value,
-                str(params.uss_base_url),
-                extents,
-                dict(params),
-            )
-            self.refs[entityid] = ref
-            body = api.ChangeOperationalIntentReferenceResponse(
-                subscribers=subscribers,
-                operational_intent_reference=self._reference(ref, caller),
-            )
-            return answer(request, 201 if old is None else 200, json.loads(json.dumps(body)))
+                self.refs[entityid] = ref
+                body = api.ChangeOperationalIntentReferenceResponse(
+                    subscribers=subscribers,
+                    operational_intent_reference=self._reference(ref, caller),
+                )
+                return answer(request, 201 if old is None else 200, json.loads(json.dumps(body)))
 
         @app.put(prefix + "/{entityid}")
         async def create(request: Request, entityid: str) -> Response:
@@ -254,16 +261,17 @@ class FakeDss:
                 return answer(request, 503, {"message": "down"})
             if caller is None:
                 return answer(request, 401, {"message": "no token"})
-            ref = self.refs.get(entityid)
-            if ref is None:
-                return answer(request, 404, {"message": "none"})
-            if ref.ovn != ovn or ref.manager != caller:
-                return answer(request, 409, {"message": "stale OVN"})
-            del self.refs[entityid]
-            body = api.ChangeOperationalIntentReferenceResponse(
-                subscribers=self._subscribers(ref.extents, caller),
-                operational_intent_reference=self._reference(ref, caller),
-            )
+            with self.lock:
+                ref = self.refs.get(entityid)
+                if ref is None:
+                    return answer(request, 404, {"message": "none"})
+                if ref.ovn != ovn or ref.manager != caller:
+                    return answer(request, 409, {"message": "stale OVN"})
+                del self.refs[entityid]
+                body = api.ChangeOperationalIntentReferenceResponse(
+                    subscribers=self._subscribers(ref.extents, caller),
+                    operational_intent_reference=self._reference(ref, caller),
+                )
             return answer(request, 200, json.loads(json.dumps(body)))
 
         return app
