@@ -91,10 +91,11 @@ class Airspace:
     """
 
     undo_swaps: bool = True
-    """Whether :meth:`replace` keeps what it writes to put it back if it fails part-way.
+    """Whether :meth:`replace` and :meth:`release` keep what they write to put it back if
+    they fail part-way.
 
     ``False`` only for a scratch copy that is thrown away when a change of it fails (a
-    rerouting batch's: the swap then costs no journal).
+    rerouting batch's, a replan's: the change then costs no journal).
     """
 
     def __init__(self, unit: UnitGraph, *, hover: HoverPolicy = "reserved", now: int = 0) -> None:

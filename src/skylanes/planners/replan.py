@@ -362,6 +362,7 @@ def _replan_on(  # noqa: PLR0913 - _replan's keywords
     if in_step is None:  # a copy with the old steps from `since` on released, to plan on
         scratch = airspace.copy()
         assert isinstance(scratch, CompiledAirspace)
+        scratch.undo_swaps = False  # (planned on, then thrown away: nothing to roll back)
         scratch.release(op, since=since)
     else:  # the batch's copy, the same steps released there (it holds the prefix)
         scratch = in_step.of(airspace)
@@ -439,6 +440,7 @@ def hold_at(  # noqa: PLR0913 - replan's keywords
         return Replanned("cancelled", _prefix(trajectory, at), version + 1, kept, at)
     scratch = airspace.copy()
     assert isinstance(scratch, CompiledAirspace)
+    scratch.undo_swaps = False  # (planned on, then thrown away: nothing to roll back)
     scratch.release(op, since=at)
     prefix = _prefix(trajectory, at)
     p = int(trajectory.vertices[i])
